@@ -1,0 +1,20 @@
+"""flowbelief: beliefs over a vehicle's state with conditional normalizing flows."""
+
+__version__ = "0.1.0"
+
+from flowbelief.datasets import TrajectoryDataset
+from flowbelief.datasets import load as load_dataset
+from flowbelief.datasets import save as save_dataset
+from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.tasks import TaskConfig, build_task
+
+__all__ = [
+    "TaskConfig",
+    "TrajectoryDataset",
+    "VehicleConfig",
+    "__version__",
+    "build_task",
+    "load_dataset",
+    "save_dataset",
+    "simulate",
+]

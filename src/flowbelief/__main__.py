@@ -1,0 +1,3 @@
+from flowbelief.cli import main
+
+main()

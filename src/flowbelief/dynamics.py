@@ -1,0 +1,255 @@
+"""The kinematic bicycle model of the paper and its noisy position observations.
+
+State per trajectory: ``(x, y, theta, v, phi, psi)`` with time ``t`` kept alongside. One step
+(``dt`` seconds), as in the published code::
+
+    x'     = x + dt * v * cos(theta)
+    y'     = y + dt * v * sin(theta)
+    theta' = theta + dt * v * tan(phi) / L          (paper text: theta + dt * v * phi)
+    v'     = v + N(0, sigma_v^2)
+    phi'   = phi + s * dt * c1 * cos(c2 * t) + N(0, sigma_phi^2)
+    t'     = t + dt
+
+``s`` is +1 for the unimodal scenario. For the bimodal scenario, while ``t < switch_time``
+(``t`` accumulated by repeated ``+ dt``) ``s = +1`` and ``psi`` is redrawn from {-1, +1} at
+every step; afterwards ``s = psi``, frozen at its last draw. The paper-text variant draws a
+continuous ``psi ~ U[-1, 1]`` once at the switch and uses ``theta' = theta + dt * v * phi``.
+
+Each state (the initial one included) is kept independently with probability ``keep_prob``;
+kept points get an observation ``(x, y) + N(0, obs_sigma^2 I)``.
+
+References:
+    Delecki, Kruse, Schlichting, Kochenderfer. Deep Normalizing Flows for State Estimation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from flowbelief.datasets import TrajectoryDataset
+
+__all__ = [
+    "STATE_NAMES",
+    "VehicleConfig",
+    "nominal_trajectory",
+    "simulate",
+    "simulate_states",
+]
+
+STATE_NAMES = ("x", "y", "theta", "v", "phi", "psi")
+SCENARIOS = ("unimodal", "bimodal")
+VARIANTS = ("published", "paper-text")
+CHUNK = 10_000  # trajectories per independent random stream (results do not depend on batching)
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Every parameter of the simulator; stored with each dataset it generates.
+
+    Defaults are the published unimodal scenario; ``VehicleConfig.bimodal()`` gives the other.
+    """
+
+    scenario: str = "unimodal"
+    variant: str = "published"
+    dt: float = 0.1
+    horizon: float = 15.0
+    wheel_base: float = 2.8
+    x0: float = 0.0
+    y0: float = 0.0
+    theta0: float = 0.0
+    v0: float = 6.0
+    phi0: float = 0.0
+    sigma_v: float = 0.01
+    sigma_phi: float = 0.0025
+    c1: float = 0.05
+    c2: float = 0.5
+    switch_time: float = 5.5
+    keep_prob: float = 0.1
+    obs_sigma: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {self.scenario!r}; expected one of {SCENARIOS}")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; expected one of {VARIANTS}")
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, float | int) and not isinstance(value, bool):
+                if not math.isfinite(value):
+                    raise ValueError(f"{field.name} must be finite, got {value}")
+        for name in ("dt", "horizon", "wheel_base"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("sigma_v", "sigma_phi", "obs_sigma"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
+        if not 0.0 < self.keep_prob <= 1.0:
+            raise ValueError(f"keep_prob must lie in (0, 1], got {self.keep_prob}")
+
+    @classmethod
+    def bimodal(cls, **overrides: float | str) -> VehicleConfig:
+        """The published "traffic circle" scenario (sigma_phi = 0.001, switch at 5.5 s)."""
+        params: dict = {"scenario": "bimodal", "sigma_phi": 0.001}
+        params.update(overrides)
+        return cls(**params)
+
+    @classmethod
+    def for_scenario(cls, scenario: str, **overrides: float | str) -> VehicleConfig:
+        """The published configuration of ``scenario`` with ``overrides`` applied."""
+        if scenario == "bimodal":
+            return cls.bimodal(**overrides)
+        return cls(scenario=scenario, **overrides)
+
+    @property
+    def steps(self) -> int:
+        """Number of transitions; the trajectory has ``steps + 1`` states."""
+        return int(round(self.horizon / self.dt))
+
+    def noise_free(self) -> VehicleConfig:
+        """The same configuration with process and observation noise switched off."""
+        return dataclasses.replace(self, sigma_v=0.0, sigma_phi=0.0, obs_sigma=0.0)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> VehicleConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown vehicle parameters: {sorted(unknown)}")
+        return cls(**values)
+
+
+def simulate_states(
+    config: VehicleConfig, n: int, rng: np.random.Generator, branch: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Roll out ``n`` trajectories, every state kept.
+
+    ``branch`` (bimodal only) fixes ``psi`` after the switch instead of drawing it.
+
+    Returns:
+        times ``(steps + 1,)`` and states ``(n, steps + 1, 6)`` in the order of ``STATE_NAMES``.
+    """
+    steps = config.steps
+    states = np.empty((n, steps + 1, len(STATE_NAMES)))
+    x = np.full(n, config.x0)
+    y = np.full(n, config.y0)
+    theta = np.full(n, config.theta0)
+    v = np.full(n, config.v0)
+    phi = np.full(n, config.phi0)
+    psi = np.ones(n)
+    bimodal = config.scenario == "bimodal"
+    paper = config.variant == "paper-text"
+    times = np.empty(steps + 1)
+    t = 0.0
+    switched = False
+    for k in range(steps + 1):
+        times[k] = t
+        states[:, k] = np.stack([x, y, theta, v, phi, psi], axis=1)
+        if k == steps:
+            break
+        if bimodal and paper:
+            if not switched and t >= config.switch_time:
+                psi = np.full(n, float(branch)) if branch is not None else rng.uniform(-1, 1, n)
+                switched = True
+            sign = psi if switched else 1.0
+        elif bimodal:
+            if t < config.switch_time:
+                sign = 1.0
+                psi = (
+                    np.full(n, float(branch))
+                    if branch is not None
+                    else rng.choice(np.array([-1.0, 1.0]), n)
+                )
+            else:
+                sign = psi
+        else:
+            sign = 1.0
+        turn = v * phi if paper else v * np.tan(phi) / config.wheel_base
+        x, y, theta = (
+            x + config.dt * v * np.cos(theta),
+            y + config.dt * v * np.sin(theta),
+            theta + config.dt * turn,
+        )
+        increment = sign * config.dt * config.c1 * math.cos(config.c2 * t)
+        phi = phi + increment + (rng.normal(0.0, config.sigma_phi, n) if config.sigma_phi else 0)
+        v = v + (rng.normal(0.0, config.sigma_v, n) if config.sigma_v else 0.0)
+        t = t + config.dt
+    return times, states
+
+
+def simulate(
+    config: VehicleConfig,
+    n: int,
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+) -> TrajectoryDataset:
+    """Simulate ``n`` trajectories with random keeping and noisy observations.
+
+    Trajectories are generated in blocks of 10,000, each from its own child of
+    ``np.random.SeedSequence(seed)``, so the result depends only on ``(config, n, seed)``.
+
+    Args:
+        config: the vehicle and observation parameters.
+        n: number of trajectories (>= 1).
+        seed: the random seed.
+        progress: called with the number of trajectories finished after each block.
+
+    Returns:
+        A ``TrajectoryDataset`` with states ``(N, 6)`` and observations ``(N, 2)`` at the
+        ``N`` kept points.
+    """
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+        raise ValueError(f"the number of trajectories must be a positive integer, got {n!r}")
+    if not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    blocks = -(-n // CHUNK)
+    children = np.random.SeedSequence(int(seed)).spawn(blocks)
+    all_times, all_states, all_obs, lengths = [], [], [], []
+    for b in range(blocks):
+        count = min(CHUNK, n - b * CHUNK)
+        rng = np.random.Generator(np.random.PCG64(children[b]))
+        times, states = simulate_states(config, count, rng)
+        kept = rng.random(states.shape[:2]) < config.keep_prob
+        rows, cols = np.nonzero(kept)  # row-major: trajectory by trajectory, time increasing
+        kept_states = states[rows, cols]
+        obs = kept_states[:, :2] + (
+            rng.normal(0.0, config.obs_sigma, (len(rows), 2)) if config.obs_sigma else 0.0
+        )
+        all_times.append(times[cols])
+        all_states.append(kept_states)
+        all_obs.append(obs)
+        lengths.append(kept.sum(axis=1))
+        if progress is not None:
+            progress(count)
+    lengths_all = np.concatenate(lengths)
+    offsets = np.concatenate([[0], np.cumsum(lengths_all)]).astype(np.int64)
+    return TrajectoryDataset(
+        times=np.concatenate(all_times),
+        states=np.concatenate(all_states),
+        observations=np.concatenate(all_obs),
+        offsets=offsets,
+        state_names=STATE_NAMES,
+        observation_names=("obs_x", "obs_y"),
+        metadata={"generator": "flowbelief.dynamics.simulate", "seed": int(seed), "n": int(n),
+                  "vehicle": config.to_dict()},
+    )
+
+
+def nominal_trajectory(
+    config: VehicleConfig | None = None, branch: float = 1.0
+) -> tuple[np.ndarray, np.ndarray]:
+    """The noise-free trajectory of ``config`` (bimodal: the branch with ``psi = branch``).
+
+    Returns:
+        times ``(steps + 1,)`` and states ``(steps + 1, 6)``.
+    """
+    config = (config or VehicleConfig()).noise_free()
+    times, states = simulate_states(config, 1, np.random.default_rng(0), branch=branch)
+    return times, states[0]

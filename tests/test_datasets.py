@@ -1,0 +1,135 @@
+import h5py
+import numpy as np
+import pytest
+
+from flowbelief import datasets
+from flowbelief.datasets import DatasetError, TrajectoryDataset
+
+
+def _equal(a, b):
+    for name in ("times", "states", "observations", "offsets"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_round_trip_keeps_everything(tmp_path, bimodal_small):
+    path = datasets.save(bimodal_small, tmp_path / "d.h5")
+    back = datasets.load(path)
+    _equal(back, bimodal_small)
+    assert back.state_names == bimodal_small.state_names
+    assert back.metadata["vehicle"]["scenario"] == "bimodal"
+    assert back.metadata["seed"] == 3
+    with h5py.File(path) as f:
+        assert f["times"].compression == "gzip" and f["times"].chunks is not None
+
+
+def test_published_layout_round_trip(tmp_path, bimodal_small):
+    path = datasets.save_published(bimodal_small, tmp_path / "p.h5")
+    with h5py.File(path) as f:
+        assert f["position"].shape == (2, bimodal_small.num_points)
+        assert f["time"].shape == (bimodal_small.num_points,)
+    back = datasets.load(path)  # load() detects the layout
+    assert np.array_equal(back.positions(), bimodal_small.positions())
+    assert np.array_equal(back.times, bimodal_small.times)
+    # trajectories split where time does not increase: every boundary of the source is one,
+    # except where adjacent trajectories happen to keep increasing
+    assert set(back.offsets) <= set(bimodal_small.offsets)
+    assert len(back) >= 0.95 * len(bimodal_small)
+
+
+def test_published_import_adds_observation_noise(tmp_path):
+    with h5py.File(tmp_path / "p.h5", "w") as f:
+        f["position"] = np.array([[0.0, 1.0, 2.0, 0.0, 5.0], [0.0, 0.5, 1.0, 0.0, 2.0]])
+        f["time"] = np.array([0.0, 0.1, 0.2, 0.0, 0.3])
+    ds = datasets.load_published(tmp_path / "p.h5", obs_sigma=1.0, seed=0)
+    assert list(ds.lengths) == [3, 2]
+    assert not np.allclose(ds.observations, ds.positions())
+
+
+def test_atomic_write_leaves_no_partial_file(tmp_path, bimodal_small, monkeypatch):
+    target = tmp_path / "d.h5"
+    datasets.save(bimodal_small, target)
+    before = target.read_bytes()
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(datasets, "_digest", boom)
+    with pytest.raises(RuntimeError):
+        datasets.save(bimodal_small, target)
+    assert target.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["d.h5"]
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(DatasetError, match="no such file"):
+        datasets.load(tmp_path / "nope.h5")
+
+
+def test_truncated_file(tmp_path, bimodal_small):
+    path = datasets.save(bimodal_small, tmp_path / "d.h5")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="d.h5"):
+        datasets.load(path)
+
+
+def test_not_hdf5(tmp_path):
+    path = tmp_path / "x.h5"
+    path.write_text("hello")
+    with pytest.raises(DatasetError, match="not a readable HDF5"):
+        datasets.load(path)
+
+
+def test_wrong_layout(tmp_path):
+    with h5py.File(tmp_path / "w.h5", "w") as f:
+        f["something"] = np.zeros(3)
+    with pytest.raises(DatasetError, match="not a flowbelief trajectory file"):
+        datasets.load(tmp_path / "w.h5")
+
+
+def test_bit_flip_detected_by_checksum(tmp_path, bimodal_small):
+    path = datasets.save(bimodal_small, tmp_path / "d.h5")
+    with h5py.File(path, "r+") as f:
+        data = f["observations"][()]
+        data[10, 0] += 1e-9
+        f["observations"][...] = data
+    with pytest.raises(DatasetError, match="observations.*corrupted"):
+        datasets.load(path)
+
+
+def _tiny(**over):
+    args = dict(times=[0.0, 0.1, 0.0], states=np.zeros((3, 2)), observations=np.zeros((3, 2)),
+                offsets=[0, 2, 3], state_names=("x", "y"))
+    args.update(over)
+    return TrajectoryDataset(**args)
+
+
+def test_container_validation():
+    assert len(_tiny()) == 2
+    with pytest.raises(DatasetError, match="NaN"):
+        _tiny(observations=np.array([[0, np.nan], [0, 0], [0, 0]]))
+    with pytest.raises(DatasetError, match="increase strictly"):
+        _tiny(times=[0.0, 0.0, 0.0])
+    with pytest.raises(DatasetError, match="offsets"):
+        _tiny(offsets=[0, 2, 4])
+    with pytest.raises(DatasetError, match="states must have shape"):
+        _tiny(states=np.zeros((2, 2)))
+
+
+def test_subset_and_access(bimodal_small):
+    sub = bimodal_small.subset([5, 2])
+    assert len(sub) == 2
+    assert np.array_equal(sub[0].times, bimodal_small[5].times)
+    assert np.array_equal(sub[1].observations, bimodal_small[2].observations)
+
+
+def test_split_by_trajectory_is_disjoint_and_seeded(bimodal_small):
+    parts = bimodal_small.split((0.6, 0.2, 0.2), seed=1)
+    assert [len(p) for p in parts] == [180, 60, 60]
+    keys = [set(map(tuple, p.observations)) for p in parts]  # noisy: unique per point
+    assert not (keys[0] & keys[1]) and not (keys[0] & keys[2]) and not (keys[1] & keys[2])
+    assert sum(p.num_points for p in parts) == bimodal_small.num_points
+    again = bimodal_small.split((0.6, 0.2, 0.2), seed=1)
+    assert np.array_equal(again[2].states, parts[2].states)
+    with pytest.raises(ValueError, match="sum to 1"):
+        bimodal_small.split((0.5, 0.2))

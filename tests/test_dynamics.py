@@ -1,0 +1,107 @@
+import dataclasses
+
+import numpy as np
+import pytest
+
+from flowbelief.dynamics import VehicleConfig, nominal_trajectory, simulate
+
+
+def test_nominal_trajectory_matches_reference():
+    times, states = nominal_trajectory()
+    assert times.shape == (151,) and states.shape == (151, 6)
+    assert np.allclose(states[1, :2], [0.6, 0.0], atol=1e-4)
+    assert times[-1] == pytest.approx(15.0)
+    assert np.allclose(states[-1, :2], [78.7349, 34.3548], atol=1e-4)
+
+
+def test_no_noise_simulation_follows_nominal():
+    ds = simulate(VehicleConfig().noise_free(), 50, seed=1)
+    times, states = nominal_trajectory()
+    k = np.rint(ds.times / 0.1).astype(int)
+    assert np.allclose(ds.states, states[k], atol=1e-12)
+    assert np.array_equal(ds.observations, ds.states[:, :2])
+
+
+def test_same_seed_same_bits_and_batching_does_not_matter():
+    a = simulate(VehicleConfig.bimodal(), 12_345, seed=7)
+    b = simulate(VehicleConfig.bimodal(), 12_345, seed=7)
+    c = simulate(VehicleConfig.bimodal(), 12_345, seed=8)
+    for name in ("times", "states", "observations", "offsets"):
+        assert np.array_equal(getattr(a, name), getattr(b, name))
+    assert not np.array_equal(a.offsets, c.offsets)
+    # the first 10,000 trajectories are one block: a smaller run reproduces them exactly
+    d = simulate(VehicleConfig.bimodal(), 10_000, seed=7)
+    assert np.array_equal(a.offsets[:10_001], d.offsets)
+    assert np.array_equal(a.states[: d.num_points], d.states)
+
+
+def test_bimodal_split_is_about_half():
+    ds = simulate(VehicleConfig.bimodal(keep_prob=1.0), 2000, seed=0)
+    late = np.isclose(ds.times, 15.0)
+    psi = ds.states[late, 5]
+    assert set(np.unique(psi)) == {-1.0, 1.0}
+    assert abs(np.mean(psi > 0) - 0.5) < 0.05
+    # left branch (psi = -1) ends with smaller x than the right branch
+    x = ds.states[late, 0]
+    assert x[psi < 0].mean() < x[psi > 0].mean() - 20
+    # before the switch all trajectories share the same mean path
+    early = np.isclose(ds.times, 5.0)
+    assert ds.states[early, 1].std() < 2.0
+
+
+def test_keep_probability():
+    ds = simulate(VehicleConfig(keep_prob=0.1), 4000, seed=2)
+    rate = ds.num_points / (4000 * 151)
+    assert abs(rate - 0.1) < 4 * np.sqrt(0.1 * 0.9 / (4000 * 151))
+    full = simulate(VehicleConfig(keep_prob=1.0), 3, seed=2)
+    assert np.all(full.lengths == 151)
+
+
+def test_noise_statistics_match_parameters():
+    cfg = VehicleConfig(keep_prob=1.0, sigma_v=0.05)
+    ds = simulate(cfg, 3000, seed=5)
+    v = ds.states[:, 3].reshape(3000, 151)
+    steps = np.diff(v, axis=1)
+    assert abs(steps.std() - 0.05) < 0.002
+    obs_err = ds.observations - ds.states[:, :2]
+    assert abs(obs_err.std() - 1.0) < 0.01
+    assert abs(obs_err.mean()) < 0.01
+
+
+def test_paper_text_variant_continuous_psi():
+    ds = simulate(VehicleConfig.bimodal(variant="paper-text", keep_prob=1.0), 500, seed=0)
+    psi = ds.states[np.isclose(ds.times, 15.0), 5]
+    assert len(np.unique(psi)) == 500
+    assert psi.min() >= -1 and psi.max() <= 1
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        {"scenario": "trimodal"},
+        {"dt": float("nan")},
+        {"dt": -0.1},
+        {"sigma_v": -1.0},
+        {"keep_prob": 0.0},
+        {"keep_prob": 1.5},
+        {"horizon": float("inf")},
+        {"variant": "nope"},
+    ],
+)
+def test_bad_parameters_raise_clear_errors(bad):
+    with pytest.raises(ValueError, match="|".join(bad)):
+        VehicleConfig(**bad)
+
+
+@pytest.mark.parametrize("n", [0, -5, 2.5, True])
+def test_bad_counts(n):
+    with pytest.raises(ValueError, match="positive integer"):
+        simulate(VehicleConfig(), n)
+
+
+def test_config_round_trip():
+    cfg = VehicleConfig.bimodal(keep_prob=0.3)
+    assert VehicleConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="unknown vehicle parameters"):
+        VehicleConfig.from_dict({**cfg.to_dict(), "wheelbase": 3})
+    assert dataclasses.replace(cfg, dt=0.2).steps == 75
