@@ -1,0 +1,266 @@
+"""Conditioning networks: a padded context sequence to a fixed-size embedding.
+
+One interface for all: ``forward(context [B, T, F], lengths [B]) -> embedding [B, E]``.
+Padding (positions ``t >= lengths[b]``) never influences the result. Inputs arrive already
+standardized (the model standardizes inside, see ``flowbelief.model``).
+
+- ``identity``: the features of the last valid step (``E = F``; the temporal task's ``t``).
+- ``mlp``: an MLP over the last ``steps`` valid points (right-aligned, flattened, with a
+  validity mask).
+- ``rnn``, ``gru``, ``lstm``: a recurrent net over the whole history, fully batched: it runs
+  over the padded batch and reads the output at each sequence's own last step, which for a
+  causal net equals packing (and is faster on CPU); then a linear layer to ``E``.
+- ``transformer``: an encoder over the variable-length history with a key-padding mask and a
+  sinusoidal encoding of the observation *times* (or positions), read out by mean pooling
+  or the last valid token.
+- ``transformer-encdec``: the paper's encoder-decoder Transformer (sinusoidal positional
+  encoding, a length-1 zero decoder input, and optionally the published cross-attention mask
+  that lets the decoder see only the oldest encoded point).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+__all__ = [
+    "CONDITIONERS",
+    "Conditioner",
+    "ConditionerConfig",
+    "EncoderDecoderTransformer",
+    "IdentityConditioner",
+    "MLPConditioner",
+    "RecurrentConditioner",
+    "TransformerConditioner",
+    "build_conditioner",
+]
+
+CONDITIONERS = ("identity", "mlp", "rnn", "gru", "lstm", "transformer", "transformer-encdec")
+
+
+@dataclass(frozen=True)
+class ConditionerConfig:
+    """Architecture of a conditioning network (every size configurable).
+
+    Published sizes: recurrent nets ``hidden = 4``, ``layers = 1``, ``embedding = 4``;
+    encoder-decoder Transformer ``d_model = 64``, 4 + 4 layers, 8 heads, ``ff = 256``,
+    dropout 0.2 (positional-encoding dropout 0.1).
+    """
+
+    kind: str = "lstm"
+    embedding: int = 4
+    hidden: int = 4
+    layers: int = 1
+    mlp_steps: int = 1
+    d_model: int = 64
+    heads: int = 8
+    encoder_layers: int = 4
+    decoder_layers: int = 4
+    ff: int = 256
+    dropout: float = 0.2
+    encoding_dropout: float = 0.1
+    encoding: str = "time"  # transformer: "time" (sinusoid of t) or "position"
+    readout: str = "mean"  # transformer: "mean" or "last"
+    published_mask: bool = True  # transformer-encdec: the published cross-attention mask
+
+    def __post_init__(self) -> None:
+        if self.kind not in CONDITIONERS:
+            raise ValueError(f"unknown conditioner {self.kind!r}; expected one of {CONDITIONERS}")
+        for name in ("embedding", "hidden", "layers", "mlp_steps", "d_model", "heads",
+                     "encoder_layers", "decoder_layers", "ff"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"conditioner {name} must be a positive integer, got {value!r}")
+        if self.d_model % self.heads:
+            raise ValueError(f"d_model ({self.d_model}) must be divisible by heads ({self.heads})")
+        for name in ("dropout", "encoding_dropout"):
+            if not 0.0 <= getattr(self, name) < 1.0:
+                raise ValueError(f"{name} must lie in [0, 1), got {getattr(self, name)}")
+        if self.encoding not in ("time", "position"):
+            raise ValueError(f"encoding must be 'time' or 'position', got {self.encoding!r}")
+        if self.readout not in ("mean", "last"):
+            raise ValueError(f"readout must be 'mean' or 'last', got {self.readout!r}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> ConditionerConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown conditioner options: {sorted(unknown)}")
+        return cls(**values)
+
+
+class Conditioner(nn.Module):
+    """Base class: ``forward(context [B, T, F], lengths [B]) -> [B, embedding_dim]``."""
+
+    embedding_dim: int
+
+    def forward(self, context: Tensor, lengths: Tensor) -> Tensor:  # pragma: no cover
+        raise NotImplementedError
+
+
+def last_step(context: Tensor, lengths: Tensor) -> Tensor:
+    """``[B, F]``: each sequence's last valid step."""
+    return context[torch.arange(context.shape[0], device=context.device), lengths - 1]
+
+
+class IdentityConditioner(Conditioner):
+    """The last valid step's features, unchanged (``E = F``)."""
+
+    def __init__(self, features: int) -> None:
+        super().__init__()
+        self.embedding_dim = features
+
+    def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        return last_step(context, lengths)
+
+
+class MLPConditioner(Conditioner):
+    """An MLP over the last ``steps`` valid points, right-aligned, with a validity mask."""
+
+    def __init__(self, features: int, config: ConditionerConfig) -> None:
+        super().__init__()
+        self.steps = config.mlp_steps
+        self.embedding_dim = config.embedding
+        inputs = self.steps * (features + 1)
+        self.net = nn.Sequential(
+            nn.Linear(inputs, config.hidden), nn.ReLU(),
+            *[m for _ in range(config.layers - 1)
+              for m in (nn.Linear(config.hidden, config.hidden), nn.ReLU())],
+            nn.Linear(config.hidden, config.embedding),
+        )
+
+    def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        b = context.shape[0]
+        back = torch.arange(self.steps, device=context.device)  # 0 = last point
+        rows = lengths[:, None] - 1 - back
+        valid = rows >= 0
+        picked = context[torch.arange(b, device=context.device)[:, None], rows.clamp(min=0)]
+        picked = picked * valid[..., None]
+        flat = torch.cat([picked, valid[..., None].to(picked.dtype)], dim=-1).reshape(b, -1)
+        return self.net(flat)
+
+
+class RecurrentConditioner(Conditioner):
+    """RNN (tanh), GRU or LSTM over the history, batch first; linear read-out to ``E``."""
+
+    def __init__(self, features: int, config: ConditionerConfig) -> None:
+        super().__init__()
+        cell = {"rnn": nn.RNN, "gru": nn.GRU, "lstm": nn.LSTM}[config.kind]
+        self.net = cell(features, config.hidden, num_layers=config.layers, batch_first=True)
+        self.out = nn.Linear(config.hidden, config.embedding)
+        self.embedding_dim = config.embedding
+
+    def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        outputs, _ = self.net(context)  # causal: step L-1 never sees steps >= L
+        return self.out(last_step(outputs, lengths))
+
+    def step(
+        self, features: Tensor, state: Tensor | tuple[Tensor, Tensor] | None
+    ) -> tuple[Tensor, Tensor | tuple[Tensor, Tensor]]:
+        """One streaming update: features ``[B, F]`` and the carried state -> (embedding, state)."""
+        output, state = self.net(features[:, None], state)
+        return self.out(output[:, 0]), state
+
+
+def sinusoid(values: Tensor, dim: int, scale: float = 10_000.0) -> Tensor:
+    """``[..., dim]`` sinusoidal encoding of ``values [...]`` (Vaswani et al., 2017)."""
+    half = dim // 2
+    freq = torch.exp(-math.log(scale) * torch.arange(half, device=values.device) / half)
+    angles = values[..., None] * freq
+    enc = torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
+    if dim % 2:
+        enc = torch.cat([enc, torch.zeros_like(enc[..., :1])], dim=-1)
+    return enc
+
+
+class TransformerConditioner(Conditioner):
+    """A Transformer encoder over the variable-length history (key-padding mask).
+
+    Each point is embedded linearly plus a sinusoidal encoding of its time (``encoding =
+    "time"``, the last feature, times 10 so that 0.1 s steps are resolved) or of its index.
+    """
+
+    def __init__(self, features: int, config: ConditionerConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.embed = nn.Linear(features, config.d_model)
+        layer = nn.TransformerEncoderLayer(
+            config.d_model, config.heads, config.ff, config.dropout, batch_first=True
+        )
+        self.encoder = nn.TransformerEncoder(layer, config.encoder_layers,
+                                             enable_nested_tensor=False)
+        self.out = nn.Linear(config.d_model, config.embedding)
+        self.embedding_dim = config.embedding
+
+    def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        b, t, _ = context.shape
+        steps = torch.arange(t, device=context.device)
+        padding = steps[None] >= lengths[:, None]
+        where = context[..., -1] * 10.0 if self.config.encoding == "time" else steps[None].float()
+        x = self.embed(context) + sinusoid(where.expand(b, t), self.config.d_model)
+        x = self.encoder(x, src_key_padding_mask=padding)
+        if self.config.readout == "last":
+            pooled = last_step(x, lengths)
+        else:
+            keep = (~padding)[..., None].to(x.dtype)
+            pooled = (x * keep).sum(1) / keep.sum(1)
+        return self.out(pooled)
+
+
+class EncoderDecoderTransformer(Conditioner):
+    """The paper's encoder-decoder Transformer conditioner.
+
+    Inputs are embedded linearly plus a sinusoidal positional encoding (dropout 0.1); the
+    decoder gets one zero query. With ``published_mask`` the cross-attention mask is the
+    published upper-triangular ``-inf`` mask of shape ``1 x T``, so the query attends only
+    to the first (oldest) encoded point.
+    """
+
+    def __init__(self, features: int, config: ConditionerConfig) -> None:
+        super().__init__()
+        self.config = config
+        self.embed = nn.Linear(features, config.d_model)
+        self.encoding_dropout = nn.Dropout(config.encoding_dropout)
+        self.transformer = nn.Transformer(
+            d_model=config.d_model, nhead=config.heads,
+            num_encoder_layers=config.encoder_layers, num_decoder_layers=config.decoder_layers,
+            dim_feedforward=config.ff, dropout=config.dropout, batch_first=True,
+        )
+        self.out = nn.Linear(config.d_model, config.embedding)
+        self.embedding_dim = config.embedding
+
+    def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        b, t, _ = context.shape
+        steps = torch.arange(t, device=context.device)
+        padding = steps[None] >= lengths[:, None]
+        x = self.embed(context) + sinusoid(steps.float(), self.config.d_model)
+        x = self.encoding_dropout(x)
+        query = torch.zeros(b, 1, self.config.d_model, device=context.device,
+                            dtype=context.dtype)
+        memory_mask = None
+        if self.config.published_mask:
+            memory_mask = steps[None] > 0  # True = masked: only the oldest point is seen
+        y = self.transformer(x, query, memory_mask=memory_mask,
+                             src_key_padding_mask=padding, memory_key_padding_mask=padding)
+        return self.out(y[:, 0])
+
+
+def build_conditioner(config: ConditionerConfig, features: int) -> Conditioner:
+    """The conditioning network of ``config`` for ``features`` input features per step."""
+    if config.kind == "identity":
+        return IdentityConditioner(features)
+    if config.kind == "mlp":
+        return MLPConditioner(features, config)
+    if config.kind in ("rnn", "gru", "lstm"):
+        return RecurrentConditioner(features, config)
+    if config.kind == "transformer":
+        return TransformerConditioner(features, config)
+    return EncoderDecoderTransformer(features, config)

@@ -1,0 +1,214 @@
+"""Conditional normalizing flows built from zuko's transforms.
+
+The paper's architecture (``FlowConfig()`` defaults): ``K = 10`` blocks of
+[random permutation, LU-decomposed linear (identity at initialization), masked affine
+autoregressive transform (MADE, 4 hidden features) conditioned on the context embedding],
+over a conditional diagonal normal base whose mean and log-std come from an MLP
+``Linear(E, 32) - ReLU - Linear(32, 2 D)`` of the same embedding.
+
+Other transform families (``family``): ``nsf`` (monotonic rational-quadratic splines,
+Durkan et al. 2019) and ``unaf`` (unconstrained monotonic neural networks, Wehenkel and
+Louppe 2019), both as zuko's autoregressive univariate transforms.
+
+A zuko ``Flow`` maps the *target* ``x`` to the latent ``z``; ``Flow(c)`` is a
+``NormalizingFlow`` distribution with public ``.transform`` and ``.base``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from functools import partial
+
+import torch
+from torch import Tensor, nn
+from torch.distributions import Transform
+from zuko.distributions import DiagNormal
+from zuko.flows import (
+    Flow,
+    LazyDistribution,
+    LazyTransform,
+    MaskedAutoregressiveTransform,
+    UnconditionalTransform,
+)
+from zuko.flows.neural import UMNN
+from zuko.transforms import (
+    LULinearTransform,
+    MonotonicRQSTransform,
+    PermutationTransform,
+    SoftclipTransform,
+)
+
+__all__ = [
+    "FAMILIES",
+    "ConditionalDiagNormal",
+    "FlowConfig",
+    "LULinear",
+    "RandomPermutation",
+    "build_flow",
+]
+
+FAMILIES = ("maf", "nsf", "unaf")
+
+
+@dataclass(frozen=True)
+class FlowConfig:
+    """Architecture of the flow (saved with every model so it rebuilds itself).
+
+    Args:
+        family: ``maf`` (affine, the paper's), ``nsf`` or ``unaf``.
+        transforms: number of blocks ``K``.
+        hidden: hidden layer sizes of each MADE.
+        base_hidden: hidden units of the base distribution's context MLP.
+        permutation: a random permutation at the start of each block.
+        lu_linear: an LU-decomposed linear transform in each block.
+        bins: spline bins (``nsf``).
+        signal: signal features of the monotonic network (``unaf``).
+        signal_hidden: hidden sizes of the monotonic network's integrand (``unaf``).
+        seed: seed of the random permutations.
+        max_log_scale: bound on the base's log-std (keeps extreme inputs finite).
+    """
+
+    family: str = "maf"
+    transforms: int = 10
+    hidden: tuple[int, ...] = (4,)
+    base_hidden: int = 32
+    permutation: bool = True
+    lu_linear: bool = True
+    bins: int = 8
+    signal: int = 16
+    signal_hidden: tuple[int, ...] = (32, 32)
+    seed: int = 0
+    max_log_scale: float = 10.0
+
+    def __post_init__(self) -> None:
+        if self.family not in FAMILIES:
+            raise ValueError(f"unknown flow family {self.family!r}; expected one of {FAMILIES}")
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        object.__setattr__(self, "signal_hidden", tuple(self.signal_hidden))
+        if not isinstance(self.transforms, int) or self.transforms < 1:
+            raise ValueError(f"transforms must be a positive integer, got {self.transforms!r}")
+        if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
+            raise ValueError(f"hidden must be positive integers, got {self.hidden!r}")
+        for name in ("base_hidden", "bins", "signal"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        if not self.max_log_scale > 0:
+            raise ValueError(f"max_log_scale must be positive, got {self.max_log_scale}")
+
+    def to_dict(self) -> dict:
+        values = dataclasses.asdict(self)
+        values["hidden"] = list(self.hidden)
+        values["signal_hidden"] = list(self.signal_hidden)
+        return values
+
+    @classmethod
+    def from_dict(cls, values: dict) -> FlowConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(values) - known
+        if unknown:
+            raise ValueError(f"unknown flow options: {sorted(unknown)}")
+        return cls(**values)
+
+
+class RandomPermutation(LazyTransform):
+    """A fixed random permutation of the features (a buffer, saved with the model)."""
+
+    def __init__(self, features: int, generator: torch.Generator) -> None:
+        super().__init__()
+        self.register_buffer("order", torch.randperm(features, generator=generator))
+
+    def forward(self, c: Tensor | None = None) -> Transform:
+        return PermutationTransform(self.order)
+
+
+class LULinear(LazyTransform):
+    """An LU-decomposed invertible linear map ``x -> L U x``, the identity at initialization.
+
+    ``L`` is lower triangular with a positive diagonal (softplus), ``U`` unit upper
+    triangular, so ``log |det| = sum(log diag L)`` and the map is always invertible.
+    """
+
+    def __init__(self, features: int) -> None:
+        super().__init__()
+        self.lower = nn.Parameter(torch.zeros(features, features))
+        self.upper = nn.Parameter(torch.zeros(features, features))
+        # softplus(raw) + eps = 1 at initialization
+        self.eps = 1e-3
+        self.diag = nn.Parameter(torch.full((features,), float(torch.log(torch.expm1(
+            torch.tensor(1.0 - self.eps))))))
+
+    def forward(self, c: Tensor | None = None) -> Transform:
+        diag = nn.functional.softplus(self.diag) + self.eps
+        lu = torch.tril(self.lower, -1) + torch.triu(self.upper, 1) + torch.diag(diag)
+        return LULinearTransform(lu)
+
+
+class ConditionalDiagNormal(LazyDistribution):
+    """A diagonal normal whose mean and log-std are an MLP of the context.
+
+    The log-std is soft-clipped to ``[-max_log_scale, max_log_scale]``.
+    """
+
+    def __init__(self, features: int, context: int, hidden: int, max_log_scale: float) -> None:
+        super().__init__()
+        self.features = features
+        self.max_log_scale = max_log_scale
+        if context > 0:
+            self.net = nn.Sequential(nn.Linear(context, hidden), nn.ReLU(),
+                                     nn.Linear(hidden, 2 * features))
+        else:
+            self.net = None
+            self.params = nn.Parameter(torch.zeros(2 * features))
+
+    def forward(self, c: Tensor | None = None) -> DiagNormal:
+        params = self.params if self.net is None or c is None else self.net(c)
+        loc, log_scale = params.split(self.features, dim=-1)
+        bound = self.max_log_scale
+        log_scale = bound * torch.tanh(log_scale / bound)
+        return DiagNormal(loc, log_scale.exp())
+
+
+def _autoregressive(config: FlowConfig, features: int, context: int, order: Tensor
+                    ) -> LazyTransform:
+    common = dict(features=features, context=context, hidden_features=list(config.hidden))
+    if features > 1:  # zuko makes a one-feature transform element-wise (no order)
+        common["order"] = order
+    if config.family == "maf":
+        return MaskedAutoregressiveTransform(**common)
+    if config.family == "nsf":
+        bins = config.bins
+        return MaskedAutoregressiveTransform(
+            univariate=partial(MonotonicRQSTransform, slope=1e-3),
+            shapes=[(bins,), (bins,), (bins - 1,)], **common)
+    return MaskedAutoregressiveTransform(
+        univariate=UMNN(signal=config.signal, stack=features,
+                        hidden_features=list(config.signal_hidden)),
+        shapes=[(config.signal,), ()], **common)
+
+
+def build_flow(config: FlowConfig, features: int, context: int) -> Flow:
+    """A conditional flow over ``features`` target dimensions given a ``context``-vector.
+
+    Returns:
+        A zuko ``Flow``; ``flow(c)`` with ``c [B, context]`` is a distribution with batch
+        shape ``[B]`` and event shape ``[features]`` (in the flow's own, standardized units).
+    """
+    if features < 1:
+        raise ValueError(f"the target needs at least one dimension, got {features}")
+    generator = torch.Generator().manual_seed(config.seed)
+    blocks: list[LazyTransform] = []
+    for k in range(config.transforms):
+        if config.permutation and features > 1:
+            blocks.append(RandomPermutation(features, generator))
+        if config.lu_linear and features > 1:
+            blocks.append(LULinear(features))
+        if config.family == "unaf" and k > 0:
+            # UMNN inverses are found by bisection on [-10, 10]: keep features there (as zuko)
+            blocks.append(UnconditionalTransform(SoftclipTransform, bound=11.0))
+        order = torch.arange(features) if k % 2 == 0 or config.permutation else \
+            torch.arange(features).flip(0)
+        blocks.append(_autoregressive(config, features, context, order))
+    base = ConditionalDiagNormal(features, context, config.base_hidden, config.max_log_scale)
+    return Flow(blocks, base)

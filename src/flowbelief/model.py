@@ -1,0 +1,209 @@
+"""The belief model: standardizer + conditioning network + conditional flow.
+
+``BeliefModel(context, lengths, query)`` returns a ``NormalizingFlow`` distribution over the
+target in *physical* units: standardization is an affine bijection inside the model, so the
+standardized log-likelihood the paper reports is a conversion
+(``standardized = physical + sum(log target_scale)``), not a different model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from torch.distributions import AffineTransform
+from zuko.distributions import NormalizingFlow
+from zuko.transforms import ComposedTransform
+
+from flowbelief.belief import Belief
+from flowbelief.conditioners import ConditionerConfig, build_conditioner
+from flowbelief.flows import FlowConfig, build_flow
+from flowbelief.tasks import Standardizer
+
+__all__ = ["BeliefModel", "InputError", "ModelConfig", "check_context"]
+
+MODEL_FORMAT_VERSION = 1
+
+
+class InputError(ValueError):
+    """A context or target that the model cannot take, with the reason."""
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything needed to rebuild a model: sizes of its data and its architecture."""
+
+    features: int
+    target_dim: int
+    query_dim: int = 0
+    conditioner: ConditionerConfig = field(default_factory=ConditionerConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+
+    def to_dict(self) -> dict:
+        return {"features": self.features, "target_dim": self.target_dim,
+                "query_dim": self.query_dim, "conditioner": self.conditioner.to_dict(),
+                "flow": self.flow.to_dict()}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> ModelConfig:
+        values = dict(values)
+        unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
+        if unknown:
+            raise ValueError(f"unknown model options: {sorted(unknown)}")
+        return cls(
+            features=int(values["features"]), target_dim=int(values["target_dim"]),
+            query_dim=int(values.get("query_dim", 0)),
+            conditioner=ConditionerConfig.from_dict(values.get("conditioner", {})),
+            flow=FlowConfig.from_dict(values.get("flow", {})),
+        )
+
+
+def check_context(
+    context: Tensor, lengths: Tensor, features: int, query: Tensor | None = None,
+    query_dim: int = 0, time_column: int | None = -1,
+) -> None:
+    """Validate a padded context batch; raise ``InputError`` naming the problem.
+
+    Checks the shapes (``context [B, T, F]``, ``lengths [B]``, ``query [B, Q]``), that
+    ``1 <= lengths <= T``, that valid entries are finite, and that times (the last feature)
+    strictly increase within each history.
+    """
+    if context.ndim != 3:
+        raise InputError(f"context must have shape [B, T, F], got {tuple(context.shape)}")
+    b, t, f = context.shape
+    if f != features:
+        raise InputError(f"context has {f} features per step, the model expects {features}")
+    if lengths.shape != (b,):
+        raise InputError(f"lengths must have shape [{b}], got {tuple(lengths.shape)}")
+    if b and (lengths.min() < 1):
+        raise InputError("every history needs at least one point (got an empty history)")
+    if b and lengths.max() > t:
+        raise InputError(f"a length ({int(lengths.max())}) exceeds the context's {t} steps")
+    valid = torch.arange(t)[None] < lengths[:, None]
+    if not torch.isfinite(context[valid]).all():
+        raise InputError("context contains NaN or infinite values")
+    if time_column is not None and t > 1:
+        times = context[..., time_column]
+        step_ok = (times[:, 1:] > times[:, :-1]) | ~valid[:, 1:]
+        if not step_ok.all():
+            row = int((~step_ok).any(1).nonzero()[0])
+            raise InputError(f"times must strictly increase within a history (history {row} "
+                             "has repeated or decreasing times)")
+    if query_dim:
+        if query is None or query.shape != (b, query_dim):
+            shape = None if query is None else tuple(query.shape)
+            raise InputError(f"this model needs a query of shape [{b}, {query_dim}] "
+                             f"(e.g. the target time), got {shape}")
+        if not torch.isfinite(query).all():
+            raise InputError("query contains NaN or infinite values")
+    elif query is not None:
+        raise InputError("this model takes no query (it was trained without a target time)")
+
+
+class BeliefModel(nn.Module):
+    """Conditional flow ``p(target | context)`` with standardization inside.
+
+    Args:
+        config: sizes and architecture.
+        standardizer: fitted on the training data (identity if omitted).
+    """
+
+    def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
+        super().__init__()
+        self.config = config
+        if standardizer is None:
+            standardizer = Standardizer(
+                np.zeros(config.target_dim), np.ones(config.target_dim),
+                np.zeros(config.features), np.ones(config.features),
+                np.zeros(config.query_dim), np.ones(config.query_dim))
+        for name, value in dataclasses.asdict(standardizer).items():
+            self.register_buffer(name, torch.as_tensor(np.asarray(value), dtype=torch.float32))
+        self.conditioner = build_conditioner(config.conditioner, config.features)
+        context_dim = self.conditioner.embedding_dim + config.query_dim
+        self.flow = build_flow(config.flow, config.target_dim, context_dim)
+
+    @property
+    def standardizer(self) -> Standardizer:
+        return Standardizer(**{k: getattr(self, k).double().cpu().numpy()
+                               for k in ("target_loc", "target_scale", "context_loc",
+                                         "context_scale", "query_loc", "query_scale")})
+
+    def embed(self, context: Tensor, lengths: Tensor, query: Tensor | None = None) -> Tensor:
+        """``[B, E + Q]``: the flow's context vector for raw (physical) inputs."""
+        scaled = (context - self.context_loc) / self.context_scale
+        steps = torch.arange(context.shape[1], device=context.device)
+        scaled = scaled * (steps[None] < lengths[:, None])[..., None]
+        embedding = self.conditioner(scaled, lengths)
+        if query is not None:
+            embedding = torch.cat([embedding, (query - self.query_loc) / self.query_scale], -1)
+        return embedding
+
+    def distribution(self, embedding: Tensor) -> NormalizingFlow:
+        """The belief (physical units) for a context vector from ``embed``; batch ``[B]``."""
+        standardized = self.flow(embedding)
+        to_standard = AffineTransform(-self.target_loc / self.target_scale,
+                                      1.0 / self.target_scale, event_dim=1)
+        return NormalizingFlow(ComposedTransform(to_standard, standardized.transform),
+                               standardized.base)
+
+    def forward(self, context: Tensor, lengths: Tensor, query: Tensor | None = None
+                ) -> NormalizingFlow:
+        """``p(target | context)`` in physical units, batch shape ``[B]``."""
+        return self.distribution(self.embed(context, lengths, query))
+
+    def log_prob(self, context: Tensor, lengths: Tensor, query: Tensor | None,
+                 target: Tensor) -> Tensor:
+        """``[B]`` log-density (nats, physical units) of ``target [B, D]``."""
+        return self(context, lengths, query).log_prob(target)
+
+    def standardized_offset(self) -> float:
+        """Add to a physical log-density to get the standardized one: ``sum(log scale)``."""
+        return float(self.target_scale.log().sum())
+
+    @torch.no_grad()
+    def belief(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
+               single: bool = False, samples: int = 4096, seed: int = 0) -> Belief:
+        """A validated ``Belief`` for a batch of raw contexts (the context is embedded once).
+
+        Raises:
+            InputError: wrong shapes, NaN or infinite values, empty histories, times that do
+                not increase, or a missing or unexpected query.
+        """
+        time_column = -1 if self.config.features > 1 else None
+        check_context(context, lengths, self.config.features, query, self.config.query_dim,
+                      time_column)
+        was_training = self.training
+        self.eval()
+        try:
+            dist = self(context, lengths, query)
+        finally:
+            self.train(was_training)
+
+        def latent(points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+            return dist.transform(points), dist.base.mean, dist.base.stddev
+
+        return Belief(dist, single=single, samples=samples, seed=seed, latent=latent)
+
+    # --- persistence --------------------------------------------------------------------
+    def checkpoint(self) -> dict:
+        """Plain data (config, tensors) that ``from_checkpoint`` rebuilds the model from."""
+        return {"format": "flowbelief-model", "version": MODEL_FORMAT_VERSION,
+                "config": self.config.to_dict(), "state_dict": self.state_dict()}
+
+    @classmethod
+    def from_checkpoint(cls, data: dict) -> BeliefModel:
+        """Rebuild a model from ``checkpoint()`` output (no code is executed)."""
+        if not isinstance(data, dict) or data.get("format") != "flowbelief-model":
+            raise ValueError("not a flowbelief model checkpoint")
+        if data.get("version") != MODEL_FORMAT_VERSION:
+            raise ValueError(f"model format version {data.get('version')}; this flowbelief "
+                             f"reads version {MODEL_FORMAT_VERSION}")
+        model = cls(ModelConfig.from_dict(data["config"]))
+        dtypes = {v.dtype for v in data["state_dict"].values() if v.is_floating_point()}
+        if dtypes == {torch.float64}:
+            model = model.double()
+        model.load_state_dict(data["state_dict"])
+        return model
