@@ -49,3 +49,48 @@ def test_simulate_bad_options(tmp_path):
         result = runner.invoke(main, args)
         assert result.exit_code != 0 and message in result.output
         assert "Traceback" not in result.output
+
+
+def test_train_and_evaluate_from_the_command_line(tmp_path):
+    import json
+
+    runner = CliRunner()
+    data = tmp_path / "b.h5"
+    assert runner.invoke(main, ["simulate", "bimodal", "-n", "200", "--out", str(data)]
+                         ).exit_code == 0
+    run = tmp_path / "run"
+    args = ["train", "--data", str(data), "--task", "history", "--conditioner", "rnn",
+            "--iterations", "20", "--batch-size", "64", "--seed", "1", "--out", str(run),
+            "--set", "model.flow.transforms=2", "--set", "train.eval_every=10", "-q"]
+    result = runner.invoke(main, args)
+    assert result.exit_code == 0, result.output
+    config = (run / "config.toml").read_text()
+    assert 'kind = "rnn"' in config and "transforms = 2" in config
+    again = runner.invoke(main, args)
+    assert again.exit_code != 0 and "--force" in again.output
+    result = runner.invoke(main, ["evaluate", str(run), "--json", "--coverage-contexts", "50"])
+    assert result.exit_code == 0, result.output
+    scores = json.loads(result.output)
+    assert scores["n"] > 0 and set(scores["coverage"]) == {"0.68", "0.95", "0.997"}
+    table = runner.invoke(main, ["evaluate", str(run), "--coverage-contexts", "50"])
+    assert "log-likelihood, standardized" in table.output
+
+
+def test_train_rejects_bad_options_before_work(tmp_path):
+    runner = CliRunner()
+    cfg = tmp_path / "c.toml"
+    cfg.write_text("[train]\niterations = 'ten'\n")
+    for args, message in [
+        (["train", "--config", str(cfg), "--out", str(tmp_path / "r")], "train.iterations"),
+        (["train", "--set", "train.lr=-1", "--out", str(tmp_path / "r")], "train.lr"),
+        (["train", "--set", "model.flow.wat=1", "--out", str(tmp_path / "r")], "wat"),
+        (["train", "--out", str(tmp_path / "r")], "data.path"),
+        (["train", "--data", str(tmp_path / "none.h5"), "--out", str(tmp_path / "r")],
+         "no such file"),
+        (["evaluate", str(tmp_path / "nothing")], "no such run directory"),
+    ]:
+        result = runner.invoke(main, args)
+        assert result.exit_code != 0, args
+        assert message in result.output, (args, result.output)
+        assert "Traceback" not in result.output
+    assert not (tmp_path / "r").exists()

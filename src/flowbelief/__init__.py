@@ -2,13 +2,18 @@
 
 __version__ = "0.1.0"
 
+from flowbelief.belief import Belief
 from flowbelief.datasets import TrajectoryDataset
 from flowbelief.datasets import load as load_dataset
 from flowbelief.datasets import save as save_dataset
 from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.estimators import Estimator, load
 from flowbelief.tasks import TaskConfig, build_task
 
 __all__ = [
+    "Belief",
+    "Estimator",
+    "load",
     "TaskConfig",
     "TrajectoryDataset",
     "VehicleConfig",

@@ -24,7 +24,8 @@ def _fail_cleanly(func):  # noqa: ANN001, ANN202 - decorator
     def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
         try:
             return func(*args, **kwargs)
-        except (ValueError, FileNotFoundError, FileExistsError, KeyError) as error:
+        except (ValueError, FileNotFoundError, FileExistsError, KeyError,
+                RuntimeError) as error:
             message = error.args[0] if error.args else str(error)
             raise FlowbeliefCLIError(str(message)) from None
 
@@ -122,6 +123,160 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
 
         save_figure(dataset_figure(dataset, title=f"{scenario} dataset"), plot)
         click.echo(f"wrote {plot}")
+
+
+# --- train -----------------------------------------------------------------------------------
+def _parse_value(text: str) -> object:
+    import tomllib
+
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+def _set_path(values: dict, dotted: str, value: object) -> None:
+    *parents, last = dotted.split(".")
+    node = values
+    for key in parents:
+        node = node.setdefault(key, {})
+        if not isinstance(node, dict):
+            raise FlowbeliefCLIError(f"--set {dotted}: {key} is not a table")
+    node[last] = value
+
+
+@main.command()
+@click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
+              help="a TOML run configuration; the flags below override it")
+@click.option("--data", type=click.Path(dir_okay=False, path_type=Path),
+              help="HDF5 trajectories (split by trajectory into train/validation/test)")
+@click.option("--task", type=click.Choice(["temporal", "history", "filter"]),
+              help="what to predict [default: history]")
+@click.option("--model", "model_kind", type=click.Choice(["flow", "mdn", "cvae", "ukf", "pf"]),
+              help="the estimator [default: flow]")
+@click.option("--conditioner", type=click.Choice(
+    ["identity", "mlp", "rnn", "gru", "lstm", "transformer", "transformer-encdec"]),
+    help="conditioning network [default: identity for temporal, lstm otherwise]")
+@click.option("--family", type=click.Choice(["maf", "nsf", "unaf"]),
+              help="flow transform family [default: maf, the paper's]")
+@click.option("--window", type=click.IntRange(min=1),
+              help="history: use only the last K points (5 = the published Transformer's view)")
+@click.option("--known-time", is_flag=True, default=None,
+              help="history: the target time is given (predict the state at a requested time)")
+@click.option("--iterations", type=click.IntRange(min=1), help="optimizer steps [3000]")
+@click.option("--batch-size", type=click.IntRange(min=1), help="pairs per step [2048]")
+@click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Adam learning rate "
+              "[1e-3]")
+@click.option("--seed", type=click.IntRange(min=0), help="fixes everything [0]")
+@click.option("--schedule", type=click.Choice(["constant", "cosine"]), help="learning-rate "
+              "schedule [constant]")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), help="[cpu]")
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
+              help="any configuration key, e.g. --set model.flow.transforms=5 "
+                   "--set train.clip_grad=1.0 (repeatable)")
+@click.option("--out", "-o", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="the run directory")
+@click.option("--resume", is_flag=True, help="continue an interrupted run in --out")
+@click.option("--force", is_flag=True, help="delete and redo an existing run in --out")
+@click.option("--quiet", "-q", is_flag=True, help="no progress bar")
+@_fail_cleanly
+def train(config_file: Path | None, data: Path | None, task: str | None,
+          model_kind: str | None, conditioner: str | None, family: str | None,
+          window: int | None, known_time: bool | None, iterations: int | None,
+          batch_size: int | None, lr: float | None, seed: int | None, schedule: str | None,
+          device: str | None, settings: tuple[str, ...], out: Path, resume: bool, force: bool,
+          quiet: bool) -> None:
+    """Train an estimator and write a run directory (config, weights, loss log, metrics)."""
+    import tomllib
+
+    from flowbelief.config import RunConfig, merge
+    from flowbelief.pipeline import train_run
+
+    if resume and force:
+        raise FlowbeliefCLIError("--resume and --force exclude each other")
+    values: dict = {}
+    if config_file is not None:
+        if not config_file.exists():
+            raise FlowbeliefCLIError(f"{config_file}: no such configuration file")
+        try:
+            values = tomllib.loads(config_file.read_text())
+        except tomllib.TOMLDecodeError as error:
+            raise FlowbeliefCLIError(f"{config_file}: not valid TOML ({error})") from None
+    elif resume and (out / "config.toml").exists():
+        values = tomllib.loads((out / "config.toml").read_text())
+    flags: dict = {}
+    pairs = {"data.path": str(data) if data else None, "task.kind": task,
+             "model.kind": model_kind, "model.conditioner.kind": conditioner,
+             "model.flow.family": family, "task.window": window,
+             "task.known_time": known_time, "train.iterations": iterations,
+             "train.batch_size": batch_size, "train.lr": lr, "train.seed": seed,
+             "train.schedule": schedule, "train.device": device}
+    for key, value in pairs.items():
+        if value is not None:
+            _set_path(flags, key, value)
+    for item in settings:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise FlowbeliefCLIError(f"--set takes KEY=VALUE, got {item!r}")
+        _set_path(flags, key.strip(), _parse_value(text.strip()))
+    values = merge(values, flags)
+    kind = values.get("task", {}).get("kind", "history")
+    conditioner_table = values.setdefault("model", {}).setdefault("conditioner", {})
+    conditioner_table.setdefault("kind", "identity" if kind == "temporal" else "lstm")
+    config = RunConfig.from_dict(values)
+    summary = train_run(config, out, resume=resume, force=force, progress=not quiet)
+    click.echo(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in summary.items()))
+
+
+# --- evaluate --------------------------------------------------------------------------------
+@main.command()
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--data", type=click.Path(dir_okay=False, path_type=Path),
+              help="trajectories to score on [default: the run's own file, test split]")
+@click.option("--split", type=click.Choice(["test", "val", "train", "all"]), default="test",
+              show_default=True, help="with the run's own data file: which part to score")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="seed of the Monte-Carlo parts (coverage samples, KL draws)")
+@click.option("--kl-draws", type=click.IntRange(min=1), default=10, show_default=True,
+              help="temporal task: repeated KL estimates")
+@click.option("--coverage-contexts", type=click.IntRange(min=1), default=2000,
+              show_default=True, help="held-out pairs used for HPD coverage")
+@click.option("--json", "as_json", is_flag=True, help="print one JSON object")
+@_fail_cleanly
+def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: int,
+             coverage_contexts: int, as_json: bool) -> None:
+    """Score RUN_DIR on held-out data (also written to RUN_DIR/evaluation.json)."""
+    import json
+
+    from flowbelief.pipeline import evaluate_run
+
+    result = evaluate_run(run_dir, data, split=split, seed=seed, kl_draws=kl_draws,
+                          coverage_contexts=coverage_contexts)
+    if as_json:
+        click.echo(json.dumps(result, sort_keys=True))
+        return
+    bound = " (a lower bound)" if result["log_likelihood_is_bound"] else ""
+    rows = [
+        ("data", result["data"]),
+        ("model", f"{result['model']} / {result['conditioner']} on the {result['task']} task"),
+        ("targets scored", f"{result['n']}"),
+        (f"log-likelihood, standardized{bound}",
+         f"{result['log_likelihood_std']:.4f} +- {result['log_likelihood_std_se']:.4f}"),
+        (f"log-likelihood, physical (nats){bound}",
+         f"{result['log_likelihood']:.4f} +- {result['log_likelihood_se']:.4f}"),
+    ]
+    rows += [(f"HPD coverage at {k} (nominal)", f"{v:.3f}")
+             for k, v in result["coverage"].items()]
+    if "kl_t13_mean" in result:
+        rows += [("KL at t = 13 s (mean +- std over draws)",
+                  f"{result['kl_t13_mean']:.4f} +- {result['kl_t13_std']:.4f}"),
+                 ("KL noise floor (data vs data)",
+                  f"{result['kl_noise_floor_mean']:.4f} +- {result['kl_noise_floor_std']:.4f}"),
+                 ("log-likelihood at t = 13 s, physical",
+                  f"{result['log_likelihood_t13']:.4f} +- {result['log_likelihood_t13_se']:.4f}")]
+    width = max(len(k) for k, _ in rows)
+    for key, value in rows:
+        click.echo(f"{key:<{width}}  {value}")
 
 
 if __name__ == "__main__":

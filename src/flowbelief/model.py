@@ -21,7 +21,7 @@ from zuko.transforms import ComposedTransform
 from flowbelief.belief import Belief
 from flowbelief.conditioners import ConditionerConfig, build_conditioner
 from flowbelief.flows import FlowConfig, build_flow
-from flowbelief.tasks import Standardizer
+from flowbelief.tasks import Batch, Standardizer
 
 __all__ = ["BeliefModel", "InputError", "ModelConfig", "check_context"]
 
@@ -154,6 +154,10 @@ class BeliefModel(nn.Module):
         """``p(target | context)`` in physical units, batch shape ``[B]``."""
         return self.distribution(self.embed(context, lengths, query))
 
+    def predict(self, batch: Batch) -> NormalizingFlow:
+        """The estimator contract: a ``Batch`` to its beliefs (batch ``[B]``, physical units)."""
+        return self(batch.context, batch.lengths, batch.query)
+
     def log_prob(self, context: Tensor, lengths: Tensor, query: Tensor | None,
                  target: Tensor) -> Tensor:
         """``[B]`` log-density (nats, physical units) of ``target [B, D]``."""
@@ -190,7 +194,7 @@ class BeliefModel(nn.Module):
     # --- persistence --------------------------------------------------------------------
     def checkpoint(self) -> dict:
         """Plain data (config, tensors) that ``from_checkpoint`` rebuilds the model from."""
-        return {"format": "flowbelief-model", "version": MODEL_FORMAT_VERSION,
+        return {"format": "flowbelief-model", "kind": "flow", "version": MODEL_FORMAT_VERSION,
                 "config": self.config.to_dict(), "state_dict": self.state_dict()}
 
     @classmethod

@@ -106,7 +106,8 @@ class Standardizer:
     """Affine maps ``(value - loc) / scale`` for the target and the context features.
 
     The published recipe: positions and observations standardized by the observations'
-    mean and std, time left as it is (temporal task: the target's own mean and std).
+    mean and std, time left as it is. Temporal task: the target by its own mean and std,
+    and the time context by the training times' mean and std.
     Arrays: ``target_loc``/``target_scale`` ``(D,)``, ``context_loc``/``context_scale``
     ``(F,)``, ``query_loc``/``query_scale`` ``(Q,)``.
     """
@@ -214,6 +215,8 @@ class TaskData:
         else:
             values = self.targets.double().numpy()
             target_loc, target_scale = values.mean(axis=0), values.std(axis=0)
+            # the time context is standardized too, so the network never sees raw t = 15
+            context_loc[0], context_scale[0] = self.target_time.mean(), self.target_time.std()
         target_scale = np.where(target_scale > 0, target_scale, 1.0)
         context_scale = np.where(context_scale > 0, context_scale, 1.0)
         return Standardizer(target_loc, target_scale, context_loc, context_scale,

@@ -1,0 +1,275 @@
+"""Run configuration as data: TOML files with ``[data]``, ``[task]``, ``[model]``, ``[train]``.
+
+Every section maps onto a frozen dataclass; unknown keys, wrong types and impossible values
+raise ``ConfigError`` naming the key before any work starts. The resolved configuration is
+saved as ``config.toml`` in every run directory.
+
+Example::
+
+    [data]
+    path = "data/bimodal.h5"
+    split = [0.8, 0.1, 0.1]     # train / validation / test, by trajectory
+
+    [task]
+    kind = "history"
+
+    [model]
+    kind = "flow"
+    conditioner = { kind = "lstm", hidden = 4 }
+    flow = { transforms = 10, hidden = [4] }
+
+    [train]
+    iterations = 10000
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tomli_w
+
+from flowbelief.conditioners import ConditionerConfig
+from flowbelief.datasets import atomic_path
+from flowbelief.flows import FlowConfig
+from flowbelief.tasks import TaskConfig
+
+__all__ = [
+    "ConfigError",
+    "DataConfig",
+    "ModelSpec",
+    "RunConfig",
+    "TrainConfig",
+    "checked",
+    "load_config",
+    "save_config",
+]
+
+MODEL_KINDS = ("flow", "mdn", "cvae", "ukf", "pf")
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be used, naming the key and the problem."""
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Where the trajectories come from and how they are split (by trajectory)."""
+
+    path: str = ""
+    split: tuple[float, ...] = (0.8, 0.1, 0.1)
+    split_seed: int = 0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "split", tuple(float(s) for s in self.split))
+        if len(self.split) != 3 or any(s < 0 for s in self.split) or \
+                not math.isclose(sum(self.split), 1.0):
+            raise ConfigError(f"data.split must be three non-negative fractions summing to 1 "
+                              f"(train, validation, test), got {list(self.split)}")
+        if self.split[0] == 0:
+            raise ConfigError("data.split: the training fraction must be positive")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """How to train: Adam on random mini-batches, counted in iterations (as the paper).
+
+    Args:
+        iterations: optimizer steps.
+        batch_size: pairs per step (drawn at random, with replacement across steps).
+        lr: Adam learning rate.
+        seed: fixes initialization, batches and dropout.
+        schedule: ``constant`` or ``cosine`` (decay to ``lr * min_lr_ratio``).
+        warmup: linear warm-up iterations.
+        clip_grad: clip the gradient norm to this (0: off).
+        eval_every: validation log-likelihood every this many iterations (and checkpoint).
+        val_size: at most this many validation pairs (a fixed random subset).
+        patience: stop after this many evaluations without improvement (0: off).
+        on_nonfinite: ``stop`` (keep the last good checkpoint) or ``skip`` the batch.
+        max_skips: with ``skip``, stop after this many skipped batches.
+        device: ``cpu`` or ``cuda``.
+    """
+
+    iterations: int = 3000
+    batch_size: int = 2048
+    lr: float = 1e-3
+    seed: int = 0
+    schedule: str = "constant"
+    min_lr_ratio: float = 0.01
+    warmup: int = 0
+    clip_grad: float = 0.0
+    eval_every: int = 250
+    val_size: int = 20_000
+    patience: int = 0
+    on_nonfinite: str = "stop"
+    max_skips: int = 100
+    device: str = "cpu"
+
+    def __post_init__(self) -> None:
+        for name in ("iterations", "batch_size", "eval_every", "val_size"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"train.{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("seed", "warmup", "patience", "max_skips"):
+            if getattr(self, name) < 0:
+                raise ConfigError(f"train.{name} must be non-negative, got {getattr(self, name)}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise ConfigError(f"train.lr must be positive and finite, got {self.lr}")
+        if not (self.clip_grad >= 0 and math.isfinite(self.clip_grad)):
+            raise ConfigError(f"train.clip_grad must be >= 0, got {self.clip_grad}")
+        if self.schedule not in ("constant", "cosine"):
+            raise ConfigError(f"train.schedule must be 'constant' or 'cosine', got "
+                              f"{self.schedule!r}")
+        if self.on_nonfinite not in ("stop", "skip"):
+            raise ConfigError(f"train.on_nonfinite must be 'stop' or 'skip', got "
+                              f"{self.on_nonfinite!r}")
+        if not 0 < self.min_lr_ratio <= 1:
+            raise ConfigError(f"train.min_lr_ratio must lie in (0, 1], got {self.min_lr_ratio}")
+        if self.device not in ("cpu", "cuda"):
+            raise ConfigError(f"train.device must be 'cpu' or 'cuda', got {self.device!r}")
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """Which estimator, and its architecture.
+
+    Args:
+        kind: ``flow`` (others are added by the baselines).
+        conditioner: the conditioning network.
+        flow: the flow (``kind = "flow"``).
+        options: estimator-specific options (baselines).
+    """
+
+    kind: str = "flow"
+    conditioner: ConditionerConfig = field(default_factory=ConditionerConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    options: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.kind not in MODEL_KINDS:
+            raise ConfigError(f"model.kind must be one of {MODEL_KINDS}, got {self.kind!r}")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """A whole run: data, task, model and training."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    task: TaskConfig = field(default_factory=TaskConfig)
+    model: ModelSpec = field(default_factory=ModelSpec)
+    train: TrainConfig = field(default_factory=TrainConfig)
+
+    def to_dict(self) -> dict:
+        return _plain(dataclasses.asdict(self))
+
+    @classmethod
+    def from_dict(cls, values: dict) -> RunConfig:
+        return checked(cls, values, "")
+
+
+def _plain(value: object) -> object:
+    """TOML-ready data: tuples to lists, ``None`` dropped (TOML has no null)."""
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items() if v is not None}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _type_ok(value: object, annotation: object) -> bool:
+    origin = typing.get_origin(annotation)
+    if annotation is typing.Any:
+        return True
+    if origin in (typing.Union, types.UnionType):
+        return any(_type_ok(value, a) for a in typing.get_args(annotation))
+    if annotation is type(None):
+        return value is None
+    if annotation is float:
+        return isinstance(value, int | float) and not isinstance(value, bool)
+    if annotation is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    if annotation in (bool, str):
+        return isinstance(value, annotation)
+    if origin is tuple:
+        inner = typing.get_args(annotation)[0]
+        return isinstance(value, list | tuple) and all(_type_ok(v, inner) for v in value)
+    if annotation is dict or origin is dict:
+        return isinstance(value, dict)
+    return True
+
+
+def checked(cls: type, values: object, section: str) -> object:
+    """Build dataclass ``cls`` from ``values``, checking keys and types recursively.
+
+    Raises:
+        ConfigError: unknown keys, wrong types or impossible values, naming the key.
+    """
+    where = section or "the configuration"
+    if not isinstance(values, dict):
+        raise ConfigError(f"{where} must be a table, got {type(values).__name__}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(values) - fields)
+    if unknown:
+        raise ConfigError(f"unknown key(s) in {where}: {unknown}; known keys: {sorted(fields)}")
+    kwargs = {}
+    for name, value in values.items():
+        key = f"{section}.{name}" if section else name
+        annotation = hints[name]
+        if dataclasses.is_dataclass(annotation):
+            kwargs[name] = checked(annotation, value, key)
+            continue
+        if not _type_ok(value, annotation):
+            raise ConfigError(f"{key} must be of type {_type_name(annotation)}, got "
+                              f"{value!r} ({type(value).__name__})")
+        if annotation is float or annotation == (float | None):
+            value = float(value) if value is not None else None
+        kwargs[name] = value
+    try:
+        return cls(**kwargs)
+    except ConfigError:
+        raise
+    except (ValueError, TypeError) as error:
+        raise ConfigError(f"{where}: {error}") from None
+
+
+def _type_name(annotation: object) -> str:
+    return getattr(annotation, "__name__", str(annotation))
+
+
+def load_config(path: str | Path) -> RunConfig:
+    """Read and check a TOML run configuration."""
+    path = Path(path)
+    if not path.exists():
+        raise ConfigError(f"{path}: no such configuration file")
+    try:
+        values = tomllib.loads(path.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
+        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    try:
+        return RunConfig.from_dict(values)
+    except ConfigError as error:
+        raise ConfigError(f"{path}: {error}") from None
+
+
+def save_config(config: RunConfig, path: str | Path) -> Path:
+    """Write ``config`` as TOML, atomically."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text(tomli_w.dumps(config.to_dict()))
+    return path
+
+
+def merge(base: dict, overrides: dict) -> dict:
+    """``base`` with ``overrides`` applied recursively (tables merge, values replace)."""
+    out = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out

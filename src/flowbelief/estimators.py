@@ -1,0 +1,227 @@
+"""Estimators behind one contract, and the public ``load(run_dir)`` API.
+
+Every estimator (the flow, and the baselines) is an object with
+``predict(batch) -> torch distribution`` (batch ``[B]``, event ``[D]``, physical units),
+``checkpoint() -> dict`` (plain data and tensors) and a ``from_checkpoint(dict)``
+constructor registered here under its ``kind``. An ``Estimator`` wraps a trained one with
+its run configuration and turns raw histories into ``Belief`` objects.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from flowbelief.belief import Belief
+from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
+from flowbelief.model import BeliefModel, InputError, ModelConfig, check_context
+from flowbelief.tasks import Batch, Standardizer, TaskConfig, TaskData
+
+__all__ = ["Estimator", "RunError", "build_model", "load", "model_from_checkpoint", "register"]
+
+_BUILDERS: dict[str, Callable] = {}
+_LOADERS: dict[str, Callable] = {}
+
+
+class RunError(ValueError):
+    """A run directory that cannot be used (missing, unfinished, corrupt, incompatible)."""
+
+
+def register(kind: str, build: Callable, load_checkpoint: Callable) -> None:
+    """Register an estimator kind: ``build(spec, task_data, standardizer, vehicle)`` and
+    ``load_checkpoint(data) -> model``."""
+    _BUILDERS[kind] = build
+    _LOADERS[kind] = load_checkpoint
+
+
+def _build_flow(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
+                vehicle: dict | None) -> BeliefModel:
+    config = ModelConfig(data.feature_dim, data.target_dim, data.query_dim, spec.conditioner,
+                         spec.flow)
+    return BeliefModel(config, standardizer)
+
+
+register("flow", _build_flow, BeliefModel.from_checkpoint)
+
+
+def build_model(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
+                vehicle: dict | None = None) -> nn.Module:
+    """A fresh estimator of ``spec.kind`` sized for ``data``."""
+    _load_baselines()
+    if spec.kind not in _BUILDERS:
+        raise ConfigError(f"model.kind {spec.kind!r} is not available; known: "
+                          f"{sorted(_BUILDERS)}")
+    return _BUILDERS[spec.kind](spec, data, standardizer, vehicle)
+
+
+def model_from_checkpoint(data: dict) -> nn.Module:
+    """Rebuild an estimator from its checkpoint data (dispatching on ``kind``)."""
+    _load_baselines()
+    kind = data.get("kind", "flow") if isinstance(data, dict) else None
+    if kind not in _LOADERS:
+        raise RunError(f"unknown estimator kind {kind!r} in checkpoint")
+    return _LOADERS[kind](data)
+
+
+def _load_baselines() -> None:
+    try:
+        import flowbelief.baselines  # noqa: F401 - registers its estimators
+    except ImportError:
+        pass
+
+
+class Estimator:
+    """A trained estimator with its configuration: raw histories in, beliefs out.
+
+    Attributes:
+        model: the estimator module (``predict(batch)``).
+        config: the run configuration.
+        task: the task it was trained for.
+        standardizer: the training data's standardization (for standardized scores).
+        run_dir: where it was loaded from (or None).
+    """
+
+    def __init__(self, model: nn.Module, config: RunConfig, standardizer: Standardizer,
+                 run_dir: Path | None = None) -> None:
+        self.model = model.eval()
+        self.config = config
+        self.task: TaskConfig = config.task
+        self.standardizer = standardizer
+        self.run_dir = run_dir
+
+    @property
+    def observation_dim(self) -> int:
+        return len(self.standardizer.context_loc) - 1
+
+    def predict(self, batch: Batch) -> torch.distributions.Distribution:
+        with torch.inference_mode():
+            return self.model.predict(batch)
+
+    def _history(self, times: object, observations: object) -> tuple[torch.Tensor, int]:
+        times = np.asarray(times, dtype=np.float64)
+        observations = np.asarray(observations, dtype=np.float64)
+        if times.ndim != 1:
+            raise InputError(f"times must have shape (T,), got {times.shape}")
+        if times.shape[0] == 0:
+            raise InputError("the history is empty: give at least one observation")
+        if observations.ndim == 1 and self.observation_dim == 1:
+            observations = observations[:, None]
+        if observations.ndim != 2 or observations.shape != (times.shape[0],
+                                                            self.observation_dim):
+            raise InputError(f"observations must have shape ({times.shape[0]}, "
+                             f"{self.observation_dim}), got {observations.shape}")
+        if not (np.isfinite(times).all() and np.isfinite(observations).all()):
+            raise InputError("the history contains NaN or infinite values")
+        if np.any(np.diff(times) <= 0):
+            raise InputError("times must strictly increase (found repeated or unsorted times)")
+        context = np.concatenate([observations, times[:, None]], axis=1)
+        if self.task.window is not None:
+            context = context[-self.task.window:]
+        return torch.as_tensor(context, dtype=torch.float32), context.shape[0]
+
+    def belief(self, times: object, observations: object = None, at: float | None = None,
+               samples: int = 4096, seed: int = 0) -> Belief:
+        """The belief for one history (or, for the temporal task, one time).
+
+        Args:
+            times: ``(T,)`` observation times (s), strictly increasing; for the temporal task
+                the requested time ``t`` (a number).
+            observations: ``(T, O)`` observations (physical units); None for temporal.
+            at: the target time, for models trained with ``known_time``.
+        """
+        if self.task.kind == "temporal":
+            if observations is not None:
+                raise InputError("the temporal task's belief takes a time only")
+            t = np.asarray(times, dtype=np.float64)
+            if t.ndim != 0 or not np.isfinite(t):
+                raise InputError(f"the temporal task needs one finite time, got {times!r}")
+            batch = Batch(torch.tensor([[[float(t)]]]), torch.tensor([1]), None,
+                          torch.zeros(1, len(self.task.target)))
+        else:
+            if observations is None:
+                raise InputError("a history belief needs times and observations")
+            context, length = self._history(times, observations)
+            query = None
+            if self.task.known_time:
+                if at is None or not np.isfinite(at):
+                    raise InputError("this model predicts at a given time: pass at=T")
+                if at <= float(context[-1, -1]) and self.task.kind == "history":
+                    raise InputError(f"at={at} must be later than the last observation "
+                                     f"({float(context[-1, -1])})")
+                query = torch.tensor([[float(at)]])
+            elif at is not None:
+                raise InputError("this model was trained without a target time: drop at=")
+            batch = Batch(context[None], torch.tensor([length]), query,
+                          torch.zeros(1, len(self.task.target)))
+        return self._belief(batch, single=True, samples=samples, seed=seed)
+
+    def beliefs(self, histories: list[tuple[object, object]], at: list[float] | None = None,
+                samples: int = 4096, seed: int = 0) -> Belief:
+        """One batched belief for many histories ``[(times, observations), ...]``."""
+        if not histories:
+            raise InputError("no histories given")
+        if self.task.kind == "temporal":
+            raise InputError("for the temporal task, call belief(t) per time")
+        parts = [self._history(t, o) for t, o in histories]
+        width = max(n for _, n in parts)
+        context = torch.zeros(len(parts), width, parts[0][0].shape[1])
+        for i, (c, n) in enumerate(parts):
+            context[i, :n] = c
+        lengths = torch.tensor([n for _, n in parts])
+        query = None
+        if self.task.known_time:
+            if at is None or len(at) != len(parts):
+                raise InputError("this model needs one target time per history (at=[...])")
+            query = torch.tensor(at, dtype=torch.float32)[:, None]
+        batch = Batch(context, lengths, query, torch.zeros(len(parts), len(self.task.target)))
+        return self._belief(batch, single=False, samples=samples, seed=seed)
+
+    def _belief(self, batch: Batch, single: bool, samples: int, seed: int) -> Belief:
+        if isinstance(self.model, BeliefModel):
+            return self.model.belief(batch.context, batch.lengths, batch.query, single=single,
+                                     samples=samples, seed=seed)
+        features = batch.context.shape[-1]
+        check_context(batch.context, batch.lengths, features, batch.query,
+                      0 if batch.query is None else batch.query.shape[1],
+                      -1 if features > 1 else None)
+        return Belief(self.predict(batch), single=single, samples=samples, seed=seed)
+
+
+def load(run_dir: str | Path) -> Estimator:
+    """Load a trained run: ``flowbelief.load("runs/lstm")``.
+
+    Uses weights-only deserialization: no code is executed from the files.
+
+    Raises:
+        RunError: the directory, its configuration or its model is missing, corrupt or from
+            an incompatible version, named in the message.
+    """
+    from flowbelief.training import TrainingError, read_checkpoint
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise RunError(f"{run_dir}: no such run directory")
+    for name in ("config.toml", "model.pt", "standardizer.json"):
+        if not (run_dir / name).exists():
+            raise RunError(f"{run_dir}: {name} is missing (an unfinished or foreign run? "
+                           "'flowbelief train ... --resume' continues an interrupted one)")
+    try:
+        config = load_config(run_dir / "config.toml")
+    except ConfigError as error:
+        raise RunError(str(error)) from None
+    try:
+        standardizer = Standardizer.from_dict(json.loads((run_dir / "standardizer.json")
+                                                         .read_text()))
+    except (ValueError, TypeError) as error:
+        raise RunError(f"{run_dir / 'standardizer.json'}: unreadable ({error})") from None
+    try:
+        data = read_checkpoint(run_dir / "model.pt")
+        model = model_from_checkpoint(data)
+    except (TrainingError, ValueError, KeyError, RuntimeError) as error:
+        raise RunError(f"{run_dir / 'model.pt'}: {error}") from None
+    return Estimator(model, config, standardizer, run_dir)

@@ -1,0 +1,263 @@
+"""Training: Adam on random mini-batches, validation on held-out trajectories, checkpoints.
+
+``fit`` trains any estimator with a ``predict(batch) -> distribution`` (flows, MDN, CVAE:
+anything whose loss is a mean negative log-likelihood, or that defines
+``training_loss(batch)``). A run directory holds:
+
+    config.toml     the resolved run configuration
+    checkpoint.pt   everything needed to resume (model, optimizer, schedule, RNG states,
+                    loss log), written atomically at every evaluation
+    model.pt        the best weights so far (by validation log-likelihood)
+    loss.csv        iteration, train loss, validation log-likelihood, learning rate, time
+    metrics.json    the training summary, written last: its presence marks a finished run
+
+A run killed at any moment resumes from its last checkpoint with ``resume=True`` and ends
+exactly as an uninterrupted run with the same seed would (batches come from a dedicated
+``torch.Generator`` whose state is checkpointed, as is torch's global RNG for dropout).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from flowbelief.config import TrainConfig
+from flowbelief.datasets import atomic_path
+from flowbelief.evaluation import target_log_prob
+from flowbelief.tasks import TaskData
+
+__all__ = ["TrainingError", "fit", "read_checkpoint", "save_torch", "write_json"]
+
+CHECKPOINT_FORMAT = "flowbelief-checkpoint"
+CHECKPOINT_VERSION = 1
+LOG_FIELDS = ("iteration", "train_loss", "val_log_likelihood", "lr", "elapsed_s")
+
+
+class TrainingError(RuntimeError):
+    """Training cannot go on (e.g. the loss became NaN); the last good checkpoint is kept."""
+
+
+def write_json(data: dict, path: Path) -> Path:
+    """Write ``data`` as indented JSON, atomically."""
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def save_torch(data: dict, path: Path) -> Path:
+    """``torch.save`` to a temporary file, then rename (never a half-written file)."""
+    with atomic_path(path) as tmp:
+        torch.save(data, tmp)
+    return path
+
+
+def read_checkpoint(path: Path) -> dict:
+    """Load a checkpoint with weights-only deserialization (no code runs from the file).
+
+    Raises:
+        TrainingError: the file is missing, truncated or not a flowbelief checkpoint.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise TrainingError(f"{path}: no such checkpoint")
+    try:
+        data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - any unpickling failure means a bad file
+        raise TrainingError(f"{path}: not a readable checkpoint ({type(error).__name__}: "
+                            f"{str(error).splitlines()[0][:200]})") from None
+    if not isinstance(data, dict) or "format" not in data:
+        raise TrainingError(f"{path}: not a flowbelief checkpoint")
+    return data
+
+
+def training_loss(model: nn.Module, batch: object) -> torch.Tensor:
+    """The model's own ``training_loss`` if it has one, else the mean NLL of the targets."""
+    if hasattr(model, "training_loss"):
+        return model.training_loss(batch)
+    return -model.predict(batch).log_prob(batch.target).mean()
+
+
+def _lr_factor(config: TrainConfig, step: int) -> float:
+    if config.warmup and step < config.warmup:
+        return (step + 1) / config.warmup
+    if config.schedule == "cosine":
+        span = max(config.iterations - config.warmup, 1)
+        progress = min((step - config.warmup) / span, 1.0)
+        floor = config.min_lr_ratio
+        return floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * progress))
+    return 1.0
+
+
+def _write_log(rows: list[dict], path: Path) -> None:
+    with atomic_path(path) as tmp, open(tmp, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=LOG_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+
+
+def fit(
+    model: nn.Module,
+    train: TaskData,
+    val: TaskData | None,
+    config: TrainConfig,
+    run_dir: str | Path | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    model_extra: dict | None = None,
+    callback: Callable[[int, float], None] | None = None,
+) -> dict:
+    """Train ``model`` on ``train``; validate on ``val``; checkpoint into ``run_dir``.
+
+    Args:
+        model: an estimator with ``predict(batch)`` (and optionally ``training_loss``) and
+            ``checkpoint()``.
+        train, val: task data (validation: held-out trajectories).
+        config: iterations, batch size, learning rate, seed, schedule, ...
+        run_dir: where to write checkpoints, logs and the best model (None: nowhere).
+        resume: continue from ``run_dir/checkpoint.pt``.
+        progress: show a progress bar.
+        model_extra: extra entries stored in ``model.pt`` beside the model's checkpoint.
+        callback: called as ``callback(iteration, loss)`` after every step (an exception
+            raised there interrupts training like Ctrl-C would).
+
+    Returns:
+        The training summary (also ``run_dir/metrics.json``).
+
+    Raises:
+        TrainingError: non-finite loss (with ``on_nonfinite = "stop"``) or a bad checkpoint.
+    """
+    from tqdm import tqdm
+
+    run_dir = Path(run_dir) if run_dir is not None else None
+    device = torch.device(config.device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise TrainingError("train.device is 'cuda' but no CUDA device is available")
+    torch.manual_seed(config.seed)
+    generator = torch.Generator().manual_seed(config.seed)
+    model.to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(config, s))
+    val_index = None
+    if val is not None:
+        picker = torch.Generator().manual_seed(config.seed + 1)
+        val_index = torch.randperm(len(val), generator=picker)[: config.val_size].sort().values
+    state = {"iteration": 0, "best_val": -math.inf, "best_iteration": 0, "rows": [],
+             "skips": 0, "stale": 0, "elapsed": 0.0}
+    checkpoint_path = run_dir / "checkpoint.pt" if run_dir else None
+    if resume:
+        if checkpoint_path is None or not checkpoint_path.exists():
+            raise TrainingError(f"nothing to resume: {checkpoint_path} does not exist")
+        data = read_checkpoint(checkpoint_path)
+        if data.get("format") != CHECKPOINT_FORMAT:
+            raise TrainingError(f"{checkpoint_path}: not a training checkpoint")
+        if data.get("train_config") != asdict(config):
+            raise TrainingError(f"{checkpoint_path}: the training configuration differs from "
+                                "the checkpoint's; use the run's own config.toml or start anew")
+        model.load_state_dict(data["model"])
+        optimizer.load_state_dict(data["optimizer"])
+        scheduler.load_state_dict(data["scheduler"])
+        generator.set_state(data["generator"])
+        torch.set_rng_state(data["torch_rng"])
+        state = data["state"]
+
+    def save_best() -> None:
+        if run_dir is not None:
+            save_torch({**model.checkpoint(), **(model_extra or {})}, run_dir / "model.pt")
+
+    def save_checkpoint() -> None:
+        if checkpoint_path is None:
+            return
+        save_torch({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                    "train_config": asdict(config), "model": model.state_dict(),
+                    "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
+                    "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
+                    "state": state}, checkpoint_path)
+        _write_log(state["rows"], run_dir / "loss.csv")
+
+    model.train()
+    bar = tqdm(total=config.iterations, initial=state["iteration"], desc="train", unit="it",
+               disable=not progress or None, file=sys.stderr, dynamic_ncols=True)
+    start = time.perf_counter() - state["elapsed"]
+    running, seen = 0.0, 0
+    stopped_early = False
+    while state["iteration"] < config.iterations:
+        index = torch.randint(len(train), (config.batch_size,), generator=generator)
+        batch = train.batch(index)
+        if device.type != "cpu":
+            batch = type(batch)(*(None if t is None else t.to(device)
+                                  for t in (batch.context, batch.lengths, batch.query,
+                                            batch.target)))
+        loss = training_loss(model, batch)
+        optimizer.zero_grad(set_to_none=True)
+        if not torch.isfinite(loss):
+            if config.on_nonfinite == "stop" or state["skips"] >= config.max_skips:
+                bar.close()
+                raise TrainingError(
+                    f"the training loss became {loss.item()} at iteration "
+                    f"{state['iteration'] + 1}; stopped"
+                    + (f" (after skipping {state['skips']} batches)" if state["skips"] else "")
+                    + (f"; the last good checkpoint is kept in {run_dir}" if run_dir else "")
+                    + ". Try a lower learning rate, gradient clipping (train.clip_grad) or "
+                      "train.on_nonfinite = 'skip'.")
+            state["skips"] += 1
+            state["iteration"] += 1
+            scheduler.step()
+            bar.update(1)
+            continue
+        loss.backward()
+        if config.clip_grad:
+            nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad)
+        optimizer.step()
+        scheduler.step()
+        state["iteration"] += 1
+        running += loss.item()
+        seen += 1
+        bar.update(1)
+        if callback is not None:
+            callback(state["iteration"], running / seen)
+        it = state["iteration"]
+        if it % config.eval_every == 0 or it == config.iterations:
+            val_ll = float("nan")
+            if val is not None:
+                model.eval()
+                val_ll = float(target_log_prob(model.predict, val, val_index).mean())
+                model.train()
+            state["elapsed"] = time.perf_counter() - start
+            state["rows"].append({"iteration": it, "train_loss": running / max(seen, 1),
+                                  "val_log_likelihood": val_ll,
+                                  "lr": optimizer.param_groups[0]["lr"],
+                                  "elapsed_s": round(state["elapsed"], 3)})
+            running, seen = 0.0, 0
+            improved = val is None or val_ll > state["best_val"]
+            if improved:
+                state["best_val"], state["best_iteration"], state["stale"] = val_ll, it, 0
+                save_best()
+            else:
+                state["stale"] += 1
+            bar.set_postfix(loss=f"{state['rows'][-1]['train_loss']:.3f}",
+                            val=f"{val_ll:.3f}", best=f"{state['best_val']:.3f}")
+            if config.patience and state["stale"] >= config.patience:
+                stopped_early = True
+                save_checkpoint()
+                break
+            save_checkpoint()
+    bar.close()
+    summary = {"iterations": state["iteration"], "best_iteration": state["best_iteration"],
+               "best_val_log_likelihood": state["best_val"] if val is not None else None,
+               "final_train_loss": state["rows"][-1]["train_loss"] if state["rows"] else None,
+               "skipped_batches": state["skips"], "stopped_early": stopped_early,
+               "train_time_s": round(time.perf_counter() - start, 3),
+               "parameters": int(sum(p.numel() for p in model.parameters()))}
+    if run_dir is not None:
+        write_json(summary, run_dir / "metrics.json")
+    return summary
+

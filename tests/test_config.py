@@ -1,0 +1,40 @@
+import pytest
+
+from flowbelief.config import ConfigError, RunConfig, load_config, save_config
+
+
+def test_round_trip(tmp_path):
+    config = RunConfig.from_dict({"data": {"path": "x.h5"}, "task": {"kind": "history",
+                                  "window": 5}, "model": {"conditioner": {"kind": "gru"},
+                                  "flow": {"hidden": [8, 8]}}, "train": {"iterations": 7}})
+    path = save_config(config, tmp_path / "c.toml")
+    assert load_config(path) == config
+    assert config.model.flow.hidden == (8, 8) and config.task.window == 5
+
+
+@pytest.mark.parametrize("values, message", [
+    ({"trian": {}}, "unknown key.*trian"),
+    ({"train": {"iterations": "many"}}, "train.iterations must be of type int"),
+    ({"train": {"iterations": 0}}, "train.iterations must be at least 1"),
+    ({"train": {"lr": -1.0}}, "train.lr"),
+    ({"train": {"schedule": "linear"}}, "train.schedule"),
+    ({"task": {"kind": "future"}}, "unknown task"),
+    ({"model": {"kind": "gp"}}, "model.kind"),
+    ({"model": {"conditioner": {"kind": "lstm", "hiden": 3}}}, "hiden"),
+    ({"model": {"flow": {"family": "realnvp"}}}, "unknown flow family"),
+    ({"model": {"flow": {"hidden": [4, "x"]}}}, "model.flow.hidden"),
+    ({"data": {"split": [0.5, 0.6, 0.1]}}, "data.split"),
+    ({"train": {"seed": True}}, "train.seed must be of type int"),
+])
+def test_bad_configurations_name_the_key(values, message):
+    with pytest.raises(ConfigError, match=message):
+        RunConfig.from_dict(values)
+
+
+def test_bad_files(tmp_path):
+    with pytest.raises(ConfigError, match="no such configuration file"):
+        load_config(tmp_path / "none.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[train\niterations = 3")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_config(bad)

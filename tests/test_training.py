@@ -1,0 +1,178 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from flowbelief import datasets
+from flowbelief.conditioners import ConditionerConfig
+from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig
+from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.estimators import RunError, load
+from flowbelief.flows import FlowConfig
+from flowbelief.model import InputError
+from flowbelief.pipeline import evaluate_run, train_run
+from flowbelief.tasks import TaskConfig
+from flowbelief.training import TrainingError, read_checkpoint
+
+
+@pytest.fixture(scope="module")
+def data_file(tmp_path_factory):
+    path = tmp_path_factory.mktemp("data") / "bimodal.h5"
+    datasets.save(simulate(VehicleConfig.bimodal(), 400, seed=11), path)
+    return path
+
+
+def small_config(path, iterations=40, seed=0, **train):
+    return RunConfig(
+        data=DataConfig(path=str(path)),
+        task=TaskConfig(kind="history"),
+        model=ModelSpec(conditioner=ConditionerConfig(kind="gru"),
+                        flow=FlowConfig(transforms=3)),
+        train=TrainConfig(iterations=iterations, batch_size=128, seed=seed, eval_every=10,
+                          val_size=500, **train),
+    )
+
+
+def weights(run_dir):
+    return read_checkpoint(run_dir / "model.pt")["state_dict"]
+
+
+def test_train_writes_a_complete_run_and_learns(tmp_path, data_file):
+    summary = train_run(small_config(data_file, iterations=150), tmp_path / "run",
+                        progress=False)
+    files = {p.name for p in (tmp_path / "run").iterdir()}
+    assert {"config.toml", "model.pt", "checkpoint.pt", "loss.csv", "metrics.json",
+            "standardizer.json"} <= files
+    log = np.genfromtxt(tmp_path / "run" / "loss.csv", delimiter=",", names=True)
+    assert len(log) == 15
+    assert log["train_loss"][-1] < log["train_loss"][0] - 1.0
+    assert summary["best_val_log_likelihood"] == pytest.approx(log["val_log_likelihood"].max())
+
+
+def test_same_seed_same_model(tmp_path, data_file):
+    train_run(small_config(data_file, seed=3), tmp_path / "a", progress=False)
+    train_run(small_config(data_file, seed=3), tmp_path / "b", progress=False)
+    train_run(small_config(data_file, seed=4), tmp_path / "c", progress=False)
+    a, b, c = weights(tmp_path / "a"), weights(tmp_path / "b"), weights(tmp_path / "c")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert not all(torch.equal(a[k], c[k]) for k in a)
+
+
+def test_interrupted_run_resumes_to_the_same_model(tmp_path, data_file, monkeypatch):
+    import flowbelief.pipeline as pipeline
+
+    config = small_config(data_file, iterations=50)
+    train_run(config, tmp_path / "straight", progress=False)
+
+    original = pipeline.fit
+
+    def interrupted(*args, **kwargs):
+        def stop(iteration, loss):
+            if iteration == 27:
+                raise KeyboardInterrupt
+
+        return original(*args, callback=stop, **kwargs)
+
+    monkeypatch.setattr(pipeline, "fit", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train_run(config, tmp_path / "resumed", progress=False)
+    monkeypatch.setattr(pipeline, "fit", original)
+    assert not (tmp_path / "resumed" / "metrics.json").exists()
+    with pytest.raises(RunError, match="--resume"):
+        train_run(config, tmp_path / "resumed", progress=False)
+    train_run(config, tmp_path / "resumed", resume=True, progress=False)
+    a, b = weights(tmp_path / "straight"), weights(tmp_path / "resumed")
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert (tmp_path / "resumed" / "loss.csv").read_text() .count("\n") == \
+        (tmp_path / "straight" / "loss.csv").read_text().count("\n")
+
+
+def test_finished_run_is_not_overwritten(tmp_path, data_file):
+    config = small_config(data_file, iterations=10)
+    train_run(config, tmp_path / "r", progress=False)
+    with pytest.raises(RunError, match="--force"):
+        train_run(config, tmp_path / "r", progress=False)
+    train_run(config, tmp_path / "r", force=True, progress=False)
+
+
+def test_nan_loss_stops_cleanly_and_keeps_last_checkpoint(tmp_path, data_file, monkeypatch):
+    import flowbelief.training as training
+
+    original = training.training_loss
+    calls = {"n": 0}
+
+    def poisoned(model, batch):
+        calls["n"] += 1
+        loss = original(model, batch)
+        return loss * float("nan") if calls["n"] > 25 else loss
+
+    monkeypatch.setattr(training, "training_loss", poisoned)
+    with pytest.raises(TrainingError, match="became nan at iteration 26"):
+        train_run(small_config(data_file, iterations=40), tmp_path / "nan", progress=False)
+    checkpoint = read_checkpoint(tmp_path / "nan" / "checkpoint.pt")
+    assert checkpoint["state"]["iteration"] == 20
+    assert all(torch.isfinite(v).all() for v in weights(tmp_path / "nan").values()
+               if v.is_floating_point())
+    calls["n"] = 0
+    summary = train_run(small_config(data_file, iterations=40, on_nonfinite="skip"),
+                        tmp_path / "skip", progress=False)
+    assert summary["skipped_batches"] == 15
+
+
+def test_evaluate_and_load(tmp_path, data_file):
+    train_run(small_config(data_file, iterations=60), tmp_path / "run", progress=False)
+    result = evaluate_run(tmp_path / "run", coverage_contexts=200)
+    for key in ("n", "log_likelihood_std", "log_likelihood_std_se", "log_likelihood",
+                "coverage"):
+        assert key in result
+    assert set(result["coverage"]) == {"0.68", "0.95", "0.997"}
+    assert json.loads((tmp_path / "run" / "evaluation.json").read_text())["n"] == result["n"]
+    scale = json.loads((tmp_path / "run" / "standardizer.json").read_text())["target_scale"]
+    assert result["log_likelihood_std"] == pytest.approx(
+        result["log_likelihood"] + float(np.log(scale).sum()))
+
+    estimator = load(tmp_path / "run")
+    traj = datasets.load(data_file)[0]
+    belief = estimator.belief(traj.times[:6], traj.observations[:6])
+    assert belief.sample(5).shape == (5, 2)
+    assert torch.isfinite(belief.log_prob(traj.states[6:7, :2])).all()
+    batched = estimator.beliefs([(traj.times[:6], traj.observations[:6]),
+                                 (traj.times[:4], traj.observations[:4])])
+    assert torch.allclose(batched.log_prob(traj.states[6:7, :2])[:, 0],
+                          belief.log_prob(traj.states[6:7, :2]), atol=1e-5)
+    for times, obs, message in [
+        (traj.times[:0], traj.observations[:0], "empty"),
+        (traj.times[:5][::-1], traj.observations[:5], "strictly increase"),
+        (traj.times[:5], traj.observations[:5, :1], "shape"),
+        (traj.times[:5], np.full((5, 2), np.nan), "NaN"),
+    ]:
+        with pytest.raises(InputError, match=message):
+            estimator.belief(times, obs)
+
+
+def test_temporal_run_scores_kl(tmp_path):
+    path = tmp_path / "uni.h5"
+    datasets.save(simulate(VehicleConfig(), 600, seed=2), path)
+    config = RunConfig(data=DataConfig(path=str(path)), task=TaskConfig(kind="temporal"),
+                       model=ModelSpec(conditioner=ConditionerConfig(kind="identity"),
+                                       flow=FlowConfig(transforms=3)),
+                       train=TrainConfig(iterations=30, batch_size=256, eval_every=10))
+    train_run(config, tmp_path / "t", progress=False)
+    result = evaluate_run(tmp_path / "t", kl_draws=3, coverage_contexts=100)
+    assert {"kl_t13_mean", "kl_t13_std", "kl_noise_floor_mean"} <= set(result)
+    belief = load(tmp_path / "t").belief(13.0)
+    assert belief.mean.shape == (2,)
+
+
+def test_load_errors(tmp_path, data_file):
+    with pytest.raises(RunError, match="no such run directory"):
+        load(tmp_path / "none")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(RunError, match="config.toml is missing"):
+        load(tmp_path / "empty")
+    train_run(small_config(data_file, iterations=10), tmp_path / "run", progress=False)
+    model = tmp_path / "run" / "model.pt"
+    model.write_bytes(model.read_bytes()[:200])
+    with pytest.raises(RunError, match="model.pt"):
+        load(tmp_path / "run")
