@@ -19,10 +19,24 @@ from torch import nn
 
 from flowbelief.belief import Belief
 from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
-from flowbelief.model import BeliefModel, InputError, ModelConfig, check_context
+from flowbelief.model import (
+    BeliefModel,
+    ConditionalEstimator,
+    InputError,
+    ModelConfig,
+    check_context,
+)
 from flowbelief.tasks import Batch, Standardizer, TaskConfig, TaskData
 
-__all__ = ["Estimator", "RunError", "build_model", "load", "model_from_checkpoint", "register"]
+__all__ = [
+    "Estimator",
+    "RunError",
+    "build_model",
+    "learned",
+    "load",
+    "model_from_checkpoint",
+    "register",
+]
 
 _BUILDERS: dict[str, Callable] = {}
 _LOADERS: dict[str, Callable] = {}
@@ -39,14 +53,19 @@ def register(kind: str, build: Callable, load_checkpoint: Callable) -> None:
     _LOADERS[kind] = load_checkpoint
 
 
-def _build_flow(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
-                vehicle: dict | None) -> BeliefModel:
-    config = ModelConfig(data.feature_dim, data.target_dim, data.query_dim, spec.conditioner,
-                         spec.flow)
-    return BeliefModel(config, standardizer)
+def learned(cls: type[ConditionalEstimator]) -> Callable:
+    """A builder for a learned estimator class (conditioner + head, sized from the data)."""
+
+    def build(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
+              vehicle: dict | None) -> ConditionalEstimator:
+        config = ModelConfig(data.feature_dim, data.target_dim, data.query_dim,
+                             spec.conditioner, spec.flow, dict(spec.options))
+        return cls(config, standardizer)
+
+    return build
 
 
-register("flow", _build_flow, BeliefModel.from_checkpoint)
+register("flow", learned(BeliefModel), BeliefModel.from_checkpoint)
 
 
 def build_model(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
@@ -182,7 +201,7 @@ class Estimator:
         return self._belief(batch, single=False, samples=samples, seed=seed)
 
     def _belief(self, batch: Batch, single: bool, samples: int, seed: int) -> Belief:
-        if isinstance(self.model, BeliefModel):
+        if isinstance(self.model, ConditionalEstimator):
             return self.model.belief(batch.context, batch.lengths, batch.query, single=single,
                                      samples=samples, seed=seed)
         features = batch.context.shape[-1]

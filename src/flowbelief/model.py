@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.distributions import AffineTransform
+from torch.distributions import AffineTransform, Distribution
 from zuko.distributions import NormalizingFlow
 from zuko.transforms import ComposedTransform
 
@@ -23,7 +23,13 @@ from flowbelief.conditioners import ConditionerConfig, build_conditioner
 from flowbelief.flows import FlowConfig, build_flow
 from flowbelief.tasks import Batch, Standardizer
 
-__all__ = ["BeliefModel", "InputError", "ModelConfig", "check_context"]
+__all__ = [
+    "BeliefModel",
+    "ConditionalEstimator",
+    "InputError",
+    "ModelConfig",
+    "check_context",
+]
 
 MODEL_FORMAT_VERSION = 1
 
@@ -41,11 +47,12 @@ class ModelConfig:
     query_dim: int = 0
     conditioner: ConditionerConfig = field(default_factory=ConditionerConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
+    options: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
         return {"features": self.features, "target_dim": self.target_dim,
                 "query_dim": self.query_dim, "conditioner": self.conditioner.to_dict(),
-                "flow": self.flow.to_dict()}
+                "flow": self.flow.to_dict(), "options": dict(self.options)}
 
     @classmethod
     def from_dict(cls, values: dict) -> ModelConfig:
@@ -58,6 +65,7 @@ class ModelConfig:
             query_dim=int(values.get("query_dim", 0)),
             conditioner=ConditionerConfig.from_dict(values.get("conditioner", {})),
             flow=FlowConfig.from_dict(values.get("flow", {})),
+            options=dict(values.get("options", {})),
         )
 
 
@@ -103,13 +111,19 @@ def check_context(
         raise InputError("this model takes no query (it was trained without a target time)")
 
 
-class BeliefModel(nn.Module):
-    """Conditional flow ``p(target | context)`` with standardization inside.
+class ConditionalEstimator(nn.Module):
+    """Base of the learned estimators: standardization + conditioning network + a head.
+
+    Subclasses set ``kind`` and implement ``distribution(embedding)``; everything else
+    (embedding raw contexts, the estimator contract, beliefs, checkpoints) is shared.
 
     Args:
         config: sizes and architecture.
         standardizer: fitted on the training data (identity if omitted).
     """
+
+    kind = "base"
+    exact_log_prob = True
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__()
@@ -122,8 +136,7 @@ class BeliefModel(nn.Module):
         for name, value in dataclasses.asdict(standardizer).items():
             self.register_buffer(name, torch.as_tensor(np.asarray(value), dtype=torch.float32))
         self.conditioner = build_conditioner(config.conditioner, config.features)
-        context_dim = self.conditioner.embedding_dim + config.query_dim
-        self.flow = build_flow(config.flow, config.target_dim, context_dim)
+        self.context_dim = self.conditioner.embedding_dim + config.query_dim
 
     @property
     def standardizer(self) -> Standardizer:
@@ -141,20 +154,16 @@ class BeliefModel(nn.Module):
             embedding = torch.cat([embedding, (query - self.query_loc) / self.query_scale], -1)
         return embedding
 
-    def distribution(self, embedding: Tensor) -> NormalizingFlow:
+    def distribution(self, embedding: Tensor) -> Distribution:  # pragma: no cover
         """The belief (physical units) for a context vector from ``embed``; batch ``[B]``."""
-        standardized = self.flow(embedding)
-        to_standard = AffineTransform(-self.target_loc / self.target_scale,
-                                      1.0 / self.target_scale, event_dim=1)
-        return NormalizingFlow(ComposedTransform(to_standard, standardized.transform),
-                               standardized.base)
+        raise NotImplementedError
 
     def forward(self, context: Tensor, lengths: Tensor, query: Tensor | None = None
-                ) -> NormalizingFlow:
+                ) -> Distribution:
         """``p(target | context)`` in physical units, batch shape ``[B]``."""
         return self.distribution(self.embed(context, lengths, query))
 
-    def predict(self, batch: Batch) -> NormalizingFlow:
+    def predict(self, batch: Batch) -> Distribution:
         """The estimator contract: a ``Batch`` to its beliefs (batch ``[B]``, physical units)."""
         return self(batch.context, batch.lengths, batch.query)
 
@@ -186,22 +195,26 @@ class BeliefModel(nn.Module):
         finally:
             self.train(was_training)
 
-        def latent(points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            return dist.transform(points), dist.base.mean, dist.base.stddev
+        latent = None
+        if isinstance(dist, NormalizingFlow):
+            def latent(points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+                return dist.transform(points), dist.base.mean, dist.base.stddev
 
         return Belief(dist, single=single, samples=samples, seed=seed, latent=latent)
 
     # --- persistence --------------------------------------------------------------------
     def checkpoint(self) -> dict:
         """Plain data (config, tensors) that ``from_checkpoint`` rebuilds the model from."""
-        return {"format": "flowbelief-model", "kind": "flow", "version": MODEL_FORMAT_VERSION,
+        return {"format": "flowbelief-model", "kind": self.kind, "version": MODEL_FORMAT_VERSION,
                 "config": self.config.to_dict(), "state_dict": self.state_dict()}
 
     @classmethod
-    def from_checkpoint(cls, data: dict) -> BeliefModel:
+    def from_checkpoint(cls, data: dict) -> ConditionalEstimator:
         """Rebuild a model from ``checkpoint()`` output (no code is executed)."""
         if not isinstance(data, dict) or data.get("format") != "flowbelief-model":
             raise ValueError("not a flowbelief model checkpoint")
+        if data.get("kind", "flow") != cls.kind:
+            raise ValueError(f"a {data.get('kind')!r} checkpoint, not {cls.kind!r}")
         if data.get("version") != MODEL_FORMAT_VERSION:
             raise ValueError(f"model format version {data.get('version')}; this flowbelief "
                              f"reads version {MODEL_FORMAT_VERSION}")
@@ -211,3 +224,21 @@ class BeliefModel(nn.Module):
             model = model.double()
         model.load_state_dict(data["state_dict"])
         return model
+
+
+class BeliefModel(ConditionalEstimator):
+    """Conditional normalizing flow ``p(target | context)`` with standardization inside."""
+
+    kind = "flow"
+
+    def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
+        super().__init__(config, standardizer)
+        self.flow = build_flow(config.flow, config.target_dim, self.context_dim)
+
+    def distribution(self, embedding: Tensor) -> NormalizingFlow:
+        """The flow for a context vector from ``embed``, in physical units; batch ``[B]``."""
+        standardized = self.flow(embedding)
+        to_standard = AffineTransform(-self.target_loc / self.target_scale,
+                                      1.0 / self.target_scale, event_dim=1)
+        return NormalizingFlow(ComposedTransform(to_standard, standardized.transform),
+                               standardized.base)

@@ -1,0 +1,67 @@
+"""Mixture density network (Bishop, 1994): a Gaussian mixture whose parameters are an MLP
+of the context embedding.
+
+Published: 5 components, two hidden layers of 8 tanh units (temporal task: the time as
+input). Here it takes any conditioning network, so it also serves the history task.
+Components have full covariances (Cholesky factors with a positive diagonal).
+
+Options (``model.options``): ``components`` (5), ``hidden`` ([8, 8]).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
+
+from flowbelief.model import ConditionalEstimator, ModelConfig
+from flowbelief.tasks import Standardizer
+
+__all__ = ["MixtureDensityNetwork"]
+
+MDN_OPTIONS = {"components": 5, "hidden": [8, 8]}
+
+
+class MixtureDensityNetwork(ConditionalEstimator):
+    """``p(x | c) = sum_k pi_k(c) N(x; mu_k(c), Sigma_k(c))`` in physical units."""
+
+    kind = "mdn"
+
+    def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
+        super().__init__(config, standardizer)
+        unknown = set(config.options) - set(MDN_OPTIONS)
+        if unknown:
+            raise ValueError(f"unknown MDN options {sorted(unknown)}; known: "
+                             f"{sorted(MDN_OPTIONS)}")
+        options = {**MDN_OPTIONS, **config.options}
+        self.components = int(options["components"])
+        hidden = [int(h) for h in options["hidden"]]
+        if self.components < 1 or not hidden or min(hidden) < 1:
+            raise ValueError(f"MDN needs components >= 1 and positive hidden sizes, got "
+                             f"{options}")
+        d = config.target_dim
+        self.tril = torch.tril_indices(d, d)
+        outputs = self.components * (1 + d + self.tril.shape[1])
+        layers: list[nn.Module] = []
+        width = self.context_dim
+        for h in hidden:
+            layers += [nn.Linear(width, h), nn.Tanh()]
+            width = h
+        layers.append(nn.Linear(width, outputs))
+        self.head = nn.Sequential(*layers)
+
+    def distribution(self, embedding: Tensor) -> MixtureSameFamily:
+        b, d, k = embedding.shape[0], self.config.target_dim, self.components
+        out = self.head(embedding)
+        logits, loc, chol = out.split([k, k * d, k * self.tril.shape[1]], dim=-1)
+        loc = loc.reshape(b, k, d)
+        factor = torch.zeros(b, k, d, d, dtype=out.dtype, device=out.device)
+        factor[..., self.tril[0], self.tril[1]] = chol.reshape(b, k, -1)
+        diagonal = torch.nn.functional.softplus(factor.diagonal(dim1=-2, dim2=-1)) + 1e-4
+        factor = factor.tril(-1) + torch.diag_embed(diagonal)
+        # standardized -> physical: x = loc_t + scale_t * u
+        scale = self.target_scale
+        loc = self.target_loc + scale * loc
+        factor = scale[:, None] * factor
+        return MixtureSameFamily(Categorical(logits=logits),
+                                 MultivariateNormal(loc, scale_tril=factor))
