@@ -53,7 +53,7 @@ class CVAEBelief(Distribution):
         super().__init__(embedding.shape[:1], torch.Size([model.config.target_dim]),
                          validate_args=False)
 
-    def sample(self, sample_shape: torch.Size = torch.Size()) -> Tensor:
+    def sample(self, sample_shape: tuple[int, ...] = ()) -> Tensor:
         shape = torch.Size(sample_shape) + self.batch_shape
         z = torch.randn(*shape, self.model.latent, dtype=self.embedding.dtype,
                         device=self.embedding.device)
