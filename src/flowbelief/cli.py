@@ -279,5 +279,31 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
         click.echo(f"{key:<{width}}  {value}")
 
 
+# --- reproduce -------------------------------------------------------------------------------
+@main.command()
+@click.option("--quick", "profile", flag_value="quick", default=True,
+              help="reduced settings, about 15 minutes on 2 CPU cores (default)")
+@click.option("--full", "profile", flag_value="full",
+              help="the paper's settings (100,000 trajectories, 3,000 / 10,000 iterations)")
+@click.option("--profile", "profile", help="another profile: 'tiny' (seconds, for tests) or a "
+              "TOML file")
+@click.option("--out", "-o", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="output directory [default: results/PROFILE]")
+@click.option("--force", is_flag=True, help="redo everything instead of reusing finished runs")
+@click.option("--quiet", "-q", is_flag=True, help="no progress bars")
+@_fail_cleanly
+def reproduce(profile: str, out: Path | None, force: bool, quiet: bool) -> None:
+    """Reproduce the paper's tables and figures from nothing: simulate, train every model,
+    score all on held-out data, draw the figures, write DIR/report.md and DIR/metrics.json.
+
+    Re-running skips finished steps; an interrupted run continues where it stopped."""
+    from flowbelief.experiments import reproduce as run_reproduce
+
+    out = out or Path("results") / Path(profile).stem
+    metrics = run_reproduce(profile, out, force=force, progress=not quiet)
+    click.echo(f"wrote {out / 'report.md'} and {out / 'metrics.json'} "
+               f"({metrics['elapsed_s']:.0f} s)")
+
+
 if __name__ == "__main__":
     main()

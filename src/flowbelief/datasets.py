@@ -230,6 +230,9 @@ class atomic_path:  # noqa: N801 - used like a function: ``with atomic_path(p) a
             prefix=f".{self.path.name}.", suffix=".tmp" + self.suffix, dir=self.path.parent
         )
         os.close(fd)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file normal permissions
         self.tmp = Path(tmp)
         return self.tmp
 

@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -27,6 +28,9 @@ from flowbelief.model import (
     check_context,
 )
 from flowbelief.tasks import Batch, Standardizer, TaskConfig, TaskData
+
+if TYPE_CHECKING:
+    from flowbelief.online import StreamingFilter
 
 __all__ = [
     "Estimator",
@@ -199,6 +203,12 @@ class Estimator:
             query = torch.tensor(at, dtype=torch.float32)[:, None]
         batch = Batch(context, lengths, query, torch.zeros(len(parts), len(self.task.target)))
         return self._belief(batch, single=False, samples=samples, seed=seed)
+
+    def stream(self, samples: int = 1000) -> StreamingFilter:
+        """A streaming filter: ``update(t, observation) -> Belief`` one point at a time."""
+        from flowbelief.online import StreamingFilter
+
+        return StreamingFilter(self, samples=samples)
 
     def _belief(self, batch: Batch, single: bool, samples: int, seed: int) -> Belief:
         if isinstance(self.model, ConditionalEstimator):

@@ -9,13 +9,14 @@ import json
 import shutil
 from pathlib import Path
 
+import numpy as np
 import torch
 
 from flowbelief import datasets
 from flowbelief.config import ConfigError, RunConfig, load_config, save_config
 from flowbelief.datasets import TrajectoryDataset
 from flowbelief.estimators import Estimator, RunError, build_model, load
-from flowbelief.evaluation import score
+from flowbelief.evaluation import KL_TIME, score
 from flowbelief.tasks import build_task
 from flowbelief.training import fit, write_json
 
@@ -89,7 +90,8 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
 
 def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
                  split: str = "test", seed: int = 0, kl_draws: int = 10,
-                 coverage_contexts: int = 2000, write: bool = True) -> dict:
+                 coverage_contexts: int = 2000, max_pairs: int | None = None,
+                 write: bool = True) -> dict:
     """Score a run on held-out data and write ``run_dir/evaluation.json``.
 
     Args:
@@ -98,6 +100,8 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
             run's own file, ``split`` picks the part (default the held-out test split); a
             different file is used whole.
         split: ``train``, ``val``, ``test`` or ``all``.
+        max_pairs: score a seeded random subset of at most this many (context, target)
+            pairs (the temporal task's t = 13 s points are always all kept).
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -117,6 +121,13 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
     if len(dataset) == 0:
         raise ValueError(f"the {split} split of {config.data.path} is empty")
     data = build_task(dataset, config.task)
+    if max_pairs is not None and len(data) > max_pairs:
+        rng = np.random.default_rng(seed)
+        keep = np.zeros(len(data), bool)
+        keep[rng.choice(len(data), max_pairs, replace=False)] = True
+        if config.task.kind == "temporal":
+            keep |= np.isclose(data.target_time, KL_TIME, atol=1e-6)
+        data = data.subset(np.nonzero(keep)[0])
     result = score(estimator.predict, data, estimator.standardizer, dataset,
                    exact_log_prob=getattr(estimator.model, "exact_log_prob", True),
                    kl_draws=kl_draws, coverage_contexts=coverage_contexts, seed=seed)

@@ -19,9 +19,20 @@ import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
+from flowbelief.belief import Belief  # noqa: E402
 from flowbelief.datasets import TrajectoryDataset, atomic_path  # noqa: E402
 
-__all__ = ["dataset_figure", "plot_dataset", "save_figure"]
+__all__ = [
+    "dataset_figure",
+    "plot_calibration",
+    "plot_dataset",
+    "plot_hpd",
+    "plot_loss_curves",
+    "save_animation",
+    "save_figure",
+]
+
+LEVEL_STYLES = {0.68: "-", 0.95: "--", 0.997: ":"}
 
 
 def plot_dataset(
@@ -80,3 +91,79 @@ def dataset_figure(dataset: TrajectoryDataset, title: str = "") -> Figure:
     plot_dataset(ax, dataset, nominal=nominal)
     ax.set_title(title or dataset.metadata.get("vehicle", {}).get("scenario", "dataset"))
     return fig
+
+
+def plot_hpd(
+    ax: Axes,
+    belief: Belief,
+    levels: tuple[float, ...] = (0.68, 0.95, 0.997),
+    index: int = 0,
+    xlim: tuple[float, float] | None = None,
+    ylim: tuple[float, float] | None = None,
+    n: int = 200,
+    color: str = "C3",
+    label: str | None = None,
+    shade: bool = True,
+) -> Axes:
+    """Draw the true highest-density regions of a 2-D belief (density level sets).
+
+    Args:
+        belief: the belief; ``index`` picks the context of a batched one.
+        levels: probabilities of the regions.
+        xlim, ylim: the grid box (default: around the belief's samples).
+        n: grid points per axis.
+    """
+    if xlim is None or ylim is None:
+        bx, by = belief.bounds(index)
+        xlim, ylim = xlim or bx, ylim or by
+    xs, ys, logp = belief.grid(xlim, ylim, n=n, index=index)
+    cuts = []
+    for p in sorted(levels, reverse=True):  # increasing density level
+        level = belief.hpd_threshold(p)
+        cuts.append(float(level if belief.single else level[index]))
+    if shade:
+        ax.contourf(xs, ys, np.exp(logp), levels=20, cmap="Greys", alpha=0.35)
+    styles = [LEVEL_STYLES.get(p, "-") for p in sorted(levels, reverse=True)]
+    ax.contour(xs, ys, logp, levels=cuts, colors=color, linestyles=styles)
+    if label:
+        ax.plot([], [], color=color, label=label)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    return ax
+
+
+def plot_loss_curves(ax: Axes, curves: dict[str, tuple[np.ndarray, np.ndarray]],
+                     ylabel: str = "training loss (mean NLL, standardized)") -> Axes:
+    """One line per model: ``{label: (iterations, loss)}``."""
+    for label, (it, loss) in curves.items():
+        ax.plot(it, loss, label=label)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel(ylabel)
+    ax.legend(fontsize=8)
+    return ax
+
+
+def plot_calibration(ax: Axes, curves: dict[str, tuple[np.ndarray, np.ndarray]]) -> Axes:
+    """Observed HPD coverage against the nominal level; the diagonal is perfect calibration."""
+    ax.plot([0, 1], [0, 1], color="black", lw=0.8, ls="--", label="calibrated")
+    for label, (levels, observed) in curves.items():
+        ax.plot(levels, observed, marker=".", label=label)
+    ax.set_xlabel("nominal level p")
+    ax.set_ylabel("fraction of true targets in the p-HPD region")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7)
+    return ax
+
+
+def save_animation(fig: Figure, update: object, frames: int, path: str | os.PathLike,
+                   fps: int = 3) -> Path:
+    """Render ``update(frame)`` for each frame into an animated GIF, atomically."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+
+    path = Path(path)
+    animation = FuncAnimation(fig, update, frames=frames, blit=False)
+    with atomic_path(path, suffix=".gif") as tmp:
+        animation.save(tmp, writer=PillowWriter(fps=fps))
+    plt.close(fig)
+    return path

@@ -188,6 +188,18 @@ class TaskData:
         query = None if self.query is None else self.query[index]
         return Batch(context, lengths, query, self.targets[index])
 
+    def subset(self, index: np.ndarray | torch.Tensor) -> TaskData:
+        """The pairs ``index`` only (same features; contexts are shared, not copied)."""
+        index = torch.as_tensor(np.asarray(index), dtype=torch.long)
+        picked = index.numpy()
+        return TaskData(
+            config=self.config, features=self.features, starts=self.starts[index],
+            lengths=self.lengths[index], targets=self.targets[index],
+            query=None if self.query is None else self.query[index],
+            trajectory=self.trajectory[picked], target_time=self.target_time[picked],
+            target_index=self.target_index[picked], feature_names=self.feature_names,
+            observation_dim=self.observation_dim)
+
     def iterate(self, batch_size: int) -> list[torch.Tensor]:
         """Consecutive index chunks covering every pair once (for evaluation)."""
         return list(torch.arange(len(self)).split(batch_size))

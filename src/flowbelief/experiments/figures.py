@@ -1,0 +1,191 @@
+"""The report's figures, drawn from finished runs (paper Figs. 2-5, calibration, a GIF)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+
+from flowbelief import datasets
+from flowbelief.estimators import load
+from flowbelief.experiments.profiles import Profile
+from flowbelief.pipeline import prepare_data
+from flowbelief.plots import (
+    plot_calibration,
+    plot_dataset,
+    plot_hpd,
+    plot_loss_curves,
+    save_animation,
+    save_figure,
+)
+
+__all__ = ["draw_figures"]
+
+COLORS = [f"C{i}" for i in range(10)]
+GRID_SKIP = {"pf"}  # the particle mixture is too large to grid densely for a figure
+FIGURE_DEFAULTS = {"grid": 150, "samples": 3000, "gif_frames": 25}
+
+
+def _panels(count: int, width: float = 4.2, height: float = 4.0) -> tuple:
+    """A figure with ``count`` panels, at most four per row; unused panels hidden."""
+    cols = min(count, 4)
+    rows = -(-count // cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False)
+    flat = list(axes.ravel())
+    for ax in flat[count:]:
+        ax.set_visible(False)
+    return fig, flat[:count]
+
+
+def _first_run(out: Path, name: str, runs: dict) -> Path:
+    seeds = runs[name]["summary"]["seeds"]
+    return out / "runs" / name / f"seed{seeds[0]}"
+
+
+def _datasets_figure(profile: Profile, paths: dict, out: Path) -> Path:
+    from flowbelief.dynamics import VehicleConfig, nominal_trajectory
+
+    fig, axes = plt.subplots(1, len(paths), figsize=(6 * len(paths), 4.5))
+    for ax, (name, path) in zip(np.atleast_1d(axes), paths.items(), strict=True):
+        dataset = datasets.load(path)
+        config = VehicleConfig.from_dict(dataset.metadata["vehicle"])
+        branches = (1.0, -1.0) if config.scenario == "bimodal" else (1.0,)
+        plot_dataset(ax, dataset, nominal=[nominal_trajectory(config, b)[1][:, :2]
+                                           for b in branches])
+        ax.set_title(f"{name} dataset ({len(dataset)} trajectories)")
+    return save_figure(fig, out / "figures" / "datasets.png")
+
+
+def _temporal_figure(runs: dict, out: Path, settings: dict) -> Path | None:
+    names = [n for n, r in runs.items() if r["table"] == "I"]
+    if not names:
+        return None
+    estimator = load(_first_run(out, names[0], runs))
+    _, _, test = prepare_data(estimator.config)
+    at = np.isclose(test.times, 13.0)
+    truth = test.positions()[at]
+    lo, hi = truth.min(0), truth.max(0)
+    pad = (hi - lo) * 0.35 + 1.0
+    xlim, ylim = (lo[0] - pad[0], hi[0] + pad[0]), (lo[1] - pad[1], hi[1] + pad[1])
+    fig, axes = _panels(len(names))
+    for ax, name in zip(axes, names, strict=True):
+        est = load(_first_run(out, name, runs))
+        ax.scatter(truth[:, 0], truth[:, 1], s=3, color="C0", alpha=0.5,
+                   label="held-out data, t = 13 s")
+        plot_hpd(ax, est.belief(13.0, samples=settings["samples"]), xlim=xlim, ylim=ylim,
+                 n=settings["grid"], color="C3", shade=False)
+        ax.set_xlim(*xlim)
+        ax.set_ylim(*ylim)
+        ax.set_title(runs[name]["label"], fontsize=9)
+    axes[0].legend(fontsize=7, loc="lower right")
+    fig.suptitle("true HPD regions at 0.68 (solid), 0.95 (dashed), 0.997 (dotted), t = 13 s")
+    return save_figure(fig, out / "figures" / "hpd_t13.png")
+
+
+def _pick_trajectory(test: datasets.TrajectoryDataset) -> int:
+    """A left-branching test trajectory (psi = -1) with many points, for Fig. 4."""
+    psi = test.states[:, test.state_names.index("psi")] if "psi" in test.state_names else None
+    best, best_len = 0, -1
+    for m in range(len(test)):
+        a, b = test.offsets[m], test.offsets[m + 1]
+        if b - a < 8:
+            continue
+        left = psi is None or psi[b - 1] < 0
+        if left and test.times[b - 1] > 11 and b - a > best_len:
+            best, best_len = m, b - a
+    return best
+
+
+def _history_figure(runs: dict, out: Path, settings: dict) -> tuple[Path | None, Path | None]:
+    names = [n for n, r in runs.items() if r["table"] == "II"
+             and r["config"].get("model", {}).get("kind", "flow") not in GRID_SKIP]
+    if not names:
+        return None, None
+    estimator = load(_first_run(out, names[0], runs))
+    _, _, test = prepare_data(estimator.config)
+    traj = test[_pick_trajectory(test)]
+    j = len(traj.times) - 1
+    target = traj.states[j, :2]
+    fig, axes = _panels(len(names))
+    for ax, name in zip(axes, names, strict=True):
+        est = load(_first_run(out, name, runs))
+        belief = est.belief(traj.times[:j], traj.observations[:j],
+                            samples=settings["samples"])
+        ax.plot(traj.observations[:j, 0], traj.observations[:j, 1], "k.", ms=4,
+                label="noisy observations")
+        ax.plot(traj.states[:, 0], traj.states[:, 1], color="0.6", lw=0.8, label="true path")
+        ax.plot(*target, "r*", ms=10, label="true next position")
+        plot_hpd(ax, belief, n=settings["grid"], color="C3", shade=False)
+        ax.set_title(runs[name]["label"], fontsize=8)
+        ax.set_aspect("equal", adjustable="datalim")
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"beliefs over the next kept point after {j} observations (t = "
+                 f"{traj.times[j - 1]:.1f} s; next at {traj.times[j]:.1f} s)")
+    history = save_figure(fig, out / "figures" / "history_hpd.png")
+
+    best = [n for n in names if runs[n]["best"]] or names
+    est = load(_first_run(out, best[0], runs))
+    fig, ax = plt.subplots(figsize=(6, 5))
+    frames = list(range(max(1, est.task.min_history), len(traj.times)))[-settings["gif_frames"]:]
+
+    def update(frame: int) -> None:
+        k = frames[frame]
+        ax.clear()
+        belief = est.belief(traj.times[:k], traj.observations[:k],
+                            samples=settings["samples"])
+        ax.plot(traj.states[:, 0], traj.states[:, 1], color="0.7", lw=0.8)
+        ax.plot(traj.observations[:k, 0], traj.observations[:k, 1], "k.", ms=5)
+        ax.plot(*traj.states[k, :2], "r*", ms=10)
+        plot_hpd(ax, belief, xlim=(-10, 95), ylim=(-15, 65), n=settings["grid"], color="C3")
+        ax.set_title(f"{runs[best[0]]['label']}\nafter {k} observations, t = "
+                     f"{traj.times[k - 1]:.1f} s", fontsize=9)
+
+    gif = save_animation(fig, update, len(frames), out / "figures" / "belief.gif")
+    return history, gif
+
+
+def _loss_figure(runs: dict, out: Path) -> Path | None:
+    curves = {}
+    for name, run in runs.items():
+        if run["table"] != "II":
+            continue
+        log = _first_run(out, name, runs) / "loss.csv"
+        if log.exists():
+            data = np.genfromtxt(log, delimiter=",", names=True, ndmin=1)
+            if data.size:
+                curves[run["label"]] = (data["iteration"], data["train_loss"])
+    if not curves:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    plot_loss_curves(ax, curves, ylabel="training loss (mean NLL, physical units)")
+    ax.set_title("history task: training loss (seed 0)")
+    return save_figure(fig, out / "figures" / "loss_curves.png")
+
+
+def _calibration_figure(runs: dict, out: Path) -> Path:
+    tables = sorted({r["table"] for r in runs.values()})
+    fig, axes = plt.subplots(1, len(tables), figsize=(5 * len(tables), 4.5), squeeze=False)
+    for ax, table in zip(axes[0], tables, strict=True):
+        curves = {}
+        for run in runs.values():
+            if run["table"] == table:
+                first = run["seeds"][str(run["summary"]["seeds"][0])]
+                cal = first["calibration"]
+                curves[run["label"]] = (np.array(cal["levels"]), np.array(cal["observed"]))
+        plot_calibration(ax, curves)
+        ax.set_title(f"calibration, table {table}")
+    return save_figure(fig, out / "figures" / "calibration.png")
+
+
+def draw_figures(profile: Profile, out: Path, runs: dict, paths: dict) -> dict[str, str]:
+    """Draw every figure into ``out/figures``; return ``{name: relative path}``."""
+    torch.manual_seed(0)
+    settings = {**FIGURE_DEFAULTS, **profile.source.get("figures", {})}
+    drawn = {"datasets": _datasets_figure(profile, paths, out),
+             "hpd_t13": _temporal_figure(runs, out, settings)}
+    drawn["history_hpd"], drawn["belief_gif"] = _history_figure(runs, out, settings)
+    drawn["loss_curves"] = _loss_figure(runs, out)
+    drawn["calibration"] = _calibration_figure(runs, out)
+    return {k: str(v.relative_to(out)) for k, v in drawn.items() if v is not None}

@@ -1,0 +1,138 @@
+"""Experiment profiles: the paper's experiments as configuration data (TOML).
+
+A profile names its datasets, evaluation settings, training defaults and a list of runs;
+``extends`` takes another profile and applies this one's tables as overrides
+(``[overrides.RUN]`` for one run, ``[all_runs]`` for every run). The shipped profiles are
+``quick``, ``full`` and ``tiny`` (``src/flowbelief/configs/``); a path to a TOML file works
+too.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+from flowbelief.config import ConfigError, RunConfig, merge
+
+__all__ = ["Profile", "RunSpec", "load_profile"]
+
+RUN_KEYS = {"name", "table", "label", "dataset", "published", "seeds", "config", "ceiling",
+            "best", "variant"}
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One model of a profile, trained once per seed."""
+
+    name: str
+    table: str
+    label: str
+    dataset: str
+    seeds: tuple[int, ...]
+    config: dict
+    published: float | None = None
+    ceiling: bool = False
+    best: bool = False
+    variant: str = ""
+
+    def run_config(self, data_path: str, seed: int, defaults: dict) -> RunConfig:
+        values = merge(merge({"train": defaults.get("train", {})}, self.config),
+                       {"data": {"path": data_path}, "train": {"seed": seed}})
+        try:
+            return RunConfig.from_dict(values)
+        except ConfigError as error:
+            raise ConfigError(f"run {self.name!r}: {error}") from None
+
+
+@dataclass(frozen=True)
+class Profile:
+    """A whole experiment: datasets, evaluation settings, runs."""
+
+    name: str
+    description: str
+    datasets: dict
+    evaluation: dict
+    defaults: dict
+    runs: tuple[RunSpec, ...]
+    source: dict = field(default_factory=dict)
+
+    def run(self, name: str) -> RunSpec:
+        for spec in self.runs:
+            if spec.name == name:
+                return spec
+        raise KeyError(name)
+
+
+def _read(name_or_path: str | Path) -> dict:
+    path = Path(name_or_path)
+    if path.suffix == ".toml" or path.is_file():
+        if not path.exists():
+            raise ConfigError(f"{path}: no such profile file")
+        text = path.read_text()
+    else:
+        shipped = resources.files("flowbelief") / "configs" / f"{name_or_path}.toml"
+        if not shipped.is_file():
+            raise ConfigError(f"unknown profile {name_or_path!r}; shipped: quick, full, tiny "
+                              "(or give a path to a TOML file)")
+        text = shipped.read_text()
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"profile {name_or_path}: not valid TOML ({error})") from None
+
+
+def _resolve(values: dict, depth: int = 0) -> dict:
+    parent = values.get("profile", {}).get("extends")
+    if not parent:
+        return values
+    if depth > 5:
+        raise ConfigError("profiles extend each other too deeply (a cycle?)")
+    base = _resolve(_read(parent), depth + 1)
+    runs = base.get("runs", [])
+    names = {r["name"] for r in runs}
+    for name in values.get("overrides", {}):
+        if name not in names:
+            raise ConfigError(f"[overrides.{name}]: no run named {name!r} in {parent!r}")
+    everyone = values.get("all_runs", {})
+    merged_runs = []
+    for run in runs:
+        run = merge(run, everyone)
+        run = merge(run, values.get("overrides", {}).get(run["name"], {}))
+        merged_runs.append(run)
+    out = {key: merge(base.get(key, {}), values.get(key, {}))
+           for key in ("profile", "datasets", "evaluation", "defaults", "figures")}
+    out["profile"].pop("extends", None)
+    out["runs"] = merged_runs + values.get("runs", [])
+    return out
+
+
+def load_profile(name_or_path: str | Path) -> Profile:
+    """Read a profile (shipped name or TOML path), resolve ``extends``, check every run.
+
+    Raises:
+        ConfigError: unknown keys, a missing dataset, or a run whose configuration is wrong.
+    """
+    values = _resolve(_read(name_or_path))
+    datasets = values.get("datasets", {})
+    runs = []
+    for raw in values.get("runs", []):
+        unknown = set(raw) - RUN_KEYS
+        if unknown:
+            raise ConfigError(f"run {raw.get('name')!r}: unknown keys {sorted(unknown)}")
+        if raw.get("dataset") not in datasets:
+            raise ConfigError(f"run {raw.get('name')!r}: dataset {raw.get('dataset')!r} is "
+                              f"not defined (have {sorted(datasets)})")
+        spec = RunSpec(name=raw["name"], table=raw.get("table", ""),
+                       label=raw.get("label", raw["name"]), dataset=raw["dataset"],
+                       seeds=tuple(raw.get("seeds", [0])), config=raw.get("config", {}),
+                       published=raw.get("published"), ceiling=raw.get("ceiling", False),
+                       best=raw.get("best", False), variant=raw.get("variant", ""))
+        spec.run_config("check.h5", spec.seeds[0], values.get("defaults", {}))
+        runs.append(spec)
+    meta = values.get("profile", {})
+    return Profile(name=meta.get("name", str(name_or_path)),
+                   description=meta.get("description", ""), datasets=datasets,
+                   evaluation=values.get("evaluation", {}),
+                   defaults=values.get("defaults", {}), runs=tuple(runs), source=values)

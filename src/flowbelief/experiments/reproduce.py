@@ -1,0 +1,183 @@
+"""``flowbelief reproduce``: the paper's tables and figures from nothing, held-out, with
+error bars, in one resumable command.
+
+Steps: simulate the datasets (split by trajectory into train / validation / test), train
+every run of the profile for each of its seeds, score each on the held-out test split,
+draw the figures, write ``report.md`` and ``metrics.json``. Finished steps are skipped on
+a re-run (datasets, runs and evaluations each mark their completion by an atomically
+written file); ``force`` redoes everything.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import shutil
+import sys
+import time
+from collections.abc import Callable
+from importlib import metadata
+from pathlib import Path
+
+import numpy as np
+
+from flowbelief import datasets
+from flowbelief.config import RunConfig, merge
+from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
+from flowbelief.pipeline import evaluate_run, train_run
+from flowbelief.training import write_json
+
+__all__ = ["reproduce", "summarize"]
+
+SUMMARY_KEYS = ("log_likelihood", "log_likelihood_std", "kl_t13_mean", "log_likelihood_t13",
+                "log_likelihood_t13_std", "kl_noise_floor_mean")
+
+
+def _say(message: str) -> None:
+    print(message, file=sys.stderr, flush=True)
+
+
+def make_datasets(profile: Profile, out: Path, force: bool = False) -> dict[str, Path]:
+    """Simulate each dataset of the profile once (skipped when its file exists)."""
+    paths = {}
+    for name, spec in profile.datasets.items():
+        path = out / "data" / f"{name}.h5"
+        paths[name] = path
+        if path.exists() and not force:
+            _say(f"[data] {path} exists, kept")
+            continue
+        options = {k: v for k, v in spec.items() if k not in ("scenario", "trajectories", "seed")}
+        config = VehicleConfig.for_scenario(spec["scenario"], **options)
+        start = time.perf_counter()
+        dataset = simulate(config, int(spec["trajectories"]), seed=int(spec.get("seed", 0)))
+        datasets.save(dataset, path)
+        _say(f"[data] {path}: {dataset.summary()} ({time.perf_counter() - start:.1f} s)")
+    return paths
+
+
+def run_dir(out: Path, spec: RunSpec, seed: int) -> Path:
+    return out / "runs" / spec.name / f"seed{seed}"
+
+
+def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path, out: Path,
+                    progress: bool) -> dict:
+    """Train one (run, seed) unless finished, then score it unless already scored."""
+    directory = run_dir(out, spec, seed)
+    config = spec.run_config(str(data_path), seed, profile.defaults)
+    if config.model.kind == "pf" and "pf_particles" in profile.evaluation:
+        particles = {"model": {"options": {"particles": int(profile.evaluation["pf_particles"])}}}
+        config = RunConfig.from_dict(merge(config.to_dict(), particles))
+    finished = (directory / "metrics.json").exists()
+    if not finished:
+        interrupted = (directory / "config.toml").exists()
+        _say(f"[train] {spec.name} seed {seed}" + (" (resuming)" if interrupted else ""))
+        train_run(config, directory, resume=interrupted, progress=progress)
+    evaluation = directory / "evaluation.json"
+    if evaluation.exists() and evaluation.stat().st_mtime >= (directory / "model.pt").stat(
+    ).st_mtime:
+        return json.loads(evaluation.read_text())
+    _say(f"[evaluate] {spec.name} seed {seed}")
+    start = time.perf_counter()
+    result = evaluate_run(directory, seed=seed,
+                          kl_draws=int(profile.evaluation.get("kl_draws", 10)),
+                          coverage_contexts=int(profile.evaluation.get("coverage_contexts",
+                                                                       1000)),
+                          max_pairs=profile.evaluation.get("max_test_pairs"), write=False)
+    result["evaluation_time_s"] = round(time.perf_counter() - start, 2)
+    training = json.loads((directory / "metrics.json").read_text())
+    result["training"] = training
+    write_json(result, evaluation)
+    return result
+
+
+def summarize(results: dict[int, dict]) -> dict:
+    """Mean and spread (sample std) over seeds of the headline metrics."""
+    summary: dict = {"seeds": sorted(results)}
+    for key in SUMMARY_KEYS:
+        values = [r[key] for r in results.values() if key in r]
+        if values:
+            summary[key] = float(np.mean(values))
+            summary[f"{key}_seed_std"] = float(np.std(values, ddof=1)) if len(values) > 1 \
+                else None
+    first = results[min(results)]
+    for key in ("log_likelihood_se", "log_likelihood_std_se", "kl_t13_std",
+                "kl_noise_floor_std", "log_likelihood_t13_se", "log_likelihood_is_bound", "n"):
+        if key in first:
+            summary[key] = first[key]
+    summary["coverage"] = {level: float(np.mean([r["coverage"][level] for r in results.values()]))
+                           for level in first["coverage"]}
+    summary["train_time_s"] = float(np.mean([r.get("training", {}).get("train_time_s", 0.0)
+                                             for r in results.values()]))
+    return summary
+
+
+def environment() -> dict:
+    """Package versions and the machine, for the report."""
+    import torch
+
+    versions = {}
+    for name in ("flowbelief", "torch", "zuko", "filterpy", "numpy", "scipy", "h5py",
+                 "matplotlib"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    import os
+
+    return {"python": platform.python_version(), "platform": platform.platform(),
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+            "packages": versions}
+
+
+def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
+              progress: bool = True, only: Callable[[RunSpec], bool] | None = None) -> dict:
+    """Run the whole experiment of ``profile_name`` into ``out``; return ``metrics.json``.
+
+    Args:
+        profile_name: ``quick``, ``full``, ``tiny`` or a TOML path.
+        out: the output directory (datasets, runs, figures, report).
+        force: redo everything (the output directory's data, runs and figures are removed).
+        progress: show progress bars.
+        only: restrict to the runs it accepts (for debugging).
+    """
+    profile = load_profile(profile_name)
+    out = Path(out)
+    if force and out.exists():
+        for sub in ("data", "runs", "figures"):
+            shutil.rmtree(out / sub, ignore_errors=True)
+        for name in ("report.md", "metrics.json"):
+            (out / name).unlink(missing_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    paths = make_datasets(profile, out)
+    runs = {}
+    specs = [s for s in profile.runs if only is None or only(s)]
+    for number, spec in enumerate(specs, 1):
+        _say(f"== run {number}/{len(specs)}: {spec.label}")
+        results = {seed: train_and_score(profile, spec, seed, paths[spec.dataset], out,
+                                         progress)
+                   for seed in spec.seeds}
+        runs[spec.name] = {"label": spec.label, "table": spec.table,
+                           "published": spec.published, "ceiling": spec.ceiling,
+                           "best": spec.best, "variant": spec.variant,
+                           "dataset": spec.dataset, "config": spec.config,
+                           "summary": summarize(results),
+                           "seeds": {str(k): v for k, v in results.items()}}
+    compute_time = time.perf_counter() - start
+    from flowbelief.experiments.figures import draw_figures
+    from flowbelief.experiments.report import write_report
+
+    _say("[figures] drawing")
+    figures = draw_figures(profile, out, runs, paths)
+    metrics = {"profile": profile.name, "description": profile.description,
+               "command": " ".join(["flowbelief", *sys.argv[1:]]) if sys.argv else "",
+               "environment": environment(), "datasets": profile.datasets,
+               "evaluation": profile.evaluation, "runs": runs, "figures": figures,
+               "elapsed_s": round(time.perf_counter() - start, 1),
+               "compute_elapsed_s": round(compute_time, 1)}
+    write_json(metrics, out / "metrics.json")
+    write_report(metrics, out / "report.md")
+    _say(f"[report] {out / 'report.md'} ({metrics['elapsed_s']:.0f} s)")
+    return metrics

@@ -1,0 +1,90 @@
+"""Online estimation: a streaming filter that updates its belief one observation at a time.
+
+For recurrent conditioners (RNN, GRU, LSTM) the hidden state is carried, so an update
+costs O(1) in the history length; for the others a window of the last ``task.window``
+points (or the whole history, when the model was trained on it) is re-embedded. Either
+way the streamed belief equals the batch belief on the same history.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from flowbelief.belief import Belief
+from flowbelief.conditioners import RecurrentConditioner
+from flowbelief.model import ConditionalEstimator, InputError
+
+__all__ = ["StreamingFilter"]
+
+
+class StreamingFilter:
+    """``update(t, observation) -> Belief``; ``reset()`` starts a new trajectory.
+
+    Args:
+        estimator: a loaded ``flowbelief.Estimator`` (history or filter task).
+        samples: Monte-Carlo size of each belief's ``mean``/``cov``/HPD (computed lazily).
+    """
+
+    def __init__(self, estimator: object, samples: int = 1000) -> None:
+        task = estimator.task
+        if task.kind == "temporal":
+            raise InputError("streaming needs a history or filter model, not a temporal one")
+        self.estimator = estimator
+        self.model = estimator.model
+        self.samples = samples
+        self.recurrent = (isinstance(self.model, ConditionalEstimator)
+                          and isinstance(self.model.conditioner, RecurrentConditioner)
+                          and task.window is None)
+        self.features = len(estimator.standardizer.context_loc)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the history (a new trajectory begins)."""
+        self.times: list[float] = []
+        self.observations: list[np.ndarray] = []
+        self._state = None
+        self._embedding: torch.Tensor | None = None
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    def _check(self, t: float, observation: object) -> np.ndarray:
+        obs = np.asarray(observation, dtype=np.float64).reshape(-1)
+        if obs.shape != (self.features - 1,):
+            raise InputError(f"an observation has {self.features - 1} values, got "
+                             f"{obs.shape[0]}")
+        if not (np.isfinite(t) and np.isfinite(obs).all()):
+            raise InputError("the observation or its time is NaN or infinite")
+        if self.times and t <= self.times[-1]:
+            raise InputError(f"times must strictly increase: got t = {t} after "
+                             f"t = {self.times[-1]}")
+        return obs
+
+    @torch.inference_mode()
+    def update(self, t: float, observation: object, at: float | None = None) -> Belief:
+        """Add one observation at time ``t``; return the belief given the history so far.
+
+        For the history task this is the belief over the next kept point (the filter
+        task: over the current state). ``at`` is the target time for ``known_time`` models.
+        """
+        t = float(t)
+        obs = self._check(t, observation)
+        self.times.append(t)
+        self.observations.append(obs)
+        if not self.recurrent:
+            return self.estimator.belief(np.array(self.times), np.stack(self.observations),
+                                         at=at, samples=self.samples)
+        model = self.model
+        features = torch.as_tensor(np.append(obs, t), dtype=torch.float32)[None]
+        scaled = (features - model.context_loc) / model.context_scale
+        self._embedding, self._state = model.conditioner.step(scaled, self._state)
+        embedding = self._embedding
+        if model.config.query_dim:
+            if at is None or not np.isfinite(at) or at <= t:
+                raise InputError("this model predicts at a given later time: pass at=T > t")
+            query = (torch.tensor([[float(at)]]) - model.query_loc) / model.query_scale
+            embedding = torch.cat([embedding, query], -1)
+        elif at is not None:
+            raise InputError("this model was trained without a target time: drop at=")
+        return Belief(model.distribution(embedding), single=True, samples=self.samples)

@@ -1,0 +1,72 @@
+"""The tiny profile of `reproduce` end to end: every table cell and figure is produced."""
+
+import json
+import re
+
+import pytest
+from click.testing import CliRunner
+
+from flowbelief.cli import main
+from flowbelief.config import ConfigError
+from flowbelief.experiments import load_profile
+
+
+def test_shipped_profiles_load_and_extend():
+    quick, full, tiny = (load_profile(n) for n in ("quick", "full", "tiny"))
+    assert {r.name for r in quick.runs} == {r.name for r in full.runs} == \
+        {r.name for r in tiny.runs}
+    assert full.datasets["bimodal"]["trajectories"] == 100_000
+    assert full.run("history-lstm").config["train"]["iterations"] == 10_000
+    assert full.run("temporal-flow").config["train"]["iterations"] == 3_000
+    assert len(quick.run("history-lstm").seeds) >= 3
+    assert all(r.seeds == (0,) for r in tiny.runs if r.name != "temporal-mdn")
+
+
+def test_bad_profiles(tmp_path):
+    with pytest.raises(ConfigError, match="unknown profile"):
+        load_profile("nonexistent")
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[profile]\nextends = "quick"\n[overrides.no-such-run]\nseeds = [1]\n')
+    with pytest.raises(ConfigError, match="no-such-run"):
+        load_profile(bad)
+    bad.write_text('[profile]\nextends = "quick"\n[overrides.history-lstm]\n'
+                   'config = { train = { iterations = -1 } }\n')
+    with pytest.raises(ConfigError, match="history-lstm.*iterations"):
+        load_profile(bad)
+
+
+@pytest.mark.slow
+def test_tiny_reproduce_end_to_end(tmp_path):
+    out = tmp_path / "out"
+    result = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                       "-q"])
+    assert result.exit_code == 0, result.output
+    metrics = json.loads((out / "metrics.json").read_text())
+    report = (out / "report.md").read_text()
+    profile = load_profile("tiny")
+    assert set(metrics["runs"]) == {r.name for r in profile.runs}
+    for name, run in metrics["runs"].items():
+        summary = run["summary"]
+        assert summary["log_likelihood_std"] == summary["log_likelihood_std"], name  # not NaN
+        assert set(summary["coverage"]) == {"0.68", "0.95", "0.997"}
+        assert run["label"] in report
+        if run["table"] == "I":
+            assert "kl_t13_mean" in summary and "kl_noise_floor_mean" in summary, name
+    # no empty table cells
+    for line in report.splitlines():
+        if line.startswith("| ") and "---" not in line and "noise floor" not in line:
+            cells = [c.strip() for c in line.strip("|").split("|")]
+            assert all(cells), line
+    assert "gap to ceiling" in report and "How far from the ceiling" in report
+    for key in ("datasets", "hpd_t13", "history_hpd", "loss_curves", "calibration",
+                "belief_gif"):
+        path = out / metrics["figures"][key]
+        assert path.stat().st_size > 1000, key
+        assert f"]({metrics['figures'][key]})" in report
+    assert re.search(r"torch \d+\.\d+", report) and "## How this was made" in report
+    # a re-run reuses everything
+    again = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                      "-q"])
+    assert again.exit_code == 0
+    assert "[data]" in again.output and "[train]" not in again.output
+    assert "[evaluate]" not in again.output

@@ -1,0 +1,69 @@
+"""Streaming beliefs equal batch beliefs; bad updates are refused clearly."""
+
+import numpy as np
+import pytest
+import torch
+
+from flowbelief import datasets
+from flowbelief.conditioners import ConditionerConfig
+from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig
+from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.estimators import load
+from flowbelief.flows import FlowConfig
+from flowbelief.model import InputError
+from flowbelief.pipeline import train_run
+from flowbelief.tasks import TaskConfig
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("online") / "b.h5"
+    datasets.save(simulate(VehicleConfig.bimodal(), 200, seed=5), path)
+    return path
+
+
+def run(tmp_path, data, conditioner, **task):
+    config = RunConfig(
+        data=DataConfig(path=str(data)), task=TaskConfig(**task),
+        model=ModelSpec(conditioner=ConditionerConfig(kind=conditioner, d_model=16, heads=2,
+                                                      encoder_layers=1, ff=16),
+                        flow=FlowConfig(transforms=2)),
+        train=TrainConfig(iterations=5, batch_size=64, eval_every=5))
+    directory = tmp_path / f"{conditioner}-{task}"
+    train_run(config, directory, progress=False)
+    return load(directory)
+
+
+@pytest.mark.parametrize("conditioner, task", [
+    ("gru", {"kind": "history"}),
+    ("lstm", {"kind": "filter"}),
+    ("transformer", {"kind": "history"}),
+    ("lstm", {"kind": "history", "window": 4}),
+])
+def test_stream_equals_batch(tmp_path, data, conditioner, task):
+    estimator = run(tmp_path, data, conditioner, **task)
+    stream = estimator.stream()
+    assert stream.recurrent == (conditioner != "transformer" and "window" not in task)
+    traj = datasets.load(data)[7]
+    points = torch.as_tensor(traj.states[:, :2], dtype=torch.float32)
+    for k in range(len(traj.times)):
+        streamed = stream.update(traj.times[k], traj.observations[k])
+        batch = estimator.belief(traj.times[: k + 1], traj.observations[: k + 1])
+        assert torch.allclose(streamed.log_prob(points), batch.log_prob(points), atol=1e-5)
+    assert len(stream) == len(traj.times)
+    stream.reset()
+    assert len(stream) == 0
+    again = stream.update(traj.times[0], traj.observations[0])
+    first = estimator.belief(traj.times[:1], traj.observations[:1])
+    assert torch.allclose(again.log_prob(points), first.log_prob(points), atol=1e-5)
+
+
+def test_stream_refuses_bad_updates(tmp_path, data):
+    stream = run(tmp_path, data, "rnn", kind="history").stream()
+    stream.update(1.0, [0.0, 0.0])
+    for t, obs, message in [(1.0, [0, 0], "strictly increase"), (0.5, [0, 0], "increase"),
+                            (2.0, [np.nan, 0], "NaN"), (2.0, [0, 0, 0], "2 values"),
+                            (np.inf, [0, 0], "infinite")]:
+        with pytest.raises(InputError, match=message):
+            stream.update(t, obs)
+    assert len(stream) == 1  # refused updates leave the history untouched
