@@ -67,3 +67,53 @@ def test_stream_refuses_bad_updates(tmp_path, data):
         with pytest.raises(InputError, match=message):
             stream.update(t, obs)
     assert len(stream) == 1  # refused updates leave the history untouched
+
+
+def test_export_gives_the_same_numbers(tmp_path, data):
+    from flowbelief.export import SampleProgram, export_estimator
+
+    estimator = run(tmp_path, data, "gru", kind="history")
+    paths = export_estimator(estimator, tmp_path / "model", max_steps=16)
+    log_prob = torch.export.load(paths["log_prob"]).module()
+    sample = torch.export.load(paths["sample"]).module()
+    context = torch.zeros(3, 16, 3)
+    context[:, :7] = torch.randn(3, 7, 3) * 10
+    context[:, :7, 2] = torch.arange(7.0)
+    lengths = torch.tensor([7, 5, 2])
+    points = torch.randn(40, 3, 2) * 20
+    with torch.no_grad():
+        assert torch.allclose(log_prob(context, lengths, points),
+                              estimator.model(context, lengths).log_prob(points), atol=1e-5)
+        noise = torch.randn(9, 3, 2)
+        assert torch.allclose(sample(context, lengths, noise),
+                              SampleProgram(estimator.model)(context, lengths, noise), atol=1e-5)
+
+
+def test_predict_command(tmp_path, data):
+    from click.testing import CliRunner
+
+    from flowbelief.cli import main
+
+    estimator = run(tmp_path, data, "lstm", kind="history")
+    traj = datasets.load(data)[2]
+    history = tmp_path / "h.csv"
+    history.write_text("time,obs_x,obs_y\n" + "".join(
+        f"{t},{x},{y}\n" for t, (x, y) in zip(traj.times[:6], traj.observations[:6],
+                                               strict=True)))
+    runner = CliRunner()
+    result = runner.invoke(main, ["predict", str(estimator.run_dir), "--history", str(history),
+                                  "--samples", "7", "--out", str(tmp_path / "s.csv"),
+                                  "--plot", str(tmp_path / "p.png")])
+    assert result.exit_code == 0, result.output
+    assert "mean:" in result.output and "HPD region 0.95: area" in result.output
+    assert len((tmp_path / "s.csv").read_text().splitlines()) == 8
+    assert (tmp_path / "p.png").stat().st_size > 1000
+    bad = tmp_path / "bad.csv"
+    for text, message in [("time,obs_x\n1,2\n", "3 columns"), ("time,obs_x,obs_y\n", "empty"),
+                          ("time,obs_x,obs_y\n1,2,3\n1,2,3\n", "strictly increase"),
+                          ("time,obs_x,obs_y\n1,a,3\n", "not a number"),
+                          ("time,obs_x,obs_y\n1,nan,3\n", "NaN")]:
+        bad.write_text(text)
+        result = runner.invoke(main, ["predict", str(estimator.run_dir), "--history", str(bad)])
+        assert result.exit_code != 0 and message in result.output, (text, result.output)
+        assert "Traceback" not in result.output

@@ -173,3 +173,25 @@ class Belief:
         lo, hi = np.quantile(pts, 0.0005, axis=0), np.quantile(pts, 0.9995, axis=0)
         pad = (hi - lo) * margin + 1e-6
         return (lo[0] - pad[0], hi[0] + pad[0]), (lo[1] - pad[1], hi[1] + pad[1])
+
+    def modes(self, xlim: tuple[float, float] | None = None,
+              ylim: tuple[float, float] | None = None, n: int = 200, index: int = 0,
+              max_modes: int = 5) -> list[tuple[float, float, float]]:
+        """Local maxima of a 2-D belief's density on a grid, highest first.
+
+        Returns:
+            ``[(x, y, log_density), ...]`` for maxima inside the 0.997 HPD region.
+        """
+        from scipy.ndimage import maximum_filter
+
+        if xlim is None or ylim is None:
+            bx, by = self.bounds(index)
+            xlim, ylim = xlim or bx, ylim or by
+        xs, ys, logp = self.grid(xlim, ylim, n, index)
+        level = self.hpd_threshold(0.997)
+        level = float(level if self.single else level[index])
+        peaks = (logp == maximum_filter(logp, size=5, mode="nearest")) & (logp >= level)
+        rows, cols = np.nonzero(peaks)
+        order = np.argsort(-logp[rows, cols])[:max_modes]
+        return [(float(xs[cols[i]]), float(ys[rows[i]]), float(logp[rows[i], cols[i]]))
+                for i in order]

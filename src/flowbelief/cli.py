@@ -305,5 +305,121 @@ def reproduce(profile: str, out: Path | None, force: bool, quiet: bool) -> None:
                f"({metrics['elapsed_s']:.0f} s)")
 
 
+# --- predict ---------------------------------------------------------------------------------
+def _read_history(path: Path, observation_dim: int) -> tuple:
+    import numpy as np
+
+    if not path.exists():
+        raise FlowbeliefCLIError(f"{path}: no such file")
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    if not lines:
+        raise FlowbeliefCLIError(f"{path}: the history is empty")
+    header = [h.strip() for h in lines[0].split(",")]
+    expected = 1 + observation_dim
+    if len(header) != expected or header[0] != "time":
+        names = ["time"] + [f"obs_{i}" for i in "xyzuvw"[:observation_dim]]
+        raise FlowbeliefCLIError(f"{path}: expected a header with {expected} columns "
+                                 f"({', '.join(names)}), got {header}")
+    rows = []
+    for number, line in enumerate(lines[1:], 2):
+        cells = line.split(",")
+        if len(cells) != expected:
+            raise FlowbeliefCLIError(f"{path}, line {number}: {len(cells)} columns, expected "
+                                     f"{expected}")
+        try:
+            rows.append([float(c) for c in cells])
+        except ValueError:
+            raise FlowbeliefCLIError(f"{path}, line {number}: not a number in {line!r}"
+                                     ) from None
+    if not rows:
+        raise FlowbeliefCLIError(f"{path}: the history is empty (a header only)")
+    table = np.array(rows)
+    return table[:, 0], table[:, 1:]
+
+
+@main.command()
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--history", type=click.Path(dir_okay=False, path_type=Path),
+              help="CSV with columns time,obs_x,obs_y (history and filter models)")
+@click.option("--at", type=float, default=None,
+              help="the target time (models trained with --known-time; the temporal task's t)")
+@click.option("--plot", type=click.Path(dir_okay=False, path_type=Path),
+              help="draw the HPD regions over the observations to this PNG")
+@click.option("--samples", type=click.IntRange(min=1), default=None,
+              help="also draw N samples from the belief (with --out)")
+@click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path),
+              help="CSV file for the samples")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@_fail_cleanly
+def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | None,
+            samples: int | None, out: Path | None, seed: int) -> None:
+    """Print the belief of RUN_DIR's model for one history: mean, covariance, modes and the
+    areas of its highest-density regions."""
+    import numpy as np
+
+    from flowbelief.estimators import load
+
+    if (samples is None) != (out is None):
+        raise FlowbeliefCLIError("--samples and --out go together")
+    estimator = load(run_dir)
+    if estimator.task.kind == "temporal":
+        if at is None:
+            raise FlowbeliefCLIError("a temporal model needs --at T (the time to predict)")
+        belief = estimator.belief(at, seed=seed)
+        times = observations = None
+    else:
+        if history is None:
+            raise FlowbeliefCLIError("this model needs --history FILE.csv")
+        times, observations = _read_history(history, estimator.observation_dim)
+        belief = estimator.belief(times, observations, at=at, seed=seed)
+    mean, cov = belief.mean.numpy(), belief.cov.numpy()
+    click.echo(f"mean: {np.array2string(mean, precision=3)}")
+    click.echo(f"covariance:\n{np.array2string(cov, precision=4)}")
+    if belief.dim == 2:
+        xlim, ylim = belief.bounds()
+        for rank, (x, y, logp) in enumerate(belief.modes(xlim, ylim), 1):
+            click.echo(f"mode {rank}: ({x:.3f}, {y:.3f}), log-density {logp:.3f}")
+        for p in (0.68, 0.95, 0.997):
+            click.echo(f"HPD region {p}: area {belief.hpd_area(p, xlim, ylim):.3f} m^2")
+    if plot is not None:
+        import matplotlib.pyplot as plt
+
+        from flowbelief.plots import plot_hpd, save_figure
+
+        fig, ax = plt.subplots(figsize=(6, 5))
+        if observations is not None:
+            ax.plot(observations[:, 0], observations[:, 1], "k.", label="observations")
+        plot_hpd(ax, belief, color="C3")
+        ax.legend(fontsize=8) if observations is not None else None
+        save_figure(fig, plot)
+        click.echo(f"wrote {plot}")
+    if samples is not None:
+        from flowbelief.datasets import atomic_path
+
+        draws = belief.sample(samples, seed=seed).numpy()
+        names = ",".join(f"x{i}" for i in range(draws.shape[1]))
+        with atomic_path(out) as tmp:
+            np.savetxt(tmp, draws, delimiter=",", header=names, comments="")
+        click.echo(f"wrote {samples} samples to {out}")
+
+
+# --- export ----------------------------------------------------------------------------------
+@main.command(name="export")
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="output prefix: writes OUT.log_prob.pt2 and OUT.sample.pt2")
+@click.option("--max-steps", type=click.IntRange(min=1), default=64, show_default=True,
+              help="recurrent models: the fixed (padded) history width of the programs")
+@_fail_cleanly
+def export_command(run_dir: Path, out: Path, max_steps: int) -> None:
+    """Export RUN_DIR's flow (log_prob and sample) as torch.export programs for use outside
+    flowbelief."""
+    from flowbelief.estimators import load
+    from flowbelief.export import export_estimator
+
+    for name, path in export_estimator(load(run_dir), out, max_steps=max_steps).items():
+        click.echo(f"wrote {path} ({name})")
+
+
 if __name__ == "__main__":
     main()
