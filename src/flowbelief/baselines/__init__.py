@@ -1,14 +1,29 @@
 """Baselines behind the same estimator contract as the flows.
 
 Learned: ``mdn`` (mixture density network), ``cvae`` (conditional VAE, log-likelihood a
-bound). Importing this package registers them with ``flowbelief.estimators``.
+bound). Classical, with the true vehicle model and no training: ``ukf`` (model-aware UKF
+with the branch ``psi`` as a Gaussian state) and ``pf`` (the Bayes-optimal reference: a
+particle filter with the true model, the branch marginalized exactly, Rao-Blackwellized by
+linearization). Importing this package registers them with ``flowbelief.estimators``.
 """
 
+from flowbelief.baselines.classical import ClassicalEstimator, classical
 from flowbelief.baselines.cvae import ConditionalVAE
 from flowbelief.baselines.mdn import MixtureDensityNetwork
+from flowbelief.baselines.particle import ParticleFilterBaseline, convergence
+from flowbelief.baselines.ukf import UKFBaseline
 from flowbelief.estimators import learned, register
 
-__all__ = ["ConditionalVAE", "MixtureDensityNetwork"]
+__all__ = [
+    "ClassicalEstimator",
+    "ConditionalVAE",
+    "MixtureDensityNetwork",
+    "ParticleFilterBaseline",
+    "UKFBaseline",
+    "convergence",
+]
 
 register("mdn", learned(MixtureDensityNetwork), MixtureDensityNetwork.from_checkpoint)
 register("cvae", learned(ConditionalVAE), ConditionalVAE.from_checkpoint)
+register("ukf", *classical("ukf", UKFBaseline))
+register("pf", *classical("pf", ParticleFilterBaseline))

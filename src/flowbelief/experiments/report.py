@@ -8,6 +8,8 @@ from flowbelief.datasets import atomic_path
 
 __all__ = ["render_report", "write_report"]
 
+CLASSICAL = ("ukf", "pf")
+
 
 def _pm(value: float | None, spread: float | None, digits: int = 3) -> str:
     if value is None:
@@ -123,14 +125,16 @@ def _ceiling_statement(runs: dict) -> list[str]:
     if ceiling is None:
         return []
     learned = [(r["summary"]["log_likelihood_std"], r["label"]) for r in runs.values()
-               if r["table"] == "II" and not r["ceiling"]]
+               if r["table"] == "II" and not r["ceiling"]
+               and r["config"].get("model", {}).get("kind", "flow") not in CLASSICAL]
     if not learned:
         return []
     best_score, best_label = max(learned)
     gap = ceiling - best_score
     verdict = ("within" if gap <= 0.05 else "not yet within")
     return [f"**How far from the ceiling.** The particle filter scores {ceiling:.3f} "
-            f"(standardized). The best model here, {best_label}, scores {best_score:.3f}: "
+            f"(standardized). The best learned model here, {best_label}, scores "
+            f"{best_score:.3f}: "
             f"{gap:.3f} nats below it, {verdict} the 0.05-nat goal at these settings.", ""]
 
 
