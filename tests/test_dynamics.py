@@ -102,6 +102,6 @@ def test_bad_counts(n):
 def test_config_round_trip():
     cfg = VehicleConfig.bimodal(keep_prob=0.3)
     assert VehicleConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(ValueError, match="unknown vehicle parameters"):
+    with pytest.raises(ValueError, match="unknown key.*vehicle parameters.*wheelbase"):
         VehicleConfig.from_dict({**cfg.to_dict(), "wheelbase": 3})
     assert dataclasses.replace(cfg, dt=0.2).steps == 75

@@ -27,6 +27,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from flowbelief.schema import from_dict
+
 __all__ = [
     "CONDITIONERS",
     "Conditioner",
@@ -90,11 +92,7 @@ class ConditionerConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> ConditionerConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown conditioner options: {sorted(unknown)}")
-        return cls(**values)
+        return from_dict(cls, values, "conditioner options")
 
 
 class Conditioner(nn.Module):
@@ -104,6 +102,12 @@ class Conditioner(nn.Module):
 
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:  # pragma: no cover
         raise NotImplementedError
+
+
+def padding_mask(context: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor]:
+    """Step indices ``[T]`` and the padding mask ``[B, T]`` (True where ``t >= lengths``)."""
+    steps = torch.arange(context.shape[1], device=context.device)
+    return steps, steps[None] >= lengths[:, None]
 
 
 def last_step(context: Tensor, lengths: Tensor) -> Tensor:
@@ -202,8 +206,7 @@ class TransformerConditioner(Conditioner):
 
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
         b, t, _ = context.shape
-        steps = torch.arange(t, device=context.device)
-        padding = steps[None] >= lengths[:, None]
+        steps, padding = padding_mask(context, lengths)
         where = context[..., -1] * 10.0 if self.config.encoding == "time" else steps[None].float()
         x = self.embed(context) + sinusoid(where.expand(b, t), self.config.d_model)
         x = self.encoder(x, src_key_padding_mask=padding)
@@ -239,8 +242,7 @@ class EncoderDecoderTransformer(Conditioner):
 
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
         b, t, _ = context.shape
-        steps = torch.arange(t, device=context.device)
-        padding = steps[None] >= lengths[:, None]
+        steps, padding = padding_mask(context, lengths)
         x = self.embed(context) + sinusoid(steps.float(), self.config.d_model)
         x = self.encoding_dropout(x)
         query = torch.zeros(b, 1, self.config.d_model, device=context.device,

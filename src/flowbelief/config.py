@@ -27,8 +27,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -37,6 +35,7 @@ import tomli_w
 from flowbelief.conditioners import ConditionerConfig
 from flowbelief.datasets import atomic_path
 from flowbelief.flows import FlowConfig
+from flowbelief.schema import ConfigError, from_dict
 from flowbelief.tasks import TaskConfig
 
 __all__ = [
@@ -51,10 +50,6 @@ __all__ = [
 ]
 
 MODEL_KINDS = ("flow", "mdn", "cvae", "ukf", "pf")
-
-
-class ConfigError(ValueError):
-    """A configuration that cannot be used, naming the key and the problem."""
 
 
 @dataclass(frozen=True)
@@ -180,65 +175,9 @@ def _plain(value: object) -> object:
     return value
 
 
-def _type_ok(value: object, annotation: object) -> bool:
-    origin = typing.get_origin(annotation)
-    if annotation is typing.Any:
-        return True
-    if origin in (typing.Union, types.UnionType):
-        return any(_type_ok(value, a) for a in typing.get_args(annotation))
-    if annotation is type(None):
-        return value is None
-    if annotation is float:
-        return isinstance(value, int | float) and not isinstance(value, bool)
-    if annotation is int:
-        return isinstance(value, int) and not isinstance(value, bool)
-    if annotation in (bool, str):
-        return isinstance(value, annotation)
-    if origin is tuple:
-        inner = typing.get_args(annotation)[0]
-        return isinstance(value, list | tuple) and all(_type_ok(v, inner) for v in value)
-    if annotation is dict or origin is dict:
-        return isinstance(value, dict)
-    return True
-
-
 def checked(cls: type, values: object, section: str) -> object:
-    """Build dataclass ``cls`` from ``values``, checking keys and types recursively.
-
-    Raises:
-        ConfigError: unknown keys, wrong types or impossible values, naming the key.
-    """
-    where = section or "the configuration"
-    if not isinstance(values, dict):
-        raise ConfigError(f"{where} must be a table, got {type(values).__name__}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(values) - fields)
-    if unknown:
-        raise ConfigError(f"unknown key(s) in {where}: {unknown}; known keys: {sorted(fields)}")
-    kwargs = {}
-    for name, value in values.items():
-        key = f"{section}.{name}" if section else name
-        annotation = hints[name]
-        if dataclasses.is_dataclass(annotation):
-            kwargs[name] = checked(annotation, value, key)
-            continue
-        if not _type_ok(value, annotation):
-            raise ConfigError(f"{key} must be of type {_type_name(annotation)}, got "
-                              f"{value!r} ({type(value).__name__})")
-        if annotation is float or annotation == (float | None):
-            value = float(value) if value is not None else None
-        kwargs[name] = value
-    try:
-        return cls(**kwargs)
-    except ConfigError:
-        raise
-    except (ValueError, TypeError) as error:
-        raise ConfigError(f"{where}: {error}") from None
-
-
-def _type_name(annotation: object) -> str:
-    return getattr(annotation, "__name__", str(annotation))
+    """``schema.from_dict``: build dataclass ``cls`` from ``values`` with checked keys."""
+    return from_dict(cls, values, section)
 
 
 def load_config(path: str | Path) -> RunConfig:

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from flowbelief.datasets import TrajectoryDataset
+from flowbelief.schema import from_dict
 
 __all__ = [
     "STATE_NAMES",
@@ -119,11 +120,7 @@ class VehicleConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> VehicleConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown vehicle parameters: {sorted(unknown)}")
-        return cls(**values)
+        return from_dict(cls, values, "vehicle parameters")
 
 
 def simulate_states(

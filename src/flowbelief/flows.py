@@ -39,6 +39,8 @@ from zuko.transforms import (
     SoftclipTransform,
 )
 
+from flowbelief.schema import from_dict
+
 __all__ = [
     "FAMILIES",
     "ConditionalDiagNormal",
@@ -105,11 +107,7 @@ class FlowConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> FlowConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown flow options: {sorted(unknown)}")
-        return cls(**values)
+        return from_dict(cls, values, "flow options")
 
 
 class RandomPermutation(LazyTransform):

@@ -138,6 +138,14 @@ class ConditionalEstimator(nn.Module):
         self.conditioner = build_conditioner(config.conditioner, config.features)
         self.context_dim = self.conditioner.embedding_dim + config.query_dim
 
+    def options(self, defaults: dict) -> dict:
+        """``config.options`` over ``defaults``; unknown option names raise ``ValueError``."""
+        unknown = set(self.config.options) - set(defaults)
+        if unknown:
+            raise ValueError(f"unknown {self.kind} options {sorted(unknown)}; known: "
+                             f"{sorted(defaults)}")
+        return {**defaults, **self.config.options}
+
     @property
     def standardizer(self) -> Standardizer:
         return Standardizer(**{k: getattr(self, k).double().cpu().numpy()

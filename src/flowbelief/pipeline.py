@@ -90,8 +90,8 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
 
 def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
                  split: str = "test", seed: int = 0, kl_draws: int = 10,
-                 coverage_contexts: int = 2000, max_pairs: int | None = None,
-                 write: bool = True) -> dict:
+                 coverage_contexts: int = 2000, coverage_samples: int = 500,
+                 max_pairs: int | None = None, write: bool = True) -> dict:
     """Score a run on held-out data and write ``run_dir/evaluation.json``.
 
     Args:
@@ -130,7 +130,8 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
         data = data.subset(np.nonzero(keep)[0])
     result = score(estimator.predict, data, estimator.standardizer, dataset,
                    exact_log_prob=getattr(estimator.model, "exact_log_prob", True),
-                   kl_draws=kl_draws, coverage_contexts=coverage_contexts, seed=seed)
+                   kl_draws=kl_draws, coverage_contexts=coverage_contexts,
+                   coverage_samples=coverage_samples, seed=seed)
     result.update(data=where, model=config.model.kind, task=config.task.kind,
                   conditioner=config.model.conditioner.kind)
     if write:

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 
 from flowbelief.datasets import DatasetError, TrajectoryDataset
+from flowbelief.schema import from_dict
 
 __all__ = ["Batch", "Standardizer", "TaskConfig", "TaskData", "build_task", "slow_pairs"]
 
@@ -80,11 +81,7 @@ class TaskConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> TaskConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = set(values) - known
-        if unknown:
-            raise ValueError(f"unknown task options: {sorted(unknown)}")
-        return cls(**values)
+        return from_dict(cls, values, "task options")
 
 
 @dataclass

@@ -41,7 +41,7 @@ def test_mdn_density_integrates_to_one():
 
 
 def test_mdn_options_are_checked():
-    with pytest.raises(ValueError, match="unknown MDN options"):
+    with pytest.raises(ValueError, match="unknown mdn options"):
         MixtureDensityNetwork(ModelConfig(3, 2, options={"componets": 3}))
 
 

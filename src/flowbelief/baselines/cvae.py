@@ -72,11 +72,7 @@ class ConditionalVAE(ConditionalEstimator):
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__(config, standardizer)
-        unknown = set(config.options) - set(CVAE_OPTIONS)
-        if unknown:
-            raise ValueError(f"unknown CVAE options {sorted(unknown)}; known: "
-                             f"{sorted(CVAE_OPTIONS)}")
-        options = {**CVAE_OPTIONS, **config.options}
+        options = self.options(CVAE_OPTIONS)
         for key, value in options.items():
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"CVAE option {key} must be a positive integer, got {value!r}")

@@ -29,11 +29,7 @@ class MixtureDensityNetwork(ConditionalEstimator):
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__(config, standardizer)
-        unknown = set(config.options) - set(MDN_OPTIONS)
-        if unknown:
-            raise ValueError(f"unknown MDN options {sorted(unknown)}; known: "
-                             f"{sorted(MDN_OPTIONS)}")
-        options = {**MDN_OPTIONS, **config.options}
+        options = self.options(MDN_OPTIONS)
         self.components = int(options["components"])
         hidden = [int(h) for h in options["hidden"]]
         if self.components < 1 or not hidden or min(hidden) < 1:

@@ -19,7 +19,7 @@ from flowbelief.config import ConfigError, RunConfig, merge
 __all__ = ["Profile", "RunSpec", "load_profile"]
 
 RUN_KEYS = {"name", "table", "label", "dataset", "published", "seeds", "config", "ceiling",
-            "best", "variant"}
+            "best", "variant", "evaluation"}
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,7 @@ class RunSpec:
     ceiling: bool = False
     best: bool = False
     variant: str = ""
+    evaluation: dict = field(default_factory=dict)
 
     def run_config(self, data_path: str, seed: int, defaults: dict) -> RunConfig:
         values = merge(merge({"train": defaults.get("train", {})}, self.config),
@@ -128,7 +129,8 @@ def load_profile(name_or_path: str | Path) -> Profile:
                        label=raw.get("label", raw["name"]), dataset=raw["dataset"],
                        seeds=tuple(raw.get("seeds", [0])), config=raw.get("config", {}),
                        published=raw.get("published"), ceiling=raw.get("ceiling", False),
-                       best=raw.get("best", False), variant=raw.get("variant", ""))
+                       best=raw.get("best", False), variant=raw.get("variant", ""),
+                       evaluation=raw.get("evaluation", {}))
         spec.run_config("check.h5", spec.seeds[0], values.get("defaults", {}))
         runs.append(spec)
     meta = values.get("profile", {})

@@ -79,11 +79,11 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
         return json.loads(evaluation.read_text())
     _say(f"[evaluate] {spec.name} seed {seed}")
     start = time.perf_counter()
-    result = evaluate_run(directory, seed=seed,
-                          kl_draws=int(profile.evaluation.get("kl_draws", 10)),
-                          coverage_contexts=int(profile.evaluation.get("coverage_contexts",
-                                                                       1000)),
-                          max_pairs=profile.evaluation.get("max_test_pairs"), write=False)
+    settings = {**profile.evaluation, **spec.evaluation}
+    result = evaluate_run(directory, seed=seed, kl_draws=int(settings.get("kl_draws", 10)),
+                          coverage_contexts=int(settings.get("coverage_contexts", 1000)),
+                          coverage_samples=int(settings.get("coverage_samples", 500)),
+                          max_pairs=settings.get("max_test_pairs"), write=False)
     result["evaluation_time_s"] = round(time.perf_counter() - start, 2)
     training = json.loads((directory / "metrics.json").read_text())
     result["training"] = training
