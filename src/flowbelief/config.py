@@ -44,7 +44,6 @@ __all__ = [
     "ModelSpec",
     "RunConfig",
     "TrainConfig",
-    "checked",
     "load_config",
     "save_config",
 ]
@@ -163,7 +162,7 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> RunConfig:
-        return checked(cls, values, "")
+        return from_dict(cls, values, "")
 
 
 def _plain(value: object) -> object:
@@ -173,11 +172,6 @@ def _plain(value: object) -> object:
     if isinstance(value, list | tuple):
         return [_plain(v) for v in value]
     return value
-
-
-def checked(cls: type, values: object, section: str) -> object:
-    """``schema.from_dict``: build dataclass ``cls`` from ``values`` with checked keys."""
-    return from_dict(cls, values, section)
 
 
 def load_config(path: str | Path) -> RunConfig:

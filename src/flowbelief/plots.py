@@ -24,6 +24,7 @@ from flowbelief.datasets import TrajectoryDataset, atomic_path  # noqa: E402
 
 __all__ = [
     "dataset_figure",
+    "nominal_paths",
     "plot_calibration",
     "plot_dataset",
     "plot_hpd",
@@ -77,18 +78,23 @@ def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 120) -> Path:
     return path
 
 
-def dataset_figure(dataset: TrajectoryDataset, title: str = "") -> Figure:
-    """A ready figure of ``dataset`` with its nominal trajectories (both branches if bimodal)."""
+def nominal_paths(dataset: TrajectoryDataset) -> list[np.ndarray]:
+    """The noise-free ``(steps + 1, 2)`` paths of the simulator that made ``dataset`` (both
+    branches if bimodal; none for data flowbelief did not simulate)."""
     from flowbelief.dynamics import VehicleConfig, nominal_trajectory
 
-    fig, ax = plt.subplots(figsize=(6, 4.5))
-    nominal = []
     vehicle = dataset.metadata.get("vehicle")
-    if vehicle is not None:
-        config = VehicleConfig.from_dict(vehicle)
-        branches = (1.0, -1.0) if config.scenario == "bimodal" else (1.0,)
-        nominal = [nominal_trajectory(config, b)[1][:, :2] for b in branches]
-    plot_dataset(ax, dataset, nominal=nominal)
+    if vehicle is None:
+        return []
+    config = VehicleConfig.from_dict(vehicle)
+    branches = (1.0, -1.0) if config.scenario == "bimodal" else (1.0,)
+    return [nominal_trajectory(config, b)[1][:, :2] for b in branches]
+
+
+def dataset_figure(dataset: TrajectoryDataset, title: str = "") -> Figure:
+    """A ready figure of ``dataset`` with its nominal trajectories (both branches if bimodal)."""
+    fig, ax = plt.subplots(figsize=(6, 4.5))
+    plot_dataset(ax, dataset, nominal=nominal_paths(dataset))
     ax.set_title(title or dataset.metadata.get("vehicle", {}).get("scenario", "dataset"))
     return fig
 

@@ -72,6 +72,7 @@ from torch.distributions import Distribution
 
 from flowbelief.baselines.ukf import (
     BatchedUKF,
+    ModelBasedBaseline,
     Schedule,
     check_number,
     gap_log_probs,
@@ -540,7 +541,7 @@ def _carry_moments(model: VehicleModel | LinearGaussianModel, mean: np.ndarray,
 
 
 # --- the baseline ---------------------------------------------------------------------------
-class ParticleFilterBaseline:
+class ParticleFilterBaseline(ModelBasedBaseline):
     """Bootstrap particle filter with the true model and a Rao-Blackwellized density.
 
     Args:
@@ -641,22 +642,11 @@ class ParticleFilterBaseline:
         result = self.run(batch)
         return gaussian_mixture(result.logits, result.means, result.covs, self.jitter)
 
-    def config(self) -> dict:
-        """Plain data that ``from_config`` rebuilds this baseline from."""
-        return {"baseline": self.name, "vehicle": self.vehicle.to_dict(),
-                "task": self.task.to_dict(),
-                "options": {"particles": self.particles, "lag": self.lag, "seed": self.seed,
-                            "resample_threshold": self.resample_threshold,
-                            "output": self.output, "linearize": self.linearize,
-                            "jitter": self.jitter, "chunk_rows": self.chunk_rows}}
-
-    @classmethod
-    def from_config(cls, data: dict) -> ParticleFilterBaseline:
-        """Rebuild a baseline from ``config()`` output."""
-        if data.get("baseline", cls.name) != cls.name:
-            raise ValueError(f"not a {cls.name} configuration: {data.get('baseline')!r}")
-        return cls(VehicleConfig.from_dict(data["vehicle"]), TaskConfig.from_dict(data["task"]),
-                   **data.get("options", {}))
+    def options(self) -> dict:
+        return {"particles": self.particles, "lag": self.lag, "seed": self.seed,
+                "resample_threshold": self.resample_threshold, "output": self.output,
+                "linearize": self.linearize, "jitter": self.jitter,
+                "chunk_rows": self.chunk_rows}
 
 
 def _check_int(name: str, value: object, low: int) -> None:

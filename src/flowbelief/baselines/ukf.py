@@ -442,7 +442,32 @@ class BatchedUKF:
 BACKENDS = ("numpy", "filterpy")
 
 
-class UKFBaseline:
+class ModelBasedBaseline:
+    """Config round trip shared by the model-based baselines: ``options()`` lists the
+    keyword options; ``config()`` and ``from_config`` serialize and rebuild."""
+
+    name = "baseline"
+    vehicle: VehicleConfig
+    task: TaskConfig
+
+    def options(self) -> dict:  # pragma: no cover - every baseline defines it
+        raise NotImplementedError
+
+    def config(self) -> dict:
+        """Plain data that ``from_config`` rebuilds this baseline from."""
+        return {"baseline": self.name, "vehicle": self.vehicle.to_dict(),
+                "task": self.task.to_dict(), "options": self.options()}
+
+    @classmethod
+    def from_config(cls, data: dict) -> ModelBasedBaseline:
+        """Rebuild a baseline from ``config()`` output."""
+        if data.get("baseline", cls.name) != cls.name:
+            raise ValueError(f"not a {cls.name} configuration: {data.get('baseline')!r}")
+        return cls(VehicleConfig.from_dict(data["vehicle"]), TaskConfig.from_dict(data["task"]),
+                   **data.get("options", {}))
+
+
+class UKFBaseline(ModelBasedBaseline):
     """Model-aware unscented Kalman filter over ``(x, y, theta, v, phi, psi)``.
 
     Args:
@@ -565,21 +590,10 @@ class UKFBaseline:
             engine = _NumpyEngine(self, len(schedule))
         return _run_schedule(engine, schedule)
 
-    def config(self) -> dict:
-        """Plain data that ``from_config`` rebuilds this baseline from."""
-        return {"baseline": self.name, "vehicle": self.vehicle.to_dict(),
-                "task": self.task.to_dict(),
-                "options": {"alpha": self.alpha, "beta": self.beta, "kappa": self.kappa,
-                            "jitter": self.jitter, "psi_variance": self.psi_variance,
-                            "moment_matched": self.moment_matched, "backend": self.backend}}
-
-    @classmethod
-    def from_config(cls, data: dict) -> UKFBaseline:
-        """Rebuild a baseline from ``config()`` output."""
-        if data.get("baseline", cls.name) != cls.name:
-            raise ValueError(f"not a {cls.name} configuration: {data.get('baseline')!r}")
-        return cls(VehicleConfig.from_dict(data["vehicle"]), TaskConfig.from_dict(data["task"]),
-                   **data.get("options", {}))
+    def options(self) -> dict:
+        return {"alpha": self.alpha, "beta": self.beta, "kappa": self.kappa,
+                "jitter": self.jitter, "psi_variance": self.psi_variance,
+                "moment_matched": self.moment_matched, "backend": self.backend}
 
 
 def check_number(name: str, value: object, low: float | None = None,

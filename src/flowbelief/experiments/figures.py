@@ -13,6 +13,7 @@ from flowbelief.estimators import load
 from flowbelief.experiments.profiles import Profile
 from flowbelief.pipeline import prepare_data
 from flowbelief.plots import (
+    nominal_paths,
     plot_calibration,
     plot_dataset,
     plot_hpd,
@@ -45,15 +46,10 @@ def _first_run(out: Path, name: str, runs: dict) -> Path:
 
 
 def _datasets_figure(profile: Profile, paths: dict, out: Path) -> Path:
-    from flowbelief.dynamics import VehicleConfig, nominal_trajectory
-
     fig, axes = plt.subplots(1, len(paths), figsize=(6 * len(paths), 4.5))
     for ax, (name, path) in zip(np.atleast_1d(axes), paths.items(), strict=True):
         dataset = datasets.load(path)
-        config = VehicleConfig.from_dict(dataset.metadata["vehicle"])
-        branches = (1.0, -1.0) if config.scenario == "bimodal" else (1.0,)
-        plot_dataset(ax, dataset, nominal=[nominal_trajectory(config, b)[1][:, :2]
-                                           for b in branches])
+        plot_dataset(ax, dataset, nominal=nominal_paths(dataset))
         ax.set_title(f"{name} dataset ({len(dataset)} trajectories)")
     return save_figure(fig, out / "figures" / "datasets.png")
 

@@ -39,6 +39,15 @@ def _ceiling(runs: dict, table: str, variant: str = "") -> float | None:
     return None
 
 
+def _gap(run: dict, ceiling: float | None) -> str:
+    """The ceiling's score minus the run's, as a table cell."""
+    if run["ceiling"]:
+        return "ceiling"
+    if ceiling is None:
+        return "n/a"
+    return f"{ceiling - run['summary']['log_likelihood_std']:.3f}"
+
+
 def _table_one(runs: dict) -> list[str]:
     rows = [(n, r) for n, r in runs.items() if r["table"] == "I"]
     if not rows:
@@ -91,8 +100,7 @@ def _table_two(runs: dict) -> list[str]:
         s = run["summary"]
         spread, _ = _spread(s, "log_likelihood_std", "log_likelihood_std_se")
         spread_phys, _ = _spread(s, "log_likelihood", "log_likelihood_se")
-        gap = "ceiling" if run["ceiling"] else (
-            f"{ceiling - s['log_likelihood_std']:.3f}" if ceiling is not None else "n/a")
+        gap = _gap(run, ceiling)
         lines.append(
             f"| {run['label']} | {len(s['seeds'])} | {_pm(s.get('log_likelihood_std'), spread)}"
             f" | {_pm(s.get('log_likelihood'), spread_phys)} | {gap} | {_coverage(s)} | "
@@ -112,8 +120,7 @@ def _variants(runs: dict) -> list[str]:
         s = run["summary"]
         ceiling = _ceiling(runs, "variants", run["variant"])
         spread, _ = _spread(s, "log_likelihood_std", "log_likelihood_std_se")
-        gap = "ceiling" if run["ceiling"] else (
-            f"{ceiling - s['log_likelihood_std']:.3f}" if ceiling is not None else "n/a")
+        gap = _gap(run, ceiling)
         lines.append(f"| {run['variant']} | {run['label']} | "
                      f"{_pm(s.get('log_likelihood_std'), spread)} | {gap} | {_coverage(s)} |")
     lines.append("")
