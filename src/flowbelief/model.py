@@ -21,6 +21,7 @@ from zuko.transforms import ComposedTransform
 from flowbelief.belief import Belief
 from flowbelief.conditioners import ConditionerConfig, build_conditioner
 from flowbelief.flows import FlowConfig, build_flow
+from flowbelief.fused import PackedFlow, fusable
 from flowbelief.tasks import Batch, Standardizer
 
 __all__ = [
@@ -235,16 +236,37 @@ class ConditionalEstimator(nn.Module):
 
 
 class BeliefModel(ConditionalEstimator):
-    """Conditional normalizing flow ``p(target | context)`` with standardization inside."""
+    """Conditional normalizing flow ``p(target | context)`` with standardization inside.
+
+    The flow's parameters live in zuko modules (``self.flow``). The paper's affine flow is
+    evaluated by ``flowbelief.fused`` (the same function in far fewer tensor operations)
+    while ``fused`` is true, its default where the flow has that form; set it to False
+    to evaluate the zuko blocks one by one.
+    """
 
     kind = "flow"
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__(config, standardizer)
         self.flow = build_flow(config.flow, config.target_dim, self.context_dim)
+        self.fused = fusable(self.flow)
 
-    def distribution(self, embedding: Tensor) -> NormalizingFlow:
-        """The flow for a context vector from ``embed``, in physical units; batch ``[B]``."""
+    def packed(self) -> PackedFlow:
+        """The flow's parameters packed for ``distribution`` (pack once to serve many)."""
+        return PackedFlow.pack(self.flow)
+
+    def distribution(self, embedding: Tensor, packed: PackedFlow | None = None
+                     ) -> NormalizingFlow:
+        """The flow for a context vector from ``embed``, in physical units; batch ``[B]``.
+
+        Args:
+            embedding: ``[B, E + Q]``.
+            packed: parameters from ``packed()`` (by default packed anew, which keeps
+                gradients flowing); only used while ``fused``.
+        """
+        if self.fused:
+            packed = self.packed() if packed is None else packed
+            return packed.distribution(embedding, self.target_loc, self.target_scale)
         standardized = self.flow(embedding)
         to_standard = AffineTransform(-self.target_loc / self.target_scale,
                                       1.0 / self.target_scale, event_dim=1)
