@@ -48,7 +48,7 @@ def test_fused_gradients_equal_zuko():
         c.grad = None
         dist().log_prob(x).sum().backward()
         grads.append([c.grad.clone()] + [p.grad.clone() for p in flow.parameters()])
-    for a, b in zip(*grads):
+    for a, b in zip(*grads, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-12)
 
 

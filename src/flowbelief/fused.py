@@ -105,8 +105,8 @@ class PackedFlow:
         mixes, ladj = [], 0.0
         lus = [m for block in blocks for m in block if isinstance(m, LULinear)]
         if lus:
-            lu_of = dict(zip(map(id, lus), _lu_matrices(lus)))
-            ladj = sum(_lu_log_diag(lu).sum() for lu in lus)
+            matrices, ladj = _lu_matrices(lus)
+            lu_of = dict(zip(map(id, lus), matrices, strict=True))
         for block in blocks:
             mix = eye
             for module in block[:-1]:
@@ -152,19 +152,16 @@ class PackedFlow:
         return NormalizingFlow(FusedAffineTransform(self, context, loc, scale), base)
 
 
-def _lu_log_diag(lu: LULinear) -> Tensor:
-    return torch.log(F.softplus(lu.diag) + lu.eps)
-
-
-def _lu_matrices(lus: list[LULinear]) -> list[Tensor]:
-    """``L U`` of every LU-linear module at once (``L`` lower with the diagonal)."""
+def _lu_matrices(lus: list[LULinear]) -> tuple[list[Tensor], Tensor]:
+    """``L U`` of every LU-linear module at once (``L`` lower with the diagonal), and the sum
+    of their log-determinants."""
     lower = torch.stack([lu.lower for lu in lus])
     upper = torch.stack([lu.upper for lu in lus])
     diag = torch.stack([F.softplus(lu.diag) + lu.eps for lu in lus])
     eye = torch.eye(lower.shape[-1], dtype=lower.dtype, device=lower.device)
     low = torch.tril(lower, -1) + torch.diag_embed(diag)
     up = torch.triu(upper, 1) + eye
-    return list((low @ up).unbind(0))
+    return list((low @ up).unbind(0)), diag.log().sum()
 
 
 def _soft_log_scale(raw: Tensor) -> Tensor:
