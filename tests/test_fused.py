@@ -64,12 +64,11 @@ def test_fused_log_det_matches_autograd_jacobian():
 
 def test_standardization_is_folded_in_exactly():
     flow = random_flow(FlowConfig(), 2, 3, seed=3)
-    packed = PackedFlow.pack(flow)
     c = torch.randn(4, 3, dtype=torch.float64)
     loc = torch.tensor([3.0, -2.0], dtype=torch.float64)
     scale = torch.tensor([5.0, 0.5], dtype=torch.float64)
-    physical = packed.distribution(c, loc, scale)
-    standard = packed.distribution(c)
+    physical = PackedFlow.pack(flow, loc, scale).distribution(c)
+    standard = PackedFlow.pack(flow).distribution(c)
     x = torch.randn(6, 4, 2, dtype=torch.float64) * 4
     torch.testing.assert_close(physical.log_prob(x),
                                standard.log_prob((x - loc) / scale) - scale.log().sum())

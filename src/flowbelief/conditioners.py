@@ -169,9 +169,26 @@ class RecurrentConditioner(Conditioner):
     def step(
         self, features: Tensor, state: Tensor | tuple[Tensor, Tensor] | None
     ) -> tuple[Tensor, Tensor | tuple[Tensor, Tensor]]:
-        """One streaming update: features ``[B, F]`` and the carried state -> (embedding, state)."""
-        output, state = self.net(features[:, None], state)
-        return self.out(output[:, 0]), state
+        """One streaming update: features ``[B, F]`` and the carried state -> (embedding, state).
+
+        The state is opaque (``None`` to start); a one-layer net takes the fused cell
+        function directly, which is several times cheaper than a length-1 sequence.
+        """
+        net = self.net
+        if net.num_layers > 1:
+            output, state = net(features[:, None], state)
+            return self.out(output[:, 0]), state
+        weights = (net.weight_ih_l0, net.weight_hh_l0, net.bias_ih_l0, net.bias_hh_l0)
+        if state is None:
+            zeros = features.new_zeros(features.shape[0], net.hidden_size)
+            state = (zeros, zeros) if isinstance(net, nn.LSTM) else zeros
+        if isinstance(net, nn.LSTM):
+            state = torch.lstm_cell(features, state, *weights)
+            hidden = state[0]
+        else:
+            cell = torch.gru_cell if isinstance(net, nn.GRU) else torch.rnn_tanh_cell
+            state = hidden = cell(features, state, *weights)
+        return self.out(hidden), state
 
 
 def sinusoid(values: Tensor, dim: int, scale: float = 10_000.0) -> Tensor:

@@ -18,8 +18,10 @@ The result is exact up to floating-point rounding (tested against zuko on random
 in both directions, with gradients). No library offers this: zuko and nflows both
 evaluate their blocks one Python object at a time.
 
-``PackedFlow.pack(flow)`` gathers the tensors from the live parameters (differentiable,
-so training uses it); pack once under ``torch.no_grad`` to serve many beliefs.
+``PackedFlow.pack(flow, loc, scale)`` gathers the tensors from the live parameters, with
+an optional standardization ``(x - loc) / scale`` folded into the first block
+(differentiable, so training uses it); pack once under ``torch.no_grad`` to serve many
+beliefs.
 """
 
 from __future__ import annotations
@@ -68,56 +70,75 @@ def fusable(flow: Flow) -> bool:
 
 @dataclass
 class PackedFlow:
-    """The flow's parameters, stacked per block (``K`` blocks, ``D`` features).
+    """The flow's parameters, stacked per block (``K`` blocks, ``D`` features, ``H`` hidden).
 
     Attributes:
-        mix: ``K`` matrices ``[D, D]``: permutation then LU-linear, ``y = mix @ x``.
-        mix_ladj: ``[]`` the sum of their log-determinants.
+        mix: ``K`` matrices ``[D, D]``: permutation then LU-linear, ``y = mix @ x``; the
+            first one also standardizes, ``y = mix[0] @ x + entry_bias``.
+        entry_bias: ``[D]`` or None (no standardization).
+        loc: ``[D]`` or None: the standardization's location (the inverse's exit bias).
+        ladj: ``[]`` the log-determinant of all the linear parts (and the standardization).
         x_weight: ``K`` first-layer weights on the features ``[H, D]`` (masked).
         c_weight, c_bias: ``[K H, E]``, ``[K H]``: every first layer's context part.
         layers: per block, the later layers ``(weight, bias)``; the last maps to
             ``2 D`` outputs ordered (shifts, raw log-scales).
+        stacked: the same later layers stacked over blocks, ``([K, O, I], [K, O])`` each.
         passes: sequential passes of the inverse.
-        base: the base network (``None``: unconditional parameters ``base_params``).
+        base: the base distribution's network.
     """
 
     mix: list[Tensor]
-    mix_ladj: Tensor
+    entry_bias: Tensor | None
+    loc: Tensor | None
+    ladj: Tensor
     x_weight: list[Tensor]
     c_weight: Tensor
     c_bias: Tensor
     layers: list[list[tuple[Tensor, Tensor]]]
+    stacked: list[tuple[Tensor, Tensor]]
     passes: int
     hidden: int
     base: ConditionalDiagNormal
     _mix_inverse: list[Tensor] | None = None
+    _entries: list[tuple[Tensor, Tensor | None]] | None = None
 
     @classmethod
-    def pack(cls, flow: Flow) -> PackedFlow:
-        """Gather ``flow``'s parameters (a ``fusable`` flow; differentiable)."""
+    def pack(cls, flow: Flow, loc: Tensor | None = None, scale: Tensor | None = None
+             ) -> PackedFlow:
+        """Gather ``flow``'s parameters (a ``fusable`` flow; differentiable).
+
+        Args:
+            flow: the zuko flow from ``flows.build_flow`` (family ``maf``).
+            loc, scale: ``[D]``: a standardization ``(x - loc) / scale`` in front of the
+                flow (so that its samples and densities are in physical units).
+        """
         blocks = _blocks(flow)
         if blocks is None or not isinstance(flow.base, ConditionalDiagNormal):
             raise ValueError("only the affine MADE flow (family 'maf') can be fused")
         made = [block[-1] for block in blocks]
         features = made[0].hyper[-1].out_features // made[0].total
-        eye = torch.eye(features, dtype=made[0].hyper[0].weight.dtype,
-                        device=made[0].hyper[0].weight.device)
-        mixes, ladj = [], 0.0
+        first = made[0].hyper[0].weight
+        eye = torch.eye(features, dtype=first.dtype, device=first.device)
+        ladj = torch.zeros((), dtype=first.dtype, device=first.device)
         lus = [m for block in blocks for m in block if isinstance(m, LULinear)]
+        lu_of = {}
         if lus:
             matrices, ladj = _lu_matrices(lus)
             lu_of = dict(zip(map(id, lus), matrices, strict=True))
+        mixes = []
         for block in blocks:
             mix = eye
             for module in block[:-1]:
-                if isinstance(module, RandomPermutation):
-                    mix = mix[module.order]
-                else:
-                    mix = lu_of[id(module)] @ mix
+                mix = mix[module.order] if isinstance(module, RandomPermutation) \
+                    else lu_of[id(module)] @ mix
             mixes.append(mix)
+        entry_bias = None
+        if loc is not None:
+            mixes[0] = mixes[0] / scale
+            entry_bias = -(mixes[0] @ loc)
+            ladj = ladj - scale.log().sum()
         firsts = [m.hyper[0] for m in made]
         weights = torch.stack([f.weight * f.mask for f in firsts])     # [K, H, D + E]
-        hidden = weights.shape[1]
         # outputs of zuko's MADE are (shift_i, scale_i) interleaved: reorder to shifts, scales
         order = torch.cat([torch.arange(0, 2 * features, 2), torch.arange(1, 2 * features, 2)])
         layers = []
@@ -127,15 +148,30 @@ class PackedFlow:
             last_w, last_b = packed[-1]
             packed[-1] = (last_w[order], last_b[order])
             layers.append(packed)
-        return cls(mix=mixes, mix_ladj=torch.as_tensor(ladj, dtype=eye.dtype),
+        stacked = [(torch.stack([block[i][0] for block in layers]),
+                    torch.stack([block[i][1] for block in layers]))
+                   for i in range(len(layers[0]))]
+        return cls(mix=mixes, entry_bias=entry_bias, loc=loc, ladj=ladj,
                    x_weight=list(weights[..., :features].unbind(0)),
                    c_weight=weights[..., features:].reshape(-1, weights.shape[-1] - features),
-                   c_bias=torch.cat([f.bias for f in firsts]), layers=layers,
-                   passes=made[0].passes, hidden=hidden, base=flow.base)
+                   c_bias=torch.cat([f.bias for f in firsts]), layers=layers, stacked=stacked,
+                   passes=made[0].passes, hidden=weights.shape[1], base=flow.base)
 
     @property
     def features(self) -> int:
         return self.mix[0].shape[0]
+
+    @property
+    def entries(self) -> list[tuple[Tensor, Tensor | None]]:
+        """Per block, ``[D + H, D]`` weights and bias of ``x -> (mix x, x_weight mix x)``."""
+        if self._entries is None:
+            weights = torch.cat([torch.stack(self.mix),
+                                 torch.stack(self.x_weight) @ torch.stack(self.mix)], 1)
+            biases = [None] * len(self.mix)
+            if self.entry_bias is not None:
+                biases[0] = torch.cat([self.entry_bias, self.x_weight[0] @ self.entry_bias])
+            self._entries = list(zip(weights.unbind(0), biases, strict=True))
+        return self._entries
 
     @property
     def mix_inverse(self) -> list[Tensor]:
@@ -144,12 +180,9 @@ class PackedFlow:
             self._mix_inverse = list(torch.linalg.inv(torch.stack(self.mix)).unbind(0))
         return self._mix_inverse
 
-    def distribution(self, context: Tensor, loc: Tensor | None = None,
-                     scale: Tensor | None = None) -> NormalizingFlow:
-        """The flow given ``context [B, E]``, with an optional standardization ``(x - loc) /
-        scale`` in front (so that its samples and densities are in physical units)."""
-        base = self.base(context)
-        return NormalizingFlow(FusedAffineTransform(self, context, loc, scale), base)
+    def distribution(self, context: Tensor) -> NormalizingFlow:
+        """The flow given ``context [B, E]``: batch shape ``[B]``, event shape ``[D]``."""
+        return NormalizingFlow(FusedAffineTransform(self, context), self.base(context))
 
 
 def _lu_matrices(lus: list[LULinear]) -> tuple[list[Tensor], Tensor]:
@@ -174,55 +207,44 @@ class FusedAffineTransform(Transform):
     Args:
         packed: the flow's parameters.
         context: ``[B, E]`` context vectors.
-        loc, scale: optional ``[D]`` standardization applied first.
     """
 
     domain = constraints.real_vector
     codomain = constraints.real_vector
     bijective = True
 
-    def __init__(self, packed: PackedFlow, context: Tensor, loc: Tensor | None = None,
-                 scale: Tensor | None = None) -> None:
+    def __init__(self, packed: PackedFlow, context: Tensor) -> None:
         super().__init__()
         self.packed = packed
-        self.context = context
-        k = len(packed.mix)
         hc = F.linear(context, packed.c_weight, packed.c_bias)
-        self.hc = hc.unflatten(-1, (k, packed.hidden))                # [B, K, H]
+        self.hc = hc.unflatten(-1, (len(packed.mix), packed.hidden))  # [B, K, H]
         self.hc_blocks = self.hc.unbind(-2)
-        self.loc, self.scale = loc, scale
-        self._zero_pass: list[tuple[Tensor, Tensor]] | None = None
+        self._first: tuple[list[Tensor], list[Tensor]] | None = None
 
-    def _made(self, k: int, x: Tensor) -> tuple[Tensor, Tensor]:
-        """Shift and log-scale ``[..., B, D]`` of block ``k``'s MADE at input ``x``."""
-        packed = self.packed
-        h = F.linear(x, packed.x_weight[k]) + self.hc_blocks[k]
-        for weight, bias in packed.layers[k]:
+    def _made(self, k: int, x: Tensor, first: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """Shift and log-scale ``[..., B, D]`` of block ``k``'s MADE at input ``x`` (``first``:
+        its first layer's feature part, if already computed)."""
+        if first is None:
+            first = F.linear(x, self.packed.x_weight[k])
+        h = first + self.hc_blocks[k]
+        for weight, bias in self.packed.layers[k]:
             h = F.linear(torch.relu(h), weight, bias)
         shift, raw = h.chunk(2, dim=-1)
         return shift, _soft_log_scale(raw)
 
-    def _entry(self) -> tuple[Tensor, Tensor | None]:
-        """The first block's mixing matrix and bias, with the standardization folded in."""
-        mix = self.packed.mix[0]
-        if self.loc is None:
-            return mix, None
-        mix = mix / self.scale
-        return mix, -(mix @ self.loc)
-
     def call_and_ladj(self, x: Tensor) -> tuple[Tensor, Tensor]:
         packed = self.packed
-        ladj = packed.mix_ladj
-        if self.loc is not None:
-            ladj = ladj - self.scale.log().sum()
+        x = x.to(packed.ladj.dtype)
         total = None
-        x = x.to(ladj.dtype)
-        for k, mix in enumerate(packed.mix):
-            x = F.linear(x, *self._entry()) if k == 0 else F.linear(x, mix)
-            shift, log_scale = self._made(k, x)
+        d = packed.features
+        for k, (weight, bias) in enumerate(packed.entries):
+            # one product gives the mixed features and the MADE's first layer on them
+            both = F.linear(x, weight, bias)
+            x, first = both[..., :d], both[..., d:]
+            shift, log_scale = self._made(k, x, first)
             x = torch.addcmul(shift, x, log_scale.exp())
             total = log_scale if total is None else total + log_scale
-        return x, total.sum(-1) + ladj
+        return x, total.sum(-1) + packed.ladj
 
     def _call(self, x: Tensor) -> Tensor:
         return self.call_and_ladj(x)[0]
@@ -230,32 +252,25 @@ class FusedAffineTransform(Transform):
     def log_abs_det_jacobian(self, x: Tensor, y: Tensor) -> Tensor:
         return self.call_and_ladj(x)[1]
 
-    def _first_pass(self) -> list[tuple[Tensor, Tensor]]:
-        """Each MADE's shift and inverse scale at input 0 (its first inverse pass), per context."""
-        if self._zero_pass is None:
-            packed, passes = self.packed, []
-            for k in range(len(packed.mix)):
-                h = self.hc_blocks[k]
-                for weight, bias in packed.layers[k]:
-                    h = F.linear(torch.relu(h), weight, bias)
-                shift, raw = h.chunk(2, dim=-1)
-                passes.append((shift, torch.exp(-_soft_log_scale(raw))))
-            self._zero_pass = passes
-        return self._zero_pass
+    def _first_pass(self) -> tuple[list[Tensor], list[Tensor]]:
+        """Every MADE's shifts and scales at input 0 (the first inverse pass), per context;
+        all blocks at once, since they depend on the context only."""
+        if self._first is None:
+            h = self.hc                                                # [B, K, H]
+            for weight, bias in self.packed.stacked:
+                h = torch.einsum("bki,koi->bko", torch.relu(h), weight) + bias
+            shift, raw = h.chunk(2, dim=-1)
+            self._first = shift.unbind(-2), _soft_log_scale(raw).exp().unbind(-2)
+        return self._first
 
     def _inverse(self, z: Tensor) -> Tensor:
         packed = self.packed
-        first = self._first_pass()
-        z = z.to(packed.mix_ladj.dtype)
+        z = z.to(packed.ladj.dtype)
+        shifts, scales = self._first_pass()
         for k in reversed(range(len(packed.mix))):
-            shift, inv_scale = first[k]
-            x = (z - shift) * inv_scale
+            x = (z - shifts[k]) / scales[k]
             for _ in range(packed.passes - 1):
                 shift, log_scale = self._made(k, x)
-                x = (z - shift) * torch.exp(-log_scale)
-            if k == 0 and self.loc is not None:  # and back to physical units
-                z = F.linear(x, self.scale[:, None] * packed.mix_inverse[0], self.loc)
-            else:
-                z = F.linear(x, packed.mix_inverse[k])
+                x = (z - shift) / log_scale.exp()
+            z = F.linear(x, packed.mix_inverse[k], packed.loc if k == 0 else None)
         return z
-

@@ -9,7 +9,9 @@ standardized log-likelihood the paper reports is a conversion
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 
 import numpy as np
 import torch
@@ -167,6 +169,11 @@ class ConditionalEstimator(nn.Module):
         """The belief (physical units) for a context vector from ``embed``; batch ``[B]``."""
         raise NotImplementedError
 
+    def frozen_distribution(self) -> Callable[[Tensor], Distribution]:
+        """``distribution`` with the weights as they are now, prepared once: for serving many
+        beliefs (e.g. a streaming filter); it does not see later changes to the weights."""
+        return self.distribution
+
     def forward(self, context: Tensor, lengths: Tensor, query: Tensor | None = None
                 ) -> Distribution:
         """``p(target | context)`` in physical units, batch shape ``[B]``."""
@@ -253,7 +260,14 @@ class BeliefModel(ConditionalEstimator):
 
     def packed(self) -> PackedFlow:
         """The flow's parameters packed for ``distribution`` (pack once to serve many)."""
-        return PackedFlow.pack(self.flow)
+        return PackedFlow.pack(self.flow, self.target_loc, self.target_scale)
+
+    def frozen_distribution(self) -> Callable[[Tensor], NormalizingFlow]:
+        if not self.fused:
+            return self.distribution
+        with torch.no_grad():
+            packed = self.packed()
+        return partial(self.distribution, packed=packed)
 
     def distribution(self, embedding: Tensor, packed: PackedFlow | None = None
                      ) -> NormalizingFlow:
@@ -266,7 +280,7 @@ class BeliefModel(ConditionalEstimator):
         """
         if self.fused:
             packed = self.packed() if packed is None else packed
-            return packed.distribution(embedding, self.target_loc, self.target_scale)
+            return packed.distribution(embedding)
         standardized = self.flow(embedding)
         to_standard = AffineTransform(-self.target_loc / self.target_scale,
                                       1.0 / self.target_scale, event_dim=1)

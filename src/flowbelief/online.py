@@ -21,6 +21,9 @@ __all__ = ["StreamingFilter"]
 class StreamingFilter:
     """``update(t, observation) -> Belief``; ``reset()`` starts a new trajectory.
 
+    The model's weights are read once, when the filter is made: make a new one after
+    training the model further.
+
     Args:
         estimator: a loaded ``flowbelief.Estimator`` (history or filter task).
         samples: Monte-Carlo size of each belief's ``mean``/``cov``/HPD (computed lazily).
@@ -37,6 +40,8 @@ class StreamingFilter:
                           and isinstance(self.model.conditioner, RecurrentConditioner)
                           and task.window is None)
         self.features = len(estimator.standardizer.context_loc)
+        if self.recurrent:
+            self._distribution = self.model.frozen_distribution()
         self.reset()
 
     def reset(self) -> None:
@@ -87,4 +92,4 @@ class StreamingFilter:
             embedding = torch.cat([embedding, query], -1)
         elif at is not None:
             raise InputError("this model was trained without a target time: drop at=")
-        return Belief(model.distribution(embedding), single=True, samples=self.samples)
+        return Belief(self._distribution(embedding), single=True, samples=self.samples)
