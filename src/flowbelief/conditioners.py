@@ -110,6 +110,14 @@ def padding_mask(context: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor]:
     return steps, steps[None] >= lengths[:, None]
 
 
+def attention_mask(padding: Tensor) -> Tensor | None:
+    """``padding`` for attention, or None when nothing is padded: then PyTorch's attention
+    takes its dense fast path instead of converting to nested tensors (same result)."""
+    if torch.compiler.is_compiling() or padding.any():  # exporting: keep the graph static
+        return padding
+    return None
+
+
 def last_step(context: Tensor, lengths: Tensor) -> Tensor:
     """``[B, F]``: each sequence's last valid step."""
     return context[torch.arange(context.shape[0], device=context.device), lengths - 1]
@@ -226,7 +234,7 @@ class TransformerConditioner(Conditioner):
         steps, padding = padding_mask(context, lengths)
         where = context[..., -1] * 10.0 if self.config.encoding == "time" else steps[None].float()
         x = self.embed(context) + sinusoid(where.expand(b, t), self.config.d_model)
-        x = self.encoder(x, src_key_padding_mask=padding)
+        x = self.encoder(x, src_key_padding_mask=attention_mask(padding))
         if self.config.readout == "last":
             pooled = last_step(x, lengths)
         else:
@@ -267,6 +275,7 @@ class EncoderDecoderTransformer(Conditioner):
         memory_mask = None
         if self.config.published_mask:
             memory_mask = steps[None] > 0  # True = masked: only the oldest point is seen
+        padding = attention_mask(padding)
         y = self.transformer(x, query, memory_mask=memory_mask,
                              src_key_padding_mask=padding, memory_key_padding_mask=padding)
         return self.out(y[:, 0])

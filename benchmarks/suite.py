@@ -1,0 +1,314 @@
+"""flowbelief against the published architecture rebuilt with nflows, in one process.
+
+Every timing alternates the reference and the contender (``interleaved``) and reports
+medians, so that both see the same machine state. Two references are built: the published
+one (nflows' default MADE, with two gated residual blocks: ~2,200 parameters per recurrent
+model, as published) and the same with a one-hidden-layer MADE, which is exactly
+flowbelief's architecture (``equal``). Ratios are reference time / flowbelief time.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from benchmarks.reference import ReferenceModel, ReferenceWindows
+from flowbelief.conditioners import ConditionerConfig
+from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.model import BeliefModel, ModelConfig
+from flowbelief.online import StreamingFilter
+from flowbelief.tasks import TaskConfig, TaskData, build_task
+
+BATCH = 2048
+REFERENCES = {"published": 2, "equal": 0}  # residual blocks of the nflows MADE
+KINDS = ("identity", "rnn", "gru", "lstm", "transformer-encdec")
+
+
+def interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2
+                ) -> dict[str, float]:
+    """Median milliseconds of each function, the functions taking turns."""
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    times: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            times[name].append(time.perf_counter() - start)
+    return {name: float(np.median(t) * 1e3) for name, t in times.items()}
+
+
+@dataclass
+class Problem:
+    """One task's data for both sides: flowbelief's pairs and the reference's padded windows."""
+
+    kind: str
+    train: TaskData
+    test: TaskData
+    windows: ReferenceWindows
+    test_windows: ReferenceWindows
+    features: int
+
+
+def standardized_windows(model: BeliefModel, data: TaskData) -> ReferenceWindows:
+    """All pairs of ``data`` as padded windows, standardized as ``model`` standardizes them."""
+    batch = data.batch()
+    context = (batch.context - model.context_loc) / model.context_scale
+    steps = torch.arange(context.shape[1])
+    context = context * (steps[None] < batch.lengths[:, None])[..., None]
+    target = (batch.target - model.target_loc) / model.target_scale
+    return ReferenceWindows(context.contiguous(), batch.lengths, target)
+
+
+def make_problem(kind: str, trajectories: int, seed: int = 0) -> tuple[Problem, BeliefModel]:
+    """The temporal task for ``identity``, the history task otherwise (window 5 for the
+    Transformers, as published); a flowbelief model with its standardizer fitted."""
+    temporal = kind == "identity"
+    vehicle = VehicleConfig() if temporal else VehicleConfig.bimodal()
+    data = simulate(vehicle, trajectories, seed=seed)
+    train_set, test_set = data.split((0.8, 0.2), seed=seed)
+    window = 5 if kind.startswith("transformer") else None
+    config = TaskConfig(kind="temporal" if temporal else "history", window=window)
+    train, test = build_task(train_set, config), build_task(test_set, config)
+    features = train.features.shape[-1]
+    model = contender(kind, features, train.fit_standardizer(train_set))
+    problem = Problem(kind, train, test, standardized_windows(model, train),
+                      standardized_windows(model, test), features)
+    return problem, model
+
+
+def contender(kind: str, features: int, standardizer: object, seed: int = 0) -> BeliefModel:
+    torch.manual_seed(seed)
+    config = ModelConfig(features=features, target_dim=2,
+                         conditioner=ConditionerConfig(kind=kind))
+    return BeliefModel(config, standardizer)
+
+
+def contender_step(model: BeliefModel, data: TaskData, seed: int = 0) -> Callable[[], float]:
+    """One flowbelief training iteration: draw, forward, backward, Adam."""
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    generator = torch.Generator().manual_seed(seed)
+    model.train()
+
+    def step() -> float:
+        batch = data.batch(torch.randint(len(data), (BATCH,), generator=generator))
+        loss = -model.predict(batch).log_prob(batch.target).mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        return loss.item()
+    return step
+
+
+def reference_step(model: ReferenceModel, windows: ReferenceWindows) -> Callable[[], float]:
+    """One reference training iteration, the published way (randperm + gather)."""
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    model.train()
+
+    def step() -> float:
+        context, lengths, target = windows.batch(BATCH)
+        loss = -model.log_prob(target, model.embed(context, lengths)).mean()
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        return loss.item()
+    return step
+
+
+def train_iteration(problem: Problem, model: BeliefModel, repeats: int) -> dict:
+    fns = {"flowbelief": contender_step(model, problem.train)}
+    for name, blocks in REFERENCES.items():
+        fns[name] = reference_step(ReferenceModel(problem.kind, residual_blocks=blocks),
+                                   problem.windows)
+    return interleaved(fns, repeats)
+
+
+def one_context(problem: Problem, index: int = 0):
+    batch = problem.test.batch(torch.tensor([index]))
+    context, lengths, _ = problem.test_windows.context[index:index + 1], \
+        problem.test_windows.lengths[index:index + 1], None
+    return batch, context[:, : int(lengths[0])], lengths
+
+
+def grid_and_samples(problem: Problem, model: BeliefModel, repeats: int) -> dict:
+    """``log_prob`` on a 200 x 200 grid and 1,000 samples, one context embedded once."""
+    batch, ref_context, ref_lengths = one_context(problem)
+    model.eval()
+    axis = torch.linspace(-3, 3, 200)
+    grid = torch.cartesian_prod(axis, axis)
+    physical = grid * model.target_scale + model.target_loc
+    references = {name: ReferenceModel(problem.kind, residual_blocks=b).eval()
+                  for name, b in REFERENCES.items()}
+
+    def ours_grid():
+        return model.belief(batch.context, batch.lengths, single=True).log_prob(physical)
+
+    def ours_samples():
+        return model.belief(batch.context, batch.lengths, single=True).sample(1000)
+
+    def ref_grid(ref):
+        with torch.no_grad():
+            embedding = ref.embed(ref_context, ref_lengths)
+            return ref.log_prob(grid, embedding.expand(len(grid), -1))
+
+    def ref_samples(ref):
+        with torch.no_grad():
+            return ref.sample(1000, ref.embed(ref_context, ref_lengths))
+
+    out = {}
+    grid_fns = {"flowbelief": ours_grid}
+    sample_fns = {"flowbelief": ours_samples}
+    for name, ref in references.items():
+        grid_fns[name] = lambda ref=ref: ref_grid(ref)
+        sample_fns[name] = lambda ref=ref: ref_samples(ref)
+    out["grid_log_prob_40000"] = interleaved(grid_fns, repeats)
+    out["samples_1000"] = interleaved(sample_fns, repeats)
+    return out
+
+
+def evaluation(problem: Problem, model: BeliefModel, windows: int, chunk: int = 10_000
+               ) -> dict:
+    """Held-out log-likelihood of ``windows`` pairs, in chunks."""
+    n = min(windows, len(problem.test))
+    model.eval()
+    references = {name: ReferenceModel(problem.kind, residual_blocks=b).eval()
+                  for name, b in REFERENCES.items()}
+
+    @torch.inference_mode()
+    def ours():
+        for part in torch.arange(n).split(chunk):
+            batch = problem.test.batch(part)
+            model.predict(batch).log_prob(batch.target)
+
+    def ref(model_):
+        with torch.no_grad():
+            w = problem.test_windows
+            for start in range(0, n, chunk):
+                stop = min(start + chunk, n)
+                lengths = w.lengths[start:stop]
+                context = w.context[start:stop, : int(lengths.max())]
+                model_.log_prob(w.targets[start:stop], model_.embed(context, lengths))
+
+    fns = {"flowbelief": ours}
+    for name, r in references.items():
+        fns[name] = lambda r=r: ref(r)
+    result = interleaved(fns, repeats=3, warmup=1)
+    result["windows"] = n
+    return result
+
+
+def streaming(problem: Problem, model: BeliefModel, updates: int) -> dict:
+    """One update + ``log_prob`` at one point + 100 samples, one thread.
+
+    flowbelief carries the recurrent state; the reference (as published) re-embeds the
+    whole history at every update.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        model.eval()
+        # the longest context of the first held-out trajectory, raw and standardized
+        mine = np.flatnonzero(problem.test.trajectory == problem.test.trajectory[0])
+        longest = int(mine[np.argmax(problem.test.lengths[mine].numpy())])
+        steps = int(problem.test.lengths[longest])
+        first = int(problem.test.starts[longest])
+        raw = problem.test.features[first:first + steps]
+        scaled = problem.test_windows.context[longest]
+        estimator = _StreamingView(model, problem.test)
+        stream = StreamingFilter(estimator)
+        point = problem.test.targets[:1]
+        references = {name: ReferenceModel(problem.kind, residual_blocks=b).eval()
+                      for name, b in REFERENCES.items()}
+        counter: dict = {}
+
+        def ours():
+            k = counter.setdefault("ours", 0) % steps
+            if k == 0:
+                stream.reset()
+            counter["ours"] += 1
+            belief = stream.update(float(raw[k, -1]), raw[k, :-1].numpy())
+            belief.log_prob(point)
+            belief.sample(100)
+
+        def ref(r):
+            k = counter.setdefault(id(r), 0) % steps + 1
+            counter[id(r)] += 1
+            with torch.no_grad():
+                embedding = r.embed(scaled[None, :k], torch.tensor([k]))
+                r.log_prob(torch.zeros(1, 2), embedding)
+                r.sample(100, embedding)
+
+        fns = {"flowbelief": ours}
+        for name, r in references.items():
+            fns[name] = lambda r=r: ref(r)
+        return interleaved(fns, repeats=updates, warmup=5)
+    finally:
+        torch.set_num_threads(threads)
+
+
+class _StreamingView:
+    """The minimal estimator a ``StreamingFilter`` needs, around a bare model."""
+
+    def __init__(self, model: BeliefModel, data: TaskData) -> None:
+        self.model = model
+        self.task = data.config
+        self.standardizer = model.standardizer
+
+    def belief(self, *args, **kwargs):  # pragma: no cover - recurrent models never call it
+        raise NotImplementedError
+
+
+def quality(kind: str, trajectories: int, iterations: int, seeds: int) -> dict:
+    """Held-out standardized log-likelihood after the same iterations with the same seeds."""
+    problem, base = make_problem(kind, trajectories)
+    test = problem.test_windows
+    scores: dict[str, list[float]] = {"flowbelief": [], **{n: [] for n in REFERENCES}}
+    for seed in range(seeds):
+        model = contender(kind, problem.features, base.standardizer, seed=seed)
+        step = contender_step(model, problem.train, seed=seed)
+        for _ in range(iterations):
+            step()
+        scores["flowbelief"].append(_held_out(model, problem))
+        for name, blocks in REFERENCES.items():
+            torch.manual_seed(seed)
+            ref = ReferenceModel(kind, seed=seed, residual_blocks=blocks)
+            ref_step = reference_step(ref, problem.windows)
+            for _ in range(iterations):
+                ref_step()
+            ref.eval()
+            with torch.no_grad():
+                lp = []
+                for start in range(0, len(test), 20_000):
+                    lengths = test.lengths[start:start + 20_000]
+                    context = test.context[start:start + 20_000, : int(lengths.max())]
+                    lp.append(ref.log_prob(test.targets[start:start + 20_000],
+                                           ref.embed(context, lengths)))
+            scores[name].append(float(torch.cat(lp).mean()))
+    return {name: {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if len(v) > 1
+                   else 0.0, "runs": v} for name, v in scores.items()}
+
+
+def _held_out(model: BeliefModel, problem: Problem) -> float:
+    model.eval()
+    with torch.inference_mode():
+        out = []
+        for part in torch.arange(len(problem.test)).split(20_000):
+            batch = problem.test.batch(part)
+            out.append(model.predict(batch).log_prob(batch.target))
+    return float(torch.cat(out).mean()) + model.standardized_offset()
+
+
+def profile_iteration(problem: Problem, model: BeliefModel, rows: int = 15) -> str:
+    """Where one flowbelief training iteration spends its time (torch.profiler table)."""
+    step = contender_step(model, problem.train)
+    for _ in range(3):
+        step()
+    with torch.profiler.profile() as prof:
+        for _ in range(5):
+            step()
+    return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)
