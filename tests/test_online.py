@@ -58,6 +58,27 @@ def test_stream_equals_batch(tmp_path, data, conditioner, task):
     assert torch.allclose(again.log_prob(points), first.log_prob(points), atol=1e-5)
 
 
+def test_windowed_and_bounded_streams_keep_only_what_they_see(tmp_path, data):
+    traj = datasets.load(data)[3]
+    points = torch.as_tensor(traj.states[:, :2], dtype=torch.float32)
+    windowed = run(tmp_path, data, "transformer", kind="history", window=4)
+    stream = windowed.stream()
+    whole = run(tmp_path, data, "transformer", kind="history")
+    bounded = whole.stream(max_history=3)
+    for k in range(len(traj.times)):
+        streamed = stream.update(traj.times[k], traj.observations[k])
+        assert len(stream.times) == min(k + 1, 4)  # memory and cost bounded by the window
+        batch = windowed.belief(traj.times[: k + 1], traj.observations[: k + 1])
+        assert torch.allclose(streamed.log_prob(points), batch.log_prob(points), atol=1e-5)
+        last = bounded.update(traj.times[k], traj.observations[k])
+        lo = max(0, k - 2)
+        reference = whole.belief(traj.times[lo: k + 1], traj.observations[lo: k + 1])
+        assert torch.allclose(last.log_prob(points), reference.log_prob(points), atol=1e-5)
+    assert len(stream) == len(traj.times)
+    with pytest.raises(InputError, match="max_history"):
+        whole.stream(max_history=0)
+
+
 def test_stream_refuses_bad_updates(tmp_path, data):
     stream = run(tmp_path, data, "rnn", kind="history").stream()
     stream.update(1.0, [0.0, 0.0])

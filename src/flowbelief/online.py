@@ -1,12 +1,17 @@
 """Online estimation: a streaming filter that updates its belief one observation at a time.
 
 For recurrent conditioners (RNN, GRU, LSTM) the hidden state is carried, so an update
-costs O(1) in the history length; for the others a window of the last ``task.window``
-points (or the whole history, when the model was trained on it) is re-embedded. Either
-way the streamed belief equals the batch belief on the same history.
+costs O(1) in the history length. The others re-embed what they see: a model trained on a
+window of the last ``task.window`` points keeps only that window, so an update costs
+O(window); one trained on whole histories (a Transformer without a window) sees the whole
+history, so its update cost grows with it, unless ``max_history`` bounds it. Either way the
+streamed belief equals the batch belief on the same history (with ``max_history``: on its
+last ``max_history`` points).
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 import numpy as np
 import torch
@@ -27,9 +32,12 @@ class StreamingFilter:
     Args:
         estimator: a loaded ``flowbelief.Estimator`` (history or filter task).
         samples: Monte-Carlo size of each belief's ``mean``/``cov``/HPD (computed lazily).
+        max_history: for models that re-embed their history and were trained on whole
+            histories: keep only this many latest points (bounded cost per update).
     """
 
-    def __init__(self, estimator: object, samples: int = 1000) -> None:
+    def __init__(self, estimator: object, samples: int = 1000,
+                 max_history: int | None = None) -> None:
         task = estimator.task
         if task.kind == "temporal":
             raise InputError("streaming needs a history or filter model, not a temporal one")
@@ -39,20 +47,29 @@ class StreamingFilter:
         self.recurrent = (isinstance(self.model, ConditionalEstimator)
                           and isinstance(self.model.conditioner, RecurrentConditioner)
                           and task.window is None)
+        if max_history is not None and (isinstance(max_history, bool)
+                                        or not isinstance(max_history, int) or max_history < 1):
+            raise InputError(f"max_history must be a positive integer, got {max_history!r}")
         self.features = len(estimator.standardizer.context_loc)
         if self.recurrent:
             self._distribution = self.model.frozen_distribution()
+            self.kept = 1
+        else:
+            windows = [w for w in (task.window, max_history) if w is not None]
+            self.kept = min(windows) if windows else None
         self.reset()
 
     def reset(self) -> None:
         """Forget the history (a new trajectory begins)."""
-        self.times: list[float] = []
-        self.observations: list[np.ndarray] = []
+        self.times: deque[float] = deque(maxlen=self.kept)
+        self.observations: deque[np.ndarray] = deque(maxlen=self.kept)
+        self._count = 0
         self._state = None
         self._embedding: torch.Tensor | None = None
 
     def __len__(self) -> int:
-        return len(self.times)
+        """The number of observations since the last ``reset``."""
+        return self._count
 
     def _check(self, t: float, observation: object) -> np.ndarray:
         obs = np.asarray(observation, dtype=np.float64).reshape(-1)
@@ -77,6 +94,7 @@ class StreamingFilter:
         obs = self._check(t, observation)
         self.times.append(t)
         self.observations.append(obs)
+        self._count += 1
         if not self.recurrent:
             return self.estimator.belief(np.array(self.times), np.stack(self.observations),
                                          at=at, samples=self.samples)
