@@ -22,8 +22,7 @@ from functools import partial
 
 import torch
 from torch import Tensor, nn
-from torch.distributions import Transform
-from zuko.distributions import DiagNormal
+from torch.distributions import Independent, Normal, Transform
 from zuko.flows import (
     Flow,
     LazyDistribution,
@@ -160,12 +159,14 @@ class ConditionalDiagNormal(LazyDistribution):
             self.net = None
             self.params = nn.Parameter(torch.zeros(2 * features))
 
-    def forward(self, c: Tensor | None = None) -> DiagNormal:
+    def forward(self, c: Tensor | None = None) -> Independent:
         params = self.params if self.net is None or c is None else self.net(c)
         loc, log_scale = params.split(self.features, dim=-1)
         bound = self.max_log_scale
         log_scale = bound * torch.tanh(log_scale / bound)
-        return DiagNormal(loc, log_scale.exp())
+        # parameters are valid by construction: skip torch's argument checks (per call)
+        return Independent(Normal(loc, log_scale.exp(), validate_args=False), 1,
+                           validate_args=False)
 
 
 def _autoregressive(config: FlowConfig, features: int, context: int, order: Tensor

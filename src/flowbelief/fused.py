@@ -253,22 +253,23 @@ class FusedAffineTransform(Transform):
         return self.call_and_ladj(x)[1]
 
     def _first_pass(self) -> tuple[list[Tensor], list[Tensor]]:
-        """Every MADE's shifts and scales at input 0 (the first inverse pass), per context;
-        all blocks at once, since they depend on the context only."""
+        """The first inverse pass of every MADE, ``x = offset + z * inverse_scale``, at input
+        0, per context: all blocks at once, since they depend on the context only."""
         if self._first is None:
             h = self.hc                                                # [B, K, H]
             for weight, bias in self.packed.stacked:
                 h = torch.einsum("bki,koi->bko", torch.relu(h), weight) + bias
             shift, raw = h.chunk(2, dim=-1)
-            self._first = shift.unbind(-2), _soft_log_scale(raw).exp().unbind(-2)
+            inverse = torch.exp(-_soft_log_scale(raw))
+            self._first = (-shift * inverse).unbind(-2), inverse.unbind(-2)
         return self._first
 
     def _inverse(self, z: Tensor) -> Tensor:
         packed = self.packed
         z = z.to(packed.ladj.dtype)
-        shifts, scales = self._first_pass()
+        offsets, inverse_scales = self._first_pass()
         for k in reversed(range(len(packed.mix))):
-            x = (z - shifts[k]) / scales[k]
+            x = torch.addcmul(offsets[k], z, inverse_scales[k])
             for _ in range(packed.passes - 1):
                 shift, log_scale = self._made(k, x)
                 x = (z - shift) / log_scale.exp()
