@@ -11,6 +11,7 @@ The HDF5 layout written by ``save`` (format ``flowbelief-trajectories``, version
     /observations  (N, O)    float64   noisy observations
     /offsets       (M + 1,)  int64
     attrs: format, format_version, state_names, observation_names, metadata (JSON),
+           trajectory_names (JSON, optional: the source's id of each trajectory),
            sha256 of every array (detects corrupted files)
 
 The published layout (``position`` (2, N), ``time`` (N,); a trajectory starts wherever
@@ -71,6 +72,8 @@ class TrajectoryDataset:
             ``offsets[-1] = N``, non-decreasing.
         state_names, observation_names: column names.
         metadata: how the data was made (stored in files as JSON).
+        trajectory_names: ``(M,)`` optional name of each trajectory (e.g. the id it had in
+            an imported file); empty when the trajectories are just numbered.
     """
 
     times: np.ndarray
@@ -80,6 +83,7 @@ class TrajectoryDataset:
     state_names: Sequence[str] = ()
     observation_names: Sequence[str] = ()
     metadata: dict = field(default_factory=dict)
+    trajectory_names: Sequence[str] = ()
 
     def __post_init__(self) -> None:
         self.times = np.asarray(self.times, dtype=np.float64)
@@ -88,6 +92,7 @@ class TrajectoryDataset:
         self.offsets = np.asarray(self.offsets, dtype=np.int64)
         self.state_names = tuple(self.state_names)
         self.observation_names = tuple(self.observation_names)
+        self.trajectory_names = tuple(str(n) for n in self.trajectory_names)
         self.validate()
 
     def validate(self) -> None:
@@ -121,6 +126,14 @@ class TrajectoryDataset:
                 f"{len(self.observation_names)} observation names for "
                 f"{self.observations.shape[1]} observation columns"
             )
+        if len(self.trajectory_names) not in (0, o.shape[0] - 1):
+            raise DatasetError(f"{len(self.trajectory_names)} trajectory names for "
+                               f"{o.shape[0] - 1} trajectories")
+        names = list(self.state_names) + list(self.observation_names)
+        repeated = sorted({c for c in names if names.count(c) > 1})
+        if repeated:
+            raise DatasetError(f"column names must be unique across states and observations; "
+                               f"{repeated} appear more than once")
         step = np.diff(self.times)
         starts = np.zeros(n, dtype=bool)
         starts[o[:-1][o[:-1] < n]] = True
@@ -173,6 +186,40 @@ class TrajectoryDataset:
             )
         return [self.state_names.index(n) for n in names]
 
+    def columns(self, *names: str) -> np.ndarray:
+        """``(N, len(names))`` the named columns, each a state or an observation column."""
+        missing = [n for n in names
+                   if n not in self.state_names and n not in self.observation_names]
+        if missing:
+            raise DatasetError(
+                f"columns {missing} not in this dataset (states {list(self.state_names)}, "
+                f"observations {list(self.observation_names)})"
+            )
+        return np.stack([self.states[:, self.state_names.index(n)] if n in self.state_names
+                         else self.observations[:, self.observation_names.index(n)]
+                         for n in names], axis=1).reshape(self.num_points, len(names))
+
+    def default_target(self) -> tuple[str, ...]:
+        """What a task predicts unless told otherwise.
+
+        The maker's choice (``metadata["default_target"]``, set by ``flowbelief.importers``)
+        if recorded; else the position ``("x", "y")`` if the states have it (the vehicle
+        data); else every state column; else, for data without states, the observations
+        themselves (forecasting).
+        """
+        chosen = self.metadata.get("default_target")
+        if chosen:
+            return tuple(chosen)
+        if {"x", "y"} <= set(self.state_names):
+            return ("x", "y")
+        if self.states.shape[1]:
+            if not self.state_names:
+                raise DatasetError("the dataset's states have no names: name a target")
+            return tuple(self.state_names)
+        if not self.observation_names:
+            raise DatasetError("the dataset's observations have no names: name a target")
+        return tuple(self.observation_names)
+
     def subset(self, trajectories: np.ndarray | Sequence[int]) -> TrajectoryDataset:
         """The dataset restricted to the given trajectory indices (in the given order)."""
         idx = np.asarray(trajectories, dtype=np.int64)
@@ -190,6 +237,8 @@ class TrajectoryDataset:
             state_names=self.state_names,
             observation_names=self.observation_names,
             metadata=dict(self.metadata),
+            trajectory_names=(tuple(self.trajectory_names[i] for i in idx)
+                              if self.trajectory_names else ()),
         )
 
     def split(
@@ -258,6 +307,8 @@ def save(dataset: TrajectoryDataset, path: str | os.PathLike) -> Path:
         f.attrs["state_names"] = json.dumps(list(dataset.state_names))
         f.attrs["observation_names"] = json.dumps(list(dataset.observation_names))
         f.attrs["metadata"] = json.dumps(dataset.metadata)
+        if dataset.trajectory_names:
+            f.attrs["trajectory_names"] = json.dumps(list(dataset.trajectory_names))
         for name in ARRAYS:
             array = getattr(dataset, name)
             options = {}
@@ -321,6 +372,7 @@ def _read_own(path: Path, f: h5py.File) -> TrajectoryDataset:
             state_names=json.loads(f.attrs.get("state_names", "[]")),
             observation_names=json.loads(f.attrs.get("observation_names", "[]")),
             metadata=json.loads(f.attrs.get("metadata", "{}")),
+            trajectory_names=json.loads(f.attrs.get("trajectory_names", "[]")),
         )
     except DatasetError as error:
         raise DatasetError(f"{path}: {error}") from None

@@ -14,14 +14,24 @@ Tasks:
 - ``history`` (paper Table II): for kept points ``0..m-1`` of a trajectory and each
   ``j >= min_history``, context = ``(obs..., t)`` of kept points ``0..j-1`` (or the last
   ``window`` of them), target = the true position of kept point ``j``; its time is unknown
-  unless ``known_time`` is set, in which case ``query = t_j``.
+  unless ``known_time`` is set, in which case ``query = t_j``. With a ``horizon`` of ``h``
+  steps the target is point ``i + h`` for a context ending at point ``i``; with
+  ``horizon_seconds = s`` it is the point whose time is closest to ``t_i + s`` (within
+  ``horizon_tolerance``; contexts with no such point give no pair).
 - ``filter``: context = kept points ``0..j`` (``j + 1 >= min_history``), target = the true
   position at the last observation.
+
+The target is a list of column names (``target``): state columns, or for the history and
+temporal tasks observation columns too (the history task then forecasts the next
+observation, as for recorded data without true states). Left empty, it is the dataset's
+``default_target()``: the position ``("x", "y")`` of the vehicle data, the imported states,
+or the observations themselves when there are no states.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -45,16 +55,27 @@ class TaskConfig:
             5 reproduces the published transformer's view).
         known_time: history task only: give the target's time as ``query``.
         min_history: the smallest context length (published: 5).
-        target: state columns to predict.
+        target: columns to predict (state columns; observation columns to forecast them);
+            empty: the dataset's ``default_target()`` (``("x", "y")`` for the vehicle data).
         min_time: temporal task only: leave out time stamps below this (seconds).
+        horizon: history task: predict the point this many kept points after the last
+            context point (1: the next one, as published).
+        horizon_seconds: history task: instead, predict the point this long after the last
+            context point (in the data's time unit, seconds for the vehicle data).
+        horizon_tolerance: with ``horizon_seconds``: the largest accepted difference between
+            a point's time and ``t_last + horizon_seconds`` (``None``: 0.1 % of the
+            horizon, i.e. regular sampling; set it for irregularly sampled data).
     """
 
     kind: str = "history"
     window: int | None = None
     known_time: bool = False
     min_history: int = 5
-    target: tuple[str, ...] = ("x", "y")
+    target: tuple[str, ...] = ()
     min_time: float = 0.25
+    horizon: int = 1
+    horizon_seconds: float | None = None
+    horizon_tolerance: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -66,13 +87,68 @@ class TaskConfig:
         if self.known_time and self.kind != "history":
             raise ValueError("known_time applies to the history task only")
         object.__setattr__(self, "target", tuple(self.target))
-        if not self.target:
-            raise ValueError("target needs at least one state column")
+        if len(set(self.target)) != len(self.target):
+            raise ValueError(f"target names a column twice: {list(self.target)}")
+        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or \
+                self.horizon < 1:
+            raise ValueError(f"horizon must be a positive number of steps, got {self.horizon!r}")
+        if self.horizon_seconds is not None:
+            if not (math.isfinite(self.horizon_seconds) and self.horizon_seconds > 0):
+                raise ValueError(f"horizon_seconds must be positive and finite, got "
+                                 f"{self.horizon_seconds!r}")
+            if self.horizon != 1:
+                raise ValueError("give the horizon in steps (horizon) or in seconds "
+                                 "(horizon_seconds), not both")
+        if self.horizon_tolerance is not None:
+            if self.horizon_seconds is None:
+                raise ValueError("horizon_tolerance applies with horizon_seconds only")
+            if not (math.isfinite(self.horizon_tolerance) and
+                    0 <= self.horizon_tolerance < self.horizon_seconds):
+                raise ValueError(f"horizon_tolerance must lie in [0, horizon_seconds = "
+                                 f"{self.horizon_seconds}), got {self.horizon_tolerance!r}")
+        if self.kind != "history" and (self.horizon != 1 or self.horizon_seconds is not None):
+            raise ValueError(f"a horizon applies to the history task only (the {self.kind} "
+                             "task's target time is fixed)")
 
     @property
     def sequence(self) -> bool:
         """Whether the context is an observation sequence (history, filter)."""
         return self.kind != "temporal"
+
+    @property
+    def min_points(self) -> int:
+        """The fewest points a trajectory needs to give a pair."""
+        if self.kind == "temporal":
+            return 1
+        if self.kind == "filter":
+            return self.min_history
+        return self.min_history + (self.horizon if self.horizon_seconds is None else 1)
+
+    @property
+    def tolerance(self) -> float:
+        """The accepted time difference of a ``horizon_seconds`` target (0 otherwise)."""
+        if self.horizon_seconds is None:
+            return 0.0
+        if self.horizon_tolerance is None:
+            return 1e-3 * self.horizon_seconds
+        return self.horizon_tolerance
+
+    def resolved(self, dataset: TrajectoryDataset) -> TaskConfig:
+        """This task with its target named for ``dataset`` (the default filled in, checked).
+
+        Raises:
+            DatasetError: the target names a column the dataset lacks, or (filter task) an
+                observation column, which is part of the context.
+        """
+        target = self.target or dataset.default_target()
+        dataset.columns(*target)  # raises naming the missing columns
+        observed = [n for n in target if n in dataset.observation_names]
+        if observed and self.kind == "filter":
+            raise DatasetError(
+                f"the filter task predicts the state at the last observation; {observed} are "
+                "observation columns, already in its context (forecast them with the history "
+                "task, or import true states with --state-cols)")
+        return dataclasses.replace(self, target=tuple(target))
 
     def to_dict(self) -> dict:
         values = dataclasses.asdict(self)
@@ -141,6 +217,8 @@ class TaskData:
         query: ``(P, Q)`` or None.
         trajectory: ``(P,)`` trajectory index of each pair; ``target_time``: ``(P,)``.
         feature_names, observation_dim.
+        skipped: how many trajectories of the dataset gave no pair (too short for the
+            task, or no point at the horizon).
     """
 
     config: TaskConfig
@@ -154,6 +232,7 @@ class TaskData:
     target_index: np.ndarray
     feature_names: tuple[str, ...]
     observation_dim: int
+    skipped: int = 0
 
     def __len__(self) -> int:
         return int(self.targets.shape[0])
@@ -195,27 +274,40 @@ class TaskData:
             query=None if self.query is None else self.query[index],
             trajectory=self.trajectory[picked], target_time=self.target_time[picked],
             target_index=self.target_index[picked], feature_names=self.feature_names,
-            observation_dim=self.observation_dim)
+            observation_dim=self.observation_dim, skipped=self.skipped)
 
     def iterate(self, batch_size: int) -> list[torch.Tensor]:
         """Consecutive index chunks covering every pair once (for evaluation)."""
         return list(torch.arange(len(self)).split(batch_size))
 
     def fit_standardizer(self, dataset: TrajectoryDataset) -> Standardizer:
-        """The published standardization, fitted on this (training) data."""
+        """The published standardization, fitted on this (training) data.
+
+        Sequence tasks: observations by their mean and std; a target column that is an
+        observation, or is observed directly (state ``x`` observed as ``obs_x``), shares the
+        observation's scaling, the others get their own. The time feature (and the
+        ``known_time`` query) is left as it is for simulated data, as published, and
+        standardized by the training times' mean and std for imported data
+        (``metadata["layout"] == "imported"``), whose clock may read anything.
+        """
         f = self.feature_dim
         context_loc, context_scale = np.zeros(f), np.ones(f)
         q = self.query_dim
+        query_loc, query_scale = np.zeros(q), np.ones(q)
         if self.config.sequence:
             obs = dataset.observations
             loc, scale = obs.mean(axis=0), obs.std(axis=0)
             context_loc[: self.observation_dim] = loc
             context_scale[: self.observation_dim] = scale
+            if dataset.metadata.get("layout") == "imported":
+                times = dataset.times
+                context_loc[-1], context_scale[-1] = times.mean(), times.std()
+                query_loc[:], query_scale[:] = times.mean(), times.std()
             names = dataset.observation_names
             target_loc, target_scale = [], []
             for i, column in enumerate(self.config.target):
                 # a state column observed directly shares the observation's scaling
-                match = f"obs_{column}"
+                match = column if column in names else f"obs_{column}"
                 k = names.index(match) if match in names else None
                 values = self.targets[:, i].double().numpy()
                 target_loc.append(loc[k] if k is not None else values.mean())
@@ -228,32 +320,72 @@ class TaskData:
             context_loc[0], context_scale[0] = self.target_time.mean(), self.target_time.std()
         target_scale = np.where(target_scale > 0, target_scale, 1.0)
         context_scale = np.where(context_scale > 0, context_scale, 1.0)
+        query_scale = np.where(query_scale > 0, query_scale, 1.0)
         return Standardizer(target_loc, target_scale, context_loc, context_scale,
-                            np.zeros(q), np.ones(q))
+                            query_loc, query_scale)
+
+
+def _horizon_pairs(dataset: TrajectoryDataset, config: TaskConfig
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trajectory, context end (exclusive) and target index, all within trajectories.
+
+    Every point ``i`` with ``i + 1 >= min_history`` ends a context; its target is ``i +
+    horizon`` (steps) or the point closest in time to ``t_i + horizon_seconds`` within the
+    tolerance (vectorized: trajectories are laid end to end on one increasing clock).
+    """
+    lengths, offsets = dataset.lengths, dataset.offsets
+    first_end = config.min_history
+    if config.kind == "history" and config.horizon_seconds is not None:
+        ahead, tol = config.horizon_seconds, config.tolerance
+        traj_of_row = dataset.trajectory_ids
+        local = np.arange(dataset.num_points) - offsets[traj_of_row]
+        start = dataset.times[offsets[:-1][lengths > 0]]
+        first = np.zeros(len(dataset))
+        first[lengths > 0] = start
+        relative = dataset.times - first[traj_of_row]
+        width = (relative.max() if relative.size else 0.0) + ahead + tol + 1.0
+        clock = relative + traj_of_row * width
+        goal = clock + ahead
+        after = np.searchsorted(clock, goal, side="left")  # first point at or after the goal
+        best = np.full(dataset.num_points, -1)
+        best_gap = np.full(dataset.num_points, np.inf)
+        for candidate in (after - 1, after):
+            ok = (candidate >= 0) & (candidate < dataset.num_points)
+            gap = np.full(dataset.num_points, np.inf)
+            gap[ok] = np.abs(clock[candidate[ok]] - goal[ok])
+            better = ok & (gap <= tol * (1 + 1e-9) + 1e-12 * width) & (gap < best_gap)
+            best[better], best_gap[better] = candidate[better], gap[better]
+        rows = np.nonzero((best >= 0) & (local + 1 >= first_end))[0]
+        traj = traj_of_row[rows]
+        return traj, local[rows] + 1, best[rows] - offsets[traj]
+    lead = config.horizon if config.kind == "history" else 0
+    counts = np.maximum(lengths - (first_end - 1 + lead), 0)
+    traj = np.repeat(np.arange(len(dataset)), counts)
+    rank = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    end = first_end + rank  # context = points [begin, end) of the trajectory
+    return traj, end, end - 1 + lead
 
 
 def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
     """All (context, target) pairs of ``config`` on ``dataset``, built with vectorized indexing.
 
+    The task is first ``resolved`` for the dataset (an empty target becomes the dataset's
+    default); ``TaskData.config`` is the resolved task.
+
     Raises:
         DatasetError: the dataset lacks the target columns or yields no pair.
     """
-    target_cols = dataset.state_index(*config.target)
-    lengths = dataset.lengths
+    config = config.resolved(dataset)
     offsets = dataset.offsets
     if config.kind == "temporal":
         rows = np.nonzero(dataset.times >= config.min_time)[0]
         features = dataset.times[:, None]
         starts, ctx_len, target_rows = rows, np.ones_like(rows), rows
+        traj = dataset.trajectory_ids[rows]
         names: tuple[str, ...] = ("t",)
     else:
-        first_j = config.min_history if config.kind == "history" else config.min_history - 1
-        counts = np.maximum(lengths - first_j, 0)
-        traj = np.repeat(np.arange(len(dataset)), counts)
-        rank = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-        j = first_j + rank  # index within the trajectory of the target point
+        traj, end, j = _horizon_pairs(dataset, config)
         target_rows = offsets[traj] + j
-        end = j if config.kind == "history" else j + 1  # context = points [begin, end)
         begin = end - config.window if config.window is not None else np.zeros_like(end)
         begin = np.maximum(begin, 0)
         starts = offsets[traj] + begin
@@ -263,17 +395,20 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
     if len(target_rows) == 0:
         raise DatasetError(
             f"the {config.kind} task yields no (context, target) pair on this dataset "
-            f"({dataset.summary()}); trajectories need at least {config.min_history + 1} points"
+            f"({dataset.summary()}); trajectories need at least {config.min_points} points"
+            + (f" and a point {config.horizon_seconds} after a context's last one"
+               if config.horizon_seconds is not None else "")
         )
     query = None
     if config.known_time:
         query = torch.as_tensor(dataset.times[target_rows, None], dtype=torch.float32)
+    skipped = int(np.count_nonzero(np.bincount(traj, minlength=len(dataset)) == 0))
     return TaskData(
         config=config,
         features=torch.as_tensor(features, dtype=torch.float32).contiguous(),
         starts=torch.as_tensor(starts, dtype=torch.long),
         lengths=torch.as_tensor(ctx_len, dtype=torch.long),
-        targets=torch.as_tensor(dataset.states[target_rows][:, target_cols],
+        targets=torch.as_tensor(dataset.columns(*config.target)[target_rows],
                                 dtype=torch.float32).contiguous(),
         query=query,
         trajectory=dataset.trajectory_ids[target_rows],
@@ -281,6 +416,7 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
         target_index=np.asarray(target_rows),
         feature_names=names,
         observation_dim=0 if config.kind == "temporal" else dataset.observations.shape[1],
+        skipped=skipped,
     )
 
 
@@ -290,27 +426,33 @@ def slow_pairs(dataset: TrajectoryDataset, config: TaskConfig) -> list[tuple]:
     Returns:
         A list of ``(context (L, F), target (D,), query or None)`` in ``build_task``'s order.
     """
-    cols = dataset.state_index(*config.target)
+    config = config.resolved(dataset)
+    values = dataset.columns(*config.target)
     out = []
     for m in range(len(dataset)):
         traj = dataset[m]
+        target = values[dataset.offsets[m]:dataset.offsets[m + 1]]
         if config.kind == "temporal":
             for i, t in enumerate(traj.times):
                 if t >= config.min_time:
-                    out.append((np.array([[t]]), traj.states[i, cols], None))
+                    out.append((np.array([[t]]), target[i], None))
             continue
-        for j in range(len(traj.times)):
-            if config.kind == "history":
-                if j < config.min_history:
-                    continue
-                hist = slice(0, j)
+        for i in range(config.min_history - 1, len(traj.times)):  # the last context point
+            if config.kind == "filter":
+                j = i
+            elif config.horizon_seconds is None:
+                j = i + config.horizon
             else:
-                if j + 1 < config.min_history:
+                gaps = np.abs(traj.times - traj.times[i] - config.horizon_seconds)
+                gaps[: i + 1] = np.inf
+                j = int(np.argmin(gaps)) if len(gaps) else -1
+                if gaps[j] > config.tolerance * (1 + 1e-6):
                     continue
-                hist = slice(0, j + 1)
-            ctx = np.concatenate([traj.observations[hist], traj.times[hist, None]], axis=1)
+            if j >= len(traj.times):
+                continue
+            ctx = np.concatenate([traj.observations[: i + 1], traj.times[: i + 1, None]], axis=1)
             if config.window is not None:
                 ctx = ctx[-config.window:]
             query = np.array([traj.times[j]]) if config.known_time else None
-            out.append((ctx, traj.states[j, cols], query))
+            out.append((ctx, target[j], query))
     return out

@@ -587,7 +587,7 @@ class ParticleFilterBaseline(ModelBasedBaseline):
             raise ValueError(f"vehicle must be a VehicleConfig, got {type(vehicle).__name__}")
         if not isinstance(task, TaskConfig):
             raise ValueError(f"task must be a TaskConfig, got {type(task).__name__}")
-        if tuple(task.target) != ("x", "y"):
+        if tuple(task.target) not in ((), ("x", "y")):  # () is the default, the position
             raise ValueError(f"the particle filter predicts the position ('x', 'y'), got "
                              f"target {task.target}")
         _check_int("particles", particles, 2)

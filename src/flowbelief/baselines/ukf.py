@@ -505,7 +505,7 @@ class UKFBaseline(ModelBasedBaseline):
             raise ValueError(f"vehicle must be a VehicleConfig, got {type(vehicle).__name__}")
         if not isinstance(task, TaskConfig):
             raise ValueError(f"task must be a TaskConfig, got {type(task).__name__}")
-        if tuple(task.target) != ("x", "y"):
+        if tuple(task.target) not in ((), ("x", "y")):  # () is the default, the position
             raise ValueError(f"the UKF predicts the position ('x', 'y'), got target "
                              f"{task.target}")
         check_number("alpha", alpha, low=0.0, high=1.0, low_open=True)

@@ -1,0 +1,556 @@
+"""Bring your own trajectories: CSV and Parquet tables in, a ``TrajectoryDataset`` out.
+
+The table has one row per observation and columns for the trajectory id, the time, the
+observation features and, optionally, the true state::
+
+    id,time,x,y,true_x,true_y
+    a,0.0,0.11,-0.02,0.10,0.00
+    a,0.1,0.93,0.05,1.00,0.01
+    b,0.0,...
+
+``ImportConfig`` maps the columns (``id_col``, ``time_col``, ``obs_cols``, ``state_cols``).
+The rows of a trajectory need not be contiguous, but their times must increase in file
+order (``sort=True`` sorts them); any number of observation and state columns, regular or
+irregular sampling and trajectories of different lengths are fine. Without state columns
+the dataset has no states and its default target is the observations themselves (the
+history task then forecasts the next observation); with them, the states.
+
+Everything that cannot be used is refused with a ``TrajectoryImportError`` naming the file,
+the line (CSV) or row (Parquet), the trajectory and the column: a missing file, an empty
+file, unknown or doubly mapped columns, non-numeric, missing (empty, null, NaN) or infinite
+values, and times that repeat or go backwards within a trajectory. Trajectories shorter
+than ``min_length`` points are skipped, never silently: a ``TrajectoryImportWarning`` says
+how many and which, and the dataset's metadata records them.
+
+Times are numbers in any unit (seconds for the horizon options' wording); Parquet
+timestamps, durations and dates, and ISO 8601 date-times in a CSV, become seconds (since
+1970 for date-times). The models compute in float32: clock times such as seconds since
+1970 lose their sub-second steps there, which the import warns about
+(``relative_time=True`` starts each trajectory at 0).
+
+Example:
+    >>> import tempfile, pathlib
+    >>> path = pathlib.Path(tempfile.mkdtemp()) / "tracks.csv"
+    >>> _ = path.write_text("id,t,x\\na,0,0.0\\na,1,1.1\\na,2,1.9\\nb,0,5.0\\nb,2,4.0\\n")
+    >>> data = read_trajectories(path, ImportConfig(time_col="t", obs_cols=("x",)))
+    >>> len(data), data.lengths.tolist(), data.default_target()
+    (2, [3, 2], ('x',))
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import gzip
+import io
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flowbelief.datasets import DatasetError, TrajectoryDataset
+from flowbelief.schema import from_dict
+
+__all__ = [
+    "FORMATS",
+    "ImportConfig",
+    "Table",
+    "TrajectoryImportError",
+    "TrajectoryImportWarning",
+    "describe",
+    "read_table",
+    "read_trajectories",
+]
+
+FORMATS = ("csv", "parquet")
+SUFFIXES = {".csv": "csv", ".tsv": "csv", ".txt": "csv", ".parquet": "parquet",
+            ".pq": "parquet"}
+LISTED = 20  # skipped trajectory ids named in a warning (all are kept in the metadata)
+
+
+class TrajectoryImportError(DatasetError):
+    """A table that cannot be imported, naming the file, row, trajectory and column."""
+
+
+class TrajectoryImportWarning(UserWarning):
+    """Something the import did that the user should know (skipped trajectories, precision)."""
+
+
+@dataclass(frozen=True)
+class ImportConfig:
+    """How a table's columns map onto trajectories.
+
+    Args:
+        obs_cols: the observation columns (at least one), in this order.
+        state_cols: the true-state columns, if known (none: forecast the observations).
+        id_col: the trajectory id column (any values: text or numbers); ``None``: the whole
+            table is one trajectory.
+        time_col: the time column (numbers, increasing within each trajectory).
+        format: ``csv`` or ``parquet``; ``None``: from the file's extension (``.csv``,
+            ``.tsv``, ``.txt``, optionally ``.gz``; ``.parquet``, ``.pq``).
+        delimiter: CSV field separator; ``None``: tab for ``.tsv``, else a comma.
+        min_length: trajectories with fewer points are skipped (and reported).
+        sort: sort each trajectory's rows by time instead of refusing unsorted ones.
+        relative_time: subtract each trajectory's first time (every trajectory starts at 0).
+    """
+
+    obs_cols: tuple[str, ...] = ()
+    state_cols: tuple[str, ...] = ()
+    id_col: str | None = "id"
+    time_col: str = "time"
+    format: str | None = None
+    delimiter: str | None = None
+    min_length: int = 2
+    sort: bool = False
+    relative_time: bool = False
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "obs_cols", tuple(self.obs_cols))
+        object.__setattr__(self, "state_cols", tuple(self.state_cols))
+        if not self.obs_cols:
+            raise ValueError("name at least one observation column (obs_cols, --obs-cols)")
+        roles = self.roles()
+        for name, role in roles:
+            if not isinstance(name, str) or not name:
+                raise ValueError(f"{role}: column names must be non-empty text, got {name!r}")
+        seen: dict[str, str] = {}
+        for name, role in roles:
+            if name in seen:
+                where = "twice in " + role if seen[name] == role else \
+                    f"as {seen[name]} and as {role}"
+                raise ValueError(f"column {name!r} is mapped {where}; each column can play "
+                                 "one part only")
+            seen[name] = role
+        if self.format is not None and self.format not in FORMATS:
+            raise ValueError(f"format must be one of {FORMATS}, got {self.format!r}")
+        if self.delimiter is not None and len(self.delimiter) != 1:
+            raise ValueError(f"delimiter must be one character, got {self.delimiter!r}")
+        if isinstance(self.min_length, bool) or not isinstance(self.min_length, int) or \
+                self.min_length < 1:
+            raise ValueError(f"min_length must be a positive integer, got {self.min_length!r}")
+
+    def roles(self) -> list[tuple[str, str]]:
+        """``[(column, role), ...]`` for every mapped column, roles named as the CLI options."""
+        out = [] if self.id_col is None else [(self.id_col, "--id-col")]
+        out.append((self.time_col, "--time-col"))
+        out += [(c, "--obs-cols") for c in self.obs_cols]
+        out += [(c, "--state-cols") for c in self.state_cols]
+        return out
+
+    def to_dict(self) -> dict:
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self).items() if v is not None}
+
+    @classmethod
+    def from_dict(cls, values: dict) -> ImportConfig:
+        return from_dict(cls, values, "import options")
+
+
+# --- tables ---------------------------------------------------------------------------------
+@dataclass
+class Table:
+    """Raw columns of a file, before any conversion.
+
+    Attributes:
+        path: the file.
+        format: ``csv`` or ``parquet``.
+        names: every column of the file, in order.
+        columns: the requested columns: ``(R,)`` text (CSV) or pyarrow arrays (Parquet).
+        rows: ``R``, the number of data rows.
+        lines: ``(R,)`` the file line of each CSV row (the header is line 1); None for
+            Parquet, whose rows are numbered from 1.
+    """
+
+    path: Path
+    format: str
+    names: list[str]
+    columns: dict
+    rows: int
+    lines: np.ndarray | None = None
+
+    def where(self, row: int) -> str:
+        """``"FILE, line L"`` (CSV) or ``"FILE, row R"`` (Parquet) for data row ``row``."""
+        if self.lines is not None:
+            return f"{self.path}, line {int(self.lines[row])}"
+        return f"{self.path}, row {row + 1}"
+
+
+def _format_of(path: Path, format: str | None) -> str:  # noqa: A002 - the option's name
+    if format is not None:
+        return format
+    suffixes = [s.lower() for s in path.suffixes]
+    if suffixes and suffixes[-1] == ".gz":
+        suffixes = suffixes[:-1]
+    kind = SUFFIXES.get(suffixes[-1]) if suffixes else None
+    if kind is None:
+        raise TrajectoryImportError(f"{path}: cannot tell the format from the extension; "
+                                    f"pass --format (one of {', '.join(FORMATS)})")
+    return kind
+
+
+def read_table(path: str | Path, columns: list[str], format: str | None = None,  # noqa: A002
+               delimiter: str | None = None, roles: dict[str, str] | None = None) -> Table:
+    """Read the named columns of a CSV or Parquet file, unconverted.
+
+    Args:
+        path: the file.
+        columns: the columns to read (all must exist).
+        format: ``csv``, ``parquet`` or ``None`` (from the extension).
+        delimiter: CSV field separator (``None``: tab for ``.tsv``, else comma).
+        roles: ``{column: option}`` to name in errors about missing columns.
+
+    Raises:
+        TrajectoryImportError: a missing, empty or unreadable file, or missing columns (the
+            message lists the file's columns).
+    """
+    path = Path(path)
+    if not path.exists():
+        raise TrajectoryImportError(f"{path}: no such file")
+    if path.is_dir():
+        raise TrajectoryImportError(f"{path}: is a directory, not a table")
+    kind = _format_of(path, format)
+    if kind == "parquet":
+        table = _read_parquet(path, columns, roles or {})
+    else:
+        table = _read_csv(path, columns, delimiter, roles or {})
+    if table.rows == 0:
+        raise TrajectoryImportError(f"{path}: no data rows (only a header); expected one row "
+                                    "per observation")
+    return table
+
+
+def _check_columns(path: Path, names: list[str], wanted: list[str], roles: dict[str, str]
+                   ) -> None:
+    missing = [c for c in wanted if c not in names]
+    if missing:
+        what = ", ".join(f"{c!r}" + (f" ({roles[c]})" if c in roles else "") for c in missing)
+        raise TrajectoryImportError(
+            f"{path}: no column {what}; the file has columns: "
+            + ", ".join(repr(n) for n in names))
+    doubled = sorted({c for c in wanted if names.count(c) > 1})
+    if doubled:
+        raise TrajectoryImportError(f"{path}: the header names column(s) {doubled} more than "
+                                    "once; which one is meant is ambiguous")
+
+
+def _read_csv(path: Path, columns: list[str], delimiter: str | None, roles: dict[str, str]
+              ) -> Table:
+    if delimiter is None:
+        delimiter = "\t" if ".tsv" in [s.lower() for s in path.suffixes] else ","
+    opener: Callable = gzip.open if path.suffix.lower() == ".gz" else open
+    try:
+        with opener(path, "rt", encoding="utf-8-sig", newline="") as handle:
+            reader = csv.reader(handle, delimiter=delimiter)
+            header = None
+            for header in reader:
+                if any(cell.strip() for cell in header):
+                    break
+            else:
+                header = None
+            if header is None:
+                raise TrajectoryImportError(f"{path}: the file is empty; expected a header "
+                                            "row naming the columns, then one row per "
+                                            "observation")
+            names = [h.strip() for h in header]
+            _check_columns(path, names, columns, roles)
+            index = [names.index(c) for c in columns]
+            values: list[list[str]] = [[] for _ in columns]
+            lines = []
+            for row in reader:
+                if not row or not any(cell.strip() for cell in row):
+                    continue  # blank line
+                if len(row) != len(names):
+                    raise TrajectoryImportError(
+                        f"{path}, line {reader.line_num}: {len(row)} fields, the header has "
+                        f"{len(names)} (a stray or missing {delimiter!r}?)")
+                for store, i in zip(values, index, strict=True):
+                    store.append(row[i])
+                lines.append(reader.line_num)
+    except (UnicodeDecodeError, gzip.BadGzipFile, EOFError) as error:
+        raise TrajectoryImportError(f"{path}: not a readable text table ({error})") from None
+    except csv.Error as error:
+        raise TrajectoryImportError(f"{path}: malformed CSV ({error})") from None
+    return Table(path, "csv", names, dict(zip(columns, values, strict=True)), len(lines),
+                 np.asarray(lines, dtype=np.int64))
+
+
+def _read_parquet(path: Path, columns: list[str], roles: dict[str, str]) -> Table:
+    try:
+        import pyarrow.parquet as pq
+        from pyarrow import ArrowException
+    except ImportError:  # pragma: no cover - pyarrow is a dependency
+        raise TrajectoryImportError("reading Parquet needs pyarrow: pip install pyarrow"
+                                    ) from None
+    try:
+        names = list(pq.read_schema(path).names)
+    except (ArrowException, OSError) as error:
+        raise TrajectoryImportError(f"{path}: not a readable Parquet file ({error})") from None
+    _check_columns(path, names, columns, roles)
+    try:
+        table = pq.read_table(path, columns=columns)
+    except (ArrowException, OSError) as error:
+        raise TrajectoryImportError(f"{path}: cannot be read ({error})") from None
+    return Table(path, "parquet", names, {c: table.column(c) for c in columns}, table.num_rows)
+
+
+# --- values -------------------------------------------------------------------------------
+def _labels(table: Table, column: str) -> np.ndarray:
+    """``(R,)`` trajectory ids as text; a missing id is an error."""
+    raw = table.columns[column]
+    if table.format == "parquet":
+        raw = ["" if v is None else str(v) for v in raw.to_pylist()]
+    labels = np.asarray([v.strip() for v in raw], dtype=object)
+    empty = np.nonzero(labels == "")[0]
+    if empty.size:
+        raise TrajectoryImportError(f"{table.where(int(empty[0]))}, column {column!r}: the "
+                                    "trajectory id is missing")
+    return labels
+
+
+def _numbers(table: Table, column: str, labels: np.ndarray | None, is_time: bool = False
+             ) -> tuple[np.ndarray, str]:
+    """``(R,)`` float64 values of ``column`` and how they were read (for the report).
+
+    Raises:
+        TrajectoryImportError: a value is not a number, missing or infinite (naming the first
+            such row, its trajectory and the column).
+    """
+    raw = table.columns[column]
+
+    def where(row: int) -> str:
+        trajectory = "" if labels is None else f" (trajectory {labels[row]!r})"
+        return f"{table.where(row)}{trajectory}, column {column!r}"
+
+    how = "numbers"
+    if table.format == "parquet":
+        values, text, how = _arrow_numbers(raw, column, table, is_time)
+    else:
+        text = raw
+        values = None
+    if values is None:
+        try:
+            values = np.asarray(text, dtype=np.float64)
+        except ValueError:
+            values = None
+            if is_time:
+                values = _datetimes(text)
+                how = "ISO 8601 date-times, as seconds since 1970-01-01"
+            if values is None:
+                for row, cell in enumerate(text):
+                    try:
+                        float(cell)
+                    except ValueError:
+                        if not cell.strip():
+                            raise TrajectoryImportError(f"{where(row)}: missing value (empty)"
+                                                        ) from None
+                        raise TrajectoryImportError(
+                            f"{where(row)}: {cell.strip()!r} is not a number") from None
+    bad = np.nonzero(~np.isfinite(values))[0]
+    if bad.size:
+        row = int(bad[0])
+        kind = "missing value (NaN)" if np.isnan(values[row]) else "infinite value"
+        raise TrajectoryImportError(f"{where(row)}: {kind}")
+    return values, how
+
+
+def _datetimes(text: list[str]) -> np.ndarray | None:
+    """Seconds since 1970 of ISO 8601 date-times, or None if any cell is not one."""
+    try:
+        stamps = np.asarray([cell.strip() for cell in text], dtype="datetime64[ns]")
+    except ValueError:
+        return None
+    if np.isnat(stamps).any():
+        return None
+    return stamps.astype(np.int64) / 1e9
+
+
+def _arrow_numbers(raw: object, column: str, table: Table, is_time: bool
+                   ) -> tuple[np.ndarray | None, list[str] | None, str]:
+    """Parquet values as float64; text columns go on to the CSV path as strings."""
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    kind = raw.type
+    nulls = raw.null_count
+    if nulls:
+        row = int(np.nonzero(raw.is_null().to_numpy(zero_copy_only=False))[0][0])
+        raise TrajectoryImportError(f"{table.where(row)}, column {column!r}: missing value "
+                                    "(null)")
+    if pa.types.is_string(kind) or pa.types.is_large_string(kind):
+        return None, raw.to_pylist(), "numbers"
+    if pa.types.is_timestamp(kind) or pa.types.is_duration(kind) or pa.types.is_date(kind):
+        if not is_time:
+            raise TrajectoryImportError(f"{table.path}: column {column!r} holds {kind}; "
+                                        "only the time column may hold times")
+        if pa.types.is_date(kind):
+            days = pc.cast(raw, pa.date32()).cast(pa.int32()).to_numpy(zero_copy_only=False)
+            return days.astype(np.float64) * 86400.0, None, "dates, as seconds since 1970"
+        per_second = {"s": 1.0, "ms": 1e3, "us": 1e6, "ns": 1e9}[kind.unit]
+        ticks = raw.cast(pa.int64()).to_numpy(zero_copy_only=False).astype(np.float64)
+        what = "timestamps, as seconds since 1970" if pa.types.is_timestamp(kind) else \
+            "durations, in seconds"
+        return ticks / per_second, None, what
+    if pa.types.is_integer(kind) or pa.types.is_floating(kind) or pa.types.is_decimal(kind):
+        return raw.cast(pa.float64()).to_numpy(zero_copy_only=False), None, "numbers"
+    raise TrajectoryImportError(f"{table.path}: column {column!r} holds {kind}, not numbers")
+
+
+# --- trajectories -------------------------------------------------------------------------
+def read_trajectories(path: str | Path, config: ImportConfig) -> TrajectoryDataset:
+    """Read a CSV or Parquet table of observations into a ``TrajectoryDataset``.
+
+    Trajectories come in the order of their first row; each one's rows in file order (or
+    sorted by time with ``config.sort``). The dataset's metadata records the source, the
+    options, what was skipped and the sampling (see ``describe``); its
+    ``trajectory_names`` are the ids.
+
+    Raises:
+        TrajectoryImportError: see the module docstring; nothing is returned then.
+
+    Warns:
+        TrajectoryImportWarning: trajectories shorter than ``config.min_length`` were
+            skipped; or the times are too coarse for float32.
+    """
+    path = Path(path)
+    roles = dict(config.roles())
+    table = read_table(path, [c for c, _ in config.roles()], config.format, config.delimiter,
+                       roles)
+    labels = (_labels(table, config.id_col) if config.id_col is not None
+              else np.full(table.rows, "1", dtype=object))
+    times, time_how = _numbers(table, config.time_col, labels, is_time=True)
+    observations = np.stack([_numbers(table, c, labels)[0] for c in config.obs_cols], axis=1)
+    states = (np.stack([_numbers(table, c, labels)[0] for c in config.state_cols], axis=1)
+              if config.state_cols else np.zeros((table.rows, 0)))
+
+    names, first, group = np.unique(labels, return_index=True, return_inverse=True)
+    rank = np.empty(len(names), dtype=np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(len(names))  # order of first row
+    group = rank[group.reshape(-1)]
+    names = names[np.argsort(first, kind="stable")]
+    rows = np.arange(table.rows)
+    order = np.lexsort((rows, times, group) if config.sort else (rows, group))
+    _check_times(table, config, labels, times, group, order)
+
+    lengths = np.bincount(group, minlength=len(names))
+    short = lengths < config.min_length
+    keep_rows = order[~short[group[order]]]
+    if not keep_rows.size:
+        raise TrajectoryImportError(
+            f"{path}: no trajectory has at least {config.min_length} points (min_length); "
+            f"the longest has {int(lengths.max())}")
+    kept = np.nonzero(~short)[0]
+    skipped = [str(n) for n in names[short]]
+    if skipped:
+        listed = ", ".join(repr(n) for n in skipped[:LISTED])
+        more = f" and {len(skipped) - LISTED} more" if len(skipped) > LISTED else ""
+        warnings.warn(f"{path}: skipped {len(skipped)} of {len(names)} trajectories with "
+                      f"fewer than {config.min_length} points (min_length): {listed}{more}",
+                      TrajectoryImportWarning, stacklevel=2)
+    offsets = np.concatenate([[0], np.cumsum(lengths[kept])])
+    times = times[keep_rows]
+    if config.relative_time:
+        times = times - np.repeat(times[offsets[:-1]], lengths[kept])
+    sampling = _sampling(times, offsets)
+    precision = float(np.spacing(np.float32(np.abs(times).max())))
+    if sampling["min_step"] > 0 and precision > 0.01 * sampling["min_step"]:
+        warnings.warn(
+            f"{path}: times reach {np.abs(times).max():.6g}, where float32 (the models' "
+            f"precision) only resolves steps of {precision:.3g}, coarser than the smallest "
+            f"step {sampling['min_step']:.3g}"
+            + ("" if config.relative_time else "; import with relative_time (--relative-time) "
+               "to start every trajectory at 0"), TrajectoryImportWarning, stacklevel=2)
+    metadata = {
+        "layout": "imported",
+        "source": str(path),
+        "format": table.format,
+        "import": config.to_dict(),
+        "time_name": config.time_col,
+        "time_values": time_how,
+        "rows": int(table.rows),
+        "trajectories_read": int(len(names)),
+        "skipped_short": {"count": len(skipped), "min_length": config.min_length,
+                          "ids": skipped},
+        "sampling": sampling,
+        "default_target": list(config.state_cols or config.obs_cols),
+    }
+    try:
+        return TrajectoryDataset(
+            times=times, states=states[keep_rows], observations=observations[keep_rows],
+            offsets=offsets, state_names=config.state_cols,
+            observation_names=config.obs_cols, metadata=metadata,
+            trajectory_names=[str(n) for n in names[kept]])
+    except DatasetError as error:  # pragma: no cover - the checks above come first
+        raise TrajectoryImportError(f"{path}: {error}") from None
+
+
+def _check_times(table: Table, config: ImportConfig, labels: np.ndarray, times: np.ndarray,
+                 group: np.ndarray, order: np.ndarray) -> None:
+    """Refuse repeated times within a trajectory, and (unless sorting) times going back."""
+    same = group[order][1:] == group[order][:-1]
+    step = np.diff(times[order])
+    for bad, problem in ((same & (step < 0), "back"), (same & (step == 0), "repeat")):
+        if not bad.any():
+            continue
+        k = int(np.nonzero(bad)[0][0])
+        a, b = int(order[k]), int(order[k + 1])
+        first, second = table.where(a), table.where(b).split(", ")[-1]
+        trajectory = "" if config.id_col is None else f" (trajectory {labels[b]!r})"
+        column = f"column {config.time_col!r}"
+        if problem == "back":
+            raise TrajectoryImportError(
+                f"{table.where(b)}{trajectory}, {column}: time goes backwards "
+                f"({times[b]:.9g} after {times[a]:.9g} at {first.split(', ')[-1]}); rows of "
+                "a trajectory must be in time order (or import with sort, --sort)")
+        raise TrajectoryImportError(
+            f"{first}{trajectory}, {column}: time {times[a]:.9g} appears twice (again at "
+            f"{second}); a trajectory has one observation per time")
+
+
+def _sampling(times: np.ndarray, offsets: np.ndarray) -> dict:
+    """Regular or irregular: the smallest, median and largest step within trajectories."""
+    steps = np.diff(times)
+    inside = np.ones(steps.shape[0], dtype=bool)
+    inside[offsets[1:-1] - 1] = False
+    steps = steps[inside]
+    if not steps.size:
+        return {"regular": True, "min_step": 0.0, "median_step": 0.0, "max_step": 0.0}
+    low, mid, high = (float(v) for v in np.quantile(steps, [0.0, 0.5, 1.0]))
+    return {"regular": bool(high - low <= 1e-6 * max(high, 1e-12)), "min_step": low,
+            "median_step": mid, "max_step": high}
+
+
+def describe(dataset: TrajectoryDataset) -> list[str]:
+    """Lines summarizing an imported dataset: read, kept, skipped and why, dims, sampling."""
+    meta = dataset.metadata
+    lines = []
+    if "rows" in meta:
+        lines.append(f"read {meta['rows']} rows, {meta['trajectories_read']} trajectories "
+                     f"({meta['format']})")
+    lengths = dataset.lengths
+    lines.append(f"kept {len(dataset)} trajectories, {dataset.num_points} points "
+                 f"(per trajectory: min {lengths.min()}, mean {lengths.mean():.1f}, "
+                 f"max {lengths.max()})")
+    skipped = meta.get("skipped_short", {})
+    if skipped.get("count"):
+        ids = skipped["ids"]
+        listed = ", ".join(repr(n) for n in ids[:LISTED])
+        more = f" and {len(ids) - LISTED} more" if len(ids) > LISTED else ""
+        lines.append(f"skipped {skipped['count']} trajectories with fewer than "
+                     f"{skipped['min_length']} points: {listed}{more}")
+    obs = list(dataset.observation_names)
+    lines.append(f"observations: {len(obs)}-D {obs}")
+    states = list(dataset.state_names)
+    lines.append(f"states: {len(states)}-D {states}" if states else
+                 "states: none (the default target is the next observation)")
+    sampling = meta.get("sampling")
+    if sampling and sampling.get("max_step"):
+        if sampling["regular"]:
+            lines.append(f"sampling: regular, every {sampling['median_step']:.6g}")
+        else:
+            lines.append(f"sampling: irregular, steps {sampling['min_step']:.6g} to "
+                         f"{sampling['max_step']:.6g} (median {sampling['median_step']:.6g})")
+    if meta.get("time_values", "numbers") != "numbers":
+        lines.append(f"times: read as {meta['time_values']}")
+    return lines
