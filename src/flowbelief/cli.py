@@ -125,6 +125,81 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
         click.echo(f"wrote {plot}")
 
 
+# --- import ----------------------------------------------------------------------------------
+def _names(text: str | None, option: str) -> tuple[str, ...]:
+    if text is None:
+        return ()
+    names = tuple(n.strip() for n in text.split(","))
+    if not all(names):
+        raise FlowbeliefCLIError(f"{option} takes comma-separated column names, got {text!r}")
+    return names
+
+
+@main.command(name="import")
+@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
+@click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="output HDF5 file (flowbelief's format: train, evaluate, predict read it)")
+@click.option("--id-col", default="id", show_default=True,
+              help="the trajectory id column (text or numbers)")
+@click.option("--no-id", is_flag=True, help="no id column: the whole file is one trajectory")
+@click.option("--time-col", default="time", show_default=True,
+              help="the time column (numbers, e.g. seconds; increasing within a trajectory)")
+@click.option("--obs-cols", required=True, metavar="A,B,...",
+              help="the observation columns, comma-separated (any number)")
+@click.option("--state-cols", default=None, metavar="A,B,...",
+              help="the true-state columns, if known [default: none; the target is then the "
+                   "next observation]")
+@click.option("--format", "table_format", type=click.Choice(["csv", "parquet"]), default=None,
+              help="[default: from the extension: .csv/.tsv/.txt (optionally .gz), "
+                   ".parquet/.pq]")
+@click.option("--delimiter", default=None, help="CSV field separator [default: ',', tab for "
+              ".tsv]")
+@click.option("--min-length", type=click.IntRange(min=1), default=2, show_default=True,
+              help="skip (and report) trajectories with fewer points")
+@click.option("--sort", is_flag=True, help="sort each trajectory's rows by time (default: "
+              "refuse rows out of time order)")
+@click.option("--relative-time", is_flag=True,
+              help="start every trajectory at time 0 (for clock times such as seconds since "
+                   "1970, which float32 cannot resolve)")
+@click.option("--force", is_flag=True, help="overwrite an existing output file")
+@_fail_cleanly
+def import_command(file: Path, out: Path, id_col: str, no_id: bool, time_col: str,
+                   obs_cols: str, state_cols: str | None, table_format: str | None,
+                   delimiter: str | None, min_length: int, sort: bool, relative_time: bool,
+                   force: bool) -> None:
+    """Import trajectories from FILE (CSV or Parquet, one row per observation) into an HDF5
+    dataset.
+
+    Columns are mapped by name: the trajectory id, the time, the observations and,
+    optionally, the true states. Bad values (not numbers, missing, NaN, infinite), unknown
+    columns and times that repeat or go backwards are refused with the file, line and column;
+    trajectories shorter than --min-length are skipped and reported.
+    """
+    import warnings
+
+    from flowbelief import datasets
+    from flowbelief.importers import ImportConfig, describe, read_trajectories
+
+    if out.exists() and not force:
+        raise FlowbeliefCLIError(f"{out} exists; pass --force to overwrite it")
+    if out.resolve() == file.resolve():
+        raise FlowbeliefCLIError(f"--out {out} is the input file")
+    config = ImportConfig(obs_cols=_names(obs_cols, "--obs-cols"),
+                          state_cols=_names(state_cols, "--state-cols"),
+                          id_col=None if no_id else id_col.strip(), time_col=time_col.strip(),
+                          format=table_format, delimiter=delimiter, min_length=min_length,
+                          sort=sort, relative_time=relative_time)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        dataset = read_trajectories(file, config)
+    for line in describe(dataset):
+        click.echo(line)
+    for warning in caught:
+        click.echo(f"warning: {warning.message}", err=True)
+    datasets.save(dataset, out)
+    click.echo(f"wrote {out}: {dataset.summary()}")
+
+
 # --- train -----------------------------------------------------------------------------------
 def _parse_value(text: str) -> object:
     import tomllib
@@ -145,6 +220,26 @@ def _set_path(values: dict, dotted: str, value: object) -> None:
     node[last] = value
 
 
+def _horizon(text: str) -> tuple[str, object]:
+    """``--horizon 3`` (steps) or ``--horizon 2.5s`` (seconds) as a configuration key."""
+    import math
+
+    text = text.strip()
+    try:
+        if text.endswith("s"):
+            seconds = float(text[:-1])
+            if not (math.isfinite(seconds) and seconds > 0):
+                raise ValueError
+            return "task.horizon_seconds", seconds
+        steps = int(text)
+        if steps < 1:
+            raise ValueError
+        return "task.horizon", steps
+    except ValueError:
+        raise FlowbeliefCLIError(f"--horizon takes a positive number of points (e.g. 3) or "
+                                 f"of seconds (e.g. 2.5s), got {text!r}") from None
+
+
 @main.command()
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
               help="a TOML run configuration; the flags below override it")
@@ -152,8 +247,10 @@ def _set_path(values: dict, dotted: str, value: object) -> None:
               help="HDF5 trajectories (split by trajectory into train/validation/test)")
 @click.option("--task", type=click.Choice(["temporal", "history", "filter"]),
               help="what to predict [default: history]")
-@click.option("--model", "model_kind", type=click.Choice(["flow", "mdn", "cvae", "ukf", "pf"]),
-              help="the estimator [default: flow]")
+@click.option("--model", "model_kind",
+              type=click.Choice(["flow", "mdn", "cvae", "ukf", "pf", "cv-kalman"]),
+              help="the estimator [default: flow]; ukf and pf need simulated data (the true "
+                   "model), cv-kalman fits a constant-velocity Kalman filter to any data")
 @click.option("--conditioner", type=click.Choice(
     ["identity", "mlp", "rnn", "gru", "lstm", "transformer", "transformer-encdec"]),
     help="conditioning network [default: identity for temporal, lstm otherwise]")
@@ -163,6 +260,13 @@ def _set_path(values: dict, dotted: str, value: object) -> None:
               help="history: use only the last K points (5 = the published Transformer's view)")
 @click.option("--known-time", is_flag=True, default=None,
               help="history: the target time is given (predict the state at a requested time)")
+@click.option("--horizon", metavar="H|Ss",
+              help="history: predict H points ahead (e.g. 3), or S seconds ahead (e.g. 2.5s) "
+                   "[1: the next point]")
+@click.option("--target", "target", metavar="A,B,...",
+              help="the columns to predict (states, or observations to forecast) [the data's "
+                   "default: x,y for simulated data, else the imported states, else the "
+                   "observations]")
 @click.option("--iterations", type=click.IntRange(min=1), help="optimizer steps [3000]")
 @click.option("--batch-size", type=click.IntRange(min=1), help="pairs per step [2048]")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Adam learning rate "
@@ -182,7 +286,8 @@ def _set_path(values: dict, dotted: str, value: object) -> None:
 @_fail_cleanly
 def train(config_file: Path | None, data: Path | None, task: str | None,
           model_kind: str | None, conditioner: str | None, family: str | None,
-          window: int | None, known_time: bool | None, iterations: int | None,
+          window: int | None, known_time: bool | None, horizon: str | None,
+          target: str | None, iterations: int | None,
           batch_size: int | None, lr: float | None, seed: int | None, schedule: str | None,
           device: str | None, settings: tuple[str, ...], out: Path, resume: bool, force: bool,
           quiet: bool) -> None:
@@ -208,7 +313,9 @@ def train(config_file: Path | None, data: Path | None, task: str | None,
     pairs = {"data.path": str(data) if data else None, "task.kind": task,
              "model.kind": model_kind, "model.conditioner.kind": conditioner,
              "model.flow.family": family, "task.window": window,
-             "task.known_time": known_time, "train.iterations": iterations,
+             "task.known_time": known_time,
+             "task.target": list(_names(target, "--target")) if target else None,
+             "train.iterations": iterations,
              "train.batch_size": batch_size, "train.lr": lr, "train.seed": seed,
              "train.schedule": schedule, "train.device": device}
     for key, value in pairs.items():
@@ -219,12 +326,21 @@ def train(config_file: Path | None, data: Path | None, task: str | None,
         if not sep or not key:
             raise FlowbeliefCLIError(f"--set takes KEY=VALUE, got {item!r}")
         _set_path(flags, key.strip(), _parse_value(text.strip()))
+    if horizon is not None:
+        _set_path(flags, *_horizon(horizon))
     values = merge(values, flags)
     kind = values.get("task", {}).get("kind", "history")
     conditioner_table = values.setdefault("model", {}).setdefault("conditioner", {})
     conditioner_table.setdefault("kind", "identity" if kind == "temporal" else "lstm")
     config = RunConfig.from_dict(values)
-    summary = train_run(config, out, resume=resume, force=force, progress=not quiet)
+    summary = dict(train_run(config, out, resume=resume, force=force, progress=not quiet))
+    short = summary.pop("short_trajectories", {}) or {}
+    for part, count in short.items():
+        if count:
+            click.echo(f"warning: {count} {part} trajectories are too short for the "
+                       f"{config.task.kind} task (fewer than {config.task.min_points} points"
+                       + (", or no point at the horizon" if config.task.horizon_seconds
+                          else "") + ") and give no pairs", err=True)
     click.echo(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in summary.items()))
 
 
@@ -265,6 +381,9 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
         (f"log-likelihood, physical (nats){bound}",
          f"{result['log_likelihood']:.4f} +- {result['log_likelihood_se']:.4f}"),
     ]
+    if result.get("short_trajectories"):
+        rows.append(("trajectories too short for the task (skipped)",
+                     f"{result['short_trajectories']} of {result['trajectories']}"))
     rows += [(f"HPD coverage at {k} (nominal)", f"{v:.3f}")
              for k, v in result["coverage"].items()]
     if "kl_t13_mean" in result:
@@ -306,41 +425,12 @@ def reproduce(profile: str, out: Path | None, force: bool, quiet: bool) -> None:
 
 
 # --- predict ---------------------------------------------------------------------------------
-def _read_history(path: Path, observation_dim: int) -> tuple:
-    import numpy as np
-
-    if not path.exists():
-        raise FlowbeliefCLIError(f"{path}: no such file")
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
-    if not lines:
-        raise FlowbeliefCLIError(f"{path}: the history is empty")
-    header = [h.strip() for h in lines[0].split(",")]
-    expected = 1 + observation_dim
-    if len(header) != expected or header[0] != "time":
-        names = ["time"] + [f"obs_{i}" for i in "xyzuvw"[:observation_dim]]
-        raise FlowbeliefCLIError(f"{path}: expected a header with {expected} columns "
-                                 f"({', '.join(names)}), got {header}")
-    rows = []
-    for number, line in enumerate(lines[1:], 2):
-        cells = line.split(",")
-        if len(cells) != expected:
-            raise FlowbeliefCLIError(f"{path}, line {number}: {len(cells)} columns, expected "
-                                     f"{expected}")
-        try:
-            rows.append([float(c) for c in cells])
-        except ValueError:
-            raise FlowbeliefCLIError(f"{path}, line {number}: not a number in {line!r}"
-                                     ) from None
-    if not rows:
-        raise FlowbeliefCLIError(f"{path}: the history is empty (a header only)")
-    table = np.array(rows)
-    return table[:, 0], table[:, 1:]
-
-
 @main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--history", type=click.Path(dir_okay=False, path_type=Path),
-              help="CSV with columns time,obs_x,obs_y (history and filter models)")
+              help="CSV (or Parquet) with a time column and the model's observation columns "
+                   "(time,obs_x,obs_y for simulated data; imported data: its own names); "
+                   "other columns are ignored")
 @click.option("--at", type=float, default=None,
               help="the target time (models trained with --known-time; the temporal task's t)")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path),
@@ -370,7 +460,10 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
     else:
         if history is None:
             raise FlowbeliefCLIError("this model needs --history FILE.csv")
-        times, observations = _read_history(history, estimator.observation_dim)
+        from flowbelief.importers import read_history
+
+        names = dict.fromkeys(["time", estimator.time_name, "t"])
+        times, observations = read_history(history, estimator.observation_names, list(names))
         belief = estimator.belief(times, observations, at=at, seed=seed)
     mean, cov = belief.mean.numpy(), belief.cov.numpy()
     click.echo(f"mean: {np.array2string(mean, precision=3)}")
@@ -382,22 +475,28 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         for p in (0.68, 0.95, 0.997):
             click.echo(f"HPD region {p}: area {belief.hpd_area(p, xlim, ylim):.3f} m^2")
     if plot is not None:
+        if belief.dim != 2:
+            raise FlowbeliefCLIError(f"--plot draws 2-D beliefs; this model's target has "
+                                     f"{belief.dim} dimensions")
         import matplotlib.pyplot as plt
 
         from flowbelief.plots import plot_hpd, save_figure
 
         fig, ax = plt.subplots(figsize=(6, 5))
-        if observations is not None:
+        if observations is not None and observations.shape[1] >= 2:
             ax.plot(observations[:, 0], observations[:, 1], "k.", label="observations")
         plot_hpd(ax, belief, color="C3")
-        ax.legend(fontsize=8) if observations is not None else None
+        ax.legend(fontsize=8) if observations is not None and observations.shape[1] >= 2 \
+            else None
         save_figure(fig, plot)
         click.echo(f"wrote {plot}")
     if samples is not None:
         from flowbelief.datasets import atomic_path
 
         draws = belief.sample(samples, seed=seed).numpy()
-        names = ",".join(f"x{i}" for i in range(draws.shape[1]))
+        target = estimator.task.target
+        names = ",".join(target if len(target) == draws.shape[1] else
+                         [f"x{i}" for i in range(draws.shape[1])])
         with atomic_path(out) as tmp:
             np.savetxt(tmp, draws, delimiter=",", header=names, comments="")
         click.echo(f"wrote {samples} samples to {out}")

@@ -48,7 +48,7 @@ __all__ = [
     "save_config",
 ]
 
-MODEL_KINDS = ("flow", "mdn", "cvae", "ukf", "pf")
+MODEL_KINDS = ("flow", "mdn", "cvae", "ukf", "pf", "cv-kalman")
 
 
 @dataclass(frozen=True)

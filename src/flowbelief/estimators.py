@@ -20,6 +20,7 @@ from torch import nn
 
 from flowbelief.belief import Belief
 from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
+from flowbelief.datasets import TrajectoryDataset
 from flowbelief.model import (
     BeliefModel,
     ConditionalEstimator,
@@ -51,7 +52,8 @@ class RunError(ValueError):
 
 
 def register(kind: str, build: Callable, load_checkpoint: Callable) -> None:
-    """Register an estimator kind: ``build(spec, task_data, standardizer, vehicle)`` and
+    """Register an estimator kind: ``build(spec, task_data, standardizer, vehicle,
+    dataset=None)`` (``dataset``: the training trajectories) and
     ``load_checkpoint(data) -> model``."""
     _BUILDERS[kind] = build
     _LOADERS[kind] = load_checkpoint
@@ -61,7 +63,8 @@ def learned(cls: type[ConditionalEstimator]) -> Callable:
     """A builder for a learned estimator class (conditioner + head, sized from the data)."""
 
     def build(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
-              vehicle: dict | None) -> ConditionalEstimator:
+              vehicle: dict | None, dataset: TrajectoryDataset | None = None
+              ) -> ConditionalEstimator:
         config = ModelConfig(data.feature_dim, data.target_dim, data.query_dim,
                              spec.conditioner, spec.flow, dict(spec.options))
         return cls(config, standardizer)
@@ -73,13 +76,15 @@ register("flow", learned(BeliefModel), BeliefModel.from_checkpoint)
 
 
 def build_model(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
-                vehicle: dict | None = None) -> nn.Module:
-    """A fresh estimator of ``spec.kind`` sized for ``data``."""
+                vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
+                ) -> nn.Module:
+    """A fresh estimator of ``spec.kind`` sized for ``data`` (the task built on the training
+    trajectories ``dataset``, which fitted classical filters need)."""
     _load_baselines()
     if spec.kind not in _BUILDERS:
         raise ConfigError(f"model.kind {spec.kind!r} is not available; known: "
                           f"{sorted(_BUILDERS)}")
-    return _BUILDERS[spec.kind](spec, data, standardizer, vehicle)
+    return _BUILDERS[spec.kind](spec, data, standardizer, vehicle, dataset=dataset)
 
 
 def model_from_checkpoint(data: dict) -> nn.Module:
@@ -107,19 +112,37 @@ class Estimator:
         task: the task it was trained for.
         standardizer: the training data's standardization (for standardized scores).
         run_dir: where it was loaded from (or None).
+        data: what it was trained on (``RUN_DIR/data.json``: column names, sizes), if known.
     """
 
     def __init__(self, model: nn.Module, config: RunConfig, standardizer: Standardizer,
-                 run_dir: Path | None = None) -> None:
+                 run_dir: Path | None = None, data: dict | None = None) -> None:
         self.model = model.eval()
         self.config = config
         self.task: TaskConfig = config.task
         self.standardizer = standardizer
         self.run_dir = run_dir
+        self.data = dict(data or {})
 
     @property
     def observation_dim(self) -> int:
         return len(self.standardizer.context_loc) - 1
+
+    @property
+    def observation_names(self) -> tuple[str, ...]:
+        """The observation columns a history holds, in order (the training data's names;
+        ``obs_x, obs_y`` for runs that predate ``data.json``)."""
+        names = self.data.get("observation_names")
+        if names and len(names) == self.observation_dim:
+            return tuple(names)
+        if self.observation_dim == 2:
+            return ("obs_x", "obs_y")
+        return tuple(f"obs_{i}" for i in range(self.observation_dim))
+
+    @property
+    def time_name(self) -> str:
+        """The time column's name in the training data (``time`` unless imported)."""
+        return str(self.data.get("time_name", "time"))
 
     def predict(self, batch: Batch) -> torch.distributions.Distribution:
         with torch.inference_mode():
@@ -253,4 +276,10 @@ def load(run_dir: str | Path) -> Estimator:
         model = model_from_checkpoint(data)
     except (TrainingError, ValueError, KeyError, RuntimeError) as error:
         raise RunError(f"{run_dir / 'model.pt'}: {error}") from None
-    return Estimator(model, config, standardizer, run_dir)
+    described = {}
+    if (run_dir / "data.json").exists():
+        try:
+            described = json.loads((run_dir / "data.json").read_text())
+        except ValueError as error:
+            raise RunError(f"{run_dir / 'data.json'}: unreadable ({error})") from None
+    return Estimator(model, config, standardizer, run_dir, described)

@@ -42,7 +42,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import gzip
-import io
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -59,7 +58,9 @@ __all__ = [
     "Table",
     "TrajectoryImportError",
     "TrajectoryImportWarning",
+    "columns_of",
     "describe",
+    "read_history",
     "read_table",
     "read_trajectories",
 ]
@@ -216,9 +217,55 @@ def read_table(path: str | Path, columns: list[str], format: str | None = None, 
     else:
         table = _read_csv(path, columns, delimiter, roles or {})
     if table.rows == 0:
-        raise TrajectoryImportError(f"{path}: no data rows (only a header); expected one row "
-                                    "per observation")
+        raise TrajectoryImportError(f"{path}: no data rows below the header (the table is "
+                                    "empty); expected one row per observation")
     return table
+
+
+def columns_of(path: str | Path, format: str | None = None,  # noqa: A002
+               delimiter: str | None = None) -> list[str]:
+    """The column names of a CSV (its header) or Parquet file (its schema)."""
+    path = Path(path)
+    if not path.is_file():
+        raise TrajectoryImportError(f"{path}: no such file")
+    kind = _format_of(path, format)
+    if kind == "parquet":
+        try:
+            import pyarrow.parquet as pq
+            from pyarrow import ArrowException
+
+            return list(pq.read_schema(path).names)
+        except (ArrowException, OSError) as error:
+            raise TrajectoryImportError(f"{path}: not a readable Parquet file ({error})"
+                                        ) from None
+    return _read_csv(path, [], delimiter, {}).names
+
+
+def read_history(path: str | Path, observation_names: list[str] | tuple[str, ...],
+                 time_names: list[str] | tuple[str, ...] = ("time",),
+                 format: str | None = None) -> tuple[np.ndarray, np.ndarray]:  # noqa: A002
+    """One history from a table: ``times (T,)`` and ``observations (T, O)``.
+
+    The table needs a time column (the first of ``time_names`` it has) and every
+    observation column; other columns are ignored. Times must be numbers.
+
+    Raises:
+        TrajectoryImportError: a missing file or column, an empty table, or a value that is
+            not a finite number (naming the line and column).
+    """
+    path = Path(path)
+    names = columns_of(path, format)
+    present = [n for n in time_names if n in names]
+    wanted = [present[0] if present else time_names[0], *observation_names]
+    missing = [c for c in wanted if c not in names]
+    if missing:
+        raise TrajectoryImportError(
+            f"{path}: expected {len(wanted)} columns ({', '.join(wanted)}), in any order; "
+            f"missing {missing}; the file has columns {names}")
+    table = read_table(path, wanted, format)
+    times, _ = _numbers(table, wanted[0], None)
+    observations = np.stack([_numbers(table, c, None)[0] for c in observation_names], axis=1)
+    return times, observations
 
 
 def _check_columns(path: Path, names: list[str], wanted: list[str], roles: dict[str, str]

@@ -5,6 +5,7 @@ The CLI's ``train`` and ``evaluate`` and the ``reproduce`` experiments all go th
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -20,7 +21,7 @@ from flowbelief.evaluation import KL_TIME, score
 from flowbelief.tasks import build_task
 from flowbelief.training import fit, write_json
 
-__all__ = ["evaluate_run", "prepare_data", "train_run"]
+__all__ = ["evaluate_run", "prepare_data", "resolve", "train_run"]
 
 SPLITS = ("train", "val", "test", "all")
 
@@ -31,6 +32,23 @@ def prepare_data(config: RunConfig) -> tuple[TrajectoryDataset, ...]:
         raise ConfigError("data.path is not set: give --data FILE.h5")
     dataset = datasets.load(config.data.path)
     return dataset.split(config.data.split, seed=config.data.split_seed)
+
+
+def resolve(config: RunConfig, dataset: TrajectoryDataset) -> RunConfig:
+    """``config`` with its task resolved for ``dataset`` (the default target named)."""
+    return dataclasses.replace(config, task=config.task.resolved(dataset))
+
+
+def data_description(config: RunConfig, parts: tuple[TrajectoryDataset, ...],
+                     skipped: dict[str, int]) -> dict:
+    """What a run was trained on (``RUN_DIR/data.json``): column names and sizes."""
+    train = parts[0]
+    return {"path": config.data.path, "observation_names": list(train.observation_names),
+            "state_names": list(train.state_names), "target": list(config.task.target),
+            "time_name": train.metadata.get("time_name", "time"),
+            "trajectories": dict(zip(("train", "val", "test"), (len(p) for p in parts),
+                                     strict=True)),
+            "short_trajectories": skipped, "layout": train.metadata.get("layout")}
 
 
 def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
@@ -49,6 +67,7 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     if force and run_dir.exists():
         shutil.rmtree(run_dir)
         finished = started = False
+    parts = None
     if resume:
         if finished:
             return json.loads((run_dir / "metrics.json").read_text())
@@ -56,6 +75,9 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
             raise RunError(f"{run_dir}: nothing to resume (no config.toml); start without "
                            "--resume")
         saved = load_config(run_dir / "config.toml")
+        if saved != config:  # the saved one names the default target; resolve and compare
+            parts = prepare_data(config)
+            config = resolve(config, parts[0])
         if saved != config:
             raise RunError(f"{run_dir}: the configuration differs from the run's config.toml; "
                            "resume with the same options (or --config "
@@ -65,27 +87,33 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     elif started:
         raise RunError(f"{run_dir}: an interrupted run is there; pass --resume to continue it "
                        "or --force to start anew")
-    train, val, _ = prepare_data(config)
+    parts = parts or prepare_data(config)
+    train, val, _ = parts
+    config = resolve(config, train)
     train_data = build_task(train, config.task)
     val_data = build_task(val, config.task) if len(val) else None
+    skipped = {"train": train_data.skipped, "val": val_data.skipped if val_data else 0}
     standardizer = train_data.fit_standardizer(train)
     torch.manual_seed(config.train.seed)
-    model = build_model(config.model, train_data, standardizer, train.metadata.get("vehicle"))
+    model = build_model(config.model, train_data, standardizer, train.metadata.get("vehicle"),
+                        dataset=train)
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume:
         save_config(config, run_dir / "config.toml")
         write_json(standardizer.to_dict(), run_dir / "standardizer.json")
+    write_json(data_description(config, parts, skipped), run_dir / "data.json")
     if not any(p.requires_grad for p in model.parameters()):
-        # classical filters: nothing to train, the run records the configuration
+        # classical filters: nothing to train (cv-kalman was fitted when built); the run
+        # records the configuration
         from flowbelief.training import save_torch
 
         save_torch(model.checkpoint(), run_dir / "model.pt")
-        summary = {"iterations": 0, "trained": False, "parameters": 0}
+        summary = {**model.summary(), "short_trajectories": skipped}
         write_json(summary, run_dir / "metrics.json")
         return summary
     resume = resume and (run_dir / "checkpoint.pt").exists()  # killed before a checkpoint
     return fit(model, train_data, val_data, config.train, run_dir, resume=resume,
-               progress=progress)
+               progress=progress, summary_extra={"short_trajectories": skipped})
 
 
 def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
@@ -133,7 +161,8 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
                    kl_draws=kl_draws, coverage_contexts=coverage_contexts,
                    coverage_samples=coverage_samples, seed=seed)
     result.update(data=where, model=config.model.kind, task=config.task.kind,
-                  conditioner=config.model.conditioner.kind)
+                  conditioner=config.model.conditioner.kind,
+                  short_trajectories=data.skipped, trajectories=len(dataset))
     if write:
         write_json(result, Path(run_dir) / "evaluation.json")
     return result

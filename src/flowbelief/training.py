@@ -114,6 +114,7 @@ def fit(
     progress: bool = True,
     model_extra: dict | None = None,
     callback: Callable[[int, float], None] | None = None,
+    summary_extra: dict | None = None,
 ) -> dict:
     """Train ``model`` on ``train``; validate on ``val``; checkpoint into ``run_dir``.
 
@@ -128,6 +129,7 @@ def fit(
         model_extra: extra entries stored in ``model.pt`` beside the model's checkpoint.
         callback: called as ``callback(iteration, loss)`` after every step (an exception
             raised there interrupts training like Ctrl-C would).
+        summary_extra: extra entries for the summary (e.g. what the data held).
 
     Returns:
         The training summary (also ``run_dir/metrics.json``).
@@ -256,7 +258,8 @@ def fit(
                "final_train_loss": state["rows"][-1]["train_loss"] if state["rows"] else None,
                "skipped_batches": state["skips"], "stopped_early": stopped_early,
                "train_time_s": round(time.perf_counter() - start, 3),
-               "parameters": int(sum(p.numel() for p in model.parameters()))}
+               "parameters": int(sum(p.numel() for p in model.parameters())),
+               **(summary_extra or {})}
     if run_dir is not None:
         write_json(summary, run_dir / "metrics.json")
     return summary

@@ -4,10 +4,13 @@ Learned: ``mdn`` (mixture density network), ``cvae`` (conditional VAE, log-likel
 bound). Classical, with the true vehicle model and no training: ``ukf`` (model-aware UKF
 with the branch ``psi`` as a Gaussian state) and ``pf`` (the Bayes-optimal reference: a
 particle filter with the true model, the branch marginalized exactly, Rao-Blackwellized by
-linearization). Importing this package registers them with ``flowbelief.estimators``.
+linearization). Model-free, fitted on the training data: ``cv-kalman`` (a constant-velocity
+Kalman filter per observation dimension, noise levels by maximum likelihood), for imported
+data. Importing this package registers them with ``flowbelief.estimators``.
 """
 
-from flowbelief.baselines.classical import ClassicalEstimator, classical
+from flowbelief.baselines.classical import ClassicalEstimator, classical, fitted
+from flowbelief.baselines.cv_kalman import CVKalmanBaseline
 from flowbelief.baselines.cvae import ConditionalVAE
 from flowbelief.baselines.mdn import MixtureDensityNetwork
 from flowbelief.baselines.particle import ParticleFilterBaseline, convergence
@@ -15,6 +18,7 @@ from flowbelief.baselines.ukf import UKFBaseline
 from flowbelief.estimators import learned, register
 
 __all__ = [
+    "CVKalmanBaseline",
     "ClassicalEstimator",
     "ConditionalVAE",
     "MixtureDensityNetwork",
@@ -27,3 +31,4 @@ register("mdn", learned(MixtureDensityNetwork), MixtureDensityNetwork.from_check
 register("cvae", learned(ConditionalVAE), ConditionalVAE.from_checkpoint)
 register("ukf", *classical("ukf", UKFBaseline))
 register("pf", *classical("pf", ParticleFilterBaseline))
+register("cv-kalman", *fitted("cv-kalman", CVKalmanBaseline))

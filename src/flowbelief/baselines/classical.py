@@ -1,8 +1,11 @@
-"""Classical filters (UKF, particle filter) behind the estimator contract.
+"""Classical filters (UKF, particle filter, constant-velocity Kalman) behind the estimator
+contract.
 
-They need no training: ``flowbelief train --model ukf`` (or ``pf``) records the vehicle
-model (read from the dataset's metadata), the task and the filter's options in the run
-directory, and ``evaluate`` scores them like any learned model.
+The model-based ones need no training: ``flowbelief train --model ukf`` (or ``pf``) records
+the vehicle model (read from the dataset's metadata), the task and the filter's options in
+the run directory. The model-free ``cv-kalman`` fits its few parameters on the training
+trajectories when it is built (``fitted``). ``evaluate`` scores all of them like any learned
+model.
 """
 
 from __future__ import annotations
@@ -11,10 +14,11 @@ from torch import nn
 from torch.distributions import Distribution
 
 from flowbelief.config import ConfigError, ModelSpec
+from flowbelief.datasets import TrajectoryDataset
 from flowbelief.dynamics import VehicleConfig
 from flowbelief.tasks import Batch, Standardizer, TaskData
 
-__all__ = ["ClassicalEstimator", "classical"]
+__all__ = ["ClassicalEstimator", "classical", "fitted"]
 
 
 class ClassicalEstimator(nn.Module):
@@ -35,12 +39,18 @@ class ClassicalEstimator(nn.Module):
         return {"format": "flowbelief-model", "kind": self.kind, "version": 1,
                 "config": self.filter.config()}
 
+    def summary(self) -> dict:
+        """The training summary: nothing trained, plus what a fitted filter reports."""
+        extra = self.filter.summary() if hasattr(self.filter, "summary") else {}
+        return {"iterations": 0, "trained": False, "parameters": 0, **extra}
+
 
 def classical(kind: str, cls: type) -> tuple:
     """The ``(build, load_checkpoint)`` pair that registers filter class ``cls``."""
 
     def build(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
-              vehicle: dict | None) -> ClassicalEstimator:
+              vehicle: dict | None, dataset: TrajectoryDataset | None = None
+              ) -> ClassicalEstimator:
         if vehicle is None:
             raise ConfigError(f"model.kind = {kind!r} needs the true vehicle model, but the "
                               "dataset does not record one (not simulated by flowbelief)")
@@ -49,6 +59,30 @@ def classical(kind: str, cls: type) -> tuple:
                                                 data.config, **spec.options))
         except TypeError as error:
             raise ConfigError(f"model.options for {kind}: {error}") from None
+
+    def load_checkpoint(data: dict) -> ClassicalEstimator:
+        return ClassicalEstimator(kind, cls.from_config(data["config"]))
+
+    return build, load_checkpoint
+
+
+def fitted(kind: str, cls: type) -> tuple:
+    """The ``(build, load_checkpoint)`` pair of a filter fitted on the training data:
+    ``cls.fit(dataset, task_data, **options)``, saved by ``config()``, rebuilt by
+    ``from_config``."""
+
+    def build(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
+              vehicle: dict | None, dataset: TrajectoryDataset | None = None
+              ) -> ClassicalEstimator:
+        if dataset is None:
+            raise ConfigError(f"model.kind = {kind!r} is fitted on the training trajectories; "
+                              "build it with the dataset")
+        try:
+            return ClassicalEstimator(kind, cls.fit(dataset, data, **spec.options))
+        except TypeError as error:
+            raise ConfigError(f"model.options for {kind}: {error}") from None
+        except ValueError as error:
+            raise ConfigError(f"model.kind = {kind!r}: {error}") from None
 
     def load_checkpoint(data: dict) -> ClassicalEstimator:
         return ClassicalEstimator(kind, cls.from_config(data["config"]))
