@@ -497,9 +497,10 @@ def read_trajectories(path: str | Path, config: ImportConfig) -> TrajectoryDatas
                       TrajectoryImportWarning, stacklevel=2)
     offsets = np.concatenate([[0], np.cumsum(lengths[kept])])
     times = times[keep_rows]
+    clock = float(np.abs(times).max())  # the file's times carry rounding errors of this size
     if config.relative_time:
         times = times - np.repeat(times[offsets[:-1]], lengths[kept])
-    sampling = _sampling(times, offsets)
+    sampling = _sampling(times, offsets, clock)
     precision = float(np.spacing(np.float32(np.abs(times).max())))
     if sampling["min_step"] > 0 and precision > 0.01 * sampling["min_step"]:
         warnings.warn(
@@ -555,8 +556,10 @@ def _check_times(table: Table, config: ImportConfig, labels: np.ndarray, times: 
             f"{second}); a trajectory has one observation per time")
 
 
-def _sampling(times: np.ndarray, offsets: np.ndarray) -> dict:
-    """Regular or irregular: the smallest, median and largest step within trajectories."""
+def _sampling(times: np.ndarray, offsets: np.ndarray, clock: float) -> dict:
+    """Regular or irregular: the smallest, median and largest step within trajectories
+    (regular: all equal to 1e-6 relative, or to the rounding of times as large as
+    ``clock``)."""
     steps = np.diff(times)
     inside = np.ones(steps.shape[0], dtype=bool)
     inside[offsets[1:-1] - 1] = False
@@ -564,7 +567,8 @@ def _sampling(times: np.ndarray, offsets: np.ndarray) -> dict:
     if not steps.size:
         return {"regular": True, "min_step": 0.0, "median_step": 0.0, "max_step": 0.0}
     low, mid, high = (float(v) for v in np.quantile(steps, [0.0, 0.5, 1.0]))
-    return {"regular": bool(high - low <= 1e-6 * max(high, 1e-12)), "min_step": low,
+    slack = max(1e-6 * high, 16 * np.finfo(np.float64).eps * clock)
+    return {"regular": bool(high - low <= slack), "min_step": low,
             "median_step": mid, "max_step": high}
 
 

@@ -8,7 +8,10 @@ Each observation column ``d`` is the noisy position of its own constant-velocity
     z_k = p_d + e_k,              e_k ~ N(0, r_d),
 
 with ``dt`` the time between observations (irregular sampling needs nothing else) and the
-prior ``N((m_p, m_v), diag(s_p, s_v))`` of each trajectory's first observation. The six
+prior ``N((m_p, m_v), diag(s_p, s_v))`` of each trajectory's first observation. A task with
+a ``window`` shows histories that start mid-trajectory: they start from a nearly flat prior
+(``CVParameters.diffuse``) instead, so the filter, like the learned models, knows only the
+window. The six
 parameters of every dimension (``q``, ``r`` and the prior) are fitted by maximum likelihood
 on the training trajectories: the exact log-likelihood of their observations, the sum of the
 innovation terms ``log N(z_k; p_k|k-1, P_k|k-1 + r)``, maximized by L-BFGS-B
@@ -38,6 +41,7 @@ References:
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -104,6 +108,17 @@ class CVParameters:
         """``{field: (D,) float64 tensor}``."""
         return {k: torch.tensor(getattr(self, k), dtype=torch.float64) for k in FIELDS}
 
+    def diffuse(self, factor: float = 1e8) -> CVParameters:
+        """The same noise with a nearly flat prior (variances ``factor`` times the largest
+        squared scale in sight), for histories that do not start at a trajectory's start."""
+        position = factor * np.maximum.reduce([np.asarray(self.position_var),
+                                               np.asarray(self.r),
+                                               np.square(self.position_mean), np.ones(self.dim)])
+        velocity = factor * np.maximum.reduce([np.asarray(self.velocity_var),
+                                               np.square(self.velocity_mean), np.asarray(self.q),
+                                               np.asarray(self.r), np.ones(self.dim)])
+        return dataclasses.replace(self, position_var=position, velocity_var=velocity)
+
     def take(self, dims: list[int]) -> CVParameters:
         """The parameters of dimensions ``dims`` (in that order)."""
         return CVParameters(**{k: [getattr(self, k)[d] for d in dims] for k in FIELDS})
@@ -128,15 +143,18 @@ def cv_predict(state: tuple[Tensor, ...], dt: Tensor, q: Tensor) -> tuple[Tensor
             p22 + q * dt)
 
 
-def _update(state: tuple[Tensor, ...], z: Tensor, r: Tensor) -> tuple[tuple[Tensor, ...],
-                                                                        Tensor]:
-    """Measurement update with ``z [..., D]``; returns the posterior and ``log N(z)``."""
+def _update(state: tuple[Tensor, ...], z: Tensor, r: Tensor, mask: Tensor | float = 1.0
+            ) -> tuple[tuple[Tensor, ...], Tensor]:
+    """Measurement update with ``z [..., D]``; returns the posterior and ``log N(z)``.
+
+    Where ``mask`` is 0 the update is a no-op and the log-likelihood 0 (padding).
+    """
     p, v, p11, p12, p22 = state
     s = p11 + r
-    y = z - p
-    k1, k2 = p11 / s, p12 / s
-    loglik = -0.5 * (torch.log(2 * math.pi * s) + y ** 2 / s)
-    return (p + k1 * y, v + k2 * y, p11 * r / s, p12 * r / s, p22 - k2 * p12), loglik
+    y = (z - p) * mask
+    k1, k2 = p11 * mask / s, p12 * mask / s
+    loglik = -0.5 * (torch.log(2 * math.pi * s) + y * y / s) * mask
+    return (p + k1 * y, v + k2 * y, p11 - k1 * p11, p12 - k1 * p12, p22 - k2 * p12), loglik
 
 
 def cv_filter(times: Tensor, observations: Tensor, lengths: Tensor,
@@ -155,27 +173,30 @@ def cv_filter(times: Tensor, observations: Tensor, lengths: Tensor,
     """
     b, t, d = observations.shape
     shape = (b, d)
+    valid = torch.arange(t) < lengths[:, None]  # [B, T]
+    mask = valid.to(times.dtype)[..., None]  # [B, T, 1]
+    # beyond a history's end: no time passes (predict is a no-op) and nothing is observed
+    step = torch.zeros_like(times)
+    step[:, 1:] = torch.where(valid[:, 1:], times[:, 1:] - times[:, :-1], 0.0)
+    step = step[..., None]
     state = (params["position_mean"].expand(shape), params["velocity_mean"].expand(shape),
              params["position_var"].expand(shape), torch.zeros(shape, dtype=times.dtype),
              params["velocity_var"].expand(shape))
     state, loglik = _update(state, observations[:, 0], params["r"])
-    for k in range(1, t):
-        active = (k < lengths)[:, None]
-        if not bool(active.any()):
-            break
-        dt = (times[:, k] - times[:, k - 1])[:, None]
-        dt = torch.where(active, dt, torch.zeros_like(dt))
-        moved, step = _update(cv_predict(state, dt, params["q"]), observations[:, k],
-                              params["r"])
-        state = tuple(torch.where(active, new, old) for new, old in zip(moved, state,
-                                                                         strict=True))
-        loglik = loglik + torch.where(active, step, torch.zeros_like(step))
+    for k in range(1, int(lengths.max()) if b else 1):
+        state, term = _update(cv_predict(state, step[:, k], params["q"]), observations[:, k],
+                              params["r"], mask[:, k])
+        loglik = loglik + term
     return state, loglik
 
 
 # --- maximum likelihood -------------------------------------------------------------------
-def _padded(dataset: TrajectoryDataset, columns: list[int]) -> tuple[Tensor, Tensor, Tensor]:
-    lengths = dataset.lengths
+def _padded(dataset: TrajectoryDataset, columns: list[int], max_length: int | None = None
+            ) -> tuple[Tensor, Tensor, Tensor]:
+    """Times ``[M, T]``, observations ``[M, T, D]`` and lengths ``[M]`` of every trajectory
+    (the first ``max_length`` points of each, if given)."""
+    lengths = dataset.lengths if max_length is None else np.minimum(dataset.lengths,
+                                                                     max_length)
     width = int(lengths.max())
     rows = dataset.offsets[:-1, None] + np.arange(width)
     valid = np.arange(width) < lengths[:, None]
@@ -186,40 +207,61 @@ def _padded(dataset: TrajectoryDataset, columns: list[int]) -> tuple[Tensor, Ten
 
 
 def _initial_guess(dataset: TrajectoryDataset, columns: list[int]) -> CVParameters:
-    """Moment estimates that start the optimizer in the right region."""
+    """Moment estimates that start the optimizer in the basin of the optimum.
+
+    For a constant-velocity model sampled every ``dt``, the second differences of the
+    observations have variance ``2/3 q dt^3 + 6 r`` and lag-one autocovariance
+    ``1/6 q dt^3 - 4 r``; ``r`` is solved from them on the triples at the most common step.
+    ``q`` is the reference ``3/2 var / dt^3`` (the second differences as all process noise),
+    which ``fit_parameters`` refines on a grid: a badly chosen start can end in the worse
+    optimum of a straight line through noisy observations.
+    """
     obs = dataset.observations[:, columns]
-    first = obs[dataset.offsets[:-1]]
     scale = np.maximum(obs.var(axis=0), 1e-12)
+    floor = 1e-9 * scale
+    first = obs[dataset.offsets[:-1]]
     step = np.diff(dataset.times)
-    diff = np.diff(obs, axis=0)
     inside = np.ones(step.shape[0], dtype=bool)
     inside[dataset.offsets[1:-1] - 1] = False
-    step, diff = step[inside], diff[inside]
-    if step.size == 0:  # single points only
-        return CVParameters(scale, scale, first.mean(0), scale, np.zeros(len(columns)),
-                            scale)
-    velocity = diff / step[:, None]
-    dt = float(np.median(step))
+    if not inside.any():  # single points only
+        return CVParameters(floor, scale, first.mean(0), scale, np.zeros(len(columns)), scale)
+    values, counts = np.unique(np.round(step[inside], 9), return_counts=True)
+    dt = float(values[np.argmax(counts)])  # the most common step
+    regular = inside & np.isclose(step, dt, rtol=1e-6, atol=0)
+    triple = regular[:-1] & regular[1:]
+    second = obs[2:] - 2 * obs[1:-1] + obs[:-2]
+    if triple.sum() >= 10:
+        lagged = triple[:-1] & triple[1:]
+        gamma0 = second[triple].var(axis=0)
+        gamma1 = (np.mean(second[:-1][lagged] * second[1:][lagged], axis=0)
+                  if lagged.any() else np.zeros(len(columns)))
+        r = np.clip((gamma0 - 4 * gamma1) / 22, floor, gamma0 / 6)
+        q = np.maximum(1.5 * gamma0 / dt ** 3, floor)
+    else:
+        r = np.maximum(0.1 * np.diff(obs, axis=0)[inside].var(axis=0), floor)
+        q = floor
     starts = dataset.offsets[:-1][dataset.lengths > 1]
-    start_velocity = (obs[starts + 1] - obs[starts]) / \
-        (dataset.times[starts + 1] - dataset.times[starts])[:, None]
-    r = np.maximum(0.05 * diff.var(axis=0), 1e-9 * scale)
-    q = np.maximum(np.var(np.diff(velocity, axis=0), axis=0) / max(dt, 1e-12) * 0.1,
-                   1e-9 * scale)
-    return CVParameters(q, r, first.mean(0), np.maximum(first.var(0), 1e-6 * scale),
-                        start_velocity.mean(0),
-                        np.maximum(start_velocity.var(0), 1e-6 * scale / max(dt, 1e-12) ** 2))
+    gap = (dataset.times[starts + 1] - dataset.times[starts])[:, None]
+    velocity = (obs[starts + 1] - obs[starts]) / gap
+    position_var = np.maximum(first.var(0) - r, 1e-6 * scale)
+    velocity_var = np.maximum(velocity.var(0) - 2 * r / np.mean(gap ** 2), 1e-6 * scale / dt ** 2)
+    return CVParameters(q, r, first.mean(0), position_var, velocity.mean(0), velocity_var)
 
 
 def fit_parameters(dataset: TrajectoryDataset, columns: list[int] | None = None,
-                   max_trajectories: int | None = 2000, seed: int = 0, max_iter: int = 200
-                   ) -> tuple[CVParameters, dict]:
+                   max_trajectories: int | None = 2000, max_length: int | None = 1000,
+                   seed: int = 0, max_iter: int = 200) -> tuple[CVParameters, dict]:
     """Maximum-likelihood constant-velocity parameters of observation ``columns``.
+
+    The filter steps through time, so the cost grows with the longest trajectory; a prefix
+    of a trajectory is a sample of the same model, so long ones are cut for the fit.
 
     Args:
         dataset: the training trajectories.
         columns: observation columns (default: all).
         max_trajectories: fit on a seeded random subset of at most this many (None: all).
+        max_length: fit on the first this many points of each trajectory (None: all).
+        seed: the subset's seed.
         max_iter: L-BFGS-B iterations.
 
     Returns:
@@ -232,19 +274,24 @@ def fit_parameters(dataset: TrajectoryDataset, columns: list[int] | None = None,
     if max_trajectories is not None and len(dataset) > max_trajectories:
         pick = np.random.default_rng(seed).choice(len(dataset), max_trajectories, replace=False)
         dataset = dataset.subset(np.sort(pick))
-    times, obs, lengths = _padded(dataset, columns)
+    times, obs, lengths = _padded(dataset, columns, max_length)
     guess = _initial_guess(dataset, columns)
-    scale = torch.as_tensor(np.maximum(dataset.observations[:, columns].var(axis=0), 1e-12))
+    with torch.no_grad():  # q on a log grid, best per dimension (they are independent)
+        start = guess.tensors()
+        grid = 10.0 ** np.linspace(-8, 1, 19)
+        scores = np.stack([cv_filter(times, obs, lengths, {**start, "q": start["q"] * g}
+                                     )[1].sum(0).numpy() for g in grid])
+        best = grid[np.nanargmax(np.where(np.isfinite(scores), scores, -np.inf), axis=0)]
+    guess = dataclasses.replace(guess, q=np.asarray(guess.q) * best)
     points = int(lengths.sum())
     logs = ("q", "r", "position_var", "velocity_var")
     x0 = np.concatenate([np.log(np.asarray(getattr(guess, k))) if k in logs
-                         else np.asarray(getattr(guess, k)) / np.sqrt(scale.numpy())
-                         for k in FIELDS])
+                         else np.asarray(getattr(guess, k)) for k in FIELDS])
     d = len(columns)
 
     def unpack(x: Tensor) -> dict[str, Tensor]:
         parts = dict(zip(FIELDS, x.reshape(len(FIELDS), d), strict=True))
-        return {k: torch.exp(v) if k in logs else v * scale.sqrt() for k, v in parts.items()}
+        return {k: torch.exp(v) if k in logs else v for k, v in parts.items()}
 
     def objective(x: np.ndarray) -> tuple[float, np.ndarray]:
         xt = torch.tensor(x, dtype=torch.float64, requires_grad=True)
@@ -255,11 +302,13 @@ def fit_parameters(dataset: TrajectoryDataset, columns: list[int] | None = None,
         (grad,) = torch.autograd.grad(loss, xt)
         return float(loss.detach()), grad.numpy()
 
-    bound = 40.0  # log-variances within e^-40 .. e^40 (relative to nothing: units squared)
+    bound = 60.0  # log-variances: e^-60 .. e^60 keeps the arithmetic finite
+    x0 = np.clip(x0, -bound, bound)
     bounds = [(-bound, bound) if k in logs else (None, None)
               for k in FIELDS for _ in range(d)]
+    # a relative gain below 1e-7 per iteration is far below the sampling noise of the fit
     result = optimize.minimize(objective, x0, jac=True, method="L-BFGS-B", bounds=bounds,
-                               options={"maxiter": max_iter})
+                               options={"maxiter": max_iter, "ftol": 1e-7})
     with torch.no_grad():
         fitted = unpack(torch.as_tensor(result.x))
     params = CVParameters(**{k: v.numpy() for k, v in fitted.items()})
@@ -352,8 +401,8 @@ class CVKalmanBaseline:
 
     @classmethod
     def fit(cls, dataset: TrajectoryDataset, data: TaskData, *, gaps: int = 32,
-            max_trajectories: int | None = 2000, seed: int = 0, max_iter: int = 200,
-            backend: str = "torch") -> CVKalmanBaseline:
+            max_trajectories: int | None = 2000, max_length: int | None = 1000,
+            seed: int = 0, max_iter: int = 200, backend: str = "torch") -> CVKalmanBaseline:
         """Fit the noise levels and priors on the training ``dataset`` by maximum likelihood,
         and the target-time gaps on its task ``data``.
 
@@ -361,12 +410,14 @@ class CVKalmanBaseline:
             dataset: the training trajectories.
             data: the task built on them (``build_task``): gives the task and the gaps.
             gaps: the most mixture components for an unknown target time (``>= 1``).
-            max_trajectories, seed, max_iter: see ``fit_parameters``.
+            max_trajectories, max_length, seed, max_iter: see ``fit_parameters``.
+            backend: see the class.
         """
         if isinstance(gaps, bool) or not isinstance(gaps, int) or gaps < 1:
             raise ValueError(f"gaps must be a positive integer, got {gaps!r}")
         names = data.feature_names[:-1]
-        params, report = fit_parameters(dataset, None, max_trajectories, seed, max_iter)
+        params, report = fit_parameters(dataset, None, max_trajectories, max_length, seed,
+                                        max_iter)
         last = dataset.times[(data.starts + data.lengths - 1).numpy()]  # float64 times
         values, weights = _gap_distribution(data.target_time - last, gaps)
         return cls(data.config, params, names, gaps=values, gap_weights=weights,
@@ -397,6 +448,8 @@ class CVKalmanBaseline:
         b = context.shape[0]
         last = times[torch.arange(b), lengths - 1]
         params = self.params.take(self.dims)
+        if self.task.window is not None:
+            params = params.diffuse()
         if self.backend == "filterpy":
             state = _filterpy_filter(times.numpy(), context[..., self.dims].numpy(),
                                      lengths.numpy(), params)

@@ -1,0 +1,384 @@
+"""Importing CSV and Parquet trajectories: values survive, every bad input is named, short
+trajectories are reported, and a flow trained on an imported file beats the
+constant-velocity Kalman filter."""
+
+import gzip
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from flowbelief import datasets
+from flowbelief.importers import (
+    ImportConfig,
+    TrajectoryImportError,
+    TrajectoryImportWarning,
+    describe,
+    read_history,
+    read_trajectories,
+)
+from flowbelief.schema import ConfigError
+from flowbelief.tasks import TaskConfig, build_task
+
+
+def ragged(dim=2, states=2, seed=0, lengths=(7, 3, 12, 5), irregular=True):
+    """Trajectories of the given lengths as rows ``(id, t, obs..., state...)``, interleaved
+    (rows of different trajectories alternate, each trajectory's rows in time order)."""
+    rng = np.random.default_rng(seed)
+    rows = []
+    for m, n in enumerate(lengths):
+        steps = rng.uniform(0.05, 0.3, n) if irregular else np.full(n, 0.1)
+        times = np.round(np.cumsum(steps) - steps[0] + m, 6)
+        for k in range(n):
+            rows.append((k, m, f"traj-{m}", times[k], *np.round(rng.normal(size=dim + states), 6)))
+    rows.sort(key=lambda r: (r[0], r[1]))  # k-major: trajectories interleave
+    return [r[2:] for r in rows]
+
+
+def write_csv(path, header, rows, delimiter=","):
+    text = delimiter.join(header) + "\n" + "".join(
+        delimiter.join(str(v) for v in row) + "\n" for row in rows)
+    path.write_text(text)
+    return path
+
+
+def config(dim=2, states=2, **options):
+    return ImportConfig(obs_cols=tuple(f"o{i}" for i in range(dim)),
+                        state_cols=tuple(f"s{i}" for i in range(states)), **options)
+
+
+def header(dim=2, states=2):
+    return ["id", "time", *[f"o{i}" for i in range(dim)], *[f"s{i}" for i in range(states)]]
+
+
+def expected(rows, dim, states):
+    """Per trajectory (in order of first row): times, observations, states."""
+    out = {}
+    for row in rows:
+        out.setdefault(row[0], []).append(row[1:])
+    return {k: np.array(v, dtype=float) for k, v in out.items()}
+
+
+@pytest.mark.parametrize("dim, states", [(1, 0), (2, 2), (4, 6)])
+def test_csv_round_trip_keeps_every_value(tmp_path, dim, states):
+    rows = ragged(dim, states)
+    path = write_csv(tmp_path / "t.csv", header(dim, states), rows)
+    data = read_trajectories(path, config(dim, states))
+    truth = expected(rows, dim, states)
+    assert list(data.trajectory_names) == list(truth)  # order of first appearance
+    assert data.lengths.tolist() == [7, 3, 12, 5]
+    for m, (name, values) in enumerate(truth.items()):
+        traj = data[m]
+        np.testing.assert_array_equal(traj.times, values[:, 0])
+        np.testing.assert_array_equal(traj.observations, values[:, 1:1 + dim])
+        np.testing.assert_array_equal(traj.states, values[:, 1 + dim:])
+        assert data.trajectory_names[m] == name
+    back = datasets.load(datasets.save(data, tmp_path / "t.h5"))
+    for name in ("times", "states", "observations", "offsets"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(data, name))
+    assert back.trajectory_names == data.trajectory_names
+    assert back.observation_names == tuple(f"o{i}" for i in range(dim))
+    assert back.state_names == tuple(f"s{i}" for i in range(states))
+    assert back.metadata["layout"] == "imported" and back.metadata["rows"] == len(rows)
+    assert back.metadata["sampling"]["regular"] is False
+    default = back.state_names if states else back.observation_names
+    assert back.default_target() == default
+
+
+def test_parquet_equals_csv_and_reads_timestamps(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    rows = ragged(3, 1)
+    csv_data = read_trajectories(write_csv(tmp_path / "t.csv", header(3, 1), rows),
+                                 config(3, 1))
+    columns = list(zip(*rows, strict=True))
+    table = pa.table({"id": list(columns[0]),
+                      **{name: np.array(col, dtype=float)
+                         for name, col in zip(header(3, 1)[1:], columns[1:], strict=True)}})
+    pq.write_table(table, tmp_path / "t.parquet")
+    parquet = read_trajectories(tmp_path / "t.parquet", config(3, 1))
+    for name in ("times", "states", "observations", "offsets"):
+        np.testing.assert_array_equal(getattr(parquet, name), getattr(csv_data, name))
+    assert parquet.trajectory_names == csv_data.trajectory_names
+    assert parquet.metadata["format"] == "parquet"
+    # integer ids and a timestamp time column (seconds since 1970)
+    stamps = pa.array(np.array([0, 250, 1000, 0, 500], dtype="int64"),
+                      type=pa.timestamp("ms"))
+    pq.write_table(pa.table({"vehicle": [7, 7, 7, 9, 9], "when": stamps,
+                             "x": [1.0, 2.0, 3.0, 4.0, 5.0]}), tmp_path / "s.pq")
+    data = read_trajectories(tmp_path / "s.pq", ImportConfig(
+        obs_cols=("x",), id_col="vehicle", time_col="when"))
+    assert data.trajectory_names == ("7", "9")
+    np.testing.assert_allclose(data.times, [0.0, 0.25, 1.0, 0.0, 0.5])
+    assert "timestamps" in data.metadata["time_values"]
+
+
+def test_no_states_forecasts_the_next_observation(tmp_path):
+    rows = ragged(2, 0, lengths=(8, 9))
+    data = read_trajectories(write_csv(tmp_path / "t.csv", header(2, 0), rows), config(2, 0))
+    assert data.states.shape == (17, 0) and data.default_target() == ("o0", "o1")
+    task = build_task(data, TaskConfig(kind="history", min_history=2))
+    np.testing.assert_allclose(task.targets.numpy(), data.observations[task.target_index],
+                               rtol=1e-6)
+    assert set(task.target_index - 1) <= set(range(data.num_points))
+    assert task.target_time.min() > 0
+
+
+def test_unsorted_rows_are_refused_or_sorted(tmp_path):
+    rows = [("a", 0.0, 1.0), ("a", 0.2, 2.0), ("a", 0.1, 3.0), ("b", 0.0, 4.0), ("b", 0.1, 5.0)]
+    path = write_csv(tmp_path / "u.csv", ["id", "time", "x"], rows)
+    with pytest.raises(TrajectoryImportError) as error:
+        read_trajectories(path, ImportConfig(obs_cols=("x",)))
+    message = str(error.value)
+    for part in (str(path), "line 4", "'a'", "'time'", "backwards", "--sort"):
+        assert part in message, message
+    data = read_trajectories(path, ImportConfig(obs_cols=("x",), sort=True))
+    np.testing.assert_array_equal(data[0].times, [0.0, 0.1, 0.2])
+    np.testing.assert_array_equal(data[0].observations[:, 0], [1.0, 3.0, 2.0])
+
+
+BAD_TABLES = [
+    # (file text, options, expected parts of the message)
+    ("", {}, ["the file is empty"]),
+    ("\n\n", {}, ["the file is empty"]),
+    ("id,time,x\n", {}, ["no data rows"]),
+    ("id,time,x\na,0,1\n", {"obs_cols": ("x", "q")},
+     ["no column 'q' (--obs-cols)", "'id', 'time', 'x'"]),
+    ("id,t,x\na,0,1\n", {}, ["no column 'time' (--time-col)", "'id', 't', 'x'"]),
+    ("id,time,x\na,0,1\na,1,abc\n", {}, ["line 3", "(trajectory 'a')", "column 'x'",
+                                         "'abc' is not a number"]),
+    ("id,time,x\na,0,1\nb,0,\n", {}, ["line 3", "(trajectory 'b')", "column 'x'",
+                                      "missing value (empty)"]),
+    ("id,time,x\na,0,nan\n", {}, ["line 2", "column 'x'", "missing value (NaN)"]),
+    ("id,time,x\na,0,1\na,1,inf\n", {}, ["line 3", "column 'x'", "infinite value"]),
+    ("id,time,x\na,zero,1\n", {}, ["line 2", "column 'time'", "'zero' is not a number"]),
+    ("id,time,x\na,0,1\n,1,2\n", {}, ["line 3", "column 'id'", "trajectory id is missing"]),
+    ("id,time,x\na,0,1\na,1,2\nb,0,3\na,1,4\n", {},
+     ["line 3", "(trajectory 'a')", "time 1 appears twice", "line 5"]),
+    ("id,time,x\na,0,1,9\n", {}, ["line 2", "4 fields, the header has 3"]),
+    ("id,time,x,x\na,0,1,2\n", {}, ["column(s) ['x'] more than once"]),
+    ("id,time,x\na,0,1\nb,0,2\n", {"min_length": 3},
+     ["no trajectory has at least 3 points", "the longest has 1"]),
+]
+
+
+@pytest.mark.parametrize("text, options, parts", BAD_TABLES)
+def test_bad_tables_are_refused_naming_the_problem(tmp_path, text, options, parts):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(TrajectoryImportError) as error:
+        read_trajectories(path, ImportConfig(**{"obs_cols": ("x",), **options}))
+    message = str(error.value)
+    assert message.startswith(str(path)), message
+    for part in parts:
+        assert part in message, (part, message)
+
+
+@pytest.mark.parametrize("options, part", [
+    ({"obs_cols": ()}, "at least one observation column"),
+    ({"obs_cols": ("x", "x")}, "'x' is mapped twice in --obs-cols"),
+    ({"obs_cols": ("x",), "state_cols": ("x",)}, "'x' is mapped as --obs-cols and as "
+                                                 "--state-cols"),
+    ({"obs_cols": ("time",)}, "'time' is mapped as --time-col and as --obs-cols"),
+    ({"obs_cols": ("x",), "id_col": "x"}, "as --id-col and as --obs-cols"),
+    ({"obs_cols": ("x",), "format": "xlsx"}, "format must be one of"),
+    ({"obs_cols": ("x",), "min_length": 0}, "min_length must be a positive integer"),
+])
+def test_bad_mappings_are_refused(options, part):
+    with pytest.raises(ValueError) as error:
+        ImportConfig(**options)
+    assert part in str(error.value), str(error.value)
+
+
+def test_files_that_are_not_tables(tmp_path):
+    for name, content, part in [("none.csv", None, "no such file"),
+                                ("t.xlsx", b"PK", "cannot tell the format"),
+                                ("t.parquet", b"not parquet", "not a readable Parquet file"),
+                                ("t.csv", b"\xff\xfe\x00\x81", "not a readable text table")]:
+        path = tmp_path / name
+        if content is not None:
+            path.write_bytes(content)
+        with pytest.raises(TrajectoryImportError, match=part):
+            read_trajectories(path, ImportConfig(obs_cols=("x",)))
+
+
+def test_parquet_nulls_text_and_booleans(tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    base = {"id": ["a", "a", "a"], "time": [0.0, 1.0, 2.0]}
+    for values, part in [(pa.array([1.0, None, 3.0]), "row 2, column 'x': missing value"),
+                         (pa.array(["1", "2", "x3"]), "row 3 (trajectory 'a'), column 'x': "
+                                                      "'x3' is not a number"),
+                         (pa.array([True, False, True]), "column 'x' holds bool")]:
+        pq.write_table(pa.table({**base, "x": values}), tmp_path / "p.parquet")
+        with pytest.raises(TrajectoryImportError) as error:
+            read_trajectories(tmp_path / "p.parquet", ImportConfig(obs_cols=("x",)))
+        assert part in str(error.value), str(error.value)
+    pq.write_table(pa.table({**base, "x": pa.array(["1", "2.5", "3"])}), tmp_path / "p.pq")
+    data = read_trajectories(tmp_path / "p.pq", ImportConfig(obs_cols=("x",)))
+    np.testing.assert_array_equal(data.observations[:, 0], [1.0, 2.5, 3.0])
+
+
+def test_short_trajectories_are_skipped_and_reported(tmp_path):
+    rows = ragged(1, 0, lengths=(7, 3, 12, 1, 2))
+    path = write_csv(tmp_path / "t.csv", header(1, 0), rows)
+    with pytest.warns(TrajectoryImportWarning, match="skipped 2 of 5 trajectories with fewer "
+                                                     "than 3 points") as caught:
+        data = read_trajectories(path, config(1, 0, min_length=3))
+    assert "'traj-3', 'traj-4'" in str(caught[0].message)
+    assert list(data.trajectory_names) == ["traj-0", "traj-1", "traj-2"]
+    assert data.metadata["skipped_short"] == {"count": 2, "min_length": 3,
+                                              "ids": ["traj-3", "traj-4"]}
+    lines = describe(data)
+    assert any("skipped 2 trajectories with fewer than 3 points" in ln for ln in lines), lines
+    assert "observations: 1-D ['o0']" in lines and any("states: none" in ln for ln in lines)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing to report: no warning
+        read_trajectories(path, config(1, 0, min_length=1))
+
+
+def test_one_trajectory_without_id_tab_separated_and_gzipped(tmp_path):
+    rows = [(0.0, 1.0, 2.0), (0.5, 1.5, 2.5), (0.75, 2.0, 3.0)]
+    path = write_csv(tmp_path / "t.tsv", ["time", "a", "b"], rows, delimiter="\t")
+    data = read_trajectories(path, ImportConfig(obs_cols=("a", "b"), id_col=None))
+    assert len(data) == 1 and data.lengths.tolist() == [3]
+    with gzip.open(tmp_path / "t.csv.gz", "wt") as handle:
+        handle.write("time;a;b\n0;1;2\n1;3;4\n")
+    data = read_trajectories(tmp_path / "t.csv.gz", ImportConfig(obs_cols=("a", "b"),
+                                                                 id_col=None, delimiter=";"))
+    np.testing.assert_array_equal(data.observations, [[1, 2], [3, 4]])
+
+
+def test_clock_times_warn_and_relative_time_starts_at_zero(tmp_path):
+    start = 1.7e9
+    rows = [("a", start + 0.1 * k, float(k)) for k in range(5)] + \
+           [("b", start + 50 + 0.1 * k, float(k)) for k in range(4)]
+    path = write_csv(tmp_path / "clock.csv", ["id", "time", "x"], [
+        (i, f"{t:.1f}", x) for i, t, x in rows])
+    with pytest.warns(TrajectoryImportWarning, match="float32"):
+        read_trajectories(path, ImportConfig(obs_cols=("x",)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        data = read_trajectories(path, ImportConfig(obs_cols=("x",), relative_time=True))
+    np.testing.assert_allclose(data[1].times, [0.0, 0.1, 0.2, 0.3], atol=1e-6)
+    assert data.metadata["sampling"]["regular"]
+
+
+def test_iso_date_times_become_seconds(tmp_path):
+    path = tmp_path / "iso.csv"
+    path.write_text("id,time,x\na,2024-05-01T12:00:00,1\na,2024-05-01T12:00:02.5,2\n")
+    data = read_trajectories(path, ImportConfig(obs_cols=("x",), relative_time=True))
+    np.testing.assert_allclose(data.times, [0.0, 2.5])
+    assert "ISO 8601" in data.metadata["time_values"]
+
+
+def test_import_config_from_dict():
+    values = {"obs_cols": ["a", "b"], "state_cols": ["c"], "time_col": "t", "min_length": 4}
+    parsed = ImportConfig.from_dict(values)
+    assert parsed.obs_cols == ("a", "b") and ImportConfig.from_dict(parsed.to_dict()) == parsed
+    with pytest.raises(ConfigError, match="unknown key"):
+        ImportConfig.from_dict({"obs_cols": ["a"], "obs_col": "b"})
+
+
+def test_read_history_picks_its_columns(tmp_path):
+    path = write_csv(tmp_path / "h.csv", ["id", "b", "time", "a"],
+                     [("z", 2.0, 0.0, 1.0), ("z", 4.0, 1.0, 3.0)])
+    times, obs = read_history(path, ("a", "b"))
+    np.testing.assert_array_equal(times, [0.0, 1.0])
+    np.testing.assert_array_equal(obs, [[1.0, 2.0], [3.0, 4.0]])
+    with pytest.raises(TrajectoryImportError, match="expected 3 columns"):
+        read_history(path, ("a", "c"))
+
+
+# --- the command line, end to end ----------------------------------------------------------
+def vehicle_csv(path, trajectories=200, seed=0, states=True):
+    """Bimodal vehicle trajectories (irregularly kept points, noisy observations) as a CSV."""
+    from flowbelief.dynamics import VehicleConfig, simulate
+
+    data = simulate(VehicleConfig.bimodal(keep_prob=0.3), trajectories, seed=seed)
+    lines = ["track,t,px,py" + (",x,y" if states else "")]
+    for m, traj in enumerate(data):
+        for k, t in enumerate(traj.times):
+            row = [f"car{m}", f"{t:.3f}", *(f"{v:.6g}" for v in traj.observations[k])]
+            if states:
+                row += [f"{v:.6g}" for v in traj.states[k, :2]]
+            lines.append(",".join(row))
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_import_command(tmp_path):
+    from click.testing import CliRunner
+
+    from flowbelief.cli import main
+
+    source = vehicle_csv(tmp_path / "cars.csv", trajectories=30)
+    out = tmp_path / "cars.h5"
+    args = ["import", str(source), "--out", str(out), "--id-col", "track", "--time-col", "t",
+            "--obs-cols", "px,py", "--state-cols", "x,y", "--min-length", "6"]
+    runner = CliRunner()
+    result = runner.invoke(main, args)
+    assert result.exit_code == 0, result.output
+    data = datasets.load(out)
+    skipped = data.metadata["skipped_short"]["count"]
+    assert len(data) + skipped == 30 and data.lengths.min() >= 6
+    assert "read " in result.output and "observations: 2-D ['px', 'py']" in result.output
+    assert "sampling: irregular" in result.output and f"wrote {out}" in result.output
+    if skipped:
+        assert f"skipped {skipped} trajectories" in result.output
+    again = runner.invoke(main, args)
+    assert again.exit_code != 0 and "--force" in again.output
+    assert runner.invoke(main, args + ["--force"]).exit_code == 0
+    for extra, message in [(["--obs-cols", "px,speed"], "no column 'speed' (--obs-cols)"),
+                           (["--state-cols", "px"], "mapped as --obs-cols and as --state-cols"),
+                           (["--obs-cols", "px,,py"], "comma-separated"),
+                           (["--format", "parquet"], "not a readable Parquet file")]:
+        result = runner.invoke(main, args + ["--force"] + extra)
+        assert result.exit_code != 0 and message in result.output, (extra, result.output)
+        assert "Traceback" not in result.output
+    assert datasets.load(out).num_points == data.num_points  # refused runs left it whole
+
+
+@pytest.mark.slow
+def test_flow_beats_constant_velocity_kalman_on_an_imported_csv(tmp_path):
+    """A flow trained briefly on an imported CSV of bimodal vehicle trajectories beats the
+    ML-fitted constant-velocity Kalman filter on held-out log-likelihood, 3 s ahead.
+
+    Measured (data seeds 1, 2, 3): flow -4.87, -4.87, -4.81 nats against cv-kalman -6.68,
+    -6.52, -6.88 (standard errors about 0.1); the test asks for 0.5.
+    """
+    from click.testing import CliRunner
+
+    from flowbelief.cli import main
+
+    runner = CliRunner()
+    source = vehicle_csv(tmp_path / "cars.csv", trajectories=200, seed=1, states=False)
+    data = tmp_path / "cars.h5"
+    result = runner.invoke(main, ["import", str(source), "--out", str(data), "--id-col",
+                                  "track", "--time-col", "t", "--obs-cols", "px,py"])
+    assert result.exit_code == 0, result.output
+    common = ["--data", str(data), "--task", "history", "--horizon", "3s", "--window", "10",
+              "--seed", "0", "--set", "task.min_history=2", "-q"]
+    scores = {}
+    for model, extra in [("cv-kalman", []),
+                         ("flow", ["--conditioner", "gru", "--iterations", "150",
+                                   "--batch-size", "256", "--set", "model.conditioner.hidden=16",
+                                   "--set", "model.flow.transforms=3",
+                                   "--set", "model.flow.hidden=[32, 32]",
+                                   "--set", "train.eval_every=150"])]:
+        run = tmp_path / model
+        result = runner.invoke(main, ["train", "--model", model, *common, *extra,
+                                      "--out", str(run)])
+        assert result.exit_code == 0, result.output
+        result = runner.invoke(main, ["evaluate", str(run), "--json",
+                                      "--coverage-contexts", "200"])
+        assert result.exit_code == 0, result.output
+        scores[model] = json.loads(result.output)
+    flow, kalman = scores["flow"], scores["cv-kalman"]
+    assert flow["n"] == kalman["n"] > 100  # the same held-out targets
+    margin = flow["log_likelihood"] - kalman["log_likelihood"]
+    noise = 3 * np.hypot(flow["log_likelihood_se"], kalman["log_likelihood_se"])
+    assert margin > max(0.5, noise), (flow["log_likelihood"], kalman["log_likelihood"])
