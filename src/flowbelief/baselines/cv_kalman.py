@@ -206,46 +206,37 @@ def _padded(dataset: TrajectoryDataset, columns: list[int], max_length: int | No
     return times, torch.as_tensor(obs), torch.as_tensor(lengths)
 
 
-def _initial_guess(dataset: TrajectoryDataset, columns: list[int]) -> CVParameters:
-    """Moment estimates that start the optimizer in the basin of the optimum.
+def _initial_guess(dataset: TrajectoryDataset, columns: list[int]) -> tuple[CVParameters,
+                                                                            float]:
+    """Moment estimates, and the typical step ``dt``, that ``fit_parameters`` refines.
 
-    For a constant-velocity model sampled every ``dt``, the second differences of the
-    observations have variance ``2/3 q dt^3 + 6 r`` and lag-one autocovariance
-    ``1/6 q dt^3 - 4 r``; ``r`` is solved from them on the triples at the most common step.
-    ``q`` is the reference ``3/2 var / dt^3`` (the second differences as all process noise),
-    which ``fit_parameters`` refines on a grid: a badly chosen start can end in the worse
-    optimum of a straight line through noisy observations.
+    ``q`` is the reference ``var(second differences) / dt^3`` (them as all process noise)
+    and ``r`` the reference ``var(first differences) / 2`` (them as all measurement noise):
+    the optimum lies below both, and ``fit_parameters`` searches a grid under them first (a
+    start in the wrong place can end in the worse optimum of a straight line through noisy
+    observations). The priors are the moments of the first observations and velocities.
     """
     obs = dataset.observations[:, columns]
     scale = np.maximum(obs.var(axis=0), 1e-12)
-    floor = 1e-9 * scale
     first = obs[dataset.offsets[:-1]]
     step = np.diff(dataset.times)
     inside = np.ones(step.shape[0], dtype=bool)
     inside[dataset.offsets[1:-1] - 1] = False
     if not inside.any():  # single points only
-        return CVParameters(floor, scale, first.mean(0), scale, np.zeros(len(columns)), scale)
-    values, counts = np.unique(np.round(step[inside], 9), return_counts=True)
-    dt = float(values[np.argmax(counts)])  # the most common step
-    regular = inside & np.isclose(step, dt, rtol=1e-6, atol=0)
-    triple = regular[:-1] & regular[1:]
-    second = obs[2:] - 2 * obs[1:-1] + obs[:-2]
-    if triple.sum() >= 10:
-        lagged = triple[:-1] & triple[1:]
-        gamma0 = second[triple].var(axis=0)
-        gamma1 = (np.mean(second[:-1][lagged] * second[1:][lagged], axis=0)
-                  if lagged.any() else np.zeros(len(columns)))
-        r = np.clip((gamma0 - 4 * gamma1) / 22, floor, gamma0 / 6)
-        q = np.maximum(1.5 * gamma0 / dt ** 3, floor)
-    else:
-        r = np.maximum(0.1 * np.diff(obs, axis=0)[inside].var(axis=0), floor)
-        q = floor
+        return CVParameters(scale, scale, first.mean(0), scale, np.zeros(len(columns)),
+                            scale), 1.0
+    dt = float(np.median(step[inside]))
+    diff = np.diff(obs, axis=0)
+    r = np.maximum(diff[inside].var(axis=0) / 2, 1e-12 * scale)
+    triple = inside[:-1] & inside[1:]
+    second = (diff[1:] - diff[:-1])[triple]
+    q = np.maximum(second.var(axis=0) if len(second) > 1 else scale, 1e-12 * scale) / dt ** 3
     starts = dataset.offsets[:-1][dataset.lengths > 1]
     gap = (dataset.times[starts + 1] - dataset.times[starts])[:, None]
     velocity = (obs[starts + 1] - obs[starts]) / gap
-    position_var = np.maximum(first.var(0) - r, 1e-6 * scale)
-    velocity_var = np.maximum(velocity.var(0) - 2 * r / np.mean(gap ** 2), 1e-6 * scale / dt ** 2)
-    return CVParameters(q, r, first.mean(0), position_var, velocity.mean(0), velocity_var)
+    position_var = np.maximum(first.var(0), 1e-6 * scale)
+    velocity_var = np.maximum(velocity.var(0), 1e-6 * scale / dt ** 2)
+    return CVParameters(q, r, first.mean(0), position_var, velocity.mean(0), velocity_var), dt
 
 
 def fit_parameters(dataset: TrajectoryDataset, columns: list[int] | None = None,
@@ -275,14 +266,15 @@ def fit_parameters(dataset: TrajectoryDataset, columns: list[int] | None = None,
         pick = np.random.default_rng(seed).choice(len(dataset), max_trajectories, replace=False)
         dataset = dataset.subset(np.sort(pick))
     times, obs, lengths = _padded(dataset, columns, max_length)
-    guess = _initial_guess(dataset, columns)
-    with torch.no_grad():  # q on a log grid, best per dimension (they are independent)
-        start = guess.tensors()
-        grid = 10.0 ** np.linspace(-8, 1, 19)
-        scores = np.stack([cv_filter(times, obs, lengths, {**start, "q": start["q"] * g}
-                                     )[1].sum(0).numpy() for g in grid])
-        best = grid[np.nanargmax(np.where(np.isfinite(scores), scores, -np.inf), axis=0)]
-    guess = dataclasses.replace(guess, q=np.asarray(guess.q) * best)
+    guess, _ = _initial_guess(dataset, columns)
+    with torch.no_grad():  # q, then r, on log grids below the references, best per dimension
+        for name, grid in (("q", 10.0 ** np.linspace(-8, 0, 17)),
+                           ("r", 10.0 ** np.linspace(-5, 0, 11))):
+            start = guess.tensors()
+            scores = np.stack([cv_filter(times, obs, lengths, {**start, name: start[name] * g}
+                                         )[1].sum(0).numpy() for g in grid])
+            best = grid[np.argmax(np.where(np.isfinite(scores), scores, -np.inf), axis=0)]
+            guess = dataclasses.replace(guess, **{name: np.asarray(getattr(guess, name)) * best})
     points = int(lengths.sum())
     logs = ("q", "r", "position_var", "velocity_var")
     x0 = np.concatenate([np.log(np.asarray(getattr(guess, k))) if k in logs
@@ -415,13 +407,21 @@ class CVKalmanBaseline:
         """
         if isinstance(gaps, bool) or not isinstance(gaps, int) or gaps < 1:
             raise ValueError(f"gaps must be a positive integer, got {gaps!r}")
-        names = data.feature_names[:-1]
         params, report = fit_parameters(dataset, None, max_trajectories, max_length, seed,
                                         max_iter)
+        return cls.from_task(dataset, data, params, gaps=gaps, backend=backend,
+                             fit_report=report)
+
+    @classmethod
+    def from_task(cls, dataset: TrajectoryDataset, data: TaskData, params: CVParameters, *,
+                  gaps: int = 32, backend: str = "torch", fit_report: dict | None = None
+                  ) -> CVKalmanBaseline:
+        """The filter with given ``params`` for the task ``data`` built on ``dataset``
+        (whose target-time gaps it takes; the parameters do not depend on the task)."""
         last = dataset.times[(data.starts + data.lengths - 1).numpy()]  # float64 times
         values, weights = _gap_distribution(data.target_time - last, gaps)
-        return cls(data.config, params, names, gaps=values, gap_weights=weights,
-                   backend=backend, fit_report=report)
+        return cls(data.config, params, data.feature_names[:-1], gaps=values,
+                   gap_weights=weights, backend=backend, fit_report=fit_report)
 
     # --- the contract ----------------------------------------------------------------------
     def predict(self, batch: Batch) -> Distribution:
