@@ -382,3 +382,66 @@ def test_flow_beats_constant_velocity_kalman_on_an_imported_csv(tmp_path):
     margin = flow["log_likelihood"] - kalman["log_likelihood"]
     noise = 3 * np.hypot(flow["log_likelihood_se"], kalman["log_likelihood_se"])
     assert margin > max(0.5, noise), (flow["log_likelihood"], kalman["log_likelihood"])
+
+
+@pytest.mark.parametrize("dim, states", [(1, False), (2, True), (4, True)])
+def test_train_evaluate_predict_in_any_dimension(tmp_path, dim, states):
+    """import -> train (flow, cv-kalman) -> evaluate -> predict, for 1-D to 4-D data."""
+    from click.testing import CliRunner
+
+    from flowbelief.cli import main
+
+    rng = np.random.default_rng(dim)
+    names = [f"sensor{i}" for i in range(dim)]
+    truth = [f"true{i}" for i in range(dim)] if states else []
+    lines = [",".join(["run", "clock", *names, *truth])]
+    for m in range(40):
+        n = int(rng.integers(8, 25))
+        t = np.cumsum(rng.uniform(0.1, 0.5, n))
+        path = np.cumsum(rng.normal(size=(n, dim)), axis=0) + rng.normal(size=dim) * 5
+        observed = path + 0.3 * rng.normal(size=path.shape)
+        for k in range(n):
+            lines.append(",".join([f"r{m}", f"{t[k]:.4f}", *(f"{v:.5f}" for v in observed[k]),
+                                   *((f"{v:.5f}" for v in path[k]) if states else ())]))
+    source = tmp_path / "runs.csv"
+    source.write_text("\n".join(lines) + "\n")
+    data = tmp_path / "runs.h5"
+    runner = CliRunner()
+    args = ["import", str(source), "--out", str(data), "--id-col", "run", "--time-col",
+            "clock", "--obs-cols", ",".join(names)]
+    if states:
+        args += ["--state-cols", ",".join(truth)]
+    result = runner.invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert f"observations: {dim}-D" in result.output
+    history = tmp_path / "history.csv"
+    history.write_text(f"clock,{','.join(reversed(names))},note\n" + "".join(
+        f"{0.3 * k:.1f},{','.join(str(float(k + i)) for i in reversed(range(dim)))},x\n"
+        for k in range(6)))
+    for model in ("flow", "cv-kalman"):
+        run = tmp_path / model
+        result = runner.invoke(main, [
+            "train", "--data", str(data), "--model", model, "--conditioner", "gru",
+            "--iterations", "4", "--batch-size", "32", "--set", "model.flow.transforms=2",
+            "--set", "train.eval_every=2", "--set", "task.min_history=2", "-q",
+            "--out", str(run)])
+        assert result.exit_code == 0, result.output
+        result = runner.invoke(main, ["evaluate", str(run), "--json",
+                                      "--coverage-contexts", "50"])
+        assert result.exit_code == 0, result.output
+        scores = json.loads(result.output)
+        assert np.isfinite(scores["log_likelihood"]) and scores["n"] > 0
+        samples = tmp_path / f"{model}.csv"
+        result = runner.invoke(main, ["predict", str(run), "--history", str(history),
+                                      "--samples", "5", "--out", str(samples)])
+        assert result.exit_code == 0, result.output
+        assert "mean:" in result.output
+        assert samples.read_text().splitlines()[0] == ",".join(truth or names)
+        if dim != 2:
+            result = runner.invoke(main, ["predict", str(run), "--history", str(history),
+                                          "--plot", str(tmp_path / "p.png")])
+            assert result.exit_code != 0 and "2-D beliefs" in result.output
+    bad = tmp_path / "bad.csv"
+    bad.write_text("clock,other\n0,1\n")
+    result = runner.invoke(main, ["predict", str(tmp_path / "flow"), "--history", str(bad)])
+    assert result.exit_code != 0 and "sensor0" in result.output

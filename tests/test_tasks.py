@@ -73,3 +73,106 @@ def test_missing_target_column(bimodal_small):
 def test_bad_task_options(bad):
     with pytest.raises(ValueError):
         TaskConfig(**bad)
+
+
+# --- horizons, observation targets, default targets -------------------------------------
+def _irregular(trajectories=40, seed=0, states=True):
+    """Imported-style data: irregular times (some points on a 0.1 s grid, some jittered)."""
+    from flowbelief.datasets import TrajectoryDataset
+
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(1, 25, trajectories)
+    times = np.concatenate([np.cumsum(np.where(rng.random(n) < 0.5, 0.1,
+                                               rng.uniform(0.05, 0.3, n))) for n in lengths])
+    n = int(lengths.sum())
+    return TrajectoryDataset(
+        times=times, observations=rng.normal(size=(n, 3)),
+        states=rng.normal(size=(n, 2)) if states else np.zeros((n, 0)),
+        offsets=np.concatenate([[0], np.cumsum(lengths)]),
+        observation_names=("a", "b", "c"), state_names=("u", "v") if states else (),
+        metadata={"layout": "imported"})
+
+
+HORIZONS = [
+    TaskConfig(kind="history", horizon=3, min_history=2),
+    TaskConfig(kind="history", horizon=2, window=4, known_time=True),
+    TaskConfig(kind="history", horizon_seconds=0.5, horizon_tolerance=0.04, min_history=1),
+    TaskConfig(kind="history", horizon_seconds=0.3, known_time=True, min_history=3, window=2),
+    TaskConfig(kind="history", target=("b", "a"), min_history=2),
+    TaskConfig(kind="temporal", target=("c",), min_time=0.0),
+]
+
+
+@pytest.mark.parametrize("config", HORIZONS, ids=lambda c: f"{c.kind}-{c.horizon}-"
+                         f"{c.horizon_seconds}-{c.target}")
+def test_horizons_and_observation_targets_match_the_slow_reference(config):
+    dataset = _irregular()
+    data = build_task(dataset, config)
+    reference = slow_pairs(dataset, config)
+    assert len(data) == len(reference) > 20
+    batch = data.batch()
+    for p in range(len(data)):
+        ctx, target, query = reference[p]
+        length = int(batch.lengths[p])
+        assert length == len(ctx)
+        assert torch.allclose(batch.context[p, :length].double(), torch.tensor(ctx), atol=1e-5)
+        assert torch.allclose(batch.target[p].double(), torch.tensor(target), atol=1e-6)
+        if query is not None:
+            assert float(batch.query[p, 0]) == pytest.approx(query[0], abs=1e-5)
+    if config.kind == "history":
+        last = dataset.times[(data.starts + data.lengths - 1).numpy()]
+        ahead = data.target_time - last
+        if config.horizon_seconds is not None:
+            assert np.all(np.abs(ahead - config.horizon_seconds) <= config.tolerance + 1e-9)
+        else:
+            steps = data.target_index - (data.starts + data.lengths - 1).numpy()
+            assert np.all(steps == config.horizon) and np.all(ahead > 0)
+
+
+def test_seconds_horizon_on_a_regular_grid_needs_no_tolerance():
+    from flowbelief.dynamics import VehicleConfig, simulate
+
+    dataset = simulate(VehicleConfig(keep_prob=1.0), 5, seed=0)
+    data = build_task(dataset, TaskConfig(kind="history", horizon_seconds=1.0))
+    steps = data.target_index - (data.starts + data.lengths - 1).numpy()
+    assert np.all(steps == 10) and len(data) == 5 * (151 - 5 - 10 + 1)
+
+
+def test_default_target_and_resolution():
+    with_states, without = _irregular(), _irregular(states=False)
+    assert TaskConfig().resolved(with_states).target == ("u", "v")
+    assert TaskConfig().resolved(without).target == ("a", "b", "c")
+    data = build_task(without, TaskConfig(min_history=2))
+    assert data.config.target == ("a", "b", "c")
+    np.testing.assert_allclose(data.targets.numpy(), without.observations[data.target_index],
+                               rtol=1e-6)
+    # forecast targets share the observations' scaling; imported times are standardized
+    s = data.fit_standardizer(without)
+    np.testing.assert_allclose(s.target_loc, without.observations.mean(0))
+    np.testing.assert_allclose(s.context_loc[-1], without.times.mean())
+    with pytest.raises(DatasetError, match="observation columns, already in its context"):
+        TaskConfig(kind="filter", target=("a",)).resolved(with_states)
+    with pytest.raises(DatasetError, match="not in this dataset"):
+        TaskConfig(target=("w",)).resolved(with_states)
+
+
+def test_short_trajectories_are_counted(bimodal_small):
+    config = TaskConfig(kind="history", horizon=4)
+    data = build_task(bimodal_small, config)
+    assert config.min_points == 9
+    assert data.skipped == int(np.sum(bimodal_small.lengths < 9)) > 0
+    assert data.subset(np.arange(10)).skipped == data.skipped
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"horizon": 0}, "horizon must be a positive"),
+    ({"horizon": 2, "horizon_seconds": 1.0}, "not both"),
+    ({"horizon_seconds": -1.0}, "horizon_seconds must be positive"),
+    ({"horizon_tolerance": 0.1}, "with horizon_seconds only"),
+    ({"horizon_seconds": 1.0, "horizon_tolerance": 1.0}, "horizon_tolerance must lie"),
+    ({"kind": "filter", "horizon": 2}, "history task only"),
+    ({"target": ("x", "x")}, "twice"),
+])
+def test_bad_horizon_options(bad, message):
+    with pytest.raises(ValueError, match=message):
+        TaskConfig(**bad)

@@ -9,6 +9,7 @@ from flowbelief.datasets import load as load_dataset
 from flowbelief.datasets import save as save_dataset
 from flowbelief.dynamics import VehicleConfig, simulate
 from flowbelief.estimators import Estimator, load
+from flowbelief.importers import ImportConfig, read_trajectories
 from flowbelief.pipeline import evaluate_run as evaluate
 from flowbelief.pipeline import train_run as train
 from flowbelief.tasks import TaskConfig, build_task
@@ -16,6 +17,7 @@ from flowbelief.tasks import TaskConfig, build_task
 __all__ = [
     "Belief",
     "Estimator",
+    "ImportConfig",
     "RunConfig",
     "TaskConfig",
     "TrajectoryDataset",
@@ -25,6 +27,7 @@ __all__ = [
     "evaluate",
     "load",
     "load_dataset",
+    "read_trajectories",
     "save_dataset",
     "simulate",
     "train",

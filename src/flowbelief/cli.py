@@ -11,6 +11,8 @@ from flowbelief import __version__
 
 __all__ = ["main"]
 
+CLASSICAL = ("ukf", "pf", "cv-kalman")  # estimators without a conditioning network
+
 
 class FlowbeliefCLIError(click.ClickException):
     """A user-facing error: printed as ``Error: ...`` with exit status 1, no traceback."""
@@ -374,7 +376,9 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
     bound = " (a lower bound)" if result["log_likelihood_is_bound"] else ""
     rows = [
         ("data", result["data"]),
-        ("model", f"{result['model']} / {result['conditioner']} on the {result['task']} task"),
+        ("model", f"{result['model']}" + ("" if result["model"] in CLASSICAL else
+                                           f" / {result['conditioner']}")
+         + f" on the {result['task']} task"),
         ("targets scored", f"{result['n']}"),
         (f"log-likelihood, standardized{bound}",
          f"{result['log_likelihood_std']:.4f} +- {result['log_likelihood_std_se']:.4f}"),
@@ -472,8 +476,9 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         xlim, ylim = belief.bounds()
         for rank, (x, y, logp) in enumerate(belief.modes(xlim, ylim), 1):
             click.echo(f"mode {rank}: ({x:.3f}, {y:.3f}), log-density {logp:.3f}")
+        unit = "units^2" if estimator.data.get("layout") == "imported" else "m^2"
         for p in (0.68, 0.95, 0.997):
-            click.echo(f"HPD region {p}: area {belief.hpd_area(p, xlim, ylim):.3f} m^2")
+            click.echo(f"HPD region {p}: area {belief.hpd_area(p, xlim, ylim):.3f} {unit}")
     if plot is not None:
         if belief.dim != 2:
             raise FlowbeliefCLIError(f"--plot draws 2-D beliefs; this model's target has "

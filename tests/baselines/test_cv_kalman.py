@@ -187,7 +187,7 @@ def test_gap_distribution():
 def test_config_round_trip_and_contract(fitted_filter):
     train, _, params = fitted_filter
     data = build_task(train, TaskConfig(kind="history", min_history=2))
-    kalman = CVKalmanBaseline.from_task(train, data, params, fit_report={"iterations": 3})
+    kalman = CVKalmanBaseline.from_task(train, data, params, fit_report={"fit_iterations": 3})
     again = CVKalmanBaseline.from_config(kalman.config())
     batch = data.batch(torch.arange(30))
     belief = kalman.predict(batch)
@@ -197,7 +197,7 @@ def test_config_round_trip_and_contract(fitted_filter):
     assert belief.sample((5,)).shape == (5, 30, 2)
     summary = kalman.summary()
     assert summary["fitted"] == "maximum likelihood" and len(summary["q"]) == 2
-    assert summary["iterations"] == 3
+    assert summary["fit_iterations"] == 3
 
 
 def test_refusals(fitted_filter):

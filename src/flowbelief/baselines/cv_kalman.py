@@ -258,7 +258,7 @@ def fit_parameters(dataset: TrajectoryDataset, columns: list[int] | None = None,
     Returns:
         The fitted parameters and a report: ``log_likelihood_per_point`` (the mean
         log-likelihood of an observed point, nats, all dimensions together), ``points``,
-        ``trajectories``, ``iterations``, ``converged``, ``seconds``.
+        ``trajectories``, ``fit_iterations``, ``converged``, ``seconds``.
     """
     begin = time.perf_counter()
     columns = list(range(dataset.observations.shape[1])) if columns is None else list(columns)
@@ -305,7 +305,7 @@ def fit_parameters(dataset: TrajectoryDataset, columns: list[int] | None = None,
         fitted = unpack(torch.as_tensor(result.x))
     params = CVParameters(**{k: v.numpy() for k, v in fitted.items()})
     report = {"log_likelihood_per_point": -float(result.fun), "points": points,
-              "trajectories": len(dataset), "iterations": int(result.nit),
+              "trajectories": len(dataset), "fit_iterations": int(result.nit),
               "converged": bool(result.success),
               "seconds": round(time.perf_counter() - begin, 3)}
     return params, report
