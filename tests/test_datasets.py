@@ -133,3 +133,25 @@ def test_split_by_trajectory_is_disjoint_and_seeded(bimodal_small):
     assert np.array_equal(again[2].states, parts[2].states)
     with pytest.raises(ValueError, match="sum to 1"):
         bimodal_small.split((0.5, 0.2))
+
+
+def test_trajectory_names_columns_and_default_target(tmp_path, bimodal_small):
+    small = bimodal_small.subset([0, 1, 2])
+    named = TrajectoryDataset(small.times, small.states, small.observations, small.offsets,
+                              small.state_names, small.observation_names, {},
+                              trajectory_names=["a", "b", "c"])
+    back = datasets.load(datasets.save(named, tmp_path / "n.h5"))
+    assert back.trajectory_names == ("a", "b", "c")
+    assert back.subset([2, 0]).trajectory_names == ("c", "a")
+    assert datasets.load(datasets.save(small, tmp_path / "u.h5")).trajectory_names == ()
+    np.testing.assert_array_equal(back.columns("obs_y", "x"),
+                                  np.stack([small.observations[:, 1], small.states[:, 0]], 1))
+    assert back.default_target() == ("x", "y")
+    with pytest.raises(DatasetError, match="not in this dataset"):
+        back.columns("speed")
+    with pytest.raises(DatasetError, match="2 trajectory names for 3"):
+        TrajectoryDataset(small.times, small.states, small.observations, small.offsets,
+                          trajectory_names=["a", "b"])
+    with pytest.raises(DatasetError, match="unique across states and observations"):
+        TrajectoryDataset(small.times, small.states[:, :2], small.observations, small.offsets,
+                          state_names=("x", "y"), observation_names=("x", "obs_y"))

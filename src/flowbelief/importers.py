@@ -272,7 +272,9 @@ def _check_columns(path: Path, names: list[str], wanted: list[str], roles: dict[
                    ) -> None:
     missing = [c for c in wanted if c not in names]
     if missing:
-        what = ", ".join(f"{c!r}" + (f" ({roles[c]})" if c in roles else "") for c in missing)
+        hints = {"--id-col": "--id-col; --no-id if the file holds one trajectory"}
+        what = ", ".join(f"{c!r}" + (f" ({hints.get(roles[c], roles[c])})" if c in roles
+                                     else "") for c in missing)
         raise TrajectoryImportError(
             f"{path}: no column {what}; the file has columns: "
             + ", ".join(repr(n) for n in names))
@@ -466,9 +468,10 @@ def read_trajectories(path: str | Path, config: ImportConfig) -> TrajectoryDatas
                        roles)
     labels = (_labels(table, config.id_col) if config.id_col is not None
               else np.full(table.rows, "1", dtype=object))
-    times, time_how = _numbers(table, config.time_col, labels, is_time=True)
-    observations = np.stack([_numbers(table, c, labels)[0] for c in config.obs_cols], axis=1)
-    states = (np.stack([_numbers(table, c, labels)[0] for c in config.state_cols], axis=1)
+    named = labels if config.id_col is not None else None  # for messages
+    times, time_how = _numbers(table, config.time_col, named, is_time=True)
+    observations = np.stack([_numbers(table, c, named)[0] for c in config.obs_cols], axis=1)
+    states = (np.stack([_numbers(table, c, named)[0] for c in config.state_cols], axis=1)
               if config.state_cols else np.zeros((table.rows, 0)))
 
     names, first, group = np.unique(labels, return_index=True, return_inverse=True)

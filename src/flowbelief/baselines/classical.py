@@ -53,7 +53,8 @@ def classical(kind: str, cls: type) -> tuple:
               ) -> ClassicalEstimator:
         if vehicle is None:
             raise ConfigError(f"model.kind = {kind!r} needs the true vehicle model, but the "
-                              "dataset does not record one (not simulated by flowbelief)")
+                              "dataset does not record one (not simulated by flowbelief); "
+                              "cv-kalman is the classical baseline for any data")
         try:
             return ClassicalEstimator(kind, cls(VehicleConfig.from_dict(vehicle),
                                                 data.config, **spec.options))

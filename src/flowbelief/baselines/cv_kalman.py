@@ -62,7 +62,14 @@ from flowbelief.baselines.ukf import check_number
 from flowbelief.datasets import TrajectoryDataset
 from flowbelief.tasks import Batch, TaskConfig, TaskData
 
-__all__ = ["CVKalmanBaseline", "CVParameters", "cv_filter", "cv_predict", "fit_parameters"]
+__all__ = [
+    "CVKalmanBaseline",
+    "CVParameters",
+    "cv_filter",
+    "cv_predict",
+    "fit_parameters",
+    "target_dims",
+]
 
 BACKENDS = ("torch", "filterpy")
 FIELDS = ("q", "r", "position_mean", "position_var", "velocity_mean", "velocity_var")
@@ -337,11 +344,6 @@ class CVKalmanBaseline:
                  fit_report: dict | None = None) -> None:
         if not isinstance(task, TaskConfig):
             raise ValueError(f"task must be a TaskConfig, got {type(task).__name__}")
-        if task.kind == "temporal":
-            raise ValueError("the constant-velocity Kalman filter needs observation histories "
-                             "(the history or filter task), not the temporal task")
-        if not task.target:
-            raise ValueError("the task's target must be named (TaskConfig.resolved)")
         self.observation_names = tuple(observation_names)
         if params.dim != len(self.observation_names):
             raise ValueError(f"{params.dim} parameter sets for {len(self.observation_names)} "
@@ -352,7 +354,7 @@ class CVKalmanBaseline:
         self.params = params
         self.backend = backend
         self.fit_report = dict(fit_report or {})
-        self.dims, self.noisy = self._target_dims()
+        self.dims, self.noisy = target_dims(task, self.observation_names)
         self.gaps = tuple(float(g) for g in gaps)
         self.gap_weights = tuple(float(w) for w in gap_weights)
         unknown_time = task.kind == "history" and not task.known_time and \
@@ -367,29 +369,6 @@ class CVKalmanBaseline:
                     sum(self.gap_weights), 1.0, rel_tol=1e-6):
                 raise ValueError(f"gap_weights must be probabilities summing to 1, got "
                                  f"{self.gap_weights}")
-
-    def _target_dims(self) -> tuple[list[int], list[bool]]:
-        """The observation dimension of each target column, and whether it is observed."""
-        names = self.observation_names
-        dims, noisy = [], []
-        for i, column in enumerate(self.task.target):
-            if column in names:
-                dims.append(names.index(column))
-                noisy.append(True)
-            elif f"obs_{column}" in names:
-                dims.append(names.index(f"obs_{column}"))
-                noisy.append(False)
-            elif len(self.task.target) == len(names):
-                dims.append(i)
-                noisy.append(False)
-            else:
-                raise ValueError(
-                    f"cv-kalman takes each target column as the noise-free value of one "
-                    f"observation column; {column!r} is not observed (no observation "
-                    f"{column!r} or 'obs_{column}') and the target's {len(self.task.target)} "
-                    f"columns do not pair with the {len(names)} observation columns "
-                    f"{list(names)} by position")
-        return dims, noisy
 
     @classmethod
     def fit(cls, dataset: TrajectoryDataset, data: TaskData, *, gaps: int = 32,
@@ -407,6 +386,7 @@ class CVKalmanBaseline:
         """
         if isinstance(gaps, bool) or not isinstance(gaps, int) or gaps < 1:
             raise ValueError(f"gaps must be a positive integer, got {gaps!r}")
+        target_dims(data.config, data.feature_names[:-1])  # refuse before fitting
         params, report = fit_parameters(dataset, None, max_trajectories, max_length, seed,
                                         max_iter)
         return cls.from_task(dataset, data, params, gaps=gaps, backend=backend,
@@ -502,6 +482,41 @@ class CVKalmanBaseline:
         """What training reports: the fitted noise levels and the fit."""
         return {"fitted": "maximum likelihood", "q": list(self.params.q),
                 "r": list(self.params.r), **self.fit_report}
+
+
+def target_dims(task: TaskConfig, observation_names: tuple[str, ...]
+                ) -> tuple[list[int], list[bool]]:
+    """The observation dimension of each target column, and whether the target is that
+    observation (forecasting: the measurement noise is added) or a noise-free state.
+
+    Raises:
+        ValueError: the temporal task, an unnamed target, or a target column that pairs
+            with no observation column.
+    """
+    if task.kind == "temporal":
+        raise ValueError("the constant-velocity Kalman filter needs observation histories "
+                         "(the history or filter task), not the temporal task")
+    if not task.target:
+        raise ValueError("the task's target must be named (TaskConfig.resolved)")
+    names = tuple(observation_names)
+    dims, noisy = [], []
+    for i, column in enumerate(task.target):
+        if column in names:
+            dims.append(names.index(column))
+            noisy.append(True)
+        elif f"obs_{column}" in names:
+            dims.append(names.index(f"obs_{column}"))
+            noisy.append(False)
+        elif len(task.target) == len(names):
+            dims.append(i)
+            noisy.append(False)
+        else:
+            raise ValueError(
+                f"cv-kalman takes each target column as the noise-free value of one "
+                f"observation column; {column!r} is not observed (no observation {column!r} "
+                f"or 'obs_{column}') and the target's {len(task.target)} columns do not pair "
+                f"with the {len(names)} observation columns {list(names)} by position")
+    return dims, noisy
 
 
 def _gap_distribution(gaps: np.ndarray, most: int) -> tuple[list[float], list[float]]:
