@@ -347,8 +347,8 @@ def test_flow_beats_constant_velocity_kalman_on_an_imported_csv(tmp_path):
     """A flow trained briefly on an imported CSV of bimodal vehicle trajectories beats the
     ML-fitted constant-velocity Kalman filter on held-out log-likelihood, 3 s ahead.
 
-    Measured (data seeds 1, 2, 3): flow -4.87, -4.87, -4.81 nats against cv-kalman -6.68,
-    -6.52, -6.88 (standard errors about 0.1); the test asks for 0.5.
+    Measured (data seeds 1, 2, 3): flow -4.87, -4.87, -4.81 nats against cv-kalman -6.67,
+    -6.51, -6.87 (standard errors about 0.1); the test asks for 0.5.
     """
     from click.testing import CliRunner
 

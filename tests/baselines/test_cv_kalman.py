@@ -249,3 +249,27 @@ def test_train_and_evaluate_through_the_pipeline(tmp_path, fitted_filter):
     with pytest.raises(ValueError, match="unknown options|gapz|model.options"):
         train_run(RunConfig.from_dict({**config.to_dict(), "model": {
             "kind": "cv-kalman", "options": {"gapz": 8}}}), tmp_path / "bad", progress=False)
+
+
+def test_windowed_histories_do_not_depend_on_where_the_origin_is(fitted_filter):
+    """Far-away coordinates (a 1e6 offset, as in map projections) give the same beliefs."""
+    import dataclasses
+
+    train, _, params = fitted_filter
+    task = TaskConfig(kind="history", min_history=2, window=5, known_time=True)
+    shift = 1e6
+    moved = dataclasses.replace(train, observations=train.observations + shift,
+                                states=train.states + shift)
+    moved_params = dataclasses.replace(params, position_mean=np.add(params.position_mean,
+                                                                    shift))
+    near = build_task(train, task)
+    far = build_task(moved, task)
+    a = CVKalmanBaseline.from_task(train, near, params)
+    b = CVKalmanBaseline.from_task(moved, far, moved_params)
+    index = torch.arange(0, len(near), 7)
+    batch_near, batch_far = near.batch(index), far.batch(index)
+    batch_far.context = batch_far.context.double()
+    batch_far.context[..., :2] = batch_near.context[..., :2].double() + shift  # float64 exact
+    np.testing.assert_allclose(
+        b.predict(batch_far).log_prob(batch_near.target.double() + shift).numpy(),
+        a.predict(batch_near).log_prob(batch_near.target.double()).numpy(), atol=1e-6)

@@ -8,15 +8,15 @@ Each observation column ``d`` is the noisy position of its own constant-velocity
     z_k = p_d + e_k,              e_k ~ N(0, r_d),
 
 with ``dt`` the time between observations (irregular sampling needs nothing else) and the
-prior ``N((m_p, m_v), diag(s_p, s_v))`` of each trajectory's first observation. A task with
-a ``window`` shows histories that start mid-trajectory: they start from a nearly flat prior
-(``CVParameters.diffuse``) instead, so the filter, like the learned models, knows only the
-window. The six
+prior ``N((m_p, m_v), diag(s_p, s_v))`` of each trajectory's first observation. The six
 parameters of every dimension (``q``, ``r`` and the prior) are fitted by maximum likelihood
 on the training trajectories: the exact log-likelihood of their observations, the sum of the
 innovation terms ``log N(z_k; p_k|k-1, P_k|k-1 + r)``, maximized by L-BFGS-B
 (``scipy.optimize``) over log-variances with exact gradients (the filter runs in torch,
-float64, batched over trajectories and dimensions). It is filterpy's ``KalmanFilter``
+float64, batched over trajectories and dimensions). A task with a ``window`` shows
+histories that start anywhere in a trajectory: they start from the spread of position and
+velocity over all training points (ten times wider) instead, so the filter, like the
+learned models, knows only the window. It is filterpy's ``KalmanFilter``
 algorithm, written for a batch; ``backend="filterpy"`` runs filterpy's class itself, one
 filter per history and dimension (slow; the tests check the two agree).
 
@@ -115,17 +115,6 @@ class CVParameters:
         """``{field: (D,) float64 tensor}``."""
         return {k: torch.tensor(getattr(self, k), dtype=torch.float64) for k in FIELDS}
 
-    def diffuse(self, factor: float = 1e8) -> CVParameters:
-        """The same noise with a nearly flat prior (variances ``factor`` times the largest
-        squared scale in sight), for histories that do not start at a trajectory's start."""
-        position = factor * np.maximum.reduce([np.asarray(self.position_var),
-                                               np.asarray(self.r),
-                                               np.square(self.position_mean), np.ones(self.dim)])
-        velocity = factor * np.maximum.reduce([np.asarray(self.velocity_var),
-                                               np.square(self.velocity_mean), np.asarray(self.q),
-                                               np.asarray(self.r), np.ones(self.dim)])
-        return dataclasses.replace(self, position_var=position, velocity_var=velocity)
-
     def take(self, dims: list[int]) -> CVParameters:
         """The parameters of dimensions ``dims`` (in that order)."""
         return CVParameters(**{k: [getattr(self, k)[d] for d in dims] for k in FIELDS})
@@ -160,8 +149,9 @@ def _update(state: tuple[Tensor, ...], z: Tensor, r: Tensor, mask: Tensor | floa
     s = p11 + r
     y = (z - p) * mask
     k1, k2 = p11 * mask / s, p12 * mask / s
+    keep = (r * mask + s * (1 - mask)) / s  # 1 - k1, without cancellation when P11 >> r
     loglik = -0.5 * (torch.log(2 * math.pi * s) + y * y / s) * mask
-    return (p + k1 * y, v + k2 * y, p11 - k1 * p11, p12 - k1 * p12, p22 - k2 * p12), loglik
+    return (p + k1 * y, v + k2 * y, p11 * keep, p12 * keep, p22 - k2 * p12), loglik
 
 
 def cv_filter(times: Tensor, observations: Tensor, lengths: Tensor,
@@ -330,6 +320,9 @@ class CVKalmanBaseline:
         observation_names: the context's observation columns, in order.
         gaps: ``(K,)`` target-time gaps after the last observation (history task with an
             unknown target time) and ``gap_weights`` ``(K,)`` their probabilities.
+        window_prior: with a ``window``: ``{position_mean, position_var, velocity_mean,
+            velocity_var}``, one value per observation column each, the prior of a
+            history's first point (``from_task`` takes the training points' spread).
         backend: ``"torch"`` (batched) or ``"filterpy"`` (filterpy's ``KalmanFilter``, one
             per history and dimension; slow, for checking).
         fit_report: how the parameters were fitted (kept in the checkpoint).
@@ -340,8 +333,8 @@ class CVKalmanBaseline:
     def __init__(self, task: TaskConfig, params: CVParameters,
                  observation_names: tuple[str, ...] | list[str], *,
                  gaps: list[float] | tuple[float, ...] = (), gap_weights:
-                 list[float] | tuple[float, ...] = (), backend: str = "torch",
-                 fit_report: dict | None = None) -> None:
+                 list[float] | tuple[float, ...] = (), window_prior: dict | None = None,
+                 backend: str = "torch", fit_report: dict | None = None) -> None:
         if not isinstance(task, TaskConfig):
             raise ValueError(f"task must be a TaskConfig, got {type(task).__name__}")
         self.observation_names = tuple(observation_names)
@@ -355,6 +348,8 @@ class CVKalmanBaseline:
         self.backend = backend
         self.fit_report = dict(fit_report or {})
         self.dims, self.noisy = target_dims(task, self.observation_names)
+        self.window_prior = ({k: [float(x) for x in window_prior[k]] for k in FIELDS[2:]}
+                             if window_prior else None)
         self.gaps = tuple(float(g) for g in gaps)
         self.gap_weights = tuple(float(w) for w in gap_weights)
         unknown_time = task.kind == "history" and not task.known_time and \
@@ -400,8 +395,10 @@ class CVKalmanBaseline:
         (whose target-time gaps it takes; the parameters do not depend on the task)."""
         last = dataset.times[(data.starts + data.lengths - 1).numpy()]  # float64 times
         values, weights = _gap_distribution(data.target_time - last, gaps)
+        prior = _spread(dataset) if data.config.window is not None else None
         return cls(data.config, params, data.feature_names[:-1], gaps=values,
-                   gap_weights=weights, backend=backend, fit_report=fit_report)
+                   gap_weights=weights, window_prior=prior, backend=backend,
+                   fit_report=fit_report)
 
     # --- the contract ----------------------------------------------------------------------
     def predict(self, batch: Batch) -> Distribution:
@@ -429,7 +426,10 @@ class CVKalmanBaseline:
         last = times[torch.arange(b), lengths - 1]
         params = self.params.take(self.dims)
         if self.task.window is not None:
-            params = params.diffuse()
+            if not self.window_prior:
+                raise ValueError("a task with a window needs window_prior (from_task makes it)")
+            params = dataclasses.replace(params, **{k: [v[d] for d in self.dims]
+                                                    for k, v in self.window_prior.items()})
         if self.backend == "filterpy":
             state = _filterpy_filter(times.numpy(), context[..., self.dims].numpy(),
                                      lengths.numpy(), params)
@@ -465,7 +465,8 @@ class CVKalmanBaseline:
         return {"baseline": self.name, "task": self.task.to_dict(),
                 "parameters": self.params.to_dict(),
                 "observation_names": list(self.observation_names), "gaps": list(self.gaps),
-                "gap_weights": list(self.gap_weights), "backend": self.backend,
+                "gap_weights": list(self.gap_weights), "window_prior": self.window_prior,
+                "backend": self.backend,
                 "fit_report": self.fit_report}
 
     @classmethod
@@ -476,6 +477,7 @@ class CVKalmanBaseline:
         return cls(TaskConfig.from_dict(data["task"]), CVParameters(**data["parameters"]),
                    data["observation_names"], gaps=data.get("gaps", ()),
                    gap_weights=data.get("gap_weights", ()),
+                   window_prior=data.get("window_prior"),
                    backend=data.get("backend", "torch"), fit_report=data.get("fit_report"))
 
     def summary(self) -> dict:
@@ -517,6 +519,22 @@ def target_dims(task: TaskConfig, observation_names: tuple[str, ...]
                 f"or 'obs_{column}') and the target's {len(task.target)} columns do not pair "
                 f"with the {len(names)} observation columns {list(names)} by position")
     return dims, noisy
+
+
+def _spread(dataset: TrajectoryDataset, widen: float = 10.0) -> dict[str, list[float]]:
+    """The prior of a history that starts anywhere: mean and ``widen`` times the variance of
+    the observations and of their finite-difference velocities over all training points."""
+    obs = dataset.observations
+    step = np.diff(dataset.times)
+    inside = np.ones(step.shape[0], dtype=bool)
+    inside[dataset.offsets[1:-1] - 1] = False
+    velocity = (np.diff(obs, axis=0)[inside] / step[inside, None] if inside.any()
+                else np.zeros((1, obs.shape[1])))
+    floor = 1e-12 * np.maximum(obs.var(axis=0), 1.0)
+    return {"position_mean": obs.mean(axis=0).tolist(),
+            "position_var": (widen * np.maximum(obs.var(axis=0), floor)).tolist(),
+            "velocity_mean": velocity.mean(axis=0).tolist(),
+            "velocity_var": (widen * np.maximum(velocity.var(axis=0), floor)).tolist()}
 
 
 def _gap_distribution(gaps: np.ndarray, most: int) -> tuple[list[float], list[float]]:
