@@ -187,23 +187,16 @@ def train(config_file: Path | None, data: Path | None, task: str | None,
           device: str | None, settings: tuple[str, ...], out: Path, resume: bool, force: bool,
           quiet: bool) -> None:
     """Train an estimator and write a run directory (config, weights, loss log, metrics)."""
-    import tomllib
-
-    from flowbelief.config import RunConfig, merge
+    from flowbelief.config import RunConfig, merge, read_values
     from flowbelief.pipeline import train_run
 
     if resume and force:
         raise FlowbeliefCLIError("--resume and --force exclude each other")
     values: dict = {}
     if config_file is not None:
-        if not config_file.exists():
-            raise FlowbeliefCLIError(f"{config_file}: no such configuration file")
-        try:
-            values = tomllib.loads(config_file.read_text())
-        except tomllib.TOMLDecodeError as error:
-            raise FlowbeliefCLIError(f"{config_file}: not valid TOML ({error})") from None
+        values = read_values(config_file)
     elif resume and (out / "config.toml").exists():
-        values = tomllib.loads((out / "config.toml").read_text())
+        values = read_values(out / "config.toml")
     flags: dict = {}
     pairs = {"data.path": str(data) if data else None, "task.kind": task,
              "model.kind": model_kind, "model.conditioner.kind": conditioner,

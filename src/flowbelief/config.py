@@ -2,7 +2,9 @@
 
 Every section maps onto a frozen dataclass; unknown keys, wrong types and impossible values
 raise ``ConfigError`` naming the key before any work starts. The resolved configuration is
-saved as ``config.toml`` in every run directory.
+saved as ``config.toml`` in every run directory, with a first comment line holding the
+SHA-256 of the rest, so a corrupted (or hand-edited) run configuration is reported; files
+without that line (written by hand) are read as they are.
 
 Example::
 
@@ -25,6 +27,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -45,10 +48,12 @@ __all__ = [
     "RunConfig",
     "TrainConfig",
     "load_config",
+    "read_values",
     "save_config",
 ]
 
 MODEL_KINDS = ("flow", "mdn", "cvae", "ukf", "pf")
+CHECKSUM_LINE = "# flowbelief run configuration; sha256 of the lines below: "
 
 
 @dataclass(frozen=True)
@@ -174,15 +179,36 @@ def _plain(value: object) -> object:
     return value
 
 
+def read_values(path: str | Path) -> dict:
+    """The table of a TOML configuration file, its checksum line verified when it has one.
+
+    Raises:
+        ConfigError: the file is missing, not UTF-8 TOML, or does not match its checksum;
+            the message names the file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: no such configuration file")
+    raw = path.read_bytes()
+    first, _, rest = raw.partition(b"\n")
+    prefix = CHECKSUM_LINE.encode()
+    if first.startswith(prefix) and first[len(prefix):].strip() != \
+            hashlib.sha256(rest).hexdigest().encode():
+        raise ConfigError(f"{path}: corrupted or edited since flowbelief wrote it (its sha256 "
+                          "checksum does not match); to use an edited copy, delete its first "
+                          "line")
+    try:
+        return tomllib.loads(raw.decode())
+    except UnicodeDecodeError as error:
+        raise ConfigError(f"{path}: not UTF-8 text ({error.reason} at byte {error.start})"
+                          ) from None
+    except tomllib.TOMLDecodeError as error:
+        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+
+
 def load_config(path: str | Path) -> RunConfig:
     """Read and check a TOML run configuration."""
-    path = Path(path)
-    if not path.exists():
-        raise ConfigError(f"{path}: no such configuration file")
-    try:
-        values = tomllib.loads(path.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as error:
-        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+    values = read_values(path)
     try:
         return RunConfig.from_dict(values)
     except ConfigError as error:
@@ -190,10 +216,12 @@ def load_config(path: str | Path) -> RunConfig:
 
 
 def save_config(config: RunConfig, path: str | Path) -> Path:
-    """Write ``config`` as TOML, atomically."""
+    """Write ``config`` as TOML under a checksum line, atomically."""
     path = Path(path)
+    body = tomli_w.dumps(config.to_dict()).encode()
     with atomic_path(path) as tmp:
-        tmp.write_text(tomli_w.dumps(config.to_dict()))
+        tmp.write_bytes(CHECKSUM_LINE.encode() + hashlib.sha256(body).hexdigest().encode()
+                        + b"\n" + body)
     return path
 
 

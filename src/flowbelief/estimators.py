@@ -9,7 +9,6 @@ its run configuration and turns raw histories into ``Belief`` objects.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -221,16 +220,23 @@ class Estimator:
         return Belief(self.predict(batch), single=single, samples=samples, seed=seed)
 
 
-def load(run_dir: str | Path) -> Estimator:
+def load(run_dir: str | Path, unfinished: bool = False) -> Estimator:
     """Load a trained run: ``flowbelief.load("runs/lstm")``.
 
-    Uses weights-only deserialization: no code is executed from the files.
+    Uses weights-only deserialization: no code is executed from the files. Every file is
+    checked (format, version, checksum) before it is used.
+
+    Args:
+        run_dir: a run directory written by ``flowbelief train``.
+        unfinished: also load a run whose training was interrupted (its best model so
+            far); by default such a run is refused, so that it is never taken for a
+            finished one.
 
     Raises:
-        RunError: the directory, its configuration or its model is missing, corrupt or from
-            an incompatible version, named in the message.
+        RunError: the directory, its configuration or its model is missing, unfinished,
+            corrupt or from an incompatible version, named in the message.
     """
-    from flowbelief.training import TrainingError, read_checkpoint
+    from flowbelief.training import TrainingError, read_checkpoint, read_json
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -239,18 +245,30 @@ def load(run_dir: str | Path) -> Estimator:
         if not (run_dir / name).exists():
             raise RunError(f"{run_dir}: {name} is missing (an unfinished or foreign run? "
                            "'flowbelief train ... --resume' continues an interrupted one)")
+    if not unfinished and not (run_dir / "metrics.json").exists():
+        raise RunError(f"{run_dir}: the run is unfinished (no metrics.json: its training was "
+                       f"interrupted); 'flowbelief train --resume --out {run_dir}' finishes it")
     try:
         config = load_config(run_dir / "config.toml")
     except ConfigError as error:
         raise RunError(str(error)) from None
     try:
-        standardizer = Standardizer.from_dict(json.loads((run_dir / "standardizer.json")
-                                                         .read_text()))
+        values = read_json(run_dir / "standardizer.json")
+    except ValueError as error:
+        raise RunError(str(error)) from None
+    try:
+        standardizer = Standardizer.from_dict(values)
     except (ValueError, TypeError) as error:
-        raise RunError(f"{run_dir / 'standardizer.json'}: unreadable ({error})") from None
+        raise RunError(f"{run_dir / 'standardizer.json'}: not a standardizer ({error})"
+                       ) from None
     try:
         data = read_checkpoint(run_dir / "model.pt")
         model = model_from_checkpoint(data)
-    except (TrainingError, ValueError, KeyError, RuntimeError) as error:
-        raise RunError(f"{run_dir / 'model.pt'}: {error}") from None
+    except (TrainingError, ValueError, KeyError, TypeError, AttributeError,
+            RuntimeError) as error:
+        message = error.args[0] if error.args and isinstance(error.args[0], str) else \
+            f"{type(error).__name__}: {error}"
+        if not message.startswith(str(run_dir / "model.pt")):
+            message = f"{run_dir / 'model.pt'}: {message}"
+        raise RunError(message) from None
     return Estimator(model, config, standardizer, run_dir)

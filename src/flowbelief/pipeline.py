@@ -5,7 +5,6 @@ The CLI's ``train`` and ``evaluate`` and the ``reproduce`` experiments all go th
 
 from __future__ import annotations
 
-import json
 import shutil
 from pathlib import Path
 
@@ -18,7 +17,7 @@ from flowbelief.datasets import TrajectoryDataset
 from flowbelief.estimators import Estimator, RunError, build_model, load
 from flowbelief.evaluation import KL_TIME, score
 from flowbelief.tasks import build_task
-from flowbelief.training import fit, write_json
+from flowbelief.training import fit, read_json, write_json
 
 __all__ = ["evaluate_run", "prepare_data", "train_run"]
 
@@ -51,7 +50,7 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
         finished = started = False
     if resume:
         if finished:
-            return json.loads((run_dir / "metrics.json").read_text())
+            return read_json(run_dir / "metrics.json")
         if not (run_dir / "config.toml").exists():
             raise RunError(f"{run_dir}: nothing to resume (no config.toml); start without "
                            "--resume")
@@ -72,9 +71,11 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     torch.manual_seed(config.train.seed)
     model = build_model(config.model, train_data, standardizer, train.metadata.get("vehicle"))
     run_dir.mkdir(parents=True, exist_ok=True)
+    # the standardizer first: config.toml marks a started run, which must be complete
+    if not resume or not (run_dir / "standardizer.json").exists():
+        write_json(standardizer.to_dict(), run_dir / "standardizer.json")
     if not resume:
         save_config(config, run_dir / "config.toml")
-        write_json(standardizer.to_dict(), run_dir / "standardizer.json")
     if not any(p.requires_grad for p in model.parameters()):
         # classical filters: nothing to train, the run records the configuration
         from flowbelief.training import save_torch

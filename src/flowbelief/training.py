@@ -11,6 +11,9 @@ anything whose loss is a mean negative log-likelihood, or that defines
     loss.csv        iteration, train loss, validation log-likelihood, learning rate, time
     metrics.json    the training summary, written last: its presence marks a finished run
 
+Torch files and JSON files carry a SHA-256 of their contents (``sha256``), checked when
+they are read, so a bit flip is reported instead of silently changing a weight or a score.
+
 A run killed at any moment resumes from its last checkpoint with ``resume=True`` and ends
 exactly as an uninterrupted run with the same seed would (batches come from a dedicated
 ``torch.Generator`` whose state is checkpointed, as is torch's global RNG for dropout).
@@ -19,6 +22,7 @@ exactly as an uninterrupted run with the same seed would (batches come from a de
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
 import sys
@@ -35,10 +39,11 @@ from flowbelief.datasets import atomic_path
 from flowbelief.evaluation import target_log_prob
 from flowbelief.tasks import TaskData
 
-__all__ = ["TrainingError", "fit", "read_checkpoint", "save_torch", "write_json"]
+__all__ = ["TrainingError", "fit", "read_checkpoint", "read_json", "save_torch", "write_json"]
 
 CHECKPOINT_FORMAT = "flowbelief-checkpoint"
 CHECKPOINT_VERSION = 1
+CHECKSUM = "sha256"  # the key under which torch and JSON files carry their content digest
 LOG_FIELDS = ("iteration", "train_loss", "val_log_likelihood", "lr", "elapsed_s")
 
 
@@ -46,25 +51,82 @@ class TrainingError(RuntimeError):
     """Training cannot go on (e.g. the loss became NaN); the last good checkpoint is kept."""
 
 
+def _feed(digest: object, value: object) -> None:
+    """Feed ``value`` (nested dicts, lists, tensors, plain scalars) into a hash, canonically."""
+    if isinstance(value, torch.Tensor):
+        flat = torch.empty(value.numel(), dtype=value.dtype).copy_(value.detach().reshape(-1))
+        digest.update(f"T{value.dtype}{tuple(value.shape)}".encode())
+        digest.update(flat.view(torch.uint8).numpy().tobytes())
+    elif isinstance(value, dict):
+        digest.update(f"D{len(value)}".encode())
+        for key, item in value.items():
+            _feed(digest, key)
+            _feed(digest, item)
+    elif isinstance(value, list | tuple):
+        digest.update(f"{type(value).__name__[0]}{len(value)}".encode())
+        for item in value:
+            _feed(digest, item)
+    else:
+        digest.update(f"{type(value).__name__}:{value!r};".encode())
+
+
+def content_digest(data: dict) -> str:
+    """SHA-256 of a checkpoint's contents (every tensor's bytes, every value), ignoring
+    its own ``sha256`` entry."""
+    digest = hashlib.sha256()
+    _feed(digest, {k: v for k, v in data.items() if k != CHECKSUM})
+    return digest.hexdigest()
+
+
 def write_json(data: dict, path: Path) -> Path:
-    """Write ``data`` as indented JSON, atomically."""
+    """Write ``data`` as indented JSON with a ``sha256`` of its contents, atomically."""
+    body = {k: v for k, v in data.items() if k != CHECKSUM}
+    digest = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+        tmp.write_text(json.dumps({**body, CHECKSUM: digest}, indent=2, sort_keys=True) + "\n")
     return path
 
 
+def read_json(path: Path) -> dict:
+    """Read a JSON object written by ``write_json`` and check its ``sha256``.
+
+    Raises:
+        ValueError: the file is missing, not JSON, or its contents do not match their
+            checksum; the message names the file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: no such file")
+    try:
+        data = json.loads(path.read_bytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    expected = data.pop(CHECKSUM, None)
+    if expected is not None and hashlib.sha256(
+            json.dumps(data, sort_keys=True).encode()).hexdigest() != expected:
+        raise ValueError(f"{path}: corrupted (its contents do not match their sha256 checksum)")
+    return data
+
+
 def save_torch(data: dict, path: Path) -> Path:
-    """``torch.save`` to a temporary file, then rename (never a half-written file)."""
+    """``torch.save`` ``data`` with a ``sha256`` of its contents to a temporary file, then
+    rename (never a half-written file; ``read_checkpoint`` detects later corruption)."""
     with atomic_path(path) as tmp:
-        torch.save(data, tmp)
+        torch.save({**data, CHECKSUM: content_digest(data)}, tmp)
     return path
 
 
 def read_checkpoint(path: Path) -> dict:
-    """Load a checkpoint with weights-only deserialization (no code runs from the file).
+    """Load a checkpoint with weights-only deserialization (no code runs from the file) and
+    verify its ``sha256`` (torch's loader does not check the archive's CRCs).
+
+    Files written before checksums were added carry none and are read unverified.
 
     Raises:
-        TrainingError: the file is missing, truncated or not a flowbelief checkpoint.
+        TrainingError: the file is missing, truncated, corrupted or not a flowbelief
+            checkpoint; the message names the file.
     """
     path = Path(path)
     if not path.exists():
@@ -72,10 +134,15 @@ def read_checkpoint(path: Path) -> dict:
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # noqa: BLE001 - any unpickling failure means a bad file
+        text = str(error).strip().splitlines()
         raise TrainingError(f"{path}: not a readable checkpoint ({type(error).__name__}: "
-                            f"{str(error).splitlines()[0][:200]})") from None
+                            f"{text[0][:200] if text else ''})") from None
     if not isinstance(data, dict) or "format" not in data:
         raise TrainingError(f"{path}: not a flowbelief checkpoint")
+    expected = data.pop(CHECKSUM, None)
+    if expected is not None and content_digest(data) != expected:
+        raise TrainingError(f"{path}: corrupted (its contents do not match their sha256 "
+                            "checksum)")
     return data
 
 
@@ -159,6 +226,10 @@ def fit(
         data = read_checkpoint(checkpoint_path)
         if data.get("format") != CHECKPOINT_FORMAT:
             raise TrainingError(f"{checkpoint_path}: not a training checkpoint")
+        if data.get("version") != CHECKPOINT_VERSION:
+            raise TrainingError(f"{checkpoint_path}: checkpoint format version "
+                                f"{data.get('version')}, this flowbelief resumes version "
+                                f"{CHECKPOINT_VERSION}; start the run anew (--force)")
         if data.get("train_config") != asdict(config):
             raise TrainingError(f"{checkpoint_path}: the training configuration differs from "
                                 "the checkpoint's; use the run's own config.toml or start anew")

@@ -5,12 +5,13 @@ Steps: simulate the datasets (split by trajectory into train / validation / test
 every run of the profile for each of its seeds, score each on the held-out test split,
 draw the figures, write ``report.md`` and ``metrics.json``. Finished steps are skipped on
 a re-run (datasets, runs and evaluations each mark their completion by an atomically
-written file); ``force`` redoes everything.
+written file); ``force`` redoes everything. ``metrics.json`` is written last and removed
+when a re-run starts, so an output directory holding it is always a finished one, whatever
+moment an earlier run was killed at.
 """
 
 from __future__ import annotations
 
-import json
 import platform
 import shutil
 import sys
@@ -22,11 +23,12 @@ from pathlib import Path
 import numpy as np
 
 from flowbelief import datasets
-from flowbelief.config import RunConfig, merge
+from flowbelief.config import RunConfig, load_config, merge
 from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.estimators import RunError
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.pipeline import evaluate_run, train_run
-from flowbelief.training import write_json
+from flowbelief.training import read_json, write_json
 
 __all__ = ["reproduce", "summarize"]
 
@@ -69,6 +71,9 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
         particles = {"model": {"options": {"particles": int(profile.evaluation["pf_particles"])}}}
         config = RunConfig.from_dict(merge(config.to_dict(), particles))
     finished = (directory / "metrics.json").exists()
+    if finished and load_config(directory / "config.toml") != config:
+        raise RunError(f"{directory}: a finished run with another configuration is there (the "
+                       "profile changed?); use another --out, or --force to redo everything")
     if not finished:
         interrupted = (directory / "config.toml").exists()
         _say(f"[train] {spec.name} seed {seed}" + (" (resuming)" if interrupted else ""))
@@ -76,7 +81,7 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
     evaluation = directory / "evaluation.json"
     if evaluation.exists() and evaluation.stat().st_mtime >= (directory / "model.pt").stat(
     ).st_mtime:
-        return json.loads(evaluation.read_text())
+        return read_json(evaluation)
     _say(f"[evaluate] {spec.name} seed {seed}")
     start = time.perf_counter()
     settings = {**profile.evaluation, **spec.evaluation}
@@ -85,7 +90,7 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
                           coverage_samples=int(settings.get("coverage_samples", 500)),
                           max_pairs=settings.get("max_test_pairs"), write=False)
     result["evaluation_time_s"] = round(time.perf_counter() - start, 2)
-    training = json.loads((directory / "metrics.json").read_text())
+    training = read_json(directory / "metrics.json")
     result["training"] = training
     write_json(result, evaluation)
     return result
@@ -150,6 +155,7 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
         for name in ("report.md", "metrics.json"):
             (out / name).unlink(missing_ok=True)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").unlink(missing_ok=True)  # the completion marker, written last
     start = time.perf_counter()
     paths = make_datasets(profile, out)
     runs = {}
@@ -177,7 +183,7 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
                "evaluation": profile.evaluation, "runs": runs, "figures": figures,
                "elapsed_s": round(time.perf_counter() - start, 1),
                "compute_elapsed_s": round(compute_time, 1)}
-    write_json(metrics, out / "metrics.json")
     write_report(metrics, out / "report.md")
+    write_json(metrics, out / "metrics.json")
     _say(f"[report] {out / 'report.md'} ({metrics['elapsed_s']:.0f} s)")
     return metrics
