@@ -10,6 +10,7 @@ comparison only: those regions are not the highest-density regions of the learne
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 
 import numpy as np
@@ -17,6 +18,8 @@ import torch
 from scipy import stats
 from torch import Tensor
 from torch.distributions import Distribution
+
+from flowbelief.validation import InputError, as_count, as_numbers, as_probability
 
 __all__ = ["Belief"]
 
@@ -42,8 +45,8 @@ class Belief:
             raise ValueError("a single belief needs a batch of one context")
         self.distribution = distribution
         self.single = single
-        self.mc_samples = samples
-        self.seed = seed
+        self.mc_samples = as_count(samples, "samples", minimum=2)
+        self.seed = _seed(seed)
         self._latent = latent
         self._cache: dict = {}
 
@@ -56,22 +59,26 @@ class Belief:
     def batch_size(self) -> int:
         return int(self.distribution.batch_shape[0])
 
+    def _index(self, index: object) -> int:
+        index = as_count(index, "index", minimum=0)
+        if index >= self.batch_size:
+            raise InputError(f"index {index} out of range for a belief over "
+                             f"{self.batch_size} context(s)")
+        return index
+
     def _squeeze(self, value: Tensor, axis: int) -> Tensor:
         return value.squeeze(axis) if self.single else value
 
     def _points(self, points: Tensor | np.ndarray) -> Tensor:
         """Points as ``[N, B, D]`` (from ``[N, D]`` broadcast to all contexts, or ``[N, B, D]``)."""
-        points = torch.as_tensor(np.asarray(points) if not isinstance(points, Tensor) else points,
-                                 dtype=torch.float32)
+        points = torch.as_tensor(as_numbers(points, "points"), dtype=torch.float32)
         if points.ndim == 1 and self.dim == 1:
             points = points[:, None]
         if points.ndim == 2 and points.shape[-1] == self.dim:
             points = points[:, None, :].expand(-1, self.batch_size, -1)
         if points.ndim != 3 or points.shape[1:] != (self.batch_size, self.dim):
-            raise ValueError(f"points must have shape [N, {self.dim}] or "
+            raise InputError(f"points must have shape [N, {self.dim}] or "
                              f"[N, {self.batch_size}, {self.dim}], got {tuple(points.shape)}")
-        if not torch.isfinite(points).all():
-            raise ValueError("points contain NaN or infinite values")
         return points
 
     # --- density and samples ------------------------------------------------------------
@@ -79,14 +86,17 @@ class Belief:
     def log_prob(self, points: Tensor | np.ndarray, chunk: int = 65_536) -> Tensor:
         """Log-density (nats, physical units) at ``points``: ``[N]`` (single) or ``[N, B]``."""
         points = self._points(points)
+        if points.shape[0] == 0:
+            return self._squeeze(torch.zeros(points.shape[:2]), 1)
+        chunk = as_count(chunk, "chunk")
         out = torch.cat([self.distribution.log_prob(part) for part in points.split(chunk)])
         return self._squeeze(out, 1)
 
     @torch.no_grad()
     def sample(self, n: int, seed: int | None = None) -> Tensor:
         """``n`` samples: ``[n, D]`` (single) or ``[n, B, D]``; deterministic given ``seed``."""
-        if not isinstance(n, int) or n < 1:
-            raise ValueError(f"the number of samples must be a positive integer, got {n!r}")
+        n = as_count(n, "the number of samples")
+        seed = None if seed is None else _seed(seed)
         with torch.random.fork_rng(devices=[]):
             if seed is not None:
                 torch.manual_seed(seed)
@@ -122,8 +132,7 @@ class Belief:
         Returns:
             ``[]`` (single) or ``[B]``.
         """
-        if not 0.0 < p < 1.0:
-            raise ValueError(f"the probability level must lie in (0, 1), got {p}")
+        p = as_probability(p)
         _, logp = self._mc()
         level = torch.quantile(logp, 1.0 - p, dim=0)
         return self._squeeze(level, 0)
@@ -151,7 +160,9 @@ class Belief:
         """
         if self.dim != 2:
             raise ValueError(f"grid evaluation needs a 2-D target, this one has {self.dim}")
-        xs, ys = np.linspace(*xlim, n), np.linspace(*ylim, n)
+        n = as_count(n, "the grid size n", minimum=2)
+        index = self._index(index)
+        xs, ys = np.linspace(*_limits(xlim, "xlim"), n), np.linspace(*_limits(ylim, "ylim"), n)
         gx, gy = np.meshgrid(xs, ys)
         points = torch.as_tensor(np.stack([gx.ravel(), gy.ravel()], -1), dtype=torch.float32)
         logp = self.log_prob(points) if self.single else self.log_prob(points)[:, index]
@@ -169,7 +180,7 @@ class Belief:
     def bounds(self, index: int = 0, margin: float = 0.25) -> tuple[tuple, tuple]:
         """A plotting box around the Monte-Carlo samples of context ``index``."""
         x, _ = self._mc()
-        pts = x[:, index].numpy()
+        pts = x[:, self._index(index)].numpy()
         lo, hi = np.quantile(pts, 0.0005, axis=0), np.quantile(pts, 0.9995, axis=0)
         pad = (hi - lo) * margin + 1e-6
         return (lo[0] - pad[0], hi[0] + pad[0]), (lo[1] - pad[1], hi[1] + pad[1])
@@ -186,7 +197,9 @@ class Belief:
 
         if xlim is None or ylim is None:
             bx, by = self.bounds(index)
-            xlim, ylim = xlim or bx, ylim or by
+            xlim = bx if xlim is None else xlim
+            ylim = by if ylim is None else ylim
+        max_modes = as_count(max_modes, "max_modes")
         xs, ys, logp = self.grid(xlim, ylim, n, index)
         level = self.hpd_threshold(0.997)
         level = float(level if self.single else level[index])
@@ -195,3 +208,17 @@ class Belief:
         order = np.argsort(-logp[rows, cols])[:max_modes]
         return [(float(xs[cols[i]]), float(ys[rows[i]]), float(logp[rows[i], cols[i]]))
                 for i in order]
+
+
+def _seed(seed: object) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+        raise InputError(f"seed must be an integer, got {seed!r}")
+    return int(seed)
+
+
+def _limits(limits: object, name: str) -> tuple[float, float]:
+    """A checked plotting interval ``(low, high)`` with ``low < high``."""
+    values = as_numbers(limits, name, ndim=1)
+    if values.shape != (2,) or not values[0] < values[1]:
+        raise InputError(f"{name} must be (low, high) with low < high, got {limits!r}")
+    return float(values[0]), float(values[1])

@@ -27,6 +27,7 @@ from flowbelief.model import (
     check_context,
 )
 from flowbelief.tasks import Batch, Standardizer, TaskConfig, TaskData
+from flowbelief.validation import as_numbers, check_range
 
 if TYPE_CHECKING:
     from flowbelief.online import StreamingFilter
@@ -125,8 +126,8 @@ class Estimator:
             return self.model.predict(batch)
 
     def _history(self, times: object, observations: object) -> tuple[torch.Tensor, int]:
-        times = np.asarray(times, dtype=np.float64)
-        observations = np.asarray(observations, dtype=np.float64)
+        times = as_numbers(times, "times")
+        observations = as_numbers(observations, "observations")
         if times.ndim != 1:
             raise InputError(f"times must have shape (T,), got {times.shape}")
         if times.shape[0] == 0:
@@ -137,14 +138,25 @@ class Estimator:
                                                             self.observation_dim):
             raise InputError(f"observations must have shape ({times.shape[0]}, "
                              f"{self.observation_dim}), got {observations.shape}")
-        if not (np.isfinite(times).all() and np.isfinite(observations).all()):
-            raise InputError("the history contains NaN or infinite values")
         if np.any(np.diff(times) <= 0):
             raise InputError("times must strictly increase (found repeated or unsorted times)")
         context = np.concatenate([observations, times[:, None]], axis=1)
         if self.task.window is not None:
             context = context[-self.task.window:]
         return torch.as_tensor(context, dtype=torch.float32), context.shape[0]
+
+    def _query(self, at: object, last_time: float) -> float | None:
+        """The checked target time ``at`` for a history ending at ``last_time``."""
+        if not self.task.known_time:
+            if at is not None:
+                raise InputError("this model was trained without a target time: drop at=")
+            return None
+        if at is None:
+            raise InputError("this model predicts at a given time: pass at=T")
+        at = float(as_numbers(at, "at", ndim=0))
+        if at <= last_time and self.task.kind == "history":
+            raise InputError(f"at={at} must be later than the last observation ({last_time})")
+        return at
 
     def belief(self, times: object, observations: object = None, at: float | None = None,
                samples: int = 4096, seed: int = 0) -> Belief:
@@ -155,51 +167,70 @@ class Estimator:
                 the requested time ``t`` (a number).
             observations: ``(T, O)`` observations (physical units); None for temporal.
             at: the target time, for models trained with ``known_time``.
+            samples, seed: size and seed of the belief's Monte-Carlo sample.
+
+        Raises:
+            InputError: a history or argument the model cannot take, named in the message.
         """
         if self.task.kind == "temporal":
             if observations is not None:
                 raise InputError("the temporal task's belief takes a time only")
-            t = np.asarray(times, dtype=np.float64)
-            if t.ndim != 0 or not np.isfinite(t):
-                raise InputError(f"the temporal task needs one finite time, got {times!r}")
-            batch = Batch(torch.tensor([[[float(t)]]]), torch.tensor([1]), None,
+            if at is not None:
+                raise InputError("the temporal task's belief takes its time as the first "
+                                 "argument: drop at=")
+            if times is None:
+                raise InputError("the temporal task needs one finite time, got None")
+            t = float(as_numbers(times, "the time", ndim=0))
+            batch = Batch(torch.tensor([[[t]]]), torch.tensor([1]), None,
                           torch.zeros(1, len(self.task.target)))
         else:
             if observations is None:
                 raise InputError("a history belief needs times and observations")
             context, length = self._history(times, observations)
-            query = None
-            if self.task.known_time:
-                if at is None or not np.isfinite(at):
-                    raise InputError("this model predicts at a given time: pass at=T")
-                if at <= float(context[-1, -1]) and self.task.kind == "history":
-                    raise InputError(f"at={at} must be later than the last observation "
-                                     f"({float(context[-1, -1])})")
-                query = torch.tensor([[float(at)]])
-            elif at is not None:
-                raise InputError("this model was trained without a target time: drop at=")
-            batch = Batch(context[None], torch.tensor([length]), query,
+            query = self._query(at, float(context[-1, -1]))
+            batch = Batch(context[None], torch.tensor([length]),
+                          None if query is None else torch.tensor([[query]]),
                           torch.zeros(1, len(self.task.target)))
         return self._belief(batch, single=True, samples=samples, seed=seed)
 
     def beliefs(self, histories: list[tuple[object, object]], at: list[float] | None = None,
                 samples: int = 4096, seed: int = 0) -> Belief:
-        """One batched belief for many histories ``[(times, observations), ...]``."""
-        if not histories:
-            raise InputError("no histories given")
+        """One batched belief for many histories ``[(times, observations), ...]``.
+
+        Raises:
+            InputError: no histories, or one the model cannot take (its index is named).
+        """
         if self.task.kind == "temporal":
             raise InputError("for the temporal task, call belief(t) per time")
-        parts = [self._history(t, o) for t, o in histories]
+        if isinstance(histories, str | bytes) or not hasattr(histories, "__len__"):
+            raise InputError(f"histories must be a list of (times, observations) pairs, got "
+                             f"{type(histories).__name__}")
+        if len(histories) == 0:
+            raise InputError("no histories given")
+        if self.task.known_time:
+            if at is None or isinstance(at, str | bytes) or not hasattr(at, "__len__") or \
+                    len(at) != len(histories):
+                raise InputError("this model needs one target time per history (at=[...])")
+        elif at is not None:
+            raise InputError("this model was trained without a target time: drop at=")
+        parts, queries = [], []
+        for i, history in enumerate(histories):
+            try:
+                times, observations = history
+            except (TypeError, ValueError):
+                raise InputError(f"history {i} must be a (times, observations) pair") from None
+            try:
+                parts.append(self._history(times, observations))
+                if at is not None:
+                    queries.append(self._query(at[i], float(parts[-1][0][-1, -1])))
+            except InputError as error:
+                raise InputError(f"history {i}: {error}") from None
         width = max(n for _, n in parts)
         context = torch.zeros(len(parts), width, parts[0][0].shape[1])
         for i, (c, n) in enumerate(parts):
             context[i, :n] = c
         lengths = torch.tensor([n for _, n in parts])
-        query = None
-        if self.task.known_time:
-            if at is None or len(at) != len(parts):
-                raise InputError("this model needs one target time per history (at=[...])")
-            query = torch.tensor(at, dtype=torch.float32)[:, None]
+        query = torch.tensor(queries, dtype=torch.float32)[:, None] if queries else None
         batch = Batch(context, lengths, query, torch.zeros(len(parts), len(self.task.target)))
         return self._belief(batch, single=False, samples=samples, seed=seed)
 
@@ -217,6 +248,10 @@ class Estimator:
         check_context(batch.context, batch.lengths, features, batch.query,
                       0 if batch.query is None else batch.query.shape[1],
                       -1 if features > 1 else None)
+        valid = torch.arange(batch.context.shape[1])[None] < batch.lengths[:, None]
+        scale = self.standardizer
+        check_range(batch.context[valid], torch.as_tensor(scale.context_loc),
+                    torch.as_tensor(scale.context_scale), "the context")
         return Belief(self.predict(batch), single=single, samples=samples, seed=seed)
 
 

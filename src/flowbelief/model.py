@@ -22,6 +22,7 @@ from flowbelief.belief import Belief
 from flowbelief.conditioners import ConditionerConfig, build_conditioner
 from flowbelief.flows import FlowConfig, build_flow
 from flowbelief.tasks import Batch, Standardizer
+from flowbelief.validation import InputError, check_range
 
 __all__ = [
     "BeliefModel",
@@ -32,10 +33,6 @@ __all__ = [
 ]
 
 MODEL_FORMAT_VERSION = 1
-
-
-class InputError(ValueError):
-    """A context or target that the model cannot take, with the reason."""
 
 
 @dataclass(frozen=True)
@@ -191,11 +188,16 @@ class ConditionalEstimator(nn.Module):
 
         Raises:
             InputError: wrong shapes, NaN or infinite values, empty histories, times that do
-                not increase, or a missing or unexpected query.
+                not increase, values far outside the training data, or a missing or
+                unexpected query.
         """
         time_column = -1 if self.config.features > 1 else None
         check_context(context, lengths, self.config.features, query, self.config.query_dim,
                       time_column)
+        valid = torch.arange(context.shape[1])[None] < lengths[:, None]
+        check_range(context[valid], self.context_loc, self.context_scale, "the context")
+        if query is not None:
+            check_range(query, self.query_loc, self.query_scale, "the query (target time)")
         was_training = self.training
         self.eval()
         try:

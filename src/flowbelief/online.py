@@ -13,7 +13,8 @@ import torch
 
 from flowbelief.belief import Belief
 from flowbelief.conditioners import RecurrentConditioner
-from flowbelief.model import ConditionalEstimator, InputError
+from flowbelief.model import ConditionalEstimator
+from flowbelief.validation import InputError, as_count, as_numbers, check_range
 
 __all__ = ["StreamingFilter"]
 
@@ -32,7 +33,7 @@ class StreamingFilter:
             raise InputError("streaming needs a history or filter model, not a temporal one")
         self.estimator = estimator
         self.model = estimator.model
-        self.samples = samples
+        self.samples = as_count(samples, "samples", minimum=2)
         self.recurrent = (isinstance(self.model, ConditionalEstimator)
                           and isinstance(self.model.conditioner, RecurrentConditioner)
                           and task.window is None)
@@ -50,12 +51,10 @@ class StreamingFilter:
         return len(self.times)
 
     def _check(self, t: float, observation: object) -> np.ndarray:
-        obs = np.asarray(observation, dtype=np.float64).reshape(-1)
+        obs = as_numbers(observation, "the observation").reshape(-1)
         if obs.shape != (self.features - 1,):
             raise InputError(f"an observation has {self.features - 1} values, got "
                              f"{obs.shape[0]}")
-        if not (np.isfinite(t) and np.isfinite(obs).all()):
-            raise InputError("the observation or its time is NaN or infinite")
         if self.times and t <= self.times[-1]:
             raise InputError(f"times must strictly increase: got t = {t} after "
                              f"t = {self.times[-1]}")
@@ -67,24 +66,39 @@ class StreamingFilter:
 
         For the history task this is the belief over the next kept point (the filter
         task: over the current state). ``at`` is the target time for ``known_time`` models.
+        An update that raises leaves the filter as it was.
+
+        Raises:
+            InputError: a bad time, observation or ``at`` (the filter is unchanged).
         """
-        t = float(t)
+        t = float(as_numbers(t, "t", ndim=0))
         obs = self._check(t, observation)
-        self.times.append(t)
-        self.observations.append(obs)
         if not self.recurrent:
-            return self.estimator.belief(np.array(self.times), np.stack(self.observations),
-                                         at=at, samples=self.samples)
+            belief = self.estimator.belief(np.array([*self.times, t]),
+                                           np.stack([*self.observations, obs]), at=at,
+                                           samples=self.samples)
+            self.times.append(t)
+            self.observations.append(obs)
+            return belief
         model = self.model
         features = torch.as_tensor(np.append(obs, t), dtype=torch.float32)[None]
-        scaled = (features - model.context_loc) / model.context_scale
-        self._embedding, self._state = model.conditioner.step(scaled, self._state)
-        embedding = self._embedding
+        check_range(features, model.context_loc, model.context_scale, "the observation")
+        query = None
         if model.config.query_dim:
-            if at is None or not np.isfinite(at) or at <= t:
+            if at is None:
                 raise InputError("this model predicts at a given later time: pass at=T > t")
-            query = (torch.tensor([[float(at)]]) - model.query_loc) / model.query_scale
-            embedding = torch.cat([embedding, query], -1)
+            at = float(as_numbers(at, "at", ndim=0))
+            if at <= t:
+                raise InputError(f"at={at} must be later than the observation's t = {t}")
+            query = torch.tensor([[at]])
+            check_range(query, model.query_loc, model.query_scale, "at (the target time)")
         elif at is not None:
             raise InputError("this model was trained without a target time: drop at=")
+        scaled = (features - model.context_loc) / model.context_scale
+        self._embedding, self._state = model.conditioner.step(scaled, self._state)
+        self.times.append(t)
+        self.observations.append(obs)
+        embedding = self._embedding
+        if query is not None:
+            embedding = torch.cat([embedding, (query - model.query_loc) / model.query_scale], -1)
         return Belief(model.distribution(embedding), single=True, samples=self.samples)

@@ -1,0 +1,112 @@
+"""Checks for what users pass in: numbers, counts, probabilities, magnitudes.
+
+Every public entry point (``Estimator.belief``, ``Belief``, ``StreamingFilter``) validates
+its arguments here first, so bad input ends in an ``InputError`` that names the argument
+and the problem, never in an error from deep inside numpy or torch.
+
+Models compute in float32. Values beyond float32's range are refused, and so are contexts
+more than ``MAX_STANDARDIZED`` standard deviations (of the training data) away from it:
+no model has a meaningful answer there, and the networks' activations would overflow.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = [
+    "FLOAT32_MAX",
+    "MAX_STANDARDIZED",
+    "InputError",
+    "as_count",
+    "as_numbers",
+    "as_probability",
+    "check_range",
+]
+
+FLOAT32_MAX = float(np.finfo(np.float32).max)
+MAX_STANDARDIZED = 1e6
+
+
+class InputError(ValueError):
+    """A context, target or argument that the model cannot take, with the reason."""
+
+
+def as_numbers(value: object, name: str, ndim: int | None = None,
+               finite: bool = True) -> np.ndarray:
+    """``value`` (array-like or tensor) as a float64 array of real numbers.
+
+    Args:
+        value: what the user passed.
+        name: the argument's name, for the message.
+        ndim: the required number of dimensions (None: any).
+        finite: refuse NaN and infinite values, and values beyond float32's range.
+
+    Raises:
+        InputError: not numeric (strings, complex numbers, ragged lists, None), the wrong
+            number of dimensions, or non-finite values.
+    """
+    if isinstance(value, Tensor):
+        if value.is_complex():
+            raise InputError(f"{name} must be real numbers, got a complex tensor")
+        value = value.detach().cpu().to(torch.float64).numpy()
+    try:
+        array = np.asarray(value)
+    except (ValueError, TypeError) as error:
+        raise InputError(f"{name} must be an array of numbers ({error})") from None
+    if array.dtype.kind not in "biuf":
+        raise InputError(f"{name} must be real numbers, got {array.dtype} values"
+                         + (f" ({value!r})" if array.ndim == 0 else ""))
+    array = array.astype(np.float64)
+    if ndim is not None and array.ndim != ndim:
+        what = "one number" if ndim == 0 else f"a {ndim}-dimensional array"
+        raise InputError(f"{name} must be {what}, got shape {array.shape}")
+    if finite:
+        if not np.isfinite(array).all():
+            raise InputError(f"{name} contains NaN or infinite values")
+        if array.size and np.abs(array).max() > FLOAT32_MAX:
+            raise InputError(f"{name} has values beyond float32's range (|x| > "
+                             f"{FLOAT32_MAX:.3g}), which the models compute in")
+    return array
+
+
+def as_count(value: object, name: str, minimum: int = 1) -> int:
+    """``value`` as an integer ``>= minimum`` (``bool`` is not a count).
+
+    Raises:
+        InputError: not an integer, or below ``minimum``.
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
+        raise InputError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+def as_probability(value: object, name: str = "the probability level") -> float:
+    """``value`` as a float in the open interval (0, 1).
+
+    Raises:
+        InputError: not a real number, or outside (0, 1).
+    """
+    if isinstance(value, bool) or not isinstance(value, numbers.Real) or \
+            not 0.0 < float(value) < 1.0:
+        raise InputError(f"{name} must lie in (0, 1), got {value!r}")
+    return float(value)
+
+
+def check_range(values: Tensor, loc: Tensor, scale: Tensor, name: str) -> None:
+    """Refuse ``values [..., F]`` more than ``MAX_STANDARDIZED`` standard deviations (``scale``)
+    from ``loc``: far outside the training data, where the networks would overflow.
+
+    Raises:
+        InputError: naming ``name`` and how far out the worst value lies.
+    """
+    if values.numel() == 0:
+        return
+    distance = ((values.double() - loc.double()) / scale.double()).abs().max()
+    if distance > MAX_STANDARDIZED:
+        raise InputError(f"{name} lies {float(distance):.3g} standard deviations from the "
+                         f"training data (at most {MAX_STANDARDIZED:.0e} accepted): far "
+                         "outside anything the model has seen")
