@@ -28,6 +28,9 @@ def _fail_cleanly(func):  # noqa: ANN001, ANN202 - decorator
                 RuntimeError) as error:
             message = error.args[0] if error.args else str(error)
             raise FlowbeliefCLIError(str(message)) from None
+        except MemoryError as error:
+            raise FlowbeliefCLIError(f"out of memory ({error or 'the request is too large'})"
+                                     ) from None
 
     return wrapper
 

@@ -53,6 +53,7 @@ __all__ = [
 ]
 
 MODEL_KINDS = ("flow", "mdn", "cvae", "ukf", "pf")
+MAX_BATCH = 1_000_000  # pairs per step; beyond this a batch alone needs gigabytes
 CHECKSUM_LINE = "# flowbelief run configuration; sha256 of the lines below: "
 
 
@@ -113,6 +114,9 @@ class TrainConfig:
         for name in ("iterations", "batch_size", "eval_every", "val_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"train.{name} must be at least 1, got {getattr(self, name)}")
+        if self.batch_size > MAX_BATCH:
+            raise ConfigError(f"train.batch_size must be at most {MAX_BATCH:,}, got "
+                              f"{self.batch_size:,}")
         for name in ("seed", "warmup", "patience", "max_skips"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"train.{name} must be non-negative, got {getattr(self, name)}")

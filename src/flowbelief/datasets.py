@@ -11,7 +11,7 @@ The HDF5 layout written by ``save`` (format ``flowbelief-trajectories``, version
     /observations  (N, O)    float64   noisy observations
     /offsets       (M + 1,)  int64
     attrs: format, format_version, state_names, observation_names, metadata (JSON),
-           sha256 of every array (detects corrupted files)
+           sha256 of every array and of the other attributes (detects corrupted files)
 
 The published layout (``position`` (2, N), ``time`` (N,); a trajectory starts wherever
 time does not increase) is read by ``load_published`` and written by ``save_published``.
@@ -44,6 +44,7 @@ __all__ = [
 FORMAT = "flowbelief-trajectories"
 FORMAT_VERSION = 1
 ARRAYS = ("times", "states", "observations", "offsets")
+ATTRS = ("format", "format_version", "state_names", "observation_names", "metadata")
 
 
 class DatasetError(ValueError):
@@ -82,12 +83,16 @@ class TrajectoryDataset:
     metadata: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        self.times = np.asarray(self.times, dtype=np.float64)
-        self.states = np.asarray(self.states, dtype=np.float64)
-        self.observations = np.asarray(self.observations, dtype=np.float64)
-        self.offsets = np.asarray(self.offsets, dtype=np.int64)
-        self.state_names = tuple(self.state_names)
-        self.observation_names = tuple(self.observation_names)
+        for name in ("times", "states", "observations", "offsets"):
+            setattr(self, name, _numeric(getattr(self, name), name, integer=name == "offsets"))
+        for name in ("state_names", "observation_names"):
+            names = getattr(self, name)
+            if isinstance(names, str) or not hasattr(names, "__iter__") or \
+                    not all(isinstance(n, str) for n in names):
+                raise DatasetError(f"{name} must be a sequence of strings, got {names!r}")
+            setattr(self, name, tuple(names))
+        if not isinstance(self.metadata, dict):
+            raise DatasetError(f"metadata must be a dict, got {type(self.metadata).__name__}")
         self.validate()
 
     def validate(self) -> None:
@@ -213,6 +218,21 @@ class TrajectoryDataset:
         )
 
 
+def _numeric(value: object, name: str, integer: bool = False) -> np.ndarray:
+    """``value`` as a float64 (or, for offsets, int64) array; DatasetError for non-numbers."""
+    try:
+        array = np.asarray(value)
+    except (ValueError, TypeError) as error:
+        raise DatasetError(f"{name} must be an array of numbers ({error})") from None
+    if array.dtype.kind not in "biuf":
+        raise DatasetError(f"{name} must be real numbers, got {array.dtype} values")
+    if integer:
+        if array.dtype.kind == "f" and not np.all(np.isfinite(array) & (array == np.round(array))):
+            raise DatasetError(f"{name} must be integers, got {array}")
+        return array.astype(np.int64)
+    return array.astype(np.float64)
+
+
 # --- files ----------------------------------------------------------------------------------
 class atomic_path:  # noqa: N801 - used like a function: ``with atomic_path(p) as tmp``
     """Context manager giving a temporary path beside ``path``; renamed onto it on success.
@@ -249,15 +269,20 @@ def _digest(array: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(array).tobytes()).hexdigest()
 
 
+def _attrs_digest(attrs: dict) -> str:
+    return hashlib.sha256(json.dumps([str(attrs[k]) for k in ATTRS]).encode()).hexdigest()
+
+
 def save(dataset: TrajectoryDataset, path: str | os.PathLike) -> Path:
     """Write ``dataset`` to an HDF5 file atomically (chunked, gzip-compressed, checksummed)."""
     path = Path(path)
+    attrs = {"format": FORMAT, "format_version": FORMAT_VERSION,
+             "state_names": json.dumps(list(dataset.state_names)),
+             "observation_names": json.dumps(list(dataset.observation_names)),
+             "metadata": json.dumps(dataset.metadata)}
     with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-        f.attrs["format"] = FORMAT
-        f.attrs["format_version"] = FORMAT_VERSION
-        f.attrs["state_names"] = json.dumps(list(dataset.state_names))
-        f.attrs["observation_names"] = json.dumps(list(dataset.observation_names))
-        f.attrs["metadata"] = json.dumps(dataset.metadata)
+        f.attrs.update(attrs)
+        f.attrs["sha256_attrs"] = _attrs_digest(attrs)
         for name in ARRAYS:
             array = getattr(dataset, name)
             options = {}
@@ -287,10 +312,16 @@ def load(path: str | os.PathLike) -> TrajectoryDataset:
     """
     path = Path(path)
     with _open(path) as f:
-        if "position" in f and "time" in f and "times" not in f:
-            pass  # published layout, read below outside the handle
-        else:
-            return _read_own(path, f)
+        try:
+            published = "position" in f and "time" in f and "times" not in f
+            if not published:
+                return _read_own(path, f)
+        except DatasetError:
+            raise
+        except (OSError, RuntimeError, KeyError, TypeError, ValueError) as error:
+            # a damaged HDF5 structure surfaces as any of these from h5py
+            raise DatasetError(f"{path}: damaged HDF5 file ({type(error).__name__}: "
+                               f"{error})") from None
     return load_published(path)
 
 
@@ -304,6 +335,10 @@ def _read_own(path: Path, f: h5py.File) -> TrajectoryDataset:
     if version != FORMAT_VERSION:
         raise DatasetError(f"{path}: format version {version}, this flowbelief reads "
                            f"{FORMAT_VERSION}")
+    attrs = {k: f.attrs.get(k, "") for k in ATTRS}
+    expected = f.attrs.get("sha256_attrs")  # absent in files written before it was added
+    if expected is not None and _attrs_digest(attrs) != expected:
+        raise DatasetError(f"{path}: attributes are corrupted (checksum mismatch)")
     arrays = {}
     for name in ARRAYS:
         if name not in f:
@@ -313,17 +348,20 @@ def _read_own(path: Path, f: h5py.File) -> TrajectoryDataset:
         except (OSError, RuntimeError) as error:
             raise DatasetError(f"{path}: dataset '{name}' cannot be read ({error})") from None
         expected = f.attrs.get(f"sha256_{name}")
-        if expected is not None and _digest(arrays[name]) != expected:
-            raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum mismatch)")
+        if expected is None or _digest(arrays[name]) != expected:
+            raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum "
+                               f"{'missing' if expected is None else 'mismatch'})")
     try:
         return TrajectoryDataset(
             **arrays,
-            state_names=json.loads(f.attrs.get("state_names", "[]")),
-            observation_names=json.loads(f.attrs.get("observation_names", "[]")),
-            metadata=json.loads(f.attrs.get("metadata", "{}")),
+            state_names=json.loads(attrs["state_names"] or "[]"),
+            observation_names=json.loads(attrs["observation_names"] or "[]"),
+            metadata=json.loads(attrs["metadata"] or "{}"),
         )
     except DatasetError as error:
         raise DatasetError(f"{path}: {error}") from None
+    except json.JSONDecodeError as error:
+        raise DatasetError(f"{path}: an attribute is not valid JSON ({error})") from None
 
 
 def load_published(

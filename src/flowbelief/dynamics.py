@@ -46,6 +46,9 @@ STATE_NAMES = ("x", "y", "theta", "v", "phi", "psi")
 SCENARIOS = ("unimodal", "bimodal")
 VARIANTS = ("published", "paper-text")
 CHUNK = 10_000  # trajectories per independent random stream (results do not depend on batching)
+BLOCK_STATES = 2_000_000  # at most this many states per block (long trajectories: fewer per block)
+MAX_STEPS = 100_000  # per trajectory
+MAX_POINTS = 1_000_000_000  # expected kept points of one simulation (about 70 GB of arrays)
 
 
 @dataclass(frozen=True)
@@ -91,6 +94,9 @@ class VehicleConfig:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
         if not 0.0 < self.keep_prob <= 1.0:
             raise ValueError(f"keep_prob must lie in (0, 1], got {self.keep_prob}")
+        if not self.horizon / self.dt <= MAX_STEPS:
+            raise ValueError(f"horizon / dt = {self.horizon / self.dt:.3g} steps per trajectory; "
+                             f"at most {MAX_STEPS:,} (a larger dt or a shorter horizon)")
 
     @classmethod
     def bimodal(cls, **overrides: float | str) -> VehicleConfig:
@@ -189,8 +195,9 @@ def simulate(
 ) -> TrajectoryDataset:
     """Simulate ``n`` trajectories with random keeping and noisy observations.
 
-    Trajectories are generated in blocks of 10,000, each from its own child of
-    ``np.random.SeedSequence(seed)``, so the result depends only on ``(config, n, seed)``.
+    Trajectories are generated in blocks of 10,000 (fewer for trajectories of more than 199
+    steps), each from its own child of ``np.random.SeedSequence(seed)``, so the result
+    depends only on ``(config, n, seed)``.
 
     Args:
         config: the vehicle and observation parameters.
@@ -204,15 +211,24 @@ def simulate(
     """
     if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
         raise ValueError(f"the number of trajectories must be a positive integer, got {n!r}")
-    if not isinstance(seed, int | np.integer) or seed < 0:
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    blocks = -(-n // CHUNK)
+    expected = n * (config.steps + 1) * config.keep_prob
+    if expected > MAX_POINTS:
+        raise ValueError(f"{n:,} trajectories would keep about {expected:.3g} points; at most "
+                         f"{MAX_POINTS:.0e} in one simulation")
+    chunk = max(1, min(CHUNK, BLOCK_STATES // (config.steps + 1)))
+    blocks = -(-n // chunk)
     children = np.random.SeedSequence(int(seed)).spawn(blocks)
     all_times, all_states, all_obs, lengths = [], [], [], []
     for b in range(blocks):
-        count = min(CHUNK, n - b * CHUNK)
+        count = min(chunk, n - b * chunk)
         rng = np.random.Generator(np.random.PCG64(children[b]))
-        times, states = simulate_states(config, count, rng)
+        with np.errstate(over="ignore", invalid="ignore"):
+            times, states = simulate_states(config, count, rng)
+        if not np.isfinite(states).all():
+            raise ValueError("the simulated states overflowed to infinity or NaN: the vehicle "
+                             f"parameters are too extreme ({_extremes(config)})")
         kept = rng.random(states.shape[:2]) < config.keep_prob
         rows, cols = np.nonzero(kept)  # row-major: trajectory by trajectory, time increasing
         kept_states = states[rows, cols]
@@ -237,6 +253,14 @@ def simulate(
         metadata={"generator": "flowbelief.dynamics.simulate", "seed": int(seed), "n": int(n),
                   "vehicle": config.to_dict()},
     )
+
+
+def _extremes(config: VehicleConfig) -> str:
+    """The three parameters of largest magnitude, for an overflow message."""
+    values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
+              if isinstance(getattr(config, f.name), float)}
+    worst = sorted(values, key=lambda k: -abs(values[k]))[:3]
+    return ", ".join(f"{k} = {values[k]:g}" for k in worst)
 
 
 def nominal_trajectory(

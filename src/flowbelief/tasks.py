@@ -265,6 +265,12 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
             f"the {config.kind} task yields no (context, target) pair on this dataset "
             f"({dataset.summary()}); trajectories need at least {config.min_history + 1} points"
         )
+    limit = float(np.finfo(np.float32).max)
+    for name, values in (("the context features", features),
+                         ("the targets", dataset.states[:, target_cols])):
+        if values.size and np.abs(values).max() > limit:
+            raise DatasetError(f"{name} have values beyond float32's range (|x| > "
+                               f"{limit:.3g}), which the models compute in")
     query = None
     if config.known_time:
         query = torch.as_tensor(dataset.times[target_rows, None], dtype=torch.float32)
