@@ -307,7 +307,11 @@ def _read_history(path: Path, observation_dim: int) -> tuple:
 
     if not path.exists():
         raise FlowbeliefCLIError(f"{path}: no such file")
-    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    try:
+        lines = [ln for ln in path.read_bytes().decode().splitlines() if ln.strip()]
+    except UnicodeDecodeError as error:
+        raise FlowbeliefCLIError(f"{path}: not UTF-8 text ({error.reason} at byte "
+                                 f"{error.start})") from None
     if not lines:
         raise FlowbeliefCLIError(f"{path}: the history is empty")
     header = [h.strip() for h in lines[0].split(",")]
