@@ -93,6 +93,10 @@ def test_bit_flip_detected_by_checksum(tmp_path, bimodal_small):
         data = f["observations"][()]
         data[10, 0] += 1e-9
         f["observations"][...] = data
+    with pytest.raises(DatasetError, match="corrupted or truncated"):
+        datasets.load(path)  # the whole-file seal sees it first
+    with open(path, "r+b") as handle:
+        handle.write(bytes(100))  # without the seal, the array's own checksum sees it
     with pytest.raises(DatasetError, match="observations.*corrupted"):
         datasets.load(path)
 

@@ -13,6 +13,10 @@ The HDF5 layout written by ``save`` (format ``flowbelief-trajectories``, version
     attrs: format, format_version, state_names, observation_names, metadata (JSON),
            sha256 of every array and of the other attributes (detects corrupted files)
 
+Both writers seal the file: its 512-byte HDF5 user block holds the SHA-256 of the rest,
+checked before the HDF5 library touches the file (libhdf5 can hang or crash on corrupted
+metadata), so a truncated or bit-flipped file is reported, never read.
+
 The published layout (``position`` (2, N), ``time`` (N,); a trajectory starts wherever
 time does not increase) is read by ``load_published`` and written by ``save_published``.
 """
@@ -45,6 +49,8 @@ FORMAT = "flowbelief-trajectories"
 FORMAT_VERSION = 1
 ARRAYS = ("times", "states", "observations", "offsets")
 ATTRS = ("format", "format_version", "state_names", "observation_names", "metadata")
+USERBLOCK = 512  # bytes before the HDF5 data; holds the seal
+SEAL = b"flowbelief sha256 "
 
 
 class DatasetError(ValueError):
@@ -280,23 +286,56 @@ def save(dataset: TrajectoryDataset, path: str | os.PathLike) -> Path:
              "state_names": json.dumps(list(dataset.state_names)),
              "observation_names": json.dumps(list(dataset.observation_names)),
              "metadata": json.dumps(dataset.metadata)}
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-        f.attrs.update(attrs)
-        f.attrs["sha256_attrs"] = _attrs_digest(attrs)
-        for name in ARRAYS:
-            array = getattr(dataset, name)
-            options = {}
-            if array.size >= 1024:
-                options = {"chunks": True, "compression": "gzip", "compression_opts": 1,
-                           "shuffle": True}
-            f.create_dataset(name, data=array, **options)
-            f.attrs[f"sha256_{name}"] = _digest(array)
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
+            f.attrs.update(attrs)
+            f.attrs["sha256_attrs"] = _attrs_digest(attrs)
+            for name in ARRAYS:
+                array = getattr(dataset, name)
+                options = {}
+                if array.size >= 1024:
+                    options = {"chunks": True, "compression": "gzip", "compression_opts": 1,
+                               "shuffle": True}
+                f.create_dataset(name, data=array, **options)
+                f.attrs[f"sha256_{name}"] = _digest(array)
+        _seal(tmp)
     return path
+
+
+def _file_digest(handle: object) -> str:
+    handle.seek(USERBLOCK)
+    digest = hashlib.sha256()
+    for block in iter(lambda: handle.read(1 << 20), b""):
+        digest.update(block)
+    return digest.hexdigest()
+
+
+def _seal(path: Path) -> None:
+    """Write the SHA-256 of the whole HDF5 file into its user block (which HDF5 ignores)."""
+    with open(path, "r+b") as handle:
+        digest = _file_digest(handle)
+        handle.seek(0)
+        handle.write(SEAL + digest.encode() + b"\n")
+
+
+def _check_seal(path: Path) -> None:
+    """Verify a sealed file's SHA-256 *before* HDF5 reads it: libhdf5 can loop forever on
+    some corrupted metadata. Files without a seal (other writers) are not checked here."""
+    with open(path, "rb") as handle:
+        head = handle.read(len(SEAL) + 64)
+        if not head.startswith(SEAL):
+            return
+        if _file_digest(handle) != head[len(SEAL):].decode("ascii", "replace"):
+            raise DatasetError(f"{path}: corrupted or truncated (the file's SHA-256 differs "
+                               "from the one it was written with)")
 
 
 def _open(path: Path) -> h5py.File:
     if not path.exists():
         raise DatasetError(f"{path}: no such file")
+    if not path.is_file():
+        raise DatasetError(f"{path}: not a file")
+    _check_seal(path)
     try:
         return h5py.File(path, "r")
     except OSError as error:
@@ -421,7 +460,9 @@ def save_published(
         raise ValueError(f"positions must be 'true' or 'observed', got {positions!r}")
     data = dataset.positions() if positions == "true" else dataset.observations[:, :2]
     path = Path(path)
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-        f.create_dataset("position", data=data.T, chunks=True, compression="gzip")
-        f.create_dataset("time", data=dataset.times, chunks=True, compression="gzip")
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
+            f.create_dataset("position", data=data.T, chunks=True, compression="gzip")
+            f.create_dataset("time", data=dataset.times, chunks=True, compression="gzip")
+        _seal(tmp)
     return path
