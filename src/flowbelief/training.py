@@ -25,6 +25,7 @@ import csv
 import hashlib
 import json
 import math
+import re
 import sys
 import time
 import warnings
@@ -79,6 +80,15 @@ def content_digest(data: dict) -> str:
     return digest.hexdigest()
 
 
+def _damaged_checksum(data: dict) -> bool:
+    """Whether a file without a ``sha256`` entry has one under a damaged name.
+
+    Files written before checksums were added have none and are read unverified; a bit
+    flip in the entry's name must not pass for such a file.
+    """
+    return any(isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) for v in data.values())
+
+
 def write_json(data: dict, path: Path) -> Path:
     """Write ``data`` as indented JSON with a ``sha256`` of its contents, atomically."""
     body = {k: v for k, v in data.items() if k != CHECKSUM}
@@ -108,6 +118,8 @@ def read_json(path: Path) -> dict:
     if expected is not None and hashlib.sha256(
             json.dumps(data, sort_keys=True).encode()).hexdigest() != expected:
         raise ValueError(f"{path}: corrupted (its contents do not match their sha256 checksum)")
+    if expected is None and _damaged_checksum(data):
+        raise ValueError(f"{path}: corrupted (its sha256 entry is damaged)")
     return data
 
 
@@ -146,6 +158,8 @@ def read_checkpoint(path: Path) -> dict:
     if expected is not None and content_digest(data) != expected:
         raise TrainingError(f"{path}: corrupted (its contents do not match their sha256 "
                             "checksum)")
+    if expected is None and _damaged_checksum(data):
+        raise TrainingError(f"{path}: corrupted (its sha256 entry is damaged)")
     return data
 
 
