@@ -113,14 +113,15 @@ class Belief:
 
     @property
     def mean(self) -> Tensor:
-        """Mean ``[D]`` or ``[B, D]`` (Monte Carlo)."""
+        """Mean ``[D]`` or ``[B, D]`` (Monte Carlo, float64: no overflow at any scale)."""
         x, _ = self._mc()
-        return self._squeeze(x.mean(0), 0)
+        return self._squeeze(x.double().mean(0), 0)
 
     @property
     def cov(self) -> Tensor:
-        """Covariance ``[D, D]`` or ``[B, D, D]`` (Monte Carlo)."""
+        """Covariance ``[D, D]`` or ``[B, D, D]`` (Monte Carlo, float64)."""
         x, _ = self._mc()
+        x = x.double()
         centred = x - x.mean(0)
         cov = torch.einsum("sbi,sbj->bij", centred, centred) / (x.shape[0] - 1)
         return self._squeeze(cov, 0)
@@ -180,9 +181,10 @@ class Belief:
     def bounds(self, index: int = 0, margin: float = 0.25) -> tuple[tuple, tuple]:
         """A plotting box around the Monte-Carlo samples of context ``index``."""
         x, _ = self._mc()
-        pts = x[:, self._index(index)].numpy()
+        pts = x[:, self._index(index)].double().numpy()
         lo, hi = np.quantile(pts, 0.0005, axis=0), np.quantile(pts, 0.9995, axis=0)
-        pad = (hi - lo) * margin + 1e-6
+        # relative padding, so the box fits beliefs at any scale (1e-30 m or 1e30 m)
+        pad = np.where(hi > lo, (hi - lo) * margin, 1e-6 * np.maximum(np.abs(lo), 1e-30))
         return (lo[0] - pad[0], hi[0] + pad[0]), (lo[1] - pad[1], hi[1] + pad[1])
 
     def modes(self, xlim: tuple[float, float] | None = None,

@@ -170,6 +170,14 @@ def training_loss(model: nn.Module, batch: object) -> torch.Tensor:
     return -model.predict(batch).log_prob(batch.target).mean()
 
 
+def _nonfinite_gradient(model: nn.Module) -> str | None:
+    """The name of the first parameter whose gradient has a NaN or infinite entry."""
+    for name, parameter in model.named_parameters():
+        if parameter.grad is not None and not torch.isfinite(parameter.grad).all():
+            return name
+    return None
+
+
 def _lr_factor(config: TrainConfig, step: int) -> float:
     if config.warmup and step < config.warmup:
         return (step + 1) / config.warmup
@@ -217,7 +225,9 @@ def fit(
         The training summary (also ``run_dir/metrics.json``).
 
     Raises:
-        TrainingError: non-finite loss (with ``on_nonfinite = "stop"``) or a bad checkpoint.
+        TrainingError: a non-finite loss or gradient (with ``on_nonfinite = "stop"``, or
+            after ``max_skips`` skipped batches) or a bad checkpoint. Nothing non-finite is
+            ever applied to the weights, so the checkpoints on disk stay good.
     """
     from tqdm import tqdm
 
@@ -286,22 +296,29 @@ def fit(
                                             batch.target)))
         loss = training_loss(model, batch)
         optimizer.zero_grad(set_to_none=True)
+        problem = None
         if not torch.isfinite(loss):
+            problem = f"the training loss became {loss.item()}"
+        else:
+            loss.backward()
+            broken = _nonfinite_gradient(model)
+            if broken is not None:
+                problem = f"the gradient of {broken} became NaN or infinite (loss {loss.item()})"
+        if problem is not None:
             if config.on_nonfinite == "stop" or state["skips"] >= config.max_skips:
                 bar.close()
                 raise TrainingError(
-                    f"the training loss became {loss.item()} at iteration "
-                    f"{state['iteration'] + 1}; stopped"
+                    f"{problem} at iteration {state['iteration'] + 1}; stopped"
                     + (f" (after skipping {state['skips']} batches)" if state["skips"] else "")
                     + (f"; the last good checkpoint is kept in {run_dir}" if run_dir else "")
                     + ". Try a lower learning rate, gradient clipping (train.clip_grad) or "
-                      "train.on_nonfinite = 'skip'.")
+                    + ("a larger train.max_skips." if config.on_nonfinite == "skip" else
+                       "train.on_nonfinite = 'skip'."))
             state["skips"] += 1
             state["iteration"] += 1
             scheduler.step()
             bar.update(1)
             continue
-        loss.backward()
         if config.clip_grad:
             nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad)
         optimizer.step()
