@@ -62,22 +62,43 @@ def run_dir(out: Path, spec: RunSpec, seed: int) -> Path:
     return out / "runs" / spec.name / f"seed{seed}"
 
 
-def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path, out: Path,
-                    progress: bool) -> dict:
-    """Train one (run, seed) unless finished, then score it unless already scored."""
-    directory = run_dir(out, spec, seed)
+def run_config(profile: Profile, spec: RunSpec, seed: int, data_path: Path) -> RunConfig:
+    """The resolved configuration of one (run, seed)."""
     config = spec.run_config(str(data_path), seed, profile.defaults)
     if config.model.kind == "pf" and "pf_particles" in profile.evaluation:
         particles = {"model": {"options": {"particles": int(profile.evaluation["pf_particles"])}}}
         config = RunConfig.from_dict(merge(config.to_dict(), particles))
-    finished = (directory / "metrics.json").exists()
-    if finished and load_config(directory / "config.toml") != config:
-        raise RunError(f"{directory}: a finished run with another configuration is there (the "
-                       "profile changed?); use another --out, or --force to redo everything")
-    if not finished:
+    return config
+
+
+def check_finished_runs(profile: Profile, specs: list[RunSpec], out: Path) -> None:
+    """Refuse to reuse a finished run whose configuration is not the profile's (the profile
+    changed since): its scores would be reported under the new settings.
+
+    The data path is not compared: it always lies in ``out``, which may have been moved.
+    """
+    for spec in specs:
+        for seed in spec.seeds:
+            directory = run_dir(out, spec, seed)
+            if not (directory / "metrics.json").exists():
+                continue
+            saved = load_config(directory / "config.toml")
+            config = run_config(profile, spec, seed, Path(saved.data.path))
+            if saved != config:
+                raise RunError(f"{directory}: a finished run with another configuration is "
+                               "there (the profile changed?); use another --out, or --force "
+                               "to redo everything")
+
+
+def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path, out: Path,
+                    progress: bool) -> dict:
+    """Train one (run, seed) unless finished, then score it unless already scored."""
+    directory = run_dir(out, spec, seed)
+    if not (directory / "metrics.json").exists():  # finished runs: see check_finished_runs
         interrupted = (directory / "config.toml").exists()
         _say(f"[train] {spec.name} seed {seed}" + (" (resuming)" if interrupted else ""))
-        train_run(config, directory, resume=interrupted, progress=progress)
+        train_run(run_config(profile, spec, seed, data_path), directory, resume=interrupted,
+                  progress=progress)
     evaluation = directory / "evaluation.json"
     if evaluation.exists() and evaluation.stat().st_mtime >= (directory / "model.pt").stat(
     ).st_mtime:
@@ -154,12 +175,13 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
             shutil.rmtree(out / sub, ignore_errors=True)
         for name in ("report.md", "metrics.json"):
             (out / name).unlink(missing_ok=True)
+    specs = [s for s in profile.runs if only is None or only(s)]
+    check_finished_runs(profile, specs, out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "metrics.json").unlink(missing_ok=True)  # the completion marker, written last
     start = time.perf_counter()
     paths = make_datasets(profile, out)
     runs = {}
-    specs = [s for s in profile.runs if only is None or only(s)]
     for number, spec in enumerate(specs, 1):
         _say(f"== run {number}/{len(specs)}: {spec.label}")
         results = {seed: train_and_score(profile, spec, seed, paths[spec.dataset], out,
