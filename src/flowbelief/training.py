@@ -72,7 +72,7 @@ def _feed(digest: object, value: object) -> None:
         digest.update(f"{type(value).__name__}:{value!r};".encode())
 
 
-def content_digest(data: dict) -> str:
+def _content_digest(data: dict) -> str:
     """SHA-256 of a checkpoint's contents (every tensor's bytes, every value), ignoring
     its own ``sha256`` entry."""
     digest = hashlib.sha256()
@@ -127,7 +127,7 @@ def save_torch(data: dict, path: Path) -> Path:
     """``torch.save`` ``data`` with a ``sha256`` of its contents to a temporary file, then
     rename (never a half-written file; ``read_checkpoint`` detects later corruption)."""
     with atomic_path(path) as tmp:
-        torch.save({**data, CHECKSUM: content_digest(data)}, tmp)
+        torch.save({**data, CHECKSUM: _content_digest(data)}, tmp)
     return path
 
 
@@ -155,7 +155,7 @@ def read_checkpoint(path: Path) -> dict:
     if not isinstance(data, dict) or "format" not in data:
         raise TrainingError(f"{path}: not a flowbelief checkpoint")
     expected = data.pop(CHECKSUM, None)
-    if expected is not None and content_digest(data) != expected:
+    if expected is not None and _content_digest(data) != expected:
         raise TrainingError(f"{path}: corrupted (its contents do not match their sha256 "
                             "checksum)")
     if expected is None and _damaged_checksum(data):
