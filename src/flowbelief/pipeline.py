@@ -46,6 +46,8 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     finished = (run_dir / "metrics.json").exists()
     started = (run_dir / "checkpoint.pt").exists() or (run_dir / "config.toml").exists()
     if force and run_dir.exists():
+        # unmark it first, so that a kill midway leaves an unfinished run, not a finished one
+        (run_dir / "metrics.json").unlink(missing_ok=True)
         shutil.rmtree(run_dir)
         finished = started = False
     if resume:

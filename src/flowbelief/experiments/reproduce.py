@@ -171,10 +171,10 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
     profile = load_profile(profile_name)
     out = Path(out)
     if force and out.exists():
+        for name in ("metrics.json", "report.md"):  # the completion marker first
+            (out / name).unlink(missing_ok=True)
         for sub in ("data", "runs", "figures"):
             shutil.rmtree(out / sub, ignore_errors=True)
-        for name in ("report.md", "metrics.json"):
-            (out / name).unlink(missing_ok=True)
     specs = [s for s in profile.runs if only is None or only(s)]
     check_finished_runs(profile, specs, out)
     out.mkdir(parents=True, exist_ok=True)
