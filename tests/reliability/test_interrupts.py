@@ -204,3 +204,24 @@ def test_a_run_killed_between_its_first_files_resumes(tmp_path, tiny_data):
         train_run(config, run, progress=False)
     train_run(config, run, resume=True, progress=False)
     load(run)
+
+
+def test_force_unmarks_a_finished_directory_before_deleting_it(tmp_path, finished, tiny_runs,
+                                                               monkeypatch):
+    """A kill in the middle of --force's deletion leaves an unfinished directory."""
+    out = copy_of(finished, tmp_path)
+    run = tmp_path / "run"
+    shutil.copytree(tiny_runs["history"], run)
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(shutil, "rmtree", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        reproduce(MINI, out, force=True, progress=False)
+    assert not (out / "metrics.json").exists()
+    with pytest.raises(KeyboardInterrupt):
+        train_run(load_config(run / "config.toml"), run, force=True, progress=False)
+    assert not (run / "metrics.json").exists()
+    with pytest.raises(RunError, match="unfinished"):
+        load(run)
