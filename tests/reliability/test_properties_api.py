@@ -30,11 +30,11 @@ def well_formed(times, observations, limit=1e4):
             and np.abs(observations).max() <= limit and np.abs(times).max() <= limit)
 
 
-def assert_usable(belief, batch=None):
+def assert_usable(belief):
     """A belief whose samples, their densities and the moments are finite."""
     draws = belief.sample(4, seed=0)
     assert torch.isfinite(draws).all()
-    assert torch.isfinite(belief.log_prob(draws if batch is None else draws)).all()
+    assert torch.isfinite(belief.log_prob(draws)).all()
     assert torch.isfinite(belief.mean).all() and torch.isfinite(belief.cov).all()
 
 
