@@ -19,7 +19,7 @@ from flowbelief.datasets import TrajectoryDataset
 from flowbelief.estimators import Estimator, RunError, build_model, load
 from flowbelief.evaluation import KL_TIME, score
 from flowbelief.tasks import build_task
-from flowbelief.training import fit, write_json
+from flowbelief.training import fit, read_json, write_json
 
 __all__ = ["evaluate_run", "prepare_data", "resolve", "train_run"]
 
@@ -65,12 +65,14 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     finished = (run_dir / "metrics.json").exists()
     started = (run_dir / "checkpoint.pt").exists() or (run_dir / "config.toml").exists()
     if force and run_dir.exists():
+        # unmark it first, so that a kill midway leaves an unfinished run, not a finished one
+        (run_dir / "metrics.json").unlink(missing_ok=True)
         shutil.rmtree(run_dir)
         finished = started = False
     parts = None
     if resume:
         if finished:
-            return json.loads((run_dir / "metrics.json").read_text())
+            return read_json(run_dir / "metrics.json")
         if not (run_dir / "config.toml").exists():
             raise RunError(f"{run_dir}: nothing to resume (no config.toml); start without "
                            "--resume")
@@ -98,9 +100,11 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     model = build_model(config.model, train_data, standardizer, train.metadata.get("vehicle"),
                         dataset=train)
     run_dir.mkdir(parents=True, exist_ok=True)
+    # the standardizer first: config.toml marks a started run, which must be complete
+    if not resume or not (run_dir / "standardizer.json").exists():
+        write_json(standardizer.to_dict(), run_dir / "standardizer.json")
     if not resume:
         save_config(config, run_dir / "config.toml")
-        write_json(standardizer.to_dict(), run_dir / "standardizer.json")
     write_json(data_description(config, parts, skipped), run_dir / "data.json")
     if not any(p.requires_grad for p in model.parameters()):
         # classical filters: nothing to train (cv-kalman was fitted when built); the run

@@ -399,6 +399,12 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
             + (f" and a point {config.horizon_seconds} after a context's last one"
                if config.horizon_seconds is not None else "")
         )
+    limit = float(np.finfo(np.float32).max)
+    for name, values in (("the context features", features),
+                         ("the targets", dataset.states[:, target_cols])):
+        if values.size and np.abs(values).max() > limit:
+            raise DatasetError(f"{name} have values beyond float32's range (|x| > "
+                               f"{limit:.3g}), which the models compute in")
     query = None
     if config.known_time:
         query = torch.as_tensor(dataset.times[target_rows, None], dtype=torch.float32)
