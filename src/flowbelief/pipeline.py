@@ -6,7 +6,6 @@ The CLI's ``train`` and ``evaluate`` and the ``reproduce`` experiments all go th
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
 from pathlib import Path
 

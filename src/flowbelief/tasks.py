@@ -399,9 +399,9 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
             + (f" and a point {config.horizon_seconds} after a context's last one"
                if config.horizon_seconds is not None else "")
         )
+    target_values = dataset.columns(*config.target)
     limit = float(np.finfo(np.float32).max)
-    for name, values in (("the context features", features),
-                         ("the targets", dataset.states[:, target_cols])):
+    for name, values in (("the context features", features), ("the targets", target_values)):
         if values.size and np.abs(values).max() > limit:
             raise DatasetError(f"{name} have values beyond float32's range (|x| > "
                                f"{limit:.3g}), which the models compute in")
@@ -414,8 +414,7 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
         features=torch.as_tensor(features, dtype=torch.float32).contiguous(),
         starts=torch.as_tensor(starts, dtype=torch.long),
         lengths=torch.as_tensor(ctx_len, dtype=torch.long),
-        targets=torch.as_tensor(dataset.columns(*config.target)[target_rows],
-                                dtype=torch.float32).contiguous(),
+        targets=torch.as_tensor(target_values[target_rows], dtype=torch.float32).contiguous(),
         query=query,
         trajectory=dataset.trajectory_ids[target_rows],
         target_time=dataset.times[target_rows],
