@@ -12,6 +12,7 @@ moment an earlier run was killed at.
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import shutil
 import sys
@@ -84,6 +85,9 @@ def check_finished_runs(profile: Profile, specs: list[RunSpec], out: Path) -> No
                 continue
             saved = load_config(directory / "config.toml")
             config = run_config(profile, spec, seed, Path(saved.data.path))
+            if not config.task.target:  # "the dataset's default": the run saved what it was
+                config = dataclasses.replace(config, task=dataclasses.replace(
+                    config.task, target=saved.task.target))
             if saved != config:
                 raise RunError(f"{directory}: a finished run with another configuration is "
                                "there (the profile changed?); use another --out, or --force "
