@@ -22,6 +22,7 @@ from flowbelief.dynamics import VehicleConfig, simulate
 from flowbelief.model import BeliefModel, ModelConfig
 from flowbelief.online import StreamingFilter
 from flowbelief.tasks import TaskConfig, TaskData, build_task
+from flowbelief.training import adam
 
 BATCH = 2048
 REFERENCES = {"published": 2, "equal": 0}  # residual blocks of the nflows MADE
@@ -90,8 +91,8 @@ def contender(kind: str, features: int, standardizer: object, seed: int = 0) -> 
 
 
 def contender_step(model: BeliefModel, data: TaskData, seed: int = 0) -> Callable[[], float]:
-    """One flowbelief training iteration: draw, forward, backward, Adam."""
-    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    """One flowbelief training iteration: draw, forward, backward, Adam (as ``fit`` does)."""
+    optimizer = adam(model, 1e-3)
     generator = torch.Generator().manual_seed(seed)
     model.train()
 

@@ -41,7 +41,8 @@ from flowbelief.datasets import atomic_path
 from flowbelief.evaluation import target_log_prob
 from flowbelief.tasks import TaskData
 
-__all__ = ["TrainingError", "fit", "read_checkpoint", "read_json", "save_torch", "write_json"]
+__all__ = ["TrainingError", "adam", "fit", "read_checkpoint", "read_json", "save_torch",
+           "write_json"]
 
 CHECKPOINT_FORMAT = "flowbelief-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -178,6 +179,12 @@ def _nonfinite_gradient(model: nn.Module) -> str | None:
     return None
 
 
+def adam(model: nn.Module, lr: float) -> torch.optim.Adam:
+    """Adam (default betas) as one fused kernel per step: the same algorithm, several times
+    cheaper than the per-parameter loop at these model sizes (about 80 small tensors)."""
+    return torch.optim.Adam(model.parameters(), lr=lr, fused=True)
+
+
 def _lr_factor(config: TrainConfig, step: int) -> float:
     if config.warmup and step < config.warmup:
         return (step + 1) / config.warmup
@@ -240,7 +247,7 @@ def fit(
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     model.to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    optimizer = adam(model, config.lr)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(config, s))
     val_index = None
     if val is not None:
