@@ -89,19 +89,36 @@ def _vehicle_options(func):  # noqa: ANN001, ANN202 - decorator
               show_default=True, help="with --format published: which positions to write")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path), default=None,
               help="also draw the dataset (points coloured by time) to this PNG")
+@click.option("--part", default=None, metavar="I/N",
+              help="make only part I (1-based) of N of the blocks of 10,000 trajectories, "
+                   "for N processes or machines; join the files with 'flowbelief merge'")
 @click.option("--force", is_flag=True, help="overwrite an existing output file")
 @_vehicle_options
 @_fail_cleanly
 def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: float,
              no_noise: bool, variant: str, layout: str, published_positions: str,
-             plot: Path | None, force: bool, **vehicle: float | None) -> None:
-    """Simulate SCENARIO (unimodal or bimodal) vehicle trajectories and write them to HDF5."""
+             part: str | None, plot: Path | None, force: bool,
+             **vehicle: float | None) -> None:
+    """Simulate SCENARIO (unimodal or bimodal) vehicle trajectories and write them to HDF5.
+
+    The flowbelief layout is written block by block (10,000 trajectories in memory at a
+    time), so any number of trajectories fits; the bits do not depend on --part.
+    """
     from tqdm import tqdm
 
     from flowbelief import datasets
-    from flowbelief.dynamics import VehicleConfig
+    from flowbelief.dynamics import VehicleConfig, part_blocks, simulate_file
     from flowbelief.dynamics import simulate as run_simulation
 
+    piece = (0, 1)
+    if part is not None:
+        index, sep, count = part.partition("/")
+        if not (sep and index.isdigit() and count.isdigit()
+                and 1 <= int(index) <= int(count)):
+            raise FlowbeliefCLIError(f"--part takes I/N with 1 <= I <= N, got {part!r}")
+        piece = (int(index) - 1, int(count))
+        if layout == "published":
+            raise FlowbeliefCLIError("--part writes the flowbelief layout only")
     for path in (out, plot):
         if path is not None and path.exists() and not force:
             raise FlowbeliefCLIError(f"{path} exists; pass --force to overwrite it")
@@ -110,19 +127,50 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
                                         **overrides)
     if no_noise:
         config = config.noise_free()
-    with tqdm(total=trajectories, unit="traj", desc=f"simulate {scenario}",
+    blocks = part_blocks(trajectories, *piece)
+    total = min(trajectories, blocks.stop * 10_000) - blocks.start * 10_000
+    with tqdm(total=total, unit="traj", desc=f"simulate {scenario}",
               disable=None, file=sys.stderr) as bar:
-        dataset = run_simulation(config, trajectories, seed=seed, progress=bar.update)
+        if layout == "published":
+            dataset = run_simulation(config, trajectories, seed=seed, progress=bar.update)
+            datasets.save_published(dataset, out, positions=published_positions)
+        else:
+            simulate_file(config, trajectories, out, seed=seed, part=piece,
+                          progress=bar.update)
     if layout == "published":
-        datasets.save_published(dataset, out, positions=published_positions)
+        click.echo(f"wrote {out}: {dataset.summary()}")
     else:
-        datasets.save(dataset, out)
-    click.echo(f"wrote {out}: {dataset.summary()}")
+        with datasets.TrajectoryFile(out) as written:
+            points, count = written.num_points, len(written)
+        what = (f" (part {piece[0] + 1} of {piece[1]}: blocks {blocks.start} to "
+                f"{blocks.stop - 1})" if piece[1] > 1 else "")
+        click.echo(f"wrote {out}: {count} trajectories, {points} points{what}")
     if plot is not None:
+        dataset = datasets.load(out)
         from flowbelief.plots import dataset_figure, save_figure
 
         save_figure(dataset_figure(dataset, title=f"{scenario} dataset"), plot)
         click.echo(f"wrote {plot}")
+
+
+@main.command()
+@click.argument("parts", nargs=-1, required=True,
+                type=click.Path(exists=True, dir_okay=False, path_type=Path))
+@click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="the joined HDF5 file (the one a single 'simulate' writes)")
+@click.option("--force", is_flag=True, help="overwrite an existing output file")
+@_fail_cleanly
+def merge(parts: tuple[Path, ...], out: Path, force: bool) -> None:
+    """Join the PARTS written by 'flowbelief simulate --part I/N' into one file (block by
+    block, in bounded memory)."""
+    from flowbelief import datasets
+    from flowbelief.dynamics import merge_parts
+
+    if out.exists() and not force:
+        raise FlowbeliefCLIError(f"{out} exists; pass --force to overwrite it")
+    merge_parts(list(parts), out)
+    with datasets.TrajectoryFile(out) as written:
+        click.echo(f"wrote {out}: {len(written)} trajectories, {written.num_points} points")
 
 
 # --- train -----------------------------------------------------------------------------------
@@ -170,7 +218,11 @@ def _set_path(values: dict, dotted: str, value: object) -> None:
 @click.option("--seed", type=click.IntRange(min=0), help="fixes everything [0]")
 @click.option("--schedule", type=click.Choice(["constant", "cosine"]), help="learning-rate "
               "schedule [constant]")
-@click.option("--device", type=click.Choice(["cpu", "cuda"]), help="[cpu]")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), help="[cpu]; under torchrun "
+              "each process uses cuda:LOCAL_RANK")
+@click.option("--streaming", is_flag=True, default=None,
+              help="read training batches from the HDF5 file block by block (bounded "
+                   "memory, files larger than RAM; see data.cache_blocks)")
 @click.option("--set", "settings", multiple=True, metavar="KEY=VALUE",
               help="any configuration key, e.g. --set model.flow.transforms=5 "
                    "--set train.clip_grad=1.0 (repeatable)")
@@ -184,9 +236,13 @@ def train(config_file: Path | None, data: Path | None, task: str | None,
           model_kind: str | None, conditioner: str | None, family: str | None,
           window: int | None, known_time: bool | None, iterations: int | None,
           batch_size: int | None, lr: float | None, seed: int | None, schedule: str | None,
-          device: str | None, settings: tuple[str, ...], out: Path, resume: bool, force: bool,
-          quiet: bool) -> None:
-    """Train an estimator and write a run directory (config, weights, loss log, metrics)."""
+          device: str | None, streaming: bool | None, settings: tuple[str, ...], out: Path,
+          resume: bool, force: bool, quiet: bool) -> None:
+    """Train an estimator and write a run directory (config, weights, loss log, metrics).
+
+    Started by torchrun (torchrun --nproc-per-node N -m flowbelief train ...) it trains one
+    model on N processes (data-parallel); rank 0 writes the run directory.
+    """
     import tomllib
 
     from flowbelief.config import RunConfig, merge
@@ -210,7 +266,8 @@ def train(config_file: Path | None, data: Path | None, task: str | None,
              "model.flow.family": family, "task.window": window,
              "task.known_time": known_time, "train.iterations": iterations,
              "train.batch_size": batch_size, "train.lr": lr, "train.seed": seed,
-             "train.schedule": schedule, "train.device": device}
+             "train.schedule": schedule, "train.device": device,
+             "data.streaming": streaming}
     for key, value in pairs.items():
         if value is not None:
             _set_path(flags, key, value)
@@ -224,8 +281,14 @@ def train(config_file: Path | None, data: Path | None, task: str | None,
     conditioner_table = values.setdefault("model", {}).setdefault("conditioner", {})
     conditioner_table.setdefault("kind", "identity" if kind == "temporal" else "lstm")
     config = RunConfig.from_dict(values)
-    summary = train_run(config, out, resume=resume, force=force, progress=not quiet)
-    click.echo(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in summary.items()))
+    from flowbelief import distributed
+
+    try:
+        summary = train_run(config, out, resume=resume, force=force, progress=not quiet)
+        if distributed.context(config.train.device).main:
+            click.echo(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in summary.items()))
+    finally:
+        distributed.shutdown()
 
 
 # --- evaluate --------------------------------------------------------------------------------

@@ -53,13 +53,32 @@ MODEL_KINDS = ("flow", "mdn", "cvae", "ukf", "pf")
 
 @dataclass(frozen=True)
 class DataConfig:
-    """Where the trajectories come from and how they are split (by trajectory)."""
+    """Where the trajectories come from and how they are split (by trajectory).
+
+    Args:
+        path: the HDF5 trajectory file.
+        split: train / validation / test fractions.
+        split_seed: seeds the split.
+        streaming: read the training data from the file block by block instead of loading
+            it (files larger than memory; see ``flowbelief.streaming``). The split is then
+            made within each block of 10,000 trajectories, so it differs from the
+            in-memory split of the same file.
+        cache_blocks: streaming: blocks held in memory (each about 10-15 MB per 10,000
+            trajectories on the history task); batches are drawn from this many blocks.
+        round_iterations: streaming: training steps before the sampled blocks change.
+    """
 
     path: str = ""
     split: tuple[float, ...] = (0.8, 0.1, 0.1)
     split_seed: int = 0
+    streaming: bool = False
+    cache_blocks: int = 8
+    round_iterations: int = 50
 
     def __post_init__(self) -> None:
+        for name in ("cache_blocks", "round_iterations"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"data.{name} must be at least 1, got {getattr(self, name)}")
         object.__setattr__(self, "split", tuple(float(s) for s in self.split))
         if len(self.split) != 3 or any(s < 0 for s in self.split) or \
                 not math.isclose(sum(self.split), 1.0):

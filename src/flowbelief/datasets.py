@@ -13,6 +13,10 @@ The HDF5 layout written by ``save`` (format ``flowbelief-trajectories``, version
     attrs: format, format_version, state_names, observation_names, metadata (JSON),
            sha256 of every array (detects corrupted files)
 
+``TrajectoryWriter`` writes the same layout block by block (memory bounded by one block) and
+``TrajectoryFile`` reads any range of trajectories without loading the rest: together they
+handle files larger than memory.
+
 The published layout (``position`` (2, N), ``time`` (N,); a trajectory starts wherever
 time does not increase) is read by ``load_published`` and written by ``save_published``.
 """
@@ -34,7 +38,10 @@ __all__ = [
     "DatasetError",
     "Trajectory",
     "TrajectoryDataset",
+    "TrajectoryFile",
+    "TrajectoryWriter",
     "atomic_path",
+    "concatenate",
     "load",
     "load_published",
     "save",
@@ -213,6 +220,32 @@ class TrajectoryDataset:
         )
 
 
+def concatenate(parts: Sequence[TrajectoryDataset], metadata: dict | None = None
+                ) -> TrajectoryDataset:
+    """The trajectories of ``parts`` one after the other (same columns in every part).
+
+    Args:
+        metadata: the result's metadata (default: the first part's).
+    """
+    if not parts:
+        raise DatasetError("nothing to concatenate")
+    first = parts[0]
+    for part in parts[1:]:
+        if (part.state_names, part.observation_names) != (first.state_names,
+                                                          first.observation_names):
+            raise DatasetError("datasets with different columns cannot be concatenated")
+    shifts = np.cumsum([0] + [p.num_points for p in parts[:-1]])
+    offsets = np.concatenate([[0]] + [p.offsets[1:] + s for p, s in zip(parts, shifts,
+                                                                       strict=True)])
+    return TrajectoryDataset(
+        times=np.concatenate([p.times for p in parts]),
+        states=np.concatenate([p.states for p in parts]),
+        observations=np.concatenate([p.observations for p in parts]),
+        offsets=offsets.astype(np.int64), state_names=first.state_names,
+        observation_names=first.observation_names,
+        metadata=dict(first.metadata if metadata is None else metadata))
+
+
 # --- files ----------------------------------------------------------------------------------
 class atomic_path:  # noqa: N801 - used like a function: ``with atomic_path(p) as tmp``
     """Context manager giving a temporary path beside ``path``; renamed onto it on success.
@@ -267,6 +300,165 @@ def save(dataset: TrajectoryDataset, path: str | os.PathLike) -> Path:
             f.create_dataset(name, data=array, **options)
             f.attrs[f"sha256_{name}"] = _digest(array)
     return path
+
+
+CHUNK_ROWS = 65_536  # HDF5 chunk length (rows) of the appendable arrays
+
+
+class TrajectoryWriter:
+    """Write a dataset block by block into one HDF5 file, atomically.
+
+    The arrays are resizable, chunked and compressed; each ``append`` adds trajectories at
+    the end (offsets are shifted), checksums are updated incrementally, and the file
+    appears under ``path`` only when ``close`` (or leaving the ``with`` block without an
+    exception) finishes it. The result reads back with ``load`` exactly as if the
+    concatenated dataset had been written by ``save``.
+
+    Example::
+
+        with TrajectoryWriter("big.h5", metadata={...}) as writer:
+            for block in blocks:
+                writer.append(block)
+    """
+
+    def __init__(self, path: str | os.PathLike, metadata: dict | None = None) -> None:
+        self.path = Path(path)
+        self.metadata = dict(metadata or {})
+        self._atomic = atomic_path(self.path)
+        self._tmp = self._atomic.__enter__()
+        self._file = h5py.File(self._tmp, "w")
+        self._hashes = {name: hashlib.sha256() for name in ARRAYS}
+        self._names: tuple[tuple[str, ...], tuple[str, ...]] | None = None
+        self.trajectories = 0
+        self.points = 0
+        self._open = True
+
+    def append(self, dataset: TrajectoryDataset) -> None:
+        """Add the trajectories of ``dataset`` (same columns as the previous blocks)."""
+        if not self._open:
+            raise DatasetError(f"{self.path}: the writer is closed")
+        names = (tuple(dataset.state_names), tuple(dataset.observation_names))
+        if self._names is None:
+            self._names = names
+            widths = {"times": (), "states": (dataset.states.shape[1],),
+                      "observations": (dataset.observations.shape[1],), "offsets": ()}
+            for name in ARRAYS:
+                dtype = np.int64 if name == "offsets" else np.float64
+                self._file.create_dataset(
+                    name, shape=(0, *widths[name]), maxshape=(None, *widths[name]),
+                    dtype=dtype, chunks=(CHUNK_ROWS, *widths[name]), compression="gzip",
+                    compression_opts=1, shuffle=True)
+            self._extend("offsets", np.zeros(1, np.int64))
+        elif names != self._names:
+            raise DatasetError(f"{self.path}: block columns {names} differ from the first "
+                               f"block's {self._names}")
+        self._extend("times", dataset.times)
+        self._extend("states", dataset.states)
+        self._extend("observations", dataset.observations)
+        self._extend("offsets", dataset.offsets[1:] + self.points)
+        self.trajectories += len(dataset)
+        self.points += dataset.num_points
+
+    def _extend(self, name: str, values: np.ndarray) -> None:
+        values = np.ascontiguousarray(values)
+        target = self._file[name]
+        n = target.shape[0]
+        target.resize(n + values.shape[0], axis=0)
+        target[n:] = values
+        self._hashes[name].update(values.tobytes())
+
+    def close(self) -> Path:
+        """Write the attributes and move the finished file onto ``path``."""
+        if not self._open:
+            return self.path
+        if self._names is None:
+            self.abort()
+            raise DatasetError(f"{self.path}: nothing was written (no block appended)")
+        f = self._file
+        f.attrs["format"] = FORMAT
+        f.attrs["format_version"] = FORMAT_VERSION
+        f.attrs["state_names"] = json.dumps(list(self._names[0]))
+        f.attrs["observation_names"] = json.dumps(list(self._names[1]))
+        f.attrs["metadata"] = json.dumps(self.metadata)
+        for name in ARRAYS:
+            f.attrs[f"sha256_{name}"] = self._hashes[name].hexdigest()
+        f.close()
+        self._open = False
+        self._atomic.__exit__(None, None, None)
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the temporary file; ``path`` is left untouched."""
+        if self._open:
+            self._file.close()
+            self._open = False
+            self._atomic.__exit__(DatasetError, None, None)
+
+    def __enter__(self) -> TrajectoryWriter:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+class TrajectoryFile:
+    """A flowbelief HDF5 file opened for reading ranges of trajectories (not all of it).
+
+    ``read(start, stop)`` returns trajectories ``start..stop-1`` as a ``TrajectoryDataset``
+    reading only their rows; checksums cover whole arrays and are not verified here (use
+    ``load`` for that).
+
+    Attributes:
+        path, state_names, observation_names, metadata; ``len(file)`` trajectories,
+        ``num_points`` rows.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        self._file = _open(self.path)
+        f = self._file
+        if f.attrs.get("format") != FORMAT or any(name not in f for name in ARRAYS):
+            self._file.close()
+            raise DatasetError(f"{self.path}: streaming reads flowbelief trajectory files "
+                               f"only (datasets {list(ARRAYS)}); convert other layouts with "
+                               "load + save")
+        self.state_names = tuple(json.loads(f.attrs.get("state_names", "[]")))
+        self.observation_names = tuple(json.loads(f.attrs.get("observation_names", "[]")))
+        self.metadata = json.loads(f.attrs.get("metadata", "{}"))
+        self._trajectories = int(f["offsets"].shape[0]) - 1
+        self.num_points = int(f["times"].shape[0])
+
+    def __len__(self) -> int:
+        return self._trajectories
+
+    def read(self, start: int, stop: int) -> TrajectoryDataset:
+        """Trajectories ``start <= m < stop`` (clipped to the file)."""
+        start, stop = max(0, int(start)), min(len(self), int(stop))
+        if stop <= start:
+            raise IndexError(f"empty trajectory range [{start}, {stop}) of {len(self)}")
+        f = self._file
+        offsets = f["offsets"][start:stop + 1]
+        a, b = int(offsets[0]), int(offsets[-1])
+        try:
+            return TrajectoryDataset(
+                times=f["times"][a:b], states=f["states"][a:b],
+                observations=f["observations"][a:b], offsets=offsets - a,
+                state_names=self.state_names, observation_names=self.observation_names,
+                metadata=dict(self.metadata))
+        except DatasetError as error:
+            raise DatasetError(f"{self.path}, trajectories [{start}, {stop}): {error}") from None
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> TrajectoryFile:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        self.close()
 
 
 def _open(path: Path) -> h5py.File:

@@ -26,19 +26,25 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from flowbelief.datasets import TrajectoryDataset
+from flowbelief.datasets import TrajectoryDataset, TrajectoryFile, TrajectoryWriter, concatenate
 from flowbelief.schema import from_dict
 
 __all__ = [
     "STATE_NAMES",
     "VehicleConfig",
+    "merge_parts",
     "nominal_trajectory",
+    "num_blocks",
+    "part_blocks",
     "simulate",
+    "simulate_blocks",
+    "simulate_file",
     "simulate_states",
 ]
 
@@ -181,6 +187,71 @@ def simulate_states(
     return times, states
 
 
+def _check_counts(n: object, seed: object) -> None:
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
+        raise ValueError(f"the number of trajectories must be a positive integer, got {n!r}")
+    if not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+
+
+def num_blocks(n: int) -> int:
+    """How many independent blocks of ``CHUNK`` trajectories ``n`` trajectories make."""
+    return -(-int(n) // CHUNK)
+
+
+def part_blocks(n: int, part: int, parts: int) -> range:
+    """The blocks of part ``part`` (0-based) of ``parts``: contiguous, as even as can be."""
+    if not (isinstance(parts, int) and parts >= 1 and isinstance(part, int)
+            and 0 <= part < parts):
+        raise ValueError(f"part must satisfy 0 <= part < parts, got part {part} of {parts}")
+    blocks = num_blocks(n)
+    return range(part * blocks // parts, (part + 1) * blocks // parts)
+
+
+def simulation_metadata(config: VehicleConfig, n: int, seed: int) -> dict:
+    """The metadata a simulated dataset carries (the whole dataset, not one block)."""
+    return {"generator": "flowbelief.dynamics.simulate", "seed": int(seed), "n": int(n),
+            "vehicle": config.to_dict()}
+
+
+def simulate_blocks(
+    config: VehicleConfig, n: int, seed: int = 0, blocks: range | None = None
+) -> Iterator[TrajectoryDataset]:
+    """Simulate ``n`` trajectories block by block (``CHUNK`` each, the last one shorter).
+
+    Block ``b`` comes from child ``b`` of ``np.random.SeedSequence(seed)``, so any block
+    can be made alone, in any process, with the same bits: concatenating all blocks gives
+    ``simulate(config, n, seed)``.
+
+    Args:
+        blocks: which blocks to make (default all ``num_blocks(n)``), e.g. ``part_blocks``.
+
+    Yields:
+        One ``TrajectoryDataset`` per block, in block order.
+    """
+    _check_counts(n, seed)
+    total = num_blocks(n)
+    blocks = range(total) if blocks is None else blocks
+    if len(blocks) and (blocks[0] < 0 or blocks[-1] >= total):
+        raise ValueError(f"blocks {blocks} out of range for {total} blocks")
+    children = np.random.SeedSequence(int(seed)).spawn(total)
+    metadata = simulation_metadata(config, n, seed)
+    for b in blocks:
+        count = min(CHUNK, n - b * CHUNK)
+        rng = np.random.Generator(np.random.PCG64(children[b]))
+        times, states = simulate_states(config, count, rng)
+        kept = rng.random(states.shape[:2]) < config.keep_prob
+        rows, cols = np.nonzero(kept)  # row-major: trajectory by trajectory, time increasing
+        kept_states = states[rows, cols]
+        obs = kept_states[:, :2] + (
+            rng.normal(0.0, config.obs_sigma, (len(rows), 2)) if config.obs_sigma else 0.0
+        )
+        offsets = np.concatenate([[0], np.cumsum(kept.sum(axis=1))]).astype(np.int64)
+        yield TrajectoryDataset(times=times[cols], states=kept_states, observations=obs,
+                                offsets=offsets, state_names=STATE_NAMES,
+                                observation_names=("obs_x", "obs_y"), metadata=metadata)
+
+
 def simulate(
     config: VehicleConfig,
     n: int,
@@ -190,7 +261,8 @@ def simulate(
     """Simulate ``n`` trajectories with random keeping and noisy observations.
 
     Trajectories are generated in blocks of 10,000, each from its own child of
-    ``np.random.SeedSequence(seed)``, so the result depends only on ``(config, n, seed)``.
+    ``np.random.SeedSequence(seed)``, so the result depends only on ``(config, n, seed)``
+    (see ``simulate_blocks``; ``simulate_file`` writes large datasets block by block).
 
     Args:
         config: the vehicle and observation parameters.
@@ -202,41 +274,80 @@ def simulate(
         A ``TrajectoryDataset`` with states ``(N, 6)`` and observations ``(N, 2)`` at the
         ``N`` kept points.
     """
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
-        raise ValueError(f"the number of trajectories must be a positive integer, got {n!r}")
-    if not isinstance(seed, int | np.integer) or seed < 0:
-        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
-    blocks = -(-n // CHUNK)
-    children = np.random.SeedSequence(int(seed)).spawn(blocks)
-    all_times, all_states, all_obs, lengths = [], [], [], []
-    for b in range(blocks):
-        count = min(CHUNK, n - b * CHUNK)
-        rng = np.random.Generator(np.random.PCG64(children[b]))
-        times, states = simulate_states(config, count, rng)
-        kept = rng.random(states.shape[:2]) < config.keep_prob
-        rows, cols = np.nonzero(kept)  # row-major: trajectory by trajectory, time increasing
-        kept_states = states[rows, cols]
-        obs = kept_states[:, :2] + (
-            rng.normal(0.0, config.obs_sigma, (len(rows), 2)) if config.obs_sigma else 0.0
-        )
-        all_times.append(times[cols])
-        all_states.append(kept_states)
-        all_obs.append(obs)
-        lengths.append(kept.sum(axis=1))
+    parts = []
+    for block in simulate_blocks(config, n, seed):
+        parts.append(block)
         if progress is not None:
-            progress(count)
-    lengths_all = np.concatenate(lengths)
-    offsets = np.concatenate([[0], np.cumsum(lengths_all)]).astype(np.int64)
-    return TrajectoryDataset(
-        times=np.concatenate(all_times),
-        states=np.concatenate(all_states),
-        observations=np.concatenate(all_obs),
-        offsets=offsets,
-        state_names=STATE_NAMES,
-        observation_names=("obs_x", "obs_y"),
-        metadata={"generator": "flowbelief.dynamics.simulate", "seed": int(seed), "n": int(n),
-                  "vehicle": config.to_dict()},
-    )
+            progress(len(block))
+    return concatenate(parts, metadata=simulation_metadata(config, n, seed))
+
+
+def simulate_file(
+    config: VehicleConfig,
+    n: int,
+    path: str | Path,
+    seed: int = 0,
+    part: tuple[int, int] = (0, 1),
+    progress: Callable[[int], None] | None = None,
+) -> Path:
+    """Simulate straight into an HDF5 file, one block in memory at a time (atomic write).
+
+    With ``part = (i, k)`` only the ``i``-th of ``k`` contiguous groups of blocks is made
+    (``part_blocks``), so ``k`` processes or machines can share the work;
+    ``merge_parts`` joins their files into the file one process writes.
+
+    Returns:
+        ``path``.
+    """
+    _check_counts(n, seed)
+    index, parts = part
+    blocks = part_blocks(n, index, parts)
+    metadata = simulation_metadata(config, n, seed)
+    if parts > 1:
+        metadata["part"] = [index, parts]
+        metadata["blocks"] = [blocks.start, blocks.stop]
+    if not len(blocks):
+        raise ValueError(f"part {index} of {parts} has no block: {n} trajectories make only "
+                         f"{num_blocks(n)} blocks of {CHUNK}; use fewer parts")
+    with TrajectoryWriter(path, metadata) as writer:
+        for block in simulate_blocks(config, n, seed, blocks):
+            writer.append(block)
+            if progress is not None:
+                progress(len(block))
+    return Path(path)
+
+
+def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
+    """Join the part files of ``simulate_file`` (any order) into the one-process file.
+
+    Raises:
+        ValueError: parts of different simulations, missing or duplicate parts.
+    """
+    infos = []
+    for path in paths:
+        with TrajectoryFile(path) as f:
+            meta = f.metadata
+        if "part" not in meta or "blocks" not in meta:
+            raise ValueError(f"{path}: not a part file of flowbelief simulate --part")
+        infos.append((meta["part"], meta, Path(path)))
+    infos.sort(key=lambda item: item[0][0])
+    first = {k: v for k, v in infos[0][1].items() if k not in ("part", "blocks")}
+    parts = infos[0][0][1]
+    for (index, count), meta, path in infos:
+        if count != parts or {k: v for k, v in meta.items()
+                              if k not in ("part", "blocks")} != first:
+            raise ValueError(f"{path}: a part of another simulation than {infos[0][2]}")
+    found = [index for (index, _), _, _ in infos]
+    if found != list(range(parts)):
+        missing = sorted(set(range(parts)) - set(found))
+        raise ValueError(f"need parts 0..{parts - 1} exactly once; got {found}"
+                         + (f" (missing {missing})" if missing else ""))
+    with TrajectoryWriter(out, first) as writer:
+        for _, _, path in infos:
+            with TrajectoryFile(path) as f:
+                for start in range(0, len(f), CHUNK):
+                    writer.append(f.read(start, start + CHUNK))
+    return Path(out)
 
 
 def nominal_trajectory(

@@ -30,7 +30,7 @@ def target_log_prob(predict: object, data: TaskData, index: torch.Tensor | None 
     out = []
     for part in index.split(batch_size):
         batch = data.batch(part)
-        out.append(predict(batch).log_prob(batch.target).double())
+        out.append(predict(batch).log_prob(batch.target).double().cpu())
     return torch.cat(out).numpy()
 
 

@@ -22,6 +22,7 @@ Tasks:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,7 +31,15 @@ import torch
 from flowbelief.datasets import DatasetError, TrajectoryDataset
 from flowbelief.schema import from_dict
 
-__all__ = ["Batch", "Standardizer", "TaskConfig", "TaskData", "build_task", "slow_pairs"]
+__all__ = [
+    "Batch",
+    "Standardizer",
+    "TaskConfig",
+    "TaskData",
+    "build_task",
+    "slow_pairs",
+    "standardizer_from_moments",
+]
 
 KINDS = ("temporal", "history", "filter")
 
@@ -96,6 +105,14 @@ class Batch:
 
     def __len__(self) -> int:
         return self.target.shape[0]
+
+    def to(self, device: torch.device | str) -> Batch:
+        """The same batch on ``device`` (itself when already there)."""
+        device = torch.device(device)
+        if self.target.device == device:
+            return self
+        return Batch(*(None if t is None else t.to(device)
+                       for t in (self.context, self.lengths, self.query, self.target)))
 
 
 @dataclass
@@ -203,33 +220,54 @@ class TaskData:
 
     def fit_standardizer(self, dataset: TrajectoryDataset) -> Standardizer:
         """The published standardization, fitted on this (training) data."""
-        f = self.feature_dim
-        context_loc, context_scale = np.zeros(f), np.ones(f)
-        q = self.query_dim
-        if self.config.sequence:
-            obs = dataset.observations
-            loc, scale = obs.mean(axis=0), obs.std(axis=0)
-            context_loc[: self.observation_dim] = loc
-            context_scale[: self.observation_dim] = scale
-            names = dataset.observation_names
-            target_loc, target_scale = [], []
-            for i, column in enumerate(self.config.target):
-                # a state column observed directly shares the observation's scaling
-                match = f"obs_{column}"
-                k = names.index(match) if match in names else None
-                values = self.targets[:, i].double().numpy()
-                target_loc.append(loc[k] if k is not None else values.mean())
-                target_scale.append(scale[k] if k is not None else values.std())
-            target_loc, target_scale = np.array(target_loc), np.array(target_scale)
+        targets = self.targets.double().numpy()
+        if self.config.sequence:  # column by column (the summation order of version 0.1)
+            moments = (np.array([c.mean() for c in targets.T]),
+                       np.array([c.std() for c in targets.T]))
         else:
-            values = self.targets.double().numpy()
-            target_loc, target_scale = values.mean(axis=0), values.std(axis=0)
-            # the time context is standardized too, so the network never sees raw t = 15
-            context_loc[0], context_scale[0] = self.target_time.mean(), self.target_time.std()
-        target_scale = np.where(target_scale > 0, target_scale, 1.0)
-        context_scale = np.where(context_scale > 0, context_scale, 1.0)
-        return Standardizer(target_loc, target_scale, context_loc, context_scale,
-                            np.zeros(q), np.ones(q))
+            moments = (targets.mean(axis=0), targets.std(axis=0))
+        return standardizer_from_moments(
+            self.config, self.feature_dim, self.query_dim, dataset.observation_names,
+            observations=(dataset.observations.mean(axis=0), dataset.observations.std(axis=0)),
+            targets=moments,
+            target_time=(self.target_time.mean(), self.target_time.std()))
+
+
+def standardizer_from_moments(
+    config: TaskConfig, feature_dim: int, query_dim: int, observation_names: Sequence[str],
+    observations: tuple[np.ndarray, np.ndarray], targets: tuple[np.ndarray, np.ndarray],
+    target_time: tuple[float, float],
+) -> Standardizer:
+    """The published standardization from the training data's means and (population) stds.
+
+    Args:
+        observations: mean and std ``(O,)`` of the observations of every training point.
+        targets: mean and std ``(D,)`` of the task's targets.
+        target_time: mean and std of the targets' times (the temporal task's context).
+    """
+    f, q = feature_dim, query_dim
+    context_loc, context_scale = np.zeros(f), np.ones(f)
+    if config.sequence:
+        loc, scale = observations
+        o = len(loc)
+        context_loc[:o], context_scale[:o] = loc, scale
+        names = list(observation_names)
+        target_loc, target_scale = [], []
+        for i, column in enumerate(config.target):
+            # a state column observed directly shares the observation's scaling
+            match = f"obs_{column}"
+            k = names.index(match) if match in names else None
+            target_loc.append(loc[k] if k is not None else targets[0][i])
+            target_scale.append(scale[k] if k is not None else targets[1][i])
+        target_loc, target_scale = np.array(target_loc), np.array(target_scale)
+    else:
+        target_loc, target_scale = np.asarray(targets[0]), np.asarray(targets[1])
+        # the time context is standardized too, so the network never sees raw t = 15
+        context_loc[0], context_scale[0] = target_time
+    target_scale = np.where(target_scale > 0, target_scale, 1.0)
+    context_scale = np.where(context_scale > 0, context_scale, 1.0)
+    return Standardizer(target_loc, target_scale, context_loc, context_scale,
+                        np.zeros(q), np.ones(q))
 
 
 def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:

@@ -14,6 +14,16 @@ anything whose loss is a mean negative log-likelihood, or that defines
 A run killed at any moment resumes from its last checkpoint with ``resume=True`` and ends
 exactly as an uninterrupted run with the same seed would (batches come from a dedicated
 ``torch.Generator`` whose state is checkpointed, as is torch's global RNG for dropout).
+
+Under ``torchrun`` (see ``flowbelief.distributed``) every rank draws the same global batch
+index, computes its slice, and the gradients are summed across ranks, so ``N`` processes
+train the model one process would (up to floating-point summation order; models with
+dropout draw their masks per rank and differ). Only rank 0 writes the run directory and
+shows the progress bar. Checkpoints do not depend on the number of processes: a run
+started on 2 processes resumes on 1 or 4.
+
+Training data may be a ``TaskData`` (in memory) or a ``StreamingTaskData`` (read from the
+HDF5 file block by block with a bounded cache, which also chooses the batches' pairs).
 """
 
 from __future__ import annotations
@@ -30,9 +40,11 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from flowbelief import distributed
 from flowbelief.config import TrainConfig
 from flowbelief.datasets import atomic_path
 from flowbelief.evaluation import target_log_prob
+from flowbelief.streaming import StreamingTaskData
 from flowbelief.tasks import TaskData
 
 __all__ = ["TrainingError", "fit", "read_checkpoint", "save_torch", "write_json"]
@@ -106,7 +118,7 @@ def _write_log(rows: list[dict], path: Path) -> None:
 
 def fit(
     model: nn.Module,
-    train: TaskData,
+    train: TaskData | StreamingTaskData,
     val: TaskData | None,
     config: TrainConfig,
     run_dir: str | Path | None = None,
@@ -120,11 +132,11 @@ def fit(
     Args:
         model: an estimator with ``predict(batch)`` (and optionally ``training_loss``) and
             ``checkpoint()``.
-        train, val: task data (validation: held-out trajectories).
+        train, val: task data (validation: held-out trajectories); ``train`` may be streamed.
         config: iterations, batch size, learning rate, seed, schedule, ...
         run_dir: where to write checkpoints, logs and the best model (None: nowhere).
         resume: continue from ``run_dir/checkpoint.pt``.
-        progress: show a progress bar.
+        progress: show a progress bar (rank 0 only).
         model_extra: extra entries stored in ``model.pt`` beside the model's checkpoint.
         callback: called as ``callback(iteration, loss)`` after every step (an exception
             raised there interrupts training like Ctrl-C would).
@@ -138,18 +150,23 @@ def fit(
     from tqdm import tqdm
 
     run_dir = Path(run_dir) if run_dir is not None else None
-    device = torch.device(config.device)
-    if device.type == "cuda" and not torch.cuda.is_available():
+    if config.device == "cuda" and not torch.cuda.is_available():
         raise TrainingError("train.device is 'cuda' but no CUDA device is available")
+    ctx = distributed.context(config.device)
+    if config.batch_size < ctx.world_size:
+        raise TrainingError(f"train.batch_size = {config.batch_size} is smaller than the "
+                            f"{ctx.world_size} processes; every rank needs a share")
+    device = ctx.device(config.device)
+    writes = run_dir is not None and ctx.main
     torch.manual_seed(config.seed)
     generator = torch.Generator().manual_seed(config.seed)
     model.to(device)
+    distributed.broadcast_parameters(model, ctx)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(config, s))
     val_index = None
     if val is not None:
-        picker = torch.Generator().manual_seed(config.seed + 1)
-        val_index = torch.randperm(len(val), generator=picker)[: config.val_size].sort().values
+        val_index = _validation_index(val, config)
     state = {"iteration": 0, "best_val": -math.inf, "best_iteration": 0, "rows": [],
              "skips": 0, "stale": 0, "elapsed": 0.0}
     checkpoint_path = run_dir / "checkpoint.pt" if run_dir else None
@@ -169,12 +186,27 @@ def fit(
         torch.set_rng_state(data["torch_rng"])
         state = data["state"]
 
+    def predict(batch: object) -> torch.distributions.Distribution:
+        return model.predict(batch.to(device))
+
+    def validate() -> float:
+        model.eval()
+        try:
+            if not ctx.distributed:
+                return float(target_log_prob(predict, val, val_index).mean())
+            values = target_log_prob(predict, val, ctx.shard(val_index))
+            total = distributed.all_reduce_sum(
+                torch.tensor([values.sum(), values.size], device=device), ctx)
+            return float(total[0] / total[1])
+        finally:
+            model.train()
+
     def save_best() -> None:
-        if run_dir is not None:
+        if writes:
             save_torch({**model.checkpoint(), **(model_extra or {})}, run_dir / "model.pt")
 
     def save_checkpoint() -> None:
-        if checkpoint_path is None:
+        if checkpoint_path is None or not writes:
             return
         save_torch({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
                     "train_config": asdict(config), "model": model.state_dict(),
@@ -185,24 +217,32 @@ def fit(
 
     model.train()
     bar = tqdm(total=config.iterations, initial=state["iteration"], desc="train", unit="it",
-               disable=not progress or None, file=sys.stderr, dynamic_ncols=True)
+               disable=not (progress and ctx.main) or None, file=sys.stderr,
+               dynamic_ncols=True)
     start = time.perf_counter() - state["elapsed"]
     running, seen = 0.0, 0
     stopped_early = False
     while state["iteration"] < config.iterations:
-        index = torch.randint(len(train), (config.batch_size,), generator=generator)
-        batch = train.batch(index)
-        if device.type != "cpu":
-            batch = type(batch)(*(None if t is None else t.to(device)
-                                  for t in (batch.context, batch.lengths, batch.query,
-                                            batch.target)))
+        if isinstance(train, StreamingTaskData):
+            index = train.sample(config.batch_size, state["iteration"], generator,
+                                 seed=config.seed)
+        else:
+            index = torch.randint(len(train), (config.batch_size,), generator=generator)
+        local = ctx.shard(index)
+        batch = train.batch(local).to(device)
         loss = training_loss(model, batch)
+        if ctx.distributed:
+            # this rank's share of the global mean; the gradients are summed below
+            loss = loss * (len(local) / config.batch_size)
+            total = distributed.all_reduce_sum(loss, ctx)
+        else:
+            total = loss
         optimizer.zero_grad(set_to_none=True)
-        if not torch.isfinite(loss):
+        if not torch.isfinite(total):
             if config.on_nonfinite == "stop" or state["skips"] >= config.max_skips:
                 bar.close()
                 raise TrainingError(
-                    f"the training loss became {loss.item()} at iteration "
+                    f"the training loss became {total.item()} at iteration "
                     f"{state['iteration'] + 1}; stopped"
                     + (f" (after skipping {state['skips']} batches)" if state["skips"] else "")
                     + (f"; the last good checkpoint is kept in {run_dir}" if run_dir else "")
@@ -214,12 +254,13 @@ def fit(
             bar.update(1)
             continue
         loss.backward()
+        distributed.all_reduce_gradients(model, ctx)
         if config.clip_grad:
             nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad)
         optimizer.step()
         scheduler.step()
         state["iteration"] += 1
-        running += loss.item()
+        running += total.item()
         seen += 1
         bar.update(1)
         if callback is not None:
@@ -228,9 +269,7 @@ def fit(
         if it % config.eval_every == 0 or it == config.iterations:
             val_ll = float("nan")
             if val is not None:
-                model.eval()
-                val_ll = float(target_log_prob(model.predict, val, val_index).mean())
-                model.train()
+                val_ll = validate()
             state["elapsed"] = time.perf_counter() - start
             state["rows"].append({"iteration": it, "train_loss": running / max(seen, 1),
                                   "val_log_likelihood": val_ll,
@@ -257,7 +296,14 @@ def fit(
                "skipped_batches": state["skips"], "stopped_early": stopped_early,
                "train_time_s": round(time.perf_counter() - start, 3),
                "parameters": int(sum(p.numel() for p in model.parameters()))}
-    if run_dir is not None:
+    if writes:
         write_json(summary, run_dir / "metrics.json")
+    distributed.barrier(ctx)  # every rank returns once the run directory is complete
     return summary
+
+
+def _validation_index(val: TaskData, config: TrainConfig) -> torch.Tensor:
+    """A fixed, sorted random subset of at most ``val_size`` validation pairs."""
+    picker = torch.Generator().manual_seed(config.seed + 1)
+    return torch.randperm(len(val), generator=picker)[: config.val_size].sort().values
 

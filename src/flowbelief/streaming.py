@@ -1,0 +1,302 @@
+"""Task data streamed from an HDF5 file larger than memory, with a bounded block cache.
+
+The file is read in *blocks* of ``block_trajectories`` consecutive trajectories (10,000 by
+default, the simulator's blocks). Each block is split by trajectory on its own (a seeded
+permutation of the block, ``block_split``), so the split needs no index over the whole
+file; a block's part becomes an ordinary ``TaskData`` when it is needed, and at most
+``cache_blocks`` of them are held (least recently used first out). Pair ``p`` of the
+streamed data is pair ``p`` of ``build_task`` on the concatenated parts, so
+``StreamingTaskData.batch(index)`` equals ``TaskData.batch(index)`` for every index.
+
+Sampling. Uniform pairs over the whole file would touch almost every block at every step.
+``sample`` therefore draws batches from a *window* of ``cache_blocks`` blocks that changes
+every ``round_iterations`` steps: the window of round ``r`` is a seeded choice of blocks
+(a function of ``(seed, r)``: resuming needs no extra state), and the pairs within it come
+uniformly from the training generator. When the whole file fits in the cache the window is
+the whole file and ``sample`` draws exactly what in-memory training draws.
+
+Memory: the cache (``cache_blocks`` block parts, about 10-15 MB per 10,000 history-task
+trajectories) plus one block being read, plus the per-block pair counts; it does not
+grow with the file.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from flowbelief.datasets import DatasetError, TrajectoryDataset, TrajectoryFile, concatenate
+from flowbelief.tasks import Batch, Standardizer, TaskConfig, TaskData, build_task
+from flowbelief.tasks import standardizer_from_moments
+
+__all__ = ["BLOCK", "PARTS", "StreamingTaskData", "block_split", "read_part"]
+
+BLOCK = 10_000
+PARTS = ("train", "val", "test")
+
+
+def block_split(count: int, fractions: Sequence[float], seed: int, block: int,
+                part: int) -> np.ndarray:
+    """Sorted local indices of the trajectories of ``part`` in block ``block`` of ``count``.
+
+    A seeded permutation of the block (seed ``[seed, block]``) cut at the fractions, like
+    ``TrajectoryDataset.split`` does for a whole dataset.
+    """
+    order = np.random.default_rng([int(seed), int(block)]).permutation(count)
+    cuts = np.round(np.cumsum(np.asarray(fractions, float))[:-1] * count).astype(int)
+    return np.sort(np.split(order, cuts)[part])
+
+
+def _part_index(part: str) -> int:
+    if part not in PARTS:
+        raise ValueError(f"part must be one of {PARTS}, got {part!r}")
+    return PARTS.index(part)
+
+
+def read_part(path: str | Path, fractions: Sequence[float], seed: int, part: str,
+              task: TaskConfig | None = None, max_pairs: int | None = None,
+              block_trajectories: int = BLOCK) -> TrajectoryDataset:
+    """The trajectories of the streamed split's ``part``, in memory (validation, test).
+
+    Args:
+        task, max_pairs: stop reading blocks (in file order) once the part's trajectories
+            so far yield at least ``max_pairs`` pairs of ``task``.
+    """
+    index = _part_index(part)
+    out, pairs = [], 0
+    with TrajectoryFile(path) as f:
+        for b, start in enumerate(range(0, len(f), block_trajectories)):
+            keep = block_split(min(block_trajectories, len(f) - start), fractions, seed, b,
+                               index)
+            if not len(keep):
+                continue
+            out.append(f.read(start, start + block_trajectories).subset(keep))
+            if max_pairs is not None and task is not None:
+                try:
+                    pairs += len(build_task(out[-1], task))
+                except DatasetError:
+                    pass
+                if pairs >= max_pairs:
+                    break
+    if not out:
+        raise DatasetError(f"{path}: the {part} part of the split {list(fractions)} is empty")
+    return concatenate(out)
+
+
+class _Moments:
+    """Running count, mean and sum of squared deviations (Chan et al.'s pairwise update)."""
+
+    def __init__(self, width: int) -> None:
+        self.n, self.mean, self.m2 = 0, np.zeros(width), np.zeros(width)
+
+    def add(self, values: np.ndarray) -> None:
+        values = np.asarray(values, np.float64).reshape(len(values), -1)
+        k = len(values)
+        if k == 0:
+            return
+        mean = values.mean(axis=0)
+        m2 = ((values - mean) ** 2).sum(axis=0)
+        n = self.n + k
+        delta = mean - self.mean
+        self.mean = self.mean + delta * k / n
+        self.m2 = self.m2 + m2 + delta**2 * self.n * k / n
+        self.n = n
+
+    def std(self) -> np.ndarray:
+        return np.sqrt(self.m2 / max(self.n, 1))
+
+
+class StreamingTaskData:
+    """The pairs of a task on (a split part of) an HDF5 file, read block by block.
+
+    Args:
+        path: a flowbelief trajectory file (``datasets.save``, ``simulate --chunked``).
+        config: the task.
+        fractions, split_seed, part: the per-block split and which part (``train``,
+            ``val``, ``test``); ``fractions = None`` takes every trajectory.
+        cache_blocks: at most this many block parts in memory (>= 1).
+        block_trajectories: trajectories per block.
+        round_iterations: training steps per sampling window (see the module docstring).
+
+    Opening reads the file once, block by block, to count the pairs of every block and
+    to collect the moments ``fit_standardizer`` needs.
+    """
+
+    def __init__(self, path: str | Path, config: TaskConfig,
+                 fractions: Sequence[float] | None = None, split_seed: int = 0,
+                 part: str = "train", cache_blocks: int = 8,
+                 block_trajectories: int = BLOCK, round_iterations: int = 50) -> None:
+        if cache_blocks < 1 or block_trajectories < 1 or round_iterations < 1:
+            raise ValueError("cache_blocks, block_trajectories and round_iterations must be "
+                             f"positive, got {cache_blocks}, {block_trajectories}, "
+                             f"{round_iterations}")
+        self.path = Path(path)
+        self.config = config
+        self.fractions = None if fractions is None else tuple(float(f) for f in fractions)
+        self.split_seed = int(split_seed)
+        self.part = _part_index(part)
+        self.cache_blocks = int(cache_blocks)
+        self.block_trajectories = int(block_trajectories)
+        self.round_iterations = int(round_iterations)
+        self._file = TrajectoryFile(self.path)
+        self._cache: OrderedDict[int, TaskData] = OrderedDict()
+        self.loads = 0  # blocks read since opening (for benchmarks and tests)
+        self._scan()
+
+    # --- opening ----------------------------------------------------------------------
+    def _scan(self) -> None:
+        counts = []
+        obs = targets = times = None
+        template = None
+        for b in range(self.num_blocks):
+            dataset = self._block_dataset(b)
+            if dataset is None:
+                counts.append(0)
+                continue
+            try:
+                data = build_task(dataset, self.config)
+            except DatasetError:
+                counts.append(0)
+                continue
+            if template is None:
+                template = data
+                obs = _Moments(dataset.observations.shape[1])
+                targets, times = _Moments(data.target_dim), _Moments(1)
+            obs.add(dataset.observations)
+            targets.add(data.targets.double().numpy())
+            times.add(data.target_time)
+            counts.append(len(data))
+            if len(self._cache) < self.cache_blocks:
+                self._cache[b] = data
+        if template is None:
+            raise DatasetError(f"{self.path}: the {PARTS[self.part]} part yields no "
+                               f"{self.config.kind} pair")
+        self.block_pairs = np.asarray(counts, np.int64)
+        self.cumulative = np.concatenate([[0], np.cumsum(self.block_pairs)])
+        self._template = template
+        self._moments = (obs, targets, times)
+
+    @property
+    def num_blocks(self) -> int:
+        return math.ceil(len(self._file) / self.block_trajectories)
+
+    def _block_dataset(self, b: int) -> TrajectoryDataset | None:
+        start = b * self.block_trajectories
+        block = self._file.read(start, start + self.block_trajectories)
+        if self.fractions is None:
+            return block
+        keep = block_split(len(block), self.fractions, self.split_seed, b, self.part)
+        return block.subset(keep) if len(keep) else None
+
+    # --- the TaskData interface -------------------------------------------------------
+    def __len__(self) -> int:
+        return int(self.cumulative[-1])
+
+    @property
+    def target_dim(self) -> int:
+        return self._template.target_dim
+
+    @property
+    def feature_dim(self) -> int:
+        return self._template.feature_dim
+
+    @property
+    def query_dim(self) -> int:
+        return self._template.query_dim
+
+    @property
+    def observation_dim(self) -> int:
+        return self._template.observation_dim
+
+    @property
+    def feature_names(self) -> tuple[str, ...]:
+        return self._template.feature_names
+
+    def fit_standardizer(self) -> Standardizer:
+        """The published standardization from the moments gathered while opening."""
+        obs, targets, times = self._moments
+        return standardizer_from_moments(
+            self.config, self.feature_dim, self.query_dim, self._file.observation_names,
+            observations=(obs.mean, obs.std()), targets=(targets.mean, targets.std()),
+            target_time=(float(times.mean[0]), float(times.std()[0])))
+
+    def block(self, b: int) -> TaskData:
+        """Block ``b``'s pairs (from the cache, or read and cached)."""
+        if b in self._cache:
+            self._cache.move_to_end(b)
+            return self._cache[b]
+        if self.block_pairs[b] == 0:
+            raise IndexError(f"block {b} has no pair")
+        data = build_task(self._block_dataset(b), self.config)
+        self.loads += 1
+        self._cache[b] = data
+        while len(self._cache) > self.cache_blocks:
+            self._cache.popitem(last=False)
+        return data
+
+    def batch(self, index: torch.Tensor | np.ndarray | None = None) -> Batch:
+        """Gather pairs ``index`` into a padded ``Batch``, as ``TaskData.batch`` does."""
+        if index is None:
+            index = torch.arange(len(self))
+        index = torch.as_tensor(index, dtype=torch.long)
+        flat = index.numpy()
+        if flat.size and (flat.min() < 0 or flat.max() >= len(self)):
+            raise IndexError(f"pair indices out of range for {len(self)} pairs")
+        blocks = np.searchsorted(self.cumulative, flat, side="right") - 1
+        pieces = []
+        for b in np.unique(blocks):
+            where = np.nonzero(blocks == b)[0]
+            pieces.append((where, self.block(int(b)).batch(flat[where] - self.cumulative[b])))
+        width = max((p.context.shape[1] for _, p in pieces), default=1)
+        n = len(flat)
+        context = torch.zeros(n, width, self.feature_dim)
+        lengths = torch.zeros(n, dtype=torch.long)
+        target = torch.zeros(n, self.target_dim)
+        query = None if self.query_dim == 0 else torch.zeros(n, self.query_dim)
+        for where, piece in pieces:
+            at = torch.as_tensor(where)
+            context[at, : piece.context.shape[1]] = piece.context
+            lengths[at] = piece.lengths
+            target[at] = piece.target
+            if query is not None:
+                query[at] = piece.query
+        return Batch(context, lengths, query, target)
+
+    def iterate(self, batch_size: int) -> list[torch.Tensor]:
+        """Consecutive index chunks covering every pair once (block order: cache friendly)."""
+        return list(torch.arange(len(self)).split(batch_size))
+
+    # --- sampling ---------------------------------------------------------------------
+    def window(self, iteration: int, seed: int) -> np.ndarray:
+        """The blocks batches are drawn from at ``iteration`` (sorted)."""
+        filled = np.nonzero(self.block_pairs)[0]
+        if len(filled) <= self.cache_blocks:
+            return filled
+        r = iteration // self.round_iterations
+        rng = np.random.default_rng([int(seed), 7919, r])
+        return np.sort(rng.choice(filled, self.cache_blocks, replace=False))
+
+    def sample(self, batch_size: int, iteration: int, generator: torch.Generator,
+               seed: int = 0) -> torch.Tensor:
+        """``[batch_size]`` random pair indices for training step ``iteration``.
+
+        Uniform over the window's pairs (``window``); with the whole file in the window,
+        exactly ``torch.randint(len(self), (batch_size,), generator=generator)``.
+        """
+        blocks = self.window(iteration, seed)
+        if len(blocks) == np.count_nonzero(self.block_pairs):
+            return torch.randint(len(self), (batch_size,), generator=generator)
+        sizes = self.block_pairs[blocks]
+        local = torch.randint(int(sizes.sum()), (batch_size,), generator=generator).numpy()
+        starts = np.concatenate([[0], np.cumsum(sizes)])
+        which = np.searchsorted(starts, local, side="right") - 1
+        return torch.as_tensor(self.cumulative[blocks[which]] + local - starts[which])
+
+    def close(self) -> None:
+        self._file.close()
+        self._cache.clear()
