@@ -133,3 +133,42 @@ def test_split_by_trajectory_is_disjoint_and_seeded(bimodal_small):
     assert np.array_equal(again[2].states, parts[2].states)
     with pytest.raises(ValueError, match="sum to 1"):
         bimodal_small.split((0.5, 0.2))
+
+
+def _same(a, b):
+    for name in ("times", "states", "observations", "offsets"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.state_names == b.state_names and a.observation_names == b.observation_names
+    assert a.metadata == b.metadata
+
+
+def test_writer_appends_blocks_into_the_file_save_writes(tmp_path, bimodal_small):
+    from flowbelief.datasets import TrajectoryFile, TrajectoryWriter, concatenate
+
+    blocks = [bimodal_small.subset(range(0, 120)), bimodal_small.subset(range(120, 300))]
+    with TrajectoryWriter(tmp_path / "w.h5", bimodal_small.metadata) as writer:
+        for block in blocks:
+            writer.append(block)
+        assert not (tmp_path / "w.h5").exists()  # appears only when finished
+    _same(datasets.load(tmp_path / "w.h5"), bimodal_small)  # checksums verified by load
+    _same(concatenate(blocks, bimodal_small.metadata), bimodal_small)
+    with TrajectoryFile(tmp_path / "w.h5") as f:
+        assert len(f) == 300 and f.num_points == bimodal_small.num_points
+        _same(f.read(100, 150), bimodal_small.subset(range(100, 150)))
+        _same(f.read(290, 400), bimodal_small.subset(range(290, 300)))
+
+
+def test_writer_leaves_nothing_on_failure(tmp_path, bimodal_small):
+    from flowbelief.datasets import TrajectoryWriter
+
+    with pytest.raises(RuntimeError), TrajectoryWriter(tmp_path / "w.h5") as writer:
+        writer.append(bimodal_small)
+        raise RuntimeError("interrupted")
+    assert list(tmp_path.iterdir()) == []
+    other = datasets.TrajectoryDataset(bimodal_small.times, bimodal_small.states[:, :2],
+                                       bimodal_small.observations, bimodal_small.offsets,
+                                       ("x", "y"), bimodal_small.observation_names)
+    with pytest.raises(DatasetError, match="differ"), TrajectoryWriter(tmp_path / "w.h5") as w:
+        w.append(bimodal_small)
+        w.append(other)
+    assert list(tmp_path.iterdir()) == []

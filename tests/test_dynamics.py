@@ -105,3 +105,33 @@ def test_config_round_trip():
     with pytest.raises(ValueError, match="unknown key.*vehicle parameters.*wheelbase"):
         VehicleConfig.from_dict({**cfg.to_dict(), "wheelbase": 3})
     assert dataclasses.replace(cfg, dt=0.2).steps == 75
+
+
+def test_chunked_simulation_file_equals_in_memory_bit_for_bit(tmp_path, monkeypatch):
+    import flowbelief.dynamics as dynamics
+    from flowbelief import datasets
+    from flowbelief.dynamics import merge_parts, part_blocks, simulate_file
+
+    monkeypatch.setattr(dynamics, "CHUNK", 40)  # 5 blocks from 190 trajectories, quickly
+    config = VehicleConfig.bimodal()
+    whole = simulate(config, 190, seed=9)
+    simulate_file(config, 190, tmp_path / "one.h5", seed=9)
+    one = datasets.load(tmp_path / "one.h5")
+    for name in ("times", "states", "observations", "offsets"):
+        assert np.array_equal(getattr(one, name), getattr(whole, name))
+    assert one.metadata == whole.metadata
+    assert [list(part_blocks(190, i, 3)) for i in range(3)] == [[0], [1, 2], [3, 4]]
+    parts = [simulate_file(config, 190, tmp_path / f"part{i}.h5", seed=9, part=(i, 3))
+             for i in (2, 0, 1)]
+    merge_parts(parts, tmp_path / "merged.h5")
+    merged = datasets.load(tmp_path / "merged.h5")
+    for name in ("times", "states", "observations", "offsets"):
+        assert np.array_equal(getattr(merged, name), getattr(whole, name))
+    assert merged.metadata == whole.metadata
+    with pytest.raises(ValueError, match="missing"):
+        merge_parts(parts[:2], tmp_path / "bad.h5")
+    with pytest.raises(ValueError, match="another simulation"):
+        other = simulate_file(config, 190, tmp_path / "other.h5", seed=8, part=(1, 3))
+        merge_parts([parts[0], parts[1], other], tmp_path / "bad.h5")
+    with pytest.raises(ValueError, match="no block"):
+        simulate_file(config, 50, tmp_path / "tiny.h5", part=(0, 3))

@@ -1,0 +1,122 @@
+"""Streamed task data: the same pairs and batches as in memory, with a bounded cache."""
+
+import numpy as np
+import pytest
+import torch
+
+from flowbelief import datasets
+from flowbelief.config import DataConfig, RunConfig, TrainConfig
+from flowbelief.datasets import concatenate
+from flowbelief.streaming import StreamingTaskData, block_split, read_part
+from flowbelief.tasks import TaskConfig, build_task
+
+
+@pytest.fixture(scope="module")
+def data_file(tmp_path_factory, request):
+    from flowbelief.dynamics import VehicleConfig, simulate
+
+    path = tmp_path_factory.mktemp("stream") / "bimodal.h5"
+    datasets.save(simulate(VehicleConfig.bimodal(), 250, seed=2), path)
+    return path
+
+
+def equal_batches(a, b):
+    assert torch.equal(a.lengths, b.lengths)
+    assert torch.equal(a.context, b.context)
+    assert torch.equal(a.target, b.target)
+    assert (a.query is None) == (b.query is None)
+    if a.query is not None:
+        assert torch.equal(a.query, b.query)
+
+
+@pytest.mark.parametrize("task", [TaskConfig(kind="history"),
+                                  TaskConfig(kind="history", window=3, known_time=True),
+                                  TaskConfig(kind="filter"), TaskConfig(kind="temporal")])
+def test_batches_equal_the_in_memory_ones(data_file, task):
+    memory = build_task(datasets.load(data_file), task)
+    stream = StreamingTaskData(data_file, task, cache_blocks=2, block_trajectories=60)
+    assert len(stream) == len(memory) and stream.num_blocks == 5
+    index = torch.randint(len(memory), (300,), generator=torch.Generator().manual_seed(0))
+    equal_batches(stream.batch(index), memory.batch(index))
+    equal_batches(stream.batch(torch.arange(7)), memory.batch(torch.arange(7)))
+    assert len(stream._cache) <= 2  # noqa: SLF001 - the bound itself is the subject
+
+
+def test_split_parts_and_standardizer(data_file):
+    task = TaskConfig(kind="history")
+    fractions = (0.6, 0.2, 0.2)
+    whole = datasets.load(data_file)
+    parts = []
+    for name, k in (("train", 0), ("val", 1), ("test", 2)):
+        blocks = [whole.subset(np.arange(s, min(s + 60, 250))[block_split(
+            min(60, 250 - s), fractions, 4, b, k)]) for b, s in enumerate(range(0, 250, 60))]
+        expected = concatenate(blocks)
+        got = read_part(data_file, fractions, 4, name, block_trajectories=60)
+        assert np.array_equal(got.times, expected.times)
+        assert np.array_equal(got.offsets, expected.offsets)
+        parts.append(len(got))
+    assert sum(parts) == 250
+    train = concatenate([whole.subset(np.arange(s, min(s + 60, 250))[block_split(
+        min(60, 250 - s), fractions, 4, b, 0)]) for b, s in enumerate(range(0, 250, 60))])
+    memory = build_task(train, task)
+    stream = StreamingTaskData(data_file, task, fractions, 4, "train", cache_blocks=1,
+                               block_trajectories=60)
+    index = torch.randperm(len(memory))[:200]
+    equal_batches(stream.batch(index), memory.batch(index))
+    a, b = stream.fit_standardizer(), memory.fit_standardizer(train)
+    for name in ("target_loc", "target_scale", "context_loc", "context_scale"):
+        assert np.allclose(getattr(a, name), getattr(b, name), rtol=1e-12), name
+
+
+def test_sampling_windows_are_bounded_and_seeded(data_file):
+    task = TaskConfig(kind="history")
+    stream = StreamingTaskData(data_file, task, cache_blocks=2, block_trajectories=30,
+                               round_iterations=5)
+    g = torch.Generator().manual_seed(0)
+    seen = set()
+    for it in range(40):
+        window = stream.window(it, seed=3)
+        assert len(window) == 2 and np.array_equal(window, stream.window(it, seed=3))
+        index = stream.sample(64, it, g, seed=3).numpy()
+        blocks = set(np.searchsorted(stream.cumulative, index, side="right") - 1)
+        assert blocks <= set(window)
+        stream.batch(index)
+        seen |= blocks
+    assert len(seen) > 4  # the windows move over the file
+    assert stream.loads <= 2 * 8  # one new window per round, no thrashing
+    everything = StreamingTaskData(data_file, task, cache_blocks=10, block_trajectories=30)
+    a = everything.sample(64, 0, torch.Generator().manual_seed(1))
+    assert torch.equal(a, torch.randint(len(everything), (64,),
+                                        generator=torch.Generator().manual_seed(1)))
+
+
+def test_streamed_training_run_and_evaluation(tmp_path, data_file):
+    from flowbelief.conditioners import ConditionerConfig
+    from flowbelief.config import ModelSpec
+    from flowbelief.flows import FlowConfig
+    from flowbelief.pipeline import evaluate_run, train_run
+    from flowbelief.training import read_checkpoint
+
+    def config(streaming):
+        return RunConfig(
+            data=DataConfig(path=str(data_file), streaming=streaming, cache_blocks=2),
+            task=TaskConfig(kind="history"),
+            model=ModelSpec(conditioner=ConditionerConfig(kind="gru", hidden=8),
+                            flow=FlowConfig(transforms=2, hidden=(16,))),
+            train=TrainConfig(iterations=20, batch_size=64, eval_every=10, val_size=300))
+
+    summary = train_run(config(True), tmp_path / "s", progress=False)
+    assert summary["iterations"] == 20 and np.isfinite(summary["best_val_log_likelihood"])
+    result = evaluate_run(tmp_path / "s", coverage_contexts=50)
+    assert result["n"] > 0 and np.isfinite(result["log_likelihood"])
+    # one block (250 < 10,000 trajectories) in the cache: streaming samples the batches
+    # in-memory training samples, on the per-block split of the same file
+    assert read_checkpoint(tmp_path / "s" / "model.pt")["state_dict"]
+
+
+def test_streaming_refuses_other_layouts(tmp_path, bimodal_small):
+    from flowbelief.datasets import DatasetError
+
+    datasets.save_published(bimodal_small, tmp_path / "p.h5")
+    with pytest.raises(DatasetError, match="streaming reads flowbelief"):
+        StreamingTaskData(tmp_path / "p.h5", TaskConfig())
