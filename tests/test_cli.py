@@ -94,3 +94,40 @@ def test_train_rejects_bad_options_before_work(tmp_path):
         assert message in result.output, (args, result.output)
         assert "Traceback" not in result.output
     assert not (tmp_path / "r").exists()
+
+
+def test_simulate_in_parts_and_merge(tmp_path, monkeypatch):
+    import flowbelief.dynamics as dynamics
+
+    monkeypatch.setattr(dynamics, "CHUNK", 30)  # 4 blocks from 100 trajectories
+    runner = CliRunner()
+    whole = tmp_path / "whole.h5"
+    assert runner.invoke(main, ["simulate", "bimodal", "-n", "100", "--out", str(whole)]
+                         ).exit_code == 0
+    parts = []
+    for i in (1, 2):
+        parts.append(tmp_path / f"part{i}.h5")
+        result = runner.invoke(main, ["simulate", "bimodal", "-n", "100", "--part", f"{i}/2",
+                                      "--out", str(parts[-1])])
+        assert result.exit_code == 0 and f"part {i} of 2" in result.output, result.output
+    result = runner.invoke(main, ["merge", *map(str, parts), "--out", str(tmp_path / "m.h5")])
+    assert result.exit_code == 0, result.output
+    a, b = datasets.load(whole), datasets.load(tmp_path / "m.h5")
+    assert np.array_equal(a.observations, b.observations) and a.metadata == b.metadata
+    for bad in ("0/2", "3/2", "x"):
+        result = runner.invoke(main, ["simulate", "bimodal", "--part", bad, "--out",
+                                      str(tmp_path / "bad.h5")])
+        assert result.exit_code != 0 and "--part" in result.output
+
+
+def test_train_streaming_flag(tmp_path):
+    runner = CliRunner()
+    data = tmp_path / "b.h5"
+    assert runner.invoke(main, ["simulate", "bimodal", "-n", "150", "--out", str(data)]
+                         ).exit_code == 0
+    result = runner.invoke(main, ["train", "--data", str(data), "--streaming", "--conditioner",
+                                  "rnn", "--iterations", "10", "--batch-size", "32", "-q",
+                                  "--set", "model.flow.transforms=2", "--set",
+                                  "data.cache_blocks=2", "--out", str(tmp_path / "run")])
+    assert result.exit_code == 0, result.output
+    assert "streaming = true" in (tmp_path / "run" / "config.toml").read_text()

@@ -76,14 +76,14 @@ def test_sampling_windows_are_bounded_and_seeded(data_file):
     seen = set()
     for it in range(40):
         window = stream.window(it, seed=3)
-        assert len(window) == 2 and np.array_equal(window, stream.window(it, seed=3))
+        assert 1 <= len(window) <= 2 and np.array_equal(window, stream.window(it, seed=3))
         index = stream.sample(64, it, g, seed=3).numpy()
         blocks = set(np.searchsorted(stream.cumulative, index, side="right") - 1)
         assert blocks <= set(window)
         stream.batch(index)
         seen |= blocks
     assert len(seen) > 4  # the windows move over the file
-    assert stream.loads <= 2 * 8  # one new window per round, no thrashing
+    assert stream.loads <= 2 + 8  # one new block per round of 5 steps, no thrashing
     everything = StreamingTaskData(data_file, task, cache_blocks=10, block_trajectories=30)
     a = everything.sample(64, 0, torch.Generator().manual_seed(1))
     assert torch.equal(a, torch.randint(len(everything), (64,),

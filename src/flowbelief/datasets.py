@@ -302,7 +302,7 @@ def save(dataset: TrajectoryDataset, path: str | os.PathLike) -> Path:
     return path
 
 
-CHUNK_ROWS = 65_536  # HDF5 chunk length (rows) of the appendable arrays
+CHUNK_ROWS = 16_384  # HDF5 chunk length (rows) of the appendable arrays
 
 
 class TrajectoryWriter:

@@ -333,7 +333,7 @@ def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
     infos.sort(key=lambda item: item[0][0])
     first = {k: v for k, v in infos[0][1].items() if k not in ("part", "blocks")}
     parts = infos[0][0][1]
-    for (index, count), meta, path in infos:
+    for (_, count), meta, path in infos:
         if count != parts or {k: v for k, v in meta.items()
                               if k not in ("part", "blocks")} != first:
             raise ValueError(f"{path}: a part of another simulation than {infos[0][2]}")

@@ -9,10 +9,12 @@ streamed data is pair ``p`` of ``build_task`` on the concatenated parts, so
 ``StreamingTaskData.batch(index)`` equals ``TaskData.batch(index)`` for every index.
 
 Sampling. Uniform pairs over the whole file would touch almost every block at every step.
-``sample`` therefore draws batches from a *window* of ``cache_blocks`` blocks that changes
-every ``round_iterations`` steps: the window of round ``r`` is a seeded choice of blocks
-(a function of ``(seed, r)``: resuming needs no extra state), and the pairs within it come
-uniformly from the training generator. When the whole file fits in the cache the window is
+``sample`` therefore draws batches from a *window* of ``cache_blocks`` blocks that slides
+by one block every ``round_iterations`` steps along a seeded random stream of blocks (a
+function of ``(seed, round)``: resuming needs no extra state; one block is read per round),
+and the pairs within it come uniformly from the training generator. Every pair is equally
+likely over a pass, but consecutive batches share blocks: with many blocks, raise
+``cache_blocks`` for better mixing. When the whole file fits in the cache the window is
 the whole file and ``sample`` draws exactly what in-memory training draws.
 
 Memory: the cache (``cache_blocks`` block parts, about 10-15 MB per 10,000 history-task
@@ -31,8 +33,14 @@ import numpy as np
 import torch
 
 from flowbelief.datasets import DatasetError, TrajectoryDataset, TrajectoryFile, concatenate
-from flowbelief.tasks import Batch, Standardizer, TaskConfig, TaskData, build_task
-from flowbelief.tasks import standardizer_from_moments
+from flowbelief.tasks import (
+    Batch,
+    Standardizer,
+    TaskConfig,
+    TaskData,
+    build_task,
+    standardizer_from_moments,
+)
 
 __all__ = ["BLOCK", "PARTS", "StreamingTaskData", "block_split", "read_part"]
 
@@ -146,6 +154,7 @@ class StreamingTaskData:
         self._file = TrajectoryFile(self.path)
         self._cache: OrderedDict[int, TaskData] = OrderedDict()
         self.loads = 0  # blocks read since opening (for benchmarks and tests)
+        self._window: tuple[tuple[int, int], np.ndarray] | None = None
         self._scan()
 
     # --- opening ----------------------------------------------------------------------
@@ -252,6 +261,8 @@ class StreamingTaskData:
         for b in np.unique(blocks):
             where = np.nonzero(blocks == b)[0]
             pieces.append((where, self.block(int(b)).batch(flat[where] - self.cumulative[b])))
+        if len(pieces) == 1:
+            return pieces[0][1]  # one block: its batch is the batch
         width = max((p.context.shape[1] for _, p in pieces), default=1)
         n = len(flat)
         context = torch.zeros(n, width, self.feature_dim)
@@ -273,13 +284,29 @@ class StreamingTaskData:
 
     # --- sampling ---------------------------------------------------------------------
     def window(self, iteration: int, seed: int) -> np.ndarray:
-        """The blocks batches are drawn from at ``iteration`` (sorted)."""
+        """The blocks batches are drawn from at ``iteration`` (sorted, at most
+        ``cache_blocks``).
+
+        A seeded endless stream of blocks (successive random permutations of the blocks
+        that have pairs) is read through a sliding window of ``cache_blocks`` entries that
+        moves one entry every ``round_iterations`` steps: one block is read per round, and
+        every block spends about ``cache_blocks`` rounds in the window per pass.
+        """
         filled = np.nonzero(self.block_pairs)[0]
         if len(filled) <= self.cache_blocks:
             return filled
         r = iteration // self.round_iterations
-        rng = np.random.default_rng([int(seed), 7919, r])
-        return np.sort(rng.choice(filled, self.cache_blocks, replace=False))
+        key = (r, int(seed))
+        if self._window is not None and self._window[0] == key:
+            return self._window[1]
+        entries = np.arange(r, r + self.cache_blocks)
+        count = len(filled)
+        perms = {p: np.random.default_rng([int(seed), 7919, int(p)]).permutation(filled)
+                 for p in np.unique(entries // count)}
+        blocks = np.unique([perms[p][i] for p, i in zip(entries // count, entries % count,
+                                                         strict=True)])
+        self._window = (key, blocks)
+        return blocks
 
     def sample(self, batch_size: int, iteration: int, generator: torch.Generator,
                seed: int = 0) -> torch.Tensor:
