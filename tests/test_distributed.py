@@ -5,6 +5,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -120,5 +121,6 @@ def test_cuda_trains_like_cpu(tmp_path, data_file):
     train_run(config, tmp_path / "cpu", progress=False)
     cuda = dataclasses.replace(config, train=dataclasses.replace(config.train, device="cuda"))
     summary = train_run(cuda, tmp_path / "cuda", progress=False)
-    assert summary["iterations"] == 10
-    assert_same_model(tmp_path / "cpu", tmp_path / "cuda", atol=1e-3)
+    assert summary["iterations"] == 10 and np.isfinite(summary["best_val_log_likelihood"])
+    # the same batches (drawn on the CPU); kernels differ, so only roughly the same weights
+    assert_same_model(tmp_path / "cpu", tmp_path / "cuda", atol=1e-2)

@@ -90,28 +90,56 @@ def test_sampling_windows_are_bounded_and_seeded(data_file):
                                         generator=torch.Generator().manual_seed(1)))
 
 
-def test_streamed_training_run_and_evaluation(tmp_path, data_file):
+def streamed_config(path, iterations=20):
     from flowbelief.conditioners import ConditionerConfig
     from flowbelief.config import ModelSpec
     from flowbelief.flows import FlowConfig
+
+    # 5 blocks of 50 trajectories, 2 in the cache, a new block every 5 steps
+    return RunConfig(
+        data=DataConfig(path=str(path), streaming=True, cache_blocks=2, round_iterations=5,
+                        block_trajectories=50),
+        task=TaskConfig(kind="history"),
+        model=ModelSpec(conditioner=ConditionerConfig(kind="gru", hidden=8),
+                        flow=FlowConfig(transforms=2, hidden=(16,))),
+        train=TrainConfig(iterations=iterations, batch_size=64, eval_every=10, val_size=300))
+
+
+def test_streamed_training_run_and_evaluation(tmp_path, data_file):
     from flowbelief.pipeline import evaluate_run, train_run
-    from flowbelief.training import read_checkpoint
 
-    def config(streaming):
-        return RunConfig(
-            data=DataConfig(path=str(data_file), streaming=streaming, cache_blocks=2),
-            task=TaskConfig(kind="history"),
-            model=ModelSpec(conditioner=ConditionerConfig(kind="gru", hidden=8),
-                            flow=FlowConfig(transforms=2, hidden=(16,))),
-            train=TrainConfig(iterations=20, batch_size=64, eval_every=10, val_size=300))
-
-    summary = train_run(config(True), tmp_path / "s", progress=False)
+    summary = train_run(streamed_config(data_file), tmp_path / "s", progress=False)
     assert summary["iterations"] == 20 and np.isfinite(summary["best_val_log_likelihood"])
     result = evaluate_run(tmp_path / "s", coverage_contexts=50)
     assert result["n"] > 0 and np.isfinite(result["log_likelihood"])
-    # one block (250 < 10,000 trajectories) in the cache: streaming samples the batches
-    # in-memory training samples, on the per-block split of the same file
-    assert read_checkpoint(tmp_path / "s" / "model.pt")["state_dict"]
+    test = read_part(data_file, (0.8, 0.1, 0.1), 0, "test", block_trajectories=50)
+    assert result["n"] == len(build_task(test, TaskConfig(kind="history")))
+
+
+def test_streamed_run_resumes_exactly(tmp_path, data_file, monkeypatch):
+    import flowbelief.pipeline as pipeline
+    from flowbelief.pipeline import train_run
+    from flowbelief.training import read_checkpoint
+
+    config = streamed_config(data_file, iterations=30)
+    train_run(config, tmp_path / "straight", progress=False)
+    original = pipeline.fit
+
+    def interrupted(*args, **kwargs):
+        def stop(iteration, loss):
+            if iteration == 13:
+                raise KeyboardInterrupt
+
+        return original(*args, callback=stop, **kwargs)
+
+    monkeypatch.setattr(pipeline, "fit", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        train_run(config, tmp_path / "resumed", progress=False)
+    monkeypatch.setattr(pipeline, "fit", original)
+    train_run(config, tmp_path / "resumed", resume=True, progress=False)
+    a = read_checkpoint(tmp_path / "straight" / "model.pt")["state_dict"]
+    b = read_checkpoint(tmp_path / "resumed" / "model.pt")["state_dict"]
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_streaming_refuses_other_layouts(tmp_path, bimodal_small):

@@ -66,6 +66,8 @@ class DataConfig:
         cache_blocks: streaming: blocks held in memory (each about 10-15 MB per 10,000
             trajectories on the history task); batches are drawn from this many blocks.
         round_iterations: streaming: training steps before the sampled blocks change.
+        block_trajectories: streaming: trajectories per block (the unit of reading,
+            caching and splitting).
     """
 
     path: str = ""
@@ -74,9 +76,10 @@ class DataConfig:
     streaming: bool = False
     cache_blocks: int = 8
     round_iterations: int = 50
+    block_trajectories: int = 10_000
 
     def __post_init__(self) -> None:
-        for name in ("cache_blocks", "round_iterations"):
+        for name in ("cache_blocks", "round_iterations", "block_trajectories"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"data.{name} must be at least 1, got {getattr(self, name)}")
         object.__setattr__(self, "split", tuple(float(s) for s in self.split))

@@ -45,7 +45,8 @@ def data_part(config: RunConfig, part: str) -> TrajectoryDataset:
     if not config.data.path:
         raise ConfigError("data.path is not set: give --data FILE.h5")
     if config.data.streaming:
-        return read_part(config.data.path, config.data.split, config.data.split_seed, part)
+        return read_part(config.data.path, config.data.split, config.data.split_seed, part,
+                         block_trajectories=config.data.block_trajectories)
     return dict(zip(("train", "val", "test"), prepare_data(config), strict=True))[part]
 
 
@@ -125,11 +126,13 @@ def _streamed(config: RunConfig) -> tuple[StreamingTaskData, object, dict | None
     data = config.data
     train = StreamingTaskData(data.path, config.task, data.split, data.split_seed, "train",
                               cache_blocks=data.cache_blocks,
+                              block_trajectories=data.block_trajectories,
                               round_iterations=data.round_iterations)
     val = None
     if data.split[1] > 0:
         val_set = read_part(data.path, data.split, data.split_seed, "val", task=config.task,
-                            max_pairs=config.train.val_size)
+                            max_pairs=config.train.val_size,
+                            block_trajectories=data.block_trajectories)
         val = build_task(val_set, config.task)
     with datasets.TrajectoryFile(data.path) as f:
         vehicle = f.metadata.get("vehicle")
