@@ -93,7 +93,9 @@ def test_two_processes_train_the_one_process_model(tmp_path, data_file):
 def test_a_run_interrupted_on_one_process_resumes_on_two(tmp_path, data_file, monkeypatch):
     import flowbelief.pipeline as pipeline
 
-    config = config_for(data_file, iterations=30)
+    # streamed from the file: 4 blocks of 50 trajectories, 2 cached, windows sliding
+    config = config_for(data_file, iterations=30, streaming=True, block_trajectories=50,
+                        cache_blocks=2, round_iterations=4)
     train_run(config, tmp_path / "straight", progress=False)
     original = pipeline.fit
 
