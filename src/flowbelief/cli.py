@@ -107,7 +107,7 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
     from tqdm import tqdm
 
     from flowbelief import datasets
-    from flowbelief.dynamics import VehicleConfig, part_blocks, simulate_file
+    from flowbelief.dynamics import CHUNK, VehicleConfig, part_blocks, simulate_file
     from flowbelief.dynamics import simulate as run_simulation
 
     piece = (0, 1)
@@ -128,7 +128,7 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
     if no_noise:
         config = config.noise_free()
     blocks = part_blocks(trajectories, *piece)
-    total = min(trajectories, blocks.stop * 10_000) - blocks.start * 10_000
+    total = min(trajectories, blocks.stop * CHUNK) - blocks.start * CHUNK
     with tqdm(total=total, unit="traj", desc=f"simulate {scenario}",
               disable=None, file=sys.stderr) as bar:
         if layout == "published":

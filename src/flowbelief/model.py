@@ -93,7 +93,7 @@ def check_context(
         raise InputError("every history needs at least one point (got an empty history)")
     if b and lengths.max() > t:
         raise InputError(f"a length ({int(lengths.max())}) exceeds the context's {t} steps")
-    valid = torch.arange(t)[None] < lengths[:, None]
+    valid = torch.arange(t, device=lengths.device)[None] < lengths[:, None]
     if not torch.isfinite(context[valid]).all():
         raise InputError("context contains NaN or infinite values")
     if time_column is not None and t > 1:

@@ -37,6 +37,7 @@ from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -194,7 +195,8 @@ def fit(
         try:
             if not ctx.distributed:
                 return float(target_log_prob(predict, val, val_index).mean())
-            values = target_log_prob(predict, val, ctx.shard(val_index))
+            share = ctx.shard(val_index)
+            values = target_log_prob(predict, val, share) if len(share) else np.zeros(0)
             total = distributed.all_reduce_sum(
                 torch.tensor([values.sum(), values.size], device=device), ctx)
             return float(total[0] / total[1])
