@@ -135,3 +135,15 @@ def test_chunked_simulation_file_equals_in_memory_bit_for_bit(tmp_path, monkeypa
         merge_parts([parts[0], parts[1], other], tmp_path / "bad.h5")
     with pytest.raises(ValueError, match="no block"):
         simulate_file(config, 50, tmp_path / "tiny.h5", part=(0, 3))
+
+
+def test_simulation_on_worker_processes_gives_the_same_file(tmp_path):
+    from flowbelief import datasets
+    from flowbelief.dynamics import simulate_file
+
+    config = VehicleConfig(horizon=2.0)  # short trajectories: 3 blocks in about a second
+    whole = simulate(config, 25_000, seed=4)
+    simulate_file(config, 25_000, tmp_path / "w.h5", seed=4, workers=2)
+    made = datasets.load(tmp_path / "w.h5")
+    for name in ("times", "states", "observations", "offsets"):
+        assert np.array_equal(getattr(made, name), getattr(whole, name))

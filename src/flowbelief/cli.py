@@ -92,12 +92,14 @@ def _vehicle_options(func):  # noqa: ANN001, ANN202 - decorator
 @click.option("--part", default=None, metavar="I/N",
               help="make only part I (1-based) of N of the blocks of 10,000 trajectories, "
                    "for N processes or machines; join the files with 'flowbelief merge'")
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True,
+              help="simulate blocks in this many processes (the same bits)")
 @click.option("--force", is_flag=True, help="overwrite an existing output file")
 @_vehicle_options
 @_fail_cleanly
 def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: float,
              no_noise: bool, variant: str, layout: str, published_positions: str,
-             part: str | None, plot: Path | None, force: bool,
+             part: str | None, workers: int, plot: Path | None, force: bool,
              **vehicle: float | None) -> None:
     """Simulate SCENARIO (unimodal or bimodal) vehicle trajectories and write them to HDF5.
 
@@ -136,7 +138,7 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
             datasets.save_published(dataset, out, positions=published_positions)
         else:
             simulate_file(config, trajectories, out, seed=seed, part=piece,
-                          progress=bar.update)
+                          progress=bar.update, workers=workers)
     if layout == "published":
         click.echo(f"wrote {out}: {dataset.summary()}")
     else:

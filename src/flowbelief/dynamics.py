@@ -289,17 +289,24 @@ def simulate_file(
     seed: int = 0,
     part: tuple[int, int] = (0, 1),
     progress: Callable[[int], None] | None = None,
+    workers: int = 1,
 ) -> Path:
-    """Simulate straight into an HDF5 file, one block in memory at a time (atomic write).
+    """Simulate straight into an HDF5 file, a few blocks in memory at a time (atomic write).
 
     With ``part = (i, k)`` only the ``i``-th of ``k`` contiguous groups of blocks is made
     (``part_blocks``), so ``k`` processes or machines can share the work;
     ``merge_parts`` joins their files into the file one process writes.
 
+    Args:
+        workers: simulate blocks in this many processes (the file is the same bits); at
+            most ``2 * workers`` blocks are in memory.
+
     Returns:
         ``path``.
     """
     _check_counts(n, seed)
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
     index, parts = part
     blocks = part_blocks(n, index, parts)
     metadata = simulation_metadata(config, n, seed)
@@ -309,12 +316,36 @@ def simulate_file(
     if not len(blocks):
         raise ValueError(f"part {index} of {parts} has no block: {n} trajectories make only "
                          f"{num_blocks(n)} blocks of {CHUNK}; use fewer parts")
+    if workers == 1:
+        made = simulate_blocks(config, n, seed, blocks)
+    else:
+        made = _in_processes(config, n, seed, blocks, workers)
     with TrajectoryWriter(path, metadata) as writer:
-        for block in simulate_blocks(config, n, seed, blocks):
+        for block in made:
             writer.append(block)
             if progress is not None:
                 progress(len(block))
     return Path(path)
+
+
+def _one_block(config: VehicleConfig, n: int, seed: int, block: int) -> TrajectoryDataset:
+    return next(simulate_blocks(config, n, seed, range(block, block + 1)))
+
+
+def _in_processes(config: VehicleConfig, n: int, seed: int, blocks: range,
+                  workers: int) -> Iterator[TrajectoryDataset]:
+    """``simulate_blocks`` on a process pool, in block order, ``2 * workers`` in flight."""
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        pending: deque = deque()
+        for b in blocks:
+            pending.append(pool.submit(_one_block, config, n, seed, b))
+            if len(pending) >= 2 * workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
 
 
 def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
