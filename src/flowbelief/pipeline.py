@@ -15,7 +15,7 @@ import torch
 
 from flowbelief import datasets, distributed
 from flowbelief.config import ConfigError, RunConfig, load_config, save_config
-from flowbelief.datasets import TrajectoryDataset
+from flowbelief.datasets import DatasetError, TrajectoryDataset
 from flowbelief.estimators import Estimator, RunError, build_model, load
 from flowbelief.evaluation import KL_TIME, score
 from flowbelief.streaming import StreamingTaskData, read_part
@@ -130,10 +130,13 @@ def _streamed(config: RunConfig) -> tuple[StreamingTaskData, object, dict | None
                               round_iterations=data.round_iterations)
     val = None
     if data.split[1] > 0:
-        val_set = read_part(data.path, data.split, data.split_seed, "val", task=config.task,
-                            max_pairs=config.train.val_size,
-                            block_trajectories=data.block_trajectories)
-        val = build_task(val_set, config.task)
+        try:
+            val_set = read_part(data.path, data.split, data.split_seed, "val",
+                                task=config.task, max_pairs=config.train.val_size,
+                                block_trajectories=data.block_trajectories)
+        except DatasetError:  # the validation part is empty (a tiny file): no validation
+            val_set = None
+        val = build_task(val_set, config.task) if val_set is not None else None
     with datasets.TrajectoryFile(data.path) as f:
         vehicle = f.metadata.get("vehicle")
     return train, val, vehicle
