@@ -90,6 +90,21 @@ def test_sampling_windows_are_bounded_and_seeded(data_file):
                                         generator=torch.Generator().manual_seed(1)))
 
 
+def test_prefetching_changes_nothing_but_the_timing(data_file):
+    task = TaskConfig(kind="history")
+    streams = [StreamingTaskData(data_file, task, cache_blocks=2, block_trajectories=30,
+                                 round_iterations=3, prefetch=on) for on in (True, False)]
+    generators = [torch.Generator().manual_seed(2) for _ in streams]
+    for it in range(30):
+        a, b = (s.batch(s.sample(50, it, g, seed=1)) for s, g in zip(streams, generators,
+                                                                      strict=True))
+        equal_batches(a, b)
+    assert streams[0].loads == streams[1].loads  # the same blocks, read ahead or not
+    assert len(streams[0]._pending) <= 2  # noqa: SLF001 - the bound itself is the subject
+    for stream in streams:
+        stream.close()
+
+
 def streamed_config(path, iterations=20):
     from flowbelief.conditioners import ConditionerConfig
     from flowbelief.config import ModelSpec

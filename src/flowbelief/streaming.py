@@ -18,8 +18,8 @@ likely over a pass, but consecutive batches share blocks: with many blocks, rais
 the whole file and ``sample`` draws exactly what in-memory training draws.
 
 Memory: the cache (``cache_blocks`` block parts, about 10-15 MB per 10,000 history-task
-trajectories) plus one block being read, plus the per-block pair counts; it does not
-grow with the file.
+trajectories) plus the block being read ahead (``prefetch``), plus the per-block pair
+counts; it does not grow with the file.
 """
 
 from __future__ import annotations
@@ -130,6 +130,8 @@ class StreamingTaskData:
         cache_blocks: at most this many block parts in memory (>= 1).
         block_trajectories: trajectories per block.
         round_iterations: training steps per sampling window (see the module docstring).
+        prefetch: read the block that enters the next window in a background thread
+            while this round trains (one block beyond ``cache_blocks`` in memory).
 
     Opening reads the file once, block by block, to count the pairs of every block and
     to collect the moments ``fit_standardizer`` needs.
@@ -138,7 +140,8 @@ class StreamingTaskData:
     def __init__(self, path: str | Path, config: TaskConfig,
                  fractions: Sequence[float] | None = None, split_seed: int = 0,
                  part: str = "train", cache_blocks: int = 8,
-                 block_trajectories: int = BLOCK, round_iterations: int = 50) -> None:
+                 block_trajectories: int = BLOCK, round_iterations: int = 50,
+                 prefetch: bool = True) -> None:
         if cache_blocks < 1 or block_trajectories < 1 or round_iterations < 1:
             raise ValueError("cache_blocks, block_trajectories and round_iterations must be "
                              f"positive, got {cache_blocks}, {block_trajectories}, "
@@ -154,7 +157,10 @@ class StreamingTaskData:
         self._file = TrajectoryFile(self.path)
         self._cache: OrderedDict[int, TaskData] = OrderedDict()
         self.loads = 0  # blocks read since opening (for benchmarks and tests)
-        self._window: tuple[tuple[int, int], np.ndarray] | None = None
+        self._windows: dict[tuple[int, int], np.ndarray] = {}
+        self.prefetch = bool(prefetch)
+        self._pending: dict = {}
+        self._executor = None
         self._scan()
 
     # --- opening ----------------------------------------------------------------------
@@ -234,14 +240,18 @@ class StreamingTaskData:
             observations=(obs.mean, obs.std()), targets=(targets.mean, targets.std()),
             target_time=(float(times.mean[0]), float(times.std()[0])))
 
+    def _load(self, b: int) -> TaskData:
+        return build_task(self._block_dataset(b), self.config)
+
     def block(self, b: int) -> TaskData:
-        """Block ``b``'s pairs (from the cache, or read and cached)."""
+        """Block ``b``'s pairs (from the cache, a finished prefetch, or read and cached)."""
         if b in self._cache:
             self._cache.move_to_end(b)
             return self._cache[b]
         if self.block_pairs[b] == 0:
             raise IndexError(f"block {b} has no pair")
-        data = build_task(self._block_dataset(b), self.config)
+        pending = self._pending.pop(b, None)
+        data = pending.result() if pending is not None else self._load(b)
         self.loads += 1
         self._cache[b] = data
         while len(self._cache) > self.cache_blocks:
@@ -297,15 +307,17 @@ class StreamingTaskData:
             return filled
         r = iteration // self.round_iterations
         key = (r, int(seed))
-        if self._window is not None and self._window[0] == key:
-            return self._window[1]
+        if key in self._windows:
+            return self._windows[key]
         entries = np.arange(r, r + self.cache_blocks)
         count = len(filled)
         perms = {p: np.random.default_rng([int(seed), 7919, int(p)]).permutation(filled)
                  for p in np.unique(entries // count)}
         blocks = np.unique([perms[p][i] for p, i in zip(entries // count, entries % count,
                                                          strict=True)])
-        self._window = (key, blocks)
+        if len(self._windows) >= 4:
+            self._windows.clear()
+        self._windows[key] = blocks
         return blocks
 
     def sample(self, batch_size: int, iteration: int, generator: torch.Generator,
@@ -318,12 +330,37 @@ class StreamingTaskData:
         blocks = self.window(iteration, seed)
         if len(blocks) == np.count_nonzero(self.block_pairs):
             return torch.randint(len(self), (batch_size,), generator=generator)
+        if self.prefetch and iteration % self.round_iterations == 0:
+            self._prefetch(self.window(iteration + self.round_iterations, seed), blocks)
         sizes = self.block_pairs[blocks]
         local = torch.randint(int(sizes.sum()), (batch_size,), generator=generator).numpy()
         starts = np.concatenate([[0], np.cumsum(sizes)])
         which = np.searchsorted(starts, local, side="right") - 1
         return torch.as_tensor(self.cumulative[blocks[which]] + local - starts[which])
 
+    def _prefetch(self, blocks: np.ndarray, current: np.ndarray) -> None:
+        """Start reading the blocks of the next window that are not in memory (a
+        background thread: the read overlaps the training steps of this round); drop
+        reads that neither window needs."""
+        from concurrent.futures import ThreadPoolExecutor
+
+        wanted = set(blocks.tolist()) | set(current.tolist())
+        for b in [b for b in self._pending if b not in wanted]:
+            self._pending.pop(b).cancel()
+
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1,
+                                                thread_name_prefix="flowbelief-prefetch")
+        for b in blocks:
+            b = int(b)
+            if b not in self._cache and b not in self._pending:
+                self._pending[b] = self._executor.submit(self._load, b)
+
     def close(self) -> None:
+        """Stop prefetching, close the file and drop the cache."""
+        if self._executor is not None:
+            self._executor.shutdown(wait=True, cancel_futures=True)
+            self._executor = None
+        self._pending.clear()
         self._file.close()
         self._cache.clear()
