@@ -79,13 +79,14 @@ def _train(data: object, standardizer: object, iterations: int, batch_size: int)
 
 
 def stream_step(path: Path, batches: int, batch_size: int, train_iterations: int,
-                cache_blocks: int) -> dict:
+                cache_blocks: int, prefetch: bool = False) -> dict:
     from flowbelief.streaming import StreamingTaskData
     from flowbelief.tasks import TaskConfig
 
     base = _peak_mb()
     start = time.perf_counter()
-    data = StreamingTaskData(path, TaskConfig(kind="history"), cache_blocks=cache_blocks)
+    data = StreamingTaskData(path, TaskConfig(kind="history"), cache_blocks=cache_blocks,
+                             prefetch=prefetch)
     opened = time.perf_counter() - start
     out = {"stream_open_s": opened, "pairs": len(data), "blocks": data.num_blocks,
            "stream_batches_per_s": _batches(data, batches, batch_size, True),
@@ -117,7 +118,7 @@ def _child(args: argparse.Namespace) -> None:
         result = simulate_step(path, args.n)
     elif args.child == "stream":
         result = stream_step(path, args.batches, args.batch_size, args.train_iterations,
-                             args.cache_blocks)
+                             args.cache_blocks, prefetch=args.prefetch)
     else:
         result = memory_step(path, args.batches, args.batch_size)
     print(json.dumps(result))
@@ -128,6 +129,8 @@ def _run_child(step: str, path: Path, n: int, args: argparse.Namespace) -> dict:
                "--n", str(n), "--batches", str(args.batches), "--batch-size",
                str(args.batch_size), "--train-iterations", str(args.train_iterations),
                "--cache-blocks", str(args.cache_blocks), "--threads", str(args.threads)]
+    if args.prefetch:
+        command.append("--prefetch")
     done = subprocess.run(command, capture_output=True, text=True, check=False)
     if done.returncode:
         raise SystemExit(f"{step} at n = {n} failed:\n{done.stderr[-3000:]}")
@@ -149,6 +152,8 @@ def main() -> None:
     parser.add_argument("--memory-limit", type=float, default=1e6,
                         help="run the in-memory comparison up to this many trajectories")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--prefetch", action="store_true",
+                        help="read streamed blocks ahead on a background thread")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--child", choices=["simulate", "stream", "memory"],
                         help=argparse.SUPPRESS)

@@ -68,6 +68,7 @@ class DataConfig:
         round_iterations: streaming: training steps before the sampled blocks change.
         block_trajectories: streaming: trajectories per block (the unit of reading,
             caching and splitting).
+        prefetch: streaming: read the next block on a background thread.
     """
 
     path: str = ""
@@ -77,6 +78,7 @@ class DataConfig:
     cache_blocks: int = 8
     round_iterations: int = 50
     block_trajectories: int = 10_000
+    prefetch: bool = False
 
     def __post_init__(self) -> None:
         for name in ("cache_blocks", "round_iterations", "block_trajectories"):

@@ -127,7 +127,8 @@ def _streamed(config: RunConfig) -> tuple[StreamingTaskData, object, dict | None
     train = StreamingTaskData(data.path, config.task, data.split, data.split_seed, "train",
                               cache_blocks=data.cache_blocks,
                               block_trajectories=data.block_trajectories,
-                              round_iterations=data.round_iterations)
+                              round_iterations=data.round_iterations,
+                              prefetch=data.prefetch)
     val = None
     if data.split[1] > 0:
         try:

@@ -131,7 +131,9 @@ class StreamingTaskData:
         block_trajectories: trajectories per block.
         round_iterations: training steps per sampling window (see the module docstring).
         prefetch: read the block that enters the next window in a background thread
-            while this round trains (one block beyond ``cache_blocks`` in memory).
+            while this round trains (one block beyond ``cache_blocks`` in memory, and a
+            second malloc arena: measured here +15-50 MB of peak memory and no gain when
+            the model, not the data, sets the pace; it helps when block reads show up).
 
     Opening reads the file once, block by block, to count the pairs of every block and
     to collect the moments ``fit_standardizer`` needs.
@@ -141,7 +143,7 @@ class StreamingTaskData:
                  fractions: Sequence[float] | None = None, split_seed: int = 0,
                  part: str = "train", cache_blocks: int = 8,
                  block_trajectories: int = BLOCK, round_iterations: int = 50,
-                 prefetch: bool = True) -> None:
+                 prefetch: bool = False) -> None:
         if cache_blocks < 1 or block_trajectories < 1 or round_iterations < 1:
             raise ValueError("cache_blocks, block_trajectories and round_iterations must be "
                              f"positive, got {cache_blocks}, {block_trajectories}, "
@@ -344,15 +346,15 @@ class StreamingTaskData:
         reads that neither window needs."""
         from concurrent.futures import ThreadPoolExecutor
 
-        wanted = set(blocks.tolist()) | set(current.tolist())
-        for b in [b for b in self._pending if b not in wanted]:
+        now = set(current.tolist())
+        wanted = set(blocks.tolist()) - now  # the current window's blocks load anyway
+        for b in [b for b in self._pending if b not in wanted | now]:
             self._pending.pop(b).cancel()
 
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=1,
                                                 thread_name_prefix="flowbelief-prefetch")
-        for b in blocks:
-            b = int(b)
+        for b in sorted(wanted):
             if b not in self._cache and b not in self._pending:
                 self._pending[b] = self._executor.submit(self._load, b)
 
