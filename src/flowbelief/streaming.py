@@ -195,7 +195,9 @@ class StreamingTaskData:
                                f"{self.config.kind} pair")
         self.block_pairs = np.asarray(counts, np.int64)
         self.cumulative = np.concatenate([[0], np.cumsum(self.block_pairs)])
-        self._template = template
+        # the shapes only: holding the first block would put one block beyond the cache bound
+        self._shape = (template.target_dim, template.feature_dim, template.query_dim,
+                       template.observation_dim, template.feature_names)
         self._moments = (obs, targets, times)
 
     @property
@@ -216,23 +218,23 @@ class StreamingTaskData:
 
     @property
     def target_dim(self) -> int:
-        return self._template.target_dim
+        return self._shape[0]
 
     @property
     def feature_dim(self) -> int:
-        return self._template.feature_dim
+        return self._shape[1]
 
     @property
     def query_dim(self) -> int:
-        return self._template.query_dim
+        return self._shape[2]
 
     @property
     def observation_dim(self) -> int:
-        return self._template.observation_dim
+        return self._shape[3]
 
     @property
     def feature_names(self) -> tuple[str, ...]:
-        return self._template.feature_names
+        return self._shape[4]
 
     def fit_standardizer(self) -> Standardizer:
         """The published standardization from the moments gathered while opening."""
