@@ -93,6 +93,10 @@ def test_bit_flip_detected_by_checksum(tmp_path, bimodal_small):
         data = f["observations"][()]
         data[10, 0] += 1e-9
         f["observations"][...] = data
+    with pytest.raises(DatasetError, match="corrupted or truncated"):
+        datasets.load(path)  # the whole-file seal sees it first
+    with open(path, "r+b") as handle:
+        handle.write(bytes(100))  # without the seal, the array's own checksum sees it
     with pytest.raises(DatasetError, match="observations.*corrupted"):
         datasets.load(path)
 
@@ -172,3 +176,26 @@ def test_writer_leaves_nothing_on_failure(tmp_path, bimodal_small):
         w.append(bimodal_small)
         w.append(other)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_trajectory_names_columns_and_default_target(tmp_path, bimodal_small):
+    small = bimodal_small.subset([0, 1, 2])
+    named = TrajectoryDataset(small.times, small.states, small.observations, small.offsets,
+                              small.state_names, small.observation_names, {},
+                              trajectory_names=["a", "b", "c"])
+    back = datasets.load(datasets.save(named, tmp_path / "n.h5"))
+    assert back.trajectory_names == ("a", "b", "c")
+    assert back.subset([2, 0]).trajectory_names == ("c", "a")
+    assert datasets.load(datasets.save(small, tmp_path / "u.h5")).trajectory_names == ()
+    np.testing.assert_array_equal(back.columns("obs_y", "x"),
+                                  np.stack([small.observations[:, 1], small.states[:, 0]], 1))
+    assert back.default_target() == ("x", "y")
+    with pytest.raises(DatasetError, match="not in this dataset"):
+        back.columns("speed")
+    with pytest.raises(DatasetError, match="2 trajectory names for 3"):
+        TrajectoryDataset(small.times, small.states, small.observations, small.offsets,
+                          trajectory_names=["a", "b"])
+    with pytest.raises(DatasetError, match="unique across states and observations"):
+        TrajectoryDataset(small.times, small.states[:, :2], small.observations, small.offsets,
+                          state_names=("x", "y"), observation_names=("x", "obs_y"))
+

@@ -11,11 +11,19 @@ The HDF5 layout written by ``save`` (format ``flowbelief-trajectories``, version
     /observations  (N, O)    float64   noisy observations
     /offsets       (M + 1,)  int64
     attrs: format, format_version, state_names, observation_names, metadata (JSON),
-           sha256 of every array (detects corrupted files)
+           trajectory_names (JSON: the source's id of each trajectory, may be empty),
+           sha256 of every array and of the other attributes (detects corrupted files)
+
+Every writer (``save``, ``save_published``, ``TrajectoryWriter``) seals the file: its
+512-byte HDF5 user block holds the SHA-256 of the rest, checked before the HDF5 library
+touches the file (libhdf5 can hang or crash on corrupted metadata), so a truncated or
+bit-flipped file is reported, never read.
 
 ``TrajectoryWriter`` writes the same layout block by block (memory bounded by one block) and
 ``TrajectoryFile`` reads any range of trajectories without loading the rest: together they
-handle files larger than memory.
+handle files larger than memory. Both keep the checksums: the writer hashes the arrays as
+they are appended and seals the finished file (one more read of it), and opening a
+``TrajectoryFile`` verifies the seal (one read of the whole file, at disk speed).
 
 The published layout (``position`` (2, N), ``time`` (N,); a trajectory starts wherever
 time does not increase) is read by ``load_published`` and written by ``save_published``.
@@ -51,6 +59,10 @@ __all__ = [
 FORMAT = "flowbelief-trajectories"
 FORMAT_VERSION = 1
 ARRAYS = ("times", "states", "observations", "offsets")
+ATTRS = ("format", "format_version", "state_names", "observation_names", "metadata",
+         "trajectory_names")
+USERBLOCK = 512  # bytes before the HDF5 data; holds the seal
+SEAL = b"flowbelief sha256 "
 
 
 class DatasetError(ValueError):
@@ -78,6 +90,8 @@ class TrajectoryDataset:
             ``offsets[-1] = N``, non-decreasing.
         state_names, observation_names: column names.
         metadata: how the data was made (stored in files as JSON).
+        trajectory_names: ``(M,)`` optional name of each trajectory (e.g. the id it had in
+            an imported file); empty when the trajectories are just numbered.
     """
 
     times: np.ndarray
@@ -87,14 +101,20 @@ class TrajectoryDataset:
     state_names: Sequence[str] = ()
     observation_names: Sequence[str] = ()
     metadata: dict = field(default_factory=dict)
+    trajectory_names: Sequence[str] = ()
 
     def __post_init__(self) -> None:
-        self.times = np.asarray(self.times, dtype=np.float64)
-        self.states = np.asarray(self.states, dtype=np.float64)
-        self.observations = np.asarray(self.observations, dtype=np.float64)
-        self.offsets = np.asarray(self.offsets, dtype=np.int64)
-        self.state_names = tuple(self.state_names)
-        self.observation_names = tuple(self.observation_names)
+        for name in ("times", "states", "observations", "offsets"):
+            setattr(self, name, _numeric(getattr(self, name), name, integer=name == "offsets"))
+        for name in ("state_names", "observation_names"):
+            names = getattr(self, name)
+            if isinstance(names, str) or not hasattr(names, "__iter__") or \
+                    not all(isinstance(n, str) for n in names):
+                raise DatasetError(f"{name} must be a sequence of strings, got {names!r}")
+            setattr(self, name, tuple(names))
+        if not isinstance(self.metadata, dict):
+            raise DatasetError(f"metadata must be a dict, got {type(self.metadata).__name__}")
+        self.trajectory_names = tuple(str(n) for n in self.trajectory_names)
         self.validate()
 
     def validate(self) -> None:
@@ -128,6 +148,14 @@ class TrajectoryDataset:
                 f"{len(self.observation_names)} observation names for "
                 f"{self.observations.shape[1]} observation columns"
             )
+        if len(self.trajectory_names) not in (0, o.shape[0] - 1):
+            raise DatasetError(f"{len(self.trajectory_names)} trajectory names for "
+                               f"{o.shape[0] - 1} trajectories")
+        names = list(self.state_names) + list(self.observation_names)
+        repeated = sorted({c for c in names if names.count(c) > 1})
+        if repeated:
+            raise DatasetError(f"column names must be unique across states and observations; "
+                               f"{repeated} appear more than once")
         step = np.diff(self.times)
         starts = np.zeros(n, dtype=bool)
         starts[o[:-1][o[:-1] < n]] = True
@@ -180,6 +208,40 @@ class TrajectoryDataset:
             )
         return [self.state_names.index(n) for n in names]
 
+    def columns(self, *names: str) -> np.ndarray:
+        """``(N, len(names))`` the named columns, each a state or an observation column."""
+        missing = [n for n in names
+                   if n not in self.state_names and n not in self.observation_names]
+        if missing:
+            raise DatasetError(
+                f"columns {missing} not in this dataset (states {list(self.state_names)}, "
+                f"observations {list(self.observation_names)})"
+            )
+        return np.stack([self.states[:, self.state_names.index(n)] if n in self.state_names
+                         else self.observations[:, self.observation_names.index(n)]
+                         for n in names], axis=1).reshape(self.num_points, len(names))
+
+    def default_target(self) -> tuple[str, ...]:
+        """What a task predicts unless told otherwise.
+
+        The maker's choice (``metadata["default_target"]``, set by ``flowbelief.importers``)
+        if recorded; else the position ``("x", "y")`` if the states have it (the vehicle
+        data); else every state column; else, for data without states, the observations
+        themselves (forecasting).
+        """
+        chosen = self.metadata.get("default_target")
+        if chosen:
+            return tuple(chosen)
+        if {"x", "y"} <= set(self.state_names):
+            return ("x", "y")
+        if self.states.shape[1]:
+            if not self.state_names:
+                raise DatasetError("the dataset's states have no names: name a target")
+            return tuple(self.state_names)
+        if not self.observation_names:
+            raise DatasetError("the dataset's observations have no names: name a target")
+        return tuple(self.observation_names)
+
     def subset(self, trajectories: np.ndarray | Sequence[int]) -> TrajectoryDataset:
         """The dataset restricted to the given trajectory indices (in the given order)."""
         idx = np.asarray(trajectories, dtype=np.int64)
@@ -197,6 +259,8 @@ class TrajectoryDataset:
             state_names=self.state_names,
             observation_names=self.observation_names,
             metadata=dict(self.metadata),
+            trajectory_names=(tuple(self.trajectory_names[i] for i in idx)
+                              if self.trajectory_names else ()),
         )
 
     def split(
@@ -220,12 +284,33 @@ class TrajectoryDataset:
         )
 
 
+def _numeric(value: object, name: str, integer: bool = False) -> np.ndarray:
+    """``value`` as a float64 (or, for offsets, int64) array; DatasetError for non-numbers."""
+    try:
+        array = np.asarray(value)
+    except (ValueError, TypeError) as error:
+        raise DatasetError(f"{name} must be an array of numbers ({error})") from None
+    if array.dtype.kind not in "biuf":
+        raise DatasetError(f"{name} must be real numbers, got {array.dtype} values")
+    if integer:
+        if array.dtype.kind == "f" and not np.all(np.isfinite(array) & (array == np.round(array))):
+            raise DatasetError(f"{name} must be integers, got {array}")
+        return array.astype(np.int64)
+    return array.astype(np.float64)
+
+
 def concatenate(parts: Sequence[TrajectoryDataset], metadata: dict | None = None
                 ) -> TrajectoryDataset:
     """The trajectories of ``parts`` one after the other (same columns in every part).
 
+    Trajectory names are kept when every part has them (none when no part has any).
+
     Args:
         metadata: the result's metadata (default: the first part's).
+
+    Raises:
+        DatasetError: no parts, parts with different columns, or some parts with
+            trajectory names and others without.
     """
     if not parts:
         raise DatasetError("nothing to concatenate")
@@ -234,6 +319,10 @@ def concatenate(parts: Sequence[TrajectoryDataset], metadata: dict | None = None
         if (part.state_names, part.observation_names) != (first.state_names,
                                                           first.observation_names):
             raise DatasetError("datasets with different columns cannot be concatenated")
+    named = [bool(p.trajectory_names) for p in parts if len(p)]
+    if any(named) and not all(named):
+        raise DatasetError("some datasets have trajectory names and others not; they cannot "
+                           "be concatenated")
     shifts = np.cumsum([0] + [p.num_points for p in parts[:-1]])
     offsets = np.concatenate([[0]] + [p.offsets[1:] + s for p, s in zip(parts, shifts,
                                                                        strict=True)])
@@ -243,7 +332,8 @@ def concatenate(parts: Sequence[TrajectoryDataset], metadata: dict | None = None
         observations=np.concatenate([p.observations for p in parts]),
         offsets=offsets.astype(np.int64), state_names=first.state_names,
         observation_names=first.observation_names,
-        metadata=dict(first.metadata if metadata is None else metadata))
+        metadata=dict(first.metadata if metadata is None else metadata),
+        trajectory_names=[n for p in parts for n in p.trajectory_names])
 
 
 # --- files ----------------------------------------------------------------------------------
@@ -282,37 +372,87 @@ def _digest(array: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(array).tobytes()).hexdigest()
 
 
+def _attrs_digest(attrs: dict) -> str:
+    return hashlib.sha256(json.dumps([str(attrs[k]) for k in ATTRS]).encode()).hexdigest()
+
+
+def _own_attrs(state_names: Sequence[str], observation_names: Sequence[str], metadata: dict,
+               trajectory_names: Sequence[str]) -> dict:
+    """The attributes ``ATTRS`` of a flowbelief trajectory file (``save``,
+    ``TrajectoryWriter``)."""
+    return {"format": FORMAT, "format_version": FORMAT_VERSION,
+            "state_names": json.dumps(list(state_names)),
+            "observation_names": json.dumps(list(observation_names)),
+            "metadata": json.dumps(metadata),
+            "trajectory_names": json.dumps(list(trajectory_names))}
+
+
 def save(dataset: TrajectoryDataset, path: str | os.PathLike) -> Path:
     """Write ``dataset`` to an HDF5 file atomically (chunked, gzip-compressed, checksummed)."""
     path = Path(path)
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-        f.attrs["format"] = FORMAT
-        f.attrs["format_version"] = FORMAT_VERSION
-        f.attrs["state_names"] = json.dumps(list(dataset.state_names))
-        f.attrs["observation_names"] = json.dumps(list(dataset.observation_names))
-        f.attrs["metadata"] = json.dumps(dataset.metadata)
-        for name in ARRAYS:
-            array = getattr(dataset, name)
-            options = {}
-            if array.size >= 1024:
-                options = {"chunks": True, "compression": "gzip", "compression_opts": 1,
-                           "shuffle": True}
-            f.create_dataset(name, data=array, **options)
-            f.attrs[f"sha256_{name}"] = _digest(array)
+    attrs = _own_attrs(dataset.state_names, dataset.observation_names, dataset.metadata,
+                       dataset.trajectory_names)
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
+            f.attrs.update(attrs)
+            f.attrs["sha256_attrs"] = _attrs_digest(attrs)
+            for name in ARRAYS:
+                array = getattr(dataset, name)
+                options = {}
+                if array.size >= 1024:
+                    options = {"chunks": True, "compression": "gzip", "compression_opts": 1,
+                               "shuffle": True}
+                f.create_dataset(name, data=array, **options)
+                f.attrs[f"sha256_{name}"] = _digest(array)
+        _seal(tmp)
     return path
 
 
+def _file_digest(handle: object) -> str:
+    handle.seek(USERBLOCK)
+    digest = hashlib.sha256()
+    for block in iter(lambda: handle.read(1 << 20), b""):
+        digest.update(block)
+    return digest.hexdigest()
+
+
+def _seal(path: Path) -> None:
+    """Write the SHA-256 of the whole HDF5 file into its user block (which HDF5 ignores)."""
+    with open(path, "r+b") as handle:
+        digest = _file_digest(handle)
+        handle.seek(0)
+        handle.write(SEAL + digest.encode() + b"\n")
+
+
+def _check_seal(path: Path) -> None:
+    """Verify a sealed file's SHA-256 *before* HDF5 reads it: libhdf5 can loop forever on
+    some corrupted metadata. Files without a seal (other writers) are not checked here."""
+    with open(path, "rb") as handle:
+        head = handle.read(len(SEAL) + 64)
+        if not head.startswith(SEAL):
+            return
+        if _file_digest(handle) != head[len(SEAL):].decode("ascii", "replace"):
+            raise DatasetError(f"{path}: corrupted or truncated (the file's SHA-256 differs "
+                               "from the one it was written with)")
+
+
 CHUNK_ROWS = 16_384  # HDF5 chunk length (rows) of the appendable arrays
+VERIFY_ROWS = 1 << 20  # rows per read when TrajectoryFile checks an unsealed file's arrays
 
 
 class TrajectoryWriter:
     """Write a dataset block by block into one HDF5 file, atomically.
 
     The arrays are resizable, chunked and compressed; each ``append`` adds trajectories at
-    the end (offsets are shifted), checksums are updated incrementally, and the file
-    appears under ``path`` only when ``close`` (or leaving the ``with`` block without an
-    exception) finishes it. The result reads back with ``load`` exactly as if the
-    concatenated dataset had been written by ``save``.
+    the end (offsets are shifted), the arrays' SHA-256 checksums are updated incrementally
+    (the same digests ``save`` stores), and ``close`` writes the attributes with their
+    checksum, seals the file (the SHA-256 of the whole file in its user block, as ``save``
+    does: this reads the finished file once) and only then moves it onto ``path``. The
+    result reads back with ``load`` exactly as if the concatenated dataset had been written
+    by ``save``.
+
+    Trajectory names (``TrajectoryDataset.trajectory_names``) are kept when every block has
+    them; they are held in memory until ``close`` (one string per trajectory).
 
     Example::
 
@@ -326,9 +466,15 @@ class TrajectoryWriter:
         self.metadata = dict(metadata or {})
         self._atomic = atomic_path(self.path)
         self._tmp = self._atomic.__enter__()
-        self._file = h5py.File(self._tmp, "w")
+        try:
+            self._file = h5py.File(self._tmp, "w", userblock_size=USERBLOCK)
+        except BaseException:
+            self._atomic.__exit__(DatasetError, None, None)
+            raise
         self._hashes = {name: hashlib.sha256() for name in ARRAYS}
         self._names: tuple[tuple[str, ...], tuple[str, ...]] | None = None
+        self._trajectory_names: list[str] = []
+        self._named: bool | None = None  # whether the blocks carry trajectory names
         self.trajectories = 0
         self.points = 0
         self._open = True
@@ -352,6 +498,14 @@ class TrajectoryWriter:
         elif names != self._names:
             raise DatasetError(f"{self.path}: block columns {names} differ from the first "
                                f"block's {self._names}")
+        if len(dataset):
+            named = bool(dataset.trajectory_names)
+            if self._named is None:
+                self._named = named
+            elif named != self._named:
+                raise DatasetError(f"{self.path}: some blocks have trajectory names and "
+                                   "others not")
+            self._trajectory_names.extend(dataset.trajectory_names)
         self._extend("times", dataset.times)
         self._extend("states", dataset.states)
         self._extend("observations", dataset.observations)
@@ -360,29 +514,35 @@ class TrajectoryWriter:
         self.points += dataset.num_points
 
     def _extend(self, name: str, values: np.ndarray) -> None:
-        values = np.ascontiguousarray(values)
+        dtype = np.int64 if name == "offsets" else np.float64
+        values = np.ascontiguousarray(values, dtype=dtype)
         target = self._file[name]
         n = target.shape[0]
         target.resize(n + values.shape[0], axis=0)
         target[n:] = values
+        # row-major blocks one after the other: the digest of the whole array, as ``save``
         self._hashes[name].update(values.tobytes())
 
     def close(self) -> Path:
-        """Write the attributes and move the finished file onto ``path``."""
+        """Write the attributes, seal the file and move it onto ``path``."""
         if not self._open:
             return self.path
         if self._names is None:
             self.abort()
             raise DatasetError(f"{self.path}: nothing was written (no block appended)")
-        f = self._file
-        f.attrs["format"] = FORMAT
-        f.attrs["format_version"] = FORMAT_VERSION
-        f.attrs["state_names"] = json.dumps(list(self._names[0]))
-        f.attrs["observation_names"] = json.dumps(list(self._names[1]))
-        f.attrs["metadata"] = json.dumps(self.metadata)
-        for name in ARRAYS:
-            f.attrs[f"sha256_{name}"] = self._hashes[name].hexdigest()
-        f.close()
+        try:
+            f = self._file
+            attrs = _own_attrs(self._names[0], self._names[1], self.metadata,
+                               self._trajectory_names)
+            f.attrs.update(attrs)
+            f.attrs["sha256_attrs"] = _attrs_digest(attrs)
+            for name in ARRAYS:
+                f.attrs[f"sha256_{name}"] = self._hashes[name].hexdigest()
+            f.close()
+            _seal(self._tmp)
+        except BaseException:
+            self.abort()
+            raise
         self._open = False
         self._atomic.__exit__(None, None, None)
         return self.path
@@ -390,9 +550,11 @@ class TrajectoryWriter:
     def abort(self) -> None:
         """Drop the temporary file; ``path`` is left untouched."""
         if self._open:
-            self._file.close()
             self._open = False
-            self._atomic.__exit__(DatasetError, None, None)
+            try:
+                self._file.close()
+            finally:
+                self._atomic.__exit__(DatasetError, None, None)
 
     def __enter__(self) -> TrajectoryWriter:
         return self
@@ -408,31 +570,88 @@ class TrajectoryFile:
     """A flowbelief HDF5 file opened for reading ranges of trajectories (not all of it).
 
     ``read(start, stop)`` returns trajectories ``start..stop-1`` as a ``TrajectoryDataset``
-    reading only their rows; checksums cover whole arrays and are not verified here (use
-    ``load`` for that).
+    reading only their rows.
+
+    Opening verifies the file as ``load`` does, which reads it once: a sealed file (every
+    flowbelief writer seals) by the SHA-256 of the whole file in its user block, checked
+    before the HDF5 library opens it; an unsealed one (written before the seal existed) by
+    the checksum of every array, read ``VERIFY_ROWS`` rows at a time; and the attributes by
+    their checksum. For a file of many gigabytes this costs a pass over the file at disk
+    speed (a few seconds per GB) every time it is opened; a file changed after it was opened
+    is not checked again.
 
     Attributes:
-        path, state_names, observation_names, metadata; ``len(file)`` trajectories,
-        ``num_points`` rows.
+        path, state_names, observation_names, metadata, trajectory_names; ``len(file)``
+        trajectories, ``num_points`` rows.
+
+    Raises:
+        DatasetError: the file is missing, corrupted, truncated, of another layout or
+            version.
     """
 
     def __init__(self, path: str | os.PathLike) -> None:
         self.path = Path(path)
+        sealed = _sealed(self.path) if self.path.is_file() else False
         self._file = _open(self.path)
-        f = self._file
-        if f.attrs.get("format") != FORMAT or any(name not in f for name in ARRAYS):
+        try:
+            self._check(sealed)
+        except BaseException:
             self._file.close()
-            raise DatasetError(f"{self.path}: streaming reads flowbelief trajectory files "
-                               f"only (datasets {list(ARRAYS)}); convert other layouts with "
-                               "load + save")
-        self.state_names = tuple(json.loads(f.attrs.get("state_names", "[]")))
-        self.observation_names = tuple(json.loads(f.attrs.get("observation_names", "[]")))
-        self.metadata = json.loads(f.attrs.get("metadata", "{}"))
-        self._trajectories = int(f["offsets"].shape[0]) - 1
-        self.num_points = int(f["times"].shape[0])
+            raise
+
+    def _check(self, sealed: bool) -> None:
+        f, path = self._file, self.path
+        try:
+            if f.attrs.get("format") != FORMAT or any(name not in f for name in ARRAYS):
+                raise DatasetError(f"{path}: streaming reads flowbelief trajectory files "
+                                   f"only (datasets {list(ARRAYS)}); convert other layouts "
+                                   "with load + save")
+            version = int(f.attrs.get("format_version", -1))
+            if version != FORMAT_VERSION:
+                raise DatasetError(f"{path}: format version {version}, this flowbelief "
+                                   f"reads {FORMAT_VERSION}")
+            attrs = {k: f.attrs.get(k, "") for k in ATTRS}
+            expected = f.attrs.get("sha256_attrs")  # absent in files written before it
+            if expected is not None and _attrs_digest(attrs) != expected:
+                raise DatasetError(f"{path}: attributes are corrupted (checksum mismatch)")
+            for name in ARRAYS:
+                expected = f.attrs.get(f"sha256_{name}")
+                if expected is None:
+                    raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum "
+                                       "missing)")
+                if not sealed and _streamed_digest(f[name]) != expected:
+                    raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum "
+                                       "mismatch)")
+            self.state_names = tuple(json.loads(attrs["state_names"] or "[]"))
+            self.observation_names = tuple(json.loads(attrs["observation_names"] or "[]"))
+            self.metadata = json.loads(attrs["metadata"] or "{}")
+            self.trajectory_names = tuple(str(n) for n in
+                                          json.loads(attrs["trajectory_names"] or "[]"))
+            self._trajectories = int(f["offsets"].shape[0]) - 1
+            self.num_points = int(f["times"].shape[0])
+        except DatasetError:
+            raise
+        except json.JSONDecodeError as error:
+            raise DatasetError(f"{path}: an attribute is not valid JSON ({error})") from None
+        except (OSError, RuntimeError, KeyError, TypeError, ValueError) as error:
+            raise DatasetError(f"{path}: damaged HDF5 file ({type(error).__name__}: "
+                               f"{error})") from None
+        if self.trajectory_names and len(self.trajectory_names) != self._trajectories:
+            raise DatasetError(f"{path}: {len(self.trajectory_names)} trajectory names for "
+                               f"{self._trajectories} trajectories")
 
     def __len__(self) -> int:
         return self._trajectories
+
+    def template(self) -> TrajectoryDataset:
+        """A dataset of no trajectory with the file's columns and metadata (what a task's
+        default target is resolved from: ``TaskConfig.resolved(file.template())``)."""
+        f = self._file
+        return TrajectoryDataset(
+            times=np.zeros(0), states=np.zeros((0, f["states"].shape[1])),
+            observations=np.zeros((0, f["observations"].shape[1])),
+            offsets=np.zeros(1, np.int64), state_names=self.state_names,
+            observation_names=self.observation_names, metadata=dict(self.metadata))
 
     def read(self, start: int, stop: int) -> TrajectoryDataset:
         """Trajectories ``start <= m < stop`` (clipped to the file)."""
@@ -447,7 +666,8 @@ class TrajectoryFile:
                 times=f["times"][a:b], states=f["states"][a:b],
                 observations=f["observations"][a:b], offsets=offsets - a,
                 state_names=self.state_names, observation_names=self.observation_names,
-                metadata=dict(self.metadata))
+                metadata=dict(self.metadata),
+                trajectory_names=self.trajectory_names[start:stop])
         except DatasetError as error:
             raise DatasetError(f"{self.path}, trajectories [{start}, {stop}): {error}") from None
 
@@ -461,9 +681,27 @@ class TrajectoryFile:
         self.close()
 
 
+def _streamed_digest(array: h5py.Dataset) -> str:
+    """``_digest`` of an HDF5 array, read ``VERIFY_ROWS`` rows at a time."""
+    digest = hashlib.sha256()
+    for start in range(0, array.shape[0], VERIFY_ROWS):
+        digest.update(np.ascontiguousarray(array[start:start + VERIFY_ROWS]).tobytes())
+    return digest.hexdigest()
+
+
+def _sealed(path: Path) -> bool:
+    """Whether the file carries flowbelief's seal (``_check_seal`` then verifies it)."""
+    with open(path, "rb") as handle:
+        return handle.read(len(SEAL)) == SEAL
+
+
+
 def _open(path: Path) -> h5py.File:
     if not path.exists():
         raise DatasetError(f"{path}: no such file")
+    if not path.is_file():
+        raise DatasetError(f"{path}: not a file")
+    _check_seal(path)
     try:
         return h5py.File(path, "r")
     except OSError as error:
@@ -479,10 +717,16 @@ def load(path: str | os.PathLike) -> TrajectoryDataset:
     """
     path = Path(path)
     with _open(path) as f:
-        if "position" in f and "time" in f and "times" not in f:
-            pass  # published layout, read below outside the handle
-        else:
-            return _read_own(path, f)
+        try:
+            published = "position" in f and "time" in f and "times" not in f
+            if not published:
+                return _read_own(path, f)
+        except DatasetError:
+            raise
+        except (OSError, RuntimeError, KeyError, TypeError, ValueError) as error:
+            # a damaged HDF5 structure surfaces as any of these from h5py
+            raise DatasetError(f"{path}: damaged HDF5 file ({type(error).__name__}: "
+                               f"{error})") from None
     return load_published(path)
 
 
@@ -496,6 +740,10 @@ def _read_own(path: Path, f: h5py.File) -> TrajectoryDataset:
     if version != FORMAT_VERSION:
         raise DatasetError(f"{path}: format version {version}, this flowbelief reads "
                            f"{FORMAT_VERSION}")
+    attrs = {k: f.attrs.get(k, "") for k in ATTRS}
+    expected = f.attrs.get("sha256_attrs")  # absent in files written before it was added
+    if expected is not None and _attrs_digest(attrs) != expected:
+        raise DatasetError(f"{path}: attributes are corrupted (checksum mismatch)")
     arrays = {}
     for name in ARRAYS:
         if name not in f:
@@ -505,17 +753,21 @@ def _read_own(path: Path, f: h5py.File) -> TrajectoryDataset:
         except (OSError, RuntimeError) as error:
             raise DatasetError(f"{path}: dataset '{name}' cannot be read ({error})") from None
         expected = f.attrs.get(f"sha256_{name}")
-        if expected is not None and _digest(arrays[name]) != expected:
-            raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum mismatch)")
+        if expected is None or _digest(arrays[name]) != expected:
+            raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum "
+                               f"{'missing' if expected is None else 'mismatch'})")
     try:
         return TrajectoryDataset(
             **arrays,
-            state_names=json.loads(f.attrs.get("state_names", "[]")),
-            observation_names=json.loads(f.attrs.get("observation_names", "[]")),
-            metadata=json.loads(f.attrs.get("metadata", "{}")),
+            state_names=json.loads(attrs["state_names"] or "[]"),
+            observation_names=json.loads(attrs["observation_names"] or "[]"),
+            metadata=json.loads(attrs["metadata"] or "{}"),
+            trajectory_names=json.loads(attrs["trajectory_names"] or "[]"),
         )
     except DatasetError as error:
         raise DatasetError(f"{path}: {error}") from None
+    except json.JSONDecodeError as error:
+        raise DatasetError(f"{path}: an attribute is not valid JSON ({error})") from None
 
 
 def load_published(
@@ -575,7 +827,9 @@ def save_published(
         raise ValueError(f"positions must be 'true' or 'observed', got {positions!r}")
     data = dataset.positions() if positions == "true" else dataset.observations[:, :2]
     path = Path(path)
-    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-        f.create_dataset("position", data=data.T, chunks=True, compression="gzip")
-        f.create_dataset("time", data=dataset.times, chunks=True, compression="gzip")
+    with atomic_path(path) as tmp:
+        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
+            f.create_dataset("position", data=data.T, chunks=True, compression="gzip")
+            f.create_dataset("time", data=dataset.times, chunks=True, compression="gzip")
+        _seal(tmp)
     return path

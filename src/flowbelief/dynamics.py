@@ -38,6 +38,7 @@ from flowbelief.schema import from_dict
 __all__ = [
     "STATE_NAMES",
     "VehicleConfig",
+    "block_size",
     "merge_parts",
     "nominal_trajectory",
     "num_blocks",
@@ -52,6 +53,10 @@ STATE_NAMES = ("x", "y", "theta", "v", "phi", "psi")
 SCENARIOS = ("unimodal", "bimodal")
 VARIANTS = ("published", "paper-text")
 CHUNK = 10_000  # trajectories per independent random stream (results do not depend on batching)
+BLOCK_STATES = 2_000_000  # at most this many states per block (long trajectories: fewer per block)
+MAX_STEPS = 100_000  # per trajectory
+MAX_POINTS = 1_000_000_000  # expected kept points of one simulation (about 70 GB of arrays)
+MAX_FILE_POINTS = 100_000_000_000  # ... of one simulation written block by block to a file
 
 
 @dataclass(frozen=True)
@@ -97,6 +102,9 @@ class VehicleConfig:
                 raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
         if not 0.0 < self.keep_prob <= 1.0:
             raise ValueError(f"keep_prob must lie in (0, 1], got {self.keep_prob}")
+        if not self.horizon / self.dt <= MAX_STEPS:
+            raise ValueError(f"horizon / dt = {self.horizon / self.dt:.3g} steps per trajectory; "
+                             f"at most {MAX_STEPS:,} (a larger dt or a shorter horizon)")
 
     @classmethod
     def bimodal(cls, **overrides: float | str) -> VehicleConfig:
@@ -190,21 +198,36 @@ def simulate_states(
 def _check_counts(n: object, seed: object) -> None:
     if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
         raise ValueError(f"the number of trajectories must be a positive integer, got {n!r}")
-    if not isinstance(seed, int | np.integer) or seed < 0:
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
 
 
-def num_blocks(n: int) -> int:
-    """How many independent blocks of ``CHUNK`` trajectories ``n`` trajectories make."""
-    return -(-int(n) // CHUNK)
+def _check_points(config: VehicleConfig, n: int, limit: float, what: str) -> None:
+    expected = n * (config.steps + 1) * config.keep_prob
+    if expected > limit:
+        raise ValueError(f"{n:,} trajectories would keep about {expected:.3g} points; at most "
+                         f"{limit:.0e} {what}")
 
 
-def part_blocks(n: int, part: int, parts: int) -> range:
+def block_size(config: VehicleConfig | None = None) -> int:
+    """Trajectories per independent block: ``CHUNK`` (10,000), fewer for trajectories of
+    more than 199 steps (at most ``BLOCK_STATES`` states per block)."""
+    if config is None:
+        return CHUNK
+    return max(1, min(CHUNK, BLOCK_STATES // (config.steps + 1)))
+
+
+def num_blocks(n: int, config: VehicleConfig | None = None) -> int:
+    """How many independent blocks of ``block_size(config)`` trajectories ``n`` make."""
+    return -(-int(n) // block_size(config))
+
+
+def part_blocks(n: int, part: int, parts: int, config: VehicleConfig | None = None) -> range:
     """The blocks of part ``part`` (0-based) of ``parts``: contiguous, as even as can be."""
     if not (isinstance(parts, int) and parts >= 1 and isinstance(part, int)
             and 0 <= part < parts):
         raise ValueError(f"part must satisfy 0 <= part < parts, got part {part} of {parts}")
-    blocks = num_blocks(n)
+    blocks = num_blocks(n, config)
     return range(part * blocks // parts, (part + 1) * blocks // parts)
 
 
@@ -217,29 +240,40 @@ def simulation_metadata(config: VehicleConfig, n: int, seed: int) -> dict:
 def simulate_blocks(
     config: VehicleConfig, n: int, seed: int = 0, blocks: range | None = None
 ) -> Iterator[TrajectoryDataset]:
-    """Simulate ``n`` trajectories block by block (``CHUNK`` each, the last one shorter).
+    """Simulate ``n`` trajectories block by block (``block_size(config)`` each, the last one
+    shorter).
 
     Block ``b`` comes from child ``b`` of ``np.random.SeedSequence(seed)``, so any block
     can be made alone, in any process, with the same bits: concatenating all blocks gives
     ``simulate(config, n, seed)``.
 
     Args:
-        blocks: which blocks to make (default all ``num_blocks(n)``), e.g. ``part_blocks``.
+        blocks: which blocks to make (default all ``num_blocks(n, config)``), e.g.
+            ``part_blocks``.
 
     Yields:
         One ``TrajectoryDataset`` per block, in block order.
+
+    Raises:
+        ValueError: bad counts, or states that overflow (too extreme vehicle parameters).
     """
     _check_counts(n, seed)
-    total = num_blocks(n)
+    chunk = block_size(config)
+    total = num_blocks(n, config)
     blocks = range(total) if blocks is None else blocks
     if len(blocks) and (blocks[0] < 0 or blocks[-1] >= total):
         raise ValueError(f"blocks {blocks} out of range for {total} blocks")
-    children = np.random.SeedSequence(int(seed)).spawn(total)
     metadata = simulation_metadata(config, n, seed)
     for b in blocks:
-        count = min(CHUNK, n - b * CHUNK)
-        rng = np.random.Generator(np.random.PCG64(children[b]))
-        times, states = simulate_states(config, count, rng)
+        count = min(chunk, n - b * chunk)
+        # child b of SeedSequence(seed), made alone (what ``spawn`` gives as its b-th child)
+        child = np.random.SeedSequence(int(seed), spawn_key=(b,))
+        rng = np.random.Generator(np.random.PCG64(child))
+        with np.errstate(over="ignore", invalid="ignore"):
+            times, states = simulate_states(config, count, rng)
+        if not np.isfinite(states).all():
+            raise ValueError("the simulated states overflowed to infinity or NaN: the vehicle "
+                             f"parameters are too extreme ({_extremes(config)})")
         kept = rng.random(states.shape[:2]) < config.keep_prob
         rows, cols = np.nonzero(kept)  # row-major: trajectory by trajectory, time increasing
         kept_states = states[rows, cols]
@@ -260,9 +294,10 @@ def simulate(
 ) -> TrajectoryDataset:
     """Simulate ``n`` trajectories with random keeping and noisy observations.
 
-    Trajectories are generated in blocks of 10,000, each from its own child of
-    ``np.random.SeedSequence(seed)``, so the result depends only on ``(config, n, seed)``
-    (see ``simulate_blocks``; ``simulate_file`` writes large datasets block by block).
+    Trajectories are generated in blocks of 10,000 (fewer for trajectories of more than 199
+    steps), each from its own child of ``np.random.SeedSequence(seed)``, so the result
+    depends only on ``(config, n, seed)`` (see ``simulate_blocks``; ``simulate_file``
+    writes large datasets block by block). In memory at most ``MAX_POINTS`` kept points.
 
     Args:
         config: the vehicle and observation parameters.
@@ -274,6 +309,8 @@ def simulate(
         A ``TrajectoryDataset`` with states ``(N, 6)`` and observations ``(N, 2)`` at the
         ``N`` kept points.
     """
+    _check_counts(n, seed)
+    _check_points(config, n, MAX_POINTS, "in one simulation in memory")
     parts = []
     for block in simulate_blocks(config, n, seed):
         parts.append(block)
@@ -291,11 +328,13 @@ def simulate_file(
     progress: Callable[[int], None] | None = None,
     workers: int = 1,
 ) -> Path:
-    """Simulate straight into an HDF5 file, a few blocks in memory at a time (atomic write).
+    """Simulate straight into an HDF5 file, a few blocks in memory at a time (atomic write,
+    sealed and checksummed like ``datasets.save``).
 
     With ``part = (i, k)`` only the ``i``-th of ``k`` contiguous groups of blocks is made
     (``part_blocks``), so ``k`` processes or machines can share the work;
-    ``merge_parts`` joins their files into the file one process writes.
+    ``merge_parts`` joins their files into the file one process writes. At most
+    ``MAX_FILE_POINTS`` kept points in the whole simulation.
 
     Args:
         workers: simulate blocks in this many processes (the file is the same bits); at
@@ -305,17 +344,19 @@ def simulate_file(
         ``path``.
     """
     _check_counts(n, seed)
+    _check_points(config, n, MAX_FILE_POINTS, "in one simulation written to a file")
     if not isinstance(workers, int) or workers < 1:
         raise ValueError(f"workers must be a positive integer, got {workers!r}")
     index, parts = part
-    blocks = part_blocks(n, index, parts)
+    blocks = part_blocks(n, index, parts, config)
     metadata = simulation_metadata(config, n, seed)
     if parts > 1:
         metadata["part"] = [index, parts]
         metadata["blocks"] = [blocks.start, blocks.stop]
     if not len(blocks):
         raise ValueError(f"part {index} of {parts} has no block: {n} trajectories make only "
-                         f"{num_blocks(n)} blocks of {CHUNK}; use fewer parts")
+                         f"{num_blocks(n, config)} blocks of {block_size(config)}; use fewer "
+                         "parts")
     if workers == 1:
         made = simulate_blocks(config, n, seed, blocks)
     else:
@@ -351,6 +392,9 @@ def _in_processes(config: VehicleConfig, n: int, seed: int, blocks: range,
 def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
     """Join the part files of ``simulate_file`` (any order) into the one-process file.
 
+    Every part is verified when it is opened (``TrajectoryFile``), and the output is sealed
+    and checksummed like any flowbelief file.
+
     Raises:
         ValueError: parts of different simulations, missing or duplicate parts.
     """
@@ -373,12 +417,24 @@ def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
         missing = sorted(set(range(parts)) - set(found))
         raise ValueError(f"need parts 0..{parts - 1} exactly once; got {found}"
                          + (f" (missing {missing})" if missing else ""))
+    try:  # read as many trajectories at a time as the simulation made per block
+        step = block_size(VehicleConfig.from_dict(first["vehicle"]))
+    except (KeyError, TypeError, ValueError):
+        step = CHUNK
     with TrajectoryWriter(out, first) as writer:
         for _, _, path in infos:
             with TrajectoryFile(path) as f:
-                for start in range(0, len(f), CHUNK):
-                    writer.append(f.read(start, start + CHUNK))
+                for start in range(0, len(f), step):
+                    writer.append(f.read(start, start + step))
     return Path(out)
+
+
+def _extremes(config: VehicleConfig) -> str:
+    """The three parameters of largest magnitude, for an overflow message."""
+    values = {f.name: getattr(config, f.name) for f in dataclasses.fields(config)
+              if isinstance(getattr(config, f.name), float)}
+    worst = sorted(values, key=lambda k: -abs(values[k]))[:3]
+    return ", ".join(f"{k} = {values[k]:g}" for k in worst)
 
 
 def nominal_trajectory(

@@ -9,7 +9,6 @@ its run configuration and turns raw histories into ``Belief`` objects.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -20,6 +19,7 @@ from torch import nn
 
 from flowbelief.belief import Belief
 from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
+from flowbelief.datasets import TrajectoryDataset
 from flowbelief.model import (
     BeliefModel,
     ConditionalEstimator,
@@ -28,6 +28,7 @@ from flowbelief.model import (
     check_context,
 )
 from flowbelief.tasks import Batch, Standardizer, TaskConfig, TaskData
+from flowbelief.validation import as_numbers, check_range
 
 if TYPE_CHECKING:
     from flowbelief.online import StreamingFilter
@@ -51,7 +52,8 @@ class RunError(ValueError):
 
 
 def register(kind: str, build: Callable, load_checkpoint: Callable) -> None:
-    """Register an estimator kind: ``build(spec, task_data, standardizer, vehicle)`` and
+    """Register an estimator kind: ``build(spec, task_data, standardizer, vehicle,
+    dataset=None)`` (``dataset``: the training trajectories) and
     ``load_checkpoint(data) -> model``."""
     _BUILDERS[kind] = build
     _LOADERS[kind] = load_checkpoint
@@ -61,7 +63,8 @@ def learned(cls: type[ConditionalEstimator]) -> Callable:
     """A builder for a learned estimator class (conditioner + head, sized from the data)."""
 
     def build(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
-              vehicle: dict | None) -> ConditionalEstimator:
+              vehicle: dict | None, dataset: TrajectoryDataset | None = None
+              ) -> ConditionalEstimator:
         config = ModelConfig(data.feature_dim, data.target_dim, data.query_dim,
                              spec.conditioner, spec.flow, dict(spec.options))
         return cls(config, standardizer)
@@ -73,13 +76,15 @@ register("flow", learned(BeliefModel), BeliefModel.from_checkpoint)
 
 
 def build_model(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
-                vehicle: dict | None = None) -> nn.Module:
-    """A fresh estimator of ``spec.kind`` sized for ``data``."""
+                vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
+                ) -> nn.Module:
+    """A fresh estimator of ``spec.kind`` sized for ``data`` (the task built on the training
+    trajectories ``dataset``, which fitted classical filters need)."""
     _load_baselines()
     if spec.kind not in _BUILDERS:
         raise ConfigError(f"model.kind {spec.kind!r} is not available; known: "
                           f"{sorted(_BUILDERS)}")
-    return _BUILDERS[spec.kind](spec, data, standardizer, vehicle)
+    return _BUILDERS[spec.kind](spec, data, standardizer, vehicle, dataset=dataset)
 
 
 def model_from_checkpoint(data: dict) -> nn.Module:
@@ -107,27 +112,45 @@ class Estimator:
         task: the task it was trained for.
         standardizer: the training data's standardization (for standardized scores).
         run_dir: where it was loaded from (or None).
+        data: what it was trained on (``RUN_DIR/data.json``: column names, sizes), if known.
     """
 
     def __init__(self, model: nn.Module, config: RunConfig, standardizer: Standardizer,
-                 run_dir: Path | None = None) -> None:
+                 run_dir: Path | None = None, data: dict | None = None) -> None:
         self.model = model.eval()
         self.config = config
         self.task: TaskConfig = config.task
         self.standardizer = standardizer
         self.run_dir = run_dir
+        self.data = dict(data or {})
 
     @property
     def observation_dim(self) -> int:
         return len(self.standardizer.context_loc) - 1
+
+    @property
+    def observation_names(self) -> tuple[str, ...]:
+        """The observation columns a history holds, in order (the training data's names;
+        ``obs_x, obs_y`` for runs that predate ``data.json``)."""
+        names = self.data.get("observation_names")
+        if names and len(names) == self.observation_dim:
+            return tuple(names)
+        if self.observation_dim == 2:
+            return ("obs_x", "obs_y")
+        return tuple(f"obs_{i}" for i in range(self.observation_dim))
+
+    @property
+    def time_name(self) -> str:
+        """The time column's name in the training data (``time`` unless imported)."""
+        return str(self.data.get("time_name", "time"))
 
     def predict(self, batch: Batch) -> torch.distributions.Distribution:
         with torch.inference_mode():
             return self.model.predict(batch)
 
     def _history(self, times: object, observations: object) -> tuple[torch.Tensor, int]:
-        times = np.asarray(times, dtype=np.float64)
-        observations = np.asarray(observations, dtype=np.float64)
+        times = as_numbers(times, "times")
+        observations = as_numbers(observations, "observations")
         if times.ndim != 1:
             raise InputError(f"times must have shape (T,), got {times.shape}")
         if times.shape[0] == 0:
@@ -138,14 +161,25 @@ class Estimator:
                                                             self.observation_dim):
             raise InputError(f"observations must have shape ({times.shape[0]}, "
                              f"{self.observation_dim}), got {observations.shape}")
-        if not (np.isfinite(times).all() and np.isfinite(observations).all()):
-            raise InputError("the history contains NaN or infinite values")
         if np.any(np.diff(times) <= 0):
             raise InputError("times must strictly increase (found repeated or unsorted times)")
         context = np.concatenate([observations, times[:, None]], axis=1)
         if self.task.window is not None:
             context = context[-self.task.window:]
         return torch.as_tensor(context, dtype=torch.float32), context.shape[0]
+
+    def _query(self, at: object, last_time: float) -> float | None:
+        """The checked target time ``at`` for a history ending at ``last_time``."""
+        if not self.task.known_time:
+            if at is not None:
+                raise InputError("this model was trained without a target time: drop at=")
+            return None
+        if at is None:
+            raise InputError("this model predicts at a given time: pass at=T")
+        at = float(as_numbers(at, "at", ndim=0))
+        if at <= last_time and self.task.kind == "history":
+            raise InputError(f"at={at} must be later than the last observation ({last_time})")
+        return at
 
     def belief(self, times: object, observations: object = None, at: float | None = None,
                samples: int = 4096, seed: int = 0) -> Belief:
@@ -156,59 +190,79 @@ class Estimator:
                 the requested time ``t`` (a number).
             observations: ``(T, O)`` observations (physical units); None for temporal.
             at: the target time, for models trained with ``known_time``.
+            samples, seed: size and seed of the belief's Monte-Carlo sample.
+
+        Raises:
+            InputError: a history or argument the model cannot take, named in the message.
         """
         if self.task.kind == "temporal":
             if observations is not None:
                 raise InputError("the temporal task's belief takes a time only")
-            t = np.asarray(times, dtype=np.float64)
-            if t.ndim != 0 or not np.isfinite(t):
-                raise InputError(f"the temporal task needs one finite time, got {times!r}")
-            batch = Batch(torch.tensor([[[float(t)]]]), torch.tensor([1]), None,
+            if at is not None:
+                raise InputError("the temporal task's belief takes its time as the first "
+                                 "argument: drop at=")
+            if times is None:
+                raise InputError("the temporal task needs one finite time, got None")
+            t = float(as_numbers(times, "the time", ndim=0))
+            batch = Batch(torch.tensor([[[t]]]), torch.tensor([1]), None,
                           torch.zeros(1, len(self.task.target)))
         else:
             if observations is None:
                 raise InputError("a history belief needs times and observations")
             context, length = self._history(times, observations)
-            query = None
-            if self.task.known_time:
-                if at is None or not np.isfinite(at):
-                    raise InputError("this model predicts at a given time: pass at=T")
-                if at <= float(context[-1, -1]) and self.task.kind == "history":
-                    raise InputError(f"at={at} must be later than the last observation "
-                                     f"({float(context[-1, -1])})")
-                query = torch.tensor([[float(at)]])
-            elif at is not None:
-                raise InputError("this model was trained without a target time: drop at=")
-            batch = Batch(context[None], torch.tensor([length]), query,
+            query = self._query(at, float(context[-1, -1]))
+            batch = Batch(context[None], torch.tensor([length]),
+                          None if query is None else torch.tensor([[query]]),
                           torch.zeros(1, len(self.task.target)))
         return self._belief(batch, single=True, samples=samples, seed=seed)
 
     def beliefs(self, histories: list[tuple[object, object]], at: list[float] | None = None,
                 samples: int = 4096, seed: int = 0) -> Belief:
-        """One batched belief for many histories ``[(times, observations), ...]``."""
-        if not histories:
-            raise InputError("no histories given")
+        """One batched belief for many histories ``[(times, observations), ...]``.
+
+        Raises:
+            InputError: no histories, or one the model cannot take (its index is named).
+        """
         if self.task.kind == "temporal":
             raise InputError("for the temporal task, call belief(t) per time")
-        parts = [self._history(t, o) for t, o in histories]
+        if isinstance(histories, str | bytes) or not hasattr(histories, "__len__"):
+            raise InputError(f"histories must be a list of (times, observations) pairs, got "
+                             f"{type(histories).__name__}")
+        if len(histories) == 0:
+            raise InputError("no histories given")
+        if self.task.known_time:
+            if at is None or isinstance(at, str | bytes) or not hasattr(at, "__len__") or \
+                    len(at) != len(histories):
+                raise InputError("this model needs one target time per history (at=[...])")
+        elif at is not None:
+            raise InputError("this model was trained without a target time: drop at=")
+        parts, queries = [], []
+        for i, history in enumerate(histories):
+            try:
+                times, observations = history
+            except (TypeError, ValueError):
+                raise InputError(f"history {i} must be a (times, observations) pair") from None
+            try:
+                parts.append(self._history(times, observations))
+                if at is not None:
+                    queries.append(self._query(at[i], float(parts[-1][0][-1, -1])))
+            except InputError as error:
+                raise InputError(f"history {i}: {error}") from None
         width = max(n for _, n in parts)
         context = torch.zeros(len(parts), width, parts[0][0].shape[1])
         for i, (c, n) in enumerate(parts):
             context[i, :n] = c
         lengths = torch.tensor([n for _, n in parts])
-        query = None
-        if self.task.known_time:
-            if at is None or len(at) != len(parts):
-                raise InputError("this model needs one target time per history (at=[...])")
-            query = torch.tensor(at, dtype=torch.float32)[:, None]
+        query = torch.tensor(queries, dtype=torch.float32)[:, None] if queries else None
         batch = Batch(context, lengths, query, torch.zeros(len(parts), len(self.task.target)))
         return self._belief(batch, single=False, samples=samples, seed=seed)
 
-    def stream(self, samples: int = 1000) -> StreamingFilter:
-        """A streaming filter: ``update(t, observation) -> Belief`` one point at a time."""
+    def stream(self, samples: int = 1000, max_history: int | None = None) -> StreamingFilter:
+        """A streaming filter: ``update(t, observation) -> Belief`` one point at a time (see
+        ``flowbelief.online.StreamingFilter`` for ``max_history``)."""
         from flowbelief.online import StreamingFilter
 
-        return StreamingFilter(self, samples=samples)
+        return StreamingFilter(self, samples=samples, max_history=max_history)
 
     def _belief(self, batch: Batch, single: bool, samples: int, seed: int) -> Belief:
         if isinstance(self.model, ConditionalEstimator):
@@ -218,19 +272,30 @@ class Estimator:
         check_context(batch.context, batch.lengths, features, batch.query,
                       0 if batch.query is None else batch.query.shape[1],
                       -1 if features > 1 else None)
+        valid = torch.arange(batch.context.shape[1])[None] < batch.lengths[:, None]
+        scale = self.standardizer
+        check_range(batch.context[valid], torch.as_tensor(scale.context_loc),
+                    torch.as_tensor(scale.context_scale), "the context")
         return Belief(self.predict(batch), single=single, samples=samples, seed=seed)
 
 
-def load(run_dir: str | Path) -> Estimator:
+def load(run_dir: str | Path, unfinished: bool = False) -> Estimator:
     """Load a trained run: ``flowbelief.load("runs/lstm")``.
 
-    Uses weights-only deserialization: no code is executed from the files.
+    Uses weights-only deserialization: no code is executed from the files. Every file is
+    checked (format, version, checksum) before it is used.
+
+    Args:
+        run_dir: a run directory written by ``flowbelief train``.
+        unfinished: also load a run whose training was interrupted (its best model so
+            far); by default such a run is refused, so that it is never taken for a
+            finished one.
 
     Raises:
-        RunError: the directory, its configuration or its model is missing, corrupt or from
-            an incompatible version, named in the message.
+        RunError: the directory, its configuration or its model is missing, unfinished,
+            corrupt or from an incompatible version, named in the message.
     """
-    from flowbelief.training import TrainingError, read_checkpoint
+    from flowbelief.training import TrainingError, read_checkpoint, read_json
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -239,18 +304,36 @@ def load(run_dir: str | Path) -> Estimator:
         if not (run_dir / name).exists():
             raise RunError(f"{run_dir}: {name} is missing (an unfinished or foreign run? "
                            "'flowbelief train ... --resume' continues an interrupted one)")
+    if not unfinished and not (run_dir / "metrics.json").exists():
+        raise RunError(f"{run_dir}: the run is unfinished (no metrics.json: its training was "
+                       f"interrupted); 'flowbelief train --resume --out {run_dir}' finishes it")
     try:
         config = load_config(run_dir / "config.toml")
     except ConfigError as error:
         raise RunError(str(error)) from None
     try:
-        standardizer = Standardizer.from_dict(json.loads((run_dir / "standardizer.json")
-                                                         .read_text()))
+        values = read_json(run_dir / "standardizer.json")
+    except ValueError as error:
+        raise RunError(str(error)) from None
+    try:
+        standardizer = Standardizer.from_dict(values)
     except (ValueError, TypeError) as error:
-        raise RunError(f"{run_dir / 'standardizer.json'}: unreadable ({error})") from None
+        raise RunError(f"{run_dir / 'standardizer.json'}: not a standardizer ({error})"
+                       ) from None
     try:
         data = read_checkpoint(run_dir / "model.pt")
         model = model_from_checkpoint(data)
-    except (TrainingError, ValueError, KeyError, RuntimeError) as error:
-        raise RunError(f"{run_dir / 'model.pt'}: {error}") from None
-    return Estimator(model, config, standardizer, run_dir)
+    except (TrainingError, ValueError, KeyError, TypeError, AttributeError,
+            RuntimeError) as error:
+        message = error.args[0] if error.args and isinstance(error.args[0], str) else \
+            f"{type(error).__name__}: {error}"
+        if not message.startswith(str(run_dir / "model.pt")):
+            message = f"{run_dir / 'model.pt'}: {message}"
+        raise RunError(message) from None
+    described = {}
+    if (run_dir / "data.json").exists():
+        try:
+            described = read_json(run_dir / "data.json")
+        except ValueError as error:
+            raise RunError(str(error)) from None
+    return Estimator(model, config, standardizer, run_dir, described)

@@ -1,19 +1,25 @@
 """Online estimation: a streaming filter that updates its belief one observation at a time.
 
 For recurrent conditioners (RNN, GRU, LSTM) the hidden state is carried, so an update
-costs O(1) in the history length; for the others a window of the last ``task.window``
-points (or the whole history, when the model was trained on it) is re-embedded. Either
-way the streamed belief equals the batch belief on the same history.
+costs O(1) in the history length. The others re-embed what they see: a model trained on a
+window of the last ``task.window`` points keeps only that window, so an update costs
+O(window); one trained on whole histories (a Transformer without a window) sees the whole
+history, so its update cost grows with it, unless ``max_history`` bounds it. Either way the
+streamed belief equals the batch belief on the same history (with ``max_history``: on its
+last ``max_history`` points).
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 import numpy as np
 import torch
 
 from flowbelief.belief import Belief
 from flowbelief.conditioners import RecurrentConditioner
-from flowbelief.model import ConditionalEstimator, InputError
+from flowbelief.model import ConditionalEstimator
+from flowbelief.validation import InputError, as_count, as_numbers, check_range
 
 __all__ = ["StreamingFilter"]
 
@@ -27,40 +33,50 @@ class StreamingFilter:
     Args:
         estimator: a loaded ``flowbelief.Estimator`` (history or filter task).
         samples: Monte-Carlo size of each belief's ``mean``/``cov``/HPD (computed lazily).
+        max_history: for models that re-embed their history and were trained on whole
+            histories: keep only this many latest points (bounded cost per update).
     """
 
-    def __init__(self, estimator: object, samples: int = 1000) -> None:
+    def __init__(self, estimator: object, samples: int = 1000,
+                 max_history: int | None = None) -> None:
         task = estimator.task
         if task.kind == "temporal":
             raise InputError("streaming needs a history or filter model, not a temporal one")
         self.estimator = estimator
         self.model = estimator.model
-        self.samples = samples
+        self.samples = as_count(samples, "samples", minimum=2)
         self.recurrent = (isinstance(self.model, ConditionalEstimator)
                           and isinstance(self.model.conditioner, RecurrentConditioner)
                           and task.window is None)
+        if max_history is not None and (isinstance(max_history, bool)
+                                        or not isinstance(max_history, int) or max_history < 1):
+            raise InputError(f"max_history must be a positive integer, got {max_history!r}")
         self.features = len(estimator.standardizer.context_loc)
         if self.recurrent:
             self._distribution = self.model.frozen_distribution()
+            self.kept = 1
+        else:
+            windows = [w for w in (task.window, max_history) if w is not None]
+            self.kept = min(windows) if windows else None
         self.reset()
 
     def reset(self) -> None:
         """Forget the history (a new trajectory begins)."""
-        self.times: list[float] = []
-        self.observations: list[np.ndarray] = []
+        self.times: deque[float] = deque(maxlen=self.kept)
+        self.observations: deque[np.ndarray] = deque(maxlen=self.kept)
+        self._count = 0
         self._state = None
         self._embedding: torch.Tensor | None = None
 
     def __len__(self) -> int:
-        return len(self.times)
+        """The number of observations since the last ``reset``."""
+        return self._count
 
     def _check(self, t: float, observation: object) -> np.ndarray:
-        obs = np.asarray(observation, dtype=np.float64).reshape(-1)
+        obs = as_numbers(observation, "the observation").reshape(-1)
         if obs.shape != (self.features - 1,):
             raise InputError(f"an observation has {self.features - 1} values, got "
                              f"{obs.shape[0]}")
-        if not (np.isfinite(t) and np.isfinite(obs).all()):
-            raise InputError("the observation or its time is NaN or infinite")
         if self.times and t <= self.times[-1]:
             raise InputError(f"times must strictly increase: got t = {t} after "
                              f"t = {self.times[-1]}")
@@ -72,24 +88,43 @@ class StreamingFilter:
 
         For the history task this is the belief over the next kept point (the filter
         task: over the current state). ``at`` is the target time for ``known_time`` models.
+        An update that raises leaves the filter as it was.
+
+        Raises:
+            InputError: a bad time, observation or ``at`` (the filter is unchanged).
         """
-        t = float(t)
+        t = float(as_numbers(t, "t", ndim=0))
         obs = self._check(t, observation)
-        self.times.append(t)
-        self.observations.append(obs)
         if not self.recurrent:
-            return self.estimator.belief(np.array(self.times), np.stack(self.observations),
-                                         at=at, samples=self.samples)
+            times, observations = [*self.times, t], [*self.observations, obs]
+            if self.kept is not None:
+                times, observations = times[-self.kept:], observations[-self.kept:]
+            belief = self.estimator.belief(np.array(times), np.stack(observations), at=at,
+                                           samples=self.samples)
+            self.times.append(t)
+            self.observations.append(obs)
+            self._count += 1
+            return belief
         model = self.model
         features = torch.as_tensor(np.append(obs, t), dtype=torch.float32)[None]
-        scaled = (features - model.context_loc) / model.context_scale
-        self._embedding, self._state = model.conditioner.step(scaled, self._state)
-        embedding = self._embedding
+        check_range(features, model.context_loc, model.context_scale, "the observation")
+        query = None
         if model.config.query_dim:
-            if at is None or not np.isfinite(at) or at <= t:
+            if at is None:
                 raise InputError("this model predicts at a given later time: pass at=T > t")
-            query = (torch.tensor([[float(at)]]) - model.query_loc) / model.query_scale
-            embedding = torch.cat([embedding, query], -1)
+            at = float(as_numbers(at, "at", ndim=0))
+            if at <= t:
+                raise InputError(f"at={at} must be later than the observation's t = {t}")
+            query = torch.tensor([[at]])
+            check_range(query, model.query_loc, model.query_scale, "at (the target time)")
         elif at is not None:
             raise InputError("this model was trained without a target time: drop at=")
+        scaled = (features - model.context_loc) / model.context_scale
+        self._embedding, self._state = model.conditioner.step(scaled, self._state)
+        self.times.append(t)
+        self.observations.append(obs)
+        self._count += 1
+        embedding = self._embedding
+        if query is not None:
+            embedding = torch.cat([embedding, (query - model.query_loc) / model.query_scale], -1)
         return Belief(self._distribution(embedding), single=True, samples=self.samples)

@@ -6,7 +6,7 @@ Under ``torchrun`` every rank runs ``train_run``; rank 0 alone writes the run di
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import shutil
 from pathlib import Path
 
@@ -15,14 +15,14 @@ import torch
 
 from flowbelief import datasets, distributed
 from flowbelief.config import ConfigError, RunConfig, load_config, save_config
-from flowbelief.datasets import DatasetError, TrajectoryDataset
+from flowbelief.datasets import TrajectoryDataset
 from flowbelief.estimators import Estimator, RunError, build_model, load
 from flowbelief.evaluation import KL_TIME, score
-from flowbelief.streaming import StreamingTaskData, read_part
-from flowbelief.tasks import build_task
-from flowbelief.training import fit, write_json
+from flowbelief.streaming import StreamingTaskData, part_sizes, read_part
+from flowbelief.tasks import NoPairsError, build_task
+from flowbelief.training import fit, read_json, write_json
 
-__all__ = ["data_part", "evaluate_run", "prepare_data", "train_run"]
+__all__ = ["data_part", "evaluate_run", "prepare_data", "resolve", "train_run"]
 
 SPLITS = ("train", "val", "test", "all")
 
@@ -50,6 +50,28 @@ def data_part(config: RunConfig, part: str) -> TrajectoryDataset:
     return dict(zip(("train", "val", "test"), prepare_data(config), strict=True))[part]
 
 
+def resolve(config: RunConfig, dataset: TrajectoryDataset) -> RunConfig:
+    """``config`` with its task resolved for ``dataset`` (the default target named)."""
+    return dataclasses.replace(config, task=config.task.resolved(dataset))
+
+
+def data_description(config: RunConfig, parts: tuple[TrajectoryDataset, ...],
+                     skipped: dict[str, int], sizes: tuple[int, ...] | None = None) -> dict:
+    """What a run was trained on (``RUN_DIR/data.json``): column names and sizes.
+
+    Args:
+        parts: the split's parts, or (streamed runs) any dataset with the file's columns
+            and metadata, with ``sizes`` the parts' numbers of trajectories.
+    """
+    train = parts[0]
+    sizes = tuple(len(p) for p in parts) if sizes is None else sizes
+    return {"path": config.data.path, "observation_names": list(train.observation_names),
+            "state_names": list(train.state_names), "target": list(config.task.target),
+            "time_name": train.metadata.get("time_name", "time"),
+            "trajectories": dict(zip(("train", "val", "test"), sizes, strict=True)),
+            "short_trajectories": skipped, "layout": train.metadata.get("layout")}
+
+
 def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
               force: bool = False, progress: bool = True) -> dict:
     """Train the run ``config`` into ``run_dir``.
@@ -69,15 +91,25 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     distributed.barrier(ctx)  # every rank has looked before rank 0 changes anything
     if force and run_dir.exists():
         if ctx.main:
+            # unmark it first, so that a kill midway leaves an unfinished run, not a
+            # finished one
+            (run_dir / "metrics.json").unlink(missing_ok=True)
             shutil.rmtree(run_dir)
         finished = started = False
+    parts = None
     if resume:
         if finished:
-            return json.loads((run_dir / "metrics.json").read_text())
+            return read_json(run_dir / "metrics.json")
         if not (run_dir / "config.toml").exists():
             raise RunError(f"{run_dir}: nothing to resume (no config.toml); start without "
                            "--resume")
         saved = load_config(run_dir / "config.toml")
+        if saved != config:  # the saved one names the default target; resolve and compare
+            if config.data.streaming:
+                config = _resolved_streamed(config)
+            else:
+                parts = prepare_data(config)
+                config = resolve(config, parts[0])
         if saved != config:
             raise RunError(f"{run_dir}: the configuration differs from the run's config.toml; "
                            "resume with the same options (or --config "
@@ -88,27 +120,40 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
         raise RunError(f"{run_dir}: an interrupted run is there; pass --resume to continue it "
                        "or --force to start anew")
     if config.data.streaming:
-        train_data, val_data, vehicle = _streamed(config)
+        train_data, val_data, template, sizes = _streamed(config)
+        config = dataclasses.replace(config, task=train_data.config)  # resolved for the file
         standardizer = train_data.fit_standardizer()
+        skipped = {"train": train_data.skipped, "val": val_data.skipped if val_data else 0}
+        description = data_description(config, (template,), skipped, sizes)
+        train = None  # not in memory: models fitted on the trajectories (cv-kalman) refuse
+        vehicle = template.metadata.get("vehicle")
     else:
-        train, val, _ = prepare_data(config)
+        parts = parts or prepare_data(config)
+        train, val, _ = parts
+        config = resolve(config, train)
         train_data = build_task(train, config.task)
         val_data = build_task(val, config.task) if len(val) else None
+        skipped = {"train": train_data.skipped, "val": val_data.skipped if val_data else 0}
         standardizer = train_data.fit_standardizer(train)
+        description = data_description(config, parts, skipped)
         vehicle = train.metadata.get("vehicle")
     torch.manual_seed(config.train.seed)
-    model = build_model(config.model, train_data, standardizer, vehicle)
+    model = build_model(config.model, train_data, standardizer, vehicle, dataset=train)
     distributed.barrier(ctx)  # rank 0's rmtree (--force) is done
     if ctx.main:
         run_dir.mkdir(parents=True, exist_ok=True)
+        # the standardizer first: config.toml marks a started run, which must be complete
+        if not resume or not (run_dir / "standardizer.json").exists():
+            write_json(standardizer.to_dict(), run_dir / "standardizer.json")
         if not resume:
             save_config(config, run_dir / "config.toml")
-            write_json(standardizer.to_dict(), run_dir / "standardizer.json")
+        write_json(description, run_dir / "data.json")
     if not any(p.requires_grad for p in model.parameters()):
-        # classical filters: nothing to train, the run records the configuration
+        # classical filters: nothing to train (cv-kalman was fitted when built); the run
+        # records the configuration
         from flowbelief.training import save_torch
 
-        summary = {"iterations": 0, "trained": False, "parameters": 0}
+        summary = {**model.summary(), "short_trajectories": skipped}
         if ctx.main:
             save_torch(model.checkpoint(), run_dir / "model.pt")
             write_json(summary, run_dir / "metrics.json")
@@ -117,12 +162,20 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     distributed.barrier(ctx)  # the run directory exists for every rank
     resume = resume and (run_dir / "checkpoint.pt").exists()  # killed before a checkpoint
     return fit(model, train_data, val_data, config.train, run_dir, resume=resume,
-               progress=progress)
+               progress=progress, summary_extra={"short_trajectories": skipped})
 
 
-def _streamed(config: RunConfig) -> tuple[StreamingTaskData, object, dict | None]:
-    """Streamed training data, an in-memory validation set of about ``val_size`` pairs,
-    and the vehicle metadata."""
+def _resolved_streamed(config: RunConfig) -> RunConfig:
+    """``config`` with its task resolved for the (streamed) data file's columns."""
+    with datasets.TrajectoryFile(config.data.path) as f:
+        return resolve(config, f.template())
+
+
+def _streamed(config: RunConfig) -> tuple[StreamingTaskData, object, TrajectoryDataset,
+                                           tuple[int, ...]]:
+    """Streamed training data (its task resolved for the file), an in-memory validation set
+    of about ``val_size`` pairs, an empty dataset with the file's columns and metadata, and
+    the parts' numbers of trajectories. The file is opened (and verified) once."""
     data = config.data
     train = StreamingTaskData(data.path, config.task, data.split, data.split_seed, "train",
                               cache_blocks=data.cache_blocks,
@@ -132,15 +185,14 @@ def _streamed(config: RunConfig) -> tuple[StreamingTaskData, object, dict | None
     val = None
     if data.split[1] > 0:
         try:
-            val_set = read_part(data.path, data.split, data.split_seed, "val",
-                                task=config.task, max_pairs=config.train.val_size,
+            val_set = read_part(train.file, data.split, data.split_seed, "val",
+                                task=train.config, max_pairs=config.train.val_size,
                                 block_trajectories=data.block_trajectories)
-        except DatasetError:  # the validation part is empty (a tiny file): no validation
+        except NoPairsError:  # the validation part is empty (a tiny file): no validation
             val_set = None
-        val = build_task(val_set, config.task) if val_set is not None else None
-    with datasets.TrajectoryFile(data.path) as f:
-        vehicle = f.metadata.get("vehicle")
-    return train, val, vehicle
+        val = build_task(val_set, train.config) if val_set is not None else None
+    sizes = part_sizes(len(train.file), data.split, data.block_trajectories)
+    return train, val, train.file.template(), sizes
 
 
 def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
@@ -187,7 +239,8 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
                    kl_draws=kl_draws, coverage_contexts=coverage_contexts,
                    coverage_samples=coverage_samples, seed=seed)
     result.update(data=where, model=config.model.kind, task=config.task.kind,
-                  conditioner=config.model.conditioner.kind)
+                  conditioner=config.model.conditioner.kind,
+                  short_trajectories=data.skipped, trajectories=len(dataset))
     if write:
         write_json(result, Path(run_dir) / "evaluation.json")
     return result

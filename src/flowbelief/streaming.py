@@ -27,14 +27,16 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from collections.abc import Sequence
+from contextlib import nullcontext
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from flowbelief.datasets import DatasetError, TrajectoryDataset, TrajectoryFile, concatenate
+from flowbelief.datasets import TrajectoryDataset, TrajectoryFile, concatenate
 from flowbelief.tasks import (
     Batch,
+    NoPairsError,
     Standardizer,
     TaskConfig,
     TaskData,
@@ -42,7 +44,7 @@ from flowbelief.tasks import (
     standardizer_from_moments,
 )
 
-__all__ = ["BLOCK", "PARTS", "StreamingTaskData", "block_split", "read_part"]
+__all__ = ["BLOCK", "PARTS", "StreamingTaskData", "block_split", "part_sizes", "read_part"]
 
 BLOCK = 10_000
 PARTS = ("train", "val", "test")
@@ -60,24 +62,38 @@ def block_split(count: int, fractions: Sequence[float], seed: int, block: int,
     return np.sort(np.split(order, cuts)[part])
 
 
+def part_sizes(count: int, fractions: Sequence[float],
+               block: int = BLOCK) -> tuple[int, ...]:
+    """How many of ``count`` trajectories each part of the per-block split holds (no read)."""
+    def sizes(n: int) -> np.ndarray:
+        cuts = np.round(np.cumsum(np.asarray(fractions, float))[:-1] * n).astype(int)
+        return np.diff(np.concatenate([[0], cuts, [n]]))
+
+    full, rest = divmod(int(count), int(block))
+    total = full * sizes(block) + (sizes(rest) if rest else 0)
+    return tuple(int(t) for t in total)
+
+
 def _part_index(part: str) -> int:
     if part not in PARTS:
         raise ValueError(f"part must be one of {PARTS}, got {part!r}")
     return PARTS.index(part)
 
 
-def read_part(path: str | Path, fractions: Sequence[float], seed: int, part: str,
-              task: TaskConfig | None = None, max_pairs: int | None = None,
+def read_part(path: str | Path | TrajectoryFile, fractions: Sequence[float], seed: int,
+              part: str, task: TaskConfig | None = None, max_pairs: int | None = None,
               block_trajectories: int = BLOCK) -> TrajectoryDataset:
     """The trajectories of the streamed split's ``part``, in memory (validation, test).
 
     Args:
+        path: the file, or an open ``TrajectoryFile`` (left open).
         task, max_pairs: stop reading blocks (in file order) once the part's trajectories
             so far yield at least ``max_pairs`` pairs of ``task``.
     """
     index = _part_index(part)
     out, pairs = [], 0
-    with TrajectoryFile(path) as f:
+    opened = isinstance(path, TrajectoryFile)
+    with nullcontext(path) if opened else TrajectoryFile(path) as f:
         for b, start in enumerate(range(0, len(f), block_trajectories)):
             keep = block_split(min(block_trajectories, len(f) - start), fractions, seed, b,
                                index)
@@ -87,12 +103,13 @@ def read_part(path: str | Path, fractions: Sequence[float], seed: int, part: str
             if max_pairs is not None and task is not None:
                 try:
                     pairs += len(build_task(out[-1], task))
-                except DatasetError:
+                except NoPairsError:
                     pass
                 if pairs >= max_pairs:
                     break
     if not out:
-        raise DatasetError(f"{path}: the {part} part of the split {list(fractions)} is empty")
+        raise NoPairsError(f"{f.path}: the {part} part of the split {list(fractions)} is "
+                           "empty")
     return concatenate(out)
 
 
@@ -124,7 +141,8 @@ class StreamingTaskData:
 
     Args:
         path: a flowbelief trajectory file (``datasets.save``, ``simulate --chunked``).
-        config: the task.
+        config: the task (resolved for the file's columns when opening: an empty target
+            becomes the file's default target, as ``build_task`` does in memory).
         fractions, split_seed, part: the per-block split and which part (``train``,
             ``val``, ``test``); ``fractions = None`` takes every trajectory.
         cache_blocks: at most this many block parts in memory (>= 1).
@@ -135,8 +153,14 @@ class StreamingTaskData:
             second malloc arena: measured here +15-50 MB of peak memory and no gain when
             the model, not the data, sets the pace; it helps when block reads show up).
 
-    Opening reads the file once, block by block, to count the pairs of every block and
-    to collect the moments ``fit_standardizer`` needs.
+    Opening verifies the file (``TrajectoryFile``: its seal, one pass over the file) and
+    reads it once, block by block, to count the pairs of every block and to collect the
+    moments ``fit_standardizer`` needs. ``trajectories`` and ``skipped`` count the part's
+    trajectories and those that give no pair (as ``TaskData.skipped``).
+
+    Raises:
+        DatasetError: the file cannot be used, the target names a column it lacks, a block
+            has values beyond float32's range, or the part yields no pair.
     """
 
     def __init__(self, path: str | Path, config: TaskConfig,
@@ -149,7 +173,6 @@ class StreamingTaskData:
                              f"positive, got {cache_blocks}, {block_trajectories}, "
                              f"{round_iterations}")
         self.path = Path(path)
-        self.config = config
         self.fractions = None if fractions is None else tuple(float(f) for f in fractions)
         self.split_seed = int(split_seed)
         self.part = _part_index(part)
@@ -157,48 +180,70 @@ class StreamingTaskData:
         self.block_trajectories = int(block_trajectories)
         self.round_iterations = int(round_iterations)
         self._file = TrajectoryFile(self.path)
+        try:
+            self.config = config.resolved(self._file.template())
+        except BaseException:
+            self._file.close()
+            raise
         self._cache: OrderedDict[int, TaskData] = OrderedDict()
         self.loads = 0  # blocks read since opening (for benchmarks and tests)
         self._windows: dict[tuple[int, int], np.ndarray] = {}
         self.prefetch = bool(prefetch)
         self._pending: dict = {}
         self._executor = None
-        self._scan()
+        try:
+            self._scan()
+        except BaseException:
+            self._file.close()
+            raise
 
     # --- opening ----------------------------------------------------------------------
     def _scan(self) -> None:
         counts = []
         obs = targets = times = None
+        clock = _Moments(1)  # the times of every point (imported data's time feature)
         template = None
+        self.trajectories = self.skipped = 0
         for b in range(self.num_blocks):
             dataset = self._block_dataset(b)
             if dataset is None:
                 counts.append(0)
                 continue
+            self.trajectories += len(dataset)
+            if obs is None:
+                obs = _Moments(dataset.observations.shape[1])
+            # every point of the part, as ``TaskData.fit_standardizer`` takes them in memory
+            obs.add(dataset.observations)
+            clock.add(dataset.times)
             try:
                 data = build_task(dataset, self.config)
-            except DatasetError:
+            except NoPairsError:  # other errors (float32 range, say) are the file's problem
                 counts.append(0)
+                self.skipped += len(dataset)
                 continue
             if template is None:
                 template = data
-                obs = _Moments(dataset.observations.shape[1])
                 targets, times = _Moments(data.target_dim), _Moments(1)
-            obs.add(dataset.observations)
             targets.add(data.targets.double().numpy())
             times.add(data.target_time)
+            self.skipped += data.skipped
             counts.append(len(data))
             if len(self._cache) < self.cache_blocks:
                 self._cache[b] = data
         if template is None:
-            raise DatasetError(f"{self.path}: the {PARTS[self.part]} part yields no "
+            raise NoPairsError(f"{self.path}: the {PARTS[self.part]} part yields no "
                                f"{self.config.kind} pair")
         self.block_pairs = np.asarray(counts, np.int64)
         self.cumulative = np.concatenate([[0], np.cumsum(self.block_pairs)])
         # the shapes only: holding the first block would put one block beyond the cache bound
         self._shape = (template.target_dim, template.feature_dim, template.query_dim,
                        template.observation_dim, template.feature_names)
-        self._moments = (obs, targets, times)
+        self._moments = (obs, targets, times, clock)
+
+    @property
+    def file(self) -> TrajectoryFile:
+        """The open (verified) file the pairs are read from."""
+        return self._file
 
     @property
     def num_blocks(self) -> int:
@@ -238,11 +283,13 @@ class StreamingTaskData:
 
     def fit_standardizer(self) -> Standardizer:
         """The published standardization from the moments gathered while opening."""
-        obs, targets, times = self._moments
+        obs, targets, times, clock = self._moments
+        imported = self._file.metadata.get("layout") == "imported"
         return standardizer_from_moments(
             self.config, self.feature_dim, self.query_dim, self._file.observation_names,
             observations=(obs.mean, obs.std()), targets=(targets.mean, targets.std()),
-            target_time=(float(times.mean[0]), float(times.std()[0])))
+            target_time=(float(times.mean[0]), float(times.std()[0])),
+            times=(float(clock.mean[0]), float(clock.std()[0])) if imported else None)
 
     def _load(self, b: int) -> TaskData:
         return build_task(self._block_dataset(b), self.config)

@@ -11,6 +11,9 @@ anything whose loss is a mean negative log-likelihood, or that defines
     loss.csv        iteration, train loss, validation log-likelihood, learning rate, time
     metrics.json    the training summary, written last: its presence marks a finished run
 
+Torch files and JSON files carry a SHA-256 of their contents (``sha256``), checked when
+they are read, so a bit flip is reported instead of silently changing a weight or a score.
+
 A run killed at any moment resumes from its last checkpoint with ``resume=True`` and ends
 exactly as an uninterrupted run with the same seed would (batches come from a dedicated
 ``torch.Generator`` whose state is checkpointed, as is torch's global RNG for dropout).
@@ -20,7 +23,9 @@ index, computes its slice, and the gradients are summed across ranks, so ``N`` p
 train the model one process would (up to floating-point summation order; models with
 dropout draw their masks per rank and differ). Only rank 0 writes the run directory and
 shows the progress bar. Checkpoints do not depend on the number of processes: a run
-started on 2 processes resumes on 1 or 4.
+started on 2 processes resumes on 1 or 4. The non-finite checks look at the global loss and
+the summed gradients (and the ranks sum a flag), so every rank stops, or skips the batch,
+together.
 
 Training data may be a ``TaskData`` (in memory) or a ``StreamingTaskData`` (read from the
 HDF5 file block by block with a bounded cache, which also chooses the batches' pairs).
@@ -29,10 +34,13 @@ HDF5 file block by block with a bounded cache, which also chooses the batches' p
 from __future__ import annotations
 
 import csv
+import hashlib
 import json
 import math
+import re
 import sys
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -48,10 +56,11 @@ from flowbelief.evaluation import target_log_prob
 from flowbelief.streaming import StreamingTaskData
 from flowbelief.tasks import TaskData
 
-__all__ = ["TrainingError", "fit", "read_checkpoint", "save_torch", "write_json"]
+__all__ = ["TrainingError", "fit", "read_checkpoint", "read_json", "save_torch", "write_json"]
 
 CHECKPOINT_FORMAT = "flowbelief-checkpoint"
 CHECKPOINT_VERSION = 1
+CHECKSUM = "sha256"  # the key under which torch and JSON files carry their content digest
 LOG_FIELDS = ("iteration", "train_loss", "val_log_likelihood", "lr", "elapsed_s")
 
 
@@ -59,36 +68,113 @@ class TrainingError(RuntimeError):
     """Training cannot go on (e.g. the loss became NaN); the last good checkpoint is kept."""
 
 
+def _feed(digest: object, value: object) -> None:
+    """Feed ``value`` (nested dicts, lists, tensors, plain scalars) into a hash, canonically."""
+    if isinstance(value, torch.Tensor):
+        flat = torch.empty(value.numel(), dtype=value.dtype).copy_(value.detach().reshape(-1))
+        digest.update(f"T{value.dtype}{tuple(value.shape)}".encode())
+        digest.update(flat.view(torch.uint8).numpy().tobytes())
+    elif isinstance(value, dict):
+        digest.update(f"D{len(value)}".encode())
+        for key, item in value.items():
+            _feed(digest, key)
+            _feed(digest, item)
+    elif isinstance(value, list | tuple):
+        digest.update(f"{type(value).__name__[0]}{len(value)}".encode())
+        for item in value:
+            _feed(digest, item)
+    else:
+        digest.update(f"{type(value).__name__}:{value!r};".encode())
+
+
+def _content_digest(data: dict) -> str:
+    """SHA-256 of a checkpoint's contents (every tensor's bytes, every value), ignoring
+    its own ``sha256`` entry."""
+    digest = hashlib.sha256()
+    _feed(digest, {k: v for k, v in data.items() if k != CHECKSUM})
+    return digest.hexdigest()
+
+
+def _damaged_checksum(data: dict) -> bool:
+    """Whether a file without a ``sha256`` entry has one under a damaged name.
+
+    Files written before checksums were added have none and are read unverified; a bit
+    flip in the entry's name must not pass for such a file.
+    """
+    return any(isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) for v in data.values())
+
+
 def write_json(data: dict, path: Path) -> Path:
-    """Write ``data`` as indented JSON, atomically."""
+    """Write ``data`` as indented JSON with a ``sha256`` of its contents, atomically."""
+    body = {k: v for k, v in data.items() if k != CHECKSUM}
+    digest = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
     with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps(data, indent=2, sort_keys=True) + "\n")
+        tmp.write_text(json.dumps({**body, CHECKSUM: digest}, indent=2, sort_keys=True) + "\n")
     return path
 
 
+def read_json(path: Path) -> dict:
+    """Read a JSON object written by ``write_json`` and check its ``sha256``.
+
+    Raises:
+        ValueError: the file is missing, not JSON, or its contents do not match their
+            checksum; the message names the file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: no such file")
+    try:
+        data = json.loads(path.read_bytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    expected = data.pop(CHECKSUM, None)
+    if expected is not None and hashlib.sha256(
+            json.dumps(data, sort_keys=True).encode()).hexdigest() != expected:
+        raise ValueError(f"{path}: corrupted (its contents do not match their sha256 checksum)")
+    if expected is None and _damaged_checksum(data):
+        raise ValueError(f"{path}: corrupted (its sha256 entry is damaged)")
+    return data
+
+
 def save_torch(data: dict, path: Path) -> Path:
-    """``torch.save`` to a temporary file, then rename (never a half-written file)."""
+    """``torch.save`` ``data`` with a ``sha256`` of its contents to a temporary file, then
+    rename (never a half-written file; ``read_checkpoint`` detects later corruption)."""
     with atomic_path(path) as tmp:
-        torch.save(data, tmp)
+        torch.save({**data, CHECKSUM: _content_digest(data)}, tmp)
     return path
 
 
 def read_checkpoint(path: Path) -> dict:
-    """Load a checkpoint with weights-only deserialization (no code runs from the file).
+    """Load a checkpoint with weights-only deserialization (no code runs from the file) and
+    verify its ``sha256`` (torch's loader does not check the archive's CRCs).
+
+    Files written before checksums were added carry none and are read unverified.
 
     Raises:
-        TrainingError: the file is missing, truncated or not a flowbelief checkpoint.
+        TrainingError: the file is missing, truncated, corrupted or not a flowbelief
+            checkpoint; the message names the file.
     """
     path = Path(path)
     if not path.exists():
         raise TrainingError(f"{path}: no such checkpoint")
     try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
+        with warnings.catch_warnings():  # a damaged file can make torch warn before it fails
+            warnings.simplefilter("ignore")
+            data = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # noqa: BLE001 - any unpickling failure means a bad file
+        text = str(error).strip().splitlines()
         raise TrainingError(f"{path}: not a readable checkpoint ({type(error).__name__}: "
-                            f"{str(error).splitlines()[0][:200]})") from None
+                            f"{text[0][:200] if text else ''})") from None
     if not isinstance(data, dict) or "format" not in data:
         raise TrainingError(f"{path}: not a flowbelief checkpoint")
+    expected = data.pop(CHECKSUM, None)
+    if expected is not None and _content_digest(data) != expected:
+        raise TrainingError(f"{path}: corrupted (its contents do not match their sha256 "
+                            "checksum)")
+    if expected is None and _damaged_checksum(data):
+        raise TrainingError(f"{path}: corrupted (its sha256 entry is damaged)")
     return data
 
 
@@ -97,6 +183,14 @@ def training_loss(model: nn.Module, batch: object) -> torch.Tensor:
     if hasattr(model, "training_loss"):
         return model.training_loss(batch)
     return -model.predict(batch).log_prob(batch.target).mean()
+
+
+def _nonfinite_gradient(model: nn.Module) -> str | None:
+    """The name of the first parameter whose gradient has a NaN or infinite entry."""
+    for name, parameter in model.named_parameters():
+        if parameter.grad is not None and not torch.isfinite(parameter.grad).all():
+            return name
+    return None
 
 
 def _lr_factor(config: TrainConfig, step: int) -> float:
@@ -127,6 +221,7 @@ def fit(
     progress: bool = True,
     model_extra: dict | None = None,
     callback: Callable[[int, float], None] | None = None,
+    summary_extra: dict | None = None,
 ) -> dict:
     """Train ``model`` on ``train``; validate on ``val``; checkpoint into ``run_dir``.
 
@@ -141,12 +236,15 @@ def fit(
         model_extra: extra entries stored in ``model.pt`` beside the model's checkpoint.
         callback: called as ``callback(iteration, loss)`` after every step (an exception
             raised there interrupts training like Ctrl-C would).
+        summary_extra: extra entries for the summary (e.g. what the data held).
 
     Returns:
         The training summary (also ``run_dir/metrics.json``).
 
     Raises:
-        TrainingError: non-finite loss (with ``on_nonfinite = "stop"``) or a bad checkpoint.
+        TrainingError: a non-finite loss or gradient (with ``on_nonfinite = "stop"``, or
+            after ``max_skips`` skipped batches) or a bad checkpoint. Nothing non-finite is
+            ever applied to the weights, so the checkpoints on disk stay good.
     """
     from tqdm import tqdm
 
@@ -177,6 +275,10 @@ def fit(
         data = read_checkpoint(checkpoint_path)
         if data.get("format") != CHECKPOINT_FORMAT:
             raise TrainingError(f"{checkpoint_path}: not a training checkpoint")
+        if data.get("version") != CHECKPOINT_VERSION:
+            raise TrainingError(f"{checkpoint_path}: checkpoint format version "
+                                f"{data.get('version')}, this flowbelief resumes version "
+                                f"{CHECKPOINT_VERSION}; start the run anew (--force)")
         if data.get("train_config") != asdict(config):
             raise TrainingError(f"{checkpoint_path}: the training configuration differs from "
                                 "the checkpoint's; use the run's own config.toml or start anew")
@@ -240,23 +342,37 @@ def fit(
         else:
             total = loss
         optimizer.zero_grad(set_to_none=True)
-        if not torch.isfinite(total):
+        problem = None
+        if not torch.isfinite(total):  # the global loss: every rank sees the same value
+            problem = f"the training loss became {total.item()}"
+        else:
+            loss.backward()
+            distributed.all_reduce_gradients(model, ctx)
+            broken = _nonfinite_gradient(model)  # of the summed gradients
+            if ctx.distributed:
+                # the ranks agree on the summed gradients; a flag they sum makes sure they
+                # stop or skip together whatever a collective's rounding did
+                flag = torch.tensor([0.0 if broken is None else 1.0], device=device)
+                if distributed.all_reduce_sum(flag, ctx).item() > 0 and broken is None:
+                    broken = "a parameter on another process"
+            if broken is not None:
+                problem = (f"the gradient of {broken} became NaN or infinite (loss "
+                           f"{total.item()})")
+        if problem is not None:
             if config.on_nonfinite == "stop" or state["skips"] >= config.max_skips:
                 bar.close()
                 raise TrainingError(
-                    f"the training loss became {total.item()} at iteration "
-                    f"{state['iteration'] + 1}; stopped"
+                    f"{problem} at iteration {state['iteration'] + 1}; stopped"
                     + (f" (after skipping {state['skips']} batches)" if state["skips"] else "")
                     + (f"; the last good checkpoint is kept in {run_dir}" if run_dir else "")
                     + ". Try a lower learning rate, gradient clipping (train.clip_grad) or "
-                      "train.on_nonfinite = 'skip'.")
+                    + ("a larger train.max_skips." if config.on_nonfinite == "skip" else
+                       "train.on_nonfinite = 'skip'."))
             state["skips"] += 1
             state["iteration"] += 1
             scheduler.step()
             bar.update(1)
             continue
-        loss.backward()
-        distributed.all_reduce_gradients(model, ctx)
         if config.clip_grad:
             nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad)
         optimizer.step()
@@ -297,8 +413,9 @@ def fit(
                "final_train_loss": state["rows"][-1]["train_loss"] if state["rows"] else None,
                "skipped_batches": state["skips"], "stopped_early": stopped_early,
                "train_time_s": round(time.perf_counter() - start, 3),
-               "parameters": int(sum(p.numel() for p in model.parameters()))}
-    if writes:
+               "parameters": int(sum(p.numel() for p in model.parameters())),
+               **(summary_extra or {})}
+    if writes:  # rank 0, last: metrics.json marks the run finished
         write_json(summary, run_dir / "metrics.json")
     distributed.barrier(ctx)  # every rank returns once the run directory is complete
     return summary

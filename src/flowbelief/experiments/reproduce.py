@@ -5,12 +5,14 @@ Steps: simulate the datasets (split by trajectory into train / validation / test
 every run of the profile for each of its seeds, score each on the held-out test split,
 draw the figures, write ``report.md`` and ``metrics.json``. Finished steps are skipped on
 a re-run (datasets, runs and evaluations each mark their completion by an atomically
-written file); ``force`` redoes everything.
+written file); ``force`` redoes everything. ``metrics.json`` is written last and removed
+when a re-run starts, so an output directory holding it is always a finished one, whatever
+moment an earlier run was killed at.
 """
 
 from __future__ import annotations
 
-import json
+import dataclasses
 import platform
 import shutil
 import sys
@@ -22,11 +24,12 @@ from pathlib import Path
 import numpy as np
 
 from flowbelief import datasets
-from flowbelief.config import RunConfig, merge
+from flowbelief.config import RunConfig, load_config, merge
 from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.estimators import RunError
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.pipeline import evaluate_run, train_run
-from flowbelief.training import write_json
+from flowbelief.training import read_json, write_json
 
 __all__ = ["reproduce", "summarize"]
 
@@ -60,23 +63,50 @@ def run_dir(out: Path, spec: RunSpec, seed: int) -> Path:
     return out / "runs" / spec.name / f"seed{seed}"
 
 
-def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path, out: Path,
-                    progress: bool) -> dict:
-    """Train one (run, seed) unless finished, then score it unless already scored."""
-    directory = run_dir(out, spec, seed)
+def run_config(profile: Profile, spec: RunSpec, seed: int, data_path: Path) -> RunConfig:
+    """The resolved configuration of one (run, seed)."""
     config = spec.run_config(str(data_path), seed, profile.defaults)
     if config.model.kind == "pf" and "pf_particles" in profile.evaluation:
         particles = {"model": {"options": {"particles": int(profile.evaluation["pf_particles"])}}}
         config = RunConfig.from_dict(merge(config.to_dict(), particles))
-    finished = (directory / "metrics.json").exists()
-    if not finished:
+    return config
+
+
+def check_finished_runs(profile: Profile, specs: list[RunSpec], out: Path) -> None:
+    """Refuse to reuse a finished run whose configuration is not the profile's (the profile
+    changed since): its scores would be reported under the new settings.
+
+    The data path is not compared: it always lies in ``out``, which may have been moved.
+    """
+    for spec in specs:
+        for seed in spec.seeds:
+            directory = run_dir(out, spec, seed)
+            if not (directory / "metrics.json").exists():
+                continue
+            saved = load_config(directory / "config.toml")
+            config = run_config(profile, spec, seed, Path(saved.data.path))
+            if not config.task.target:  # "the dataset's default": the run saved what it was
+                config = dataclasses.replace(config, task=dataclasses.replace(
+                    config.task, target=saved.task.target))
+            if saved != config:
+                raise RunError(f"{directory}: a finished run with another configuration is "
+                               "there (the profile changed?); use another --out, or --force "
+                               "to redo everything")
+
+
+def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path, out: Path,
+                    progress: bool) -> dict:
+    """Train one (run, seed) unless finished, then score it unless already scored."""
+    directory = run_dir(out, spec, seed)
+    if not (directory / "metrics.json").exists():  # finished runs: see check_finished_runs
         interrupted = (directory / "config.toml").exists()
         _say(f"[train] {spec.name} seed {seed}" + (" (resuming)" if interrupted else ""))
-        train_run(config, directory, resume=interrupted, progress=progress)
+        train_run(run_config(profile, spec, seed, data_path), directory, resume=interrupted,
+                  progress=progress)
     evaluation = directory / "evaluation.json"
     if evaluation.exists() and evaluation.stat().st_mtime >= (directory / "model.pt").stat(
     ).st_mtime:
-        return json.loads(evaluation.read_text())
+        return read_json(evaluation)
     _say(f"[evaluate] {spec.name} seed {seed}")
     start = time.perf_counter()
     settings = {**profile.evaluation, **spec.evaluation}
@@ -85,7 +115,7 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
                           coverage_samples=int(settings.get("coverage_samples", 500)),
                           max_pairs=settings.get("max_test_pairs"), write=False)
     result["evaluation_time_s"] = round(time.perf_counter() - start, 2)
-    training = json.loads((directory / "metrics.json").read_text())
+    training = read_json(directory / "metrics.json")
     result["training"] = training
     write_json(result, evaluation)
     return result
@@ -145,15 +175,17 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
     profile = load_profile(profile_name)
     out = Path(out)
     if force and out.exists():
+        for name in ("metrics.json", "report.md"):  # the completion marker first
+            (out / name).unlink(missing_ok=True)
         for sub in ("data", "runs", "figures"):
             shutil.rmtree(out / sub, ignore_errors=True)
-        for name in ("report.md", "metrics.json"):
-            (out / name).unlink(missing_ok=True)
+    specs = [s for s in profile.runs if only is None or only(s)]
+    check_finished_runs(profile, specs, out)
     out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").unlink(missing_ok=True)  # the completion marker, written last
     start = time.perf_counter()
     paths = make_datasets(profile, out)
     runs = {}
-    specs = [s for s in profile.runs if only is None or only(s)]
     for number, spec in enumerate(specs, 1):
         _say(f"== run {number}/{len(specs)}: {spec.label}")
         results = {seed: train_and_score(profile, spec, seed, paths[spec.dataset], out,
@@ -177,7 +209,7 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
                "evaluation": profile.evaluation, "runs": runs, "figures": figures,
                "elapsed_s": round(time.perf_counter() - start, 1),
                "compute_elapsed_s": round(compute_time, 1)}
-    write_json(metrics, out / "metrics.json")
     write_report(metrics, out / "report.md")
+    write_json(metrics, out / "metrics.json")
     _say(f"[report] {out / 'report.md'} ({metrics['elapsed_s']:.0f} s)")
     return metrics
