@@ -199,3 +199,74 @@ def test_trajectory_names_columns_and_default_target(tmp_path, bimodal_small):
         TrajectoryDataset(small.times, small.states[:, :2], small.observations, small.offsets,
                           state_names=("x", "y"), observation_names=("x", "obs_y"))
 
+
+def test_writer_files_are_sealed_and_checksummed_like_save(tmp_path, bimodal_small):
+    """The chunked writer stores what ``save`` stores: the attributes with their checksum
+    (trajectory names included), every array's SHA-256 and the seal of the whole file."""
+    from flowbelief.datasets import SEAL, TrajectoryFile, TrajectoryWriter
+
+    small = bimodal_small.subset(range(40))
+    named = TrajectoryDataset(small.times, small.states, small.observations, small.offsets,
+                              small.state_names, small.observation_names, small.metadata,
+                              trajectory_names=[f"t{m}" for m in range(40)])
+    saved = datasets.save(named, tmp_path / "saved.h5")
+    with TrajectoryWriter(tmp_path / "written.h5", named.metadata) as writer:
+        writer.append(named.subset(range(15)))
+        writer.append(named.subset(range(15, 40)))
+    written = tmp_path / "written.h5"
+    with h5py.File(saved) as a, h5py.File(written) as b:
+        assert dict(a.attrs) == dict(b.attrs)  # the same attributes and digests
+    assert written.read_bytes()[:len(SEAL)] == SEAL
+    back = datasets.load(written)
+    _same(back, named)
+    assert back.trajectory_names == named.trajectory_names
+    with TrajectoryFile(written) as f:
+        assert f.read(10, 20).trajectory_names == tuple(f"t{m}" for m in range(10, 20))
+        assert f.template().default_target() == ("x", "y") and len(f.template()) == 0
+    with pytest.raises(DatasetError, match="trajectory names and others not"), \
+            TrajectoryWriter(tmp_path / "mixed.h5") as writer:
+        writer.append(named.subset(range(5)))
+        writer.append(small.subset(range(5, 10)))
+    assert not (tmp_path / "mixed.h5").exists()
+
+
+def test_trajectory_file_verifies_at_open(tmp_path, bimodal_small):
+    """Opening a ``TrajectoryFile`` checks the seal (a flipped bit anywhere is reported) and,
+    for a file without a seal, every array's checksum."""
+    from flowbelief.datasets import TrajectoryFile
+
+    path = datasets.save(bimodal_small, tmp_path / "d.h5")
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 4
+    (tmp_path / "flipped.h5").write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match="flipped.h5: corrupted or truncated"):
+        TrajectoryFile(tmp_path / "flipped.h5")
+    (tmp_path / "cut.h5").write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(DatasetError, match="cut.h5: corrupted or truncated"):
+        TrajectoryFile(tmp_path / "cut.h5")
+    unsealed = tmp_path / "unsealed.h5"
+    unsealed.write_bytes(path.read_bytes())
+    with h5py.File(unsealed, "r+") as f:  # another program changes a value (no seal now)
+        f["times"][3] = f["times"][3] + 1e-3
+    with open(unsealed, "r+b") as handle:
+        handle.write(bytes(80))
+    with pytest.raises(DatasetError, match="dataset 'times' is corrupted"):
+        TrajectoryFile(unsealed)
+    with pytest.raises(DatasetError, match="dataset 'times' is corrupted"):
+        datasets.load(unsealed)
+
+
+def test_writer_takes_data_without_states(tmp_path, bimodal_small):
+    from flowbelief.datasets import TrajectoryFile, TrajectoryWriter
+
+    small = bimodal_small.subset(range(30))
+    recorded = TrajectoryDataset(small.times, np.zeros((small.num_points, 0)),
+                                 small.observations, small.offsets, (), ("px", "py"),
+                                 {"layout": "imported"})
+    with TrajectoryWriter(tmp_path / "r.h5", recorded.metadata) as writer:
+        writer.append(recorded.subset(range(10)))
+        writer.append(recorded.subset(range(10, 30)))
+    _same(datasets.load(tmp_path / "r.h5"), recorded)
+    with TrajectoryFile(tmp_path / "r.h5") as f:
+        _same(f.read(5, 12), recorded.subset(range(5, 12)))
+        assert f.template().default_target() == ("px", "py")

@@ -163,3 +163,73 @@ def test_streaming_refuses_other_layouts(tmp_path, bimodal_small):
     datasets.save_published(bimodal_small, tmp_path / "p.h5")
     with pytest.raises(DatasetError, match="streaming reads flowbelief"):
         StreamingTaskData(tmp_path / "p.h5", TaskConfig())
+
+
+def _imported(bimodal_small, scale=1.0):
+    """Recorded data as ``flowbelief import`` writes it: no states, named trajectories."""
+    small = bimodal_small.subset(range(120))
+    return datasets.TrajectoryDataset(
+        small.times + 1000.0, np.zeros((small.num_points, 0)), small.observations * scale,
+        small.offsets, (), ("px", "py"), {"layout": "imported", "time_name": "t"},
+        trajectory_names=[f"car{m}" for m in range(120)])
+
+
+def test_imported_data_streams_with_its_default_target(tmp_path, bimodal_small):
+    """The default target (the observations: no states), the trajectory names and the
+    imported data's time standardization are those of in-memory training."""
+    data = _imported(bimodal_small)
+    path = datasets.save(data, tmp_path / "imported.h5")
+    task = TaskConfig(kind="history", known_time=True)
+    stream = StreamingTaskData(path, task, cache_blocks=1, block_trajectories=50)
+    memory = build_task(data, task)
+    assert stream.config.target == memory.config.target == ("px", "py")
+    assert len(stream) == len(memory) and stream.skipped == memory.skipped
+    index = torch.randperm(len(memory), generator=torch.Generator().manual_seed(1))[:150]
+    equal_batches(stream.batch(index), memory.batch(index))
+    a, b = stream.fit_standardizer(), memory.fit_standardizer(data)
+    for name in ("target_loc", "target_scale", "context_loc", "context_scale", "query_loc",
+                 "query_scale"):
+        assert np.allclose(getattr(a, name), getattr(b, name), rtol=1e-9), name
+    assert b.context_loc[-1] > 1000  # the clock is standardized: the comparison means it
+    part = read_part(path, (0.5, 0.25, 0.25), 0, "val", block_trajectories=50)
+    assert part.trajectory_names and all(n.startswith("car") for n in part.trajectory_names)
+
+
+def test_streaming_refuses_values_beyond_float32(tmp_path, bimodal_small):
+    from flowbelief.datasets import DatasetError
+
+    path = datasets.save(_imported(bimodal_small, scale=1e37), tmp_path / "huge.h5")
+    with pytest.raises(DatasetError, match="float32"):
+        StreamingTaskData(path, TaskConfig(kind="history"), block_trajectories=50)
+    with pytest.raises(DatasetError, match="speed"):
+        StreamingTaskData(path, TaskConfig(kind="history", target=("speed",)))
+
+
+def test_a_streamed_run_describes_its_data(tmp_path, data_file):
+    from flowbelief.pipeline import train_run
+    from flowbelief.training import read_json
+
+    config = RunConfig(data=DataConfig(path=str(data_file), streaming=True,
+                                       block_trajectories=60),
+                       task=TaskConfig(kind="history"),
+                       train=TrainConfig(iterations=2, batch_size=16, eval_every=2,
+                                         val_size=50))
+    train_run(config, tmp_path / "run", progress=False)
+    described = read_json(tmp_path / "run" / "data.json")
+    assert described["target"] == ["x", "y"]
+    assert sum(described["trajectories"].values()) == 250
+    assert described["trajectories"]["train"] == len(
+        read_part(data_file, config.data.split, 0, "train", block_trajectories=60))
+    assert (tmp_path / "run" / "metrics.json").exists()
+
+
+def test_cv_kalman_needs_the_data_in_memory(tmp_path, data_file):
+    from flowbelief.config import ConfigError, ModelSpec
+    from flowbelief.pipeline import train_run
+
+    config = RunConfig(data=DataConfig(path=str(data_file), streaming=True,
+                                       block_trajectories=60),
+                       task=TaskConfig(kind="history"), model=ModelSpec(kind="cv-kalman"))
+    with pytest.raises(ConfigError, match="data.streaming"):
+        train_run(config, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "config.toml").exists()

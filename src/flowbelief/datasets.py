@@ -490,6 +490,10 @@ class TrajectoryWriter:
                       "observations": (dataset.observations.shape[1],), "offsets": ()}
             for name in ARRAYS:
                 dtype = np.int64 if name == "offsets" else np.float64
+                if widths[name] == (0,):  # no states (recorded data): chunks need a width
+                    self._file.create_dataset(name, shape=(0, 0), maxshape=(None, None),
+                                              dtype=dtype, chunks=(CHUNK_ROWS, 1))
+                    continue
                 self._file.create_dataset(
                     name, shape=(0, *widths[name]), maxshape=(None, *widths[name]),
                     dtype=dtype, chunks=(CHUNK_ROWS, *widths[name]), compression="gzip",
@@ -519,7 +523,8 @@ class TrajectoryWriter:
         target = self._file[name]
         n = target.shape[0]
         target.resize(n + values.shape[0], axis=0)
-        target[n:] = values
+        if values.size:  # nothing to write for an empty block or zero-width states
+            target[n:] = values
         # row-major blocks one after the other: the digest of the whole array, as ``save``
         self._hashes[name].update(values.tobytes())
 
@@ -576,9 +581,9 @@ class TrajectoryFile:
     flowbelief writer seals) by the SHA-256 of the whole file in its user block, checked
     before the HDF5 library opens it; an unsealed one (written before the seal existed) by
     the checksum of every array, read ``VERIFY_ROWS`` rows at a time; and the attributes by
-    their checksum. For a file of many gigabytes this costs a pass over the file at disk
-    speed (a few seconds per GB) every time it is opened; a file changed after it was opened
-    is not checked again.
+    their checksum. For a file of many gigabytes this costs a full pass over it (reading and
+    SHA-256) every time it is opened; a file changed after it was opened is not checked
+    again.
 
     Attributes:
         path, state_names, observation_names, metadata, trajectory_names; ``len(file)``

@@ -78,6 +78,37 @@ def test_damaged_datasets_are_reported(tmp_path_factory, dataset_files, layout, 
     assert same_dataset(back, original)
 
 
+@pytest.fixture(scope="module")
+def chunked_file(tmp_path_factory):
+    """A file written block by block (``TrajectoryWriter``, as ``simulate`` writes)."""
+    original = simulate(VehicleConfig.bimodal(), 40, seed=2)
+    path = tmp_path_factory.mktemp("chunked") / "chunked.h5"
+    with datasets.TrajectoryWriter(path, original.metadata) as writer:
+        for start in range(0, 40, 15):
+            writer.append(original.subset(range(start, min(start + 15, 40))))
+    return path, original
+
+
+@examples(40)
+@given(reader=st.sampled_from(["load", "range"]), hit=damage)
+def test_damaged_chunked_files_are_reported(tmp_path_factory, chunked_file, reader, hit):
+    source, original = chunked_file
+    path = damaged(source, tmp_path_factory.mktemp("bad") / "c.h5", *hit)
+    with time_limit(20):
+        try:
+            if reader == "load":
+                back = datasets.load(path)
+            else:
+                with datasets.TrajectoryFile(path) as f:
+                    back = f.read(0, len(f))
+        except DatasetError as error:
+            event("detected")
+            assert str(path) in str(error)
+            return
+    event("harmless")
+    assert same_dataset(back, original)
+
+
 def test_unsealed_files_are_still_checked_array_by_array(tmp_path, dataset_files):
     path = tmp_path / "d.h5"
     shutil.copy(dataset_files["own"][0], path)

@@ -76,8 +76,9 @@ def fitted(kind: str, cls: type) -> tuple:
               vehicle: dict | None, dataset: TrajectoryDataset | None = None
               ) -> ClassicalEstimator:
         if dataset is None:
-            raise ConfigError(f"model.kind = {kind!r} is fitted on the training trajectories; "
-                              "build it with the dataset")
+            raise ConfigError(f"model.kind = {kind!r} is fitted on the training trajectories "
+                              "in memory; build it with the dataset (streamed training data, "
+                              "data.streaming = true, cannot fit it)")
         try:
             return ClassicalEstimator(kind, cls.fit(dataset, data, **spec.options))
         except TypeError as error:
