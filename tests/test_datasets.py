@@ -139,6 +139,45 @@ def test_split_by_trajectory_is_disjoint_and_seeded(bimodal_small):
         bimodal_small.split((0.5, 0.2))
 
 
+def _same(a, b):
+    for name in ("times", "states", "observations", "offsets"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.state_names == b.state_names and a.observation_names == b.observation_names
+    assert a.metadata == b.metadata
+
+
+def test_writer_appends_blocks_into_the_file_save_writes(tmp_path, bimodal_small):
+    from flowbelief.datasets import TrajectoryFile, TrajectoryWriter, concatenate
+
+    blocks = [bimodal_small.subset(range(0, 120)), bimodal_small.subset(range(120, 300))]
+    with TrajectoryWriter(tmp_path / "w.h5", bimodal_small.metadata) as writer:
+        for block in blocks:
+            writer.append(block)
+        assert not (tmp_path / "w.h5").exists()  # appears only when finished
+    _same(datasets.load(tmp_path / "w.h5"), bimodal_small)  # checksums verified by load
+    _same(concatenate(blocks, bimodal_small.metadata), bimodal_small)
+    with TrajectoryFile(tmp_path / "w.h5") as f:
+        assert len(f) == 300 and f.num_points == bimodal_small.num_points
+        _same(f.read(100, 150), bimodal_small.subset(range(100, 150)))
+        _same(f.read(290, 400), bimodal_small.subset(range(290, 300)))
+
+
+def test_writer_leaves_nothing_on_failure(tmp_path, bimodal_small):
+    from flowbelief.datasets import TrajectoryWriter
+
+    with pytest.raises(RuntimeError), TrajectoryWriter(tmp_path / "w.h5") as writer:
+        writer.append(bimodal_small)
+        raise RuntimeError("interrupted")
+    assert list(tmp_path.iterdir()) == []
+    other = datasets.TrajectoryDataset(bimodal_small.times, bimodal_small.states[:, :2],
+                                       bimodal_small.observations, bimodal_small.offsets,
+                                       ("x", "y"), bimodal_small.observation_names)
+    with pytest.raises(DatasetError, match="differ"), TrajectoryWriter(tmp_path / "w.h5") as w:
+        w.append(bimodal_small)
+        w.append(other)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_trajectory_names_columns_and_default_target(tmp_path, bimodal_small):
     small = bimodal_small.subset([0, 1, 2])
     named = TrajectoryDataset(small.times, small.states, small.observations, small.offsets,
@@ -159,3 +198,75 @@ def test_trajectory_names_columns_and_default_target(tmp_path, bimodal_small):
     with pytest.raises(DatasetError, match="unique across states and observations"):
         TrajectoryDataset(small.times, small.states[:, :2], small.observations, small.offsets,
                           state_names=("x", "y"), observation_names=("x", "obs_y"))
+
+
+def test_writer_files_are_sealed_and_checksummed_like_save(tmp_path, bimodal_small):
+    """The chunked writer stores what ``save`` stores: the attributes with their checksum
+    (trajectory names included), every array's SHA-256 and the seal of the whole file."""
+    from flowbelief.datasets import SEAL, TrajectoryFile, TrajectoryWriter
+
+    small = bimodal_small.subset(range(40))
+    named = TrajectoryDataset(small.times, small.states, small.observations, small.offsets,
+                              small.state_names, small.observation_names, small.metadata,
+                              trajectory_names=[f"t{m}" for m in range(40)])
+    saved = datasets.save(named, tmp_path / "saved.h5")
+    with TrajectoryWriter(tmp_path / "written.h5", named.metadata) as writer:
+        writer.append(named.subset(range(15)))
+        writer.append(named.subset(range(15, 40)))
+    written = tmp_path / "written.h5"
+    with h5py.File(saved) as a, h5py.File(written) as b:
+        assert dict(a.attrs) == dict(b.attrs)  # the same attributes and digests
+    assert written.read_bytes()[:len(SEAL)] == SEAL
+    back = datasets.load(written)
+    _same(back, named)
+    assert back.trajectory_names == named.trajectory_names
+    with TrajectoryFile(written) as f:
+        assert f.read(10, 20).trajectory_names == tuple(f"t{m}" for m in range(10, 20))
+        assert f.template().default_target() == ("x", "y") and len(f.template()) == 0
+    with pytest.raises(DatasetError, match="trajectory names and others not"), \
+            TrajectoryWriter(tmp_path / "mixed.h5") as writer:
+        writer.append(named.subset(range(5)))
+        writer.append(small.subset(range(5, 10)))
+    assert not (tmp_path / "mixed.h5").exists()
+
+
+def test_trajectory_file_verifies_at_open(tmp_path, bimodal_small):
+    """Opening a ``TrajectoryFile`` checks the seal (a flipped bit anywhere is reported) and,
+    for a file without a seal, every array's checksum."""
+    from flowbelief.datasets import TrajectoryFile
+
+    path = datasets.save(bimodal_small, tmp_path / "d.h5")
+    raw = bytearray(path.read_bytes())
+    raw[len(raw) // 2] ^= 4
+    (tmp_path / "flipped.h5").write_bytes(bytes(raw))
+    with pytest.raises(DatasetError, match="flipped.h5: corrupted or truncated"):
+        TrajectoryFile(tmp_path / "flipped.h5")
+    (tmp_path / "cut.h5").write_bytes(path.read_bytes()[:-100])
+    with pytest.raises(DatasetError, match="cut.h5: corrupted or truncated"):
+        TrajectoryFile(tmp_path / "cut.h5")
+    unsealed = tmp_path / "unsealed.h5"
+    unsealed.write_bytes(path.read_bytes())
+    with h5py.File(unsealed, "r+") as f:  # another program changes a value (no seal now)
+        f["times"][3] = f["times"][3] + 1e-3
+    with open(unsealed, "r+b") as handle:
+        handle.write(bytes(80))
+    with pytest.raises(DatasetError, match="dataset 'times' is corrupted"):
+        TrajectoryFile(unsealed)
+    with pytest.raises(DatasetError, match="dataset 'times' is corrupted"):
+        datasets.load(unsealed)
+
+
+def test_writer_takes_data_without_states(tmp_path, bimodal_small):
+    from flowbelief.datasets import TrajectoryFile, TrajectoryWriter
+
+    small = bimodal_small.subset(range(30))
+    recorded = TrajectoryDataset(small.times, np.zeros((small.num_points, 0)),
+                                 small.observations, small.offsets, (), ("px", "py"),
+                                 {"layout": "imported"})
+    with TrajectoryWriter(tmp_path / "r.h5", recorded.metadata) as writer:
+        writer.append(recorded.subset(range(10)))
+        writer.append(recorded.subset(range(10, 30)))
+    _same(datasets.load(tmp_path / "r.h5"), recorded)
+    with TrajectoryFile(tmp_path / "r.h5") as f:
+        _same(f.read(5, 12), recorded.subset(range(5, 12)))
+        assert f.template().default_target() == ("px", "py")

@@ -14,9 +14,16 @@ The HDF5 layout written by ``save`` (format ``flowbelief-trajectories``, version
            trajectory_names (JSON: the source's id of each trajectory, may be empty),
            sha256 of every array and of the other attributes (detects corrupted files)
 
-Both writers seal the file: its 512-byte HDF5 user block holds the SHA-256 of the rest,
-checked before the HDF5 library touches the file (libhdf5 can hang or crash on corrupted
-metadata), so a truncated or bit-flipped file is reported, never read.
+Every writer (``save``, ``save_published``, ``TrajectoryWriter``) seals the file: its
+512-byte HDF5 user block holds the SHA-256 of the rest, checked before the HDF5 library
+touches the file (libhdf5 can hang or crash on corrupted metadata), so a truncated or
+bit-flipped file is reported, never read.
+
+``TrajectoryWriter`` writes the same layout block by block (memory bounded by one block) and
+``TrajectoryFile`` reads any range of trajectories without loading the rest: together they
+handle files larger than memory. Both keep the checksums: the writer hashes the arrays as
+they are appended and seals the finished file (one more read of it), and opening a
+``TrajectoryFile`` verifies the seal (one read of the whole file, at disk speed).
 
 The published layout (``position`` (2, N), ``time`` (N,); a trajectory starts wherever
 time does not increase) is read by ``load_published`` and written by ``save_published``.
@@ -39,7 +46,10 @@ __all__ = [
     "DatasetError",
     "Trajectory",
     "TrajectoryDataset",
+    "TrajectoryFile",
+    "TrajectoryWriter",
     "atomic_path",
+    "concatenate",
     "load",
     "load_published",
     "save",
@@ -289,6 +299,43 @@ def _numeric(value: object, name: str, integer: bool = False) -> np.ndarray:
     return array.astype(np.float64)
 
 
+def concatenate(parts: Sequence[TrajectoryDataset], metadata: dict | None = None
+                ) -> TrajectoryDataset:
+    """The trajectories of ``parts`` one after the other (same columns in every part).
+
+    Trajectory names are kept when every part has them (none when no part has any).
+
+    Args:
+        metadata: the result's metadata (default: the first part's).
+
+    Raises:
+        DatasetError: no parts, parts with different columns, or some parts with
+            trajectory names and others without.
+    """
+    if not parts:
+        raise DatasetError("nothing to concatenate")
+    first = parts[0]
+    for part in parts[1:]:
+        if (part.state_names, part.observation_names) != (first.state_names,
+                                                          first.observation_names):
+            raise DatasetError("datasets with different columns cannot be concatenated")
+    named = [bool(p.trajectory_names) for p in parts if len(p)]
+    if any(named) and not all(named):
+        raise DatasetError("some datasets have trajectory names and others not; they cannot "
+                           "be concatenated")
+    shifts = np.cumsum([0] + [p.num_points for p in parts[:-1]])
+    offsets = np.concatenate([[0]] + [p.offsets[1:] + s for p, s in zip(parts, shifts,
+                                                                       strict=True)])
+    return TrajectoryDataset(
+        times=np.concatenate([p.times for p in parts]),
+        states=np.concatenate([p.states for p in parts]),
+        observations=np.concatenate([p.observations for p in parts]),
+        offsets=offsets.astype(np.int64), state_names=first.state_names,
+        observation_names=first.observation_names,
+        metadata=dict(first.metadata if metadata is None else metadata),
+        trajectory_names=[n for p in parts for n in p.trajectory_names])
+
+
 # --- files ----------------------------------------------------------------------------------
 class atomic_path:  # noqa: N801 - used like a function: ``with atomic_path(p) as tmp``
     """Context manager giving a temporary path beside ``path``; renamed onto it on success.
@@ -329,14 +376,22 @@ def _attrs_digest(attrs: dict) -> str:
     return hashlib.sha256(json.dumps([str(attrs[k]) for k in ATTRS]).encode()).hexdigest()
 
 
+def _own_attrs(state_names: Sequence[str], observation_names: Sequence[str], metadata: dict,
+               trajectory_names: Sequence[str]) -> dict:
+    """The attributes ``ATTRS`` of a flowbelief trajectory file (``save``,
+    ``TrajectoryWriter``)."""
+    return {"format": FORMAT, "format_version": FORMAT_VERSION,
+            "state_names": json.dumps(list(state_names)),
+            "observation_names": json.dumps(list(observation_names)),
+            "metadata": json.dumps(metadata),
+            "trajectory_names": json.dumps(list(trajectory_names))}
+
+
 def save(dataset: TrajectoryDataset, path: str | os.PathLike) -> Path:
     """Write ``dataset`` to an HDF5 file atomically (chunked, gzip-compressed, checksummed)."""
     path = Path(path)
-    attrs = {"format": FORMAT, "format_version": FORMAT_VERSION,
-             "state_names": json.dumps(list(dataset.state_names)),
-             "observation_names": json.dumps(list(dataset.observation_names)),
-             "metadata": json.dumps(dataset.metadata),
-             "trajectory_names": json.dumps(list(dataset.trajectory_names))}
+    attrs = _own_attrs(dataset.state_names, dataset.observation_names, dataset.metadata,
+                       dataset.trajectory_names)
     with atomic_path(path) as tmp:
         with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
             f.attrs.update(attrs)
@@ -379,6 +434,271 @@ def _check_seal(path: Path) -> None:
         if _file_digest(handle) != head[len(SEAL):].decode("ascii", "replace"):
             raise DatasetError(f"{path}: corrupted or truncated (the file's SHA-256 differs "
                                "from the one it was written with)")
+
+
+CHUNK_ROWS = 16_384  # HDF5 chunk length (rows) of the appendable arrays
+VERIFY_ROWS = 1 << 20  # rows per read when TrajectoryFile checks an unsealed file's arrays
+
+
+class TrajectoryWriter:
+    """Write a dataset block by block into one HDF5 file, atomically.
+
+    The arrays are resizable, chunked and compressed; each ``append`` adds trajectories at
+    the end (offsets are shifted), the arrays' SHA-256 checksums are updated incrementally
+    (the same digests ``save`` stores), and ``close`` writes the attributes with their
+    checksum, seals the file (the SHA-256 of the whole file in its user block, as ``save``
+    does: this reads the finished file once) and only then moves it onto ``path``. The
+    result reads back with ``load`` exactly as if the concatenated dataset had been written
+    by ``save``.
+
+    Trajectory names (``TrajectoryDataset.trajectory_names``) are kept when every block has
+    them; they are held in memory until ``close`` (one string per trajectory).
+
+    Example::
+
+        with TrajectoryWriter("big.h5", metadata={...}) as writer:
+            for block in blocks:
+                writer.append(block)
+    """
+
+    def __init__(self, path: str | os.PathLike, metadata: dict | None = None) -> None:
+        self.path = Path(path)
+        self.metadata = dict(metadata or {})
+        self._atomic = atomic_path(self.path)
+        self._tmp = self._atomic.__enter__()
+        try:
+            self._file = h5py.File(self._tmp, "w", userblock_size=USERBLOCK)
+        except BaseException:
+            self._atomic.__exit__(DatasetError, None, None)
+            raise
+        self._hashes = {name: hashlib.sha256() for name in ARRAYS}
+        self._names: tuple[tuple[str, ...], tuple[str, ...]] | None = None
+        self._trajectory_names: list[str] = []
+        self._named: bool | None = None  # whether the blocks carry trajectory names
+        self.trajectories = 0
+        self.points = 0
+        self._open = True
+
+    def append(self, dataset: TrajectoryDataset) -> None:
+        """Add the trajectories of ``dataset`` (same columns as the previous blocks)."""
+        if not self._open:
+            raise DatasetError(f"{self.path}: the writer is closed")
+        names = (tuple(dataset.state_names), tuple(dataset.observation_names))
+        if self._names is None:
+            self._names = names
+            widths = {"times": (), "states": (dataset.states.shape[1],),
+                      "observations": (dataset.observations.shape[1],), "offsets": ()}
+            for name in ARRAYS:
+                dtype = np.int64 if name == "offsets" else np.float64
+                if widths[name] == (0,):  # no states (recorded data): chunks need a width
+                    self._file.create_dataset(name, shape=(0, 0), maxshape=(None, None),
+                                              dtype=dtype, chunks=(CHUNK_ROWS, 1))
+                    continue
+                self._file.create_dataset(
+                    name, shape=(0, *widths[name]), maxshape=(None, *widths[name]),
+                    dtype=dtype, chunks=(CHUNK_ROWS, *widths[name]), compression="gzip",
+                    compression_opts=1, shuffle=True)
+            self._extend("offsets", np.zeros(1, np.int64))
+        elif names != self._names:
+            raise DatasetError(f"{self.path}: block columns {names} differ from the first "
+                               f"block's {self._names}")
+        if len(dataset):
+            named = bool(dataset.trajectory_names)
+            if self._named is None:
+                self._named = named
+            elif named != self._named:
+                raise DatasetError(f"{self.path}: some blocks have trajectory names and "
+                                   "others not")
+            self._trajectory_names.extend(dataset.trajectory_names)
+        self._extend("times", dataset.times)
+        self._extend("states", dataset.states)
+        self._extend("observations", dataset.observations)
+        self._extend("offsets", dataset.offsets[1:] + self.points)
+        self.trajectories += len(dataset)
+        self.points += dataset.num_points
+
+    def _extend(self, name: str, values: np.ndarray) -> None:
+        dtype = np.int64 if name == "offsets" else np.float64
+        values = np.ascontiguousarray(values, dtype=dtype)
+        target = self._file[name]
+        n = target.shape[0]
+        target.resize(n + values.shape[0], axis=0)
+        if values.size:  # nothing to write for an empty block or zero-width states
+            target[n:] = values
+        # row-major blocks one after the other: the digest of the whole array, as ``save``
+        self._hashes[name].update(values.tobytes())
+
+    def close(self) -> Path:
+        """Write the attributes, seal the file and move it onto ``path``."""
+        if not self._open:
+            return self.path
+        if self._names is None:
+            self.abort()
+            raise DatasetError(f"{self.path}: nothing was written (no block appended)")
+        try:
+            f = self._file
+            attrs = _own_attrs(self._names[0], self._names[1], self.metadata,
+                               self._trajectory_names)
+            f.attrs.update(attrs)
+            f.attrs["sha256_attrs"] = _attrs_digest(attrs)
+            for name in ARRAYS:
+                f.attrs[f"sha256_{name}"] = self._hashes[name].hexdigest()
+            f.close()
+            _seal(self._tmp)
+        except BaseException:
+            self.abort()
+            raise
+        self._open = False
+        self._atomic.__exit__(None, None, None)
+        return self.path
+
+    def abort(self) -> None:
+        """Drop the temporary file; ``path`` is left untouched."""
+        if self._open:
+            self._open = False
+            try:
+                self._file.close()
+            finally:
+                self._atomic.__exit__(DatasetError, None, None)
+
+    def __enter__(self) -> TrajectoryWriter:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+
+class TrajectoryFile:
+    """A flowbelief HDF5 file opened for reading ranges of trajectories (not all of it).
+
+    ``read(start, stop)`` returns trajectories ``start..stop-1`` as a ``TrajectoryDataset``
+    reading only their rows.
+
+    Opening verifies the file as ``load`` does, which reads it once: a sealed file (every
+    flowbelief writer seals) by the SHA-256 of the whole file in its user block, checked
+    before the HDF5 library opens it; an unsealed one (written before the seal existed) by
+    the checksum of every array, read ``VERIFY_ROWS`` rows at a time; and the attributes by
+    their checksum. For a file of many gigabytes this costs a full pass over it (reading and
+    SHA-256) every time it is opened; a file changed after it was opened is not checked
+    again.
+
+    Attributes:
+        path, state_names, observation_names, metadata, trajectory_names; ``len(file)``
+        trajectories, ``num_points`` rows.
+
+    Raises:
+        DatasetError: the file is missing, corrupted, truncated, of another layout or
+            version.
+    """
+
+    def __init__(self, path: str | os.PathLike) -> None:
+        self.path = Path(path)
+        sealed = _sealed(self.path) if self.path.is_file() else False
+        self._file = _open(self.path)
+        try:
+            self._check(sealed)
+        except BaseException:
+            self._file.close()
+            raise
+
+    def _check(self, sealed: bool) -> None:
+        f, path = self._file, self.path
+        try:
+            if f.attrs.get("format") != FORMAT or any(name not in f for name in ARRAYS):
+                raise DatasetError(f"{path}: streaming reads flowbelief trajectory files "
+                                   f"only (datasets {list(ARRAYS)}); convert other layouts "
+                                   "with load + save")
+            version = int(f.attrs.get("format_version", -1))
+            if version != FORMAT_VERSION:
+                raise DatasetError(f"{path}: format version {version}, this flowbelief "
+                                   f"reads {FORMAT_VERSION}")
+            attrs = {k: f.attrs.get(k, "") for k in ATTRS}
+            expected = f.attrs.get("sha256_attrs")  # absent in files written before it
+            if expected is not None and _attrs_digest(attrs) != expected:
+                raise DatasetError(f"{path}: attributes are corrupted (checksum mismatch)")
+            for name in ARRAYS:
+                expected = f.attrs.get(f"sha256_{name}")
+                if expected is None:
+                    raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum "
+                                       "missing)")
+                if not sealed and _streamed_digest(f[name]) != expected:
+                    raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum "
+                                       "mismatch)")
+            self.state_names = tuple(json.loads(attrs["state_names"] or "[]"))
+            self.observation_names = tuple(json.loads(attrs["observation_names"] or "[]"))
+            self.metadata = json.loads(attrs["metadata"] or "{}")
+            self.trajectory_names = tuple(str(n) for n in
+                                          json.loads(attrs["trajectory_names"] or "[]"))
+            self._trajectories = int(f["offsets"].shape[0]) - 1
+            self.num_points = int(f["times"].shape[0])
+        except DatasetError:
+            raise
+        except json.JSONDecodeError as error:
+            raise DatasetError(f"{path}: an attribute is not valid JSON ({error})") from None
+        except (OSError, RuntimeError, KeyError, TypeError, ValueError) as error:
+            raise DatasetError(f"{path}: damaged HDF5 file ({type(error).__name__}: "
+                               f"{error})") from None
+        if self.trajectory_names and len(self.trajectory_names) != self._trajectories:
+            raise DatasetError(f"{path}: {len(self.trajectory_names)} trajectory names for "
+                               f"{self._trajectories} trajectories")
+
+    def __len__(self) -> int:
+        return self._trajectories
+
+    def template(self) -> TrajectoryDataset:
+        """A dataset of no trajectory with the file's columns and metadata (what a task's
+        default target is resolved from: ``TaskConfig.resolved(file.template())``)."""
+        f = self._file
+        return TrajectoryDataset(
+            times=np.zeros(0), states=np.zeros((0, f["states"].shape[1])),
+            observations=np.zeros((0, f["observations"].shape[1])),
+            offsets=np.zeros(1, np.int64), state_names=self.state_names,
+            observation_names=self.observation_names, metadata=dict(self.metadata))
+
+    def read(self, start: int, stop: int) -> TrajectoryDataset:
+        """Trajectories ``start <= m < stop`` (clipped to the file)."""
+        start, stop = max(0, int(start)), min(len(self), int(stop))
+        if stop <= start:
+            raise IndexError(f"empty trajectory range [{start}, {stop}) of {len(self)}")
+        f = self._file
+        offsets = f["offsets"][start:stop + 1]
+        a, b = int(offsets[0]), int(offsets[-1])
+        try:
+            return TrajectoryDataset(
+                times=f["times"][a:b], states=f["states"][a:b],
+                observations=f["observations"][a:b], offsets=offsets - a,
+                state_names=self.state_names, observation_names=self.observation_names,
+                metadata=dict(self.metadata),
+                trajectory_names=self.trajectory_names[start:stop])
+        except DatasetError as error:
+            raise DatasetError(f"{self.path}, trajectories [{start}, {stop}): {error}") from None
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> TrajectoryFile:
+        return self
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        self.close()
+
+
+def _streamed_digest(array: h5py.Dataset) -> str:
+    """``_digest`` of an HDF5 array, read ``VERIFY_ROWS`` rows at a time."""
+    digest = hashlib.sha256()
+    for start in range(0, array.shape[0], VERIFY_ROWS):
+        digest.update(np.ascontiguousarray(array[start:start + VERIFY_ROWS]).tobytes())
+    return digest.hexdigest()
+
+
+def _sealed(path: Path) -> bool:
+    """Whether the file carries flowbelief's seal (``_check_seal`` then verifies it)."""
+    with open(path, "rb") as handle:
+        return handle.read(len(SEAL)) == SEAL
+
 
 
 def _open(path: Path) -> h5py.File:

@@ -26,19 +26,26 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
-from flowbelief.datasets import TrajectoryDataset
+from flowbelief.datasets import TrajectoryDataset, TrajectoryFile, TrajectoryWriter, concatenate
 from flowbelief.schema import from_dict
 
 __all__ = [
     "STATE_NAMES",
     "VehicleConfig",
+    "block_size",
+    "merge_parts",
     "nominal_trajectory",
+    "num_blocks",
+    "part_blocks",
     "simulate",
+    "simulate_blocks",
+    "simulate_file",
     "simulate_states",
 ]
 
@@ -49,6 +56,7 @@ CHUNK = 10_000  # trajectories per independent random stream (results do not dep
 BLOCK_STATES = 2_000_000  # at most this many states per block (long trajectories: fewer per block)
 MAX_STEPS = 100_000  # per trajectory
 MAX_POINTS = 1_000_000_000  # expected kept points of one simulation (about 70 GB of arrays)
+MAX_FILE_POINTS = 100_000_000_000  # ... of one simulation written block by block to a file
 
 
 @dataclass(frozen=True)
@@ -187,43 +195,80 @@ def simulate_states(
     return times, states
 
 
-def simulate(
-    config: VehicleConfig,
-    n: int,
-    seed: int = 0,
-    progress: Callable[[int], None] | None = None,
-) -> TrajectoryDataset:
-    """Simulate ``n`` trajectories with random keeping and noisy observations.
-
-    Trajectories are generated in blocks of 10,000 (fewer for trajectories of more than 199
-    steps), each from its own child of ``np.random.SeedSequence(seed)``, so the result
-    depends only on ``(config, n, seed)``.
-
-    Args:
-        config: the vehicle and observation parameters.
-        n: number of trajectories (>= 1).
-        seed: the random seed.
-        progress: called with the number of trajectories finished after each block.
-
-    Returns:
-        A ``TrajectoryDataset`` with states ``(N, 6)`` and observations ``(N, 2)`` at the
-        ``N`` kept points.
-    """
+def _check_counts(n: object, seed: object) -> None:
     if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 1:
         raise ValueError(f"the number of trajectories must be a positive integer, got {n!r}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+
+
+def _check_points(config: VehicleConfig, n: int, limit: float, what: str) -> None:
     expected = n * (config.steps + 1) * config.keep_prob
-    if expected > MAX_POINTS:
+    if expected > limit:
         raise ValueError(f"{n:,} trajectories would keep about {expected:.3g} points; at most "
-                         f"{MAX_POINTS:.0e} in one simulation")
-    chunk = max(1, min(CHUNK, BLOCK_STATES // (config.steps + 1)))
-    blocks = -(-n // chunk)
-    children = np.random.SeedSequence(int(seed)).spawn(blocks)
-    all_times, all_states, all_obs, lengths = [], [], [], []
-    for b in range(blocks):
+                         f"{limit:.0e} {what}")
+
+
+def block_size(config: VehicleConfig | None = None) -> int:
+    """Trajectories per independent block: ``CHUNK`` (10,000), fewer for trajectories of
+    more than 199 steps (at most ``BLOCK_STATES`` states per block)."""
+    if config is None:
+        return CHUNK
+    return max(1, min(CHUNK, BLOCK_STATES // (config.steps + 1)))
+
+
+def num_blocks(n: int, config: VehicleConfig | None = None) -> int:
+    """How many independent blocks of ``block_size(config)`` trajectories ``n`` make."""
+    return -(-int(n) // block_size(config))
+
+
+def part_blocks(n: int, part: int, parts: int, config: VehicleConfig | None = None) -> range:
+    """The blocks of part ``part`` (0-based) of ``parts``: contiguous, as even as can be."""
+    if not (isinstance(parts, int) and parts >= 1 and isinstance(part, int)
+            and 0 <= part < parts):
+        raise ValueError(f"part must satisfy 0 <= part < parts, got part {part} of {parts}")
+    blocks = num_blocks(n, config)
+    return range(part * blocks // parts, (part + 1) * blocks // parts)
+
+
+def simulation_metadata(config: VehicleConfig, n: int, seed: int) -> dict:
+    """The metadata a simulated dataset carries (the whole dataset, not one block)."""
+    return {"generator": "flowbelief.dynamics.simulate", "seed": int(seed), "n": int(n),
+            "vehicle": config.to_dict()}
+
+
+def simulate_blocks(
+    config: VehicleConfig, n: int, seed: int = 0, blocks: range | None = None
+) -> Iterator[TrajectoryDataset]:
+    """Simulate ``n`` trajectories block by block (``block_size(config)`` each, the last one
+    shorter).
+
+    Block ``b`` comes from child ``b`` of ``np.random.SeedSequence(seed)``, so any block
+    can be made alone, in any process, with the same bits: concatenating all blocks gives
+    ``simulate(config, n, seed)``.
+
+    Args:
+        blocks: which blocks to make (default all ``num_blocks(n, config)``), e.g.
+            ``part_blocks``.
+
+    Yields:
+        One ``TrajectoryDataset`` per block, in block order.
+
+    Raises:
+        ValueError: bad counts, or states that overflow (too extreme vehicle parameters).
+    """
+    _check_counts(n, seed)
+    chunk = block_size(config)
+    total = num_blocks(n, config)
+    blocks = range(total) if blocks is None else blocks
+    if len(blocks) and (blocks[0] < 0 or blocks[-1] >= total):
+        raise ValueError(f"blocks {blocks} out of range for {total} blocks")
+    metadata = simulation_metadata(config, n, seed)
+    for b in blocks:
         count = min(chunk, n - b * chunk)
-        rng = np.random.Generator(np.random.PCG64(children[b]))
+        # child b of SeedSequence(seed), made alone (what ``spawn`` gives as its b-th child)
+        child = np.random.SeedSequence(int(seed), spawn_key=(b,))
+        rng = np.random.Generator(np.random.PCG64(child))
         with np.errstate(over="ignore", invalid="ignore"):
             times, states = simulate_states(config, count, rng)
         if not np.isfinite(states).all():
@@ -235,24 +280,153 @@ def simulate(
         obs = kept_states[:, :2] + (
             rng.normal(0.0, config.obs_sigma, (len(rows), 2)) if config.obs_sigma else 0.0
         )
-        all_times.append(times[cols])
-        all_states.append(kept_states)
-        all_obs.append(obs)
-        lengths.append(kept.sum(axis=1))
+        offsets = np.concatenate([[0], np.cumsum(kept.sum(axis=1))]).astype(np.int64)
+        yield TrajectoryDataset(times=times[cols], states=kept_states, observations=obs,
+                                offsets=offsets, state_names=STATE_NAMES,
+                                observation_names=("obs_x", "obs_y"), metadata=metadata)
+
+
+def simulate(
+    config: VehicleConfig,
+    n: int,
+    seed: int = 0,
+    progress: Callable[[int], None] | None = None,
+) -> TrajectoryDataset:
+    """Simulate ``n`` trajectories with random keeping and noisy observations.
+
+    Trajectories are generated in blocks of 10,000 (fewer for trajectories of more than 199
+    steps), each from its own child of ``np.random.SeedSequence(seed)``, so the result
+    depends only on ``(config, n, seed)`` (see ``simulate_blocks``; ``simulate_file``
+    writes large datasets block by block). In memory at most ``MAX_POINTS`` kept points.
+
+    Args:
+        config: the vehicle and observation parameters.
+        n: number of trajectories (>= 1).
+        seed: the random seed.
+        progress: called with the number of trajectories finished after each block.
+
+    Returns:
+        A ``TrajectoryDataset`` with states ``(N, 6)`` and observations ``(N, 2)`` at the
+        ``N`` kept points.
+    """
+    _check_counts(n, seed)
+    _check_points(config, n, MAX_POINTS, "in one simulation in memory")
+    parts = []
+    for block in simulate_blocks(config, n, seed):
+        parts.append(block)
         if progress is not None:
-            progress(count)
-    lengths_all = np.concatenate(lengths)
-    offsets = np.concatenate([[0], np.cumsum(lengths_all)]).astype(np.int64)
-    return TrajectoryDataset(
-        times=np.concatenate(all_times),
-        states=np.concatenate(all_states),
-        observations=np.concatenate(all_obs),
-        offsets=offsets,
-        state_names=STATE_NAMES,
-        observation_names=("obs_x", "obs_y"),
-        metadata={"generator": "flowbelief.dynamics.simulate", "seed": int(seed), "n": int(n),
-                  "vehicle": config.to_dict()},
-    )
+            progress(len(block))
+    return concatenate(parts, metadata=simulation_metadata(config, n, seed))
+
+
+def simulate_file(
+    config: VehicleConfig,
+    n: int,
+    path: str | Path,
+    seed: int = 0,
+    part: tuple[int, int] = (0, 1),
+    progress: Callable[[int], None] | None = None,
+    workers: int = 1,
+) -> Path:
+    """Simulate straight into an HDF5 file, a few blocks in memory at a time (atomic write,
+    sealed and checksummed like ``datasets.save``).
+
+    With ``part = (i, k)`` only the ``i``-th of ``k`` contiguous groups of blocks is made
+    (``part_blocks``), so ``k`` processes or machines can share the work;
+    ``merge_parts`` joins their files into the file one process writes. At most
+    ``MAX_FILE_POINTS`` kept points in the whole simulation.
+
+    Args:
+        workers: simulate blocks in this many processes (the file is the same bits); at
+            most ``2 * workers`` blocks are in memory.
+
+    Returns:
+        ``path``.
+    """
+    _check_counts(n, seed)
+    _check_points(config, n, MAX_FILE_POINTS, "in one simulation written to a file")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be a positive integer, got {workers!r}")
+    index, parts = part
+    blocks = part_blocks(n, index, parts, config)
+    metadata = simulation_metadata(config, n, seed)
+    if parts > 1:
+        metadata["part"] = [index, parts]
+        metadata["blocks"] = [blocks.start, blocks.stop]
+    if not len(blocks):
+        raise ValueError(f"part {index} of {parts} has no block: {n} trajectories make only "
+                         f"{num_blocks(n, config)} blocks of {block_size(config)}; use fewer "
+                         "parts")
+    if workers == 1:
+        made = simulate_blocks(config, n, seed, blocks)
+    else:
+        made = _in_processes(config, n, seed, blocks, workers)
+    with TrajectoryWriter(path, metadata) as writer:
+        for block in made:
+            writer.append(block)
+            if progress is not None:
+                progress(len(block))
+    return Path(path)
+
+
+def _one_block(config: VehicleConfig, n: int, seed: int, block: int) -> TrajectoryDataset:
+    return next(simulate_blocks(config, n, seed, range(block, block + 1)))
+
+
+def _in_processes(config: VehicleConfig, n: int, seed: int, blocks: range,
+                  workers: int) -> Iterator[TrajectoryDataset]:
+    """``simulate_blocks`` on a process pool, in block order, ``2 * workers`` in flight."""
+    from collections import deque
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        pending: deque = deque()
+        for b in blocks:
+            pending.append(pool.submit(_one_block, config, n, seed, b))
+            if len(pending) >= 2 * workers:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()
+
+
+def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
+    """Join the part files of ``simulate_file`` (any order) into the one-process file.
+
+    Every part is verified when it is opened (``TrajectoryFile``), and the output is sealed
+    and checksummed like any flowbelief file.
+
+    Raises:
+        ValueError: parts of different simulations, missing or duplicate parts.
+    """
+    infos = []
+    for path in paths:
+        with TrajectoryFile(path) as f:
+            meta = f.metadata
+        if "part" not in meta or "blocks" not in meta:
+            raise ValueError(f"{path}: not a part file of flowbelief simulate --part")
+        infos.append((meta["part"], meta, Path(path)))
+    infos.sort(key=lambda item: item[0][0])
+    first = {k: v for k, v in infos[0][1].items() if k not in ("part", "blocks")}
+    parts = infos[0][0][1]
+    for (_, count), meta, path in infos:
+        if count != parts or {k: v for k, v in meta.items()
+                              if k not in ("part", "blocks")} != first:
+            raise ValueError(f"{path}: a part of another simulation than {infos[0][2]}")
+    found = [index for (index, _), _, _ in infos]
+    if found != list(range(parts)):
+        missing = sorted(set(range(parts)) - set(found))
+        raise ValueError(f"need parts 0..{parts - 1} exactly once; got {found}"
+                         + (f" (missing {missing})" if missing else ""))
+    try:  # read as many trajectories at a time as the simulation made per block
+        step = block_size(VehicleConfig.from_dict(first["vehicle"]))
+    except (KeyError, TypeError, ValueError):
+        step = CHUNK
+    with TrajectoryWriter(out, first) as writer:
+        for _, _, path in infos:
+            with TrajectoryFile(path) as f:
+                for start in range(0, len(f), step):
+                    writer.append(f.read(start, start + step))
+    return Path(out)
 
 
 def _extremes(config: VehicleConfig) -> str:

@@ -1,6 +1,7 @@
 """One configurable pipeline: data -> task -> model -> training -> run directory -> scores.
 
 The CLI's ``train`` and ``evaluate`` and the ``reproduce`` experiments all go through here.
+Under ``torchrun`` every rank runs ``train_run``; rank 0 alone writes the run directory.
 """
 
 from __future__ import annotations
@@ -12,25 +13,41 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowbelief import datasets
+from flowbelief import datasets, distributed
 from flowbelief.config import ConfigError, RunConfig, load_config, save_config
 from flowbelief.datasets import TrajectoryDataset
 from flowbelief.estimators import Estimator, RunError, build_model, load
 from flowbelief.evaluation import KL_TIME, score
-from flowbelief.tasks import build_task
+from flowbelief.streaming import StreamingTaskData, part_sizes, read_part
+from flowbelief.tasks import NoPairsError, build_task
 from flowbelief.training import fit, read_json, write_json
 
-__all__ = ["evaluate_run", "prepare_data", "resolve", "train_run"]
+__all__ = ["data_part", "evaluate_run", "prepare_data", "resolve", "train_run"]
 
 SPLITS = ("train", "val", "test", "all")
 
 
 def prepare_data(config: RunConfig) -> tuple[TrajectoryDataset, ...]:
-    """Load ``config.data.path`` and split it by trajectory: ``(train, val, test)``."""
+    """Load ``config.data.path`` and split it by trajectory: ``(train, val, test)``.
+
+    With ``data.streaming`` the parts follow the streamed (per-block) split.
+    """
     if not config.data.path:
         raise ConfigError("data.path is not set: give --data FILE.h5")
+    if config.data.streaming:
+        return tuple(data_part(config, part) for part in ("train", "val", "test"))
     dataset = datasets.load(config.data.path)
     return dataset.split(config.data.split, seed=config.data.split_seed)
+
+
+def data_part(config: RunConfig, part: str) -> TrajectoryDataset:
+    """One part (``train``, ``val``, ``test``) of the run's split, in memory."""
+    if not config.data.path:
+        raise ConfigError("data.path is not set: give --data FILE.h5")
+    if config.data.streaming:
+        return read_part(config.data.path, config.data.split, config.data.split_seed, part,
+                         block_trajectories=config.data.block_trajectories)
+    return dict(zip(("train", "val", "test"), prepare_data(config), strict=True))[part]
 
 
 def resolve(config: RunConfig, dataset: TrajectoryDataset) -> RunConfig:
@@ -39,14 +56,19 @@ def resolve(config: RunConfig, dataset: TrajectoryDataset) -> RunConfig:
 
 
 def data_description(config: RunConfig, parts: tuple[TrajectoryDataset, ...],
-                     skipped: dict[str, int]) -> dict:
-    """What a run was trained on (``RUN_DIR/data.json``): column names and sizes."""
+                     skipped: dict[str, int], sizes: tuple[int, ...] | None = None) -> dict:
+    """What a run was trained on (``RUN_DIR/data.json``): column names and sizes.
+
+    Args:
+        parts: the split's parts, or (streamed runs) any dataset with the file's columns
+            and metadata, with ``sizes`` the parts' numbers of trajectories.
+    """
     train = parts[0]
+    sizes = tuple(len(p) for p in parts) if sizes is None else sizes
     return {"path": config.data.path, "observation_names": list(train.observation_names),
             "state_names": list(train.state_names), "target": list(config.task.target),
             "time_name": train.metadata.get("time_name", "time"),
-            "trajectories": dict(zip(("train", "val", "test"), (len(p) for p in parts),
-                                     strict=True)),
+            "trajectories": dict(zip(("train", "val", "test"), sizes, strict=True)),
             "short_trajectories": skipped, "layout": train.metadata.get("layout")}
 
 
@@ -56,17 +78,23 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
 
     Refuses to overwrite a finished run (``force`` redoes it) and to restart an interrupted
     one silently (``resume`` continues it, with the configuration it was started with).
+    With ``data.streaming`` the training pairs are read from the file as needed and the
+    validation set holds the first ``train.val_size`` or so pairs of the validation part.
 
     Returns:
         The training summary.
     """
     run_dir = Path(run_dir)
+    ctx = distributed.context(config.train.device)
     finished = (run_dir / "metrics.json").exists()
     started = (run_dir / "checkpoint.pt").exists() or (run_dir / "config.toml").exists()
+    distributed.barrier(ctx)  # every rank has looked before rank 0 changes anything
     if force and run_dir.exists():
-        # unmark it first, so that a kill midway leaves an unfinished run, not a finished one
-        (run_dir / "metrics.json").unlink(missing_ok=True)
-        shutil.rmtree(run_dir)
+        if ctx.main:
+            # unmark it first, so that a kill midway leaves an unfinished run, not a
+            # finished one
+            (run_dir / "metrics.json").unlink(missing_ok=True)
+            shutil.rmtree(run_dir)
         finished = started = False
     parts = None
     if resume:
@@ -77,8 +105,11 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
                            "--resume")
         saved = load_config(run_dir / "config.toml")
         if saved != config:  # the saved one names the default target; resolve and compare
-            parts = prepare_data(config)
-            config = resolve(config, parts[0])
+            if config.data.streaming:
+                config = _resolved_streamed(config)
+            else:
+                parts = prepare_data(config)
+                config = resolve(config, parts[0])
         if saved != config:
             raise RunError(f"{run_dir}: the configuration differs from the run's config.toml; "
                            "resume with the same options (or --config "
@@ -88,35 +119,80 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     elif started:
         raise RunError(f"{run_dir}: an interrupted run is there; pass --resume to continue it "
                        "or --force to start anew")
-    parts = parts or prepare_data(config)
-    train, val, _ = parts
-    config = resolve(config, train)
-    train_data = build_task(train, config.task)
-    val_data = build_task(val, config.task) if len(val) else None
-    skipped = {"train": train_data.skipped, "val": val_data.skipped if val_data else 0}
-    standardizer = train_data.fit_standardizer(train)
+    if config.data.streaming:
+        train_data, val_data, template, sizes = _streamed(config)
+        config = dataclasses.replace(config, task=train_data.config)  # resolved for the file
+        standardizer = train_data.fit_standardizer()
+        skipped = {"train": train_data.skipped, "val": val_data.skipped if val_data else 0}
+        description = data_description(config, (template,), skipped, sizes)
+        train = None  # not in memory: models fitted on the trajectories (cv-kalman) refuse
+        vehicle = template.metadata.get("vehicle")
+    else:
+        parts = parts or prepare_data(config)
+        train, val, _ = parts
+        config = resolve(config, train)
+        train_data = build_task(train, config.task)
+        val_data = build_task(val, config.task) if len(val) else None
+        skipped = {"train": train_data.skipped, "val": val_data.skipped if val_data else 0}
+        standardizer = train_data.fit_standardizer(train)
+        description = data_description(config, parts, skipped)
+        vehicle = train.metadata.get("vehicle")
     torch.manual_seed(config.train.seed)
-    model = build_model(config.model, train_data, standardizer, train.metadata.get("vehicle"),
-                        dataset=train)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    # the standardizer first: config.toml marks a started run, which must be complete
-    if not resume or not (run_dir / "standardizer.json").exists():
-        write_json(standardizer.to_dict(), run_dir / "standardizer.json")
-    if not resume:
-        save_config(config, run_dir / "config.toml")
-    write_json(data_description(config, parts, skipped), run_dir / "data.json")
+    model = build_model(config.model, train_data, standardizer, vehicle, dataset=train)
+    distributed.barrier(ctx)  # rank 0's rmtree (--force) is done
+    if ctx.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        # the standardizer first: config.toml marks a started run, which must be complete
+        if not resume or not (run_dir / "standardizer.json").exists():
+            write_json(standardizer.to_dict(), run_dir / "standardizer.json")
+        if not resume:
+            save_config(config, run_dir / "config.toml")
+        write_json(description, run_dir / "data.json")
     if not any(p.requires_grad for p in model.parameters()):
         # classical filters: nothing to train (cv-kalman was fitted when built); the run
         # records the configuration
         from flowbelief.training import save_torch
 
-        save_torch(model.checkpoint(), run_dir / "model.pt")
         summary = {**model.summary(), "short_trajectories": skipped}
-        write_json(summary, run_dir / "metrics.json")
+        if ctx.main:
+            save_torch(model.checkpoint(), run_dir / "model.pt")
+            write_json(summary, run_dir / "metrics.json")
+        distributed.barrier(ctx)
         return summary
+    distributed.barrier(ctx)  # the run directory exists for every rank
     resume = resume and (run_dir / "checkpoint.pt").exists()  # killed before a checkpoint
     return fit(model, train_data, val_data, config.train, run_dir, resume=resume,
                progress=progress, summary_extra={"short_trajectories": skipped})
+
+
+def _resolved_streamed(config: RunConfig) -> RunConfig:
+    """``config`` with its task resolved for the (streamed) data file's columns."""
+    with datasets.TrajectoryFile(config.data.path) as f:
+        return resolve(config, f.template())
+
+
+def _streamed(config: RunConfig) -> tuple[StreamingTaskData, object, TrajectoryDataset,
+                                           tuple[int, ...]]:
+    """Streamed training data (its task resolved for the file), an in-memory validation set
+    of about ``val_size`` pairs, an empty dataset with the file's columns and metadata, and
+    the parts' numbers of trajectories. The file is opened (and verified) once."""
+    data = config.data
+    train = StreamingTaskData(data.path, config.task, data.split, data.split_seed, "train",
+                              cache_blocks=data.cache_blocks,
+                              block_trajectories=data.block_trajectories,
+                              round_iterations=data.round_iterations,
+                              prefetch=data.prefetch)
+    val = None
+    if data.split[1] > 0:
+        try:
+            val_set = read_part(train.file, data.split, data.split_seed, "val",
+                                task=train.config, max_pairs=config.train.val_size,
+                                block_trajectories=data.block_trajectories)
+        except NoPairsError:  # the validation part is empty (a tiny file): no validation
+            val_set = None
+        val = build_task(val_set, train.config) if val_set is not None else None
+    sizes = part_sizes(len(train.file), data.split, data.block_trajectories)
+    return train, val, train.file.template(), sizes
 
 
 def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
@@ -140,11 +216,10 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
     config = estimator.config
     own = data_path is None or Path(data_path).resolve() == Path(config.data.path).resolve()
     if own:
-        parts = dict(zip(("train", "val", "test"), prepare_data(config), strict=True))
         if split == "all":
             dataset = datasets.load(config.data.path)
         else:
-            dataset = parts[split]
+            dataset = data_part(config, split)
         where = f"{config.data.path} [{split} split]"
     else:
         dataset = datasets.load(data_path)

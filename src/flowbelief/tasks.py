@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,9 +41,23 @@ import torch
 from flowbelief.datasets import DatasetError, TrajectoryDataset
 from flowbelief.schema import from_dict
 
-__all__ = ["Batch", "Standardizer", "TaskConfig", "TaskData", "build_task", "slow_pairs"]
+__all__ = [
+    "Batch",
+    "NoPairsError",
+    "Standardizer",
+    "TaskConfig",
+    "TaskData",
+    "build_task",
+    "slow_pairs",
+    "standardizer_from_moments",
+]
 
 KINDS = ("temporal", "history", "filter")
+
+
+class NoPairsError(DatasetError):
+    """The task yields no (context, target) pair on the dataset (its trajectories are too
+    short, or have no point at the horizon)."""
 
 
 @dataclass(frozen=True)
@@ -173,6 +188,14 @@ class Batch:
     def __len__(self) -> int:
         return self.target.shape[0]
 
+    def to(self, device: torch.device | str) -> Batch:
+        """The same batch on ``device`` (itself when already there)."""
+        device = torch.device(device)
+        if self.target.device == device:
+            return self
+        return Batch(*(None if t is None else t.to(device)
+                       for t in (self.context, self.lengths, self.query, self.target)))
+
 
 @dataclass
 class Standardizer:
@@ -290,39 +313,67 @@ class TaskData:
         standardized by the training times' mean and std for imported data
         (``metadata["layout"] == "imported"``), whose clock may read anything.
         """
-        f = self.feature_dim
-        context_loc, context_scale = np.zeros(f), np.ones(f)
-        q = self.query_dim
-        query_loc, query_scale = np.zeros(q), np.ones(q)
-        if self.config.sequence:
-            obs = dataset.observations
-            loc, scale = obs.mean(axis=0), obs.std(axis=0)
-            context_loc[: self.observation_dim] = loc
-            context_scale[: self.observation_dim] = scale
-            if dataset.metadata.get("layout") == "imported":
-                times = dataset.times
-                context_loc[-1], context_scale[-1] = times.mean(), times.std()
-                query_loc[:], query_scale[:] = times.mean(), times.std()
-            names = dataset.observation_names
-            target_loc, target_scale = [], []
-            for i, column in enumerate(self.config.target):
-                # a state column observed directly shares the observation's scaling
-                match = column if column in names else f"obs_{column}"
-                k = names.index(match) if match in names else None
-                values = self.targets[:, i].double().numpy()
-                target_loc.append(loc[k] if k is not None else values.mean())
-                target_scale.append(scale[k] if k is not None else values.std())
-            target_loc, target_scale = np.array(target_loc), np.array(target_scale)
+        targets = self.targets.double().numpy()
+        if self.config.sequence:  # column by column (the summation order of version 0.1)
+            moments = (np.array([c.mean() for c in targets.T]),
+                       np.array([c.std() for c in targets.T]))
         else:
-            values = self.targets.double().numpy()
-            target_loc, target_scale = values.mean(axis=0), values.std(axis=0)
-            # the time context is standardized too, so the network never sees raw t = 15
-            context_loc[0], context_scale[0] = self.target_time.mean(), self.target_time.std()
-        target_scale = np.where(target_scale > 0, target_scale, 1.0)
-        context_scale = np.where(context_scale > 0, context_scale, 1.0)
-        query_scale = np.where(query_scale > 0, query_scale, 1.0)
-        return Standardizer(target_loc, target_scale, context_loc, context_scale,
-                            query_loc, query_scale)
+            moments = (targets.mean(axis=0), targets.std(axis=0))
+        times = None
+        if dataset.metadata.get("layout") == "imported":
+            times = (float(dataset.times.mean()), float(dataset.times.std()))
+        return standardizer_from_moments(
+            self.config, self.feature_dim, self.query_dim, dataset.observation_names,
+            observations=(dataset.observations.mean(axis=0), dataset.observations.std(axis=0)),
+            targets=moments,
+            target_time=(self.target_time.mean(), self.target_time.std()), times=times)
+
+
+def standardizer_from_moments(
+    config: TaskConfig, feature_dim: int, query_dim: int, observation_names: Sequence[str],
+    observations: tuple[np.ndarray, np.ndarray], targets: tuple[np.ndarray, np.ndarray],
+    target_time: tuple[float, float], times: tuple[float, float] | None = None,
+) -> Standardizer:
+    """The published standardization from the training data's means and (population) stds.
+
+    Args:
+        config: the resolved task (its target named).
+        observations: mean and std ``(O,)`` of the observations of every training point.
+        targets: mean and std ``(D,)`` of the task's targets.
+        target_time: mean and std of the targets' times (the temporal task's context).
+        times: mean and std of the times of every training point, to standardize the time
+            feature and the ``known_time`` query of sequence tasks (imported data); None
+            leaves them as they are (simulated data, as published).
+    """
+    f, q = feature_dim, query_dim
+    context_loc, context_scale = np.zeros(f), np.ones(f)
+    query_loc, query_scale = np.zeros(q), np.ones(q)
+    if config.sequence:
+        loc, scale = observations
+        o = len(loc)
+        context_loc[:o], context_scale[:o] = loc, scale
+        if times is not None:
+            context_loc[-1], context_scale[-1] = times
+            query_loc[:], query_scale[:] = times
+        names = list(observation_names)
+        target_loc, target_scale = [], []
+        for i, column in enumerate(config.target):
+            # a target that is an observation column, or a state column observed directly,
+            # shares the observation's scaling
+            match = column if column in names else f"obs_{column}"
+            k = names.index(match) if match in names else None
+            target_loc.append(loc[k] if k is not None else targets[0][i])
+            target_scale.append(scale[k] if k is not None else targets[1][i])
+        target_loc, target_scale = np.array(target_loc), np.array(target_scale)
+    else:
+        target_loc, target_scale = np.asarray(targets[0]), np.asarray(targets[1])
+        # the time context is standardized too, so the network never sees raw t = 15
+        context_loc[0], context_scale[0] = target_time
+    target_scale = np.where(target_scale > 0, target_scale, 1.0)
+    context_scale = np.where(context_scale > 0, context_scale, 1.0)
+    query_scale = np.where(query_scale > 0, query_scale, 1.0)
+    return Standardizer(target_loc, target_scale, context_loc, context_scale,
+                        query_loc, query_scale)
 
 
 def _horizon_pairs(dataset: TrajectoryDataset, config: TaskConfig
@@ -373,7 +424,8 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
     default); ``TaskData.config`` is the resolved task.
 
     Raises:
-        DatasetError: the dataset lacks the target columns or yields no pair.
+        DatasetError: the dataset lacks the target columns or has values beyond float32's
+            range; ``NoPairsError`` (a ``DatasetError``) when it yields no pair.
     """
     config = config.resolved(dataset)
     offsets = dataset.offsets
@@ -393,7 +445,7 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
         features = np.concatenate([dataset.observations, dataset.times[:, None]], axis=1)
         names = tuple(dataset.observation_names) + ("t",)
     if len(target_rows) == 0:
-        raise DatasetError(
+        raise NoPairsError(
             f"the {config.kind} task yields no (context, target) pair on this dataset "
             f"({dataset.summary()}); trajectories need at least {config.min_points} points"
             + (f" and a point {config.horizon_seconds} after a context's last one"
