@@ -19,3 +19,22 @@ def bimodal_small():
 @pytest.fixture(scope="session")
 def unimodal_small():
     return simulate(VehicleConfig(), 300, seed=4)
+
+
+def train_interrupted(config, directory, at: int, monkeypatch) -> None:
+    """Run ``train_run`` and interrupt it (as Ctrl-C would) after iteration ``at``."""
+    import flowbelief.pipeline as pipeline
+
+    original = pipeline.fit
+
+    def interrupted(*args, **kwargs):
+        def stop(iteration, loss):
+            if iteration == at:
+                raise KeyboardInterrupt
+
+        return original(*args, callback=stop, **kwargs)
+
+    monkeypatch.setattr(pipeline, "fit", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        pipeline.train_run(config, directory, progress=False)
+    monkeypatch.setattr(pipeline, "fit", original)

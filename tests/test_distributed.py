@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from conftest import train_interrupted
 
 from flowbelief import datasets, distributed
 from flowbelief.conditioners import ConditionerConfig
@@ -91,24 +92,12 @@ def test_two_processes_train_the_one_process_model(tmp_path, data_file):
 
 @pytest.mark.slow
 def test_a_run_interrupted_on_one_process_resumes_on_two(tmp_path, data_file, monkeypatch):
-    import flowbelief.pipeline as pipeline
 
     # streamed from the file: 4 blocks of 50 trajectories, 2 cached, windows sliding
     config = config_for(data_file, iterations=30, streaming=True, block_trajectories=50,
                         cache_blocks=2, round_iterations=4)
     train_run(config, tmp_path / "straight", progress=False)
-    original = pipeline.fit
-
-    def interrupted(*args, **kwargs):
-        def stop(iteration, loss):
-            if iteration == 17:
-                raise KeyboardInterrupt
-
-        return original(*args, callback=stop, **kwargs)
-
-    monkeypatch.setattr(pipeline, "fit", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        train_run(config, tmp_path / "resumed", progress=False)
+    train_interrupted(config, tmp_path / "resumed", 17, monkeypatch)
     assert read_checkpoint(tmp_path / "resumed" / "checkpoint.pt")["state"]["iteration"] == 10
     torchrun(config, tmp_path / "resumed", "--resume")
     assert_same_model(tmp_path / "straight", tmp_path / "resumed")

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from conftest import train_interrupted
 
 from flowbelief import datasets
 from flowbelief.config import DataConfig, RunConfig, TrainConfig
@@ -132,25 +133,12 @@ def test_streamed_training_run_and_evaluation(tmp_path, data_file):
 
 
 def test_streamed_run_resumes_exactly(tmp_path, data_file, monkeypatch):
-    import flowbelief.pipeline as pipeline
     from flowbelief.pipeline import train_run
     from flowbelief.training import read_checkpoint
 
     config = streamed_config(data_file, iterations=30)
     train_run(config, tmp_path / "straight", progress=False)
-    original = pipeline.fit
-
-    def interrupted(*args, **kwargs):
-        def stop(iteration, loss):
-            if iteration == 13:
-                raise KeyboardInterrupt
-
-        return original(*args, callback=stop, **kwargs)
-
-    monkeypatch.setattr(pipeline, "fit", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        train_run(config, tmp_path / "resumed", progress=False)
-    monkeypatch.setattr(pipeline, "fit", original)
+    train_interrupted(config, tmp_path / "resumed", 13, monkeypatch)
     train_run(config, tmp_path / "resumed", resume=True, progress=False)
     a = read_checkpoint(tmp_path / "straight" / "model.pt")["state_dict"]
     b = read_checkpoint(tmp_path / "resumed" / "model.pt")["state_dict"]

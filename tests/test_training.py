@@ -3,6 +3,7 @@ import json
 import numpy as np
 import pytest
 import torch
+from conftest import train_interrupted
 
 from flowbelief import datasets
 from flowbelief.conditioners import ConditionerConfig
@@ -60,24 +61,11 @@ def test_same_seed_same_model(tmp_path, data_file):
 
 
 def test_interrupted_run_resumes_to_the_same_model(tmp_path, data_file, monkeypatch):
-    import flowbelief.pipeline as pipeline
 
     config = small_config(data_file, iterations=50)
     train_run(config, tmp_path / "straight", progress=False)
 
-    original = pipeline.fit
-
-    def interrupted(*args, **kwargs):
-        def stop(iteration, loss):
-            if iteration == 27:
-                raise KeyboardInterrupt
-
-        return original(*args, callback=stop, **kwargs)
-
-    monkeypatch.setattr(pipeline, "fit", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        train_run(config, tmp_path / "resumed", progress=False)
-    monkeypatch.setattr(pipeline, "fit", original)
+    train_interrupted(config, tmp_path / "resumed", 27, monkeypatch)
     assert not (tmp_path / "resumed" / "metrics.json").exists()
     with pytest.raises(RunError, match="--resume"):
         train_run(config, tmp_path / "resumed", progress=False)
