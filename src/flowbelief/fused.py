@@ -82,7 +82,6 @@ class PackedFlow:
         c_weight, c_bias: ``[K H, E]``, ``[K H]``: every first layer's context part.
         layers: per block, the later layers ``(weight, bias)``; the last maps to
             ``2 D`` outputs ordered (shifts, raw log-scales).
-        stacked: the same later layers stacked over blocks, ``([K, O, I], [K, O])`` each.
         passes: sequential passes of the inverse.
         base: the base distribution's network.
     """
@@ -95,12 +94,12 @@ class PackedFlow:
     c_weight: Tensor
     c_bias: Tensor
     layers: list[list[tuple[Tensor, Tensor]]]
-    stacked: list[tuple[Tensor, Tensor]]
     passes: int
     hidden: int
     base: ConditionalDiagNormal
     _mix_inverse: list[Tensor] | None = None
     _entries: list[tuple[Tensor, Tensor | None]] | None = None
+    _stacked: list[tuple[Tensor, Tensor]] | None = None
 
     @classmethod
     def pack(cls, flow: Flow, loc: Tensor | None = None, scale: Tensor | None = None
@@ -148,13 +147,10 @@ class PackedFlow:
             last_w, last_b = packed[-1]
             packed[-1] = (last_w[order], last_b[order])
             layers.append(packed)
-        stacked = [(torch.stack([block[i][0] for block in layers]),
-                    torch.stack([block[i][1] for block in layers]))
-                   for i in range(len(layers[0]))]
         return cls(mix=mixes, entry_bias=entry_bias, loc=loc, ladj=ladj,
                    x_weight=list(weights[..., :features].unbind(0)),
                    c_weight=weights[..., features:].reshape(-1, weights.shape[-1] - features),
-                   c_bias=torch.cat([f.bias for f in firsts]), layers=layers, stacked=stacked,
+                   c_bias=torch.cat([f.bias for f in firsts]), layers=layers,
                    passes=made[0].passes, hidden=weights.shape[1], base=flow.base)
 
     @property
@@ -172,6 +168,16 @@ class PackedFlow:
                 biases[0] = torch.cat([self.entry_bias, self.x_weight[0] @ self.entry_bias])
             self._entries = list(zip(weights.unbind(0), biases, strict=True))
         return self._entries
+
+    @property
+    def stacked(self) -> list[tuple[Tensor, Tensor]]:
+        """``layers`` stacked over blocks, ``([K, O, I], [K, O])`` each (for sampling only,
+        so built on first use, not in every training step)."""
+        if self._stacked is None:
+            self._stacked = [(torch.stack([block[i][0] for block in self.layers]),
+                              torch.stack([block[i][1] for block in self.layers]))
+                             for i in range(len(self.layers[0]))]
+        return self._stacked
 
     @property
     def mix_inverse(self) -> list[Tensor]:
