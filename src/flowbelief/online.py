@@ -48,9 +48,8 @@ class StreamingFilter:
         self.recurrent = (isinstance(self.model, ConditionalEstimator)
                           and isinstance(self.model.conditioner, RecurrentConditioner)
                           and task.window is None)
-        if max_history is not None and (isinstance(max_history, bool)
-                                        or not isinstance(max_history, int) or max_history < 1):
-            raise InputError(f"max_history must be a positive integer, got {max_history!r}")
+        if max_history is not None:
+            max_history = as_count(max_history, "max_history")
         self.features = len(estimator.standardizer.context_loc)
         if self.recurrent:
             self._distribution = self.model.frozen_distribution()
@@ -66,7 +65,6 @@ class StreamingFilter:
         self.observations: deque[np.ndarray] = deque(maxlen=self.kept)
         self._count = 0
         self._state = None
-        self._embedding: torch.Tensor | None = None
 
     def __len__(self) -> int:
         """The number of observations since the last ``reset``."""
@@ -120,11 +118,10 @@ class StreamingFilter:
         elif at is not None:
             raise InputError("this model was trained without a target time: drop at=")
         scaled = (features - model.context_loc) / model.context_scale
-        self._embedding, self._state = model.conditioner.step(scaled, self._state)
+        embedding, self._state = model.conditioner.step(scaled, self._state)
         self.times.append(t)
         self.observations.append(obs)
         self._count += 1
-        embedding = self._embedding
         if query is not None:
             embedding = torch.cat([embedding, (query - model.query_loc) / model.query_scale], -1)
         return Belief(self._distribution(embedding), single=True, samples=self.samples)
