@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from torch import Tensor
 
 from benchmarks.reference import ReferenceModel, ReferenceWindows
 from flowbelief.conditioners import ConditionerConfig
@@ -130,10 +131,10 @@ def train_iteration(problem: Problem, model: BeliefModel, repeats: int) -> dict:
 
 
 def one_context(problem: Problem, index: int = 0):
+    """Held-out pair ``index``: flowbelief's batch and the reference's window, lengths."""
     batch = problem.test.batch(torch.tensor([index]))
-    context, lengths, _ = problem.test_windows.context[index:index + 1], \
-        problem.test_windows.lengths[index:index + 1], None
-    return batch, context[:, : int(lengths[0])], lengths
+    lengths = problem.test_windows.lengths[index:index + 1]
+    return batch, problem.test_windows.context[index:index + 1, : int(lengths[0])], lengths
 
 
 def grid_and_samples(problem: Problem, model: BeliefModel, repeats: int) -> dict:
@@ -172,6 +173,29 @@ def grid_and_samples(problem: Problem, model: BeliefModel, repeats: int) -> dict
     return out
 
 
+@torch.inference_mode()
+def held_out_log_prob(model: BeliefModel, data: TaskData, n: int, chunk: int) -> Tensor:
+    """``[n]`` flowbelief log-densities (physical units) of the first ``n`` pairs."""
+    out = []
+    for part in torch.arange(n).split(chunk):
+        batch = data.batch(part)
+        out.append(model.predict(batch).log_prob(batch.target))
+    return torch.cat(out)
+
+
+@torch.no_grad()
+def reference_log_prob(model: ReferenceModel, windows: ReferenceWindows, n: int, chunk: int
+                       ) -> Tensor:
+    """``[n]`` reference log-densities (standardized units) of the first ``n`` windows."""
+    out = []
+    for start in range(0, n, chunk):
+        lengths = windows.lengths[start:start + chunk][: n - start]
+        context = windows.context[start:start + len(lengths), : int(lengths.max())]
+        out.append(model.log_prob(windows.targets[start:start + len(lengths)],
+                                  model.embed(context, lengths)))
+    return torch.cat(out)
+
+
 def evaluation(problem: Problem, model: BeliefModel, windows: int, chunk: int = 10_000
                ) -> dict:
     """Held-out log-likelihood of ``windows`` pairs, in chunks."""
@@ -180,24 +204,9 @@ def evaluation(problem: Problem, model: BeliefModel, windows: int, chunk: int = 
     references = {name: ReferenceModel(problem.kind, residual_blocks=b).eval()
                   for name, b in REFERENCES.items()}
 
-    @torch.inference_mode()
-    def ours():
-        for part in torch.arange(n).split(chunk):
-            batch = problem.test.batch(part)
-            model.predict(batch).log_prob(batch.target)
-
-    def ref(model_):
-        with torch.no_grad():
-            w = problem.test_windows
-            for start in range(0, n, chunk):
-                stop = min(start + chunk, n)
-                lengths = w.lengths[start:stop]
-                context = w.context[start:stop, : int(lengths.max())]
-                model_.log_prob(w.targets[start:stop], model_.embed(context, lengths))
-
-    fns = {"flowbelief": ours}
+    fns = {"flowbelief": lambda: held_out_log_prob(model, problem.test, n, chunk)}
     for name, r in references.items():
-        fns[name] = lambda r=r: ref(r)
+        fns[name] = lambda r=r: reference_log_prob(r, problem.test_windows, n, chunk)
     result = interleaved(fns, repeats=3, warmup=1)
     result["windows"] = n
     return result
@@ -282,26 +291,16 @@ def quality(kind: str, trajectories: int, iterations: int, seeds: int) -> dict:
             for _ in range(iterations):
                 ref_step()
             ref.eval()
-            with torch.no_grad():
-                lp = []
-                for start in range(0, len(test), 20_000):
-                    lengths = test.lengths[start:start + 20_000]
-                    context = test.context[start:start + 20_000, : int(lengths.max())]
-                    lp.append(ref.log_prob(test.targets[start:start + 20_000],
-                                           ref.embed(context, lengths)))
-            scores[name].append(float(torch.cat(lp).mean()))
+            scores[name].append(float(reference_log_prob(ref, test, len(test), 20_000).mean()))
     return {name: {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if len(v) > 1
                    else 0.0, "runs": v} for name, v in scores.items()}
 
 
 def _held_out(model: BeliefModel, problem: Problem) -> float:
+    """Mean held-out log-likelihood in standardized units."""
     model.eval()
-    with torch.inference_mode():
-        out = []
-        for part in torch.arange(len(problem.test)).split(20_000):
-            batch = problem.test.batch(part)
-            out.append(model.predict(batch).log_prob(batch.target))
-    return float(torch.cat(out).mean()) + model.standardized_offset()
+    lp = held_out_log_prob(model, problem.test, len(problem.test), 20_000)
+    return float(lp.mean()) + model.standardized_offset()
 
 
 def profile_iteration(problem: Problem, model: BeliefModel, rows: int = 15) -> str:
