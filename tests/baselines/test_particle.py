@@ -17,6 +17,8 @@ from flowbelief.baselines.ukf import Schedule, UKFBaseline, gap_log_probs, gauss
 from flowbelief.dynamics import VehicleConfig, simulate
 from flowbelief.tasks import TaskConfig, build_task
 
+from .conftest import batch_of
+
 # --- a linear-Gaussian model with its exact (Kalman) answer --------------------------------
 STEPS, KEEP = 24, 0.3
 
@@ -56,6 +58,15 @@ def _linear_data(model, n, seed, known):
     return schedule, np.array(truth)
 
 
+def _kalman_filter(model) -> KalmanFilter:
+    """filterpy's Kalman filter of the linear test model, at its (known) initial state."""
+    kf = KalmanFilter(dim_x=4, dim_z=2)
+    kf.x, kf.P = model.initial.copy(), np.zeros((4, 4))
+    kf.F, kf.H = model.transition_matrix, model.obs_matrix
+    kf.Q, kf.R = model.noise_factor @ model.noise_factor.T, model.obs_cov
+    return kf
+
+
 def _kalman(model, schedule):
     """Exact predictive Gaussians ``[B, G, 2]``: at the target or at each gap after the last."""
     last, end = schedule.last, schedule.end
@@ -64,10 +75,7 @@ def _kalman(model, schedule):
     covs = np.tile(np.eye(2), (len(schedule), width, 1, 1))
     obs_at = schedule.obs_at
     for i in range(len(schedule)):
-        kf = KalmanFilter(dim_x=4, dim_z=2)
-        kf.x, kf.P = model.initial.copy(), np.zeros((4, 4))
-        kf.F, kf.H = model.transition_matrix, model.obs_matrix
-        kf.Q, kf.R = model.noise_factor @ model.noise_factor.T, model.obs_cov
+        kf = _kalman_filter(model)
         for k in range(end[i] + 1):
             if obs_at[i, k] >= 0:
                 kf.update(schedule.obs[i, obs_at[i, k]])
@@ -139,10 +147,7 @@ def test_evidence_is_the_kalman_likelihood():
                                  rng=np.random.default_rng(0))
     obs_at = schedule.obs_at
     for i in range(len(schedule)):
-        kf = KalmanFilter(dim_x=4, dim_z=2)
-        kf.x, kf.P = model.initial.copy(), np.zeros((4, 4))
-        kf.F, kf.H = model.transition_matrix, model.obs_matrix
-        kf.Q, kf.R = model.noise_factor @ model.noise_factor.T, model.obs_cov
+        kf = _kalman_filter(model)
         total = 0.0
         for k in range(schedule.last[i] + 1):
             if obs_at[i, k] >= 0:
@@ -153,17 +158,6 @@ def test_evidence_is_the_kalman_likelihood():
 
 
 # --- the vehicle model ------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def bimodal_tiny():
-    return simulate(VehicleConfig.bimodal(), 12, seed=5)
-
-
-def _batch(dataset, task, n=None):
-    data = build_task(dataset, task)
-    index = None if n is None else torch.arange(min(n, len(data)))
-    return data.batch(index)
-
-
 @pytest.mark.parametrize("task,output", [
     (TaskConfig(kind="history"), "moments"),
     (TaskConfig(kind="history"), "particles"),
@@ -173,7 +167,7 @@ def _batch(dataset, task, n=None):
 ])
 def test_contract(bimodal_tiny, task, output):
     vehicle = VehicleConfig.bimodal()
-    batch = _batch(bimodal_tiny, task, n=40 if output == "particles" else None)
+    batch = batch_of(bimodal_tiny, task, n=40 if output == "particles" else None)
     pf = ParticleFilterBaseline(vehicle, task, particles=32, lag=20, output=output)
     belief = pf.predict(batch)
     b = len(batch)
@@ -200,7 +194,7 @@ def test_temporal_task(unimodal_small):
 
 def test_gap_weights_in_the_mixture(bimodal_tiny):
     vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="history")
-    batch = _batch(bimodal_tiny, task, n=10)
+    batch = batch_of(bimodal_tiny, task, n=10)
     pf = ParticleFilterBaseline(vehicle, task, particles=16, lag=150)
     probs = pf.predict(batch).mixture_distribution.probs.numpy()
     gaps = gap_log_probs(Schedule.from_batch(batch, vehicle, task).last, vehicle.steps,
@@ -214,7 +208,7 @@ def test_predict_is_deterministic_and_config_round_trips(bimodal_tiny):
     pf = ParticleFilterBaseline(vehicle, task, particles=24, lag=10, seed=3)
     again = ParticleFilterBaseline.from_config(json.loads(json.dumps(pf.config())))
     assert again.config() == pf.config()
-    batch = _batch(bimodal_tiny, task, n=30)
+    batch = batch_of(bimodal_tiny, task, n=30)
     target = batch.target.double()
     torch.testing.assert_close(pf.predict(batch).log_prob(target),
                                again.predict(batch).log_prob(target))
@@ -222,7 +216,7 @@ def test_predict_is_deterministic_and_config_round_trips(bimodal_tiny):
 
 def test_convergence_report(bimodal_tiny):
     vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="filter")
-    rows = convergence(vehicle, task, _batch(bimodal_tiny, task, n=20), particles=(16, 32),
+    rows = convergence(vehicle, task, batch_of(bimodal_tiny, task, n=20), particles=(16, 32),
                        lag=10)
     assert [r["particles"] for r in rows] == [16, 32]
     assert "change" in rows[1] and math.isfinite(rows[1]["change"])

@@ -14,19 +14,10 @@ from flowbelief.baselines.ukf import (
     model_times,
     vehicle_transition,
 )
-from flowbelief.dynamics import VehicleConfig, nominal_trajectory, simulate, simulate_states
+from flowbelief.dynamics import VehicleConfig, nominal_trajectory, simulate_states
 from flowbelief.tasks import TaskConfig, build_task
 
-
-@pytest.fixture(scope="module")
-def bimodal_tiny():
-    return simulate(VehicleConfig.bimodal(), 12, seed=5)
-
-
-def _batch(dataset, task, n=None):
-    data = build_task(dataset, task)
-    index = None if n is None else torch.arange(min(n, len(data)))
-    return data.batch(index)
+from .conftest import batch_of
 
 
 def test_transition_reproduces_the_simulator():
@@ -73,7 +64,7 @@ def test_batched_ukf_equals_the_kalman_filter_on_a_linear_model():
 def test_numpy_backend_equals_filterpy_ukf(bimodal_tiny, kind, known):
     vehicle = VehicleConfig.bimodal()
     task = TaskConfig(kind=kind, known_time=known)
-    batch = _batch(bimodal_tiny, task, n=3)
+    batch = batch_of(bimodal_tiny, task, n=3)
     schedule = Schedule.from_batch(batch, vehicle, task)
     fast = UKFBaseline(vehicle, task).run(schedule)
     slow = UKFBaseline(vehicle, task, backend="filterpy").run(schedule)
@@ -87,7 +78,7 @@ def test_numpy_backend_equals_filterpy_ukf(bimodal_tiny, kind, known):
                                   TaskConfig(kind="history", window=5)])
 def test_contract(bimodal_tiny, task):
     vehicle = VehicleConfig.bimodal()
-    batch = _batch(bimodal_tiny, task)
+    batch = batch_of(bimodal_tiny, task)
     belief = UKFBaseline(vehicle, task).predict(batch)
     b = len(batch)
     assert belief.batch_shape == (b,) and belief.event_shape == (2,)
@@ -131,7 +122,7 @@ def test_gap_probabilities_truncate_at_the_end():
 
 def test_mixture_weights_are_the_gap_probabilities(bimodal_tiny):
     vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="history")
-    batch = _batch(bimodal_tiny, task)
+    batch = batch_of(bimodal_tiny, task)
     belief = UKFBaseline(vehicle, task).predict(batch)
     probs = belief.mixture_distribution.probs
     torch.testing.assert_close(probs.sum(-1), torch.ones(len(batch), dtype=torch.float64))
@@ -142,7 +133,7 @@ def test_mixture_weights_are_the_gap_probabilities(bimodal_tiny):
 
 def test_moment_matched_gaussian_has_the_mixture_moments(bimodal_tiny):
     vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="history")
-    batch = _batch(bimodal_tiny, task, n=20)
+    batch = batch_of(bimodal_tiny, task, n=20)
     mixture = UKFBaseline(vehicle, task).predict(batch)
     single = UKFBaseline(vehicle, task, moment_matched=True).predict(batch)
     torch.testing.assert_close(single.mean, mixture.mean)
@@ -155,7 +146,7 @@ def test_config_round_trip(bimodal_tiny):
     data = json.loads(json.dumps(ukf.config()))
     again = UKFBaseline.from_config(data)
     assert again.config() == ukf.config()
-    batch = _batch(bimodal_tiny, task, n=10)
+    batch = batch_of(bimodal_tiny, task, n=10)
     target = batch.target.double()
     torch.testing.assert_close(again.predict(batch).log_prob(target),
                                ukf.predict(batch).log_prob(target))
@@ -177,11 +168,11 @@ def test_bad_inputs_raise(bimodal_tiny):
     with pytest.raises(ValueError, match="TaskConfig"):
         UKFBaseline(vehicle, "history")
     task = TaskConfig(kind="filter")
-    batch = _batch(bimodal_tiny, task, n=4)
+    batch = batch_of(bimodal_tiny, task, n=4)
     batch.context[0, 0, 2] += 0.03  # off the time grid
     with pytest.raises(ValueError, match="multiple of dt"):
         UKFBaseline(vehicle, task).predict(batch)
-    batch = _batch(bimodal_tiny, TaskConfig(kind="history", known_time=True), n=4)
+    batch = batch_of(bimodal_tiny, TaskConfig(kind="history", known_time=True), n=4)
     batch.query = None
     with pytest.raises(ValueError, match="query"):
         UKFBaseline(vehicle, TaskConfig(kind="history", known_time=True)).predict(batch)
