@@ -40,6 +40,9 @@ def test_batches_equal_the_in_memory_ones(data_file, task):
     index = torch.randint(len(memory), (300,), generator=torch.Generator().manual_seed(0))
     equal_batches(stream.batch(index), memory.batch(index))
     equal_batches(stream.batch(torch.arange(7)), memory.batch(torch.arange(7)))
+    streamed, held = stream.batch(index).sequence, memory.batch(index).sequence
+    # block-local sequence ids, made unique across blocks: the same nesting as in memory
+    assert torch.equal(streamed[:, None] == streamed[None], held[:, None] == held[None])
     assert len(stream._cache) <= 2  # noqa: SLF001 - the bound itself is the subject
 
 

@@ -176,3 +176,24 @@ def test_short_trajectories_are_counted(bimodal_small):
 def test_bad_horizon_options(bad, message):
     with pytest.raises(ValueError, match=message):
         TaskConfig(**bad)
+
+
+def same_partition(a, b):
+    """Whether two id vectors group the rows alike."""
+    return torch.equal(a[:, None] == a[None], b[:, None] == b[None])
+
+
+@pytest.mark.parametrize("config", [TaskConfig(kind="history"), TaskConfig(kind="filter"),
+                                    TaskConfig(kind="history", window=3)])
+def test_batch_sequence_ids_mark_nested_contexts(bimodal_small, config):
+    data = build_task(bimodal_small, config)
+    batch = data.batch(torch.arange(min(len(data), 200)))
+    ids, ctx, lengths = batch.sequence, batch.context, batch.lengths
+    shared = ids[:, None] == ids[None]
+    for i, j in shared.nonzero().tolist():
+        common = int(min(lengths[i], lengths[j]))
+        assert torch.equal(ctx[i, :common], ctx[j, :common])
+    if config.window is None:  # whole histories nest: one sequence per trajectory
+        assert same_partition(ids, torch.as_tensor(data.trajectory[:len(ids)]))
+    else:  # sliding windows do not nest
+        assert shared.sum() < 1.2 * len(ids)

@@ -103,6 +103,12 @@ class Conditioner(nn.Module):
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:  # pragma: no cover
         raise NotImplementedError
 
+    def forward_prefixes(self, context: Tensor, lengths: Tensor, sequence: Tensor) -> Tensor:
+        """``forward`` for a batch whose rows with equal ``sequence [B]`` ids are prefixes of
+        one sequence (see ``tasks.Batch``). The same result; causal nets use it to run once
+        per sequence. This default ignores it."""
+        return self(context, lengths)
+
 
 def padding_mask(context: Tensor, lengths: Tensor) -> tuple[Tensor, Tensor]:
     """Step indices ``[T]`` and the padding mask ``[B, T]`` (True where ``t >= lengths``)."""
@@ -173,6 +179,23 @@ class RecurrentConditioner(Conditioner):
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
         outputs, _ = self.net(context)  # causal: step L-1 never sees steps >= L
         return self.out(last_step(outputs, lengths))
+
+    def forward_prefixes(self, context: Tensor, lengths: Tensor, sequence: Tensor) -> Tensor:
+        """Run the net once per sequence, over its longest row, and read every row's output
+        at its own last step: by causality the same as ``forward``, with far fewer steps
+        when many rows share a sequence (e.g. every prefix of held-out trajectories)."""
+        ids, inverse = torch.unique(sequence, return_inverse=True)
+        if torch.compiler.is_compiling() or not len(ids) or 2 * len(ids) > len(sequence):
+            return self(context, lengths)  # little sharing (random training batches)
+        longest = torch.zeros(len(ids), dtype=lengths.dtype, device=lengths.device)
+        longest = longest.scatter_reduce(0, inverse, lengths, "amax")
+        rows = torch.arange(len(sequence), device=context.device)
+        # each sequence's representative: one of its longest rows (any one will do)
+        picked = lengths == longest[inverse]
+        representative = torch.empty(len(ids), dtype=torch.long, device=context.device)
+        representative[inverse[picked]] = rows[picked]
+        outputs, _ = self.net(context[representative, : int(longest.max())])
+        return self.out(outputs[inverse, lengths - 1])
 
     def step(
         self, features: Tensor, state: Tensor | tuple[Tensor, Tensor] | None

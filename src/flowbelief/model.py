@@ -152,12 +152,17 @@ class ConditionalEstimator(nn.Module):
                                for k in ("target_loc", "target_scale", "context_loc",
                                          "context_scale", "query_loc", "query_scale")})
 
-    def embed(self, context: Tensor, lengths: Tensor, query: Tensor | None = None) -> Tensor:
-        """``[B, E + Q]``: the flow's context vector for raw (physical) inputs."""
+    def embed(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
+              sequence: Tensor | None = None) -> Tensor:
+        """``[B, E + Q]``: the flow's context vector for raw (physical) inputs (``sequence``:
+        which rows nest as prefixes, see ``tasks.Batch``)."""
         scaled = (context - self.context_loc) / self.context_scale
         steps = torch.arange(context.shape[1], device=context.device)
         scaled = scaled * (steps[None] < lengths[:, None])[..., None]
-        embedding = self.conditioner(scaled, lengths)
+        if sequence is None:
+            embedding = self.conditioner(scaled, lengths)
+        else:
+            embedding = self.conditioner.forward_prefixes(scaled, lengths, sequence)
         if query is not None:
             embedding = torch.cat([embedding, (query - self.query_loc) / self.query_scale], -1)
         return embedding
@@ -178,7 +183,8 @@ class ConditionalEstimator(nn.Module):
 
     def predict(self, batch: Batch) -> Distribution:
         """The estimator contract: a ``Batch`` to its beliefs (batch ``[B]``, physical units)."""
-        return self(batch.context, batch.lengths, batch.query)
+        return self.distribution(self.embed(batch.context, batch.lengths, batch.query,
+                                            batch.sequence))
 
     def log_prob(self, context: Tensor, lengths: Tensor, query: Tensor | None,
                  target: Tensor) -> Tensor:

@@ -330,14 +330,18 @@ class StreamingTaskData:
         lengths = torch.zeros(n, dtype=torch.long)
         target = torch.zeros(n, self.target_dim)
         query = None if self.query_dim == 0 else torch.zeros(n, self.query_dim)
-        for where, piece in pieces:
+        sequence = torch.zeros(n, dtype=torch.long)
+        blocks_total = len(self.block_pairs)
+        for (where, piece), b in zip(pieces, np.unique(blocks), strict=True):
             at = torch.as_tensor(where)
             context[at, : piece.context.shape[1]] = piece.context
             lengths[at] = piece.lengths
             target[at] = piece.target
             if query is not None:
                 query[at] = piece.query
-        return Batch(context, lengths, query, target)
+            # a block's sequence ids are its own start rows: make them unique across blocks
+            sequence[at] = piece.sequence * blocks_total + int(b)
+        return Batch(context, lengths, query, target, sequence)
 
     def iterate(self, batch_size: int) -> list[torch.Tensor]:
         """Consecutive index chunks covering every pair once (block order: cache friendly)."""

@@ -178,12 +178,19 @@ class TaskConfig:
 @dataclass
 class Batch:
     """A padded mini-batch: context ``[B, T, F]``, lengths ``[B]``, query ``[B, Q]`` or None,
-    target ``[B, D]``."""
+    target ``[B, D]``.
+
+    ``sequence`` (``[B]`` or None) says which contexts are prefixes of one sequence: rows
+    with the same id are identical on their common steps (pairs of one trajectory, whose
+    histories nest). A causal conditioner may then run once per sequence instead of once
+    per row (``Conditioner.forward_prefixes``); None promises nothing.
+    """
 
     context: torch.Tensor
     lengths: torch.Tensor
     query: torch.Tensor | None
     target: torch.Tensor
+    sequence: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.target.shape[0]
@@ -194,7 +201,8 @@ class Batch:
         if self.target.device == device:
             return self
         return Batch(*(None if t is None else t.to(device)
-                       for t in (self.context, self.lengths, self.query, self.target)))
+                       for t in (self.context, self.lengths, self.query, self.target,
+                                 self.sequence)))
 
 
 @dataclass
@@ -285,7 +293,8 @@ class TaskData:
         rows = torch.where(mask, rows, torch.zeros_like(rows))
         context = self.features[rows] * mask[..., None]
         query = None if self.query is None else self.query[index]
-        return Batch(context, lengths, query, self.targets[index])
+        # contexts are slices from their start row: equal starts nest as prefixes
+        return Batch(context, lengths, query, self.targets[index], self.starts[index])
 
     def subset(self, index: np.ndarray | torch.Tensor) -> TaskData:
         """The pairs ``index`` only (same features; contexts are shared, not copied)."""

@@ -118,5 +118,5 @@ class ConditionalVAE(ConditionalEstimator):
 
     def training_loss(self, batch: Batch) -> Tensor:
         """The negative ELBO (one encoder sample), averaged over the batch."""
-        embedding = self.embed(batch.context, batch.lengths, batch.query)
+        embedding = self.embed(batch.context, batch.lengths, batch.query, batch.sequence)
         return -self._log_weights(batch.target, embedding, 1).mean()

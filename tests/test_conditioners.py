@@ -1,0 +1,88 @@
+"""Conditioners: the prefix-sharing path gives the plain forward's result, and gradients."""
+
+import pytest
+import torch
+
+from flowbelief.conditioners import ConditionerConfig, build_conditioner
+
+SMALL_TRANSFORMER = dict(d_model=16, heads=2, encoder_layers=1, decoder_layers=1, ff=32,
+                         dropout=0.0, encoding_dropout=0.0)
+CONFIGS = {
+    "rnn": ConditionerConfig(kind="rnn"),
+    "gru-2-layers": ConditionerConfig(kind="gru", layers=2, hidden=5),
+    "lstm": ConditionerConfig(kind="lstm"),
+    "transformer": ConditionerConfig(kind="transformer", **SMALL_TRANSFORMER),
+    "mlp": ConditionerConfig(kind="mlp", hidden=8, mlp_steps=3),
+}
+
+
+def nested_batch(sequences=3, steps=9, per_sequence=6, seed=0):
+    """Rows that are prefixes of a few random sequences, shuffled, with garbage padding."""
+    g = torch.Generator().manual_seed(seed)
+    full = torch.randn(sequences, steps, 3, generator=g, dtype=torch.float64)
+    rows, lengths, ids = [], [], []
+    for s in range(sequences):
+        for length in torch.randint(1, steps + 1, (per_sequence,), generator=g).tolist():
+            row = full[s].clone()
+            row[length:] = 1e3 * torch.randn(steps - length, 3, generator=g,
+                                             dtype=torch.float64)
+            rows.append(row)
+            lengths.append(length)
+            ids.append(10 * s + 7)  # any ids will do
+    order = torch.randperm(len(rows), generator=g)
+    return (torch.stack(rows)[order], torch.tensor(lengths)[order], torch.tensor(ids)[order])
+
+
+@pytest.mark.parametrize("name", CONFIGS)
+def test_prefix_path_equals_forward_with_gradients(name):
+    torch.manual_seed(0)
+    net = build_conditioner(CONFIGS[name], 3).double()
+    context, lengths, sequence = nested_batch()
+    plain = net(context, lengths)
+    plain.square().sum().backward()
+    expected = {n: p.grad.clone() for n, p in net.named_parameters()}
+    net.zero_grad()
+    shared = net.forward_prefixes(context, lengths, sequence)
+    assert torch.allclose(shared, plain, atol=1e-12)
+    shared.square().sum().backward()
+    for n, p in net.named_parameters():
+        assert torch.allclose(p.grad, expected[n], atol=1e-10), n
+
+
+def test_prefix_path_runs_once_per_sequence():
+    net = build_conditioner(CONFIGS["lstm"], 3).double()
+    context, lengths, sequence = nested_batch(sequences=2, per_sequence=8)
+    seen = []
+    net.net.register_forward_hook(lambda module, args, out: seen.append(args[0].shape[0]))
+    net.forward_prefixes(context, lengths, sequence)
+    assert seen == [2]  # one row per sequence, not 16
+
+
+def test_little_sharing_falls_back_to_forward():
+    net = build_conditioner(CONFIGS["gru-2-layers"], 3).double()
+    context, lengths, _ = nested_batch()
+    distinct = torch.arange(len(lengths))
+    seen = []
+    net.net.register_forward_hook(lambda module, args, out: seen.append(args[0].shape[0]))
+    out = net.forward_prefixes(context, lengths, distinct)
+    assert seen == [len(lengths)]
+    assert torch.allclose(out, net(context, lengths), atol=0)
+    empty = net.forward_prefixes(context[:0], lengths[:0], distinct[:0])
+    assert empty.shape == (0, net.embedding_dim)
+
+
+def test_model_predict_uses_the_batch_sequences():
+    from flowbelief.model import BeliefModel, ModelConfig
+    from flowbelief.tasks import Batch
+
+    torch.manual_seed(0)
+    model = BeliefModel(ModelConfig(3, 2, 0, CONFIGS["lstm"])).double().eval()
+    context, lengths, sequence = nested_batch(sequences=2, per_sequence=10)
+    target = torch.randn(len(lengths), 2, dtype=torch.float64)
+    seen = []
+    model.conditioner.net.register_forward_hook(
+        lambda module, args, out: seen.append(args[0].shape[0]))
+    shared = model.predict(Batch(context, lengths, None, target, sequence)).log_prob(target)
+    plain = model.predict(Batch(context, lengths, None, target)).log_prob(target)
+    assert seen == [2, len(lengths)]
+    assert torch.allclose(shared, plain, atol=1e-12)
