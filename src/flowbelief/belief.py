@@ -94,12 +94,14 @@ class Belief:
 
     @torch.no_grad()
     def sample(self, n: int, seed: int | None = None) -> Tensor:
-        """``n`` samples: ``[n, D]`` (single) or ``[n, B, D]``; deterministic given ``seed``."""
+        """``n`` samples: ``[n, D]`` (single) or ``[n, B, D]``; deterministic given ``seed``
+        (and then the global random state is left alone), fresh on every call without."""
         n = as_count(n, "the number of samples")
-        seed = None if seed is None else _seed(seed)
-        with torch.random.fork_rng(devices=[]):
-            if seed is not None:
-                torch.manual_seed(seed)
+        if seed is None:  # fresh draws from torch's global generator
+            return self._squeeze(self.distribution.sample((n,)), 1)
+        seed = _seed(seed)
+        with torch.random.fork_rng(devices=[]):  # leaves the global generator as it was
+            torch.manual_seed(seed)
             return self._squeeze(self.distribution.sample((n,)), 1)
 
     def _mc(self) -> tuple[Tensor, Tensor]:
