@@ -112,9 +112,14 @@ def main() -> None:
             result = suite.train_iteration(problem, model, n)
             results["train_iteration"][kind] = result
             rows.append(_row(f"train iteration, {kind}", result))
-        if "lstm" in problems:
-            problem, model = problems["lstm"]
-            profile = suite.profile_iteration(problem, model)
+        for kind in ("lstm", "transformer-encdec"):
+            if kind in problems:
+                problem, model = problems[kind]
+                profile += (f"One flowbelief training iteration ({kind}, batch 2048), "
+                            f"{5 if kind == 'lstm' else 2} iterations:\n\n"
+                            + suite.profile_iteration(problem, model,
+                                                      iterations=5 if kind == "lstm" else 2)
+                            + "\n\n")
     for kind in ("lstm", "transformer-encdec"):
         if kind not in problems:
             continue
@@ -134,9 +139,13 @@ def main() -> None:
         for kind in ("rnn", "gru", "lstm"):
             if kind in problems:
                 print(f"[{kind}] streaming ...", file=sys.stderr, flush=True)
-                out = suite.streaming(*problems[kind], updates=50 if quick else 300)
+                out = suite.streaming(*problems[kind], updates=50 if quick else 300,
+                                      compiled=not quick)
                 results.setdefault("streaming", {})[kind] = out
                 rows.append(_row(f"streaming update (1 thread), {kind}", out))
+                if "compiled" in out:
+                    rows.append(_row(f"the same, compiled ({out['compile_s']:.0f} s), {kind}",
+                                     {**out, "flowbelief": out["compiled"]}))
     if "data" not in skip:
         print("[data] simulate and build ...", file=sys.stderr, flush=True)
         results["data"] = data_benchmark.run(trajectories)
@@ -173,9 +182,7 @@ def main() -> None:
     (args.out / "benchmarks.json").write_text(json.dumps(results, indent=2) + "\n")
     (args.out / "report.txt").write_text(text + "\n")
     if profile:
-        (args.out / "profile.txt").write_text(
-            "One flowbelief training iteration (LSTM, batch 2048), 5 iterations:\n\n"
-            + profile + "\n")
+        (args.out / "profile.txt").write_text(profile)
     print(f"\nwrote {args.out / 'benchmarks.json'}", file=sys.stderr)
 
 

@@ -212,11 +212,14 @@ def evaluation(problem: Problem, model: BeliefModel, windows: int, chunk: int = 
     return result
 
 
-def streaming(problem: Problem, model: BeliefModel, updates: int) -> dict:
+def streaming(problem: Problem, model: BeliefModel, updates: int, compiled: bool = True
+              ) -> dict:
     """One update + ``log_prob`` at one point + 100 samples, one thread.
 
     flowbelief carries the recurrent state; the reference (as published) re-embeds the
-    whole history at every update.
+    whole history at every update. With ``compiled``, also flowbelief's compiled filter
+    (``StreamingFilter(compile=True)``, ``"compiled"``) and its compile time
+    (``"compile_s"``).
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -230,17 +233,23 @@ def streaming(problem: Problem, model: BeliefModel, updates: int) -> dict:
         raw = problem.test.features[first:first + steps]
         scaled = problem.test_windows.context[longest]
         estimator = _StreamingView(model, problem.test)
-        stream = StreamingFilter(estimator)
+        streams = {"flowbelief": StreamingFilter(estimator)}
+        compile_s = None
+        if compiled:
+            start = time.perf_counter()
+            streams["compiled"] = StreamingFilter(estimator, compile=True)
+            compile_s = time.perf_counter() - start
         point = problem.test.targets[:1]
         references = {name: ReferenceModel(problem.kind, residual_blocks=b).eval()
                       for name, b in REFERENCES.items()}
         counter: dict = {}
 
-        def ours():
-            k = counter.setdefault("ours", 0) % steps
+        def ours(name):
+            stream = streams[name]
+            k = counter.setdefault(name, 0) % steps
             if k == 0:
                 stream.reset()
-            counter["ours"] += 1
+            counter[name] += 1
             belief = stream.update(float(raw[k, -1]), raw[k, :-1].numpy())
             belief.log_prob(point)
             belief.sample(100)
@@ -253,10 +262,13 @@ def streaming(problem: Problem, model: BeliefModel, updates: int) -> dict:
                 r.log_prob(torch.zeros(1, 2), embedding)
                 r.sample(100, embedding)
 
-        fns = {"flowbelief": ours}
+        fns = {name: lambda name=name: ours(name) for name in streams}
         for name, r in references.items():
             fns[name] = lambda r=r: ref(r)
-        return interleaved(fns, repeats=updates, warmup=5)
+        result = interleaved(fns, repeats=updates, warmup=5)
+        if compile_s is not None:
+            result["compile_s"] = compile_s
+        return result
     finally:
         torch.set_num_threads(threads)
 
@@ -303,12 +315,13 @@ def _held_out(model: BeliefModel, problem: Problem) -> float:
     return float(lp.mean()) + model.standardized_offset()
 
 
-def profile_iteration(problem: Problem, model: BeliefModel, rows: int = 15) -> str:
-    """Where one flowbelief training iteration spends its time (torch.profiler table)."""
+def profile_iteration(problem: Problem, model: BeliefModel, rows: int = 15,
+                      iterations: int = 5) -> str:
+    """Where flowbelief training iterations spend their time (torch.profiler table)."""
     step = contender_step(model, problem.train)
     for _ in range(3):
         step()
     with torch.profiler.profile() as prof:
-        for _ in range(5):
+        for _ in range(iterations):
             step()
     return prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=rows)

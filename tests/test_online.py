@@ -138,3 +138,24 @@ def test_predict_command(tmp_path, data):
         result = runner.invoke(main, ["predict", str(estimator.run_dir), "--history", str(bad)])
         assert result.exit_code != 0 and message in result.output, (text, result.output)
         assert "Traceback" not in result.output
+
+
+@pytest.mark.slow
+def test_compiled_stream_gives_the_eager_beliefs(tmp_path, data):
+    estimator = run(tmp_path, data, "lstm", kind="history")
+    compiled = estimator.stream(samples=50, compile=True)  # compiles here, not later
+    eager = estimator.stream(samples=50)
+    traj = datasets.load(data)[2]
+    points = torch.as_tensor(traj.states[:, :2], dtype=torch.float32)
+    for k in range(len(traj.times)):
+        fast = compiled.update(traj.times[k], traj.observations[k])
+        slow = eager.update(traj.times[k], traj.observations[k])
+        assert torch.allclose(fast.log_prob(points), slow.log_prob(points),
+                              rtol=1e-5, atol=1e-4)
+        assert torch.allclose(fast.log_prob(points[:1]), slow.log_prob(points[:1]),
+                              rtol=1e-5, atol=1e-4)
+        assert torch.allclose(fast.sample(20, seed=k), slow.sample(20, seed=k), atol=1e-4)
+    assert torch.allclose(fast.mean, slow.mean, atol=1e-4)  # Monte-Carlo moments too
+    windowed = run(tmp_path, data, "lstm", kind="history", window=4)
+    with pytest.raises(InputError, match="compile=True"):
+        windowed.stream(compile=True)

@@ -257,12 +257,14 @@ class Estimator:
         batch = Batch(context, lengths, query, torch.zeros(len(parts), len(self.task.target)))
         return self._belief(batch, single=False, samples=samples, seed=seed)
 
-    def stream(self, samples: int = 1000, max_history: int | None = None) -> StreamingFilter:
+    def stream(self, samples: int = 1000, max_history: int | None = None,
+               compile: bool = False) -> StreamingFilter:
         """A streaming filter: ``update(t, observation) -> Belief`` one point at a time (see
-        ``flowbelief.online.StreamingFilter`` for ``max_history``)."""
+        ``flowbelief.online.StreamingFilter`` for ``max_history`` and ``compile``)."""
         from flowbelief.online import StreamingFilter
 
-        return StreamingFilter(self, samples=samples, max_history=max_history)
+        return StreamingFilter(self, samples=samples, max_history=max_history,
+                               compile=compile)
 
     def _belief(self, batch: Batch, single: bool, samples: int, seed: int) -> Belief:
         if isinstance(self.model, ConditionalEstimator):

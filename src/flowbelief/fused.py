@@ -39,7 +39,7 @@ from zuko.transforms import MonotonicAffineTransform
 
 from flowbelief.flows import ConditionalDiagNormal, LULinear, RandomPermutation
 
-__all__ = ["FusedAffineTransform", "PackedFlow", "fusable"]
+__all__ = ["CompiledBelief", "CompiledFlow", "FusedAffineTransform", "PackedFlow", "fusable"]
 
 # MonotonicAffineTransform's soft bound on log-scales: a / (1 + |a / log(slope)|), slope 1e-3
 _LOG_SLOPE = -math.log(1e-3)
@@ -281,3 +281,64 @@ class FusedAffineTransform(Transform):
                 x = (z - shift) / log_scale.exp()
             z = F.linear(x, packed.mix_inverse[k], packed.loc if k == 0 else None)
         return z
+
+
+class CompiledFlow:
+    """``torch.compile``'d serving of a packed flow: ``distribution(context)`` gives beliefs
+    whose ``log_prob`` and ``sample`` run as compiled programs (the same numbers as
+    ``PackedFlow.distribution``, to float rounding).
+
+    Compiling takes tens of seconds, once: ``warm_up`` compiles the shapes a streaming
+    filter uses (one context; one point and many points), so later calls are fast. For
+    serving only (no gradients); the packed weights are frozen.
+    """
+
+    def __init__(self, packed: PackedFlow) -> None:
+        self.packed = packed
+
+        def log_prob(context: Tensor, x: Tensor) -> Tensor:
+            return packed.distribution(context).log_prob(x)
+
+        def from_noise(context: Tensor, noise: Tensor) -> Tensor:
+            dist = packed.distribution(context)
+            normal = dist.base.base_dist
+            return dist.transform.inv(normal.loc + normal.scale * noise)
+
+        self.log_prob = torch.compile(log_prob, dynamic=True)
+        self.from_noise = torch.compile(from_noise, dynamic=True)
+
+    def distribution(self, context: Tensor) -> CompiledBelief:
+        """The flow given ``context [B, E]``: batch shape ``[B]``, event shape ``[D]``."""
+        return CompiledBelief(self, context)
+
+    def warm_up(self, context: Tensor, samples: int = 100) -> None:
+        """Compile for contexts like ``context [B, E]``, at one point and at many."""
+        with torch.no_grad():
+            dist = self.distribution(context)
+            for n in (1, samples):
+                dist.log_prob(dist.sample((n,)))
+
+
+class CompiledBelief(torch.distributions.Distribution):
+    """A belief whose ``log_prob`` and ``sample`` are ``CompiledFlow`` programs."""
+
+    arg_constraints: dict = {}
+    support = constraints.real_vector
+    has_rsample = False
+
+    def __init__(self, programs: CompiledFlow, context: Tensor) -> None:
+        self.programs = programs
+        self.context = context
+        super().__init__(context.shape[:1], torch.Size([programs.packed.features]),
+                         validate_args=False)
+
+    def log_prob(self, value: Tensor) -> Tensor:
+        return self.programs.log_prob(self.context, value)
+
+    def sample(self, sample_shape: torch.Size | tuple = ()) -> Tensor:
+        shape = self._extended_shape(torch.Size(sample_shape))
+        # the draw the eager flow makes (``Normal.rsample``), outside the compiled program
+        noise = torch.empty(shape, dtype=self.context.dtype,
+                            device=self.context.device).normal_()
+        with torch.no_grad():
+            return self.programs.from_noise(self.context, noise)

@@ -12,12 +12,14 @@ last ``max_history`` points).
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 
 import numpy as np
 import torch
 
 from flowbelief.belief import Belief
 from flowbelief.conditioners import RecurrentConditioner
+from flowbelief.fused import CompiledBelief, CompiledFlow
 from flowbelief.model import ConditionalEstimator
 from flowbelief.validation import InputError, as_count, as_numbers, check_range
 
@@ -35,10 +37,19 @@ class StreamingFilter:
         samples: Monte-Carlo size of each belief's ``mean``/``cov``/HPD (computed lazily).
         max_history: for models that re-embed their history and were trained on whole
             histories: keep only this many latest points (bounded cost per update).
+        compile: serve the beliefs' ``log_prob`` and ``sample`` through ``torch.compile``
+            (recurrent flow models of the paper's affine family): about twice as fast per
+            update, after compiling once when the filter is made (tens of seconds; it needs
+            the C++ compiler torch.compile's CPU backend uses).
+
+    Raises:
+        InputError: a temporal model, bad ``samples`` or ``max_history``, or ``compile``
+            for a model it does not apply to.
+        RuntimeError: ``compile`` where torch.compile does not work (no C++ compiler).
     """
 
     def __init__(self, estimator: object, samples: int = 1000,
-                 max_history: int | None = None) -> None:
+                 max_history: int | None = None, compile: bool = False) -> None:
         task = estimator.task
         if task.kind == "temporal":
             raise InputError("streaming needs a history or filter model, not a temporal one")
@@ -51,13 +62,32 @@ class StreamingFilter:
         if max_history is not None:
             max_history = as_count(max_history, "max_history")
         self.features = len(estimator.standardizer.context_loc)
+        if compile and not (self.recurrent and getattr(self.model, "fused", False)):
+            raise InputError("compile=True serves recurrent flow models of the affine family "
+                             "(family 'maf', conditioner rnn, gru or lstm, no window); this "
+                             "model is not one")
         if self.recurrent:
-            self._distribution = self.model.frozen_distribution()
+            self._distribution = (self._compiled() if compile
+                                  else self.model.frozen_distribution())
             self.kept = 1
         else:
             windows = [w for w in (task.window, max_history) if w is not None]
             self.kept = min(windows) if windows else None
         self.reset()
+
+    def _compiled(self) -> Callable[[torch.Tensor], CompiledBelief]:
+        """The compiled serving programs, compiled now for one context (not at the first
+        update)."""
+        with torch.no_grad():
+            programs = CompiledFlow(self.model.packed())
+        try:
+            programs.warm_up(torch.zeros(1, self.model.context_dim), samples=self.samples)
+        except Exception as error:  # torch.compile's failures come in many types
+            raise RuntimeError(
+                f"compile=True: torch.compile failed ({type(error).__name__}: {error}). It "
+                "needs a working C++ compiler for its CPU backend; use compile=False to "
+                "serve uncompiled") from error
+        return programs.distribution
 
     def reset(self) -> None:
         """Forget the history (a new trajectory begins)."""
