@@ -23,6 +23,8 @@ def test_round_trip(tmp_path):
     ({"model": {"conditioner": {"kind": "lstm", "hiden": 3}}}, "hiden"),
     ({"model": {"flow": {"family": "realnvp"}}}, "unknown flow family"),
     ({"model": {"flow": {"hidden": [4, "x"]}}}, "model.flow.hidden"),
+    ({"model": {"flow": {"residual_blocks": -1}}}, "residual_blocks"),
+    ({"model": {"flow": {"residual_blocks": 2, "hidden": [4, 4]}}}, "one width"),
     ({"data": {"split": [0.5, 0.6, 0.1]}}, "data.split"),
     ({"train": {"seed": True}}, "train.seed must be of type int"),
 ])

@@ -24,6 +24,7 @@ CONDITIONERS = {
 }
 FAMILIES = {
     "maf": FlowConfig(transforms=3),
+    "maf-residual": FlowConfig(transforms=3, residual_blocks=2),
     "nsf": FlowConfig(family="nsf", transforms=2, hidden=(8,)),
     "unaf": FlowConfig(family="unaf", transforms=2, hidden=(8,), signal=4, signal_hidden=(8,)),
 }
@@ -156,9 +157,11 @@ def test_causal_later_observations_do_not_change_earlier_belief(conditioner):
 @pytest.mark.parametrize("conditioner", CONDITIONERS)
 def test_every_parameter_gets_a_gradient(conditioner, family):
     model = make_model(conditioner, family, query_dim=1).train()
-    ctx, lengths = histories(batch=8)
-    query = torch.rand(8, 1, dtype=torch.float64)
-    loss = -model.log_prob(ctx, lengths, query, torch.randn(8, 2, dtype=torch.float64)).mean()
+    # 32 contexts: with fewer, a perturbed random model can have a ReLU layer dead for the
+    # whole batch (the residual MADE's inner layer did at 8)
+    ctx, lengths = histories(batch=32)
+    query = torch.rand(32, 1, dtype=torch.float64)
+    loss = -model.log_prob(ctx, lengths, query, torch.randn(32, 2, dtype=torch.float64)).mean()
     loss.backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.any()]
     # The published decoder's first self-attention sees one constant zero token, so its
@@ -234,3 +237,34 @@ def test_belief_shapes_and_determinism():
         single.hpd_threshold(1.5)
     with pytest.raises(ValueError, match="points must have shape"):
         single.log_prob(torch.zeros(3, 5))
+
+
+def test_residual_made_is_nflows_made():
+    """The published MADE: nflows' own, weight for weight, and its ~2,200-parameter size."""
+    made = pytest.importorskip("nflows.transforms.made")
+    from flowbelief.flows import ResidualMADE
+
+    torch.manual_seed(0)
+    for features, hidden in [(2, 4), (3, 5)]:
+        reference = made.MADE(features=features, hidden_features=hidden, context_features=4,
+                              num_blocks=2, output_multiplier=2).double()
+        ours = ResidualMADE(torch.arange(features), 4, hidden, 2, 2).double()
+        pairs = [(ours.input, reference.initial_layer), (ours.context, reference.context_layer),
+                 (ours.output, reference.final_layer)]
+        for block, theirs in zip(ours.blocks, reference.blocks, strict=True):
+            pairs += [(block["first"], theirs.linear_layers[0]),
+                      (block["second"], theirs.linear_layers[1]),
+                      (block["context"], theirs.context_layer)]
+        with torch.no_grad():
+            for mine, theirs in pairs:
+                mine.weight.copy_(theirs.weight)
+                mine.bias.copy_(theirs.bias)
+        x = torch.randn(6, features, dtype=torch.float64)
+        c = torch.randn(6, 4, dtype=torch.float64)
+        assert torch.allclose(ours(torch.cat([x, c], -1)), reference(x, c), atol=1e-12)
+        assert sum(p.numel() for p in ours.parameters()) == \
+            sum(p.numel() for p in reference.parameters())
+    # the published size: 10 blocks of it with an LSTM conditioner, about 2,200 parameters
+    model = BeliefModel(ModelConfig(3, 2, 0, CONDITIONERS["lstm"],
+                                    FlowConfig(residual_blocks=2)))
+    assert 2_100 <= sum(p.numel() for p in model.parameters()) <= 2_300

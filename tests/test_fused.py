@@ -9,7 +9,9 @@ from flowbelief.fused import PackedFlow, fusable
 from flowbelief.model import BeliefModel, ModelConfig
 
 CONFIGS = [FlowConfig(), FlowConfig(hidden=(8, 6)), FlowConfig(permutation=False),
-           FlowConfig(lu_linear=False), FlowConfig(transforms=3)]
+           FlowConfig(lu_linear=False), FlowConfig(transforms=3),
+           FlowConfig(residual_blocks=2), FlowConfig(residual_blocks=1, hidden=(6,),
+                                                     permutation=False)]
 
 
 def random_flow(config: FlowConfig, features: int, context: int, seed: int = 0):
@@ -34,12 +36,15 @@ def test_fused_equals_zuko_both_directions(config, features):
     z = torch.randn(11, 7, features, dtype=torch.float64)
     torch.testing.assert_close(fused.transform.inv(z), reference.transform.inv(z),
                                rtol=1e-10, atol=1e-10)
-    # and the inverse inverts the forward map
-    torch.testing.assert_close(fused.transform(fused.transform.inv(z)), z, rtol=1e-9, atol=1e-9)
+    # and the inverse inverts the forward map (from data points: a random flow's inverse of
+    # standard-normal draws can reach 1e7 and beyond, where rounding alone breaks a round trip)
+    torch.testing.assert_close(fused.transform.inv(fused.transform(x)), x, rtol=1e-9,
+                               atol=1e-9)
 
 
-def test_fused_gradients_equal_zuko():
-    flow = random_flow(FlowConfig(), 2, 4, seed=1)
+@pytest.mark.parametrize("residual", [0, 2])
+def test_fused_gradients_equal_zuko(residual):
+    flow = random_flow(FlowConfig(residual_blocks=residual), 2, 4, seed=1)
     c = torch.randn(9, 4, dtype=torch.float64, requires_grad=True)
     x = torch.randn(9, 2, dtype=torch.float64)
     grads = []

@@ -10,6 +10,11 @@ Other transform families (``family``): ``nsf`` (monotonic rational-quadratic spl
 Durkan et al. 2019) and ``unaf`` (unconstrained monotonic neural networks, Wehenkel and
 Louppe 2019), both as zuko's autoregressive univariate transforms.
 
+Each MADE is zuko's (an MLP over the features and the context, ``hidden`` layers) or, with
+``residual_blocks = R > 0``, the published models' own: nflows' MADE, an input layer, ``R``
+residual blocks that each take the context again, and an output layer (``ResidualMADE``;
+the published models had ``R = 2``, about 2,200 parameters with a recurrent conditioner).
+
 A zuko ``Flow`` maps the *target* ``x`` to the latent ``z``; ``Flow(c)`` is a
 ``NormalizingFlow`` distribution with public ``.transform`` and ``.base``.
 """
@@ -46,6 +51,7 @@ __all__ = [
     "FlowConfig",
     "LULinear",
     "RandomPermutation",
+    "ResidualMADE",
     "build_flow",
 ]
 
@@ -59,7 +65,11 @@ class FlowConfig:
     Args:
         family: ``maf`` (affine, the paper's), ``nsf`` or ``unaf``.
         transforms: number of blocks ``K``.
-        hidden: hidden layer sizes of each MADE.
+        hidden: hidden layer sizes of each MADE (with ``residual_blocks``: one width).
+        residual_blocks: 0 for zuko's MADE; ``R > 0`` for the published models' MADE
+            (``ResidualMADE``, ``R`` residual blocks, each fed the context; published: 2).
+            A one-feature target has no MADE (zuko's element-wise transform, an MLP of the
+            context) either way.
         base_hidden: hidden units of the base distribution's context MLP.
         permutation: a random permutation at the start of each block.
         lu_linear: an LU-decomposed linear transform in each block.
@@ -73,6 +83,7 @@ class FlowConfig:
     family: str = "maf"
     transforms: int = 10
     hidden: tuple[int, ...] = (4,)
+    residual_blocks: int = 0
     base_hidden: int = 32
     permutation: bool = True
     lu_linear: bool = True
@@ -91,6 +102,13 @@ class FlowConfig:
             raise ValueError(f"transforms must be a positive integer, got {self.transforms!r}")
         if not self.hidden or any(not isinstance(h, int) or h < 1 for h in self.hidden):
             raise ValueError(f"hidden must be positive integers, got {self.hidden!r}")
+        if isinstance(self.residual_blocks, bool) or not isinstance(self.residual_blocks, int) \
+                or self.residual_blocks < 0:
+            raise ValueError("residual_blocks must be a non-negative integer, got "
+                             f"{self.residual_blocks!r}")
+        if self.residual_blocks and len(self.hidden) != 1:
+            raise ValueError("with residual_blocks, hidden is one width (every block's), got "
+                             f"{list(self.hidden)}")
         for name in ("base_hidden", "bins", "signal"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
@@ -169,19 +187,92 @@ class ConditionalDiagNormal(LazyDistribution):
                            validate_args=False)
 
 
+class ResidualMADE(nn.Module):
+    """The published models' MADE (nflows 0.14's default), as the hyper-network of zuko's
+    ``MaskedAutoregressiveTransform``: ``[..., D + E]`` (features, then context) to
+    ``[..., D * P]`` (each feature's ``P`` transform parameters together, as zuko's).
+
+    ``h = M_in x + relu(W c)``, then ``R`` times ``h = h + M_1 relu(M_0 relu(h) + W_r c)``,
+    then ``M_out h`` (biases omitted). Unlike zuko's MADE, the context enters every block.
+    Masks follow nflows' degrees (hidden unit ``k`` has degree ``k mod max(1, D - 1) + 1``,
+    a feature's degree is its rank in ``order`` plus one), so the first feature's parameters
+    are biases only, as published; each block's last layer starts near zero
+    (``U(-1e-3, 1e-3)``), so each residual block starts near the identity. zuko has no
+    such block, hence this module.
+
+    Args:
+        order: ``[D]`` the autoregressive order (``order[i] > order[j]``: ``i`` sees ``j``).
+        context: ``E``; hidden: ``H``; blocks: ``R``; params: ``P`` per feature.
+    """
+
+    def __init__(self, order: Tensor, context: int, hidden: int, blocks: int, params: int
+                 ) -> None:
+        super().__init__()
+        features = len(order)
+        self.features = features
+        degree_in = order.long() + 1                                        # [D], 1..D
+        degree_hidden = torch.arange(hidden) % max(1, features - 1) + min(1, features - 1)
+        degree_out = degree_in.repeat_interleave(params)                   # [D P]
+        self.register_buffer("mask_in", degree_hidden[:, None] >= degree_in)
+        self.register_buffer("mask_hidden", degree_hidden[:, None] >= degree_hidden)
+        self.register_buffer("mask_out", degree_out[:, None] > degree_hidden)
+        if context < 1:
+            raise ValueError("the residual MADE needs a context (E >= 1)")
+        self.input = nn.Linear(features, hidden)
+        self.context = nn.Linear(context, hidden)
+        self.blocks = nn.ModuleList()
+        for _ in range(blocks):
+            block = nn.ModuleDict({"first": nn.Linear(hidden, hidden),
+                                   "context": nn.Linear(context, hidden),
+                                   "second": nn.Linear(hidden, hidden)})
+            nn.init.uniform_(block["second"].weight, -1e-3, 1e-3)
+            nn.init.uniform_(block["second"].bias, -1e-3, 1e-3)
+            self.blocks.append(block)
+        self.output = nn.Linear(hidden, features * params)
+
+    def forward(self, inputs: Tensor) -> Tensor:
+        x, c = inputs[..., : self.features], inputs[..., self.features:]
+        h = nn.functional.linear(x, self.input.weight * self.mask_in, self.input.bias)
+        h = h + torch.relu(self.context(c))
+        for block in self.blocks:
+            t = nn.functional.linear(torch.relu(h), block["first"].weight * self.mask_hidden,
+                                     block["first"].bias)
+            t = torch.relu(t + block["context"](c))
+            h = h + nn.functional.linear(t, block["second"].weight * self.mask_hidden,
+                                         block["second"].bias)
+        return nn.functional.linear(h, self.output.weight * self.mask_out, self.output.bias)
+
+
+class ResidualMaskedAutoregressiveTransform(MaskedAutoregressiveTransform):
+    """zuko's masked autoregressive transform with the published MADE (``ResidualMADE``)
+    as its hyper-network."""
+
+    def __init__(self, features: int, context: int, hidden: int, blocks: int,
+                 order: Tensor | None = None, **kwargs) -> None:
+        super().__init__(features=features, context=context, order=order,
+                         hidden_features=[hidden], **kwargs)
+        # zuko's ``order`` holds each feature's position (feature i sees j where
+        # order[i] > order[j]); the same positions give nflows' degrees
+        self.hyper = ResidualMADE(self.order, context, hidden, blocks, self.total)
+
+
 def _autoregressive(config: FlowConfig, features: int, context: int, order: Tensor
                     ) -> LazyTransform:
-    common = dict(features=features, context=context, hidden_features=list(config.hidden))
+    common = dict(features=features, context=context)
     if features > 1:  # zuko makes a one-feature transform element-wise (no order)
         common["order"] = order
+    if config.residual_blocks and features > 1:  # one feature: zuko's MLP of the context
+        made = partial(ResidualMaskedAutoregressiveTransform, hidden=config.hidden[0],
+                       blocks=config.residual_blocks)
+    else:
+        made = partial(MaskedAutoregressiveTransform, hidden_features=list(config.hidden))
     if config.family == "maf":
-        return MaskedAutoregressiveTransform(**common)
+        return made(**common)
     if config.family == "nsf":
         bins = config.bins
-        return MaskedAutoregressiveTransform(
-            univariate=partial(MonotonicRQSTransform, slope=1e-3),
-            shapes=[(bins,), (bins,), (bins - 1,)], **common)
-    return MaskedAutoregressiveTransform(
+        return made(univariate=partial(MonotonicRQSTransform, slope=1e-3),
+                    shapes=[(bins,), (bins,), (bins - 1,)], **common)
+    return made(
         univariate=UMNN(signal=config.signal, stack=features,
                         hidden_features=list(config.signal_hidden)),
         shapes=[(config.signal,), ()], **common)

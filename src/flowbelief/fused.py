@@ -37,7 +37,7 @@ from zuko.distributions import NormalizingFlow
 from zuko.flows import Flow, MaskedAutoregressiveTransform
 from zuko.transforms import MonotonicAffineTransform
 
-from flowbelief.flows import ConditionalDiagNormal, LULinear, RandomPermutation
+from flowbelief.flows import ConditionalDiagNormal, LULinear, RandomPermutation, ResidualMADE
 
 __all__ = ["CompiledBelief", "CompiledFlow", "FusedAffineTransform", "PackedFlow", "fusable"]
 
@@ -53,7 +53,8 @@ def _blocks(flow: Flow) -> list[list[nn.Module]] | None:
             current.append(module)
         elif (isinstance(module, MaskedAutoregressiveTransform)
               and module.univariate is MonotonicAffineTransform and module.total == 2
-              and all(isinstance(layer, (nn.Linear, nn.ReLU)) for layer in module.hyper)):
+              and (isinstance(module.hyper, ResidualMADE)
+                   or all(isinstance(layer, (nn.Linear, nn.ReLU)) for layer in module.hyper))):
             blocks.append([*current, module])
             current = []
         else:
@@ -79,9 +80,14 @@ class PackedFlow:
         loc: ``[D]`` or None: the standardization's location (the inverse's exit bias).
         ladj: ``[]`` the log-determinant of all the linear parts (and the standardization).
         x_weight: ``K`` first-layer weights on the features ``[H, D]`` (masked).
-        c_weight, c_bias: ``[K H, E]``, ``[K H]``: every first layer's context part.
+        c_weight, c_bias: ``[K C H, E]``, ``[K C H]``: every context product of every
+            MADE (``C = 1``: the first layer's context part; residual MADEs: ``C = 1 + R``,
+            the context layer and each residual block's, biases folded in).
         layers: per block, the later layers ``(weight, bias)``; the last maps to
-            ``2 D`` outputs ordered (shifts, raw log-scales).
+            ``2 D`` outputs ordered (shifts, raw log-scales). Residual MADEs: per residual
+            block ``(first, None), (second, bias)``, then the output layer.
+        residual: ``R``, residual blocks per MADE (0: zuko's MADE).
+        entry_hidden: ``[K, H]`` or None: residual MADEs' input-layer biases.
         passes: sequential passes of the inverse.
         base: the base distribution's network.
     """
@@ -97,6 +103,8 @@ class PackedFlow:
     passes: int
     hidden: int
     base: ConditionalDiagNormal
+    residual: int = 0
+    entry_hidden: Tensor | None = None
     _mix_inverse: list[Tensor] | None = None
     _entries: list[tuple[Tensor, Tensor | None]] | None = None
     _stacked: list[tuple[Tensor, Tensor]] | None = None
@@ -115,27 +123,10 @@ class PackedFlow:
         if blocks is None or not isinstance(flow.base, ConditionalDiagNormal):
             raise ValueError("only the affine MADE flow (family 'maf') can be fused")
         made = [block[-1] for block in blocks]
+        if isinstance(made[0].hyper, ResidualMADE):
+            return cls._pack_residual(blocks, flow.base, loc, scale)
         features = made[0].hyper[-1].out_features // made[0].total
-        first = made[0].hyper[0].weight
-        eye = torch.eye(features, dtype=first.dtype, device=first.device)
-        ladj = torch.zeros((), dtype=first.dtype, device=first.device)
-        lus = [m for block in blocks for m in block if isinstance(m, LULinear)]
-        lu_of = {}
-        if lus:
-            matrices, ladj = _lu_matrices(lus)
-            lu_of = dict(zip(map(id, lus), matrices, strict=True))
-        mixes = []
-        for block in blocks:
-            mix = eye
-            for module in block[:-1]:
-                mix = mix[module.order] if isinstance(module, RandomPermutation) \
-                    else lu_of[id(module)] @ mix
-            mixes.append(mix)
-        entry_bias = None
-        if loc is not None:
-            mixes[0] = mixes[0] / scale
-            entry_bias = -(mixes[0] @ loc)
-            ladj = ladj - scale.log().sum()
+        mixes, entry_bias, ladj = _mixes(blocks, features, made[0].hyper[0].weight, loc, scale)
         firsts = [m.hyper[0] for m in made]
         weights = torch.stack([f.weight * f.mask for f in firsts])     # [K, H, D + E]
         # outputs of zuko's MADE are (shift_i, scale_i) interleaved: reorder to shifts, scales
@@ -152,6 +143,34 @@ class PackedFlow:
                    c_weight=weights[..., features:].reshape(-1, weights.shape[-1] - features),
                    c_bias=torch.cat([f.bias for f in firsts]), layers=layers,
                    passes=made[0].passes, hidden=weights.shape[1], base=flow.base)
+
+    @classmethod
+    def _pack_residual(cls, blocks: list[list[nn.Module]], base: ConditionalDiagNormal,
+                       loc: Tensor | None, scale: Tensor | None) -> PackedFlow:
+        """``pack`` for residual MADEs (``flows.ResidualMADE``)."""
+        hypers = [block[-1].hyper for block in blocks]
+        features = hypers[0].features
+        weight = hypers[0].input.weight
+        mixes, entry_bias, ladj = _mixes(blocks, features, weight, loc, scale)
+        order = torch.cat([torch.arange(0, 2 * features, 2), torch.arange(1, 2 * features, 2)])
+        c_weights, c_biases, layers = [], [], []
+        for m in hypers:
+            c_weights.append(m.context.weight)
+            c_biases.append(m.context.bias)
+            packed = []
+            for block in m.blocks:
+                c_weights.append(block["context"].weight)
+                c_biases.append(block["context"].bias + block["first"].bias)
+                packed += [(block["first"].weight * m.mask_hidden, None),
+                           (block["second"].weight * m.mask_hidden, block["second"].bias)]
+            packed.append(((m.output.weight * m.mask_out)[order], m.output.bias[order]))
+            layers.append(packed)
+        return cls(mix=mixes, entry_bias=entry_bias, loc=loc, ladj=ladj,
+                   x_weight=[m.input.weight * m.mask_in for m in hypers],
+                   c_weight=torch.cat(c_weights), c_bias=torch.cat(c_biases), layers=layers,
+                   passes=blocks[0][-1].passes, hidden=weight.shape[0], base=base,
+                   residual=len(hypers[0].blocks),
+                   entry_hidden=torch.stack([m.input.bias for m in hypers]))
 
     @property
     def features(self) -> int:
@@ -174,9 +193,11 @@ class PackedFlow:
         """``layers`` stacked over blocks, ``([K, O, I], [K, O])`` each (for sampling only,
         so built on first use, not in every training step)."""
         if self._stacked is None:
-            self._stacked = [(torch.stack([block[i][0] for block in self.layers]),
-                              torch.stack([block[i][1] for block in self.layers]))
-                             for i in range(len(self.layers[0]))]
+            self._stacked = [
+                (torch.stack([block[i][0] for block in self.layers]),
+                 None if self.layers[0][i][1] is None
+                 else torch.stack([block[i][1] for block in self.layers]))
+                for i in range(len(self.layers[0]))]
         return self._stacked
 
     @property
@@ -189,6 +210,32 @@ class PackedFlow:
     def distribution(self, context: Tensor) -> NormalizingFlow:
         """The flow given ``context [B, E]``: batch shape ``[B]``, event shape ``[D]``."""
         return NormalizingFlow(FusedAffineTransform(self, context), self.base(context))
+
+
+def _mixes(blocks: list[list[nn.Module]], features: int, like: Tensor, loc: Tensor | None,
+           scale: Tensor | None) -> tuple[list[Tensor], Tensor | None, Tensor]:
+    """Each block's permutation and LU map as one ``[D, D]`` matrix, the standardization
+    folded into the first (``mix``, ``entry_bias``), and the log-determinant of them all."""
+    eye = torch.eye(features, dtype=like.dtype, device=like.device)
+    ladj = torch.zeros((), dtype=like.dtype, device=like.device)
+    lus = [m for block in blocks for m in block if isinstance(m, LULinear)]
+    lu_of = {}
+    if lus:
+        matrices, ladj = _lu_matrices(lus)
+        lu_of = dict(zip(map(id, lus), matrices, strict=True))
+    mixes = []
+    for block in blocks:
+        mix = eye
+        for module in block[:-1]:
+            mix = mix[module.order] if isinstance(module, RandomPermutation) \
+                else lu_of[id(module)] @ mix
+        mixes.append(mix)
+    entry_bias = None
+    if loc is not None:
+        mixes[0] = mixes[0] / scale
+        entry_bias = -(mixes[0] @ loc)
+        ladj = ladj - scale.log().sum()
+    return mixes, entry_bias, ladj
 
 
 def _lu_matrices(lus: list[LULinear]) -> tuple[list[Tensor], Tensor]:
@@ -223,7 +270,15 @@ class FusedAffineTransform(Transform):
         super().__init__()
         self.packed = packed
         hc = F.linear(context, packed.c_weight, packed.c_bias)
-        self.hc = hc.unflatten(-1, (len(packed.mix), packed.hidden))  # [B, K, H]
+        k, r = len(packed.mix), packed.residual
+        if r:
+            parts = hc.unflatten(-1, (k, 1 + r, packed.hidden))  # [B, K, 1 + R, H]
+            self.hc = torch.relu(parts[..., 0, :]) + packed.entry_hidden
+            self.residual_context = parts[..., 1:, :]           # [B, K, R, H]
+            self.residual_blocks = [block.unbind(-2)
+                                    for block in self.residual_context.unbind(-3)]
+        else:
+            self.hc = hc.unflatten(-1, (k, packed.hidden))  # [B, K, H]
         self.hc_blocks = self.hc.unbind(-2)
         self._first: tuple[list[Tensor], list[Tensor]] | None = None
 
@@ -233,8 +288,16 @@ class FusedAffineTransform(Transform):
         if first is None:
             first = F.linear(x, self.packed.x_weight[k])
         h = first + self.hc_blocks[k]
-        for weight, bias in self.packed.layers[k]:
-            h = F.linear(torch.relu(h), weight, bias)
+        layers = self.packed.layers[k]
+        if self.packed.residual:
+            for r, context in enumerate(self.residual_blocks[k]):
+                (inner, _), (outer, bias) = layers[2 * r], layers[2 * r + 1]
+                t = torch.relu(F.linear(torch.relu(h), inner) + context)
+                h = h + F.linear(t, outer, bias)
+            h = F.linear(h, *layers[-1])
+        else:
+            for weight, bias in layers:
+                h = F.linear(torch.relu(h), weight, bias)
         shift, raw = h.chunk(2, dim=-1)
         return shift, _soft_log_scale(raw)
 
@@ -263,8 +326,18 @@ class FusedAffineTransform(Transform):
         0, per context: all blocks at once, since they depend on the context only."""
         if self._first is None:
             h = self.hc                                                # [B, K, H]
-            for weight, bias in self.packed.stacked:
-                h = torch.einsum("bki,koi->bko", torch.relu(h), weight) + bias
+            stacked = self.packed.stacked
+            if self.packed.residual:
+                for r in range(self.packed.residual):
+                    (inner, _), (outer, bias) = stacked[2 * r], stacked[2 * r + 1]
+                    t = torch.einsum("bki,koi->bko", torch.relu(h), inner)
+                    t = torch.relu(t + self.residual_context[..., r, :])
+                    h = h + torch.einsum("bki,koi->bko", t, outer) + bias
+                weight, bias = stacked[-1]
+                h = torch.einsum("bki,koi->bko", h, weight) + bias
+            else:
+                for weight, bias in stacked:
+                    h = torch.einsum("bki,koi->bko", torch.relu(h), weight) + bias
             shift, raw = h.chunk(2, dim=-1)
             inverse = torch.exp(-_soft_log_scale(raw))
             self._first = (-shift * inverse).unbind(-2), inverse.unbind(-2)
