@@ -26,17 +26,19 @@ from benchmarks import suite
 SECTIONS = ("train", "inference", "evaluation", "streaming", "data", "quality", "memory")
 
 
-def _row(label: str, result: dict, unit: str = "ms") -> list[str]:
-    ours = result["flowbelief"]
-    cells = [label]
-    for name in suite.REFERENCES:
-        ref = result[name]
-        cells += [f"{ref:.2f}", f"{ref / ours:.2f}x"]
-    return cells + [f"{ours:.2f}"]
+def _row(label: str, result: dict, suffix: str = "") -> list[str]:
+    """Reference time, then each contender's time and ratio (``suffix``: e.g. "-compiled")."""
+    ref = result["published"]
+    cells = [label, f"{ref:.2f}"]
+    for name in suite.CONTENDERS:
+        ours = result[name + suffix]
+        cells += [f"{ours:.2f}", f"{ref / ours:.2f}x"]
+    return cells
 
 
 def _table(rows: list[list[str]]) -> str:
-    header = ["", "published (ms)", "ratio", "equal arch. (ms)", "ratio", "flowbelief (ms)"]
+    header = ["", "nflows, published (ms)", "flowbelief, same arch. (ms)", "ratio",
+              "flowbelief default (ms)", "ratio"]
     widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
     lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True))
              for r in [header, *rows]]
@@ -109,7 +111,7 @@ def main() -> None:
         for kind, (problem, model) in problems.items():
             print(f"[{kind}] training iterations ...", file=sys.stderr, flush=True)
             n = max(2, repeats // 3) if kind.startswith("transformer") else repeats
-            result = suite.train_iteration(problem, model, n)
+            result = suite.train_iteration(problem, suite.contenders(problem, model), n)
             results["train_iteration"][kind] = result
             rows.append(_row(f"train iteration, {kind}", result))
         for kind in ("lstm", "transformer-encdec"):
@@ -126,26 +128,27 @@ def main() -> None:
         problem, model = problems[kind]
         if "inference" not in skip:
             print(f"[{kind}] grid and samples ...", file=sys.stderr, flush=True)
-            out = suite.grid_and_samples(problem, model, repeats)
+            out = suite.grid_and_samples(problem, suite.contenders(problem, model), repeats)
             results.setdefault("inference", {})[kind] = out
             rows.append(_row(f"log_prob 200x200 grid, {kind}", out["grid_log_prob_40000"]))
             rows.append(_row(f"1,000 samples, {kind}", out["samples_1000"]))
         if "evaluation" not in skip:
             print(f"[{kind}] evaluation ...", file=sys.stderr, flush=True)
-            out = suite.evaluation(problem, model, 10_000 if quick else 100_000)
+            out = suite.evaluation(problem, suite.contenders(problem, model),
+                                   10_000 if quick else 100_000)
             results.setdefault("evaluation", {})[kind] = out
             rows.append(_row(f"evaluate {out['windows']:,} windows, {kind}", out))
     if "streaming" not in skip:
         for kind in ("rnn", "gru", "lstm"):
             if kind in problems:
                 print(f"[{kind}] streaming ...", file=sys.stderr, flush=True)
-                out = suite.streaming(*problems[kind], updates=50 if quick else 300,
-                                      compiled=not quick)
+                problem, model = problems[kind]
+                out = suite.streaming(problem, suite.contenders(problem, model),
+                                      updates=50 if quick else 300, compiled=not quick)
                 results.setdefault("streaming", {})[kind] = out
                 rows.append(_row(f"streaming update (1 thread), {kind}", out))
-                if "compiled" in out:
-                    rows.append(_row(f"the same, compiled ({out['compile_s']:.0f} s), {kind}",
-                                     {**out, "flowbelief": out["compiled"]}))
+                if "flowbelief-compiled" in out:
+                    rows.append(_row(f"the same, compiled, {kind}", out, "-compiled"))
     if "data" not in skip:
         print("[data] simulate and build ...", file=sys.stderr, flush=True)
         results["data"] = data_benchmark.run(trajectories)
@@ -167,6 +170,11 @@ def main() -> None:
         report += ["", f"data: simulate {d['trajectories']:,} trajectories {d['simulate_s']:.2f} s,"
                    f" write {d['write_s']:.2f} s, history task ({d['pairs']:,} pairs) "
                    f"{d['history_task_s']:.2f} s, one batch of 2048 {d['batch_2048_ms']:.2f} ms"]
+    for kind, out in results.get("streaming", {}).items():
+        seconds = [f"{out[f'{name}-compile_s']:.0f} s ({name})" for name in suite.CONTENDERS
+                   if f"{name}-compile_s" in out]
+        if seconds:
+            report.append(f"compiled filters, {kind}: compiling took " + ", ".join(seconds))
     if "quality" in results:
         report += ["", "held-out log-likelihood (standardized), same iterations and seeds:"]
         for kind, q in results["quality"].items():

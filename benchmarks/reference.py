@@ -33,9 +33,9 @@ def reference_flow(features: int = 2, context: int = 4, blocks: int = 10, hidden
                    residual_blocks: int = 2) -> Flow:
     """The paper's flow, with nflows.
 
-    ``residual_blocks = 2`` is nflows' default MADE (an input layer, two gated residual
-    blocks, an output layer): the published models' ~2,200 parameters. With 0 the MADE has
-    one hidden layer, exactly flowbelief's (equal architecture).
+    ``residual_blocks = 2`` is nflows' default MADE (an input layer, two residual blocks that
+    each take the context, an output layer): the published models' ~2,200 parameters,
+    the same as flowbelief's ``flow.residual_blocks = 2``.
     """
     transforms = []
     for _ in range(blocks):

@@ -1,10 +1,13 @@
 """flowbelief against the published architecture rebuilt with nflows, in one process.
 
-Every timing alternates the reference and the contender (``interleaved``) and reports
-medians, so that both see the same machine state. Two references are built: the published
-one (nflows' default MADE, with two gated residual blocks: ~2,200 parameters per recurrent
-model, as published) and the same with a one-hidden-layer MADE, which is exactly
-flowbelief's architecture (``equal``). Ratios are reference time / flowbelief time.
+Every timing alternates the reference and the contenders (``interleaved``) and reports
+medians, so that all see the same machine state. The reference (``published``) is the
+published architecture with nflows (its default MADE: two residual blocks, ~2,200
+parameters per recurrent model, as published). Two flowbelief contenders
+(``CONTENDERS``): ``flowbelief-published``, the same architecture (``flow.residual_blocks =
+2``: nflows' MADE weight for weight), and ``flowbelief``, flowbelief's default flow (zuko's
+MADE with one hidden layer: about half the parameters). Ratios are reference time /
+flowbelief time.
 """
 
 from __future__ import annotations
@@ -20,13 +23,14 @@ from torch import Tensor
 from benchmarks.reference import ReferenceModel, ReferenceWindows
 from flowbelief.conditioners import ConditionerConfig
 from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.flows import FlowConfig
 from flowbelief.model import BeliefModel, ModelConfig
 from flowbelief.online import StreamingFilter
 from flowbelief.tasks import TaskConfig, TaskData, build_task
 from flowbelief.training import adam
 
 BATCH = 2048
-REFERENCES = {"published": 2, "equal": 0}  # residual blocks of the nflows MADE
+CONTENDERS = {"flowbelief-published": 2, "flowbelief": 0}  # flow.residual_blocks
 KINDS = ("identity", "rnn", "gru", "lstm", "transformer-encdec")
 
 
@@ -84,11 +88,19 @@ def make_problem(kind: str, trajectories: int, seed: int = 0) -> tuple[Problem, 
     return problem, model
 
 
-def contender(kind: str, features: int, standardizer: object, seed: int = 0) -> BeliefModel:
+def contender(kind: str, features: int, standardizer: object, seed: int = 0,
+              residual_blocks: int = 0) -> BeliefModel:
     torch.manual_seed(seed)
     config = ModelConfig(features=features, target_dim=2,
-                         conditioner=ConditionerConfig(kind=kind))
+                         conditioner=ConditionerConfig(kind=kind),
+                         flow=FlowConfig(residual_blocks=residual_blocks))
     return BeliefModel(config, standardizer)
+
+
+def contenders(problem: Problem, model: BeliefModel, seed: int = 0) -> dict[str, BeliefModel]:
+    """Every flowbelief contender for ``problem`` (``model``'s standardizer)."""
+    return {name: contender(problem.kind, problem.features, model.standardizer, seed, blocks)
+            for name, blocks in CONTENDERS.items()}
 
 
 def contender_step(model: BeliefModel, data: TaskData, seed: int = 0) -> Callable[[], float]:
@@ -122,11 +134,9 @@ def reference_step(model: ReferenceModel, windows: ReferenceWindows) -> Callable
     return step
 
 
-def train_iteration(problem: Problem, model: BeliefModel, repeats: int) -> dict:
-    fns = {"flowbelief": contender_step(model, problem.train)}
-    for name, blocks in REFERENCES.items():
-        fns[name] = reference_step(ReferenceModel(problem.kind, residual_blocks=blocks),
-                                   problem.windows)
+def train_iteration(problem: Problem, models: dict[str, BeliefModel], repeats: int) -> dict:
+    fns = {name: contender_step(model, problem.train) for name, model in models.items()}
+    fns["published"] = reference_step(ReferenceModel(problem.kind), problem.windows)
     return interleaved(fns, repeats)
 
 
@@ -137,20 +147,19 @@ def one_context(problem: Problem, index: int = 0):
     return batch, problem.test_windows.context[index:index + 1, : int(lengths[0])], lengths
 
 
-def grid_and_samples(problem: Problem, model: BeliefModel, repeats: int) -> dict:
+def grid_and_samples(problem: Problem, models: dict[str, BeliefModel], repeats: int) -> dict:
     """``log_prob`` on a 200 x 200 grid and 1,000 samples, one context embedded once."""
     batch, ref_context, ref_lengths = one_context(problem)
-    model.eval()
     axis = torch.linspace(-3, 3, 200)
     grid = torch.cartesian_prod(axis, axis)
-    physical = grid * model.target_scale + model.target_loc
-    references = {name: ReferenceModel(problem.kind, residual_blocks=b).eval()
-                  for name, b in REFERENCES.items()}
+    first = next(iter(models.values()))  # the contenders share one standardizer
+    physical = grid * first.target_scale + first.target_loc
+    references = {"published": ReferenceModel(problem.kind).eval()}
 
-    def ours_grid():
+    def ours_grid(model):
         return model.belief(batch.context, batch.lengths, single=True).log_prob(physical)
 
-    def ours_samples():
+    def ours_samples(model):
         return model.belief(batch.context, batch.lengths, single=True).sample(1000)
 
     def ref_grid(ref):
@@ -163,8 +172,10 @@ def grid_and_samples(problem: Problem, model: BeliefModel, repeats: int) -> dict
             return ref.sample(1000, ref.embed(ref_context, ref_lengths))
 
     out = {}
-    grid_fns = {"flowbelief": ours_grid}
-    sample_fns = {"flowbelief": ours_samples}
+    for model in models.values():
+        model.eval()
+    grid_fns = {name: lambda m=m: ours_grid(m) for name, m in models.items()}
+    sample_fns = {name: lambda m=m: ours_samples(m) for name, m in models.items()}
     for name, ref in references.items():
         grid_fns[name] = lambda ref=ref: ref_grid(ref)
         sample_fns[name] = lambda ref=ref: ref_samples(ref)
@@ -196,35 +207,33 @@ def reference_log_prob(model: ReferenceModel, windows: ReferenceWindows, n: int,
     return torch.cat(out)
 
 
-def evaluation(problem: Problem, model: BeliefModel, windows: int, chunk: int = 10_000
-               ) -> dict:
+def evaluation(problem: Problem, models: dict[str, BeliefModel], windows: int,
+               chunk: int = 10_000) -> dict:
     """Held-out log-likelihood of ``windows`` pairs, in chunks."""
     n = min(windows, len(problem.test))
-    model.eval()
-    references = {name: ReferenceModel(problem.kind, residual_blocks=b).eval()
-                  for name, b in REFERENCES.items()}
-
-    fns = {"flowbelief": lambda: held_out_log_prob(model, problem.test, n, chunk)}
-    for name, r in references.items():
-        fns[name] = lambda r=r: reference_log_prob(r, problem.test_windows, n, chunk)
+    fns = {}
+    for name, model in models.items():
+        model.eval()
+        fns[name] = lambda m=model: held_out_log_prob(m, problem.test, n, chunk)
+    reference = ReferenceModel(problem.kind).eval()
+    fns["published"] = lambda: reference_log_prob(reference, problem.test_windows, n, chunk)
     result = interleaved(fns, repeats=3, warmup=1)
     result["windows"] = n
     return result
 
 
-def streaming(problem: Problem, model: BeliefModel, updates: int, compiled: bool = True
-              ) -> dict:
+def streaming(problem: Problem, models: dict[str, BeliefModel], updates: int,
+              compiled: bool = True) -> dict:
     """One update + ``log_prob`` at one point + 100 samples, one thread.
 
     flowbelief carries the recurrent state; the reference (as published) re-embeds the
-    whole history at every update. With ``compiled``, also flowbelief's compiled filter
-    (``StreamingFilter(compile=True)``, ``"compiled"``) and its compile time
-    (``"compile_s"``).
+    whole history at every update. With ``compiled``, also each contender's compiled filter
+    (``StreamingFilter(compile=True)``, ``"<name>-compiled"``) and its compile time
+    (``"<name>-compile_s"``).
     """
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
-        model.eval()
         # the longest context of the first held-out trajectory, raw and standardized
         mine = np.flatnonzero(problem.test.trajectory == problem.test.trajectory[0])
         longest = int(mine[np.argmax(problem.test.lengths[mine].numpy())])
@@ -232,16 +241,17 @@ def streaming(problem: Problem, model: BeliefModel, updates: int, compiled: bool
         first = int(problem.test.starts[longest])
         raw = problem.test.features[first:first + steps]
         scaled = problem.test_windows.context[longest]
-        estimator = _StreamingView(model, problem.test)
-        streams = {"flowbelief": StreamingFilter(estimator)}
-        compile_s = None
-        if compiled:
-            start = time.perf_counter()
-            streams["compiled"] = StreamingFilter(estimator, compile=True)
-            compile_s = time.perf_counter() - start
+        streams, compile_s = {}, {}
+        for name, model in models.items():
+            model.eval()
+            estimator = _StreamingView(model, problem.test)
+            streams[name] = StreamingFilter(estimator)
+            if compiled:
+                start = time.perf_counter()
+                streams[f"{name}-compiled"] = StreamingFilter(estimator, compile=True)
+                compile_s[f"{name}-compile_s"] = time.perf_counter() - start
         point = problem.test.targets[:1]
-        references = {name: ReferenceModel(problem.kind, residual_blocks=b).eval()
-                      for name, b in REFERENCES.items()}
+        references = {"published": ReferenceModel(problem.kind).eval()}
         counter: dict = {}
 
         def ours(name):
@@ -265,10 +275,7 @@ def streaming(problem: Problem, model: BeliefModel, updates: int, compiled: bool
         fns = {name: lambda name=name: ours(name) for name in streams}
         for name, r in references.items():
             fns[name] = lambda r=r: ref(r)
-        result = interleaved(fns, repeats=updates, warmup=5)
-        if compile_s is not None:
-            result["compile_s"] = compile_s
-        return result
+        return {**interleaved(fns, repeats=updates, warmup=5), **compile_s}
     finally:
         torch.set_num_threads(threads)
 
@@ -289,21 +296,20 @@ def quality(kind: str, trajectories: int, iterations: int, seeds: int) -> dict:
     """Held-out standardized log-likelihood after the same iterations with the same seeds."""
     problem, base = make_problem(kind, trajectories)
     test = problem.test_windows
-    scores: dict[str, list[float]] = {"flowbelief": [], **{n: [] for n in REFERENCES}}
+    scores: dict[str, list[float]] = {name: [] for name in [*CONTENDERS, "published"]}
     for seed in range(seeds):
-        model = contender(kind, problem.features, base.standardizer, seed=seed)
-        step = contender_step(model, problem.train, seed=seed)
-        for _ in range(iterations):
-            step()
-        scores["flowbelief"].append(_held_out(model, problem))
-        for name, blocks in REFERENCES.items():
-            torch.manual_seed(seed)
-            ref = ReferenceModel(kind, seed=seed, residual_blocks=blocks)
-            ref_step = reference_step(ref, problem.windows)
+        for name, model in contenders(problem, base, seed=seed).items():
+            step = contender_step(model, problem.train, seed=seed)
             for _ in range(iterations):
-                ref_step()
-            ref.eval()
-            scores[name].append(float(reference_log_prob(ref, test, len(test), 20_000).mean()))
+                step()
+            scores[name].append(_held_out(model, problem))
+        torch.manual_seed(seed)
+        ref = ReferenceModel(kind, seed=seed)
+        ref_step = reference_step(ref, problem.windows)
+        for _ in range(iterations):
+            ref_step()
+        ref.eval()
+        scores["published"].append(float(reference_log_prob(ref, test, len(test), 20_000).mean()))
     return {name: {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if len(v) > 1
                    else 0.0, "runs": v} for name, v in scores.items()}
 

@@ -10,8 +10,11 @@ import torch
 
 pytest.importorskip("nflows")
 
+from nflows.transforms.made import MADE  # noqa: E402
+
 from benchmarks import suite  # noqa: E402
 from benchmarks.reference import ReferenceModel  # noqa: E402
+from flowbelief.flows import ResidualMADE  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -22,11 +25,19 @@ def count(module: torch.nn.Module) -> int:
 
 @pytest.mark.parametrize("kind", ["rnn", "gru", "lstm"])
 def test_reference_sizes(kind):
-    ours = suite.contender(kind, 3, None)
-    # the same conditioner and flow sizes: parameter counts agree exactly
-    assert count(ReferenceModel(kind, residual_blocks=0)) == count(ours)
-    # the published nflows MADE (two gated residual blocks): ~2,200 parameters, as published
-    assert 2_100 <= count(ReferenceModel(kind, residual_blocks=2)) <= 2_300
+    reference = ReferenceModel(kind)
+    # the published nflows MADE (two residual blocks): ~2,200 parameters, as published
+    assert 2_100 <= count(reference) <= 2_300
+    same = suite.contender(kind, 3, None, residual_blocks=2)
+    made = [m for m in same.modules() if isinstance(m, ResidualMADE)]
+    theirs = [m for m in reference.modules() if isinstance(m, MADE)]
+    assert len(made) == len(theirs) == 10
+    # the same MADEs, conditioner and base network; the LU maps differ in storage only:
+    # flowbelief keeps full D x D lower and upper factors (10 numbers for D = 2, 4 of them
+    # used), nflows the 4 used numbers and a bias (6)
+    assert [count(m) for m in made] == [count(m) for m in theirs]
+    assert count(same) - count(reference) == 10 * (10 - 6)
+    assert count(suite.contender(kind, 3, None)) < 0.5 * count(reference)  # the default
 
 
 def test_interleaved_gives_a_median_per_function():
@@ -57,6 +68,6 @@ def test_quick_suite_runs(tmp_path):
                     "--kinds", "identity,lstm", "--skip", "quality,memory,data"],
                    cwd=ROOT, check=True, capture_output=True, timeout=600)
     results = json.loads((out / "benchmarks.json").read_text())
-    for key in ("flowbelief", "published", "equal"):
+    for key in ("flowbelief", "flowbelief-published", "published"):
         assert results["train_iteration"]["lstm"][key] > 0
     assert "self cpu" in (out / "profile.txt").read_text().lower()

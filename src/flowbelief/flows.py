@@ -197,8 +197,9 @@ class ResidualMADE(nn.Module):
     Masks follow nflows' degrees (hidden unit ``k`` has degree ``k mod max(1, D - 1) + 1``,
     a feature's degree is its rank in ``order`` plus one), so the first feature's parameters
     are biases only, as published; each block's last layer starts near zero
-    (``U(-1e-3, 1e-3)``), so each residual block starts near the identity. zuko has no
-    such block, hence this module.
+    (``U(-1e-3, 1e-3)``), so each residual block starts near the identity, and the output
+    layer at zero, so the whole transform starts as the identity. zuko has no such block,
+    hence this module.
 
     Args:
         order: ``[D]`` the autoregressive order (``order[i] > order[j]``: ``i`` sees ``j``).
@@ -229,6 +230,11 @@ class ResidualMADE(nn.Module):
             nn.init.uniform_(block["second"].bias, -1e-3, 1e-3)
             self.blocks.append(block)
         self.output = nn.Linear(hidden, features * params)
+        # each transform starts as the identity: nflows' sigmoid scale never exceeds 1 at
+        # initialization, but zuko's affine scale is exp(log-scale) (up to 1e3 per block),
+        # and a random output layer made some seeds start at losses of 1e14
+        nn.init.zeros_(self.output.weight)
+        nn.init.zeros_(self.output.bias)
 
     def forward(self, inputs: Tensor) -> Tensor:
         x, c = inputs[..., : self.features], inputs[..., self.features:]
