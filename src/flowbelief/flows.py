@@ -1,6 +1,7 @@
 """Conditional normalizing flows built from zuko's transforms.
 
-The paper's architecture (``FlowConfig()`` defaults): ``K = 10`` blocks of
+The paper's architecture (``FlowConfig(residual_blocks=2)``; the defaults differ only in
+the MADE, zuko's with one hidden layer: half the parameters and faster): ``K = 10`` blocks of
 [random permutation, LU-decomposed linear (identity at initialization), masked affine
 autoregressive transform (MADE, 4 hidden features) conditioned on the context embedding],
 over a conditional diagonal normal base whose mean and log-std come from an MLP
