@@ -1,6 +1,7 @@
 """Does ``torch.compile`` help the fused flow on CPU? Compile time and speed-ups, measured.
 
-Two hot paths of the paper's flow (no conditioner, context embedded already):
+Two hot paths of the paper's flow (no conditioner, context embedded already), for zuko's
+default MADE and for the published one (``flow.residual_blocks = 2``):
 
 1. a training step's flow part: ``log_prob`` of 2,048 targets, backward (2 threads);
 2. serving one belief: ``log_prob`` at one point plus 100 samples (1 thread).
@@ -29,10 +30,9 @@ def _compiled(fn, *args):
     return compiled, time.perf_counter() - start
 
 
-def run() -> dict:
-    flow = build_flow(FlowConfig(), 2, 4)
+def flow_paths(flow) -> dict:
+    """Eager and compiled times (ms) and compile seconds of both hot paths of ``flow``."""
     results = {}
-
     torch.set_num_threads(2)
     context = torch.randn(2048, 4, requires_grad=True)
     target = torch.randn(2048, 2)
@@ -62,6 +62,16 @@ def run() -> dict:
                              "compiled": lambda: compiled(embedding, point, noise)},
                             repeats=300)
     results["serve_one_belief"] = {**times, "compile_s": seconds}
+    return results
+
+
+def run(residual_blocks: tuple[int, ...] = (0, 2)) -> dict:
+    """Both hot paths for each MADE: zuko's default (0) and the published one (2)."""
+    results = {}
+    for blocks in residual_blocks:
+        name = "default" if blocks == 0 else f"residual_blocks_{blocks}"
+        paths = flow_paths(build_flow(FlowConfig(residual_blocks=blocks), 2, 4))
+        results.update({f"{path}_{name}": r for path, r in paths.items()})
     return results
 
 

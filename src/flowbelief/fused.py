@@ -361,9 +361,10 @@ class CompiledFlow:
     whose ``log_prob`` and ``sample`` run as compiled programs (the same numbers as
     ``PackedFlow.distribution``, to float rounding).
 
-    Compiling takes tens of seconds, once: ``warm_up`` compiles the shapes a streaming
-    filter uses (one context; one point and many points), so later calls are fast. For
-    serving only (no gradients); the packed weights are frozen.
+    Compiling takes tens of seconds or more, once per process and model size: ``warm_up``
+    compiles the shapes a streaming filter uses (one context; one point and many points),
+    so later calls are fast. For serving only (no gradients); the packed weights are
+    frozen.
     """
 
     def __init__(self, packed: PackedFlow) -> None:

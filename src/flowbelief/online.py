@@ -38,9 +38,10 @@ class StreamingFilter:
         max_history: for models that re-embed their history and were trained on whole
             histories: keep only this many latest points (bounded cost per update).
         compile: serve the beliefs' ``log_prob`` and ``sample`` through ``torch.compile``
-            (recurrent flow models of the paper's affine family): about twice as fast per
-            update, after compiling once when the filter is made (tens of seconds; it needs
-            the C++ compiler torch.compile's CPU backend uses).
+            (recurrent flow models of the paper's affine family): their flow part runs
+            about twice as fast, a whole update about 15 % faster (measured, see the
+            README), after compiling once when the filter is made (16 s to two minutes,
+            measured; it needs the C++ compiler torch.compile's CPU backend uses).
 
     Raises:
         InputError: a temporal model, bad ``samples`` or ``max_history``, or ``compile``
