@@ -248,8 +248,9 @@ def streaming(problem: Problem, models: dict[str, BeliefModel], updates: int,
             streams[name] = StreamingFilter(estimator)
             if compiled:
                 start = time.perf_counter()
-                streams[f"{name}-compiled"] = StreamingFilter(estimator, compile=True)
+                fast = streams[f"{name}-compiled"] = StreamingFilter(estimator, compile=True)
                 compile_s[f"{name}-compile_s"] = time.perf_counter() - start
+                _check_compiled(fast, StreamingFilter(estimator), raw, problem.test.targets[:50])
         point = problem.test.targets[:1]
         references = {"published": ReferenceModel(problem.kind).eval()}
         counter: dict = {}
@@ -278,6 +279,18 @@ def streaming(problem: Problem, models: dict[str, BeliefModel], updates: int,
         return {**interleaved(fns, repeats=updates, warmup=5), **compile_s}
     finally:
         torch.set_num_threads(threads)
+
+
+def _check_compiled(fast: StreamingFilter, eager: StreamingFilter, raw: Tensor,
+                    points: Tensor) -> None:
+    """Stop the benchmark if the compiled filter's beliefs are not the eager ones."""
+    for k in range(len(raw)):
+        a = fast.update(float(raw[k, -1]), raw[k, :-1].numpy()).log_prob(points)
+        b = eager.update(float(raw[k, -1]), raw[k, :-1].numpy()).log_prob(points)
+        if not torch.allclose(a, b, rtol=1e-4, atol=1e-4):
+            raise RuntimeError(f"the compiled filter's log_prob differs from the eager one by "
+                               f"{float((a - b).abs().max()):.3g} at update {k}")
+    fast.reset()
 
 
 class _StreamingView:

@@ -22,14 +22,14 @@ def data(tmp_path_factory):
     return path
 
 
-def run(tmp_path, data, conditioner, **task):
+def run(tmp_path, data, conditioner, flow=FlowConfig(transforms=2), **task):  # noqa: B008
     config = RunConfig(
         data=DataConfig(path=str(data)), task=TaskConfig(**task),
         model=ModelSpec(conditioner=ConditionerConfig(kind=conditioner, d_model=16, heads=2,
                                                       encoder_layers=1, ff=16),
-                        flow=FlowConfig(transforms=2)),
+                        flow=flow),
         train=TrainConfig(iterations=5, batch_size=64, eval_every=5))
-    directory = tmp_path / f"{conditioner}-{task}"
+    directory = tmp_path / f"{conditioner}-{task}-{flow.residual_blocks}"
     train_run(config, directory, progress=False)
     return load(directory)
 
@@ -90,10 +90,13 @@ def test_stream_refuses_bad_updates(tmp_path, data):
     assert len(stream) == 1  # refused updates leave the history untouched
 
 
-def test_export_gives_the_same_numbers(tmp_path, data):
+@pytest.mark.parametrize("residual_blocks", [0, 2])  # zuko's MADE, the published one
+def test_export_gives_the_same_numbers(tmp_path, data, residual_blocks):
     from flowbelief.export import SampleProgram, export_estimator
 
-    estimator = run(tmp_path, data, "gru", kind="history")
+    estimator = run(tmp_path, data, "gru", FlowConfig(transforms=2,
+                                                      residual_blocks=residual_blocks),
+                    kind="history")
     paths = export_estimator(estimator, tmp_path / "model", max_steps=16)
     log_prob = torch.export.load(paths["log_prob"]).module()
     sample = torch.export.load(paths["sample"]).module()
