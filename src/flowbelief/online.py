@@ -39,7 +39,8 @@ class StreamingFilter:
             histories: keep only this many latest points (bounded cost per update).
         compile: serve the beliefs' ``log_prob`` and ``sample`` through ``torch.compile``
             (recurrent flow models of the paper's affine family): their flow part runs
-            about twice as fast, a whole update 15-30 % faster (measured, see the README), after compiling once when the filter is made (16 s to two minutes,
+            about twice as fast, a whole update 15-30 % faster (measured, see the
+            README), after compiling once when the filter is made (16 s to two minutes,
             measured; it needs the C++ compiler torch.compile's CPU backend uses).
 
     Raises:
