@@ -6,8 +6,10 @@ diagonal normal whose mean and log-std come from ``Linear(E, 32) - ReLU - Linear
 the conditioning network maps the context to an embedding of 4 features. The recurrent
 conditioners run over packed histories (``pack_padded_sequence``: the published per-sample
 loop, vectorized, identical outputs); the Transformer is the published encoder-decoder with
-its cross-attention mask. Batches are drawn the published way: a random permutation of all
-windows, then a gather from the padded windows.
+its cross-attention mask. flowbelief's encoder Transformer (``transformer``) was not
+published: its reference is the same encoder module over the nflows flow. Batches are drawn
+the published way: a random permutation of all windows, then a gather from the padded
+windows.
 
 Needs ``pip install -e .[bench]`` (nflows).
 """
@@ -25,6 +27,8 @@ from nflows.transforms.lu import LULinear
 from nflows.transforms.permutations import RandomPermutation
 from torch import Tensor, nn
 from torch.nn.utils.rnn import pack_padded_sequence
+
+from flowbelief.conditioners import ConditionerConfig, TransformerConditioner
 
 __all__ = ["ReferenceModel", "ReferenceWindows"]
 
@@ -115,6 +119,11 @@ class ReferenceModel(nn.Module):
             self.conditioner, context = PackedRecurrent(kind), 4
         elif kind == "transformer-encdec":
             self.conditioner, context = PublishedTransformer(), 4
+        elif kind == "transformer":
+            # not a published model: flowbelief's own encoder (the same module, published
+            # sizes) over the nflows flow, so that the flows and pipelines are compared
+            self.conditioner, context = TransformerConditioner(
+                3, ConditionerConfig(kind="transformer")), 4
         else:
             raise ValueError(f"no reference for conditioner {kind!r}")
         self.flow = reference_flow(context=context, residual_blocks=residual_blocks)

@@ -31,7 +31,7 @@ from flowbelief.training import adam
 
 BATCH = 2048
 CONTENDERS = {"flowbelief-published": 2, "flowbelief": 0}  # flow.residual_blocks
-KINDS = ("identity", "rnn", "gru", "lstm", "transformer-encdec")
+KINDS = ("identity", "rnn", "gru", "lstm", "transformer-encdec", "transformer")
 
 
 def interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 2
@@ -72,8 +72,9 @@ def standardized_windows(model: BeliefModel, data: TaskData) -> ReferenceWindows
 
 
 def make_problem(kind: str, trajectories: int, seed: int = 0) -> tuple[Problem, BeliefModel]:
-    """The temporal task for ``identity``, the history task otherwise (window 5 for the
-    Transformers, as published); a flowbelief model with its standardizer fitted."""
+    """The temporal task for ``identity``, the history task otherwise (window 5 for both
+    Transformers: the published one's view, and it keeps the encoder's cost comparable); a
+    flowbelief model with its standardizer fitted."""
     temporal = kind == "identity"
     vehicle = VehicleConfig() if temporal else VehicleConfig.bimodal()
     data = simulate(vehicle, trajectories, seed=seed)
