@@ -321,10 +321,11 @@ class StreamingTaskData:
         pieces = []
         for b in np.unique(blocks):
             where = np.nonzero(blocks == b)[0]
-            pieces.append((where, self.block(int(b)).batch(flat[where] - self.cumulative[b])))
+            pieces.append((int(b), where,
+                           self.block(int(b)).batch(flat[where] - self.cumulative[b])))
         if len(pieces) == 1:
-            return pieces[0][1]  # one block: its batch is the batch
-        width = max((p.context.shape[1] for _, p in pieces), default=1)
+            return pieces[0][2]  # one block: its batch is the batch
+        width = max((p.context.shape[1] for _, _, p in pieces), default=1)
         n = len(flat)
         context = torch.zeros(n, width, self.feature_dim)
         lengths = torch.zeros(n, dtype=torch.long)
@@ -332,7 +333,7 @@ class StreamingTaskData:
         query = None if self.query_dim == 0 else torch.zeros(n, self.query_dim)
         sequence = torch.zeros(n, dtype=torch.long)
         blocks_total = len(self.block_pairs)
-        for (where, piece), b in zip(pieces, np.unique(blocks), strict=True):
+        for b, where, piece in pieces:
             at = torch.as_tensor(where)
             context[at, : piece.context.shape[1]] = piece.context
             lengths[at] = piece.lengths
@@ -340,7 +341,7 @@ class StreamingTaskData:
             if query is not None:
                 query[at] = piece.query
             # a block's sequence ids are its own start rows: make them unique across blocks
-            sequence[at] = piece.sequence * blocks_total + int(b)
+            sequence[at] = piece.sequence * blocks_total + b
         return Batch(context, lengths, query, target, sequence)
 
     def iterate(self, batch_size: int) -> list[torch.Tensor]:
