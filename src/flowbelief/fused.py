@@ -129,8 +129,7 @@ class PackedFlow:
         mixes, entry_bias, ladj = _mixes(blocks, features, made[0].hyper[0].weight, loc, scale)
         firsts = [m.hyper[0] for m in made]
         weights = torch.stack([f.weight * f.mask for f in firsts])     # [K, H, D + E]
-        # outputs of zuko's MADE are (shift_i, scale_i) interleaved: reorder to shifts, scales
-        order = torch.cat([torch.arange(0, 2 * features, 2), torch.arange(1, 2 * features, 2)])
+        order = _shifts_then_scales(features)
         layers = []
         for m in made:
             rest = [layer for layer in list(m.hyper)[1:] if isinstance(layer, nn.Linear)]
@@ -152,7 +151,7 @@ class PackedFlow:
         features = hypers[0].features
         weight = hypers[0].input.weight
         mixes, entry_bias, ladj = _mixes(blocks, features, weight, loc, scale)
-        order = torch.cat([torch.arange(0, 2 * features, 2), torch.arange(1, 2 * features, 2)])
+        order = _shifts_then_scales(features)
         c_weights, c_biases, layers = [], [], []
         for m in hypers:
             c_weights.append(m.context.weight)
@@ -210,6 +209,11 @@ class PackedFlow:
     def distribution(self, context: Tensor) -> NormalizingFlow:
         """The flow given ``context [B, E]``: batch shape ``[B]``, event shape ``[D]``."""
         return NormalizingFlow(FusedAffineTransform(self, context), self.base(context))
+
+
+def _shifts_then_scales(features: int) -> Tensor:
+    """zuko's MADEs output (shift_i, scale_i) interleaved: the order of shifts, then scales."""
+    return torch.cat([torch.arange(0, 2 * features, 2), torch.arange(1, 2 * features, 2)])
 
 
 def _mixes(blocks: list[list[nn.Module]], features: int, like: Tensor, loc: Tensor | None,
