@@ -184,8 +184,10 @@ class RecurrentConditioner(Conditioner):
         """Run the net once per sequence, over its longest row, and read every row's output
         at its own last step: by causality the same as ``forward``, with far fewer steps
         when many rows share a sequence (e.g. every prefix of held-out trajectories)."""
+        if torch.compiler.is_compiling():  # exporting: keep the graph static
+            return self(context, lengths)
         ids, inverse = torch.unique(sequence, return_inverse=True)
-        if torch.compiler.is_compiling() or not len(ids) or 2 * len(ids) > len(sequence):
+        if not len(ids) or 2 * len(ids) > len(sequence):
             return self(context, lengths)  # little sharing (random training batches)
         longest = torch.zeros(len(ids), dtype=lengths.dtype, device=lengths.device)
         longest = longest.scatter_reduce(0, inverse, lengths, "amax")
