@@ -114,13 +114,12 @@ def main() -> None:
             result = suite.train_iteration(problem, suite.contenders(problem, model), n)
             results["train_iteration"][kind] = result
             rows.append(_row(f"train iteration, {kind}", result))
-        for kind in ("lstm", "transformer-encdec"):
+        for kind, iterations in (("lstm", 5), ("transformer-encdec", 2)):
             if kind in problems:
                 problem, model = problems[kind]
                 profile += (f"One flowbelief training iteration ({kind}, batch 2048), "
-                            f"{5 if kind == 'lstm' else 2} iterations:\n\n"
-                            + suite.profile_iteration(problem, model,
-                                                      iterations=5 if kind == "lstm" else 2)
+                            f"{iterations} iterations:\n\n"
+                            + suite.profile_iteration(problem, model, iterations=iterations)
                             + "\n\n")
     for kind in ("lstm", "transformer-encdec"):
         if kind not in problems:
