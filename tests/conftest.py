@@ -3,6 +3,7 @@ import pytest
 import torch
 
 from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.flows import FlowConfig, build_flow
 
 
 @pytest.fixture(autouse=True)
@@ -38,3 +39,13 @@ def train_interrupted(config, directory, at: int, monkeypatch) -> None:
     with pytest.raises(KeyboardInterrupt):
         pipeline.train_run(config, directory, progress=False)
     monkeypatch.setattr(pipeline, "fit", original)
+
+
+def random_flow(config: FlowConfig, features: int, context: int, seed: int = 0):
+    """A float64 flow with every parameter moved off its initialization."""
+    torch.manual_seed(seed)
+    flow = build_flow(config, features, context).double()
+    with torch.no_grad():
+        for p in flow.parameters():
+            p.add_(0.1 * torch.randn_like(p))
+    return flow

@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from conftest import random_flow
 
 from flowbelief.conditioners import ConditionerConfig
 from flowbelief.flows import FlowConfig, build_flow
@@ -12,16 +13,6 @@ CONFIGS = [FlowConfig(), FlowConfig(hidden=(8, 6)), FlowConfig(permutation=False
            FlowConfig(lu_linear=False), FlowConfig(transforms=3),
            FlowConfig(residual_blocks=2), FlowConfig(residual_blocks=1, hidden=(6,),
                                                      permutation=False)]
-
-
-def random_flow(config: FlowConfig, features: int, context: int, seed: int = 0):
-    """A float64 flow with every parameter moved off its initialization."""
-    torch.manual_seed(seed)
-    flow = build_flow(config, features, context).double()
-    with torch.no_grad():
-        for p in flow.parameters():
-            p.add_(0.1 * torch.randn_like(p))
-    return flow
 
 
 @pytest.mark.parametrize("config", CONFIGS)

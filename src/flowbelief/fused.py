@@ -27,7 +27,8 @@ beliefs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
 
 import torch
 import torch.nn.functional as F
@@ -37,6 +38,7 @@ from zuko.distributions import NormalizingFlow
 from zuko.flows import Flow, MaskedAutoregressiveTransform
 from zuko.transforms import MonotonicAffineTransform
 
+from flowbelief import native
 from flowbelief.flows import ConditionalDiagNormal, LULinear, RandomPermutation, ResidualMADE
 
 __all__ = ["CompiledBelief", "CompiledFlow", "FusedAffineTransform", "PackedFlow", "fusable"]
@@ -71,48 +73,48 @@ def fusable(flow: Flow) -> bool:
 
 @dataclass
 class PackedFlow:
-    """The flow's parameters, stacked per block (``K`` blocks, ``D`` features, ``H`` hidden).
+    """The flow's parameters, stacked over its ``K`` blocks (``D`` features, ``H`` hidden).
 
     Attributes:
-        mix: ``K`` matrices ``[D, D]``: permutation then LU-linear, ``y = mix @ x``; the
-            first one also standardizes, ``y = mix[0] @ x + entry_bias``.
+        mix: ``[K, D, D]``: each block's permutation then LU-linear, ``y = mix[k] @ x``;
+            the first one also standardizes, ``y = mix[0] @ x + entry_bias``.
         entry_bias: ``[D]`` or None (no standardization).
         loc: ``[D]`` or None: the standardization's location (the inverse's exit bias).
         ladj: ``[]`` the log-determinant of all the linear parts (and the standardization).
-        x_weight: ``K`` first-layer weights on the features ``[H, D]`` (masked).
+        x_weight: ``[K, H, D]`` first-layer weights on the features (masked).
         c_weight, c_bias: ``[K C H, E]``, ``[K C H]``: every context product of every
             MADE (``C = 1``: the first layer's context part; residual MADEs: ``C = 1 + R``,
             the context layer and each residual block's, biases folded in).
-        layers: per block, the later layers ``(weight, bias)``; the last maps to
-            ``2 D`` outputs ordered (shifts, raw log-scales). Residual MADEs: per residual
-            block ``(first, None), (second, bias)``, then the output layer.
+        stacked: per later layer, ``([K, O, I], [K, O] or None)``; the last maps to ``2 D``
+            outputs ordered (shifts, raw log-scales). Residual MADEs: per residual block
+            ``(first, None), (second, bias)``, then the output layer.
+        passes: sequential passes of the inverse.
+        hidden: ``H``.
+        base: the base distribution's network.
         residual: ``R``, residual blocks per MADE (0: zuko's MADE).
         entry_hidden: ``[K, H]`` or None: residual MADEs' input-layer biases.
-        passes: sequential passes of the inverse.
-        base: the base distribution's network.
     """
 
-    mix: list[Tensor]
+    mix: Tensor
     entry_bias: Tensor | None
     loc: Tensor | None
     ladj: Tensor
-    x_weight: list[Tensor]
+    x_weight: Tensor
     c_weight: Tensor
     c_bias: Tensor
-    layers: list[list[tuple[Tensor, Tensor]]]
+    stacked: list[tuple[Tensor, Tensor | None]]
     passes: int
     hidden: int
     base: ConditionalDiagNormal
     residual: int = 0
     entry_hidden: Tensor | None = None
-    _mix_inverse: list[Tensor] | None = None
-    _entries: list[tuple[Tensor, Tensor | None]] | None = None
-    _stacked: list[tuple[Tensor, Tensor]] | None = None
+    _cache: dict = field(default_factory=dict, repr=False)
 
     @classmethod
     def pack(cls, flow: Flow, loc: Tensor | None = None, scale: Tensor | None = None
              ) -> PackedFlow:
-        """Gather ``flow``'s parameters (a ``fusable`` flow; differentiable).
+        """Gather ``flow``'s parameters (a ``fusable`` flow; differentiable), a few stacking
+        operations per kind of parameter (this runs in every training step).
 
         Args:
             flow: the zuko flow from ``flows.build_flow`` (family ``maf``).
@@ -126,21 +128,22 @@ class PackedFlow:
         if isinstance(made[0].hyper, ResidualMADE):
             return cls._pack_residual(blocks, flow.base, loc, scale)
         features = made[0].hyper[-1].out_features // made[0].total
-        mixes, entry_bias, ladj = _mixes(blocks, features, made[0].hyper[0].weight, loc, scale)
         firsts = [m.hyper[0] for m in made]
-        weights = torch.stack([f.weight * f.mask for f in firsts])     # [K, H, D + E]
+        weights = _stack(f.weight for f in firsts) * _stack(f.mask for f in firsts)
+        mix, entry_bias, ladj = _mixes(blocks, features, weights, loc, scale)
         order = _shifts_then_scales(features)
-        layers = []
-        for m in made:
-            rest = [layer for layer in list(m.hyper)[1:] if isinstance(layer, nn.Linear)]
-            packed = [(layer.weight * layer.mask, layer.bias) for layer in rest]
-            last_w, last_b = packed[-1]
-            packed[-1] = (last_w[order], last_b[order])
-            layers.append(packed)
-        return cls(mix=mixes, entry_bias=entry_bias, loc=loc, ladj=ladj,
-                   x_weight=list(weights[..., :features].unbind(0)),
+        rest = [[layer for layer in list(m.hyper)[1:] if isinstance(layer, nn.Linear)]
+                for m in made]
+        stacked = []
+        for i in range(len(rest[0])):
+            weight = _stack(r[i].weight for r in rest) * _stack(r[i].mask for r in rest)
+            bias = _stack(r[i].bias for r in rest)
+            stacked.append((weight, bias))
+        stacked[-1] = (stacked[-1][0][:, order], stacked[-1][1][:, order])
+        return cls(mix=mix, entry_bias=entry_bias, loc=loc, ladj=ladj,
+                   x_weight=weights[..., :features],
                    c_weight=weights[..., features:].reshape(-1, weights.shape[-1] - features),
-                   c_bias=torch.cat([f.bias for f in firsts]), layers=layers,
+                   c_bias=_stack(f.bias for f in firsts).reshape(-1), stacked=stacked,
                    passes=made[0].passes, hidden=weights.shape[1], base=flow.base)
 
     @classmethod
@@ -148,67 +151,107 @@ class PackedFlow:
                        loc: Tensor | None, scale: Tensor | None) -> PackedFlow:
         """``pack`` for residual MADEs (``flows.ResidualMADE``)."""
         hypers = [block[-1].hyper for block in blocks]
-        features = hypers[0].features
-        weight = hypers[0].input.weight
-        mixes, entry_bias, ladj = _mixes(blocks, features, weight, loc, scale)
+        features, k, r = hypers[0].features, len(hypers), len(hypers[0].blocks)
+        h = hypers[0].input.weight.shape[0]
+        x_weight = _stack(m.input.weight for m in hypers) * _stack(m.mask_in for m in hypers)
+        mix, entry_bias, ladj = _mixes(blocks, features, x_weight, loc, scale)
+        inner_blocks = [block for m in hypers for block in m.blocks]
+        c_weight = _stack(w for m in hypers for w in (
+            m.context.weight, *(block["context"].weight for block in m.blocks)))
+        c_bias = _stack(b for m in hypers for b in (
+            m.context.bias, *(block["context"].bias for block in m.blocks))).view(k, 1 + r, h)
+        mask_hidden = _stack(m.mask_hidden for m in hypers)[:, None]
+        inner = _stack(b["first"].weight for b in inner_blocks).view(k, r, h, h) * mask_hidden
+        outer = _stack(b["second"].weight for b in inner_blocks).view(k, r, h, h) * mask_hidden
+        outer_bias = _stack(b["second"].bias for b in inner_blocks).view(k, r, h)
+        if r:
+            first_bias = _stack(b["first"].bias for b in inner_blocks).view(k, r, h)
+            c_bias = torch.cat([c_bias[:, :1], c_bias[:, 1:] + first_bias], 1)
         order = _shifts_then_scales(features)
-        c_weights, c_biases, layers = [], [], []
-        for m in hypers:
-            c_weights.append(m.context.weight)
-            c_biases.append(m.context.bias)
-            packed = []
-            for block in m.blocks:
-                c_weights.append(block["context"].weight)
-                c_biases.append(block["context"].bias + block["first"].bias)
-                packed += [(block["first"].weight * m.mask_hidden, None),
-                           (block["second"].weight * m.mask_hidden, block["second"].bias)]
-            packed.append(((m.output.weight * m.mask_out)[order], m.output.bias[order]))
-            layers.append(packed)
-        return cls(mix=mixes, entry_bias=entry_bias, loc=loc, ladj=ladj,
-                   x_weight=[m.input.weight * m.mask_in for m in hypers],
-                   c_weight=torch.cat(c_weights), c_bias=torch.cat(c_biases), layers=layers,
-                   passes=blocks[0][-1].passes, hidden=weight.shape[0], base=base,
-                   residual=len(hypers[0].blocks),
-                   entry_hidden=torch.stack([m.input.bias for m in hypers]))
+        out_weight = (_stack(m.output.weight for m in hypers)
+                      * _stack(m.mask_out for m in hypers))[:, order]
+        out_bias = _stack(m.output.bias for m in hypers)[:, order]
+        stacked = [layer for i in range(r)
+                   for layer in ((inner[:, i], None), (outer[:, i], outer_bias[:, i]))]
+        packed = cls(mix=mix, entry_bias=entry_bias, loc=loc, ladj=ladj, x_weight=x_weight,
+                     c_weight=c_weight.reshape(-1, c_weight.shape[-1]),
+                     c_bias=c_bias.reshape(-1), stacked=[*stacked, (out_weight, out_bias)],
+                     passes=blocks[0][-1].passes, hidden=h, base=base, residual=r,
+                     entry_hidden=_stack(m.input.bias for m in hypers))
+        packed._cache["residual"] = (inner, outer, outer_bias)
+        return packed
 
     @property
     def features(self) -> int:
-        return self.mix[0].shape[0]
+        return self.mix.shape[-1]
+
+    def _cached(self, key: str, build: Callable[[], object]) -> object:
+        if key not in self._cache:
+            self._cache[key] = build()
+        return self._cache[key]
+
+    @property
+    def mix_blocks(self) -> tuple[Tensor, ...]:
+        """``mix`` per block (views)."""
+        return self._cached("mix", lambda: self.mix.unbind(0))
+
+    @property
+    def x_weight_blocks(self) -> tuple[Tensor, ...]:
+        """``x_weight`` per block (views)."""
+        return self._cached("x_weight", lambda: self.x_weight.unbind(0))
+
+    @property
+    def layers(self) -> list[list[tuple[Tensor, Tensor | None]]]:
+        """``stacked`` per block: ``layers[k][i]`` is block ``k``'s ``(weight, bias)``."""
+        def build() -> list[list[tuple[Tensor, Tensor | None]]]:
+            columns = [list(zip(w.unbind(0), [None] * len(self.mix) if b is None
+                                else b.unbind(0), strict=True)) for w, b in self.stacked]
+            return [list(block) for block in zip(*columns, strict=True)]
+        return self._cached("layers", build)
 
     @property
     def entries(self) -> list[tuple[Tensor, Tensor | None]]:
         """Per block, ``[D + H, D]`` weights and bias of ``x -> (mix x, x_weight mix x)``."""
-        if self._entries is None:
-            weights = torch.cat([torch.stack(self.mix),
-                                 torch.stack(self.x_weight) @ torch.stack(self.mix)], 1)
+        def build() -> list[tuple[Tensor, Tensor | None]]:
+            weights = torch.cat([self.mix, self.x_weight @ self.mix], 1)
             biases = [None] * len(self.mix)
             if self.entry_bias is not None:
                 biases[0] = torch.cat([self.entry_bias, self.x_weight[0] @ self.entry_bias])
-            self._entries = list(zip(weights.unbind(0), biases, strict=True))
-        return self._entries
+            return list(zip(weights.unbind(0), biases, strict=True))
+        return self._cached("entries", build)
 
     @property
-    def stacked(self) -> list[tuple[Tensor, Tensor]]:
-        """``layers`` stacked over blocks, ``([K, O, I], [K, O])`` each (for sampling only,
-        so built on first use, not in every training step)."""
-        if self._stacked is None:
-            self._stacked = [
-                (torch.stack([block[i][0] for block in self.layers]),
-                 None if self.layers[0][i][1] is None
-                 else torch.stack([block[i][1] for block in self.layers]))
-                for i in range(len(self.layers[0]))]
-        return self._stacked
+    def kernel_weights(self) -> tuple[Tensor, ...] | None:
+        """The weights in ``native.affine_flow_density``'s layout, or None where the
+        compiled kernels do not cover this flow (then the tensor path runs)."""
+        def build() -> tuple[Tensor, ...]:
+            r, first = self.residual, self.mix
+            if (r == 0 and len(self.stacked) != 1) or not native.supports(
+                    self.features, self.hidden, r, first.dtype, first.device):
+                return ()
+            k, h, d = len(self.mix), self.hidden, self.features
+            if r:
+                inner, outer, outer_bias = self._cache["residual"]
+            else:
+                inner = outer = first.new_zeros(k, 0, h, h)
+                outer_bias = first.new_zeros(k, 0, h)
+            entry = self.entry_bias if self.entry_bias is not None else first.new_zeros(d)
+            return tuple(t.contiguous() for t in (self.mix, entry, self.x_weight, inner, outer,
+                                                  outer_bias, *self.stacked[-1]))
+        return self._cached("kernel", build) or None
 
     @property
-    def mix_inverse(self) -> list[Tensor]:
-        """The inverses of ``mix`` (computed once, on first use)."""
-        if self._mix_inverse is None:
-            self._mix_inverse = list(torch.linalg.inv(torch.stack(self.mix)).unbind(0))
-        return self._mix_inverse
+    def mix_inverse(self) -> tuple[Tensor, ...]:
+        """The inverses of ``mix`` per block (computed once, on first use)."""
+        return self._cached("mix_inverse", lambda: torch.linalg.inv(self.mix).unbind(0))
 
     def distribution(self, context: Tensor) -> NormalizingFlow:
         """The flow given ``context [B, E]``: batch shape ``[B]``, event shape ``[D]``."""
         return NormalizingFlow(FusedAffineTransform(self, context), self.base(context))
+
+
+def _stack(tensors: Iterable[Tensor]) -> Tensor:
+    return torch.stack(list(tensors))
 
 
 def _shifts_then_scales(features: int) -> Tensor:
@@ -217,41 +260,49 @@ def _shifts_then_scales(features: int) -> Tensor:
 
 
 def _mixes(blocks: list[list[nn.Module]], features: int, like: Tensor, loc: Tensor | None,
-           scale: Tensor | None) -> tuple[list[Tensor], Tensor | None, Tensor]:
-    """Each block's permutation and LU map as one ``[D, D]`` matrix, the standardization
-    folded into the first (``mix``, ``entry_bias``), and the log-determinant of them all."""
+           scale: Tensor | None) -> tuple[Tensor, Tensor | None, Tensor]:
+    """Each block's permutation and LU map as one ``[D, D]`` matrix (``[K, D, D]``), the
+    standardization folded into the first (``mix``, ``entry_bias``), and the
+    log-determinant of them all."""
     eye = torch.eye(features, dtype=like.dtype, device=like.device)
     ladj = torch.zeros((), dtype=like.dtype, device=like.device)
     lus = [m for block in blocks for m in block if isinstance(m, LULinear)]
-    lu_of = {}
     if lus:
-        matrices, ladj = _lu_matrices(lus)
-        lu_of = dict(zip(map(id, lus), matrices, strict=True))
-    mixes = []
-    for block in blocks:
-        mix = eye
-        for module in block[:-1]:
-            mix = mix[module.order] if isinstance(module, RandomPermutation) \
-                else lu_of[id(module)] @ mix
-        mixes.append(mix)
+        lu, ladj = _lu_matrices(lus)
+    if all(len(block) == 3 and isinstance(block[0], RandomPermutation)
+           and isinstance(block[1], LULinear) for block in blocks):
+        # the paper's blocks: one batched product for all of them
+        mix = lu @ _stack(eye[block[0].order] for block in blocks)
+    else:
+        lu_of = dict(zip(map(id, lus), lu.unbind(0), strict=True)) if lus else {}
+        mixes = []
+        for block in blocks:
+            mix = eye
+            for module in block[:-1]:
+                mix = mix[module.order] if isinstance(module, RandomPermutation) \
+                    else lu_of[id(module)] @ mix
+            mixes.append(mix)
+        mix = torch.stack(mixes)
     entry_bias = None
     if loc is not None:
-        mixes[0] = mixes[0] / scale
-        entry_bias = -(mixes[0] @ loc)
+        first = mix[0] / scale
+        mix = torch.cat([first[None], mix[1:]])
+        entry_bias = -(first @ loc)
         ladj = ladj - scale.log().sum()
-    return mixes, entry_bias, ladj
+    return mix, entry_bias, ladj
 
 
-def _lu_matrices(lus: list[LULinear]) -> tuple[list[Tensor], Tensor]:
-    """``L U`` of every LU-linear module at once (``L`` lower with the diagonal), and the sum
-    of their log-determinants."""
+def _lu_matrices(lus: list[LULinear]) -> tuple[Tensor, Tensor]:
+    """``L U`` of every LU-linear module at once (``[N, D, D]``, ``L`` lower with the
+    diagonal), and the sum of their log-determinants."""
     lower = torch.stack([lu.lower for lu in lus])
     upper = torch.stack([lu.upper for lu in lus])
-    diag = torch.stack([F.softplus(lu.diag) + lu.eps for lu in lus])
+    diag = F.softplus(torch.stack([lu.diag for lu in lus])) \
+        + torch.tensor([lu.eps for lu in lus], dtype=lower.dtype, device=lower.device)[:, None]
     eye = torch.eye(lower.shape[-1], dtype=lower.dtype, device=lower.device)
     low = torch.tril(lower, -1) + torch.diag_embed(diag)
     up = torch.triu(upper, 1) + eye
-    return list((low @ up).unbind(0)), diag.log().sum()
+    return low @ up, diag.log().sum()
 
 
 def _soft_log_scale(raw: Tensor) -> Tensor:
@@ -290,7 +341,7 @@ class FusedAffineTransform(Transform):
         """Shift and log-scale ``[..., B, D]`` of block ``k``'s MADE at input ``x`` (``first``:
         its first layer's feature part, if already computed)."""
         if first is None:
-            first = F.linear(x, self.packed.x_weight[k])
+            first = F.linear(x, self.packed.x_weight_blocks[k])
         h = first + self.hc_blocks[k]
         layers = self.packed.layers[k]
         if self.packed.residual:
@@ -308,6 +359,10 @@ class FusedAffineTransform(Transform):
     def call_and_ladj(self, x: Tensor) -> tuple[Tensor, Tensor]:
         packed = self.packed
         x = x.to(packed.ladj.dtype)
+        # (torch.compile traces the tensor path: it cannot look into the compiled kernels)
+        weights = None if torch.compiler.is_compiling() else packed.kernel_weights
+        if weights is not None and x.numel():
+            return self._native(x, weights)
         total = None
         d = packed.features
         for k, (weight, bias) in enumerate(packed.entries):
@@ -318,6 +373,24 @@ class FusedAffineTransform(Transform):
             x = torch.addcmul(shift, x, log_scale.exp())
             total = log_scale if total is None else total + log_scale
         return x, total.sum(-1) + packed.ladj
+
+    def _native(self, x: Tensor, weights: tuple[Tensor, ...]) -> tuple[Tensor, Tensor]:
+        """``call_and_ladj`` by the compiled kernels: ``x [..., B, D]`` flattened to rows,
+        each context's terms given once per context where the rows allow."""
+        packed = self.packed
+        contexts = self.hc.shape[0]
+        r, k, h = packed.residual, len(packed.mix), packed.hidden
+        rc = self.residual_context.contiguous() if r else self.hc.new_zeros(1, k, 0, h)
+        hc = self.hc
+        batch = x.shape[:-1]
+        if contexts != 1 and batch != (contexts,):
+            # several points per context: broadcast the terms to every row
+            hc = hc.expand(*batch, k, h).reshape(-1, k, h)
+            if r:
+                rc = rc.expand(*batch, k, r, h).reshape(-1, k, r, h)
+        z, ladj = native.affine_flow_density(x.reshape(-1, x.shape[-1]).contiguous(),
+                                             hc.contiguous(), rc, weights, _LOG_SLOPE)
+        return z.view(x.shape), ladj.view(batch) + packed.ladj
 
     def _call(self, x: Tensor) -> Tensor:
         return self.call_and_ladj(x)[0]

@@ -1,0 +1,378 @@
+// The fused affine flow's density pass (x -> z and the summed log-scales), forward and
+// backward, for flowbelief.native.
+//
+// The paper's flow is tiny (D = 2 features, MADEs with 4 hidden units, K = 10 blocks): with
+// one tensor operation per layer, its cost is almost all per-operation overhead. Here the
+// whole K-block pass runs in one loop over tiles of S samples; every quantity of a tile is
+// an S-wide array, so the compiler vectorizes across samples.
+//
+// Per block k, for one sample (x: the block's input; biases of the context terms are in
+// hc and rc):
+//   y = mix_k x (+ eb if k == 0)
+//   R == 0 (zuko's MADE):     a = xw_k y + hc_k;  out = ow_k relu(a) + ob_k
+//   R > 0 (residual MADE):    h_0 = xw_k y + hc_k;
+//                             p_r = inner_kr relu(h_r) + rc_kr;  h_{r+1} = h_r + outer_kr relu(p_r) + outer_b_kr
+//                             out = ow_k h_R + ob_k
+//   shift = out[:D], s = soft(out[D:]) = raw / (1 + |raw| / L);  x' = y exp(s) + shift
+// and the pass returns z (the last x') and the sum of all s.
+//
+// Layouts (row-major): x, z [B, D]; hc [B, K, H] (per-sample stride hc_stride, 0 to
+// broadcast one context); rc [B, K, R, H] (stride rc_stride); mix [K, D, D]; eb [D];
+// xw [K, H, D]; inner, outer [K, R, H, H]; outer_b [K, R, H]; ow [K, 2D, H]; ob [K, 2D].
+// saved: per tile and block, the fields x, y, then a (R == 0) or h_0..h_R and p_0..p_{R-1},
+// each [S]. Weight gradients add into acc [W] (W: the weight sizes in the order above, mix
+// first), one per thread, which the caller sums; so threads never share memory.
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+
+namespace {
+
+constexpr int S = 64;       // samples per tile
+constexpr int DMAX = 8;     // limits the caller checks
+constexpr int HMAX = 16;
+constexpr int RMAX = 4;
+
+struct Shape {
+  int64_t batch;
+  int K, D, H, R;
+  double log_slope;
+};
+
+template <typename T>
+struct Weights {
+  const T *mix, *eb, *xw, *inner, *outer, *outer_b, *ow, *ob;
+};
+
+// exp on [-L, L] (the soft log-scales' range), vectorizable: 2^n exp(r), |r| <= ln2 / 2
+template <typename T>
+inline T soft_exp(T x) {
+  const T n = std::floor(x * T(1.4426950408889634) + T(0.5));
+  const T r = (x - n * T(0.693145751953125)) - n * T(1.4286068203094173e-06);
+  T p;
+  if constexpr (sizeof(T) == 8) {
+    p = T(1.0 / 479001600);
+    p = p * r + T(1.0 / 39916800);
+    p = p * r + T(1.0 / 3628800);
+    p = p * r + T(1.0 / 362880);
+    p = p * r + T(1.0 / 40320);
+    p = p * r + T(1.0 / 5040);
+    p = p * r + T(1.0 / 720);
+    p = p * r + T(1.0 / 120);
+    p = p * r + T(1.0 / 24);
+    p = p * r + T(1.0 / 6);
+    p = p * r + T(0.5);
+    p = p * r + T(1);
+    p = p * r + T(1);
+    const int64_t bits = (static_cast<int64_t>(n) + 1023) << 52;
+    double scale;
+    std::memcpy(&scale, &bits, 8);
+    return p * T(scale);
+  } else {
+    p = T(1.0 / 40320);
+    p = p * r + T(1.0 / 5040);
+    p = p * r + T(1.0 / 720);
+    p = p * r + T(1.0 / 120);
+    p = p * r + T(1.0 / 24);
+    p = p * r + T(1.0 / 6);
+    p = p * r + T(0.5);
+    p = p * r + T(1);
+    p = p * r + T(1);
+    const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
+    float scale;
+    std::memcpy(&scale, &bits, 4);
+    return p * T(scale);
+  }
+}
+
+inline int fields(const Shape& s) {
+  return 2 * s.D + (s.R == 0 ? s.H : (2 * s.R + 1) * s.H);
+}
+
+// the MADE's outputs (shifts, then raw log-scales) of one block from its last layer's
+// input (relu(a) for zuko's MADE, h_R for the residual one)
+template <typename T>
+inline void made_out(const Shape& sh, const Weights<T>& w, int k, const T (*act)[S],
+                     T (*out)[S]) {
+  const int D = sh.D, H = sh.H;
+  for (int m = 0; m < 2 * D; ++m) {
+    const T* row = w.ow + (static_cast<int64_t>(k) * 2 * D + m) * H;
+    const T bias = w.ob[k * 2 * D + m];
+    for (int s = 0; s < S; ++s) out[m][s] = bias;
+    for (int j = 0; j < H; ++j) {
+      const T wt = row[j];
+      for (int s = 0; s < S; ++s) out[m][s] += wt * act[j][s];
+    }
+  }
+}
+
+// act = relu(h) (zuko's MADE) or h (residual)
+template <typename T>
+inline void last_input(const Shape& sh, const T (*h)[S], T (*act)[S]) {
+  for (int j = 0; j < sh.H; ++j)
+    for (int s = 0; s < S; ++s) act[j][s] = sh.R == 0 ? std::max(h[j][s], T(0)) : h[j][s];
+}
+
+template <typename T>
+void forward(const Shape& sh, const Weights<T>& w, const T* x, const T* hc, int64_t hc_stride,
+             const T* rc, int64_t rc_stride, int64_t tile_begin, int64_t tile_end, T* z, T* ladj,
+             T* saved) {
+  const int K = sh.K, D = sh.D, H = sh.H, R = sh.R;
+  const T L = T(sh.log_slope);
+  const int F = fields(sh);
+  alignas(64) T cur[DMAX][S], y[DMAX][S], out[2 * DMAX][S], total[S];
+  alignas(64) T h[(RMAX + 1)][HMAX][S], p[RMAX][HMAX][S], act[HMAX][S];
+  for (int64_t tile = tile_begin; tile < tile_end; ++tile) {
+    const int64_t b0 = tile * S;
+    const int n = static_cast<int>(std::min<int64_t>(S, sh.batch - b0));
+    for (int i = 0; i < D; ++i)
+      for (int s = 0; s < S; ++s) cur[i][s] = s < n ? x[(b0 + s) * D + i] : T(0);
+    for (int s = 0; s < S; ++s) total[s] = T(0);
+    for (int k = 0; k < K; ++k) {
+      T* keep = saved ? saved + (tile * K + k) * F * S : nullptr;
+      const T* mix = w.mix + static_cast<int64_t>(k) * D * D;
+      for (int i = 0; i < D; ++i) {
+        const T bias = k == 0 ? w.eb[i] : T(0);
+        for (int s = 0; s < S; ++s) y[i][s] = bias;
+        for (int j = 0; j < D; ++j) {
+          const T wt = mix[i * D + j];
+          for (int s = 0; s < S; ++s) y[i][s] += wt * cur[j][s];
+        }
+      }
+      const T* xw = w.xw + static_cast<int64_t>(k) * H * D;
+      for (int j = 0; j < H; ++j) {
+        for (int s = 0; s < S; ++s)
+          h[0][j][s] = s < n ? hc[(b0 + s) * hc_stride + k * H + j] : T(0);
+        for (int i = 0; i < D; ++i) {
+          const T wt = xw[j * D + i];
+          for (int s = 0; s < S; ++s) h[0][j][s] += wt * y[i][s];
+        }
+      }
+      for (int r = 0; r < R; ++r) {
+        const int64_t kr = static_cast<int64_t>(k) * R + r;
+        const T* inner = w.inner + kr * H * H;
+        const T* outer = w.outer + kr * H * H;
+        for (int i = 0; i < H; ++i) {
+          for (int s = 0; s < S; ++s)
+            p[r][i][s] = s < n ? rc[(b0 + s) * rc_stride + kr * H + i] : T(0);
+          for (int j = 0; j < H; ++j) {
+            const T wt = inner[i * H + j];
+            for (int s = 0; s < S; ++s) p[r][i][s] += wt * std::max(h[r][j][s], T(0));
+          }
+        }
+        for (int i = 0; i < H; ++i) {
+          const T bias = w.outer_b[kr * H + i];
+          for (int s = 0; s < S; ++s) h[r + 1][i][s] = h[r][i][s] + bias;
+          for (int j = 0; j < H; ++j) {
+            const T wt = outer[i * H + j];
+            for (int s = 0; s < S; ++s) h[r + 1][i][s] += wt * std::max(p[r][j][s], T(0));
+          }
+        }
+      }
+      last_input(sh, h[R], act);
+      made_out(sh, w, k, act, out);
+      if (keep) {
+        T* f = keep;
+        for (int i = 0; i < D; ++i, f += S) std::memcpy(f, cur[i], sizeof(T) * S);
+        for (int i = 0; i < D; ++i, f += S) std::memcpy(f, y[i], sizeof(T) * S);
+        for (int r = 0; r <= R; ++r)
+          for (int j = 0; j < H; ++j, f += S) std::memcpy(f, h[r][j], sizeof(T) * S);
+        for (int r = 0; r < R; ++r)
+          for (int j = 0; j < H; ++j, f += S) std::memcpy(f, p[r][j], sizeof(T) * S);
+      }
+      for (int i = 0; i < D; ++i) {
+        for (int s = 0; s < S; ++s) {
+          const T raw = out[D + i][s];
+          const T ls = raw / (T(1) + std::abs(raw) / L);
+          cur[i][s] = y[i][s] * soft_exp(ls) + out[i][s];
+          total[s] += ls;
+        }
+      }
+    }
+    for (int s = 0; s < n; ++s) {
+      for (int i = 0; i < D; ++i) z[(b0 + s) * D + i] = cur[i][s];
+      ladj[b0 + s] = total[s];
+    }
+  }
+}
+
+// sum over a tile's lanes of a[s] * b[s]
+template <typename T>
+inline T lane_dot(const T* a, const T* b) {
+  T sum = T(0);
+#pragma omp simd reduction(+ : sum)
+  for (int s = 0; s < S; ++s) sum += a[s] * b[s];
+  return sum;
+}
+
+template <typename T>
+inline T lane_sum(const T* a) {
+  T sum = T(0);
+#pragma omp simd reduction(+ : sum)
+  for (int s = 0; s < S; ++s) sum += a[s];
+  return sum;
+}
+
+template <typename T>
+void backward(const Shape& sh, const Weights<T>& w, const T* grad_z, const T* grad_ladj,
+              const T* saved, int64_t tile_begin, int64_t tile_end, T* grad_x, T* grad_hc,
+              T* grad_rc, T* acc) {
+  const int K = sh.K, D = sh.D, H = sh.H, R = sh.R;
+  const T L = T(sh.log_slope);
+  const int F = fields(sh);
+  // offsets of each weight's gradient in acc
+  const int64_t o_mix = 0, o_eb = o_mix + K * D * D, o_xw = o_eb + D;
+  const int64_t o_inner = o_xw + K * H * D, o_outer = o_inner + K * R * H * H;
+  const int64_t o_outer_b = o_outer + K * R * H * H, o_ow = o_outer_b + K * R * H;
+  const int64_t o_ob = o_ow + K * 2 * D * H;
+  alignas(64) T gx[DMAX][S], gy[DMAX][S], gout[2 * DMAX][S], gl[S], out[2 * DMAX][S];
+  alignas(64) T h[(RMAX + 1)][HMAX][S], p[RMAX][HMAX][S], gh[HMAX][S], gp[HMAX][S];
+  alignas(64) T act[HMAX][S], t[HMAX][S];
+  for (int64_t tile = tile_begin; tile < tile_end; ++tile) {
+    const int64_t b0 = tile * S;
+    const int n = static_cast<int>(std::min<int64_t>(S, sh.batch - b0));
+    // padded lanes get zero upstream gradients, so they add nothing to the weights'
+    for (int i = 0; i < D; ++i)
+      for (int s = 0; s < S; ++s) gx[i][s] = s < n ? grad_z[(b0 + s) * D + i] : T(0);
+    for (int s = 0; s < S; ++s) gl[s] = s < n ? grad_ladj[b0 + s] : T(0);
+    for (int k = K - 1; k >= 0; --k) {
+      const T* f = saved + (tile * K + k) * F * S;
+      const T* xin = f;
+      const T* yv = f + D * S;
+      const T* hs = f + 2 * D * S;
+      for (int r = 0; r <= R; ++r)
+        for (int j = 0; j < H; ++j) std::memcpy(h[r][j], hs + (r * H + j) * S, sizeof(T) * S);
+      for (int r = 0; r < R; ++r)
+        for (int j = 0; j < H; ++j)
+          std::memcpy(p[r][j], hs + ((R + 1 + r) * H + j) * S, sizeof(T) * S);
+      last_input(sh, h[R], act);
+      made_out(sh, w, k, act, out);
+      for (int i = 0; i < D; ++i) {
+        for (int s = 0; s < S; ++s) {
+          const T raw = out[D + i][s];
+          const T denom = T(1) + std::abs(raw) / L;
+          const T scale = soft_exp(raw / denom);
+          const T yy = yv[i * S + s];
+          gout[i][s] = gx[i][s];
+          gy[i][s] = gx[i][s] * scale;
+          gout[D + i][s] = (gx[i][s] * yy * scale + gl[s]) / (denom * denom);
+        }
+      }
+      // output layer
+      for (int j = 0; j < H; ++j) for (int s = 0; s < S; ++s) gh[j][s] = T(0);
+      for (int m = 0; m < 2 * D; ++m) {
+        const int64_t row = static_cast<int64_t>(k) * 2 * D + m;
+        acc[o_ob + row] += lane_sum(gout[m]);
+        const T* weights = w.ow + row * H;
+        for (int j = 0; j < H; ++j) {
+          acc[o_ow + row * H + j] += lane_dot(gout[m], act[j]);
+          const T wt = weights[j];
+          for (int s = 0; s < S; ++s) gh[j][s] += wt * gout[m][s];
+        }
+      }
+      if (R == 0)
+        for (int j = 0; j < H; ++j)
+          for (int s = 0; s < S; ++s) gh[j][s] = h[0][j][s] > T(0) ? gh[j][s] : T(0);
+      // residual blocks, last first
+      for (int r = R - 1; r >= 0; --r) {
+        const int64_t kr = static_cast<int64_t>(k) * R + r;
+        const T* inner = w.inner + kr * H * H;
+        const T* outer = w.outer + kr * H * H;
+        for (int j = 0; j < H; ++j)
+          for (int s = 0; s < S; ++s) t[j][s] = std::max(p[r][j][s], T(0));
+        for (int j = 0; j < H; ++j) for (int s = 0; s < S; ++s) gp[j][s] = T(0);
+        for (int i = 0; i < H; ++i) {
+          acc[o_outer_b + kr * H + i] += lane_sum(gh[i]);
+          for (int j = 0; j < H; ++j) {
+            acc[o_outer + (kr * H + i) * H + j] += lane_dot(gh[i], t[j]);
+            const T wt = outer[i * H + j];
+            for (int s = 0; s < S; ++s) gp[j][s] += wt * gh[i][s];
+          }
+        }
+        for (int j = 0; j < H; ++j)
+          for (int s = 0; s < S; ++s) gp[j][s] = p[r][j][s] > T(0) ? gp[j][s] : T(0);
+        if (grad_rc)
+          for (int s = 0; s < n; ++s)
+            for (int j = 0; j < H; ++j)
+              grad_rc[((b0 + s) * K * R + kr) * H + j] = gp[j][s];
+        for (int j = 0; j < H; ++j)
+          for (int s = 0; s < S; ++s) t[j][s] = std::max(h[r][j][s], T(0));
+        for (int i = 0; i < H; ++i) {
+          for (int j = 0; j < H; ++j) {
+            acc[o_inner + (kr * H + i) * H + j] += lane_dot(gp[i], t[j]);
+            const T wt = inner[i * H + j];
+            for (int s = 0; s < S; ++s) gh[j][s] += h[r][j][s] > T(0) ? wt * gp[i][s] : T(0);
+          }
+        }
+      }
+      // gh is now the gradient of h_0 (or a): the context term and the first layer
+      if (grad_hc)
+        for (int s = 0; s < n; ++s)
+          for (int j = 0; j < H; ++j) grad_hc[((b0 + s) * K + k) * H + j] = gh[j][s];
+      const T* xw = w.xw + static_cast<int64_t>(k) * H * D;
+      for (int j = 0; j < H; ++j) {
+        for (int i = 0; i < D; ++i) {
+          acc[o_xw + (static_cast<int64_t>(k) * H + j) * D + i] += lane_dot(gh[j], yv + i * S);
+          const T wt = xw[j * D + i];
+          for (int s = 0; s < S; ++s) gy[i][s] += wt * gh[j][s];
+        }
+      }
+      if (k == 0)
+        for (int i = 0; i < D; ++i) acc[o_eb + i] += lane_sum(gy[i]);
+      const T* mix = w.mix + static_cast<int64_t>(k) * D * D;
+      for (int j = 0; j < D; ++j) for (int s = 0; s < S; ++s) gx[j][s] = T(0);
+      for (int i = 0; i < D; ++i) {
+        for (int j = 0; j < D; ++j) {
+          acc[o_mix + (static_cast<int64_t>(k) * D + i) * D + j] += lane_dot(gy[i], xin + j * S);
+          const T wt = mix[i * D + j];
+          for (int s = 0; s < S; ++s) gx[j][s] += wt * gy[i][s];
+        }
+      }
+    }
+    if (grad_x)
+      for (int s = 0; s < n; ++s)
+        for (int i = 0; i < D; ++i) grad_x[(b0 + s) * D + i] = gx[i][s];
+  }
+}
+
+}  // namespace
+
+extern "C" {
+
+int flowbelief_tile() { return S; }
+int flowbelief_limits(int* d, int* h, int* r) {
+  *d = DMAX;
+  *h = HMAX;
+  *r = RMAX;
+  return 0;
+}
+int flowbelief_fields(int D, int H, int R) { return fields(Shape{0, 0, D, H, R, 0.0}); }
+
+#define FLOWBELIEF_KERNELS(T, NAME)                                                          \
+  void flowbelief_forward_##NAME(int64_t batch, int K, int D, int H, int R, double log_slope, \
+                                 const T* mix, const T* eb, const T* xw, const T* inner,     \
+                                 const T* outer, const T* outer_b, const T* ow, const T* ob, \
+                                 const T* x, const T* hc, int64_t hc_stride, const T* rc,    \
+                                 int64_t rc_stride, int64_t tile_begin, int64_t tile_end,    \
+                                 T* z, T* ladj, T* saved) {                                  \
+    const Shape sh{batch, K, D, H, R, log_slope};                                            \
+    const Weights<T> w{mix, eb, xw, inner, outer, outer_b, ow, ob};                          \
+    forward<T>(sh, w, x, hc, hc_stride, rc, rc_stride, tile_begin, tile_end, z, ladj, saved); \
+  }                                                                                          \
+  void flowbelief_backward_##NAME(int64_t batch, int K, int D, int H, int R,                 \
+                                  double log_slope, const T* mix, const T* eb, const T* xw,  \
+                                  const T* inner, const T* outer, const T* outer_b,          \
+                                  const T* ow, const T* ob, const T* grad_z,                 \
+                                  const T* grad_ladj, const T* saved, int64_t tile_begin,    \
+                                  int64_t tile_end, T* grad_x, T* grad_hc, T* grad_rc,       \
+                                  T* acc) {                                                  \
+    const Shape sh{batch, K, D, H, R, log_slope};                                            \
+    const Weights<T> w{mix, eb, xw, inner, outer, outer_b, ow, ob};                          \
+    backward<T>(sh, w, grad_z, grad_ladj, saved, tile_begin, tile_end, grad_x, grad_hc,      \
+                grad_rc, acc);                                                               \
+  }
+
+FLOWBELIEF_KERNELS(float, f32)
+FLOWBELIEF_KERNELS(double, f64)
+
+}  // extern "C"

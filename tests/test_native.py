@@ -1,0 +1,148 @@
+"""The compiled kernels compute the fused flow's density pass exactly, gradients included."""
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+import torch
+from conftest import random_flow
+
+from flowbelief import native
+from flowbelief.flows import FlowConfig, build_flow
+from flowbelief.fused import PackedFlow
+
+COMPILER = shutil.which("c++") or shutil.which("g++")
+
+
+def test_kernels_are_built_where_a_compiler_exists():
+    if COMPILER is None:  # pragma: no cover - this project's machines have one
+        assert not native.available()
+    else:
+        assert native.available()
+
+
+needs_kernels = pytest.mark.skipif(not native.available(), reason="no C++ compiler")
+
+
+def _pass(flow, c, x, loc, scale, kernels: bool):
+    """log_prob and the gradients of a weighted sum of it (context, point, parameters)."""
+    flow.zero_grad()
+    c = c.clone().requires_grad_()
+    x = x.clone().requires_grad_()
+    if kernels:
+        packed = PackedFlow.pack(flow, loc, scale)
+        assert packed.kernel_weights is not None
+    else:
+        with native.disabled():
+            packed = PackedFlow.pack(flow, loc, scale)
+            assert packed.kernel_weights is None
+    log_prob = packed.distribution(c).log_prob(x)
+    weights = torch.linspace(0.1, 1.0, log_prob.numel(), dtype=x.dtype).view_as(log_prob)
+    (log_prob * weights).sum().backward()
+    return [log_prob.detach(), c.grad, x.grad] + [p.grad.clone() for p in flow.parameters()]
+
+
+@needs_kernels
+@pytest.mark.parametrize("config", [FlowConfig(), FlowConfig(residual_blocks=2),
+                                    FlowConfig(residual_blocks=1, hidden=(6,), transforms=3)])
+@pytest.mark.parametrize("features", [2, 3])
+@pytest.mark.parametrize("batch", [1, 37, 200])
+def test_kernels_equal_the_tensor_path_float64(config, features, batch):
+    """Batches that leave a partial tile, values and every gradient to rounding."""
+    flow = random_flow(config, features, 4, seed=batch)
+    c = torch.randn(batch, 4, dtype=torch.float64)
+    x = torch.randn(batch, features, dtype=torch.float64)
+    loc = torch.linspace(-1.0, 1.0, features, dtype=torch.float64)
+    scale = torch.linspace(0.5, 2.0, features, dtype=torch.float64)
+    ours, tensors = (_pass(flow, c, x, loc, scale, kernels) for kernels in (True, False))
+    for a, b in zip(ours, tensors, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-11)
+
+
+@needs_kernels
+@pytest.mark.parametrize("residual", [0, 2])
+def test_kernels_equal_the_tensor_path_float32_on_several_threads(residual):
+    """A batch large enough to be split across threads, in the training dtype."""
+    flow = random_flow(FlowConfig(residual_blocks=residual), 2, 4, seed=5).float()
+    batch = 2 * 64 * 64 + 5  # two threads' worth of tiles, and a partial one
+    c, x = torch.randn(batch, 4), torch.randn(batch, 2)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        ours, tensors = (_pass(flow, c, x, None, None, k) for k in (True, False))
+        again = _pass(flow, c, x, None, None, True)
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(ours, tensors, strict=True):
+        torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-4)
+    for a, b in zip(ours, again, strict=True):  # deterministic at a fixed thread count
+        assert torch.equal(a, b)
+
+
+@needs_kernels
+@pytest.mark.parametrize("residual", [0, 2])
+def test_kernels_broadcast_one_context_and_many_points_per_context(residual):
+    flow = random_flow(FlowConfig(residual_blocks=residual), 2, 3, seed=7)
+    with torch.no_grad():
+        for context, points in ((torch.randn(1, 3), (500, 2)), (torch.randn(1, 3), (40, 1, 2)),
+                                (torch.randn(6, 3), (9, 6, 2))):
+            context = context.double()
+            x = torch.randn(points, dtype=torch.float64)
+            ours = PackedFlow.pack(flow).distribution(context).log_prob(x)
+            with native.disabled():
+                tensors = PackedFlow.pack(flow).distribution(context).log_prob(x)
+            assert ours.shape == x.shape[:-1]
+            torch.testing.assert_close(ours, tensors, rtol=1e-12, atol=1e-12)
+
+
+@needs_kernels
+def test_log_prob_gradient_in_the_point_matches_finite_differences():
+    flow = random_flow(FlowConfig(residual_blocks=2), 2, 3, seed=8)
+    c = torch.randn(1, 3, dtype=torch.float64)
+    packed = PackedFlow.pack(flow)
+    x = torch.randn(1, 2, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda v: packed.distribution(c).log_prob(v), (x,))
+
+
+def test_unsupported_flows_take_the_tensor_path():
+    wide = build_flow(FlowConfig(hidden=(4, 4)), 2, 3)   # two hidden layers: not covered
+    assert PackedFlow.pack(wide).kernel_weights is None
+    large = build_flow(FlowConfig(residual_blocks=2, hidden=(64,)), 2, 3)
+    assert PackedFlow.pack(large).kernel_weights is None
+
+
+def _probe(env: dict) -> subprocess.CompletedProcess:
+    code = ("import logging, torch; logging.basicConfig();"
+            "from flowbelief import native; from flowbelief.flows import FlowConfig, build_flow;"
+            "from flowbelief.fused import PackedFlow;"
+            "f = build_flow(FlowConfig(), 2, 3); c = torch.randn(4, 3); x = torch.randn(4, 2);"
+            "print(native.available(), PackedFlow.pack(f).distribution(c).log_prob(x).shape)")
+    return subprocess.run([sys.executable, "-c", code], env={**os.environ, **env},
+                          capture_output=True, text=True, timeout=120)
+
+
+def test_switched_off_or_without_a_compiler_everything_still_works(tmp_path):
+    off = _probe({"FLOWBELIEF_NATIVE": "0", "FLOWBELIEF_CACHE": str(tmp_path / "a")})
+    assert off.returncode == 0, off.stderr
+    assert off.stdout.split()[0] == "False"
+    broken = _probe({"CXX": "/bin/false", "FLOWBELIEF_CACHE": str(tmp_path / "b")})
+    assert broken.returncode == 0, broken.stderr
+    assert broken.stdout.split()[0] == "False"
+    assert "could not build the flow kernels" in broken.stderr
+    assert not list((tmp_path / "b").glob("*.so"))  # no half-written library left behind
+
+
+@needs_kernels
+def test_the_library_is_built_once_into_the_cache(tmp_path):
+    first = _probe({"FLOWBELIEF_CACHE": str(tmp_path)})
+    assert first.returncode == 0, first.stderr
+    assert first.stdout.split()[0] == "True"
+    built = list(tmp_path.glob("affine_flow-*.so"))
+    assert len(built) == 1
+    stamp = built[0].stat().st_mtime_ns
+    second = _probe({"FLOWBELIEF_CACHE": str(tmp_path)})
+    assert second.stdout.split()[0] == "True"
+    assert built[0].stat().st_mtime_ns == stamp
+    assert [p.name for p in tmp_path.iterdir()] == [built[0].name]  # no temporary files
