@@ -187,7 +187,14 @@ def training_loss(model: nn.Module, batch: object) -> torch.Tensor:
 
 
 def _nonfinite_gradient(model: nn.Module) -> str | None:
-    """The name of the first parameter whose gradient has a NaN or infinite entry."""
+    """The name of the first parameter whose gradient has a NaN or infinite entry.
+
+    One fused norm over all gradients first (NaN or infinite if any entry is): the
+    per-parameter search, about 6 us per tensor, runs only when that norm is not finite.
+    """
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    if not grads or torch.isfinite(torch.nn.utils.get_total_norm(grads)):
+        return None
     for name, parameter in model.named_parameters():
         if parameter.grad is not None and not torch.isfinite(parameter.grad).all():
             return name
