@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from flowbelief import native
 from flowbelief.conditioners import ConditionerConfig, build_conditioner
 
 SMALL_TRANSFORMER = dict(d_model=16, heads=2, encoder_layers=1, decoder_layers=1, ff=32,
@@ -83,6 +84,12 @@ def test_model_predict_uses_the_batch_sequences():
     model.conditioner.net.register_forward_hook(
         lambda module, args, out: seen.append(args[0].shape[0]))
     shared = model.predict(Batch(context, lengths, None, target, sequence)).log_prob(target)
+    assert seen == [2]  # once per sequence
+    with native.disabled():
+        torch_plain = model.predict(Batch(context, lengths, None, target)).log_prob(target)
+    assert seen == [2, len(lengths)]  # once over every row
     plain = model.predict(Batch(context, lengths, None, target)).log_prob(target)
-    assert seen == [2, len(lengths)]
+    # with the compiled kernels (flowbelief.native) every row runs there, not in the net
+    assert seen == [2, len(lengths)] + ([] if native.available() else [len(lengths)])
     assert torch.allclose(shared, plain, atol=1e-12)
+    assert torch.allclose(torch_plain, plain, atol=1e-12)

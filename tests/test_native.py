@@ -10,6 +10,7 @@ import torch
 from conftest import random_flow
 
 from flowbelief import native
+from flowbelief.conditioners import ConditionerConfig, build_conditioner
 from flowbelief.flows import FlowConfig, build_flow
 from flowbelief.fused import PackedFlow
 
@@ -130,7 +131,7 @@ def test_switched_off_or_without_a_compiler_everything_still_works(tmp_path):
     broken = _probe({"CXX": "/bin/false", "FLOWBELIEF_CACHE": str(tmp_path / "b")})
     assert broken.returncode == 0, broken.stderr
     assert broken.stdout.split()[0] == "False"
-    assert "could not build the flow kernels" in broken.stderr
+    assert "could not build the compiled kernels" in broken.stderr
     assert not list((tmp_path / "b").glob("*.so"))  # no half-written library left behind
 
 
@@ -139,10 +140,77 @@ def test_the_library_is_built_once_into_the_cache(tmp_path):
     first = _probe({"FLOWBELIEF_CACHE": str(tmp_path)})
     assert first.returncode == 0, first.stderr
     assert first.stdout.split()[0] == "True"
-    built = list(tmp_path.glob("affine_flow-*.so"))
+    built = list(tmp_path.glob("kernels-*.so"))
     assert len(built) == 1
     stamp = built[0].stat().st_mtime_ns
     second = _probe({"FLOWBELIEF_CACHE": str(tmp_path)})
     assert second.stdout.split()[0] == "True"
     assert built[0].stat().st_mtime_ns == stamp
     assert [p.name for p in tmp_path.iterdir()] == [built[0].name]  # no temporary files
+
+
+def _recurrent_pass(conditioner, context, lengths, kernels: bool):
+    conditioner.zero_grad()
+    if kernels:
+        assert conditioner.uses_kernels(context, lengths)
+        embedding = conditioner(context, lengths)
+    else:
+        with native.disabled():
+            embedding = conditioner(context, lengths)
+    weights = torch.linspace(-1.0, 1.0, embedding.numel(), dtype=embedding.dtype)
+    (embedding * weights.view_as(embedding)).sum().backward()
+    return [embedding.detach()] + [p.grad.clone() for p in conditioner.parameters()]
+
+
+@needs_kernels
+@pytest.mark.parametrize("kind", ["rnn", "gru", "lstm"])
+@pytest.mark.parametrize("batch", [1, 37, 300])
+def test_recurrent_kernels_equal_pytorch_float64(kind, batch):
+    """Rows of every length up to the padded size, garbage in the padding: the embedding
+    and every parameter's gradient equal PyTorch's own net to rounding."""
+    torch.manual_seed(batch)
+    conditioner = build_conditioner(ConditionerConfig(kind=kind), 3).double()
+    with torch.no_grad():
+        for p in conditioner.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    steps = 23
+    lengths = torch.randint(1, steps + 1, (batch,))
+    lengths[0] = steps
+    context = torch.randn(batch, steps, 3, dtype=torch.float64)
+    padding = torch.arange(steps)[None] >= lengths[:, None]
+    context[padding] = 1e3  # never read: the results must not change
+    ours, pytorch = (_recurrent_pass(conditioner, context, lengths, k) for k in (True, False))
+    for a, b in zip(ours, pytorch, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-11)
+
+
+@needs_kernels
+@pytest.mark.parametrize("kind", ["gru", "lstm"])
+def test_recurrent_kernels_float32_on_several_threads(kind):
+    torch.manual_seed(3)
+    conditioner = build_conditioner(ConditionerConfig(kind=kind, hidden=6), 3)
+    batch, steps = 2 * 64 * 64 + 3, 40  # two threads' worth of tiles, and a partial one
+    lengths = torch.randint(1, steps + 1, (batch,))
+    context = torch.randn(batch, steps, 3)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        ours, pytorch = (_recurrent_pass(conditioner, context, lengths, k) for k in (True, False))
+        again = _recurrent_pass(conditioner, context, lengths, True)
+    finally:
+        torch.set_num_threads(threads)
+    for a, b in zip(ours, pytorch, strict=True):  # float32 sums over 40,000 steps
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4 * float(b.abs().max()))
+    for a, b in zip(ours, again, strict=True):
+        assert torch.equal(a, b)
+
+
+def test_recurrent_nets_outside_the_kernels_take_pytorchs_path():
+    lengths = torch.tensor([3, 1])
+    context = torch.randn(2, 3, 3, requires_grad=True)  # a gradient in the inputs
+    conditioner = build_conditioner(ConditionerConfig(kind="lstm"), 3)
+    assert not conditioner.uses_kernels(context, lengths)
+    conditioner(context, lengths).sum().backward()
+    assert context.grad is not None and context.grad[1, 1:].abs().sum() == 0
+    deep = build_conditioner(ConditionerConfig(kind="gru", layers=2), 3)
+    assert not deep.uses_kernels(context.detach(), lengths)

@@ -9,7 +9,9 @@ standardized (the model standardizes inside, see ``flowbelief.model``).
   validity mask).
 - ``rnn``, ``gru``, ``lstm``: a recurrent net over the whole history, fully batched: it runs
   over the padded batch and reads the output at each sequence's own last step, which for a
-  causal net equals packing (and is faster on CPU); then a linear layer to ``E``.
+  causal net equals packing (and is faster on CPU); then a linear layer to ``E``. On the
+  CPU, one-layer nets run on ``flowbelief.native``'s compiled kernels instead (PyTorch's
+  equations and weights; each row only to its own length).
 - ``transformer``: an encoder over the variable-length history with a key-padding mask and a
   sinusoidal encoding of the observation *times* (or positions), read out by mean pooling
   or the last valid token.
@@ -27,6 +29,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from flowbelief import native
 from flowbelief.schema import from_dict
 
 __all__ = [
@@ -172,13 +175,31 @@ class RecurrentConditioner(Conditioner):
     def __init__(self, features: int, config: ConditionerConfig) -> None:
         super().__init__()
         cell = {"rnn": nn.RNN, "gru": nn.GRU, "lstm": nn.LSTM}[config.kind]
+        self.kind = config.kind
         self.net = cell(features, config.hidden, num_layers=config.layers, batch_first=True)
         self.out = nn.Linear(config.hidden, config.embedding)
         self.embedding_dim = config.embedding
 
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        if self.uses_kernels(context, lengths):
+            # the compiled kernels: each row only to its own length (flowbelief.native)
+            net = self.net
+            weights = (net.weight_ih_l0, net.weight_hh_l0, net.bias_ih_l0, net.bias_hh_l0)
+            return self.out(native.recurrent_last(self.kind, context.contiguous(), lengths,
+                                                  tuple(w.contiguous() for w in weights)))
         outputs, _ = self.net(context)  # causal: step L-1 never sees steps >= L
         return self.out(last_step(outputs, lengths))
+
+    def uses_kernels(self, context: Tensor, lengths: Tensor) -> bool:
+        """Whether ``forward`` can run on the compiled kernels (one layer, with biases, on
+        the CPU, no gradient wanted in the inputs, not being compiled or exported)."""
+        net = self.net
+        return (net.num_layers == 1 and net.bias and not net.bidirectional
+                and not context.requires_grad and not torch.compiler.is_compiling()
+                and len(lengths) > 0
+                and native.supports_recurrent(context.shape[-1], net.hidden_size,
+                                              context.dtype, context.device)
+                and int(lengths.min()) >= 1 and int(lengths.max()) <= context.shape[1])
 
     def forward_prefixes(self, context: Tensor, lengths: Tensor, sequence: Tensor) -> Tensor:
         """Run the net once per sequence, over its longest row, and read every row's output

@@ -12,8 +12,8 @@ The library is compiled on first use with the system's C++ compiler (about a sec
 PyTorch headers) into a per-user cache, keyed by the source, the flags and the CPU, and
 written to a temporary file then renamed, so concurrent processes never load a half-written
 file. Without a compiler, or with ``FLOWBELIEF_NATIVE=0``, everything takes the tensor path
-(the same numbers); ``available()`` says which. Batches are split across
-``torch.get_num_threads()`` threads (the kernels release the GIL).
+(the same numbers); ``available()`` says which. Large batches are split across
+``torch.get_num_threads()`` threads, started by the kernels themselves.
 """
 
 from __future__ import annotations
@@ -27,8 +27,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
-from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -36,14 +35,18 @@ import torch
 from torch import Tensor
 from torch.autograd.function import FunctionCtx
 
-__all__ = ["affine_flow_density", "available", "disabled", "supports"]
+__all__ = ["affine_flow_density", "available", "disabled", "recurrent_last", "supports",
+           "supports_recurrent"]
 
 log = logging.getLogger(__name__)
 
-_SOURCE = Path(__file__).with_name("csrc") / "affine_flow.cpp"
+_CSRC = Path(__file__).with_name("csrc")
+_SOURCES = [_CSRC / "affine_flow.cpp", _CSRC / "recurrent.cpp"]
+_HEADERS = [_CSRC / "lanes.h"]
 _FLAGS = ["-O3", "-march=native", "-std=c++17", "-shared", "-fPIC", "-fno-math-errno",
-          "-fno-trapping-math", "-fopenmp-simd"]
-_MIN_TILES = 64
+          "-fno-trapping-math", "-fopenmp-simd", "-pthread"]
+_FLOW_TILES = 64  # tiles per thread, at least: at batch 2,048 a second thread was slower
+_RECURRENT_TILES = 64  # the same for the recurrent kernels
 _lock = threading.Lock()
 _state: dict = {}
 
@@ -71,19 +74,19 @@ def _build() -> ctypes.CDLL | None:
         return None
     compiler = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++")
     if compiler is None:
-        log.warning("no C++ compiler found: the flow's density pass uses tensor operations")
+        log.warning("no C++ compiler found: the flow and recurrent nets use tensor operations")
         return None
-    source = _SOURCE.read_bytes()
+    source = b"".join(path.read_bytes() for path in [*_SOURCES, *_HEADERS])
     key = hashlib.sha256(source + " ".join([compiler, *_FLAGS]).encode()
                          + _cpu_signature().encode()).hexdigest()[:16]
-    target = _cache_dir() / f"affine_flow-{key}.so"
+    target = _cache_dir() / f"kernels-{key}.so"
     try:
         if not target.exists():
             target.parent.mkdir(parents=True, exist_ok=True)
             handle, tmp = tempfile.mkstemp(suffix=".so", dir=target.parent)
             os.close(handle)
             try:
-                subprocess.run([compiler, *_FLAGS, str(_SOURCE), "-o", tmp], check=True,
+                subprocess.run([compiler, *_FLAGS, *map(str, _SOURCES), "-o", tmp], check=True,
                                capture_output=True, text=True, timeout=300)
                 os.replace(tmp, target)
             finally:
@@ -92,7 +95,7 @@ def _build() -> ctypes.CDLL | None:
         library = ctypes.CDLL(str(target))
     except (OSError, subprocess.SubprocessError) as error:
         detail = getattr(error, "stderr", "") or str(error)
-        log.warning("could not build the flow kernels (%s): using tensor operations",
+        log.warning("could not build the compiled kernels (%s): using tensor operations",
                     detail.strip().splitlines()[-1] if detail.strip() else error)
         return None
     pointer, i64, i32 = ctypes.c_void_p, ctypes.c_int64, ctypes.c_int
@@ -100,11 +103,19 @@ def _build() -> ctypes.CDLL | None:
         forward = getattr(library, f"flowbelief_forward_{name}")
         forward.restype = None
         forward.argtypes = [i64, i32, i32, i32, i32, ctypes.c_double] + [pointer] * 10 \
-            + [i64, pointer, i64, i64, i64, pointer, pointer, pointer]
+            + [i64, pointer, i64, i32, pointer, pointer, pointer]
         backward = getattr(library, f"flowbelief_backward_{name}")
         backward.restype = None
         backward.argtypes = [i64, i32, i32, i32, i32, ctypes.c_double] + [pointer] * 11 \
-            + [i64, i64] + [pointer] * 4
+            + [i32] + [pointer] * 4
+        for direction, extra in (("forward", [pointer, pointer]), ("backward", [pointer] * 3)):
+            kernel = getattr(library, f"flowbelief_recurrent_{direction}_{name}")
+            kernel.restype = None
+            kernel.argtypes = [i32] * 4 + [pointer] * 9 + [i64, i32] + extra
+    recurrent = [ctypes.c_int() for _ in range(2)]
+    library.flowbelief_recurrent_limits(*[ctypes.byref(v) for v in recurrent])
+    _state["recurrent_limits"] = tuple(v.value for v in recurrent)
+    _state["recurrent_tile"] = library.flowbelief_recurrent_tile()
     limits = [ctypes.c_int() for _ in range(3)]
     library.flowbelief_limits(*[ctypes.byref(v) for v in limits])
     _state["limits"] = tuple(v.value for v in limits)
@@ -147,38 +158,10 @@ def supports(features: int, hidden: int, residual: int, dtype: torch.dtype,
     return features <= d_max and hidden <= h_max and residual <= r_max
 
 
-def _forget_pool() -> None:
-    """After a fork: the parent's pool threads do not exist in the child."""
-    _state.pop("pool", None)
-    _state.pop("workers", None)
-
-
-os.register_at_fork(after_in_child=_forget_pool)
-
-
-def _split(tiles: int) -> list[tuple[int, int]]:
-    """Contiguous tile ranges, one per thread, each of at least ``_MIN_TILES`` tiles (handing
-    work to a thread costs about 0.1 ms, the kernels' time for 4,000 samples)."""
-    parts = max(1, min(torch.get_num_threads(), tiles // _MIN_TILES))
-    bounds = [tiles * i // parts for i in range(parts + 1)]
-    return [(bounds[i], bounds[i + 1]) for i in range(parts) if bounds[i] < bounds[i + 1]]
-
-
-def _run(call: Callable[..., None], ranges: list[tuple[int, ...]]) -> None:
-    """``call(*args)`` for each tuple of ``ranges``, all but the last on pool threads."""
-    if len(ranges) == 1:
-        call(*ranges[0])
-        return
-    workers = len(ranges) - 1
-    if _state.get("workers", 0) < workers:
-        with _lock:
-            _state["pool"] = ThreadPoolExecutor(max_workers=workers,
-                                                thread_name_prefix="flowbelief-native")
-            _state["workers"] = workers
-    futures = [_state["pool"].submit(call, *r) for r in ranges[:-1]]
-    call(*ranges[-1])
-    for future in futures:
-        future.result()
+def _threads(tiles: int, per_thread: int) -> int:
+    """Threads for ``tiles`` tiles: up to ``torch.get_num_threads()``, each with at least
+    ``per_thread`` tiles (a thread costs about 20 us to start)."""
+    return max(1, min(torch.get_num_threads(), tiles // per_thread))
 
 
 def _ptr(t: Tensor) -> int:
@@ -206,10 +189,9 @@ class _AffineFlowDensity(torch.autograd.Function):
             else library.flowbelief_forward_f64
         hc_stride = 0 if hc.shape[0] == 1 else k * h
         rc_stride = 0 if rc.shape[0] == 1 else k * r * h
-        args = (n, k, d, h, r, log_slope, *map(_ptr, weights), _ptr(x), _ptr(hc), hc_stride,
-                _ptr(rc), rc_stride)
-        tail = (_ptr(z), _ptr(ladj), _ptr(saved) if keep else None)
-        _run(lambda begin, end: kernel(*args, begin, end, *tail), _split(tiles))
+        kernel(n, k, d, h, r, log_slope, *map(_ptr, weights), _ptr(x), _ptr(hc), hc_stride,
+               _ptr(rc), rc_stride, _threads(tiles, _FLOW_TILES), _ptr(z), _ptr(ladj),
+               _ptr(saved) if keep else None)
         if keep:
             ctx.save_for_backward(saved, *weights)
             ctx.shape = (n, d, k, h, r, log_slope, hc.shape[0], rc.shape[0])
@@ -222,22 +204,18 @@ class _AffineFlowDensity(torch.autograd.Function):
         grad_z = saved.new_zeros(n, d) if grad_z is None else grad_z.contiguous()
         grad_ladj = saved.new_zeros(n) if grad_ladj is None else grad_ladj.contiguous()
         library = _library()
-        ranges = _split(saved.shape[0])
+        threads = _threads(saved.shape[0], _FLOW_TILES)
         sizes = [w.numel() for w in weights]
-        acc = saved.new_zeros(len(ranges), sum(sizes))
+        acc = saved.new_zeros(threads, sum(sizes))
         need_x, need_hc, need_rc = ctx.needs_input_grad[:3]
         grad_x = saved.new_empty(n, d) if need_x else None
         grad_hc = saved.new_empty(n, k, h) if need_hc else None
         grad_rc = saved.new_empty(n, k, r, h) if need_rc and r else None
         kernel = library.flowbelief_backward_f32 if saved.dtype == torch.float32 \
             else library.flowbelief_backward_f64
-        args = (n, k, d, h, r, log_slope, *map(_ptr, weights), _ptr(grad_z),
-                _ptr(grad_ladj), _ptr(saved))
         outs = [None if t is None else _ptr(t) for t in (grad_x, grad_hc, grad_rc)]
-
-        def call(index: int, begin: int, end: int) -> None:
-            kernel(*args, begin, end, *outs, _ptr(acc[index]))
-        _run(call, [(i, *span) for i, span in enumerate(ranges)])
+        kernel(n, k, d, h, r, log_slope, *map(_ptr, weights), _ptr(grad_z), _ptr(grad_ladj),
+               _ptr(saved), threads, *outs, _ptr(acc))
         totals = acc.sum(0).split(sizes)
         grads = [g.view_as(w) if need else None
                  for g, w, need in zip(totals, weights, ctx.needs_input_grad[4:], strict=True)]
@@ -261,3 +239,85 @@ def affine_flow_density(x: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor
     rows broadcast.
     """
     return _AffineFlowDensity.apply(x, hc, rc, log_slope, *weights)
+
+
+_CELLS = {"rnn": (0, 1, 1), "gru": (1, 3, 5), "lstm": (2, 4, 6)}  # code, gates, saved fields
+
+
+def supports_recurrent(features: int, hidden: int, dtype: torch.dtype, device: torch.device
+                       ) -> bool:
+    """Whether the kernels cover a one-layer recurrent net of this size, dtype and device."""
+    if device.type != "cpu" or dtype not in (torch.float32, torch.float64) \
+            or _state.get("off") or _library() is None:
+        return False
+    f_max, h_max = _state["recurrent_limits"]
+    return features <= f_max and hidden <= h_max
+
+
+def _tiles(lengths: Tensor, tile: int) -> tuple[Tensor, Tensor, Tensor, Tensor, int]:
+    """Rows sorted by length into tiles of ``tile`` lanes: each lane's row (-1: none) and
+    length, each tile's longest length and its first step in the saved states."""
+    n = len(lengths)
+    tiles = (n + tile - 1) // tile
+    order = torch.argsort(lengths, stable=True)
+    rows = torch.full((tiles * tile,), -1, dtype=torch.int64)
+    rows[:n] = order
+    lane_lengths = torch.zeros(tiles * tile, dtype=torch.int64)
+    lane_lengths[:n] = lengths[order]
+    steps = lane_lengths.view(tiles, tile).amax(1)
+    offset = torch.cumsum(steps, 0) - steps
+    return rows, lane_lengths, steps, offset, int(steps.sum())
+
+
+class _RecurrentLast(torch.autograd.Function):
+    """``(x, lengths, w_ih, w_hh, b_ih, b_hh) -> h [B, H]`` at each row's last step."""
+
+    @staticmethod
+    def forward(ctx: FunctionCtx, kind: str, x: Tensor, lengths: Tensor,
+                *weights: Tensor) -> Tensor:
+        library = _library()
+        cell, _, fields = _CELLS[kind]
+        b, t, f = x.shape
+        h = weights[1].shape[1]
+        tile = _state["recurrent_tile"]
+        rows, lane_lengths, steps, offset, total = _tiles(lengths.to(torch.int64), tile)
+        keep = any(ctx.needs_input_grad[3:])
+        out = x.new_zeros(b, h)
+        saved = x.new_empty(total, fields * h, tile) if keep else None
+        kernel = library.flowbelief_recurrent_forward_f32 if x.dtype == torch.float32 \
+            else library.flowbelief_recurrent_forward_f64
+        kernel(cell, t, f, h, *map(_ptr, weights), _ptr(x), _ptr(rows), _ptr(lane_lengths),
+               _ptr(steps), _ptr(offset), len(steps), _threads(len(steps), _RECURRENT_TILES),
+               _ptr(out), _ptr(saved) if keep else None)
+        if keep:
+            ctx.save_for_backward(x, rows, lane_lengths, steps, offset, saved, *weights)
+            ctx.shape = (cell, t, f, h)
+        return out
+
+    @staticmethod
+    def backward(ctx: FunctionCtx, grad_out: Tensor):
+        x, rows, lane_lengths, steps, offset, saved, *weights = ctx.saved_tensors
+        cell, t, f, h = ctx.shape
+        library = _library()
+        kernel = library.flowbelief_recurrent_backward_f32 if x.dtype == torch.float32 \
+            else library.flowbelief_recurrent_backward_f64
+        threads = _threads(len(steps), _RECURRENT_TILES)
+        sizes = [w.numel() for w in weights]
+        acc = x.new_zeros(threads, sum(sizes))
+        grad_out = grad_out.contiguous()
+        kernel(cell, t, f, h, *map(_ptr, weights), _ptr(x), _ptr(rows), _ptr(lane_lengths),
+               _ptr(steps), _ptr(offset), len(steps), threads, _ptr(grad_out), _ptr(saved),
+               _ptr(acc))
+        grads = [g.view_as(w) if need else None for g, w, need in
+                 zip(acc.sum(0).split(sizes), weights, ctx.needs_input_grad[3:], strict=True)]
+        return (None, None, None, *grads)
+
+
+def recurrent_last(kind: str, x: Tensor, lengths: Tensor, weights: tuple[Tensor, ...]
+                   ) -> Tensor:
+    """A one-layer ``kind`` net (``rnn``, ``gru``, ``lstm``; PyTorch's equations and weight
+    layout) over padded ``x [B, T, F]`` (contiguous; no gradient in ``x``), read at each
+    row's last step ``lengths [B] - 1`` (each at least 1): ``[B, H]``. ``weights``:
+    ``w_ih [G H, F]``, ``w_hh [G H, H]``, ``b_ih``, ``b_hh [G H]`` (contiguous);
+    differentiable in them."""
+    return _RecurrentLast.apply(kind, x, lengths, *weights)

@@ -21,14 +21,16 @@
 // xw [K, H, D]; inner, outer [K, R, H, H]; outer_b [K, R, H]; ow [K, 2D, H]; ob [K, 2D].
 // saved: per tile and block, the fields x, y, then a (R == 0) or h_0..h_R and p_0..p_{R-1},
 // each [S]. Weight gradients add into acc [W] (W: the weight sizes in the order above, mix
-// first), one per thread, which the caller sums; so threads never share memory.
-#include <cmath>
-#include <cstdint>
-#include <cstring>
+// first), one row [W] per thread ([threads, W]), which the caller sums; so threads never
+// share memory. Batches are split into one contiguous run of tiles per thread.
+#include "lanes.h"
 
 namespace {
 
-constexpr int S = 64;       // samples per tile
+using flowbelief::S;
+using flowbelief::lane_dot;
+using flowbelief::lane_sum;
+
 constexpr int DMAX = 8;     // limits the caller checks
 constexpr int HMAX = 16;
 constexpr int RMAX = 4;
@@ -44,45 +46,10 @@ struct Weights {
   const T *mix, *eb, *xw, *inner, *outer, *outer_b, *ow, *ob;
 };
 
-// exp on [-L, L] (the soft log-scales' range), vectorizable: 2^n exp(r), |r| <= ln2 / 2
-template <typename T>
-inline T soft_exp(T x) {
-  const T n = std::floor(x * T(1.4426950408889634) + T(0.5));
-  const T r = (x - n * T(0.693145751953125)) - n * T(1.4286068203094173e-06);
-  T p;
-  if constexpr (sizeof(T) == 8) {
-    p = T(1.0 / 479001600);
-    p = p * r + T(1.0 / 39916800);
-    p = p * r + T(1.0 / 3628800);
-    p = p * r + T(1.0 / 362880);
-    p = p * r + T(1.0 / 40320);
-    p = p * r + T(1.0 / 5040);
-    p = p * r + T(1.0 / 720);
-    p = p * r + T(1.0 / 120);
-    p = p * r + T(1.0 / 24);
-    p = p * r + T(1.0 / 6);
-    p = p * r + T(0.5);
-    p = p * r + T(1);
-    p = p * r + T(1);
-    const int64_t bits = (static_cast<int64_t>(n) + 1023) << 52;
-    double scale;
-    std::memcpy(&scale, &bits, 8);
-    return p * T(scale);
-  } else {
-    p = T(1.0 / 40320);
-    p = p * r + T(1.0 / 5040);
-    p = p * r + T(1.0 / 720);
-    p = p * r + T(1.0 / 120);
-    p = p * r + T(1.0 / 24);
-    p = p * r + T(1.0 / 6);
-    p = p * r + T(0.5);
-    p = p * r + T(1);
-    p = p * r + T(1);
-    const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
-    float scale;
-    std::memcpy(&scale, &bits, 4);
-    return p * T(scale);
-  }
+// the number of weights (the length of one thread's gradient accumulator)
+inline int64_t weight_count(const Shape& s) {
+  const int64_t K = s.K, D = s.D, H = s.H, R = s.R;
+  return K * D * D + D + K * H * D + 2 * K * R * H * H + K * R * H + K * 2 * D * H + K * 2 * D;
 }
 
 inline int fields(const Shape& s) {
@@ -184,7 +151,7 @@ void forward(const Shape& sh, const Weights<T>& w, const T* x, const T* hc, int6
         for (int s = 0; s < S; ++s) {
           const T raw = out[D + i][s];
           const T ls = raw / (T(1) + std::abs(raw) / L);
-          cur[i][s] = y[i][s] * soft_exp(ls) + out[i][s];
+          cur[i][s] = y[i][s] * flowbelief::lane_exp(ls) + out[i][s];
           total[s] += ls;
         }
       }
@@ -194,23 +161,6 @@ void forward(const Shape& sh, const Weights<T>& w, const T* x, const T* hc, int6
       ladj[b0 + s] = total[s];
     }
   }
-}
-
-// sum over a tile's lanes of a[s] * b[s]
-template <typename T>
-inline T lane_dot(const T* a, const T* b) {
-  T sum = T(0);
-#pragma omp simd reduction(+ : sum)
-  for (int s = 0; s < S; ++s) sum += a[s] * b[s];
-  return sum;
-}
-
-template <typename T>
-inline T lane_sum(const T* a) {
-  T sum = T(0);
-#pragma omp simd reduction(+ : sum)
-  for (int s = 0; s < S; ++s) sum += a[s];
-  return sum;
 }
 
 template <typename T>
@@ -251,7 +201,7 @@ void backward(const Shape& sh, const Weights<T>& w, const T* grad_z, const T* gr
         for (int s = 0; s < S; ++s) {
           const T raw = out[D + i][s];
           const T denom = T(1) + std::abs(raw) / L;
-          const T scale = soft_exp(raw / denom);
+          const T scale = flowbelief::lane_exp(raw / denom);
           const T yy = yv[i * S + s];
           gout[i][s] = gx[i][s];
           gy[i][s] = gx[i][s] * scale;
@@ -353,23 +303,29 @@ int flowbelief_fields(int D, int H, int R) { return fields(Shape{0, 0, D, H, R, 
                                  const T* mix, const T* eb, const T* xw, const T* inner,     \
                                  const T* outer, const T* outer_b, const T* ow, const T* ob, \
                                  const T* x, const T* hc, int64_t hc_stride, const T* rc,    \
-                                 int64_t rc_stride, int64_t tile_begin, int64_t tile_end,    \
-                                 T* z, T* ladj, T* saved) {                                  \
+                                 int64_t rc_stride, int threads, T* z, T* ladj, T* saved) {  \
     const Shape sh{batch, K, D, H, R, log_slope};                                            \
     const Weights<T> w{mix, eb, xw, inner, outer, outer_b, ow, ob};                          \
-    forward<T>(sh, w, x, hc, hc_stride, rc, rc_stride, tile_begin, tile_end, z, ladj, saved); \
+    const int64_t tiles = (batch + S - 1) / S;                                               \
+    flowbelief::parallel(threads, [&](int p) {                                               \
+      forward<T>(sh, w, x, hc, hc_stride, rc, rc_stride, tiles * p / threads,                \
+                 tiles * (p + 1) / threads, z, ladj, saved);                                 \
+    });                                                                                      \
   }                                                                                          \
   void flowbelief_backward_##NAME(int64_t batch, int K, int D, int H, int R,                 \
                                   double log_slope, const T* mix, const T* eb, const T* xw,  \
                                   const T* inner, const T* outer, const T* outer_b,          \
                                   const T* ow, const T* ob, const T* grad_z,                 \
-                                  const T* grad_ladj, const T* saved, int64_t tile_begin,    \
-                                  int64_t tile_end, T* grad_x, T* grad_hc, T* grad_rc,       \
-                                  T* acc) {                                                  \
+                                  const T* grad_ladj, const T* saved, int threads,           \
+                                  T* grad_x, T* grad_hc, T* grad_rc, T* acc) {               \
     const Shape sh{batch, K, D, H, R, log_slope};                                            \
     const Weights<T> w{mix, eb, xw, inner, outer, outer_b, ow, ob};                          \
-    backward<T>(sh, w, grad_z, grad_ladj, saved, tile_begin, tile_end, grad_x, grad_hc,      \
-                grad_rc, acc);                                                               \
+    const int64_t tiles = (batch + S - 1) / S;                                               \
+    flowbelief::parallel(threads, [&](int p) {                                               \
+      backward<T>(sh, w, grad_z, grad_ladj, saved, tiles * p / threads,                      \
+                  tiles * (p + 1) / threads, grad_x, grad_hc, grad_rc,                       \
+                  acc + p * weight_count(sh));                                               \
+    });                                                                                      \
   }
 
 FLOWBELIEF_KERNELS(float, f32)
