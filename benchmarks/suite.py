@@ -113,7 +113,7 @@ def contender_step(model: BeliefModel, data: TaskData, seed: int = 0) -> Callabl
     def step() -> float:
         batch = data.batch(torch.randint(len(data), (BATCH,), generator=generator))
         loss = -model.predict(batch).log_prob(batch.target).mean()
-        optimizer.zero_grad(set_to_none=True)
+        optimizer.zero_grad()
         loss.backward()
         optimizer.step()
         return loss.item()

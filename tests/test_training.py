@@ -1,3 +1,4 @@
+import copy
 import json
 
 import numpy as np
@@ -14,7 +15,7 @@ from flowbelief.flows import FlowConfig
 from flowbelief.model import InputError
 from flowbelief.pipeline import evaluate_run, train_run
 from flowbelief.tasks import TaskConfig
-from flowbelief.training import TrainingError, read_checkpoint
+from flowbelief.training import FlatAdam, TrainingError, read_checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -164,3 +165,43 @@ def test_load_errors(tmp_path, data_file):
     model.write_bytes(model.read_bytes()[:200])
     with pytest.raises(RunError, match="model.pt"):
         load(tmp_path / "run")
+
+
+def _two_nets():
+    torch.manual_seed(0)
+    net = torch.nn.Sequential(torch.nn.Linear(3, 5), torch.nn.ReLU(), torch.nn.Linear(5, 2))
+    return net, copy.deepcopy(net)
+
+
+def _steps(net, optimizer, x, n):
+    for _ in range(n):
+        optimizer.zero_grad()
+        net(x).pow(2).mean().backward()
+        optimizer.step()
+
+
+def test_flat_adam_takes_per_parameter_adams_steps():
+    flat_net, net = _two_nets()
+    flat, plain = FlatAdam(flat_net, 1e-2), torch.optim.Adam(net.parameters(), lr=1e-2)
+    x = torch.randn(64, 3)
+    _steps(flat_net, flat, x, 20)
+    _steps(net, plain, x, 20)
+    for a, b in zip(flat_net.parameters(), net.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)
+        assert a.grad is not None and a.is_contiguous()
+    flat.zero_grad(set_to_none=True)  # in place: the gradients stay views of one buffer
+    assert all(p.grad is not None and not p.grad.any() for p in flat_net.parameters())
+
+
+def test_flat_adam_resumes_a_per_parameter_adam_state():
+    flat_net, net = _two_nets()
+    plain = torch.optim.Adam(net.parameters(), lr=1e-2)
+    x = torch.randn(64, 3)
+    _steps(net, plain, x, 5)
+    resumed_net = copy.deepcopy(net)
+    resumed = FlatAdam(resumed_net, 1e-2)
+    resumed.load_state_dict(plain.state_dict())
+    _steps(net, plain, x, 5)
+    _steps(resumed_net, resumed, x, 5)
+    for a, b in zip(resumed_net.parameters(), net.parameters(), strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)

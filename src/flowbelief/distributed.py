@@ -120,10 +120,15 @@ def all_reduce_gradients(model: nn.Module, ctx: Context) -> None:
     flat = torch.cat([g.reshape(-1) for g in grads])
     dist.all_reduce(flat, op=dist.ReduceOp.SUM)
     offset = 0
-    for p in params:
-        n = p.numel()
-        p.grad = flat[offset:offset + n].view_as(p).clone()
-        offset += n
+    with torch.no_grad():
+        for p in params:
+            n = p.numel()
+            summed = flat[offset:offset + n].view_as(p)
+            if p.grad is None:
+                p.grad = summed.clone()
+            else:  # in place: the gradient may be a view into the optimizer's flat buffer
+                p.grad.copy_(summed)
+            offset += n
 
 
 def all_reduce_sum(values: torch.Tensor, ctx: Context) -> torch.Tensor:
