@@ -16,12 +16,15 @@ MADE concatenates the context to its input and re-masks its weights. Here instea
 
 The result is exact up to floating-point rounding (tested against zuko on random models
 in both directions, with gradients). No library offers this: zuko and nflows both
-evaluate their blocks one Python object at a time.
+evaluate their blocks one Python object at a time. On the CPU the density pass
+(``log_prob``, training) goes further: ``flowbelief.native``'s compiled kernel runs all
+blocks in one loop from the packed weights (``PackedFlow.kernel_weights``); the inverse
+(sampling) stays in tensor operations.
 
-``PackedFlow.pack(flow, loc, scale)`` gathers the tensors from the live parameters, with
-an optional standardization ``(x - loc) / scale`` folded into the first block
-(differentiable, so training uses it); pack once under ``torch.no_grad`` to serve many
-beliefs.
+``PackedFlow.pack(flow, loc, scale)`` gathers the tensors from the live parameters (a few
+stacking operations per kind of parameter), with an optional standardization
+``(x - loc) / scale`` folded into the first block (differentiable, so training uses it);
+pack once under ``torch.no_grad`` to serve many beliefs.
 """
 
 from __future__ import annotations
@@ -435,8 +438,9 @@ class FusedAffineTransform(Transform):
 
 class CompiledFlow:
     """``torch.compile``'d serving of a packed flow: ``distribution(context)`` gives beliefs
-    whose ``log_prob`` and ``sample`` run as compiled programs (the same numbers as
-    ``PackedFlow.distribution``, to float rounding).
+    whose ``sample`` (and, without ``flowbelief.native``'s kernels, ``log_prob``) run as
+    compiled programs (the same numbers as ``PackedFlow.distribution``, to float rounding).
+    With the kernels, ``log_prob`` runs on them: faster than the compiled tensor program.
 
     Compiling takes tens of seconds or more, once per process and model size: ``warm_up``
     compiles the shapes a streaming filter uses (one context; one point and many points),
@@ -455,7 +459,8 @@ class CompiledFlow:
             normal = dist.base.base_dist
             return dist.transform.inv(normal.loc + normal.scale * noise)
 
-        self.log_prob = torch.compile(log_prob, dynamic=True)
+        self.log_prob = log_prob if packed.kernel_weights is not None \
+            else torch.compile(log_prob, dynamic=True)
         self.from_noise = torch.compile(from_noise, dynamic=True)
 
     def distribution(self, context: Tensor) -> CompiledBelief:

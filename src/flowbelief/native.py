@@ -1,18 +1,27 @@
-"""Compiled kernels for the fused affine flow's density pass (``x -> z`` and its log-scales).
+"""Compiled kernels for the two hot spots of training and scoring the paper's models.
 
-The paper's flow is tiny (2 features, MADEs with 4 hidden units, 10 blocks), so with one
-tensor operation per layer its cost is almost all per-operation overhead: about 60
-operations forward and backward per block. ``csrc/affine_flow.cpp`` runs the whole
-``K``-block pass in one loop, vectorized across samples, with a hand-written backward
-(tested against autograd of ``flowbelief.fused``'s tensor path, float32 and float64). No
-library offers this: zuko, nflows and ``torch.compile`` all keep one kernel per layer and
-per backward step.
+- ``affine_flow_density``: the fused affine flow's density pass (``x -> z`` and its
+  log-scales), ``csrc/affine_flow.cpp``. The paper's flow is tiny (2 features, MADEs with 4
+  hidden units, 10 blocks), so with one tensor operation per layer its cost is almost all
+  per-operation overhead, about 60 operations forward and backward per block. The kernel
+  runs the whole ``K``-block pass in one loop, for either MADE.
+- ``recurrent_last``: a one-layer RNN, GRU or LSTM over padded histories, read at each
+  row's last step, ``csrc/recurrent.cpp`` (PyTorch's equations and weight layout). With 4
+  hidden units PyTorch's per-step kernels are overhead too (and the GRU and RNN have no
+  fused CPU kernel); here rows are sorted by length into tiles, each run only to its own
+  longest row.
 
-The library is compiled on first use with the system's C++ compiler (about a second; no
-PyTorch headers) into a per-user cache, keyed by the source, the flags and the CPU, and
-written to a temporary file then renamed, so concurrent processes never load a half-written
-file. Without a compiler, or with ``FLOWBELIEF_NATIVE=0``, everything takes the tensor path
-(the same numbers); ``available()`` says which. Large batches are split across
+Both are vectorized across samples (tiles of 64) and have hand-written backward passes,
+tested against autograd of the tensor paths they replace (float32 and float64, gradients
+included). No library offers this: zuko, nflows and ``torch.compile`` all keep one kernel
+per layer (and per time step) and per backward step.
+
+The library is compiled on first use with the system's C++ compiler (a few seconds; no
+PyTorch headers) into a per-user cache (``$FLOWBELIEF_CACHE``, else
+``~/.cache/flowbelief/native``), keyed by the sources, the flags and the CPU, and written
+to a temporary file then renamed, so concurrent processes never load a half-written file.
+Without a compiler, or with ``FLOWBELIEF_NATIVE=0``, everything takes the tensor paths
+(the same numbers, slower); ``available()`` says which. Large batches are split across
 ``torch.get_num_threads()`` threads, started by the kernels themselves.
 """
 
@@ -138,7 +147,8 @@ def available() -> bool:
 
 @contextmanager
 def disabled() -> Iterator[None]:
-    """Within this block, flows packed take the tensor path (for comparisons and tests)."""
+    """Within this block the kernels are not used: flows packed and recurrent nets run take
+    the tensor paths (for comparisons and tests)."""
     _state["off"] = _state.get("off", 0) + 1
     try:
         yield
