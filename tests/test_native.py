@@ -18,10 +18,8 @@ COMPILER = shutil.which("c++") or shutil.which("g++")
 
 
 def test_kernels_are_built_where_a_compiler_exists():
-    if COMPILER is None:  # pragma: no cover - this project's machines have one
-        assert not native.available()
-    else:
-        assert native.available()
+    switched_off = os.environ.get("FLOWBELIEF_NATIVE") == "0"
+    assert native.available() == (COMPILER is not None and not switched_off)
 
 
 needs_kernels = pytest.mark.skipif(not native.available(), reason="no C++ compiler")
@@ -128,7 +126,8 @@ def test_switched_off_or_without_a_compiler_everything_still_works(tmp_path):
     off = _probe({"FLOWBELIEF_NATIVE": "0", "FLOWBELIEF_CACHE": str(tmp_path / "a")})
     assert off.returncode == 0, off.stderr
     assert off.stdout.split()[0] == "False"
-    broken = _probe({"CXX": "/bin/false", "FLOWBELIEF_CACHE": str(tmp_path / "b")})
+    broken = _probe({"CXX": "/bin/false", "FLOWBELIEF_NATIVE": "1",
+                     "FLOWBELIEF_CACHE": str(tmp_path / "b")})
     assert broken.returncode == 0, broken.stderr
     assert broken.stdout.split()[0] == "False"
     assert "could not build the compiled kernels" in broken.stderr
