@@ -12,47 +12,47 @@ namespace flowbelief {
 
 constexpr int S = 64;  // lanes (samples or rows) per tile
 
-// exp(x), to about an ulp: 2^n exp(r) with |r| <= ln2 / 2, x clamped to the finite range
+// 2^n for an integral n in the normal range, from its bits
+template <typename T>
+inline T pow2(T n) {
+  if constexpr (sizeof(T) == 8) {
+    const int64_t bits = (static_cast<int64_t>(n) + 1023) << 52;
+    double scale;
+    std::memcpy(&scale, &bits, 8);
+    return scale;
+  } else {
+    const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
+    float scale;
+    std::memcpy(&scale, &bits, 4);
+    return scale;
+  }
+}
+
+// exp(x), to about an ulp: 2^n exp(r) with |r| <= ln2 / 2 (a Taylor polynomial of degree
+// 12 for double, 8 for float), x clamped to the finite range
 template <typename T>
 inline T lane_exp(T x) {
   constexpr T bound = sizeof(T) == 8 ? T(700) : T(87);
   x = std::min(std::max(x, -bound), bound);
   const T n = std::floor(x * T(1.4426950408889634) + T(0.5));
   const T r = (x - n * T(0.693145751953125)) - n * T(1.4286068203094173e-06);
-  T p;
+  T p = T(1.0 / 40320);
   if constexpr (sizeof(T) == 8) {
     p = T(1.0 / 479001600);
     p = p * r + T(1.0 / 39916800);
     p = p * r + T(1.0 / 3628800);
     p = p * r + T(1.0 / 362880);
     p = p * r + T(1.0 / 40320);
-    p = p * r + T(1.0 / 5040);
-    p = p * r + T(1.0 / 720);
-    p = p * r + T(1.0 / 120);
-    p = p * r + T(1.0 / 24);
-    p = p * r + T(1.0 / 6);
-    p = p * r + T(0.5);
-    p = p * r + T(1);
-    p = p * r + T(1);
-    const int64_t bits = (static_cast<int64_t>(n) + 1023) << 52;
-    double scale;
-    std::memcpy(&scale, &bits, 8);
-    return p * T(scale);
-  } else {
-    p = T(1.0 / 40320);
-    p = p * r + T(1.0 / 5040);
-    p = p * r + T(1.0 / 720);
-    p = p * r + T(1.0 / 120);
-    p = p * r + T(1.0 / 24);
-    p = p * r + T(1.0 / 6);
-    p = p * r + T(0.5);
-    p = p * r + T(1);
-    p = p * r + T(1);
-    const int32_t bits = (static_cast<int32_t>(n) + 127) << 23;
-    float scale;
-    std::memcpy(&scale, &bits, 4);
-    return p * T(scale);
   }
+  p = p * r + T(1.0 / 5040);
+  p = p * r + T(1.0 / 720);
+  p = p * r + T(1.0 / 120);
+  p = p * r + T(1.0 / 24);
+  p = p * r + T(1.0 / 6);
+  p = p * r + T(0.5);
+  p = p * r + T(1);
+  p = p * r + T(1);
+  return p * pow2(n);
 }
 
 template <typename T>
