@@ -36,7 +36,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -124,7 +124,6 @@ def _build() -> ctypes.CDLL | None:
     recurrent = [ctypes.c_int() for _ in range(2)]
     library.flowbelief_recurrent_limits(*[ctypes.byref(v) for v in recurrent])
     _state["recurrent_limits"] = tuple(v.value for v in recurrent)
-    _state["recurrent_tile"] = library.flowbelief_recurrent_tile()
     limits = [ctypes.c_int() for _ in range(3)]
     library.flowbelief_limits(*[ctypes.byref(v) for v in limits])
     _state["limits"] = tuple(v.value for v in limits)
@@ -156,13 +155,31 @@ def disabled() -> Iterator[None]:
         _state["off"] -= 1
 
 
+def _usable(dtype: torch.dtype, device: torch.device) -> bool:
+    """Kernels built, not switched off, and for this dtype and device."""
+    return device.type == "cpu" and dtype in (torch.float32, torch.float64) \
+        and not _state.get("off") and _library() is not None
+
+
+def _kernel(name: str, dtype: torch.dtype) -> Callable[..., None]:
+    """The library's ``flowbelief_{name}`` for ``dtype`` (float32 or float64)."""
+    suffix = "f32" if dtype == torch.float32 else "f64"
+    return getattr(_library(), f"flowbelief_{name}_{suffix}")
+
+
+def _weight_grads(acc: Tensor, weights: list[Tensor], needed: tuple[bool, ...]
+                  ) -> list[Tensor | None]:
+    """The kernels' per-thread gradient sums ``acc [threads, W]`` as one gradient per weight
+    (None where not ``needed``)."""
+    sizes = [w.numel() for w in weights]
+    return [g.view_as(w) if need else None
+            for g, w, need in zip(acc.sum(0).split(sizes), weights, needed, strict=True)]
+
+
 def supports(features: int, hidden: int, residual: int, dtype: torch.dtype,
              device: torch.device) -> bool:
     """Whether the kernels cover a flow of this size, dtype and device."""
-    if device.type != "cpu" or dtype not in (torch.float32, torch.float64) \
-            or _state.get("off"):
-        return False
-    if _library() is None:
+    if not _usable(dtype, device):
         return False
     d_max, h_max, r_max = _state["limits"]
     return features <= d_max and hidden <= h_max and residual <= r_max
@@ -184,19 +201,17 @@ class _AffineFlowDensity(torch.autograd.Function):
     @staticmethod
     def forward(ctx: FunctionCtx, x: Tensor, hc: Tensor, rc: Tensor, log_slope: float,
                 *weights: Tensor) -> tuple[Tensor, Tensor]:
-        library = _library()
         n, d = x.shape
         k, h = hc.shape[-2], hc.shape[-1]
         r = rc.shape[-2]
         tile = _state["tile"]
         tiles = (n + tile - 1) // tile
-        fields = 2 * d + (2 * r + 1) * h
+        fields = _library().flowbelief_fields(d, h, r)
         keep = any(ctx.needs_input_grad)
         z = x.new_empty(n, d)
         ladj = x.new_empty(n)
         saved = x.new_empty(tiles, k, fields, tile) if keep else None
-        kernel = library.flowbelief_forward_f32 if x.dtype == torch.float32 \
-            else library.flowbelief_forward_f64
+        kernel = _kernel("forward", x.dtype)
         hc_stride = 0 if hc.shape[0] == 1 else k * h
         rc_stride = 0 if rc.shape[0] == 1 else k * r * h
         kernel(n, k, d, h, r, log_slope, *map(_ptr, weights), _ptr(x), _ptr(hc), hc_stride,
@@ -213,22 +228,17 @@ class _AffineFlowDensity(torch.autograd.Function):
         n, d, k, h, r, log_slope, hc_rows, rc_rows = ctx.shape
         grad_z = saved.new_zeros(n, d) if grad_z is None else grad_z.contiguous()
         grad_ladj = saved.new_zeros(n) if grad_ladj is None else grad_ladj.contiguous()
-        library = _library()
         threads = _threads(saved.shape[0], _FLOW_TILES)
-        sizes = [w.numel() for w in weights]
-        acc = saved.new_zeros(threads, sum(sizes))
+        acc = saved.new_zeros(threads, sum(w.numel() for w in weights))
         need_x, need_hc, need_rc = ctx.needs_input_grad[:3]
         grad_x = saved.new_empty(n, d) if need_x else None
         grad_hc = saved.new_empty(n, k, h) if need_hc else None
         grad_rc = saved.new_empty(n, k, r, h) if need_rc and r else None
-        kernel = library.flowbelief_backward_f32 if saved.dtype == torch.float32 \
-            else library.flowbelief_backward_f64
         outs = [None if t is None else _ptr(t) for t in (grad_x, grad_hc, grad_rc)]
-        kernel(n, k, d, h, r, log_slope, *map(_ptr, weights), _ptr(grad_z), _ptr(grad_ladj),
-               _ptr(saved), threads, *outs, _ptr(acc))
-        totals = acc.sum(0).split(sizes)
-        grads = [g.view_as(w) if need else None
-                 for g, w, need in zip(totals, weights, ctx.needs_input_grad[4:], strict=True)]
+        _kernel("backward", saved.dtype)(
+            n, k, d, h, r, log_slope, *map(_ptr, weights), _ptr(grad_z), _ptr(grad_ladj),
+            _ptr(saved), threads, *outs, _ptr(acc))
+        grads = _weight_grads(acc, weights, ctx.needs_input_grad[4:])
         if grad_hc is not None and hc_rows == 1 and n > 1:
             grad_hc = grad_hc.sum(0, keepdim=True)
         if grad_rc is not None and rc_rows == 1 and n > 1:
@@ -251,14 +261,13 @@ def affine_flow_density(x: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor
     return _AffineFlowDensity.apply(x, hc, rc, log_slope, *weights)
 
 
-_CELLS = {"rnn": (0, 1, 1), "gru": (1, 3, 5), "lstm": (2, 4, 6)}  # code, gates, saved fields
+_CELLS = {"rnn": 0, "gru": 1, "lstm": 2}  # the kernels' cell codes
 
 
 def supports_recurrent(features: int, hidden: int, dtype: torch.dtype, device: torch.device
                        ) -> bool:
     """Whether the kernels cover a one-layer recurrent net of this size, dtype and device."""
-    if device.type != "cpu" or dtype not in (torch.float32, torch.float64) \
-            or _state.get("off") or _library() is None:
+    if not _usable(dtype, device):
         return False
     f_max, h_max = _state["recurrent_limits"]
     return features <= f_max and hidden <= h_max
@@ -285,20 +294,19 @@ class _RecurrentLast(torch.autograd.Function):
     @staticmethod
     def forward(ctx: FunctionCtx, kind: str, x: Tensor, lengths: Tensor,
                 *weights: Tensor) -> Tensor:
-        library = _library()
-        cell, _, fields = _CELLS[kind]
+        cell = _CELLS[kind]
         b, t, f = x.shape
         h = weights[1].shape[1]
-        tile = _state["recurrent_tile"]
+        tile = _state["tile"]
         rows, lane_lengths, steps, offset, total = _tiles(lengths.to(torch.int64), tile)
         keep = any(ctx.needs_input_grad[3:])
         out = x.new_zeros(b, h)
-        saved = x.new_empty(total, fields * h, tile) if keep else None
-        kernel = library.flowbelief_recurrent_forward_f32 if x.dtype == torch.float32 \
-            else library.flowbelief_recurrent_forward_f64
-        kernel(cell, t, f, h, *map(_ptr, weights), _ptr(x), _ptr(rows), _ptr(lane_lengths),
-               _ptr(steps), _ptr(offset), len(steps), _threads(len(steps), _RECURRENT_TILES),
-               _ptr(out), _ptr(saved) if keep else None)
+        fields = _library().flowbelief_recurrent_fields(cell, h)  # per step, all units
+        saved = x.new_empty(total, fields, tile) if keep else None
+        _kernel("recurrent_forward", x.dtype)(
+            cell, t, f, h, *map(_ptr, weights), _ptr(x), _ptr(rows), _ptr(lane_lengths),
+            _ptr(steps), _ptr(offset), len(steps), _threads(len(steps), _RECURRENT_TILES),
+            _ptr(out), _ptr(saved) if keep else None)
         if keep:
             ctx.save_for_backward(x, rows, lane_lengths, steps, offset, saved, *weights)
             ctx.shape = (cell, t, f, h)
@@ -308,19 +316,14 @@ class _RecurrentLast(torch.autograd.Function):
     def backward(ctx: FunctionCtx, grad_out: Tensor):
         x, rows, lane_lengths, steps, offset, saved, *weights = ctx.saved_tensors
         cell, t, f, h = ctx.shape
-        library = _library()
-        kernel = library.flowbelief_recurrent_backward_f32 if x.dtype == torch.float32 \
-            else library.flowbelief_recurrent_backward_f64
         threads = _threads(len(steps), _RECURRENT_TILES)
-        sizes = [w.numel() for w in weights]
-        acc = x.new_zeros(threads, sum(sizes))
+        acc = x.new_zeros(threads, sum(w.numel() for w in weights))
         grad_out = grad_out.contiguous()
-        kernel(cell, t, f, h, *map(_ptr, weights), _ptr(x), _ptr(rows), _ptr(lane_lengths),
-               _ptr(steps), _ptr(offset), len(steps), threads, _ptr(grad_out), _ptr(saved),
-               _ptr(acc))
-        grads = [g.view_as(w) if need else None for g, w, need in
-                 zip(acc.sum(0).split(sizes), weights, ctx.needs_input_grad[3:], strict=True)]
-        return (None, None, None, *grads)
+        _kernel("recurrent_backward", x.dtype)(
+            cell, t, f, h, *map(_ptr, weights), _ptr(x), _ptr(rows), _ptr(lane_lengths),
+            _ptr(steps), _ptr(offset), len(steps), threads, _ptr(grad_out), _ptr(saved),
+            _ptr(acc))
+        return (None, None, None, *_weight_grads(acc, weights, ctx.needs_input_grad[3:]))
 
 
 def recurrent_last(kind: str, x: Tensor, lengths: Tensor, weights: tuple[Tensor, ...]

@@ -226,7 +226,6 @@ void backward(const Shape& sh, const Weights<T>& w, const T* x, const int64_t* r
 
 extern "C" {
 
-int flowbelief_recurrent_tile() { return S; }
 int flowbelief_recurrent_limits(int* f, int* h) {
   *f = FMAX;
   *h = HMAX;
