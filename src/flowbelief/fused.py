@@ -194,11 +194,6 @@ class PackedFlow:
         return self._cache[key]
 
     @property
-    def mix_blocks(self) -> tuple[Tensor, ...]:
-        """``mix`` per block (views)."""
-        return self._cached("mix", lambda: self.mix.unbind(0))
-
-    @property
     def x_weight_blocks(self) -> tuple[Tensor, ...]:
         """``x_weight`` per block (views)."""
         return self._cached("x_weight", lambda: self.x_weight.unbind(0))
@@ -333,22 +328,30 @@ class FusedAffineTransform(Transform):
             parts = hc.unflatten(-1, (k, 1 + r, packed.hidden))  # [B, K, 1 + R, H]
             self.hc = torch.relu(parts[..., 0, :]) + packed.entry_hidden
             self.residual_context = parts[..., 1:, :]           # [B, K, R, H]
-            self.residual_blocks = [block.unbind(-2)
-                                    for block in self.residual_context.unbind(-3)]
         else:
             self.hc = hc.unflatten(-1, (k, packed.hidden))  # [B, K, H]
-        self.hc_blocks = self.hc.unbind(-2)
         self._first: tuple[list[Tensor], list[Tensor]] | None = None
+        self._per_block: tuple[tuple[Tensor, ...], list[tuple[Tensor, ...]]] | None = None
+
+    def _block_contexts(self) -> tuple[tuple[Tensor, ...], list[tuple[Tensor, ...]]]:
+        """``hc`` per block and, for residual MADEs, each block's residual context terms
+        (views; for the tensor path only, so not made where the kernels run)."""
+        if self._per_block is None:
+            residual = [block.unbind(-2) for block in self.residual_context.unbind(-3)] \
+                if self.packed.residual else []
+            self._per_block = (self.hc.unbind(-2), residual)
+        return self._per_block
 
     def _made(self, k: int, x: Tensor, first: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """Shift and log-scale ``[..., B, D]`` of block ``k``'s MADE at input ``x`` (``first``:
         its first layer's feature part, if already computed)."""
         if first is None:
             first = F.linear(x, self.packed.x_weight_blocks[k])
-        h = first + self.hc_blocks[k]
+        hc_blocks, residual_blocks = self._block_contexts()
+        h = first + hc_blocks[k]
         layers = self.packed.layers[k]
         if self.packed.residual:
-            for r, context in enumerate(self.residual_blocks[k]):
+            for r, context in enumerate(residual_blocks[k]):
                 (inner, _), (outer, bias) = layers[2 * r], layers[2 * r + 1]
                 t = torch.relu(F.linear(torch.relu(h), inner) + context)
                 h = h + F.linear(t, outer, bias)
