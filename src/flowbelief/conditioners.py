@@ -183,12 +183,16 @@ class RecurrentConditioner(Conditioner):
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
         if self.uses_kernels(context, lengths):
             # the compiled kernels: each row only to its own length (flowbelief.native)
-            net = self.net
-            weights = (net.weight_ih_l0, net.weight_hh_l0, net.bias_ih_l0, net.bias_hh_l0)
+            weights = tuple(w.contiguous() for w in self.cell_weights())
             return self.out(native.recurrent_last(self.kind, context.contiguous(), lengths,
-                                                  tuple(w.contiguous() for w in weights)))
+                                                  weights))
         outputs, _ = self.net(context)  # causal: step L-1 never sees steps >= L
         return self.out(last_step(outputs, lengths))
+
+    def cell_weights(self) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """A one-layer net's ``(w_ih, w_hh, b_ih, b_hh)``, as its cell functions take them."""
+        net = self.net
+        return net.weight_ih_l0, net.weight_hh_l0, net.bias_ih_l0, net.bias_hh_l0
 
     def uses_kernels(self, context: Tensor, lengths: Tensor) -> bool:
         """Whether ``forward`` can run on the compiled kernels (one layer, with biases, on
@@ -232,7 +236,7 @@ class RecurrentConditioner(Conditioner):
         if net.num_layers > 1:
             output, state = net(features[:, None], state)
             return self.out(output[:, 0]), state
-        weights = (net.weight_ih_l0, net.weight_hh_l0, net.bias_ih_l0, net.bias_hh_l0)
+        weights = self.cell_weights()
         if state is None:
             zeros = features.new_zeros(features.shape[0], net.hidden_size)
             state = (zeros, zeros) if isinstance(net, nn.LSTM) else zeros
