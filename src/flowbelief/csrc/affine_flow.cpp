@@ -52,9 +52,8 @@ inline int64_t weight_count(const Shape& s) {
   return K * D * D + D + K * H * D + 2 * K * R * H * H + K * R * H + K * 2 * D * H + K * 2 * D;
 }
 
-inline int fields(const Shape& s) {
-  return 2 * s.D + (s.R == 0 ? s.H : (2 * s.R + 1) * s.H);
-}
+// saved numbers per sample and block: x, y, h_0..h_R, p_0..p_{R-1} (R = 0: x, y, a)
+inline int fields(const Shape& s) { return 2 * s.D + (2 * s.R + 1) * s.H; }
 
 // the MADE's outputs (shifts, then raw log-scales) of one block from its last layer's
 // input (relu(a) for zuko's MADE, h_R for the residual one)
