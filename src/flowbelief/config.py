@@ -38,6 +38,7 @@ import tomli_w
 from flowbelief.conditioners import ConditionerConfig
 from flowbelief.datasets import atomic_path
 from flowbelief.flows import FlowConfig
+from flowbelief.inputs import InputConfig
 from flowbelief.schema import ConfigError, from_dict
 from flowbelief.tasks import TaskConfig
 
@@ -169,12 +170,15 @@ class ModelSpec:
         conditioner: the conditioning network.
         flow: the flow (``kind = "flow"``).
         options: estimator-specific options (baselines).
+        inputs: what a learned model derives from the raw context (``flowbelief.inputs``;
+            ``InputConfig.published()`` for the paper's models).
     """
 
     kind: str = "flow"
     conditioner: ConditionerConfig = field(default_factory=ConditionerConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
     options: dict = field(default_factory=dict)
+    inputs: InputConfig = field(default_factory=InputConfig)
 
     def __post_init__(self) -> None:
         if self.kind not in MODEL_KINDS:

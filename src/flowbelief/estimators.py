@@ -20,6 +20,7 @@ from torch import nn
 from flowbelief.belief import Belief
 from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
 from flowbelief.datasets import TrajectoryDataset
+from flowbelief.inputs import InputConfig, reference_columns
 from flowbelief.model import (
     BeliefModel,
     ConditionalEstimator,
@@ -65,8 +66,13 @@ def learned(cls: type[ConditionalEstimator]) -> Callable:
     def build(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
               vehicle: dict | None, dataset: TrajectoryDataset | None = None
               ) -> ConditionalEstimator:
-        config = ModelConfig(data.feature_dim, data.target_dim, data.query_dim,
-                             spec.conditioner, spec.flow, dict(spec.options))
+        sequence = data.config.sequence
+        config = ModelConfig(
+            data.feature_dim, data.target_dim, data.query_dim, spec.conditioner, spec.flow,
+            dict(spec.options), inputs=spec.inputs if sequence else InputConfig.published(),
+            reference=reference_columns(data.config.target,
+                                        data.feature_names[:data.observation_dim])
+            if sequence else ())
         return cls(config, standardizer)
 
     return build

@@ -16,7 +16,7 @@ from functools import partial
 import numpy as np
 import torch
 from torch import Tensor, nn
-from torch.distributions import AffineTransform, Distribution
+from torch.distributions import AffineTransform, Distribution, TransformedDistribution
 from zuko.distributions import NormalizingFlow
 from zuko.transforms import ComposedTransform
 
@@ -24,6 +24,7 @@ from flowbelief.belief import Belief
 from flowbelief.conditioners import ConditionerConfig, build_conditioner
 from flowbelief.flows import FlowConfig, build_flow
 from flowbelief.fused import PackedFlow, fusable
+from flowbelief.inputs import InputConfig, Shift, last_point, reference_of, step_deltas
 from flowbelief.tasks import Batch, Standardizer
 from flowbelief.validation import InputError, check_range
 
@@ -48,11 +49,23 @@ class ModelConfig:
     conditioner: ConditionerConfig = field(default_factory=ConditionerConfig)
     flow: FlowConfig = field(default_factory=FlowConfig)
     options: dict = field(default_factory=dict)
+    inputs: InputConfig = field(default_factory=InputConfig.published)
+    reference: tuple[int, ...] = ()
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "reference", tuple(int(c) for c in self.reference))
+        if self.reference and len(self.reference) != self.target_dim:
+            raise ValueError(f"reference names {len(self.reference)} columns for a "
+                             f"{self.target_dim}-dimensional target")
+        if any(c >= self.features for c in self.reference):
+            raise ValueError(f"reference columns {self.reference} beyond the context's "
+                             f"{self.features} features")
 
     def to_dict(self) -> dict:
         return {"features": self.features, "target_dim": self.target_dim,
                 "query_dim": self.query_dim, "conditioner": self.conditioner.to_dict(),
-                "flow": self.flow.to_dict(), "options": dict(self.options)}
+                "flow": self.flow.to_dict(), "options": dict(self.options),
+                "inputs": self.inputs.to_dict(), "reference": list(self.reference)}
 
     @classmethod
     def from_dict(cls, values: dict) -> ModelConfig:
@@ -66,6 +79,8 @@ class ModelConfig:
             conditioner=ConditionerConfig.from_dict(values.get("conditioner", {})),
             flow=FlowConfig.from_dict(values.get("flow", {})),
             options=dict(values.get("options", {})),
+            inputs=InputConfig.from_dict(values.get("inputs", InputConfig.published().to_dict())),
+            reference=tuple(values.get("reference", ())),
         )
 
 
@@ -135,7 +150,11 @@ class ConditionalEstimator(nn.Module):
                 np.zeros(config.query_dim), np.ones(config.query_dim))
         for name, value in dataclasses.asdict(standardizer).items():
             self.register_buffer(name, torch.as_tensor(np.asarray(value), dtype=torch.float32))
-        self.conditioner = build_conditioner(config.conditioner, config.features)
+        self.inputs = config.inputs
+        self.uses_reference = config.inputs.reference == "last" and \
+            any(c >= 0 for c in config.reference)
+        width = config.features * (2 if config.inputs.deltas else 1)
+        self.conditioner = build_conditioner(config.conditioner, width)
         self.context_dim = self.conditioner.embedding_dim + config.query_dim
 
     def options(self, defaults: dict) -> dict:
@@ -148,43 +167,93 @@ class ConditionalEstimator(nn.Module):
 
     @property
     def standardizer(self) -> Standardizer:
-        return Standardizer(**{k: getattr(self, k).double().cpu().numpy()
-                               for k in ("target_loc", "target_scale", "context_loc",
-                                         "context_scale", "query_loc", "query_scale")})
+        return Standardizer(**{f.name: getattr(self, f.name).double().cpu().numpy()
+                               for f in dataclasses.fields(Standardizer)})
 
-    def embed(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
-              sequence: Tensor | None = None) -> Tensor:
-        """``[B, E + Q]``: the flow's context vector for raw (physical) inputs (``sequence``:
-        which rows nest as prefixes, see ``tasks.Batch``)."""
-        scaled = (context - self.context_loc) / self.context_scale
+    def step_features(self, points: Tensor, deltas: Tensor, valid: Tensor,
+                      first: Tensor) -> Tensor:
+        """The network's standardized input for raw ``points [..., F]``: the points, and
+        with ``inputs.deltas`` their ``deltas [..., F]`` to the step before (``first``: no
+        step before); zero where not ``valid``."""
+        scaled = (points - self.context_loc) / self.context_scale
+        if self.inputs.deltas:
+            steps = (deltas - self.delta_loc) / self.delta_scale
+            scaled = torch.cat([scaled, steps * ~first[..., None]], -1)
+        return scaled * valid[..., None]
+
+    def query_features(self, query: Tensor, last: Tensor) -> Tensor:
+        """``[B, Q]``: the standardized query for the last context points ``last [B, F]``
+        (with ``inputs.time = "relative"``: the time ahead of the last observation)."""
+        if self.inputs.time == "relative":
+            return (query - last[:, -1:] - self.ahead_loc) / self.ahead_scale
+        return (query - self.query_loc) / self.query_scale
+
+    def reference(self, last: Tensor) -> Tensor | None:
+        """``[B, D]``: the point the target is modelled relative to, from the last context
+        points ``last [B, F]`` (None: the target is modelled as it is)."""
+        if not self.uses_reference:
+            return None
+        return reference_of(last, self.config.reference)
+
+    def condition(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
+                  sequence: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
+        """The head's context vector ``[B, E + Q]`` and the target's ``reference`` for raw
+        (physical) inputs (``sequence``: which rows nest as prefixes, see ``tasks.Batch``)."""
         steps = torch.arange(context.shape[1], device=context.device)
-        scaled = scaled * (steps[None] < lengths[:, None])[..., None]
+        valid = steps[None] < lengths[:, None]
+        deltas = step_deltas(context, lengths) if self.inputs.deltas else context
+        scaled = self.step_features(context, deltas, valid,
+                                    (steps == 0)[None].expand_as(valid))
         if sequence is None:
             embedding = self.conditioner(scaled, lengths)
         else:
             embedding = self.conditioner.forward_prefixes(scaled, lengths, sequence)
+        last = last_point(context, lengths)
         if query is not None:
-            embedding = torch.cat([embedding, (query - self.query_loc) / self.query_scale], -1)
-        return embedding
+            embedding = torch.cat([embedding, self.query_features(query, last)], -1)
+        return embedding, self.reference(last)
+
+    def embed(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
+              sequence: Tensor | None = None) -> Tensor:
+        """``[B, E + Q]``: the head's context vector (see ``condition``)."""
+        return self.condition(context, lengths, query, sequence)[0]
 
     def distribution(self, embedding: Tensor) -> Distribution:  # pragma: no cover
-        """The belief (physical units) for a context vector from ``embed``; batch ``[B]``."""
+        """The head's belief over ``target - reference`` (physical units) for a context
+        vector from ``embed``; batch ``[B]``."""
         raise NotImplementedError
 
-    def frozen_distribution(self) -> Callable[[Tensor], Distribution]:
-        """``distribution`` with the weights as they are now, prepared once: for serving many
-        beliefs (e.g. a streaming filter); it does not see later changes to the weights."""
+    def shifted(self, dist: Distribution, reference: Tensor | None) -> Distribution:
+        """``dist`` moved by ``reference [B, D]`` (an exact shift; None: unchanged)."""
+        if reference is None:
+            return dist
+        if isinstance(dist, NormalizingFlow):
+            return NormalizingFlow(ComposedTransform(Shift(-reference), dist.transform),
+                                   dist.base)
+        return TransformedDistribution(dist, Shift(reference))
+
+    def frozen_distribution(self) -> Callable[..., Distribution]:
+        """``(embedding, reference=None) -> belief`` with the weights as they are now,
+        prepared once: for serving many beliefs (e.g. a streaming filter); it does not see
+        later changes to the weights."""
+        head = self.frozen_head()
+        return lambda embedding, reference=None: self.shifted(head(embedding), reference)
+
+    def frozen_head(self) -> Callable[[Tensor], Distribution]:
+        """``distribution`` prepared once (see ``frozen_distribution``)."""
         return self.distribution
 
     def forward(self, context: Tensor, lengths: Tensor, query: Tensor | None = None
                 ) -> Distribution:
         """``p(target | context)`` in physical units, batch shape ``[B]``."""
-        return self.distribution(self.embed(context, lengths, query))
+        embedding, reference = self.condition(context, lengths, query)
+        return self.shifted(self.distribution(embedding), reference)
 
     def predict(self, batch: Batch) -> Distribution:
         """The estimator contract: a ``Batch`` to its beliefs (batch ``[B]``, physical units)."""
-        return self.distribution(self.embed(batch.context, batch.lengths, batch.query,
-                                            batch.sequence))
+        embedding, reference = self.condition(batch.context, batch.lengths, batch.query,
+                                              batch.sequence)
+        return self.shifted(self.distribution(embedding), reference)
 
     def log_prob(self, context: Tensor, lengths: Tensor, query: Tensor | None,
                  target: Tensor) -> Tensor:
@@ -268,9 +337,9 @@ class BeliefModel(ConditionalEstimator):
 
     def packed(self) -> PackedFlow:
         """The flow's parameters packed for ``distribution`` (pack once to serve many)."""
-        return PackedFlow.pack(self.flow, self.target_loc, self.target_scale)
+        return PackedFlow.pack(self.flow, self.head_loc, self.head_scale)
 
-    def frozen_distribution(self) -> Callable[[Tensor], NormalizingFlow]:
+    def frozen_head(self) -> Callable[[Tensor], NormalizingFlow]:
         if not self.fused:
             return self.distribution
         with torch.no_grad():
@@ -290,7 +359,7 @@ class BeliefModel(ConditionalEstimator):
             packed = self.packed() if packed is None else packed
             return packed.distribution(embedding)
         standardized = self.flow(embedding)
-        to_standard = AffineTransform(-self.target_loc / self.target_scale,
-                                      1.0 / self.target_scale, event_dim=1)
+        to_standard = AffineTransform(-self.head_loc / self.head_scale,
+                                      1.0 / self.head_scale, event_dim=1)
         return NormalizingFlow(ComposedTransform(to_standard, standardized.transform),
                                standardized.base)

@@ -76,7 +76,7 @@ class StreamingFilter:
             self.kept = min(windows) if windows else None
         self.reset()
 
-    def _compiled(self) -> Callable[[torch.Tensor], CompiledBelief]:
+    def _compiled(self) -> Callable[..., torch.distributions.Distribution]:
         """The compiled serving programs, compiled now for one context (not at the first
         update)."""
         with torch.no_grad():
@@ -88,7 +88,9 @@ class StreamingFilter:
                 f"compile=True: torch.compile failed ({type(error).__name__}: {error}). It "
                 "needs a working C++ compiler for its CPU backend; use compile=False to "
                 "serve uncompiled") from error
-        return programs.distribution
+        model = self.model
+        return lambda embedding, reference=None: model.shifted(
+            programs.distribution(embedding), reference)
 
     def reset(self) -> None:
         """Forget the history (a new trajectory begins)."""
@@ -96,6 +98,7 @@ class StreamingFilter:
         self.observations: deque[np.ndarray] = deque(maxlen=self.kept)
         self._count = 0
         self._state = None
+        self._previous: torch.Tensor | None = None  # the last point, for its step deltas
 
     def __len__(self) -> int:
         """The number of observations since the last ``reset``."""
@@ -148,11 +151,16 @@ class StreamingFilter:
             check_range(query, model.query_loc, model.query_scale, "at (the target time)")
         elif at is not None:
             raise InputError("this model was trained without a target time: drop at=")
-        scaled = (features - model.context_loc) / model.context_scale
+        first = self._previous is None
+        deltas = features - (features if first else self._previous)
+        scaled = model.step_features(features, deltas, torch.ones(1, dtype=torch.bool),
+                                     torch.tensor([first]))
         embedding, self._state = model.conditioner.step(scaled, self._state)
+        self._previous = features
         self.times.append(t)
         self.observations.append(obs)
         self._count += 1
         if query is not None:
-            embedding = torch.cat([embedding, (query - model.query_loc) / model.query_scale], -1)
-        return Belief(self._distribution(embedding), single=True, samples=self.samples)
+            embedding = torch.cat([embedding, model.query_features(query, features)], -1)
+        return Belief(self._distribution(embedding, model.reference(features)), single=True,
+                      samples=self.samples)

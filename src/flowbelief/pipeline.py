@@ -122,7 +122,7 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     if config.data.streaming:
         train_data, val_data, template, sizes = _streamed(config)
         config = dataclasses.replace(config, task=train_data.config)  # resolved for the file
-        standardizer = train_data.fit_standardizer()
+        standardizer = train_data.fit_standardizer(config.model.inputs)
         skipped = {"train": train_data.skipped, "val": val_data.skipped if val_data else 0}
         description = data_description(config, (template,), skipped, sizes)
         train = None  # not in memory: models fitted on the trajectories (cv-kalman) refuse
@@ -134,7 +134,7 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
         train_data = build_task(train, config.task)
         val_data = build_task(val, config.task) if len(val) else None
         skipped = {"train": train_data.skipped, "val": val_data.skipped if val_data else 0}
-        standardizer = train_data.fit_standardizer(train)
+        standardizer = train_data.fit_standardizer(train, config.model.inputs)
         description = data_description(config, parts, skipped)
         vehicle = train.metadata.get("vehicle")
     torch.manual_seed(config.train.seed)

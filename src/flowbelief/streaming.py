@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from flowbelief.datasets import TrajectoryDataset, TrajectoryFile, concatenate
+from flowbelief.inputs import InputConfig
 from flowbelief.tasks import (
     Batch,
     NoPairsError,
@@ -41,6 +42,7 @@ from flowbelief.tasks import (
     TaskConfig,
     TaskData,
     build_task,
+    fit_inputs,
     standardizer_from_moments,
 )
 
@@ -224,8 +226,15 @@ class StreamingTaskData:
             if template is None:
                 template = data
                 targets, times = _Moments(data.target_dim), _Moments(1)
+                derived: dict[str, _Moments] = {}
             targets.add(data.targets.double().numpy())
             times.add(data.target_time)
+            if data.config.sequence:  # the derived inputs' values (flowbelief.inputs)
+                first = np.zeros(dataset.num_points, bool)
+                first[dataset.offsets[:-1][dataset.lengths > 0]] = True
+                for name, values in data.input_values(first,
+                                                      dataset.observation_names).items():
+                    derived.setdefault(name, _Moments(values.shape[1])).add(values)
             self.skipped += data.skipped
             counts.append(len(data))
             if len(self._cache) < self.cache_blocks:
@@ -239,6 +248,7 @@ class StreamingTaskData:
         self._shape = (template.target_dim, template.feature_dim, template.query_dim,
                        template.observation_dim, template.feature_names)
         self._moments = (obs, targets, times, clock)
+        self._derived = derived
 
     @property
     def file(self) -> TrajectoryFile:
@@ -281,15 +291,22 @@ class StreamingTaskData:
     def feature_names(self) -> tuple[str, ...]:
         return self._shape[4]
 
-    def fit_standardizer(self) -> Standardizer:
-        """The published standardization from the moments gathered while opening."""
+    def fit_standardizer(self, inputs: InputConfig | None = None) -> Standardizer:
+        """The published standardization from the moments gathered while opening; with
+        ``inputs``, also the maps of the inputs a model derives (as
+        ``TaskData.fit_standardizer``)."""
         obs, targets, times, clock = self._moments
         imported = self._file.metadata.get("layout") == "imported"
-        return standardizer_from_moments(
+        clock_moments = (float(clock.mean[0]), float(clock.std()[0]))
+        base = standardizer_from_moments(
             self.config, self.feature_dim, self.query_dim, self._file.observation_names,
             observations=(obs.mean, obs.std()), targets=(targets.mean, targets.std()),
             target_time=(float(times.mean[0]), float(times.std()[0])),
-            times=(float(clock.mean[0]), float(clock.std()[0])) if imported else None)
+            times=clock_moments if imported else None)
+        if inputs is None or not self.config.sequence:
+            return base
+        return fit_inputs(base, inputs, {k: (m.mean, m.std()) for k, m in self._derived.items()},
+                          clock_moments)
 
     def _load(self, b: int) -> TaskData:
         return build_task(self._block_dataset(b), self.config)

@@ -39,6 +39,7 @@ import numpy as np
 import torch
 
 from flowbelief.datasets import DatasetError, TrajectoryDataset
+from flowbelief.inputs import InputConfig, input_values, reference_columns
 from flowbelief.schema import from_dict
 
 __all__ = [
@@ -48,6 +49,7 @@ __all__ = [
     "TaskConfig",
     "TaskData",
     "build_task",
+    "fit_inputs",
     "slow_pairs",
     "standardizer_from_moments",
 ]
@@ -213,7 +215,14 @@ class Standardizer:
     mean and std, time left as it is. Temporal task: the target by its own mean and std,
     and the time context by the training times' mean and std.
     Arrays: ``target_loc``/``target_scale`` ``(D,)``, ``context_loc``/``context_scale``
-    ``(F,)``, ``query_loc``/``query_scale`` ``(Q,)``.
+    ``(F,)``, ``query_loc``/``query_scale`` ``(Q,)``. The standardized log-likelihood is
+    reported in ``target_scale``'s units.
+
+    The inputs a model derives (``flowbelief.inputs``) have their own maps: ``delta_loc``/
+    ``delta_scale`` ``(F,)`` for the step differences, ``head_loc``/``head_scale`` ``(D,)``
+    for the target relative to its reference (what the model's head sees), ``ahead_loc``/
+    ``ahead_scale`` ``(Q,)`` for the time ahead of the last observation. Left out, they are
+    the identity, ``target_*`` and ``query_*`` (the published models' view).
     """
 
     target_loc: np.ndarray
@@ -222,6 +231,21 @@ class Standardizer:
     context_scale: np.ndarray
     query_loc: np.ndarray
     query_scale: np.ndarray
+    delta_loc: np.ndarray | None = None
+    delta_scale: np.ndarray | None = None
+    head_loc: np.ndarray | None = None
+    head_scale: np.ndarray | None = None
+    ahead_loc: np.ndarray | None = None
+    ahead_scale: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        f = np.shape(self.context_loc)[0]
+        defaults = {"delta_loc": np.zeros(f), "delta_scale": np.ones(f),
+                    "head_loc": self.target_loc, "head_scale": self.target_scale,
+                    "ahead_loc": self.query_loc, "ahead_scale": self.query_scale}
+        for name, value in defaults.items():
+            if getattr(self, name) is None:
+                setattr(self, name, np.array(value, dtype=np.float64))
 
     def to_dict(self) -> dict:
         return {k: np.asarray(v).tolist() for k, v in dataclasses.asdict(self).items()}
@@ -312,8 +336,10 @@ class TaskData:
         """Consecutive index chunks covering every pair once (for evaluation)."""
         return list(torch.arange(len(self)).split(batch_size))
 
-    def fit_standardizer(self, dataset: TrajectoryDataset) -> Standardizer:
-        """The published standardization, fitted on this (training) data.
+    def fit_standardizer(self, dataset: TrajectoryDataset,
+                         inputs: InputConfig | None = None) -> Standardizer:
+        """The published standardization, fitted on this (training) data; with ``inputs``,
+        also the maps of the inputs a model derives (``flowbelief.inputs``).
 
         Sequence tasks: observations by their mean and std; a target column that is an
         observation, or is observed directly (state ``x`` observed as ``obs_x``), shares the
@@ -331,11 +357,60 @@ class TaskData:
         times = None
         if dataset.metadata.get("layout") == "imported":
             times = (float(dataset.times.mean()), float(dataset.times.std()))
-        return standardizer_from_moments(
+        base = standardizer_from_moments(
             self.config, self.feature_dim, self.query_dim, dataset.observation_names,
             observations=(dataset.observations.mean(axis=0), dataset.observations.std(axis=0)),
             targets=moments,
             target_time=(self.target_time.mean(), self.target_time.std()), times=times)
+        if inputs is None or not self.config.sequence:
+            return base
+        first = np.zeros(len(self.features), bool)
+        first[dataset.offsets[:-1][dataset.lengths > 0]] = True
+        values = self.input_values(first, dataset.observation_names)
+        return fit_inputs(base, inputs, {k: (v.mean(axis=0), v.std(axis=0))
+                                         for k, v in values.items()},
+                          (float(dataset.times.mean()), float(dataset.times.std())))
+
+    def input_values(self, first: np.ndarray, observation_names: Sequence[str]
+                     ) -> dict[str, np.ndarray]:
+        """``flowbelief.inputs.input_values`` of this data (``first``: ``(R,)`` whether each
+        feature row begins its trajectory)."""
+        return input_values(
+            self.features.numpy(), first, (self.starts + self.lengths - 1).numpy(),
+            self.targets.numpy(), None if self.query is None else self.query.numpy(),
+            reference_columns(self.config.target, observation_names))
+
+
+def fit_inputs(base: Standardizer, inputs: InputConfig,
+               moments: dict[str, tuple[np.ndarray, np.ndarray]], times: tuple[float, float]
+               ) -> Standardizer:
+    """``base`` with the maps of the derived inputs fitted (sequence tasks).
+
+    Args:
+        base: the published standardization.
+        inputs: what the model derives.
+        moments: mean and std of ``inputs.input_values``' ``deltas``, ``residual`` and
+            (with a query) ``ahead``.
+        times: mean and std of the times of every training point.
+    """
+    def positive(scale: np.ndarray) -> np.ndarray:
+        scale = np.asarray(scale, np.float64)
+        return np.where(scale > 0, scale, 1.0)
+
+    out = dataclasses.replace(base, context_loc=np.array(base.context_loc, np.float64),
+                              context_scale=np.array(base.context_scale, np.float64))
+    if inputs.deltas:
+        out.delta_loc = np.asarray(moments["deltas"][0], np.float64)
+        out.delta_scale = positive(moments["deltas"][1])
+    if inputs.reference == "last":
+        out.head_loc = np.asarray(moments["residual"][0], np.float64)
+        out.head_scale = positive(moments["residual"][1])
+    if inputs.time == "relative":
+        out.context_loc[-1], out.context_scale[-1] = times[0], positive(times[1])
+        if "ahead" in moments:
+            out.ahead_loc = np.asarray(moments["ahead"][0], np.float64)
+            out.ahead_scale = positive(moments["ahead"][1])
+    return out
 
 
 def standardizer_from_moments(
@@ -364,15 +439,12 @@ def standardizer_from_moments(
         if times is not None:
             context_loc[-1], context_scale[-1] = times
             query_loc[:], query_scale[:] = times
-        names = list(observation_names)
         target_loc, target_scale = [], []
-        for i, column in enumerate(config.target):
-            # a target that is an observation column, or a state column observed directly,
-            # shares the observation's scaling
-            match = column if column in names else f"obs_{column}"
-            k = names.index(match) if match in names else None
-            target_loc.append(loc[k] if k is not None else targets[0][i])
-            target_scale.append(scale[k] if k is not None else targets[1][i])
+        # a target that is an observation column, or a state column observed directly,
+        # shares the observation's scaling
+        for i, k in enumerate(reference_columns(config.target, observation_names)):
+            target_loc.append(loc[k] if k >= 0 else targets[0][i])
+            target_scale.append(scale[k] if k >= 0 else targets[1][i])
         target_loc, target_scale = np.array(target_loc), np.array(target_scale)
     else:
         target_loc, target_scale = np.asarray(targets[0]), np.asarray(targets[1])

@@ -84,7 +84,7 @@ class ConditionalVAE(ConditionalEstimator):
                             options["layers"], 2 * d)
 
     def _standard(self, x: Tensor) -> Tensor:
-        return (x - self.target_loc) / self.target_scale
+        return (x - self.head_loc) / self.head_scale
 
     def encode(self, u: Tensor, embedding: Tensor) -> tuple[Tensor, Tensor]:
         loc, log_scale = self.encoder(torch.cat([u, embedding], -1)).chunk(2, -1)
@@ -94,7 +94,7 @@ class ConditionalVAE(ConditionalEstimator):
         """Decoder mean and std in physical units."""
         loc, log_scale = self.decoder(torch.cat([z, embedding], -1)).chunk(2, -1)
         scale = log_scale.clamp(-10, 5).exp()
-        return self.target_loc + self.target_scale * loc, self.target_scale * scale
+        return self.head_loc + self.head_scale * loc, self.head_scale * scale
 
     def distribution(self, embedding: Tensor) -> CVAEBelief:
         return CVAEBelief(self, embedding)
@@ -118,5 +118,7 @@ class ConditionalVAE(ConditionalEstimator):
 
     def training_loss(self, batch: Batch) -> Tensor:
         """The negative ELBO (one encoder sample), averaged over the batch."""
-        embedding = self.embed(batch.context, batch.lengths, batch.query, batch.sequence)
-        return -self._log_weights(batch.target, embedding, 1).mean()
+        embedding, reference = self.condition(batch.context, batch.lengths, batch.query,
+                                              batch.sequence)
+        target = batch.target if reference is None else batch.target - reference
+        return -self._log_weights(target, embedding, 1).mean()

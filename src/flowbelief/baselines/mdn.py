@@ -56,8 +56,8 @@ class MixtureDensityNetwork(ConditionalEstimator):
         diagonal = torch.nn.functional.softplus(factor.diagonal(dim1=-2, dim2=-1)) + 1e-4
         factor = factor.tril(-1) + torch.diag_embed(diagonal)
         # standardized -> physical: x = loc_t + scale_t * u
-        scale = self.target_scale
-        loc = self.target_loc + scale * loc
+        scale = self.head_scale
+        loc = self.head_loc + scale * loc
         factor = scale[:, None] * factor
         return MixtureSameFamily(Categorical(logits=logits),
                                  MultivariateNormal(loc, scale_tril=factor))
