@@ -296,9 +296,24 @@ def _horizon(text: str) -> tuple[str, object]:
                                  f"of seconds (e.g. 2.5s), got {text!r}") from None
 
 
+def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> None:
+    if not value or ctx.resilient_parsing:
+        return
+    from flowbelief.presets import presets
+
+    for name, entry in presets().items():
+        click.echo(f"{name:16s} {entry['description']}")
+    ctx.exit()
+
+
 @main.command()
+@click.option("--preset", metavar="NAME",
+              help="a named recipe (task, model, training); --config, the flags below and "
+                   "--set override it (see --list-presets)")
+@click.option("--list-presets", is_flag=True, is_eager=True, expose_value=False,
+              callback=_list_presets, help="list the presets with one line each and exit")
 @click.option("--config", "config_file", type=click.Path(dir_okay=False, path_type=Path),
-              help="a TOML run configuration; the flags below override it")
+              help="a TOML run configuration (over --preset); the flags below override it")
 @click.option("--data", type=click.Path(dir_okay=False, path_type=Path),
               help="HDF5 trajectories (split by trajectory into train/validation/test)")
 @click.option("--task", type=click.Choice(["temporal", "history", "filter"]),
@@ -344,7 +359,7 @@ def _horizon(text: str) -> tuple[str, object]:
 @click.option("--force", is_flag=True, help="delete and redo an existing run in --out")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
 @_fail_cleanly
-def train(config_file: Path | None, data: Path | None, task: str | None,
+def train(preset: str | None, config_file: Path | None, data: Path | None, task: str | None,
           model_kind: str | None, conditioner: str | None, family: str | None,
           window: int | None, known_time: bool | None, horizon: str | None,
           target: str | None, iterations: int | None,
@@ -362,9 +377,13 @@ def train(config_file: Path | None, data: Path | None, task: str | None,
     if resume and force:
         raise FlowbeliefCLIError("--resume and --force exclude each other")
     values: dict = {}
+    if preset is not None:
+        from flowbelief.presets import preset as preset_values
+
+        values = preset_values(preset)
     if config_file is not None:
-        values = read_values(config_file)
-    elif resume and (out / "config.toml").exists():
+        values = merge(values, read_values(config_file))
+    elif resume and preset is None and (out / "config.toml").exists():
         values = read_values(out / "config.toml")
     flags: dict = {}
     pairs = {"data.path": str(data) if data else None, "task.kind": task,
