@@ -1,19 +1,5 @@
 """flowbelief: beliefs over a vehicle's state with conditional normalizing flows."""
 
-__version__ = "0.1.0"
-
-from flowbelief.belief import Belief
-from flowbelief.config import RunConfig
-from flowbelief.datasets import TrajectoryDataset
-from flowbelief.datasets import load as load_dataset
-from flowbelief.datasets import save as save_dataset
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.estimators import Estimator, load
-from flowbelief.importers import ImportConfig, read_trajectories
-from flowbelief.pipeline import evaluate_run as evaluate
-from flowbelief.pipeline import train_run as train
-from flowbelief.tasks import TaskConfig, build_task
-
 __all__ = [
     "Belief",
     "Estimator",
@@ -32,3 +18,20 @@ __all__ = [
     "simulate",
     "train",
 ]
+
+__version__ = "0.1.0"
+
+from flowbelief import _compat
+from flowbelief.belief import Belief
+from flowbelief.config import RunConfig
+from flowbelief.data.hdf5 import TrajectoryDataset
+from flowbelief.data.hdf5 import load as load_dataset
+from flowbelief.data.hdf5 import save as save_dataset
+from flowbelief.data.importers import ImportConfig, read_trajectories
+from flowbelief.data.tasks import TaskConfig, build_task
+from flowbelief.runs.estimator import Estimator, load
+from flowbelief.runs.pipeline import evaluate_run as evaluate
+from flowbelief.runs.pipeline import train_run as train
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
+
+_compat.install()  # the module paths of 0.1 (flowbelief.model, ...), deprecated

@@ -46,7 +46,7 @@ def main() -> None:
 
 # --- simulate --------------------------------------------------------------------------------
 def _vehicle_options(func):  # noqa: ANN001, ANN202 - decorator
-    from flowbelief.dynamics import VehicleConfig
+    from flowbelief.vehicle.simulator import VehicleConfig
 
     defaults = VehicleConfig()
     helps = {
@@ -113,9 +113,9 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
     """
     from tqdm import tqdm
 
-    from flowbelief import datasets
-    from flowbelief.dynamics import VehicleConfig, block_size, part_blocks, simulate_file
-    from flowbelief.dynamics import simulate as run_simulation
+    from flowbelief.data import hdf5 as datasets
+    from flowbelief.vehicle.simulator import VehicleConfig, block_size, part_blocks, simulate_file
+    from flowbelief.vehicle.simulator import simulate as run_simulation
 
     piece = (0, 1)
     if part is not None:
@@ -155,7 +155,7 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
         click.echo(f"wrote {out}: {count} trajectories, {points} points{what}")
     if plot is not None:
         dataset = datasets.load(out)
-        from flowbelief.plots import dataset_figure, save_figure
+        from flowbelief.evaluation.plots import dataset_figure, save_figure
 
         save_figure(dataset_figure(dataset, title=f"{scenario} dataset"), plot)
         click.echo(f"wrote {plot}")
@@ -171,8 +171,8 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
 def merge(parts: tuple[Path, ...], out: Path, force: bool) -> None:
     """Join the PARTS written by 'flowbelief simulate --part I/N' into one file (block by
     block, in bounded memory)."""
-    from flowbelief import datasets
-    from flowbelief.dynamics import merge_parts
+    from flowbelief.data import hdf5 as datasets
+    from flowbelief.vehicle.simulator import merge_parts
 
     if out.exists() and not force:
         raise FlowbeliefCLIError(f"{out} exists; pass --force to overwrite it")
@@ -233,8 +233,8 @@ def import_command(file: Path, out: Path, id_col: str, no_id: bool, time_col: st
     """
     import warnings
 
-    from flowbelief import datasets
-    from flowbelief.importers import ImportConfig, describe, read_trajectories
+    from flowbelief.data import hdf5 as datasets
+    from flowbelief.data.importers import ImportConfig, describe, read_trajectories
 
     if out.exists() and not force:
         raise FlowbeliefCLIError(f"{out} exists; pass --force to overwrite it")
@@ -357,7 +357,7 @@ def train(config_file: Path | None, data: Path | None, task: str | None,
     model on N processes (data-parallel); rank 0 writes the run directory.
     """
     from flowbelief.config import RunConfig, merge, read_values
-    from flowbelief.pipeline import train_run
+    from flowbelief.runs.pipeline import train_run
 
     if resume and force:
         raise FlowbeliefCLIError("--resume and --force exclude each other")
@@ -391,7 +391,7 @@ def train(config_file: Path | None, data: Path | None, task: str | None,
     conditioner_table = values.setdefault("model", {}).setdefault("conditioner", {})
     conditioner_table.setdefault("kind", "identity" if kind == "temporal" else "lstm")
     config = RunConfig.from_dict(values)
-    from flowbelief import distributed
+    from flowbelief.runs import distributed
 
     try:
         summary = dict(train_run(config, out, resume=resume, force=force, progress=not quiet))
@@ -429,7 +429,7 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
     """Score RUN_DIR on held-out data (also written to RUN_DIR/evaluation.json)."""
     import json
 
-    from flowbelief.pipeline import evaluate_run
+    from flowbelief.runs.pipeline import evaluate_run
 
     result = evaluate_run(run_dir, data, split=split, seed=seed, kl_draws=kl_draws,
                           coverage_contexts=coverage_contexts)
@@ -514,7 +514,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
     areas of its highest-density regions."""
     import numpy as np
 
-    from flowbelief.estimators import load
+    from flowbelief.runs.estimator import load
 
     if (samples is None) != (out is None):
         raise FlowbeliefCLIError("--samples and --out go together")
@@ -527,7 +527,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
     else:
         if history is None:
             raise FlowbeliefCLIError("this model needs --history FILE.csv")
-        from flowbelief.importers import read_history
+        from flowbelief.data.importers import read_history
 
         names = dict.fromkeys(["time", estimator.time_name, "t"])
         times, observations = read_history(history, estimator.observation_names, list(names))
@@ -548,7 +548,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
                                      f"{belief.dim} dimensions")
         import matplotlib.pyplot as plt
 
-        from flowbelief.plots import plot_hpd, save_figure
+        from flowbelief.evaluation.plots import plot_hpd, save_figure
 
         fig, ax = plt.subplots(figsize=(6, 5))
         if observations is not None and observations.shape[1] >= 2:
@@ -559,7 +559,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         save_figure(fig, plot)
         click.echo(f"wrote {plot}")
     if samples is not None:
-        from flowbelief.datasets import atomic_path
+        from flowbelief.data.hdf5 import atomic_path
 
         draws = belief.sample(samples, seed=seed).numpy()
         target = estimator.task.target
@@ -581,8 +581,8 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
 def export_command(run_dir: Path, out: Path, max_steps: int) -> None:
     """Export RUN_DIR's flow (log_prob and sample) as torch.export programs for use outside
     flowbelief."""
-    from flowbelief.estimators import load
     from flowbelief.export import export_estimator
+    from flowbelief.runs.estimator import load
 
     for name, path in export_estimator(load(run_dir), out, max_steps=max_steps).items():
         click.echo(f"wrote {path} ({name})")

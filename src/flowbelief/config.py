@@ -35,11 +35,11 @@ from pathlib import Path
 
 import tomli_w
 
-from flowbelief.conditioners import ConditionerConfig
-from flowbelief.datasets import atomic_path
-from flowbelief.flows import FlowConfig
+from flowbelief.data.hdf5 import atomic_path
+from flowbelief.data.tasks import TaskConfig
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.flows import FlowConfig
 from flowbelief.schema import ConfigError, from_dict
-from flowbelief.tasks import TaskConfig
 
 __all__ = [
     "ConfigError",

@@ -23,9 +23,9 @@ from pathlib import Path
 import torch
 from torch import Tensor, nn
 
-from flowbelief.conditioners import RecurrentConditioner
-from flowbelief.datasets import atomic_path
-from flowbelief.model import ConditionalEstimator
+from flowbelief.data.hdf5 import atomic_path
+from flowbelief.models.base import ConditionalEstimator
+from flowbelief.models.conditioners import RecurrentConditioner
 
 __all__ = ["LogProbProgram", "SampleProgram", "export_estimator"]
 

@@ -18,9 +18,9 @@ import numpy as np
 import torch
 
 from flowbelief.belief import Belief
-from flowbelief.conditioners import RecurrentConditioner
-from flowbelief.fused import CompiledBelief, CompiledFlow
-from flowbelief.model import ConditionalEstimator
+from flowbelief.models.base import ConditionalEstimator
+from flowbelief.models.conditioners import RecurrentConditioner
+from flowbelief.models.fused import CompiledBelief, CompiledFlow
 from flowbelief.validation import InputError, as_count, as_numbers, check_range
 
 __all__ = ["StreamingFilter"]

@@ -9,13 +9,13 @@ Kalman filter per observation dimension, noise levels by maximum likelihood), fo
 data. Importing this package registers them with ``flowbelief.estimators``.
 """
 
-from flowbelief.baselines.classical import ClassicalEstimator, classical, fitted
-from flowbelief.baselines.cv_kalman import CVKalmanBaseline
-from flowbelief.baselines.cvae import ConditionalVAE
-from flowbelief.baselines.mdn import MixtureDensityNetwork
-from flowbelief.baselines.particle import ParticleFilterBaseline, convergence
-from flowbelief.baselines.ukf import UKFBaseline
-from flowbelief.estimators import learned, register
+from flowbelief.filters.classical import ClassicalEstimator, classical, fitted
+from flowbelief.filters.cv_kalman import CVKalmanBaseline
+from flowbelief.filters.particle import ParticleFilterBaseline, convergence
+from flowbelief.filters.ukf import UKFBaseline
+from flowbelief.models.cvae import ConditionalVAE
+from flowbelief.models.mdn import MixtureDensityNetwork
+from flowbelief.runs.estimator import learned, register
 
 __all__ = [
     "CVKalmanBaseline",

@@ -8,11 +8,8 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
-from flowbelief import datasets
-from flowbelief.estimators import load
-from flowbelief.experiments.profiles import Profile
-from flowbelief.pipeline import prepare_data
-from flowbelief.plots import (
+from flowbelief.data import hdf5 as datasets
+from flowbelief.evaluation.plots import (
     nominal_paths,
     plot_calibration,
     plot_dataset,
@@ -21,6 +18,9 @@ from flowbelief.plots import (
     save_animation,
     save_figure,
 )
+from flowbelief.experiments.profiles import Profile
+from flowbelief.runs.estimator import load
+from flowbelief.runs.pipeline import prepare_data
 
 __all__ = ["draw_figures"]
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from flowbelief.datasets import atomic_path
+from flowbelief.data.hdf5 import atomic_path
 
 __all__ = ["render_report", "write_report"]
 

@@ -21,10 +21,10 @@ from zuko.distributions import NormalizingFlow
 from zuko.transforms import ComposedTransform
 
 from flowbelief.belief import Belief
-from flowbelief.conditioners import ConditionerConfig, build_conditioner
-from flowbelief.flows import FlowConfig, build_flow
-from flowbelief.fused import PackedFlow, fusable
-from flowbelief.tasks import Batch, Standardizer
+from flowbelief.data.tasks import Batch, Standardizer
+from flowbelief.models.conditioners import ConditionerConfig, build_conditioner
+from flowbelief.models.flows import FlowConfig, build_flow
+from flowbelief.models.fused import PackedFlow, fusable
 from flowbelief.validation import InputError, check_range
 
 __all__ = [

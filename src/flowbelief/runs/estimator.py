@@ -19,15 +19,15 @@ from torch import nn
 
 from flowbelief.belief import Belief
 from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
-from flowbelief.datasets import TrajectoryDataset
-from flowbelief.model import (
+from flowbelief.data.hdf5 import TrajectoryDataset
+from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
+from flowbelief.models.base import (
     BeliefModel,
     ConditionalEstimator,
     InputError,
     ModelConfig,
     check_context,
 )
-from flowbelief.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.validation import as_numbers, check_range
 
 if TYPE_CHECKING:
@@ -297,7 +297,7 @@ def load(run_dir: str | Path, unfinished: bool = False) -> Estimator:
         RunError: the directory, its configuration or its model is missing, unfinished,
             corrupt or from an incompatible version, named in the message.
     """
-    from flowbelief.training import TrainingError, read_checkpoint, read_json
+    from flowbelief.runs.training import TrainingError, read_checkpoint, read_json
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():

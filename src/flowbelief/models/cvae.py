@@ -22,8 +22,8 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Distribution, Normal, constraints
 
-from flowbelief.model import ConditionalEstimator, ModelConfig
-from flowbelief.tasks import Batch, Standardizer
+from flowbelief.data.tasks import Batch, Standardizer
+from flowbelief.models.base import ConditionalEstimator, ModelConfig
 
 __all__ = ["ConditionalVAE", "CVAEBelief"]
 

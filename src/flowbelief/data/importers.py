@@ -46,9 +46,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flowbelief.datasets import DatasetError, TrajectoryDataset
-from flowbelief.schema import from_dict
-from flowbelief.tables import (
+from flowbelief.data.hdf5 import DatasetError, TrajectoryDataset
+from flowbelief.data.tables import (
     FORMATS,
     Table,
     TrajectoryImportError,
@@ -57,6 +56,7 @@ from flowbelief.tables import (
     columns_of,
     read_table,
 )
+from flowbelief.schema import from_dict
 
 __all__ = [
     "FORMATS",

@@ -58,9 +58,9 @@ from torch.distributions import (
     Normal,
 )
 
-from flowbelief.baselines.ukf import check_number
-from flowbelief.datasets import TrajectoryDataset
-from flowbelief.tasks import Batch, TaskConfig, TaskData
+from flowbelief.data.hdf5 import TrajectoryDataset
+from flowbelief.data.tasks import Batch, TaskConfig, TaskData
+from flowbelief.filters.ukf import check_number
 
 __all__ = [
     "CVKalmanBaseline",

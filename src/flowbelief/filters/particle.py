@@ -70,7 +70,8 @@ import torch
 from filterpy.kalman import MerweScaledSigmaPoints
 from torch.distributions import Distribution
 
-from flowbelief.baselines.ukf import (
+from flowbelief.data.tasks import Batch, TaskConfig
+from flowbelief.filters.ukf import (
     BatchedUKF,
     ModelBasedBaseline,
     Schedule,
@@ -81,8 +82,7 @@ from flowbelief.baselines.ukf import (
     vehicle_jacobian,
     vehicle_transition,
 )
-from flowbelief.dynamics import VehicleConfig
-from flowbelief.tasks import Batch, TaskConfig
+from flowbelief.vehicle.simulator import VehicleConfig
 
 __all__ = [
     "LinearGaussianModel",
@@ -567,8 +567,8 @@ class ParticleFilterBaseline(ModelBasedBaseline):
     ``[B]`` (nats), ``last_branch_probs`` ``[B, G]``, ``last_seconds``.
 
     Example:
-        >>> from flowbelief.dynamics import VehicleConfig, simulate
-        >>> from flowbelief.tasks import TaskConfig, build_task
+        >>> from flowbelief.vehicle.simulator import VehicleConfig, simulate
+        >>> from flowbelief.data.tasks import TaskConfig, build_task
         >>> vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="history")
         >>> batch = build_task(simulate(vehicle, 3, seed=1), task).batch()
         >>> pf = ParticleFilterBaseline(vehicle, task, particles=64)

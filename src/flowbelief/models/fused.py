@@ -41,8 +41,8 @@ from zuko.distributions import NormalizingFlow
 from zuko.flows import Flow, MaskedAutoregressiveTransform
 from zuko.transforms import MonotonicAffineTransform
 
-from flowbelief import native
-from flowbelief.flows import ConditionalDiagNormal, LULinear, RandomPermutation, ResidualMADE
+from flowbelief.models import native
+from flowbelief.models.flows import ConditionalDiagNormal, LULinear, RandomPermutation, ResidualMADE
 
 __all__ = ["CompiledBelief", "CompiledFlow", "FusedAffineTransform", "PackedFlow", "fusable"]
 

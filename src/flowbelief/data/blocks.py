@@ -33,8 +33,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowbelief.datasets import TrajectoryDataset, TrajectoryFile, concatenate
-from flowbelief.tasks import (
+from flowbelief.data.hdf5 import TrajectoryDataset, TrajectoryFile, concatenate
+from flowbelief.data.tasks import (
     Batch,
     NoPairsError,
     Standardizer,

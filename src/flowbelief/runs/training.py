@@ -49,12 +49,12 @@ import numpy as np
 import torch
 from torch import nn
 
-from flowbelief import distributed
 from flowbelief.config import TrainConfig
-from flowbelief.datasets import atomic_path
-from flowbelief.evaluation import target_log_prob
-from flowbelief.streaming import StreamingTaskData
-from flowbelief.tasks import TaskData
+from flowbelief.data.blocks import StreamingTaskData
+from flowbelief.data.hdf5 import atomic_path
+from flowbelief.data.tasks import TaskData
+from flowbelief.evaluation.scoring import target_log_prob
+from flowbelief.runs import distributed
 
 __all__ = ["TrainingError", "adam", "fit", "read_checkpoint", "read_json", "save_torch",
            "write_json"]

@@ -13,14 +13,15 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowbelief import datasets, distributed
 from flowbelief.config import ConfigError, RunConfig, load_config, save_config
-from flowbelief.datasets import TrajectoryDataset
-from flowbelief.estimators import Estimator, RunError, build_model, load
-from flowbelief.evaluation import KL_TIME, score
-from flowbelief.streaming import StreamingTaskData, part_sizes, read_part
-from flowbelief.tasks import NoPairsError, build_task
-from flowbelief.training import fit, read_json, write_json
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.blocks import StreamingTaskData, part_sizes, read_part
+from flowbelief.data.hdf5 import TrajectoryDataset
+from flowbelief.data.tasks import NoPairsError, build_task
+from flowbelief.evaluation.scoring import KL_TIME, score
+from flowbelief.runs import distributed
+from flowbelief.runs.estimator import Estimator, RunError, build_model, load
+from flowbelief.runs.training import fit, read_json, write_json
 
 __all__ = ["data_part", "evaluate_run", "prepare_data", "resolve", "train_run"]
 
@@ -151,7 +152,7 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     if not any(p.requires_grad for p in model.parameters()):
         # classical filters: nothing to train (cv-kalman was fitted when built); the run
         # records the configuration
-        from flowbelief.training import save_torch
+        from flowbelief.runs.training import save_torch
 
         summary = {**model.summary(), "short_trajectories": skipped}
         if ctx.main:

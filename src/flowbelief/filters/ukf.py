@@ -44,8 +44,8 @@ import torch
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from torch.distributions import Categorical, Distribution, MixtureSameFamily, MultivariateNormal
 
-from flowbelief.dynamics import VehicleConfig
-from flowbelief.tasks import Batch, TaskConfig
+from flowbelief.data.tasks import Batch, TaskConfig
+from flowbelief.vehicle.simulator import VehicleConfig
 
 __all__ = [
     "BatchedUKF",
@@ -486,8 +486,8 @@ class UKFBaseline(ModelBasedBaseline):
             ``UnscentedKalmanFilter``, one per history; slow, for checking).
 
     Example:
-        >>> from flowbelief.dynamics import VehicleConfig, simulate
-        >>> from flowbelief.tasks import TaskConfig, build_task
+        >>> from flowbelief.vehicle.simulator import VehicleConfig, simulate
+        >>> from flowbelief.data.tasks import TaskConfig, build_task
         >>> vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="filter")
         >>> batch = build_task(simulate(vehicle, 5, seed=1), task).batch()
         >>> belief = UKFBaseline(vehicle, task).predict(batch)

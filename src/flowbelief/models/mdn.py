@@ -14,8 +14,8 @@ import torch
 from torch import Tensor, nn
 from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
 
-from flowbelief.model import ConditionalEstimator, ModelConfig
-from flowbelief.tasks import Standardizer
+from flowbelief.data.tasks import Standardizer
+from flowbelief.models.base import ConditionalEstimator, ModelConfig
 
 __all__ = ["MixtureDensityNetwork"]
 

@@ -6,8 +6,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from flowbelief.datasets import TrajectoryDataset
-from flowbelief.metrics import (
+from flowbelief.data.hdf5 import TrajectoryDataset
+from flowbelief.data.tasks import Batch, Standardizer, TaskData
+from flowbelief.evaluation.metrics import (
     LEVELS,
     calibration_curve,
     coverage,
@@ -15,7 +16,6 @@ from flowbelief.metrics import (
     knn_kl_repeated,
     mean_and_se,
 )
-from flowbelief.tasks import Batch, Standardizer, TaskData
 
 __all__ = ["coverage_ranks", "score"]
 

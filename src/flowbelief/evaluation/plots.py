@@ -20,7 +20,7 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from flowbelief.belief import Belief  # noqa: E402
-from flowbelief.datasets import TrajectoryDataset, atomic_path  # noqa: E402
+from flowbelief.data.hdf5 import TrajectoryDataset, atomic_path  # noqa: E402
 
 __all__ = [
     "dataset_figure",
@@ -81,7 +81,7 @@ def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 120) -> Path:
 def nominal_paths(dataset: TrajectoryDataset) -> list[np.ndarray]:
     """The noise-free ``(steps + 1, 2)`` paths of the simulator that made ``dataset`` (both
     branches if bimodal; none for data flowbelief did not simulate)."""
-    from flowbelief.dynamics import VehicleConfig, nominal_trajectory
+    from flowbelief.vehicle.simulator import VehicleConfig, nominal_trajectory
 
     vehicle = dataset.metadata.get("vehicle")
     if vehicle is None:

@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowbelief.datasets import TrajectoryDataset, TrajectoryFile, TrajectoryWriter, concatenate
+from flowbelief.data.hdf5 import TrajectoryDataset, TrajectoryFile, TrajectoryWriter, concatenate
 from flowbelief.schema import from_dict
 
 __all__ = [

@@ -14,9 +14,9 @@ from torch import nn
 from torch.distributions import Distribution
 
 from flowbelief.config import ConfigError, ModelSpec
-from flowbelief.datasets import TrajectoryDataset
-from flowbelief.dynamics import VehicleConfig
-from flowbelief.tasks import Batch, Standardizer, TaskData
+from flowbelief.data.hdf5 import TrajectoryDataset
+from flowbelief.data.tasks import Batch, Standardizer, TaskData
+from flowbelief.vehicle.simulator import VehicleConfig
 
 __all__ = ["ClassicalEstimator", "classical", "fitted"]
 

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from flowbelief.datasets import DatasetError, TrajectoryDataset
+from flowbelief.data.hdf5 import DatasetError, TrajectoryDataset
 from flowbelief.schema import from_dict
 
 __all__ = [

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from flowbelief import native
+from flowbelief.models import native
 from flowbelief.schema import from_dict
 
 __all__ = [
