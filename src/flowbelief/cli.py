@@ -7,11 +7,10 @@ from pathlib import Path
 
 import click
 
-from flowbelief import __version__
+from flowbelief import __version__, registry
 
 __all__ = ["main"]
 
-CLASSICAL = ("ukf", "pf", "cv-kalman")  # estimators without a conditioning network
 
 
 class FlowbeliefCLIError(click.ClickException):
@@ -304,7 +303,7 @@ def _horizon(text: str) -> tuple[str, object]:
 @click.option("--task", type=click.Choice(["temporal", "history", "filter"]),
               help="what to predict [default: history]")
 @click.option("--model", "model_kind",
-              type=click.Choice(["flow", "mdn", "cvae", "ukf", "pf", "cv-kalman"]),
+              type=click.Choice(list(registry.names())),
               help="the estimator [default: flow]; ukf and pf need simulated data (the true "
                    "model), cv-kalman fits a constant-velocity Kalman filter to any data")
 @click.option("--conditioner", type=click.Choice(
@@ -439,7 +438,7 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
     bound = " (a lower bound)" if result["log_likelihood_is_bound"] else ""
     rows = [
         ("data", result["data"]),
-        ("model", f"{result['model']}" + ("" if result["model"] in CLASSICAL else
+        ("model", f"{result['model']}" + ("" if not registry.kind(result["model"]).learned else
                                            f" / {result['conditioner']}")
          + f" on the {result['task']} task"),
         ("targets scored", f"{result['n']}"),

@@ -35,6 +35,7 @@ from pathlib import Path
 
 import tomli_w
 
+from flowbelief import registry
 from flowbelief.data.hdf5 import atomic_path
 from flowbelief.data.tasks import TaskConfig
 from flowbelief.models.conditioners import ConditionerConfig
@@ -52,7 +53,6 @@ __all__ = [
     "save_config",
 ]
 
-MODEL_KINDS = ("flow", "mdn", "cvae", "ukf", "pf", "cv-kalman")
 MAX_BATCH = 1_000_000  # pairs per step; beyond this a batch alone needs gigabytes
 CHECKSUM_LINE = "# flowbelief run configuration; sha256 of the lines below: "
 
@@ -165,7 +165,7 @@ class ModelSpec:
     """Which estimator, and its architecture.
 
     Args:
-        kind: ``flow`` (others are added by the baselines).
+        kind: ``flow`` or another kind of ``flowbelief.registry``.
         conditioner: the conditioning network.
         flow: the flow (``kind = "flow"``).
         options: estimator-specific options (baselines).
@@ -177,8 +177,7 @@ class ModelSpec:
     options: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        if self.kind not in MODEL_KINDS:
-            raise ConfigError(f"model.kind must be one of {MODEL_KINDS}, got {self.kind!r}")
+        registry.kind(self.kind)  # a ConfigError naming the known kinds
 
 
 @dataclass(frozen=True)

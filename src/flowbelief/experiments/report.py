@@ -4,11 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from flowbelief import registry
 from flowbelief.data.hdf5 import atomic_path
 
 __all__ = ["render_report", "write_report"]
-
-CLASSICAL = ("ukf", "pf")
 
 
 def _pm(value: float | None, spread: float | None, digits: int = 3) -> str:
@@ -133,7 +132,7 @@ def _ceiling_statement(runs: dict) -> list[str]:
         return []
     learned = [(r["summary"]["log_likelihood_std"], r["label"]) for r in runs.values()
                if r["table"] == "II" and not r["ceiling"]
-               and r["config"].get("model", {}).get("kind", "flow") not in CLASSICAL]
+               and registry.kind(r["config"].get("model", {}).get("kind", "flow")).learned]
     if not learned:
         return []
     best_score, best_label = max(learned)

@@ -1,15 +1,14 @@
-"""Estimators behind one contract, and the public ``load(run_dir)`` API.
+"""The public ``load(run_dir)`` API: a trained estimator with its run configuration.
 
-Every estimator (the flow, and the baselines) is an object with
-``predict(batch) -> torch distribution`` (batch ``[B]``, event ``[D]``, physical units),
-``checkpoint() -> dict`` (plain data and tensors) and a ``from_checkpoint(dict)``
-constructor registered here under its ``kind``. An ``Estimator`` wraps a trained one with
-its run configuration and turns raw histories into ``Belief`` objects.
+Every estimator (the flow, and the baselines) offers the contract of ``flowbelief.contract``
+(``predict(batch) -> torch distribution``, batch ``[B]``, event ``[D]``, physical units;
+``checkpoint() -> dict``) and is built and rebuilt through its ``kind`` in
+``flowbelief.registry``. An ``Estimator`` wraps a trained one with its run configuration and
+turns raw histories into ``Belief`` objects.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -17,17 +16,17 @@ import numpy as np
 import torch
 from torch import nn
 
+from flowbelief import registry
 from flowbelief.belief import Belief
 from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
 from flowbelief.data.hdf5 import TrajectoryDataset
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.models.base import (
-    BeliefModel,
     ConditionalEstimator,
     InputError,
-    ModelConfig,
     check_context,
 )
+from flowbelief.registry import register
 from flowbelief.validation import as_numbers, check_range
 
 if TYPE_CHECKING:
@@ -37,42 +36,15 @@ __all__ = [
     "Estimator",
     "RunError",
     "build_model",
-    "learned",
     "load",
     "model_from_checkpoint",
     "register",
 ]
 
-_BUILDERS: dict[str, Callable] = {}
-_LOADERS: dict[str, Callable] = {}
 
 
 class RunError(ValueError):
     """A run directory that cannot be used (missing, unfinished, corrupt, incompatible)."""
-
-
-def register(kind: str, build: Callable, load_checkpoint: Callable) -> None:
-    """Register an estimator kind: ``build(spec, task_data, standardizer, vehicle,
-    dataset=None)`` (``dataset``: the training trajectories) and
-    ``load_checkpoint(data) -> model``."""
-    _BUILDERS[kind] = build
-    _LOADERS[kind] = load_checkpoint
-
-
-def learned(cls: type[ConditionalEstimator]) -> Callable:
-    """A builder for a learned estimator class (conditioner + head, sized from the data)."""
-
-    def build(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
-              vehicle: dict | None, dataset: TrajectoryDataset | None = None
-              ) -> ConditionalEstimator:
-        config = ModelConfig(data.feature_dim, data.target_dim, data.query_dim,
-                             spec.conditioner, spec.flow, dict(spec.options))
-        return cls(config, standardizer)
-
-    return build
-
-
-register("flow", learned(BeliefModel), BeliefModel.from_checkpoint)
 
 
 def build_model(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
@@ -80,27 +52,15 @@ def build_model(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
                 ) -> nn.Module:
     """A fresh estimator of ``spec.kind`` sized for ``data`` (the task built on the training
     trajectories ``dataset``, which fitted classical filters need)."""
-    _load_baselines()
-    if spec.kind not in _BUILDERS:
-        raise ConfigError(f"model.kind {spec.kind!r} is not available; known: "
-                          f"{sorted(_BUILDERS)}")
-    return _BUILDERS[spec.kind](spec, data, standardizer, vehicle, dataset=dataset)
+    return registry.build(spec, data, standardizer, vehicle, dataset=dataset)
 
 
 def model_from_checkpoint(data: dict) -> nn.Module:
     """Rebuild an estimator from its checkpoint data (dispatching on ``kind``)."""
-    _load_baselines()
-    kind = data.get("kind", "flow") if isinstance(data, dict) else None
-    if kind not in _LOADERS:
-        raise RunError(f"unknown estimator kind {kind!r} in checkpoint")
-    return _LOADERS[kind](data)
-
-
-def _load_baselines() -> None:
     try:
-        import flowbelief.baselines  # noqa: F401 - registers its estimators
-    except ImportError:
-        pass
+        return registry.from_checkpoint(data)
+    except registry.UnknownKind as error:
+        raise RunError(str(error)) from None
 
 
 class Estimator:
