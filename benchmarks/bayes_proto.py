@@ -18,13 +18,13 @@ import numpy as np
 import torch
 
 import flowbelief as fb
-from flowbelief.conditioners import ConditionerConfig
 from flowbelief.config import ModelSpec, TrainConfig
-from flowbelief.estimators import build_model
-from flowbelief.flows import FlowConfig
-from flowbelief.model import BeliefModel, ModelConfig
-from flowbelief.tasks import Standardizer, TaskConfig, TaskData, build_task
-from flowbelief.training import fit
+from flowbelief.data.tasks import Standardizer, TaskConfig, TaskData, build_task
+from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.flows import FlowConfig
+from flowbelief.runs.estimator import build_model
+from flowbelief.runs.training import fit
 
 OUT = Path("results/bayes")
 

@@ -4,15 +4,15 @@ import numpy as np
 import pytest
 import torch
 
-from flowbelief.baselines.mdn import MixtureDensityNetwork
-from flowbelief.conditioners import ConditionerConfig
 from flowbelief.config import ModelSpec
-from flowbelief.estimators import build_model
-from flowbelief.flows import FlowConfig
-from flowbelief.inputs import InputConfig, Shift, input_values, reference_columns, step_deltas
-from flowbelief.model import BeliefModel, ModelConfig
-from flowbelief.streaming import StreamingTaskData
-from flowbelief.tasks import TaskConfig, build_task
+from flowbelief.data.blocks import StreamingTaskData
+from flowbelief.data.inputs import InputConfig, Shift, input_values, reference_columns, step_deltas
+from flowbelief.data.tasks import TaskConfig, build_task
+from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.flows import FlowConfig
+from flowbelief.models.mdn import MixtureDensityNetwork
+from flowbelief.runs.estimator import build_model
 
 
 def spec(inputs=None, kind="flow"):
@@ -135,7 +135,7 @@ def test_fitted_maps_standardize_the_derived_inputs(bimodal_small):
 
 
 def test_streamed_maps_equal_in_memory(tmp_path, bimodal_small):
-    from flowbelief import datasets
+    from flowbelief.data import hdf5 as datasets
 
     path = tmp_path / "b.h5"
     datasets.save(bimodal_small, path)

@@ -2,12 +2,12 @@
 
 from click.testing import CliRunner
 
-from flowbelief import datasets
 from flowbelief.cli import main
 from flowbelief.config import RunConfig, load_config
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.inputs import InputConfig
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.inputs import InputConfig
 from flowbelief.presets import preset, presets
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 NAMES = ("history-best", "known-time-best", "filter-best", "temporal-best")
 

@@ -35,12 +35,13 @@ from pathlib import Path
 
 import tomli_w
 
-from flowbelief.conditioners import ConditionerConfig
-from flowbelief.datasets import atomic_path
-from flowbelief.flows import FlowConfig
-from flowbelief.inputs import InputConfig
+from flowbelief import registry
+from flowbelief.data.hdf5 import atomic_path
+from flowbelief.data.inputs import InputConfig
+from flowbelief.data.tasks import TaskConfig
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.flows import FlowConfig
 from flowbelief.schema import ConfigError, from_dict
-from flowbelief.tasks import TaskConfig
 
 __all__ = [
     "ConfigError",
@@ -53,7 +54,6 @@ __all__ = [
     "save_config",
 ]
 
-MODEL_KINDS = ("flow", "mdn", "cvae", "ukf", "pf", "cv-kalman")
 MAX_BATCH = 1_000_000  # pairs per step; beyond this a batch alone needs gigabytes
 CHECKSUM_LINE = "# flowbelief run configuration; sha256 of the lines below: "
 
@@ -166,11 +166,11 @@ class ModelSpec:
     """Which estimator, and its architecture.
 
     Args:
-        kind: ``flow`` (others are added by the baselines).
+        kind: ``flow`` or another kind of ``flowbelief.registry``.
         conditioner: the conditioning network.
         flow: the flow (``kind = "flow"``).
         options: estimator-specific options (baselines).
-        inputs: what a learned model derives from the raw context (``flowbelief.inputs``;
+        inputs: what a learned model derives from the raw context (``flowbelief.data.inputs``;
             ``InputConfig.published()`` for the paper's models).
     """
 
@@ -181,8 +181,7 @@ class ModelSpec:
     inputs: InputConfig = field(default_factory=InputConfig)
 
     def __post_init__(self) -> None:
-        if self.kind not in MODEL_KINDS:
-            raise ConfigError(f"model.kind must be one of {MODEL_KINDS}, got {self.kind!r}")
+        registry.kind(self.kind)  # a ConfigError naming the known kinds
 
 
 @dataclass(frozen=True)

@@ -38,8 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from flowbelief.datasets import DatasetError, TrajectoryDataset
-from flowbelief.inputs import InputConfig, input_values, reference_columns
+from flowbelief.data.hdf5 import DatasetError, TrajectoryDataset
+from flowbelief.data.inputs import InputConfig, input_values, reference_columns
 from flowbelief.schema import from_dict
 
 __all__ = [
@@ -218,7 +218,7 @@ class Standardizer:
     ``(F,)``, ``query_loc``/``query_scale`` ``(Q,)``. The standardized log-likelihood is
     reported in ``target_scale``'s units.
 
-    The inputs a model derives (``flowbelief.inputs``) have their own maps: ``delta_loc``/
+    The inputs a model derives (``flowbelief.data.inputs``) have their own maps: ``delta_loc``/
     ``delta_scale`` ``(F,)`` for the step differences, ``head_loc``/``head_scale`` ``(D,)``
     for the target relative to its reference (what the model's head sees), ``ahead_loc``/
     ``ahead_scale`` ``(Q,)`` for the time ahead of the last observation. Left out, they are
@@ -339,7 +339,7 @@ class TaskData:
     def fit_standardizer(self, dataset: TrajectoryDataset,
                          inputs: InputConfig | None = None) -> Standardizer:
         """The published standardization, fitted on this (training) data; with ``inputs``,
-        also the maps of the inputs a model derives (``flowbelief.inputs``).
+        also the maps of the inputs a model derives (``flowbelief.data.inputs``).
 
         Sequence tasks: observations by their mean and std; a target column that is an
         observation, or is observed directly (state ``x`` observed as ``obs_x``), shares the
@@ -373,7 +373,7 @@ class TaskData:
 
     def input_values(self, first: np.ndarray, observation_names: Sequence[str]
                      ) -> dict[str, np.ndarray]:
-        """``flowbelief.inputs.input_values`` of this data (``first``: ``(R,)`` whether each
+        """``flowbelief.data.inputs.input_values`` of this data (``first``: ``(R,)`` whether each
         feature row begins its trajectory)."""
         return input_values(
             self.features.numpy(), first, (self.starts + self.lengths - 1).numpy(),

@@ -33,9 +33,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowbelief.datasets import TrajectoryDataset, TrajectoryFile, concatenate
-from flowbelief.inputs import InputConfig
-from flowbelief.tasks import (
+from flowbelief.data.hdf5 import TrajectoryDataset, TrajectoryFile, concatenate
+from flowbelief.data.inputs import InputConfig
+from flowbelief.data.tasks import (
     Batch,
     NoPairsError,
     Standardizer,
@@ -229,7 +229,7 @@ class StreamingTaskData:
                 derived: dict[str, _Moments] = {}
             targets.add(data.targets.double().numpy())
             times.add(data.target_time)
-            if data.config.sequence:  # the derived inputs' values (flowbelief.inputs)
+            if data.config.sequence:  # the derived inputs' values (flowbelief.data.inputs)
                 first = np.zeros(dataset.num_points, bool)
                 first[dataset.offsets[:-1][dataset.lengths > 0]] = True
                 for name, values in data.input_values(first,

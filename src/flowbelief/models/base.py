@@ -21,11 +21,11 @@ from zuko.distributions import NormalizingFlow
 from zuko.transforms import ComposedTransform
 
 from flowbelief.belief import Belief
-from flowbelief.conditioners import ConditionerConfig, build_conditioner
-from flowbelief.flows import FlowConfig, build_flow
-from flowbelief.fused import PackedFlow, fusable
-from flowbelief.inputs import InputConfig, Shift, last_point, reference_of, step_deltas
-from flowbelief.tasks import Batch, Standardizer
+from flowbelief.data.inputs import InputConfig, Shift, last_point, reference_of, step_deltas
+from flowbelief.data.tasks import Batch, Standardizer
+from flowbelief.models.conditioners import ConditionerConfig, build_conditioner
+from flowbelief.models.flows import FlowConfig, build_flow
+from flowbelief.models.fused import PackedFlow, fusable
 from flowbelief.validation import InputError, check_range
 
 __all__ = [
