@@ -19,12 +19,16 @@ from __future__ import annotations
 import os
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 
 from flowbelief.data.hdf5 import atomic_path
-from flowbelief.models.base import ConditionalEstimator
+from flowbelief.models.base import BeliefModel, ConditionalEstimator
+
+if TYPE_CHECKING:
+    from flowbelief.runs.estimator import Estimator
 from flowbelief.models.conditioners import RecurrentConditioner
 
 __all__ = ["LogProbProgram", "SampleProgram", "export_estimator"]
@@ -53,7 +57,7 @@ class SampleProgram(nn.Module):
         return dist.transform.inv(dist.base.mean + dist.base.stddev * noise)
 
 
-def export_estimator(estimator: object, out: str | os.PathLike, max_steps: int = 64
+def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: int = 64
                      ) -> dict[str, Path]:
     """Export ``estimator``'s flow to ``OUT.log_prob.pt2`` and ``OUT.sample.pt2``.
 
@@ -61,9 +65,8 @@ def export_estimator(estimator: object, out: str | os.PathLike, max_steps: int =
         ValueError: the estimator is not a flow, or was trained with a query (target time).
     """
     model = estimator.model
-    if getattr(model, "kind", None) != "flow":
-        raise ValueError("only flow models can be exported (this run is a "
-                         f"{getattr(model, 'kind', type(model).__name__)!r})")
+    if not isinstance(model, BeliefModel):
+        raise ValueError(f"only flow models can be exported (this run is a {model.kind!r})")
     if model.config.query_dim:
         raise ValueError("models trained with a target time (known_time) are not exportable "
                          "yet")

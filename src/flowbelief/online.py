@@ -12,16 +12,17 @@ last ``max_history`` points).
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from flowbelief.belief import Belief
-from flowbelief.models.base import ConditionalEstimator
-from flowbelief.models.conditioners import RecurrentConditioner
-from flowbelief.models.fused import CompiledBelief, CompiledFlow
-from flowbelief.validation import InputError, as_count, as_numbers, check_range
+from flowbelief.contract import Streaming
+from flowbelief.validation import InputError, as_count, as_numbers
+
+if TYPE_CHECKING:
+    from flowbelief.runs.estimator import Estimator
 
 __all__ = ["StreamingFilter"]
 
@@ -49,7 +50,7 @@ class StreamingFilter:
         RuntimeError: ``compile`` where torch.compile does not work (no C++ compiler).
     """
 
-    def __init__(self, estimator: object, samples: int = 1000,
+    def __init__(self, estimator: Estimator, samples: int = 1000,
                  max_history: int | None = None, compile: bool = False) -> None:
         task = estimator.task
         if task.kind == "temporal":
@@ -57,38 +58,23 @@ class StreamingFilter:
         self.estimator = estimator
         self.model = estimator.model
         self.samples = as_count(samples, "samples", minimum=2)
-        self.recurrent = (isinstance(self.model, ConditionalEstimator)
-                          and isinstance(self.model.conditioner, RecurrentConditioner)
+        self.recurrent = (isinstance(self.model, Streaming) and self.model.recurrent
                           and task.window is None)
         if max_history is not None:
             max_history = as_count(max_history, "max_history")
         self.features = len(estimator.standardizer.context_loc)
-        if compile and not (self.recurrent and getattr(self.model, "fused", False)):
+        if compile and not (self.recurrent and self.model.compilable):
             raise InputError("compile=True serves recurrent flow models of the affine family "
                              "(family 'maf', conditioner rnn, gru or lstm, no window); this "
                              "model is not one")
         if self.recurrent:
-            self._distribution = (self._compiled() if compile
+            self._distribution = (self.model.compiled_distribution(self.samples) if compile
                                   else self.model.frozen_distribution())
             self.kept = 1
         else:
             windows = [w for w in (task.window, max_history) if w is not None]
             self.kept = min(windows) if windows else None
         self.reset()
-
-    def _compiled(self) -> Callable[[torch.Tensor], CompiledBelief]:
-        """The compiled serving programs, compiled now for one context (not at the first
-        update)."""
-        with torch.no_grad():
-            programs = CompiledFlow(self.model.packed())
-        try:
-            programs.warm_up(torch.zeros(1, self.model.context_dim), samples=self.samples)
-        except Exception as error:  # torch.compile's failures come in many types
-            raise RuntimeError(
-                f"compile=True: torch.compile failed ({type(error).__name__}: {error}). It "
-                "needs a working C++ compiler for its CPU backend; use compile=False to "
-                "serve uncompiled") from error
-        return programs.distribution
 
     def reset(self) -> None:
         """Forget the history (a new trajectory begins)."""
@@ -106,9 +92,6 @@ class StreamingFilter:
         if obs.shape != (self.features - 1,):
             raise InputError(f"an observation has {self.features - 1} values, got "
                              f"{obs.shape[0]}")
-        if self.times and t <= self.times[-1]:
-            raise InputError(f"times must strictly increase: got t = {t} after "
-                             f"t = {self.times[-1]}")
         return obs
 
     @torch.inference_mode()
@@ -125,6 +108,9 @@ class StreamingFilter:
         t = float(as_numbers(t, "t", ndim=0))
         obs = self._check(t, observation)
         if not self.recurrent:
+            if self.times and t <= self.times[-1]:  # before a window drops the last time
+                raise InputError(f"times must strictly increase: got t = {t} after "
+                                 f"t = {self.times[-1]}")
             times, observations = [*self.times, t], [*self.observations, obs]
             if self.kept is not None:
                 times, observations = times[-self.kept:], observations[-self.kept:]
@@ -134,25 +120,12 @@ class StreamingFilter:
             self.observations.append(obs)
             self._count += 1
             return belief
-        model = self.model
-        features = torch.as_tensor(np.append(obs, t), dtype=torch.float32)[None]
-        check_range(features, model.context_loc, model.context_scale, "the observation")
         query = None
-        if model.config.query_dim:
-            if at is None:
-                raise InputError("this model predicts at a given later time: pass at=T > t")
-            at = float(as_numbers(at, "at", ndim=0))
-            if at <= t:
-                raise InputError(f"at={at} must be later than the observation's t = {t}")
-            query = torch.tensor([[at]])
-            check_range(query, model.query_loc, model.query_scale, "at (the target time)")
-        elif at is not None:
-            raise InputError("this model was trained without a target time: drop at=")
-        scaled = (features - model.context_loc) / model.context_scale
-        embedding, self._state = model.conditioner.step(scaled, self._state)
+        if at is not None:
+            query = torch.tensor([[float(as_numbers(at, "at", ndim=0))]])
+        point = torch.as_tensor(np.append(obs, t), dtype=torch.float32)[None]
+        embedding, self._state = self.model.step(point, self._state, query)
         self.times.append(t)
         self.observations.append(obs)
         self._count += 1
-        if query is not None:
-            embedding = torch.cat([embedding, (query - model.query_loc) / model.query_scale], -1)
         return Belief(self._distribution(embedding), single=True, samples=self.samples)

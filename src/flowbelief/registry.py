@@ -91,7 +91,7 @@ class Kind:
             config = ModelConfig(data.feature_dim, data.target_dim, data.query_dim,
                                  spec.conditioner, spec.flow, dict(spec.options))
             return cls(config, standardizer)
-        from flowbelief.filters.classical import ClassicalEstimator as ClassicalModel
+        from flowbelief.filters.classical import ClassicalModel
 
         if self.how == MODEL_BASED:
             from flowbelief.dynamics import VehicleConfig
@@ -124,7 +124,7 @@ class Kind:
         cls = self.estimator_class()
         if self.how == LEARNED:
             return cls.from_checkpoint(checkpoint)
-        from flowbelief.filters.classical import ClassicalEstimator as ClassicalModel
+        from flowbelief.filters.classical import ClassicalModel
 
         return ClassicalModel(self.name, cls.from_config(checkpoint["config"]))
 

@@ -15,7 +15,7 @@ __all__ = [
 
 import warnings
 
-from flowbelief.filters.classical import ClassicalEstimator
+from flowbelief.filters.classical import ClassicalModel as ClassicalEstimator
 from flowbelief.filters.cv_kalman import CVKalmanBaseline
 from flowbelief.filters.particle import ParticleFilterBaseline, convergence
 from flowbelief.filters.ukf import UKFBaseline

@@ -3,10 +3,12 @@ task's kNN KL at t = 13 s with its noise floor."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import torch
+from torch.distributions import Distribution
 
-from flowbelief.data.hdf5 import TrajectoryDataset
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.evaluation.metrics import (
     LEVELS,
@@ -21,9 +23,11 @@ __all__ = ["coverage_ranks", "score"]
 
 KL_TIME = 13.0
 
+Predict = Callable[[Batch], Distribution]  # an estimator's ``predict`` (physical units)
+
 
 @torch.inference_mode()
-def target_log_prob(predict: object, data: TaskData, index: torch.Tensor | None = None,
+def target_log_prob(predict: Predict, data: TaskData, index: torch.Tensor | None = None,
                     batch_size: int = 8192) -> np.ndarray:
     """``(P,)`` log-density of each target (physical units)."""
     index = torch.arange(len(data)) if index is None else index
@@ -35,7 +39,7 @@ def target_log_prob(predict: object, data: TaskData, index: torch.Tensor | None 
 
 
 @torch.inference_mode()
-def coverage_ranks(predict: object, data: TaskData, contexts: int = 2000, samples: int = 500,
+def coverage_ranks(predict: Predict, data: TaskData, contexts: int = 2000, samples: int = 500,
                    seed: int = 0, batch_size: int = 500) -> np.ndarray:
     """HPD ranks ``u_b`` (see ``metrics.hpd_ranks``) for up to ``contexts`` random pairs."""
     picker = torch.Generator().manual_seed(seed)
@@ -53,10 +57,9 @@ def coverage_ranks(predict: object, data: TaskData, contexts: int = 2000, sample
 
 
 def score(
-    predict: object,
+    predict: Predict,
     data: TaskData,
     standardizer: Standardizer,
-    dataset: TrajectoryDataset | None = None,
     exact_log_prob: bool = True,
     kl_draws: int = 10,
     kl_points: int = 1000,
@@ -70,7 +73,6 @@ def score(
         predict: ``batch -> distribution`` (physical units).
         data: the held-out task data.
         standardizer: the training data's (for the standardized score the paper reports).
-        dataset: the held-out trajectories (temporal task: the t = 13 s data for the KL).
         exact_log_prob: False for estimators whose ``log_prob`` is a bound (CVAE).
 
     Returns:

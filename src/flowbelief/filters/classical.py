@@ -10,33 +10,61 @@ trajectories when it is built. ``flowbelief.registry`` builds and loads all of t
 
 from __future__ import annotations
 
+__all__ = ["ClassicalFilter", "ClassicalModel"]
+
+import warnings
+from typing import Protocol
+
 from torch import nn
 from torch.distributions import Distribution
 
 from flowbelief.data.tasks import Batch
 
-__all__ = ["ClassicalEstimator"]
+
+class ClassicalFilter(Protocol):
+    """What a classical filter offers (``from_config(config())`` rebuilds it)."""
+
+    def predict(self, batch: Batch) -> Distribution:
+        """Beliefs for a ``Batch``: batch shape ``[B]``, physical units."""
+        ...
+
+    def config(self) -> dict:
+        """Plain data that the filter class's ``from_config`` rebuilds it from."""
+        ...
+
+    def summary(self) -> dict:
+        """What it reports in place of a training summary (fitted parameters, or nothing)."""
+        ...
 
 
-class ClassicalEstimator(nn.Module):
-    """Wrap a model-based filter (``predict(batch)``, ``config()``, ``from_config``) as an
-    estimator module with no trainable parameters."""
+class ClassicalModel(nn.Module):
+    """A classical filter as an ``Untrained`` estimator (``flowbelief.contract``): a module
+    with no parameters, saved as its kind and the filter's ``config()``."""
 
     exact_log_prob = True
 
-    def __init__(self, kind: str, filter: object) -> None:  # noqa: A002 - the concept
+    def __init__(self, kind: str, filter: ClassicalFilter) -> None:  # noqa: A002 - the concept
         super().__init__()
         self.kind = kind
         self.filter = filter
 
     def predict(self, batch: Batch) -> Distribution:
+        """The filter's beliefs for ``batch`` (batch ``[B]``, physical units)."""
         return self.filter.predict(batch)
 
     def checkpoint(self) -> dict:
+        """The kind and the filter's configuration (no weights)."""
         return {"format": "flowbelief-model", "kind": self.kind, "version": 1,
                 "config": self.filter.config()}
 
     def summary(self) -> dict:
         """The training summary: nothing trained, plus what a fitted filter reports."""
-        extra = self.filter.summary() if hasattr(self.filter, "summary") else {}
-        return {"iterations": 0, "trained": False, "parameters": 0, **extra}
+        return {"iterations": 0, "trained": False, "parameters": 0, **self.filter.summary()}
+
+
+def __getattr__(name: str) -> type:
+    if name == "ClassicalEstimator":
+        warnings.warn("ClassicalEstimator is deprecated and will be removed in flowbelief 0.3; "
+                      "use ClassicalModel", DeprecationWarning, stacklevel=2)
+        return ClassicalModel
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

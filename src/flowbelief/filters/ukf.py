@@ -453,6 +453,11 @@ class ModelBasedBaseline:
     def options(self) -> dict:  # pragma: no cover - every baseline defines it
         raise NotImplementedError
 
+    def summary(self) -> dict:
+        """What the run reports in place of a training summary: nothing for a model-based
+        filter."""
+        return {}
+
     def config(self) -> dict:
         """Plain data that ``from_config`` rebuilds this baseline from."""
         return {"baseline": self.name, "vehicle": self.vehicle.to_dict(),

@@ -22,9 +22,13 @@ from zuko.transforms import ComposedTransform
 
 from flowbelief.belief import Belief
 from flowbelief.data.tasks import Batch, Standardizer
-from flowbelief.models.conditioners import ConditionerConfig, build_conditioner
+from flowbelief.models.conditioners import (
+    ConditionerConfig,
+    RecurrentConditioner,
+    build_conditioner,
+)
 from flowbelief.models.flows import FlowConfig, build_flow
-from flowbelief.models.fused import PackedFlow, fusable
+from flowbelief.models.fused import CompiledBelief, CompiledFlow, PackedFlow, fusable
 from flowbelief.validation import InputError, check_range
 
 __all__ = [
@@ -115,7 +119,8 @@ class ConditionalEstimator(nn.Module):
     """Base of the learned estimators: standardization + conditioning network + a head.
 
     Subclasses set ``kind`` and implement ``distribution(embedding)``; everything else
-    (embedding raw contexts, the estimator contract, beliefs, checkpoints) is shared.
+    (embedding raw contexts, the estimator contract of ``flowbelief.contract``: predictions,
+    the training loss, the streaming step; beliefs, checkpoints) is shared.
 
     Args:
         config: sizes and architecture.
@@ -124,6 +129,7 @@ class ConditionalEstimator(nn.Module):
 
     kind = "base"
     exact_log_prob = True
+    compilable = False  # whether ``compiled_distribution`` serves this model
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__()
@@ -163,9 +169,53 @@ class ConditionalEstimator(nn.Module):
             embedding = self.conditioner(scaled, lengths)
         else:
             embedding = self.conditioner.forward_prefixes(scaled, lengths, sequence)
-        if query is not None:
-            embedding = torch.cat([embedding, (query - self.query_loc) / self.query_scale], -1)
-        return embedding
+        return self._with_query(embedding, query)
+
+    def _with_query(self, embedding: Tensor, query: Tensor | None) -> Tensor:
+        """``[B, E + Q]``: the conditioner's ``[B, E]`` and the standardized query."""
+        if query is None:
+            return embedding
+        return torch.cat([embedding, (query - self.query_loc) / self.query_scale], -1)
+
+    @property
+    def recurrent(self) -> bool:
+        """Whether ``step`` applies: the conditioner carries a recurrent state."""
+        return isinstance(self.conditioner, RecurrentConditioner)
+
+    def step(self, point: Tensor, state: tuple[object, float] | None = None,
+             at: Tensor | None = None) -> tuple[Tensor, tuple[object, float]]:
+        """One more point of a streamed history (recurrent conditioners only).
+
+        Args:
+            point: ``[1, F]`` the point's features (physical units, its time last).
+            state: from the previous ``step`` (None at the start of a history).
+            at: ``[1, Q]`` the target time, for models trained with one.
+
+        Returns:
+            The context vector ``[1, E + Q]`` (for ``distribution``) and the new state
+            (``state`` itself is left as it was).
+
+        Raises:
+            InputError: a time not after the previous point's, values far outside the
+                training data, or a missing, unexpected or too early ``at``.
+        """
+        hidden, last = (None, None) if state is None else state
+        t = float(point[0, -1])
+        if last is not None and t <= last:
+            raise InputError(f"times must strictly increase: got t = {t} after t = {last}")
+        check_range(point, self.context_loc, self.context_scale, "the observation")
+        if self.config.query_dim:
+            if at is None:
+                raise InputError("this model predicts at a given later time: pass at=T > t")
+            if float(at.reshape(-1)[0]) <= t:
+                raise InputError(f"at={float(at.reshape(-1)[0])} must be later than the "
+                                 f"observation's t = {t}")
+            check_range(at, self.query_loc, self.query_scale, "at (the target time)")
+        elif at is not None:
+            raise InputError("this model was trained without a target time: drop at=")
+        scaled = (point - self.context_loc) / self.context_scale
+        embedding, hidden = self.conditioner.step(scaled, hidden)
+        return self._with_query(embedding, at), (hidden, t)
 
     def distribution(self, embedding: Tensor) -> Distribution:  # pragma: no cover
         """The belief (physical units) for a context vector from ``embed``; batch ``[B]``."""
@@ -176,6 +226,15 @@ class ConditionalEstimator(nn.Module):
         beliefs (e.g. a streaming filter); it does not see later changes to the weights."""
         return self.distribution
 
+    def compiled_distribution(self, samples: int = 100
+                              ) -> Callable[[Tensor], Distribution]:
+        """``frozen_distribution`` served through ``torch.compile`` (where ``compilable``).
+
+        Raises:
+            InputError: the model is not one that compiles.
+        """
+        raise InputError(f"a {self.kind!r} model is not served compiled")
+
     def forward(self, context: Tensor, lengths: Tensor, query: Tensor | None = None
                 ) -> Distribution:
         """``p(target | context)`` in physical units, batch shape ``[B]``."""
@@ -185,6 +244,10 @@ class ConditionalEstimator(nn.Module):
         """The estimator contract: a ``Batch`` to its beliefs (batch ``[B]``, physical units)."""
         return self.distribution(self.embed(batch.context, batch.lengths, batch.query,
                                             batch.sequence))
+
+    def training_loss(self, batch: Batch) -> Tensor:
+        """The scalar loss ``fit`` minimizes: the mean negative log-likelihood (nats)."""
+        return -self.predict(batch).log_prob(batch.target).mean()
 
     def log_prob(self, context: Tensor, lengths: Tensor, query: Tensor | None,
                  target: Tensor) -> Tensor:
@@ -265,6 +328,33 @@ class BeliefModel(ConditionalEstimator):
         super().__init__(config, standardizer)
         self.flow = build_flow(config.flow, config.target_dim, self.context_dim)
         self.fused = fusable(self.flow)
+
+    @property
+    def compilable(self) -> bool:
+        """The fused affine flow compiles (``compiled_distribution``)."""
+        return self.fused
+
+    def compiled_distribution(self, samples: int = 100
+                              ) -> Callable[[Tensor], CompiledBelief]:
+        """The flow's ``log_prob`` and sampling compiled by ``torch.compile``, now (for one
+        context vector and ``samples`` draws), not at the first use.
+
+        Raises:
+            InputError: the flow is not the fused affine family.
+            RuntimeError: torch.compile does not work here (no C++ compiler).
+        """
+        if not self.compilable:
+            raise InputError("only the affine ('maf') flow is served compiled")
+        with torch.no_grad():
+            programs = CompiledFlow(self.packed())
+        try:
+            programs.warm_up(torch.zeros(1, self.context_dim), samples=samples)
+        except Exception as error:  # torch.compile's failures come in many types
+            raise RuntimeError(
+                f"compile=True: torch.compile failed ({type(error).__name__}: {error}). It "
+                "needs a working C++ compiler for its CPU backend; use compile=False to "
+                "serve uncompiled") from error
+        return programs.distribution
 
     def packed(self) -> PackedFlow:
         """The flow's parameters packed for ``distribution`` (pack once to serve many)."""

@@ -14,11 +14,11 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from torch import nn
 
 from flowbelief import registry
 from flowbelief.belief import Belief
 from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
+from flowbelief.contract import Predictor
 from flowbelief.data.hdf5 import TrajectoryDataset
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.models.base import (
@@ -49,13 +49,13 @@ class RunError(ValueError):
 
 def build_model(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
                 vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
-                ) -> nn.Module:
+                ) -> Predictor:
     """A fresh estimator of ``spec.kind`` sized for ``data`` (the task built on the training
     trajectories ``dataset``, which fitted classical filters need)."""
     return registry.build(spec, data, standardizer, vehicle, dataset=dataset)
 
 
-def model_from_checkpoint(data: dict) -> nn.Module:
+def model_from_checkpoint(data: dict) -> Predictor:
     """Rebuild an estimator from its checkpoint data (dispatching on ``kind``)."""
     try:
         return registry.from_checkpoint(data)
@@ -67,7 +67,7 @@ class Estimator:
     """A trained estimator with its configuration: raw histories in, beliefs out.
 
     Attributes:
-        model: the estimator module (``predict(batch)``).
+        model: the estimator (``flowbelief.contract.Predictor``).
         config: the run configuration.
         task: the task it was trained for.
         standardizer: the training data's standardization (for standardized scores).
@@ -75,7 +75,7 @@ class Estimator:
         data: what it was trained on (``RUN_DIR/data.json``: column names, sizes), if known.
     """
 
-    def __init__(self, model: nn.Module, config: RunConfig, standardizer: Standardizer,
+    def __init__(self, model: Predictor, config: RunConfig, standardizer: Standardizer,
                  run_dir: Path | None = None, data: dict | None = None) -> None:
         self.model = model.eval()
         self.config = config

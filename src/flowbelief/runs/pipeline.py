@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from flowbelief.config import ConfigError, RunConfig, load_config, save_config
+from flowbelief.contract import Trainable
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.blocks import StreamingTaskData, part_sizes, read_part
 from flowbelief.data.hdf5 import TrajectoryDataset
@@ -149,7 +150,7 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
         if not resume:
             save_config(config, run_dir / "config.toml")
         write_json(description, run_dir / "data.json")
-    if not any(p.requires_grad for p in model.parameters()):
+    if not isinstance(model, Trainable):
         # classical filters: nothing to train (cv-kalman was fitted when built); the run
         # records the configuration
         from flowbelief.runs.training import save_torch
@@ -235,8 +236,8 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
         if config.task.kind == "temporal":
             keep |= np.isclose(data.target_time, KL_TIME, atol=1e-6)
         data = data.subset(np.nonzero(keep)[0])
-    result = score(estimator.predict, data, estimator.standardizer, dataset,
-                   exact_log_prob=getattr(estimator.model, "exact_log_prob", True),
+    result = score(estimator.predict, data, estimator.standardizer,
+                   exact_log_prob=estimator.model.exact_log_prob,
                    kl_draws=kl_draws, coverage_contexts=coverage_contexts,
                    coverage_samples=coverage_samples, seed=seed)
     result.update(data=where, model=config.model.kind, task=config.task.kind,

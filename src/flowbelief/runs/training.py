@@ -1,8 +1,7 @@
 """Training: Adam on random mini-batches, validation on held-out trajectories, checkpoints.
 
-``fit`` trains any estimator with a ``predict(batch) -> distribution`` (flows, MDN, CVAE:
-anything whose loss is a mean negative log-likelihood, or that defines
-``training_loss(batch)``). A run directory holds:
+``fit`` trains any ``flowbelief.contract.Trainable`` estimator (flows, MDN, CVAE) on its
+``training_loss(batch)``. A run directory holds:
 
     config.toml     the resolved run configuration
     checkpoint.pt   everything needed to resume (model, optimizer, schedule, RNG states,
@@ -50,9 +49,10 @@ import torch
 from torch import nn
 
 from flowbelief.config import TrainConfig
+from flowbelief.contract import Trainable
 from flowbelief.data.blocks import StreamingTaskData
 from flowbelief.data.hdf5 import atomic_path
-from flowbelief.data.tasks import TaskData
+from flowbelief.data.tasks import Batch, TaskData
 from flowbelief.evaluation.scoring import target_log_prob
 from flowbelief.runs import distributed
 
@@ -179,11 +179,9 @@ def read_checkpoint(path: Path) -> dict:
     return data
 
 
-def training_loss(model: nn.Module, batch: object) -> torch.Tensor:
-    """The model's own ``training_loss`` if it has one, else the mean NLL of the targets."""
-    if hasattr(model, "training_loss"):
-        return model.training_loss(batch)
-    return -model.predict(batch).log_prob(batch.target).mean()
+def training_loss(model: Trainable, batch: Batch) -> torch.Tensor:
+    """The scalar loss of one batch: the model's ``training_loss`` (the contract's)."""
+    return model.training_loss(batch)
 
 
 def _nonfinite_gradient(model: nn.Module) -> str | None:
@@ -277,7 +275,7 @@ def _write_log(rows: list[dict], path: Path) -> None:
 
 
 def fit(
-    model: nn.Module,
+    model: Trainable,
     train: TaskData | StreamingTaskData,
     val: TaskData | None,
     config: TrainConfig,
@@ -291,8 +289,7 @@ def fit(
     """Train ``model`` on ``train``; validate on ``val``; checkpoint into ``run_dir``.
 
     Args:
-        model: an estimator with ``predict(batch)`` (and optionally ``training_loss``) and
-            ``checkpoint()``.
+        model: a trainable estimator (``flowbelief.contract.Trainable``).
         train, val: task data (validation: held-out trajectories); ``train`` may be streamed.
         config: iterations, batch size, learning rate, seed, schedule, ...
         run_dir: where to write checkpoints, logs and the best model (None: nowhere).
@@ -354,7 +351,7 @@ def fit(
         torch.set_rng_state(data["torch_rng"])
         state = data["state"]
 
-    def predict(batch: object) -> torch.distributions.Distribution:
+    def predict(batch: Batch) -> torch.distributions.Distribution:
         return model.predict(batch.to(device))
 
     def validate() -> float:
