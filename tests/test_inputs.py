@@ -89,10 +89,12 @@ def test_reference_shift_is_exact(bimodal_small, kind):
     assert model.config.reference == (0, 1) and model.uses_reference
     batch = data.batch(torch.arange(40))
     context, target = batch.context.double(), batch.target.double()
-    embedding, reference = model.condition(context, batch.lengths)
+    embedding, reference = model.split(model.embed(context, batch.lengths))
+    assert embedding.shape == (40, model.head_dim)
+    assert model.context_dim == model.head_dim + 2
     last = context[torch.arange(40), batch.lengths - 1, :2]
     assert torch.equal(reference, last)
-    head = model.distribution(embedding)
+    head = model.head_distribution(embedding)
     full = model(context, batch.lengths)
     assert torch.allclose(full.log_prob(target), head.log_prob(target - last), atol=1e-10)
     torch.manual_seed(3)

@@ -98,7 +98,7 @@ class Kind:
                                             data.feature_names[:data.observation_dim])
                 if sequence else ())
             return cls(config, standardizer)
-        from flowbelief.filters.classical import ClassicalEstimator as ClassicalModel
+        from flowbelief.filters.classical import ClassicalModel
 
         if self.how == MODEL_BASED:
             from flowbelief.dynamics import VehicleConfig
@@ -131,7 +131,7 @@ class Kind:
         cls = self.estimator_class()
         if self.how == LEARNED:
             return cls.from_checkpoint(checkpoint)
-        from flowbelief.filters.classical import ClassicalEstimator as ClassicalModel
+        from flowbelief.filters.classical import ClassicalModel
 
         return ClassicalModel(self.name, cls.from_config(checkpoint["config"]))
 

@@ -23,9 +23,13 @@ from zuko.transforms import ComposedTransform
 from flowbelief.belief import Belief
 from flowbelief.data.inputs import InputConfig, Shift, last_point, reference_of, step_deltas
 from flowbelief.data.tasks import Batch, Standardizer
-from flowbelief.models.conditioners import ConditionerConfig, build_conditioner
+from flowbelief.models.conditioners import (
+    ConditionerConfig,
+    RecurrentConditioner,
+    build_conditioner,
+)
 from flowbelief.models.flows import FlowConfig, build_flow
-from flowbelief.models.fused import PackedFlow, fusable
+from flowbelief.models.fused import CompiledFlow, PackedFlow, fusable
 from flowbelief.validation import InputError, check_range
 
 __all__ = [
@@ -129,8 +133,9 @@ def check_context(
 class ConditionalEstimator(nn.Module):
     """Base of the learned estimators: standardization + conditioning network + a head.
 
-    Subclasses set ``kind`` and implement ``distribution(embedding)``; everything else
-    (embedding raw contexts, the estimator contract, beliefs, checkpoints) is shared.
+    Subclasses set ``kind`` and implement ``head_distribution(embedding)``; everything else
+    (embedding raw contexts, the estimator contract of ``flowbelief.contract``: predictions,
+    the training loss, the streaming step; beliefs, checkpoints) is shared.
 
     Args:
         config: sizes and architecture.
@@ -139,6 +144,7 @@ class ConditionalEstimator(nn.Module):
 
     kind = "base"
     exact_log_prob = True
+    compilable = False  # whether ``compiled_distribution`` serves this model
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__()
@@ -155,7 +161,8 @@ class ConditionalEstimator(nn.Module):
             any(c >= 0 for c in config.reference)
         width = config.features * (2 if config.inputs.deltas else 1)
         self.conditioner = build_conditioner(config.conditioner, width)
-        self.context_dim = self.conditioner.embedding_dim + config.query_dim
+        self.head_dim = self.conditioner.embedding_dim + config.query_dim
+        self.context_dim = self.head_dim + (config.target_dim if self.uses_reference else 0)
 
     def options(self, defaults: dict) -> dict:
         """``config.options`` over ``defaults``; unknown option names raise ``ValueError``."""
@@ -188,17 +195,15 @@ class ConditionalEstimator(nn.Module):
             return (query - last[:, -1:] - self.ahead_loc) / self.ahead_scale
         return (query - self.query_loc) / self.query_scale
 
-    def reference(self, last: Tensor) -> Tensor | None:
-        """``[B, D]``: the point the target is modelled relative to, from the last context
-        points ``last [B, F]`` (None: the target is modelled as it is)."""
-        if not self.uses_reference:
-            return None
-        return reference_of(last, self.config.reference)
+    def embed(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
+              sequence: Tensor | None = None) -> Tensor:
+        """``[B, context_dim]``: the context vector ``distribution`` takes, for raw (physical)
+        inputs (``sequence``: which rows nest as prefixes, see ``tasks.Batch``).
 
-    def condition(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
-                  sequence: Tensor | None = None) -> tuple[Tensor, Tensor | None]:
-        """The head's context vector ``[B, E + Q]`` and the target's ``reference`` for raw
-        (physical) inputs (``sequence``: which rows nest as prefixes, see ``tasks.Batch``)."""
+        It holds the conditioner's embedding ``[B, E]``, the standardized query ``[B, Q]``
+        and, where the target is modelled relative to a reference, that reference
+        ``[B, D]`` (physical units).
+        """
         steps = torch.arange(context.shape[1], device=context.device)
         valid = steps[None] < lengths[:, None]
         deltas = step_deltas(context, lengths) if self.inputs.deltas else context
@@ -208,20 +213,78 @@ class ConditionalEstimator(nn.Module):
             embedding = self.conditioner(scaled, lengths)
         else:
             embedding = self.conditioner.forward_prefixes(scaled, lengths, sequence)
-        last = last_point(context, lengths)
+        return self._context_vector(embedding, query, last_point(context, lengths))
+
+    def _context_vector(self, embedding: Tensor, query: Tensor | None, last: Tensor
+                        ) -> Tensor:
+        """``[B, context_dim]`` from the embedding ``[B, E]``, the query ``[B, Q]`` and the
+        histories' last points ``[B, F]``."""
+        parts = [embedding]
         if query is not None:
-            embedding = torch.cat([embedding, self.query_features(query, last)], -1)
-        return embedding, self.reference(last)
+            parts.append(self.query_features(query, last))
+        if self.uses_reference:
+            parts.append(reference_of(last, self.config.reference))
+        return torch.cat(parts, -1) if len(parts) > 1 else embedding
 
-    def embed(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
-              sequence: Tensor | None = None) -> Tensor:
-        """``[B, E + Q]``: the head's context vector (see ``condition``)."""
-        return self.condition(context, lengths, query, sequence)[0]
+    def split(self, vector: Tensor) -> tuple[Tensor, Tensor | None]:
+        """A context vector's head part ``[B, E + Q]`` and reference ``[B, D]`` (or None)."""
+        if not self.uses_reference:
+            return vector, None
+        return vector[..., :self.head_dim], vector[..., self.head_dim:]
 
-    def distribution(self, embedding: Tensor) -> Distribution:  # pragma: no cover
-        """The head's belief over ``target - reference`` (physical units) for a context
-        vector from ``embed``; batch ``[B]``."""
+    @property
+    def recurrent(self) -> bool:
+        """Whether ``step`` applies: the conditioner carries a recurrent state."""
+        return isinstance(self.conditioner, RecurrentConditioner)
+
+    def step(self, point: Tensor, state: tuple[object, Tensor] | None = None,
+             at: Tensor | None = None) -> tuple[Tensor, tuple[object, Tensor]]:
+        """One more point of a streamed history (recurrent conditioners only).
+
+        Args:
+            point: ``[1, F]`` the point's features (physical units, its time last).
+            state: from the previous ``step`` (None at the start of a history).
+            at: ``[1, Q]`` the target time, for models trained with one.
+
+        Returns:
+            The context vector ``[1, context_dim]`` (for ``distribution``) and the new
+            state (``state`` itself is left as it was).
+
+        Raises:
+            InputError: a time not after the previous point's, values far outside the
+                training data, or a missing, unexpected or too early ``at``.
+        """
+        hidden, previous = (None, None) if state is None else state
+        t = float(point[0, -1])
+        if previous is not None and t <= float(previous[0, -1]):
+            raise InputError(f"times must strictly increase: got t = {t} after "
+                             f"t = {float(previous[0, -1])}")
+        check_range(point, self.context_loc, self.context_scale, "the observation")
+        if self.config.query_dim:
+            if at is None:
+                raise InputError("this model predicts at a given later time: pass at=T > t")
+            if float(at.reshape(-1)[0]) <= t:
+                raise InputError(f"at={float(at.reshape(-1)[0])} must be later than the "
+                                 f"observation's t = {t}")
+            check_range(at, self.query_loc, self.query_scale, "at (the target time)")
+        elif at is not None:
+            raise InputError("this model was trained without a target time: drop at=")
+        first = previous is None
+        scaled = self.step_features(point, point - (point if first else previous),
+                                    torch.ones(1, dtype=torch.bool, device=point.device),
+                                    torch.tensor([first], device=point.device))
+        embedding, hidden = self.conditioner.step(scaled, hidden)
+        return self._context_vector(embedding, at, point), (hidden, point)
+
+    def head_distribution(self, embedding: Tensor) -> Distribution:  # pragma: no cover
+        """The head's belief over ``target - reference`` (physical units; the target itself
+        without a reference) for the head part ``[B, E + Q]`` of a context vector."""
         raise NotImplementedError
+
+    def distribution(self, vector: Tensor) -> Distribution:
+        """The belief (physical units) for a context vector from ``embed``; batch ``[B]``."""
+        embedding, reference = self.split(vector)
+        return self.shifted(self.head_distribution(embedding), reference)
 
     def shifted(self, dist: Distribution, reference: Tensor | None) -> Distribution:
         """``dist`` moved by ``reference [B, D]`` (an exact shift; None: unchanged)."""
@@ -232,28 +295,45 @@ class ConditionalEstimator(nn.Module):
                                    dist.base)
         return TransformedDistribution(dist, Shift(reference))
 
-    def frozen_distribution(self) -> Callable[..., Distribution]:
-        """``(embedding, reference=None) -> belief`` with the weights as they are now,
-        prepared once: for serving many beliefs (e.g. a streaming filter); it does not see
-        later changes to the weights."""
-        head = self.frozen_head()
-        return lambda embedding, reference=None: self.shifted(head(embedding), reference)
+    def frozen_distribution(self) -> Callable[[Tensor], Distribution]:
+        """``distribution`` with the weights as they are now, prepared once: for serving many
+        beliefs (e.g. a streaming filter); it does not see later changes to the weights."""
+        return self.serving(self.frozen_head())
 
     def frozen_head(self) -> Callable[[Tensor], Distribution]:
-        """``distribution`` prepared once (see ``frozen_distribution``)."""
-        return self.distribution
+        """``head_distribution`` prepared once (see ``frozen_distribution``)."""
+        return self.head_distribution
+
+    def serving(self, head: Callable[[Tensor], Distribution]) -> Callable[[Tensor], Distribution]:
+        """``context vector -> belief`` from a ``head`` that takes the head part."""
+        def distribution(vector: Tensor) -> Distribution:
+            embedding, reference = self.split(vector)
+            return self.shifted(head(embedding), reference)
+
+        return distribution
+
+    def compiled_distribution(self, samples: int = 100
+                              ) -> Callable[[Tensor], Distribution]:
+        """``frozen_distribution`` served through ``torch.compile`` (where ``compilable``).
+
+        Raises:
+            InputError: the model is not one that compiles.
+        """
+        raise InputError(f"a {self.kind!r} model is not served compiled")
 
     def forward(self, context: Tensor, lengths: Tensor, query: Tensor | None = None
                 ) -> Distribution:
         """``p(target | context)`` in physical units, batch shape ``[B]``."""
-        embedding, reference = self.condition(context, lengths, query)
-        return self.shifted(self.distribution(embedding), reference)
+        return self.distribution(self.embed(context, lengths, query))
 
     def predict(self, batch: Batch) -> Distribution:
         """The estimator contract: a ``Batch`` to its beliefs (batch ``[B]``, physical units)."""
-        embedding, reference = self.condition(batch.context, batch.lengths, batch.query,
-                                              batch.sequence)
-        return self.shifted(self.distribution(embedding), reference)
+        return self.distribution(self.embed(batch.context, batch.lengths, batch.query,
+                                            batch.sequence))
+
+    def training_loss(self, batch: Batch) -> Tensor:
+        """The scalar loss ``fit`` minimizes: the mean negative log-likelihood (nats)."""
+        return -self.predict(batch).log_prob(batch.target).mean()
 
     def log_prob(self, context: Tensor, lengths: Tensor, query: Tensor | None,
                  target: Tensor) -> Tensor:
@@ -332,8 +412,36 @@ class BeliefModel(ConditionalEstimator):
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__(config, standardizer)
-        self.flow = build_flow(config.flow, config.target_dim, self.context_dim)
+        self.flow = build_flow(config.flow, config.target_dim, self.head_dim)
         self.fused = fusable(self.flow)
+
+    @property
+    def compilable(self) -> bool:
+        """The fused affine flow compiles (``compiled_distribution``)."""
+        return self.fused
+
+    def compiled_distribution(self, samples: int = 100
+                              ) -> Callable[[Tensor], Distribution]:
+        """The flow's ``log_prob`` and sampling compiled by ``torch.compile``, now (for one
+        context vector and ``samples`` draws), not at the first use (a reference shift, where
+        the model has one, stays outside the compiled programs).
+
+        Raises:
+            InputError: the flow is not the fused affine family.
+            RuntimeError: torch.compile does not work here (no C++ compiler).
+        """
+        if not self.compilable:
+            raise InputError("only the affine ('maf') flow is served compiled")
+        with torch.no_grad():
+            programs = CompiledFlow(self.packed())
+        try:
+            programs.warm_up(torch.zeros(1, self.head_dim), samples=samples)
+        except Exception as error:  # torch.compile's failures come in many types
+            raise RuntimeError(
+                f"compile=True: torch.compile failed ({type(error).__name__}: {error}). It "
+                "needs a working C++ compiler for its CPU backend; use compile=False to "
+                "serve uncompiled") from error
+        return self.serving(programs.distribution)
 
     def packed(self) -> PackedFlow:
         """The flow's parameters packed for ``distribution`` (pack once to serve many)."""
@@ -341,14 +449,14 @@ class BeliefModel(ConditionalEstimator):
 
     def frozen_head(self) -> Callable[[Tensor], NormalizingFlow]:
         if not self.fused:
-            return self.distribution
+            return self.head_distribution
         with torch.no_grad():
             packed = self.packed()
-        return partial(self.distribution, packed=packed)
+        return partial(self.head_distribution, packed=packed)
 
-    def distribution(self, embedding: Tensor, packed: PackedFlow | None = None
-                     ) -> NormalizingFlow:
-        """The flow for a context vector from ``embed``, in physical units; batch ``[B]``.
+    def head_distribution(self, embedding: Tensor, packed: PackedFlow | None = None
+                          ) -> NormalizingFlow:
+        """The flow for the head part of a context vector, in physical units; batch ``[B]``.
 
         Args:
             embedding: ``[B, E + Q]``.

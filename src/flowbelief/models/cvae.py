@@ -78,9 +78,9 @@ class ConditionalVAE(ConditionalEstimator):
                 raise ValueError(f"CVAE option {key} must be a positive integer, got {value!r}")
         self.latent, self.importance = options["latent"], options["importance"]
         d = config.target_dim
-        self.encoder = _mlp(d + self.context_dim, options["hidden"], options["layers"],
+        self.encoder = _mlp(d + self.head_dim, options["hidden"], options["layers"],
                             2 * self.latent)
-        self.decoder = _mlp(self.latent + self.context_dim, options["hidden"],
+        self.decoder = _mlp(self.latent + self.head_dim, options["hidden"],
                             options["layers"], 2 * d)
 
     def _standard(self, x: Tensor) -> Tensor:
@@ -96,7 +96,7 @@ class ConditionalVAE(ConditionalEstimator):
         scale = log_scale.clamp(-10, 5).exp()
         return self.head_loc + self.head_scale * loc, self.head_scale * scale
 
-    def distribution(self, embedding: Tensor) -> CVAEBelief:
+    def head_distribution(self, embedding: Tensor) -> CVAEBelief:
         return CVAEBelief(self, embedding)
 
     def _log_weights(self, x: Tensor, embedding: Tensor, samples: int) -> Tensor:
@@ -118,7 +118,7 @@ class ConditionalVAE(ConditionalEstimator):
 
     def training_loss(self, batch: Batch) -> Tensor:
         """The negative ELBO (one encoder sample), averaged over the batch."""
-        embedding, reference = self.condition(batch.context, batch.lengths, batch.query,
-                                              batch.sequence)
+        embedding, reference = self.split(self.embed(batch.context, batch.lengths,
+                                                     batch.query, batch.sequence))
         target = batch.target if reference is None else batch.target - reference
         return -self._log_weights(target, embedding, 1).mean()

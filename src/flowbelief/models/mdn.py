@@ -39,14 +39,14 @@ class MixtureDensityNetwork(ConditionalEstimator):
         self.tril = torch.tril_indices(d, d)
         outputs = self.components * (1 + d + self.tril.shape[1])
         layers: list[nn.Module] = []
-        width = self.context_dim
+        width = self.head_dim
         for h in hidden:
             layers += [nn.Linear(width, h), nn.Tanh()]
             width = h
         layers.append(nn.Linear(width, outputs))
         self.head = nn.Sequential(*layers)
 
-    def distribution(self, embedding: Tensor) -> MixtureSameFamily:
+    def head_distribution(self, embedding: Tensor) -> MixtureSameFamily:
         b, d, k = embedding.shape[0], self.config.target_dim, self.components
         out = self.head(embedding)
         logits, loc, chol = out.split([k, k * d, k * self.tril.shape[1]], dim=-1)
