@@ -440,17 +440,21 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
               help="temporal task: repeated KL estimates")
 @click.option("--coverage-contexts", type=click.IntRange(min=1), default=2000,
               show_default=True, help="held-out pairs used for HPD coverage")
+@click.option("--against", type=click.Path(file_okay=False, path_type=Path),
+              help="another run of the same task (e.g. the particle filter, --model pf): "
+                   "the paired difference of the log-likelihoods on the same pairs, with its "
+                   "standard error clustered by trajectory")
 @click.option("--json", "as_json", is_flag=True, help="print one JSON object")
 @_fail_cleanly
 def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: int,
-             coverage_contexts: int, as_json: bool) -> None:
+             coverage_contexts: int, against: Path | None, as_json: bool) -> None:
     """Score RUN_DIR on held-out data (also written to RUN_DIR/evaluation.json)."""
     import json
 
     from flowbelief.runs.pipeline import evaluate_run
 
     result = evaluate_run(run_dir, data, split=split, seed=seed, kl_draws=kl_draws,
-                          coverage_contexts=coverage_contexts)
+                          coverage_contexts=coverage_contexts, against=against)
     if as_json:
         click.echo(json.dumps(result, sort_keys=True))
         return
@@ -478,6 +482,13 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
                   f"{result['kl_noise_floor_mean']:.4f} +- {result['kl_noise_floor_std']:.4f}"),
                  ("log-likelihood at t = 13 s, physical",
                   f"{result['log_likelihood_t13']:.4f} +- {result['log_likelihood_t13_se']:.4f}")]
+    if "against" in result:
+        other = result["against"]
+        rows += [(f"against {other['run']} ({other['model']}), its log-likelihood (nats)",
+                  f"{other['log_likelihood']:.4f}"),
+                 ("paired difference, this minus that (nats)",
+                  f"{other['difference']:+.4f} +- {other['difference_se']:.4f} (SE clustered "
+                  f"by trajectory, {other['n']} pairs)")]
     width = max(len(k) for k, _ in rows)
     for key, value in rows:
         click.echo(f"{key:<{width}}  {value}")

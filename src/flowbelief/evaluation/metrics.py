@@ -20,6 +20,7 @@ __all__ = [
     "hpd_ranks",
     "knn_kl",
     "knn_kl_repeated",
+    "clustered_mean_and_se",
     "mean_and_se",
 ]
 
@@ -33,6 +34,30 @@ def mean_and_se(values: np.ndarray) -> tuple[float, float]:
         raise ValueError("no values to average")
     se = values.std(ddof=1) / np.sqrt(values.size) if values.size > 1 else float("nan")
     return float(values.mean()), float(se)
+
+
+def clustered_mean_and_se(values: np.ndarray, groups: np.ndarray) -> tuple[float, float]:
+    """Mean of ``values (n,)`` and its standard error clustered by ``groups (n,)``.
+
+    Pairs of one trajectory are correlated (their histories nest), so the SE treats each
+    group as one draw: ``sqrt(sum_g (sum_{i in g} (v_i - mean))^2 * G / (G - 1)) / n``
+    (the cluster-robust sandwich with the small-sample factor ``G / (G - 1)``). With one
+    value per group it is the ordinary SE with ``ddof = 1``.
+    """
+    values = np.asarray(values, dtype=np.float64).ravel()
+    groups = np.asarray(groups).ravel()
+    if values.size == 0:
+        raise ValueError("no values to average")
+    if groups.shape != values.shape:
+        raise ValueError(f"groups has shape {groups.shape}, values {values.shape}")
+    _, group = np.unique(groups, return_inverse=True)
+    count = int(group.max()) + 1
+    mean = values.mean()
+    if count < 2:
+        return float(mean), float("nan")
+    sums = np.bincount(group, weights=values - mean, minlength=count)
+    se = np.sqrt((sums ** 2).sum() * count / (count - 1)) / values.size
+    return float(mean), float(se)
 
 
 def _kth_positive(tree: cKDTree, points: np.ndarray, k: int) -> np.ndarray:

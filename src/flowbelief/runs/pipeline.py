@@ -18,8 +18,9 @@ from flowbelief.contract import Trainable
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.blocks import StreamingTaskData, part_sizes, read_part
 from flowbelief.data.hdf5 import TrajectoryDataset
-from flowbelief.data.tasks import NoPairsError, build_task
-from flowbelief.evaluation.scoring import KL_TIME, score
+from flowbelief.data.tasks import NoPairsError, TaskData, build_task
+from flowbelief.evaluation.metrics import clustered_mean_and_se
+from flowbelief.evaluation.scoring import KL_TIME, score, target_log_prob
 from flowbelief.runs import distributed
 from flowbelief.runs.estimator import Estimator, RunError, build_model, load
 from flowbelief.runs.training import fit, read_json, write_json
@@ -200,7 +201,8 @@ def _streamed(config: RunConfig) -> tuple[StreamingTaskData, object, TrajectoryD
 def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
                  split: str = "test", seed: int = 0, kl_draws: int = 10,
                  coverage_contexts: int = 2000, coverage_samples: int = 500,
-                 max_pairs: int | None = None, write: bool = True) -> dict:
+                 max_pairs: int | None = None, write: bool = True,
+                 against: str | Path | None = None) -> dict:
     """Score a run on held-out data and write ``run_dir/evaluation.json``.
 
     Args:
@@ -211,6 +213,13 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
         split: ``train``, ``val``, ``test`` or ``all``.
         max_pairs: score a seeded random subset of at most this many (context, target)
             pairs (the temporal task's t = 13 s points are always all kept).
+        against: another finished run of the same task (e.g. the particle filter): the
+            result's ``against`` entry holds the paired difference of the log-likelihoods
+            (this run minus that one) on the same pairs, with its standard error clustered
+            by trajectory.
+
+    Raises:
+        RunError: ``against`` is not a finished run, or its task gives other pairs.
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -243,6 +252,37 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
     result.update(data=where, model=config.model.kind, task=config.task.kind,
                   conditioner=config.model.conditioner.kind,
                   short_trajectories=data.skipped, trajectories=len(dataset))
+    if against is not None:
+        result["against"] = paired_difference(estimator, load(against), data, against)
     if write:
         write_json(result, Path(run_dir) / "evaluation.json")
     return result
+
+
+def paired_difference(estimator: Estimator, other: Estimator, data: TaskData,
+                      name: str | Path) -> dict:
+    """``estimator``'s log-likelihood minus ``other``'s on the same pairs ``data`` (nats).
+
+    Returns:
+        ``run``, ``model``, ``n``, ``log_likelihood`` (the other's mean, nats) and the
+        paired ``difference`` with ``difference_se`` (clustered by trajectory); a
+        difference is the same in nats and in standardized units.
+
+    Raises:
+        RunError: the other run was trained for another task (its pairs differ).
+    """
+    mine, theirs = estimator.config.task, other.config.task
+    differs = [key for key in ("kind", "known_time", "target", "min_history", "horizon",
+                               "horizon_seconds", "min_time")
+               if getattr(mine, key) != getattr(theirs, key)]
+    if differs:
+        keys = ", ".join(f"task.{k} = {getattr(theirs, k)!r}, not {getattr(mine, k)!r}"
+                         for k in differs)
+        raise RunError(f"{name}: a run of another task ({keys}); compare runs of the same "
+                       "task")
+    ours = target_log_prob(estimator.predict, data)
+    other_lp = target_log_prob(other.predict, data)
+    mean, se = clustered_mean_and_se(ours - other_lp, data.trajectory)
+    return {"run": str(name), "model": other.config.model.kind, "n": int(len(ours)),
+            "log_likelihood": float(other_lp.mean()), "difference": mean,
+            "difference_se": se}

@@ -1,0 +1,69 @@
+"""Paired comparisons of two runs on the same pairs, with trajectory-clustered errors."""
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from flowbelief.cli import main
+from flowbelief.data import hdf5 as datasets
+from flowbelief.evaluation.metrics import clustered_mean_and_se, mean_and_se
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
+
+
+def test_clustered_se_closed_forms():
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=50)
+    # one value per group: the ordinary standard error
+    assert np.allclose(clustered_mean_and_se(v, np.arange(50)), mean_and_se(v))
+    # each group's value repeated k times: the standard error of the group means
+    groups = np.repeat(np.arange(50), 4)
+    mean, se = clustered_mean_and_se(np.repeat(v, 4), groups)
+    assert np.isclose(mean, v.mean()) and np.isclose(se, mean_and_se(v)[1])
+    assert np.isnan(clustered_mean_and_se(v, np.zeros(50))[1])
+    with pytest.raises(ValueError, match="no values"):
+        clustered_mean_and_se(np.array([]), np.array([]))
+    with pytest.raises(ValueError, match="groups has shape"):
+        clustered_mean_and_se(v, np.arange(3))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("paired")
+    data = root / "b.h5"
+    datasets.save(simulate(VehicleConfig.bimodal(), 80, seed=4), data)
+    runner = CliRunner()
+    for name, args in [("flow", ["--conditioner", "gru", "--iterations", "3",
+                                 "--batch-size", "64", "--set", "train.eval_every=3"]),
+                       ("pf", ["--model", "pf", "--set", "model.options.particles=200"]),
+                       ("filter-pf", ["--model", "pf", "--task", "filter",
+                                      "--set", "model.options.particles=200"])]:
+        result = runner.invoke(main, ["train", "--data", str(data), *args, "--out",
+                                      str(root / name), "-q"])
+        assert result.exit_code == 0, result.output
+    return root
+
+
+def test_evaluate_against_gives_the_paired_difference(runs):
+    result = CliRunner().invoke(main, ["evaluate", str(runs / "flow"), "--against",
+                                       str(runs / "pf"), "--json", "--coverage-contexts",
+                                       "50"])
+    assert result.exit_code == 0, result.output
+    out = json.loads(result.output)
+    paired = out["against"]
+    assert paired["model"] == "pf" and paired["n"] == out["n"]
+    # the mean difference is the difference of the means over the same pairs
+    assert np.isclose(paired["difference"], out["log_likelihood"] - paired["log_likelihood"],
+                      atol=1e-6)
+    assert 0 < paired["difference_se"] < abs(paired["difference"]) + 10
+    table = CliRunner().invoke(main, ["evaluate", str(runs / "flow"), "--against",
+                                      str(runs / "pf"), "--coverage-contexts", "50"])
+    assert table.exit_code == 0 and "paired difference" in table.output
+
+
+def test_evaluate_against_another_task_is_refused(runs):
+    result = CliRunner().invoke(main, ["evaluate", str(runs / "flow"), "--against",
+                                       str(runs / "filter-pf"), "--coverage-contexts", "50"])
+    assert result.exit_code != 0
+    assert "another task" in result.output and "task.kind = 'filter'" in result.output
