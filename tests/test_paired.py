@@ -9,6 +9,8 @@ from click.testing import CliRunner
 from flowbelief.cli import main
 from flowbelief.data import hdf5 as datasets
 from flowbelief.evaluation.metrics import clustered_mean_and_se, mean_and_se
+from flowbelief.runs.estimator import RunError
+from flowbelief.runs.pipeline import paired_gap
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 
@@ -67,3 +69,19 @@ def test_evaluate_against_another_task_is_refused(runs):
                                        str(runs / "filter-pf"), "--coverage-contexts", "50"])
     assert result.exit_code != 0
     assert "another task" in result.output and "task.kind = 'filter'" in result.output
+
+
+def test_paired_gap_matches_pairs_by_target_row(tmp_path):
+    a, b, c = tmp_path / "a.npz", tmp_path / "b.npz", tmp_path / "c.npz"
+    np.savez(a, target_index=np.array([5, 1, 9, 7]), trajectory=np.array([0, 0, 1, 2]),
+             log_prob=np.array([1.0, 2.0, 3.0, 4.0]))
+    np.savez(b, target_index=np.array([1, 5, 7, 8]), trajectory=np.array([0, 0, 2, 3]),
+             log_prob=np.array([0.5, 0.0, 1.0, 9.0]))
+    gap = paired_gap(a, b)  # common rows 1, 5, 7: differences 1.5, 1.0, 3.0
+    assert gap["n"] == 3 and np.isclose(gap["difference"], 5.5 / 3)
+    assert np.isclose(gap["difference_se"],
+                      clustered_mean_and_se(np.array([1.5, 1.0, 3.0]), np.array([0, 0, 2]))[1])
+    np.savez(c, target_index=np.array([100]), trajectory=np.array([0]),
+             log_prob=np.array([0.0]))
+    with pytest.raises(RunError, match="share no scored pair"):
+        paired_gap(a, c)

@@ -58,6 +58,13 @@ def test_tiny_reproduce_end_to_end(tmp_path):
             cells = [c.strip() for c in line.strip("|").split("|")]
             assert all(cells), line
     assert "gap to ceiling" in report and "How far from the ceiling" in report
+    # gaps to the ceiling are paired on the same held-out pairs, with a standard error
+    ceilings = {(r["table"], r["variant"]) for r in metrics["runs"].values() if r["ceiling"]}
+    for name, run in metrics["runs"].items():
+        if (run["table"], run["variant"]) in ceilings and not run["ceiling"]:
+            summary = run["summary"]
+            assert summary["gap_to_ceiling_n"] == summary["n"], name
+            assert summary["gap_to_ceiling_se"] > 0, name
     for key in ("datasets", "hpd_t13", "history_hpd", "loss_curves", "calibration",
                 "belief_gif"):
         path = out / metrics["figures"][key]

@@ -66,6 +66,7 @@ def score(
     coverage_contexts: int = 2000,
     coverage_samples: int = 500,
     seed: int = 0,
+    log_probs: np.ndarray | None = None,
 ) -> dict:
     """All metrics of one estimator on held-out ``data``.
 
@@ -74,6 +75,7 @@ def score(
         data: the held-out task data.
         standardizer: the training data's (for the standardized score the paper reports).
         exact_log_prob: False for estimators whose ``log_prob`` is a bound (CVAE).
+        log_probs: ``target_log_prob(predict, data)``, where already computed.
 
     Returns:
         ``n``, ``log_likelihood`` (nats, physical), ``log_likelihood_se``,
@@ -82,7 +84,7 @@ def score(
         temporal task ``kl_t13_mean``, ``kl_t13_std``, ``kl_noise_floor_mean``,
         ``kl_noise_floor_std``, ``log_likelihood_t13``, ``log_likelihood_t13_se``.
     """
-    logp = target_log_prob(predict, data)
+    logp = target_log_prob(predict, data) if log_probs is None else log_probs
     offset = standardizer.log_scale()
     mean, se = mean_and_se(logp)
     ranks = coverage_ranks(predict, data, coverage_contexts, coverage_samples, seed)

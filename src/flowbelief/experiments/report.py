@@ -39,9 +39,13 @@ def _ceiling(runs: dict, table: str, variant: str = "") -> float | None:
 
 
 def _gap(run: dict, ceiling: float | None) -> str:
-    """The ceiling's score minus the run's, as a table cell."""
+    """The ceiling's score minus the run's, as a table cell: paired on the same pairs, with
+    its standard error, where the runs' pairs were kept."""
     if run["ceiling"]:
         return "ceiling"
+    if "gap_to_ceiling" in run["summary"]:
+        s = run["summary"]
+        return _pm(s["gap_to_ceiling"], s["gap_to_ceiling_se"])
     if ceiling is None:
         return "n/a"
     return f"{ceiling - run['summary']['log_likelihood_std']:.3f}"
@@ -91,7 +95,8 @@ def _table_two(runs: dict) -> list[str]:
              "(whose time is unknown), in the paper's standardized units (comparable with the "
              "published column, which was computed on training data) and in physical units "
              "(nats, metres). ± is the seed spread for several seeds, else the standard error."
-             " Gap: the particle filter's (Bayes-optimal) score minus the model's.", "",
+             " Gap: the particle filter's (Bayes-optimal) score minus the model's, paired on the "
+             "same held-out pairs (nats; ± its standard error, clustered by trajectory).", "",
              "| model | seeds | log-lik. (standardized) | log-lik. (nats) | gap to ceiling |"
              " coverage 0.68 / 0.95 / 0.997 | published (standardized, train data) |",
              "|---|---|---|---|---|---|---|"]
@@ -136,12 +141,14 @@ def _ceiling_statement(runs: dict) -> list[str]:
     if not learned:
         return []
     best_score, best_label = max(learned)
-    gap = ceiling - best_score
+    best = next(r for r in runs.values() if r["label"] == best_label)["summary"]
+    gap = best.get("gap_to_ceiling", ceiling - best_score)
+    se = f" ± {best['gap_to_ceiling_se']:.3f} (paired)" if "gap_to_ceiling_se" in best else ""
     verdict = ("within" if gap <= 0.05 else "not yet within")
     return [f"**How far from the ceiling.** The particle filter scores {ceiling:.3f} "
             f"(standardized). The best learned model here, {best_label}, scores "
             f"{best_score:.3f}: "
-            f"{gap:.3f} nats below it, {verdict} the 0.05-nat goal at these settings.", ""]
+            f"{gap:.3f}{se} nats below it, {verdict} the 0.05-nat goal at these settings.", ""]
 
 
 def render_report(metrics: dict) -> str:

@@ -27,7 +27,7 @@ from flowbelief.config import RunConfig, load_config, merge
 from flowbelief.data import hdf5 as datasets
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.runs.estimator import RunError
-from flowbelief.runs.pipeline import evaluate_run, train_run
+from flowbelief.runs.pipeline import evaluate_run, paired_gap, train_run
 from flowbelief.runs.training import read_json, write_json
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
@@ -103,9 +103,9 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
         _say(f"[train] {spec.name} seed {seed}" + (" (resuming)" if interrupted else ""))
         train_run(run_config(profile, spec, seed, data_path), directory, resume=interrupted,
                   progress=progress)
-    evaluation = directory / "evaluation.json"
-    if evaluation.exists() and evaluation.stat().st_mtime >= (directory / "model.pt").stat(
-    ).st_mtime:
+    evaluation, pairs = directory / "evaluation.json", directory / "pairs.npz"
+    if evaluation.exists() and pairs.exists() and evaluation.stat().st_mtime >= (
+            directory / "model.pt").stat().st_mtime:
         return read_json(evaluation)
     _say(f"[evaluate] {spec.name} seed {seed}")
     start = time.perf_counter()
@@ -113,7 +113,8 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
     result = evaluate_run(directory, seed=seed, kl_draws=int(settings.get("kl_draws", 10)),
                           coverage_contexts=int(settings.get("coverage_contexts", 1000)),
                           coverage_samples=int(settings.get("coverage_samples", 500)),
-                          max_pairs=settings.get("max_test_pairs"), write=False)
+                          max_pairs=settings.get("max_test_pairs"), write=False,
+                          subset_seed=0, pairs_file=pairs)
     result["evaluation_time_s"] = round(time.perf_counter() - start, 2)
     training = read_json(directory / "metrics.json")
     result["training"] = training
@@ -140,6 +141,24 @@ def summarize(results: dict[int, dict]) -> dict:
     summary["train_time_s"] = float(np.mean([r.get("training", {}).get("train_time_s", 0.0)
                                              for r in results.values()]))
     return summary
+
+
+def paired_gaps(specs: list[RunSpec], runs: dict, out: Path) -> None:
+    """Add to each run's summary its paired gap to its table's ceiling (the particle
+    filter): ``gap_to_ceiling`` (the ceiling minus the run, mean over seeds, nats) with
+    ``gap_to_ceiling_se`` (first seed, clustered by trajectory) and ``gap_to_ceiling_n``."""
+    ceilings = {(s.table, s.variant): s for s in specs if s.ceiling}
+    for spec in specs:
+        ceiling = ceilings.get((spec.table, spec.variant))
+        if ceiling is None or spec.ceiling:
+            continue
+        reference = run_dir(out, ceiling, ceiling.seeds[0]) / "pairs.npz"
+        gaps = [paired_gap(reference, run_dir(out, spec, seed) / "pairs.npz")
+                for seed in spec.seeds]
+        summary = runs[spec.name]["summary"]
+        summary["gap_to_ceiling"] = float(np.mean([g["difference"] for g in gaps]))
+        summary["gap_to_ceiling_se"] = gaps[0]["difference_se"]
+        summary["gap_to_ceiling_n"] = gaps[0]["n"]
 
 
 def environment() -> dict:
@@ -197,6 +216,7 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
                            "dataset": spec.dataset, "config": spec.config,
                            "summary": summarize(results),
                            "seeds": {str(k): v for k, v in results.items()}}
+    paired_gaps(specs, runs, out)
     compute_time = time.perf_counter() - start
     from flowbelief.experiments.figures import draw_figures
     from flowbelief.experiments.report import write_report

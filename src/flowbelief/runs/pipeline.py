@@ -202,7 +202,8 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
                  split: str = "test", seed: int = 0, kl_draws: int = 10,
                  coverage_contexts: int = 2000, coverage_samples: int = 500,
                  max_pairs: int | None = None, write: bool = True,
-                 against: str | Path | None = None) -> dict:
+                 against: str | Path | None = None, subset_seed: int | None = None,
+                 pairs_file: str | Path | None = None) -> dict:
     """Score a run on held-out data and write ``run_dir/evaluation.json``.
 
     Args:
@@ -213,6 +214,10 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
         split: ``train``, ``val``, ``test`` or ``all``.
         max_pairs: score a seeded random subset of at most this many (context, target)
             pairs (the temporal task's t = 13 s points are always all kept).
+        subset_seed: the seed of the ``max_pairs`` subset (default ``seed``): runs scored
+            with the same one are scored on the same pairs.
+        pairs_file: also write every scored pair's log-likelihood here (``.npz``:
+            ``target_index``, ``trajectory``, ``log_prob``), for paired comparisons.
         against: another finished run of the same task (e.g. the particle filter): the
             result's ``against`` entry holds the paired difference of the log-likelihoods
             (this run minus that one) on the same pairs, with its standard error clustered
@@ -239,13 +244,16 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
         raise ValueError(f"the {split} split of {config.data.path} is empty")
     data = build_task(dataset, config.task)
     if max_pairs is not None and len(data) > max_pairs:
-        rng = np.random.default_rng(seed)
+        rng = np.random.default_rng(seed if subset_seed is None else subset_seed)
         keep = np.zeros(len(data), bool)
         keep[rng.choice(len(data), max_pairs, replace=False)] = True
         if config.task.kind == "temporal":
             keep |= np.isclose(data.target_time, KL_TIME, atol=1e-6)
         data = data.subset(np.nonzero(keep)[0])
-    result = score(estimator.predict, data, estimator.standardizer,
+    log_probs = target_log_prob(estimator.predict, data)
+    if pairs_file is not None:
+        write_pairs(pairs_file, data, log_probs)
+    result = score(estimator.predict, data, estimator.standardizer, log_probs=log_probs,
                    exact_log_prob=estimator.model.exact_log_prob,
                    kl_draws=kl_draws, coverage_contexts=coverage_contexts,
                    coverage_samples=coverage_samples, seed=seed)
@@ -253,14 +261,38 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
                   conditioner=config.model.conditioner.kind,
                   short_trajectories=data.skipped, trajectories=len(dataset))
     if against is not None:
-        result["against"] = paired_difference(estimator, load(against), data, against)
+        result["against"] = paired_difference(estimator, load(against), data, against,
+                                              log_probs)
     if write:
         write_json(result, Path(run_dir) / "evaluation.json")
     return result
 
 
+def write_pairs(path: str | Path, data: TaskData, log_probs: np.ndarray) -> Path:
+    """Save each pair's log-likelihood with its target row and trajectory (atomically)."""
+    path = Path(path)
+    with datasets.atomic_path(path, suffix=".npz") as tmp:
+        np.savez(tmp, target_index=np.asarray(data.target_index),
+                 trajectory=np.asarray(data.trajectory), log_prob=np.asarray(log_probs))
+    return path
+
+
+def paired_gap(pairs: str | Path, reference: str | Path) -> dict:
+    """The paired difference between two ``write_pairs`` files (``pairs`` minus
+    ``reference``) on the pairs both scored (matched by target row), with its standard
+    error clustered by trajectory."""
+    with np.load(pairs) as a, np.load(reference) as b:
+        common, ia, ib = np.intersect1d(a["target_index"], b["target_index"],
+                                        return_indices=True)
+        if common.size == 0:
+            raise RunError(f"{pairs} and {reference} share no scored pair")
+        diff = a["log_prob"][ia] - b["log_prob"][ib]
+        mean, se = clustered_mean_and_se(diff, a["trajectory"][ia])
+    return {"difference": mean, "difference_se": se, "n": int(common.size)}
+
+
 def paired_difference(estimator: Estimator, other: Estimator, data: TaskData,
-                      name: str | Path) -> dict:
+                      name: str | Path, log_probs: np.ndarray | None = None) -> dict:
     """``estimator``'s log-likelihood minus ``other``'s on the same pairs ``data`` (nats).
 
     Returns:
@@ -280,7 +312,7 @@ def paired_difference(estimator: Estimator, other: Estimator, data: TaskData,
                          for k in differs)
         raise RunError(f"{name}: a run of another task ({keys}); compare runs of the same "
                        "task")
-    ours = target_log_prob(estimator.predict, data)
+    ours = target_log_prob(estimator.predict, data) if log_probs is None else log_probs
     other_lp = target_log_prob(other.predict, data)
     mean, se = clustered_mean_and_se(ours - other_lp, data.trajectory)
     return {"run": str(name), "model": other.config.model.kind, "n": int(len(ours)),
