@@ -505,9 +505,14 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
 @click.option("--out", "-o", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="output directory [default: results/PROFILE]")
 @click.option("--force", is_flag=True, help="redo everything instead of reusing finished runs")
+@click.option("--shard", metavar="I/N",
+              help="train and score only every N-th run (one run per seed), from the I-th, "
+                   "into --out, without figures or report; after all N shards, the same "
+                   "command without --shard collects them (reusing every finished run)")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bars")
 @_fail_cleanly
-def reproduce(profile: str, out: Path | None, force: bool, quiet: bool) -> None:
+def reproduce(profile: str, out: Path | None, force: bool, shard: str | None,
+              quiet: bool) -> None:
     """Reproduce the paper's tables and figures from nothing: simulate, train every model,
     score all on held-out data, draw the figures, write DIR/report.md and DIR/metrics.json.
 
@@ -515,6 +520,17 @@ def reproduce(profile: str, out: Path | None, force: bool, quiet: bool) -> None:
     from flowbelief.experiments import reproduce as run_reproduce
 
     out = out or Path("results") / Path(profile).stem
+    if shard is not None:
+        if force:
+            raise FlowbeliefCLIError("--shard and --force exclude each other (a shard never "
+                                     "deletes the runs of the others)")
+        from flowbelief.experiments import reproduce_shard
+
+        done = reproduce_shard(profile, out, shard, progress=not quiet)
+        click.echo(f"shard {done['shard']}: {len(done['runs'])} runs in {out / 'runs'} "
+                   f"({done['elapsed_s']:.0f} s); when every shard is done, run the same "
+                   "command without --shard to collect them")
+        return
     metrics = run_reproduce(profile, out, force=force, progress=not quiet)
     click.echo(f"wrote {out / 'report.md'} and {out / 'metrics.json'} "
                f"({metrics['elapsed_s']:.0f} s)")

@@ -77,3 +77,39 @@ def test_tiny_reproduce_end_to_end(tmp_path):
     assert again.exit_code == 0
     assert "[data]" in again.output and "[train]" not in again.output
     assert "[evaluate]" not in again.output
+
+
+def test_sharded_reproduce_collects(tmp_path):
+    from flowbelief.experiments.reproduce import run_dir
+
+    out = tmp_path / "out"
+    runner = CliRunner()
+    profile = load_profile("tiny")
+    items = [(spec, seed) for spec in profile.runs for seed in spec.seeds]
+
+    def finished() -> set:
+        return {(s.name, seed) for s, seed in items
+                if (run_dir(out, s, seed) / "metrics.json").exists()}
+
+    seen = []
+    for shard in ("1/2", "2/2"):
+        result = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                      "--shard", shard, "-q"])
+        assert result.exit_code == 0, result.output
+        assert f"shard {shard}" in result.output and not (out / "report.md").exists()
+        seen.append(finished() - set().union(*seen))
+    assert len(seen[0]) == (len(items) + 1) // 2 and len(seen[0] | seen[1]) == len(items)
+    collected = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out)])
+    assert collected.exit_code == 0, collected.output
+    assert "[train]" not in collected.output and (out / "report.md").exists()
+
+
+def test_bad_shards_are_named(tmp_path):
+    runs = sum(len(r.seeds) for r in load_profile("tiny").runs)
+    for shard, message in [("3/2", "1 <= I <= N"), ("0/2", "1 <= I <= N"),
+                           ("a/b", "I/N"), ("2", "I/N"),
+                           (f"1/{runs + 1}", f"the profile has {runs} runs")]:
+        result = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out",
+                                           str(tmp_path / "o"), "--shard", shard])
+        assert result.exit_code != 0 and message in result.output, (shard, result.output)
+        assert not (tmp_path / "o" / "runs").exists()

@@ -1,6 +1,6 @@
 """The paper's experiments as configuration plus one runner and a report."""
 
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
-from flowbelief.experiments.reproduce import reproduce
+from flowbelief.experiments.reproduce import reproduce, reproduce_shard
 
-__all__ = ["Profile", "RunSpec", "load_profile", "reproduce"]
+__all__ = ["Profile", "RunSpec", "load_profile", "reproduce", "reproduce_shard"]

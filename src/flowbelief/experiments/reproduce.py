@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowbelief.config import RunConfig, load_config, merge
+from flowbelief.config import ConfigError, RunConfig, load_config, merge
 from flowbelief.data import hdf5 as datasets
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.runs.estimator import RunError
@@ -41,10 +41,14 @@ def _say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
-def make_datasets(profile: Profile, out: Path, force: bool = False) -> dict[str, Path]:
-    """Simulate each dataset of the profile once (skipped when its file exists)."""
+def make_datasets(profile: Profile, out: Path, force: bool = False,
+                  only: set[str] | None = None) -> dict[str, Path]:
+    """Simulate each dataset of the profile once (skipped when its file exists; ``only``:
+    just these)."""
     paths = {}
     for name, spec in profile.datasets.items():
+        if only is not None and name not in only:
+            continue
         path = out / "data" / f"{name}.h5"
         paths[name] = path
         if path.exists() and not force:
@@ -178,6 +182,62 @@ def environment() -> dict:
             "processor": platform.processor() or platform.machine(),
             "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
             "packages": versions}
+
+
+def parse_shard(text: str, runs: int) -> tuple[int, int]:
+    """``"I/N"`` (1 <= I <= N <= runs) as ``(I, N)``.
+
+    Raises:
+        ConfigError: not of that form, or more shards than there are runs.
+    """
+    index, sep, count = str(text).partition("/")
+    try:
+        i, n = int(index), int(count)
+    except ValueError:
+        i = n = 0
+    if not sep or not 1 <= i <= n:
+        raise ConfigError(f"--shard takes I/N with 1 <= I <= N (e.g. 2/4), got {text!r}")
+    if n > runs:
+        raise ConfigError(f"--shard {text}: the profile has {runs} runs (one per seed), so "
+                          f"N must be at most {runs}")
+    return i, n
+
+
+def shard_items(specs: list[RunSpec], shard: tuple[int, int] | None
+                ) -> list[tuple[RunSpec, int]]:
+    """The (run, seed) pairs of shard ``(I, N)``: every N-th, from the I-th (all: None)."""
+    items = [(spec, seed) for spec in specs for seed in spec.seeds]
+    if shard is None:
+        return items
+    i, n = shard
+    return items[i - 1::n]
+
+
+def reproduce_shard(profile_name: str | Path, out: str | Path, shard: str,
+                    progress: bool = True) -> dict:
+    """Train and score shard ``"I/N"`` of the profile's runs into ``out`` (no figures, no
+    report). Every run is independent and resumable, so shards can run at once, in
+    processes or on machines that share ``out`` (or whose ``out/runs`` are copied
+    together); ``reproduce`` on the same ``out`` afterwards reuses them all and writes the
+    figures and the report.
+
+    Returns:
+        ``{"shard", "runs": [run directory names], "elapsed_s"}``.
+    """
+    profile = load_profile(profile_name)
+    out = Path(out)
+    i, n = parse_shard(shard, sum(len(s.seeds) for s in profile.runs))
+    items = shard_items(list(profile.runs), (i, n))
+    check_finished_runs(profile, list(profile.runs), out)
+    start = time.perf_counter()
+    paths = make_datasets(profile, out, only={spec.dataset for spec, _ in items})
+    done = []
+    for number, (spec, seed) in enumerate(items, 1):
+        _say(f"== shard {i}/{n}, run {number}/{len(items)}: {spec.label} seed {seed}")
+        train_and_score(profile, spec, seed, paths[spec.dataset], out, progress)
+        done.append(run_dir(out, spec, seed).name)
+    return {"shard": f"{i}/{n}", "runs": done,
+            "elapsed_s": round(time.perf_counter() - start, 1)}
 
 
 def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
