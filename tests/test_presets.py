@@ -52,3 +52,15 @@ def test_preset_applies_and_flags_override(tmp_path):
     assert config.task.kind == "filter" and config.train.iterations == 3
     assert config.model.flow.transforms == 10 and config.model.conditioner.hidden == 16
     assert config.train.schedule == "cosine" and config.train.batch_size == 64
+
+
+def test_reproduce_shows_the_presets_at_a_short_budget():
+    """The quick profile's best runs are the presets' models and tasks, trained shorter."""
+    from flowbelief.experiments.profiles import load_profile
+
+    quick = load_profile("quick")
+    for name in ("history-best", "known-time-best", "filter-best"):
+        values = preset(name)
+        run = quick.run(name).config
+        assert run["task"] == values["task"] and run["model"].items() <= values["model"].items()
+        assert run["train"]["iterations"] < values["train"]["iterations"]
