@@ -13,9 +13,10 @@ import importlib.abc
 import importlib.machinery
 import sys
 import warnings
+from collections.abc import Callable
 from types import ModuleType
 
-__all__ = ["MOVED", "install"]
+__all__ = ["MOVED", "install", "moved_names"]
 
 MOVED: dict[str, str] = {
     "flowbelief.baselines.classical": "flowbelief.filters.classical",
@@ -75,3 +76,24 @@ def install() -> None:
     """Put the alias finder in front of ``sys.meta_path`` (once)."""
     if not any(isinstance(finder, _Alias) for finder in sys.meta_path):
         sys.meta_path.insert(0, _Alias())
+
+
+def moved_names(module: str, names: dict[str, str]) -> Callable[[str], object]:
+    """A module ``__getattr__`` serving names that moved out of ``module``.
+
+    Args:
+        module: the module's ``__name__``.
+        names: ``old name -> "new.module"`` (the same name there) or
+            ``"new.module:new_name"``.
+    """
+
+    def __getattr__(name: str) -> object:
+        if name not in names:
+            raise AttributeError(f"module {module!r} has no attribute {name!r}")
+        where, _, new = names[name].partition(":")
+        new = new or name
+        warnings.warn(f"{module}.{name} is deprecated and will be removed in flowbelief 0.3; "
+                      f"use {where}.{new}", DeprecationWarning, stacklevel=2)
+        return getattr(importlib.import_module(where), new)
+
+    return __getattr__

@@ -11,6 +11,7 @@ no model has a meaningful answer there, and the networks' activations would over
 
 from __future__ import annotations
 
+import math
 import numbers
 
 import numpy as np
@@ -21,6 +22,7 @@ __all__ = [
     "FLOAT32_MAX",
     "MAX_STANDARDIZED",
     "InputError",
+    "check_number",
     "as_count",
     "as_numbers",
     "as_probability",
@@ -110,3 +112,14 @@ def check_range(values: Tensor, loc: Tensor, scale: Tensor, name: str) -> None:
         raise InputError(f"{name} lies {float(distance):.3g} standard deviations from the "
                          f"training data (at most {MAX_STANDARDIZED:.0e} accepted): far "
                          "outside anything the model has seen")
+
+
+def check_number(name: str, value: object, low: float | None = None,
+                 high: float | None = None, low_open: bool = False) -> None:
+    """Raise ``ValueError`` unless ``value`` is a finite number in the given range."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{name} must be a finite number, got {value!r}")
+    if low is not None and (value < low or (low_open and value == low)):
+        raise ValueError(f"{name} must be {'>' if low_open else '>='} {low}, got {value}")
+    if high is not None and value > high:
+        raise ValueError(f"{name} must be <= {high}, got {value}")

@@ -4,17 +4,13 @@ import math
 import numpy as np
 import pytest
 import torch
-from filterpy.kalman import KalmanFilter
 
-from flowbelief.baselines.particle import (
-    LinearGaussianModel,
-    ParticleFilterBaseline,
-    VehicleModel,
-    convergence,
-    run_particle_filter,
-)
-from flowbelief.baselines.ukf import Schedule, UKFBaseline, gap_log_probs, gaussian_mixture
 from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.filters.gaussian import gaussian_mixture
+from flowbelief.filters.linear import LinearGaussianModel
+from flowbelief.filters.particle import ParticleFilterBaseline, convergence, run_particle_filter
+from flowbelief.filters.schedule import Schedule, gap_log_probs
+from flowbelief.filters.ukf import UKFBaseline
 from flowbelief.tasks import TaskConfig, build_task
 
 from .conftest import batch_of
@@ -58,36 +54,8 @@ def _linear_data(model, n, seed, known):
     return schedule, np.array(truth)
 
 
-def _kalman_filter(model) -> KalmanFilter:
-    """filterpy's Kalman filter of the linear test model, at its (known) initial state."""
-    kf = KalmanFilter(dim_x=4, dim_z=2)
-    kf.x, kf.P = model.initial.copy(), np.zeros((4, 4))
-    kf.F, kf.H = model.transition_matrix, model.obs_matrix
-    kf.Q, kf.R = model.noise_factor @ model.noise_factor.T, model.obs_cov
-    return kf
-
-
-def _kalman(model, schedule):
-    """Exact predictive Gaussians ``[B, G, 2]``: at the target or at each gap after the last."""
-    last, end = schedule.last, schedule.end
-    width = 1 if np.all(schedule.target >= 0) else int((STEPS - last).max())
-    means = np.zeros((len(schedule), width, 2))
-    covs = np.tile(np.eye(2), (len(schedule), width, 1, 1))
-    obs_at = schedule.obs_at
-    for i in range(len(schedule)):
-        kf = _kalman_filter(model)
-        for k in range(end[i] + 1):
-            if obs_at[i, k] >= 0:
-                kf.update(schedule.obs[i, obs_at[i, k]])
-            col = 0 if schedule.target[i] >= 0 else k - last[i] - 1
-            if (schedule.target[i] == k) or (schedule.target[i] < 0 and k > last[i]):
-                means[i, col], covs[i, col] = kf.x[:2], kf.P[:2, :2]
-            kf.predict()
-    return means, covs
-
-
 def _kalman_logp(model, schedule, truth):
-    means, covs = _kalman(model, schedule)
+    means, covs = model.posterior(schedule)
     if np.all(schedule.target >= 0):
         logits = np.zeros((len(schedule), 1))
     else:
@@ -145,16 +113,8 @@ def test_evidence_is_the_kalman_likelihood():
     schedule, _ = _linear_data(model, 20, seed=6, known=True)
     result = run_particle_filter(model, schedule, particles=4, lag=STEPS,
                                  rng=np.random.default_rng(0))
-    obs_at = schedule.obs_at
-    for i in range(len(schedule)):
-        kf = _kalman_filter(model)
-        total = 0.0
-        for k in range(schedule.last[i] + 1):
-            if obs_at[i, k] >= 0:
-                kf.update(schedule.obs[i, obs_at[i, k]])
-                total += kf.log_likelihood
-            kf.predict()
-        assert result.log_evidence[i] == pytest.approx(total, abs=1e-8)
+    np.testing.assert_allclose(result.log_evidence, model.log_evidence(schedule), rtol=0,
+                               atol=1e-8)
 
 
 # --- the vehicle model ------------------------------------------------------------------------
@@ -232,9 +192,10 @@ def test_beats_the_ukf_on_the_history_task():
     assert pf.mean() > ukf.mean() + 0.1
 
 
-def test_vehicle_model_rejects_the_paper_text_variant():
+def test_the_particle_filter_rejects_the_paper_text_variant():
     with pytest.raises(ValueError, match="published"):
-        VehicleModel(VehicleConfig.bimodal(variant="paper-text"))
+        ParticleFilterBaseline(VehicleConfig.bimodal(variant="paper-text"),
+                               TaskConfig(kind="filter"))
 
 
 @pytest.mark.parametrize("options", [{"particles": 1}, {"particles": 2.5}, {"lag": -1},

@@ -6,29 +6,24 @@ import pytest
 import torch
 from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints
 
-from flowbelief.baselines.ukf import (
-    BatchedUKF,
-    Schedule,
-    UKFBaseline,
-    gap_log_probs,
-    model_times,
-    vehicle_transition,
-)
 from flowbelief.dynamics import VehicleConfig, nominal_trajectory, simulate_states
+from flowbelief.filters.schedule import Schedule, gap_log_probs
+from flowbelief.filters.ukf import BatchedUKF, UKFBaseline
 from flowbelief.tasks import TaskConfig, build_task
+from flowbelief.vehicle.model import VehicleModel
 
 from .conftest import batch_of
 
 
 def test_transition_reproduces_the_simulator():
     for vehicle in (VehicleConfig(), VehicleConfig.bimodal()):
-        times = model_times(vehicle)
+        model = VehicleModel(vehicle)
         for branch in (1.0, -1.0):
             sim_times, states = nominal_trajectory(vehicle, branch=branch)
-            np.testing.assert_array_equal(times, sim_times)
+            np.testing.assert_array_equal(model.times, sim_times)
             state = states[0, :5]
             for k in range(vehicle.steps):
-                state = vehicle_transition(vehicle, times, state, k, branch)
+                state = model.transition(state, k, branch)
                 np.testing.assert_allclose(state, states[k + 1, :5], rtol=0, atol=1e-12)
 
 

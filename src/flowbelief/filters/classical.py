@@ -10,7 +10,7 @@ trajectories when it is built. ``flowbelief.registry`` builds and loads all of t
 
 from __future__ import annotations
 
-__all__ = ["ClassicalFilter", "ClassicalModel"]
+__all__ = ["ClassicalFilter", "ClassicalModel", "ModelBasedBaseline"]
 
 import warnings
 from typing import Protocol
@@ -18,7 +18,8 @@ from typing import Protocol
 from torch import nn
 from torch.distributions import Distribution
 
-from flowbelief.data.tasks import Batch
+from flowbelief.data.tasks import Batch, TaskConfig
+from flowbelief.vehicle.simulator import VehicleConfig
 
 
 class ClassicalFilter(Protocol):
@@ -60,6 +61,36 @@ class ClassicalModel(nn.Module):
     def summary(self) -> dict:
         """The training summary: nothing trained, plus what a fitted filter reports."""
         return {"iterations": 0, "trained": False, "parameters": 0, **self.filter.summary()}
+
+
+class ModelBasedBaseline:
+    """Config round trip shared by the model-based baselines: ``options()`` lists the
+    keyword options; ``config()`` and ``from_config`` serialize and rebuild."""
+
+    name = "baseline"
+    vehicle: VehicleConfig
+    task: TaskConfig
+
+    def options(self) -> dict:  # pragma: no cover - every baseline defines it
+        raise NotImplementedError
+
+    def summary(self) -> dict:
+        """What the run reports in place of a training summary: nothing for a model-based
+        filter."""
+        return {}
+
+    def config(self) -> dict:
+        """Plain data that ``from_config`` rebuilds this baseline from."""
+        return {"baseline": self.name, "vehicle": self.vehicle.to_dict(),
+                "task": self.task.to_dict(), "options": self.options()}
+
+    @classmethod
+    def from_config(cls, data: dict) -> ModelBasedBaseline:
+        """Rebuild a baseline from ``config()`` output."""
+        if data.get("baseline", cls.name) != cls.name:
+            raise ValueError(f"not a {cls.name} configuration: {data.get('baseline')!r}")
+        return cls(VehicleConfig.from_dict(data["vehicle"]), TaskConfig.from_dict(data["task"]),
+                   **data.get("options", {}))
 
 
 def __getattr__(name: str) -> type:

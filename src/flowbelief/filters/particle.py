@@ -68,27 +68,23 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from filterpy.kalman import MerweScaledSigmaPoints
+from scipy.special import logsumexp, softmax
 from torch.distributions import Distribution
 
+from flowbelief import _compat
 from flowbelief.data.tasks import Batch, TaskConfig
-from flowbelief.filters.ukf import (
-    BatchedUKF,
-    ModelBasedBaseline,
-    Schedule,
-    check_number,
-    gap_log_probs,
-    gaussian_mixture,
-    model_times,
-    vehicle_jacobian,
-    vehicle_transition,
-)
+from flowbelief.filters.classical import ModelBasedBaseline
+from flowbelief.filters.gaussian import gaussian_mixture, kalman_update
+from flowbelief.filters.linear import LinearGaussianModel
+from flowbelief.filters.schedule import Schedule, gap_log_probs
+from flowbelief.filters.ukf import BatchedUKF
+from flowbelief.validation import check_number
+from flowbelief.vehicle.model import VehicleModel
 from flowbelief.vehicle.simulator import VehicleConfig
 
 __all__ = [
-    "LinearGaussianModel",
     "ParticleFilterBaseline",
     "ParticleResult",
-    "VehicleModel",
     "convergence",
     "run_particle_filter",
 ]
@@ -97,100 +93,6 @@ OUTPUTS = ("moments", "particles")
 LINEARIZATIONS = ("group", "particle")
 MIN_BRANCH_PROB = 0.01  # branches below this posterior probability are left out of min_ess
 MAX_COMPONENTS = 20_000_000  # output="particles": bound on B x K (memory of the mixture)
-
-
-# --- state-space models ---------------------------------------------------------------------
-class VehicleModel:
-    """The published bicycle model as a state-space model for ``run_particle_filter``.
-
-    State ``(x, y, theta, v, phi)`` (m, m, rad, m/s, rad), additive process noise on ``v``
-    and ``phi``, observation = position + ``N(0, obs_sigma^2 I)``, target = position.
-
-    Attributes:
-        dim, steps, times ``(steps + 1,)``, initial ``(5,)``, noise_factor ``(5, 2)`` (noise
-        = ``noise_factor @ N(0, I)``), obs_matrix ``(2, 5)``, obs_cov ``(2, 2)``,
-        target_matrix ``(2, 5)``, branches ``(G,)`` values of ``psi``, branch_log_prior
-        ``(G,)``.
-    """
-
-    def __init__(self, vehicle: VehicleConfig) -> None:
-        if vehicle.variant != "published":
-            raise ValueError("the particle filter implements the published variant (discrete "
-                             f"psi, tan steering); got variant {vehicle.variant!r}")
-        if vehicle.obs_sigma <= 0:
-            raise ValueError("the particle filter needs observation noise (obs_sigma > 0)")
-        self.vehicle = vehicle
-        self.dim = 5
-        self.steps = vehicle.steps
-        self.times = model_times(vehicle)
-        self.initial = np.array([vehicle.x0, vehicle.y0, vehicle.theta0, vehicle.v0,
-                                 vehicle.phi0])
-        self.noise_factor = np.zeros((5, 2))
-        self.noise_factor[3, 0] = vehicle.sigma_v
-        self.noise_factor[4, 1] = vehicle.sigma_phi
-        self.obs_matrix = np.eye(2, 5)
-        self.obs_cov = vehicle.obs_sigma ** 2 * np.eye(2)
-        self.target_matrix = np.eye(2, 5)
-        if vehicle.scenario == "bimodal":
-            self.branches = np.array([1.0, -1.0])
-            self.branch_log_prior = np.full(2, math.log(0.5))
-        else:
-            self.branches = np.array([1.0])
-            self.branch_log_prior = np.zeros(1)
-
-    def transition(self, state: np.ndarray, k: int | np.ndarray, branch: np.ndarray
-                   ) -> np.ndarray:
-        """Noise-free step ``[..., 5] -> [..., 5]`` from step ``k`` (broadcastable)."""
-        return vehicle_transition(self.vehicle, self.times, state, k, branch)
-
-    def jacobian(self, state: np.ndarray, k: int | np.ndarray, branch: np.ndarray
-                 ) -> np.ndarray:
-        """``[..., 5, 5]`` Jacobian of ``transition`` at ``state``."""
-        return vehicle_jacobian(self.vehicle, state)
-
-
-class LinearGaussianModel:
-    """``x' = A x + L e``, ``y = H x + N(0, R)``, known ``x_0``: for checks against Kalman.
-
-    Args:
-        transition_matrix: ``A`` ``(d, d)``.
-        noise_factor: ``L`` ``(d, q)``; the process noise is ``L e``, ``e ~ N(0, I_q)``.
-        obs_matrix: ``H`` ``(m, d)``; obs_cov: ``R`` ``(m, m)``, positive definite.
-        initial: ``x_0`` ``(d,)``.
-        steps: the last step of the time grid.
-        target_matrix: ``T`` ``(2, d)``, the target is ``T x`` (default: ``H``, needs m = 2).
-    """
-
-    def __init__(self, transition_matrix: np.ndarray, noise_factor: np.ndarray,
-                 obs_matrix: np.ndarray, obs_cov: np.ndarray, initial: np.ndarray, steps: int,
-                 target_matrix: np.ndarray | None = None) -> None:
-        self.transition_matrix = np.asarray(transition_matrix, dtype=np.float64)
-        self.dim = self.transition_matrix.shape[0]
-        self.noise_factor = np.asarray(noise_factor, dtype=np.float64)
-        self.obs_matrix = np.asarray(obs_matrix, dtype=np.float64)
-        self.obs_cov = np.asarray(obs_cov, dtype=np.float64)
-        self.initial = np.asarray(initial, dtype=np.float64)
-        self.steps = int(steps)
-        self.target_matrix = (self.obs_matrix if target_matrix is None
-                              else np.asarray(target_matrix, dtype=np.float64))
-        d = self.dim
-        if (self.transition_matrix.shape != (d, d) or self.noise_factor.shape[0] != d
-                or self.obs_matrix.shape[1] != d or self.initial.shape != (d,)
-                or self.target_matrix.shape != (2, d)
-                or self.obs_cov.shape != (self.obs_matrix.shape[0],) * 2):
-            raise ValueError("inconsistent shapes of the linear-Gaussian model")
-        self.branches = np.zeros(1)
-        self.branch_log_prior = np.zeros(1)
-
-    def transition(self, state: np.ndarray, k: int | np.ndarray, branch: np.ndarray
-                   ) -> np.ndarray:
-        """``A x`` for states ``[..., d]``."""
-        return state @ self.transition_matrix.T
-
-    def jacobian(self, state: np.ndarray, k: int | np.ndarray, branch: np.ndarray
-                 ) -> np.ndarray:
-        """``A`` broadcast to ``[..., d, d]``."""
-        return np.broadcast_to(self.transition_matrix, state.shape + (self.dim,))
 
 
 # --- the filter -------------------------------------------------------------------------
@@ -283,22 +185,11 @@ def run_particle_filter(model: VehicleModel | LinearGaussianModel, schedule: Sch
     return out
 
 
-def _softmax(logw: np.ndarray, axis: int = -1) -> np.ndarray:
-    w = np.exp(logw - logw.max(axis=axis, keepdims=True))
-    return w / w.sum(axis=axis, keepdims=True)
-
-
-def _logsumexp(values: np.ndarray, axis: int = -1) -> np.ndarray:
-    peak = values.max(axis=axis, keepdims=True)
-    peak = np.where(np.isfinite(peak), peak, 0.0)
-    return np.log(np.exp(values - peak).sum(axis=axis)) + np.squeeze(peak, axis)
-
-
 def _reweight(logw: np.ndarray, logz: np.ndarray, rows: np.ndarray, loglik: np.ndarray
               ) -> None:
     """Multiply the weights of ``rows`` by the likelihoods ``[n, G, P]``; renormalize."""
     total = logw[rows] + loglik
-    step = _logsumexp(total)
+    step = logsumexp(total, axis=-1)
     logz[rows] += step
     logw[rows] = total - step[..., None]
 
@@ -306,7 +197,7 @@ def _reweight(logw: np.ndarray, logz: np.ndarray, rows: np.ndarray, loglik: np.n
 def _systematic(logw: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Systematic resampling of ``n`` weight vectors ``[n, P]``: ancestor indices ``[n, P]``."""
     n, p = logw.shape
-    cum = np.cumsum(_softmax(logw), axis=1)
+    cum = np.cumsum(softmax(logw, axis=-1), axis=1)
     cum[:, -1] = 1.0
     offset = np.arange(n)[:, None]
     u = (rng.random((n, 1)) + np.arange(p)) / p
@@ -321,7 +212,7 @@ def _gather_rows(values: np.ndarray, index: np.ndarray) -> np.ndarray:
 
 def _weighted_mean(logw: np.ndarray, mu: np.ndarray) -> np.ndarray:
     """``[..., 1, d]`` weighted mean over particles of ``mu [..., P, d]``."""
-    return np.einsum("...p,...pd->...d", _softmax(logw), mu)[..., None, :]
+    return np.einsum("...p,...pd->...d", softmax(logw, axis=-1), mu)[..., None, :]
 
 
 def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: int, lag: int,
@@ -407,15 +298,10 @@ def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: in
             if sel.size:
                 y = ob2[sel, oa2[sel, k[sel]]]
                 cs = cov[sel]
-                s = h @ cs @ h.T + r_cov
-                s_inv = np.linalg.inv(s)
-                s_logdet = np.linalg.slogdet(2 * math.pi * s)[1]
-                gain = cs @ h.T @ s_inv
                 resid = y[:, None, None, :] - mu[sel] @ h.T
-                maha = (resid[..., None, :] @ s_inv @ resid[..., :, None])[..., 0, 0]
-                _reweight(logw, logz, sel, -0.5 * (maha + s_logdet))
-                mu[sel] += (gain @ resid[..., None])[..., 0]
-                cov[sel] = cs - gain @ s @ np.swapaxes(gain, -1, -2)
+                mu[sel], cov[sel], loglik = kalman_update(mu[sel], cs, resid, cs @ h.T,
+                                                          h @ cs @ h.T + r_cov)
+                _reweight(logw, logz, sel, loglik)
                 if linearize == "group":
                     rep[sel] = _weighted_mean(logw[sel], mu[sel])
         if output == "particles":
@@ -429,7 +315,7 @@ def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: in
         else:
             hit = np.nonzero(dur[:active] == r)[0]
             if hit.size:
-                w = _softmax(logw[hit])
+                w = softmax(logw[hit], axis=-1)
                 mean = np.einsum("ngp,ngpd->ngd", w, mu[hit])
                 diff = mu[hit] - mean[:, :, None]
                 spread = np.einsum("ngp,ngpi,ngpj->ngij", w, diff, diff)
@@ -447,7 +333,7 @@ def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: in
 
     # --- weights, diagnostics ------------------------------------------------------------------
     log_branch = model.branch_log_prior + logz
-    log_evidence = _logsumexp(log_branch)
+    log_evidence = logsumexp(log_branch, axis=-1)
     log_branch = log_branch - log_evidence[:, None]
     overall = (log_branch[:, :, None] + logw).reshape(b, -1)
     ess = 1.0 / np.exp(2 * overall).sum(axis=1)
@@ -600,6 +486,11 @@ class ParticleFilterBaseline(ModelBasedBaseline):
             raise ValueError(f"output must be one of {OUTPUTS}, got {output!r}")
         if linearize not in LINEARIZATIONS:
             raise ValueError(f"linearize must be one of {LINEARIZATIONS}, got {linearize!r}")
+        if vehicle.variant != "published":
+            raise ValueError("the particle filter implements the published variant (discrete "
+                             f"psi, tan steering); got variant {vehicle.variant!r}")
+        if vehicle.obs_sigma <= 0:
+            raise ValueError("the particle filter needs observation noise (obs_sigma > 0)")
         self.model = VehicleModel(vehicle)
         self.vehicle = vehicle
         self.task = task
@@ -689,3 +580,9 @@ def convergence(vehicle: VehicleConfig, task: TaskConfig, batch: Batch,
         rows.append(row)
         previous = logp
     return rows
+
+
+__getattr__ = _compat.moved_names(__name__, {
+    "LinearGaussianModel": "flowbelief.filters.linear",
+    "VehicleModel": "flowbelief.vehicle.model",
+})

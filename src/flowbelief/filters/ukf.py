@@ -35,341 +35,31 @@ References:
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
-import torch
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
-from torch.distributions import Categorical, Distribution, MixtureSameFamily, MultivariateNormal
+from torch.distributions import Distribution
 
+from flowbelief import _compat
 from flowbelief.data.tasks import Batch, TaskConfig
+from flowbelief.filters.classical import ModelBasedBaseline
+from flowbelief.filters.gaussian import (
+    gaussian,
+    gaussian_mixture,
+    kalman_update,
+    moment_match,
+    robust_cholesky,
+)
+from flowbelief.filters.schedule import Schedule, gap_log_probs
+from flowbelief.validation import check_number
+from flowbelief.vehicle.model import VehicleModel
 from flowbelief.vehicle.simulator import VehicleConfig
 
 __all__ = [
     "BatchedUKF",
-    "Schedule",
     "UKFBaseline",
-    "check_number",
-    "gap_log_probs",
-    "gaussian",
-    "gaussian_mixture",
-    "model_times",
-    "robust_cholesky",
-    "vehicle_jacobian",
-    "vehicle_transition",
 ]
-
-TIME_TOLERANCE = 1e-3  # in steps: context times must lie this close to a multiple of dt
-
-
-# --- the vehicle model as vectorized functions ---------------------------------------------
-def model_times(vehicle: VehicleConfig) -> np.ndarray:
-    """The simulator's time grid ``(steps + 1,)``, accumulated by repeated ``+ dt`` (float64).
-
-    The bimodal switch compares these accumulated times with ``switch_time``, exactly as the
-    simulator does (so transition 55, at ``t = 5.4999...``, is still before the switch).
-    """
-    times = np.empty(vehicle.steps + 1)
-    t = 0.0
-    for k in range(vehicle.steps + 1):
-        times[k] = t
-        t = t + vehicle.dt
-    return times
-
-
-def vehicle_transition(vehicle: VehicleConfig, times: np.ndarray, state: np.ndarray,
-                       k: int | np.ndarray, psi: float | np.ndarray) -> np.ndarray:
-    """One noise-free step of the bicycle model (the process noise is added by the caller).
-
-    Args:
-        vehicle: the model parameters.
-        times: ``(steps + 1,)`` the time grid from ``model_times``.
-        state: ``[..., 5]`` states ``(x, y, theta, v, phi)`` at step ``k`` (m, rad, m/s, rad).
-        k: the step index, an int or an integer array broadcastable to ``state[..., 0]``.
-        psi: the branch, broadcastable to ``state[..., 0]`` (ignored for the unimodal
-            scenario and before the switch).
-
-    Returns:
-        ``[..., 5]`` the state at step ``k + 1``.
-    """
-    x, y, theta, v, phi = np.moveaxis(state, -1, 0)
-    dt = vehicle.dt
-    t = times[k]
-    if vehicle.variant == "paper-text":
-        turn = v * phi
-    else:
-        turn = v * np.tan(phi) / vehicle.wheel_base
-    if vehicle.scenario == "bimodal":
-        sign = np.where(t < vehicle.switch_time, 1.0, psi)
-    else:
-        sign = 1.0
-    increment = sign * dt * vehicle.c1 * np.cos(vehicle.c2 * t)
-    return np.stack([x + dt * v * np.cos(theta), y + dt * v * np.sin(theta),
-                     theta + dt * turn, v, phi + increment], axis=-1)
-
-
-def vehicle_jacobian(vehicle: VehicleConfig, state: np.ndarray) -> np.ndarray:
-    """``[..., 5, 5]`` the Jacobian of ``vehicle_transition`` with respect to the state.
-
-    It does not depend on the step or the branch (they enter additively through ``phi``).
-    """
-    _, _, theta, v, phi = np.moveaxis(state, -1, 0)
-    dt = vehicle.dt
-    jac = np.zeros(state.shape + (5,))
-    jac[..., 0, 0] = jac[..., 1, 1] = jac[..., 2, 2] = jac[..., 3, 3] = jac[..., 4, 4] = 1.0
-    c, s = np.cos(theta), np.sin(theta)
-    jac[..., 0, 2] = -dt * v * s
-    jac[..., 0, 3] = dt * c
-    jac[..., 1, 2] = dt * v * c
-    jac[..., 1, 3] = dt * s
-    if vehicle.variant == "paper-text":
-        jac[..., 2, 3] = dt * phi
-        jac[..., 2, 4] = dt * v
-    else:
-        jac[..., 2, 3] = dt * np.tan(phi) / vehicle.wheel_base
-        jac[..., 2, 4] = dt * v / (np.cos(phi) ** 2 * vehicle.wheel_base)
-    return jac
-
-
-# --- from a Batch to a schedule of steps ---------------------------------------------------
-@dataclass
-class Schedule:
-    """Which observation each history has at which step, and where its target lies.
-
-    Attributes:
-        steps: the last step of the time grid (``150``); steps are ``0..steps``.
-        obs_step: ``[B, L]`` int64 step of each context observation, ``-1`` beyond lengths.
-        obs: ``[B, L, M]`` observations (m), zeros beyond lengths.
-        lengths: ``[B]`` number of observations per history (0 allowed when the target step
-            is known, e.g. the temporal task).
-        target: ``[B]`` the target's step, or ``-1`` when it is the next kept point after the
-            last observation at an unknown gap (the history task).
-    """
-
-    steps: int
-    obs_step: np.ndarray
-    obs: np.ndarray
-    lengths: np.ndarray
-    target: np.ndarray
-
-    def __post_init__(self) -> None:
-        self.obs_step = np.asarray(self.obs_step, dtype=np.int64)
-        self.obs = np.asarray(self.obs, dtype=np.float64)
-        self.lengths = np.asarray(self.lengths, dtype=np.int64)
-        self.target = np.asarray(self.target, dtype=np.int64)
-        b = self.lengths.shape[0]
-        if self.obs_step.ndim != 2 or self.obs_step.shape[0] != b:
-            raise ValueError(f"obs_step must have shape [{b}, L], got {self.obs_step.shape}")
-        if self.obs.ndim != 3 or self.obs.shape[:2] != self.obs_step.shape:
-            raise ValueError(f"obs must have shape {self.obs_step.shape + ('M',)}, "
-                             f"got {self.obs.shape}")
-        if self.target.shape != (b,):
-            raise ValueError(f"target must have shape [{b}], got {self.target.shape}")
-        if b == 0:
-            raise ValueError("the batch is empty")
-        width = self.obs_step.shape[1]
-        if np.any(self.lengths < 0) or np.any(self.lengths > width):
-            raise ValueError(f"lengths must lie in [0, {width}], got {self.lengths.tolist()}")
-        valid = np.arange(width) < self.lengths[:, None]
-        steps = np.where(valid, self.obs_step, 0)
-        if np.any((steps < 0) | (steps > self.steps)):
-            raise ValueError(f"observation steps must lie in [0, {self.steps}]")
-        if np.any(np.diff(steps, axis=1)[valid[:, 1:]] <= 0):
-            raise ValueError("observation times must increase strictly within a history")
-        self.obs_step = np.where(valid, self.obs_step, -1)
-        last = self.last
-        unknown = self.target < 0
-        if np.any(unknown & (self.lengths == 0)):
-            raise ValueError("a history with an unknown target time needs an observation")
-        if np.any(unknown & (last >= self.steps)):
-            raise ValueError("the last observation is at the end of the trajectory: there is "
-                             "no next kept point to predict")
-        known = ~unknown
-        if np.any(known & ((self.target < last) | (self.target > self.steps))):
-            raise ValueError(f"target steps must lie between the last observation and "
-                             f"{self.steps}")
-
-    def __len__(self) -> int:
-        return int(self.lengths.shape[0])
-
-    @property
-    def last(self) -> np.ndarray:
-        """``[B]`` step of the last observation (``-1`` where there is none)."""
-        idx = np.maximum(self.lengths - 1, 0)
-        last = self.obs_step[np.arange(len(self)), idx]
-        return np.where(self.lengths > 0, last, -1)
-
-    @property
-    def end(self) -> np.ndarray:
-        """``[B]`` the last step a filter must reach (the target, or the grid's end)."""
-        return np.where(self.target >= 0, self.target, self.steps)
-
-    @property
-    def obs_at(self) -> np.ndarray:
-        """``[B, steps + 1]`` index into ``obs`` of the observation at each step, or -1."""
-        table = np.full((len(self), self.steps + 1), -1, dtype=np.int64)
-        rows, cols = np.nonzero(self.obs_step >= 0)
-        table[rows, self.obs_step[rows, cols]] = cols
-        return table
-
-    def take(self, rows: np.ndarray) -> Schedule:
-        """The schedule of the histories ``rows``."""
-        return Schedule(self.steps, self.obs_step[rows], self.obs[rows], self.lengths[rows],
-                        self.target[rows])
-
-    @classmethod
-    def from_batch(cls, batch: Batch, vehicle: VehicleConfig, task: TaskConfig) -> Schedule:
-        """Read a task ``Batch`` (physical units) into steps of the vehicle's time grid.
-
-        Raises:
-            ValueError: the batch does not fit the task (shapes, times off the grid, ...).
-        """
-        context = torch.as_tensor(batch.context).detach().double().cpu().numpy()
-        lengths = torch.as_tensor(batch.lengths).detach().cpu().numpy().astype(np.int64)
-        if context.ndim != 3 or lengths.shape != (context.shape[0],):
-            raise ValueError(f"expected context [B, T, F] and lengths [B], got "
-                             f"{context.shape} and {lengths.shape}")
-        b, width, features = context.shape
-        if task.kind == "temporal":
-            if features != 1 or width < 1:
-                raise ValueError(f"the temporal task needs a context [B, 1, 1] holding the "
-                                 f"time, got {context.shape}")
-            target = _to_steps(context[:, 0, 0], vehicle, "context time")
-            return cls(vehicle.steps, np.full((b, 1), -1), np.zeros((b, 1, 2)),
-                       np.zeros(b, dtype=np.int64), target)
-        if features != 3:
-            raise ValueError(f"the {task.kind} task needs context features (obs_x, obs_y, t), "
-                             f"got {features} features")
-        if np.any(lengths < 1) or np.any(lengths > width):
-            raise ValueError(f"lengths must lie in [1, {width}], got {lengths.tolist()}")
-        valid = np.arange(width) < lengths[:, None]
-        steps = np.where(valid, _to_steps(np.where(valid, context[..., 2], 0.0), vehicle,
-                                          "context time"), -1)
-        obs = np.where(valid[..., None], context[..., :2], 0.0)
-        last = steps[np.arange(b), lengths - 1]
-        if task.kind == "filter":
-            target = last
-        elif task.known_time:
-            if batch.query is None:
-                raise ValueError("known_time: the batch needs query [B, 1] holding the "
-                                 "target time")
-            query = torch.as_tensor(batch.query).detach().double().cpu().numpy()
-            if query.shape != (b, 1):
-                raise ValueError(f"query must have shape [{b}, 1], got {query.shape}")
-            target = _to_steps(query[:, 0], vehicle, "target time")
-            if np.any(target <= last):
-                raise ValueError("the target time must come after the last observation")
-        else:
-            target = np.full(b, -1)
-        return cls(vehicle.steps, steps, obs, lengths, target)
-
-
-def _to_steps(times: np.ndarray, vehicle: VehicleConfig, what: str) -> np.ndarray:
-    ratio = np.asarray(times, dtype=np.float64) / vehicle.dt
-    steps = np.round(ratio)
-    # float32 times carry ~1e-7 relative error: allow that beside the grid tolerance
-    if not np.all(np.isfinite(ratio)) or np.any(np.abs(ratio - steps) > TIME_TOLERANCE):
-        raise ValueError(f"every {what} must be a multiple of dt = {vehicle.dt} s")
-    if np.any(steps < 0) or np.any(steps > vehicle.steps):
-        raise ValueError(f"every {what} must lie in [0, {vehicle.horizon}] s")
-    return steps.astype(np.int64)
-
-
-def gap_log_probs(last: np.ndarray, steps: int, keep_prob: float) -> np.ndarray:
-    """Log-probabilities of the gap to the next kept point, truncated at the grid's end.
-
-    Each state is kept independently with probability ``q = keep_prob``, so given that a next
-    kept point exists, its gap ``g >= 1`` after the last observation at step ``n`` has
-    probability ``q (1 - q)^(g - 1)`` normalized over ``g = 1 .. steps - n``.
-
-    Args:
-        last: ``[B]`` step of the last observation (``< steps``).
-        steps: the last step of the grid.
-        keep_prob: ``q`` in ``(0, 1]``.
-
-    Returns:
-        ``[B, G]`` with ``G = steps - min(last)``; column ``g - 1`` is gap ``g``; ``-inf``
-        beyond each history's end. Each row's probabilities sum to one.
-    """
-    last = np.asarray(last, dtype=np.int64)
-    if not 0.0 < keep_prob <= 1.0:
-        raise ValueError(f"keep_prob must lie in (0, 1], got {keep_prob}")
-    if np.any(last < 0) or np.any(last >= steps):
-        raise ValueError(f"last observation steps must lie in [0, {steps - 1}]")
-    gaps = np.arange(1, steps - int(last.min()) + 1)
-    if keep_prob < 1.0:
-        logp = math.log(keep_prob) + (gaps - 1) * math.log1p(-keep_prob)
-    else:
-        logp = np.where(gaps == 1, 0.0, -np.inf)
-    logp = np.where(gaps[None, :] <= (steps - last)[:, None], logp[None, :], -np.inf)
-    peak = logp.max(axis=1, keepdims=True)
-    return logp - (peak + np.log(np.exp(logp - peak).sum(axis=1, keepdims=True)))
-
-
-# --- Gaussian output ----------------------------------------------------------------------
-def robust_cholesky(cov: np.ndarray, jitter: float = 0.0) -> np.ndarray:
-    """Lower Cholesky factors ``[..., n, n]`` of symmetrized ``cov + jitter I``.
-
-    Matrices that are not numerically positive definite get their eigenvalues clipped to
-    ``1e-12 * max(1, largest)`` first (only those matrices; the others are untouched).
-    """
-    cov = 0.5 * (cov + np.swapaxes(cov, -1, -2))
-    if jitter:
-        cov = cov + jitter * np.eye(cov.shape[-1])
-    try:
-        return np.linalg.cholesky(cov)
-    except np.linalg.LinAlgError:
-        pass
-    flat = cov.reshape((-1,) + cov.shape[-2:]).copy()
-    out = np.empty_like(flat)
-    for i, matrix in enumerate(flat):
-        try:
-            out[i] = np.linalg.cholesky(matrix)
-        except np.linalg.LinAlgError:
-            values, vectors = np.linalg.eigh(matrix)
-            floor = 1e-12 * max(1.0, float(values.max()))
-            fixed = (vectors * np.maximum(values, floor)) @ vectors.T
-            out[i] = np.linalg.cholesky(0.5 * (fixed + fixed.T))
-    return out.reshape(cov.shape)
-
-
-def gaussian(mean: np.ndarray, cov: np.ndarray, jitter: float = 0.0) -> MultivariateNormal:
-    """A float64 ``MultivariateNormal`` from ``mean [..., D]`` and ``cov [..., D, D]``."""
-    tril = robust_cholesky(np.asarray(cov, dtype=np.float64), jitter)
-    return MultivariateNormal(torch.as_tensor(mean, dtype=torch.float64),
-                              scale_tril=torch.as_tensor(tril))
-
-
-def gaussian_mixture(logits: np.ndarray, means: np.ndarray, covs: np.ndarray,
-                     jitter: float = 0.0) -> MixtureSameFamily:
-    """``MixtureSameFamily(Categorical, MultivariateNormal)`` over ``K`` components, float64.
-
-    Args:
-        logits: ``[B, K]`` unnormalized log-weights (``-inf`` for absent components).
-        means: ``[B, K, D]``; covs: ``[B, K, D, D]`` (absent components may hold anything
-            finite).
-        jitter: added to every covariance's diagonal (units squared).
-    """
-    logits = np.asarray(logits, dtype=np.float64)
-    absent = ~np.isfinite(logits)
-    means = np.where(absent[..., None], 0.0, means)
-    covs = np.where(absent[..., None, None], np.eye(means.shape[-1]), covs)
-    mix = Categorical(logits=torch.as_tensor(logits))
-    return MixtureSameFamily(mix, gaussian(means, covs, jitter))
-
-
-def _moment_match(logw: np.ndarray, means: np.ndarray, covs: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Mean ``[B, D]`` and covariance ``[B, D, D]`` of the mixture ``[B, K]`` (log-weights)."""
-    w = np.exp(logw - logw.max(axis=1, keepdims=True))
-    w = w / w.sum(axis=1, keepdims=True)
-    mean = np.einsum("bk,bkd->bd", w, means)
-    diff = means - mean[:, None]
-    cov = np.einsum("bk,bkij->bij", w, covs + diff[..., :, None] * diff[..., None, :])
-    return mean, cov
-
 
 # --- filterpy's UKF, vectorized over a batch ----------------------------------------------
 class BatchedUKF:
@@ -428,48 +118,11 @@ class BatchedUKF:
         sigmas_h = self.hx(sigmas)
         zp, s = self.transform(sigmas_h, noise)
         pxz = np.einsum("k,bki,bkj->bij", self.wc, sigmas - x[:, None], sigmas_h - zp[:, None])
-        s_inv = np.linalg.inv(s)
-        gain = pxz @ s_inv
-        resid = z - zp
-        x = x + np.einsum("bij,bj->bi", gain, resid)
-        cov = cov - gain @ s @ np.swapaxes(gain, -1, -2)
-        _, logdet = np.linalg.slogdet(2 * math.pi * s)
-        loglik = -0.5 * (np.einsum("bi,bij,bj->b", resid, s_inv, resid) + logdet)
-        return x, cov, loglik
+        return kalman_update(x, cov, z - zp, pxz, s)
 
 
 # --- the baseline ---------------------------------------------------------------------------
 BACKENDS = ("numpy", "filterpy")
-
-
-class ModelBasedBaseline:
-    """Config round trip shared by the model-based baselines: ``options()`` lists the
-    keyword options; ``config()`` and ``from_config`` serialize and rebuild."""
-
-    name = "baseline"
-    vehicle: VehicleConfig
-    task: TaskConfig
-
-    def options(self) -> dict:  # pragma: no cover - every baseline defines it
-        raise NotImplementedError
-
-    def summary(self) -> dict:
-        """What the run reports in place of a training summary: nothing for a model-based
-        filter."""
-        return {}
-
-    def config(self) -> dict:
-        """Plain data that ``from_config`` rebuilds this baseline from."""
-        return {"baseline": self.name, "vehicle": self.vehicle.to_dict(),
-                "task": self.task.to_dict(), "options": self.options()}
-
-    @classmethod
-    def from_config(cls, data: dict) -> ModelBasedBaseline:
-        """Rebuild a baseline from ``config()`` output."""
-        if data.get("baseline", cls.name) != cls.name:
-            raise ValueError(f"not a {cls.name} configuration: {data.get('baseline')!r}")
-        return cls(VehicleConfig.from_dict(data["vehicle"]), TaskConfig.from_dict(data["task"]),
-                   **data.get("options", {}))
 
 
 class UKFBaseline(ModelBasedBaseline):
@@ -534,7 +187,7 @@ class UKFBaseline(ModelBasedBaseline):
         self.psi_variance = float(psi_variance)
         self.moment_matched = moment_matched
         self.backend = backend
-        self.times = model_times(vehicle)
+        self.model = VehicleModel(vehicle)
         self.points = MerweScaledSigmaPoints(6, alpha=self.alpha, beta=self.beta,
                                              kappa=self.kappa)
         self.process_noise = np.diag([0.0, 0.0, 0.0, vehicle.sigma_v ** 2,
@@ -550,7 +203,7 @@ class UKFBaseline(ModelBasedBaseline):
     # --- the model as filterpy wants it ----------------------------------------------------
     def fx(self, sigmas: np.ndarray, k: int | np.ndarray) -> np.ndarray:
         """Sigma points ``[..., 6]`` at step ``k`` -> step ``k + 1`` (``psi`` unchanged)."""
-        moved = vehicle_transition(self.vehicle, self.times, sigmas[..., :5], k, sigmas[..., 5])
+        moved = self.model.transition(sigmas[..., :5], k, sigmas[..., 5])
         return np.concatenate([moved, sigmas[..., 5:]], axis=-1)
 
     @staticmethod
@@ -576,7 +229,7 @@ class UKFBaseline(ModelBasedBaseline):
         if self.task.kind == "history" and not self.task.known_time:
             logits = gap_log_probs(schedule.last, schedule.steps, self.vehicle.keep_prob)
             if self.moment_matched:
-                mean, cov = _moment_match(logits, means, covs)
+                mean, cov = moment_match(logits, means, covs)
                 return gaussian(mean, cov)
             return gaussian_mixture(logits, means, covs)
         return gaussian(means[:, 0], covs[:, 0])
@@ -599,17 +252,6 @@ class UKFBaseline(ModelBasedBaseline):
         return {"alpha": self.alpha, "beta": self.beta, "kappa": self.kappa,
                 "jitter": self.jitter, "psi_variance": self.psi_variance,
                 "moment_matched": self.moment_matched, "backend": self.backend}
-
-
-def check_number(name: str, value: object, low: float | None = None,
-                 high: float | None = None, low_open: bool = False) -> None:
-    """Raise ``ValueError`` unless ``value`` is a finite number in the given range."""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ValueError(f"{name} must be a finite number, got {value!r}")
-    if low is not None and (value < low or (low_open and value == low)):
-        raise ValueError(f"{name} must be {'>' if low_open else '>='} {low}, got {value}")
-    if high is not None and value > high:
-        raise ValueError(f"{name} must be <= {high}, got {value}")
 
 
 # --- driving a batch of filters along a schedule --------------------------------------------
@@ -714,3 +356,15 @@ def _run_schedule(engine: _Engine, schedule: Schedule) -> tuple[np.ndarray, np.n
     inverse = np.empty_like(order)
     inverse[order] = np.arange(len(order))
     return means[inverse], covs[inverse]
+
+
+__getattr__ = _compat.moved_names(__name__, {
+    "ModelBasedBaseline": "flowbelief.filters.classical",
+    "Schedule": "flowbelief.filters.schedule",
+    "check_number": "flowbelief.validation",
+    "gap_log_probs": "flowbelief.filters.schedule",
+    "gaussian": "flowbelief.filters.gaussian",
+    "gaussian_mixture": "flowbelief.filters.gaussian",
+    "model_times": "flowbelief.vehicle.model:time_grid",
+    "robust_cholesky": "flowbelief.filters.gaussian",
+})

@@ -34,6 +34,7 @@ import numpy as np
 
 from flowbelief.data.hdf5 import TrajectoryDataset, TrajectoryFile, TrajectoryWriter, concatenate
 from flowbelief.schema import from_dict
+from flowbelief.vehicle.model import VehicleModel
 
 __all__ = [
     "STATE_NAMES",
@@ -157,42 +158,24 @@ def simulate_states(
     psi = np.ones(n)
     bimodal = config.scenario == "bimodal"
     paper = config.variant == "paper-text"
-    times = np.empty(steps + 1)
-    t = 0.0
+    model = VehicleModel(config)
     switched = False
     for k in range(steps + 1):
-        times[k] = t
         states[:, k] = np.stack([x, y, theta, v, phi, psi], axis=1)
         if k == steps:
             break
-        if bimodal and paper:
-            if not switched and t >= config.switch_time:
-                psi = np.full(n, float(branch)) if branch is not None else rng.uniform(-1, 1, n)
-                switched = True
-            sign = psi if switched else 1.0
-        elif bimodal:
-            if t < config.switch_time:
-                sign = 1.0
-                psi = (
-                    np.full(n, float(branch))
-                    if branch is not None
-                    else rng.choice(np.array([-1.0, 1.0]), n)
-                )
-            else:
-                sign = psi
-        else:
-            sign = 1.0
-        turn = v * phi if paper else v * np.tan(phi) / config.wheel_base
-        x, y, theta = (
-            x + config.dt * v * np.cos(theta),
-            y + config.dt * v * np.sin(theta),
-            theta + config.dt * turn,
-        )
-        increment = sign * config.dt * config.c1 * math.cos(config.c2 * t)
-        phi = phi + increment + (rng.normal(0.0, config.sigma_phi, n) if config.sigma_phi else 0)
+        t = model.times[k]
+        if bimodal and paper and not switched and t >= config.switch_time:
+            psi = np.full(n, float(branch)) if branch is not None else rng.uniform(-1, 1, n)
+            switched = True
+        elif bimodal and not paper and t < config.switch_time:
+            psi = np.full(n, float(branch)) if branch is not None else \
+                rng.choice(np.array([-1.0, 1.0]), n)
+        x, y, theta, v, phi = np.moveaxis(
+            model.transition(np.stack([x, y, theta, v, phi], axis=-1), k, psi), -1, 0)
+        phi = phi + (rng.normal(0.0, config.sigma_phi, n) if config.sigma_phi else 0)
         v = v + (rng.normal(0.0, config.sigma_v, n) if config.sigma_v else 0.0)
-        t = t + config.dt
-    return times, states
+    return model.times.copy(), states
 
 
 def _check_counts(n: object, seed: object) -> None:
