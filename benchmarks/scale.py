@@ -8,7 +8,7 @@ For every size, each step runs in a fresh process so that its peak resident memo
 
 - ``simulate``: ``simulate_file`` writes the bimodal dataset block by block (bounded
   memory; the file is kept in ``--dir`` and reused by later runs with ``--keep``);
-- ``stream``: ``StreamingTaskData`` opens the file (one pass counting pairs), then draws
+- ``stream``: ``BlockTaskData`` opens the file (one pass counting pairs), then draws
   and gathers ``--batches`` training batches of ``--batch-size`` (batches/s; peak memory
   so far: ``stream_data_peak_mb``), then runs ``--train-iterations`` steps of a small flow
   on streamed batches (iterations/s; peak memory with training: ``stream_peak_mb``);
@@ -44,17 +44,13 @@ def simulate_step(path: Path, n: int) -> dict:
             "simulate_peak_mb": _peak_mb(), "file_mb": path.stat().st_size / 2**20}
 
 
-def _batches(data: object, batches: int, batch_size: int, streaming: bool) -> float:
+def _batches(data: object, batches: int, batch_size: int) -> float:
     import torch
 
     generator = torch.Generator().manual_seed(0)
     start = time.perf_counter()
     for it in range(batches):
-        if streaming:
-            index = data.sample(batch_size, it, generator, seed=0)
-        else:
-            index = torch.randint(len(data), (batch_size,), generator=generator)
-        data.batch(index)
+        data.batch(data.draw(batch_size, it, generator, seed=0))
     return batches / (time.perf_counter() - start)
 
 
@@ -80,16 +76,16 @@ def _train(data: object, standardizer: object, iterations: int, batch_size: int)
 
 def stream_step(path: Path, batches: int, batch_size: int, train_iterations: int,
                 cache_blocks: int, prefetch: bool = False) -> dict:
-    from flowbelief.streaming import StreamingTaskData
+    from flowbelief.data.blocks import BlockTaskData
     from flowbelief.tasks import TaskConfig
 
     base = _peak_mb()
     start = time.perf_counter()
-    data = StreamingTaskData(path, TaskConfig(kind="history"), cache_blocks=cache_blocks,
+    data = BlockTaskData(path, TaskConfig(kind="history"), cache_blocks=cache_blocks,
                              prefetch=prefetch)
     opened = time.perf_counter() - start
     out = {"stream_open_s": opened, "pairs": len(data), "blocks": data.num_blocks,
-           "stream_batches_per_s": _batches(data, batches, batch_size, True),
+           "stream_batches_per_s": _batches(data, batches, batch_size),
            "stream_data_peak_mb": _peak_mb()}
     if train_iterations:
         out["stream_train_it_per_s"] = _train(data, data.fit_standardizer(),
@@ -105,7 +101,7 @@ def memory_step(path: Path, batches: int, batch_size: int) -> dict:
     start = time.perf_counter()
     data = build_task(datasets.load(path), TaskConfig(kind="history"))
     return {"memory_open_s": time.perf_counter() - start,
-            "memory_batches_per_s": _batches(data, batches, batch_size, False),
+            "memory_batches_per_s": _batches(data, batches, batch_size),
             "memory_peak_mb": _peak_mb()}
 
 

@@ -203,7 +203,8 @@ def test_trajectory_names_columns_and_default_target(tmp_path, bimodal_small):
 def test_writer_files_are_sealed_and_checksummed_like_save(tmp_path, bimodal_small):
     """The chunked writer stores what ``save`` stores: the attributes with their checksum
     (trajectory names included), every array's SHA-256 and the seal of the whole file."""
-    from flowbelief.datasets import SEAL, TrajectoryFile, TrajectoryWriter
+    from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
+    from flowbelief.data.seal import SEAL
 
     small = bimodal_small.subset(range(40))
     named = TrajectoryDataset(small.times, small.states, small.observations, small.offsets,

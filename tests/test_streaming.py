@@ -81,7 +81,7 @@ def test_sampling_windows_are_bounded_and_seeded(data_file):
     for it in range(40):
         window = stream.window(it, seed=3)
         assert 1 <= len(window) <= 2 and np.array_equal(window, stream.window(it, seed=3))
-        index = stream.sample(64, it, g, seed=3).numpy()
+        index = stream.draw(64, it, g, seed=3).numpy()
         blocks = set(np.searchsorted(stream.cumulative, index, side="right") - 1)
         assert blocks <= set(window)
         stream.batch(index)
@@ -89,7 +89,7 @@ def test_sampling_windows_are_bounded_and_seeded(data_file):
     assert len(seen) > 4  # the windows move over the file
     assert stream.loads <= 2 + 8  # one new block per round of 5 steps, no thrashing
     everything = StreamingTaskData(data_file, task, cache_blocks=10, block_trajectories=30)
-    a = everything.sample(64, 0, torch.Generator().manual_seed(1))
+    a = everything.draw(64, 0, torch.Generator().manual_seed(1))
     assert torch.equal(a, torch.randint(len(everything), (64,),
                                         generator=torch.Generator().manual_seed(1)))
 
@@ -100,7 +100,7 @@ def test_prefetching_changes_nothing_but_the_timing(data_file):
                                  round_iterations=3, prefetch=on) for on in (True, False)]
     generators = [torch.Generator().manual_seed(2) for _ in streams]
     for it in range(30):
-        a, b = (s.batch(s.sample(50, it, g, seed=1)) for s, g in zip(streams, generators,
+        a, b = (s.batch(s.draw(50, it, g, seed=1)) for s, g in zip(streams, generators,
                                                                       strict=True))
         equal_batches(a, b)
     assert streams[0].loads == streams[1].loads  # the same blocks, read ahead or not

@@ -113,6 +113,7 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
     from tqdm import tqdm
 
     from flowbelief.data import hdf5 as datasets
+    from flowbelief.data.published import save_published
     from flowbelief.vehicle.simulator import VehicleConfig, block_size, part_blocks, simulate_file
     from flowbelief.vehicle.simulator import simulate as run_simulation
 
@@ -140,7 +141,7 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
               disable=None, file=sys.stderr) as bar:
         if layout == "published":
             dataset = run_simulation(config, trajectories, seed=seed, progress=bar.update)
-            datasets.save_published(dataset, out, positions=published_positions)
+            save_published(dataset, out, positions=published_positions)
         else:
             simulate_file(config, trajectories, out, seed=seed, part=piece,
                           progress=bar.update, workers=workers)
@@ -558,7 +559,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         save_figure(fig, plot)
         click.echo(f"wrote {plot}")
     if samples is not None:
-        from flowbelief.data.hdf5 import atomic_path
+        from flowbelief.files import atomic_path
 
         draws = belief.sample(samples, seed=seed).numpy()
         target = estimator.task.target

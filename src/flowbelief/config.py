@@ -36,8 +36,8 @@ from pathlib import Path
 import tomli_w
 
 from flowbelief import registry
-from flowbelief.data.hdf5 import atomic_path
 from flowbelief.data.tasks import TaskConfig
+from flowbelief.files import atomic_path
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.schema import ConfigError, from_dict

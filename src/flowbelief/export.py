@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor, nn
 
-from flowbelief.data.hdf5 import atomic_path
+from flowbelief.files import atomic_path
 from flowbelief.models.base import BeliefModel, ConditionalEstimator
 
 if TYPE_CHECKING:

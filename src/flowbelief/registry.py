@@ -34,8 +34,8 @@ from flowbelief.schema import ConfigError
 if TYPE_CHECKING:
     from flowbelief.config import ModelSpec
     from flowbelief.contract import Predictor
-    from flowbelief.data.hdf5 import TrajectoryDataset
     from flowbelief.data.tasks import Standardizer, TaskData
+    from flowbelief.data.trajectories import TrajectoryDataset
 
 __all__ = ["FITTED", "LEARNED", "MODEL_BASED", "Kind", "UnknownKind", "build",
            "from_checkpoint", "kind", "names", "register"]

@@ -6,16 +6,16 @@ permutation of the block, ``block_split``), so the split needs no index over the
 file; a block's part becomes an ordinary ``TaskData`` when it is needed, and at most
 ``cache_blocks`` of them are held (least recently used first out). Pair ``p`` of the
 streamed data is pair ``p`` of ``build_task`` on the concatenated parts, so
-``StreamingTaskData.batch(index)`` equals ``TaskData.batch(index)`` for every index.
+``BlockTaskData.batch(index)`` equals ``TaskData.batch(index)`` for every index.
 
 Sampling. Uniform pairs over the whole file would touch almost every block at every step.
-``sample`` therefore draws batches from a *window* of ``cache_blocks`` blocks that slides
+``draw`` therefore draws batches from a *window* of ``cache_blocks`` blocks that slides
 by one block every ``round_iterations`` steps along a seeded random stream of blocks (a
 function of ``(seed, round)``: resuming needs no extra state; one block is read per round),
 and the pairs within it come uniformly from the training generator. Every pair is equally
 likely over a pass, but consecutive batches share blocks: with many blocks, raise
 ``cache_blocks`` for better mixing. When the whole file fits in the cache the window is
-the whole file and ``sample`` draws exactly what in-memory training draws.
+the whole file and ``draw`` draws exactly what in-memory training draws.
 
 Memory: the cache (``cache_blocks`` block parts, about 10-15 MB per 10,000 history-task
 trajectories) plus the block being read ahead (``prefetch``), plus the per-block pair
@@ -24,7 +24,9 @@ counts; it does not grow with the file.
 
 from __future__ import annotations
 
+import dataclasses
 import math
+import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
 from contextlib import nullcontext
@@ -33,7 +35,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowbelief.data.hdf5 import TrajectoryDataset, TrajectoryFile, concatenate
+from flowbelief import _compat
+from flowbelief.data.hdf5 import TrajectoryFile
 from flowbelief.data.tasks import (
     Batch,
     NoPairsError,
@@ -43,8 +46,9 @@ from flowbelief.data.tasks import (
     build_task,
     standardizer_from_moments,
 )
+from flowbelief.data.trajectories import TrajectoryDataset, concatenate
 
-__all__ = ["BLOCK", "PARTS", "StreamingTaskData", "block_split", "part_sizes", "read_part"]
+__all__ = ["BLOCK", "PARTS", "BlockTaskData", "block_split", "part_sizes", "read_part"]
 
 BLOCK = 10_000
 PARTS = ("train", "val", "test")
@@ -136,7 +140,7 @@ class _Moments:
         return np.sqrt(self.m2 / max(self.n, 1))
 
 
-class StreamingTaskData:
+class BlockTaskData:
     """The pairs of a task on (a split part of) an HDF5 file, read block by block.
 
     Args:
@@ -292,7 +296,8 @@ class StreamingTaskData:
             times=(float(clock.mean[0]), float(clock.std()[0])) if imported else None)
 
     def _load(self, b: int) -> TaskData:
-        return build_task(self._block_dataset(b), self.config)
+        # the cache holds the pairs only, not the block's trajectories
+        return dataclasses.replace(build_task(self._block_dataset(b), self.config), dataset=None)
 
     def block(self, b: int) -> TaskData:
         """Block ``b``'s pairs (from the cache, a finished prefetch, or read and cached)."""
@@ -376,7 +381,7 @@ class StreamingTaskData:
         self._windows[key] = blocks
         return blocks
 
-    def sample(self, batch_size: int, iteration: int, generator: torch.Generator,
+    def draw(self, batch_size: int, iteration: int, generator: torch.Generator,
                seed: int = 0) -> torch.Tensor:
         """``[batch_size]`` random pair indices for training step ``iteration``.
 
@@ -393,6 +398,13 @@ class StreamingTaskData:
         starts = np.concatenate([[0], np.cumsum(sizes)])
         which = np.searchsorted(starts, local, side="right") - 1
         return torch.as_tensor(self.cumulative[blocks[which]] + local - starts[which])
+
+    def sample(self, batch_size: int, iteration: int, generator: torch.Generator,
+               seed: int = 0) -> torch.Tensor:
+        """Deprecated: the name of ``draw`` before 0.2."""
+        warnings.warn("BlockTaskData.sample is deprecated and will be removed in flowbelief "
+                      "0.3; use draw", DeprecationWarning, stacklevel=2)
+        return self.draw(batch_size, iteration, generator, seed=seed)
 
     def _prefetch(self, blocks: np.ndarray, current: np.ndarray) -> None:
         """Start reading the blocks of the next window that are not in memory (a
@@ -420,3 +432,8 @@ class StreamingTaskData:
         self._pending.clear()
         self._file.close()
         self._cache.clear()
+
+
+__getattr__ = _compat.moved_names(__name__, {
+    "StreamingTaskData": "flowbelief.data.blocks:BlockTaskData",  # the name before 0.2
+})

@@ -46,7 +46,6 @@ from pathlib import Path
 
 import numpy as np
 
-from flowbelief.data.hdf5 import DatasetError, TrajectoryDataset
 from flowbelief.data.tables import (
     FORMATS,
     Table,
@@ -56,6 +55,7 @@ from flowbelief.data.tables import (
     columns_of,
     read_table,
 )
+from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.schema import from_dict
 
 __all__ = [

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from flowbelief.data.hdf5 import DatasetError
+from flowbelief.data.trajectories import DatasetError
 
 __all__ = [
     "FORMATS",

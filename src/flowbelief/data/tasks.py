@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from flowbelief.data.hdf5 import DatasetError, TrajectoryDataset
+from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.schema import from_dict
 
 __all__ = [
@@ -250,6 +250,7 @@ class TaskData:
         feature_names, observation_dim.
         skipped: how many trajectories of the dataset gave no pair (too short for the
             task, or no point at the horizon).
+        dataset: the trajectories the pairs were built from (for ``fit_standardizer``).
     """
 
     config: TaskConfig
@@ -264,6 +265,7 @@ class TaskData:
     feature_names: tuple[str, ...]
     observation_dim: int
     skipped: int = 0
+    dataset: TrajectoryDataset | None = dataclasses.field(default=None, repr=False)
 
     def __len__(self) -> int:
         return int(self.targets.shape[0])
@@ -306,14 +308,21 @@ class TaskData:
             query=None if self.query is None else self.query[index],
             trajectory=self.trajectory[picked], target_time=self.target_time[picked],
             target_index=self.target_index[picked], feature_names=self.feature_names,
-            observation_dim=self.observation_dim, skipped=self.skipped)
+            observation_dim=self.observation_dim, skipped=self.skipped, dataset=self.dataset)
 
     def iterate(self, batch_size: int) -> list[torch.Tensor]:
         """Consecutive index chunks covering every pair once (for evaluation)."""
         return list(torch.arange(len(self)).split(batch_size))
 
-    def fit_standardizer(self, dataset: TrajectoryDataset) -> Standardizer:
-        """The published standardization, fitted on this (training) data.
+    def draw(self, batch_size: int, iteration: int, generator: torch.Generator,
+             seed: int = 0) -> torch.Tensor:
+        """``(batch_size,)`` the pairs of training step ``iteration``: uniform, with
+        replacement, from ``generator`` (the step and the seed do not matter in memory)."""
+        return torch.randint(len(self), (batch_size,), generator=generator)
+
+    def fit_standardizer(self, dataset: TrajectoryDataset | None = None) -> Standardizer:
+        """The published standardization, fitted on this (training) data and ``dataset``,
+        its trajectories (by default the ones it was built from).
 
         Sequence tasks: observations by their mean and std; a target column that is an
         observation, or is observed directly (state ``x`` observed as ``obs_x``), shares the
@@ -322,6 +331,9 @@ class TaskData:
         standardized by the training times' mean and std for imported data
         (``metadata["layout"] == "imported"``), whose clock may read anything.
         """
+        dataset = self.dataset if dataset is None else dataset
+        if dataset is None:
+            raise ValueError("fit_standardizer needs the trajectories this data was built from")
         targets = self.targets.double().numpy()
         if self.config.sequence:  # column by column (the summation order of version 0.1)
             moments = (np.array([c.mean() for c in targets.T]),
@@ -483,6 +495,7 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
         feature_names=names,
         observation_dim=0 if config.kind == "temporal" else dataset.observations.shape[1],
         skipped=skipped,
+        dataset=dataset,
     )
 
 

@@ -20,7 +20,8 @@ from matplotlib.axes import Axes  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from flowbelief.belief import Belief  # noqa: E402
-from flowbelief.data.hdf5 import TrajectoryDataset, atomic_path  # noqa: E402
+from flowbelief.data.hdf5 import atomic_path  # noqa: E402
+from flowbelief.data.trajectories import TrajectoryDataset
 
 __all__ = [
     "dataset_figure",

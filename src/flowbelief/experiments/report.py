@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from flowbelief import registry
-from flowbelief.data.hdf5 import atomic_path
+from flowbelief.files import atomic_path
 
 __all__ = ["render_report", "write_report"]
 

@@ -26,9 +26,9 @@ import numpy as np
 from flowbelief.config import RunConfig, load_config, merge
 from flowbelief.data import hdf5 as datasets
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
+from flowbelief.files import read_json, write_json
 from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import evaluate_run, train_run
-from flowbelief.runs.training import read_json, write_json
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 __all__ = ["reproduce", "summarize"]

@@ -58,8 +58,8 @@ from torch.distributions import (
     Normal,
 )
 
-from flowbelief.data.hdf5 import TrajectoryDataset
 from flowbelief.data.tasks import Batch, TaskConfig, TaskData
+from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.filters.ukf import check_number
 
 __all__ = [

@@ -19,8 +19,8 @@ from flowbelief import registry
 from flowbelief.belief import Belief
 from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
 from flowbelief.contract import Predictor
-from flowbelief.data.hdf5 import TrajectoryDataset
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
+from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.models.base import (
     ConditionalEstimator,
     InputError,
@@ -257,7 +257,8 @@ def load(run_dir: str | Path, unfinished: bool = False) -> Estimator:
         RunError: the directory, its configuration or its model is missing, unfinished,
             corrupt or from an incompatible version, named in the message.
     """
-    from flowbelief.runs.training import TrainingError, read_checkpoint, read_json
+    from flowbelief.files import read_checkpoint, read_json
+    from flowbelief.runs.training import TrainingError
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,17 +17,21 @@ import torch
 from flowbelief.config import ConfigError, RunConfig, load_config, save_config
 from flowbelief.contract import Trainable
 from flowbelief.data import hdf5 as datasets
-from flowbelief.data.blocks import StreamingTaskData, part_sizes, read_part
-from flowbelief.data.hdf5 import TrajectoryDataset
-from flowbelief.data.tasks import NoPairsError, build_task
+from flowbelief.data.blocks import BlockTaskData, part_sizes, read_part
+from flowbelief.data.source import BatchSource
+from flowbelief.data.tasks import NoPairsError, Standardizer, TaskData, build_task
+from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.scoring import KL_TIME, score
+from flowbelief.files import read_json, write_json
 from flowbelief.runs import distributed
 from flowbelief.runs.estimator import Estimator, RunError, build_model, load
-from flowbelief.runs.training import fit, read_json, write_json
+from flowbelief.runs.training import fit
 
-__all__ = ["data_part", "evaluate_run", "prepare_data", "resolve", "train_run"]
+__all__ = ["TrainingData", "data_part", "evaluate_run", "prepare_data", "resolve", "train_run",
+           "training_data"]
 
-SPLITS = ("train", "val", "test", "all")
+PARTS = ("train", "val", "test")
+SPLITS = (*PARTS, "all")
 
 
 def prepare_data(config: RunConfig) -> tuple[TrajectoryDataset, ...]:
@@ -34,22 +39,25 @@ def prepare_data(config: RunConfig) -> tuple[TrajectoryDataset, ...]:
 
     With ``data.streaming`` the parts follow the streamed (per-block) split.
     """
-    if not config.data.path:
-        raise ConfigError("data.path is not set: give --data FILE.h5")
-    if config.data.streaming:
-        return tuple(data_part(config, part) for part in ("train", "val", "test"))
-    dataset = datasets.load(config.data.path)
-    return dataset.split(config.data.split, seed=config.data.split_seed)
+    return _parts(config, PARTS)
 
 
 def data_part(config: RunConfig, part: str) -> TrajectoryDataset:
     """One part (``train``, ``val``, ``test``) of the run's split, in memory."""
-    if not config.data.path:
+    return _parts(config, (part,))[0]
+
+
+def _parts(config: RunConfig, parts: tuple[str, ...]) -> tuple[TrajectoryDataset, ...]:
+    """The parts ``parts`` of the run's split (per block where streamed), in memory."""
+    data = config.data
+    if not data.path:
         raise ConfigError("data.path is not set: give --data FILE.h5")
-    if config.data.streaming:
-        return read_part(config.data.path, config.data.split, config.data.split_seed, part,
-                         block_trajectories=config.data.block_trajectories)
-    return dict(zip(("train", "val", "test"), prepare_data(config), strict=True))[part]
+    if data.streaming:
+        return tuple(read_part(data.path, data.split, data.split_seed, part,
+                               block_trajectories=data.block_trajectories) for part in parts)
+    split = dict(zip(PARTS, datasets.load(data.path).split(data.split, seed=data.split_seed),
+                     strict=True))
+    return tuple(split[part] for part in parts)
 
 
 def resolve(config: RunConfig, dataset: TrajectoryDataset) -> RunConfig:
@@ -98,49 +106,28 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
             (run_dir / "metrics.json").unlink(missing_ok=True)
             shutil.rmtree(run_dir)
         finished = started = False
-    parts = None
     if resume:
         if finished:
             return read_json(run_dir / "metrics.json")
         if not (run_dir / "config.toml").exists():
             raise RunError(f"{run_dir}: nothing to resume (no config.toml); start without "
                            "--resume")
-        saved = load_config(run_dir / "config.toml")
-        if saved != config:  # the saved one names the default target; resolve and compare
-            if config.data.streaming:
-                config = _resolved_streamed(config)
-            else:
-                parts = prepare_data(config)
-                config = resolve(config, parts[0])
-        if saved != config:
-            raise RunError(f"{run_dir}: the configuration differs from the run's config.toml; "
-                           "resume with the same options (or --config "
-                           f"{run_dir / 'config.toml'}), or --force to start anew")
     elif finished:
         raise RunError(f"{run_dir}: a finished run is there; pass --force to redo it")
     elif started:
         raise RunError(f"{run_dir}: an interrupted run is there; pass --resume to continue it "
                        "or --force to start anew")
-    if config.data.streaming:
-        train_data, val_data, template, sizes = _streamed(config)
-        config = dataclasses.replace(config, task=train_data.config)  # resolved for the file
-        standardizer = train_data.fit_standardizer()
-        skipped = {"train": train_data.skipped, "val": val_data.skipped if val_data else 0}
-        description = data_description(config, (template,), skipped, sizes)
-        train = None  # not in memory: models fitted on the trajectories (cv-kalman) refuse
-        vehicle = template.metadata.get("vehicle")
-    else:
-        parts = parts or prepare_data(config)
-        train, val, _ = parts
-        config = resolve(config, train)
-        train_data = build_task(train, config.task)
-        val_data = build_task(val, config.task) if len(val) else None
-        skipped = {"train": train_data.skipped, "val": val_data.skipped if val_data else 0}
-        standardizer = train_data.fit_standardizer(train)
-        description = data_description(config, parts, skipped)
-        vehicle = train.metadata.get("vehicle")
+    data = training_data(config)
+    # the saved configuration names the default target: compare the resolved one
+    if resume and load_config(run_dir / "config.toml") != data.config:
+        raise RunError(f"{run_dir}: the configuration differs from the run's config.toml; "
+                       "resume with the same options (or --config "
+                       f"{run_dir / 'config.toml'}), or --force to start anew")
+    config, train_data, val_data = data.config, data.train, data.val
+    standardizer, skipped = data.standardizer, data.skipped
     torch.manual_seed(config.train.seed)
-    model = build_model(config.model, train_data, standardizer, vehicle, dataset=train)
+    model = build_model(config.model, train_data, standardizer, data.vehicle,
+                        dataset=data.trajectories)
     distributed.barrier(ctx)  # rank 0's rmtree (--force) is done
     if ctx.main:
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -149,11 +136,11 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
             write_json(standardizer.to_dict(), run_dir / "standardizer.json")
         if not resume:
             save_config(config, run_dir / "config.toml")
-        write_json(description, run_dir / "data.json")
+        write_json(data.description, run_dir / "data.json")
     if not isinstance(model, Trainable):
         # classical filters: nothing to train (cv-kalman was fitted when built); the run
         # records the configuration
-        from flowbelief.runs.training import save_torch
+        from flowbelief.files import save_torch
 
         summary = {**model.summary(), "short_trajectories": skipped}
         if ctx.main:
@@ -167,19 +154,60 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
                progress=progress, summary_extra={"short_trajectories": skipped})
 
 
-def _resolved_streamed(config: RunConfig) -> RunConfig:
-    """``config`` with its task resolved for the (streamed) data file's columns."""
-    with datasets.TrajectoryFile(config.data.path) as f:
-        return resolve(config, f.template())
+@dataclass
+class TrainingData:
+    """What a run trains on, read once (``training_data``).
+
+    Attributes:
+        config: the run configuration, its task resolved for the data.
+        train: the training pairs (in memory, or streamed from the file).
+        val: the validation pairs (None: no validation part).
+        standardizer: fitted on the training data.
+        description: ``RUN_DIR/data.json`` (column names and sizes).
+        vehicle: the dataset's vehicle model (simulated data), else None.
+        trajectories: the training trajectories in memory (None when streamed: models
+            fitted on them, ``cv-kalman``, refuse).
+        skipped: trajectories without a pair, per part.
+    """
+
+    config: RunConfig
+    train: BatchSource
+    val: TaskData | None
+    standardizer: Standardizer
+    description: dict
+    vehicle: dict | None
+    trajectories: TrajectoryDataset | None
+    skipped: dict[str, int]
 
 
-def _streamed(config: RunConfig) -> tuple[StreamingTaskData, object, TrajectoryDataset,
+def training_data(config: RunConfig) -> TrainingData:
+    """Read the run's training and validation data, resolve its task for them and fit the
+    standardizer (streamed or in memory, as ``data.streaming`` says)."""
+    if config.data.streaming:
+        train, val, template, sizes = _streamed(config)
+        config = dataclasses.replace(config, task=train.config)  # resolved for the file
+        skipped = {"train": train.skipped, "val": val.skipped if val else 0}
+        return TrainingData(config, train, val, train.fit_standardizer(),
+                            data_description(config, (template,), skipped, sizes),
+                            template.metadata.get("vehicle"), None, skipped)
+    parts = prepare_data(config)
+    trajectories, val_set, _ = parts
+    config = resolve(config, trajectories)
+    train = build_task(trajectories, config.task)
+    val = build_task(val_set, config.task) if len(val_set) else None
+    skipped = {"train": train.skipped, "val": val.skipped if val else 0}
+    return TrainingData(config, train, val, train.fit_standardizer(),
+                        data_description(config, parts, skipped),
+                        trajectories.metadata.get("vehicle"), trajectories, skipped)
+
+
+def _streamed(config: RunConfig) -> tuple[BlockTaskData, TaskData | None, TrajectoryDataset,
                                            tuple[int, ...]]:
     """Streamed training data (its task resolved for the file), an in-memory validation set
     of about ``val_size`` pairs, an empty dataset with the file's columns and metadata, and
     the parts' numbers of trajectories. The file is opened (and verified) once."""
     data = config.data
-    train = StreamingTaskData(data.path, config.task, data.split, data.split_seed, "train",
+    train = BlockTaskData(data.path, config.task, data.split, data.split_seed, "train",
                               cache_blocks=data.cache_blocks,
                               block_trajectories=data.block_trajectories,
                               round_iterations=data.round_iterations,

@@ -26,20 +26,17 @@ started on 2 processes resumes on 1 or 4. The non-finite checks look at the glob
 the summed gradients (and the ranks sum a flag), so every rank stops, or skips the batch,
 together.
 
-Training data may be a ``TaskData`` (in memory) or a ``StreamingTaskData`` (read from the
-HDF5 file block by block with a bounded cache, which also chooses the batches' pairs).
+Training data is a ``flowbelief.data.source.BatchSource``: a ``TaskData`` (in memory) or a
+``BlockTaskData`` (read from the HDF5 file block by block with a bounded cache, which also
+chooses the batches' pairs).
 """
 
 from __future__ import annotations
 
 import csv
-import hashlib
-import json
 import math
-import re
 import sys
 import time
-import warnings
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
@@ -48,135 +45,22 @@ import numpy as np
 import torch
 from torch import nn
 
+from flowbelief import _compat
 from flowbelief.config import TrainConfig
 from flowbelief.contract import Trainable
-from flowbelief.data.blocks import StreamingTaskData
-from flowbelief.data.hdf5 import atomic_path
+from flowbelief.data.source import BatchSource
 from flowbelief.data.tasks import Batch, TaskData
+from flowbelief.errors import TrainingError
 from flowbelief.evaluation.scoring import target_log_prob
+from flowbelief.files import atomic_path, read_checkpoint, save_torch, write_json
 from flowbelief.runs import distributed
+from flowbelief.runs.optimizer import adam
 
-__all__ = ["TrainingError", "adam", "fit", "read_checkpoint", "read_json", "save_torch",
-           "write_json"]
+__all__ = ["TrainingError", "fit", "training_loss"]
 
 CHECKPOINT_FORMAT = "flowbelief-checkpoint"
 CHECKPOINT_VERSION = 1
-CHECKSUM = "sha256"  # the key under which torch and JSON files carry their content digest
 LOG_FIELDS = ("iteration", "train_loss", "val_log_likelihood", "lr", "elapsed_s")
-
-
-class TrainingError(RuntimeError):
-    """Training cannot go on (e.g. the loss became NaN); the last good checkpoint is kept."""
-
-
-def _feed(digest: object, value: object) -> None:
-    """Feed ``value`` (nested dicts, lists, tensors, plain scalars) into a hash, canonically."""
-    if isinstance(value, torch.Tensor):
-        flat = torch.empty(value.numel(), dtype=value.dtype).copy_(value.detach().reshape(-1))
-        digest.update(f"T{value.dtype}{tuple(value.shape)}".encode())
-        digest.update(flat.view(torch.uint8).numpy().tobytes())
-    elif isinstance(value, dict):
-        digest.update(f"D{len(value)}".encode())
-        for key, item in value.items():
-            _feed(digest, key)
-            _feed(digest, item)
-    elif isinstance(value, list | tuple):
-        digest.update(f"{type(value).__name__[0]}{len(value)}".encode())
-        for item in value:
-            _feed(digest, item)
-    else:
-        digest.update(f"{type(value).__name__}:{value!r};".encode())
-
-
-def _content_digest(data: dict) -> str:
-    """SHA-256 of a checkpoint's contents (every tensor's bytes, every value), ignoring
-    its own ``sha256`` entry."""
-    digest = hashlib.sha256()
-    _feed(digest, {k: v for k, v in data.items() if k != CHECKSUM})
-    return digest.hexdigest()
-
-
-def _damaged_checksum(data: dict) -> bool:
-    """Whether a file without a ``sha256`` entry has one under a damaged name.
-
-    Files written before checksums were added have none and are read unverified; a bit
-    flip in the entry's name must not pass for such a file.
-    """
-    return any(isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) for v in data.values())
-
-
-def write_json(data: dict, path: Path) -> Path:
-    """Write ``data`` as indented JSON with a ``sha256`` of its contents, atomically."""
-    body = {k: v for k, v in data.items() if k != CHECKSUM}
-    digest = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
-    with atomic_path(path) as tmp:
-        tmp.write_text(json.dumps({**body, CHECKSUM: digest}, indent=2, sort_keys=True) + "\n")
-    return path
-
-
-def read_json(path: Path) -> dict:
-    """Read a JSON object written by ``write_json`` and check its ``sha256``.
-
-    Raises:
-        ValueError: the file is missing, not JSON, or its contents do not match their
-            checksum; the message names the file.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise ValueError(f"{path}: no such file")
-    try:
-        data = json.loads(path.read_bytes().decode())
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        raise ValueError(f"{path}: not valid JSON ({error})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
-    expected = data.pop(CHECKSUM, None)
-    if expected is not None and hashlib.sha256(
-            json.dumps(data, sort_keys=True).encode()).hexdigest() != expected:
-        raise ValueError(f"{path}: corrupted (its contents do not match their sha256 checksum)")
-    if expected is None and _damaged_checksum(data):
-        raise ValueError(f"{path}: corrupted (its sha256 entry is damaged)")
-    return data
-
-
-def save_torch(data: dict, path: Path) -> Path:
-    """``torch.save`` ``data`` with a ``sha256`` of its contents to a temporary file, then
-    rename (never a half-written file; ``read_checkpoint`` detects later corruption)."""
-    with atomic_path(path) as tmp:
-        torch.save({**data, CHECKSUM: _content_digest(data)}, tmp)
-    return path
-
-
-def read_checkpoint(path: Path) -> dict:
-    """Load a checkpoint with weights-only deserialization (no code runs from the file) and
-    verify its ``sha256`` (torch's loader does not check the archive's CRCs).
-
-    Files written before checksums were added carry none and are read unverified.
-
-    Raises:
-        TrainingError: the file is missing, truncated, corrupted or not a flowbelief
-            checkpoint; the message names the file.
-    """
-    path = Path(path)
-    if not path.exists():
-        raise TrainingError(f"{path}: no such checkpoint")
-    try:
-        with warnings.catch_warnings():  # a damaged file can make torch warn before it fails
-            warnings.simplefilter("ignore")
-            data = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as error:  # noqa: BLE001 - any unpickling failure means a bad file
-        text = str(error).strip().splitlines()
-        raise TrainingError(f"{path}: not a readable checkpoint ({type(error).__name__}: "
-                            f"{text[0][:200] if text else ''})") from None
-    if not isinstance(data, dict) or "format" not in data:
-        raise TrainingError(f"{path}: not a flowbelief checkpoint")
-    expected = data.pop(CHECKSUM, None)
-    if expected is not None and _content_digest(data) != expected:
-        raise TrainingError(f"{path}: corrupted (its contents do not match their sha256 "
-                            "checksum)")
-    if expected is None and _damaged_checksum(data):
-        raise TrainingError(f"{path}: corrupted (its sha256 entry is damaged)")
-    return data
 
 
 def training_loss(model: Trainable, batch: Batch) -> torch.Tensor:
@@ -199,63 +83,6 @@ def _nonfinite_gradient(model: nn.Module) -> str | None:
     return None
 
 
-class FlatAdam(torch.optim.Adam):
-    """Adam (default betas) over all of a model's trainable parameters as one flat buffer.
-
-    The parameters and their gradients become views into two contiguous tensors, so a step
-    is one fused kernel over one tensor: the same element-wise algorithm as per-parameter
-    Adam (tested), without its per-tensor cost (about 1.5 ms a step for the ~200 tensors of
-    the published flow). Gradients are zeroed in place, never set to None, so the views
-    stay valid; a parameter that gets no gradient in a step takes a zero one (per-parameter
-    Adam would skip it). Make it after moving the model to its device. ``load_state_dict``
-    also takes a per-parameter Adam's state of the same model (earlier checkpoints).
-    """
-
-    def __init__(self, model: nn.Module, lr: float) -> None:
-        params = [p for p in model.parameters() if p.requires_grad]
-        self.sizes = [p.numel() for p in params]
-        flat = torch.cat([p.detach().reshape(-1) for p in params]) if params \
-            else torch.zeros(0)
-        grad = torch.zeros_like(flat)
-        offset = 0
-        with torch.no_grad():
-            for p, n in zip(params, self.sizes, strict=True):
-                p.set_(flat.untyped_storage(), offset, p.shape)
-                p.grad = grad[offset:offset + n].view(p.shape)
-                offset += n
-        self.flat = nn.Parameter(flat)
-        self.flat.grad = grad
-        super().__init__([self.flat], lr=lr, fused=True)
-
-    def zero_grad(self, set_to_none: bool = True) -> None:
-        """Zero every gradient in place (``set_to_none`` is ignored: see the class)."""
-        self.flat.grad.zero_()
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        groups = state_dict["param_groups"]
-        ids = [i for group in groups for i in group["params"]]
-        if len(ids) == 1 or len(ids) != len(self.sizes):
-            super().load_state_dict(state_dict)
-            return
-        # a per-parameter Adam's state: the same moments, concatenated in parameter order
-        states = state_dict["state"]
-        steps = {float(states[i]["step"]) for i in ids if i in states}
-        moments = {}
-        for key in ("exp_avg", "exp_avg_sq"):
-            moments[key] = torch.cat([
-                states[i][key].reshape(-1) if i in states else torch.zeros(n)
-                for i, n in zip(ids, self.sizes, strict=True)]).to(self.flat)
-        flat_state = {"step": torch.tensor(max(steps), dtype=torch.float32), **moments} \
-            if steps else {}
-        super().load_state_dict({"state": {0: flat_state} if flat_state else {},
-                                 "param_groups": [{**groups[0], "params": [0]}]})
-
-
-def adam(model: nn.Module, lr: float) -> FlatAdam:
-    """The optimizer of ``fit``: ``FlatAdam`` (Adam, default betas, one fused step)."""
-    return FlatAdam(model, lr)
-
-
 def _lr_factor(config: TrainConfig, step: int) -> float:
     if config.warmup and step < config.warmup:
         return (step + 1) / config.warmup
@@ -276,7 +103,7 @@ def _write_log(rows: list[dict], path: Path) -> None:
 
 def fit(
     model: Trainable,
-    train: TaskData | StreamingTaskData,
+    train: BatchSource,
     val: TaskData | None,
     config: TrainConfig,
     run_dir: str | Path | None = None,
@@ -389,11 +216,7 @@ def fit(
     running, seen = 0.0, 0
     stopped_early = False
     while state["iteration"] < config.iterations:
-        if isinstance(train, StreamingTaskData):
-            index = train.sample(config.batch_size, state["iteration"], generator,
-                                 seed=config.seed)
-        else:
-            index = torch.randint(len(train), (config.batch_size,), generator=generator)
+        index = train.draw(config.batch_size, state["iteration"], generator, seed=config.seed)
         local = ctx.shard(index)
         batch = train.batch(local).to(device)
         loss = training_loss(model, batch)
@@ -488,3 +311,11 @@ def _validation_index(val: TaskData, config: TrainConfig) -> torch.Tensor:
     picker = torch.Generator().manual_seed(config.seed + 1)
     return torch.randperm(len(val), generator=picker)[: config.val_size].sort().values
 
+
+__getattr__ = _compat.moved_names(__name__, {
+    "FlatAdam": "flowbelief.runs.optimizer",
+    "read_checkpoint": "flowbelief.files",
+    "read_json": "flowbelief.files",
+    "save_torch": "flowbelief.files",
+    "write_json": "flowbelief.files",
+})

@@ -32,7 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from flowbelief.data.hdf5 import TrajectoryDataset, TrajectoryFile, TrajectoryWriter, concatenate
+from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
+from flowbelief.data.trajectories import TrajectoryDataset, concatenate
 from flowbelief.schema import from_dict
 from flowbelief.vehicle.model import VehicleModel
 

@@ -1,0 +1,168 @@
+"""Atomic, checksummed files: the one place every output of flowbelief is written through.
+
+``atomic_path`` gives a temporary path beside the target that is flushed and renamed onto
+it on success, so no reader ever sees a half-written file under an output's name. JSON
+files (``write_json``) and torch files (``save_torch``) carry a SHA-256 of their contents
+under the key ``sha256``, checked when they are read (``read_json``, ``read_checkpoint``),
+so a bit flip is reported instead of silently changing a weight or a score.
+"""
+
+from __future__ import annotations
+
+__all__ = ["CHECKSUM", "atomic_path", "read_checkpoint", "read_json", "save_torch",
+           "write_json"]
+
+import hashlib
+import json
+import os
+import re
+import tempfile
+import warnings
+from pathlib import Path
+
+import torch
+
+from flowbelief.errors import TrainingError
+
+CHECKSUM = "sha256"  # the key under which torch and JSON files carry their content digest
+
+
+class atomic_path:  # noqa: N801 - used like a function: ``with atomic_path(p) as tmp``
+    """Context manager giving a temporary path beside ``path``; renamed onto it on success.
+
+    On an exception the temporary file is removed and ``path`` is left untouched.
+    """
+
+    def __init__(self, path: str | os.PathLike, suffix: str = "") -> None:
+        self.path = Path(path)
+        self.suffix = suffix or self.path.suffix
+
+    def __enter__(self) -> Path:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{self.path.name}.", suffix=".tmp" + self.suffix, dir=self.path.parent
+        )
+        os.close(fd)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes 0600; give the file normal permissions
+        self.tmp = Path(tmp)
+        return self.tmp
+
+    def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
+        if exc_type is None:
+            with open(self.tmp, "rb+") as handle:
+                os.fsync(handle.fileno())
+            os.replace(self.tmp, self.path)
+        else:
+            self.tmp.unlink(missing_ok=True)
+
+
+def _feed(digest: object, value: object) -> None:
+    """Feed ``value`` (nested dicts, lists, tensors, plain scalars) into a hash, canonically."""
+    if isinstance(value, torch.Tensor):
+        flat = torch.empty(value.numel(), dtype=value.dtype).copy_(value.detach().reshape(-1))
+        digest.update(f"T{value.dtype}{tuple(value.shape)}".encode())
+        digest.update(flat.view(torch.uint8).numpy().tobytes())
+    elif isinstance(value, dict):
+        digest.update(f"D{len(value)}".encode())
+        for key, item in value.items():
+            _feed(digest, key)
+            _feed(digest, item)
+    elif isinstance(value, list | tuple):
+        digest.update(f"{type(value).__name__[0]}{len(value)}".encode())
+        for item in value:
+            _feed(digest, item)
+    else:
+        digest.update(f"{type(value).__name__}:{value!r};".encode())
+
+
+def _content_digest(data: dict) -> str:
+    """SHA-256 of a checkpoint's contents (every tensor's bytes, every value), ignoring
+    its own ``sha256`` entry."""
+    digest = hashlib.sha256()
+    _feed(digest, {k: v for k, v in data.items() if k != CHECKSUM})
+    return digest.hexdigest()
+
+
+def _damaged_checksum(data: dict) -> bool:
+    """Whether a file without a ``sha256`` entry has one under a damaged name.
+
+    Files written before checksums were added have none and are read unverified; a bit
+    flip in the entry's name must not pass for such a file.
+    """
+    return any(isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) for v in data.values())
+
+
+def write_json(data: dict, path: Path) -> Path:
+    """Write ``data`` as indented JSON with a ``sha256`` of its contents, atomically."""
+    body = {k: v for k, v in data.items() if k != CHECKSUM}
+    digest = hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps({**body, CHECKSUM: digest}, indent=2, sort_keys=True) + "\n")
+    return path
+
+
+def read_json(path: Path) -> dict:
+    """Read a JSON object written by ``write_json`` and check its ``sha256``.
+
+    Raises:
+        ValueError: the file is missing, not JSON, or its contents do not match their
+            checksum; the message names the file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"{path}: no such file")
+    try:
+        data = json.loads(path.read_bytes().decode())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not valid JSON ({error})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
+    expected = data.pop(CHECKSUM, None)
+    if expected is not None and hashlib.sha256(
+            json.dumps(data, sort_keys=True).encode()).hexdigest() != expected:
+        raise ValueError(f"{path}: corrupted (its contents do not match their sha256 checksum)")
+    if expected is None and _damaged_checksum(data):
+        raise ValueError(f"{path}: corrupted (its sha256 entry is damaged)")
+    return data
+
+
+def save_torch(data: dict, path: Path) -> Path:
+    """``torch.save`` ``data`` with a ``sha256`` of its contents to a temporary file, then
+    rename (never a half-written file; ``read_checkpoint`` detects later corruption)."""
+    with atomic_path(path) as tmp:
+        torch.save({**data, CHECKSUM: _content_digest(data)}, tmp)
+    return path
+
+
+def read_checkpoint(path: Path) -> dict:
+    """Load a checkpoint with weights-only deserialization (no code runs from the file) and
+    verify its ``sha256`` (torch's loader does not check the archive's CRCs).
+
+    Files written before checksums were added carry none and are read unverified.
+
+    Raises:
+        TrainingError: the file is missing, truncated, corrupted or not a flowbelief
+            checkpoint; the message names the file.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise TrainingError(f"{path}: no such checkpoint")
+    try:
+        with warnings.catch_warnings():  # a damaged file can make torch warn before it fails
+            warnings.simplefilter("ignore")
+            data = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # noqa: BLE001 - any unpickling failure means a bad file
+        text = str(error).strip().splitlines()
+        raise TrainingError(f"{path}: not a readable checkpoint ({type(error).__name__}: "
+                            f"{text[0][:200] if text else ''})") from None
+    if not isinstance(data, dict) or "format" not in data:
+        raise TrainingError(f"{path}: not a flowbelief checkpoint")
+    expected = data.pop(CHECKSUM, None)
+    if expected is not None and _content_digest(data) != expected:
+        raise TrainingError(f"{path}: corrupted (its contents do not match their sha256 "
+                            "checksum)")
+    if expected is None and _damaged_checksum(data):
+        raise TrainingError(f"{path}: corrupted (its sha256 entry is damaged)")
+    return data
