@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from flowbelief.config import ModelSpec
-from flowbelief.data.blocks import StreamingTaskData
+from flowbelief.data.blocks import BlockTaskData
 from flowbelief.data.inputs import InputConfig, Shift, input_values, reference_columns, step_deltas
 from flowbelief.data.tasks import TaskConfig, build_task
 from flowbelief.models.base import BeliefModel, ModelConfig
@@ -83,7 +83,7 @@ def test_reference_shift_is_exact(bimodal_small, kind):
     """With a reference the belief is the head's belief moved by the last observation:
     log p(x | h) = log p_head(x - ref | h), and samples move with it."""
     data = build_task(bimodal_small, TaskConfig(kind="filter"))
-    std = data.fit_standardizer(bimodal_small, InputConfig())
+    std = data.fit_standardizer(bimodal_small, inputs=InputConfig())
     model = perturbed(build_model(spec(kind=kind), data, std))
     assert isinstance(model, BeliefModel if kind == "flow" else MixtureDensityNetwork)
     assert model.config.reference == (0, 1) and model.uses_reference
@@ -121,7 +121,7 @@ def test_published_inputs_reproduce_the_published_model(bimodal_small):
 
 def test_fitted_maps_standardize_the_derived_inputs(bimodal_small):
     data = build_task(bimodal_small, TaskConfig(kind="history", known_time=True))
-    std = data.fit_standardizer(bimodal_small, InputConfig())
+    std = data.fit_standardizer(bimodal_small, inputs=InputConfig())
     model = build_model(spec(), data, std)
     assert model.conditioner.net.input_size == 6
     last = data.starts + data.lengths - 1
@@ -142,12 +142,12 @@ def test_streamed_maps_equal_in_memory(tmp_path, bimodal_small):
     path = tmp_path / "b.h5"
     datasets.save(bimodal_small, path)
     config = TaskConfig(kind="history")
-    stream = StreamingTaskData(path, config, fractions=(1.0, 0.0, 0.0),
+    stream = BlockTaskData(path, config, fractions=(1.0, 0.0, 0.0),
                                block_trajectories=100)
     try:
         memory = build_task(bimodal_small, config)
-        a = stream.fit_standardizer(InputConfig())
-        b = memory.fit_standardizer(bimodal_small, InputConfig())
+        a = stream.fit_standardizer(inputs=InputConfig())
+        b = memory.fit_standardizer(bimodal_small, inputs=InputConfig())
     finally:
         stream.close()
     for name in ("delta_loc", "delta_scale", "head_loc", "head_scale", "context_loc",

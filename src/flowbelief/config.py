@@ -36,9 +36,9 @@ from pathlib import Path
 import tomli_w
 
 from flowbelief import registry
-from flowbelief.data.hdf5 import atomic_path
 from flowbelief.data.inputs import InputConfig
 from flowbelief.data.tasks import TaskConfig
+from flowbelief.files import atomic_path
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.schema import ConfigError, from_dict
