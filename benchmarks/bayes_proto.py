@@ -5,6 +5,12 @@ query) and trains a stock BeliefModel on them; scores every model and the partic
 on the same held-out pairs (paired differences, standard errors clustered by trajectory).
 
     python -m benchmarks.bayes_proto --task history --iterations 3000 --levers ref,deltas
+    python -m benchmarks.bayes_proto --summarize results/bayes/screen.jsonl
+
+Levers: ``ref`` (the target relative to the last observation), ``deltas`` (step
+differences as features), ``std`` (every feature standardized, time included), ``gap``
+(a known target time as the time ahead of the last observation). Together they are what
+``flowbelief.data.inputs.InputConfig()`` does inside the models.
 """
 
 from __future__ import annotations
@@ -140,6 +146,35 @@ def mixture_logp(model: torch.nn.Module, data: TaskData, hist: TaskData, levers:
     return torch.cat(out).numpy()
 
 
+def summarize(path: Path) -> str:
+    """The ablation table (markdown) of a ``screen.jsonl``: the gap to the particle filter
+    per task and configuration, mean ± std over seeds, with each run's paired SE."""
+    rows: dict[tuple, list[dict]] = {}
+    for line in path.read_text().splitlines():
+        r = json.loads(line)
+        if r["name"].startswith("smoke"):
+            continue
+        key = (r["task"], "+".join(r["levers"]) or "none (published inputs)",
+               r["args"]["iterations"])
+        rows.setdefault(key, []).append(r)
+    out = ["| task | levers | iterations | seeds | gap to PF (nats, mean ± std over seeds) | "
+           "paired SE (one seed) | log-lik. (standardized) | training (min, 1 thread) |",
+           "|---|---|---|---|---|---|---|---|"]
+    mixtures = []
+    for (task, levers, iters), runs in sorted(rows.items()):
+        gaps = np.array([r["gap_to_pf"] for r in runs])
+        spread = f" ± {gaps.std(ddof=1):.3f}" if len(gaps) > 1 else ""
+        out.append(f"| {task} | {levers} | {iters:,} | {len(runs)} | {gaps.mean():+.3f}{spread}"
+                   f" | {runs[0]['gap_se']:.3f} | {np.mean([r['std_units'] for r in runs]):.3f}"
+                   f" | {np.mean([r['train_seconds'] for r in runs]) / 60:.1f} |")
+        mixtures += [(iters, r["mixture"]) for r in runs if "mixture" in r]
+    for iters, m in mixtures:
+        out.append(f"| history, via the known-time flow and the exact gap law | all | {iters:,}"
+                   f" | 1 | {m['gap_to_pf']:+.3f} | {m['gap_se']:.3f} | {m['std_units']:.3f}"
+                   " | (the known-time run) |")
+    return "\n".join(out)
+
+
 def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--task", default="history")
@@ -159,7 +194,12 @@ def main() -> None:
     p.add_argument("--name", default=None)
     p.add_argument("--mixture", action="store_true",
                    help="known-time task: also score the unknown-time pairs via the gap law")
+    p.add_argument("--summarize", type=Path, default=None,
+                   help="print the ablation table of a screen.jsonl and exit")
     args = p.parse_args()
+    if args.summarize is not None:
+        print(summarize(args.summarize))
+        return
     torch.set_num_threads(1)
     levers = set(filter(None, args.levers.split(",")))
     name = args.name or f"{args.task}-{'+'.join(sorted(levers)) or 'base'}-{args.iterations}"
