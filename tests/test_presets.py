@@ -64,3 +64,20 @@ def test_reproduce_shows_the_presets_at_a_short_budget():
         run = quick.run(name).config
         assert run["task"] == values["task"] and run["model"].items() <= values["model"].items()
         assert run["train"]["iterations"] < values["train"]["iterations"]
+
+
+def test_inputs_flag_chooses_the_published_view(tmp_path):
+    data = tmp_path / "b.h5"
+    datasets.save(simulate(VehicleConfig.bimodal(), 60, seed=2), data)
+    for choice, expected in (("published", InputConfig.published()),
+                             ("derived", InputConfig())):
+        run = tmp_path / choice
+        result = CliRunner().invoke(main, [
+            "train", "--data", str(data), "--conditioner", "gru", "--inputs", choice,
+            "--iterations", "2", "--batch-size", "32", "--set", "train.eval_every=2",
+            "--out", str(run), "-q"])
+        assert result.exit_code == 0, result.output
+        assert load_config(run / "config.toml").model.inputs == expected
+    bad = CliRunner().invoke(main, ["train", "--data", str(data), "--inputs", "raw",
+                                    "--out", str(tmp_path / "x")])
+    assert bad.exit_code != 0 and "raw" in bad.output

@@ -338,6 +338,10 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
               help="the columns to predict (states, or observations to forecast) [the data's "
                    "default: x,y for simulated data, else the imported states, else the "
                    "observations]")
+@click.option("--inputs", "inputs", type=click.Choice(["derived", "published"]),
+              help="what a learned model sees: 'derived' (step deltas, the target relative to "
+                   "the last observation, relative time; the default) or 'published' (the "
+                   "paper's raw context and absolute target); see model.inputs")
 @click.option("--iterations", type=click.IntRange(min=1), help="optimizer steps [3000]")
 @click.option("--batch-size", type=click.IntRange(min=1), help="pairs per step [2048]")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Adam learning rate "
@@ -362,7 +366,7 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
 def train(preset: str | None, config_file: Path | None, data: Path | None, task: str | None,
           model_kind: str | None, conditioner: str | None, family: str | None,
           window: int | None, known_time: bool | None, horizon: str | None,
-          target: str | None, iterations: int | None,
+          target: str | None, inputs: str | None, iterations: int | None,
           batch_size: int | None, lr: float | None, seed: int | None, schedule: str | None,
           device: str | None, streaming: bool | None, settings: tuple[str, ...], out: Path,
           resume: bool, force: bool, quiet: bool) -> None:
@@ -372,6 +376,7 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
     model on N processes (data-parallel); rank 0 writes the run directory.
     """
     from flowbelief.config import RunConfig, merge, read_values
+    from flowbelief.data.inputs import InputConfig
     from flowbelief.runs.pipeline import train_run
 
     if resume and force:
@@ -391,6 +396,8 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
              "model.flow.family": family, "task.window": window,
              "task.known_time": known_time,
              "task.target": list(_names(target, "--target")) if target else None,
+             "model.inputs": None if inputs is None else (
+                 InputConfig() if inputs == "derived" else InputConfig.published()).to_dict(),
              "train.iterations": iterations,
              "train.batch_size": batch_size, "train.lr": lr, "train.seed": seed,
              "train.schedule": schedule, "train.device": device,
