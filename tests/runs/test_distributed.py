@@ -19,7 +19,7 @@ from flowbelief.pipeline import train_run
 from flowbelief.tasks import TaskConfig
 from flowbelief.training import read_checkpoint
 
-SRC = Path(__file__).resolve().parents[1] / "src"
+SRC = Path(__file__).resolve().parents[2] / "src"
 
 
 @pytest.fixture(scope="module")
