@@ -57,8 +57,8 @@ def peak_memory(trajectories: int, iterations: int) -> dict:
     code = f"""
 import resource, time, torch
 torch.set_num_threads(2)
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.tasks import TaskConfig, build_task
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.data.tasks import TaskConfig, build_task
 from benchmarks.suite import contender, contender_step
 ds = simulate(VehicleConfig.bimodal(), {trajectories}, seed=0)
 task = build_task(ds, TaskConfig(kind="history"))

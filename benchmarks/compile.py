@@ -19,8 +19,8 @@ from pathlib import Path
 import torch
 
 from benchmarks.suite import interleaved
-from flowbelief.flows import FlowConfig, build_flow
-from flowbelief.fused import PackedFlow
+from flowbelief.models.flows import FlowConfig, build_flow
+from flowbelief.models.fused import PackedFlow
 
 
 def _compiled(fn, *args):

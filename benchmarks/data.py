@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 
-from flowbelief import datasets
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.tasks import TaskConfig, build_task
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.tasks import TaskConfig, build_task
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 
 def run(trajectories: int) -> dict:

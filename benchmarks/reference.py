@@ -28,7 +28,7 @@ from nflows.transforms.permutations import RandomPermutation
 from torch import Tensor, nn
 from torch.nn.utils.rnn import pack_padded_sequence
 
-from flowbelief.conditioners import ConditionerConfig, TransformerConditioner
+from flowbelief.models.conditioners import ConditionerConfig, TransformerConditioner
 
 __all__ = ["ReferenceModel", "ReferenceWindows"]
 

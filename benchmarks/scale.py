@@ -35,7 +35,7 @@ def _peak_mb() -> float:
 
 
 def simulate_step(path: Path, n: int) -> dict:
-    from flowbelief.dynamics import VehicleConfig, simulate_file
+    from flowbelief.vehicle.simulator import VehicleConfig, simulate_file
 
     start = time.perf_counter()
     simulate_file(VehicleConfig.bimodal(), n, path, seed=0)
@@ -57,11 +57,11 @@ def _batches(data: object, batches: int, batch_size: int) -> float:
 def _train(data: object, standardizer: object, iterations: int, batch_size: int) -> float:
     import torch
 
-    from flowbelief.conditioners import ConditionerConfig
     from flowbelief.config import ModelSpec, TrainConfig
-    from flowbelief.estimators import build_model
-    from flowbelief.flows import FlowConfig
-    from flowbelief.training import fit
+    from flowbelief.models.conditioners import ConditionerConfig
+    from flowbelief.models.flows import FlowConfig
+    from flowbelief.runs.estimator import build_model
+    from flowbelief.runs.training import fit
 
     torch.manual_seed(0)
     spec = ModelSpec(conditioner=ConditionerConfig(kind="gru", hidden=16),
@@ -77,7 +77,7 @@ def _train(data: object, standardizer: object, iterations: int, batch_size: int)
 def stream_step(path: Path, batches: int, batch_size: int, train_iterations: int,
                 cache_blocks: int, prefetch: bool = False) -> dict:
     from flowbelief.data.blocks import BlockTaskData
-    from flowbelief.tasks import TaskConfig
+    from flowbelief.data.tasks import TaskConfig
 
     base = _peak_mb()
     start = time.perf_counter()
@@ -95,8 +95,8 @@ def stream_step(path: Path, batches: int, batch_size: int, train_iterations: int
 
 
 def memory_step(path: Path, batches: int, batch_size: int) -> dict:
-    from flowbelief import datasets
-    from flowbelief.tasks import TaskConfig, build_task
+    from flowbelief.data import hdf5 as datasets
+    from flowbelief.data.tasks import TaskConfig, build_task
 
     start = time.perf_counter()
     data = build_task(datasets.load(path), TaskConfig(kind="history"))

@@ -21,13 +21,13 @@ import torch
 from torch import Tensor
 
 from benchmarks.reference import ReferenceModel, ReferenceWindows
-from flowbelief.conditioners import ConditionerConfig
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.flows import FlowConfig
-from flowbelief.model import BeliefModel, ModelConfig
+from flowbelief.data.tasks import TaskConfig, TaskData, build_task
+from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.flows import FlowConfig
 from flowbelief.online import StreamingFilter
-from flowbelief.tasks import TaskConfig, TaskData, build_task
-from flowbelief.training import adam
+from flowbelief.runs.optimizer import adam
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 BATCH = 2048
 CONTENDERS = {"flowbelief-published": 2, "flowbelief": 0}  # flow.residual_blocks

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.flows import FlowConfig, build_flow
+from flowbelief.models.flows import FlowConfig, build_flow
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 
 @pytest.fixture(autouse=True)
@@ -24,7 +24,7 @@ def unimodal_small():
 
 def train_interrupted(config, directory, at: int, monkeypatch) -> None:
     """Run ``train_run`` and interrupt it (as Ctrl-C would) after iteration ``at``."""
-    import flowbelief.pipeline as pipeline
+    import flowbelief.runs.pipeline as pipeline
 
     original = pipeline.fit
 

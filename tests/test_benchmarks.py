@@ -14,7 +14,7 @@ from nflows.transforms.made import MADE  # noqa: E402
 
 from benchmarks import suite  # noqa: E402
 from benchmarks.reference import ReferenceModel  # noqa: E402
-from flowbelief.flows import ResidualMADE  # noqa: E402
+from flowbelief.models.flows import ResidualMADE  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -4,15 +4,15 @@ import numpy as np
 import pytest
 import torch
 
-from flowbelief import datasets
-from flowbelief.conditioners import ConditionerConfig
 from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.estimators import load
-from flowbelief.flows import FlowConfig
-from flowbelief.model import InputError
-from flowbelief.pipeline import train_run
-from flowbelief.tasks import TaskConfig
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.tasks import TaskConfig
+from flowbelief.models.base import InputError
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.flows import FlowConfig
+from flowbelief.runs.estimator import load
+from flowbelief.runs.pipeline import train_run
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 
 @pytest.fixture(scope="module")

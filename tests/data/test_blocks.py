@@ -5,16 +5,16 @@ import pytest
 import torch
 from conftest import train_interrupted
 
-from flowbelief import datasets
 from flowbelief.config import DataConfig, RunConfig, TrainConfig
-from flowbelief.datasets import concatenate
-from flowbelief.streaming import StreamingTaskData, block_split, read_part
-from flowbelief.tasks import TaskConfig, build_task
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.blocks import BlockTaskData, block_split, read_part
+from flowbelief.data.tasks import TaskConfig, build_task
+from flowbelief.data.trajectories import concatenate
 
 
 @pytest.fixture(scope="module")
 def data_file(tmp_path_factory, request):
-    from flowbelief.dynamics import VehicleConfig, simulate
+    from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
     path = tmp_path_factory.mktemp("stream") / "bimodal.h5"
     datasets.save(simulate(VehicleConfig.bimodal(), 250, seed=2), path)
@@ -35,7 +35,7 @@ def equal_batches(a, b):
                                   TaskConfig(kind="filter"), TaskConfig(kind="temporal")])
 def test_batches_equal_the_in_memory_ones(data_file, task):
     memory = build_task(datasets.load(data_file), task)
-    stream = StreamingTaskData(data_file, task, cache_blocks=2, block_trajectories=60)
+    stream = BlockTaskData(data_file, task, cache_blocks=2, block_trajectories=60)
     assert len(stream) == len(memory) and stream.num_blocks == 5
     index = torch.randint(len(memory), (300,), generator=torch.Generator().manual_seed(0))
     equal_batches(stream.batch(index), memory.batch(index))
@@ -63,7 +63,7 @@ def test_split_parts_and_standardizer(data_file):
     train = concatenate([whole.subset(np.arange(s, min(s + 60, 250))[block_split(
         min(60, 250 - s), fractions, 4, b, 0)]) for b, s in enumerate(range(0, 250, 60))])
     memory = build_task(train, task)
-    stream = StreamingTaskData(data_file, task, fractions, 4, "train", cache_blocks=1,
+    stream = BlockTaskData(data_file, task, fractions, 4, "train", cache_blocks=1,
                                block_trajectories=60)
     index = torch.randperm(len(memory))[:200]
     equal_batches(stream.batch(index), memory.batch(index))
@@ -74,7 +74,7 @@ def test_split_parts_and_standardizer(data_file):
 
 def test_sampling_windows_are_bounded_and_seeded(data_file):
     task = TaskConfig(kind="history")
-    stream = StreamingTaskData(data_file, task, cache_blocks=2, block_trajectories=30,
+    stream = BlockTaskData(data_file, task, cache_blocks=2, block_trajectories=30,
                                round_iterations=5)
     g = torch.Generator().manual_seed(0)
     seen = set()
@@ -88,7 +88,7 @@ def test_sampling_windows_are_bounded_and_seeded(data_file):
         seen |= blocks
     assert len(seen) > 4  # the windows move over the file
     assert stream.loads <= 2 + 8  # one new block per round of 5 steps, no thrashing
-    everything = StreamingTaskData(data_file, task, cache_blocks=10, block_trajectories=30)
+    everything = BlockTaskData(data_file, task, cache_blocks=10, block_trajectories=30)
     a = everything.draw(64, 0, torch.Generator().manual_seed(1))
     assert torch.equal(a, torch.randint(len(everything), (64,),
                                         generator=torch.Generator().manual_seed(1)))
@@ -96,7 +96,7 @@ def test_sampling_windows_are_bounded_and_seeded(data_file):
 
 def test_prefetching_changes_nothing_but_the_timing(data_file):
     task = TaskConfig(kind="history")
-    streams = [StreamingTaskData(data_file, task, cache_blocks=2, block_trajectories=30,
+    streams = [BlockTaskData(data_file, task, cache_blocks=2, block_trajectories=30,
                                  round_iterations=3, prefetch=on) for on in (True, False)]
     generators = [torch.Generator().manual_seed(2) for _ in streams]
     for it in range(30):
@@ -110,9 +110,9 @@ def test_prefetching_changes_nothing_but_the_timing(data_file):
 
 
 def streamed_config(path, iterations=20):
-    from flowbelief.conditioners import ConditionerConfig
     from flowbelief.config import ModelSpec
-    from flowbelief.flows import FlowConfig
+    from flowbelief.models.conditioners import ConditionerConfig
+    from flowbelief.models.flows import FlowConfig
 
     # 5 blocks of 50 trajectories, 2 in the cache, a new block every 5 steps
     return RunConfig(
@@ -125,7 +125,7 @@ def streamed_config(path, iterations=20):
 
 
 def test_streamed_training_run_and_evaluation(tmp_path, data_file):
-    from flowbelief.pipeline import evaluate_run, train_run
+    from flowbelief.runs.pipeline import evaluate_run, train_run
 
     summary = train_run(streamed_config(data_file), tmp_path / "s", progress=False)
     assert summary["iterations"] == 20 and np.isfinite(summary["best_val_log_likelihood"])
@@ -136,8 +136,8 @@ def test_streamed_training_run_and_evaluation(tmp_path, data_file):
 
 
 def test_streamed_run_resumes_exactly(tmp_path, data_file, monkeypatch):
-    from flowbelief.pipeline import train_run
-    from flowbelief.training import read_checkpoint
+    from flowbelief.files import read_checkpoint
+    from flowbelief.runs.pipeline import train_run
 
     config = streamed_config(data_file, iterations=30)
     train_run(config, tmp_path / "straight", progress=False)
@@ -149,11 +149,11 @@ def test_streamed_run_resumes_exactly(tmp_path, data_file, monkeypatch):
 
 
 def test_streaming_refuses_other_layouts(tmp_path, bimodal_small):
-    from flowbelief.datasets import DatasetError
+    from flowbelief.data.trajectories import DatasetError
 
     datasets.save_published(bimodal_small, tmp_path / "p.h5")
     with pytest.raises(DatasetError, match="streaming reads flowbelief"):
-        StreamingTaskData(tmp_path / "p.h5", TaskConfig())
+        BlockTaskData(tmp_path / "p.h5", TaskConfig())
 
 
 def _imported(bimodal_small, scale=1.0):
@@ -171,7 +171,7 @@ def test_imported_data_streams_with_its_default_target(tmp_path, bimodal_small):
     data = _imported(bimodal_small)
     path = datasets.save(data, tmp_path / "imported.h5")
     task = TaskConfig(kind="history", known_time=True)
-    stream = StreamingTaskData(path, task, cache_blocks=1, block_trajectories=50)
+    stream = BlockTaskData(path, task, cache_blocks=1, block_trajectories=50)
     memory = build_task(data, task)
     assert stream.config.target == memory.config.target == ("px", "py")
     assert len(stream) == len(memory) and stream.skipped == memory.skipped
@@ -187,18 +187,18 @@ def test_imported_data_streams_with_its_default_target(tmp_path, bimodal_small):
 
 
 def test_streaming_refuses_values_beyond_float32(tmp_path, bimodal_small):
-    from flowbelief.datasets import DatasetError
+    from flowbelief.data.trajectories import DatasetError
 
     path = datasets.save(_imported(bimodal_small, scale=1e37), tmp_path / "huge.h5")
     with pytest.raises(DatasetError, match="float32"):
-        StreamingTaskData(path, TaskConfig(kind="history"), block_trajectories=50)
+        BlockTaskData(path, TaskConfig(kind="history"), block_trajectories=50)
     with pytest.raises(DatasetError, match="speed"):
-        StreamingTaskData(path, TaskConfig(kind="history", target=("speed",)))
+        BlockTaskData(path, TaskConfig(kind="history", target=("speed",)))
 
 
 def test_a_streamed_run_describes_its_data(tmp_path, data_file):
-    from flowbelief.pipeline import train_run
-    from flowbelief.training import read_json
+    from flowbelief.files import read_json
+    from flowbelief.runs.pipeline import train_run
 
     config = RunConfig(data=DataConfig(path=str(data_file), streaming=True,
                                        block_trajectories=60),
@@ -216,7 +216,7 @@ def test_a_streamed_run_describes_its_data(tmp_path, data_file):
 
 def test_cv_kalman_needs_the_data_in_memory(tmp_path, data_file):
     from flowbelief.config import ConfigError, ModelSpec
-    from flowbelief.pipeline import train_run
+    from flowbelief.runs.pipeline import train_run
 
     config = RunConfig(data=DataConfig(path=str(data_file), streaming=True,
                                        block_trajectories=60),

@@ -2,8 +2,8 @@ import h5py
 import numpy as np
 import pytest
 
-from flowbelief import datasets
-from flowbelief.datasets import DatasetError, TrajectoryDataset
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 
 
 def _equal(a, b):
@@ -147,7 +147,8 @@ def _same(a, b):
 
 
 def test_writer_appends_blocks_into_the_file_save_writes(tmp_path, bimodal_small):
-    from flowbelief.datasets import TrajectoryFile, TrajectoryWriter, concatenate
+    from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
+    from flowbelief.data.trajectories import concatenate
 
     blocks = [bimodal_small.subset(range(0, 120)), bimodal_small.subset(range(120, 300))]
     with TrajectoryWriter(tmp_path / "w.h5", bimodal_small.metadata) as writer:
@@ -163,7 +164,7 @@ def test_writer_appends_blocks_into_the_file_save_writes(tmp_path, bimodal_small
 
 
 def test_writer_leaves_nothing_on_failure(tmp_path, bimodal_small):
-    from flowbelief.datasets import TrajectoryWriter
+    from flowbelief.data.hdf5 import TrajectoryWriter
 
     with pytest.raises(RuntimeError), TrajectoryWriter(tmp_path / "w.h5") as writer:
         writer.append(bimodal_small)
@@ -234,7 +235,7 @@ def test_writer_files_are_sealed_and_checksummed_like_save(tmp_path, bimodal_sma
 def test_trajectory_file_verifies_at_open(tmp_path, bimodal_small):
     """Opening a ``TrajectoryFile`` checks the seal (a flipped bit anywhere is reported) and,
     for a file without a seal, every array's checksum."""
-    from flowbelief.datasets import TrajectoryFile
+    from flowbelief.data.hdf5 import TrajectoryFile
 
     path = datasets.save(bimodal_small, tmp_path / "d.h5")
     raw = bytearray(path.read_bytes())
@@ -258,7 +259,7 @@ def test_trajectory_file_verifies_at_open(tmp_path, bimodal_small):
 
 
 def test_writer_takes_data_without_states(tmp_path, bimodal_small):
-    from flowbelief.datasets import TrajectoryFile, TrajectoryWriter
+    from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
 
     small = bimodal_small.subset(range(30))
     recorded = TrajectoryDataset(small.times, np.zeros((small.num_points, 0)),

@@ -9,8 +9,8 @@ import warnings
 import numpy as np
 import pytest
 
-from flowbelief import datasets
-from flowbelief.importers import (
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.importers import (
     ImportConfig,
     TrajectoryImportError,
     TrajectoryImportWarning,
@@ -18,8 +18,8 @@ from flowbelief.importers import (
     read_history,
     read_trajectories,
 )
+from flowbelief.data.tasks import TaskConfig, build_task
 from flowbelief.schema import ConfigError
-from flowbelief.tasks import TaskConfig, build_task
 
 
 def ragged(dim=2, states=2, seed=0, lengths=(7, 3, 12, 5), irregular=True):
@@ -296,7 +296,7 @@ def test_read_history_picks_its_columns(tmp_path):
 # --- the command line, end to end ----------------------------------------------------------
 def vehicle_csv(path, trajectories=200, seed=0, states=True):
     """Bimodal vehicle trajectories (irregularly kept points, noisy observations) as a CSV."""
-    from flowbelief.dynamics import VehicleConfig, simulate
+    from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
     data = simulate(VehicleConfig.bimodal(keep_prob=0.3), trajectories, seed=seed)
     lines = ["track,t,px,py" + (",x,y" if states else "")]

@@ -5,7 +5,7 @@ import gzip
 import numpy as np
 import pytest
 
-from flowbelief.tables import (
+from flowbelief.data.tables import (
     TrajectoryImportError,
     column_labels,
     column_numbers,

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 import torch
 
-from flowbelief.datasets import DatasetError
-from flowbelief.tasks import TaskConfig, build_task, slow_pairs
+from flowbelief.data.tasks import TaskConfig, build_task
+from flowbelief.data.trajectories import DatasetError
 
 CONFIGS = [
     TaskConfig(kind="temporal"),
@@ -78,7 +78,7 @@ def test_bad_task_options(bad):
 # --- horizons, observation targets, default targets -------------------------------------
 def _irregular(trajectories=40, seed=0, states=True):
     """Imported-style data: irregular times (some points on a 0.1 s grid, some jittered)."""
-    from flowbelief.datasets import TrajectoryDataset
+    from flowbelief.data.trajectories import TrajectoryDataset
 
     rng = np.random.default_rng(seed)
     lengths = rng.integers(1, 25, trajectories)
@@ -130,7 +130,7 @@ def test_horizons_and_observation_targets_match_the_slow_reference(config):
 
 
 def test_seconds_horizon_on_a_regular_grid_needs_no_tolerance():
-    from flowbelief.dynamics import VehicleConfig, simulate
+    from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
     dataset = simulate(VehicleConfig(keep_prob=1.0), 5, seed=0)
     data = build_task(dataset, TaskConfig(kind="history", horizon_seconds=1.0))
@@ -197,3 +197,42 @@ def test_batch_sequence_ids_mark_nested_contexts(bimodal_small, config):
         assert same_partition(ids, torch.as_tensor(data.trajectory[:len(ids)]))
     else:  # sliding windows do not nest
         assert shared.sum() < 1.2 * len(ids)
+
+
+# --- the pairs, built one trajectory at a time ---------------------------------------------
+def slow_pairs(dataset, config):
+    """A per-trajectory loop that builds the same pairs as ``build_task``.
+
+    Returns:
+        A list of ``(context (L, F), target (D,), query or None)`` in ``build_task``'s order.
+    """
+    config = config.resolved(dataset)
+    values = dataset.columns(*config.target)
+    out = []
+    for m in range(len(dataset)):
+        traj = dataset[m]
+        target = values[dataset.offsets[m]:dataset.offsets[m + 1]]
+        if config.kind == "temporal":
+            for i, t in enumerate(traj.times):
+                if t >= config.min_time:
+                    out.append((np.array([[t]]), target[i], None))
+            continue
+        for i in range(config.min_history - 1, len(traj.times)):  # the last context point
+            if config.kind == "filter":
+                j = i
+            elif config.horizon_seconds is None:
+                j = i + config.horizon
+            else:
+                gaps = np.abs(traj.times - traj.times[i] - config.horizon_seconds)
+                gaps[: i + 1] = np.inf
+                j = int(np.argmin(gaps)) if len(gaps) else -1
+                if gaps[j] > config.tolerance * (1 + 1e-6):
+                    continue
+            if j >= len(traj.times):
+                continue
+            ctx = np.concatenate([traj.observations[: i + 1], traj.times[: i + 1, None]], axis=1)
+            if config.window is not None:
+                ctx = ctx[-config.window:]
+            query = np.array([traj.times[j]]) if config.known_time else None
+            out.append((ctx, target[j], query))
+    return out

@@ -3,7 +3,7 @@ import pytest
 import torch
 from torch.distributions import MultivariateNormal
 
-from flowbelief.metrics import (
+from flowbelief.evaluation.metrics import (
     calibration_curve,
     coverage,
     hpd_ranks,

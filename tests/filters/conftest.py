@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.tasks import build_task
+from flowbelief.data.tasks import build_task
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 
 @pytest.fixture(scope="module")

@@ -9,16 +9,16 @@ import torch
 from filterpy.common import Q_continuous_white_noise
 from filterpy.kalman import KalmanFilter
 
-from flowbelief.baselines.cv_kalman import (
+from flowbelief.data.tasks import TaskConfig, build_task
+from flowbelief.data.trajectories import TrajectoryDataset
+from flowbelief.evaluation.scoring import score
+from flowbelief.filters.cv_kalman import (
     CVKalmanBaseline,
     CVParameters,
     _gap_distribution,
     cv_filter,
     fit_parameters,
 )
-from flowbelief.datasets import TrajectoryDataset
-from flowbelief.evaluation import score
-from flowbelief.tasks import TaskConfig, build_task
 
 TRUE = CVParameters(q=(0.5, 2.0), r=(0.1, 0.4), position_mean=(1.0, -3.0),
                     position_var=(4.0, 1.0), velocity_mean=(2.0, 0.0), velocity_var=(1.0, 0.25))
@@ -219,16 +219,16 @@ def test_refusals(fitted_filter):
 
 
 def _bad_batch():
-    from flowbelief.tasks import Batch
+    from flowbelief.data.tasks import Batch
 
     return Batch(torch.zeros(2, 3, 5), torch.tensor([3, 2]), None, torch.zeros(2, 2))
 
 
 def test_train_and_evaluate_through_the_pipeline(tmp_path, fitted_filter):
-    from flowbelief import datasets
     from flowbelief.config import RunConfig
-    from flowbelief.estimators import load
-    from flowbelief.pipeline import evaluate_run, train_run
+    from flowbelief.data import hdf5 as datasets
+    from flowbelief.runs.estimator import load
+    from flowbelief.runs.pipeline import evaluate_run, train_run
 
     train, _, _ = fitted_filter
     path = datasets.save(train, tmp_path / "cv.h5")

@@ -5,13 +5,13 @@ import numpy as np
 import pytest
 import torch
 
-from flowbelief.dynamics import VehicleConfig, simulate
+from flowbelief.data.tasks import TaskConfig, build_task
 from flowbelief.filters.gaussian import gaussian_mixture
 from flowbelief.filters.linear import LinearGaussianModel
 from flowbelief.filters.particle import ParticleFilterBaseline, convergence, run_particle_filter
 from flowbelief.filters.schedule import Schedule, gap_log_probs
 from flowbelief.filters.ukf import UKFBaseline
-from flowbelief.tasks import TaskConfig, build_task
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 from .conftest import batch_of
 

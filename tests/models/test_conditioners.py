@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from flowbelief import native
-from flowbelief.conditioners import ConditionerConfig, build_conditioner
+from flowbelief.models import native
+from flowbelief.models.conditioners import ConditionerConfig, build_conditioner
 
 SMALL_TRANSFORMER = dict(d_model=16, heads=2, encoder_layers=1, decoder_layers=1, ff=32,
                          dropout=0.0, encoding_dropout=0.0)
@@ -73,8 +73,8 @@ def test_little_sharing_falls_back_to_forward():
 
 
 def test_model_predict_uses_the_batch_sequences():
-    from flowbelief.model import BeliefModel, ModelConfig
-    from flowbelief.tasks import Batch
+    from flowbelief.data.tasks import Batch
+    from flowbelief.models.base import BeliefModel, ModelConfig
 
     torch.manual_seed(0)
     model = BeliefModel(ModelConfig(3, 2, 0, CONFIGS["lstm"])).double().eval()

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from flowbelief.conditioners import ConditionerConfig
-from flowbelief.flows import FlowConfig
-from flowbelief.model import BeliefModel, InputError, ModelConfig
+from flowbelief.models.base import BeliefModel, InputError, ModelConfig
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.flows import FlowConfig
 
 SMALL_TRANSFORMER = dict(d_model=16, heads=2, encoder_layers=1, decoder_layers=1, ff=32)
 CONDITIONERS = {
@@ -187,7 +187,7 @@ def test_save_and_reload_identical(conditioner, family):
 def test_physical_units_and_standardized_conversion():
     """Standardization is an affine bijection inside the model: the densities differ by
     exactly sum(log scale)."""
-    from flowbelief.tasks import Standardizer
+    from flowbelief.data.tasks import Standardizer
 
     s = Standardizer(np.array([10.0, -5.0]), np.array([18.6, 15.7]), np.zeros(3), np.ones(3),
                      np.zeros(0), np.ones(0))
@@ -242,7 +242,7 @@ def test_belief_shapes_and_determinism():
 def test_residual_made_is_nflows_made():
     """The published MADE: nflows' own, weight for weight, and its ~2,200-parameter size."""
     made = pytest.importorskip("nflows.transforms.made")
-    from flowbelief.flows import ResidualMADE
+    from flowbelief.models.flows import ResidualMADE
 
     torch.manual_seed(0)
     for features, hidden in [(2, 4), (3, 5)]:

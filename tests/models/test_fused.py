@@ -4,10 +4,10 @@ import pytest
 import torch
 from conftest import random_flow
 
-from flowbelief.conditioners import ConditionerConfig
-from flowbelief.flows import FlowConfig, build_flow
-from flowbelief.fused import PackedFlow, fusable
-from flowbelief.model import BeliefModel, ModelConfig
+from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.flows import FlowConfig, build_flow
+from flowbelief.models.fused import PackedFlow, fusable
 
 CONFIGS = [FlowConfig(), FlowConfig(hidden=(8, 6)), FlowConfig(permutation=False),
            FlowConfig(lu_linear=False), FlowConfig(transforms=3),

@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from flowbelief.baselines import ConditionalVAE, MixtureDensityNetwork
-from flowbelief.conditioners import ConditionerConfig
-from flowbelief.model import ModelConfig
-from flowbelief.tasks import Batch, Standardizer
+from flowbelief.data.tasks import Batch, Standardizer
+from flowbelief.models.base import ModelConfig
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.cvae import ConditionalVAE
+from flowbelief.models.mdn import MixtureDensityNetwork
 
 
 def _standardizer():

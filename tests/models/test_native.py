@@ -9,10 +9,10 @@ import pytest
 import torch
 from conftest import random_flow
 
-from flowbelief import native
-from flowbelief.conditioners import ConditionerConfig, build_conditioner
-from flowbelief.flows import FlowConfig, build_flow
-from flowbelief.fused import PackedFlow
+from flowbelief.models import native
+from flowbelief.models.conditioners import ConditionerConfig, build_conditioner
+from flowbelief.models.flows import FlowConfig, build_flow
+from flowbelief.models.fused import PackedFlow
 
 COMPILER = shutil.which("c++") or shutil.which("g++")
 
@@ -114,8 +114,9 @@ def test_unsupported_flows_take_the_tensor_path():
 
 def _probe(env: dict) -> subprocess.CompletedProcess:
     code = ("import logging, torch; logging.basicConfig();"
-            "from flowbelief import native; from flowbelief.flows import FlowConfig, build_flow;"
-            "from flowbelief.fused import PackedFlow;"
+            "from flowbelief.models import native;"
+            "from flowbelief.models.flows import FlowConfig, build_flow;"
+            "from flowbelief.models.fused import PackedFlow;"
             "f = build_flow(FlowConfig(), 2, 3); c = torch.randn(4, 3); x = torch.randn(4, 2);"
             "print(native.available(), PackedFlow.pack(f).distribution(c).log_prob(x).shape)")
     return subprocess.run([sys.executable, "-c", code], env={**os.environ, **env},

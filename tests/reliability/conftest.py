@@ -2,11 +2,11 @@
 
 import pytest
 
-from flowbelief import datasets
 from flowbelief.config import RunConfig
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.estimators import load
-from flowbelief.pipeline import train_run
+from flowbelief.data import hdf5 as datasets
+from flowbelief.runs.estimator import load
+from flowbelief.runs.pipeline import train_run
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 
 def tiny_config(data, task, conditioner, iterations=10, **train):

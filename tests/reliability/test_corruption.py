@@ -16,13 +16,14 @@ from click.testing import CliRunner
 from hypothesis import event, given
 from hypothesis import strategies as st
 
-from flowbelief import datasets
 from flowbelief.cli import main
 from flowbelief.config import CHECKSUM_LINE, load_config
-from flowbelief.datasets import DatasetError
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.estimators import RunError, load
-from flowbelief.training import TrainingError, read_checkpoint, read_json, save_torch
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.trajectories import DatasetError
+from flowbelief.files import read_checkpoint, read_json, save_torch
+from flowbelief.runs.estimator import RunError, load
+from flowbelief.runs.training import TrainingError
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 from .helpers import assert_clean_cli_failure, examples, time_limit
 

@@ -17,13 +17,13 @@ import numpy as np
 import pytest
 import torch
 
-from flowbelief import datasets
 from flowbelief.config import load_config
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.estimators import RunError, load
+from flowbelief.data import hdf5 as datasets
 from flowbelief.experiments import reproduce
-from flowbelief.pipeline import train_run
-from flowbelief.training import read_checkpoint, read_json
+from flowbelief.files import read_checkpoint, read_json
+from flowbelief.runs.estimator import RunError, load
+from flowbelief.runs.pipeline import train_run
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 from .conftest import tiny_config
 

@@ -10,9 +10,9 @@ import time
 import pytest
 import torch
 
-from flowbelief import datasets
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.training import read_checkpoint
+from flowbelief.data import hdf5 as datasets
+from flowbelief.files import read_checkpoint
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 ARGS = ["--task", "history", "--conditioner", "gru", "--iterations", "400", "--batch-size",
         "64", "--seed", "3", "--set", "train.eval_every=20", "--set", "model.flow.transforms=2",

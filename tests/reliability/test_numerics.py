@@ -11,14 +11,15 @@ import torch
 from hypothesis import given
 from hypothesis import strategies as st
 
-from flowbelief import datasets
-from flowbelief.datasets import TrajectoryDataset
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.estimators import load
-from flowbelief.flows import ConditionalDiagNormal, FlowConfig, build_flow
-from flowbelief.pipeline import train_run
-from flowbelief.training import TrainingError, read_checkpoint
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.trajectories import TrajectoryDataset
+from flowbelief.files import read_checkpoint
+from flowbelief.models.flows import ConditionalDiagNormal, FlowConfig, build_flow
+from flowbelief.runs.estimator import load
+from flowbelief.runs.pipeline import train_run
+from flowbelief.runs.training import TrainingError
 from flowbelief.validation import MAX_STANDARDIZED, InputError
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 from .conftest import tiny_config
 from .helpers import examples
@@ -44,7 +45,7 @@ class NaNGradient(torch.autograd.Function):
 def poison(monkeypatch, value, after, gradient=False):
     """Make the loss ``value`` (or, with ``gradient``, a gradient NaN under a finite loss)
     from call ``after + 1`` on."""
-    import flowbelief.training as training
+    import flowbelief.runs.training as training
 
     original = training.training_loss
     calls = {"n": 0}

@@ -12,12 +12,12 @@ from hypothesis import event, given
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from flowbelief import datasets
 from flowbelief.config import ConfigError, RunConfig, TrainConfig
-from flowbelief.datasets import DatasetError, TrajectoryDataset
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.tasks import TaskConfig, build_task
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.tasks import TaskConfig, build_task
+from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.validation import InputError
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 from .helpers import RELIABLE, any_arrays, examples, histories, junk, numbers, time_limit
 

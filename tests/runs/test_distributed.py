@@ -10,14 +10,15 @@ import pytest
 import torch
 from conftest import train_interrupted
 
-from flowbelief import datasets, distributed
-from flowbelief.conditioners import ConditionerConfig
 from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig, save_config
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.flows import FlowConfig
-from flowbelief.pipeline import train_run
-from flowbelief.tasks import TaskConfig
-from flowbelief.training import read_checkpoint
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.tasks import TaskConfig
+from flowbelief.files import read_checkpoint
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.flows import FlowConfig
+from flowbelief.runs import distributed
+from flowbelief.runs.pipeline import train_run
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 SRC = Path(__file__).resolve().parents[2] / "src"
 

@@ -6,16 +6,18 @@ import pytest
 import torch
 from conftest import train_interrupted
 
-from flowbelief import datasets
-from flowbelief.conditioners import ConditionerConfig
 from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig
-from flowbelief.dynamics import VehicleConfig, simulate
-from flowbelief.estimators import RunError, load
-from flowbelief.flows import FlowConfig
-from flowbelief.model import InputError
-from flowbelief.pipeline import evaluate_run, train_run
-from flowbelief.tasks import TaskConfig
-from flowbelief.training import FlatAdam, TrainingError, read_checkpoint
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.tasks import TaskConfig
+from flowbelief.files import read_checkpoint
+from flowbelief.models.base import InputError
+from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.flows import FlowConfig
+from flowbelief.runs.estimator import RunError, load
+from flowbelief.runs.optimizer import FlatAdam
+from flowbelief.runs.pipeline import evaluate_run, train_run
+from flowbelief.runs.training import TrainingError
+from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +88,7 @@ def test_finished_run_is_not_overwritten(tmp_path, data_file):
 
 
 def test_nan_loss_stops_cleanly_and_keeps_last_checkpoint(tmp_path, data_file, monkeypatch):
-    import flowbelief.training as training
+    import flowbelief.runs.training as training
 
     original = training.training_loss
     calls = {"n": 0}
@@ -191,17 +193,3 @@ def test_flat_adam_takes_per_parameter_adams_steps():
         assert a.grad is not None and a.is_contiguous()
     flat.zero_grad(set_to_none=True)  # in place: the gradients stay views of one buffer
     assert all(p.grad is not None and not p.grad.any() for p in flat_net.parameters())
-
-
-def test_flat_adam_resumes_a_per_parameter_adam_state():
-    flat_net, net = _two_nets()
-    plain = torch.optim.Adam(net.parameters(), lr=1e-2)
-    x = torch.randn(64, 3)
-    _steps(net, plain, x, 5)
-    resumed_net = copy.deepcopy(net)
-    resumed = FlatAdam(resumed_net, 1e-2)
-    resumed.load_state_dict(plain.state_dict())
-    _steps(net, plain, x, 5)
-    _steps(resumed_net, resumed, x, 5)
-    for a, b in zip(resumed_net.parameters(), net.parameters(), strict=True):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-6)

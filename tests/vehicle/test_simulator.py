@@ -3,7 +3,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from flowbelief.dynamics import VehicleConfig, nominal_trajectory, simulate
+from flowbelief.vehicle.simulator import VehicleConfig, nominal_trajectory, simulate
 
 
 def test_nominal_trajectory_matches_reference():
@@ -108,9 +108,9 @@ def test_config_round_trip():
 
 
 def test_chunked_simulation_file_equals_in_memory_bit_for_bit(tmp_path, monkeypatch):
-    import flowbelief.dynamics as dynamics
-    from flowbelief import datasets
-    from flowbelief.dynamics import merge_parts, part_blocks, simulate_file
+    import flowbelief.vehicle.simulator as dynamics
+    from flowbelief.data import hdf5 as datasets
+    from flowbelief.vehicle.simulator import merge_parts, part_blocks, simulate_file
 
     monkeypatch.setattr(dynamics, "CHUNK", 40)  # 5 blocks from 190 trajectories, quickly
     config = VehicleConfig.bimodal()
@@ -138,8 +138,8 @@ def test_chunked_simulation_file_equals_in_memory_bit_for_bit(tmp_path, monkeypa
 
 
 def test_simulation_on_worker_processes_gives_the_same_file(tmp_path):
-    from flowbelief import datasets
-    from flowbelief.dynamics import simulate_file
+    from flowbelief.data import hdf5 as datasets
+    from flowbelief.vehicle.simulator import simulate_file
 
     config = VehicleConfig(horizon=2.0)  # short trajectories: 3 blocks in about a second
     whole = simulate(config, 25_000, seed=4)
