@@ -8,6 +8,8 @@ set on one are seen through the other) and emits a ``DeprecationWarning`` naming
 
 from __future__ import annotations
 
+__all__ = ["MOVED", "install", "moved_names"]
+
 import importlib
 import importlib.abc
 import importlib.machinery
@@ -15,8 +17,6 @@ import sys
 import warnings
 from collections.abc import Callable
 from types import ModuleType
-
-__all__ = ["MOVED", "install", "moved_names"]
 
 MOVED: dict[str, str] = {
     "flowbelief.baselines.classical": "flowbelief.filters.classical",

@@ -3,25 +3,23 @@
 Everything is in physical units. Highest-density (HPD) regions are the real density level
 sets ``{x : log p(x) >= c_p}`` whose probability is ``p``; the threshold ``c_p`` is the
 ``1 - p`` quantile of ``log p(X)`` for ``X ~ p``, estimated from samples (Hyndman, 1996,
-"Computing and graphing highest density regions"). The published shortcut, pushing a
-latent-space Gaussian ellipse through the inverse flow, is kept as ``latent_contains`` for
-comparison only: those regions are not the highest-density regions of the learned density.
+"Computing and graphing highest density regions"); the published shortcut, pushing a
+latent-space Gaussian ellipse through the inverse flow, does not give the highest-density
+regions of the learned density and is not offered.
 """
 
 from __future__ import annotations
 
+__all__ = ["Belief"]
+
 import numbers
-from collections.abc import Callable
 
 import numpy as np
 import torch
-from scipy import stats
 from torch import Tensor
 from torch.distributions import Distribution
 
 from flowbelief.validation import InputError, as_count, as_numbers, as_probability
-
-__all__ = ["Belief"]
 
 
 class Belief:
@@ -32,11 +30,10 @@ class Belief:
         single: whether this belief is for one context (results drop the batch axis).
         samples: Monte-Carlo sample size for ``mean``, ``cov`` and HPD thresholds.
         seed: seed of those Monte-Carlo samples (results are deterministic).
-        latent: ``x -> (z, loc, scale)`` for the latent-ellipse comparison, if available.
     """
 
     def __init__(self, distribution: Distribution, single: bool = False, samples: int = 4096,
-                 seed: int = 0, latent: Callable | None = None) -> None:
+                 seed: int = 0) -> None:
         if len(distribution.batch_shape) != 1 or len(distribution.event_shape) != 1:
             raise ValueError("a Belief needs a distribution with batch shape [B] and event "
                              f"shape [D], got {distribution.batch_shape}, "
@@ -47,16 +44,17 @@ class Belief:
         self.single = single
         self.mc_samples = as_count(samples, "samples", minimum=2)
         self.seed = _seed(seed)
-        self._latent = latent
         self._cache: dict = {}
 
     # --- sizes --------------------------------------------------------------------------
     @property
     def dim(self) -> int:
+        """The target's length ``D``."""
         return int(self.distribution.event_shape[0])
 
     @property
     def batch_size(self) -> int:
+        """The number of contexts ``B``."""
         return int(self.distribution.batch_shape[0])
 
     def _index(self, index: object) -> int:
@@ -143,15 +141,6 @@ class Belief:
     def hpd_contains(self, points: Tensor | np.ndarray, p: float) -> Tensor:
         """Whether ``points`` lie in the ``p`` HPD region: ``[N]`` or ``[N, B]`` booleans."""
         return self.log_prob(points) >= self.hpd_threshold(p)
-
-    @torch.no_grad()
-    def latent_contains(self, points: Tensor | np.ndarray, p: float) -> Tensor:
-        """The published regions: ``z = f(x)`` inside the base's ``p`` Gaussian ellipse."""
-        if self._latent is None:
-            raise ValueError("this belief has no latent space to draw ellipses in")
-        z, loc, scale = self._latent(self._points(points))
-        radius = (((z - loc) / scale) ** 2).sum(-1)
-        return self._squeeze(radius <= stats.chi2.ppf(p, self.dim), 1)
 
     @torch.no_grad()
     def grid(self, xlim: tuple[float, float], ylim: tuple[float, float], n: int = 200,

@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
+__all__ = ["main"]
+
 import sys
 from pathlib import Path
 
 import click
 
 from flowbelief import __version__, registry
-
-__all__ = ["main"]
-
 
 
 class FlowbeliefCLIError(click.ClickException):

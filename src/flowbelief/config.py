@@ -26,6 +26,17 @@ Example::
 
 from __future__ import annotations
 
+__all__ = [
+    "ConfigError",
+    "DataConfig",
+    "ModelSpec",
+    "RunConfig",
+    "TrainConfig",
+    "load_config",
+    "read_values",
+    "save_config",
+]
+
 import dataclasses
 import hashlib
 import math
@@ -37,21 +48,11 @@ import tomli_w
 
 from flowbelief import registry
 from flowbelief.data.tasks import TaskConfig
+from flowbelief.data.trajectories import BLOCK_TRAJECTORIES
 from flowbelief.files import atomic_path
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.schema import ConfigError, from_dict
-
-__all__ = [
-    "ConfigError",
-    "DataConfig",
-    "ModelSpec",
-    "RunConfig",
-    "TrainConfig",
-    "load_config",
-    "read_values",
-    "save_config",
-]
 
 MAX_BATCH = 1_000_000  # pairs per step; beyond this a batch alone needs gigabytes
 CHECKSUM_LINE = "# flowbelief run configuration; sha256 of the lines below: "
@@ -83,7 +84,7 @@ class DataConfig:
     streaming: bool = False
     cache_blocks: int = 8
     round_iterations: int = 50
-    block_trajectories: int = 10_000
+    block_trajectories: int = BLOCK_TRAJECTORIES
     prefetch: bool = False
 
     def __post_init__(self) -> None:
@@ -190,10 +191,12 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         return _plain(dataclasses.asdict(self))
 
     @classmethod
     def from_dict(cls, values: dict) -> RunConfig:
+        """The inverse of ``to_dict`` (checked)."""
         return from_dict(cls, values, "")
 
 

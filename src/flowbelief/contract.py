@@ -19,6 +19,8 @@ and nothing else of the estimators they are given.
 
 from __future__ import annotations
 
+__all__ = ["Predictor", "Streaming", "Trainable", "Untrained"]
+
 from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
@@ -27,8 +29,6 @@ from torch.distributions import Distribution
 
 if TYPE_CHECKING:
     from flowbelief.data.tasks import Batch
-
-__all__ = ["Predictor", "Streaming", "Trainable", "Untrained"]
 
 
 @runtime_checkable

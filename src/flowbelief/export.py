@@ -16,6 +16,8 @@ their true ``lengths`` (padding never changes the result). Load with
 
 from __future__ import annotations
 
+__all__ = ["LogProbProgram", "SampleProgram", "export_estimator"]
+
 import os
 import warnings
 from pathlib import Path
@@ -31,8 +33,6 @@ if TYPE_CHECKING:
     from flowbelief.runs.estimator import Estimator
 from flowbelief.models.conditioners import RecurrentConditioner
 
-__all__ = ["LogProbProgram", "SampleProgram", "export_estimator"]
-
 
 class LogProbProgram(nn.Module):
     """``(context, lengths, points) -> log p(points | context)``."""
@@ -42,6 +42,7 @@ class LogProbProgram(nn.Module):
         self.model = model
 
     def forward(self, context: Tensor, lengths: Tensor, points: Tensor) -> Tensor:
+        """``[N, B]`` log-density of ``points [N, B, D]`` given the contexts."""
         return self.model(context, lengths).log_prob(points)
 
 
@@ -53,6 +54,7 @@ class SampleProgram(nn.Module):
         self.model = model
 
     def forward(self, context: Tensor, lengths: Tensor, noise: Tensor) -> Tensor:
+        """``[N, B, D]`` samples: the base ``noise [N, B, D]`` pushed through the flow."""
         dist = self.model(context, lengths)
         return dist.transform.inv(dist.base.mean + dist.base.stddev * noise)
 

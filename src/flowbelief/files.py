@@ -15,7 +15,6 @@ __all__ = ["CHECKSUM", "atomic_path", "read_checkpoint", "read_json", "save_torc
 import hashlib
 import json
 import os
-import re
 import tempfile
 import warnings
 from pathlib import Path
@@ -85,15 +84,6 @@ def _content_digest(data: dict) -> str:
     return digest.hexdigest()
 
 
-def _damaged_checksum(data: dict) -> bool:
-    """Whether a file without a ``sha256`` entry has one under a damaged name.
-
-    Files written before checksums were added have none and are read unverified; a bit
-    flip in the entry's name must not pass for such a file.
-    """
-    return any(isinstance(v, str) and re.fullmatch(r"[0-9a-f]{64}", v) for v in data.values())
-
-
 def write_json(data: dict, path: Path) -> Path:
     """Write ``data`` as indented JSON with a ``sha256`` of its contents, atomically."""
     body = {k: v for k, v in data.items() if k != CHECKSUM}
@@ -120,11 +110,10 @@ def read_json(path: Path) -> dict:
     if not isinstance(data, dict):
         raise ValueError(f"{path}: expected a JSON object, got {type(data).__name__}")
     expected = data.pop(CHECKSUM, None)
-    if expected is not None and hashlib.sha256(
-            json.dumps(data, sort_keys=True).encode()).hexdigest() != expected:
+    if expected is None:
+        raise ValueError(f"{path}: corrupted or not written by flowbelief (no sha256 entry)")
+    if hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest() != expected:
         raise ValueError(f"{path}: corrupted (its contents do not match their sha256 checksum)")
-    if expected is None and _damaged_checksum(data):
-        raise ValueError(f"{path}: corrupted (its sha256 entry is damaged)")
     return data
 
 
@@ -139,8 +128,6 @@ def save_torch(data: dict, path: Path) -> Path:
 def read_checkpoint(path: Path) -> dict:
     """Load a checkpoint with weights-only deserialization (no code runs from the file) and
     verify its ``sha256`` (torch's loader does not check the archive's CRCs).
-
-    Files written before checksums were added carry none and are read unverified.
 
     Raises:
         TrainingError: the file is missing, truncated, corrupted or not a flowbelief
@@ -160,9 +147,9 @@ def read_checkpoint(path: Path) -> dict:
     if not isinstance(data, dict) or "format" not in data:
         raise TrainingError(f"{path}: not a flowbelief checkpoint")
     expected = data.pop(CHECKSUM, None)
-    if expected is not None and _content_digest(data) != expected:
+    if expected is None:
+        raise TrainingError(f"{path}: corrupted or not written by flowbelief (no sha256 entry)")
+    if _content_digest(data) != expected:
         raise TrainingError(f"{path}: corrupted (its contents do not match their sha256 "
                             "checksum)")
-    if expected is None and _damaged_checksum(data):
-        raise TrainingError(f"{path}: corrupted (its sha256 entry is damaged)")
     return data

@@ -11,6 +11,8 @@ last ``max_history`` points).
 
 from __future__ import annotations
 
+__all__ = ["StreamingFilter"]
+
 from collections import deque
 from typing import TYPE_CHECKING
 
@@ -23,8 +25,6 @@ from flowbelief.validation import InputError, as_count, as_numbers
 
 if TYPE_CHECKING:
     from flowbelief.runs.estimator import Estimator
-
-__all__ = ["StreamingFilter"]
 
 
 class StreamingFilter:

@@ -24,6 +24,9 @@ Example:
 
 from __future__ import annotations
 
+__all__ = ["FITTED", "LEARNED", "MODEL_BASED", "Kind", "UnknownKind", "build",
+           "from_checkpoint", "kind", "names", "register"]
+
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -37,8 +40,6 @@ if TYPE_CHECKING:
     from flowbelief.data.tasks import Standardizer, TaskData
     from flowbelief.data.trajectories import TrajectoryDataset
 
-__all__ = ["FITTED", "LEARNED", "MODEL_BASED", "Kind", "UnknownKind", "build",
-           "from_checkpoint", "kind", "names", "register"]
 
 LEARNED, MODEL_BASED, FITTED = "learned", "model-based", "fitted"
 
@@ -94,7 +95,7 @@ class Kind:
         from flowbelief.filters.classical import ClassicalModel
 
         if self.how == MODEL_BASED:
-            from flowbelief.dynamics import VehicleConfig
+            from flowbelief.vehicle.simulator import VehicleConfig
 
             if vehicle is None:
                 raise ConfigError(f"model.kind = {self.name!r} needs the true vehicle model, "

@@ -6,11 +6,11 @@ a dict (TOML, JSON), refusing unknown keys and wrong types with a message naming
 
 from __future__ import annotations
 
+__all__ = ["ConfigError", "from_dict"]
+
 import dataclasses
 import types
 import typing
-
-__all__ = ["ConfigError", "from_dict"]
 
 
 class ConfigError(ValueError):

@@ -11,13 +11,6 @@ no model has a meaningful answer there, and the networks' activations would over
 
 from __future__ import annotations
 
-import math
-import numbers
-
-import numpy as np
-import torch
-from torch import Tensor
-
 __all__ = [
     "FLOAT32_MAX",
     "MAX_STANDARDIZED",
@@ -28,6 +21,13 @@ __all__ = [
     "as_probability",
     "check_range",
 ]
+
+import math
+import numbers
+
+import numpy as np
+import torch
+from torch import Tensor
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 MAX_STANDARDIZED = 1e6

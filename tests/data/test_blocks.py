@@ -8,6 +8,7 @@ from conftest import train_interrupted
 from flowbelief.config import DataConfig, RunConfig, TrainConfig
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.blocks import BlockTaskData, block_split, read_part
+from flowbelief.data.published import save_published
 from flowbelief.data.tasks import TaskConfig, build_task
 from flowbelief.data.trajectories import concatenate
 
@@ -151,7 +152,7 @@ def test_streamed_run_resumes_exactly(tmp_path, data_file, monkeypatch):
 def test_streaming_refuses_other_layouts(tmp_path, bimodal_small):
     from flowbelief.data.trajectories import DatasetError
 
-    datasets.save_published(bimodal_small, tmp_path / "p.h5")
+    save_published(bimodal_small, tmp_path / "p.h5")
     with pytest.raises(DatasetError, match="streaming reads flowbelief"):
         BlockTaskData(tmp_path / "p.h5", TaskConfig())
 

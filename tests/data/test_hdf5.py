@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 from flowbelief.data import hdf5 as datasets
+from flowbelief.data.published import load_published, save_published
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 
 
@@ -23,7 +24,7 @@ def test_round_trip_keeps_everything(tmp_path, bimodal_small):
 
 
 def test_published_layout_round_trip(tmp_path, bimodal_small):
-    path = datasets.save_published(bimodal_small, tmp_path / "p.h5")
+    path = save_published(bimodal_small, tmp_path / "p.h5")
     with h5py.File(path) as f:
         assert f["position"].shape == (2, bimodal_small.num_points)
         assert f["time"].shape == (bimodal_small.num_points,)
@@ -40,7 +41,7 @@ def test_published_import_adds_observation_noise(tmp_path):
     with h5py.File(tmp_path / "p.h5", "w") as f:
         f["position"] = np.array([[0.0, 1.0, 2.0, 0.0, 5.0], [0.0, 0.5, 1.0, 0.0, 2.0]])
         f["time"] = np.array([0.0, 0.1, 0.2, 0.0, 0.3])
-    ds = datasets.load_published(tmp_path / "p.h5", obs_sigma=1.0, seed=0)
+    ds = load_published(tmp_path / "p.h5", obs_sigma=1.0, seed=0)
     assert list(ds.lengths) == [3, 2]
     assert not np.allclose(ds.observations, ds.positions())
 

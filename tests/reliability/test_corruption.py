@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from flowbelief.cli import main
 from flowbelief.config import CHECKSUM_LINE, load_config
 from flowbelief.data import hdf5 as datasets
+from flowbelief.data.published import save_published
 from flowbelief.data.trajectories import DatasetError
 from flowbelief.files import read_checkpoint, read_json, save_torch
 from flowbelief.runs.estimator import RunError, load
@@ -59,7 +60,7 @@ def dataset_files(tmp_path_factory):
     root = tmp_path_factory.mktemp("h5")
     original = simulate(VehicleConfig.bimodal(), 40, seed=2)
     own = datasets.save(original, root / "own.h5")
-    published = datasets.save_published(original, root / "published.h5")
+    published = save_published(original, root / "published.h5")
     return {"own": (own, original), "published": (published, datasets.load(published))}
 
 

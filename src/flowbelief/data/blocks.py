@@ -24,6 +24,8 @@ counts; it does not grow with the file.
 
 from __future__ import annotations
 
+__all__ = ["PARTS", "BlockTaskData", "block_split", "part_sizes", "read_part"]
+
 import dataclasses
 import math
 import warnings
@@ -46,11 +48,13 @@ from flowbelief.data.tasks import (
     build_task,
     standardizer_from_moments,
 )
-from flowbelief.data.trajectories import TrajectoryDataset, concatenate
+from flowbelief.data.trajectories import (
+    BLOCK_TRAJECTORIES,
+    TrajectoryDataset,
+    concatenate,
+    split_cuts,
+)
 
-__all__ = ["BLOCK", "PARTS", "BlockTaskData", "block_split", "part_sizes", "read_part"]
-
-BLOCK = 10_000
 PARTS = ("train", "val", "test")
 
 
@@ -62,16 +66,14 @@ def block_split(count: int, fractions: Sequence[float], seed: int, block: int,
     ``TrajectoryDataset.split`` does for a whole dataset.
     """
     order = np.random.default_rng([int(seed), int(block)]).permutation(count)
-    cuts = np.round(np.cumsum(np.asarray(fractions, float))[:-1] * count).astype(int)
-    return np.sort(np.split(order, cuts)[part])
+    return np.sort(np.split(order, split_cuts(count, fractions))[part])
 
 
 def part_sizes(count: int, fractions: Sequence[float],
-               block: int = BLOCK) -> tuple[int, ...]:
+               block: int = BLOCK_TRAJECTORIES) -> tuple[int, ...]:
     """How many of ``count`` trajectories each part of the per-block split holds (no read)."""
     def sizes(n: int) -> np.ndarray:
-        cuts = np.round(np.cumsum(np.asarray(fractions, float))[:-1] * n).astype(int)
-        return np.diff(np.concatenate([[0], cuts, [n]]))
+        return np.diff(np.concatenate([[0], split_cuts(n, fractions), [n]]))
 
     full, rest = divmod(int(count), int(block))
     total = full * sizes(block) + (sizes(rest) if rest else 0)
@@ -86,7 +88,7 @@ def _part_index(part: str) -> int:
 
 def read_part(path: str | Path | TrajectoryFile, fractions: Sequence[float], seed: int,
               part: str, task: TaskConfig | None = None, max_pairs: int | None = None,
-              block_trajectories: int = BLOCK) -> TrajectoryDataset:
+              block_trajectories: int = BLOCK_TRAJECTORIES) -> TrajectoryDataset:
     """The trajectories of the streamed split's ``part``, in memory (validation, test).
 
     Args:
@@ -170,7 +172,7 @@ class BlockTaskData:
     def __init__(self, path: str | Path, config: TaskConfig,
                  fractions: Sequence[float] | None = None, split_seed: int = 0,
                  part: str = "train", cache_blocks: int = 8,
-                 block_trajectories: int = BLOCK, round_iterations: int = 50,
+                 block_trajectories: int = BLOCK_TRAJECTORIES, round_iterations: int = 50,
                  prefetch: bool = False) -> None:
         if cache_blocks < 1 or block_trajectories < 1 or round_iterations < 1:
             raise ValueError("cache_blocks, block_trajectories and round_iterations must be "
@@ -251,6 +253,7 @@ class BlockTaskData:
 
     @property
     def num_blocks(self) -> int:
+        """The number of blocks in the file."""
         return math.ceil(len(self._file) / self.block_trajectories)
 
     def _block_dataset(self, b: int) -> TrajectoryDataset | None:
@@ -267,22 +270,27 @@ class BlockTaskData:
 
     @property
     def target_dim(self) -> int:
+        """``D``, the target's length."""
         return self._shape[0]
 
     @property
     def feature_dim(self) -> int:
+        """``F``, the features per context point."""
         return self._shape[1]
 
     @property
     def query_dim(self) -> int:
+        """``Q``, the query's length (0: none)."""
         return self._shape[2]
 
     @property
     def observation_dim(self) -> int:
+        """The observation's length (0 for the temporal task)."""
         return self._shape[3]
 
     @property
     def feature_names(self) -> tuple[str, ...]:
+        """The names of the ``F`` context features."""
         return self._shape[4]
 
     def fit_standardizer(self) -> Standardizer:
@@ -349,11 +357,6 @@ class BlockTaskData:
             sequence[at] = piece.sequence * blocks_total + b
         return Batch(context, lengths, query, target, sequence)
 
-    def iterate(self, batch_size: int) -> list[torch.Tensor]:
-        """Consecutive index chunks covering every pair once (block order: cache friendly)."""
-        return list(torch.arange(len(self)).split(batch_size))
-
-    # --- sampling ---------------------------------------------------------------------
     def window(self, iteration: int, seed: int) -> np.ndarray:
         """The blocks batches are drawn from at ``iteration`` (sorted, at most
         ``cache_blocks``).
@@ -435,5 +438,6 @@ class BlockTaskData:
 
 
 __getattr__ = _compat.moved_names(__name__, {
+    "BLOCK": "flowbelief.data.trajectories:BLOCK_TRAJECTORIES",
     "StreamingTaskData": "flowbelief.data.blocks:BlockTaskData",  # the name before 0.2
 })

@@ -27,6 +27,15 @@ The published layout is in ``flowbelief.data.published``; the container,
 
 from __future__ import annotations
 
+__all__ = [
+    "DatasetError",
+    "TrajectoryDataset",
+    "TrajectoryFile",
+    "TrajectoryWriter",
+    "load",
+    "save",
+]
+
 import hashlib
 import json
 import os
@@ -41,15 +50,6 @@ from flowbelief.data.published import load_published
 from flowbelief.data.seal import USERBLOCK, is_sealed, open_checked, seal
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.files import atomic_path
-
-__all__ = [
-    "DatasetError",
-    "TrajectoryDataset",
-    "TrajectoryFile",
-    "TrajectoryWriter",
-    "load",
-    "save",
-]
 
 FORMAT = "flowbelief-trajectories"
 FORMAT_VERSION = 1
@@ -339,6 +339,7 @@ class TrajectoryFile:
             raise DatasetError(f"{self.path}, trajectories [{start}, {stop}): {error}") from None
 
     def close(self) -> None:
+        """Close the file."""
         self._file.close()
 
     def __enter__(self) -> TrajectoryFile:

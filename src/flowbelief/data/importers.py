@@ -1,4 +1,4 @@
-"""Bring your own trajectories: CSV and Parquet tables in, a ``TrajectoryDataset`` out.
+r"""Bring your own trajectories: CSV and Parquet tables in, a ``TrajectoryDataset`` out.
 
 The table has one row per observation and columns for the trajectory id, the time, the
 observation features and, optionally, the true state::
@@ -31,13 +31,26 @@ timestamps, durations and dates, and ISO 8601 date-times in a CSV, become second
 Example:
     >>> import tempfile, pathlib
     >>> path = pathlib.Path(tempfile.mkdtemp()) / "tracks.csv"
-    >>> _ = path.write_text("id,t,x\\na,0,0.0\\na,1,1.1\\na,2,1.9\\nb,0,5.0\\nb,2,4.0\\n")
+    >>> _ = path.write_text("id,t,x\na,0,0.0\na,1,1.1\na,2,1.9\nb,0,5.0\nb,2,4.0\n")
     >>> data = read_trajectories(path, ImportConfig(time_col="t", obs_cols=("x",)))
     >>> len(data), data.lengths.tolist(), data.default_target()
     (2, [3, 2], ('x',))
 """
 
 from __future__ import annotations
+
+__all__ = [
+    "FORMATS",
+    "ImportConfig",
+    "Table",
+    "TrajectoryImportError",
+    "TrajectoryImportWarning",
+    "columns_of",
+    "describe",
+    "read_history",
+    "read_table",
+    "read_trajectories",
+]
 
 import dataclasses
 import warnings
@@ -57,19 +70,6 @@ from flowbelief.data.tables import (
 )
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.schema import from_dict
-
-__all__ = [
-    "FORMATS",
-    "ImportConfig",
-    "Table",
-    "TrajectoryImportError",
-    "TrajectoryImportWarning",
-    "columns_of",
-    "describe",
-    "read_history",
-    "read_table",
-    "read_trajectories",
-]
 
 LISTED = 20  # skipped trajectory ids named in a warning (all are kept in the metadata)
 
@@ -140,11 +140,13 @@ class ImportConfig:
         return out
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         return {k: list(v) if isinstance(v, tuple) else v
                 for k, v in dataclasses.asdict(self).items() if v is not None}
 
     @classmethod
     def from_dict(cls, values: dict) -> ImportConfig:
+        """The inverse of ``to_dict`` (checked)."""
         return from_dict(cls, values, "import options")
 
 

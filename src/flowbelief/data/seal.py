@@ -54,7 +54,6 @@ def is_sealed(path: Path) -> bool:
         return handle.read(len(SEAL)) == SEAL
 
 
-
 def open_checked(path: Path) -> h5py.File:
     """Open an HDF5 file for reading, its seal checked first.
 

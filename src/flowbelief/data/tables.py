@@ -9,16 +9,6 @@ CSV (all become seconds).
 
 from __future__ import annotations
 
-import csv
-import gzip
-from collections.abc import Callable
-from dataclasses import dataclass
-from pathlib import Path
-
-import numpy as np
-
-from flowbelief.data.trajectories import DatasetError
-
 __all__ = [
     "FORMATS",
     "Table",
@@ -28,6 +18,16 @@ __all__ = [
     "columns_of",
     "read_table",
 ]
+
+import csv
+import gzip
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flowbelief.data.trajectories import DatasetError
 
 FORMATS = ("csv", "parquet")
 SUFFIXES = {".csv": "csv", ".tsv": "csv", ".txt": "csv", ".parquet": "parquet",

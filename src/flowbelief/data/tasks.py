@@ -30,6 +30,16 @@ or the observations themselves when there are no states.
 
 from __future__ import annotations
 
+__all__ = [
+    "Batch",
+    "NoPairsError",
+    "Standardizer",
+    "TaskConfig",
+    "TaskData",
+    "build_task",
+    "standardizer_from_moments",
+]
+
 import dataclasses
 import math
 from collections.abc import Sequence
@@ -40,17 +50,6 @@ import torch
 
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.schema import from_dict
-
-__all__ = [
-    "Batch",
-    "NoPairsError",
-    "Standardizer",
-    "TaskConfig",
-    "TaskData",
-    "build_task",
-    "slow_pairs",
-    "standardizer_from_moments",
-]
 
 KINDS = ("temporal", "history", "filter")
 
@@ -166,12 +165,14 @@ class TaskConfig:
         return dataclasses.replace(self, target=tuple(target))
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         values = dataclasses.asdict(self)
         values["target"] = list(self.target)
         return values
 
     @classmethod
     def from_dict(cls, values: dict) -> TaskConfig:
+        """The inverse of ``to_dict`` (checked)."""
         return from_dict(cls, values, "task options")
 
 
@@ -224,10 +225,12 @@ class Standardizer:
     query_scale: np.ndarray
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         return {k: np.asarray(v).tolist() for k, v in dataclasses.asdict(self).items()}
 
     @classmethod
     def from_dict(cls, values: dict) -> Standardizer:
+        """The inverse of ``to_dict`` (checked)."""
         return cls(**{k: np.asarray(v, dtype=np.float64) for k, v in values.items()})
 
     def log_scale(self) -> float:
@@ -272,14 +275,17 @@ class TaskData:
 
     @property
     def target_dim(self) -> int:
+        """``D``, the target's length."""
         return int(self.targets.shape[1])
 
     @property
     def feature_dim(self) -> int:
+        """``F``, the features per context point."""
         return int(self.features.shape[1])
 
     @property
     def query_dim(self) -> int:
+        """``Q``, the query's length (0: none)."""
         return 0 if self.query is None else int(self.query.shape[1])
 
     def batch(self, index: torch.Tensor | np.ndarray | None = None) -> Batch:
@@ -309,10 +315,6 @@ class TaskData:
             trajectory=self.trajectory[picked], target_time=self.target_time[picked],
             target_index=self.target_index[picked], feature_names=self.feature_names,
             observation_dim=self.observation_dim, skipped=self.skipped, dataset=self.dataset)
-
-    def iterate(self, batch_size: int) -> list[torch.Tensor]:
-        """Consecutive index chunks covering every pair once (for evaluation)."""
-        return list(torch.arange(len(self)).split(batch_size))
 
     def draw(self, batch_size: int, iteration: int, generator: torch.Generator,
              seed: int = 0) -> torch.Tensor:
@@ -497,41 +499,3 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
         skipped=skipped,
         dataset=dataset,
     )
-
-
-def slow_pairs(dataset: TrajectoryDataset, config: TaskConfig) -> list[tuple]:
-    """A per-trajectory loop that builds the same pairs as ``build_task`` (for tests).
-
-    Returns:
-        A list of ``(context (L, F), target (D,), query or None)`` in ``build_task``'s order.
-    """
-    config = config.resolved(dataset)
-    values = dataset.columns(*config.target)
-    out = []
-    for m in range(len(dataset)):
-        traj = dataset[m]
-        target = values[dataset.offsets[m]:dataset.offsets[m + 1]]
-        if config.kind == "temporal":
-            for i, t in enumerate(traj.times):
-                if t >= config.min_time:
-                    out.append((np.array([[t]]), target[i], None))
-            continue
-        for i in range(config.min_history - 1, len(traj.times)):  # the last context point
-            if config.kind == "filter":
-                j = i
-            elif config.horizon_seconds is None:
-                j = i + config.horizon
-            else:
-                gaps = np.abs(traj.times - traj.times[i] - config.horizon_seconds)
-                gaps[: i + 1] = np.inf
-                j = int(np.argmin(gaps)) if len(gaps) else -1
-                if gaps[j] > config.tolerance * (1 + 1e-6):
-                    continue
-            if j >= len(traj.times):
-                continue
-            ctx = np.concatenate([traj.observations[: i + 1], traj.times[: i + 1, None]], axis=1)
-            if config.window is not None:
-                ctx = ctx[-config.window:]
-            query = np.array([traj.times[j]]) if config.known_time else None
-            out.append((ctx, target[j], query))
-    return out

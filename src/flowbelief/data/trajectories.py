@@ -8,12 +8,25 @@ trajectory, time increasing within each. Trajectory ``m`` occupies rows
 
 from __future__ import annotations
 
-__all__ = ["DatasetError", "Trajectory", "TrajectoryDataset", "concatenate"]
+__all__ = ["BLOCK_TRAJECTORIES", "DatasetError", "Trajectory", "TrajectoryDataset",
+           "concatenate", "split_cuts"]
 
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+
+BLOCK_TRAJECTORIES = 10_000  # trajectories per block: of simulation, of files, of streaming
+
+
+def split_cuts(count: int, fractions: Sequence[float]) -> np.ndarray:
+    """Where ``count`` trajectories in a seeded order are cut into parts of ``fractions``.
+
+    Example:
+        >>> split_cuts(10, (0.8, 0.1, 0.1)).tolist()
+        [8, 9]
+    """
+    return np.round(np.cumsum(np.asarray(fractions, float))[:-1] * count).astype(int)
 
 
 class DatasetError(ValueError):
@@ -124,6 +137,7 @@ class TrajectoryDataset:
 
     @property
     def num_points(self) -> int:
+        """``N``, the kept points of all trajectories."""
         return int(self.times.shape[0])
 
     @property
@@ -152,6 +166,7 @@ class TrajectoryDataset:
         return self.states[:, self.state_index("x", "y")]
 
     def state_index(self, *names: str) -> list[int]:
+        """The columns of the states ``names``; a ``DatasetError`` names missing ones."""
         missing = [n for n in names if n not in self.state_names]
         if missing:
             raise DatasetError(
@@ -222,10 +237,11 @@ class TrajectoryDataset:
         if np.any(fractions < 0) or not np.isclose(fractions.sum(), 1.0):
             raise ValueError(f"split fractions must be non-negative and sum to 1, got {fractions}")
         order = np.random.default_rng(seed).permutation(len(self))
-        cuts = np.round(np.cumsum(fractions)[:-1] * len(self)).astype(int)
-        return tuple(self.subset(np.sort(part)) for part in np.split(order, cuts))
+        return tuple(self.subset(np.sort(part))
+                     for part in np.split(order, split_cuts(len(self), fractions)))
 
     def summary(self) -> str:
+        """One line: trajectories, points and lengths."""
         lengths = self.lengths
         return (
             f"{len(self)} trajectories, {self.num_points} points "

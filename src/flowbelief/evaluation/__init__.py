@@ -4,6 +4,7 @@
 scores), ``plots``.
 """
 
+__all__ = ["KL_TIME", "coverage_ranks", "score", "target_log_prob"]
+
 from flowbelief.evaluation.scoring import KL_TIME, coverage_ranks, score, target_log_prob
 
-__all__ = ["KL_TIME", "coverage_ranks", "score", "target_log_prob"]

@@ -8,11 +8,6 @@ References:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-
-import numpy as np
-from scipy.spatial import cKDTree
-
 __all__ = [
     "LEVELS",
     "calibration_curve",
@@ -22,6 +17,11 @@ __all__ = [
     "knn_kl_repeated",
     "mean_and_se",
 ]
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
 
 LEVELS = (0.68, 0.95, 0.997)
 

@@ -6,6 +6,17 @@ backend unless one was chosen already.
 
 from __future__ import annotations
 
+__all__ = [
+    "dataset_figure",
+    "nominal_paths",
+    "plot_calibration",
+    "plot_dataset",
+    "plot_hpd",
+    "plot_loss_curves",
+    "save_animation",
+    "save_figure",
+]
+
 import os
 from pathlib import Path
 
@@ -22,17 +33,6 @@ from matplotlib.figure import Figure  # noqa: E402
 from flowbelief.belief import Belief  # noqa: E402
 from flowbelief.data.hdf5 import atomic_path  # noqa: E402
 from flowbelief.data.trajectories import TrajectoryDataset
-
-__all__ = [
-    "dataset_figure",
-    "nominal_paths",
-    "plot_calibration",
-    "plot_dataset",
-    "plot_hpd",
-    "plot_loss_curves",
-    "save_animation",
-    "save_figure",
-]
 
 LEVEL_STYLES = {0.68: "-", 0.95: "--", 0.997: ":"}
 

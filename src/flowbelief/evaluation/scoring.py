@@ -3,6 +3,8 @@ task's kNN KL at t = 13 s with its noise floor."""
 
 from __future__ import annotations
 
+__all__ = ["coverage_ranks", "score"]
+
 from collections.abc import Callable
 
 import numpy as np
@@ -18,8 +20,6 @@ from flowbelief.evaluation.metrics import (
     knn_kl_repeated,
     mean_and_se,
 )
-
-__all__ = ["coverage_ranks", "score"]
 
 KL_TIME = 13.0
 

@@ -1,6 +1,7 @@
 """The paper's experiments as configuration plus one runner and a report."""
 
+__all__ = ["Profile", "RunSpec", "load_profile", "reproduce"]
+
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.experiments.reproduce import reproduce
 
-__all__ = ["Profile", "RunSpec", "load_profile", "reproduce"]

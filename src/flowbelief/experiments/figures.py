@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+__all__ = ["draw_figures"]
+
 from pathlib import Path
 
 import matplotlib.pyplot as plt
@@ -21,8 +23,6 @@ from flowbelief.evaluation.plots import (
 from flowbelief.experiments.profiles import Profile
 from flowbelief.runs.estimator import load
 from flowbelief.runs.pipeline import prepare_data
-
-__all__ = ["draw_figures"]
 
 COLORS = [f"C{i}" for i in range(10)]
 GRID_SKIP = {"pf"}  # the particle mixture is too large to grid densely for a figure

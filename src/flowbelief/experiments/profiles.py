@@ -9,14 +9,14 @@ too.
 
 from __future__ import annotations
 
+__all__ = ["Profile", "RunSpec", "load_profile"]
+
 import tomllib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 
 from flowbelief.config import ConfigError, RunConfig, merge
-
-__all__ = ["Profile", "RunSpec", "load_profile"]
 
 RUN_KEYS = {"name", "table", "label", "dataset", "published", "seeds", "config", "ceiling",
             "best", "variant", "evaluation"}
@@ -39,6 +39,7 @@ class RunSpec:
     evaluation: dict = field(default_factory=dict)
 
     def run_config(self, data_path: str, seed: int, defaults: dict) -> RunConfig:
+        """The run configuration of this run for one seed, on ``data_path``, over ``defaults``."""
         values = merge(merge({"train": defaults.get("train", {})}, self.config),
                        {"data": {"path": data_path}, "train": {"seed": seed}})
         try:
@@ -60,6 +61,7 @@ class Profile:
     source: dict = field(default_factory=dict)
 
     def run(self, name: str) -> RunSpec:
+        """The run called ``name``."""
         for spec in self.runs:
             if spec.name == name:
                 return spec

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
+__all__ = ["render_report", "write_report"]
+
 from pathlib import Path
 
 from flowbelief import registry
 from flowbelief.files import atomic_path
-
-__all__ = ["render_report", "write_report"]
 
 
 def _pm(value: float | None, spread: float | None, digits: int = 3) -> str:
@@ -145,6 +145,7 @@ def _ceiling_statement(runs: dict) -> list[str]:
 
 
 def render_report(metrics: dict) -> str:
+    """The Markdown report of a ``reproduce`` directory's ``metrics``."""
     runs = metrics["runs"]
     env = metrics["environment"]
     figures = metrics.get("figures", {})
@@ -189,6 +190,7 @@ def render_report(metrics: dict) -> str:
 
 
 def write_report(metrics: dict, path: Path) -> Path:
+    """Write ``render_report(metrics)`` to ``path``, atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(render_report(metrics))
     return path

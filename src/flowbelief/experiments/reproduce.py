@@ -12,6 +12,8 @@ moment an earlier run was killed at.
 
 from __future__ import annotations
 
+__all__ = ["reproduce", "summarize"]
+
 import dataclasses
 import platform
 import shutil
@@ -30,8 +32,6 @@ from flowbelief.files import read_json, write_json
 from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import evaluate_run, train_run
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
-
-__all__ = ["reproduce", "summarize"]
 
 SUMMARY_KEYS = ("log_likelihood", "log_likelihood_std", "kl_t13_mean", "log_likelihood_t13",
                 "log_likelihood_t13_std", "kl_noise_floor_mean")

@@ -72,6 +72,7 @@ class ModelBasedBaseline:
     task: TaskConfig
 
     def options(self) -> dict:  # pragma: no cover - every baseline defines it
+        """The keyword options the filter was made with (saved by ``config()``)."""
         raise NotImplementedError
 
     def summary(self) -> dict:

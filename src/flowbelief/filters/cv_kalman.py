@@ -41,6 +41,15 @@ References:
 
 from __future__ import annotations
 
+__all__ = [
+    "CVKalmanBaseline",
+    "CVParameters",
+    "cv_filter",
+    "cv_predict",
+    "fit_parameters",
+    "target_dims",
+]
+
 import dataclasses
 import math
 import time
@@ -61,15 +70,6 @@ from torch.distributions import (
 from flowbelief.data.tasks import Batch, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.filters.ukf import check_number
-
-__all__ = [
-    "CVKalmanBaseline",
-    "CVParameters",
-    "cv_filter",
-    "cv_predict",
-    "fit_parameters",
-    "target_dims",
-]
 
 BACKENDS = ("torch", "filterpy")
 FIELDS = ("q", "r", "position_mean", "position_var", "velocity_mean", "velocity_var")
@@ -109,6 +109,7 @@ class CVParameters:
 
     @property
     def dim(self) -> int:
+        """The number of observation dimensions."""
         return len(self.q)
 
     def tensors(self) -> dict[str, Tensor]:
@@ -120,6 +121,7 @@ class CVParameters:
         return CVParameters(**{k: [getattr(self, k)[d] for d in dims] for k in FIELDS})
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         return {k: list(getattr(self, k)) for k in FIELDS}
 
 

@@ -75,7 +75,7 @@ class LinearGaussianModel:
         return np.broadcast_to(self.transition_matrix, state.shape + (self.dim,))
 
     def kalman_filter(self) -> KalmanFilter:
-        """filterpy's Kalman filter of this model, at its (known) initial state."""
+        """Filterpy's Kalman filter of this model, at its (known) initial state."""
         kf = KalmanFilter(dim_x=self.dim, dim_z=self.obs_matrix.shape[0])
         kf.x, kf.P = self.initial.copy(), np.zeros((self.dim, self.dim))
         kf.F, kf.H = self.transition_matrix, self.obs_matrix

@@ -61,6 +61,13 @@ References:
 
 from __future__ import annotations
 
+__all__ = [
+    "ParticleFilterBaseline",
+    "ParticleResult",
+    "convergence",
+    "run_particle_filter",
+]
+
 import math
 import time
 from dataclasses import dataclass
@@ -81,13 +88,6 @@ from flowbelief.filters.ukf import BatchedUKF
 from flowbelief.validation import check_number
 from flowbelief.vehicle.model import VehicleModel
 from flowbelief.vehicle.simulator import VehicleConfig
-
-__all__ = [
-    "ParticleFilterBaseline",
-    "ParticleResult",
-    "convergence",
-    "run_particle_filter",
-]
 
 OUTPUTS = ("moments", "particles")
 LINEARIZATIONS = ("group", "particle")
@@ -534,6 +534,7 @@ class ParticleFilterBaseline(ModelBasedBaseline):
         return gaussian_mixture(result.logits, result.means, result.covs, self.jitter)
 
     def options(self) -> dict:
+        """The keyword options the filter was made with (saved by ``config()``)."""
         return {"particles": self.particles, "lag": self.lag, "seed": self.seed,
                 "resample_threshold": self.resample_threshold, "output": self.output,
                 "linearize": self.linearize, "jitter": self.jitter,

@@ -35,6 +35,11 @@ References:
 
 from __future__ import annotations
 
+__all__ = [
+    "BatchedUKF",
+    "UKFBaseline",
+]
+
 from collections.abc import Callable
 
 import numpy as np
@@ -56,10 +61,6 @@ from flowbelief.validation import check_number
 from flowbelief.vehicle.model import VehicleModel
 from flowbelief.vehicle.simulator import VehicleConfig
 
-__all__ = [
-    "BatchedUKF",
-    "UKFBaseline",
-]
 
 # --- filterpy's UKF, vectorized over a batch ----------------------------------------------
 class BatchedUKF:
@@ -249,6 +250,7 @@ class UKFBaseline(ModelBasedBaseline):
         return _run_schedule(engine, schedule)
 
     def options(self) -> dict:
+        """The keyword options the filter was made with (saved by ``config()``)."""
         return {"alpha": self.alpha, "beta": self.beta, "kappa": self.kappa,
                 "jitter": self.jitter, "psi_variance": self.psi_variance,
                 "moment_matched": self.moment_matched, "backend": self.backend}

@@ -8,6 +8,14 @@ standardized log-likelihood the paper reports is a conversion
 
 from __future__ import annotations
 
+__all__ = [
+    "BeliefModel",
+    "ConditionalEstimator",
+    "InputError",
+    "ModelConfig",
+    "check_context",
+]
+
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,14 +39,6 @@ from flowbelief.models.flows import FlowConfig, build_flow
 from flowbelief.models.fused import CompiledBelief, CompiledFlow, PackedFlow, fusable
 from flowbelief.validation import InputError, check_range
 
-__all__ = [
-    "BeliefModel",
-    "ConditionalEstimator",
-    "InputError",
-    "ModelConfig",
-    "check_context",
-]
-
 MODEL_FORMAT_VERSION = 1
 
 
@@ -54,12 +54,14 @@ class ModelConfig:
     options: dict = field(default_factory=dict)
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         return {"features": self.features, "target_dim": self.target_dim,
                 "query_dim": self.query_dim, "conditioner": self.conditioner.to_dict(),
                 "flow": self.flow.to_dict(), "options": dict(self.options)}
 
     @classmethod
     def from_dict(cls, values: dict) -> ModelConfig:
+        """The inverse of ``to_dict`` (checked)."""
         values = dict(values)
         unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
@@ -154,6 +156,7 @@ class ConditionalEstimator(nn.Module):
 
     @property
     def standardizer(self) -> Standardizer:
+        """The standardization inside the model (float64)."""
         return Standardizer(**{k: getattr(self, k).double().cpu().numpy()
                                for k in ("target_loc", "target_scale", "context_loc",
                                          "context_scale", "query_loc", "query_scale")})
@@ -282,12 +285,7 @@ class ConditionalEstimator(nn.Module):
         finally:
             self.train(was_training)
 
-        latent = None
-        if isinstance(dist, NormalizingFlow):
-            def latent(points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-                return dist.transform(points), dist.base.mean, dist.base.stddev
-
-        return Belief(dist, single=single, samples=samples, seed=seed, latent=latent)
+        return Belief(dist, single=single, samples=samples, seed=seed)
 
     # --- persistence --------------------------------------------------------------------
     def checkpoint(self) -> dict:
@@ -361,6 +359,7 @@ class BeliefModel(ConditionalEstimator):
         return PackedFlow.pack(self.flow, self.target_loc, self.target_scale)
 
     def frozen_distribution(self) -> Callable[[Tensor], NormalizingFlow]:
+        """The flow with its parameters packed once (see the base class)."""
         if not self.fused:
             return self.distribution
         with torch.no_grad():

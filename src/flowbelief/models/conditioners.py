@@ -22,16 +22,6 @@ standardized (the model standardizes inside, see ``flowbelief.model``).
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from dataclasses import dataclass
-
-import torch
-from torch import Tensor, nn
-
-from flowbelief.models import native
-from flowbelief.schema import from_dict
-
 __all__ = [
     "CONDITIONERS",
     "Conditioner",
@@ -43,6 +33,16 @@ __all__ = [
     "TransformerConditioner",
     "build_conditioner",
 ]
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from flowbelief.models import native
+from flowbelief.schema import from_dict
 
 CONDITIONERS = ("identity", "mlp", "rnn", "gru", "lstm", "transformer", "transformer-encdec")
 
@@ -91,10 +91,12 @@ class ConditionerConfig:
             raise ValueError(f"readout must be 'mean' or 'last', got {self.readout!r}")
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, values: dict) -> ConditionerConfig:
+        """The inverse of ``to_dict`` (checked)."""
         return from_dict(cls, values, "conditioner options")
 
 
@@ -104,6 +106,7 @@ class Conditioner(nn.Module):
     embedding_dim: int
 
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:  # pragma: no cover
+        """``[B, E]`` embeddings of standardized contexts ``[B, T, F]`` (``lengths [B]``)."""
         raise NotImplementedError
 
     def forward_prefixes(self, context: Tensor, lengths: Tensor, sequence: Tensor) -> Tensor:
@@ -140,6 +143,7 @@ class IdentityConditioner(Conditioner):
         self.embedding_dim = features
 
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        """``[B, E]`` embeddings of standardized contexts ``[B, T, F]`` (``lengths [B]``)."""
         return last_step(context, lengths)
 
 
@@ -159,6 +163,7 @@ class MLPConditioner(Conditioner):
         )
 
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        """``[B, E]`` embeddings of standardized contexts ``[B, T, F]`` (``lengths [B]``)."""
         b = context.shape[0]
         back = torch.arange(self.steps, device=context.device)  # 0 = last point
         rows = lengths[:, None] - 1 - back
@@ -181,6 +186,7 @@ class RecurrentConditioner(Conditioner):
         self.embedding_dim = config.embedding
 
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        """``[B, E]`` embeddings of standardized contexts ``[B, T, F]`` (``lengths [B]``)."""
         if self.uses_kernels(context, lengths):
             # the compiled kernels: each row only to its own length (flowbelief.native)
             weights = tuple(w.contiguous() for w in self.cell_weights())
@@ -280,6 +286,7 @@ class TransformerConditioner(Conditioner):
         self.embedding_dim = config.embedding
 
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        """``[B, E]`` embeddings of standardized contexts ``[B, T, F]`` (``lengths [B]``)."""
         b, t, _ = context.shape
         steps, padding = padding_mask(context, lengths)
         where = context[..., -1] * 10.0 if self.config.encoding == "time" else steps[None].float()
@@ -316,6 +323,7 @@ class EncoderDecoderTransformer(Conditioner):
         self.embedding_dim = config.embedding
 
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
+        """``[B, E]`` embeddings of standardized contexts ``[B, T, F]`` (``lengths [B]``)."""
         b, t, _ = context.shape
         steps, padding = padding_mask(context, lengths)
         x = self.embed(context) + sinusoid(steps.float(), self.config.d_model)

@@ -16,6 +16,8 @@ Options (``model.options``): ``latent`` (2), ``hidden`` (64), ``layers`` (8),
 
 from __future__ import annotations
 
+__all__ = ["ConditionalVAE", "CVAEBelief"]
+
 import math
 
 import torch
@@ -24,8 +26,6 @@ from torch.distributions import Distribution, Normal, constraints
 
 from flowbelief.data.tasks import Batch, Standardizer
 from flowbelief.models.base import ConditionalEstimator, ModelConfig
-
-__all__ = ["ConditionalVAE", "CVAEBelief"]
 
 CVAE_OPTIONS = {"latent": 2, "hidden": 64, "layers": 8, "importance": 64}
 
@@ -54,6 +54,7 @@ class CVAEBelief(Distribution):
                          validate_args=False)
 
     def sample(self, sample_shape: tuple[int, ...] = ()) -> Tensor:
+        """Draws ``[*sample_shape, B, D]``: a latent from the prior, then the decoder."""
         shape = torch.Size(sample_shape) + self.batch_shape
         z = torch.randn(*shape, self.model.latent, dtype=self.embedding.dtype,
                         device=self.embedding.device)
@@ -61,6 +62,7 @@ class CVAEBelief(Distribution):
         return loc + scale * torch.randn_like(loc)
 
     def log_prob(self, value: Tensor) -> Tensor:
+        """The importance-weighted bound on ``log p(value)``, ``[..., B]`` (nats)."""
         return self.model.iwae_bound(value, self.embedding, self.model.importance)
 
 
@@ -87,6 +89,7 @@ class ConditionalVAE(ConditionalEstimator):
         return (x - self.target_loc) / self.target_scale
 
     def encode(self, u: Tensor, embedding: Tensor) -> tuple[Tensor, Tensor]:
+        """The encoder's Gaussian ``(loc, scale)`` over the latent, ``[B, latent]`` each."""
         loc, log_scale = self.encoder(torch.cat([u, embedding], -1)).chunk(2, -1)
         return loc, log_scale.clamp(-10, 5).exp()
 
@@ -97,6 +100,7 @@ class ConditionalVAE(ConditionalEstimator):
         return self.target_loc + self.target_scale * loc, self.target_scale * scale
 
     def distribution(self, embedding: Tensor) -> CVAEBelief:
+        """The belief (physical units) for a context vector from ``embed``; batch ``[B]``."""
         return CVAEBelief(self, embedding)
 
     def _log_weights(self, x: Tensor, embedding: Tensor, samples: int) -> Tensor:

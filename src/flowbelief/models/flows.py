@@ -22,6 +22,16 @@ A zuko ``Flow`` maps the *target* ``x`` to the latent ``z``; ``Flow(c)`` is a
 
 from __future__ import annotations
 
+__all__ = [
+    "FAMILIES",
+    "ConditionalDiagNormal",
+    "FlowConfig",
+    "LULinear",
+    "RandomPermutation",
+    "ResidualMADE",
+    "build_flow",
+]
+
 import dataclasses
 from dataclasses import dataclass
 from functools import partial
@@ -45,16 +55,6 @@ from zuko.transforms import (
 )
 
 from flowbelief.schema import from_dict
-
-__all__ = [
-    "FAMILIES",
-    "ConditionalDiagNormal",
-    "FlowConfig",
-    "LULinear",
-    "RandomPermutation",
-    "ResidualMADE",
-    "build_flow",
-]
 
 FAMILIES = ("maf", "nsf", "unaf")
 
@@ -118,6 +118,7 @@ class FlowConfig:
             raise ValueError(f"max_log_scale must be positive, got {self.max_log_scale}")
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         values = dataclasses.asdict(self)
         values["hidden"] = list(self.hidden)
         values["signal_hidden"] = list(self.signal_hidden)
@@ -125,6 +126,7 @@ class FlowConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> FlowConfig:
+        """The inverse of ``to_dict`` (checked)."""
         return from_dict(cls, values, "flow options")
 
 
@@ -136,6 +138,7 @@ class RandomPermutation(LazyTransform):
         self.register_buffer("order", torch.randperm(features, generator=generator))
 
     def forward(self, c: Tensor | None = None) -> Transform:
+        """The fixed permutation."""
         return PermutationTransform(self.order)
 
 
@@ -156,6 +159,7 @@ class LULinear(LazyTransform):
             torch.tensor(1.0 - self.eps))))))
 
     def forward(self, c: Tensor | None = None) -> Transform:
+        """The invertible linear map ``L U`` (unit lower, positive diagonal)."""
         diag = nn.functional.softplus(self.diag) + self.eps
         lu = torch.tril(self.lower, -1) + torch.triu(self.upper, 1) + torch.diag(diag)
         return LULinearTransform(lu)
@@ -179,6 +183,7 @@ class ConditionalDiagNormal(LazyDistribution):
             self.params = nn.Parameter(torch.zeros(2 * features))
 
     def forward(self, c: Tensor | None = None) -> Independent:
+        """The diagonal Gaussian for context ``c`` (the learned one without)."""
         params = self.params if self.net is None or c is None else self.net(c)
         loc, log_scale = params.split(self.features, dim=-1)
         bound = self.max_log_scale
@@ -238,6 +243,7 @@ class ResidualMADE(nn.Module):
         nn.init.zeros_(self.output.bias)
 
     def forward(self, inputs: Tensor) -> Tensor:
+        """Autoregressive parameters of ``inputs = [x, context]``."""
         x, c = inputs[..., : self.features], inputs[..., self.features:]
         h = nn.functional.linear(x, self.input.weight * self.mask_in, self.input.bias)
         h = h + torch.relu(self.context(c))
@@ -255,7 +261,7 @@ class ResidualMaskedAutoregressiveTransform(MaskedAutoregressiveTransform):
     as its hyper-network."""
 
     def __init__(self, features: int, context: int, hidden: int, blocks: int,
-                 order: Tensor | None = None, **kwargs) -> None:
+                 order: Tensor | None = None, **kwargs: object) -> None:
         super().__init__(features=features, context=context, order=order,
                          hidden_features=[hidden], **kwargs)
         # zuko's ``order`` holds each feature's position (feature i sees j where

@@ -29,6 +29,8 @@ pack once under ``torch.no_grad`` to serve many beliefs.
 
 from __future__ import annotations
 
+__all__ = ["CompiledBelief", "CompiledFlow", "FusedAffineTransform", "PackedFlow", "fusable"]
+
 import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -43,8 +45,6 @@ from zuko.transforms import MonotonicAffineTransform
 
 from flowbelief.models import native
 from flowbelief.models.flows import ConditionalDiagNormal, LULinear, RandomPermutation, ResidualMADE
-
-__all__ = ["CompiledBelief", "CompiledFlow", "FusedAffineTransform", "PackedFlow", "fusable"]
 
 # MonotonicAffineTransform's soft bound on log-scales: a / (1 + |a / log(slope)|), slope 1e-3
 _LOG_SLOPE = -math.log(1e-3)
@@ -186,6 +186,7 @@ class PackedFlow:
 
     @property
     def features(self) -> int:
+        """The target's length ``D``."""
         return self.mix.shape[-1]
 
     def _cached(self, key: str, build: Callable[[], object]) -> object:
@@ -253,7 +254,7 @@ def _stack(tensors: Iterable[Tensor]) -> Tensor:
 
 
 def _shifts_then_scales(features: int) -> Tensor:
-    """zuko's MADEs output (shift_i, scale_i) interleaved: the order of shifts, then scales."""
+    """Zuko's MADEs output (shift_i, scale_i) interleaved: the order of shifts, then scales."""
     return torch.cat([torch.arange(0, 2 * features, 2), torch.arange(1, 2 * features, 2)])
 
 
@@ -363,6 +364,7 @@ class FusedAffineTransform(Transform):
         return shift, _soft_log_scale(raw)
 
     def call_and_ladj(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``z = f(x)`` and ``log |det df/dx|`` in one pass."""
         packed = self.packed
         x = x.to(packed.ladj.dtype)
         # (torch.compile traces the tensor path: it cannot look into the compiled kernels)
@@ -402,6 +404,7 @@ class FusedAffineTransform(Transform):
         return self.call_and_ladj(x)[0]
 
     def log_abs_det_jacobian(self, x: Tensor, y: Tensor) -> Tensor:
+        """``log |det df/dx|`` at ``x``."""
         return self.call_and_ladj(x)[1]
 
     def _first_pass(self) -> tuple[list[Tensor], list[Tensor]]:
@@ -494,9 +497,11 @@ class CompiledBelief(torch.distributions.Distribution):
                          validate_args=False)
 
     def log_prob(self, value: Tensor) -> Tensor:
+        """``[..., B]`` log-density of ``value`` by the compiled program."""
         return self.programs.log_prob(self.context, value)
 
     def sample(self, sample_shape: torch.Size | tuple = ()) -> Tensor:
+        """Draws ``[*sample_shape, B, D]`` by the compiled program."""
         shape = self._extended_shape(torch.Size(sample_shape))
         # the draw the eager flow makes (``Normal.rsample``), outside the compiled program
         noise = torch.empty(shape, dtype=self.context.dtype,

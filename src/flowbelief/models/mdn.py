@@ -10,14 +10,14 @@ Options (``model.options``): ``components`` (5), ``hidden`` ([8, 8]).
 
 from __future__ import annotations
 
+__all__ = ["MixtureDensityNetwork"]
+
 import torch
 from torch import Tensor, nn
 from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
 
 from flowbelief.data.tasks import Standardizer
 from flowbelief.models.base import ConditionalEstimator, ModelConfig
-
-__all__ = ["MixtureDensityNetwork"]
 
 MDN_OPTIONS = {"components": 5, "hidden": [8, 8]}
 
@@ -47,6 +47,7 @@ class MixtureDensityNetwork(ConditionalEstimator):
         self.head = nn.Sequential(*layers)
 
     def distribution(self, embedding: Tensor) -> MixtureSameFamily:
+        """The belief (physical units) for a context vector from ``embed``; batch ``[B]``."""
         b, d, k = embedding.shape[0], self.config.target_dim, self.components
         out = self.head(embedding)
         logits, loc, chol = out.split([k, k * d, k * self.tril.shape[1]], dim=-1)

@@ -27,6 +27,9 @@ Without a compiler, or with ``FLOWBELIEF_NATIVE=0``, everything takes the tensor
 
 from __future__ import annotations
 
+__all__ = ["affine_flow_density", "available", "disabled", "recurrent_last", "supports",
+           "supports_recurrent"]
+
 import ctypes
 import hashlib
 import logging
@@ -43,9 +46,6 @@ from pathlib import Path
 import torch
 from torch import Tensor
 from torch.autograd.function import FunctionCtx
-
-__all__ = ["affine_flow_density", "available", "disabled", "recurrent_last", "supports",
-           "supports_recurrent"]
 
 log = logging.getLogger(__name__)
 
@@ -223,7 +223,8 @@ class _AffineFlowDensity(torch.autograd.Function):
         return z, ladj
 
     @staticmethod
-    def backward(ctx: FunctionCtx, grad_z: Tensor | None, grad_ladj: Tensor | None):
+    def backward(ctx: FunctionCtx, grad_z: Tensor | None, grad_ladj: Tensor | None
+                 ) -> tuple[Tensor | None, ...]:
         saved, *weights = ctx.saved_tensors
         n, d, k, h, r, log_slope, hc_rows, rc_rows = ctx.shape
         grad_z = saved.new_zeros(n, d) if grad_z is None else grad_z.contiguous()
@@ -313,7 +314,7 @@ class _RecurrentLast(torch.autograd.Function):
         return out
 
     @staticmethod
-    def backward(ctx: FunctionCtx, grad_out: Tensor):
+    def backward(ctx: FunctionCtx, grad_out: Tensor) -> tuple[Tensor | None, ...]:
         x, rows, lane_lengths, steps, offset, saved, *weights = ctx.saved_tensors
         cell, t, f, h = ctx.shape
         threads = _threads(len(steps), _RECURRENT_TILES)

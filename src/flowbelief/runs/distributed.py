@@ -14,13 +14,6 @@ The backend follows the device: ``gloo`` on CPU, ``nccl`` on CUDA (each rank on
 
 from __future__ import annotations
 
-import os
-from dataclasses import dataclass
-
-import torch
-from torch import distributed as dist
-from torch import nn
-
 __all__ = [
     "Context",
     "all_reduce_gradients",
@@ -30,6 +23,13 @@ __all__ = [
     "context",
     "shutdown",
 ]
+
+import os
+from dataclasses import dataclass
+
+import torch
+from torch import distributed as dist
+from torch import nn
 
 
 @dataclass(frozen=True)
@@ -42,6 +42,7 @@ class Context:
 
     @property
     def distributed(self) -> bool:
+        """Whether more than one process trains."""
         return self.world_size > 1
 
     @property

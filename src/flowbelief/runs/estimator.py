@@ -9,6 +9,15 @@ turns raw histories into ``Belief`` objects.
 
 from __future__ import annotations
 
+__all__ = [
+    "Estimator",
+    "RunError",
+    "build_model",
+    "load",
+    "model_from_checkpoint",
+    "register",
+]
+
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -31,16 +40,6 @@ from flowbelief.validation import as_numbers, check_range
 
 if TYPE_CHECKING:
     from flowbelief.online import StreamingFilter
-
-__all__ = [
-    "Estimator",
-    "RunError",
-    "build_model",
-    "load",
-    "model_from_checkpoint",
-    "register",
-]
-
 
 
 class RunError(ValueError):
@@ -86,6 +85,7 @@ class Estimator:
 
     @property
     def observation_dim(self) -> int:
+        """The number of values in one observation."""
         return len(self.standardizer.context_loc) - 1
 
     @property
@@ -105,6 +105,7 @@ class Estimator:
         return str(self.data.get("time_name", "time"))
 
     def predict(self, batch: Batch) -> torch.distributions.Distribution:
+        """The model's beliefs for a ``Batch`` (no gradients)."""
         with torch.inference_mode():
             return self.model.predict(batch)
 

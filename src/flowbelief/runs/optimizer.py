@@ -16,8 +16,7 @@ class FlatAdam(torch.optim.Adam):
     Adam (tested), without its per-tensor cost (about 1.5 ms a step for the ~200 tensors of
     the published flow). Gradients are zeroed in place, never set to None, so the views
     stay valid; a parameter that gets no gradient in a step takes a zero one (per-parameter
-    Adam would skip it). Make it after moving the model to its device. ``load_state_dict``
-    also takes a per-parameter Adam's state of the same model (earlier checkpoints).
+    Adam would skip it). Make it after moving the model to its device.
     """
 
     def __init__(self, model: nn.Module, lr: float) -> None:
@@ -39,25 +38,6 @@ class FlatAdam(torch.optim.Adam):
     def zero_grad(self, set_to_none: bool = True) -> None:
         """Zero every gradient in place (``set_to_none`` is ignored: see the class)."""
         self.flat.grad.zero_()
-
-    def load_state_dict(self, state_dict: dict) -> None:
-        groups = state_dict["param_groups"]
-        ids = [i for group in groups for i in group["params"]]
-        if len(ids) == 1 or len(ids) != len(self.sizes):
-            super().load_state_dict(state_dict)
-            return
-        # a per-parameter Adam's state: the same moments, concatenated in parameter order
-        states = state_dict["state"]
-        steps = {float(states[i]["step"]) for i in ids if i in states}
-        moments = {}
-        for key in ("exp_avg", "exp_avg_sq"):
-            moments[key] = torch.cat([
-                states[i][key].reshape(-1) if i in states else torch.zeros(n)
-                for i, n in zip(ids, self.sizes, strict=True)]).to(self.flat)
-        flat_state = {"step": torch.tensor(max(steps), dtype=torch.float32), **moments} \
-            if steps else {}
-        super().load_state_dict({"state": {0: flat_state} if flat_state else {},
-                                 "param_groups": [{**groups[0], "params": [0]}]})
 
 
 def adam(model: nn.Module, lr: float) -> FlatAdam:

@@ -6,6 +6,9 @@ Under ``torchrun`` every rank runs ``train_run``; rank 0 alone writes the run di
 
 from __future__ import annotations
 
+__all__ = ["TrainingData", "data_part", "evaluate_run", "prepare_data", "resolve", "train_run",
+           "training_data"]
+
 import dataclasses
 import shutil
 from dataclasses import dataclass
@@ -26,9 +29,6 @@ from flowbelief.files import read_json, write_json
 from flowbelief.runs import distributed
 from flowbelief.runs.estimator import Estimator, RunError, build_model, load
 from flowbelief.runs.training import fit
-
-__all__ = ["TrainingData", "data_part", "evaluate_run", "prepare_data", "resolve", "train_run",
-           "training_data"]
 
 PARTS = ("train", "val", "test")
 SPLITS = (*PARTS, "all")

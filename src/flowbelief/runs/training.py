@@ -33,6 +33,8 @@ chooses the batches' pairs).
 
 from __future__ import annotations
 
+__all__ = ["TrainingError", "fit", "training_loss"]
+
 import csv
 import math
 import sys
@@ -55,8 +57,6 @@ from flowbelief.evaluation.scoring import target_log_prob
 from flowbelief.files import atomic_path, read_checkpoint, save_torch, write_json
 from flowbelief.runs import distributed
 from flowbelief.runs.optimizer import adam
-
-__all__ = ["TrainingError", "fit", "training_loss"]
 
 CHECKPOINT_FORMAT = "flowbelief-checkpoint"
 CHECKPOINT_VERSION = 1

@@ -20,8 +20,8 @@ Example:
     >>> from flowbelief.vehicle.model import VehicleModel
     >>> from flowbelief.vehicle.simulator import VehicleConfig
     >>> model = VehicleModel(VehicleConfig())
-    >>> model.transition(model.initial, 0, 1.0).round(3)  # 0.1 s at 6 m/s
-    array([0.6  , 0.   , 0.   , 6.   , 0.005])
+    >>> model.transition(model.initial, 0, 1.0).round(3).tolist()  # 0.1 s at 6 m/s
+    [0.6, 0.0, 0.0, 6.0, 0.005]
 """
 
 from __future__ import annotations

@@ -24,19 +24,6 @@ References:
 
 from __future__ import annotations
 
-import dataclasses
-import math
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
-from pathlib import Path
-
-import numpy as np
-
-from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
-from flowbelief.data.trajectories import TrajectoryDataset, concatenate
-from flowbelief.schema import from_dict
-from flowbelief.vehicle.model import VehicleModel
-
 __all__ = [
     "STATE_NAMES",
     "VehicleConfig",
@@ -51,10 +38,24 @@ __all__ = [
     "simulate_states",
 ]
 
+import dataclasses
+import math
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
+from flowbelief.data.trajectories import BLOCK_TRAJECTORIES, TrajectoryDataset, concatenate
+from flowbelief.schema import from_dict
+from flowbelief.vehicle.model import VehicleModel
+
 STATE_NAMES = ("x", "y", "theta", "v", "phi", "psi")
 SCENARIOS = ("unimodal", "bimodal")
 VARIANTS = ("published", "paper-text")
-CHUNK = 10_000  # trajectories per independent random stream (results do not depend on batching)
+CHUNK = BLOCK_TRAJECTORIES  # trajectories per independent random stream (results do not
+# depend on batching)
 BLOCK_STATES = 2_000_000  # at most this many states per block (long trajectories: fewer per block)
 MAX_STEPS = 100_000  # per trajectory
 MAX_POINTS = 1_000_000_000  # expected kept points of one simulation (about 70 GB of arrays)
@@ -132,10 +133,12 @@ class VehicleConfig:
         return dataclasses.replace(self, sigma_v=0.0, sigma_phi=0.0, obs_sigma=0.0)
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         return dataclasses.asdict(self)
 
     @classmethod
     def from_dict(cls, values: dict) -> VehicleConfig:
+        """The inverse of ``to_dict`` (checked)."""
         return from_dict(cls, values, "vehicle parameters")
 
 
