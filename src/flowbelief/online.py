@@ -87,7 +87,7 @@ class StreamingFilter:
         """The number of observations since the last ``reset``."""
         return self._count
 
-    def _check(self, t: float, observation: object) -> np.ndarray:
+    def _check(self, observation: object) -> np.ndarray:
         obs = as_numbers(observation, "the observation").reshape(-1)
         if obs.shape != (self.features - 1,):
             raise InputError(f"an observation has {self.features - 1} values, got "
@@ -106,7 +106,7 @@ class StreamingFilter:
             InputError: a bad time, observation or ``at`` (the filter is unchanged).
         """
         t = float(as_numbers(t, "t", ndim=0))
-        obs = self._check(t, observation)
+        obs = self._check(observation)
         if not self.recurrent:
             if self.times and t <= self.times[-1]:  # before a window drops the last time
                 raise InputError(f"times must strictly increase: got t = {t} after "
