@@ -6,12 +6,12 @@ description; a configuration file, flags and ``--set`` override it.
 
 from __future__ import annotations
 
+__all__ = ["preset", "presets"]
+
 import tomllib
 from importlib import resources
 
 from flowbelief.schema import ConfigError
-
-__all__ = ["preset", "presets"]
 
 
 def presets() -> dict[str, dict]:

@@ -2,8 +2,9 @@ import h5py
 import numpy as np
 import pytest
 
-from flowbelief import datasets
-from flowbelief.datasets import DatasetError, TrajectoryDataset
+from flowbelief.data import hdf5 as datasets
+from flowbelief.data.published import load_published, save_published
+from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 
 
 def _equal(a, b):
@@ -23,7 +24,7 @@ def test_round_trip_keeps_everything(tmp_path, bimodal_small):
 
 
 def test_published_layout_round_trip(tmp_path, bimodal_small):
-    path = datasets.save_published(bimodal_small, tmp_path / "p.h5")
+    path = save_published(bimodal_small, tmp_path / "p.h5")
     with h5py.File(path) as f:
         assert f["position"].shape == (2, bimodal_small.num_points)
         assert f["time"].shape == (bimodal_small.num_points,)
@@ -40,7 +41,7 @@ def test_published_import_adds_observation_noise(tmp_path):
     with h5py.File(tmp_path / "p.h5", "w") as f:
         f["position"] = np.array([[0.0, 1.0, 2.0, 0.0, 5.0], [0.0, 0.5, 1.0, 0.0, 2.0]])
         f["time"] = np.array([0.0, 0.1, 0.2, 0.0, 0.3])
-    ds = datasets.load_published(tmp_path / "p.h5", obs_sigma=1.0, seed=0)
+    ds = load_published(tmp_path / "p.h5", obs_sigma=1.0, seed=0)
     assert list(ds.lengths) == [3, 2]
     assert not np.allclose(ds.observations, ds.positions())
 
@@ -147,7 +148,8 @@ def _same(a, b):
 
 
 def test_writer_appends_blocks_into_the_file_save_writes(tmp_path, bimodal_small):
-    from flowbelief.datasets import TrajectoryFile, TrajectoryWriter, concatenate
+    from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
+    from flowbelief.data.trajectories import concatenate
 
     blocks = [bimodal_small.subset(range(0, 120)), bimodal_small.subset(range(120, 300))]
     with TrajectoryWriter(tmp_path / "w.h5", bimodal_small.metadata) as writer:
@@ -163,7 +165,7 @@ def test_writer_appends_blocks_into_the_file_save_writes(tmp_path, bimodal_small
 
 
 def test_writer_leaves_nothing_on_failure(tmp_path, bimodal_small):
-    from flowbelief.datasets import TrajectoryWriter
+    from flowbelief.data.hdf5 import TrajectoryWriter
 
     with pytest.raises(RuntimeError), TrajectoryWriter(tmp_path / "w.h5") as writer:
         writer.append(bimodal_small)
@@ -234,7 +236,7 @@ def test_writer_files_are_sealed_and_checksummed_like_save(tmp_path, bimodal_sma
 def test_trajectory_file_verifies_at_open(tmp_path, bimodal_small):
     """Opening a ``TrajectoryFile`` checks the seal (a flipped bit anywhere is reported) and,
     for a file without a seal, every array's checksum."""
-    from flowbelief.datasets import TrajectoryFile
+    from flowbelief.data.hdf5 import TrajectoryFile
 
     path = datasets.save(bimodal_small, tmp_path / "d.h5")
     raw = bytearray(path.read_bytes())
@@ -258,7 +260,7 @@ def test_trajectory_file_verifies_at_open(tmp_path, bimodal_small):
 
 
 def test_writer_takes_data_without_states(tmp_path, bimodal_small):
-    from flowbelief.datasets import TrajectoryFile, TrajectoryWriter
+    from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
 
     small = bimodal_small.subset(range(30))
     recorded = TrajectoryDataset(small.times, np.zeros((small.num_points, 0)),

@@ -19,6 +19,8 @@ the way, all inside the model (so a raw history goes in, online and exported ali
 
 from __future__ import annotations
 
+__all__ = ["InputConfig", "Shift", "input_values", "reference_columns"]
+
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -26,8 +28,6 @@ import numpy as np
 import torch
 from torch import Tensor
 from torch.distributions import Transform, constraints
-
-__all__ = ["InputConfig", "Shift", "input_values", "reference_columns"]
 
 REFERENCES = ("none", "last")
 TIMES = ("relative", "published")
@@ -64,10 +64,12 @@ class InputConfig:
         return cls(deltas=False, reference="none", time="published")
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         return {"deltas": self.deltas, "reference": self.reference, "time": self.time}
 
     @classmethod
     def from_dict(cls, values: dict) -> InputConfig:
+        """The inverse of ``to_dict`` (unknown keys raise ``ValueError``)."""
         unknown = set(values) - {"deltas", "reference", "time"}
         if unknown:
             raise ValueError(f"unknown inputs options: {sorted(unknown)}")
@@ -136,9 +138,11 @@ class Shift(Transform):
         return y - self.shift
 
     def log_abs_det_jacobian(self, x: Tensor, y: Tensor) -> Tensor:
+        """Zero: a shift preserves volume."""
         return torch.zeros_like(x).sum(-1)
 
     def call_and_ladj(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """The shifted point and the (zero) log-determinant, as zuko's transforms give."""
         return x + self.shift, torch.zeros_like(x).sum(-1)
 
 

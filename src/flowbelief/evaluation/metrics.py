@@ -8,11 +8,6 @@ References:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-
-import numpy as np
-from scipy.spatial import cKDTree
-
 __all__ = [
     "LEVELS",
     "calibration_curve",
@@ -23,6 +18,11 @@ __all__ = [
     "clustered_mean_and_se",
     "mean_and_se",
 ]
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
 
 LEVELS = (0.68, 0.95, 0.997)
 

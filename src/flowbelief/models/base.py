@@ -8,6 +8,14 @@ standardized log-likelihood the paper reports is a conversion
 
 from __future__ import annotations
 
+__all__ = [
+    "BeliefModel",
+    "ConditionalEstimator",
+    "InputError",
+    "ModelConfig",
+    "check_context",
+]
+
 import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,14 +39,6 @@ from flowbelief.models.conditioners import (
 from flowbelief.models.flows import FlowConfig, build_flow
 from flowbelief.models.fused import CompiledFlow, PackedFlow, fusable
 from flowbelief.validation import InputError, check_range
-
-__all__ = [
-    "BeliefModel",
-    "ConditionalEstimator",
-    "InputError",
-    "ModelConfig",
-    "check_context",
-]
 
 MODEL_FORMAT_VERSION = 1
 
@@ -66,6 +66,7 @@ class ModelConfig:
                              f"{self.features} features")
 
     def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         return {"features": self.features, "target_dim": self.target_dim,
                 "query_dim": self.query_dim, "conditioner": self.conditioner.to_dict(),
                 "flow": self.flow.to_dict(), "options": dict(self.options),
@@ -73,6 +74,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> ModelConfig:
+        """The inverse of ``to_dict`` (checked)."""
         values = dict(values)
         unknown = set(values) - {f.name for f in dataclasses.fields(cls)}
         if unknown:
@@ -174,14 +176,17 @@ class ConditionalEstimator(nn.Module):
 
     @property
     def standardizer(self) -> Standardizer:
+        """The standardization inside the model (float64)."""
         return Standardizer(**{f.name: getattr(self, f.name).double().cpu().numpy()
                                for f in dataclasses.fields(Standardizer)})
 
     def step_features(self, points: Tensor, deltas: Tensor, valid: Tensor,
                       first: Tensor) -> Tensor:
-        """The network's standardized input for raw ``points [..., F]``: the points, and
-        with ``inputs.deltas`` their ``deltas [..., F]`` to the step before (``first``: no
-        step before); zero where not ``valid``."""
+        """The network's standardized input for raw ``points [..., F]``.
+
+        The points, and with ``inputs.deltas`` their ``deltas [..., F]`` to the step before
+        (``first``: no step before); zero where not ``valid``.
+        """
         scaled = (points - self.context_loc) / self.context_scale
         if self.inputs.deltas:
             steps = (deltas - self.delta_loc) / self.delta_scale
@@ -189,8 +194,10 @@ class ConditionalEstimator(nn.Module):
         return scaled * valid[..., None]
 
     def query_features(self, query: Tensor, last: Tensor) -> Tensor:
-        """``[B, Q]``: the standardized query for the last context points ``last [B, F]``
-        (with ``inputs.time = "relative"``: the time ahead of the last observation)."""
+        """``[B, Q]``: the standardized query for the last context points ``last [B, F]``.
+
+        With ``inputs.time = "relative"`` it is the time ahead of the last observation.
+        """
         if self.inputs.time == "relative":
             return (query - last[:, -1:] - self.ahead_loc) / self.ahead_scale
         return (query - self.query_loc) / self.query_scale
@@ -368,12 +375,7 @@ class ConditionalEstimator(nn.Module):
         finally:
             self.train(was_training)
 
-        latent = None
-        if isinstance(dist, NormalizingFlow):
-            def latent(points: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-                return dist.transform(points), dist.base.mean, dist.base.stddev
-
-        return Belief(dist, single=single, samples=samples, seed=seed, latent=latent)
+        return Belief(dist, single=single, samples=samples, seed=seed)
 
     # --- persistence --------------------------------------------------------------------
     def checkpoint(self) -> dict:
@@ -448,6 +450,7 @@ class BeliefModel(ConditionalEstimator):
         return PackedFlow.pack(self.flow, self.head_loc, self.head_scale)
 
     def frozen_head(self) -> Callable[[Tensor], NormalizingFlow]:
+        """The flow with its parameters packed once (see the base class)."""
         if not self.fused:
             return self.head_distribution
         with torch.no_grad():
