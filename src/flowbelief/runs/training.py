@@ -137,161 +137,45 @@ def fit(
     """
     from tqdm import tqdm
 
-    run_dir = Path(run_dir) if run_dir is not None else None
-    if config.device == "cuda" and not torch.cuda.is_available():
-        raise TrainingError("train.device is 'cuda' but no CUDA device is available")
-    ctx = distributed.context(config.device)
-    if config.batch_size < ctx.world_size:
-        raise TrainingError(f"train.batch_size = {config.batch_size} is smaller than the "
-                            f"{ctx.world_size} processes; every rank needs a share")
-    device = ctx.device(config.device)
-    writes = run_dir is not None and ctx.main
-    torch.manual_seed(config.seed)
-    generator = torch.Generator().manual_seed(config.seed)
-    model.to(device)
-    distributed.broadcast_parameters(model, ctx)
-    optimizer = adam(model, config.lr)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(config, s))
-    val_index = None
-    if val is not None:
-        val_index = _validation_index(val, config)
-    state = {"iteration": 0, "best_val": -math.inf, "best_iteration": 0, "rows": [],
-             "skips": 0, "stale": 0, "elapsed": 0.0}
-    checkpoint_path = run_dir / "checkpoint.pt" if run_dir else None
+    trainer = _Trainer(model, config, run_dir, model_extra)
     if resume:
-        if checkpoint_path is None or not checkpoint_path.exists():
-            raise TrainingError(f"nothing to resume: {checkpoint_path} does not exist")
-        data = read_checkpoint(checkpoint_path)
-        if data.get("format") != CHECKPOINT_FORMAT:
-            raise TrainingError(f"{checkpoint_path}: not a training checkpoint")
-        if data.get("version") != CHECKPOINT_VERSION:
-            raise TrainingError(f"{checkpoint_path}: checkpoint format version "
-                                f"{data.get('version')}, this flowbelief resumes version "
-                                f"{CHECKPOINT_VERSION}; start the run anew (--force)")
-        if data.get("train_config") != asdict(config):
-            raise TrainingError(f"{checkpoint_path}: the training configuration differs from "
-                                "the checkpoint's; use the run's own config.toml or start anew")
-        model.load_state_dict(data["model"])
-        optimizer.load_state_dict(data["optimizer"])
-        scheduler.load_state_dict(data["scheduler"])
-        generator.set_state(data["generator"])
-        torch.set_rng_state(data["torch_rng"])
-        state = data["state"]
-
-    def predict(batch: Batch) -> torch.distributions.Distribution:
-        return model.predict(batch.to(device))
-
-    def validate() -> float:
-        model.eval()
-        try:
-            if not ctx.distributed:
-                return float(target_log_prob(predict, val, val_index).mean())
-            share = ctx.shard(val_index)
-            values = target_log_prob(predict, val, share) if len(share) else np.zeros(0)
-            total = distributed.all_reduce_sum(
-                torch.tensor([values.sum(), values.size], device=device), ctx)
-            return float(total[0] / total[1])
-        finally:
-            model.train()
-
-    def save_best() -> None:
-        if writes:
-            save_torch({**model.checkpoint(), **(model_extra or {})}, run_dir / "model.pt")
-
-    def save_checkpoint() -> None:
-        if checkpoint_path is None or not writes:
-            return
-        save_torch({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
-                    "train_config": asdict(config), "model": model.state_dict(),
-                    "optimizer": optimizer.state_dict(), "scheduler": scheduler.state_dict(),
-                    "generator": generator.get_state(), "torch_rng": torch.get_rng_state(),
-                    "state": state}, checkpoint_path)
-        _write_log(state["rows"], run_dir / "loss.csv")
-
+        trainer.resume()
+    val_index = None if val is None else _validation_index(val, config)
+    state = trainer.state
     model.train()
     bar = tqdm(total=config.iterations, initial=state["iteration"], desc="train", unit="it",
-               disable=not (progress and ctx.main) or None, file=sys.stderr,
+               disable=not (progress and trainer.ctx.main) or None, file=sys.stderr,
                dynamic_ncols=True)
     start = time.perf_counter() - state["elapsed"]
     running, seen = 0.0, 0
     stopped_early = False
     while state["iteration"] < config.iterations:
-        index = train.draw(config.batch_size, state["iteration"], generator, seed=config.seed)
-        local = ctx.shard(index)
-        batch = train.batch(local).to(device)
-        loss = training_loss(model, batch)
-        if ctx.distributed:
-            # this rank's share of the global mean; the gradients are summed below
-            loss = loss * (len(local) / config.batch_size)
-            total = distributed.all_reduce_sum(loss, ctx)
-        else:
-            total = loss
-        optimizer.zero_grad()
-        problem = None
-        if not torch.isfinite(total):  # the global loss: every rank sees the same value
-            problem = f"the training loss became {total.item()}"
-        else:
-            loss.backward()
-            distributed.all_reduce_gradients(model, ctx)
-            broken = _nonfinite_gradient(model)  # of the summed gradients
-            if ctx.distributed:
-                # the ranks agree on the summed gradients; a flag they sum makes sure they
-                # stop or skip together whatever a collective's rounding did
-                flag = torch.tensor([0.0 if broken is None else 1.0], device=device)
-                if distributed.all_reduce_sum(flag, ctx).item() > 0 and broken is None:
-                    broken = "a parameter on another process"
-            if broken is not None:
-                problem = (f"the gradient of {broken} became NaN or infinite (loss "
-                           f"{total.item()})")
+        loss, problem = trainer.step(train)
         if problem is not None:
-            if config.on_nonfinite == "stop" or state["skips"] >= config.max_skips:
+            try:
+                trainer.skip(problem)
+            except TrainingError:
                 bar.close()
-                raise TrainingError(
-                    f"{problem} at iteration {state['iteration'] + 1}; stopped"
-                    + (f" (after skipping {state['skips']} batches)" if state["skips"] else "")
-                    + (f"; the last good checkpoint is kept in {run_dir}" if run_dir else "")
-                    + ". Try a lower learning rate, gradient clipping (train.clip_grad) or "
-                    + ("a larger train.max_skips." if config.on_nonfinite == "skip" else
-                       "train.on_nonfinite = 'skip'."))
-            state["skips"] += 1
-            state["iteration"] += 1
-            scheduler.step()
+                raise
             bar.update(1)
             continue
-        if config.clip_grad:
-            nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad)
-        optimizer.step()
-        scheduler.step()
-        state["iteration"] += 1
-        running += total.item()
+        running += loss
         seen += 1
         bar.update(1)
         if callback is not None:
             callback(state["iteration"], running / seen)
         it = state["iteration"]
         if it % config.eval_every == 0 or it == config.iterations:
-            val_ll = float("nan")
-            if val is not None:
-                val_ll = validate()
+            val_ll = trainer.validate(val, val_index)
             state["elapsed"] = time.perf_counter() - start
-            state["rows"].append({"iteration": it, "train_loss": running / max(seen, 1),
-                                  "val_log_likelihood": val_ll,
-                                  "lr": optimizer.param_groups[0]["lr"],
-                                  "elapsed_s": round(state["elapsed"], 3)})
+            trainer.record(running / max(seen, 1), val_ll, val is None)
             running, seen = 0.0, 0
-            improved = val is None or val_ll > state["best_val"]
-            if improved:
-                state["best_val"], state["best_iteration"], state["stale"] = val_ll, it, 0
-                save_best()
-            else:
-                state["stale"] += 1
             bar.set_postfix(loss=f"{state['rows'][-1]['train_loss']:.3f}",
                             val=f"{val_ll:.3f}", best=f"{state['best_val']:.3f}")
+            trainer.save_checkpoint()
             if config.patience and state["stale"] >= config.patience:
                 stopped_early = True
-                save_checkpoint()
                 break
-            save_checkpoint()
     bar.close()
     summary = {"iterations": state["iteration"], "best_iteration": state["best_iteration"],
                "best_val_log_likelihood": state["best_val"] if val is not None else None,
@@ -300,10 +184,176 @@ def fit(
                "train_time_s": round(time.perf_counter() - start, 3),
                "parameters": int(sum(p.numel() for p in model.parameters())),
                **(summary_extra or {})}
-    if writes:  # rank 0, last: metrics.json marks the run finished
-        write_json(summary, run_dir / "metrics.json")
-    distributed.barrier(ctx)  # every rank returns once the run directory is complete
+    if trainer.writes:  # rank 0, last: metrics.json marks the run finished
+        write_json(summary, trainer.run_dir / "metrics.json")
+    distributed.barrier(trainer.ctx)  # every rank returns once the run directory is complete
     return summary
+
+
+class _Trainer:
+    """The steps of ``fit``: set-up (devices, seeds, optimizer), resuming, one optimizer
+    step with the non-finite policy, validation, the best model and checkpoints.
+
+    ``state`` (checkpointed): ``iteration``, ``best_val``, ``best_iteration``, ``rows`` (the
+    loss log), ``skips``, ``stale`` (evaluations without improvement), ``elapsed``.
+    """
+
+    def __init__(self, model: Trainable, config: TrainConfig, run_dir: str | Path | None,
+                 model_extra: dict | None) -> None:
+        if config.device == "cuda" and not torch.cuda.is_available():
+            raise TrainingError("train.device is 'cuda' but no CUDA device is available")
+        self.ctx = distributed.context(config.device)
+        if config.batch_size < self.ctx.world_size:
+            raise TrainingError(f"train.batch_size = {config.batch_size} is smaller than the "
+                                f"{self.ctx.world_size} processes; every rank needs a share")
+        self.model, self.config, self.model_extra = model, config, model_extra or {}
+        self.run_dir = Path(run_dir) if run_dir is not None else None
+        self.device = self.ctx.device(config.device)
+        self.writes = self.run_dir is not None and self.ctx.main
+        torch.manual_seed(config.seed)
+        self.generator = torch.Generator().manual_seed(config.seed)
+        model.to(self.device)
+        distributed.broadcast_parameters(model, self.ctx)
+        self.optimizer = adam(model, config.lr)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: _lr_factor(config, s))
+        self.state = {"iteration": 0, "best_val": -math.inf, "best_iteration": 0, "rows": [],
+                      "skips": 0, "stale": 0, "elapsed": 0.0}
+        self.checkpoint_path = self.run_dir / "checkpoint.pt" if self.run_dir else None
+
+    def resume(self) -> None:
+        """Continue from ``run_dir/checkpoint.pt``: weights, optimizer, schedule, RNGs and
+        state, after checking that it is this run's."""
+        path = self.checkpoint_path
+        if path is None or not path.exists():
+            raise TrainingError(f"nothing to resume: {path} does not exist")
+        data = read_checkpoint(path)
+        if data.get("format") != CHECKPOINT_FORMAT:
+            raise TrainingError(f"{path}: not a training checkpoint")
+        if data.get("version") != CHECKPOINT_VERSION:
+            raise TrainingError(f"{path}: checkpoint format version {data.get('version')}, "
+                                f"this flowbelief resumes version {CHECKPOINT_VERSION}; start "
+                                "the run anew (--force)")
+        if data.get("train_config") != asdict(self.config):
+            raise TrainingError(f"{path}: the training configuration differs from the "
+                                "checkpoint's; use the run's own config.toml or start anew")
+        self.model.load_state_dict(data["model"])
+        self.optimizer.load_state_dict(data["optimizer"])
+        self.scheduler.load_state_dict(data["scheduler"])
+        self.generator.set_state(data["generator"])
+        torch.set_rng_state(data["torch_rng"])
+        self.state = data["state"]
+
+    def step(self, train: BatchSource) -> tuple[float, str | None]:
+        """One optimizer step on the next batch of ``train``.
+
+        Returns:
+            The global batch loss and None; or, where the loss or a summed gradient is not
+            finite, the loss and the problem (nothing is applied to the weights).
+        """
+        config, ctx, model = self.config, self.ctx, self.model
+        index = train.draw(config.batch_size, self.state["iteration"], self.generator,
+                           seed=config.seed)
+        local = ctx.shard(index)
+        batch = train.batch(local).to(self.device)
+        loss = training_loss(model, batch)
+        if ctx.distributed:
+            # this rank's share of the global mean; the gradients are summed below
+            loss = loss * (len(local) / config.batch_size)
+            total = distributed.all_reduce_sum(loss, ctx)
+        else:
+            total = loss
+        self.optimizer.zero_grad()
+        if not torch.isfinite(total):  # the global loss: every rank sees the same value
+            return total.item(), f"the training loss became {total.item()}"
+        loss.backward()
+        distributed.all_reduce_gradients(model, ctx)
+        broken = _nonfinite_gradient(model)  # of the summed gradients
+        if ctx.distributed:
+            # the ranks agree on the summed gradients; a flag they sum makes sure they stop
+            # or skip together whatever a collective's rounding did
+            flag = torch.tensor([0.0 if broken is None else 1.0], device=self.device)
+            if distributed.all_reduce_sum(flag, ctx).item() > 0 and broken is None:
+                broken = "a parameter on another process"
+        if broken is not None:
+            return total.item(), (f"the gradient of {broken} became NaN or infinite (loss "
+                                  f"{total.item()})")
+        if config.clip_grad:
+            nn.utils.clip_grad_norm_(model.parameters(), config.clip_grad)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.state["iteration"] += 1
+        return total.item(), None
+
+    def skip(self, problem: str) -> None:
+        """The non-finite policy: count the batch as skipped, or stop.
+
+        Raises:
+            TrainingError: with ``on_nonfinite = "stop"``, or after ``max_skips`` skips.
+        """
+        config, state = self.config, self.state
+        if config.on_nonfinite == "stop" or state["skips"] >= config.max_skips:
+            raise TrainingError(
+                f"{problem} at iteration {state['iteration'] + 1}; stopped"
+                + (f" (after skipping {state['skips']} batches)" if state["skips"] else "")
+                + (f"; the last good checkpoint is kept in {self.run_dir}" if self.run_dir
+                   else "")
+                + ". Try a lower learning rate, gradient clipping (train.clip_grad) or "
+                + ("a larger train.max_skips." if config.on_nonfinite == "skip" else
+                   "train.on_nonfinite = 'skip'."))
+        state["skips"] += 1
+        state["iteration"] += 1
+        self.scheduler.step()
+
+    def validate(self, val: TaskData | None, index: torch.Tensor | None) -> float:
+        """The mean validation log-likelihood (nats) over ``index`` (NaN without ``val``),
+        summed over the ranks."""
+        if val is None:
+            return float("nan")
+        model, ctx = self.model, self.ctx
+
+        def predict(batch: Batch) -> torch.distributions.Distribution:
+            return model.predict(batch.to(self.device))
+
+        model.eval()
+        try:
+            if not ctx.distributed:
+                return float(target_log_prob(predict, val, index).mean())
+            share = ctx.shard(index)
+            values = target_log_prob(predict, val, share) if len(share) else np.zeros(0)
+            total = distributed.all_reduce_sum(
+                torch.tensor([values.sum(), values.size], device=self.device), ctx)
+            return float(total[0] / total[1])
+        finally:
+            model.train()
+
+    def record(self, train_loss: float, val_ll: float, always_best: bool) -> None:
+        """Log an evaluation; save the model as the best one if it improved."""
+        state, it = self.state, self.state["iteration"]
+        state["rows"].append({"iteration": it, "train_loss": train_loss,
+                              "val_log_likelihood": val_ll,
+                              "lr": self.optimizer.param_groups[0]["lr"],
+                              "elapsed_s": round(state["elapsed"], 3)})
+        if always_best or val_ll > state["best_val"]:
+            state["best_val"], state["best_iteration"], state["stale"] = val_ll, it, 0
+            if self.writes:
+                save_torch({**self.model.checkpoint(), **self.model_extra},
+                           self.run_dir / "model.pt")
+        else:
+            state["stale"] += 1
+
+    def save_checkpoint(self) -> None:
+        """Everything to resume (rank 0, with a run directory), and the loss log."""
+        if self.checkpoint_path is None or not self.writes:
+            return
+        save_torch({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION,
+                    "train_config": asdict(self.config), "model": self.model.state_dict(),
+                    "optimizer": self.optimizer.state_dict(),
+                    "scheduler": self.scheduler.state_dict(),
+                    "generator": self.generator.get_state(),
+                    "torch_rng": torch.get_rng_state(), "state": self.state},
+                   self.checkpoint_path)
+        _write_log(self.state["rows"], self.run_dir / "loss.csv")
 
 
 def _validation_index(val: TaskData, config: TrainConfig) -> torch.Tensor:
