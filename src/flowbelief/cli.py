@@ -504,7 +504,7 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
 # --- reproduce -------------------------------------------------------------------------------
 @main.command()
 @click.option("--quick", "profile", flag_value="quick", default=True,
-              help="reduced settings, about 9 minutes on 2 CPU cores (default)")
+              help="reduced settings, about 6 minutes on 2 CPU cores (default)")
 @click.option("--full", "profile", flag_value="full",
               help="the paper's settings (100,000 trajectories, 3,000 / 10,000 iterations)")
 @click.option("--profile", "profile", help="another profile: 'tiny' (seconds, for tests) or a "
