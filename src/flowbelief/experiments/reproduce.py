@@ -203,14 +203,9 @@ def parse_shard(text: str, runs: int) -> tuple[int, int]:
     return i, n
 
 
-def shard_items(specs: list[RunSpec], shard: tuple[int, int] | None
-                ) -> list[tuple[RunSpec, int]]:
-    """The (run, seed) pairs of shard ``(I, N)``: every N-th, from the I-th (all: None)."""
-    items = [(spec, seed) for spec in specs for seed in spec.seeds]
-    if shard is None:
-        return items
-    i, n = shard
-    return items[i - 1::n]
+def run_items(specs: list[RunSpec]) -> list[tuple[RunSpec, int]]:
+    """Every (run, seed) pair of ``specs``, in profile order (what shards divide)."""
+    return [(spec, seed) for spec in specs for seed in spec.seeds]
 
 
 def reproduce_shard(profile_name: str | Path, out: str | Path, shard: str,
@@ -226,8 +221,9 @@ def reproduce_shard(profile_name: str | Path, out: str | Path, shard: str,
     """
     profile = load_profile(profile_name)
     out = Path(out)
-    i, n = parse_shard(shard, sum(len(s.seeds) for s in profile.runs))
-    items = shard_items(list(profile.runs), (i, n))
+    every = run_items(list(profile.runs))
+    i, n = parse_shard(shard, len(every))
+    items = every[i - 1::n]  # every N-th, from the I-th
     check_finished_runs(profile, list(profile.runs), out)
     start = time.perf_counter()
     paths = make_datasets(profile, out, only={spec.dataset for spec, _ in items})
