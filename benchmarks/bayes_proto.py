@@ -26,6 +26,8 @@ import torch
 import flowbelief as fb
 from flowbelief.config import ModelSpec, TrainConfig
 from flowbelief.data.tasks import Standardizer, TaskConfig, TaskData, build_task
+from flowbelief.evaluation.metrics import clustered_mean_and_se
+from flowbelief.evaluation.scoring import target_log_prob
 from flowbelief.models.base import BeliefModel, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
@@ -98,20 +100,12 @@ def standardizer(data: TaskData, levers: set[str], base: Standardizer) -> Standa
 
 def clustered_se(values: np.ndarray, groups: np.ndarray) -> float:
     """Standard error of the mean of ``values``, clustered by ``groups``."""
-    _, inv = np.unique(groups, return_inverse=True)
-    sums = np.bincount(inv, weights=values - values.mean())
-    n = len(values)
-    return float(np.sqrt((sums ** 2).sum()) / n)
+    return clustered_mean_and_se(values, groups)[1]
 
 
-@torch.inference_mode()
 def logp(model: torch.nn.Module, data: TaskData) -> np.ndarray:
-    model.eval()
-    out = []
-    for part in torch.arange(len(data)).split(8192):
-        batch = data.batch(part)
-        out.append(model.predict(batch).log_prob(batch.target).double())
-    return torch.cat(out).numpy()
+    """``(P,)`` each held-out target's log-density under ``model`` (eval mode)."""
+    return target_log_prob(model.eval().predict, data)
 
 
 @torch.inference_mode()
