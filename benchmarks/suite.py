@@ -301,6 +301,7 @@ class _StreamingView:
         self.model = model
         self.task = data.config
         self.standardizer = model.standardizer
+        self.device = torch.device("cpu")
 
     def belief(self, *args, **kwargs):  # pragma: no cover - recurrent models never call it
         raise NotImplementedError

@@ -71,3 +71,12 @@ def test_quick_suite_runs(tmp_path):
     for key in ("flowbelief", "flowbelief-published", "published"):
         assert results["train_iteration"]["lstm"][key] > 0
     assert "self cpu" in (out / "profile.txt").read_text().lower()
+
+
+def test_many_track_benchmark_runs_small():
+    from benchmarks import tracks
+
+    result = tracks.run(tracks=4, repeats=1, conditioner="gru")
+    for name in ("one track, update", "4 tracks, one call", "4 separate filters"):
+        assert result[name]["median_ms"] > 0 and result[name]["tracks_per_s"] > 0
+    assert result["speed-up of one call"] > 0

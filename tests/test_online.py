@@ -162,3 +162,177 @@ def test_compiled_stream_gives_the_eager_beliefs(tmp_path, data):
     windowed = run(tmp_path, data, "lstm", kind="history", window=4)
     with pytest.raises(InputError, match="compile=True"):
         windowed.stream(compile=True)
+
+
+# --- many tracks ---------------------------------------------------------------------------
+def _state_equal(a, b):
+    assert a.keys() == b.keys()
+    for key in a:
+        x, y = a[key], b[key]
+        if isinstance(x, list) and x and isinstance(x[0], torch.Tensor):
+            assert all(torch.equal(u, v) for u, v in zip(x, y, strict=True)), key
+        elif isinstance(x, torch.Tensor):
+            assert torch.equal(x, y) or (torch.isnan(x).any() and torch.allclose(
+                x.nan_to_num(-1), y.nan_to_num(-1))), key
+        else:
+            assert x == y, key
+
+
+@pytest.mark.parametrize("conditioner, task", [
+    ("gru", {"kind": "history"}),
+    ("lstm", {"kind": "history", "known_time": True}),
+    ("transformer", {"kind": "history"}),
+])
+def test_many_tracks_in_one_call_equal_separate_filters(tmp_path, data, conditioner, task):
+    estimator = run(tmp_path, data, conditioner, **task)
+    trajectories = datasets.load(data)
+    names = ["a", "b", 7]
+    many = estimator.stream(tracks=names)
+    alone = {name: estimator.stream() for name in names}
+    points = torch.as_tensor(trajectories[0].states[:4, :2], dtype=torch.float32)
+    steps = {name: 0 for name in names}
+    # ragged: a different subset of the tracks updates at each call
+    for subset in (["a", "b", 7], ["b"], [7, "a"], ["a", "b", 7], ["b", 7]):
+        times, obs, at = [], [], []
+        for name in subset:
+            traj = trajectories[names.index(name) + 1]
+            k = steps[name]
+            times.append(traj.times[k])
+            obs.append(traj.observations[k])
+            at.append(traj.times[k] + 0.7)
+            steps[name] += 1
+        extra = {"at": at} if task.get("known_time") else {}
+        belief = many.update(times, np.stack(obs), track=subset, **extra)
+        assert belief.batch_shape == (len(subset),)
+        for i, name in enumerate(subset):
+            one = alone[name].update(times[i], obs[i],
+                                     **({"at": at[i]} if extra else {}))
+            assert torch.allclose(belief[i].log_prob(points), one.log_prob(points), atol=1e-5)
+    assert many.count() == [steps[n] for n in names]
+    assert many.count("b") == steps["b"] == len(alone["b"])
+
+
+@pytest.mark.parametrize("conditioner", ["gru", "transformer"])
+def test_missing_observations_keep_the_history(tmp_path, data, conditioner):
+    estimator = run(tmp_path, data, conditioner, kind="history")
+    traj = datasets.load(data)[4]
+    points = torch.as_tensor(traj.states[:5, :2], dtype=torch.float32)
+    stream = estimator.stream(tracks=2)
+    with pytest.raises(InputError, match="track 0 has no observation yet"):
+        stream.update(0.1, None, track=0)
+    stream.update([traj.times[0]] * 2, np.stack([traj.observations[0]] * 2))
+    before = stream.belief(track=1).log_prob(points)
+    later = traj.times[0]
+    for missing in (None, [np.nan, np.nan], np.ma.masked_all(2)):
+        later += 0.05
+        belief = stream.update(later, missing, track=1)
+        assert torch.allclose(belief.log_prob(points), before, atol=1e-6)
+    assert stream.count(1) == 1
+    with pytest.raises(InputError, match="strictly increase"):  # the clock moved on
+        stream.update(later - 0.01, traj.observations[1], track=1)
+    # a masked row in a batch: that track keeps its history, the other one is updated
+    z = np.ma.array(np.stack([traj.observations[1], traj.observations[1]]),
+                    mask=[[False, False], [True, True]])
+    both = stream.update(later + 0.05, z)
+    assert torch.allclose(both[1].log_prob(points), before, atol=1e-6)
+    assert stream.count() == [2, 1]
+    with pytest.raises(InputError, match="partly NaN"):
+        stream.update(later + 0.1, [np.nan, 1.0], track=1)
+
+
+def test_predict_is_the_known_time_belief(tmp_path, data):
+    estimator = run(tmp_path, data, "lstm", kind="history", known_time=True)
+    traj = datasets.load(data)[5]
+    points = torch.as_tensor(traj.states[:5, :2], dtype=torch.float32)
+    stream = estimator.stream()
+    for k in range(4):
+        stream.update(traj.times[k], traj.observations[k], at=traj.times[k] + 0.5)
+    for dt in (0.3, 1.5):
+        predicted = stream.predict(traj.times[3] + dt)
+        batch = estimator.belief(traj.times[:4], traj.observations[:4], at=traj.times[3] + dt)
+        assert torch.allclose(predicted.log_prob(points), batch.log_prob(points), atol=1e-5)
+    with pytest.raises(InputError, match="later than its last observation"):
+        stream.predict(traj.times[3])
+    assert len(stream) == 4  # predict changes nothing
+    other = run(tmp_path, data, "gru", kind="filter").stream()
+    other.update(0.0, [0.0, 0.0])
+    with pytest.raises(InputError, match="predict\\(t\\) needs a model trained with a target "
+                                         "time.*current state.*belief\\(\\)"):
+        other.predict(1.0)
+    assert other.belief().batch_shape == ()
+
+
+@pytest.mark.parametrize("conditioner", ["lstm", "transformer"])
+def test_state_dict_restarts_without_replaying(tmp_path, data, conditioner):
+    estimator = run(tmp_path, data, conditioner, kind="history")
+    traj = datasets.load(data)[6]
+    points = torch.as_tensor(traj.states[:5, :2], dtype=torch.float32)
+    stream = estimator.stream(tracks=["x", "y"])
+    for k in range(3):
+        stream.update(traj.times[k], np.stack([traj.observations[k]] * 2))
+    path = tmp_path / "stream.pt"
+    torch.save(stream.state_dict(), path)
+    restarted = estimator.stream(tracks=1)  # any tracks: the state replaces them
+    restarted.load_state_dict(torch.load(path, weights_only=True))
+    assert restarted.tracks == ["x", "y"]
+    for k in range(3, 6):
+        a = stream.update(traj.times[k], traj.observations[k], track="y")
+        b = restarted.update(traj.times[k], traj.observations[k], track="y")
+        assert torch.allclose(a.log_prob(points), b.log_prob(points), atol=1e-6)
+    _state_equal(stream.state_dict(), restarted.state_dict())
+    foreign = run(tmp_path, data, "gru", kind="history").stream()
+    with pytest.raises(InputError, match="another model"):
+        foreign.load_state_dict(stream.state_dict())
+    with pytest.raises(InputError, match="not a streaming filter's state"):
+        restarted.load_state_dict({"hidden": []})
+
+
+def test_reset_one_track_and_bad_input_leave_every_track_untouched(tmp_path, data):
+    estimator = run(tmp_path, data, "gru", kind="history")
+    traj = datasets.load(data)[8]
+    stream = estimator.stream(tracks=3)
+    stream.update(traj.times[0], np.stack([traj.observations[0]] * 3))
+    stream.update(traj.times[1], np.stack([traj.observations[1]] * 2), track=[0, 2])
+    saved = stream.state_dict()
+    later = traj.times[2]
+    bad_calls = [
+        (dict(t=later, z=traj.observations[2], track="nope"), "unknown track 'nope'"),
+        (dict(t=[later, traj.times[1]], z=np.stack([traj.observations[2]] * 2), track=[1, 2]),
+         "track 2: times must strictly increase"),  # track 1 alone would be fine
+        (dict(t=later, z=np.zeros((2, 3)), track=[0, 1]), "2 tracks take shape \\(2, 2\\)"),
+        (dict(t=[later] * 2, z=np.zeros((2, 2)), track=[0, 0]), "named twice"),
+        (dict(t=later, z=np.array([[0.0, 0.0], [1e9 * 1e9, 0.0]]), track=[0, 1]),
+         "standard deviations"),
+        (dict(t=[later, np.nan], z=np.zeros((2, 2)), track=[0, 1]), "NaN"),
+    ]
+    for kwargs, message in bad_calls:
+        with pytest.raises(InputError, match=message):
+            stream.update(**kwargs)
+        _state_equal(stream.state_dict(), saved)
+    stream.reset(1)
+    assert stream.count() == [2, 0, 2]
+    with pytest.raises(InputError, match="unknown track 5"):
+        stream.reset(5)
+    with pytest.raises(TypeError, match="count\\(track\\)"):
+        len(stream)
+    stream.add_tracks(["new"])
+    assert stream.count("new") == 0
+    with pytest.raises(InputError, match="unique"):
+        stream.add_tracks([0])
+
+
+def test_streaming_on_a_device_follows_the_model(tmp_path, data):
+    """The device path end to end on the CPU's meta device: every tensor the filter and its
+    beliefs make lives where the model does (values aside: meta tensors have none)."""
+    estimator = run(tmp_path, data, "lstm", kind="history")
+    on_meta = load(estimator.run_dir, device="meta")
+    assert on_meta.device.type == "meta"
+    assert next(on_meta.model.parameters()).device.type == "meta"
+    stream = on_meta.stream(tracks=2)
+    belief = stream.update(0.5, np.zeros((2, 2)))
+    assert belief.device.type == "meta" and belief.sample(3).device.type == "meta"
+    assert belief.log_prob(torch.zeros(4, 1, 2)).shape == (4, 2)
+    single = on_meta.belief(np.array([0.0, 0.5]), np.zeros((2, 2)))
+    assert single.device.type == "meta" and single.sample(2).shape == (2, 2)
+    with pytest.raises(Exception, match="no CUDA|unknown device"):
+        load(estimator.run_dir, device="cuda:7" if not torch.cuda.is_available() else "gpu")

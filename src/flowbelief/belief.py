@@ -1,151 +1,488 @@
-"""The Belief: a distribution over the target for one context or a batch of contexts.
+"""The Belief: a ``torch.distributions.Distribution`` over the target, for one context or a
+batch of contexts, with highest-density regions on top.
 
-Everything is in physical units. Highest-density (HPD) regions are the real density level
-sets ``{x : log p(x) >= c_p}`` whose probability is ``p``; the threshold ``c_p`` is the
-``1 - p`` quantile of ``log p(X)`` for ``X ~ p``, estimated from samples (Hyndman, 1996,
-"Computing and graphing highest density regions"); the published shortcut, pushing a
-latent-space Gaussian ellipse through the inverse flow, does not give the highest-density
-regions of the learned density and is not offered.
+Everything is in physical units. ``batch_shape`` is the contexts' shape (``[]`` for one
+history, ``[B]`` for ``B``), ``event_shape`` is ``[D]`` (the target). ``log_prob``,
+``sample`` and ``rsample`` follow torch's broadcasting rules and keep gradients (to the
+model's parameters and, where the belief was built from a context tensor, to the context)
+unless the caller runs them under ``torch.no_grad()`` or ``torch.inference_mode()``.
+``mean``, ``covariance_matrix``, ``variance`` and ``entropy()`` are Monte-Carlo estimates
+(a sample of ``samples`` draws, fixed by ``seed``; ``moments()`` gives their standard
+errors); they carry no gradients.
+
+Highest-density (HPD) regions are the real density level sets ``{x : log p(x) >= c_p}``
+whose probability is ``p``; the threshold ``c_p`` is the ``1 - p`` quantile of
+``log p(X)`` for ``X ~ p``, estimated from samples (Hyndman, 1996, "Computing and graphing
+highest density regions"); the published shortcut, pushing a latent-space Gaussian ellipse
+through the inverse flow, does not give the highest-density regions of the learned density
+and is not offered.
 """
 
 from __future__ import annotations
 
-__all__ = ["Belief"]
+__all__ = ["Belief", "BeliefSource", "DistributionSource", "ModelSource", "Moments"]
 
+import copy
+import math
 import numbers
+from collections.abc import Callable
+from typing import NamedTuple, Protocol
 
 import numpy as np
 import torch
-from torch import Tensor
-from torch.distributions import Distribution
+from torch import Tensor, nn
+from torch.distributions import (
+    Categorical,
+    Distribution,
+    Independent,
+    MixtureSameFamily,
+    MultivariateNormal,
+    Normal,
+    constraints,
+)
 
-from flowbelief.validation import InputError, as_count, as_numbers, as_probability
+from flowbelief.validation import InputError, as_count, as_device, as_numbers, as_probability
 
 
-class Belief:
-    """A belief over a ``D``-dimensional target.
+class BeliefSource(Protocol):
+    """Where a ``Belief``'s densities come from: ``size`` contexts, each one a distribution."""
+
+    size: int
+    dim: int
+    exact: bool
+
+    def distribution(self, rows: Tensor | None) -> Distribution:
+        """The distribution of contexts ``rows [K]`` (all, in order, for None): batch ``[K]``."""
+
+    def to(self, device: torch.device | None, dtype: torch.dtype | None) -> BeliefSource:
+        """The same contexts on ``device`` in ``dtype``."""
+
+    @property
+    def device(self) -> torch.device:
+        """Where the densities are computed."""
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The floating-point type of values and samples."""
+
+
+class ModelSource:
+    """The beliefs of a learned model for context vectors ``vector [B, C]``.
 
     Args:
-        distribution: a torch distribution with batch shape ``[B]``, event shape ``[D]``.
-        single: whether this belief is for one context (results drop the batch axis).
-        samples: Monte-Carlo sample size for ``mean``, ``cov`` and HPD thresholds.
-        seed: seed of those Monte-Carlo samples (results are deterministic).
+        model: the model (``flowbelief.models``), whose ``distribution(vector)`` is used
+            (gradients flow to its parameters and to ``vector``).
+        vector: ``[B, C]`` context vectors (``model.embed``).
+        head: another ``vector -> distribution`` of the same model to use instead (a frozen
+            or compiled one, for serving); ``to`` rebuilds it as a frozen head.
     """
 
-    def __init__(self, distribution: Distribution, single: bool = False, samples: int = 4096,
-                 seed: int = 0) -> None:
-        if len(distribution.batch_shape) != 1 or len(distribution.event_shape) != 1:
+    def __init__(self, model: nn.Module, vector: Tensor,
+                 head: Callable[[Tensor], Distribution] | None = None) -> None:
+        self.model = model
+        self.vector = vector
+        self.head = head
+        self.size = int(vector.shape[0])
+        self.dim = int(model.config.target_dim)
+        self.exact = bool(getattr(model, "exact_log_prob", True))
+        self.kind = str(getattr(model, "kind", "model"))
+
+    @property
+    def device(self) -> torch.device:
+        """The context vectors' device."""
+        return self.vector.device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The context vectors' floating-point type."""
+        return self.vector.dtype
+
+    def distribution(self, rows: Tensor | None) -> Distribution:
+        """The model's distribution for ``vector[rows]``."""
+        vector = self.vector if rows is None else self.vector[rows.to(self.vector.device)]
+        if vector.is_inference() and not torch.is_inference_mode_enabled():
+            vector = vector.clone()  # made under inference mode, used where autograd records
+        return (self.head or self.model.distribution)(vector)
+
+    def to(self, device: torch.device | None, dtype: torch.dtype | None) -> ModelSource:
+        """The beliefs computed by a copy of the model on ``device`` in ``dtype``."""
+        device = self.device if device is None else device
+        dtype = self.dtype if dtype is None else dtype
+        if device == self.device and dtype == self.dtype:
+            return self
+        model = copy.deepcopy(self.model).to(device=device, dtype=dtype)
+        head = None if self.head is None else model.frozen_distribution()
+        return ModelSource(model, self.vector.to(device=device, dtype=dtype), head)
+
+
+class DistributionSource:
+    """The beliefs of a fixed torch distribution with batch shape ``[B]`` (e.g. a classical
+    filter's Gaussian or Gaussian mixture)."""
+
+    def __init__(self, dist: Distribution, exact: bool = True) -> None:
+        if len(dist.batch_shape) != 1 or len(dist.event_shape) != 1:
             raise ValueError("a Belief needs a distribution with batch shape [B] and event "
-                             f"shape [D], got {distribution.batch_shape}, "
-                             f"{distribution.event_shape}")
-        if single and distribution.batch_shape[0] != 1:
-            raise ValueError("a single belief needs a batch of one context")
-        self.distribution = distribution
-        self.single = single
+                             f"shape [D], got {tuple(dist.batch_shape)}, "
+                             f"{tuple(dist.event_shape)}")
+        self.dist = dist
+        self.size = int(dist.batch_shape[0])
+        self.dim = int(dist.event_shape[0])
+        self.exact = exact
+        self.kind = type(dist).__name__
+        probe = _tensors(dist)
+        self._device = probe.device if probe is not None else torch.device("cpu")
+        self._dtype = probe.dtype if probe is not None else torch.get_default_dtype()
+
+    @property
+    def device(self) -> torch.device:
+        """The parameters' device."""
+        return self._device
+
+    @property
+    def dtype(self) -> torch.dtype:
+        """The parameters' floating-point type."""
+        return self._dtype
+
+    def distribution(self, rows: Tensor | None) -> Distribution:
+        """The distribution restricted to ``rows``."""
+        if rows is None:
+            return self.dist
+        rows = rows.to(self.device)
+        return _rebuild(self.dist, lambda t: t[rows])
+
+    def to(self, device: torch.device | None, dtype: torch.dtype | None
+           ) -> DistributionSource:
+        """The distribution with its parameters moved."""
+        return DistributionSource(_rebuild(self.dist, lambda t: t.to(
+            device=device or t.device, dtype=dtype if t.is_floating_point() and dtype
+            else t.dtype)), self.exact)
+
+
+class Moments(NamedTuple):
+    """Monte-Carlo moments of a belief, each with its standard error (float64).
+
+    Shapes: ``mean``, ``mean_se`` ``[*batch, D]``; ``covariance``, ``covariance_se``
+    ``[*batch, D, D]``; ``entropy``, ``entropy_se`` ``[*batch]`` (nats); ``samples``: the
+    number of draws they come from.
+    """
+
+    mean: Tensor
+    mean_se: Tensor
+    covariance: Tensor
+    covariance_se: Tensor
+    entropy: Tensor
+    entropy_se: Tensor
+    samples: int
+
+
+class Belief(Distribution):
+    """A belief over a ``D``-dimensional target (a ``torch.distributions.Distribution``).
+
+    Args:
+        source: a torch distribution with batch shape ``[B]`` and event shape ``[D]``, or a
+            ``BeliefSource`` (a model's ``ModelSource``).
+        single: a belief for one context (``batch_shape = []``; ``source`` holds one).
+        samples: Monte-Carlo sample size for ``mean``, ``covariance_matrix``, ``entropy``
+            and the HPD thresholds.
+        seed: seed of those Monte-Carlo samples (results are deterministic).
+        rows: which of the source's contexts the batch holds (shape = ``batch_shape``);
+            by default all of them, in order (or the one, with ``single``).
+    """
+
+    arg_constraints: dict = {}
+    support = constraints.real_vector
+
+    def __init__(self, source: Distribution | BeliefSource, single: bool = False,
+                 samples: int = 4096, seed: int = 0, rows: Tensor | None = None) -> None:
+        if isinstance(source, Distribution):
+            source = DistributionSource(source)
+        self.source = source
+        if rows is None:
+            if single and source.size != 1:
+                raise ValueError("a single belief needs a batch of one context")
+            rows = torch.tensor(0) if single else torch.arange(source.size)
+        self.rows = rows.to(device="cpu", dtype=torch.long)
         self.mc_samples = as_count(samples, "samples", minimum=2)
         self.seed = _seed(seed)
         self._cache: dict = {}
+        super().__init__(self.rows.shape, torch.Size([source.dim]), validate_args=False)
 
-    # --- sizes --------------------------------------------------------------------------
+    # --- sizes, devices, the batch -------------------------------------------------------
     @property
     def dim(self) -> int:
         """The target's length ``D``."""
-        return int(self.distribution.event_shape[0])
+        return int(self.event_shape[0])
 
     @property
     def batch_size(self) -> int:
-        """The number of contexts ``B``."""
-        return int(self.distribution.batch_shape[0])
+        """The number of contexts (the product of ``batch_shape``)."""
+        return int(self.rows.numel())
 
-    def _index(self, index: object) -> int:
-        index = as_count(index, "index", minimum=0)
-        if index >= self.batch_size:
-            raise InputError(f"index {index} out of range for a belief over "
-                             f"{self.batch_size} context(s)")
-        return index
+    @property
+    def single(self) -> bool:
+        """Whether the belief is for one context (``batch_shape == []``)."""
+        return len(self.batch_shape) == 0
 
-    def _squeeze(self, value: Tensor, axis: int) -> Tensor:
-        return value.squeeze(axis) if self.single else value
+    @property
+    def device(self) -> torch.device:
+        """Where values, samples and densities live."""
+        return self.source.device
 
-    def _points(self, points: Tensor | np.ndarray) -> Tensor:
-        """Points as ``[N, B, D]`` (from ``[N, D]`` broadcast to all contexts, or ``[N, B, D]``)."""
-        points = torch.as_tensor(as_numbers(points, "points"), dtype=torch.float32)
-        if points.ndim == 1 and self.dim == 1:
-            points = points[:, None]
-        if points.ndim == 2 and points.shape[-1] == self.dim:
-            points = points[:, None, :].expand(-1, self.batch_size, -1)
-        if points.ndim != 3 or points.shape[1:] != (self.batch_size, self.dim):
-            raise InputError(f"points must have shape [N, {self.dim}] or "
-                             f"[N, {self.batch_size}, {self.dim}], got {tuple(points.shape)}")
-        return points
+    @property
+    def dtype(self) -> torch.dtype:
+        """The floating-point type of values and samples."""
+        return self.source.dtype
+
+    @property
+    def exact(self) -> bool:
+        """Whether ``log_prob`` is the exact log-density (False: a lower bound, e.g. the
+        conditional VAE's importance-weighted ELBO)."""
+        return self.source.exact
+
+    @property
+    def has_rsample(self) -> bool:
+        """Whether ``rsample`` applies (flows: yes; mixtures and the CVAE: no)."""
+        return bool(self._materialize(self.rows.reshape(-1)[:1]).has_rsample)
+
+    def __repr__(self) -> str:
+        """``Belief(batch_shape=[2], event_shape=[2], model=flow, device=cpu, ...)``."""
+        note = "" if self.exact else ", log_prob=lower bound"
+        dtype = str(self.dtype).replace("torch.", "")
+        return (f"Belief(batch_shape={list(self.batch_shape)}, event_shape="
+                f"{list(self.event_shape)}, model={getattr(self.source, 'kind', '?')}, "
+                f"device={self.device}, dtype={dtype}{note})")
+
+    def _derived(self, rows: Tensor | None = None, source: BeliefSource | None = None
+                 ) -> Belief:
+        return Belief(self.source if source is None else source,
+                      samples=self.mc_samples, seed=self.seed,
+                      rows=self.rows if rows is None else rows)
+
+    def __getitem__(self, key: object) -> Belief:
+        """The beliefs of a part of the batch (``belief[0]``, ``belief[1:3]``, ``belief[mask]``)."""
+        try:
+            rows = self.rows[key]
+        except (IndexError, TypeError, RuntimeError) as error:
+            raise IndexError(f"index {key!r} does not fit a belief with batch shape "
+                             f"{list(self.batch_shape)} ({error})") from None
+        return self._derived(rows=rows)
+
+    def expand(self, batch_shape: tuple[int, ...] | torch.Size, _instance: object = None
+               ) -> Belief:
+        """The belief repeated to ``batch_shape`` (torch's ``expand`` rule: new leading
+        dimensions, and dimensions of size 1 grown); the copies are independent."""
+        try:
+            rows = self.rows.expand(torch.Size(batch_shape))
+        except (RuntimeError, TypeError) as error:
+            raise InputError(f"cannot expand a belief with batch shape "
+                             f"{list(self.batch_shape)} to {list(batch_shape)} ({error})"
+                             ) from None
+        return self._derived(rows=rows)
+
+    def to(self, device: str | torch.device | None = None, dtype: torch.dtype | None = None
+           ) -> Belief:
+        """The belief on ``device`` (``"cpu"``, ``"cuda:0"``, ``"mps"``, ``"meta"``) in
+        ``dtype`` (``torch.float64``, ...): a model's belief is served by a copy of the
+        model there.
+
+        Raises:
+            InputError: a device that does not exist here, or a dtype that is not floating.
+        """
+        device = None if device is None else as_device(device)
+        if dtype is not None and not (isinstance(dtype, torch.dtype) and dtype.is_floating_point):
+            raise InputError(f"dtype must be a floating-point torch dtype, got {dtype!r}")
+        return self._derived(source=self.source.to(device, dtype))
+
+    def _materialize(self, rows: Tensor) -> Distribution:
+        """The source's distribution for the flat ``rows [K]``, batch ``[K]``."""
+        size = self.source.size
+        if rows.numel() == size and torch.equal(rows, torch.arange(size)):
+            return self.source.distribution(None)
+        return self.source.distribution(rows)
 
     # --- density and samples ------------------------------------------------------------
-    @torch.no_grad()
-    def log_prob(self, points: Tensor | np.ndarray, chunk: int = 65_536) -> Tensor:
-        """Log-density (nats, physical units) at ``points``: ``[N]`` (single) or ``[N, B]``."""
-        points = self._points(points)
-        if points.shape[0] == 0:
-            return self._squeeze(torch.zeros(points.shape[:2]), 1)
+    def _value(self, value: Tensor | np.ndarray) -> Tensor:
+        """``value`` as a checked tensor of the belief's dtype, on its device."""
+        if not isinstance(value, Tensor):
+            value = torch.as_tensor(as_numbers(value, "the value"))
+        elif value.is_complex() or not (value.is_floating_point() or value.dtype in (
+                torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
+            raise InputError(f"the value must be real numbers, got a {value.dtype} tensor")
+        value = value.to(device=self.device, dtype=self.dtype)
+        if value.ndim == 0 or value.shape[-1] != self.dim:
+            raise InputError(f"a value for this belief has shape [..., {self.dim}] (event "
+                             f"shape [{self.dim}]), got {list(value.shape)}")
+        if not value.is_meta:
+            with torch.no_grad():
+                if not torch.isfinite(value).all():
+                    raise InputError("the value contains NaN or infinite values")
+        return value
+
+    def _layout(self, value: Tensor) -> tuple[torch.Size, torch.Size, Tensor]:
+        """The result shape ``sample + batch``, the batch part, and its rows."""
+        try:
+            shape = torch.broadcast_shapes(value.shape[:-1], self.batch_shape)
+        except RuntimeError:
+            raise InputError(
+                f"a value of shape {list(value.shape)} does not broadcast against this "
+                f"belief's batch shape {list(self.batch_shape)} (event shape "
+                f"[{self.dim}]): give [{', '.join(map(str, self.batch_shape))}"
+                f"{', ' if self.batch_shape else ''}{self.dim}] (one point per context), "
+                f"[N, {', '.join(map(str, self.batch_shape))}{', ' if self.batch_shape else ''}"
+                f"{self.dim}], or [N, {'1, ' * len(self.batch_shape)}{self.dim}] (N points "
+                "for every context)") from None
+        tail = shape[len(shape) - len(self.batch_shape):] if self.batch_shape else torch.Size()
+        rows = self.rows if tail == self.batch_shape else self.rows.expand(tail)
+        return shape, tail, rows
+
+    def log_prob(self, value: Tensor | np.ndarray, chunk: int = 65_536) -> Tensor:
+        """Log-density (nats, physical units) of ``value [*S, *batch, D]``: ``[*S, *batch]``
+        (torch's broadcasting rules; e.g. ``[B, D]`` against ``B`` contexts gives ``[B]``,
+        ``[N, 1, D]`` gives every context's density at N points, ``[N, B]``).
+
+        Gradients flow (to ``value``, the model and the context) unless the call runs under
+        ``torch.no_grad()`` or ``torch.inference_mode()``. For a model whose ``exact`` is
+        False (the conditional VAE) this is a lower bound on the log-density.
+
+        Raises:
+            InputError: a value that is not ``[..., D]`` real numbers, NaN or infinite
+                values, or a shape that does not broadcast against ``batch_shape``.
+        """
+        value = self._value(value)
         chunk = as_count(chunk, "chunk")
-        out = torch.cat([self.distribution.log_prob(part) for part in points.split(chunk)])
-        return self._squeeze(out, 1)
+        shape, tail, rows = self._layout(value)
+        flat_rows = rows.reshape(-1)
+        lead = int(np.prod(shape[:len(shape) - len(tail)], dtype=np.int64))
+        points = value.expand(*shape, self.dim).reshape(lead, flat_rows.numel(), self.dim)
+        if points.shape[0] == 0:
+            return torch.zeros(shape, dtype=self.dtype, device=self.device)
+        dist = self._materialize(flat_rows)
+        out = torch.cat([dist.log_prob(part) for part in points.split(chunk)])
+        return out.reshape(shape)
 
-    @torch.no_grad()
-    def sample(self, n: int, seed: int | None = None) -> Tensor:
-        """``n`` samples: ``[n, D]`` (single) or ``[n, B, D]``; deterministic given ``seed``
-        (and then the global random state is left alone), fresh on every call without."""
-        n = as_count(n, "the number of samples")
-        if seed is None:  # fresh draws from torch's global generator
-            return self._squeeze(self.distribution.sample((n,)), 1)
-        seed = _seed(seed)
-        with torch.random.fork_rng(devices=[]):  # leaves the global generator as it was
-            torch.manual_seed(seed)
-            return self._squeeze(self.distribution.sample((n,)), 1)
+    def _draw(self, sample_shape: object, reparameterized: bool) -> Tensor:
+        shape = _sample_shape(sample_shape)
+        n = int(np.prod(shape, dtype=np.int64))
+        flat_rows = self.rows.reshape(-1)
+        dist = self._materialize(flat_rows)
+        draws = dist.rsample((n,)) if reparameterized else dist.sample((n,))
+        return draws.reshape(*shape, *self.batch_shape, self.dim)
 
-    def _mc(self) -> tuple[Tensor, Tensor]:
-        """Cached Monte-Carlo samples ``[S, B, D]`` and their log-densities ``[S, B]``."""
-        if "mc" not in self._cache:
-            with torch.no_grad(), torch.random.fork_rng(devices=[]):
-                torch.manual_seed(self.seed)
-                x = self.distribution.sample((self.mc_samples,))
-                self._cache["mc"] = (x, self.distribution.log_prob(x))
-        return self._cache["mc"]
+    def sample(self, sample_shape: object = torch.Size(), seed: int | None = None) -> Tensor:
+        """Draws ``[*sample_shape, *batch, D]`` (no gradients; ``sample_shape`` may be an int).
+
+        Deterministic given ``seed`` (the global random state is then left alone), fresh on
+        every call without.
+        """
+        with torch.no_grad(), _seeded(seed, self.device):
+            return self._draw(sample_shape, reparameterized=False)
+
+    def rsample(self, sample_shape: object = torch.Size(), seed: int | None = None) -> Tensor:
+        """Reparameterized draws ``[*sample_shape, *batch, D]``: gradients reach the model's
+        parameters and the context (flows; mixtures and the CVAE have no ``rsample``).
+
+        Raises:
+            NotImplementedError: the belief's family has no reparameterized sampler.
+        """
+        if not self.has_rsample:
+            raise NotImplementedError(f"a {getattr(self.source, 'kind', '?')} belief has no "
+                                      "reparameterized sampler (rsample); use sample")
+        with _seeded(seed, self.device):
+            return self._draw(sample_shape, reparameterized=True)
+
+    # --- Monte-Carlo moments -------------------------------------------------------------
+    def _mc(self, samples: int | None = None) -> tuple[Tensor, Tensor]:
+        """Monte-Carlo draws ``[S, K, D]`` and their log-densities ``[S, K]`` (K = the flat
+        batch), cached for the default size."""
+        samples = self.mc_samples if samples is None else as_count(samples, "samples", 2)
+        key = ("mc", samples)
+        if key not in self._cache:
+            with torch.no_grad(), _seeded(self.seed, self.device):
+                dist = self._materialize(self.rows.reshape(-1))
+                x = dist.sample((samples,))
+                self._cache[key] = (x, dist.log_prob(x))
+        return self._cache[key]
+
+    def moments(self, samples: int | None = None) -> Moments:
+        """Monte-Carlo mean, covariance and entropy with their standard errors (float64),
+        from ``samples`` draws (default: the belief's ``samples``; fixed by its seed).
+
+        The entropy is ``-mean(log_prob(X))`` over the draws (for the CVAE, whose
+        ``log_prob`` is a lower bound, an upper bound on the entropy).
+        """
+        x, logp = self._mc(samples)
+        x, logp = x.double(), logp.double()
+        n = x.shape[0]
+        mean = x.mean(0)
+        centred = x - mean
+        products = centred[..., :, None] * centred[..., None, :]  # [S, K, D, D]
+        cov = products.sum(0) / (n - 1)
+        batch = (*self.batch_shape,)
+        return Moments(
+            mean=mean.reshape(*batch, self.dim),
+            mean_se=(x.std(0) / math.sqrt(n)).reshape(*batch, self.dim),
+            covariance=cov.reshape(*batch, self.dim, self.dim),
+            covariance_se=(products.std(0) / math.sqrt(n)).reshape(*batch, self.dim,
+                                                                    self.dim),
+            entropy=(-logp.mean(0)).reshape(batch),
+            entropy_se=(logp.std(0) / math.sqrt(n)).reshape(batch),
+            samples=n)
 
     @property
     def mean(self) -> Tensor:
-        """Mean ``[D]`` or ``[B, D]`` (Monte Carlo, float64: no overflow at any scale)."""
-        x, _ = self._mc()
-        return self._squeeze(x.double().mean(0), 0)
+        """Mean ``[*batch, D]`` (Monte Carlo, float64; ``moments()`` gives its error)."""
+        return self.moments().mean
+
+    @property
+    def covariance_matrix(self) -> Tensor:
+        """Covariance ``[*batch, D, D]`` (Monte Carlo, float64; see ``moments()``)."""
+        return self.moments().covariance
 
     @property
     def cov(self) -> Tensor:
-        """Covariance ``[D, D]`` or ``[B, D, D]`` (Monte Carlo, float64)."""
-        x, _ = self._mc()
-        x = x.double()
-        centred = x - x.mean(0)
-        cov = torch.einsum("sbi,sbj->bij", centred, centred) / (x.shape[0] - 1)
-        return self._squeeze(cov, 0)
+        """``covariance_matrix`` (an older name)."""
+        return self.covariance_matrix
+
+    @property
+    def variance(self) -> Tensor:
+        """Per-coordinate variance ``[*batch, D]`` (Monte Carlo, float64)."""
+        return self.covariance_matrix.diagonal(dim1=-2, dim2=-1)
+
+    def entropy(self, samples: int | None = None) -> Tensor:
+        """Differential entropy ``[*batch]`` in nats: a Monte-Carlo estimate,
+        ``-mean(log_prob(X))`` over ``samples`` draws (``moments()`` gives its standard
+        error); not differentiable: for a loss use ``-b.log_prob(b.rsample((n,))).mean(0)``."""
+        return self.moments(samples).entropy
 
     # --- highest-density regions ---------------------------------------------------------
     def hpd_threshold(self, p: float) -> Tensor:
         """The log-density level ``c_p`` whose superlevel set has probability ``p``.
 
         Returns:
-            ``[]`` (single) or ``[B]``.
+            ``[*batch]``.
         """
         p = as_probability(p)
         _, logp = self._mc()
-        level = torch.quantile(logp, 1.0 - p, dim=0)
-        return self._squeeze(level, 0)
+        level = torch.quantile(logp.double(), 1.0 - p, dim=0).to(logp.dtype)
+        return level.reshape(self.batch_shape)
 
     def hpd_contains(self, points: Tensor | np.ndarray, p: float) -> Tensor:
-        """Whether ``points`` lie in the ``p`` HPD region: ``[N]`` or ``[N, B]`` booleans."""
-        return self.log_prob(points) >= self.hpd_threshold(p)
+        """Whether ``points`` lie in the ``p`` HPD region (``log_prob``'s shapes; booleans)."""
+        with torch.no_grad():
+            return self.log_prob(points) >= self.hpd_threshold(p)
 
-    @torch.no_grad()
+    def _index(self, index: object) -> int:
+        """A flat position in the batch (0 for a single belief)."""
+        index = as_count(index, "index", minimum=0)
+        if index >= self.batch_size:
+            raise InputError(f"index {index} out of range for a belief over "
+                             f"{self.batch_size} context(s)")
+        return index
+
     def grid(self, xlim: tuple[float, float], ylim: tuple[float, float], n: int = 200,
              index: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Log-density of context ``index`` on an ``n x n`` grid (2-D targets).
+        """Log-density of context ``index`` (its flat position in the batch) on an
+        ``n x n`` grid (2-D targets).
 
         Returns:
             ``xs (n,)``, ``ys (n,)``, ``logp (n, n)`` with ``logp[i, j]`` at ``(xs[j], ys[i])``.
@@ -153,26 +490,28 @@ class Belief:
         if self.dim != 2:
             raise ValueError(f"grid evaluation needs a 2-D target, this one has {self.dim}")
         n = as_count(n, "the grid size n", minimum=2)
-        index = self._index(index)
+        one = self._derived(rows=self.rows.reshape(-1)[self._index(index)])
         xs, ys = np.linspace(*_limits(xlim, "xlim"), n), np.linspace(*_limits(ylim, "ylim"), n)
         gx, gy = np.meshgrid(xs, ys)
-        points = torch.as_tensor(np.stack([gx.ravel(), gy.ravel()], -1), dtype=torch.float32)
-        logp = self.log_prob(points) if self.single else self.log_prob(points)[:, index]
-        return xs, ys, logp.reshape(n, n).numpy()
+        points = torch.as_tensor(np.stack([gx.ravel(), gy.ravel()], -1))
+        with torch.no_grad():
+            logp = one.log_prob(points)
+        return xs, ys, logp.reshape(n, n).double().cpu().numpy()
+
+    def _level(self, p: float, index: int) -> float:
+        return float(self.hpd_threshold(p).reshape(-1)[self._index(index)])
 
     def hpd_area(self, p: float, xlim: tuple[float, float], ylim: tuple[float, float],
                  n: int = 200, index: int = 0) -> float:
         """Area (square units) of the ``p`` HPD region of context ``index``, on a grid."""
         xs, ys, logp = self.grid(xlim, ylim, n, index)
-        level = self.hpd_threshold(p)
-        level = float(level if self.single else level[index])
         cell = (xs[1] - xs[0]) * (ys[1] - ys[0])
-        return float((logp >= level).sum() * cell)
+        return float((logp >= self._level(p, index)).sum() * cell)
 
     def bounds(self, index: int = 0, margin: float = 0.25) -> tuple[tuple, tuple]:
         """A plotting box around the Monte-Carlo samples of context ``index``."""
         x, _ = self._mc()
-        pts = x[:, self._index(index)].double().numpy()
+        pts = x[:, self._index(index)].double().cpu().numpy()
         lo, hi = np.quantile(pts, 0.0005, axis=0), np.quantile(pts, 0.9995, axis=0)
         # relative padding, so the box fits beliefs at any scale (1e-30 m or 1e30 m)
         pad = np.where(hi > lo, (hi - lo) * margin, 1e-6 * np.maximum(np.abs(lo), 1e-30))
@@ -194,8 +533,7 @@ class Belief:
             ylim = by if ylim is None else ylim
         max_modes = as_count(max_modes, "max_modes")
         xs, ys, logp = self.grid(xlim, ylim, n, index)
-        level = self.hpd_threshold(0.997)
-        level = float(level if self.single else level[index])
+        level = self._level(0.997, index)
         peaks = (logp == maximum_filter(logp, size=5, mode="nearest")) & (logp >= level)
         rows, cols = np.nonzero(peaks)
         order = np.argsort(-logp[rows, cols])[:max_modes]
@@ -203,10 +541,45 @@ class Belief:
                 for i in order]
 
 
+# --- helpers ----------------------------------------------------------------------------
 def _seed(seed: object) -> int:
     if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
         raise InputError(f"seed must be an integer, got {seed!r}")
     return int(seed)
+
+
+class _seeded:
+    """Run under ``torch.manual_seed(seed)`` and restore the random state after (nothing
+    for ``seed = None``)."""
+
+    def __init__(self, seed: int | None, device: torch.device) -> None:
+        self.seed = None if seed is None else _seed(seed)
+        self.devices = [device] if device.type == "cuda" else []
+        self.fork = None
+
+    def __enter__(self) -> None:
+        if self.seed is not None:
+            self.fork = torch.random.fork_rng(devices=self.devices)
+            self.fork.__enter__()
+            torch.manual_seed(self.seed)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.fork is not None:
+            self.fork.__exit__(*exc)
+
+
+def _sample_shape(sample_shape: object) -> torch.Size:
+    """``sample_shape`` (an int, a tuple of ints or a ``torch.Size``) as a checked Size."""
+    if isinstance(sample_shape, numbers.Integral) and not isinstance(sample_shape, bool):
+        sample_shape = (sample_shape,)
+    try:
+        shape = torch.Size(sample_shape)
+    except TypeError:
+        raise InputError(f"sample_shape must be an int or a tuple of ints, got "
+                         f"{sample_shape!r}") from None
+    if any(s < 0 for s in shape):
+        raise InputError(f"sample_shape must not be negative, got {tuple(shape)}")
+    return shape
 
 
 def _limits(limits: object, name: str) -> tuple[float, float]:
@@ -215,3 +588,38 @@ def _limits(limits: object, name: str) -> tuple[float, float]:
     if values.shape != (2,) or not values[0] < values[1]:
         raise InputError(f"{name} must be (low, high) with low < high, got {limits!r}")
     return float(values[0]), float(values[1])
+
+
+def _tensors(dist: Distribution) -> Tensor | None:
+    """One floating-point parameter tensor of ``dist`` (for its device and dtype)."""
+    for value in vars(dist).values():
+        found = value if isinstance(value, Tensor) and value.is_floating_point() else \
+            _tensors(value) if isinstance(value, Distribution) else None
+        if found is not None:
+            return found
+    return None
+
+
+def _rebuild(dist: Distribution, fn: Callable[[Tensor], Tensor]) -> Distribution:
+    """``dist`` with ``fn`` applied to every parameter tensor (whose first axis is the
+    batch): the Gaussians, Gaussian mixtures and diagonal normals classical filters return.
+
+    Raises:
+        TypeError: a distribution family this does not know.
+    """
+    if isinstance(dist, MultivariateNormal):
+        return MultivariateNormal(fn(dist.loc), scale_tril=fn(dist.scale_tril),
+                                  validate_args=False)
+    if isinstance(dist, Normal):
+        return Normal(fn(dist.loc), fn(dist.scale), validate_args=False)
+    if isinstance(dist, Independent):
+        return Independent(_rebuild(dist.base_dist, fn), dist.reinterpreted_batch_ndims,
+                           validate_args=False)
+    if isinstance(dist, Categorical):
+        return Categorical(logits=fn(dist.logits), validate_args=False)
+    if isinstance(dist, MixtureSameFamily):
+        return MixtureSameFamily(_rebuild(dist.mixture_distribution, fn),
+                                 _rebuild(dist.component_distribution, fn),
+                                 validate_args=False)
+    raise TypeError(f"a Belief over a fixed {type(dist).__name__} cannot be indexed or "
+                    "moved; wrap it in a BeliefSource")

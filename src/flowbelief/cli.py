@@ -434,6 +434,11 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
         distributed.shutdown()
 
 
+_device_option = click.option(
+    "--device", default=None, metavar="DEVICE",
+    help="where the model computes: cpu, cuda, cuda:N or mps [default: cpu]")
+
+
 # --- evaluate --------------------------------------------------------------------------------
 @main.command()
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
@@ -452,16 +457,19 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
                    "the paired difference of the log-likelihoods on the same pairs, with its "
                    "standard error clustered by trajectory")
 @click.option("--json", "as_json", is_flag=True, help="print one JSON object")
+@_device_option
 @_fail_cleanly
 def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: int,
-             coverage_contexts: int, against: Path | None, as_json: bool) -> None:
+             coverage_contexts: int, against: Path | None, as_json: bool,
+             device: str | None) -> None:
     """Score RUN_DIR on held-out data (also written to RUN_DIR/evaluation.json)."""
     import json
 
     from flowbelief.runs.pipeline import evaluate_run
 
     result = evaluate_run(run_dir, data, split=split, seed=seed, kl_draws=kl_draws,
-                          coverage_contexts=coverage_contexts, against=against)
+                          coverage_contexts=coverage_contexts, against=against,
+                          device=device)
     if as_json:
         click.echo(json.dumps(result, sort_keys=True))
         return
@@ -559,9 +567,10 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None,
 @click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path),
               help="CSV file for the samples")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@_device_option
 @_fail_cleanly
 def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | None,
-            samples: int | None, out: Path | None, seed: int) -> None:
+            samples: int | None, out: Path | None, seed: int, device: str | None) -> None:
     """Print the belief of RUN_DIR's model for one history: mean, covariance, modes and the
     areas of its highest-density regions."""
     import numpy as np
@@ -570,7 +579,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
 
     if (samples is None) != (out is None):
         raise FlowbeliefCLIError("--samples and --out go together")
-    estimator = load(run_dir)
+    estimator = load(run_dir, device=device)
     if estimator.task.kind == "temporal":
         if at is None:
             raise FlowbeliefCLIError("a temporal model needs --at T (the time to predict)")
@@ -584,7 +593,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         names = dict.fromkeys(["time", estimator.time_name, "t"])
         times, observations = read_history(history, estimator.observation_names, list(names))
         belief = estimator.belief(times, observations, at=at, seed=seed)
-    mean, cov = belief.mean.numpy(), belief.cov.numpy()
+    mean, cov = belief.mean.cpu().numpy(), belief.covariance_matrix.cpu().numpy()
     click.echo(f"mean: {np.array2string(mean, precision=3)}")
     click.echo(f"covariance:\n{np.array2string(cov, precision=4)}")
     if belief.dim == 2:
@@ -613,7 +622,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
     if samples is not None:
         from flowbelief.files import atomic_path
 
-        draws = belief.sample(samples, seed=seed).numpy()
+        draws = belief.sample(samples, seed=seed).cpu().numpy()
         target = estimator.task.target
         names = ",".join(target if len(target) == draws.shape[1] else
                          [f"x{i}" for i in range(draws.shape[1])])

@@ -9,8 +9,8 @@ so a bit flip is reported instead of silently changing a weight or a score.
 
 from __future__ import annotations
 
-__all__ = ["CHECKSUM", "atomic_path", "read_checkpoint", "read_json", "save_torch",
-           "write_json"]
+__all__ = ["CHECKSUM", "atomic_path", "content_digest", "read_checkpoint", "read_json",
+           "save_torch", "write_json"]
 
 import hashlib
 import json
@@ -74,6 +74,14 @@ def _feed(digest: object, value: object) -> None:
             _feed(digest, item)
     else:
         digest.update(f"{type(value).__name__}:{value!r};".encode())
+
+
+def content_digest(value: object) -> str:
+    """SHA-256 (hex) of ``value``: nested dicts, lists, tensors and plain scalars, canonically
+    (tensors by dtype, shape and bytes, on any device)."""
+    digest = hashlib.sha256()
+    _feed(digest, value)
+    return digest.hexdigest()
 
 
 def _content_digest(data: dict) -> str:

@@ -17,6 +17,7 @@ __all__ = [
     "InputError",
     "check_number",
     "as_count",
+    "as_device",
     "as_numbers",
     "as_probability",
     "check_range",
@@ -105,7 +106,7 @@ def check_range(values: Tensor, loc: Tensor, scale: Tensor, name: str) -> None:
     Raises:
         InputError: naming ``name`` and how far out the worst value lies.
     """
-    if values.numel() == 0:
+    if values.numel() == 0 or values.is_meta:  # a meta tensor has shapes, no values
         return
     distance = ((values.double() - loc.double()) / scale.double()).abs().max()
     if distance > MAX_STANDARDIZED:
@@ -123,3 +124,36 @@ def check_number(name: str, value: object, low: float | None = None,
         raise ValueError(f"{name} must be {'>' if low_open else '>='} {low}, got {value}")
     if high is not None and value > high:
         raise ValueError(f"{name} must be <= {high}, got {value}")
+
+
+def as_device(device: object) -> torch.device:
+    """``device`` (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``, ``"meta"`` or a
+    ``torch.device``) as a ``torch.device`` that exists here.
+
+    Raises:
+        InputError: not a device name, or a device this machine does not have.
+    """
+    if isinstance(device, torch.device):
+        parsed = device
+    elif isinstance(device, str):
+        try:
+            parsed = torch.device(device)
+        except RuntimeError:
+            raise InputError(f"unknown device {device!r} (expected cpu, cuda, cuda:N, mps or "
+                             "meta)") from None
+    else:
+        raise InputError(f"device must be a name such as 'cpu' or 'cuda:0', got {device!r}")
+    if parsed.type == "cuda":
+        if not torch.cuda.is_available():
+            raise InputError(f"device {device!r}: this machine has no CUDA device (or this "
+                             "torch build has no CUDA)")
+        count = torch.cuda.device_count()
+        if parsed.index is not None and parsed.index >= count:
+            raise InputError(f"device {device!r}: only {count} CUDA device(s) here "
+                             f"(cuda:0 to cuda:{count - 1})")
+    elif parsed.type == "mps":
+        if not torch.backends.mps.is_available():
+            raise InputError(f"device {device!r}: MPS (Apple GPU) is not available here")
+    elif parsed.type not in ("cpu", "meta"):
+        raise InputError(f"device {device!r}: flowbelief runs on cpu, cuda, mps or meta")
+    return parsed

@@ -227,7 +227,8 @@ def test_belief_shapes_and_determinism():
     ctx, lengths = histories()
     belief = model.belief(ctx, lengths)
     assert belief.sample(7).shape == (7, 4, 2)
-    assert belief.log_prob(torch.zeros(9, 2)).shape == (9, 4)
+    assert belief.log_prob(torch.zeros(9, 1, 2)).shape == (9, 4)  # 9 points, every context
+    assert belief.log_prob(torch.zeros(4, 2)).shape == (4,)  # one point per context
     assert belief.mean.shape == (4, 2) and belief.cov.shape == (4, 2, 2)
     assert torch.equal(belief.sample(10, seed=5), belief.sample(10, seed=5))
     single = model.belief(ctx[:1], lengths[:1], single=True)
@@ -235,8 +236,10 @@ def test_belief_shapes_and_determinism():
     assert single.hpd_threshold(0.9).shape == ()
     with pytest.raises(ValueError, match="probability level"):
         single.hpd_threshold(1.5)
-    with pytest.raises(ValueError, match="points must have shape"):
+    with pytest.raises(ValueError, match=r"shape \[\.\.\., 2\].*got \[3, 5\]"):
         single.log_prob(torch.zeros(3, 5))
+    with pytest.raises(ValueError, match=r"shape \[9, 2\] does not broadcast.*batch shape \[4\]"):
+        belief.log_prob(torch.zeros(9, 2))
 
 
 def test_residual_made_is_nflows_made():

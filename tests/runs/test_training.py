@@ -130,7 +130,8 @@ def test_evaluate_and_load(tmp_path, data_file):
     assert torch.isfinite(belief.log_prob(traj.states[6:7, :2])).all()
     batched = estimator.beliefs([(traj.times[:6], traj.observations[:6]),
                                  (traj.times[:4], traj.observations[:4])])
-    assert torch.allclose(batched.log_prob(traj.states[6:7, :2])[:, 0],
+    assert batched.batch_shape == (2,) and belief.batch_shape == ()
+    assert torch.allclose(batched.log_prob(traj.states[6:7, :2])[0],
                           belief.log_prob(traj.states[6:7, :2]), atol=1e-5)
     for times, obs, message in [
         (traj.times[:0], traj.observations[:0], "empty"),

@@ -126,8 +126,7 @@ def plot_hpd(
     xs, ys, logp = belief.grid(xlim, ylim, n=n, index=index)
     cuts = []
     for p in sorted(levels, reverse=True):  # increasing density level
-        level = belief.hpd_threshold(p)
-        cuts.append(float(level if belief.single else level[index]))
+        cuts.append(float(belief.hpd_threshold(p).reshape(-1)[index]))
     if shade:
         ax.contourf(xs, ys, np.exp(logp), levels=20, cmap="Greys", alpha=0.35)
     styles = [LEVEL_STYLES.get(p, "-") for p in sorted(levels, reverse=True)]

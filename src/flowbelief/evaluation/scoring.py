@@ -28,19 +28,20 @@ Predict = Callable[[Batch], Distribution]  # an estimator's ``predict`` (physica
 
 @torch.inference_mode()
 def target_log_prob(predict: Predict, data: TaskData, index: torch.Tensor | None = None,
-                    batch_size: int = 8192) -> np.ndarray:
-    """``(P,)`` log-density of each target (physical units)."""
+                    batch_size: int = 8192, device: torch.device | str = "cpu") -> np.ndarray:
+    """``(P,)`` log-density of each target (physical units); batches go to ``device``."""
     index = torch.arange(len(data)) if index is None else index
     out = []
     for part in index.split(batch_size):
-        batch = data.batch(part)
+        batch = data.batch(part).to(device)
         out.append(predict(batch).log_prob(batch.target).double().cpu())
     return torch.cat(out).numpy()
 
 
 @torch.inference_mode()
 def coverage_ranks(predict: Predict, data: TaskData, contexts: int = 2000, samples: int = 500,
-                   seed: int = 0, batch_size: int = 500) -> np.ndarray:
+                   seed: int = 0, batch_size: int = 500, device: torch.device | str = "cpu"
+                   ) -> np.ndarray:
     """HPD ranks ``u_b`` (see ``metrics.hpd_ranks``) for up to ``contexts`` random pairs."""
     picker = torch.Generator().manual_seed(seed)
     index = torch.randperm(len(data), generator=picker)[:contexts]
@@ -48,11 +49,11 @@ def coverage_ranks(predict: Predict, data: TaskData, contexts: int = 2000, sampl
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         for part in index.split(batch_size):
-            batch = data.batch(part)
+            batch = data.batch(part).to(device)
             dist = predict(batch)
             draws = dist.sample((samples,))
-            ranks.append(hpd_ranks(dist.log_prob(batch.target).double().numpy(),
-                                   dist.log_prob(draws).double().numpy()))
+            ranks.append(hpd_ranks(dist.log_prob(batch.target).double().cpu().numpy(),
+                                   dist.log_prob(draws).double().cpu().numpy()))
     return np.concatenate(ranks)
 
 
@@ -67,6 +68,7 @@ def score(
     coverage_samples: int = 500,
     seed: int = 0,
     log_probs: np.ndarray | None = None,
+    device: torch.device | str = "cpu",
 ) -> dict:
     """All metrics of one estimator on held-out ``data``.
 
@@ -76,6 +78,7 @@ def score(
         standardizer: the training data's (for the standardized score the paper reports).
         exact_log_prob: False for estimators whose ``log_prob`` is a bound (CVAE).
         log_probs: ``target_log_prob(predict, data)``, where already computed.
+        device: where the batches go (the estimator's device).
 
     Returns:
         ``n``, ``log_likelihood`` (nats, physical), ``log_likelihood_se``,
@@ -84,10 +87,11 @@ def score(
         temporal task ``kl_t13_mean``, ``kl_t13_std``, ``kl_noise_floor_mean``,
         ``kl_noise_floor_std``, ``log_likelihood_t13``, ``log_likelihood_t13_se``.
     """
-    logp = target_log_prob(predict, data) if log_probs is None else log_probs
+    logp = target_log_prob(predict, data, device=device) if log_probs is None else log_probs
     offset = standardizer.log_scale()
     mean, se = mean_and_se(logp)
-    ranks = coverage_ranks(predict, data, coverage_contexts, coverage_samples, seed)
+    ranks = coverage_ranks(predict, data, coverage_contexts, coverage_samples, seed,
+                           device=device)
     levels, observed = calibration_curve(ranks)
     result = {
         "n": int(len(data)),
@@ -107,12 +111,12 @@ def score(
                           log_likelihood_t13_std=m13 + offset, n_t13=int(at.sum()))
             truth = data.targets[t13].double().numpy()
             batch = Batch(torch.full((1, 1, 1), KL_TIME), torch.tensor([1]), None,
-                          torch.zeros(1, data.target_dim))
+                          torch.zeros(1, data.target_dim)).to(device)
 
             def sampler(n: int, draw_seed: int) -> np.ndarray:
                 with torch.inference_mode(), torch.random.fork_rng(devices=[]):
                     torch.manual_seed(draw_seed)
-                    return predict(batch).sample((n,))[:, 0].double().numpy()
+                    return predict(batch).sample((n,))[:, 0].double().cpu().numpy()
 
             kl = knn_kl_repeated(truth, sampler, n=kl_points, draws=kl_draws, seed=seed)
             result.update(kl_t13_mean=kl["mean"], kl_t13_std=kl["std"],

@@ -28,7 +28,7 @@ from torch.distributions import AffineTransform, Distribution, TransformedDistri
 from zuko.distributions import NormalizingFlow
 from zuko.transforms import ComposedTransform
 
-from flowbelief.belief import Belief
+from flowbelief.belief import Belief, ModelSource
 from flowbelief.data.inputs import InputConfig, Shift, last_point, reference_of, step_deltas
 from flowbelief.data.tasks import Batch, Standardizer
 from flowbelief.models.conditioners import (
@@ -107,6 +107,9 @@ def check_context(
         raise InputError(f"context has {f} features per step, the model expects {features}")
     if lengths.shape != (b,):
         raise InputError(f"lengths must have shape [{b}], got {tuple(lengths.shape)}")
+    if context.is_meta or lengths.is_meta:  # shapes only: a meta tensor holds no values
+        _check_query_shape(query, b, query_dim)
+        return
     if b and (lengths.min() < 1):
         raise InputError("every history needs at least one point (got an empty history)")
     if b and lengths.max() > t:
@@ -121,13 +124,17 @@ def check_context(
             row = int((~step_ok).any(1).nonzero()[0])
             raise InputError(f"times must strictly increase within a history (history {row} "
                              "has repeated or decreasing times)")
+    _check_query_shape(query, b, query_dim)
+    if query_dim and not torch.isfinite(query).all():
+        raise InputError("query contains NaN or infinite values")
+
+
+def _check_query_shape(query: Tensor | None, b: int, query_dim: int) -> None:
     if query_dim:
         if query is None or query.shape != (b, query_dim):
             shape = None if query is None else tuple(query.shape)
             raise InputError(f"this model needs a query of shape [{b}, {query_dim}] "
                              f"(e.g. the target time), got {shape}")
-        if not torch.isfinite(query).all():
-            raise InputError("query contains NaN or infinite values")
     elif query is not None:
         raise InputError("this model takes no query (it was trained without a target time)")
 
@@ -220,9 +227,9 @@ class ConditionalEstimator(nn.Module):
             embedding = self.conditioner(scaled, lengths)
         else:
             embedding = self.conditioner.forward_prefixes(scaled, lengths, sequence)
-        return self._context_vector(embedding, query, last_point(context, lengths))
+        return self.context_vector(embedding, query, last_point(context, lengths))
 
-    def _context_vector(self, embedding: Tensor, query: Tensor | None, last: Tensor
+    def context_vector(self, embedding: Tensor, query: Tensor | None, last: Tensor
                         ) -> Tensor:
         """``[B, context_dim]`` from the embedding ``[B, E]``, the query ``[B, Q]`` and the
         histories' last points ``[B, F]``."""
@@ -266,22 +273,45 @@ class ConditionalEstimator(nn.Module):
         if previous is not None and t <= float(previous[0, -1]):
             raise InputError(f"times must strictly increase: got t = {t} after "
                              f"t = {float(previous[0, -1])}")
-        check_range(point, self.context_loc, self.context_scale, "the observation")
         if self.config.query_dim:
             if at is None:
                 raise InputError("this model predicts at a given later time: pass at=T > t")
             if float(at.reshape(-1)[0]) <= t:
                 raise InputError(f"at={float(at.reshape(-1)[0])} must be later than the "
                                  f"observation's t = {t}")
-            check_range(at, self.query_loc, self.query_scale, "at (the target time)")
         elif at is not None:
             raise InputError("this model was trained without a target time: drop at=")
-        first = previous is None
-        scaled = self.step_features(point, point - (point if first else previous),
-                                    torch.ones(1, dtype=torch.bool, device=point.device),
-                                    torch.tensor([first], device=point.device))
+        first = torch.tensor([previous is None], device=point.device)
+        if hidden is None:
+            hidden = self.conditioner.zero_state(1, point)
+        vector, _, hidden = self.step_batch(point, hidden, point if previous is None
+                                            else previous, first, at)
+        return vector, (hidden, point)
+
+    def step_batch(self, point: Tensor, hidden: object, previous: Tensor, first: Tensor,
+                   at: Tensor | None = None) -> tuple[Tensor, Tensor, object]:
+        """One more point for each of ``K`` streamed histories, unchecked (the streaming
+        filter checks times and queries first; values far out are refused here).
+
+        Args:
+            point: ``[K, F]`` the new points (physical units, time last).
+            hidden: the conditioner's state for the K histories (``zero_state`` at the start).
+            previous: ``[K, F]`` each history's previous point (anything where ``first``).
+            first: ``[K]`` booleans: the point is its history's first.
+            at: ``[K, Q]`` target times, for models trained with one.
+
+        Returns:
+            The context vectors ``[K, context_dim]``, the embeddings ``[K, E]`` and the new
+            state (the inputs are left as they were).
+        """
+        check_range(point, self.context_loc, self.context_scale, "the observation")
+        if at is not None:
+            check_range(at, self.query_loc, self.query_scale, "at (the target time)")
+        deltas = point - torch.where(first[:, None], point, previous)
+        valid = torch.ones(point.shape[0], dtype=torch.bool, device=point.device)
+        scaled = self.step_features(point, deltas, valid, first)
         embedding, hidden = self.conditioner.step(scaled, hidden)
-        return self._context_vector(embedding, at, point), (hidden, point)
+        return self.context_vector(embedding, at, point), embedding, hidden
 
     def head_distribution(self, embedding: Tensor) -> Distribution:  # pragma: no cover
         """The head's belief over ``target - reference`` (physical units; the target itself
@@ -351,10 +381,12 @@ class ConditionalEstimator(nn.Module):
         """Add to a physical log-density to get the standardized one: ``sum(log scale)``."""
         return float(self.target_scale.log().sum())
 
-    @torch.no_grad()
     def belief(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
                single: bool = False, samples: int = 4096, seed: int = 0) -> Belief:
-        """A validated ``Belief`` for a batch of raw contexts (the context is embedded once).
+        """A validated ``Belief`` (batch ``[B]``, or ``[]`` with ``single``) for a batch of
+        raw contexts ``context [B, T, F]``, ``lengths [B]`` (the context is embedded once,
+        in evaluation mode). Gradients reach the model's parameters and ``context`` (where
+        it requires them) through ``log_prob`` and ``rsample``.
 
         Raises:
             InputError: wrong shapes, NaN or infinite values, empty histories, times that do
@@ -362,20 +394,24 @@ class ConditionalEstimator(nn.Module):
                 unexpected query.
         """
         time_column = -1 if self.config.features > 1 else None
-        check_context(context, lengths, self.config.features, query, self.config.query_dim,
-                      time_column)
-        valid = torch.arange(context.shape[1])[None] < lengths[:, None]
-        check_range(context[valid], self.context_loc, self.context_scale, "the context")
-        if query is not None:
-            check_range(query, self.query_loc, self.query_scale, "the query (target time)")
+        with torch.no_grad():
+            check_context(context, lengths, self.config.features, query,
+                          self.config.query_dim, time_column)
+            if not context.is_meta:  # a meta tensor has shapes, no values
+                valid = torch.arange(context.shape[1], device=lengths.device)[None] < \
+                    lengths[:, None]
+                check_range(context[valid], self.context_loc, self.context_scale,
+                            "the context")
+            if query is not None:
+                check_range(query, self.query_loc, self.query_scale,
+                            "the query (target time)")
         was_training = self.training
         self.eval()
         try:
-            dist = self(context, lengths, query)
+            vector = self.embed(context, lengths, query)
         finally:
             self.train(was_training)
-
-        return Belief(dist, single=single, samples=samples, seed=seed)
+        return Belief(ModelSource(self, vector), single=single, samples=samples, seed=seed)
 
     # --- persistence --------------------------------------------------------------------
     def checkpoint(self) -> dict:

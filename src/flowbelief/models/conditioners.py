@@ -230,6 +230,15 @@ class RecurrentConditioner(Conditioner):
         outputs, _ = self.net(context[representative, : int(longest.max())])
         return self.out(outputs[inverse, lengths - 1])
 
+    def zero_state(self, batch: int, like: Tensor) -> Tensor | tuple[Tensor, Tensor]:
+        """The state at the start of ``batch`` histories (zeros, as ``step`` makes from None),
+        with ``like``'s dtype and device; every tensor's batch axis is its second-to-last."""
+        net = self.net
+        shape = (batch, net.hidden_size) if net.num_layers == 1 else \
+            (net.num_layers, batch, net.hidden_size)
+        zeros = like.new_zeros(shape)
+        return (zeros, zeros.clone()) if isinstance(net, nn.LSTM) else zeros
+
     def step(
         self, features: Tensor, state: Tensor | tuple[Tensor, Tensor] | None
     ) -> tuple[Tensor, Tensor | tuple[Tensor, Tensor]]:

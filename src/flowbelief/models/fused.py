@@ -497,8 +497,10 @@ class CompiledBelief(torch.distributions.Distribution):
                          validate_args=False)
 
     def log_prob(self, value: Tensor) -> Tensor:
-        """``[..., B]`` log-density of ``value`` by the compiled program."""
-        return self.programs.log_prob(self.context, value)
+        """``[..., B]`` log-density of ``value`` by the compiled program (for serving: no
+        gradients)."""
+        with torch.no_grad():
+            return self.programs.log_prob(self.context, value)
 
     def sample(self, sample_shape: torch.Size | tuple = ()) -> Tensor:
         """Draws ``[*sample_shape, B, D]`` by the compiled program."""

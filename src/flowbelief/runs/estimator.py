@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from flowbelief import registry
-from flowbelief.belief import Belief
+from flowbelief.belief import Belief, DistributionSource
 from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
 from flowbelief.contract import Predictor
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
@@ -36,7 +36,7 @@ from flowbelief.models.base import (
     check_context,
 )
 from flowbelief.registry import register
-from flowbelief.validation import as_numbers, check_range
+from flowbelief.validation import as_device, as_numbers, check_range
 
 if TYPE_CHECKING:
     from flowbelief.online import StreamingFilter
@@ -82,6 +82,31 @@ class Estimator:
         self.standardizer = standardizer
         self.run_dir = run_dir
         self.data = dict(data or {})
+        self._device = torch.device("cpu")
+
+    @property
+    def learned(self) -> bool:
+        """Whether the model is a learned one (a ``ConditionalEstimator``, on ``device``);
+        classical filters compute on the CPU (numpy) and hand their beliefs to ``device``."""
+        return isinstance(self.model, ConditionalEstimator)
+
+    @property
+    def device(self) -> torch.device:
+        """Where the estimator's beliefs live (and a learned model computes)."""
+        return self._device
+
+    def to(self, device: str | torch.device) -> Estimator:
+        """Move the estimator to ``device`` (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``,
+        ``"meta"``); returns itself.
+
+        Raises:
+            InputError: a device that does not exist here.
+        """
+        device = as_device(device)
+        if self.learned:
+            self.model.to(device)
+        self._device = device
+        return self
 
     @property
     def observation_dim(self) -> int:
@@ -105,9 +130,15 @@ class Estimator:
         return str(self.data.get("time_name", "time"))
 
     def predict(self, batch: Batch) -> torch.distributions.Distribution:
-        """The model's beliefs for a ``Batch`` (no gradients)."""
+        """The model's beliefs for a ``Batch`` (no gradients), on ``device`` (the batch
+        is moved there, or to the CPU for a classical filter)."""
         with torch.inference_mode():
-            return self.model.predict(batch)
+            if self.learned:
+                return self.model.predict(batch.to(self.device))
+            dist = self.model.predict(batch.to("cpu"))
+            if self.device.type == "cpu":
+                return dist
+            return DistributionSource(dist).to(self.device, None).distribution(None)
 
     def _history(self, times: object, observations: object) -> tuple[torch.Tensor, int]:
         times = as_numbers(times, "times")
@@ -218,17 +249,19 @@ class Estimator:
         batch = Batch(context, lengths, query, torch.zeros(len(parts), len(self.task.target)))
         return self._belief(batch, single=False, samples=samples, seed=seed)
 
-    def stream(self, samples: int = 1000, max_history: int | None = None,
-               compile: bool = False) -> StreamingFilter:
-        """A streaming filter: ``update(t, observation) -> Belief`` one point at a time (see
-        ``flowbelief.online.StreamingFilter`` for ``max_history`` and ``compile``)."""
+    def stream(self, tracks: int | list = 1, samples: int = 1000,
+               max_history: int | None = None, compile: bool = False) -> StreamingFilter:
+        """A streaming filter over ``tracks`` (a count, or names): ``update(t, z)``,
+        ``predict(t)``, ``belief()``, ``reset()``, ``state_dict()`` (see
+        ``flowbelief.online.StreamingFilter``)."""
         from flowbelief.online import StreamingFilter
 
-        return StreamingFilter(self, samples=samples, max_history=max_history,
+        return StreamingFilter(self, tracks=tracks, samples=samples, max_history=max_history,
                                compile=compile)
 
     def _belief(self, batch: Batch, single: bool, samples: int, seed: int) -> Belief:
-        if isinstance(self.model, ConditionalEstimator):
+        if self.learned:
+            batch = batch.to(self.device)
             return self.model.belief(batch.context, batch.lengths, batch.query, single=single,
                                      samples=samples, seed=seed)
         features = batch.context.shape[-1]
@@ -239,10 +272,14 @@ class Estimator:
         scale = self.standardizer
         check_range(batch.context[valid], torch.as_tensor(scale.context_loc),
                     torch.as_tensor(scale.context_scale), "the context")
-        return Belief(self.predict(batch), single=single, samples=samples, seed=seed)
+        with torch.inference_mode():
+            dist = self.model.predict(batch)
+        belief = Belief(dist, single=single, samples=samples, seed=seed)
+        return belief if self.device.type == "cpu" else belief.to(self.device)
 
 
-def load(run_dir: str | Path, unfinished: bool = False) -> Estimator:
+def load(run_dir: str | Path, unfinished: bool = False,
+         device: str | torch.device | None = None) -> Estimator:
     """Load a trained run: ``flowbelief.load("runs/lstm")``.
 
     Uses weights-only deserialization: no code is executed from the files. Every file is
@@ -253,6 +290,8 @@ def load(run_dir: str | Path, unfinished: bool = False) -> Estimator:
         unfinished: also load a run whose training was interrupted (its best model so
             far); by default such a run is refused, so that it is never taken for a
             finished one.
+        device: where to serve it (``"cuda"``, ``"cuda:1"``, ``"mps"``; default the CPU):
+            see ``Estimator.to``.
 
     Raises:
         RunError: the directory, its configuration or its model is missing, unfinished,
@@ -300,4 +339,10 @@ def load(run_dir: str | Path, unfinished: bool = False) -> Estimator:
             described = read_json(run_dir / "data.json")
         except ValueError as error:
             raise RunError(str(error)) from None
-    return Estimator(model, config, standardizer, run_dir, described)
+    estimator = Estimator(model, config, standardizer, run_dir, described)
+    if device is not None:
+        try:
+            estimator.to(device)
+        except InputError as error:
+            raise RunError(f"{run_dir}: {error}") from None
+    return estimator

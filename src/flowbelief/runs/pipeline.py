@@ -232,7 +232,8 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
                  coverage_contexts: int = 2000, coverage_samples: int = 500,
                  max_pairs: int | None = None, write: bool = True,
                  against: str | Path | None = None, subset_seed: int | None = None,
-                 pairs_file: str | Path | None = None) -> dict:
+                 pairs_file: str | Path | None = None,
+                 device: str | torch.device | None = None) -> dict:
     """Score a run on held-out data and write ``run_dir/evaluation.json``.
 
     Args:
@@ -251,13 +252,16 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
             result's ``against`` entry holds the paired difference of the log-likelihoods
             (this run minus that one) on the same pairs, with its standard error clustered
             by trajectory.
+        device: where the models compute (``"cuda"``, ``"cuda:1"``, ``"mps"``; default the
+            CPU).
 
     Raises:
-        RunError: ``against`` is not a finished run, or its task gives other pairs.
+        RunError: ``against`` is not a finished run, or its task gives other pairs, or
+            ``device`` does not exist here.
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
-    estimator: Estimator = load(run_dir)
+    estimator: Estimator = load(run_dir, device=device)
     config = estimator.config
     own = data_path is None or Path(data_path).resolve() == Path(config.data.path).resolve()
     if own:
@@ -279,19 +283,19 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
         if config.task.kind == "temporal":
             keep |= np.isclose(data.target_time, KL_TIME, atol=1e-6)
         data = data.subset(np.nonzero(keep)[0])
-    log_probs = target_log_prob(estimator.predict, data)
+    log_probs = target_log_prob(estimator.predict, data, device=estimator.device)
     if pairs_file is not None:
         write_pairs(pairs_file, data, log_probs)
     result = score(estimator.predict, data, estimator.standardizer, log_probs=log_probs,
                    exact_log_prob=estimator.model.exact_log_prob,
                    kl_draws=kl_draws, coverage_contexts=coverage_contexts,
-                   coverage_samples=coverage_samples, seed=seed)
+                   coverage_samples=coverage_samples, seed=seed, device=estimator.device)
     result.update(data=where, model=config.model.kind, task=config.task.kind,
                   conditioner=config.model.conditioner.kind,
                   short_trajectories=data.skipped, trajectories=len(dataset))
     if against is not None:
-        result["against"] = paired_difference(estimator, load(against), data, against,
-                                              log_probs)
+        result["against"] = paired_difference(estimator, load(against, device=device), data,
+                                              against, log_probs)
     if write:
         write_json(result, Path(run_dir) / "evaluation.json")
     return result
@@ -341,8 +345,9 @@ def paired_difference(estimator: Estimator, other: Estimator, data: TaskData,
                          for k in differs)
         raise RunError(f"{name}: a run of another task ({keys}); compare runs of the same "
                        "task")
-    ours = target_log_prob(estimator.predict, data) if log_probs is None else log_probs
-    other_lp = target_log_prob(other.predict, data)
+    ours = target_log_prob(estimator.predict, data, device=estimator.device) \
+        if log_probs is None else log_probs
+    other_lp = target_log_prob(other.predict, data, device=other.device)
     mean, se = clustered_mean_and_se(ours - other_lp, data.trajectory)
     return {"run": str(name), "model": other.config.model.kind, "n": int(len(ours)),
             "log_likelihood": float(other_lp.mean()), "difference": mean,
