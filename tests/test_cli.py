@@ -1,4 +1,6 @@
 import numpy as np
+import pytest
+import torch
 from click.testing import CliRunner
 
 from flowbelief import datasets
@@ -74,6 +76,23 @@ def test_train_and_evaluate_from_the_command_line(tmp_path):
     assert scores["n"] > 0 and set(scores["coverage"]) == {"0.68", "0.95", "0.997"}
     table = runner.invoke(main, ["evaluate", str(run), "--coverage-contexts", "50"])
     assert "log-likelihood, standardized" in table.output
+    # --device: honoured (the same scores on the CPU named explicitly), refused cleanly
+    # where the device does not exist
+    named = runner.invoke(main, ["evaluate", str(run), "--json", "--coverage-contexts", "50",
+                                 "--device", "cpu"])
+    assert json.loads(named.output)["log_likelihood"] == scores["log_likelihood"]
+    for device, message in [("gpu", "unknown device 'gpu'"),
+                            ("cuda:99", "CUDA device")]:
+        for command in (["evaluate", str(run)], ["predict", str(run), "--at", "1"]):
+            bad = runner.invoke(main, [*command, "--device", device])
+            assert bad.exit_code == 1 and message in bad.output, bad.output
+            assert "Traceback" not in bad.output
+    if torch.cuda.is_available():  # the same scores on a GPU
+        on_gpu = runner.invoke(main, ["evaluate", str(run), "--json", "--coverage-contexts",
+                                      "50", "--device", "cuda"])
+        assert on_gpu.exit_code == 0, on_gpu.output
+        assert json.loads(on_gpu.output)["log_likelihood"] == pytest.approx(
+            scores["log_likelihood"], abs=1e-4)
 
 
 def test_train_rejects_bad_options_before_work(tmp_path):

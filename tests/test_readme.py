@@ -10,8 +10,16 @@ def test_python_example_runs(tmp_path, monkeypatch):
     block = re.search(r"## Python example\n\n```python\n(.*?)```", README.read_text(), re.S)
     assert block, "the README has no Python example"
     monkeypatch.chdir(tmp_path)
-    exec(compile(block.group(1), "README.md", "exec"), {})  # noqa: S102
+    namespace: dict = {}
+    exec(compile(block.group(1), "README.md", "exec"), namespace)  # noqa: S102
     assert (tmp_path / "runs" / "lstm" / "evaluation.json").exists()
+    # the next block ("Beliefs are torch distributions") goes on from this one
+    more = re.search(r"### Beliefs are torch distributions\n.*?```python\n(.*?)```",
+                     README.read_text(), re.S)
+    assert more, "the README has no torch-distribution example"
+    exec(compile(more.group(1), "README.md", "exec"), namespace)  # noqa: S102
+    assert namespace["context"].grad is not None
+    assert namespace["tracks"].count() == [0, 2]
 
 
 def test_readme_commands_exist():
