@@ -359,7 +359,12 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
 @click.option("--out", "-o", type=click.Path(file_okay=False, path_type=Path), required=True,
               help="the run directory")
 @click.option("--resume", is_flag=True, help="continue an interrupted run in --out")
-@click.option("--force", is_flag=True, help="delete and redo an existing run in --out")
+@click.option("--force", is_flag=True,
+              help="redo an existing run in --out (trained beside it; the old run is "
+                   "replaced only when the new one has finished)")
+@click.option("--accept-data-change", is_flag=True,
+              help="with --resume: continue on a data file whose fingerprint differs from "
+                   "the one the run started on")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
 @_fail_cleanly
 def train(preset: str | None, config_file: Path | None, data: Path | None, task: str | None,
@@ -368,7 +373,7 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
           target: str | None, inputs: str | None, iterations: int | None,
           batch_size: int | None, lr: float | None, seed: int | None, schedule: str | None,
           device: str | None, streaming: bool | None, settings: tuple[str, ...], out: Path,
-          resume: bool, force: bool, quiet: bool) -> None:
+          resume: bool, force: bool, accept_data_change: bool, quiet: bool) -> None:
     """Train an estimator and write a run directory (config, weights, loss log, metrics).
 
     Started by torchrun (torchrun --nproc-per-node N -m flowbelief train ...) it trains one
@@ -419,7 +424,8 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
     from flowbelief.runs import distributed
 
     try:
-        summary = dict(train_run(config, out, resume=resume, force=force, progress=not quiet))
+        summary = dict(train_run(config, out, resume=resume, force=force, progress=not quiet,
+                                 accept_data_change=accept_data_change))
         if distributed.context(config.train.device).main:  # rank 0 alone reports
             short = summary.pop("short_trajectories", {}) or {}
             for part, count in short.items():
@@ -457,19 +463,24 @@ _device_option = click.option(
                    "the paired difference of the log-likelihoods on the same pairs, with its "
                    "standard error clustered by trajectory")
 @click.option("--json", "as_json", is_flag=True, help="print one JSON object")
+@click.option("--accept-data-change", is_flag=True,
+              help="score the run's own data file even though its fingerprint differs from "
+                   "the one the run was trained on")
 @_device_option
 @_fail_cleanly
 def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: int,
              coverage_contexts: int, against: Path | None, as_json: bool,
-             device: str | None) -> None:
-    """Score RUN_DIR on held-out data (also written to RUN_DIR/evaluation.json)."""
+             accept_data_change: bool, device: str | None) -> None:
+    """Score RUN_DIR on held-out data (also written to RUN_DIR: evaluation.json for its own
+    test split, evaluation-SPLIT.json for another split, evaluation-FILE-HASH.json for
+    another data file)."""
     import json
 
     from flowbelief.runs.pipeline import evaluate_run
 
     result = evaluate_run(run_dir, data, split=split, seed=seed, kl_draws=kl_draws,
                           coverage_contexts=coverage_contexts, against=against,
-                          device=device)
+                          device=device, accept_data_change=accept_data_change)
     if as_json:
         click.echo(json.dumps(result, sort_keys=True))
         return

@@ -1,8 +1,10 @@
+
 """Interrupted work: ``kill -9`` of ``simulate`` and ``reproduce`` at several moments never
 leaves a half-written file under an output's name, nothing unfinished is ever taken for
 finished, and re-running ends exactly as an uninterrupted run. (``train`` has its own,
 ``test_kill.py``.)"""
 
+import dataclasses
 import json
 import os
 import random
@@ -183,6 +185,28 @@ def test_a_rerun_never_takes_the_old_results_for_finished(tmp_path, finished, mo
         strip(read_json(finished / "metrics.json")["runs"])
 
 
+def test_a_rerun_does_not_reuse_scores_of_other_data_or_settings(tmp_path, finished):
+    """An evaluation.json that a manual evaluate wrote (another data file, other settings)
+    is not taken for reproduce's own: it is recomputed."""
+    from flowbelief.files import write_json
+
+    out = copy_of(finished, tmp_path)
+    evaluations = sorted(out.glob("runs/**/evaluation.json"))
+    assert evaluations
+    other = tmp_path / "other.h5"
+    datasets.save(simulate(VehicleConfig.bimodal(), 30, seed=8), other)
+    for path in evaluations:
+        stale = read_json(path)
+        # what 'flowbelief evaluate RUN --data other.h5' wrote before evaluations were keyed
+        write_json({**stale, "log_likelihood": 123.0, "data_fingerprint": "sha256:other",
+                    "data": str(other)}, path)
+    reproduce(MINI, out, progress=False)
+    assert strip(read_json(out / "metrics.json")["runs"]) == \
+        strip(read_json(finished / "metrics.json")["runs"])
+    for path in evaluations:
+        assert read_json(path)["log_likelihood"] != 123.0
+
+
 def test_a_changed_profile_does_not_reuse_finished_runs(tmp_path, finished):
     out = copy_of(finished, tmp_path)
     changed = tmp_path / "changed.toml"
@@ -208,20 +232,37 @@ def test_a_run_killed_between_its_first_files_resumes(tmp_path, tiny_data):
 
 def test_force_unmarks_a_finished_directory_before_deleting_it(tmp_path, finished, tiny_runs,
                                                                monkeypatch):
-    """A kill in the middle of --force's deletion leaves an unfinished directory."""
+    """A kill in the middle of reproduce --force's deletion leaves an unfinished directory;
+    train --force never deletes the old run before the new one has finished."""
+    import flowbelief.runs.pipeline as pipeline
+
     out = copy_of(finished, tmp_path)
     run = tmp_path / "run"
     shutil.copytree(tiny_runs["history"], run)
+    weights = (run / "model.pt").read_bytes()
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(shutil, "rmtree", interrupted)
-    with pytest.raises(KeyboardInterrupt):
-        reproduce(MINI, out, force=True, progress=False)
+    with monkeypatch.context() as patch:
+        patch.setattr(shutil, "rmtree", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            reproduce(MINI, out, force=True, progress=False)
     assert not (out / "metrics.json").exists()
-    with pytest.raises(KeyboardInterrupt):
-        train_run(load_config(run / "config.toml"), run, force=True, progress=False)
-    assert not (run / "metrics.json").exists()
-    with pytest.raises(RunError, match="unfinished"):
-        load(run)
+    # train --force: interrupted while training, or unable to start, the old run stays
+    config = load_config(run / "config.toml")
+    with monkeypatch.context() as patch:
+        patch.setattr(pipeline, "fit", interrupted)
+        with pytest.raises(KeyboardInterrupt):
+            train_run(config, run, force=True, progress=False)
+    missing = dataclasses.replace(config, data=dataclasses.replace(config.data,
+                                                                   path=str(tmp_path / "x.h5")))
+    with pytest.raises(Exception, match="no such file"):
+        train_run(missing, run, force=True, progress=False)
+    assert (run / "metrics.json").exists() and (run / "model.pt").read_bytes() == weights
+    load(run)
+    # and a --force that finishes replaces it, leaving nothing beside it
+    train_run(dataclasses.replace(config, train=dataclasses.replace(config.train, seed=5)),
+              run, force=True, progress=False)
+    assert load(run).config.train.seed == 5
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []

@@ -4,8 +4,8 @@ corrupted metadata), so a truncated or bit-flipped file is reported, never read.
 
 from __future__ import annotations
 
-__all__ = ["SEAL", "USERBLOCK", "check_seal", "file_digest", "is_sealed", "open_checked",
-           "seal"]
+__all__ = ["SEAL", "USERBLOCK", "check_seal", "file_digest", "fingerprint", "is_sealed",
+           "open_checked", "seal"]
 
 import hashlib
 from pathlib import Path
@@ -46,6 +46,27 @@ def check_seal(path: Path) -> None:
         if file_digest(handle) != head[len(SEAL):].decode("ascii", "replace"):
             raise DatasetError(f"{path}: corrupted or truncated (the file's SHA-256 differs "
                                "from the one it was written with)")
+
+
+def fingerprint(path: Path) -> str:
+    """``sha256:<hex>`` naming a data file's contents: a sealed file's seal (read from its
+    user block: instant), else the SHA-256 of the whole file (one read).
+
+    Raises:
+        DatasetError: no such file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"{path}: no such file")
+    with open(path, "rb") as handle:
+        head = handle.read(len(SEAL) + 64)
+        if head.startswith(SEAL):
+            return "sha256:" + head[len(SEAL):].decode("ascii", "replace")
+        handle.seek(0)
+        digest = hashlib.sha256()
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return "sha256:" + digest.hexdigest()
 
 
 def is_sealed(path: Path) -> bool:

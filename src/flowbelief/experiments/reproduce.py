@@ -27,6 +27,7 @@ import numpy as np
 
 from flowbelief.config import ConfigError, RunConfig, load_config, merge
 from flowbelief.data import hdf5 as datasets
+from flowbelief.data.seal import fingerprint
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.files import read_json, write_json
 from flowbelief.runs.estimator import RunError
@@ -108,17 +109,22 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
         train_run(run_config(profile, spec, seed, data_path), directory, resume=interrupted,
                   progress=progress)
     evaluation, pairs = directory / "evaluation.json", directory / "pairs.npz"
+    settings = {**profile.evaluation, **spec.evaluation}
+    options = {"seed": seed, "kl_draws": int(settings.get("kl_draws", 10)),
+               "coverage_contexts": int(settings.get("coverage_contexts", 1000)),
+               "coverage_samples": int(settings.get("coverage_samples", 500)),
+               "max_pairs": settings.get("max_test_pairs"), "subset_seed": 0}
     if evaluation.exists() and pairs.exists() and evaluation.stat().st_mtime >= (
             directory / "model.pt").stat().st_mtime:
-        return read_json(evaluation)
+        saved = read_json(evaluation)
+        # only the scores reproduce would compute now: this data file, its test split,
+        # these settings (not, say, a manual 'evaluate --data other.h5')
+        if saved.get("settings") == options and saved.get("split") == "test" and \
+                saved.get("data_fingerprint") == fingerprint(data_path):
+            return saved
     _say(f"[evaluate] {spec.name} seed {seed}")
     start = time.perf_counter()
-    settings = {**profile.evaluation, **spec.evaluation}
-    result = evaluate_run(directory, seed=seed, kl_draws=int(settings.get("kl_draws", 10)),
-                          coverage_contexts=int(settings.get("coverage_contexts", 1000)),
-                          coverage_samples=int(settings.get("coverage_samples", 500)),
-                          max_pairs=settings.get("max_test_pairs"), write=False,
-                          subset_seed=0, pairs_file=pairs)
+    result = evaluate_run(directory, write=False, pairs_file=pairs, **options)
     result["evaluation_time_s"] = round(time.perf_counter() - start, 2)
     training = read_json(directory / "metrics.json")
     result["training"] = training

@@ -27,7 +27,7 @@ from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.metrics import clustered_mean_and_se
 from flowbelief.evaluation.scoring import KL_TIME, score, target_log_prob
 from flowbelief.files import atomic_path, read_json, write_json
-from flowbelief.runs import distributed
+from flowbelief.runs import binding, distributed
 from flowbelief.runs.estimator import Estimator, RunError, build_model, load
 from flowbelief.runs.training import fit
 
@@ -84,11 +84,15 @@ def data_description(config: RunConfig, parts: tuple[TrajectoryDataset, ...],
 
 
 def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
-              force: bool = False, progress: bool = True) -> dict:
+              force: bool = False, progress: bool = True,
+              accept_data_change: bool = False) -> dict:
     """Train the run ``config`` into ``run_dir``.
 
     Refuses to overwrite a finished run (``force`` redoes it) and to restart an interrupted
-    one silently (``resume`` continues it, with the configuration it was started with).
+    one silently (``resume`` continues it, with the configuration it was started with, on
+    the same data file: another file's fingerprint is refused unless
+    ``accept_data_change``). The data path is stored absolute, with the file's fingerprint
+    (``flowbelief.runs.binding``).
     With ``data.streaming`` the training pairs are read from the file as needed and the
     validation set holds the first ``train.val_size`` or so pairs of the validation part.
 
@@ -96,16 +100,18 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
         The training summary.
     """
     run_dir = Path(run_dir)
+    config = binding.absolute(config)
     ctx = distributed.context(config.train.device)
     finished = (run_dir / "metrics.json").exists()
     started = (run_dir / "checkpoint.pt").exists() or (run_dir / "config.toml").exists()
     distributed.barrier(ctx)  # every rank has looked before rank 0 changes anything
+    replaces = None
     if force and run_dir.exists():
-        if ctx.main:
-            # unmark it first, so that a kill midway leaves an unfinished run, not a
-            # finished one
-            (run_dir / "metrics.json").unlink(missing_ok=True)
-            shutil.rmtree(run_dir)
+        # train beside it and replace it only at the end: a run that cannot start (a bad
+        # option, a missing file) or is interrupted leaves the old one as it was
+        replaces, run_dir = run_dir, run_dir.with_name(f".{run_dir.name}.forced")
+        if ctx.main and run_dir.exists():
+            shutil.rmtree(run_dir)  # an earlier --force that did not finish
         finished = started = False
     if resume:
         if finished:
@@ -118,9 +124,17 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     elif started:
         raise RunError(f"{run_dir}: an interrupted run is there; pass --resume to continue it "
                        "or --force to start anew")
+    if resume:
+        described = read_json(run_dir / "data.json") if (run_dir / "data.json").exists() \
+            else {}
+        binding.check(run_dir, Path(config.data.path), described, accept_data_change)
     data = training_data(config)
+    data.description.update(binding.binding(data.config, run_dir))
     # the saved configuration names the default target: compare the resolved one
-    if resume and load_config(run_dir / "config.toml") != data.config:
+    saved = load_config(run_dir / "config.toml") if resume else None
+    if saved is not None and saved.data.path and not Path(saved.data.path).is_absolute():
+        saved = binding.absolute(saved)  # a run from before absolute paths
+    if resume and saved != data.config:
         raise RunError(f"{run_dir}: the configuration differs from the run's config.toml; "
                        "resume with the same options (or --config "
                        f"{run_dir / 'config.toml'}), or --force to start anew")
@@ -147,12 +161,29 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
         if ctx.main:
             save_torch(model.checkpoint(), run_dir / "model.pt")
             write_json(summary, run_dir / "metrics.json")
+            if replaces is not None:
+                _replace_directory(run_dir, replaces)
         distributed.barrier(ctx)
         return summary
     distributed.barrier(ctx)  # the run directory exists for every rank
     resume = resume and (run_dir / "checkpoint.pt").exists()  # killed before a checkpoint
-    return fit(model, train_data, val_data, config.train, run_dir, resume=resume,
-               progress=progress, summary_extra={"short_trajectories": skipped})
+    summary = fit(model, train_data, val_data, config.train, run_dir, resume=resume,
+                  progress=progress, summary_extra={"short_trajectories": skipped})
+    if replaces is not None:
+        distributed.barrier(ctx)
+        if ctx.main:
+            _replace_directory(run_dir, replaces)
+    return summary
+
+
+def _replace_directory(new: Path, old: Path) -> None:
+    """Move the finished run ``new`` onto ``old`` (which it replaces)."""
+    retired = old.with_name(f".{old.name}.replaced")
+    if retired.exists():
+        shutil.rmtree(retired)
+    old.rename(retired)
+    new.rename(old)
+    shutil.rmtree(retired)
 
 
 @dataclass
@@ -233,8 +264,11 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
                  max_pairs: int | None = None, write: bool = True,
                  against: str | Path | None = None, subset_seed: int | None = None,
                  pairs_file: str | Path | None = None,
-                 device: str | torch.device | None = None) -> dict:
-    """Score a run on held-out data and write ``run_dir/evaluation.json``.
+                 device: str | torch.device | None = None,
+                 accept_data_change: bool = False) -> dict:
+    """Score a run on held-out data and write it to ``evaluation_path(...)`` in the run
+    (``evaluation.json`` for the run's own test split, ``evaluation-val.json``,
+    ``evaluation-<file>-<hash>.json`` for another file).
 
     Args:
         run_dir: a finished run.
@@ -254,24 +288,41 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
             by trajectory.
         device: where the models compute (``"cuda"``, ``"cuda:1"``, ``"mps"``; default the
             CPU).
+        accept_data_change: score the run's own file even where its fingerprint differs
+            from the one the run was trained on (refused by default).
 
     Raises:
         RunError: ``against`` is not a finished run, or its task gives other pairs, or
-            ``device`` does not exist here.
+            ``device`` does not exist here, or the run's data file is missing or changed
+            (``binding.DataMismatch``).
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
+    run_dir = Path(run_dir)
     estimator: Estimator = load(run_dir, device=device)
     config = estimator.config
-    own = data_path is None or Path(data_path).resolve() == Path(config.data.path).resolve()
+    try:
+        run_path = binding.locate(run_dir, config, estimator.data)
+    except RunError:
+        if data_path is None:
+            raise
+        run_path = None
+    own = data_path is None or (run_path is not None and
+                                Path(data_path).resolve() == run_path.resolve())
     if own:
+        data_fingerprint = binding.check(run_dir, run_path, estimator.data, accept_data_change)
+        config = dataclasses.replace(config, data=dataclasses.replace(config.data,
+                                                                      path=str(run_path)))
         if split == "all":
-            dataset = datasets.load(config.data.path)
+            dataset = datasets.load(run_path)
         else:
             dataset = data_part(config, split)
-        where = f"{config.data.path} [{split} split]"
+        where = f"{run_path} [{split} split]"
     else:
+        from flowbelief.data.seal import fingerprint
+
         dataset = datasets.load(data_path)
+        data_fingerprint = fingerprint(Path(data_path))
         where = str(data_path)
     if len(dataset) == 0:
         raise ValueError(f"the {split} split of {config.data.path} is empty")
@@ -292,13 +343,33 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
                    coverage_samples=coverage_samples, seed=seed, device=estimator.device)
     result.update(data=where, model=config.model.kind, task=config.task.kind,
                   conditioner=config.model.conditioner.kind,
-                  short_trajectories=data.skipped, trajectories=len(dataset))
+                  short_trajectories=data.skipped, trajectories=len(dataset),
+                  data_fingerprint=data_fingerprint, split=split if own else "all",
+                  settings={"seed": seed, "kl_draws": kl_draws,
+                            "coverage_contexts": coverage_contexts,
+                            "coverage_samples": coverage_samples, "max_pairs": max_pairs,
+                            "subset_seed": subset_seed})
     if against is not None:
         result["against"] = paired_difference(estimator, load(against, device=device), data,
                                               against, log_probs)
     if write:
-        write_json(result, Path(run_dir) / "evaluation.json")
+        write_json(result, evaluation_path(run_dir, None if own else data_path, split))
     return result
+
+
+def evaluation_path(run_dir: str | Path, data_path: str | Path | None, split: str = "test"
+                    ) -> Path:
+    """Where ``evaluate`` writes a run's scores: ``evaluation.json`` for its own test split,
+    ``evaluation-<split>.json`` for its other splits, ``evaluation-<file>-<hash>.json`` for
+    another file (``<hash>``: of its absolute path)."""
+    import hashlib
+
+    run_dir = Path(run_dir)
+    if data_path is None:
+        return run_dir / ("evaluation.json" if split == "test" else f"evaluation-{split}.json")
+    where = str(Path(data_path).resolve())
+    tag = hashlib.sha256(where.encode()).hexdigest()[:8]
+    return run_dir / f"evaluation-{Path(data_path).stem}-{tag}.json"
 
 
 def write_pairs(path: str | Path, data: TaskData, log_probs: np.ndarray) -> Path:
