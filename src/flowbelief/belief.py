@@ -93,6 +93,12 @@ class ModelSource:
         return self.vector.device
 
     @property
+    def differentiable(self) -> bool:
+        """Whether its distributions carry gradients (a frozen head on a constant vector
+        does not: such beliefs can be built once and reused)."""
+        return self.head is None or self.vector.requires_grad
+
+    @property
     def dtype(self) -> torch.dtype:
         """The context vectors' floating-point type."""
         return self.vector.dtype
@@ -137,6 +143,12 @@ class DistributionSource:
     def device(self) -> torch.device:
         """The parameters' device."""
         return self._device
+
+    @property
+    def differentiable(self) -> bool:
+        """Whether its parameters carry gradients."""
+        probe = _tensors(self.dist)
+        return probe is not None and probe.requires_grad
 
     @property
     def dtype(self) -> torch.dtype:
@@ -202,6 +214,7 @@ class Belief(Distribution):
                 raise ValueError("a single belief needs a batch of one context")
             rows = torch.tensor(0) if single else torch.arange(source.size)
         self.rows = rows.to(device="cpu", dtype=torch.long)
+        self._flat = self.rows.reshape(-1)
         self.mc_samples = as_count(samples, "samples", minimum=2)
         self.seed = _seed(seed)
         self._cache: dict = {}
@@ -242,7 +255,8 @@ class Belief(Distribution):
     @property
     def has_rsample(self) -> bool:
         """Whether ``rsample`` applies (flows: yes; mixtures and the CVAE: no)."""
-        return bool(self._materialize(self.rows.reshape(-1)[:1]).has_rsample)
+        with torch.no_grad():
+            return bool(self._materialize(self._flat).has_rsample)
 
     def __repr__(self) -> str:
         """``Belief(batch_shape=[2], event_shape=[2], model=flow, device=cpu, ...)``."""
@@ -294,11 +308,23 @@ class Belief(Distribution):
         return self._derived(source=self.source.to(device, dtype))
 
     def _materialize(self, rows: Tensor) -> Distribution:
-        """The source's distribution for the flat ``rows [K]``, batch ``[K]``."""
+        """The source's distribution for the flat ``rows [K]``, batch ``[K]``.
+
+        Built anew where it carries gradients (so that each ``backward`` has its own graph);
+        otherwise built once for the belief's own rows and reused.
+        """
+        reuse = rows is self._flat and not (torch.is_grad_enabled()
+                                            and self.source.differentiable)
+        if reuse and "dist" in self._cache:
+            return self._cache["dist"]
         size = self.source.size
         if rows.numel() == size and torch.equal(rows, torch.arange(size)):
-            return self.source.distribution(None)
-        return self.source.distribution(rows)
+            dist = self.source.distribution(None)
+        else:
+            dist = self.source.distribution(rows)
+        if reuse:
+            self._cache["dist"] = dist
+        return dist
 
     # --- density and samples ------------------------------------------------------------
     def _value(self, value: Tensor | np.ndarray) -> Tensor:
@@ -351,7 +377,7 @@ class Belief(Distribution):
         value = self._value(value)
         chunk = as_count(chunk, "chunk")
         shape, tail, rows = self._layout(value)
-        flat_rows = rows.reshape(-1)
+        flat_rows = self._flat if rows is self.rows else rows.reshape(-1)
         lead = int(np.prod(shape[:len(shape) - len(tail)], dtype=np.int64))
         points = value.expand(*shape, self.dim).reshape(lead, flat_rows.numel(), self.dim)
         if points.shape[0] == 0:
@@ -363,8 +389,7 @@ class Belief(Distribution):
     def _draw(self, sample_shape: object, reparameterized: bool) -> Tensor:
         shape = _sample_shape(sample_shape)
         n = int(np.prod(shape, dtype=np.int64))
-        flat_rows = self.rows.reshape(-1)
-        dist = self._materialize(flat_rows)
+        dist = self._materialize(self._flat)
         draws = dist.rsample((n,)) if reparameterized else dist.sample((n,))
         return draws.reshape(*shape, *self.batch_shape, self.dim)
 
@@ -398,7 +423,7 @@ class Belief(Distribution):
         key = ("mc", samples)
         if key not in self._cache:
             with torch.no_grad(), _seeded(self.seed, self.device):
-                dist = self._materialize(self.rows.reshape(-1))
+                dist = self._materialize(self._flat)
                 x = dist.sample((samples,))
                 self._cache[key] = (x, dist.log_prob(x))
         return self._cache[key]

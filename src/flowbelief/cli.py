@@ -35,6 +35,32 @@ def _fail_cleanly(func):  # noqa: ANN001, ANN202 - decorator
     return wrapper
 
 
+def _locking(*names: str):  # noqa: ANN202 - decorator
+    """Hold an exclusive lock (``flowbelief.locks``) on the paths in the named arguments for
+    the whole command: a second command writing one of them is refused ("in use by process
+    N"). Under torchrun only rank 0 (the writer) locks."""
+    import functools
+    import os
+
+    def decorate(func):  # noqa: ANN001, ANN202
+        @functools.wraps(func)
+        def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+            from contextlib import ExitStack
+
+            from flowbelief.locks import exclusive
+
+            with ExitStack() as stack:
+                if os.environ.get("RANK", "0") == "0":
+                    for name in names:
+                        if kwargs.get(name) is not None:
+                            stack.enter_context(exclusive(kwargs[name]))
+                return func(*args, **kwargs)
+
+        return wrapper
+
+    return decorate
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"], "max_content_width": 100})
 @click.version_option(__version__, prog_name="flowbelief")
 def main() -> None:
@@ -100,6 +126,7 @@ def _vehicle_options(func):  # noqa: ANN001, ANN202 - decorator
 @click.option("--force", is_flag=True, help="overwrite an existing output file")
 @_vehicle_options
 @_fail_cleanly
+@_locking("out", "plot")
 def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: float,
              no_noise: bool, variant: str, layout: str, published_positions: str,
              part: str | None, workers: int, plot: Path | None, force: bool,
@@ -167,6 +194,7 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
               help="the joined HDF5 file (the one a single 'simulate' writes)")
 @click.option("--force", is_flag=True, help="overwrite an existing output file")
 @_fail_cleanly
+@_locking("out")
 def merge(parts: tuple[Path, ...], out: Path, force: bool) -> None:
     """Join the PARTS written by 'flowbelief simulate --part I/N' into one file (block by
     block, in bounded memory)."""
@@ -218,6 +246,7 @@ def _names(text: str | None, option: str) -> tuple[str, ...]:
                    "1970, which float32 cannot resolve)")
 @click.option("--force", is_flag=True, help="overwrite an existing output file")
 @_fail_cleanly
+@_locking("out")
 def import_command(file: Path, out: Path, id_col: str, no_id: bool, time_col: str,
                    obs_cols: str, state_cols: str | None, table_format: str | None,
                    delimiter: str | None, min_length: int, sort: bool, relative_time: bool,
@@ -367,6 +396,7 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
                    "the one the run started on")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
 @_fail_cleanly
+@_locking("out")
 def train(preset: str | None, config_file: Path | None, data: Path | None, task: str | None,
           model_kind: str | None, conditioner: str | None, family: str | None,
           window: int | None, known_time: bool | None, horizon: str | None,
@@ -468,6 +498,7 @@ _device_option = click.option(
                    "the one the run was trained on")
 @_device_option
 @_fail_cleanly
+@_locking("run_dir")
 def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: int,
              coverage_contexts: int, against: Path | None, as_json: bool,
              accept_data_change: bool, device: str | None) -> None:
@@ -557,7 +588,10 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None,
                    f"({done['elapsed_s']:.0f} s); when every shard is done, run the same "
                    "command without --shard to collect them")
         return
-    metrics = run_reproduce(profile, out, force=force, progress=not quiet)
+    from flowbelief.locks import exclusive
+
+    with exclusive(out):  # shards share --out by design; a whole reproduce does not
+        metrics = run_reproduce(profile, out, force=force, progress=not quiet)
     click.echo(f"wrote {out / 'report.md'} and {out / 'metrics.json'} "
                f"({metrics['elapsed_s']:.0f} s)")
 
@@ -580,6 +614,7 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None,
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @_device_option
 @_fail_cleanly
+@_locking("out", "plot")
 def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | None,
             samples: int | None, out: Path | None, seed: int, device: str | None) -> None:
     """Print the belief of RUN_DIR's model for one history: mean, covariance, modes and the
@@ -650,6 +685,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
 @click.option("--max-steps", type=click.IntRange(min=1), default=64, show_default=True,
               help="recurrent models: the fixed (padded) history width of the programs")
 @_fail_cleanly
+@_locking("out")
 def export_command(run_dir: Path, out: Path, max_steps: int) -> None:
     """Export RUN_DIR's flow (log_prob and sample) as torch.export programs for use outside
     flowbelief."""

@@ -1,0 +1,68 @@
+"""Exclusive locks on outputs, so that two commands never write one run or one file at once.
+
+``exclusive(path)`` takes an ``fcntl`` lock on a lock file beside ``path``
+(``.NAME.lock``) for as long as the ``with`` block runs; a second process asking for the
+same path is refused at once with ``InUse``, naming the process that holds it. The kernel
+releases the lock when its process ends, however it ends (a stale lock file locks
+nothing); the file is removed on a normal release.
+"""
+
+from __future__ import annotations
+
+__all__ = ["InUse", "exclusive"]
+
+import fcntl
+import os
+from pathlib import Path
+
+
+class InUse(RuntimeError):
+    """The output is being written by another process."""
+
+
+class exclusive:  # noqa: N801 - used like a function: ``with exclusive(path):``
+    """Hold an exclusive lock on ``path`` (a file or a directory, which need not exist).
+
+    Raises:
+        InUse: another process holds it (its id is in the message).
+    """
+
+    def __init__(self, path: str | os.PathLike, what: str = "") -> None:
+        path = Path(path).resolve()
+        self.path = path
+        self.lock = path.with_name(f".{path.name}.lock")
+        self.what = what or str(path)
+        self.fd: int | None = None
+
+    def __enter__(self) -> exclusive:
+        self.lock.parent.mkdir(parents=True, exist_ok=True)
+        while True:
+            fd = os.open(self.lock, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "?"
+                os.close(fd)
+                raise InUse(f"{self.what} is in use by process {holder} (another flowbelief "
+                            "command is writing it); wait for it to end") from None
+            # the file may have been removed (released) between our open and our lock
+            try:
+                same = os.fstat(fd).st_ino == os.stat(self.lock).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self.fd = fd
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.fd is not None:
+            try:
+                self.lock.unlink()  # while still holding it: see __enter__'s inode check
+            except FileNotFoundError:
+                pass
+            os.close(self.fd)
+            self.fd = None
