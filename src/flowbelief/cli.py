@@ -25,14 +25,67 @@ def _fail_cleanly(func):  # noqa: ANN001, ANN202 - decorator
         try:
             return func(*args, **kwargs)
         except (ValueError, FileNotFoundError, FileExistsError, KeyError,
-                RuntimeError) as error:
-            message = error.args[0] if error.args else str(error)
-            raise FlowbeliefCLIError(str(message)) from None
+                RuntimeError, OSError) as error:
+            _end_if_unclosable(error)
+            raise FlowbeliefCLIError(_message(error)) from None
         except MemoryError as error:
             raise FlowbeliefCLIError(f"out of memory ({error or 'the request is too large'})"
                                      ) from None
 
     return wrapper
+
+
+def _message(error: BaseException) -> str:
+    """One line for an error: its message; for an operating-system error the path and the
+    cause (no space left, read-only, permission)."""
+    from flowbelief.errors import OutputError, write_reason
+
+    if isinstance(error, OSError) and not isinstance(error, OutputError | FileNotFoundError
+                                                     | FileExistsError):
+        where = getattr(error, "filename", None)
+        return f"{where + ': ' if where else ''}{write_reason(error)}"
+    message = error.args[0] if error.args else str(error)
+    return str(message)
+
+
+def _end_if_unclosable(error: BaseException) -> None:
+    """After an HDF5 file failed to close (a full disk), print the error and end the process
+    at once: h5py would crash it while deallocating that file (see
+    ``flowbelief.data.hdf5.unclosable_files``)."""
+    import os
+    import sys
+
+    if "flowbelief.data.hdf5" not in sys.modules:
+        return
+    from flowbelief.data.hdf5 import unclosable_files
+
+    if unclosable_files():
+        from flowbelief.locks import release_all
+
+        release_all()
+        click.echo(f"Error: {_message(error)}", err=True)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(1)
+
+
+def _exit_on_failed_hdf5_write() -> None:
+    """For commands that write HDF5: a failed write (a full disk) ends the command at once
+    with its error line (see ``flowbelief.data.hdf5.on_failed_write``)."""
+    import os
+    import sys
+
+    from flowbelief.data.hdf5 import on_failed_write
+    from flowbelief.locks import release_all
+
+    def end(error: OSError) -> None:
+        release_all()
+        click.echo(f"Error: {error}", err=True)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(1)
+
+    on_failed_write(end)
 
 
 def _locking(*names: str):  # noqa: ANN202 - decorator
@@ -136,6 +189,7 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
     The flowbelief layout is written block by block (10,000 trajectories in memory at a
     time), so any number of trajectories fits; the bits do not depend on --part.
     """
+    _exit_on_failed_hdf5_write()
     from tqdm import tqdm
 
     from flowbelief.data import hdf5 as datasets
@@ -198,6 +252,7 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
 def merge(parts: tuple[Path, ...], out: Path, force: bool) -> None:
     """Join the PARTS written by 'flowbelief simulate --part I/N' into one file (block by
     block, in bounded memory)."""
+    _exit_on_failed_hdf5_write()
     from flowbelief.data import hdf5 as datasets
     from flowbelief.vehicle.simulator import merge_parts
 
@@ -259,6 +314,7 @@ def import_command(file: Path, out: Path, id_col: str, no_id: bool, time_col: st
     columns and times that repeat or go backwards are refused with the file, line and column;
     trajectories shorter than --min-length are skipped and reported.
     """
+    _exit_on_failed_hdf5_write()
     import warnings
 
     from flowbelief.data import hdf5 as datasets
@@ -507,13 +563,17 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
     another data file)."""
     import json
 
+    from flowbelief.files import write_json
     from flowbelief.runs.pipeline import evaluate_run
 
     result = evaluate_run(run_dir, data, split=split, seed=seed, kl_draws=kl_draws,
                           coverage_contexts=coverage_contexts, against=against,
-                          device=device, accept_data_change=accept_data_change)
+                          device=device, accept_data_change=accept_data_change, write=False)
+    # the scores first, then the file: a run that cannot be written still shows them
+    target = run_dir / result["evaluation_file"]
     if as_json:
         click.echo(json.dumps(result, sort_keys=True))
+        write_json(result, target)
         return
     bound = " (a lower bound)" if result["log_likelihood_is_bound"] else ""
     rows = [
@@ -549,6 +609,7 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
     width = max(len(k) for k, _ in rows)
     for key, value in rows:
         click.echo(f"{key:<{width}}  {value}")
+    write_json(result, target)
 
 
 # --- reproduce -------------------------------------------------------------------------------

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 __all__ = ["LogProbProgram", "SampleProgram", "export_estimator"]
 
+import io
 import os
 import warnings
 from pathlib import Path
@@ -95,7 +96,9 @@ def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: in
                 program, (context, lengths, draws),
                 dynamic_shapes={**shapes, extra: {0: points, 1: batch}})
         path = out.with_name(f"{out.name}.{name}.pt2")
+        buffer = io.BytesIO()  # torch's writer aborts the process on a full disk
+        torch.export.save(exported, buffer)
         with atomic_path(path) as tmp:
-            torch.export.save(exported, tmp)
+            tmp.write_bytes(buffer.getbuffer())
         paths[name] = path
     return paths

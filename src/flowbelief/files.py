@@ -13,6 +13,7 @@ __all__ = ["CHECKSUM", "atomic_path", "content_digest", "read_checkpoint", "read
            "save_torch", "write_json"]
 
 import hashlib
+import io
 import json
 import os
 import tempfile
@@ -21,7 +22,7 @@ from pathlib import Path
 
 import torch
 
-from flowbelief.errors import TrainingError
+from flowbelief.errors import OutputError, TrainingError, write_errno, write_reason
 
 CHECKSUM = "sha256"  # the key under which torch and JSON files carry their content digest
 
@@ -37,10 +38,14 @@ class atomic_path:  # noqa: N801 - used like a function: ``with atomic_path(p) a
         self.suffix = suffix or self.path.suffix
 
     def __enter__(self) -> Path:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(
-            prefix=f".{self.path.name}.", suffix=".tmp" + self.suffix, dir=self.path.parent
-        )
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(
+                prefix=f".{self.path.name}.", suffix=".tmp" + self.suffix,
+                dir=self.path.parent)
+        except OSError as error:
+            raise OutputError(f"{self.path}: cannot be written ({write_reason(error)})",
+                              error.errno) from None
         os.close(fd)
         umask = os.umask(0)
         os.umask(umask)
@@ -50,11 +55,21 @@ class atomic_path:  # noqa: N801 - used like a function: ``with atomic_path(p) a
 
     def __exit__(self, exc_type: object, exc: object, tb: object) -> None:
         if exc_type is None:
-            with open(self.tmp, "rb+") as handle:
-                os.fsync(handle.fileno())
-            os.replace(self.tmp, self.path)
-        else:
-            self.tmp.unlink(missing_ok=True)
+            try:
+                with open(self.tmp, "rb+") as handle:
+                    os.fsync(handle.fileno())
+                os.replace(self.tmp, self.path)
+            except OSError as error:
+                self.tmp.unlink(missing_ok=True)
+                raise OutputError(f"{self.path}: cannot be written ({write_reason(error)})",
+                                  error.errno) from None
+            return
+        self.tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError | RuntimeError) and not isinstance(exc, OutputError) and \
+                write_errno(exc) is not None:
+            # a failed write into the temporary file: name the output and the cause
+            raise OutputError(f"{self.path}: cannot be written ({write_reason(exc)})",
+                              write_errno(exc)) from exc
 
 
 def _feed(digest: object, value: object) -> None:
@@ -128,8 +143,10 @@ def read_json(path: Path) -> dict:
 def save_torch(data: dict, path: Path) -> Path:
     """``torch.save`` ``data`` with a ``sha256`` of its contents to a temporary file, then
     rename (never a half-written file; ``read_checkpoint`` detects later corruption)."""
+    buffer = io.BytesIO()  # torch's own writer reports a full disk as an "enforce fail"
+    torch.save({**data, CHECKSUM: _content_digest(data)}, buffer)
     with atomic_path(path) as tmp:
-        torch.save({**data, CHECKSUM: _content_digest(data)}, tmp)
+        tmp.write_bytes(buffer.getbuffer())
     return path
 
 

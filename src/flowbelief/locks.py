@@ -9,11 +9,21 @@ nothing); the file is removed on a normal release.
 
 from __future__ import annotations
 
-__all__ = ["InUse", "exclusive"]
+__all__ = ["InUse", "exclusive", "release_all"]
 
+import errno
 import fcntl
 import os
 from pathlib import Path
+
+_UNWRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
+_HELD: list = []  # the locks this process holds (``release_all``)
+
+
+def release_all() -> None:
+    """Release every lock this process holds (before ending it with ``os._exit``)."""
+    for lock in list(_HELD):
+        lock.__exit__(None, None, None)
 
 
 class InUse(RuntimeError):
@@ -35,9 +45,19 @@ class exclusive:  # noqa: N801 - used like a function: ``with exclusive(path):``
         self.fd: int | None = None
 
     def __enter__(self) -> exclusive:
-        self.lock.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.lock.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as error:
+            if error.errno in _UNWRITABLE:
+                return self  # nothing can be written there: the command's own writes fail
+            raise
         while True:
-            fd = os.open(self.lock, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fd = os.open(self.lock, os.O_RDWR | os.O_CREAT, 0o666)
+            except OSError as error:
+                if error.errno in _UNWRITABLE:
+                    return self  # as above: no lock needed where no one of us can write
+                raise
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
@@ -56,6 +76,7 @@ class exclusive:  # noqa: N801 - used like a function: ``with exclusive(path):``
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self.fd = fd
+        _HELD.append(self)
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -66,3 +87,5 @@ class exclusive:  # noqa: N801 - used like a function: ``with exclusive(path):``
                 pass
             os.close(self.fd)
             self.fd = None
+            if self in _HELD:
+                _HELD.remove(self)

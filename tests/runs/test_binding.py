@@ -14,7 +14,7 @@ from flowbelief.data import hdf5 as datasets
 from flowbelief.data.seal import fingerprint
 from flowbelief.runs.binding import DataMismatch
 from flowbelief.runs.estimator import RunError
-from flowbelief.runs.pipeline import evaluation_path, evaluate_run, train_run
+from flowbelief.runs.pipeline import evaluate_run, evaluation_path, train_run
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 

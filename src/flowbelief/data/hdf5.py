@@ -29,6 +29,11 @@ from __future__ import annotations
 
 __all__ = [
     "DatasetError",
+    "close_written",
+    "discard",
+    "failed_write",
+    "on_failed_write",
+    "unclosable_files",
     "TrajectoryDataset",
     "TrajectoryFile",
     "TrajectoryWriter",
@@ -39,7 +44,7 @@ __all__ = [
 import hashlib
 import json
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import h5py
@@ -49,6 +54,7 @@ from flowbelief import _compat
 from flowbelief.data.published import load_published
 from flowbelief.data.seal import USERBLOCK, is_sealed, open_checked, seal
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
+from flowbelief.errors import OutputError, write_errno, write_reason
 from flowbelief.files import atomic_path
 
 FORMAT = "flowbelief-trajectories"
@@ -77,13 +83,67 @@ def _own_attrs(state_names: Sequence[str], observation_names: Sequence[str], met
             "trajectory_names": json.dumps(list(trajectory_names))}
 
 
+_UNCLOSABLE: list = []  # h5py files whose close failed: see ``unclosable_files``
+
+
+_ON_FAILED_WRITE: list = []  # a handler the command line installs (``on_failed_write``)
+
+
+def on_failed_write(handler: Callable[[OutputError], None] | None) -> None:
+    """Call ``handler(error)`` at the moment an HDF5 write fails, before anything else runs
+    (the temporary file is already removed). The command line installs one that prints the
+    error and ends the process there: once a write has failed, every h5py object of that
+    file that is deallocated retries it, prints a traceback, and the file's own
+    deallocation can crash the process (h5py issues 914 and 2160). Library callers get the
+    ``OutputError`` raised instead."""
+    _ON_FAILED_WRITE[:] = [] if handler is None else [handler]
+
+
+def failed_write(tmp: Path, path: Path, error: BaseException) -> None:
+    """Report a failed write of ``path`` (through ``tmp``) to the installed handler."""
+    if _ON_FAILED_WRITE and isinstance(error, OSError | RuntimeError) and \
+            not isinstance(error, DatasetError):
+        tmp.unlink(missing_ok=True)
+        _ON_FAILED_WRITE[0](OutputError(f"{path}: cannot be written ({write_reason(error)})",
+                                        write_errno(error)))
+
+
+def unclosable_files() -> bool:
+    """Whether an HDF5 file could not be closed (its last writes failed: a full disk, a
+    file-size limit). h5py crashes the process when it later deallocates such a file (h5py
+    issues 914 and 2160), so it is kept alive instead, and a command that saw one ends with
+    ``os._exit`` after its error message."""
+    return bool(_UNCLOSABLE)
+
+
+def discard(f: h5py.File) -> None:
+    """Close ``f`` after a failure; a file that cannot be closed is kept alive (see
+    ``unclosable_files``)."""
+    try:
+        f.close()
+    except Exception:  # noqa: BLE001 - libhdf5 fails in several ways; all mean unclosable
+        _UNCLOSABLE.append(f)
+
+
+def close_written(f: h5py.File) -> None:
+    """Close a file being written; one that cannot be closed is kept alive and the error
+    raised."""
+    try:
+        f.close()
+    except BaseException:
+        _UNCLOSABLE.append(f)
+        raise
+
+
 def save(dataset: TrajectoryDataset, path: str | os.PathLike) -> Path:
     """Write ``dataset`` to an HDF5 file atomically (chunked, gzip-compressed, checksummed)."""
     path = Path(path)
     attrs = _own_attrs(dataset.state_names, dataset.observation_names, dataset.metadata,
                        dataset.trajectory_names)
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
+        f = h5py.File(tmp, "w", userblock_size=USERBLOCK)
+        kept = []  # the datasets stay open until the file closes (see on_failed_write)
+        try:
             f.attrs.update(attrs)
             f.attrs["sha256_attrs"] = _attrs_digest(attrs)
             for name in ARRAYS:
@@ -92,8 +152,21 @@ def save(dataset: TrajectoryDataset, path: str | os.PathLike) -> Path:
                 if array.size >= 1024:
                     options = {"chunks": True, "compression": "gzip", "compression_opts": 1,
                                "shuffle": True}
-                f.create_dataset(name, data=array, **options)
+                kept.append(f.create_dataset(name, data=array, **options))
                 f.attrs[f"sha256_{name}"] = _digest(array)
+            f.flush()  # a failed write surfaces here, not while h5py deallocates
+        except (OSError, RuntimeError) as error:
+            failed_write(tmp, path, error)
+            discard(f)
+            raise
+        except BaseException:
+            discard(f)
+            raise
+        try:
+            close_written(f)
+        except (OSError, RuntimeError) as error:
+            failed_write(tmp, path, error)
+            raise
         seal(tmp)
     return path
 
@@ -140,6 +213,8 @@ class TrajectoryWriter:
         self.trajectories = 0
         self.points = 0
         self._open = True
+        self._closed_file = False
+        self._datasets: dict = {}
 
     def append(self, dataset: TrajectoryDataset) -> None:
         """Add the trajectories of ``dataset`` (same columns as the previous blocks)."""
@@ -153,10 +228,11 @@ class TrajectoryWriter:
             for name in ARRAYS:
                 dtype = np.int64 if name == "offsets" else np.float64
                 if widths[name] == (0,):  # no states (recorded data): chunks need a width
-                    self._file.create_dataset(name, shape=(0, 0), maxshape=(None, None),
-                                              dtype=dtype, chunks=(CHUNK_ROWS, 1))
+                    self._datasets[name] = self._file.create_dataset(
+                        name, shape=(0, 0), maxshape=(None, None), dtype=dtype,
+                        chunks=(CHUNK_ROWS, 1))
                     continue
-                self._file.create_dataset(
+                self._datasets[name] = self._file.create_dataset(
                     name, shape=(0, *widths[name]), maxshape=(None, *widths[name]),
                     dtype=dtype, chunks=(CHUNK_ROWS, *widths[name]), compression="gzip",
                     compression_opts=1, shuffle=True)
@@ -172,17 +248,22 @@ class TrajectoryWriter:
                 raise DatasetError(f"{self.path}: some blocks have trajectory names and "
                                    "others not")
             self._trajectory_names.extend(dataset.trajectory_names)
-        self._extend("times", dataset.times)
-        self._extend("states", dataset.states)
-        self._extend("observations", dataset.observations)
-        self._extend("offsets", dataset.offsets[1:] + self.points)
+        try:
+            self._extend("times", dataset.times)
+            self._extend("states", dataset.states)
+            self._extend("observations", dataset.observations)
+            self._extend("offsets", dataset.offsets[1:] + self.points)
+            self._file.flush()  # a failed write surfaces here, not while h5py deallocates
+        except (OSError, RuntimeError) as error:
+            failed_write(self._tmp, self.path, error)
+            raise
         self.trajectories += len(dataset)
         self.points += dataset.num_points
 
     def _extend(self, name: str, values: np.ndarray) -> None:
         dtype = np.int64 if name == "offsets" else np.float64
         values = np.ascontiguousarray(values, dtype=dtype)
-        target = self._file[name]
+        target = self._datasets[name]  # kept open: see on_failed_write
         n = target.shape[0]
         target.resize(n + values.shape[0], axis=0)
         if values.size:  # nothing to write for an empty block or zero-width states
@@ -205,23 +286,30 @@ class TrajectoryWriter:
             f.attrs["sha256_attrs"] = _attrs_digest(attrs)
             for name in ARRAYS:
                 f.attrs[f"sha256_{name}"] = self._hashes[name].hexdigest()
-            f.close()
+            close_written(f)
+            self._closed_file = True
             seal(self._tmp)
-        except BaseException:
-            self.abort()
+        except BaseException as error:
+            if isinstance(error, OSError | RuntimeError):
+                failed_write(self._tmp, self.path, error)
+            self.abort(error)
             raise
         self._open = False
         self._atomic.__exit__(None, None, None)
         return self.path
 
-    def abort(self) -> None:
-        """Drop the temporary file; ``path`` is left untouched."""
+    def abort(self, error: BaseException | None = None) -> None:
+        """Drop the temporary file; ``path`` is left untouched.
+
+        Raises:
+            OutputError: ``error`` was a failed write (it names ``path`` and the cause).
+        """
         if self._open:
             self._open = False
-            try:
-                self._file.close()
-            finally:
-                self._atomic.__exit__(DatasetError, None, None)
+            if not self._closed_file:
+                discard(self._file)
+            self._atomic.__exit__(DatasetError if error is None else type(error), error,
+                                  None)
 
     def __enter__(self) -> TrajectoryWriter:
         return self
@@ -230,7 +318,7 @@ class TrajectoryWriter:
         if exc_type is None:
             self.close()
         else:
-            self.abort()
+            self.abort(exc)
 
 
 class TrajectoryFile:

@@ -73,9 +73,25 @@ def save_published(
         raise ValueError(f"positions must be 'true' or 'observed', got {positions!r}")
     data = dataset.positions() if positions == "true" else dataset.observations[:, :2]
     path = Path(path)
+    from flowbelief.data.hdf5 import close_written, discard, failed_write
+
     with atomic_path(path) as tmp:
-        with h5py.File(tmp, "w", userblock_size=USERBLOCK) as f:
-            f.create_dataset("position", data=data.T, chunks=True, compression="gzip")
-            f.create_dataset("time", data=dataset.times, chunks=True, compression="gzip")
+        f = h5py.File(tmp, "w", userblock_size=USERBLOCK)
+        kept = []  # open until the file closes (see flowbelief.data.hdf5.on_failed_write)
+        try:
+            kept.append(f.create_dataset("position", data=data.T, chunks=True,
+                                         compression="gzip"))
+            kept.append(f.create_dataset("time", data=dataset.times, chunks=True,
+                                         compression="gzip"))
+            f.flush()
+        except BaseException as error:
+            failed_write(tmp, path, error)
+            discard(f)
+            raise
+        try:
+            close_written(f)
+        except BaseException as error:
+            failed_write(tmp, path, error)
+            raise
         seal(tmp)
     return path

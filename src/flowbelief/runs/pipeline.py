@@ -352,8 +352,10 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
     if against is not None:
         result["against"] = paired_difference(estimator, load(against, device=device), data,
                                               against, log_probs)
+    target = evaluation_path(run_dir, None if own else data_path, split)
+    result["evaluation_file"] = target.name
     if write:
-        write_json(result, evaluation_path(run_dir, None if own else data_path, split))
+        write_json(result, target)
     return result
 
 
