@@ -21,7 +21,7 @@ from pathlib import Path
 import torch
 
 from benchmarks import data as data_benchmark
-from benchmarks import suite
+from benchmarks import suite, tracks
 
 SECTIONS = ("train", "inference", "evaluation", "streaming", "data", "quality", "memory")
 
@@ -148,6 +148,9 @@ def main() -> None:
                 rows.append(_row(f"streaming update (1 thread), {kind}", out))
                 if "flowbelief-compiled" in out:
                     rows.append(_row(f"the same, compiled, {kind}", out, "-compiled"))
+        print("[lstm] many tracks ...", file=sys.stderr, flush=True)
+        results["tracks"] = tracks.run(tracks=100 if quick else 1000,
+                                       repeats=3 if quick else 30)
     if "data" not in skip:
         print("[data] simulate and build ...", file=sys.stderr, flush=True)
         results["data"] = data_benchmark.run(trajectories)
@@ -174,6 +177,15 @@ def main() -> None:
                    if f"{name}-compile_s" in out]
         if seconds:
             report.append(f"compiled filters, {kind}: compiling took " + ", ".join(seconds))
+    if "tracks" in results:
+        t = results["tracks"]
+        n = t["tracks"]
+        report += ["", f"streaming, {n} tracks (LSTM, 1 thread): one call "
+                   f"{t[f'{n} tracks, one call']['median_ms']:.2f} ms "
+                   f"({t[f'{n} tracks, one call']['tracks_per_s']:,.0f} tracks/s), {n} "
+                   f"separate filters {t[f'{n} separate filters']['median_ms']:.1f} ms "
+                   f"({t['speed-up of one call']:.0f}x); one track's update "
+                   f"{t['one track, update']['median_ms']:.2f} ms"]
     if "quality" in results:
         report += ["", "held-out log-likelihood (standardized), same iterations and seeds:"]
         for kind, q in results["quality"].items():

@@ -329,7 +329,8 @@ class Belief(Distribution):
     # --- density and samples ------------------------------------------------------------
     def _value(self, value: Tensor | np.ndarray) -> Tensor:
         """``value`` as a checked tensor of the belief's dtype, on its device."""
-        if not isinstance(value, Tensor):
+        checked = not isinstance(value, Tensor)
+        if checked:  # as_numbers refuses NaN and infinite values
             value = torch.as_tensor(as_numbers(value, "the value"))
         elif value.is_complex() or not (value.is_floating_point() or value.dtype in (
                 torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
@@ -338,7 +339,7 @@ class Belief(Distribution):
         if value.ndim == 0 or value.shape[-1] != self.dim:
             raise InputError(f"a value for this belief has shape [..., {self.dim}] (event "
                              f"shape [{self.dim}]), got {list(value.shape)}")
-        if not value.is_meta:
+        if not checked and not value.is_meta:
             with torch.no_grad():
                 if not torch.isfinite(value).all():
                     raise InputError("the value contains NaN or infinite values")

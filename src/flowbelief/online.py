@@ -102,9 +102,9 @@ class StreamingFilter:
             self.kept = min(windows) if windows else None
         self.tracks: list[Hashable] = []
         self._rows: dict[Hashable, int] = {}
-        self._clock = torch.empty(0, dtype=torch.float64)  # the last update's time (NaN: none)
-        self._count = torch.empty(0, dtype=torch.long)  # observations since reset
-        self._seen = torch.empty(0, dtype=torch.float64)  # the last observation's time (NaN)
+        self._clock = np.zeros(0)  # the last update's time per track (NaN: none)
+        self._count = np.zeros(0, dtype=np.int64)  # observations since reset
+        self._seen = np.zeros(0)  # the last observation's time (NaN: none)
         self._histories: list[tuple[deque, deque]] = []  # non-recurrent: what each track sees
         if self.recurrent:
             like = torch.empty(0, dtype=self.dtype, device=self.device)
@@ -134,9 +134,9 @@ class StreamingFilter:
             self._rows[name] = len(self.tracks)
             self.tracks.append(name)
             self._histories.append((deque(maxlen=self.kept), deque(maxlen=self.kept)))
-        self._clock = torch.cat([self._clock, torch.full((n,), math.nan, dtype=torch.float64)])
-        self._count = torch.cat([self._count, torch.zeros(n, dtype=torch.long)])
-        self._seen = torch.cat([self._seen, torch.full((n,), math.nan, dtype=torch.float64)])
+        self._clock = np.concatenate([self._clock, np.full(n, math.nan)])
+        self._count = np.concatenate([self._count, np.zeros(n, dtype=np.int64)])
+        self._seen = np.concatenate([self._seen, np.full(n, math.nan)])
         if self.recurrent:
             zeros = self.model.conditioner.zero_state(n, self._last)
             self._hidden = _map2(self._hidden, zeros, lambda a, b: torch.cat([a, b], -2))
@@ -172,9 +172,9 @@ class StreamingFilter:
         """Forget the history of ``track`` (a name or a list; None: every track)."""
         rows, _ = self._select(track)
         index = torch.tensor(rows, dtype=torch.long)
-        self._clock[index] = math.nan
-        self._seen[index] = math.nan
-        self._count[index] = 0
+        self._clock[rows] = math.nan
+        self._seen[rows] = math.nan
+        self._count[rows] = 0
         for row in rows:
             for part in self._histories[row]:
                 part.clear()
@@ -283,7 +283,7 @@ class StreamingFilter:
 
     def _last_times(self, rows: list[int]) -> np.ndarray:
         """The last observation's time per row (NaN where none)."""
-        return self._seen[rows].numpy()
+        return self._seen[rows]
 
     def _current(self, rows: list[int], single: bool, at: np.ndarray | None,
                  histories: list[tuple[list, list]] | None = None,
@@ -298,12 +298,8 @@ class StreamingFilter:
                 positions = torch.tensor(updated[0], device=self.device)
                 embedding = embedding.index_copy(0, positions, updated[1])
                 last = last.index_copy(0, positions, updated[2])
-            query = None
-            if at is not None:
-                query = torch.as_tensor(at, dtype=self.dtype, device=self.device)[:, None]
-                check_range(query, self.model.query_loc, self.model.query_scale,
-                            "at (the target time)")
-            return self._belief(self.model.context_vector(embedding, query, last), single)
+            return self._belief(self.model.context_vector(embedding, self._query(at), last),
+                                single)
         parts = histories or [self._histories[r] for r in rows]
         pairs = [(np.array(times, dtype=np.float64), np.stack(list(obs))) for times, obs in parts]
         if single:
@@ -376,14 +372,14 @@ class StreamingFilter:
         times = self._times(t, rows)
         if not np.isfinite(times).all():
             raise InputError("t contains NaN or infinite values")
-        clock = self._clock[rows].numpy()
+        clock = self._clock[rows]
         early = clock >= times
         if early.any():
             i = int(np.argmax(early))
             raise InputError(f"track {self.tracks[rows[i]]!r}: times must strictly increase: "
                              f"got t = {times[i]} after t = {clock[i]}")
         values, missing = self._observations(z, rows, single)
-        counts = self._count[rows].numpy()
+        counts = self._count[rows]
         never = missing & (counts == 0)
         if never.any():
             raise InputError(f"track {self.tracks[rows[int(np.argmax(never))]]!r} has no "
@@ -395,11 +391,11 @@ class StreamingFilter:
             belief = self._update_recurrent(rows, single, times, values, observed, at)
         else:
             belief = self._update_windows(rows, single, times, values, observed, at)
-        self._clock[rows] = torch.as_tensor(times, dtype=torch.float64)
+        self._clock[rows] = times
         if observed:
             picked = [rows[i] for i in observed]
             self._count[picked] += 1
-            self._seen[picked] = torch.as_tensor(times[observed], dtype=torch.float64)
+            self._seen[picked] = times[observed]
         return belief
 
     def _update_recurrent(self, rows: list[int], single: bool, times: np.ndarray,
@@ -408,18 +404,34 @@ class StreamingFilter:
         if not observed:
             return self._current(rows, single, at)
         picked = [rows[i] for i in observed]
-        index = torch.tensor(picked, device=self.device)
         points = np.concatenate([values[observed], times[observed, None]], axis=1)
         point = torch.as_tensor(points, dtype=self.dtype, device=self.device)
-        first = self._count[picked].to(self.device) == 0
+        first = torch.as_tensor(self._count[picked] == 0, device=self.device)
+        if len(picked) == len(self.tracks) and picked == list(range(len(self.tracks))):
+            # every track, in order (one track, or all at once): no gathering
+            embedding, hidden = self.model.step_batch(point, self._hidden, self._last, first)
+            query = self._query(at)
+            belief = self._belief(self.model.context_vector(embedding, query, point), single)
+            self._hidden, self._last, self._embedding = hidden, point, embedding
+            return belief
+        index = torch.tensor(picked, device=self.device)
         hidden = _map(self._hidden, lambda h: h.index_select(-2, index))
-        _, embedding, hidden = self.model.step_batch(point, hidden, self._last[index], first)
+        embedding, hidden = self.model.step_batch(point, hidden, self._last[index], first)
         belief = self._current(rows, single, at, updated=(observed, embedding, point))
         # every check has passed: change the state now
         _assign(self._hidden, index, hidden)
         self._last[index] = point
         self._embedding[index] = embedding
         return belief
+
+    def _query(self, at: np.ndarray | None) -> Tensor | None:
+        """Checked target times ``[K, 1]`` on the device (None for models without one)."""
+        if at is None:
+            return None
+        query = torch.as_tensor(at, dtype=self.dtype, device=self.device)[:, None]
+        check_range(query, self.model.query_loc, self.model.query_scale,
+                    "at (the target time)")
+        return query
 
     def _update_windows(self, rows: list[int], single: bool, times: np.ndarray,
                         values: np.ndarray, observed: list[int], at: np.ndarray | None
@@ -452,8 +464,9 @@ class StreamingFilter:
         loads with ``torch.load(..., weights_only=True)``)."""
         state = {"format": STATE_FORMAT, "version": STATE_VERSION,
                  "model": self.fingerprint(), "recurrent": self.recurrent, "kept": self.kept,
-                 "tracks": list(self.tracks), "clock": self._clock.clone(),
-                 "seen": self._seen.clone(), "count": self._count.clone()}
+                 "tracks": list(self.tracks), "clock": torch.as_tensor(self._clock.copy()),
+                 "seen": torch.as_tensor(self._seen.copy()),
+                 "count": torch.as_tensor(self._count.copy())}
         if self.recurrent:
             state.update(hidden=[h.detach().cpu().clone() for h in _flat(self._hidden)],
                          last=self._last.cpu().clone(), embedding=self._embedding.cpu().clone())
@@ -484,9 +497,9 @@ class StreamingFilter:
                              "windowed, another max_history)")
         tracks = list(state["tracks"])
         n = len(tracks)
-        clock = torch.as_tensor(state["clock"], dtype=torch.float64).clone()
-        count = torch.as_tensor(state["count"], dtype=torch.long).clone()
-        seen = torch.as_tensor(state["seen"], dtype=torch.float64).clone()
+        clock = torch.as_tensor(state["clock"], dtype=torch.float64).numpy().copy()
+        count = torch.as_tensor(state["count"], dtype=torch.long).numpy().copy()
+        seen = torch.as_tensor(state["seen"], dtype=torch.float64).numpy().copy()
         if clock.shape != (n,) or count.shape != (n,) or seen.shape != (n,):
             raise InputError("a corrupt streaming state (its sizes disagree)")
         histories = []

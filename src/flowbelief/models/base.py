@@ -284,34 +284,31 @@ class ConditionalEstimator(nn.Module):
         first = torch.tensor([previous is None], device=point.device)
         if hidden is None:
             hidden = self.conditioner.zero_state(1, point)
-        vector, _, hidden = self.step_batch(point, hidden, point if previous is None
-                                            else previous, first, at)
-        return vector, (hidden, point)
+        if at is not None:
+            check_range(at, self.query_loc, self.query_scale, "at (the target time)")
+        embedding, hidden = self.step_batch(point, hidden, point if previous is None
+                                            else previous, first)
+        return self.context_vector(embedding, at, point), (hidden, point)
 
-    def step_batch(self, point: Tensor, hidden: object, previous: Tensor, first: Tensor,
-                   at: Tensor | None = None) -> tuple[Tensor, Tensor, object]:
+    def step_batch(self, point: Tensor, hidden: object, previous: Tensor, first: Tensor
+                   ) -> tuple[Tensor, object]:
         """One more point for each of ``K`` streamed histories, unchecked (the streaming
-        filter checks times and queries first; values far out are refused here).
+        filter checks times first; values far out are refused here). ``context_vector``
+        of the result and the points gives what ``distribution`` takes.
 
         Args:
             point: ``[K, F]`` the new points (physical units, time last).
             hidden: the conditioner's state for the K histories (``zero_state`` at the start).
             previous: ``[K, F]`` each history's previous point (anything where ``first``).
             first: ``[K]`` booleans: the point is its history's first.
-            at: ``[K, Q]`` target times, for models trained with one.
 
         Returns:
-            The context vectors ``[K, context_dim]``, the embeddings ``[K, E]`` and the new
-            state (the inputs are left as they were).
+            The embeddings ``[K, E]`` and the new state (the inputs are left as they were).
         """
         check_range(point, self.context_loc, self.context_scale, "the observation")
-        if at is not None:
-            check_range(at, self.query_loc, self.query_scale, "at (the target time)")
         deltas = point - torch.where(first[:, None], point, previous)
-        valid = torch.ones(point.shape[0], dtype=torch.bool, device=point.device)
-        scaled = self.step_features(point, deltas, valid, first)
-        embedding, hidden = self.conditioner.step(scaled, hidden)
-        return self.context_vector(embedding, at, point), embedding, hidden
+        scaled = self.step_features(point, deltas, first.new_ones(()), first)
+        return self.conditioner.step(scaled, hidden)
 
     def head_distribution(self, embedding: Tensor) -> Distribution:  # pragma: no cover
         """The head's belief over ``target - reference`` (physical units; the target itself
