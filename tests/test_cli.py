@@ -150,3 +150,16 @@ def test_train_streaming_flag(tmp_path):
                                   "data.cache_blocks=2", "--out", str(tmp_path / "run")])
     assert result.exit_code == 0, result.output
     assert "streaming = true" in (tmp_path / "run" / "config.toml").read_text()
+
+
+def test_help_and_argument_errors_need_no_torch():
+    """--help and a bad option answer without importing torch (fast: no 2-6 s start)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom click.testing import CliRunner\nfrom flowbelief.cli import main\n"
+            "for args in (['--help'], ['train', '--help'], ['train', '--bogus'], "
+            "['simulate', '--help']):\n"
+            "    CliRunner().invoke(main, args)\n"
+            "assert 'torch' not in sys.modules, 'torch was imported'\n")
+    subprocess.run([sys.executable, "-c", code], check=True)

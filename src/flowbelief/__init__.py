@@ -21,17 +21,43 @@ __all__ = [
 
 __version__ = "0.1.0"
 
+import importlib
+
 from flowbelief import _compat
-from flowbelief.belief import Belief
-from flowbelief.config import RunConfig
-from flowbelief.data.hdf5 import load as load_dataset
-from flowbelief.data.hdf5 import save as save_dataset
-from flowbelief.data.importers import ImportConfig, read_trajectories
-from flowbelief.data.tasks import TaskConfig, build_task
-from flowbelief.data.trajectories import TrajectoryDataset
-from flowbelief.runs.estimator import Estimator, load
-from flowbelief.runs.pipeline import evaluate_run as evaluate
-from flowbelief.runs.pipeline import train_run as train
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+
+# the API, imported on first use: ``flowbelief --help`` and other light work need no torch
+_API = {
+    "Belief": ("flowbelief.belief", "Belief"),
+    "Estimator": ("flowbelief.runs.estimator", "Estimator"),
+    "ImportConfig": ("flowbelief.data.importers", "ImportConfig"),
+    "RunConfig": ("flowbelief.config", "RunConfig"),
+    "TaskConfig": ("flowbelief.data.tasks", "TaskConfig"),
+    "TrajectoryDataset": ("flowbelief.data.trajectories", "TrajectoryDataset"),
+    "VehicleConfig": ("flowbelief.vehicle.simulator", "VehicleConfig"),
+    "build_task": ("flowbelief.data.tasks", "build_task"),
+    "evaluate": ("flowbelief.runs.pipeline", "evaluate_run"),
+    "load": ("flowbelief.runs.estimator", "load"),
+    "load_dataset": ("flowbelief.data.hdf5", "load"),
+    "read_trajectories": ("flowbelief.data.importers", "read_trajectories"),
+    "save_dataset": ("flowbelief.data.hdf5", "save"),
+    "simulate": ("flowbelief.vehicle.simulator", "simulate"),
+    "train": ("flowbelief.runs.pipeline", "train_run"),
+}
+
+
+def __getattr__(name: str) -> object:
+    """``flowbelief.NAME`` for the API above, imported when first asked for."""
+    if name in _API:
+        module, attribute = _API[name]
+        value = getattr(importlib.import_module(module), attribute)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'flowbelief' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    """The module's names, the lazily imported API included."""
+    return sorted({*globals(), *_API})
+
 
 _compat.install()  # the module paths of 0.1 (flowbelief.model, ...), deprecated

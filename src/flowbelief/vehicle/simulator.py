@@ -46,7 +46,6 @@ from pathlib import Path
 
 import numpy as np
 
-from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
 from flowbelief.data.trajectories import BLOCK_TRAJECTORIES, TrajectoryDataset, concatenate
 from flowbelief.schema import from_dict
 from flowbelief.vehicle.model import VehicleModel
@@ -330,6 +329,8 @@ def simulate_file(
     Returns:
         ``path``.
     """
+    from flowbelief.data.hdf5 import TrajectoryWriter
+
     _check_counts(n, seed)
     _check_points(config, n, MAX_FILE_POINTS, "in one simulation written to a file")
     if not isinstance(workers, int) or workers < 1:
@@ -385,6 +386,8 @@ def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
     Raises:
         ValueError: parts of different simulations, missing or duplicate parts.
     """
+    from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
+
     infos = []
     for path in paths:
         with TrajectoryFile(path) as f:
