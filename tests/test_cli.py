@@ -163,3 +163,28 @@ def test_help_and_argument_errors_need_no_torch():
             "    CliRunner().invoke(main, args)\n"
             "assert 'torch' not in sys.modules, 'torch was imported'\n")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_ctrl_c_during_train_says_how_to_resume(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    data = tmp_path / "b.h5"
+    assert CliRunner().invoke(main, ["simulate", "bimodal", "-n", "100", "--out", str(data)]
+                              ).exit_code == 0
+    run = tmp_path / "run"
+    child = subprocess.Popen(
+        [sys.executable, "-m", "flowbelief", "train", "--data", str(data), "--conditioner",
+         "gru", "--iterations", "100000", "--batch-size", "32", "--set",
+         "train.eval_every=5", "-q", "--out", str(run)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not (run / "checkpoint.pt").exists() and time.time() < deadline:
+        time.sleep(0.1)
+    child.send_signal(signal.SIGINT)
+    _, err = child.communicate(timeout=120)
+    assert child.returncode == 130, err
+    assert f"continue it with: flowbelief train --resume --out {run}" in err
+    assert "Traceback" not in err and "Aborted" not in err

@@ -60,7 +60,7 @@ def test_two_simulations_at_once_never_both_write(tmp_path):
     out = tmp_path / "same.h5"
     command = [sys.executable, "-m", "flowbelief", "simulate", "bimodal", "-n", "300",
                "--out", str(out)]
-    for trial in range(3):
+    for _trial in range(3):
         out.unlink(missing_ok=True)
         procs = [subprocess.Popen([*command[:-2], "--seed", str(seed), *command[-2:]],
                                   stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

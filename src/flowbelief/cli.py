@@ -510,8 +510,23 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
     from flowbelief.runs import distributed
 
     try:
-        summary = dict(train_run(config, out, resume=resume, force=force, progress=not quiet,
-                                 accept_data_change=accept_data_change))
+        try:
+            summary = dict(train_run(config, out, resume=resume, force=force,
+                                     progress=not quiet,
+                                     accept_data_change=accept_data_change))
+        except KeyboardInterrupt:
+            if not distributed.context(config.train.device).main:
+                raise
+            if force:
+                note = (f"interrupted: {out} is as it was (the new run was trained beside "
+                        "it); run the same command again to redo it")
+            elif (out / "config.toml").exists():
+                note = (f"interrupted: {out} holds the unfinished run (its last checkpoint); "
+                        f"continue it with: flowbelief train --resume --out {out}")
+            else:
+                note = "interrupted before the run started; nothing was written"
+            click.echo(f"\n{note}", err=True)
+            sys.exit(130)
         if distributed.context(config.train.device).main:  # rank 0 alone reports
             short = summary.pop("short_trajectories", {}) or {}
             for part, count in short.items():
