@@ -69,23 +69,33 @@ def _end_if_unclosable(error: BaseException) -> None:
         os._exit(1)
 
 
-def _exit_on_failed_hdf5_write() -> None:
-    """For commands that write HDF5: a failed write (a full disk) ends the command at once
-    with its error line (see ``flowbelief.data.hdf5.on_failed_write``)."""
-    import os
-    import sys
+def _hdf5_writer(func):  # noqa: ANN001, ANN202 - decorator
+    """For commands that write HDF5: while the command runs, a failed write (a full disk)
+    ends the process at once with its error line (see
+    ``flowbelief.data.hdf5.on_failed_write``); the handler is removed when it returns."""
+    import functools
 
-    from flowbelief.data.hdf5 import on_failed_write
-    from flowbelief.locks import release_all
+    @functools.wraps(func)
+    def wrapper(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        import os
 
-    def end(error: OSError) -> None:
-        release_all()
-        click.echo(f"Error: {error}", err=True)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(1)
+        from flowbelief.data.hdf5 import on_failed_write
+        from flowbelief.locks import release_all
 
-    on_failed_write(end)
+        def end(error: OSError) -> None:
+            release_all()
+            click.echo(f"Error: {error}", err=True)
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(1)
+
+        on_failed_write(end)
+        try:
+            return func(*args, **kwargs)
+        finally:
+            on_failed_write(None)
+
+    return wrapper
 
 
 def _locking(*names: str):  # noqa: ANN202 - decorator
@@ -179,6 +189,7 @@ def _vehicle_options(func):  # noqa: ANN001, ANN202 - decorator
 @click.option("--force", is_flag=True, help="overwrite an existing output file")
 @_vehicle_options
 @_fail_cleanly
+@_hdf5_writer
 @_locking("out", "plot")
 def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: float,
              no_noise: bool, variant: str, layout: str, published_positions: str,
@@ -189,7 +200,6 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
     The flowbelief layout is written block by block (10,000 trajectories in memory at a
     time), so any number of trajectories fits; the bits do not depend on --part.
     """
-    _exit_on_failed_hdf5_write()
     from tqdm import tqdm
 
     from flowbelief.data import hdf5 as datasets
@@ -248,11 +258,11 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
               help="the joined HDF5 file (the one a single 'simulate' writes)")
 @click.option("--force", is_flag=True, help="overwrite an existing output file")
 @_fail_cleanly
+@_hdf5_writer
 @_locking("out")
 def merge(parts: tuple[Path, ...], out: Path, force: bool) -> None:
     """Join the PARTS written by 'flowbelief simulate --part I/N' into one file (block by
     block, in bounded memory)."""
-    _exit_on_failed_hdf5_write()
     from flowbelief.data import hdf5 as datasets
     from flowbelief.vehicle.simulator import merge_parts
 
@@ -301,6 +311,7 @@ def _names(text: str | None, option: str) -> tuple[str, ...]:
                    "1970, which float32 cannot resolve)")
 @click.option("--force", is_flag=True, help="overwrite an existing output file")
 @_fail_cleanly
+@_hdf5_writer
 @_locking("out")
 def import_command(file: Path, out: Path, id_col: str, no_id: bool, time_col: str,
                    obs_cols: str, state_cols: str | None, table_format: str | None,
@@ -314,7 +325,6 @@ def import_command(file: Path, out: Path, id_col: str, no_id: bool, time_col: st
     columns and times that repeat or go backwards are refused with the file, line and column;
     trajectories shorter than --min-length are skipped and reported.
     """
-    _exit_on_failed_hdf5_write()
     import warnings
 
     from flowbelief.data import hdf5 as datasets
@@ -450,6 +460,8 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
 @click.option("--accept-data-change", is_flag=True,
               help="with --resume: continue on a data file whose fingerprint differs from "
                    "the one the run started on")
+@click.option("--tensorboard", is_flag=True, default=None,
+              help="also log to RUN_DIR/tensorboard (needs the tensorboard package)")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
 @_fail_cleanly
 @_locking("out")
@@ -459,7 +471,8 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
           target: str | None, inputs: str | None, iterations: int | None,
           batch_size: int | None, lr: float | None, seed: int | None, schedule: str | None,
           device: str | None, streaming: bool | None, settings: tuple[str, ...], out: Path,
-          resume: bool, force: bool, accept_data_change: bool, quiet: bool) -> None:
+          resume: bool, force: bool, accept_data_change: bool, tensorboard: bool | None,
+          quiet: bool) -> None:
     """Train an estimator and write a run directory (config, weights, loss log, metrics).
 
     Started by torchrun (torchrun --nproc-per-node N -m flowbelief train ...) it trains one
@@ -491,7 +504,7 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
              "train.iterations": iterations,
              "train.batch_size": batch_size, "train.lr": lr, "train.seed": seed,
              "train.schedule": schedule, "train.device": device,
-             "data.streaming": streaming}
+             "data.streaming": streaming, "train.tensorboard": tensorboard}
     for key, value in pairs.items():
         if value is not None:
             _set_path(flags, key, value)
@@ -751,6 +764,23 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         with atomic_path(out) as tmp:
             np.savetxt(tmp, draws, delimiter=",", header=names, comments="")
         click.echo(f"wrote {samples} samples to {out}")
+
+
+# --- plot-loss -------------------------------------------------------------------------------
+@main.command(name="plot-loss")
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="the PNG to write [default: RUN_DIR/loss.png]")
+@_fail_cleanly
+@_locking("out")
+def plot_loss(run_dir: Path, out: Path | None) -> None:
+    """Draw RUN_DIR's training loss and validation log-likelihood (from its loss.csv; also
+    of an unfinished run, up to its last checkpoint)."""
+    from flowbelief.evaluation.plots import loss_log_figure, save_figure
+
+    out = out or run_dir / "loss.png"
+    save_figure(loss_log_figure(run_dir / "loss.csv", title=str(run_dir)), out)
+    click.echo(f"wrote {out}")
 
 
 # --- export ----------------------------------------------------------------------------------

@@ -114,6 +114,11 @@ class TrainConfig:
         warmup: linear warm-up iterations.
         clip_grad: clip the gradient norm to this (0: off).
         eval_every: validation log-likelihood every this many iterations (and checkpoint).
+        log_every: a row of ``loss.csv`` (the training loss averaged since the last row,
+            the learning rate, iterations per second) every this many iterations, and at
+            every validation.
+        tensorboard: also log to ``RUN_DIR/tensorboard`` (``torch.utils.tensorboard``;
+            needs the ``tensorboard`` package: ``pip install flowbelief[tensorboard]``).
         val_size: at most this many validation pairs (a fixed random subset).
         patience: stop after this many evaluations without improvement (0: off).
         on_nonfinite: ``stop`` (keep the last good checkpoint) or ``skip`` the batch.
@@ -130,6 +135,8 @@ class TrainConfig:
     warmup: int = 0
     clip_grad: float = 0.0
     eval_every: int = 250
+    log_every: int = 25
+    tensorboard: bool = False
     val_size: int = 20_000
     patience: int = 0
     on_nonfinite: str = "stop"
@@ -137,7 +144,7 @@ class TrainConfig:
     device: str = "cpu"
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "batch_size", "eval_every", "val_size"):
+        for name in ("iterations", "batch_size", "eval_every", "log_every", "val_size"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"train.{name} must be at least 1, got {getattr(self, name)}")
         if self.batch_size > MAX_BATCH:

@@ -86,7 +86,10 @@ def test_two_processes_train_the_one_process_model(tmp_path, data_file):
     log_one = read_checkpoint(tmp_path / "one" / "checkpoint.pt")["state"]["rows"]
     for a, b in zip(log_one, two["rows"], strict=True):
         assert a["train_loss"] == pytest.approx(b["train_loss"], rel=1e-5)
-        assert a["val_log_likelihood"] == pytest.approx(b["val_log_likelihood"], rel=1e-5)
+        if a["val_log_likelihood"] is None:  # a row between validations
+            assert b["val_log_likelihood"] is None
+        else:
+            assert a["val_log_likelihood"] == pytest.approx(b["val_log_likelihood"], rel=1e-5)
     assert one["iterations"] == two["iteration"] == 30
     assert not list((tmp_path / "two").glob(".*.tmp*"))  # no stray temporary files
 

@@ -1,4 +1,5 @@
 import copy
+import dataclasses
 import json
 
 import numpy as np
@@ -49,9 +50,11 @@ def test_train_writes_a_complete_run_and_learns(tmp_path, data_file):
     assert {"config.toml", "model.pt", "checkpoint.pt", "loss.csv", "metrics.json",
             "standardizer.json"} <= files
     log = np.genfromtxt(tmp_path / "run" / "loss.csv", delimiter=",", names=True)
-    assert len(log) == 15
+    # a row every log_every (25) steps and at every validation (eval_every = 10)
+    assert len(log) == 18 and np.isfinite(log["val_log_likelihood"]).sum() == 15
     assert log["train_loss"][-1] < log["train_loss"][0] - 1.0
-    assert summary["best_val_log_likelihood"] == pytest.approx(log["val_log_likelihood"].max())
+    assert summary["best_val_log_likelihood"] == pytest.approx(
+        np.nanmax(log["val_log_likelihood"]))
 
 
 def test_same_seed_same_model(tmp_path, data_file):
@@ -194,3 +197,28 @@ def test_flat_adam_takes_per_parameter_adams_steps():
         assert a.grad is not None and a.is_contiguous()
     flat.zero_grad(set_to_none=True)  # in place: the gradients stay views of one buffer
     assert all(p.grad is not None and not p.grad.any() for p in flat_net.parameters())
+
+
+def test_the_loss_log_has_a_row_every_log_every_steps(tmp_path, data_file):
+    import csv
+
+    from click.testing import CliRunner
+
+    from flowbelief.cli import main
+
+    config = small_config(data_file, iterations=60)
+    config = dataclasses.replace(config, train=dataclasses.replace(
+        config.train, eval_every=30, log_every=10, tensorboard=True))
+    train_run(config, tmp_path / "run", progress=False)
+    rows = list(csv.DictReader((tmp_path / "run" / "loss.csv").open()))
+    assert [int(r["iteration"]) for r in rows] == [10, 20, 30, 40, 50, 60]
+    assert [r["val_log_likelihood"] != "" for r in rows] == [False, False, True] * 2
+    assert all(float(r["it_per_s"]) > 0 and float(r["lr"]) > 0 for r in rows)
+    assert all(np.isfinite(float(r["train_loss"])) for r in rows)
+    events = list((tmp_path / "run" / "tensorboard").glob("events.out.tfevents.*"))
+    assert events and events[0].stat().st_size > 0
+    result = CliRunner().invoke(main, ["plot-loss", str(tmp_path / "run")])
+    assert result.exit_code == 0, result.output
+    assert (tmp_path / "run" / "loss.png").stat().st_size > 1000
+    missing = CliRunner().invoke(main, ["plot-loss", str(tmp_path / "nothing")])
+    assert missing.exit_code == 1 and "no such file" in missing.output

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 __all__ = [
     "dataset_figure",
+    "loss_log_figure",
     "nominal_paths",
     "plot_calibration",
     "plot_dataset",
@@ -147,6 +148,34 @@ def plot_loss_curves(ax: Axes, curves: dict[str, tuple[np.ndarray, np.ndarray]],
     ax.set_ylabel(ylabel)
     ax.legend(fontsize=8)
     return ax
+
+
+def loss_log_figure(log: str | os.PathLike, title: str = "") -> Figure:
+    """A run's ``loss.csv`` drawn: the training loss (left) and the validation
+    log-likelihood (right) against the iteration.
+
+    Raises:
+        ValueError: the log is missing or has no rows.
+    """
+    log = Path(log)
+    if not log.is_file():
+        raise ValueError(f"{log}: no such file (a run writes it at its first checkpoint)")
+    data = np.genfromtxt(log, delimiter=",", names=True, ndmin=1)
+    if data.size == 0:
+        raise ValueError(f"{log}: no rows yet")
+    fig, (left, right) = plt.subplots(1, 2, figsize=(10, 4))
+    left.plot(data["iteration"], data["train_loss"], color="C0")
+    left.set_xlabel("iteration")
+    left.set_ylabel("training loss (mean NLL, nats)")
+    val = np.isfinite(data["val_log_likelihood"])
+    right.plot(data["iteration"][val], data["val_log_likelihood"][val], marker=".",
+               color="C1")
+    right.set_xlabel("iteration")
+    right.set_ylabel("validation log-likelihood (nats)")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return fig
 
 
 def plot_calibration(ax: Axes, curves: dict[str, tuple[np.ndarray, np.ndarray]]) -> Axes:

@@ -60,7 +60,7 @@ from flowbelief.runs.optimizer import adam
 
 CHECKPOINT_FORMAT = "flowbelief-checkpoint"
 CHECKPOINT_VERSION = 1
-LOG_FIELDS = ("iteration", "train_loss", "val_log_likelihood", "lr", "elapsed_s")
+LOG_FIELDS = ("iteration", "train_loss", "val_log_likelihood", "lr", "elapsed_s", "it_per_s")
 
 
 def training_loss(model: Trainable, batch: Batch) -> torch.Tensor:
@@ -165,18 +165,22 @@ def fit(
         if callback is not None:
             callback(state["iteration"], running / seen)
         it = state["iteration"]
-        if it % config.eval_every == 0 or it == config.iterations:
-            val_ll = trainer.validate(val, val_index)
+        evaluate = it % config.eval_every == 0 or it == config.iterations
+        if evaluate or it % config.log_every == 0:
+            val_ll = trainer.validate(val, val_index) if evaluate else None
             state["elapsed"] = time.perf_counter() - start
-            trainer.record(running / max(seen, 1), val_ll, val is None)
+            trainer.log(running / max(seen, 1), seen, val_ll)
             running, seen = 0.0, 0
-            bar.set_postfix(loss=f"{state['rows'][-1]['train_loss']:.3f}",
-                            val=f"{val_ll:.3f}", best=f"{state['best_val']:.3f}")
-            trainer.save_checkpoint()
-            if config.patience and state["stale"] >= config.patience:
-                stopped_early = True
-                break
+            if evaluate:
+                trainer.record(val_ll, val is None)
+                bar.set_postfix(loss=f"{state['rows'][-1]['train_loss']:.3f}",
+                                val=f"{val_ll:.3f}", best=f"{state['best_val']:.3f}")
+                trainer.save_checkpoint()
+                if config.patience and state["stale"] >= config.patience:
+                    stopped_early = True
+                    break
     bar.close()
+    trainer.close()
     summary = {"iterations": state["iteration"], "best_iteration": state["best_iteration"],
                "best_val_log_likelihood": state["best_val"] if val is not None else None,
                "final_train_loss": state["rows"][-1]["train_loss"] if state["rows"] else None,
@@ -210,6 +214,15 @@ class _Trainer:
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.device = self.ctx.device(config.device)
         self.writes = self.run_dir is not None and self.ctx.main
+        self.board = None
+        if config.tensorboard and self.writes:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                raise TrainingError("train.tensorboard needs the tensorboard package "
+                                    "(pip install tensorboard, or flowbelief[tensorboard])"
+                                    ) from None
+            self.board = SummaryWriter(str(self.run_dir / "tensorboard"))
         torch.manual_seed(config.seed)
         self.generator = torch.Generator().manual_seed(config.seed)
         model.to(self.device)
@@ -327,13 +340,35 @@ class _Trainer:
         finally:
             model.train()
 
-    def record(self, train_loss: float, val_ll: float, always_best: bool) -> None:
-        """Log an evaluation; save the model as the best one if it improved."""
+    def log(self, train_loss: float, steps: int, val_ll: float | None) -> None:
+        """A row of the loss log: the mean training loss of the last ``steps`` steps, the
+        validation log-likelihood (where it ran), the learning rate and the speed."""
         state, it = self.state, self.state["iteration"]
-        state["rows"].append({"iteration": it, "train_loss": train_loss,
-                              "val_log_likelihood": val_ll,
-                              "lr": self.optimizer.param_groups[0]["lr"],
-                              "elapsed_s": round(state["elapsed"], 3)})
+        previous = state["rows"][-1]["elapsed_s"] if state["rows"] else 0.0
+        spent = state["elapsed"] - previous
+        row = {"iteration": it, "train_loss": train_loss,
+               "val_log_likelihood": val_ll,  # None (an empty cell) between validations
+               "lr": self.optimizer.param_groups[0]["lr"],
+               "elapsed_s": round(state["elapsed"], 3),
+               "it_per_s": round(steps / spent, 2) if spent > 0 else None}
+        state["rows"].append(row)
+        if self.board is not None:
+            self.board.add_scalar("train/loss", train_loss, it)
+            self.board.add_scalar("train/lr", row["lr"], it)
+            if val_ll is not None:
+                self.board.add_scalar("val/log_likelihood", val_ll, it)
+            if row["it_per_s"] is not None:
+                self.board.add_scalar("train/iterations_per_s", row["it_per_s"], it)
+
+    def close(self) -> None:
+        """Flush and close the TensorBoard log (where there is one)."""
+        if self.board is not None:
+            self.board.close()
+            self.board = None
+
+    def record(self, val_ll: float, always_best: bool) -> None:
+        """After a validation: save the model as the best one if it improved."""
+        state, it = self.state, self.state["iteration"]
         if always_best or val_ll > state["best_val"]:
             state["best_val"], state["best_iteration"], state["stale"] = val_ll, it, 0
             if self.writes:
