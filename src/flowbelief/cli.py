@@ -26,7 +26,6 @@ def _fail_cleanly(func):  # noqa: ANN001, ANN202 - decorator
             return func(*args, **kwargs)
         except (ValueError, FileNotFoundError, FileExistsError, KeyError,
                 RuntimeError, OSError) as error:
-            _end_if_unclosable(error)
             raise FlowbeliefCLIError(_message(error)) from None
         except MemoryError as error:
             raise FlowbeliefCLIError(f"out of memory ({error or 'the request is too large'})"
@@ -46,27 +45,6 @@ def _message(error: BaseException) -> str:
         return f"{where + ': ' if where else ''}{write_reason(error)}"
     message = error.args[0] if error.args else str(error)
     return str(message)
-
-
-def _end_if_unclosable(error: BaseException) -> None:
-    """After an HDF5 file failed to close (a full disk), print the error and end the process
-    at once: h5py would crash it while deallocating that file (see
-    ``flowbelief.data.hdf5.unclosable_files``)."""
-    import os
-    import sys
-
-    if "flowbelief.data.hdf5" not in sys.modules:
-        return
-    from flowbelief.data.hdf5 import unclosable_files
-
-    if unclosable_files():
-        from flowbelief.locks import release_all
-
-        release_all()
-        click.echo(f"Error: {_message(error)}", err=True)
-        sys.stdout.flush()
-        sys.stderr.flush()
-        os._exit(1)
 
 
 def _hdf5_writer(func):  # noqa: ANN001, ANN202 - decorator
@@ -657,6 +635,7 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
                    "command without --shard collects them (reusing every finished run)")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bars")
 @_fail_cleanly
+@_hdf5_writer
 def reproduce(profile: str, out: Path | None, force: bool, shard: str | None,
               quiet: bool) -> None:
     """Reproduce the paper's tables and figures from nothing: simulate, train every model,

@@ -33,7 +33,6 @@ __all__ = [
     "discard",
     "failed_write",
     "on_failed_write",
-    "unclosable_files",
     "TrajectoryDataset",
     "TrajectoryFile",
     "TrajectoryWriter",
@@ -83,7 +82,7 @@ def _own_attrs(state_names: Sequence[str], observation_names: Sequence[str], met
             "trajectory_names": json.dumps(list(trajectory_names))}
 
 
-_UNCLOSABLE: list = []  # h5py files whose close failed: see ``unclosable_files``
+_UNCLOSABLE: list = []  # h5py files whose close failed, kept alive: see ``on_failed_write``
 
 
 _ON_FAILED_WRITE: list = []  # a handler the command line installs (``on_failed_write``)
@@ -108,17 +107,9 @@ def failed_write(tmp: Path, path: Path, error: BaseException) -> None:
                                         write_errno(error)))
 
 
-def unclosable_files() -> bool:
-    """Whether an HDF5 file could not be closed (its last writes failed: a full disk, a
-    file-size limit). h5py crashes the process when it later deallocates such a file (h5py
-    issues 914 and 2160), so it is kept alive instead, and a command that saw one ends with
-    ``os._exit`` after its error message."""
-    return bool(_UNCLOSABLE)
-
-
 def discard(f: h5py.File) -> None:
-    """Close ``f`` after a failure; a file that cannot be closed is kept alive (see
-    ``unclosable_files``)."""
+    """Close ``f`` after a failure; a file that cannot be closed is kept alive (h5py would
+    crash deallocating it: see ``on_failed_write``)."""
     try:
         f.close()
     except Exception:  # noqa: BLE001 - libhdf5 fails in several ways; all mean unclosable
