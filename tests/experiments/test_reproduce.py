@@ -2,6 +2,7 @@
 
 import json
 import re
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -35,15 +36,59 @@ def test_bad_profiles(tmp_path):
         load_profile(bad)
 
 
+def _record_figures(monkeypatch) -> dict:
+    """Make ``draw_figures`` record each figure's panel titles and layout as it saves it:
+    ``{file name: {"titles", "overlaps", "legends_on_panels"}}``."""
+    from flowbelief.experiments import figures
+
+    from .test_figures import overlaps
+
+    seen = {}
+    save = figures.save_figure
+
+    def recording(fig, path):
+        fig.canvas.draw()
+        renderer = fig.canvas.get_renderer()
+        legends_on_panels = [
+            ax.get_title() for ax in fig.axes if ax.get_visible() and ax.get_legend()
+            and ax.get_legend().get_window_extent(renderer).overlaps(
+                ax.get_window_extent(renderer))]
+        seen[Path(path).name] = {
+            "titles": [ax.get_title() for ax in fig.axes if ax.get_visible()],
+            "overlaps": overlaps(fig), "legends_on_panels": legends_on_panels}
+        return save(fig, path)
+
+    monkeypatch.setattr(figures, "save_figure", recording)
+    return seen
+
+
 @pytest.mark.slow
-def test_tiny_reproduce_end_to_end(tmp_path):
+def test_tiny_reproduce_end_to_end(tmp_path, monkeypatch):
     out = tmp_path / "out"
+    drawn = _record_figures(monkeypatch)
     result = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
                                        "-q"])
     assert result.exit_code == 0, result.output
     metrics = json.loads((out / "metrics.json").read_text())
     report = (out / "report.md").read_text()
     profile = load_profile("tiny")
+    # Fig. 4 shows the particle filter (the ceiling) beside the models, first
+    ceiling = profile.run("history-pf").label
+    history = drawn["history_hpd.png"]
+    assert history["titles"][0].startswith(ceiling)
+    assert len(history["titles"]) == sum(r.table == "II" for r in profile.runs)
+    # x labels clear of the titles below; the calibration legends off the curves
+    assert history["overlaps"] == [] and drawn["hpd_t13.png"]["overlaps"] == []
+    assert drawn["calibration.png"]["legends_on_panels"] == []
+    # a fresh run reused nothing and says so; runs and settings are tables, not reprs
+    assert "reused" not in report.lower()
+    assert "every run was trained and scored by this invocation" in report
+    assert "{'" not in report and "': " not in report
+    assert "| `history-pf` | particle filter (Bayes-optimal ceiling) | 0 |" in report
+    # the tiny profile's KL estimates (6 points) fall below 0: the note says why
+    if any(r["summary"].get("kl_t13_mean", 0) < 0 or r["summary"].get(
+            "kl_noise_floor_mean", 0) < 0 for r in metrics["runs"].values()):
+        assert "*Negative KL" in report and "noise floor" in report
     assert set(metrics["runs"]) == {r.name for r in profile.runs}
     for name, run in metrics["runs"].items():
         summary = run["summary"]
@@ -77,6 +122,12 @@ def test_tiny_reproduce_end_to_end(tmp_path):
     assert again.exit_code == 0
     assert "[data]" in again.output and "[train]" not in again.output
     assert "[evaluate]" not in again.output
+    # ... and the report says so, naming the runs
+    line = next(x for x in (out / "report.md").read_text().splitlines()
+                if x.startswith("This invocation"))
+    items = sum(len(r.seeds) for r in profile.runs)
+    assert f"all {items} trained runs" in line and "reused, not retrained" in line
+    assert all(f"`{r.name}` (seed" in line for r in profile.runs)
 
 
 def test_sharded_reproduce_collects(tmp_path):

@@ -4,11 +4,13 @@ from __future__ import annotations
 
 __all__ = ["draw_figures"]
 
+import textwrap
 from pathlib import Path
 
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
+from torch.distributions import MixtureSameFamily
 
 from flowbelief.data import hdf5 as datasets
 from flowbelief.evaluation.plots import (
@@ -25,19 +27,33 @@ from flowbelief.runs.estimator import load
 from flowbelief.runs.pipeline import prepare_data
 
 COLORS = [f"C{i}" for i in range(10)]
-GRID_SKIP = {"pf"}  # the particle mixture is too large to grid densely for a figure
+# a mixture belief with more components than this (the particle filter with
+# output = "particles") is drawn from samples, not gridded: its density on a grid would cost
+# grid points x components evaluations
+MAX_GRID_COMPONENTS = 5000
 FIGURE_DEFAULTS = {"grid": 150, "samples": 3000, "gif_frames": 25}
 
 
 def _panels(count: int, width: float = 4.2, height: float = 4.0) -> tuple:
-    """A figure with ``count`` panels, at most four per row; unused panels hidden."""
-    cols = min(count, 4)
-    rows = -(-count // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False)
+    """A figure with ``count`` panels, at most four per row and rows as even as that allows
+    (nine: 3 x 3, not 4 + 4 + 1); unused panels hidden. Constrained layout keeps each
+    panel's axis labels clear of the titles of the panels below."""
+    rows = -(-count // min(count, 4))
+    cols = -(-count // rows)
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False,
+                             layout="constrained")
     flat = list(axes.ravel())
     for ax in flat[count:]:
         ax.set_visible(False)
     return fig, flat[:count]
+
+
+def _components(belief: object) -> int:
+    """The number of mixture components of a mixture belief (a filter's), else 0."""
+    dist = getattr(belief.source, "dist", None)
+    if isinstance(dist, MixtureSameFamily):
+        return int(dist.mixture_distribution.logits.shape[-1])
+    return 0
 
 
 def _first_run(out: Path, name: str, runs: dict) -> Path:
@@ -94,9 +110,23 @@ def _pick_trajectory(test: datasets.TrajectoryDataset) -> int:
     return best
 
 
+def _draw_belief(ax: object, belief: object, settings: dict) -> str:
+    """The belief's true HPD contours on a grid, or, for a mixture too large to grid, a
+    sample of it; returns a note for the panel's title ("" for contours)."""
+    components = _components(belief)
+    if components <= MAX_GRID_COMPONENTS:
+        plot_hpd(ax, belief, n=settings["grid"], color="C3", shade=False)
+        return ""
+    with torch.no_grad():
+        points = belief.sample((min(settings["samples"], 2000),)).double().cpu().numpy()
+    ax.scatter(points[:, 0], points[:, 1], s=2, color="C3", alpha=0.3, rasterized=True)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    return f"\n(samples: a mixture of {components:,} components is too large to grid)"
+
+
 def _history_figure(runs: dict, out: Path, settings: dict) -> tuple[Path | None, Path | None]:
-    names = [n for n, r in runs.items() if r["table"] == "II"
-             and r["config"].get("model", {}).get("kind", "flow") not in GRID_SKIP]
+    names = [n for n, r in runs.items() if r["table"] == "II"]
     if not names:
         return None, None
     estimator = load(_first_run(out, names[0], runs))
@@ -104,8 +134,11 @@ def _history_figure(runs: dict, out: Path, settings: dict) -> tuple[Path | None,
     traj = test[_pick_trajectory(test)]
     j = len(traj.times) - 1
     target = traj.states[j, :2]
-    fig, axes = _panels(len(names))
-    for ax, name in zip(axes, names, strict=True):
+    # the ceiling (the particle filter, Bayes-optimal) first: the reference the models'
+    # beliefs are read against
+    shown = sorted(names, key=lambda n: not runs[n]["ceiling"])
+    fig, axes = _panels(len(shown))
+    for ax, name in zip(axes, shown, strict=True):
         est = load(_first_run(out, name, runs))
         belief = est.belief(traj.times[:j], traj.observations[:j],
                             samples=settings["samples"])
@@ -113,15 +146,20 @@ def _history_figure(runs: dict, out: Path, settings: dict) -> tuple[Path | None,
                 label="noisy observations")
         ax.plot(traj.states[:, 0], traj.states[:, 1], color="0.6", lw=0.8, label="true path")
         ax.plot(*target, "r*", ms=10, label="true next position")
-        plot_hpd(ax, belief, n=settings["grid"], color="C3", shade=False)
-        ax.set_title(runs[name]["label"], fontsize=8)
+        note = _draw_belief(ax, belief, settings)
+        ax.set_title(runs[name]["label"] + note, fontsize=8,
+                     fontweight="bold" if runs[name]["ceiling"] else "normal")
         ax.set_aspect("equal", adjustable="datalim")
-    axes[0].legend(fontsize=7)
+    # one legend for all panels, below them (in a panel it would cover a belief)
+    fig.legend(*axes[0].get_legend_handles_labels(), loc="outside lower center", ncols=3,
+               fontsize=8, frameon=False)
     fig.suptitle(f"beliefs over the next kept point after {j} observations (t = "
-                 f"{traj.times[j - 1]:.1f} s; next at {traj.times[j]:.1f} s)")
+                 f"{traj.times[j - 1]:.1f} s; next at {traj.times[j]:.1f} s)\n"
+                 "true HPD regions at 0.68 (solid), 0.95 (dashed), 0.997 (dotted)")
     history = save_figure(fig, out / "figures" / "history_hpd.png")
 
-    best = [n for n in names if runs[n]["best"]] or names
+    learned = [n for n in names if not runs[n]["ceiling"]] or names
+    best = [n for n in names if runs[n]["best"]] or learned
     est = load(_first_run(out, best[0], runs))
     fig, ax = plt.subplots(figsize=(6, 5))
     frames = list(range(max(1, est.task.min_history), len(traj.times)))[-settings["gif_frames"]:]
@@ -171,6 +209,12 @@ def _calibration_figure(runs: dict, out: Path) -> Path:
                 cal = first["calibration"]
                 curves[run["label"]] = (np.array(cal["levels"]), np.array(cal["observed"]))
         plot_calibration(ax, curves)
+        # the legend below the panel's x label, not over its curves (one line per model,
+        # long labels wrapped); save_figure's tight bounding box keeps it in the image
+        ax.get_legend().remove()
+        handles, labels = ax.get_legend_handles_labels()
+        ax.legend(handles, [textwrap.fill(label, 52) for label in labels], fontsize=7,
+                  loc="upper center", bbox_to_anchor=(0.5, -0.16), frameon=False)
         ax.set_title(f"calibration, table {table}")
     return save_figure(fig, out / "figures" / "calibration.png")
 

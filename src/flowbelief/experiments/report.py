@@ -4,6 +4,7 @@ from __future__ import annotations
 
 __all__ = ["render_report", "write_report"]
 
+import json
 from pathlib import Path
 
 from flowbelief import registry
@@ -16,6 +17,42 @@ def _pm(value: float | None, spread: float | None, digits: int = 3) -> str:
     if spread is None:
         return f"{value:.{digits}f}"
     return f"{value:.{digits}f} ± {spread:.{digits}f}"
+
+
+def _value(value: object) -> str:
+    """A configuration value as TOML writes it (``"lstm"``, ``true``, ``[8, 8]``)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{k} = {_value(v)}" for k, v in value.items()) + " }"
+    return str(value)
+
+
+def _flatten(values: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """Nested tables as dotted keys: ``{"model": {"kind": "pf"}}`` -> ``model.kind``."""
+    items: list[tuple[str, object]] = []
+    for key, value in values.items():
+        if isinstance(value, dict) and value:
+            items += _flatten(value, f"{prefix}{key}.")
+        else:
+            items.append((f"{prefix}{key}", value))
+    return items
+
+
+def _settings(values: dict) -> str:
+    """``values`` as a list of ``key = value`` code spans, for text or a table cell."""
+    items = _flatten(values)
+    if not items:
+        return "none (the defaults)"
+    return ", ".join(f"`{k} = {_value(v)}`".replace("|", "\\|") for k, v in items)
+
+
+def _seed_list(seeds: list) -> str:
+    return ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(str(s) for s in seeds)
 
 
 def _coverage(summary: dict) -> str:
@@ -55,9 +92,10 @@ def _table_one(runs: dict) -> list[str]:
     rows = [(n, r) for n, r in runs.items() if r["table"] == "I"]
     if not rows:
         return []
+    points = _kl_points(rows)
     lines = ["## Table I: temporal task (unimodal dataset), t = 13 s", "",
-             "KL: the kNN estimate (k = 1, 1,000 held-out points against 1,000 model samples,"
-             " in metres; lower is better), mean ± std over repeated draws, averaged over "
+             f"KL: the kNN estimate (k = 1, {points} held-out points against {points} model "
+             "samples, in metres; lower is better), mean ± std over repeated draws, averaged over "
              "seeds, with the spread of that mean over seeds. Log-likelihood: exact, of the "
              "held-out true positions at t = 13 s (nats, physical units; higher is better). "
              "Coverage: fraction of held-out targets (all times) inside the model's 0.68 / "
@@ -82,7 +120,42 @@ def _table_one(runs: dict) -> list[str]:
                      f"model)* | | {_pm(floor[0], floor[1])} | | | | |")
     lines += ["", "Differences in KL smaller than the noise floor's spread are not real; the "
               "exact log-likelihood ranks the models more reliably.", ""]
+    lines += _negative_kl_note(rows, floor, points)
     return lines
+
+
+def _kl_points(rows: list[tuple[str, dict]]) -> str:
+    """How many points each side of the KL estimates had (from the runs' evaluations)."""
+    counts = sorted({int(seed["kl_points"]) for _, run in rows
+                     for seed in run.get("seeds", {}).values() if "kl_points" in seed})
+    if not counts:
+        return "1,000"
+    if len(counts) == 1:
+        return f"{counts[0]:,}"
+    return f"{counts[0]:,}-{counts[-1]:,}"
+
+
+def _negative_kl_note(rows: list[tuple[str, dict]], floor: tuple | None, points: str
+                      ) -> list[str]:
+    """One line on why a KL estimate can be negative, when one is."""
+    negative = [f"{run['label']} {run['summary']['kl_t13_mean']:.3f}" for _, run in rows
+                if run["summary"].get("kl_t13_mean") is not None
+                and run["summary"]["kl_t13_mean"] < 0]
+    floor_mean = floor[0] if floor else None
+    if floor_mean is not None and floor_mean < 0:
+        negative.append(f"the noise floor {floor_mean:.3f}")
+    if not negative:
+        return []
+    if floor_mean is not None:
+        floor_text = (f"the noise floor (the same estimate between two draws of the held-out "
+                      f"data, whose true KL is 0) is {_pm(floor_mean, floor[1])} here")
+    else:
+        floor_text = "no noise floor was computed for these runs"
+    return [f"*Negative KL ({'; '.join(negative)}):* the true KL is never below 0, but this "
+            f"nearest-neighbour estimate from finite samples ({points} points each side) is "
+            f"biased and noisy and can fall below it; {floor_text}, so a KL below 0, or within "
+            "the floor's spread of it, means indistinguishable from the data at this sample "
+            "size, not better than it.", ""]
 
 
 def _table_two(runs: dict) -> list[str]:
@@ -151,16 +224,66 @@ def _ceiling_statement(runs: dict) -> list[str]:
             f"{gap:.3f}{se} nats below it, {verdict} the 0.05-nat goal at these settings.", ""]
 
 
+def _reused(reused: dict, what: str) -> dict[str, list]:
+    """``{run: [seeds]}`` that an earlier invocation had ``what`` ("trained", "scored")."""
+    found = {name: [seed for seed, done in seeds.items() if done.get(what)]
+             for name, seeds in reused.items()}
+    return {name: seeds for name, seeds in found.items() if seeds}
+
+
+def _reuse_statement(reused: dict | None) -> str:
+    """What this invocation reused from an earlier one, naming the runs; "" where the
+    metrics do not say (written before they recorded it).
+
+    ``reused``: ``{run: {seed: {"trained": bool, "scored": bool}}}``, what an earlier
+    invocation had finished (``metrics["reused"]``)."""
+    if not reused:
+        return ""
+    trained = _reused(reused, "trained")
+    total = sum(len(seeds) for seeds in reused.values())
+    count = sum(len(seeds) for seeds in trained.values())
+    if not count:
+        return "; every run was trained and scored by this invocation"
+    which = f"all {total}" if count == total else f"{count} of the {total}"
+    names = ", ".join(f"`{name}` ({_seed_list(seeds)})" for name, seeds in trained.items())
+    text = (f"; {which} trained runs (one per run and seed) were finished by an earlier "
+            f"invocation in this directory and reused, not retrained: {names}")
+    scored = _reused(reused, "scored")
+    rescored = [f"`{name}` ({_seed_list(missing)})" for name, seeds in trained.items()
+                if (missing := [s for s in seeds if s not in scored.get(name, [])])]
+    if rescored:
+        text += f" (scored again by this invocation: {', '.join(rescored)})"
+    return text
+
+
+def _invocation(seeds: dict | None) -> str:
+    """What this invocation did for a run (``seeds``: its entry of ``metrics["reused"]``):
+    trained it, or reused an earlier invocation's."""
+    if not seeds:
+        return "n/a"
+
+    def one(done: dict) -> str:
+        if not done.get("trained"):
+            return "trained and scored"
+        return "reused" if done.get("scored") else "reused, scored again"
+
+    states = {seed: one(done) for seed, done in seeds.items()}
+    if len(set(states.values())) == 1:
+        return next(iter(states.values()))
+    return "; ".join(f"seed {seed}: {state}" for seed, state in states.items())
+
+
 def render_report(metrics: dict) -> str:
     """The Markdown report of a ``reproduce`` directory's ``metrics``."""
     runs = metrics["runs"]
     env = metrics["environment"]
     figures = metrics.get("figures", {})
+    reused = metrics.get("reused") or {}
     lines = [f"# flowbelief reproduction report: profile `{metrics['profile']}`", "",
              f"{metrics['description']}.", "",
              f"This invocation took {metrics['elapsed_s']:.0f} s on {env['cpus']} CPUs "
-             f"({env['processor']}, {env['platform']}, torch threads {env['torch_threads']}); "
-             "runs finished by an earlier invocation were reused. Every score is on held-out "
+             f"({env['processor']}, {env['platform']}, torch threads {env['torch_threads']})"
+             f"{_reuse_statement(metrics.get('reused'))}. Every score is on held-out "
              "trajectories (a test split by trajectory that no model saw in training).", ""]
     if metrics["profile"] != "full":
         lines += [f"> These are **{metrics['profile']}** settings (fewer trajectories and "
@@ -184,13 +307,17 @@ def render_report(metrics: dict) -> str:
               "Datasets:", ""]
     for name, spec in metrics["datasets"].items():
         lines.append(f"- `{name}`: " + ", ".join(f"{k} = {v}" for k, v in spec.items()))
-    lines += ["", "Runs (configuration overrides of the defaults; each run directory holds its "
-              "full resolved `config.toml`):", ""]
+    lines += ["", "Runs (configuration overrides of the defaults, as `config.toml` keys; each "
+              "run directory holds its full resolved `config.toml`):", "",
+              "| run | model | seeds | training per seed | this invocation | "
+              "configuration overrides |", "|---|---|---|---|---|---|"]
     for name, run in runs.items():
         time_s = run["summary"].get("train_time_s", 0.0)
-        lines.append(f"- `{name}` ({run['label']}), seeds {run['summary']['seeds']}, "
-                     f"{time_s:.0f} s training per seed: `{run['config']}`")
-    lines += ["", f"Evaluation settings: `{metrics['evaluation']}`", "", "Package versions: "
+        seeds = ", ".join(str(s) for s in run["summary"]["seeds"])
+        lines.append(f"| `{name}` | {run['label']} | {seeds} | {time_s:.0f} s | "
+                     f"{_invocation(reused.get(name))} | {_settings(run['config'])} |")
+    lines += ["", f"Evaluation settings: {_settings(metrics['evaluation'])}", "",
+              "Package versions: "
               + ", ".join(f"{k} {v}" for k, v in env["packages"].items())
               + f"; Python {env['python']}.", ""]
     return "\n".join(lines)

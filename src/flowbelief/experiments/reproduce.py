@@ -100,10 +100,16 @@ def check_finished_runs(profile: Profile, specs: list[RunSpec], out: Path) -> No
 
 
 def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path, out: Path,
-                    progress: bool) -> dict:
-    """Train one (run, seed) unless finished, then score it unless already scored."""
+                    progress: bool, done: dict | None = None) -> dict:
+    """Train one (run, seed) unless finished, then score it unless already scored.
+
+    ``done``, when given, is filled with what an earlier invocation had finished:
+    ``{"trained": bool, "scored": bool}`` (for the report)."""
     directory = run_dir(out, spec, seed)
-    if not (directory / "metrics.json").exists():  # finished runs: see check_finished_runs
+    trained = (directory / "metrics.json").exists()
+    if done is not None:
+        done.update(trained=trained, scored=False)
+    if not trained:  # finished runs: see check_finished_runs
         interrupted = (directory / "config.toml").exists()
         _say(f"[train] {spec.name} seed {seed}" + (" (resuming)" if interrupted else ""))
         train_run(run_config(profile, spec, seed, data_path), directory, resume=interrupted,
@@ -121,6 +127,8 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
         # these settings (not, say, a manual 'evaluate --data other.h5')
         if saved.get("settings") == options and saved.get("split") == "test" and \
                 saved.get("data_fingerprint") == fingerprint(data_path):
+            if done is not None:
+                done["scored"] = True
             return saved
     _say(f"[evaluate] {spec.name} seed {seed}")
     start = time.perf_counter()
@@ -267,17 +275,21 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
     start = time.perf_counter()
     paths = make_datasets(profile, out)
     runs = {}
+    reused = {}  # {run: {seed: {"trained", "scored"}}}: what an earlier invocation had done
     for number, spec in enumerate(specs, 1):
         _say(f"== run {number}/{len(specs)}: {spec.label}")
-        results = {seed: train_and_score(profile, spec, seed, paths[spec.dataset], out,
-                                         progress)
-                   for seed in spec.seeds}
+        results, done = {}, {}
+        for seed in spec.seeds:
+            done[str(seed)] = {}
+            results[seed] = train_and_score(profile, spec, seed, paths[spec.dataset], out,
+                                            progress, done=done[str(seed)])
         runs[spec.name] = {"label": spec.label, "table": spec.table,
                            "published": spec.published, "ceiling": spec.ceiling,
                            "best": spec.best, "variant": spec.variant,
                            "dataset": spec.dataset, "config": spec.config,
                            "summary": summarize(results),
                            "seeds": {str(k): v for k, v in results.items()}}
+        reused[spec.name] = done
     paired_gaps(specs, runs, out)
     compute_time = time.perf_counter() - start
     from flowbelief.experiments.figures import draw_figures
@@ -288,7 +300,8 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
     metrics = {"profile": profile.name, "description": profile.description,
                "command": " ".join(["flowbelief", *sys.argv[1:]]) if sys.argv else "",
                "environment": environment(), "datasets": profile.datasets,
-               "evaluation": profile.evaluation, "runs": runs, "figures": figures,
+               "evaluation": profile.evaluation, "runs": runs, "reused": reused,
+               "figures": figures,
                "elapsed_s": round(time.perf_counter() - start, 1),
                "compute_elapsed_s": round(compute_time, 1)}
     write_report(metrics, out / "report.md")

@@ -1,0 +1,162 @@
+"""``report.md`` from a ``reproduce`` directory's metrics: what it says about reused runs,
+negative KL estimates, and how runs and settings are listed (no Python reprs)."""
+
+import copy
+import re
+
+import pytest
+
+from flowbelief.experiments.report import render_report
+
+
+def _calibration():
+    return {"levels": [0.5, 1.0], "observed": [0.5, 1.0]}
+
+
+def _run(label, table, kind, *, ceiling=False, summary=None, config=None):
+    base = {"seeds": [0], "log_likelihood": -3.0, "log_likelihood_std": 1.0,
+            "log_likelihood_std_se": 0.1, "log_likelihood_se": 0.1, "n": 100,
+            "coverage": {"0.68": 0.7, "0.95": 0.95, "0.997": 1.0}, "train_time_s": 2.0}
+    return {"label": label, "table": table, "published": None, "ceiling": ceiling,
+            "best": False, "variant": "", "dataset": "d",
+            "config": config or {"task": {"kind": "history"}, "model": {"kind": kind}},
+            "summary": {**base, **(summary or {})},
+            "seeds": {"0": {"kl_points": 6, "calibration": _calibration()}}}
+
+
+def metrics(kl=0.5, floor=(0.1, 0.2), reused=None):
+    """A small reproduce metrics dict: one temporal run, a flow and the particle filter."""
+    temporal = _run("UKF", "I", "ukf", config={
+        "task": {"kind": "temporal"}, "model": {"kind": "ukf"},
+        "train": {"iterations": 2, "schedule": "cosine", "hidden": [8, 8], "amp": False}},
+        summary={"kl_t13_mean": kl, "kl_t13_std": 0.3, "kl_noise_floor_mean": floor[0],
+                 "kl_noise_floor_std": floor[1], "log_likelihood_t13": -6.0,
+                 "log_likelihood_t13_se": 0.5})
+    result = {
+        "profile": "tiny", "description": "test profile", "elapsed_s": 12.0,
+        "command": "flowbelief reproduce --profile tiny",
+        "environment": {"cpus": 2, "processor": "x86_64", "platform": "Linux",
+                        "torch_threads": 1, "packages": {"torch": "2.0"}, "python": "3.11"},
+        "datasets": {"bimodal": {"scenario": "bimodal", "trajectories": 300}},
+        "evaluation": {"kl_draws": 2, "max_test_pairs": 200},
+        "runs": {"temporal-ukf": temporal,
+                 "history-lstm": _run("flow + LSTM", "II", "flow",
+                                      summary={"log_likelihood_std": 0.5}),
+                 "history-pf": _run("particle filter (Bayes-optimal ceiling)", "II", "pf",
+                                    ceiling=True, summary={"log_likelihood_std": 2.0})},
+        "figures": {}}
+    if reused is not None:
+        result["reused"] = reused
+    return result
+
+
+def fresh():
+    return {name: {"0": {"trained": False, "scored": False}}
+            for name in ("temporal-ukf", "history-lstm", "history-pf")}
+
+
+def intro(report):
+    return next(line for line in report.splitlines() if line.startswith("This invocation"))
+
+
+def test_a_fresh_run_claims_no_reuse():
+    report = render_report(metrics(reused=fresh()))
+    assert "reused" not in report.lower()
+    assert "every run was trained and scored by this invocation" in intro(report)
+
+
+def test_a_rerun_names_what_it_reused():
+    reused = fresh()
+    reused["temporal-ukf"]["0"] = {"trained": True, "scored": True}
+    reused["history-lstm"]["0"] = {"trained": True, "scored": False}
+    report = render_report(metrics(reused=reused))
+    line = intro(report)
+    assert "2 of the 3 trained runs" in line and "reused, not retrained" in line
+    assert "`temporal-ukf` (seed 0)" in line and "`history-lstm` (seed 0)" in line
+    assert "history-pf" not in line
+    assert "scored again by this invocation: `history-lstm` (seed 0)" in line
+    rows = {row.split("|")[1].strip(): row for row in report.splitlines()
+            if row.startswith("| `")}
+    assert "| reused |" in rows["`temporal-ukf`"]
+    assert "| reused, scored again |" in rows["`history-lstm`"]
+    assert "| trained and scored |" in rows["`history-pf`"]
+
+    everything = {name: {"0": {"trained": True, "scored": True}} for name in reused}
+    assert "all 3 trained runs" in intro(render_report(metrics(reused=everything)))
+
+
+def test_seeds_of_one_run_can_differ():
+    reused = fresh()
+    reused["history-lstm"] = {"0": {"trained": True, "scored": True},
+                              "1": {"trained": False, "scored": False}}
+    report = render_report(metrics(reused=reused))
+    assert "`history-lstm` (seed 0)" in intro(report)
+    assert "seed 0: reused; seed 1: trained and scored" in report
+
+
+def test_metrics_without_a_reuse_record_claim_nothing():
+    report = render_report(metrics())
+    assert "reused" not in intro(report).lower()
+    assert "by this invocation" not in intro(report)
+
+
+def test_runs_and_settings_are_not_python_reprs():
+    report = render_report(metrics(reused=fresh()))
+    assert "{'" not in report and "': " not in report and "True" not in report
+    rows = [line for line in report.splitlines() if line.startswith("| `temporal-ukf`")]
+    assert len(rows) == 1
+    cells = [c.strip() for c in rows[0].strip("|").split("|")]
+    assert cells[:5] == ["`temporal-ukf`", "UKF", "0", "2 s", "trained and scored"]
+    assert cells[5] == ('`task.kind = "temporal"`, `model.kind = "ukf"`, '
+                        '`train.iterations = 2`, `train.schedule = "cosine"`, '
+                        '`train.hidden = [8, 8]`, `train.amp = false`')
+    assert "Evaluation settings: `kl_draws = 2`, `max_test_pairs = 200`" in report
+    header = report.splitlines().index(
+        "| run | model | seeds | training per seed | this invocation | "
+        "configuration overrides |")
+    assert report.splitlines()[header + 1] == "|---|---|---|---|---|---|"
+
+
+def test_a_run_without_overrides_and_a_pipe_in_a_value():
+    data = metrics(reused=fresh())
+    data["runs"]["history-lstm"]["config"] = {}
+    data["runs"]["history-pf"]["config"] = {"model": {"kind": "a|b"}}
+    report = render_report(data)
+    assert "none (the defaults)" in report
+    assert '`model.kind = "a\\|b"`' in report  # a pipe would split the table's cell
+
+
+@pytest.mark.parametrize("kl, floor, shown", [
+    (-0.5, (0.1, 0.2), ["UKF -0.500"]),
+    (0.5, (-0.9, 0.4), ["the noise floor -0.900"]),
+    (-0.5, (-0.9, 0.4), ["UKF -0.500", "the noise floor -0.900"]),
+])
+def test_negative_kl_gets_a_note(kl, floor, shown):
+    report = render_report(metrics(kl, floor))
+    notes = [line for line in report.splitlines() if line.startswith("*Negative KL")]
+    assert len(notes) == 1
+    for text in shown:
+        assert text in notes[0]
+    assert "finite samples (6 points each side)" in notes[0]
+    assert f"is {floor[0]:.3f} ± {floor[1]:.3f} here" in notes[0]
+    assert "6 held-out points against 6 model samples" in report
+
+
+def test_no_note_without_a_negative_kl():
+    report = render_report(metrics(0.5, (0.1, 0.2)))
+    assert "Negative KL" not in report
+
+
+def test_the_note_without_a_noise_floor():
+    data = metrics(-0.5)
+    summary = data["runs"]["temporal-ukf"]["summary"]
+    del summary["kl_noise_floor_mean"], summary["kl_noise_floor_std"]
+    note = next(line for line in render_report(data).splitlines()
+                if line.startswith("*Negative KL"))
+    assert "no noise floor was computed" in note
+
+
+def test_the_kl_point_count_falls_back_when_unknown():
+    data = copy.deepcopy(metrics())
+    data["runs"]["temporal-ukf"]["seeds"]["0"].pop("kl_points")
+    assert re.search(r"k = 1, 1,000 held-out points", render_report(data))
