@@ -598,6 +598,15 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
                      f"{result['short_trajectories']} of {result['trajectories']}"))
     rows += [(f"HPD coverage at {k} (nominal)", f"{v:.3f}")
              for k, v in result["coverage"].items()]
+    if "energy_score" in result:
+        rows += [("energy score (lower is better)",
+                  f"{result['energy_score']:.4f} +- {result['energy_score_se']:.4f}"),
+                 ("RMSE of the mean / of the most likely sample",
+                  f"{result['rmse_mean']:.4f} / {result['rmse_mode']:.4f}"),
+                 ("minADE / minFDE, best of 20",
+                  f"{result['min_ade_20']:.4f} / {result['min_fde_20']:.4f}"),
+                 (f"sharpness: mean 0.95 HPD volume ({result['sharpness_units']})",
+                  f"{result['sharpness_hpd95']:.4g} +- {result['sharpness_hpd95_se']:.2g}")]
     if "kl_t13_mean" in result:
         rows += [("KL at t = 13 s (mean +- std over draws)",
                   f"{result['kl_t13_mean']:.4f} +- {result['kl_t13_std']:.4f}"),
@@ -615,6 +624,17 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
     width = max(len(k) for k, _ in rows)
     for key, value in rows:
         click.echo(f"{key:<{width}}  {value}")
+    if result.get("by_horizon"):
+        click.echo("\nby time ahead of the last observation (s):")
+        click.echo(f"{'ahead':>10} {'pairs':>7} {'log-lik. (nats)':>20} {'cov. 0.95':>9} "
+                   f"{'energy':>8} {'RMSE':>8} {'minFDE20':>8}")
+        for row in result["by_horizon"]:
+            sampled = (f"{row['coverage_0.95']:>9.3f} {row['energy_score']:>8.3f} "
+                       f"{row['rmse_mean']:>8.3f} {row['min_fde_20']:>8.3f}"
+                       if row["n_sampled"] else f"{'(none sampled)':>35}")
+            click.echo(f"{row['ahead_s']:>10} {row['n']:>7} "
+                       f"{row['log_likelihood']:>10.3f} +- {row['log_likelihood_se']:<6.3f} "
+                       f"{sampled}")
     write_json(result, target)
 
 
@@ -766,7 +786,8 @@ def plot_loss(run_dir: Path, out: Path | None) -> None:
 @main.command(name="export")
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="output prefix: writes OUT.log_prob.pt2 and OUT.sample.pt2")
+              help="output prefix: writes OUT.log_prob.pt2, OUT.sample.pt2 and OUT.json (what "
+                   "the programs take and give)")
 @click.option("--max-steps", type=click.IntRange(min=1), default=64, show_default=True,
               help="recurrent models: the fixed (padded) history width of the programs")
 @_fail_cleanly
@@ -777,7 +798,11 @@ def export_command(run_dir: Path, out: Path, max_steps: int) -> None:
     from flowbelief.export import export_estimator
     from flowbelief.runs.estimator import load
 
-    for name, path in export_estimator(load(run_dir), out, max_steps=max_steps).items():
+    estimator = load(run_dir)
+    click.echo(f"exporting {run_dir} (recurrent models take up to a minute)")
+    paths = export_estimator(estimator, out, max_steps=max_steps,
+                             progress=lambda line: click.echo(f"  {line}"))
+    for name, path in paths.items():
         click.echo(f"wrote {path} ({name})")
 
 

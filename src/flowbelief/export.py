@@ -12,22 +12,28 @@ Two programs are saved in one ``.pt2`` archive each:
 export fixes ``T = max_steps`` (64 by default): pad shorter histories with zeros and pass
 their true ``lengths`` (padding never changes the result). Load with
 ``torch.export.load(path).module()``.
+
+``OUT.json`` beside them describes the programs for a caller without flowbelief: the
+context's column order (observations, then time) and units, the target's columns, the
+shapes and dynamic dimensions, ``max_steps``, and the standardization the programs apply
+inside (informative: they take and give physical units).
 """
 
 from __future__ import annotations
 
-__all__ = ["LogProbProgram", "SampleProgram", "export_estimator"]
+__all__ = ["LogProbProgram", "SampleProgram", "export_estimator", "program_description"]
 
 import io
 import os
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 
-from flowbelief.files import atomic_path
+from flowbelief.files import atomic_path, write_json
 from flowbelief.models.base import BeliefModel, ConditionalEstimator
 
 if TYPE_CHECKING:
@@ -60,9 +66,53 @@ class SampleProgram(nn.Module):
         return dist.transform.inv(dist.base.mean + dist.base.stddev * noise)
 
 
-def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: int = 64
-                     ) -> dict[str, Path]:
-    """Export ``estimator``'s flow to ``OUT.log_prob.pt2`` and ``OUT.sample.pt2``.
+def program_description(estimator: Estimator, steps: int, recurrent: bool) -> dict:
+    """What the exported programs take and give, as plain data (``OUT.json``)."""
+    model = estimator.model
+    features = model.config.features
+    columns = [*estimator.observation_names, estimator.time_name] if features > 1 \
+        else [estimator.time_name]
+    target = list(estimator.data.get("target") or estimator.task.target)
+    context_shape = "[B, T, F]" if features > 1 else "[B, 1, 1]"
+    return {
+        "format": "flowbelief-export", "format_version": 1,
+        "task": estimator.task.to_dict(),
+        "model": {"kind": model.kind, "conditioner": estimator.config.model.conditioner.kind},
+        "context": {
+            "shape": context_shape, "columns": columns, "features": features,
+            "units": "as in the training data (physical units; time in seconds)",
+            "steps": ("fixed: T = max_steps; pad shorter histories with zeros and pass their "
+                      "true lengths") if recurrent else "dynamic (T >= 1)",
+            "max_steps": steps if recurrent else None,
+        },
+        "lengths": {"shape": "[B]", "dtype": "int64",
+                    "meaning": "the number of real (unpadded) context points of each row"},
+        "target": {"columns": target, "dim": int(model.config.target_dim),
+                   "units": "as in the training data"},
+        "programs": {
+            "log_prob": {"inputs": ["context", "lengths", "points [N, B, D]"],
+                         "output": "[N, B] log-density in nats, physical units"},
+            "sample": {"inputs": ["context", "lengths", "noise [N, B, D] standard normal"],
+                       "output": "[N, B, D] samples, physical units"},
+        },
+        "dynamic_dimensions": ["B", "N"] + ([] if recurrent or features == 1 else ["T"]),
+        "dtype": "float32",
+        "standardization": {"context_loc": estimator.standardizer.context_loc.tolist(),
+                            "context_scale": estimator.standardizer.context_scale.tolist(),
+                            "target_loc": estimator.standardizer.target_loc.tolist(),
+                            "target_scale": estimator.standardizer.target_scale.tolist(),
+                            "applied": "inside the programs; inputs and outputs are "
+                                       "physical"},
+    }
+
+
+def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: int = 64,
+                     progress: Callable[[str], None] | None = None) -> dict[str, Path]:
+    """Export ``estimator``'s flow to ``OUT.log_prob.pt2`` and ``OUT.sample.pt2``, and
+    their description to ``OUT.json`` (``program_description``).
+
+    ``progress`` (if given) is called with a line before each program is traced (tracing
+    takes seconds to about a minute for a recurrent model).
 
     Raises:
         ValueError: the estimator is not a flow, or was trained with a query (target time).
@@ -90,6 +140,8 @@ def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: in
     paths = {}
     for name, program, extra in (("log_prob", LogProbProgram(model), "points"),
                                  ("sample", SampleProgram(model), "noise")):
+        if progress is not None:
+            progress(f"tracing {name} with torch.export ...")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             exported = torch.export.export(
@@ -101,4 +153,7 @@ def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: in
         with atomic_path(path) as tmp:
             tmp.write_bytes(buffer.getbuffer())
         paths[name] = path
+    description = out.with_name(f"{out.name}.json")
+    write_json(program_description(estimator, steps, recurrent), description)
+    paths["description"] = description
     return paths

@@ -52,7 +52,8 @@ class TrajectoryDataset:
         observations: ``(N, O)`` noisy observation at each kept point.
         offsets: ``(M + 1,)`` start row of each trajectory, ``offsets[0] = 0``,
             ``offsets[-1] = N``, non-decreasing.
-        state_names, observation_names: column names.
+        state_names: the state columns' names.
+        observation_names: the observation columns' names.
         metadata: how the data was made (stored in files as JSON).
         trajectory_names: ``(M,)`` optional name of each trajectory (e.g. the id it had in
             an imported file); empty when the trajectories are just numbered.

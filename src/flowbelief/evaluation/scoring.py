@@ -1,9 +1,10 @@
-"""Score an estimator on held-out data: log-likelihood, HPD coverage, and the temporal
-task's kNN KL at t = 13 s with its noise floor."""
+"""Score an estimator on held-out data: log-likelihood, HPD coverage, forecasting metrics
+from samples (energy score, RMSE, minADE / minFDE, sharpness; by horizon where the task has
+one), and the temporal task's kNN KL at t = 13 s with its noise floor."""
 
 from __future__ import annotations
 
-__all__ = ["coverage_ranks", "score"]
+__all__ = ["coverage_ranks", "horizon_groups", "sampled_scores", "score", "time_ahead"]
 
 from collections.abc import Callable
 
@@ -12,6 +13,7 @@ import torch
 from torch.distributions import Distribution
 
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
+from flowbelief.evaluation import forecasting
 from flowbelief.evaluation.metrics import (
     LEVELS,
     calibration_curve,
@@ -39,22 +41,115 @@ def target_log_prob(predict: Predict, data: TaskData, index: torch.Tensor | None
 
 
 @torch.inference_mode()
-def coverage_ranks(predict: Predict, data: TaskData, contexts: int = 2000, samples: int = 500,
-                   seed: int = 0, batch_size: int = 500, device: torch.device | str = "cpu"
-                   ) -> np.ndarray:
-    """HPD ranks ``u_b`` (see ``metrics.hpd_ranks``) for up to ``contexts`` random pairs."""
+def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, samples: int = 500,
+                   seed: int = 0, batch_size: int = 500, device: torch.device | str = "cpu",
+                   best_of: int = 20) -> dict[str, np.ndarray]:
+    """Scores of up to ``contexts`` random pairs from ``samples`` draws of each belief.
+
+    Returns:
+        ``(C,)`` arrays: ``index`` (the pairs), ``rank`` (HPD ranks, see
+        ``metrics.hpd_ranks``), ``energy`` (energy score), ``sq_mean`` and ``sq_mode``
+        (squared errors of the sample mean and of the most likely sample), ``min_ade`` and
+        ``min_fde`` (best of ``best_of`` samples), ``hpd_volume`` (the 0.95 region's).
+    """
     picker = torch.Generator().manual_seed(seed)
     index = torch.randperm(len(data), generator=picker)[:contexts]
-    ranks = []
+    parts: dict[str, list[np.ndarray]] = {k: [] for k in (
+        "rank", "energy", "sq_mean", "sq_mode", "min_ade", "min_fde", "hpd_volume")}
+    k = min(best_of, samples)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         for part in index.split(batch_size):
             batch = data.batch(part).to(device)
             dist = predict(batch)
             draws = dist.sample((samples,))
-            ranks.append(hpd_ranks(dist.log_prob(batch.target).double().cpu().numpy(),
-                                   dist.log_prob(draws).double().cpu().numpy()))
-    return np.concatenate(ranks)
+            draw_logp = dist.log_prob(draws).double().cpu().numpy()
+            target = batch.target.double().cpu().numpy()
+            draws = draws.double().cpu().numpy()
+            parts["rank"].append(hpd_ranks(dist.log_prob(batch.target).double().cpu().numpy(),
+                                           draw_logp))
+            parts["energy"].append(forecasting.energy_score(draws, target))
+            parts["sq_mean"].append(forecasting.squared_error(draws.mean(axis=0), target))
+            parts["sq_mode"].append(forecasting.squared_error(
+                forecasting.most_likely(draws, draw_logp), target))
+            ade, fde = forecasting.best_of_k(draws, target, k)
+            parts["min_ade"].append(ade)
+            parts["min_fde"].append(fde)
+            parts["hpd_volume"].append(forecasting.hpd_volume(draw_logp, 0.95))
+    out = {key: np.concatenate(v) for key, v in parts.items()}
+    out["index"] = index.numpy()
+    return out
+
+
+def coverage_ranks(predict: Predict, data: TaskData, contexts: int = 2000, samples: int = 500,
+                   seed: int = 0, batch_size: int = 500, device: torch.device | str = "cpu"
+                   ) -> np.ndarray:
+    """HPD ranks ``u_b`` (see ``metrics.hpd_ranks``) for up to ``contexts`` random pairs."""
+    return sampled_scores(predict, data, contexts, samples, seed, batch_size, device)["rank"]
+
+
+def time_ahead(data: TaskData) -> np.ndarray | None:
+    """``(P,)`` seconds from each pair's last observation to its target (history tasks;
+    None for the others, which have no horizon)."""
+    if data.config.kind != "history":
+        return None
+    last = data.features[data.starts + data.lengths - 1, -1].double().numpy()
+    return np.round(np.asarray(data.target_time, np.float64) - last, 3)
+
+
+def horizon_groups(ahead: np.ndarray, max_groups: int = 8) -> tuple[np.ndarray, list[str]]:
+    """Group pairs by their time ahead: one group per value when there are at most
+    ``max_groups`` values, else quantile bins. Returns ``(P,)`` group ids and the groups'
+    labels (seconds: ``"0.1"``, or ``"0.2-0.3"`` for the range of a bin's values)."""
+    values = np.unique(ahead)
+    if len(values) <= max_groups:
+        return np.searchsorted(values, ahead), [f"{v:g}" for v in values]
+    edges = np.unique(np.quantile(ahead, np.linspace(0, 1, max_groups - 1)))
+    ids = np.clip(np.searchsorted(edges, ahead, side="right") - 1, 0, len(edges) - 2)
+    labels = []
+    for g in range(len(edges) - 1):
+        inside = ahead[ids == g]
+        low, high = (inside.min(), inside.max()) if inside.size else (edges[g], edges[g + 1])
+        labels.append(f"{low:g}" if low == high else f"{low:g}-{high:g}")
+    return ids, labels
+
+
+def _forecast_summary(sampled: dict[str, np.ndarray], dim: int) -> dict:
+    """Means (and standard errors) of the sampled scores."""
+    out = {}
+    for key, name in (("energy", "energy_score"), ("min_ade", "min_ade_20"),
+                      ("min_fde", "min_fde_20"), ("hpd_volume", "sharpness_hpd95")):
+        out[name], out[f"{name}_se"] = mean_and_se(sampled[key])
+    for key, name in (("sq_mean", "rmse_mean"), ("sq_mode", "rmse_mode")):
+        out[name] = float(np.sqrt(np.mean(sampled[key])))
+    out["sharpness_units"] = f"target units^{dim}" if dim != 1 else "target units"
+    return out
+
+
+def _by_horizon(data: TaskData, logp: np.ndarray, sampled: dict[str, np.ndarray]
+                ) -> list[dict] | None:
+    ahead = time_ahead(data)
+    if ahead is None:
+        return None
+    ids, labels = horizon_groups(ahead)
+    sampled_ids = ids[sampled["index"]]
+    rows = []
+    for g, label in enumerate(labels):
+        mine = ids == g
+        if not mine.any():
+            continue
+        mean, se = mean_and_se(logp[mine])
+        row = {"ahead_s": label, "n": int(mine.sum()), "log_likelihood": mean,
+               "log_likelihood_se": se}
+        picked = sampled_ids == g
+        row["n_sampled"] = int(picked.sum())
+        if picked.any():
+            row["coverage_0.95"] = float(np.mean(sampled["rank"][picked] <= 0.95))
+            row["energy_score"] = float(np.mean(sampled["energy"][picked]))
+            row["rmse_mean"] = float(np.sqrt(np.mean(sampled["sq_mean"][picked])))
+            row["min_fde_20"] = float(np.mean(sampled["min_fde"][picked]))
+        rows.append(row)
+    return rows
 
 
 def score(
@@ -83,15 +178,20 @@ def score(
     Returns:
         ``n``, ``log_likelihood`` (nats, physical), ``log_likelihood_se``,
         ``log_likelihood_std`` (standardized units), ``log_likelihood_std_se``, ``coverage``
-        (``{"0.68", "0.95", "0.997"}``), ``calibration`` (levels, observed), and for the
+        (``{"0.68", "0.95", "0.997"}``), ``calibration`` (levels, observed); from the same
+        sampled pairs as the coverage: ``energy_score``, ``rmse_mean``, ``rmse_mode``,
+        ``min_ade_20``, ``min_fde_20`` (equal for one-step targets), ``sharpness_hpd95``
+        (each with ``_se`` except the RMSEs); for the history task ``by_horizon`` (a row
+        per time ahead of the last observation); and for the
         temporal task ``kl_t13_mean``, ``kl_t13_std``, ``kl_noise_floor_mean``,
         ``kl_noise_floor_std``, ``log_likelihood_t13``, ``log_likelihood_t13_se``.
     """
     logp = target_log_prob(predict, data, device=device) if log_probs is None else log_probs
     offset = standardizer.log_scale()
     mean, se = mean_and_se(logp)
-    ranks = coverage_ranks(predict, data, coverage_contexts, coverage_samples, seed,
-                           device=device)
+    sampled = sampled_scores(predict, data, coverage_contexts, coverage_samples, seed,
+                             device=device)
+    ranks = sampled["rank"]
     levels, observed = calibration_curve(ranks)
     result = {
         "n": int(len(data)),
@@ -101,7 +201,11 @@ def score(
         "coverage": coverage(ranks, LEVELS),
         "coverage_contexts": int(len(ranks)),
         "calibration": {"levels": levels.tolist(), "observed": observed.tolist()},
+        **_forecast_summary(sampled, data.target_dim),
     }
+    by_horizon = _by_horizon(data, logp, sampled)
+    if by_horizon is not None:
+        result["by_horizon"] = by_horizon
     if data.config.kind == "temporal":
         at = np.isclose(data.target_time, KL_TIME, atol=1e-6)
         if at.sum() >= 4:

@@ -182,7 +182,8 @@ class Estimator:
                 the requested time ``t`` (a number).
             observations: ``(T, O)`` observations (physical units); None for temporal.
             at: the target time, for models trained with ``known_time``.
-            samples, seed: size and seed of the belief's Monte-Carlo sample.
+            samples: size of the belief's Monte-Carlo sample.
+            seed: seed of that sample.
 
         Raises:
             InputError: a history or argument the model cannot take, named in the message.

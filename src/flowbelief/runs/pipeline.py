@@ -120,10 +120,11 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
             raise RunError(f"{run_dir}: nothing to resume (no config.toml); start without "
                            "--resume")
     elif finished:
-        raise RunError(f"{run_dir}: a finished run is there; pass --force to redo it")
+        raise RunError(f"{run_dir}: a finished run is there; pass --force (force=True from "
+                       "Python) to redo it")
     elif started:
         raise RunError(f"{run_dir}: an interrupted run is there; pass --resume to continue it "
-                       "or --force to start anew")
+                       "or --force to start anew (resume=True, force=True from Python)")
     if resume:
         described = read_json(run_dir / "data.json") if (run_dir / "data.json").exists() \
             else {}
