@@ -40,3 +40,30 @@ def test_bad_files(tmp_path):
     bad.write_text("[train\niterations = 3")
     with pytest.raises(ConfigError, match="not valid TOML"):
         load_config(bad)
+
+
+def test_saved_config_lists_only_the_keys_its_model_uses(tmp_path):
+    import tomllib
+
+    from flowbelief.config import RunConfig, load_config, save_config
+
+    cases = {
+        "lstm-flow": ({"kind": "flow", "conditioner": {"kind": "lstm"}},
+                      {"conditioner": {"kind", "embedding", "hidden", "layers"}}),
+        "ukf": ({"kind": "ukf"}, {}),
+        "set-on-purpose": ({"kind": "flow", "conditioner": {"kind": "lstm", "d_model": 16,
+                                                           "heads": 4}},
+                           {"conditioner": {"kind", "embedding", "hidden", "layers",
+                                            "d_model", "heads"}}),
+    }
+    for name, (model, sections) in cases.items():
+        config = RunConfig.from_dict({"model": model})
+        path = save_config(config, tmp_path / f"{name}.toml")
+        written = tomllib.loads(path.read_text())["model"]
+        for section, keys in sections.items():
+            assert set(written[section]) == keys, (name, written[section])
+        if model["kind"] == "ukf":
+            assert set(written) == {"kind"}
+        else:
+            assert "d_model" not in written.get("flow", {}) and "bins" not in written["flow"]
+        assert load_config(path) == config  # reads back equal

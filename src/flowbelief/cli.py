@@ -107,6 +107,17 @@ def _locking(*names: str):  # noqa: ANN202 - decorator
 def main() -> None:
     """Learn beliefs (distributions over a vehicle's state given its observation history)
     with conditional normalizing flows, and score them against classical filters."""
+    import warnings
+
+    shown = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):  # noqa: ANN001, ANN202
+        if category.__module__.startswith("flowbelief"):  # ours: one clean line
+            click.echo(f"Warning: {message}", err=True)
+        else:
+            shown(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
 
 
 # --- simulate --------------------------------------------------------------------------------

@@ -3,8 +3,11 @@
 Every section maps onto a frozen dataclass; unknown keys, wrong types and impossible values
 raise ``ConfigError`` naming the key before any work starts. The resolved configuration is
 saved as ``config.toml`` in every run directory, with a first comment line holding the
-SHA-256 of the rest, so a corrupted (or hand-edited) run configuration is reported; files
-without that line (written by hand) are read as they are.
+SHA-256 of the rest: a configuration changed since (edited by hand, or corrupted) is used
+as it now reads, with an ``EditedConfigWarning`` naming the file (the weights keep their own
+checksums, and a change that no longer parses or validates is refused); files without that
+line (written by hand) are read as they are. Only the keys that matter for the run's model
+kind (and any set away from their defaults) are written.
 
 Example::
 
@@ -29,6 +32,7 @@ from __future__ import annotations
 __all__ = [
     "ConfigError",
     "DataConfig",
+    "EditedConfigWarning",
     "ModelSpec",
     "RunConfig",
     "TrainConfig",
@@ -41,6 +45,7 @@ import dataclasses
 import hashlib
 import math
 import tomllib
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -51,7 +56,7 @@ from flowbelief.data.inputs import InputConfig
 from flowbelief.data.tasks import TaskConfig
 from flowbelief.data.trajectories import BLOCK_TRAJECTORIES
 from flowbelief.files import atomic_path
-from flowbelief.models.conditioners import ConditionerConfig
+from flowbelief.models.conditioners import CONDITIONER_OPTIONS, ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.schema import ConfigError, from_dict
 
@@ -233,22 +238,34 @@ def read_values(path: str | Path) -> dict:
     raw = path.read_bytes()
     first, _, rest = raw.partition(b"\n")
     prefix = CHECKSUM_LINE.encode()
-    if first.startswith(prefix) and first[len(prefix):].strip() != \
-            hashlib.sha256(rest).hexdigest().encode():
-        raise ConfigError(f"{path}: corrupted or edited since flowbelief wrote it (its sha256 "
-                          "checksum does not match); to use an edited copy, delete its first "
-                          "line")
+    edited = first.startswith(prefix) and first[len(prefix):].strip() != \
+        hashlib.sha256(rest).hexdigest().encode()
     try:
-        return tomllib.loads(raw.decode())
+        values = tomllib.loads(raw.decode())
     except UnicodeDecodeError as error:
         raise ConfigError(f"{path}: not UTF-8 text ({error.reason} at byte {error.start})"
                           ) from None
     except tomllib.TOMLDecodeError as error:
-        raise ConfigError(f"{path}: not valid TOML ({error})") from None
+        hint = " (it was changed since flowbelief wrote it: its checksum does not match)" \
+            if edited else ""
+        raise ConfigError(f"{path}: not valid TOML ({error}){hint}") from None
+    if not values:
+        raise ConfigError(f"{path}: holds no settings (empty, or only comments)"
+                          + (" and was changed since flowbelief wrote it" if edited else ""))
+    if edited:
+        warnings.warn(EditedConfigWarning(
+            f"{path}: changed since flowbelief wrote it (its checksum line does not match); "
+            "using it as it reads now (delete its first line to silence this)"), stacklevel=2)
+    return values
+
+
+class EditedConfigWarning(UserWarning):
+    """A run's ``config.toml`` was changed after flowbelief wrote it; it is used as edited."""
 
 
 def load_config(path: str | Path) -> RunConfig:
-    """Read and check a TOML run configuration."""
+    """Read and check a TOML run configuration (an edited one with an
+    ``EditedConfigWarning``)."""
     values = read_values(path)
     try:
         return RunConfig.from_dict(values)
@@ -256,10 +273,45 @@ def load_config(path: str | Path) -> RunConfig:
         raise ConfigError(f"{path}: {error}") from None
 
 
+def relevant(config: RunConfig) -> dict:
+    """``config.to_dict()`` without the keys its model kind does not use, where they hold
+    their defaults (a value set on purpose is kept, so the file reads back equal)."""
+    values = config.to_dict()
+    defaults = RunConfig(model=ModelSpec(kind=config.model.kind)).to_dict()["model"]
+    model = values["model"]
+
+    def prune(section: str, keep: set[str] | None) -> None:
+        table = model.get(section)
+        if not isinstance(table, dict):
+            return
+        for key in list(table):
+            if (keep is None or key not in keep) and table[key] == defaults[section].get(key):
+                del table[key]
+        if not table:
+            del model[section]
+
+    kind = registry.kind(config.model.kind)
+    if not kind.learned:
+        for section in ("conditioner", "flow", "inputs"):
+            prune(section, None)
+    else:
+        prune("conditioner", set(CONDITIONER_OPTIONS[config.model.conditioner.kind]))
+        if config.model.kind != "flow":
+            prune("flow", None)
+        else:
+            unused = {"maf": {"bins", "signal", "signal_hidden"},
+                      "nsf": {"signal", "signal_hidden"},
+                      "unaf": {"bins"}}.get(config.model.flow.family, set())
+            prune("flow", set(defaults["flow"]) - unused)
+    if not model.get("options"):
+        model.pop("options", None)
+    return values
+
+
 def save_config(config: RunConfig, path: str | Path) -> Path:
-    """Write ``config`` as TOML under a checksum line, atomically."""
+    """Write ``config`` as TOML under a checksum line, atomically (``relevant`` keys)."""
     path = Path(path)
-    body = tomli_w.dumps(config.to_dict()).encode()
+    body = tomli_w.dumps(relevant(config)).encode()
     with atomic_path(path) as tmp:
         tmp.write_bytes(CHECKSUM_LINE.encode() + hashlib.sha256(body).hexdigest().encode()
                         + b"\n" + body)

@@ -7,6 +7,7 @@ import hashlib
 import os
 import pickle
 import shutil
+import warnings
 
 import h5py
 import numpy as np
@@ -17,7 +18,7 @@ from hypothesis import event, given
 from hypothesis import strategies as st
 
 from flowbelief.cli import main
-from flowbelief.config import CHECKSUM_LINE, load_config
+from flowbelief.config import CHECKSUM_LINE, EditedConfigWarning, load_config
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.published import save_published
 from flowbelief.data.trajectories import DatasetError
@@ -189,14 +190,20 @@ def test_a_flipped_weight_is_caught_although_torch_reads_it(tmp_path, tiny_runs)
 def test_damaged_configs_are_reported_or_read_unchanged(tmp_path_factory, tiny_runs, hit):
     run = copy_run(tiny_runs["history"], tmp_path_factory)
     damaged(tiny_runs["history"] / "config.toml", run / "config.toml", *hit)
-    try:
-        estimator = load(run)
-    except RunError as error:
-        event("detected")
-        assert str(run / "config.toml") in str(error)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            estimator = load(run)
+        except RunError as error:
+            event("detected")
+            assert str(run / "config.toml") in str(error)
+            return
+    edited = [w for w in caught if issubclass(w.category, EditedConfigWarning)]
+    if estimator.config == load_config(tiny_runs["history"] / "config.toml"):
+        event("harmless")  # e.g. the checksum line's own text, or 'e' <-> 'E' in a float
         return
-    event("harmless")  # e.g. the checksum line's own text, or 'e' <-> 'E' in a float
-    assert estimator.config == load_config(tiny_runs["history"] / "config.toml")
+    event("changed, used with a warning")  # an edit that still reads as a configuration
+    assert len(edited) == 1 and str(run / "config.toml") in str(edited[0].message)
 
 
 @examples(40)
@@ -217,17 +224,24 @@ def test_damaged_json_files_are_reported(tmp_path_factory, tiny_runs, name, hit)
     assert values == read_json(tiny_runs["history"] / name)
 
 
-def test_a_hand_edited_config_is_named_and_can_be_released(tmp_path, tiny_runs):
+def test_a_hand_edited_config_is_used_with_a_warning(tmp_path, tiny_runs):
     run = tmp_path / "run"
     shutil.copytree(tiny_runs["history"], run)
     text = (run / "config.toml").read_text()
     (run / "config.toml").write_text(text.replace("iterations = 10", "iterations = 11"))
-    with pytest.raises(RunError, match="config.toml: corrupted or edited.*delete its first"):
-        load(run)
-    result = CliRunner().invoke(main, ["train", "--resume", "--out", str(run)])
-    assert_clean_cli_failure(result, "config.toml: corrupted or edited")
+    with pytest.warns(EditedConfigWarning, match="config.toml: changed since flowbelief wrote"):
+        assert load(run).config.train.iterations == 11  # used as edited
+    result = CliRunner().invoke(main, ["evaluate", str(run), "--coverage-contexts", "50"])
+    assert result.exit_code == 0, result.output
+    assert "Warning: " in result.output and "config.toml: changed since" in result.output
+    assert "Traceback" not in result.output
     (run / "config.toml").write_text(text.split("\n", 1)[1])  # no checksum line: as written
-    assert load(run).config.train.iterations == 10
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert load(run).config.train.iterations == 10
+    (run / "config.toml").write_text(text.replace("iterations = 10", "iterations = [1"))
+    with pytest.raises(RunError, match="not valid TOML.*checksum does not match"):
+        load(run)
 
 
 def test_a_corrupted_checkpoint_stops_resume_with_its_name(tmp_path, tiny_runs):

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 __all__ = [
     "CONDITIONERS",
+    "CONDITIONER_OPTIONS",
     "Conditioner",
     "ConditionerConfig",
     "EncoderDecoderTransformer",
@@ -45,6 +46,19 @@ from flowbelief.models import native
 from flowbelief.schema import from_dict
 
 CONDITIONERS = ("identity", "mlp", "rnn", "gru", "lstm", "transformer", "transformer-encdec")
+
+CONDITIONER_OPTIONS = {  # the ConditionerConfig keys each kind reads (config.toml lists these)
+    "identity": ("kind",),
+    "mlp": ("kind", "embedding", "hidden", "layers", "mlp_steps"),
+    "rnn": ("kind", "embedding", "hidden", "layers"),
+    "gru": ("kind", "embedding", "hidden", "layers"),
+    "lstm": ("kind", "embedding", "hidden", "layers"),
+    "transformer": ("kind", "embedding", "d_model", "heads", "encoder_layers", "ff", "dropout",
+                    "encoding", "readout"),
+    "transformer-encdec": ("kind", "embedding", "d_model", "heads", "encoder_layers",
+                           "decoder_layers", "ff", "dropout", "encoding_dropout",
+                           "published_mask"),
+}
 
 
 @dataclass(frozen=True)
