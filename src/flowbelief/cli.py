@@ -273,12 +273,13 @@ def _names(text: str | None, option: str) -> tuple[str, ...]:
 
 
 @main.command(name="import")
-@click.argument("file", type=click.Path(dir_okay=False, path_type=Path))
+@click.argument("files", nargs=-1, required=True,
+                type=click.Path(dir_okay=False, path_type=Path))
 @click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,
               help="output HDF5 file (flowbelief's format: train, evaluate, predict read it)")
 @click.option("--id-col", default="id", show_default=True,
               help="the trajectory id column (text or numbers)")
-@click.option("--no-id", is_flag=True, help="no id column: the whole file is one trajectory")
+@click.option("--no-id", is_flag=True, help="no id column: each file is one trajectory")
 @click.option("--time-col", default="time", show_default=True,
               help="the time column (numbers, e.g. seconds; increasing within a trajectory)")
 @click.option("--obs-cols", required=True, metavar="A,B,...",
@@ -296,23 +297,34 @@ def _names(text: str | None, option: str) -> tuple[str, ...]:
 @click.option("--sort", is_flag=True, help="sort each trajectory's rows by time (default: "
               "refuse rows out of time order)")
 @click.option("--relative-time", is_flag=True,
-              help="start every trajectory at time 0 (for clock times such as seconds since "
-                   "1970, which float32 cannot resolve)")
+              help="start every trajectory at time 0 (done anyway, with a note, where float32 "
+                   "cannot resolve the times' steps: clock times such as ISO 8601 date-times "
+                   "or seconds since 1970)")
 @click.option("--force", is_flag=True, help="overwrite an existing output file")
 @_fail_cleanly
 @_hdf5_writer
 @_locking("out")
-def import_command(file: Path, out: Path, id_col: str, no_id: bool, time_col: str,
-                   obs_cols: str, state_cols: str | None, table_format: str | None,
+def import_command(files: tuple[Path, ...], out: Path, id_col: str, no_id: bool,
+                   time_col: str, obs_cols: str, state_cols: str | None, table_format: str | None,
                    delimiter: str | None, min_length: int, sort: bool, relative_time: bool,
                    force: bool) -> None:
-    """Import trajectories from FILE (CSV or Parquet, one row per observation) into an HDF5
-    dataset.
+    """Import trajectories from FILES (CSV or Parquet, one row per observation) into one
+    HDF5 dataset.
 
     Columns are mapped by name: the trajectory id, the time, the observations and,
     optionally, the true states. Bad values (not numbers, missing, NaN, infinite), unknown
     columns and times that repeat or go backwards are refused with the file, line and column;
     trajectories shorter than --min-length are skipped and reported.
+
+    Several files must have the same columns (in any order; a file with other columns is
+    refused) and make one dataset, their trajectories in file order. Ids are kept as they are
+    while no id occurs in two files; if one does, every trajectory is named FILE:ID (FILE the
+    file's name, or its path as given where two files share a name). With --no-id each file
+    is one trajectory, named FILE.
+
+    Times whose steps float32 (the models' precision) cannot resolve, such as ISO 8601
+    date-times or seconds since 1970, are imported relative (each trajectory starts at 0),
+    and a line says so; a trajectory too long for float32 even then is refused.
     """
     import warnings
 
@@ -321,8 +333,9 @@ def import_command(file: Path, out: Path, id_col: str, no_id: bool, time_col: st
 
     if out.exists() and not force:
         raise FlowbeliefCLIError(f"{out} exists; pass --force to overwrite it")
-    if out.resolve() == file.resolve():
-        raise FlowbeliefCLIError(f"--out {out} is the input file")
+    for file in files:
+        if out.resolve() == file.resolve():
+            raise FlowbeliefCLIError(f"--out {out} is an input file")
     config = ImportConfig(obs_cols=_names(obs_cols, "--obs-cols"),
                           state_cols=_names(state_cols, "--state-cols"),
                           id_col=None if no_id else id_col.strip(), time_col=time_col.strip(),
@@ -330,7 +343,7 @@ def import_command(file: Path, out: Path, id_col: str, no_id: bool, time_col: st
                           sort=sort, relative_time=relative_time)
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        dataset = read_trajectories(file, config)
+        dataset = read_trajectories(files[0] if len(files) == 1 else list(files), config)
     for line in describe(dataset):
         click.echo(line)
     for warning in caught:

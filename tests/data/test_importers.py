@@ -293,6 +293,201 @@ def test_read_history_picks_its_columns(tmp_path):
         read_history(path, ("a", "c"))
 
 
+# --- Arrow's parser, the Python reference, several files, clock times ---------------------
+def python_reader(monkeypatch):
+    """Make every CSV go through Python's csv module (the reference), as before Arrow."""
+    from flowbelief.data import tables
+
+    monkeypatch.setattr(tables, "_read_csv_arrow", lambda *args: None)
+
+
+SAMPLE = (  # quoting, spaces, blank and empty-field rows, CRLF, exponents, ids with zeros
+    "\ufeffid , time,o0,o1 ,s0,unused\r\n"
+    "007,0.0, 1.5,-2e-3,0.25,z\r\n"
+    '"a,b",0.0,3,4,5,"quoted, with ""quotes"""\r\n'
+    "\r\n"
+    "007,0.125,1.5e1 ,+6,.5,\r\n"
+    ",,,,,\r\n"
+    '"a,b",1e-1,7,8,9,"two\r\nlines"\r\n'
+    "  007 ,1.75,-0,1E+2,10.,x\r\n"
+    "x9,0,1,2,3,\r\n"
+    "x9,2.5,1_000,2,3,\r\n"  # 1_000: numpy and Python read it, Arrow does not
+)
+
+
+@pytest.mark.parametrize("suffix", [".csv", ".csv.gz", ".tsv"])
+def test_arrow_reader_gives_the_python_readers_dataset(tmp_path, monkeypatch, suffix):
+    from flowbelief.data.tables import read_table
+
+    text = SAMPLE.replace(",", "\t") if suffix == ".tsv" else SAMPLE
+    if suffix == ".tsv":  # the quoted commas stay commas
+        text = text.replace('"a\tb"', '"a,b"').replace('"quoted\t with', '"quoted, with')
+    path = tmp_path / f"sample{suffix}"
+    if suffix.endswith(".gz"):
+        with gzip.open(path, "wt", newline="") as handle:
+            handle.write(text)
+    else:
+        path.write_bytes(text.encode())
+    options = config(2, 1)
+    table = read_table(path, ["id", "time", "o0"])
+    assert table.lines is None and table.locate is not None  # Arrow read it
+    fast = read_trajectories(path, options)
+    rows = ragged(3, 2, seed=4, lengths=(40, 1, 25))  # and a plain, bigger table
+    plain = read_trajectories(write_csv(tmp_path / "plain.csv", header(3, 2), rows),
+                              config(3, 2, min_length=1))
+    python_reader(monkeypatch)
+    assert read_table(path, ["id", "time", "o0"]).lines is not None
+    slow = read_trajectories(path, options)
+    plain_slow = read_trajectories(tmp_path / "plain.csv", config(3, 2, min_length=1))
+    for a, b in ((fast, slow), (plain, plain_slow)):
+        for name in ("times", "states", "observations", "offsets"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert a.trajectory_names == b.trajectory_names
+        assert a.metadata == b.metadata
+    assert fast.trajectory_names == ("007", "a,b", "x9")
+    np.testing.assert_array_equal(fast.times, [0.0, 0.125, 1.75, 0.0, 0.1, 0.0, 2.5])
+    np.testing.assert_array_equal(fast.observations[:, 0], [1.5, 15, -0.0, 3, 7, 1, 1000])
+    assert fast.metadata["rows"] == 7
+
+
+ARROW_ERRORS = [
+    # (text, the expected parts): blank lines, rows of empty fields and a field across two
+    # lines put rows and lines apart; each error must still name the right line
+    ("id,time,x\n\na,0,1\n,,\n\"a\",1,\"2\n\"\nb,0,3\n\nb,0,4\n",
+     ["line 7 (trajectory 'b'), column 'time': time 0 appears twice (again at line 9)"]),
+    ("id,time,x\n\na,0,1\n,,\n\"a\",1,\"2\n\"\nb,1,3\n\nb,0,4\n",
+     ["line 9 (trajectory 'b'), column 'time': time goes backwards (0 after 1 at line 7)"]),
+    ("id,time,x\n\na,0,1\n,,\n\"a\",1,\"2\n\"\nb,0,3\n\nb,1,nan\n",
+     ["line 9 (trajectory 'b'), column 'x': missing value (NaN)"]),
+    ("id,time,x\n\na,0,1\n,,\n\"a\",1,\"2\n\"\nb,0,3\n\nb,1,3.5.1\n",
+     ["line 9 (trajectory 'b'), column 'x': '3.5.1' is not a number"]),
+    ("id,time,x\n\na,0,1\n,,\n\"a\",1,\"2\n\"\nb,0,3\n\nb,1,\n",
+     ["line 9 (trajectory 'b'), column 'x': missing value (empty)"]),
+    ("id,time,x\n\na,0,1\n,,\n\"a\",1,\"2\n\"\nb,0,3\n\n ,1,2\n",
+     ["line 9, column 'id': the trajectory id is missing"]),
+    ("id,time,x\n\na,0,1\n,,\n\"a\",1,\"2\n\"\nb,0,-inf\n",
+     ["line 7 (trajectory 'b'), column 'x': infinite value"]),
+    ("id,time,x\n\na,0,1\n,,\n\"a\",1,\"2\n\"\nb,0,3,4\n", ["line 7: 4 fields, the header "
+                                                          "has 3"]),
+    ("id,time,x\n\na,0,1\n   \na,1,2\nb,0,3\nb,0,4\n",  # spaces: Arrow refuses, Python reads
+     ["line 6 (trajectory 'b'), column 'time': time 0 appears twice (again at line 7)"]),
+]
+
+
+@pytest.mark.parametrize("text, parts", ARROW_ERRORS)
+def test_errors_name_the_right_line_after_blank_and_long_rows(tmp_path, monkeypatch, text,
+                                                              parts):
+    from flowbelief.data.tables import read_table
+
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    if "3,4" not in text and "   " not in text:  # (Arrow refuses those two: Python reads)
+        assert read_table(path, ["id", "time", "x"]).lines is None  # Arrow read it
+    messages = []
+    for reader in ("arrow", "python"):
+        if reader == "python":
+            python_reader(monkeypatch)
+        with pytest.raises(TrajectoryImportError) as error:
+            read_trajectories(path, ImportConfig(obs_cols=("x",)))
+        messages.append(str(error.value))
+    assert messages[0] == messages[1]  # the same words as the reference reader's
+    for part in parts:
+        assert f"{path}, {part}" in messages[0], messages[0]
+
+
+def test_several_files_make_one_dataset(tmp_path):
+    (tmp_path / "other").mkdir()
+    one = write_csv(tmp_path / "one.csv", ["id", "time", "x"],
+                    [("a", 0, 1), ("b", 0, 2), ("a", 1, 3), ("b", 1, 4)])
+    two = write_csv(tmp_path / "two.csv", ["x", "id", "time"],  # same columns, other order
+                    [(5, "c", 0), (6, "c", 1), (7, "d", 0), (8, "d", 2)])
+    data = read_trajectories([one, two], ImportConfig(obs_cols=("x",)))
+    assert data.trajectory_names == ("a", "b", "c", "d")  # distinct ids: kept
+    np.testing.assert_array_equal(data.observations[:, 0], [1, 3, 2, 4, 5, 6, 7, 8])
+    np.testing.assert_array_equal(data.times, [0, 1, 0, 1, 0, 1, 0, 2])
+    assert data.metadata["files"] == [{"source": str(one), "rows": 4, "trajectories": 2},
+                                      {"source": str(two), "rows": 4, "trajectories": 2}]
+    assert data.metadata["rows"] == 8 and data.metadata["ids"] == "as in the files"
+    assert describe(data)[0] == "read 8 rows, 4 trajectories from 2 files (csv)"
+    # an id in both files: every id is prefixed with its file's name
+    three = write_csv(tmp_path / "three.csv", ["id", "time", "x"], [("a", 5, 9), ("a", 6, 10)])
+    data = read_trajectories([one, two, three], ImportConfig(obs_cols=("x",)))
+    assert data.trajectory_names == ("one.csv:a", "one.csv:b", "two.csv:c", "two.csv:d",
+                                     "three.csv:a")
+    assert "trajectory names: FILE:ID (ids repeat across files)" in describe(data)
+    # two files of the same name: their paths as given
+    same = write_csv(tmp_path / "other" / "one.csv", ["id", "time", "x"], [("a", 0, 1),
+                                                                          ("a", 1, 2)])
+    data = read_trajectories([one, same], ImportConfig(obs_cols=("x",)))
+    assert data.trajectory_names == (f"{one}:a", f"{one}:b", f"{same}:a")
+    # no id column: each file is one trajectory, named after it
+    data = read_trajectories([three, same], ImportConfig(obs_cols=("x",), id_col=None))
+    assert data.trajectory_names == ("three.csv", "one.csv") and data.lengths.tolist() == [2, 2]
+
+
+def test_several_files_short_trajectories_and_lengths(tmp_path):
+    one = write_csv(tmp_path / "one.csv", ["id", "time", "x"],
+                    [("a", 0, 1), ("a", 1, 2), ("a", 2, 3), ("b", 0, 4)])
+    two = write_csv(tmp_path / "two.csv", ["id", "time", "x"],
+                    [("c", 0, 5), ("c", 1, 6), ("c", 2, 7)])
+    with pytest.warns(TrajectoryImportWarning, match="skipped 1 of 3 trajectories.*'b'"):
+        data = read_trajectories([one, two], ImportConfig(obs_cols=("x",), min_length=3))
+    assert data.trajectory_names == ("a", "c") and data.lengths.tolist() == [3, 3]
+    assert data.metadata["skipped_short"]["ids"] == ["b"]
+
+
+@pytest.mark.parametrize("second, parts", [
+    ("id,time,x,y\na,0,1,1\na,1,2,2\n", ["it has 'y' besides"]),
+    ("id,time\na,0\na,1\n", ["it lacks 'x'"]),
+    ("id,t,x\na,0,1\na,1,2\n", ["it lacks 'time'", "it has 't' besides"]),
+    ("id,time,x\na,0,1\na,0,2\n", [", line 2 (trajectory 'a')", "again at line 3"]),
+    ("id,time,x\na,2024-05-01T00:00:00,1\na,2024-05-01T00:00:01,2\n",
+     ["column 'time' holds ISO 8601 date-times", "but in", "numbers"]),
+    ("", ["the file is empty"]),
+])
+def test_a_file_unlike_the_first_is_refused_by_name(tmp_path, second, parts):
+    first = write_csv(tmp_path / "first.csv", ["id", "time", "x"], [("a", 0, 1), ("a", 1, 2)])
+    other = tmp_path / "second.csv"
+    other.write_text(second)
+    with pytest.raises(TrajectoryImportError) as error:
+        read_trajectories([first, other], ImportConfig(obs_cols=("x",)))
+    message = str(error.value)
+    assert message.startswith(str(other)), message
+    for part in parts:
+        assert part in message, (part, message)
+    with pytest.raises(TrajectoryImportError, match="given twice"):
+        read_trajectories([first, tmp_path / "." / "first.csv"], ImportConfig(obs_cols=("x",)))
+
+
+def test_iso_clock_times_become_relative_by_themselves(tmp_path):
+    path = tmp_path / "iso.csv"
+    path.write_text("id,time,x\n"
+                    "a,2024-05-01T12:00:00,1\na,2024-05-01T12:00:00.1,2\n"
+                    "a,2024-05-01T12:00:00.3,3\n"
+                    "b,2024-05-02T08:00:00Z,4\nb,2024-05-02T09:00:00.5+01:00,5\n"
+                    "b,2024-05-02T08:00:00.25Z,6\n")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        data = read_trajectories(path, ImportConfig(obs_cols=("x",), sort=True))
+    assert len(caught) == 1 and caught[0].category is TrajectoryImportWarning, caught
+    message = str(caught[0].message)
+    for part in (str(path), "float32", "steps of 128", "relative times", "starts at 0"):
+        assert part in message, message
+    # exact differences (from the nanoseconds, not from float64 seconds since 1970)
+    np.testing.assert_array_equal(data.times, [0.0, 0.1, 0.3, 0.0, 0.25, 0.5])
+    np.testing.assert_array_equal(data.observations[:, 0], [1, 2, 3, 4, 6, 5])  # UTC offsets
+    assert data.metadata["relative_time"] == "automatic"
+    assert "then each trajectory started at 0" in describe(data)[-1]
+    # asked for, it is no news; numbers near 0 stay as they are
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_trajectories(path, ImportConfig(obs_cols=("x",), sort=True, relative_time=True))
+        near = write_csv(tmp_path / "n.csv", ["id", "time", "x"], [("a", 0.5, 1), ("a", 1, 2)])
+        kept = read_trajectories(near, ImportConfig(obs_cols=("x",)))
+    np.testing.assert_array_equal(kept.times, [0.5, 1.0])
+    assert kept.metadata["relative_time"] == "no"
+
+
 # --- the command line, end to end ----------------------------------------------------------
 def vehicle_csv(path, trajectories=200, seed=0, states=True):
     """Bimodal vehicle trajectories (irregularly kept points, noisy observations) as a CSV."""
@@ -340,6 +535,50 @@ def test_import_command(tmp_path):
         assert result.exit_code != 0 and message in result.output, (extra, result.output)
         assert "Traceback" not in result.output
     assert datasets.load(out).num_points == data.num_points  # refused runs left it whole
+
+
+def test_import_command_several_files_and_clock_times(tmp_path):
+    from click.testing import CliRunner
+
+    from flowbelief.cli import main
+
+    runner = CliRunner()
+    day1, day2 = tmp_path / "day1.csv", tmp_path / "day2.csv"
+    for path, day in ((day1, 1), (day2, 2)):  # the same cars each day, ISO 8601 times
+        path.write_text("car,when,px\n" + "".join(
+            f"car{m},2024-05-0{day}T08:{m:02d}:{k // 10:02d}.{k % 10},{k + m}\n"
+            for m in range(3) for k in range(12)))
+    out = tmp_path / "cars.h5"
+    args = ["import", str(day1), str(day2), "--out", str(out), "--id-col", "car",
+            "--time-col", "when", "--obs-cols", "px"]
+    result = runner.invoke(main, args)
+    assert result.exit_code == 0, result.output
+    notes = [line for line in result.output.splitlines() if "relative times" in line]
+    assert len(notes) == 1 and "float32" in notes[0] and "resolves only steps of 128" in \
+        notes[0], result.output
+    assert "read 72 rows, 6 trajectories from 2 files (csv)" in result.output
+    data = datasets.load(out)
+    assert data.trajectory_names[:2] == ("day1.csv:car0", "day1.csv:car1")
+    assert data.trajectory_names[3] == "day2.csv:car0"
+    np.testing.assert_allclose(data[0].times, np.arange(12) * 0.1, rtol=0, atol=1e-12)
+    assert data.metadata["relative_time"] == "automatic" and data.metadata["sampling"]["regular"]
+    # refused runs: a file with other columns, a trajectory float32 cannot hold, --out an input
+    other = tmp_path / "other.csv"
+    other.write_text("car,when,px,py\ncar0,2024-05-03T08:00:00,1,2\n")
+    year = tmp_path / "year.csv"
+    year.write_text("car,when,px\nc,2024-01-01T00:00:00,1\nc,2024-01-01T00:00:01,2\n"
+                    "c,2025-01-01T00:00:00,3\n")
+    for files, message in [([day1, other], f"{other}: its columns differ from {day1}'s (it "
+                                           "has 'py' besides)"),
+                           ([year], f"{year}, line 2: trajectory 'c' reaches time 3.16224e+07 "
+                                    "from its first time"),
+                           ([day1, out], "is an input file")]:
+        result = runner.invoke(main, ["import", *map(str, files), "--out", str(out),
+                                      "--force", *args[5:]])
+        assert result.exit_code == 1 and message in result.output, result.output
+        assert "Traceback" not in result.output
+    assert datasets.load(out).num_points == 72  # refused runs left it whole
+    assert "FILE:ID" in runner.invoke(main, ["import", "--help"]).output
 
 
 @pytest.mark.slow

@@ -68,3 +68,26 @@ def test_unknown_columns_and_formats_are_refused(tmp_path):
     with pytest.raises(TrajectoryImportError, match="cannot tell the format"):
         columns_of(tmp_path / "t.dat")
     assert columns_of(tmp_path / "t.dat", format="csv") == ["id", "x"]
+
+
+def test_arrow_reads_a_csv_and_finds_its_lines_only_when_asked(tmp_path, monkeypatch):
+    from flowbelief.data import tables
+
+    path = tmp_path / "t.csv"
+    path.write_text('\n\nid,x,note\na,1,"one\nline more"\n,,\n\nb, 2 ,\n c ,3e0,"x"\n')
+    scans = []
+    real = tables._open_text
+    monkeypatch.setattr(tables, "_open_text", lambda p: scans.append(p) or real(p))
+    table = read_table(path, ["id", "x"])
+    assert table.lines is None and table.rows == 3 and len(scans) == 1  # the header only
+    labels = column_labels(table, "id")
+    assert labels.tolist() == ["a", "b", "c"]
+    values, how = column_numbers(table, "x", labels)
+    np.testing.assert_array_equal(values, [1.0, 2.0, 3.0])
+    assert how == "numbers" and len(scans) == 1  # no line was needed: none was counted
+    assert [table.where(k) for k in (2, 0, 1)] == [f"{path}, line {n}" for n in (9, 5, 8)]
+    # columns_of reads the header alone: a bad row further down is read_table's business
+    path.write_text("id,x\na,1\nb,2,3\n")
+    assert columns_of(path) == ["id", "x"]
+    with pytest.raises(TrajectoryImportError, match="line 3: 3 fields, the header has 2"):
+        read_table(path, ["id", "x"])

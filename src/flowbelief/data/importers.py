@@ -22,11 +22,16 @@ values, and times that repeat or go backwards within a trajectory. Trajectories 
 than ``min_length`` points are skipped, never silently: a ``TrajectoryImportWarning`` says
 how many and which, and the dataset's metadata records them.
 
+Several files (``read_trajectories([a, b, ...], config)``) make one dataset: they must have
+the same columns; ids that repeat across files are told apart by their file (``FILE:ID``).
+
 Times are numbers in any unit (seconds for the horizon options' wording); Parquet
 timestamps, durations and dates, and ISO 8601 date-times in a CSV, become seconds (since
-1970 for date-times). The models compute in float32: clock times such as seconds since
-1970 lose their sub-second steps there, which the import warns about
-(``relative_time=True`` starts each trajectory at 0).
+1970 for date-times). The models compute in float32, where clock times such as seconds
+since 1970 lose their sub-second steps (float32 resolves 128 s there): when float32 would
+round a trajectory's smallest step by more than 1%, every trajectory is started at 0
+(``relative_time=True`` does that always) and a ``TrajectoryImportWarning`` says so. A
+trajectory whose smallest step float32 rounds by half or more even then is refused.
 
 Example:
     >>> import tempfile, pathlib
@@ -53,7 +58,9 @@ __all__ = [
 ]
 
 import dataclasses
+import os
 import warnings
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -65,6 +72,7 @@ from flowbelief.data.tables import (
     TrajectoryImportError,
     column_labels,
     column_numbers,
+    column_times,
     columns_of,
     read_table,
 )
@@ -72,6 +80,8 @@ from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.schema import from_dict
 
 LISTED = 20  # skipped trajectory ids named in a warning (all are kept in the metadata)
+LOSSY = 0.01  # float32 rounding a trajectory's smallest step by more: relative times, or warn
+UNRESOLVED = 0.5  # ... by this fraction of the step or more: refused
 
 
 class TrajectoryImportWarning(UserWarning):
@@ -178,29 +188,141 @@ def read_history(path: str | Path, observation_names: list[str] | tuple[str, ...
     return times, observations
 
 
-def read_trajectories(path: str | Path, config: ImportConfig) -> TrajectoryDataset:
-    """Read a CSV or Parquet table of observations into a ``TrajectoryDataset``.
+def read_trajectories(path: str | Path | Sequence[str | Path], config: ImportConfig
+                      ) -> TrajectoryDataset:
+    """Read one or several CSV or Parquet tables of observations into a ``TrajectoryDataset``.
 
     Trajectories come in the order of their first row; each one's rows in file order (or
     sorted by time with ``config.sort``). The dataset's metadata records the source, the
     options, what was skipped and the sampling (see ``describe``); its
     ``trajectory_names`` are the ids.
 
+    Several files (``path`` a list) must have the same columns (in any order) and the same
+    kind of times; their trajectories follow one another in file order, and a trajectory
+    never spans files. The ids are kept while no id occurs in two files; if one does, every
+    id becomes ``FILE:ID`` (``FILE`` the file's name, or its path as given where two files
+    share a name). Without an id column each file is one trajectory, named ``FILE``.
+
+    Times that float32 cannot resolve (clock times: an ISO 8601 date-time or seconds since
+    1970) are made relative automatically, each trajectory starting at 0, with a
+    ``TrajectoryImportWarning`` saying so; a trajectory that even then spans too many of its
+    steps for float32 (its smallest step would be rounded by half or more) is refused.
+
     Raises:
         TrajectoryImportError: see the module docstring; nothing is returned then.
 
     Warns:
         TrajectoryImportWarning: trajectories shorter than ``config.min_length`` were
-            skipped; or the times are too coarse for float32.
+            skipped; the times were made relative; or float32 rounds the steps (by 1% to
+            50%).
     """
-    path = Path(path)
+    paths = [Path(path)] if isinstance(path, str | os.PathLike) else [Path(p) for p in path]
+    if not paths:
+        raise TrajectoryImportError("no file to import")
+    seen: dict[Path, Path] = {}
+    for p in paths:
+        key = p.resolve()
+        if key in seen:
+            raise TrajectoryImportError(f"{p}: given twice (as {seen[key]} and as {p})")
+        seen[key] = p
+    if len(paths) > 1:
+        _check_same_columns(paths, config)
+    parts = [_read_part(p, config) for p in paths]
+    for part in parts[1:]:
+        if part.how != parts[0].how:
+            raise TrajectoryImportError(
+                f"{part.table.path}: column {config.time_col!r} holds {part.how}, but in "
+                f"{parts[0].table.path} {parts[0].how}; every file's times must be alike")
+    source = str(paths[0]) if len(paths) == 1 else \
+        ", ".join(map(str, paths[:3])) + (f" and {len(paths) - 3} more" if len(paths) > 3
+                                          else "")
+    names, namespaced = _trajectory_names(parts, config)
+    lengths = np.concatenate([p.lengths for p in parts])
+    part_of = np.concatenate([np.full(len(p.lengths), k) for k, p in enumerate(parts)])
+    rows = np.concatenate([p.rows for p in parts])  # each point's row in its file
+    times = np.concatenate([p.times for p in parts])
+    relative_times = np.concatenate([p.relative for p in parts])
+    observations = np.concatenate([p.observations for p in parts])
+    states = np.concatenate([p.states for p in parts])
+
+    short = lengths < config.min_length
+    point_kept = np.repeat(~short, lengths)
+    if not point_kept.any():
+        raise TrajectoryImportError(
+            f"{source}: no trajectory has at least {config.min_length} points (min_length); "
+            f"the longest has {int(lengths.max())}")
+    kept = np.nonzero(~short)[0]
+    skipped = [str(n) for n in names[short]]
+    if skipped:
+        listed = ", ".join(repr(n) for n in skipped[:LISTED])
+        more = f" and {len(skipped) - LISTED} more" if len(skipped) > LISTED else ""
+        warnings.warn(f"{source}: skipped {len(skipped)} of {len(names)} trajectories with "
+                      f"fewer than {config.min_length} points (min_length): {listed}{more}",
+                      TrajectoryImportWarning, stacklevel=2)
+    offsets = np.concatenate([[0], np.cumsum(lengths[kept])])
+    times, relative_times = times[point_kept], relative_times[point_kept]
+    observations, states = observations[point_kept], states[point_kept]
+    first_rows = rows[point_kept][offsets[:-1]]
+    clock = float(np.abs(times).max())  # the file's times carry rounding errors of this size
+    times, relative = _representable(times, relative_times, offsets, config, parts[0].how,
+                                     names[kept], [parts[k].table for k in part_of[kept]],
+                                     first_rows)
+    sampling = _sampling(times, offsets, clock)
+    metadata = {
+        "layout": "imported",
+        "source": source,
+        "format": "+".join(dict.fromkeys(p.table.format for p in parts)),
+        "import": config.to_dict(),
+        "time_name": config.time_col,
+        "time_values": parts[0].how,
+        "relative_time": relative,
+        "rows": int(sum(p.table.rows for p in parts)),
+        "trajectories_read": int(len(names)),
+        "skipped_short": {"count": len(skipped), "min_length": config.min_length,
+                          "ids": skipped},
+        "sampling": sampling,
+        "default_target": list(config.state_cols or config.obs_cols),
+    }
+    if len(parts) > 1:
+        metadata["files"] = [{"source": str(p.table.path), "rows": int(p.table.rows),
+                              "trajectories": len(p.lengths)} for p in parts]
+        metadata["ids"] = ("FILE:ID (ids repeat across files)" if namespaced else
+                           "FILE (no id column)" if config.id_col is None else
+                           "as in the files")
+    try:
+        return TrajectoryDataset(
+            times=times, states=states, observations=observations,
+            offsets=offsets, state_names=config.state_cols,
+            observation_names=config.obs_cols, metadata=metadata,
+            trajectory_names=[str(n) for n in names[kept]])
+    except DatasetError as error:  # pragma: no cover - the checks above come first
+        raise TrajectoryImportError(f"{source}: {error}") from None
+
+
+@dataclass
+class _Part:
+    """One file's trajectories, point by point in dataset order (trajectory by trajectory)."""
+
+    table: Table
+    names: np.ndarray  # (M,) ids, in the order of their first row
+    lengths: np.ndarray  # (M,)
+    rows: np.ndarray  # (N,) each point's data row in the file
+    times: np.ndarray
+    relative: np.ndarray  # the times from each trajectory's first
+    observations: np.ndarray
+    states: np.ndarray
+    how: str  # how the times were read
+
+
+def _read_part(path: Path, config: ImportConfig) -> _Part:
+    """Read and check one file: values, ids, and time order within each trajectory."""
     roles = dict(config.roles())
     table = read_table(path, [c for c, _ in config.roles()], config.format, config.delimiter,
                        roles)
     labels = (column_labels(table, config.id_col) if config.id_col is not None
               else np.full(table.rows, "1", dtype=object))
     named = labels if config.id_col is not None else None  # for messages
-    times, time_how = column_numbers(table, config.time_col, named, is_time=True)
+    times, time_how, ticks = column_times(table, config.time_col, named)
     observations = np.stack([column_numbers(table, c, named)[0] for c in config.obs_cols],
                             axis=1)
     states = (np.stack([column_numbers(table, c, named)[0] for c in config.state_cols], axis=1)
@@ -214,58 +336,109 @@ def read_trajectories(path: str | Path, config: ImportConfig) -> TrajectoryDatas
     rows = np.arange(table.rows)
     order = np.lexsort((rows, times, group) if config.sort else (rows, group))
     _check_times(table, config, labels, times, group, order)
-
     lengths = np.bincount(group, minlength=len(names))
-    short = lengths < config.min_length
-    keep_rows = order[~short[group[order]]]
-    if not keep_rows.size:
+    starts = np.repeat(np.concatenate([[0], np.cumsum(lengths)[:-1]]), lengths)
+    if ticks is None:
+        relative = times[order] - times[order][starts]
+    else:  # exact differences: float64 seconds since 1970 keep only about 0.2 microseconds
+        ticks_in_order = ticks[0][order]
+        relative = (ticks_in_order - ticks_in_order[starts]) / ticks[1]
+    return _Part(table, names, lengths, order, times[order], relative, observations[order],
+                 states[order], time_how)
+
+
+def _check_same_columns(paths: list[Path], config: ImportConfig) -> None:
+    """Refuse a file whose columns are not the first file's (the order may differ)."""
+    first = columns_of(paths[0], config.format, config.delimiter)
+    for path in paths[1:]:
+        names = columns_of(path, config.format, config.delimiter)
+        if sorted(names) == sorted(first):
+            continue
+        missing = [n for n in dict.fromkeys(first) if names.count(n) < first.count(n)]
+        extra = [n for n in dict.fromkeys(names) if first.count(n) < names.count(n)]
+        what = "; ".join(part for part in (
+            f"it lacks {', '.join(map(repr, missing))}" if missing else "",
+            f"it has {', '.join(map(repr, extra))} besides" if extra else "") if part)
         raise TrajectoryImportError(
-            f"{path}: no trajectory has at least {config.min_length} points (min_length); "
-            f"the longest has {int(lengths.max())}")
-    kept = np.nonzero(~short)[0]
-    skipped = [str(n) for n in names[short]]
-    if skipped:
-        listed = ", ".join(repr(n) for n in skipped[:LISTED])
-        more = f" and {len(skipped) - LISTED} more" if len(skipped) > LISTED else ""
-        warnings.warn(f"{path}: skipped {len(skipped)} of {len(names)} trajectories with "
-                      f"fewer than {config.min_length} points (min_length): {listed}{more}",
-                      TrajectoryImportWarning, stacklevel=2)
-    offsets = np.concatenate([[0], np.cumsum(lengths[kept])])
-    times = times[keep_rows]
-    clock = float(np.abs(times).max())  # the file's times carry rounding errors of this size
-    if config.relative_time:
-        times = times - np.repeat(times[offsets[:-1]], lengths[kept])
-    sampling = _sampling(times, offsets, clock)
-    precision = float(np.spacing(np.float32(np.abs(times).max())))
-    if sampling["min_step"] > 0 and precision > 0.01 * sampling["min_step"]:
+            f"{path}: its columns differ from {paths[0]}'s ({what}); the files of one import "
+            "must have the same columns")
+
+
+def _trajectory_names(parts: list[_Part], config: ImportConfig) -> tuple[np.ndarray, bool]:
+    """Every trajectory's name, and whether the ids were prefixed with their file."""
+    if len(parts) == 1:
+        return parts[0].names, False
+    files = [p.table.path.name for p in parts]
+    if len(set(files)) < len(files):
+        files = [str(p.table.path) for p in parts]
+    if config.id_col is None:
+        return np.asarray(files, dtype=object), False
+    ids = np.concatenate([p.names for p in parts])
+    if len(np.unique(ids)) == len(ids):
+        return ids, False
+    return np.asarray([f"{file}:{name}" for file, p in zip(files, parts, strict=True)
+                       for name in p.names], dtype=object), True
+
+
+def _resolution(times: np.ndarray, offsets: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per trajectory: float32's rounding of its smallest step (as a fraction of that step,
+    0 without steps), its largest absolute time, float32's spacing there, its smallest
+    step."""
+    starts = offsets[:-1]
+    largest = np.maximum.reduceat(np.abs(times), starts)
+    steps = np.empty_like(times)
+    steps[:-1] = np.diff(times)
+    steps[offsets[1:] - 1] = np.inf  # no step from a trajectory's last point
+    smallest = np.minimum.reduceat(steps, starts)
+    spacing = np.spacing(largest.astype(np.float32)).astype(np.float64)
+    return spacing / smallest, largest, spacing, smallest
+
+
+def _representable(times: np.ndarray, relative_times: np.ndarray, offsets: np.ndarray,
+                   config: ImportConfig, how: str, names: np.ndarray, tables: list[Table],
+                   first_rows: np.ndarray) -> tuple[np.ndarray, str]:
+    """The times the dataset keeps, and whether they are relative (``no``, ``requested`` or
+    ``automatic``): relative when asked, or when float32 would round the absolute times'
+    steps by more than 1% and relative times are better; refused where float32 rounds a
+    trajectory's smallest step by half or more even so."""
+    relative = "requested" if config.relative_time else "no"
+    rounding, largest, spacing, smallest = _resolution(times, offsets)
+    worst = int(np.argmax(rounding))
+    note = None
+    if relative == "no" and rounding[worst] > LOSSY:
+        rel_rounding = _resolution(relative_times, offsets)[0]
+        if rel_rounding.max() < rounding[worst]:
+            relative = "automatic"
+            what = "" if how == "numbers" else f" ({how})"
+            note = (f"{tables[worst].path}: times reach {largest[worst]:.6g}{what}, where "
+                    f"float32 (the models' precision) resolves only steps of "
+                    f"{spacing[worst]:.3g}, coarser than the smallest step "
+                    f"{smallest[worst]:.3g}: imported with relative times instead (each "
+                    "trajectory starts at 0, as relative_time, --relative-time, does)")
+    if relative != "no":
+        times = relative_times
+        rounding, largest, spacing, smallest = _resolution(times, offsets)
+        worst = int(np.argmax(rounding))
+    trajectory = "its one trajectory" if config.id_col is None and len(tables) == 1 \
+        else f"trajectory {names[worst]!r}"
+    if rounding[worst] >= UNRESOLVED:
+        since = " from its first time" if relative != "no" else ""
+        raise TrajectoryImportError(
+            f"{tables[worst].where(int(first_rows[worst]))}: {trajectory} reaches time "
+            f"{largest[worst]:.6g}{since}, where float32 (the models' precision) resolves "
+            f"only steps of {spacing[worst]:.3g}, too coarse for its smallest step "
+            f"{smallest[worst]:.3g}: its times cannot be represented; split it into "
+            "shorter trajectories")
+    if note is not None:
+        warnings.warn(note, TrajectoryImportWarning, stacklevel=3)
+    if rounding[worst] > LOSSY:
         warnings.warn(
-            f"{path}: times reach {np.abs(times).max():.6g}, where float32 (the models' "
-            f"precision) only resolves steps of {precision:.3g}, coarser than the smallest "
-            f"step {sampling['min_step']:.3g}"
-            + ("" if config.relative_time else "; import with relative_time (--relative-time) "
-               "to start every trajectory at 0"), TrajectoryImportWarning, stacklevel=2)
-    metadata = {
-        "layout": "imported",
-        "source": str(path),
-        "format": table.format,
-        "import": config.to_dict(),
-        "time_name": config.time_col,
-        "time_values": time_how,
-        "rows": int(table.rows),
-        "trajectories_read": int(len(names)),
-        "skipped_short": {"count": len(skipped), "min_length": config.min_length,
-                          "ids": skipped},
-        "sampling": sampling,
-        "default_target": list(config.state_cols or config.obs_cols),
-    }
-    try:
-        return TrajectoryDataset(
-            times=times, states=states[keep_rows], observations=observations[keep_rows],
-            offsets=offsets, state_names=config.state_cols,
-            observation_names=config.obs_cols, metadata=metadata,
-            trajectory_names=[str(n) for n in names[kept]])
-    except DatasetError as error:  # pragma: no cover - the checks above come first
-        raise TrajectoryImportError(f"{path}: {error}") from None
+            f"{tables[worst].path}: times reach {largest[worst]:.6g} in {trajectory}, where "
+            f"float32 (the models' precision) only resolves steps of {spacing[worst]:.3g}, "
+            f"coarser than its smallest step {smallest[worst]:.3g}", TrajectoryImportWarning,
+            stacklevel=3)
+    return times, relative
 
 
 def _check_times(table: Table, config: ImportConfig, labels: np.ndarray, times: np.ndarray,
@@ -312,8 +485,11 @@ def describe(dataset: TrajectoryDataset) -> list[str]:
     meta = dataset.metadata
     lines = []
     if "rows" in meta:
-        lines.append(f"read {meta['rows']} rows, {meta['trajectories_read']} trajectories "
-                     f"({meta['format']})")
+        files = f" from {len(meta['files'])} files" if "files" in meta else ""
+        lines.append(f"read {meta['rows']} rows, {meta['trajectories_read']} trajectories"
+                     f"{files} ({meta['format']})")
+        if meta.get("ids", "as in the files") != "as in the files":
+            lines.append(f"trajectory names: {meta['ids']}")
     lengths = dataset.lengths
     lines.append(f"kept {len(dataset)} trajectories, {dataset.num_points} points "
                  f"(per trajectory: min {lengths.min()}, mean {lengths.mean():.1f}, "
@@ -338,5 +514,7 @@ def describe(dataset: TrajectoryDataset) -> list[str]:
             lines.append(f"sampling: irregular, steps {sampling['min_step']:.6g} to "
                          f"{sampling['max_step']:.6g} (median {sampling['median_step']:.6g})")
     if meta.get("time_values", "numbers") != "numbers":
-        lines.append(f"times: read as {meta['time_values']}")
+        relative = meta.get("relative_time", "no") != "no"
+        lines.append(f"times: read as {meta['time_values']}"
+                     + (", then each trajectory started at 0" if relative else ""))
     return lines
