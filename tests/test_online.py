@@ -1,5 +1,8 @@
 """Streaming beliefs equal batch beliefs; bad updates are refused clearly."""
 
+import json
+import re
+
 import numpy as np
 import pytest
 import torch
@@ -97,7 +100,15 @@ def test_export_gives_the_same_numbers(tmp_path, data, residual_blocks):
     estimator = run(tmp_path, data, "gru", FlowConfig(transforms=2,
                                                       residual_blocks=residual_blocks),
                     kind="history")
-    paths = export_estimator(estimator, tmp_path / "model", max_steps=16)
+    lines = []
+    paths = export_estimator(estimator, tmp_path / "model", max_steps=16, progress=lines.append)
+    assert lines == ["tracing log_prob with torch.export ...",
+                     "tracing sample with torch.export ..."]
+    described = json.loads(paths["description"].read_text())
+    assert described["context"]["columns"] == [*estimator.observation_names,
+                                               estimator.time_name]
+    assert described["context"]["max_steps"] == 16 and described["target"]["dim"] == 2
+    assert described["target"]["columns"] == list(estimator.task.target)
     log_prob = torch.export.load(paths["log_prob"]).module()
     sample = torch.export.load(paths["sample"]).module()
     context = torch.zeros(3, 16, 3)
@@ -130,7 +141,12 @@ def test_predict_command(tmp_path, data):
                                   "--plot", str(tmp_path / "p.png")])
     assert result.exit_code == 0, result.output
     assert "mean:" in result.output and "HPD region 0.95: area" in result.output
-    assert len((tmp_path / "s.csv").read_text().splitlines()) == 8
+    assert "belief over x, y: the next kept point" in result.output
+    assert re.search(r"^  x  -?[\d.e+-]+ m$", result.output, re.M), result.output
+    assert "area" in result.output and "m^2" in result.output
+    lines = (tmp_path / "s.csv").read_text().splitlines()
+    assert len(lines) == 8 and lines[0] == "x,y"
+    assert all(len(v) <= 16 and "e+" not in v for v in lines[1].split(","))  # %.9g, not %.18e
     assert (tmp_path / "p.png").stat().st_size > 1000
     bad = tmp_path / "bad.csv"
     for text, message in [("time,obs_x\n1,2\n", "3 columns"), ("time,obs_x,obs_y\n", "empty"),

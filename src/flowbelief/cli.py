@@ -751,42 +751,104 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         names = dict.fromkeys(["time", estimator.time_name, "t"])
         times, observations = read_history(history, estimator.observation_names, list(names))
         belief = estimator.belief(times, observations, at=at, seed=seed)
+    names = _target_names(estimator, belief.dim)
+    units = _units(estimator, names)
+    click.echo(f"belief over {', '.join(names)}: {_what_is_predicted(estimator.task, at)}")
     mean, cov = belief.mean.cpu().numpy(), belief.covariance_matrix.cpu().numpy()
-    click.echo(f"mean: {np.array2string(mean, precision=3)}")
-    click.echo(f"covariance:\n{np.array2string(cov, precision=4)}")
+    width = max(len(n) for n in names)
+    click.echo("mean:")
+    for name, value, unit in zip(names, mean, units, strict=True):
+        click.echo(f"  {name:<{width}}  {value:.4g}{f' {unit}' if unit else ''}")
+    click.echo("covariance:" + ("" if not any(units) else
+                                f" (units: products of {', '.join(u or '1' for u in units)})")
+               + "  [mean and covariance: Monte-Carlo estimates]")
+    click.echo("  " + " " * width + "".join(f"  {n:>11}" for n in names))
+    for name, row in zip(names, cov, strict=True):
+        click.echo(f"  {name:<{width}}" + "".join(f"  {v:>11.4g}" for v in row))
     if belief.dim == 2:
         xlim, ylim = belief.bounds()
+        area = "*".join(u for u in units if u) if all(units) else ""
+        area = {"m*m": "m^2"}.get(area, area)
         for rank, (x, y, logp) in enumerate(belief.modes(xlim, ylim), 1):
-            click.echo(f"mode {rank}: ({x:.3f}, {y:.3f}), log-density {logp:.3f}")
-        unit = "units^2" if estimator.data.get("layout") == "imported" else "m^2"
+            click.echo(f"mode {rank}: {names[0]} = {x:.4g}, {names[1]} = {y:.4g} "
+                       f"(log-density {logp:.3f})")
         for p in (0.68, 0.95, 0.997):
-            click.echo(f"HPD region {p}: area {belief.hpd_area(p, xlim, ylim):.3f} {unit}")
+            click.echo(f"HPD region {p}: area {belief.hpd_area(p, xlim, ylim):.4g}"
+                       + (f" {area}" if area else ""))
     if plot is not None:
         if belief.dim != 2:
             raise FlowbeliefCLIError(f"--plot draws 2-D beliefs; this model's target has "
                                      f"{belief.dim} dimensions")
-        import matplotlib.pyplot as plt
-
-        from flowbelief.evaluation.plots import plot_hpd, save_figure
-
-        fig, ax = plt.subplots(figsize=(6, 5))
-        if observations is not None and observations.shape[1] >= 2:
-            ax.plot(observations[:, 0], observations[:, 1], "k.", label="observations")
-        plot_hpd(ax, belief, color="C3")
-        ax.legend(fontsize=8) if observations is not None and observations.shape[1] >= 2 \
-            else None
-        save_figure(fig, plot)
+        _plot_belief(belief, observations, estimator, names, units, at, plot)
         click.echo(f"wrote {plot}")
     if samples is not None:
         from flowbelief.files import atomic_path
 
         draws = belief.sample(samples, seed=seed).cpu().numpy()
-        target = estimator.task.target
-        names = ",".join(target if len(target) == draws.shape[1] else
-                         [f"x{i}" for i in range(draws.shape[1])])
         with atomic_path(out) as tmp:
-            np.savetxt(tmp, draws, delimiter=",", header=names, comments="")
+            np.savetxt(tmp, draws, delimiter=",", header=",".join(names), comments="",
+                       fmt="%.9g")  # float32 round-trips in 9 digits
         click.echo(f"wrote {samples} samples to {out}")
+
+
+def _target_names(estimator, dim: int) -> list[str]:  # noqa: ANN001
+    target = list(estimator.data.get("target") or estimator.task.target)
+    return target if len(target) == dim else [f"x{i}" for i in range(dim)]
+
+
+def _units(estimator, names: list[str]) -> list[str]:  # noqa: ANN001
+    """Units of the simulator's columns; imported data's are the user's (unknown here)."""
+    if estimator.data.get("layout") == "imported":
+        return ["" for _ in names]
+    known = {"x": "m", "y": "m", "theta": "rad", "v": "m/s", "phi": "rad", "psi": "",
+             "obs_x": "m", "obs_y": "m"}
+    return [known.get(n, "") for n in names]
+
+
+def _what_is_predicted(task, at: float | None) -> str:  # noqa: ANN001
+    if task.kind == "temporal":
+        return f"the position at t = {at:g} s"
+    if task.kind == "filter":
+        return "the state at the last observation"
+    if task.known_time:
+        return f"at t = {at:g} s (given with --at)"
+    if task.horizon_seconds is not None:
+        return f"{task.horizon_seconds:g} s after the last observation"
+    if task.horizon == 1:
+        return "the next kept point after the last observation (its time unknown)"
+    return f"{task.horizon} kept points after the last observation (its time unknown)"
+
+
+def _plot_belief(belief, observations, estimator, names, units, at, path: Path  # noqa: ANN001
+                 ) -> None:
+    """The belief's HPD regions and density over the observations, with a legend."""
+    import matplotlib.pyplot as plt
+
+    from flowbelief.evaluation.plots import LEVEL_STYLES, plot_hpd, save_figure
+
+    (x0, x1), (y0, y1) = belief.bounds(margin=0.5)
+    if observations is not None and observations.shape[1] >= 2:  # the whole picture shaded
+        x0, x1 = min(x0, observations[:, 0].min()), max(x1, observations[:, 0].max())
+        y0, y1 = min(y0, observations[:, 1].min()), max(y1, observations[:, 1].max())
+        pad_x, pad_y = 0.05 * (x1 - x0), 0.05 * (y1 - y0)
+        x0, x1, y0, y1 = x0 - pad_x, x1 + pad_x, y0 - pad_y, y1 + pad_y
+    fig, ax = plt.subplots(figsize=(6.5, 5), layout="constrained")
+    plot_hpd(ax, belief, xlim=(x0, x1), ylim=(y0, y1), n=300, color="C3")
+    for level, style in LEVEL_STYLES.items():
+        ax.plot([], [], color="C3", linestyle=style, label=f"{level:g} HPD region")
+    if observations is not None and observations.shape[1] >= 2:
+        obs_names = estimator.observation_names
+        ax.plot(observations[:, 0], observations[:, 1], "k.-", lw=0.6,
+                label=f"observations ({obs_names[0]}, {obs_names[1]})")
+        ax.plot(*observations[-1, :2], "ko", mfc="none", ms=9, label="last observation")
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_xlabel(names[0] + (f" ({units[0]})" if units[0] else ""))
+    ax.set_ylabel(names[1] + (f" ({units[1]})" if units[1] else ""))
+    ax.set_title(f"belief over ({names[0]}, {names[1]}): "
+                 f"{_what_is_predicted(estimator.task, at)}", fontsize=9)
+    ax.legend(fontsize=8, loc="best", framealpha=0.85)
+    save_figure(fig, path)
 
 
 # --- plot-loss -------------------------------------------------------------------------------
