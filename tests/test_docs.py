@@ -117,3 +117,12 @@ def test_site_builds_strictly(tmp_path):
                             capture_output=True, text=True)
     assert result.returncode == 0, result.stderr[-3000:]
     assert (tmp_path / "site" / "api" / "index.html").exists()
+
+
+def test_the_readme_installs_the_torch_the_package_asks_for():
+    import tomllib
+
+    pin = re.search(r"pip install torch==([\d.]+)", README.read_text()).group(1)
+    dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
+    (torch,) = [d for d in dependencies if d.startswith("torch")]
+    assert torch == f"torch>={pin[:pin.rindex('.')]}", (torch, pin)
