@@ -273,23 +273,26 @@ def _names(text: str | None, option: str) -> tuple[str, ...]:
 
 
 @main.command(name="import")
-@click.argument("files", nargs=-1, required=True,
-                type=click.Path(dir_okay=False, path_type=Path))
-@click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="output HDF5 file (flowbelief's format: train, evaluate, predict read it)")
+@click.argument("files", nargs=-1, required=True, type=click.Path(path_type=Path))
+@click.option("--out", "-o", type=click.Path(path_type=Path), required=True,
+              help="output HDF5 file (flowbelief's format: train, evaluate, predict read it); "
+                   "with --format eth-ucy a folder, for one SCENE-SPLIT.h5 file per split")
 @click.option("--id-col", default="id", show_default=True,
               help="the trajectory id column (text or numbers)")
 @click.option("--no-id", is_flag=True, help="no id column: each file is one trajectory")
 @click.option("--time-col", default="time", show_default=True,
               help="the time column (numbers, e.g. seconds; increasing within a trajectory)")
-@click.option("--obs-cols", required=True, metavar="A,B,...",
-              help="the observation columns, comma-separated (any number)")
+@click.option("--obs-cols", default=None, metavar="A,B,...",
+              help="the observation columns, comma-separated (any number) [required, except "
+                   "with --format eth-ucy]")
 @click.option("--state-cols", default=None, metavar="A,B,...",
               help="the true-state columns, if known [default: none; the target is then the "
                    "next observation]")
-@click.option("--format", "table_format", type=click.Choice(["csv", "parquet"]), default=None,
+@click.option("--format", "table_format", type=click.Choice(["csv", "parquet", "eth-ucy"]),
+              default=None,
               help="[default: from the extension: .csv/.tsv/.txt (optionally .gz), "
-                   ".parquet/.pq]")
+                   ".parquet/.pq]; eth-ucy: the ETH/UCY pedestrian benchmark's release (FILES "
+                   "is its root or one scene folder)")
 @click.option("--delimiter", default=None, help="CSV field separator [default: ',', tab for "
               ".tsv]")
 @click.option("--min-length", type=click.IntRange(min=1), default=2, show_default=True,
@@ -300,16 +303,21 @@ def _names(text: str | None, option: str) -> tuple[str, ...]:
               help="start every trajectory at time 0 (done anyway, with a note, where float32 "
                    "cannot resolve the times' steps: clock times such as ISO 8601 date-times "
                    "or seconds since 1970)")
-@click.option("--force", is_flag=True, help="overwrite an existing output file")
+@click.option("--scenes", default=None, metavar="A,B,...",
+              help="--format eth-ucy: the scenes to import (of eth, hotel, univ, zara1, zara2) "
+                   "[default: every scene folder the root has]")
+@click.option("--force", is_flag=True, help="overwrite an existing output file (files, with "
+              "--format eth-ucy)")
 @_fail_cleanly
 @_hdf5_writer
 @_locking("out")
 def import_command(files: tuple[Path, ...], out: Path, id_col: str, no_id: bool,
-                   time_col: str, obs_cols: str, state_cols: str | None, table_format: str | None,
-                   delimiter: str | None, min_length: int, sort: bool, relative_time: bool,
-                   force: bool) -> None:
+                   time_col: str, obs_cols: str | None, state_cols: str | None,
+                   table_format: str | None, delimiter: str | None, min_length: int, sort: bool,
+                   relative_time: bool, scenes: str | None, force: bool) -> None:
     """Import trajectories from FILES (CSV or Parquet, one row per observation) into one
-    HDF5 dataset.
+    HDF5 dataset, or the ETH/UCY pedestrian benchmark's release (--format eth-ucy) into one
+    per split.
 
     Columns are mapped by name: the trajectory id, the time, the observations and,
     optionally, the true states. Bad values (not numbers, missing, NaN, infinite), unknown
@@ -325,12 +333,31 @@ def import_command(files: tuple[Path, ...], out: Path, id_col: str, no_id: bool,
     Times whose steps float32 (the models' precision) cannot resolve, such as ISO 8601
     date-times or seconds since 1970, are imported relative (each trajectory starts at 0),
     and a line says so; a trajectory too long for float32 even then is refused.
+
+    With --format eth-ucy, FILES is one folder: the ETH/UCY release's root
+    (ROOT/SCENE/{train,val,test}/*.txt, rows 'frame ped_id x y') or one scene folder; --out
+    is a folder that gets SCENE-SPLIT.h5 (e.g. eth-train.h5) for every split of every scene
+    (--scenes to choose). Observations px, py (metres), times in seconds (frame / 25); a
+    pedestrian is split into separate trajectories where its frames skip a step.
     """
     import warnings
 
     from flowbelief.data import hdf5 as datasets
     from flowbelief.data.importers import ImportConfig, describe, read_trajectories
 
+    ctx = click.get_current_context()
+    if table_format == "eth-ucy":
+        _import_eth_ucy(ctx, files, out, scenes, force)
+        return
+    for name, value in (("files", files), ("out", (out,))):
+        for path in value:  # as click.Path(dir_okay=False) refused them before eth-ucy
+            if path.is_dir():
+                raise click.BadParameter(f"File {str(path)!r} is a directory.", ctx=ctx,
+                                         param=_parameter(ctx, name))
+    if obs_cols is None:
+        raise click.MissingParameter(ctx=ctx, param=_parameter(ctx, "obs_cols"))
+    if scenes is not None:
+        raise FlowbeliefCLIError("--scenes is for --format eth-ucy")
     if out.exists() and not force:
         raise FlowbeliefCLIError(f"{out} exists; pass --force to overwrite it")
     for file in files:
@@ -350,6 +377,90 @@ def import_command(files: tuple[Path, ...], out: Path, id_col: str, no_id: bool,
         click.echo(f"warning: {warning.message}", err=True)
     datasets.save(dataset, out)
     click.echo(f"wrote {out}: {dataset.summary()}")
+
+
+def _parameter(ctx: click.Context, name: str) -> click.Parameter:
+    return next(p for p in ctx.command.params if p.name == name)
+
+
+# the import options of CSV and Parquet tables, refused with --format eth-ucy
+_TABLE_OPTIONS = ("id_col", "no_id", "time_col", "obs_cols", "state_cols", "delimiter",
+                  "min_length", "sort", "relative_time")
+
+
+def _import_eth_ucy(ctx: click.Context, files: tuple[Path, ...], out: Path,
+                    scenes: str | None, force: bool) -> None:
+    """``import --format eth-ucy``: every split of the chosen scenes to OUT/SCENE-SPLIT.h5,
+    everything read and checked before anything is written."""
+    from click.core import ParameterSource
+
+    from flowbelief.data import eth_ucy
+    from flowbelief.data import hdf5 as datasets
+
+    given = [_parameter(ctx, n).opts[-1] for n in _TABLE_OPTIONS
+             if ctx.get_parameter_source(n) not in (None, ParameterSource.DEFAULT)]
+    if given:
+        raise FlowbeliefCLIError(f"{', '.join(given)}: for CSV and Parquet tables, not for "
+                                 "--format eth-ucy (its files have fixed columns)")
+    if len(files) != 1:
+        raise FlowbeliefCLIError(f"--format eth-ucy takes one folder (the release's root or "
+                                 f"one scene folder), got {len(files)} paths")
+    path = files[0]
+    if not path.is_dir():
+        raise FlowbeliefCLIError(f"{path}: no such folder" if not path.exists() else
+                                 f"{path}: not a folder; --format eth-ucy takes the release's "
+                                 "root or one scene folder")
+    if out.exists() and not out.is_dir():
+        raise FlowbeliefCLIError(f"--out {out} is a file; with --format eth-ucy it names a "
+                                 "folder (for SCENE-SPLIT.h5 files)")
+    wanted: tuple[str, ...] = ()
+    if scenes is not None:
+        wanted = tuple(s.strip() for s in scenes.split(","))
+        if not all(wanted):
+            raise FlowbeliefCLIError(f"--scenes takes comma-separated scene names, got "
+                                     f"{scenes!r}")
+        twice = sorted({s for s in wanted if wanted.count(s) > 1})
+        if twice:
+            raise FlowbeliefCLIError(f"--scenes names {', '.join(twice)} more than once")
+    if any((path / split).is_dir() for split in eth_ucy.SPLITS):  # one scene folder
+        if wanted and wanted != (path.name,):
+            raise FlowbeliefCLIError(f"{path} is the scene folder of {path.name!r}; --scenes "
+                                     f"{scenes} names other scenes (give the release's root "
+                                     "for those)")
+        folders = {path.name: path}
+    else:
+        unknown = [s for s in wanted if s not in eth_ucy.SCENES]
+        if unknown:
+            raise FlowbeliefCLIError(f"--scenes: unknown scene {', '.join(map(repr, unknown))}"
+                                     f"; the scenes are {', '.join(eth_ucy.SCENES)}")
+        available = eth_ucy.available_scenes(path)
+        missing = [s for s in wanted if s not in available]
+        if missing:
+            raise FlowbeliefCLIError(
+                f"{path}: no scene folder {', '.join(map(repr, missing))} (scene folders "
+                f"there: {', '.join(available) if available else 'none'})")
+        if not available:
+            raise FlowbeliefCLIError(
+                f"{path}: neither the ETH/UCY release's root (no scene folder "
+                f"{', '.join(eth_ucy.SCENES)} in it) nor a scene folder (no "
+                f"{', '.join(eth_ucy.SPLITS)} folder in it)")
+        folders = {s: path / s for s in wanted or available}
+    targets = {(scene, split): out / f"{scene}-{split}.h5" for scene in folders
+               for split in eth_ucy.SPLITS}
+    existing = [t for t in targets.values() if t.exists()]
+    if existing and not force:
+        more = f" (and {len(existing) - 1} more of the outputs)" if len(existing) > 1 else ""
+        raise FlowbeliefCLIError(f"{existing[0]} exists{more}; pass --force to overwrite")
+    read = {scene: eth_ucy.read_scene_folder(folder) for scene, folder in folders.items()}
+    out.mkdir(parents=True, exist_ok=True)
+    for (scene, split), target in targets.items():
+        dataset = read[scene][split]
+        meta = dataset.metadata
+        gaps = meta["split_at_gaps"]["tracks"]
+        datasets.save(dataset, target)
+        click.echo(f"wrote {target}: {len(dataset)} trajectories, {dataset.num_points} points "
+                   f"({len(meta['files'])} files, {meta['trajectories_read']} pedestrian "
+                   f"tracks, {gaps} split at gaps)")
 
 
 # --- train -----------------------------------------------------------------------------------
