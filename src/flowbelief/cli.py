@@ -523,12 +523,14 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
               help="a TOML run configuration (over --preset); the flags below override it")
 @click.option("--data", type=click.Path(dir_okay=False, path_type=Path),
               help="HDF5 trajectories (split by trajectory into train/validation/test)")
-@click.option("--task", type=click.Choice(["temporal", "history", "filter"]),
-              help="what to predict [default: history]")
+@click.option("--task", type=click.Choice(["temporal", "history", "filter", "trajectory"]),
+              help="what to predict [default: history]; trajectory: the next --steps points "
+                   "jointly")
 @click.option("--model", "model_kind",
               type=click.Choice(list(registry.names())),
               help="the estimator [default: flow]; ukf and pf need simulated data (the true "
-                   "model), cv-kalman fits a constant-velocity Kalman filter to any data")
+                   "model), cv-kalman fits a constant-velocity Kalman filter to any data, cv "
+                   "extrapolates the last velocity (with a fitted spread)")
 @click.option("--conditioner", type=click.Choice(
     ["identity", "mlp", "rnn", "gru", "lstm", "transformer", "transformer-encdec"]),
     help="conditioning network [default: identity for temporal, lstm otherwise]")
@@ -541,6 +543,11 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
 @click.option("--horizon", metavar="H|Ss",
               help="history: predict H points ahead (e.g. 3), or S seconds ahead (e.g. 2.5s) "
                    "[1: the next point]")
+@click.option("--steps", type=click.IntRange(min=1),
+              help="trajectory: how many future points the joint belief covers [12]")
+@click.option("--step-seconds", type=click.FloatRange(min=0, min_open=True),
+              help="trajectory, irregular data: the target times' spacing (each within "
+                   "task.horizon_tolerance) [the next kept points]")
 @click.option("--target", "target", metavar="A,B,...",
               help="the columns to predict (states, or observations to forecast) [the data's "
                    "default: x,y for simulated data, else the imported states, else the "
@@ -581,6 +588,7 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
 def train(preset: str | None, config_file: Path | None, data: Path | None, task: str | None,
           model_kind: str | None, conditioner: str | None, family: str | None,
           window: int | None, known_time: bool | None, horizon: str | None,
+          steps: int | None, step_seconds: float | None,
           target: str | None, inputs: str | None, iterations: int | None,
           batch_size: int | None, lr: float | None, seed: int | None, schedule: str | None,
           device: str | None, streaming: bool | None, settings: tuple[str, ...], out: Path,
@@ -610,7 +618,8 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
     pairs = {"data.path": str(data) if data else None, "task.kind": task,
              "model.kind": model_kind, "model.conditioner.kind": conditioner,
              "model.flow.family": family, "task.window": window,
-             "task.known_time": known_time,
+             "task.known_time": known_time, "task.steps": steps,
+             "task.step_seconds": step_seconds,
              "task.target": list(_names(target, "--target")) if target else None,
              "model.inputs": None if inputs is None else (
                  InputConfig() if inputs == "derived" else InputConfig.published()).to_dict(),
@@ -742,6 +751,17 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
                   f"{result['min_ade_20']:.4f} / {result['min_fde_20']:.4f}"),
                  (f"sharpness: mean 0.95 HPD volume ({result['sharpness_units']})",
                   f"{result['sharpness_hpd95']:.4g} +- {result['sharpness_hpd95_se']:.2g}")]
+    if "ade_1" in result:
+        rows += [(f"log-likelihood per step ({result['steps']} steps, nats)",
+                  f"{result['log_likelihood_per_step']:.4f}"),
+                 ("ADE / FDE of the mean path (K = 1)",
+                  f"{result['ade_1']:.4f} / {result['fde_1']:.4f}"),
+                 ("ADE / FDE of the most likely sampled path",
+                  f"{result['ade_1_mode']:.4f} / {result['fde_1_mode']:.4f}"),
+                 ("KDE NLL from samples (nats per step)",
+                  f"{result['kde_nll']:.4f} +- {result['kde_nll_se']:.4f}")]
+        rows += [(f"final position's HPD coverage at {k} (KDE)", f"{v:.3f}")
+                 for k, v in result["final_coverage"].items()]
     if "kl_t13_mean" in result:
         rows += [("KL at t = 13 s (mean +- std over draws)",
                   f"{result['kl_t13_mean']:.4f} +- {result['kl_t13_std']:.4f}"),
@@ -759,6 +779,12 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
     width = max(len(k) for k, _ in rows)
     for key, value in rows:
         click.echo(f"{key:<{width}}  {value}")
+    if result.get("by_step"):
+        click.echo("\nby step ahead:")
+        click.echo(f"{'step':>5} {'mean path error':>16} {'best of 20':>11} {'KDE NLL':>8}")
+        for row in result["by_step"]:
+            click.echo(f"{row['step']:>5} {row['displacement_mean']:>16.3f} "
+                       f"{row['min_displacement_20']:>11.3f} {row['kde_nll']:>8.3f}")
     if result.get("by_horizon"):
         click.echo("\nby time ahead of the last observation (s):")
         click.echo(f"{'ahead':>10} {'pairs':>7} {'log-lik. (nats)':>20} {'cov. 0.95':>9} "

@@ -274,8 +274,9 @@ def load_config(path: str | Path) -> RunConfig:
 
 
 def relevant(config: RunConfig) -> dict:
-    """``config.to_dict()`` without the keys its model kind does not use, where they hold
-    their defaults (a value set on purpose is kept, so the file reads back equal)."""
+    """``config.to_dict()`` without the keys its model kind and task kind do not use, where
+    they hold their defaults (a value set on purpose is kept, so the file reads back
+    equal)."""
     values = config.to_dict()
     defaults = RunConfig(model=ModelSpec(kind=config.model.kind)).to_dict()["model"]
     model = values["model"]
@@ -305,6 +306,17 @@ def relevant(config: RunConfig) -> dict:
             prune("flow", set(defaults["flow"]) - unused)
     if not model.get("options"):
         model.pop("options", None)
+    task, task_defaults = values["task"], TaskConfig(kind=config.task.kind).to_dict()
+    unused = {"temporal": {"window", "known_time", "min_history", "horizon",
+                           "horizon_seconds", "horizon_tolerance", "steps", "step_seconds"},
+              "history": {"min_time", "steps", "step_seconds"},
+              "filter": {"min_time", "known_time", "horizon", "horizon_seconds",
+                         "horizon_tolerance", "steps", "step_seconds"},
+              "trajectory": {"min_time", "known_time", "horizon", "horizon_seconds"},
+              }.get(config.task.kind, set())
+    for key in unused & set(task):
+        if task[key] == task_defaults.get(key):
+            del task[key]
     return values
 
 

@@ -8,7 +8,7 @@ Each kind names its estimator class and how it is made:
 - ``model-based``: a classical filter with the true vehicle model from the dataset's
   metadata, nothing to train (``ukf``, ``pf``);
 - ``fitted``: a classical filter whose few parameters are fitted on the training
-  trajectories when it is built (``cv-kalman``).
+  trajectories when it is built (``cv-kalman``, and ``cv``, constant velocity).
 
 The estimator modules are imported only when a kind is built or loaded, so listing the kinds
 is cheap (the command line's options), and an estimator module that fails to import raises
@@ -17,7 +17,7 @@ its own error. Other kinds can be added with ``register``.
 Example:
     >>> from flowbelief import registry
     >>> registry.names()
-    ('flow', 'mdn', 'cvae', 'ukf', 'pf', 'cv-kalman')
+    ('flow', 'mdn', 'cvae', 'ukf', 'pf', 'cv-kalman', 'cv')
     >>> registry.kind("pf").learned
     False
 """
@@ -95,7 +95,7 @@ class Kind:
                 data.feature_dim, data.target_dim, data.query_dim, spec.conditioner,
                 spec.flow, dict(spec.options),
                 inputs=spec.inputs if sequence else InputConfig.published(),
-                reference=reference_columns(data.config.target,
+                reference=reference_columns(data.config.target_columns,
                                             data.feature_names[:data.observation_dim])
                 if sequence else ())
             return cls(config, standardizer)
@@ -150,6 +150,7 @@ _add(Kind("cvae", "flowbelief.models.cvae:ConditionalVAE", LEARNED))
 _add(Kind("ukf", "flowbelief.filters.ukf:UKFBaseline", MODEL_BASED))
 _add(Kind("pf", "flowbelief.filters.particle:ParticleFilterBaseline", MODEL_BASED))
 _add(Kind("cv-kalman", "flowbelief.filters.cv_kalman:CVKalmanBaseline", FITTED))
+_add(Kind("cv", "flowbelief.filters.constant_velocity:ConstantVelocityBaseline", FITTED))
 
 
 def register(name: str, build: Builder, load_checkpoint: Loader, learned: bool = True

@@ -168,7 +168,7 @@ def test_short_trajectories_are_counted(bimodal_small):
     ({"horizon": 0}, "horizon must be a positive"),
     ({"horizon": 2, "horizon_seconds": 1.0}, "not both"),
     ({"horizon_seconds": -1.0}, "horizon_seconds must be positive"),
-    ({"horizon_tolerance": 0.1}, "with horizon_seconds only"),
+    ({"horizon_tolerance": 0.1}, "with horizon_seconds .history. or step_seconds"),
     ({"horizon_seconds": 1.0, "horizon_tolerance": 1.0}, "horizon_tolerance must lie"),
     ({"kind": "filter", "horizon": 2}, "history task only"),
     ({"target": ("x", "x")}, "twice"),

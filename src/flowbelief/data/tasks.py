@@ -20,6 +20,12 @@ Tasks:
   ``horizon_tolerance``; contexts with no such point give no pair).
 - ``filter``: context = kept points ``0..j`` (``j + 1 >= min_history``), target = the true
   position at the last observation.
+- ``trajectory``: context as for ``history``; target = the next ``steps`` points (``H``)
+  jointly, one event of ``H * D`` values, step-major (``x_1, y_1, x_2, y_2, ...``;
+  ``TaskConfig.event_shape = (H, D)``). On regularly sampled data the steps are the next
+  ``H`` kept points; with ``step_seconds = s`` they are the points closest in time to
+  ``t_last + k s``, ``k = 1..H`` (within ``horizon_tolerance``; a context lacking one gives
+  no pair).
 
 The target is a list of column names (``target``): state columns, or for the history and
 temporal tasks observation columns too (the history task then forecasts the next
@@ -53,7 +59,7 @@ from flowbelief.data.inputs import InputConfig, input_values, reference_columns
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.schema import from_dict
 
-KINDS = ("temporal", "history", "filter")
+KINDS = ("temporal", "history", "filter", "trajectory")
 
 
 class NoPairsError(DatasetError):
@@ -80,7 +86,11 @@ class TaskConfig:
             context point (in the data's time unit, seconds for the vehicle data).
         horizon_tolerance: with ``horizon_seconds``: the largest accepted difference between
             a point's time and ``t_last + horizon_seconds`` (``None``: 0.1 % of the
-            horizon, i.e. regular sampling; set it for irregularly sampled data).
+            horizon, i.e. regular sampling; set it for irregularly sampled data); with
+            ``step_seconds``, the same for each of the trajectory's target times.
+        steps: trajectory task: how many future points ``H`` the joint target holds.
+        step_seconds: trajectory task: the target times' spacing (irregularly sampled data);
+            ``None``: the next ``steps`` kept points.
     """
 
     kind: str = "history"
@@ -92,6 +102,8 @@ class TaskConfig:
     horizon: int = 1
     horizon_seconds: float | None = None
     horizon_tolerance: float | None = None
+    steps: int = 12
+    step_seconds: float | None = None
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -115,16 +127,29 @@ class TaskConfig:
             if self.horizon != 1:
                 raise ValueError("give the horizon in steps (horizon) or in seconds "
                                  "(horizon_seconds), not both")
+        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
+            raise ValueError(f"steps must be a positive number of points, got {self.steps!r}")
+        if self.step_seconds is not None:
+            if self.kind != "trajectory":
+                raise ValueError("step_seconds applies to the trajectory task only")
+            if not (math.isfinite(self.step_seconds) and self.step_seconds > 0):
+                raise ValueError(f"step_seconds must be positive and finite, got "
+                                 f"{self.step_seconds!r}")
+        spacing = self.horizon_seconds if self.horizon_seconds is not None else \
+            self.step_seconds
         if self.horizon_tolerance is not None:
-            if self.horizon_seconds is None:
-                raise ValueError("horizon_tolerance applies with horizon_seconds only")
+            if spacing is None:
+                raise ValueError("horizon_tolerance applies with horizon_seconds (history) or "
+                                 "step_seconds (trajectory) only")
             if not (math.isfinite(self.horizon_tolerance) and
-                    0 <= self.horizon_tolerance < self.horizon_seconds):
-                raise ValueError(f"horizon_tolerance must lie in [0, horizon_seconds = "
-                                 f"{self.horizon_seconds}), got {self.horizon_tolerance!r}")
+                    0 <= self.horizon_tolerance < spacing):
+                raise ValueError(f"horizon_tolerance must lie in [0, {spacing}), got "
+                                 f"{self.horizon_tolerance!r}")
         if self.kind != "history" and (self.horizon != 1 or self.horizon_seconds is not None):
             raise ValueError(f"a horizon applies to the history task only (the {self.kind} "
-                             "task's target time is fixed)")
+                             "task's target time is fixed"
+                             + ("; give the trajectory's length as steps" if
+                                self.kind == "trajectory" else "") + ")")
 
     @property
     def sequence(self) -> bool:
@@ -138,15 +163,37 @@ class TaskConfig:
             return 1
         if self.kind == "filter":
             return self.min_history
+        if self.kind == "trajectory":
+            return self.min_history + self.steps
         return self.min_history + (self.horizon if self.horizon_seconds is None else 1)
 
     @property
+    def target_columns(self) -> tuple[str, ...]:
+        """The column of each of the target's ``D`` values (the trajectory task repeats
+        ``target`` for each of its steps)."""
+        return self.target * self.steps if self.kind == "trajectory" else self.target
+
+    @property
+    def target_dim(self) -> int:
+        """The length of the target vector (``steps * len(target)`` for trajectories)."""
+        return len(self.target_columns)
+
+    @property
+    def event_shape(self) -> tuple[int, ...]:
+        """``(H, D)`` for the trajectory task, ``(D,)`` otherwise (of the resolved task)."""
+        return (self.steps, len(self.target)) if self.kind == "trajectory" else \
+            (len(self.target),)
+
+    @property
     def tolerance(self) -> float:
-        """The accepted time difference of a ``horizon_seconds`` target (0 otherwise)."""
-        if self.horizon_seconds is None:
+        """The accepted time difference of a ``horizon_seconds`` (or ``step_seconds``) target
+        (0 otherwise)."""
+        spacing = self.horizon_seconds if self.horizon_seconds is not None else \
+            self.step_seconds
+        if spacing is None:
             return 0.0
         if self.horizon_tolerance is None:
-            return 1e-3 * self.horizon_seconds
+            return 1e-3 * spacing
         return self.horizon_tolerance
 
     def resolved(self, dataset: TrajectoryDataset) -> TaskConfig:
@@ -392,7 +439,7 @@ class TaskData:
         return input_values(
             self.features.numpy(), first, (self.starts + self.lengths - 1).numpy(),
             self.targets.numpy(), None if self.query is None else self.query.numpy(),
-            reference_columns(self.config.target, observation_names))
+            reference_columns(self.config.target_columns, observation_names))
 
 
 def fit_inputs(base: Standardizer, inputs: InputConfig,
@@ -456,7 +503,7 @@ def standardizer_from_moments(
         target_loc, target_scale = [], []
         # a target that is an observation column, or a state column observed directly,
         # shares the observation's scaling
-        for i, k in enumerate(reference_columns(config.target, observation_names)):
+        for i, k in enumerate(reference_columns(config.target_columns, observation_names)):
             target_loc.append(loc[k] if k >= 0 else targets[0][i])
             target_scale.append(scale[k] if k >= 0 else targets[1][i])
         target_loc, target_scale = np.array(target_loc), np.array(target_scale)
@@ -481,26 +528,11 @@ def _horizon_pairs(dataset: TrajectoryDataset, config: TaskConfig
     """
     lengths, offsets = dataset.lengths, dataset.offsets
     first_end = config.min_history
+    if config.kind == "trajectory":
+        return _trajectory_pairs(dataset, config)
     if config.kind == "history" and config.horizon_seconds is not None:
-        ahead, tol = config.horizon_seconds, config.tolerance
-        traj_of_row = dataset.trajectory_ids
-        local = np.arange(dataset.num_points) - offsets[traj_of_row]
-        start = dataset.times[offsets[:-1][lengths > 0]]
-        first = np.zeros(len(dataset))
-        first[lengths > 0] = start
-        relative = dataset.times - first[traj_of_row]
-        width = (relative.max() if relative.size else 0.0) + ahead + tol + 1.0
-        clock = relative + traj_of_row * width
-        goal = clock + ahead
-        after = np.searchsorted(clock, goal, side="left")  # first point at or after the goal
-        best = np.full(dataset.num_points, -1)
-        best_gap = np.full(dataset.num_points, np.inf)
-        for candidate in (after - 1, after):
-            ok = (candidate >= 0) & (candidate < dataset.num_points)
-            gap = np.full(dataset.num_points, np.inf)
-            gap[ok] = np.abs(clock[candidate[ok]] - goal[ok])
-            better = ok & (gap <= tol * (1 + 1e-9) + 1e-12 * width) & (gap < best_gap)
-            best[better], best_gap[better] = candidate[better], gap[better]
+        traj_of_row, local, best = _closest_points(dataset, config.horizon_seconds,
+                                                   config.tolerance)
         rows = np.nonzero((best >= 0) & (local + 1 >= first_end))[0]
         traj = traj_of_row[rows]
         return traj, local[rows] + 1, best[rows] - offsets[traj]
@@ -510,6 +542,56 @@ def _horizon_pairs(dataset: TrajectoryDataset, config: TaskConfig
     rank = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
     end = first_end + rank  # context = points [begin, end) of the trajectory
     return traj, end, end - 1 + lead
+
+
+def _trajectory_pairs(dataset: TrajectoryDataset, config: TaskConfig
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Trajectory, context end (exclusive) and ``(P, H)`` target indices of the trajectory
+    task: the next ``H`` points, or the points closest to ``t_last + k step_seconds``."""
+    lengths, offsets, steps = dataset.lengths, dataset.offsets, config.steps
+    if config.step_seconds is None:
+        counts = np.maximum(lengths - (config.min_history - 1 + steps), 0)
+        traj = np.repeat(np.arange(len(dataset)), counts)
+        rank = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+        end = config.min_history + rank
+        return traj, end, end[:, None] + np.arange(steps)[None]
+    found = []
+    for k in range(1, steps + 1):
+        traj_of_row, local, best = _closest_points(dataset, k * config.step_seconds,
+                                                   config.tolerance)
+        found.append(best)
+    best = np.stack(found, axis=1)  # [rows, H] global rows, -1 where missing
+    ok = np.all(best >= 0, axis=1) & (local + 1 >= config.min_history)
+    ok &= np.all(np.diff(best, axis=1) > 0, axis=1) if steps > 1 else True
+    rows = np.nonzero(ok)[0]
+    traj = traj_of_row[rows]
+    return traj, local[rows] + 1, best[rows] - offsets[traj][:, None]
+
+
+def _closest_points(dataset: TrajectoryDataset, ahead: float, tol: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For every point: its trajectory, its index within it, and the (global) row of the
+    point of its trajectory closest in time to ``t + ahead`` within ``tol`` (-1 if none)."""
+    lengths, offsets = dataset.lengths, dataset.offsets
+    traj_of_row = dataset.trajectory_ids
+    local = np.arange(dataset.num_points) - offsets[traj_of_row]
+    start = dataset.times[offsets[:-1][lengths > 0]]
+    first = np.zeros(len(dataset))
+    first[lengths > 0] = start
+    relative = dataset.times - first[traj_of_row]
+    width = (relative.max() if relative.size else 0.0) + ahead + tol + 1.0
+    clock = relative + traj_of_row * width
+    goal = clock + ahead
+    after = np.searchsorted(clock, goal, side="left")  # first point at or after the goal
+    best = np.full(dataset.num_points, -1)
+    best_gap = np.full(dataset.num_points, np.inf)
+    for candidate in (after - 1, after):
+        ok = (candidate >= 0) & (candidate < dataset.num_points)
+        gap = np.full(dataset.num_points, np.inf)
+        gap[ok] = np.abs(clock[candidate[ok]] - goal[ok])
+        better = ok & (gap <= tol * (1 + 1e-9) + 1e-12 * width) & (gap < best_gap)
+        best[better], best_gap[better] = candidate[better], gap[better]
+    return traj_of_row, local, best
 
 
 def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
@@ -532,7 +614,7 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
         names: tuple[str, ...] = ("t",)
     else:
         traj, end, j = _horizon_pairs(dataset, config)
-        target_rows = offsets[traj] + j
+        target_rows = (offsets[traj][:, None] if j.ndim == 2 else offsets[traj]) + j
         begin = end - config.window if config.window is not None else np.zeros_like(end)
         begin = np.maximum(begin, 0)
         starts = offsets[traj] + begin
@@ -545,8 +627,12 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
             f"({dataset.summary()}); trajectories need at least {config.min_points} points"
             + (f" and a point {config.horizon_seconds} after a context's last one"
                if config.horizon_seconds is not None else "")
+            + (f" and points k * {config.step_seconds} after a context's last one (k = 1"
+               f"..{config.steps}, each within {config.tolerance:g})"
+               if config.step_seconds is not None else "")
         )
     target_values = dataset.columns(*config.target)
+    last_rows = target_rows[:, -1] if target_rows.ndim == 2 else target_rows  # final step
     limit = float(np.finfo(np.float32).max)
     for name, values in (("the context features", features), ("the targets", target_values)):
         if values.size and np.abs(values).max() > limit:
@@ -561,11 +647,12 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
         features=torch.as_tensor(features, dtype=torch.float32).contiguous(),
         starts=torch.as_tensor(starts, dtype=torch.long),
         lengths=torch.as_tensor(ctx_len, dtype=torch.long),
-        targets=torch.as_tensor(target_values[target_rows], dtype=torch.float32).contiguous(),
+        targets=torch.as_tensor(target_values[target_rows].reshape(len(target_rows), -1),
+                                dtype=torch.float32).contiguous(),
         query=query,
         trajectory=dataset.trajectory_ids[target_rows],
-        target_time=dataset.times[target_rows],
-        target_index=np.asarray(target_rows),
+        target_time=dataset.times[last_rows],
+        target_index=np.asarray(last_rows),
         feature_names=names,
         observation_dim=0 if config.kind == "temporal" else dataset.observations.shape[1],
         skipped=skipped,

@@ -50,13 +50,19 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
         ``(C,)`` arrays: ``index`` (the pairs), ``rank`` (HPD ranks, see
         ``metrics.hpd_ranks``), ``energy`` (energy score), ``sq_mean`` and ``sq_mode``
         (squared errors of the sample mean and of the most likely sample), ``min_ade`` and
-        ``min_fde`` (best of ``best_of`` samples), ``hpd_volume`` (the 0.95 region's).
+        ``min_fde`` (best of ``best_of`` samples), ``hpd_volume`` (the 0.95 region's);
+        for the trajectory task also ``ade_mean``, ``fde_mean``, ``ade_mode``, ``fde_mode``
+        (K = 1), ``final_rank`` (the final position's HPD rank under a KDE) and ``(C, H)``
+        ``step_error`` (the mean's displacement), ``step_min_20`` and ``step_kde`` (the
+        per-step KDE log-density).
     """
     picker = torch.Generator().manual_seed(seed)
     index = torch.randperm(len(data), generator=picker)[:contexts]
     parts: dict[str, list[np.ndarray]] = {k: [] for k in (
         "rank", "energy", "sq_mean", "sq_mode", "min_ade", "min_fde", "hpd_volume")}
     k = min(best_of, samples)
+    shape = data.config.event_shape
+    trajectory = len(shape) == 2
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         for part in index.split(batch_size):
@@ -72,13 +78,49 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
             parts["sq_mean"].append(forecasting.squared_error(draws.mean(axis=0), target))
             parts["sq_mode"].append(forecasting.squared_error(
                 forecasting.most_likely(draws, draw_logp), target))
+            if trajectory:  # [N, B, H, D] paths; sharpness: the final position's region
+                draws = draws.reshape(*draws.shape[:2], *shape)
+                target = target.reshape(len(target), *shape)
+                parts["hpd_volume"].append(_trajectory_scores(parts, draws, target, draw_logp))
+            else:
+                parts["hpd_volume"].append(forecasting.hpd_volume(draw_logp, 0.95))
             ade, fde = forecasting.best_of_k(draws, target, k)
             parts["min_ade"].append(ade)
             parts["min_fde"].append(fde)
-            parts["hpd_volume"].append(forecasting.hpd_volume(draw_logp, 0.95))
     out = {key: np.concatenate(v) for key, v in parts.items()}
     out["index"] = index.numpy()
     return out
+
+
+def _trajectory_scores(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
+                       target: np.ndarray, draw_logp: np.ndarray) -> np.ndarray:
+    """The trajectory-forecasting protocol's scores of ``draws [N, B, H, D]``: ADE / FDE of
+    the mean and of the most likely path (K = 1), each step's displacement and best-of-20
+    displacement, the per-step KDE log-density, and the final position's HPD rank under a
+    KDE of half the samples (ranked against the other half). Returns the 0.95 HPD area of
+    the final position under that KDE ``(B,)``."""
+    mean = draws.mean(axis=0)
+    ade, fde = forecasting.displacements(mean[None], target)
+    parts.setdefault("ade_mean", []).append(ade[0])
+    parts.setdefault("fde_mean", []).append(fde[0])
+    mode = forecasting.most_likely(draws, draw_logp)
+    ade, fde = forecasting.displacements(mode[None], target)
+    parts.setdefault("ade_mode", []).append(ade[0])
+    parts.setdefault("fde_mode", []).append(fde[0])
+    parts.setdefault("step_error", []).append(np.linalg.norm(mean - target, axis=-1))
+    k = min(20, len(draws))
+    parts.setdefault("step_min_20", []).append(
+        np.linalg.norm(draws[:k] - target[None], axis=-1).min(axis=0))
+    steps = target.shape[1]
+    per_step = np.stack([forecasting.kde_log_prob(draws[:, :, h], target[:, h])
+                         for h in range(steps)], axis=1)  # [B, H]
+    parts.setdefault("step_kde", []).append(per_step)
+    half = len(draws) // 2
+    fit, ref = draws[:half, :, -1], draws[half:, :, -1]
+    truth = forecasting.kde_log_prob(fit, target[:, -1])
+    at_ref = np.stack([forecasting.kde_log_prob(fit, ref[m]) for m in range(len(ref))])
+    parts.setdefault("final_rank", []).append(hpd_ranks(truth, at_ref))
+    return forecasting.hpd_volume(at_ref, 0.95)
 
 
 def coverage_ranks(predict: Predict, data: TaskData, contexts: int = 2000, samples: int = 500,
@@ -114,7 +156,7 @@ def horizon_groups(ahead: np.ndarray, max_groups: int = 8) -> tuple[np.ndarray, 
     return ids, labels
 
 
-def _forecast_summary(sampled: dict[str, np.ndarray], dim: int) -> dict:
+def _forecast_summary(sampled: dict[str, np.ndarray], shape: tuple[int, ...]) -> dict:
     """Means (and standard errors) of the sampled scores."""
     out = {}
     for key, name in (("energy", "energy_score"), ("min_ade", "min_ade_20"),
@@ -122,7 +164,21 @@ def _forecast_summary(sampled: dict[str, np.ndarray], dim: int) -> dict:
         out[name], out[f"{name}_se"] = mean_and_se(sampled[key])
     for key, name in (("sq_mean", "rmse_mean"), ("sq_mode", "rmse_mode")):
         out[name] = float(np.sqrt(np.mean(sampled[key])))
+    dim = shape[-1] if len(shape) == 2 else shape[0]  # a trajectory's: its final position's
     out["sharpness_units"] = f"target units^{dim}" if dim != 1 else "target units"
+    if "ade_mean" in sampled:
+        for key in ("ade_mean", "fde_mean", "ade_mode", "fde_mode"):
+            out[key.replace("_mean", "_1").replace("_mode", "_1_mode")], \
+                out[f"{key.replace('_mean', '_1').replace('_mode', '_1_mode')}_se"] = \
+                mean_and_se(sampled[key])
+        kde = sampled["step_kde"].mean(axis=1)
+        out["kde_nll"], out["kde_nll_se"] = mean_and_se(-kde)
+        out["final_coverage"] = coverage(sampled["final_rank"], LEVELS)
+        out["by_step"] = [
+            {"step": h + 1, "displacement_mean": float(sampled["step_error"][:, h].mean()),
+             "min_displacement_20": float(sampled["step_min_20"][:, h].mean()),
+             "kde_nll": float(-sampled["step_kde"][:, h].mean())}
+            for h in range(sampled["step_error"].shape[1])]
     return out
 
 
@@ -201,8 +257,12 @@ def score(
         "coverage": coverage(ranks, LEVELS),
         "coverage_contexts": int(len(ranks)),
         "calibration": {"levels": levels.tolist(), "observed": observed.tolist()},
-        **_forecast_summary(sampled, data.target_dim),
+        **_forecast_summary(sampled, data.config.event_shape),
     }
+    if len(data.config.event_shape) == 2:
+        steps = data.config.event_shape[0]
+        result["log_likelihood_per_step"] = mean / steps
+        result["steps"] = steps
     by_horizon = _by_horizon(data, logp, sampled)
     if by_horizon is not None:
         result["by_horizon"] = by_horizon

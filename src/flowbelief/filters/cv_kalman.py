@@ -64,6 +64,7 @@ from torch.distributions import (
     Distribution,
     Independent,
     MixtureSameFamily,
+    MultivariateNormal,
     Normal,
 )
 
@@ -336,7 +337,8 @@ class CVKalmanBaseline:
                  observation_names: tuple[str, ...] | list[str], *,
                  gaps: list[float] | tuple[float, ...] = (), gap_weights:
                  list[float] | tuple[float, ...] = (), window_prior: dict | None = None,
-                 backend: str = "torch", fit_report: dict | None = None) -> None:
+                 backend: str = "torch", fit_report: dict | None = None,
+                 step: float | None = None) -> None:
         if not isinstance(task, TaskConfig):
             raise ValueError(f"task must be a TaskConfig, got {type(task).__name__}")
         self.observation_names = tuple(observation_names)
@@ -352,6 +354,12 @@ class CVKalmanBaseline:
         self.dims, self.noisy = target_dims(task, self.observation_names)
         self.window_prior = ({k: [float(x) for x in window_prior[k]] for k in FIELDS[2:]}
                              if window_prior else None)
+        self.step = None if step is None else float(step)
+        if task.kind == "trajectory":
+            if self.step is None:
+                raise ValueError("the trajectory task needs the targets' time step (step; "
+                                 "from_task takes it from the task or the data)")
+            check_number("step", self.step, low=0.0, low_open=True)
         self.gaps = tuple(float(g) for g in gaps)
         self.gap_weights = tuple(float(w) for w in gap_weights)
         unknown_time = task.kind == "history" and not task.known_time and \
@@ -398,9 +406,15 @@ class CVKalmanBaseline:
         last = dataset.times[(data.starts + data.lengths - 1).numpy()]  # float64 times
         values, weights = _gap_distribution(data.target_time - last, gaps)
         prior = _spread(dataset) if data.config.window is not None else None
+        step = None
+        if data.config.kind == "trajectory":
+            step = data.config.step_seconds
+            if step is None:  # regular sampling: the data's own step
+                steps = np.diff(dataset.times)[np.diff(dataset.trajectory_ids) == 0]
+                step = float(np.median(steps)) if steps.size else 1.0
         return cls(data.config, params, data.feature_names[:-1], gaps=values,
                    gap_weights=weights, window_prior=prior, backend=backend,
-                   fit_report=fit_report)
+                   fit_report=fit_report, step=step)
 
     # --- the contract ----------------------------------------------------------------------
     def predict(self, batch: Batch) -> Distribution:
@@ -442,6 +456,8 @@ class CVKalmanBaseline:
         if self.task.kind == "filter":
             mean, var = state[0], state[2] + noise
             return Independent(Normal(mean, var.sqrt()), 1)
+        if self.task.kind == "trajectory":
+            return self._trajectory(state, tensors["q"], noise)
         if self.task.known_time or self.task.horizon_seconds is not None:
             if self.task.known_time:
                 if batch.query is None or tuple(batch.query.shape) != (b, 1):
@@ -461,6 +477,29 @@ class CVKalmanBaseline:
         components = Independent(Normal(moved[0], (moved[2] + noise).sqrt()), 1)
         return MixtureSameFamily(Categorical(logits=logits), components)
 
+    def _trajectory(self, state: tuple[Tensor, ...], q: Tensor, noise: Tensor
+                    ) -> Distribution:
+        """The joint Gaussian of the next ``H`` positions at ``k * step`` (step-major
+        ``[B, H * D]``): ``Cov(p_i, p_j) = P11_i + (tau_j - tau_i) P12_i`` for ``i <= j``,
+        the predicted covariances at ``tau_i``; coordinates independent; the measurement
+        noise added on the diagonal when the target is the observations themselves."""
+        steps = self.task.steps
+        tau = self.step * torch.arange(1, steps + 1, dtype=torch.float64)  # [H]
+        spread = tuple(x[:, None] for x in state)  # [B, 1, D] against tau [H, 1]
+        p, _, p11, p12, _ = cv_predict(spread, tau[:, None], q)  # each [B, H, D]
+        b, _, d = p.shape
+        gap = (tau[None, :] - tau[:, None]).clamp_min(0.0)  # [i, j]: tau_j - tau_i, i <= j
+        upper = p11[:, :, None] + gap[None, :, :, None] * p12[:, :, None]  # [B, i, j, D]
+        cov_steps = torch.triu(upper.permute(0, 3, 1, 2))  # [B, D, H, H], i <= j
+        cov_steps = cov_steps + torch.triu(cov_steps, 1).transpose(-1, -2)
+        cov_steps = cov_steps + torch.diag_embed(noise.expand(b, d)[..., None]
+                                                 .expand(b, d, steps))
+        cov = torch.zeros(b, steps, d, steps, d, dtype=torch.float64)
+        for k in range(d):
+            cov[:, :, k, :, k] = cov_steps[:, k]
+        cov = cov.reshape(b, steps * d, steps * d)
+        return MultivariateNormal(p.reshape(b, steps * d), covariance_matrix=cov)
+
     # --- persistence -----------------------------------------------------------------------
     def config(self) -> dict:
         """Plain data that ``from_config`` rebuilds this baseline from."""
@@ -469,7 +508,7 @@ class CVKalmanBaseline:
                 "observation_names": list(self.observation_names), "gaps": list(self.gaps),
                 "gap_weights": list(self.gap_weights), "window_prior": self.window_prior,
                 "backend": self.backend,
-                "fit_report": self.fit_report}
+                "fit_report": self.fit_report, "step": self.step}
 
     @classmethod
     def from_config(cls, data: dict) -> CVKalmanBaseline:
@@ -480,7 +519,8 @@ class CVKalmanBaseline:
                    data["observation_names"], gaps=data.get("gaps", ()),
                    gap_weights=data.get("gap_weights", ()),
                    window_prior=data.get("window_prior"),
-                   backend=data.get("backend", "torch"), fit_report=data.get("fit_report"))
+                   backend=data.get("backend", "torch"), fit_report=data.get("fit_report"),
+                   step=data.get("step"))
 
     def summary(self) -> dict:
         """What training reports: the fitted noise levels and the fit."""

@@ -198,7 +198,7 @@ class Estimator:
                 raise InputError("the temporal task needs one finite time, got None")
             t = float(as_numbers(times, "the time", ndim=0))
             batch = Batch(torch.tensor([[[t]]]), torch.tensor([1]), None,
-                          torch.zeros(1, len(self.task.target)))
+                          torch.zeros(1, self.task.target_dim))
         else:
             if observations is None:
                 raise InputError("a history belief needs times and observations")
@@ -206,7 +206,7 @@ class Estimator:
             query = self._query(at, float(context[-1, -1]))
             batch = Batch(context[None], torch.tensor([length]),
                           None if query is None else torch.tensor([[query]]),
-                          torch.zeros(1, len(self.task.target)))
+                          torch.zeros(1, self.task.target_dim))
         return self._belief(batch, single=True, samples=samples, seed=seed)
 
     def beliefs(self, histories: list[tuple[object, object]], at: list[float] | None = None,
@@ -247,7 +247,7 @@ class Estimator:
             context[i, :n] = c
         lengths = torch.tensor([n for _, n in parts])
         query = torch.tensor(queries, dtype=torch.float32)[:, None] if queries else None
-        batch = Batch(context, lengths, query, torch.zeros(len(parts), len(self.task.target)))
+        batch = Batch(context, lengths, query, torch.zeros(len(parts), self.task.target_dim))
         return self._belief(batch, single=False, samples=samples, seed=seed)
 
     def stream(self, tracks: int | list = 1, samples: int = 1000,
