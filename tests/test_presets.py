@@ -9,15 +9,15 @@ from flowbelief.data.inputs import InputConfig
 from flowbelief.presets import preset, presets
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
-NAMES = ("history-best", "known-time-best", "filter-best", "temporal-best")
+NAMES = ("history-best", "known-time-best", "filter-best", "temporal-best", "trajectory-best")
 
 
 def test_every_preset_is_a_valid_configuration():
     assert tuple(presets()) == NAMES
     for name in NAMES:
         config = RunConfig.from_dict(preset(name))
-        assert config.task.kind == {"temporal-best": "temporal", "filter-best": "filter"
-                                    }.get(name, "history")
+        assert config.task.kind == {"temporal-best": "temporal", "filter-best": "filter",
+                                    "trajectory-best": "trajectory"}.get(name, "history")
         assert config.task.known_time == (name == "known-time-best")
         assert config.model.inputs == InputConfig()
         assert presets()[name]["description"]

@@ -799,6 +799,40 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
     write_json(result, target)
 
 
+# --- benchmark -------------------------------------------------------------------------------
+@main.group()
+def benchmark() -> None:
+    """Standard benchmarks of the field, with their own data and protocol."""
+
+
+@benchmark.command(name="eth-ucy")
+@click.argument("root", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--out", "-o", type=click.Path(file_okay=False, path_type=Path), required=True,
+              help="where the data, runs, metrics.json and report.md go (rerun to resume)")
+@click.option("--scenes", metavar="A,B,...",
+              help="the scenes to run [every one ROOT has: eth, hotel, univ, zara1, zara2]")
+@click.option("--iterations", type=click.IntRange(min=1),
+              help="the flow's training steps [the trajectory-best preset's: 4000]")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--samples", type=click.IntRange(min=20), default=100, show_default=True,
+              help="samples per case for the sampled metrics (a flow samples its 24 "
+                   "dimensions one at a time: cost grows with this)")
+@click.option("--quiet", "-q", is_flag=True, help="no progress bar")
+@_fail_cleanly
+@_hdf5_writer
+@_locking("out")
+def benchmark_eth_ucy(root: Path, out: Path, scenes: str | None, iterations: int | None,
+                      seed: int, samples: int, quiet: bool) -> None:
+    """The ETH/UCY pedestrian protocol on the release in ROOT (ROOT/SCENE/{train,val,test}/
+    *.txt): 8 observed steps, 12 predicted, leave one scene out; trains the flow, cv and
+    cv-kalman per scene and writes OUT/report.md and OUT/metrics.json."""
+    from flowbelief.experiments.eth_ucy import run_benchmark
+
+    run_benchmark(root, out, scenes=_names(scenes, "--scenes") if scenes else None,
+                  iterations=iterations, seed=seed, samples=samples, echo=click.echo,
+                  progress=not quiet)
+
+
 # --- reproduce -------------------------------------------------------------------------------
 @main.command()
 @click.option("--quick", "profile", flag_value="quick", default=True,

@@ -82,6 +82,9 @@ class DataConfig:
         block_trajectories: streaming: trajectories per block (the unit of reading,
             caching and splitting).
         prefetch: streaming: read the next block on a background thread.
+        val_path: a separate validation file (a benchmark's own split): with it (or
+            ``test_path``) the whole of ``path`` is training data and ``split`` is unused.
+        test_path: a separate test file (what ``evaluate`` scores by default).
     """
 
     path: str = ""
@@ -92,8 +95,13 @@ class DataConfig:
     round_iterations: int = 50
     block_trajectories: int = BLOCK_TRAJECTORIES
     prefetch: bool = False
+    val_path: str = ""
+    test_path: str = ""
 
     def __post_init__(self) -> None:
+        if (self.val_path or self.test_path) and self.streaming:
+            raise ConfigError("data.val_path / data.test_path (separate split files) work in "
+                              "memory only; drop data.streaming")
         for name in ("cache_blocks", "round_iterations", "block_trajectories"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"data.{name} must be at least 1, got {getattr(self, name)}")

@@ -27,6 +27,7 @@ __all__ = [
 ]
 
 import numpy as np
+import torch
 from scipy.special import logsumexp
 
 
@@ -61,8 +62,8 @@ def energy_score(samples: np.ndarray, target: np.ndarray, spread_samples: int = 
     flat = samples.reshape(n, b, -1)
     accuracy = np.linalg.norm(flat - target.reshape(1, b, -1), axis=-1).mean(axis=0)
     m = min(n, max(2, int(spread_samples)))
-    head = flat[:m].transpose(1, 0, 2)  # [B, m, D]
-    pairwise = np.linalg.norm(head[:, :, None] - head[:, None], axis=-1)  # [B, m, m]
+    head = torch.from_numpy(np.ascontiguousarray(flat[:m].transpose(1, 0, 2)))  # [B, m, D]
+    pairwise = torch.cdist(head, head).numpy()  # [B, m, m], without a [B, m, m, D] array
     spread = pairwise.sum(axis=(1, 2)) / (m * (m - 1))
     return accuracy - 0.5 * spread
 

@@ -27,12 +27,17 @@ class DataMismatch(RunError):
 
 
 def absolute(config: RunConfig) -> RunConfig:
-    """``config`` with ``data.path`` made absolute (against the current directory, where it
-    was given); unchanged without a path."""
+    """``config`` with ``data.path`` (and any separate split files) made absolute (against
+    the current directory, where they were given); unchanged without a path."""
     if not config.data.path:
         return config
-    path = str(Path(config.data.path).expanduser().resolve())
-    return dataclasses.replace(config, data=dataclasses.replace(config.data, path=path))
+
+    def full(path: str) -> str:
+        return str(Path(path).expanduser().resolve()) if path else path
+
+    return dataclasses.replace(config, data=dataclasses.replace(
+        config.data, path=full(config.data.path), val_path=full(config.data.val_path),
+        test_path=full(config.data.test_path)))
 
 
 def binding(config: RunConfig, run_dir: Path) -> dict:

@@ -56,6 +56,12 @@ def _parts(config: RunConfig, parts: tuple[str, ...]) -> tuple[TrajectoryDataset
     if data.streaming:
         return tuple(read_part(data.path, data.split, data.split_seed, part,
                                block_trajectories=data.block_trajectories) for part in parts)
+    if data.val_path or data.test_path:  # a benchmark's own split files
+        whole = datasets.load(data.path)
+        files = {"val": data.val_path, "test": data.test_path}
+        return tuple(whole if part == "train" else
+                     datasets.load(files[part]) if files[part] else whole.subset([])
+                     for part in parts)
     split = dict(zip(PARTS, datasets.load(data.path).split(data.split, seed=data.split_seed),
                      strict=True))
     return tuple(split[part] for part in parts)
