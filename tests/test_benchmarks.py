@@ -80,3 +80,13 @@ def test_many_track_benchmark_runs_small():
     for name in ("one track, update", "4 tracks, one call", "4 separate filters"):
         assert result[name]["median_ms"] > 0 and result[name]["tracks_per_s"] > 0
     assert result["speed-up of one call"] > 0
+
+
+def test_trajectory_benchmark_runs_small():
+    from benchmarks import trajectories
+
+    result = trajectories.run(iterations=3, repeats=1)
+    for name in ("20 paths of 12 steps, one history", "log-density of one path",
+                 "20 one-step samples (2-D), one history"):
+        assert result[name]["median_ms"] > 0
+    assert result["train, trajectory"]["ms_per_iteration"] > 0
