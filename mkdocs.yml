@@ -11,6 +11,7 @@ nav:
   - Your own trajectories: own-data.md
   - Command line: cli.md
   - Tasks and metrics: tasks.md
+  - Trajectories: trajectories.md
   - Results: results.md
   - Scaling up: scaling.md
   - Speed: speed.md

@@ -92,6 +92,15 @@ def test_tutorial_runs(tmp_path, monkeypatch):
     assert namespace["tracks"].count() == [0, 2]
 
 
+def test_trajectories_page_runs(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    namespace: dict = {}
+    for block in blocks((DOCS / "trajectories.md").read_text(), "python"):
+        exec(compile(block, "trajectories.md", "exec"), namespace)  # noqa: S102
+    assert tuple(namespace["paths"].shape) == (20, 12, 2)
+    assert namespace["scores"]["steps"] == 12
+
+
 def test_every_command_is_documented():
     readme, cli = README.read_text(), (DOCS / "cli.md").read_text()
     for command in main.commands:
