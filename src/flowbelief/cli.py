@@ -922,6 +922,9 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         names = dict.fromkeys(["time", estimator.time_name, "t"])
         times, observations = read_history(history, estimator.observation_names, list(names))
         belief = estimator.belief(times, observations, at=at, seed=seed)
+    if estimator.task.kind == "trajectory":
+        _predict_paths(estimator, belief, observations, plot, samples, out, seed)
+        return
     names = _target_names(estimator, belief.dim)
     units = _units(estimator, names)
     click.echo(f"belief over {', '.join(names)}: {_what_is_predicted(estimator.task, at)}")
@@ -960,6 +963,73 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
             np.savetxt(tmp, draws, delimiter=",", header=",".join(names), comments="",
                        fmt="%.9g")  # float32 round-trips in 9 digits
         click.echo(f"wrote {samples} samples to {out}")
+
+
+def _predict_paths(estimator, belief, observations, plot: Path | None,  # noqa: ANN001
+                   samples: int | None, out: Path | None, seed: int) -> None:
+    """``predict`` for a trajectory model: the mean path with its spread per step, a figure
+    of sampled paths coloured by their joint log-density, samples as rows of paths."""
+    import numpy as np
+
+    steps, d = estimator.task.event_shape
+    columns = list(estimator.task.target)
+    units = _units(estimator, columns)
+    click.echo(f"joint belief over the next {steps} points ({', '.join(columns)} at each)")
+    mean = belief.mean.cpu().numpy().reshape(steps, d)
+    std = np.sqrt(np.diag(belief.covariance_matrix.cpu().numpy())).reshape(steps, d)
+    click.echo("mean path +- std per step [Monte-Carlo estimates]:")
+    click.echo(f"{'step':>6}" + "".join(f"  {c + (f' ({u})' if u else ''):>20}"
+                                        for c, u in zip(columns, units, strict=True)))
+    for k in range(steps):
+        click.echo(f"{k + 1:>6}" + "".join(f"  {mean[k, j]:>10.4g} +- {std[k, j]:<7.3g}"
+                                           for j in range(d)))
+    if plot is not None:
+        if d != 2:
+            raise FlowbeliefCLIError(f"--plot draws 2-D paths; this model's steps have {d} "
+                                     "values")
+        _plot_paths(belief, observations, estimator, columns, units, plot, seed)
+        click.echo(f"wrote {plot}")
+    if samples is not None:
+        from flowbelief.files import atomic_path
+
+        draws = belief.sample(samples, seed=seed).detach().cpu().numpy()
+        header = ",".join(f"{c}@{k + 1}" for k in range(steps) for c in columns)
+        with atomic_path(out) as tmp:
+            np.savetxt(tmp, draws, delimiter=",", header=header, comments="", fmt="%.9g")
+        click.echo(f"wrote {samples} sampled paths to {out} (a row per path)")
+
+
+def _plot_paths(belief, observations, estimator, columns, units, path: Path,  # noqa: ANN001
+                seed: int, count: int = 50) -> None:
+    import matplotlib.pyplot as plt
+    import numpy as np
+    import torch
+
+    from flowbelief.evaluation.plots import save_figure
+
+    steps, d = estimator.task.event_shape
+    with torch.inference_mode():
+        draws = belief.sample(count, seed=seed)
+        logp = belief.log_prob(draws).cpu().numpy()
+    paths = draws.cpu().numpy().reshape(count, steps, d)
+    fig, ax = plt.subplots(figsize=(6.5, 5), layout="constrained")
+    norm = plt.Normalize(logp.min(), logp.max())
+    cmap = plt.get_cmap("viridis")
+    last = observations[-1, :2] if observations is not None else paths[0, 0]
+    for k in np.argsort(logp):  # the likeliest drawn last, on top
+        ax.plot([last[0], *paths[k, :, 0]], [last[1], *paths[k, :, 1]],
+                color=cmap(norm(logp[k])), lw=0.9, alpha=0.8)
+    mean = paths.mean(axis=0)
+    ax.plot([last[0], *mean[:, 0]], [last[1], *mean[:, 1]], "r--", lw=1.5, label="mean path")
+    if observations is not None and observations.shape[1] >= 2:
+        ax.plot(observations[:, 0], observations[:, 1], "k.-", lw=0.8, label="observations")
+    fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax,
+                 label="joint log-density of the sampled path (nats)")
+    ax.set_xlabel(columns[0] + (f" ({units[0]})" if units[0] else ""))
+    ax.set_ylabel(columns[1] + (f" ({units[1]})" if units[1] else ""))
+    ax.set_title(f"{count} sampled paths of the next {steps} points", fontsize=9)
+    ax.legend(fontsize=8, loc="best", framealpha=0.85)
+    save_figure(fig, path)
 
 
 def _target_names(estimator, dim: int) -> list[str]:  # noqa: ANN001

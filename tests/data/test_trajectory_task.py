@@ -6,7 +6,9 @@ import math
 import numpy as np
 import pytest
 import torch
+from click.testing import CliRunner
 
+from flowbelief.cli import main
 from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.tasks import NoPairsError, TaskConfig, build_task
@@ -159,3 +161,16 @@ def test_flow_learns_a_joint_belief_through_the_pipeline(tmp_path, cv_trajectori
     assert paths.shape == (20, 5, 2) and torch.isfinite(paths).all()
     truth = torch.as_tensor(trajectory.observations[6:11].reshape(1, -1), dtype=torch.float32)
     assert math.isfinite(float(belief.log_prob(truth).detach()))
+    history = tmp_path / "h.csv"
+    history.write_text("time,z0,z1\n" + "".join(
+        f"{t},{a},{b}\n" for t, (a, b) in zip(trajectory.times[:6],
+                                              trajectory.observations[:6], strict=True)))
+    result = CliRunner().invoke(main, ["predict", str(tmp_path / "flow"), "--history",
+                                       str(history), "--plot", str(tmp_path / "p.png"),
+                                       "--samples", "4", "--out", str(tmp_path / "s.csv")])
+    assert result.exit_code == 0, result.output
+    assert "joint belief over the next 5 points (p0, p1 at each)" in result.output
+    assert len([line for line in result.output.splitlines() if "+-" in line]) == 5
+    rows = (tmp_path / "s.csv").read_text().splitlines()
+    assert rows[0] == "p0@1,p1@1,p0@2,p1@2,p0@3,p1@3,p0@4,p1@4,p0@5,p1@5" and len(rows) == 5
+    assert (tmp_path / "p.png").stat().st_size > 1000
