@@ -2,6 +2,7 @@
 beliefs of the flow and the Kalman filter; the protocol's metrics."""
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -170,7 +171,8 @@ def test_flow_learns_a_joint_belief_through_the_pipeline(tmp_path, cv_trajectori
                                        "--samples", "4", "--out", str(tmp_path / "s.csv")])
     assert result.exit_code == 0, result.output
     assert "joint belief over the next 5 points (p0, p1 at each)" in result.output
-    assert len([line for line in result.output.splitlines() if "+-" in line]) == 5
+    steps = [line for line in result.output.splitlines() if re.match(r"^\s+\d+\s+-?\d", line)]
+    assert len(steps) == 5 and steps[0].split()[0] == "1"
     rows = (tmp_path / "s.csv").read_text().splitlines()
     assert rows[0] == "p0@1,p1@1,p0@2,p1@2,p0@3,p1@3,p0@4,p1@4,p0@5,p1@5" and len(rows) == 5
     assert (tmp_path / "p.png").stat().st_size > 1000
