@@ -176,3 +176,31 @@ def test_flow_learns_a_joint_belief_through_the_pipeline(tmp_path, cv_trajectori
     rows = (tmp_path / "s.csv").read_text().splitlines()
     assert rows[0] == "p0@1,p1@1,p0@2,p1@2,p0@3,p1@3,p0@4,p1@4,p0@5,p1@5" and len(rows) == 5
     assert (tmp_path / "p.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("conditioner, family", [
+    ("rnn", "maf"), ("gru", "nsf"), ("lstm", "unaf"), ("mlp", "maf"),
+    ("transformer", "maf"), ("transformer-encdec", "maf")])
+def test_every_conditioner_and_family_takes_the_joint_target(tmp_path, cv_trajectories,
+                                                              conditioner, family):
+    """A few steps of each conditioner and flow family on the trajectory task: the kernels
+    or the tensor paths, whichever covers the 10-value target, give finite densities that
+    agree with the samples' shape."""
+    train, test, _, _ = cv_trajectories
+    path = datasets.save(concatenate([train, test]), tmp_path / "cv.h5")
+    small = {"transformer": {"d_model": 16, "heads": 2, "encoder_layers": 1, "ff": 32},
+             "transformer-encdec": {"d_model": 16, "heads": 2, "encoder_layers": 1,
+                                    "decoder_layers": 1, "ff": 32}}.get(conditioner, {})
+    config = RunConfig.from_dict({
+        "data": {"path": str(path)},
+        "task": {"kind": "trajectory", "steps": 5, "min_history": 3, "window": 4},
+        "model": {"kind": "flow", "conditioner": {"kind": conditioner, **small},
+                  "flow": {"family": family, "transforms": 2, "hidden": [16]}},
+        "train": {"iterations": 3, "batch_size": 64, "eval_every": 3, "val_size": 200}})
+    train_run(config, tmp_path / "run", progress=False)
+    estimator = load(tmp_path / "run")
+    trajectory = test[1]
+    belief = estimator.belief(trajectory.times[:6], trajectory.observations[:6], samples=64)
+    draws = belief.sample(8, seed=0)
+    assert draws.shape == (8, 10)
+    assert torch.isfinite(belief.log_prob(draws)).all()
