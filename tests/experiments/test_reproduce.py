@@ -110,8 +110,10 @@ def test_tiny_reproduce_end_to_end(tmp_path, monkeypatch):
             summary = run["summary"]
             assert summary["gap_to_ceiling_n"] == summary["n"], name
             assert summary["gap_to_ceiling_se"] > 0, name
+    # the joint 12-step beliefs: their section and figure (tests/experiments/test_trajectory)
+    assert "## Joint 12-step beliefs (bimodal dataset)" in report
     for key in ("datasets", "hpd_t13", "history_hpd", "loss_curves", "calibration",
-                "belief_gif"):
+                "belief_gif", "trajectories"):
         path = out / metrics["figures"][key]
         assert path.stat().st_size > 1000, key
         assert f"]({metrics['figures'][key]})" in report

@@ -10,9 +10,14 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
+from matplotlib.collections import LineCollection
+from matplotlib.colors import Normalize
+from matplotlib.lines import Line2D
 from torch.distributions import MixtureSameFamily
 
+from flowbelief import registry
 from flowbelief.data import hdf5 as datasets
+from flowbelief.data.tasks import TaskData, build_task
 from flowbelief.evaluation.plots import (
     nominal_paths,
     plot_calibration,
@@ -31,7 +36,9 @@ COLORS = [f"C{i}" for i in range(10)]
 # output = "particles") is drawn from samples, not gridded: its density on a grid would cost
 # grid points x components evaluations
 MAX_GRID_COMPONENTS = 5000
-FIGURE_DEFAULTS = {"grid": 150, "samples": 3000, "gif_frames": 25}
+FIGURE_DEFAULTS = {"grid": 150, "samples": 3000, "gif_frames": 25,
+                   # the joint-trajectory figure: sampled paths per history, histories shown
+                   "trajectory_paths": 30, "trajectory_cases": 3}
 
 
 def _panels(count: int, width: float = 4.2, height: float = 4.0) -> tuple:
@@ -219,6 +226,124 @@ def _calibration_figure(runs: dict, out: Path) -> Path:
     return save_figure(fig, out / "figures" / "calibration.png")
 
 
+def _trajectory_cases(data: TaskData, count: int) -> list[int]:
+    """Up to ``count`` held-out pairs of the trajectory task to draw: for simulated bimodal
+    data, a history that ends before the branch (the switch time) for each branch taken, then
+    one after it; otherwise the histories ending earliest, latest and in between. Among
+    equals, the longest context (the first such pair)."""
+    ends = data.features[data.starts + data.lengths - 1, -1].double().numpy()
+    lengths = data.lengths.numpy()
+    dataset = data.dataset
+    order = np.lexsort((np.arange(len(data)), -lengths))  # longest context first
+    vehicle = dataset.metadata.get("vehicle", {}) if dataset is not None else {}
+    chosen: list[int] = []
+
+    def first(mask: np.ndarray) -> None:
+        hits = [i for i in order if mask[i] and i not in chosen]
+        if hits and len(chosen) < count:
+            chosen.append(int(hits[0]))
+
+    if dataset is not None and "psi" in dataset.state_names and "switch_time" in vehicle:
+        psi = dataset.states[data.target_index, dataset.state_names.index("psi")]
+        switch = float(vehicle["switch_time"])
+        first((ends < switch) & (psi < 0))
+        first((ends < switch) & (psi > 0))
+        first(ends > switch + 1.0)
+    for q in (0.0, 1.0, 0.5):  # whatever is still missing: earliest, latest, middle ends
+        if len(chosen) >= count:
+            break
+        target = np.quantile(ends, q)
+        first(np.isclose(ends, ends[np.argmin(np.abs(ends - target))]))
+    return chosen
+
+
+def _trajectory_figure(runs: dict, out: Path, settings: dict) -> Path | None:
+    """Sampled future paths of the flow (coloured by their joint log-density), the
+    constant-velocity Kalman filter's mean path and the true future path, for a few
+    held-out histories of the trajectory task."""
+    names = [n for n, r in runs.items() if r["table"] == "trajectory"]
+
+    def kind(name: str) -> str:
+        return runs[name]["config"].get("model", {}).get("kind", "flow")
+
+    learned = [n for n in names if registry.kind(kind(n)).learned]
+    if not learned:
+        return None
+    flow = next((n for n in learned if runs[n]["best"]), learned[0])
+    kalman = next((n for n in names if kind(n) == "cv-kalman"), None)
+    est = load(_first_run(out, flow, runs))
+    _, _, test = prepare_data(est.config)
+    data = build_task(test, est.task)
+    cases = _trajectory_cases(data, int(settings["trajectory_cases"]))
+    steps, dim = data.config.event_shape
+    batch = data.batch(torch.as_tensor(cases))
+    n = int(settings["trajectory_paths"])
+    with torch.no_grad():
+        dist = est.predict(batch)
+        draws = dist.sample((n,))  # [n, cases, H * D]
+        logp = dist.log_prob(draws).double().cpu().numpy()
+    draws = draws.double().cpu().numpy().reshape(n, len(cases), steps, dim)
+    mean = None
+    if kalman is not None:
+        baseline = load(_first_run(out, kalman, runs))
+        with torch.no_grad():
+            mean = baseline.predict(batch).mean.double().cpu().numpy().reshape(
+                len(cases), steps, dim)
+    truth = batch.target.double().numpy().reshape(len(cases), steps, dim)
+    cmap = plt.get_cmap("viridis")
+    fig, axes = _panels(len(cases), width=5.0, height=4.4)
+    for c, (ax, index) in enumerate(zip(axes, cases, strict=True)):
+        start, length = int(data.starts[index]), int(data.lengths[index])
+        context = data.features[start:start + length].double().numpy()
+        finite = np.isfinite(logp[:, c]) & np.isfinite(draws[:, c]).all(axis=(1, 2))
+        paths, density = draws[finite, c], logp[finite, c]
+        ax.plot(context[:, 0], context[:, 1], "k.", ms=7, label="observations (the context)")
+        note = ""
+        if len(paths):
+            norm = Normalize(*np.quantile(density, [0.05, 1.0]))
+            lines = LineCollection(list(paths), array=density, cmap=cmap, norm=norm, lw=1.0,
+                                   alpha=0.8)
+            ax.add_collection(lines)
+            fig.colorbar(lines, ax=ax, label="joint log-density of the path (nats)",
+                         shrink=0.85)
+        if not finite.all():
+            note = f"; {int((~finite).sum())} of {n} draws not finite, not drawn"
+        if mean is not None:
+            ax.plot(mean[c, :, 0], mean[c, :, 1], "--", color="C3", lw=2,
+                    label="cv-kalman mean path")
+        ax.plot(truth[c, :, 0], truth[c, :, 1], "-o", color="C1", ms=3, lw=1.6,
+                label="true future path")
+        # the view: the observations, the truth, the mean and the bulk of the samples (a
+        # stray path of a short-budget flow can run far off; it leaves the view)
+        shown = [context[:, :dim], truth[c]] + ([mean[c]] if mean is not None else [])
+        if len(paths):
+            flat = paths.reshape(-1, dim)
+            shown.append(np.quantile(flat, [0.05, 0.95], axis=0))
+        points = np.concatenate(shown)
+        lo, hi = points.min(axis=0), points.max(axis=0)
+        pad = 0.08 * (hi - lo) + 2.0
+        ax.set_xlim(lo[0] - pad[0], hi[0] + pad[0])
+        ax.set_ylim(lo[1] - pad[1], hi[1] + pad[1])
+        ax.set_xlabel("x (m)")
+        ax.set_ylabel("y (m)")
+        ax.set_title(f"{length} observations to t = {context[-1, -1]:.1f} s; the next "
+                     f"{steps} points to t = {data.target_time[index]:.1f} s{note}", fontsize=8)
+    handles = [Line2D([], [], color="k", marker=".", ls="", ms=7,
+                      label="observations (the context)"),
+               Line2D([], [], color=cmap(0.7), lw=1.0,
+                      label=f"{n} sampled paths of the flow (colour: joint log-density)")]
+    if mean is not None:
+        handles.append(Line2D([], [], color="C3", ls="--", lw=2,
+                              label="constant-velocity Kalman filter: mean path"))
+    handles.append(Line2D([], [], color="C1", marker="o", ms=3, lw=1.6,
+                          label="true future path"))
+    fig.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=8,
+               frameon=False)
+    fig.suptitle(f"joint beliefs over the next {steps} kept points: "
+                 f"{runs[flow]['label']}", fontsize=10)
+    return save_figure(fig, out / "figures" / "trajectories.png")
+
+
 def draw_figures(profile: Profile, out: Path, runs: dict, paths: dict) -> dict[str, str]:
     """Draw every figure into ``out/figures``; return ``{name: relative path}``."""
     torch.manual_seed(0)
@@ -228,4 +353,5 @@ def draw_figures(profile: Profile, out: Path, runs: dict, paths: dict) -> dict[s
     drawn["history_hpd"], drawn["belief_gif"] = _history_figure(runs, out, settings)
     drawn["loss_curves"] = _loss_figure(runs, out)
     drawn["calibration"] = _calibration_figure(runs, out)
+    drawn["trajectories"] = _trajectory_figure(runs, out, settings)
     return {k: str(v.relative_to(out)) for k, v in drawn.items() if v is not None}

@@ -5,6 +5,7 @@ from __future__ import annotations
 __all__ = ["render_report", "write_report"]
 
 import json
+import math
 from pathlib import Path
 
 from flowbelief import registry
@@ -204,6 +205,91 @@ def _variants(runs: dict) -> list[str]:
     return lines
 
 
+def _number(value: float | None, digits: int = 3) -> str:
+    """A table cell's number; ``n/a`` where it is missing or not finite."""
+    if value is None or not math.isfinite(value):
+        return "n/a"
+    return f"{value:.{digits}f}"
+
+
+def _pair(summary: dict, first: str, second: str) -> str:
+    return f"{_number(summary.get(first))} / {_number(summary.get(second))}"
+
+
+def _trajectory_table(runs: dict) -> list[str]:
+    """The joint H-step beliefs (``table = "trajectory"``): one row per model, every number
+    from the runs' evaluations."""
+    rows = [(n, r) for n, r in runs.items() if r["table"] == "trajectory"]
+    if not rows:
+        return []
+    steps = next((r["summary"]["steps"] for _, r in rows if "steps" in r["summary"]), 12)
+    datasets = sorted({r["dataset"] for _, r in rows})
+    contexts = sorted({int(r["summary"]["coverage_contexts"]) for _, r in rows
+                       if "coverage_contexts" in r["summary"]})
+    sampled = (f"{contexts[0]:,}" if len(contexts) == 1 else
+               f"{contexts[0]:,}-{contexts[-1]:,}") if contexts else "a subset of the"
+    lines = [f"## Joint {steps}-step beliefs ({', '.join(datasets)} dataset)", "",
+             f"The trajectory task: from the last observations of a history, the next {steps} "
+             f"kept points jointly (one event of {steps} x 2 values, step-major), whose times "
+             "are not given (the kept points are about a second apart, irregularly). "
+             "Log-likelihood: the exact joint log-density of the held-out true path divided by "
+             f"{steps} (nats, metres; higher is better). From sampled paths, on "
+             f"{sampled} held-out pairs per model: minADE@20 / minFDE@20, the best of 20 "
+             "sampled paths' average and final displacement; ADE@1 / FDE@1, the mean path's "
+             "(K = 1); KDE NLL, the per-step negative log-density of a kernel density "
+             "estimate of the samples (nats; lower is better), the score of models that only "
+             "sample; 0.95 coverage, the fraction of true paths inside the belief's joint 0.95 "
+             "highest-density region, and of true final positions inside the 0.95 region of "
+             "the final position (from a KDE of the samples). Displacements in metres.", "",
+             "| model | seeds | pairs (sampled) | log-lik. per step (nats) | "
+             "minADE@20 / minFDE@20 (m) | ADE@1 / FDE@1 (m) | KDE NLL (nats per step) | "
+             "0.95 coverage: joint / final position |",
+             "|---|---|---|---|---|---|---|---|"]
+    deterministic = []
+    undefined = []
+    for _, run in rows:
+        s = run["summary"]
+        kind = run["config"].get("model", {}).get("kind", "flow")
+        pairs = f"{int(s['n']):,}" if "n" in s else "n/a"
+        if "coverage_contexts" in s:
+            pairs += f" ({int(s['coverage_contexts']):,})"
+        best = _pair(s, "min_ade_20", "min_fde_20")
+        if kind == "cv":  # deterministic in the field: best of 20 is its one forecast
+            deterministic.append(run["label"])
+            best = (f"{_pair(s, 'ade_1', 'fde_1')} (deterministic; sampled from its fitted "
+                    f"spread: {best})")
+        if any(not math.isfinite(s[k]) for k in ("min_ade_20", "min_fde_20", "ade_1",
+                                                 "fde_1", "kde_nll") if k in s):
+            undefined.append(run["label"])
+        cov = s.get("coverage", {}).get("0.95")
+        final = s.get("final_coverage", {}).get("0.95")
+        lines.append(
+            f"| {run['label']} | {len(s['seeds'])} | {pairs} | "
+            f"{_number(s.get('log_likelihood_per_step'))} | {best} | "
+            f"{_pair(s, 'ade_1', 'fde_1')} | {_number(s.get('kde_nll'))} | "
+            f"{_number(cov)} / {_number(final)} |")
+    lines += ["", "No ceiling is shown: the particle filter's belief over a joint path (the "
+              f"{steps} unknown target times and the states between them) is not tractable, "
+              "so this table has no Bayes-optimal reference; the models are compared with each "
+              "other only."]
+    if deterministic:
+        lines += ["", f"Constant velocity (here: {'; '.join(deterministic)}) is "
+                  "deterministic in the trajectory-forecasting literature: read as the field "
+                  "reads it, its "
+                  "best of 20 is its one forecast, so its minADE@20 / minFDE@20 equal its "
+                  "ADE@1 / FDE@1 (shown first; in brackets the best of 20 draws from the "
+                  "Gaussian spread fitted to its training residuals, which its "
+                  "log-likelihood, KDE NLL and coverage use). It and the Kalman filter place "
+                  "step k at k times the training data's median time step, since the targets' "
+                  "times are not given."]
+    if undefined:
+        lines += ["", f"*n/a* ({', '.join(undefined)}): a sample-based metric is not finite "
+                  "for this run (some sampled paths were not finite numbers), so it is not "
+                  "shown."]
+    lines.append("")
+    return lines
+
+
 def _ceiling_statement(runs: dict) -> list[str]:
     ceiling = _ceiling(runs, "II")
     if ceiling is None:
@@ -290,6 +376,7 @@ def render_report(metrics: dict) -> str:
                   "iterations than the paper; see the datasets and configurations below), "
                   "not the paper's. `flowbelief reproduce --full` uses the paper's.", ""]
     lines += _table_one(runs) + _table_two(runs) + _ceiling_statement(runs) + _variants(runs)
+    lines += _trajectory_table(runs)
     captions = {
         "datasets": "Fig. 2: the datasets (points coloured by time, nominal trajectories).",
         "hpd_t13": "Fig. 3: true highest-density regions at t = 13 s with the held-out data.",
@@ -298,6 +385,10 @@ def render_report(metrics: dict) -> str:
         "loss_curves": "Fig. 5: training loss curves.",
         "calibration": "Calibration: observed HPD coverage against the nominal level.",
         "belief_gif": "The best history model's belief along the trajectory (animated).",
+        "trajectories": "Joint beliefs over the next kept points: for held-out histories, "
+                        "sampled future paths of the flow coloured by their joint "
+                        "log-density, the constant-velocity Kalman filter's mean path and "
+                        "the true future path.",
     }
     lines += ["## Figures", ""]
     for key, caption in captions.items():

@@ -35,7 +35,10 @@ from flowbelief.runs.pipeline import evaluate_run, paired_gap, train_run
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 SUMMARY_KEYS = ("log_likelihood", "log_likelihood_std", "kl_t13_mean", "log_likelihood_t13",
-                "log_likelihood_t13_std", "kl_noise_floor_mean")
+                "log_likelihood_t13_std", "kl_noise_floor_mean",
+                # the trajectory task's (joint H-step beliefs)
+                "log_likelihood_per_step", "min_ade_20", "min_fde_20", "ade_1", "fde_1",
+                "kde_nll", "energy_score")
 
 
 def _say(message: str) -> None:
@@ -151,11 +154,15 @@ def summarize(results: dict[int, dict]) -> dict:
                 else None
     first = results[min(results)]
     for key in ("log_likelihood_se", "log_likelihood_std_se", "kl_t13_std",
-                "kl_noise_floor_std", "log_likelihood_t13_se", "log_likelihood_is_bound", "n"):
+                "kl_noise_floor_std", "log_likelihood_t13_se", "log_likelihood_is_bound", "n",
+                "steps", "coverage_contexts", "min_ade_20_se", "min_fde_20_se", "ade_1_se",
+                "fde_1_se", "kde_nll_se"):
         if key in first:
             summary[key] = first[key]
-    summary["coverage"] = {level: float(np.mean([r["coverage"][level] for r in results.values()]))
-                           for level in first["coverage"]}
+    for key in ("coverage", "final_coverage"):  # final_coverage: the trajectory task's
+        if key in first:
+            summary[key] = {level: float(np.mean([r[key][level] for r in results.values()]))
+                            for level in first[key]}
     summary["train_time_s"] = float(np.mean([r.get("training", {}).get("train_time_s", 0.0)
                                              for r in results.values()]))
     return summary
