@@ -751,6 +751,9 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
                   f"{result['min_ade_20']:.4f} / {result['min_fde_20']:.4f}"),
                  (f"sharpness: mean 0.95 HPD volume ({result['sharpness_units']})",
                   f"{result['sharpness_hpd95']:.4g} +- {result['sharpness_hpd95_se']:.2g}")]
+        if result.get("nonfinite_samples"):
+            rows.append(("non-finite samples (replaced by finite draws of their belief)",
+                         f"{result['nonfinite_samples']:.2%}"))
     if "ade_1" in result:
         rows += [(f"log-likelihood per step ({result['steps']} steps, nats)",
                   f"{result['log_likelihood_per_step']:.4f}"),

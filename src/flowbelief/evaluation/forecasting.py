@@ -135,7 +135,7 @@ def hpd_volume(sample_log_prob: np.ndarray, p: float = 0.95) -> np.ndarray:
         raise ValueError(f"sample_log_prob must be [N, B], got {list(logq.shape)}")
     level = np.quantile(logq, 1.0 - p, axis=0)
     inside = logq >= level[None]
-    return np.where(inside, np.exp(-np.minimum(logq, 700.0)), 0.0).mean(axis=0)
+    return np.where(inside, np.exp(-np.clip(logq, -700.0, 700.0)), 0.0).mean(axis=0)
 
 
 def kde_log_prob(samples: np.ndarray, target: np.ndarray, bandwidth: float | None = None

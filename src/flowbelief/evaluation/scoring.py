@@ -50,7 +50,9 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
         ``(C,)`` arrays: ``index`` (the pairs), ``rank`` (HPD ranks, see
         ``metrics.hpd_ranks``), ``energy`` (energy score), ``sq_mean`` and ``sq_mode``
         (squared errors of the sample mean and of the most likely sample), ``min_ade`` and
-        ``min_fde`` (best of ``best_of`` samples), ``hpd_volume`` (the 0.95 region's);
+        ``min_fde`` (best of ``best_of`` samples), ``hpd_volume`` (the 0.95 region's),
+        ``nonfinite`` (the fraction of draws that were not finite, replaced by finite draws
+        of the same belief before scoring);
         for the trajectory task also ``ade_mean``, ``fde_mean``, ``ade_mode``, ``fde_mode``
         (K = 1), ``final_rank`` (the final position's HPD rank under a KDE) and ``(C, H)``
         ``step_error`` (the mean's displacement), ``step_min_20`` and ``step_kde`` (the
@@ -59,7 +61,8 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
     picker = torch.Generator().manual_seed(seed)
     index = torch.randperm(len(data), generator=picker)[:contexts]
     parts: dict[str, list[np.ndarray]] = {k: [] for k in (
-        "rank", "energy", "sq_mean", "sq_mode", "min_ade", "min_fde", "hpd_volume")}
+        "rank", "energy", "sq_mean", "sq_mode", "min_ade", "min_fde", "hpd_volume",
+        "nonfinite")}
     k = min(best_of, samples)
     shape = data.config.event_shape
     trajectory = len(shape) == 2
@@ -72,6 +75,8 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
             draw_logp = dist.log_prob(draws).double().cpu().numpy()
             target = batch.target.double().cpu().numpy()
             draws = draws.double().cpu().numpy()
+            draws, draw_logp, bad = _finite_draws(draws, draw_logp)
+            parts["nonfinite"].append(bad)
             parts["rank"].append(hpd_ranks(dist.log_prob(batch.target).double().cpu().numpy(),
                                            draw_logp))
             parts["energy"].append(forecasting.energy_score(draws, target))
@@ -90,6 +95,24 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
     out = {key: np.concatenate(v) for key, v in parts.items()}
     out["index"] = index.numpy()
     return out
+
+
+def _finite_draws(draws: np.ndarray, logp: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The draws with each non-finite one (a flow's inverse can overflow on rare base
+    draws) replaced by a finite draw of the same belief, taken in turn; and ``(B,)`` the
+    fraction replaced. A belief with no finite draw keeps its draws (its scores are NaN)."""
+    bad = ~np.isfinite(draws.reshape(*draws.shape[:2], -1)).all(axis=-1) | ~np.isfinite(logp)
+    fraction = bad.mean(axis=0)
+    if not bad.any():
+        return draws, logp, fraction
+    draws, logp = draws.copy(), logp.copy()
+    for b in np.nonzero(bad.any(axis=0) & ~bad.all(axis=0))[0]:
+        good = np.nonzero(~bad[:, b])[0]
+        holes = np.nonzero(bad[:, b])[0]
+        fill = good[np.arange(len(holes)) % len(good)]
+        draws[holes, b], logp[holes, b] = draws[fill, b], logp[fill, b]
+    return draws, logp, fraction
 
 
 def _trajectory_scores(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
@@ -166,6 +189,7 @@ def _forecast_summary(sampled: dict[str, np.ndarray], shape: tuple[int, ...]) ->
         out[name] = float(np.sqrt(np.mean(sampled[key])))
     dim = shape[-1] if len(shape) == 2 else shape[0]  # a trajectory's: its final position's
     out["sharpness_units"] = f"target units^{dim}" if dim != 1 else "target units"
+    out["nonfinite_samples"] = float(np.mean(sampled["nonfinite"]))
     if "ade_mean" in sampled:
         for key in ("ade_mean", "fde_mean", "ade_mode", "fde_mode"):
             out[key.replace("_mean", "_1").replace("_mode", "_1_mode")], \
