@@ -65,6 +65,7 @@ def _figures(scores: dict, model: str) -> dict:
         "final_coverage_0.95": scores["final_coverage"]["0.95"], "n": scores["n"],
         "min_ade_20_se": scores["min_ade_20_se"], "min_fde_20_se": scores["min_fde_20_se"],
         "nll_se": scores["log_likelihood_se"],
+        "nonfinite_samples": scores.get("nonfinite_samples", 0.0),
     }
     if model == "cv":  # deterministic: best of 20 identical forecasts is the forecast
         out["min_ade_20_sampled"], out["min_fde_20_sampled"] = out["min_ade_20"], \
@@ -189,6 +190,8 @@ def report(metrics: dict, scenes: Sequence[str], iterations: int | None, seed: i
               "constant-velocity Kalman filter with noise levels fitted by maximum likelihood, "
               "its 12 steps one joint Gaussian. The NLL is the exact joint log-density "
               "divided by 12; the KDE NLL is from samples, per step (for comparison with "
-              "models that only sample). Every figure, with its standard error, is in "
-              "`metrics.json`.", ""]
+              "models that only sample). A flow's sampled paths that are not finite (its "
+              "autoregressive inverse can overflow on rare base draws) are replaced by finite "
+              "draws of the same belief; their fraction is `nonfinite_samples` in "
+              "`metrics.json`, with every other figure and its standard error.", ""]
     return "\n".join(lines)

@@ -38,7 +38,7 @@ SUMMARY_KEYS = ("log_likelihood", "log_likelihood_std", "kl_t13_mean", "log_like
                 "log_likelihood_t13_std", "kl_noise_floor_mean",
                 # the trajectory task's (joint H-step beliefs)
                 "log_likelihood_per_step", "min_ade_20", "min_fde_20", "ade_1", "fde_1",
-                "kde_nll", "energy_score")
+                "kde_nll", "energy_score", "nonfinite_samples")
 
 
 def _say(message: str) -> None:
