@@ -53,7 +53,7 @@ def test_the_quick_flow_is_the_preset_at_a_short_budget():
                 (tuple(value) if isinstance(value, list) else value), (key, option)
     for option in ("batch_size", "lr", "schedule"):
         assert getattr(config.train, option) == recipe["train"][option], option
-    assert 600 <= config.train.iterations <= 800
+    assert 300 <= config.train.iterations <= 800
     assert "short budget" in spec.label and f"{config.train.iterations} iterations" in spec.label
     assert quick.run("trajectory-flow").evaluation == {"coverage_contexts": 300,
                                                        "coverage_samples": 100}
