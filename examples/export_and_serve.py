@@ -17,6 +17,7 @@ parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
 parser.add_argument("--out", type=Path, default=Path("example-export"))
 parser.add_argument("--iterations", type=int, default=1000)
 parser.add_argument("--max-steps", type=int, default=32, help="the programs' history width")
+parser.add_argument("--transforms", type=int, default=10, help="the flow's blocks")
 args = parser.parse_args()
 args.out.mkdir(parents=True, exist_ok=True)
 
@@ -25,7 +26,8 @@ fb.save_dataset(data, args.out / "bimodal.h5")
 fb.train(fb.RunConfig.from_dict({
     "data": {"path": str(args.out / "bimodal.h5")},
     "task": {"kind": "history"},
-    "model": {"kind": "flow", "conditioner": {"kind": "gru"}},
+    "model": {"kind": "flow", "conditioner": {"kind": "gru"},
+              "flow": {"transforms": args.transforms}},
     "train": {"iterations": args.iterations, "batch_size": 512, "seed": 0},
 }), args.out / "gru", progress=False, force=True)
 estimator = fb.load(args.out / "gru")

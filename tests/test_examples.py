@@ -12,7 +12,7 @@ SMALL = {  # the scripts' own options, cut down for the suite
     "simulate_train_evaluate.py": (["--trajectories", "600"], "flow - particle filter"),
     "own_csv.py": ([], "flow - cv-kalman"),
     "online_streaming.py": ([], "updates per track: [10]"),
-    "export_and_serve.py": (["--max-steps", "12"], "served"),
+    "export_and_serve.py": (["--max-steps", "12", "--transforms", "3"], "served"),
 }
 
 
