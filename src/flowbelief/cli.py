@@ -905,8 +905,6 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
             samples: int | None, out: Path | None, seed: int, device: str | None) -> None:
     """Print the belief of RUN_DIR's model for one history: mean, covariance, modes and the
     areas of its highest-density regions."""
-    import numpy as np
-
     from flowbelief.runs.estimator import load
 
     if (samples is None) != (out is None):
@@ -959,12 +957,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         _plot_belief(belief, observations, estimator, names, units, at, plot)
         click.echo(f"wrote {plot}")
     if samples is not None:
-        from flowbelief.files import atomic_path
-
-        draws = belief.sample(samples, seed=seed).cpu().numpy()
-        with atomic_path(out) as tmp:
-            np.savetxt(tmp, draws, delimiter=",", header=",".join(names), comments="",
-                       fmt="%.9g")  # float32 round-trips in 9 digits
+        _write_samples(belief, samples, seed, names, out)
         click.echo(f"wrote {samples} samples to {out}")
 
 
@@ -993,13 +986,22 @@ def _predict_paths(estimator, belief, observations, plot: Path | None,  # noqa: 
         _plot_paths(belief, observations, estimator, columns, units, plot, seed)
         click.echo(f"wrote {plot}")
     if samples is not None:
-        from flowbelief.files import atomic_path
-
-        draws = belief.sample(samples, seed=seed).detach().cpu().numpy()
-        header = ",".join(f"{c}@{k + 1}" for k in range(steps) for c in columns)
-        with atomic_path(out) as tmp:
-            np.savetxt(tmp, draws, delimiter=",", header=header, comments="", fmt="%.9g")
+        _write_samples(belief, samples, seed,
+                       [f"{c}@{k + 1}" for k in range(steps) for c in columns], out)
         click.echo(f"wrote {samples} sampled paths to {out} (a row per path)")
+
+
+def _write_samples(belief, samples: int, seed: int, columns: list[str], out: Path  # noqa: ANN001
+                   ) -> None:
+    """``samples`` draws of ``belief`` as a CSV with a header, atomically."""
+    import numpy as np
+
+    from flowbelief.files import atomic_path
+
+    draws = belief.sample(samples, seed=seed).detach().cpu().numpy()
+    with atomic_path(out) as tmp:
+        np.savetxt(tmp, draws, delimiter=",", header=",".join(columns), comments="",
+                   fmt="%.9g")  # float32 round-trips in 9 digits
 
 
 def _plot_paths(belief, observations, estimator, columns, units, path: Path,  # noqa: ANN001

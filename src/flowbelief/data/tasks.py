@@ -45,6 +45,7 @@ __all__ = [
     "build_task",
     "fit_inputs",
     "standardizer_from_moments",
+    "trajectory_step",
 ]
 
 import dataclasses
@@ -566,6 +567,15 @@ def _trajectory_pairs(dataset: TrajectoryDataset, config: TaskConfig
     rows = np.nonzero(ok)[0]
     traj = traj_of_row[rows]
     return traj, local[rows] + 1, best[rows] - offsets[traj][:, None]
+
+
+def trajectory_step(config: TaskConfig, dataset: TrajectoryDataset) -> float | None:
+    """The spacing of a trajectory task's target times: ``step_seconds``, or for regular
+    sampling the training data's median time step (None when it has no step)."""
+    if config.step_seconds is not None:
+        return config.step_seconds
+    steps = dataset.time_steps()
+    return float(np.median(steps)) if steps.size else None
 
 
 def _closest_points(dataset: TrajectoryDataset, ahead: float, tol: float

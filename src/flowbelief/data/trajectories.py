@@ -151,6 +151,10 @@ class TrajectoryDataset:
         """``(N,)`` the trajectory index of every point."""
         return np.repeat(np.arange(len(self)), self.lengths)
 
+    def time_steps(self) -> np.ndarray:
+        """``(K,)`` the time steps between consecutive points of each trajectory."""
+        return np.diff(self.times)[np.diff(self.trajectory_ids) == 0]
+
     def __getitem__(self, m: int) -> Trajectory:
         if not -len(self) <= m < len(self):
             raise IndexError(f"trajectory {m} out of range for {len(self)} trajectories")

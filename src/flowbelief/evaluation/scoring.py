@@ -86,7 +86,8 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
             if trajectory:  # [N, B, H, D] paths; sharpness: the final position's region
                 draws = draws.reshape(*draws.shape[:2], *shape)
                 target = target.reshape(len(target), *shape)
-                parts["hpd_volume"].append(_trajectory_scores(parts, draws, target, draw_logp))
+                parts["hpd_volume"].append(_trajectory_scores(parts, draws, target, draw_logp,
+                                                              k))
             else:
                 parts["hpd_volume"].append(forecasting.hpd_volume(draw_logp, 0.95))
             ade, fde = forecasting.best_of_k(draws, target, k)
@@ -116,9 +117,9 @@ def _finite_draws(draws: np.ndarray, logp: np.ndarray
 
 
 def _trajectory_scores(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
-                       target: np.ndarray, draw_logp: np.ndarray) -> np.ndarray:
+                       target: np.ndarray, draw_logp: np.ndarray, k: int) -> np.ndarray:
     """The trajectory-forecasting protocol's scores of ``draws [N, B, H, D]``: ADE / FDE of
-    the mean and of the most likely path (K = 1), each step's displacement and best-of-20
+    the mean and of the most likely path (K = 1), each step's displacement and best-of-``k``
     displacement, the per-step KDE log-density, and the final position's HPD rank under a
     KDE of half the samples (ranked against the other half). Returns the 0.95 HPD area of
     the final position under that KDE ``(B,)``."""
@@ -131,7 +132,6 @@ def _trajectory_scores(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
     parts.setdefault("ade_mode", []).append(ade[0])
     parts.setdefault("fde_mode", []).append(fde[0])
     parts.setdefault("step_error", []).append(np.linalg.norm(mean - target, axis=-1))
-    k = min(20, len(draws))
     parts.setdefault("step_min_20", []).append(
         np.linalg.norm(draws[:k] - target[None], axis=-1).min(axis=0))
     steps = target.shape[1]
@@ -191,10 +191,9 @@ def _forecast_summary(sampled: dict[str, np.ndarray], shape: tuple[int, ...]) ->
     out["sharpness_units"] = f"target units^{dim}" if dim != 1 else "target units"
     out["nonfinite_samples"] = float(np.mean(sampled["nonfinite"]))
     if "ade_mean" in sampled:
-        for key in ("ade_mean", "fde_mean", "ade_mode", "fde_mode"):
-            out[key.replace("_mean", "_1").replace("_mode", "_1_mode")], \
-                out[f"{key.replace('_mean', '_1').replace('_mode', '_1_mode')}_se"] = \
-                mean_and_se(sampled[key])
+        for key, name in (("ade_mean", "ade_1"), ("fde_mean", "fde_1"),
+                          ("ade_mode", "ade_1_mode"), ("fde_mode", "fde_1_mode")):
+            out[name], out[f"{name}_se"] = mean_and_se(sampled[key])
         kde = sampled["step_kde"].mean(axis=1)
         out["kde_nll"], out["kde_nll_se"] = mean_and_se(-kde)
         out["final_coverage"] = coverage(sampled["final_rank"], LEVELS)

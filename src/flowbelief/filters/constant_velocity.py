@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch.distributions import Distribution, Independent, Normal
 
-from flowbelief.data.tasks import Batch, TaskConfig, TaskData
+from flowbelief.data.tasks import Batch, TaskConfig, TaskData, trajectory_step
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.filters.cv_kalman import target_dims
 
@@ -71,13 +71,9 @@ class ConstantVelocityBaseline:
         offsets: tuple[float, ...] = ()
         task = data.config
         if task.kind == "trajectory":
-            step = task.step_seconds
+            step = trajectory_step(task, dataset)
             if step is None:
-                steps = np.diff(dataset.times)
-                steps = steps[np.diff(dataset.trajectory_ids) == 0]
-                if not steps.size:
-                    raise ValueError("the training trajectories have no time steps")
-                step = float(np.median(steps))
+                raise ValueError("the training trajectories have no time steps")
             offsets = tuple(step * k for k in range(1, task.steps + 1))
         unscaled = cls(task, data.feature_names[:data.observation_dim], offsets)
         batch = data.batch(torch.arange(len(data)))

@@ -68,7 +68,7 @@ from torch.distributions import (
     Normal,
 )
 
-from flowbelief.data.tasks import Batch, TaskConfig, TaskData
+from flowbelief.data.tasks import Batch, TaskConfig, TaskData, trajectory_step
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.filters.ukf import check_number
 
@@ -408,10 +408,8 @@ class CVKalmanBaseline:
         prior = _spread(dataset) if data.config.window is not None else None
         step = None
         if data.config.kind == "trajectory":
-            step = data.config.step_seconds
-            if step is None:  # regular sampling: the data's own step
-                steps = np.diff(dataset.times)[np.diff(dataset.trajectory_ids) == 0]
-                step = float(np.median(steps)) if steps.size else 1.0
+            step = trajectory_step(data.config, dataset)
+            step = 1.0 if step is None else step  # no time step in the data at all
         return cls(data.config, params, data.feature_names[:-1], gaps=values,
                    gap_weights=weights, window_prior=prior, backend=backend,
                    fit_report=fit_report, step=step)
