@@ -1010,29 +1010,30 @@ def _plot_paths(belief, observations, estimator, columns, units, path: Path,  # 
     import numpy as np
     import torch
 
-    from flowbelief.evaluation.plots import save_figure
+    from flowbelief.evaluation.plots import plot_paths, save_figure
 
     steps, d = estimator.task.event_shape
     with torch.inference_mode():
         draws = belief.sample(count, seed=seed)
         logp = belief.log_prob(draws).cpu().numpy()
     paths = draws.cpu().numpy().reshape(count, steps, d)
-    fig, ax = plt.subplots(figsize=(6.5, 5), layout="constrained")
-    norm = plt.Normalize(logp.min(), logp.max())
-    cmap = plt.get_cmap("viridis")
     last = observations[-1, :2] if observations is not None else paths[0, 0]
-    for k in np.argsort(logp):  # the likeliest drawn last, on top
-        ax.plot([last[0], *paths[k, :, 0]], [last[1], *paths[k, :, 1]],
-                color=cmap(norm(logp[k])), lw=0.9, alpha=0.8)
-    mean = paths.mean(axis=0)
+    # every path starts at the last observation
+    starts = np.broadcast_to(last, (count, 1, d))
+    fig, ax = plt.subplots(figsize=(6.5, 5), layout="constrained")
+    lines, left_out = plot_paths(ax, np.concatenate([starts, paths], axis=1), logp)
+    if lines is not None:
+        fig.colorbar(lines, ax=ax, label="joint log-density of the sampled path (nats)")
+    finite = np.isfinite(paths).all(axis=(1, 2))
+    mean = paths[finite].mean(axis=0)
     ax.plot([last[0], *mean[:, 0]], [last[1], *mean[:, 1]], "r--", lw=1.5, label="mean path")
     if observations is not None and observations.shape[1] >= 2:
         ax.plot(observations[:, 0], observations[:, 1], "k.-", lw=0.8, label="observations")
-    fig.colorbar(plt.cm.ScalarMappable(norm=norm, cmap=cmap), ax=ax,
-                 label="joint log-density of the sampled path (nats)")
+    ax.autoscale_view()
     ax.set_xlabel(columns[0] + (f" ({units[0]})" if units[0] else ""))
     ax.set_ylabel(columns[1] + (f" ({units[1]})" if units[1] else ""))
-    ax.set_title(f"{count} sampled paths of the next {steps} points", fontsize=9)
+    ax.set_title(f"{count} sampled paths of the next {steps} points"
+                 + (f" ({left_out} not finite, not drawn)" if left_out else ""), fontsize=9)
     ax.legend(fontsize=8, loc="best", framealpha=0.85)
     save_figure(fig, path)
 

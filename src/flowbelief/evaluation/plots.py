@@ -14,6 +14,7 @@ __all__ = [
     "plot_dataset",
     "plot_hpd",
     "plot_loss_curves",
+    "plot_paths",
     "save_animation",
     "save_figure",
 ]
@@ -29,6 +30,8 @@ if matplotlib.get_backend().lower() not in ("agg", "pdf", "svg", "cairo"):
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.axes import Axes  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+from matplotlib.colors import Normalize  # noqa: E402
 from matplotlib.figure import Figure  # noqa: E402
 
 from flowbelief.belief import Belief  # noqa: E402
@@ -137,6 +140,24 @@ def plot_hpd(
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
     return ax
+
+
+def plot_paths(ax: Axes, paths: np.ndarray, log_density: np.ndarray
+               ) -> tuple[LineCollection | None, int]:
+    """Draw sampled paths ``[N, H, 2]`` coloured by their joint log-density ``(N,)`` (the
+    colour scale from its 5 % quantile up; the likeliest on top); paths or densities that
+    are not finite are left out. Returns the lines (for a colorbar; None when none is
+    finite) and how many were left out."""
+    finite = np.isfinite(log_density) & np.isfinite(paths).all(axis=(1, 2))
+    order = np.argsort(log_density[finite])  # the likeliest drawn last, on top
+    paths, density = paths[finite][order], log_density[finite][order]
+    if not len(paths):
+        return None, int((~finite).sum())
+    lines = LineCollection(list(paths), array=density, cmap=plt.get_cmap("viridis"),
+                           norm=Normalize(*np.quantile(density, [0.05, 1.0])), lw=1.0,
+                           alpha=0.8)
+    ax.add_collection(lines)
+    return lines, int((~finite).sum())
 
 
 def plot_loss_curves(ax: Axes, curves: dict[str, tuple[np.ndarray, np.ndarray]],

@@ -10,8 +10,6 @@ from pathlib import Path
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
-from matplotlib.collections import LineCollection
-from matplotlib.colors import Normalize
 from matplotlib.lines import Line2D
 from torch.distributions import MixtureSameFamily
 
@@ -24,6 +22,7 @@ from flowbelief.evaluation.plots import (
     plot_dataset,
     plot_hpd,
     plot_loss_curves,
+    plot_paths,
     save_animation,
     save_figure,
 )
@@ -296,18 +295,15 @@ def _trajectory_figure(runs: dict, out: Path, settings: dict) -> Path | None:
         start, length = int(data.starts[index]), int(data.lengths[index])
         context = data.features[start:start + length].double().numpy()
         finite = np.isfinite(logp[:, c]) & np.isfinite(draws[:, c]).all(axis=(1, 2))
-        paths, density = draws[finite, c], logp[finite, c]
+        paths = draws[finite, c]
         ax.plot(context[:, 0], context[:, 1], "k.", ms=7, label="observations (the context)")
         note = ""
-        if len(paths):
-            norm = Normalize(*np.quantile(density, [0.05, 1.0]))
-            lines = LineCollection(list(paths), array=density, cmap=cmap, norm=norm, lw=1.0,
-                                   alpha=0.8)
-            ax.add_collection(lines)
+        lines, left_out = plot_paths(ax, draws[:, c], logp[:, c])
+        if lines is not None:
             fig.colorbar(lines, ax=ax, label="joint log-density of the path (nats)",
                          shrink=0.85)
-        if not finite.all():
-            note = f"; {int((~finite).sum())} of {n} draws not finite, not drawn"
+        if left_out:
+            note = f"; {left_out} of {n} draws not finite, not drawn"
         if mean is not None:
             ax.plot(mean[c, :, 0], mean[c, :, 1], "--", color="C3", lw=2,
                     label="cv-kalman mean path")
