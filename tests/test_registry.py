@@ -9,9 +9,10 @@ from flowbelief.config import ConfigError, ModelSpec
 
 
 def test_kinds_and_how_they_are_made():
-    assert registry.names() == ("flow", "mdn", "cvae", "ukf", "pf", "cv-kalman", "cv")
+    assert registry.names() == ("flow", "gap-flow", "mdn", "cvae", "ukf", "pf", "cv-kalman",
+                                "cv")
     learned = [name for name in registry.names() if registry.kind(name).learned]
-    assert learned == ["flow", "mdn", "cvae"]
+    assert learned == ["flow", "gap-flow", "mdn", "cvae"]
     for name in registry.names():
         assert registry.kind(name).estimator_class().__name__  # every target imports
 
@@ -20,7 +21,7 @@ def test_config_and_cli_take_their_choices_from_the_registry():
     with pytest.raises(ConfigError, match="model.kind must be one of .*cv-kalman"):
         ModelSpec(kind="nope")
     text = CliRunner().invoke(main, ["train", "--help"]).output
-    assert "flow|mdn|cvae|ukf|pf|cv-kalman|cv" in text.replace("\n", "").replace(" ", "")
+    assert "flow|gap-flow|mdn|cvae|ukf|pf|cv-kalman|cv" in text.replace("\n", "").replace(" ", "")
 
 
 def test_an_import_error_surfaces_as_itself(monkeypatch):

@@ -528,9 +528,11 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
                    "jointly")
 @click.option("--model", "model_kind",
               type=click.Choice(list(registry.names())),
-              help="the estimator [default: flow]; ukf and pf need simulated data (the true "
-                   "model), cv-kalman fits a constant-velocity Kalman filter to any data, cv "
-                   "extrapolates the last velocity (with a fitted spread)")
+              help="the estimator [default: flow]; gap-flow (history task, time unknown) "
+                   "mixes a known-time flow over the gap law fitted on the data; ukf and pf "
+                   "need simulated data (the true model), cv-kalman fits a constant-velocity "
+                   "Kalman filter to any data, cv extrapolates the last velocity (with a "
+                   "fitted spread)")
 @click.option("--conditioner", type=click.Choice(
     ["identity", "mlp", "rnn", "gru", "lstm", "transformer", "transformer-encdec"]),
     help="conditioning network [default: identity for temporal, lstm otherwise]")

@@ -189,7 +189,7 @@ class ModelSpec:
     Args:
         kind: ``flow`` or another kind of ``flowbelief.registry``.
         conditioner: the conditioning network.
-        flow: the flow (``kind = "flow"``).
+        flow: the flow (``kind = "flow"`` or ``"gap-flow"``).
         options: estimator-specific options (baselines).
         inputs: what a learned model derives from the raw context (``flowbelief.data.inputs``;
             ``InputConfig.published()`` for the paper's models).
@@ -305,7 +305,7 @@ def relevant(config: RunConfig) -> dict:
             prune(section, None)
     else:
         prune("conditioner", set(CONDITIONER_OPTIONS[config.model.conditioner.kind]))
-        if config.model.kind != "flow":
+        if config.model.kind not in ("flow", "gap-flow"):
             prune("flow", None)
         else:
             unused = {"maf": {"bins", "signal", "signal_hidden"},

@@ -118,8 +118,9 @@ def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: in
         ValueError: the estimator is not a flow, or was trained with a query (target time).
     """
     model = estimator.model
-    if not isinstance(model, BeliefModel):
-        raise ValueError(f"only flow models can be exported (this run is a {model.kind!r})")
+    if type(model) is not BeliefModel:
+        raise ValueError(f"only flow models (model.kind = 'flow') can be exported (this run "
+                         f"is a {model.kind!r})")
     if model.config.query_dim:
         raise ValueError("models trained with a target time (known_time) are not exportable "
                          "yet")

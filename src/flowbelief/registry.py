@@ -4,7 +4,7 @@ loader read.
 Each kind names its estimator class and how it is made:
 
 - ``learned``: a conditioning network and a head sized from the task data, trained by
-  ``flowbelief.runs.training.fit`` (``flow``, ``mdn``, ``cvae``);
+  ``flowbelief.runs.training.fit`` (``flow``, ``gap-flow``, ``mdn``, ``cvae``);
 - ``model-based``: a classical filter with the true vehicle model from the dataset's
   metadata, nothing to train (``ukf``, ``pf``);
 - ``fitted``: a classical filter whose few parameters are fitted on the training
@@ -17,7 +17,7 @@ its own error. Other kinds can be added with ``register``.
 Example:
     >>> from flowbelief import registry
     >>> registry.names()
-    ('flow', 'mdn', 'cvae', 'ukf', 'pf', 'cv-kalman', 'cv')
+    ('flow', 'gap-flow', 'mdn', 'cvae', 'ukf', 'pf', 'cv-kalman', 'cv')
     >>> registry.kind("pf").learned
     False
 """
@@ -144,7 +144,15 @@ def _add(entry: Kind) -> None:
     _KINDS[entry.name] = entry
 
 
+def _gap_flow(*args: object, **kwargs: object) -> Predictor:
+    """``gap-flow``'s builder: it fits its gap law (``flowbelief.models.gap_flow``)."""
+    from flowbelief.models.gap_flow import build_gap_flow
+
+    return build_gap_flow(*args, **kwargs)
+
+
 _add(Kind("flow", "flowbelief.models.base:BeliefModel", LEARNED))
+_add(Kind("gap-flow", "flowbelief.models.gap_flow:GapFlow", LEARNED, builder=_gap_flow))
 _add(Kind("mdn", "flowbelief.models.mdn:MixtureDensityNetwork", LEARNED))
 _add(Kind("cvae", "flowbelief.models.cvae:ConditionalVAE", LEARNED))
 _add(Kind("ukf", "flowbelief.filters.ukf:UKFBaseline", MODEL_BASED))

@@ -362,6 +362,7 @@ class BlockTaskData:
         target = torch.zeros(n, self.target_dim)
         query = None if self.query_dim == 0 else torch.zeros(n, self.query_dim)
         sequence = torch.zeros(n, dtype=torch.long)
+        target_time = torch.zeros(n, dtype=torch.float64)
         blocks_total = len(self.block_pairs)
         for b, where, piece in pieces:
             at = torch.as_tensor(where)
@@ -372,7 +373,8 @@ class BlockTaskData:
                 query[at] = piece.query
             # a block's sequence ids are its own start rows: make them unique across blocks
             sequence[at] = piece.sequence * blocks_total + b
-        return Batch(context, lengths, query, target, sequence)
+            target_time[at] = piece.target_time
+        return Batch(context, lengths, query, target, sequence, target_time)
 
     def window(self, iteration: int, seed: int) -> np.ndarray:
         """The blocks batches are drawn from at ``iteration`` (sorted, at most

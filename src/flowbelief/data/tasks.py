@@ -235,6 +235,10 @@ class Batch:
     with the same id are identical on their common steps (pairs of one trajectory, whose
     histories nest). A causal conditioner may then run once per sequence instead of once
     per row (``Conditioner.forward_prefixes``); None promises nothing.
+
+    ``target_time`` (``[B]`` float64 or None) is the target's time stamp, part of the label
+    like ``target``: a model that mixes over an unknown target time (``gap-flow``) trains
+    on it; no model's prediction may read it.
     """
 
     context: torch.Tensor
@@ -242,6 +246,7 @@ class Batch:
     query: torch.Tensor | None
     target: torch.Tensor
     sequence: torch.Tensor | None = None
+    target_time: torch.Tensor | None = None
 
     def __len__(self) -> int:
         return self.target.shape[0]
@@ -253,7 +258,7 @@ class Batch:
             return self
         return Batch(*(None if t is None else t.to(device)
                        for t in (self.context, self.lengths, self.query, self.target,
-                                 self.sequence)))
+                                 self.sequence, self.target_time)))
 
 
 @dataclass
@@ -374,7 +379,8 @@ class TaskData:
         context = self.features[rows] * mask[..., None]
         query = None if self.query is None else self.query[index]
         # contexts are slices from their start row: equal starts nest as prefixes
-        return Batch(context, lengths, query, self.targets[index], self.starts[index])
+        return Batch(context, lengths, query, self.targets[index], self.starts[index],
+                     torch.as_tensor(self.target_time[index.numpy()], dtype=torch.float64))
 
     def subset(self, index: np.ndarray | torch.Tensor) -> TaskData:
         """The pairs ``index`` only (same features; contexts are shared, not copied)."""

@@ -218,16 +218,20 @@ class ConditionalEstimator(nn.Module):
         and, where the target is modelled relative to a reference, that reference
         ``[B, D]`` (physical units).
         """
+        return self.context_vector(self.embed_history(context, lengths, sequence), query,
+                                   last_point(context, lengths))
+
+    def embed_history(self, context: Tensor, lengths: Tensor,
+                      sequence: Tensor | None = None) -> Tensor:
+        """``[B, E]``: the conditioner's embedding of raw (physical) contexts ``[B, T, F]``."""
         steps = torch.arange(context.shape[1], device=context.device)
         valid = steps[None] < lengths[:, None]
         deltas = step_deltas(context, lengths) if self.inputs.deltas else context
         scaled = self.step_features(context, deltas, valid,
                                     (steps == 0)[None].expand_as(valid))
         if sequence is None:
-            embedding = self.conditioner(scaled, lengths)
-        else:
-            embedding = self.conditioner.forward_prefixes(scaled, lengths, sequence)
-        return self.context_vector(embedding, query, last_point(context, lengths))
+            return self.conditioner(scaled, lengths)
+        return self.conditioner.forward_prefixes(scaled, lengths, sequence)
 
     def context_vector(self, embedding: Tensor, query: Tensor | None, last: Tensor
                         ) -> Tensor:
