@@ -206,3 +206,19 @@ def test_export_refuses_a_gap_flow_by_name(gap_run, tmp_path):
 
     with pytest.raises(ValueError, match="only flow models .* 'gap-flow'"):
         export_estimator(fb.load(gap_run / "run"), tmp_path / "m")
+
+
+def test_training_a_gap_flow_trains_the_known_time_flow(gap_run):
+    """Same seed, same pairs, same loss: the weights are the known-time run's, bit for bit
+    (so a --known-time run mixed by from_known_time is what gap-flow training gives)."""
+    runs = {}
+    for name, flags in (("known", ["--known-time"]), ("gap", ["--model", "gap-flow"])):
+        result = CliRunner().invoke(main, [
+            "train", "--data", str(gap_run / "b.h5"), "--task", "history", *flags,
+            "--conditioner", "gru", "--iterations", "20", "--set", "train.eval_every=20",
+            "--out", str(gap_run / f"same-{name}"), "-q"])
+        assert result.exit_code == 0, result.output
+        runs[name] = fb.load(gap_run / f"same-{name}").model.state_dict()
+    assert set(runs["known"]) == set(runs["gap"])
+    for key, value in runs["known"].items():
+        assert torch.equal(value, runs["gap"][key]), key
