@@ -90,3 +90,45 @@ def test_trajectory_benchmark_runs_small():
                  "20 one-step samples (2-D), one history"):
         assert result[name]["median_ms"] > 0
     assert result["train, trajectory"]["ms_per_iteration"] > 0
+
+
+def test_ablation_table_pairs_gains_by_seed(tmp_path):
+    from benchmarks import ablation
+
+    def rows(gaps):
+        return [{"seed": s, "gap": g, "gap_se": 0.001, "pairs": 10,
+                 "log_likelihood_std": 1.0, "coverage": {"0.68": 0.68}, "train_time_s": 60}
+                for s, g in enumerate(gaps)]
+
+    path = tmp_path / "abl.json"
+    path.write_text(json.dumps({"paper": rows([-0.3, -0.2, -0.4]),
+                                "inputs": rows([-0.2, -0.2, -0.2])}))
+    table = ablation.summarize(path).splitlines()
+    assert len(table) == 4
+    assert "| -0.300 ± 0.100 | n/a |" in table[2]
+    # gains paired by seed: +0.1, 0, +0.2
+    assert "| -0.200 ± 0.000 | +0.100 ± 0.100 |" in table[3]
+
+
+def test_gap_mixture_benchmark_runs_small(tmp_path):
+    from click.testing import CliRunner
+
+    import flowbelief as fb
+    from flowbelief.cli import main
+    from flowbelief.vehicle.simulator import VehicleConfig, simulate
+
+    data = tmp_path / "b.h5"
+    fb.save_dataset(simulate(VehicleConfig.bimodal(), 120, seed=4), data)
+    for name, flags in (("known", ["--known-time", "--iterations", "10"]),
+                        ("pf", ["--model", "pf"])):
+        result = CliRunner().invoke(main, ["train", "--data", str(data), "--task", "history",
+                                           *flags, "--out", str(tmp_path / name), "-q"])
+        assert result.exit_code == 0, result.output
+    out = tmp_path / "gap.json"
+    subprocess.run([sys.executable, "-m", "benchmarks.gap_mixture", "--data", str(data),
+                    "--pf", str(tmp_path / "pf"), str(tmp_path / "known"), "--out", str(out),
+                    "--coverage-contexts", "50"], cwd=ROOT, check=True, capture_output=True,
+                   timeout=300)
+    result = json.loads(out.read_text())
+    run = result["runs"][str(tmp_path / "known")]
+    assert result["pairs"] > 0 and run["gap_to_pf"] < 0.5 and run["gap_to_pf_se"] > 0
