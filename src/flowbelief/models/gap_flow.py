@@ -181,14 +181,12 @@ class GapMixture(Distribution):
         points = value.expand(*torch.broadcast_shapes(shape, (b,)), self.event_shape[0])
         lead = points.reshape(-1, b, points.shape[-1])  # [N, B, D]
         out = []
+        # the components the weights allow only (the others would add -inf)
+        rows = torch.isfinite(self.log_weights).reshape(-1).nonzero()[:, 0]
+        dist = self.component(self.vectors.reshape(b * g, c)[rows])
         per = max(1, ROWS_PER_CALL // max(b * g, 1))
         for part in lead.split(per):
             n = part.shape[0]
-            rows = torch.arange(b * g, device=value.device)
-            # rows the weights allow only (the others would add -inf)
-            live = torch.isfinite(self.log_weights).reshape(-1)
-            rows = rows[live]
-            dist = self.component(self.vectors.reshape(b * g, c)[rows])
             x = part[:, rows // g]  # [N, R, D]
             lp = torch.full((n, b * g), -torch.inf, dtype=self.log_weights.dtype,
                             device=value.device)
