@@ -7,7 +7,9 @@ the target is the next observation (no true states). Flows with the derived inpu
 default) and with the published ones are scored against the fitted constant-velocity
 Kalman filter on the same held-out pairs (paired differences, trajectory-clustered SE):
 the default GRU flow with the derived inputs and with the published ones, and the
-``history-best`` preset's model at ``--iterations``.
+``history-best`` preset's model at ``--iterations`` (a ``gap-flow``; every point is kept here,
+so its gap law has one gap and it is the known-time flow 0.4 s ahead), and the same preset
+as a direct flow (``model.kind = "flow"``, the preset before the gap-flow).
 
     python -m benchmarks.pedestrians --tracks 4000 --iterations 3000 --out results/pedestrians
 """
@@ -78,6 +80,8 @@ def main() -> None:
                          "--iterations", str(args.iterations), "--schedule", "cosine",
                          "--lr", "3e-3"],
         "flow-preset": ["--preset", "history-best", "--iterations", str(args.iterations)],
+        "flow-preset-direct": ["--preset", "history-best", "--set", "model.kind=flow",
+                               "--iterations", str(args.iterations)],
         "flow-published": ["--conditioner", "gru", "--inputs", "published",
                            "--iterations", str(args.iterations), "--schedule", "cosine",
                            "--lr", "3e-3"],
