@@ -9,9 +9,9 @@ from click.testing import CliRunner
 
 import flowbelief as fb
 from flowbelief.cli import main
-from flowbelief.data.tasks import Standardizer, TaskConfig, build_task
-from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.data.inputs import InputConfig
+from flowbelief.data.tasks import Standardizer
+from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.models.base import BeliefModel, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
@@ -182,7 +182,7 @@ def test_cli_trains_evaluates_and_reloads_a_gap_flow(gap_run):
     assert belief.batch_shape == () and belief.sample(5).shape == (5, 2)
     # streaming gives the belief of the whole history
     stream = est.stream(1)
-    for t, z in zip(times, obs):
+    for t, z in zip(times, obs, strict=True):
         streamed = stream.update(t, z)
     x = torch.as_tensor(obs[-1], dtype=streamed.dtype)
     with torch.no_grad():

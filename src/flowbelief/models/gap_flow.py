@@ -25,6 +25,7 @@ import torch
 from torch import Tensor
 from torch.distributions import Categorical, Distribution, constraints
 
+from flowbelief.data.inputs import last_point
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.models.base import BeliefModel, ModelConfig
@@ -109,9 +110,13 @@ class GapLaw:
             censored = np.floor((end - last) / step + GRID_TOLERANCE).astype(np.int64)
             censored = censored[censored > 0]
         size = int(max(gaps.max(), censored.max() if censored.size else 0))
-        events = np.bincount(gaps, minlength=size + 1)[1:].astype(np.float64)
-        at_risk = (np.bincount(gaps, minlength=size + 1)[::-1].cumsum()[::-1][1:]
-                   + np.bincount(censored, minlength=size + 1)[::-1].cumsum()[::-1][1:])
+        counts = np.bincount(gaps, minlength=size + 1)
+
+        def at_least(c: np.ndarray) -> np.ndarray:  # [k - 1]: how many are >= k, k = 1..size
+            return c[::-1].cumsum()[::-1][1:]
+
+        events = counts[1:].astype(np.float64)
+        at_risk = at_least(counts) + at_least(np.bincount(censored, minlength=size + 1))
         pooled = events.sum() / at_risk.sum()
         hazard = (events + PRIOR_COUNTS * pooled) / (at_risk + PRIOR_COUNTS)
         if end is None and pooled < 1:  # run on with the pooled hazard
@@ -194,7 +199,7 @@ class GapMixture(Distribution):
             out.append(torch.logsumexp(lp.reshape(n, b, g) + self.log_weights, -1))
         return torch.cat(out).reshape(points.shape[:-1])
 
-    def sample(self, sample_shape: torch.Size | tuple = torch.Size()) -> Tensor:
+    def sample(self, sample_shape: torch.Size | tuple = ()) -> Tensor:
         """Draws ``[*sample_shape, B, D]``: a gap from its law, then a point from its
         component."""
         shape = torch.Size(sample_shape)
@@ -267,24 +272,16 @@ class GapFlow(BeliefModel):
         if query is not None:
             raise InputError("a gap-flow predicts the next point at an unknown time: it "
                              "takes no query (train a known-time flow to give one)")
-        parts = [embedding, last[:, -1:]]
-        if self.uses_reference:
-            parts.append(self.reference(last))
-        return torch.cat(parts, -1)
-
-    def reference(self, last: Tensor) -> Tensor:
-        """``[B, D]`` the reference of the target for the last points ``[B, F]``."""
-        from flowbelief.data.inputs import reference_of
-
-        return reference_of(last, self.config.reference)
+        # the flow's own vector without a query is [embedding, reference]: t_last goes between
+        vector = super().context_vector(embedding, None, last)
+        e = embedding.shape[-1]
+        return torch.cat([vector[:, :e], last[:, -1:], vector[:, e:]], -1)
 
     def known_time_vector(self, embedding: Tensor, target_time: Tensor, last: Tensor
                           ) -> Tensor:
-        """The component's context vector ``[B, E + 1 (+ D)]`` at ``target_time [B, 1]``."""
-        parts = [embedding, self.query_features(target_time.to(embedding.dtype), last)]
-        if self.uses_reference:
-            parts.append(self.reference(last))
-        return torch.cat(parts, -1)
+        """The component's context vector ``[B, E + 1 (+ D)]`` at ``target_time [B, 1]``
+        (the known-time flow's own ``context_vector``)."""
+        return super().context_vector(embedding, target_time.to(embedding.dtype), last)
 
     def components(self, vector: Tensor) -> tuple[Tensor, Tensor]:
         """For context vectors ``[B, C]``: the components' vectors ``[B, G, C]`` and the
@@ -326,8 +323,6 @@ class GapFlow(BeliefModel):
         if batch.target_time is None:
             raise InputError("a gap-flow trains on each pair's target time (Batch."
                              "target_time); this batch has none")
-        from flowbelief.data.inputs import last_point
-
         last = last_point(batch.context, batch.lengths)
         embedding = self.embed_history(batch.context, batch.lengths, batch.sequence)
         vector = self.known_time_vector(embedding, batch.target_time[:, None], last)
