@@ -29,6 +29,7 @@ from flowbelief.evaluation.scoring import KL_TIME, score, target_log_prob
 from flowbelief.files import atomic_path, read_json, write_json
 from flowbelief.runs import binding, distributed
 from flowbelief.runs.estimator import Estimator, RunError, build_model, load
+from flowbelief.runs.pair_scores import reference_log_prob
 from flowbelief.runs.training import fit
 
 PARTS = ("train", "val", "test")
@@ -415,6 +416,9 @@ def paired_difference(estimator: Estimator, other: Estimator, data: TaskData,
 
     Raises:
         RunError: the other run was trained for another task (its pairs differ).
+
+    The other run's scores are kept in its directory (``pair_scores``) and reused by the
+    next comparison on the same pairs.
     """
     mine, theirs = estimator.config.task, other.config.task
     differs = [key for key in ("kind", "known_time", "target", "min_history", "horizon",
@@ -427,7 +431,7 @@ def paired_difference(estimator: Estimator, other: Estimator, data: TaskData,
                        "task")
     ours = target_log_prob(estimator.predict, data, device=estimator.device) \
         if log_probs is None else log_probs
-    other_lp = target_log_prob(other.predict, data, device=other.device)
+    other_lp = reference_log_prob(other, name, data, device=other.device)
     mean, se = clustered_mean_and_se(ours - other_lp, data.trajectory)
     return {"run": str(name), "model": other.config.model.kind, "n": int(len(ours)),
             "log_likelihood": float(other_lp.mean()), "difference": mean,
