@@ -1,9 +1,20 @@
+import os
+
 import numpy as np
 import pytest
 import torch
 
 from flowbelief.models.flows import FlowConfig, build_flow
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
+
+
+def pytest_configure(config):
+    """Under pytest-xdist (``-n N``, the default: see pyproject.toml) each worker computes on
+    one thread, and so do the processes its tests start: N workers already fill N cores,
+    and more threads than cores make torch's threads several times slower."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        os.environ["OMP_NUM_THREADS"] = "1"
+        torch.set_num_threads(1)
 
 
 @pytest.fixture(autouse=True)

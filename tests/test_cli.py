@@ -175,16 +175,24 @@ def test_ctrl_c_during_train_says_how_to_resume(tmp_path):
     assert CliRunner().invoke(main, ["simulate", "bimodal", "-n", "100", "--out", str(data)]
                               ).exit_code == 0
     run = tmp_path / "run"
+    # A shell without job control starts background commands with SIGINT ignored, and
+    # Python keeps an ignored SIGINT; the child gets the default disposition, as from a
+    # terminal, so that Ctrl-C reaches it wherever the suite runs.
     child = subprocess.Popen(
         [sys.executable, "-m", "flowbelief", "train", "--data", str(data), "--conditioner",
          "gru", "--iterations", "100000", "--batch-size", "32", "--set",
          "train.eval_every=5", "-q", "--out", str(run)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    deadline = time.time() + 120
-    while not (run / "checkpoint.pt").exists() and time.time() < deadline:
-        time.sleep(0.1)
-    child.send_signal(signal.SIGINT)
-    _, err = child.communicate(timeout=120)
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        deadline = time.time() + 120
+        while not (run / "checkpoint.pt").exists() and time.time() < deadline:
+            time.sleep(0.1)
+        child.send_signal(signal.SIGINT)
+        _, err = child.communicate(timeout=120)
+    finally:
+        child.kill()  # never left training in the background
+        child.wait()
     assert child.returncode == 130, err
     assert f"continue it with: flowbelief train --resume --out {run}" in err
     assert "Traceback" not in err and "Aborted" not in err
