@@ -38,7 +38,9 @@ import numpy as np
 
 SEEDS = (0, 1, 2)
 PAPER = ["--task", "history", "--conditioner", "lstm", "--inputs", "published",
-         "--set", "model.flow.residual_blocks=2", "--iterations", "10000"]
+         "--set", "model.conditioner.hidden=4", "--set", "model.conditioner.embedding=4",
+         "--set", "model.flow.hidden=[4]", "--set", "model.flow.residual_blocks=2",
+         "--lr", "1e-3", "--schedule", "constant", "--iterations", "10000"]
 LR = ["--lr", "3e-3", "--set", "train.schedule=cosine"]
 SIZE = ["--set", "model.conditioner.hidden=16", "--set", "model.conditioner.embedding=16",
         "--set", "model.flow.hidden=[16]", "--set", "model.flow.residual_blocks=0"]

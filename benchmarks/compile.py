@@ -70,7 +70,7 @@ def run(residual_blocks: tuple[int, ...] = (0, 2)) -> dict:
     results = {}
     for blocks in residual_blocks:
         name = "default" if blocks == 0 else f"residual_blocks_{blocks}"
-        paths = flow_paths(build_flow(FlowConfig(residual_blocks=blocks), 2, 4))
+        paths = flow_paths(build_flow(FlowConfig(hidden=(4,), residual_blocks=blocks), 2, 4))
         results.update({f"{path}_{name}": r for path, r in paths.items()})
     return results
 

@@ -74,15 +74,17 @@ def main() -> None:
         flowbelief("import", str(csv), "--out", str(h5), "--id-col", "track", "--time-col", "t",
                    "--obs-cols", "px,py")
     common = ["--data", str(h5), "--task", "history", "--set", "task.min_history=3", "-q"]
+    small = ["--set", "model.conditioner.hidden=4", "--set", "model.conditioner.embedding=4",
+             "--set", "model.flow.hidden=[4]"]  # the GRU flows: the paper's sizes
     runs = {
         "cv-kalman": ["--model", "cv-kalman"],
-        "flow-derived": ["--conditioner", "gru", "--inputs", "derived",
+        "flow-derived": ["--conditioner", "gru", *small, "--inputs", "derived",
                          "--iterations", str(args.iterations), "--schedule", "cosine",
                          "--lr", "3e-3"],
         "flow-preset": ["--preset", "history-best", "--iterations", str(args.iterations)],
         "flow-preset-direct": ["--preset", "history-best", "--set", "model.kind=flow",
                                "--iterations", str(args.iterations)],
-        "flow-published": ["--conditioner", "gru", "--inputs", "published",
+        "flow-published": ["--conditioner", "gru", *small, "--inputs", "published",
                            "--iterations", str(args.iterations), "--schedule", "cosine",
                            "--lr", "3e-3"],
     }

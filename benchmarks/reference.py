@@ -123,7 +123,7 @@ class ReferenceModel(nn.Module):
             # not a published model: flowbelief's own encoder (the same module, published
             # sizes) over the nflows flow, so that the flows and pipelines are compared
             self.conditioner, context = TransformerConditioner(
-                3, ConditionerConfig(kind="transformer")), 4
+                3, ConditionerConfig(kind="transformer", embedding=4)), 4
         else:
             raise ValueError(f"no reference for conditioner {kind!r}")
         self.flow = reference_flow(context=context, residual_blocks=residual_blocks)

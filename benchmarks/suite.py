@@ -93,8 +93,8 @@ def contender(kind: str, features: int, standardizer: object, seed: int = 0,
               residual_blocks: int = 0) -> BeliefModel:
     torch.manual_seed(seed)
     config = ModelConfig(features=features, target_dim=2,
-                         conditioner=ConditionerConfig(kind=kind),
-                         flow=FlowConfig(residual_blocks=residual_blocks))
+                         conditioner=ConditionerConfig(kind=kind, hidden=4, embedding=4),
+                         flow=FlowConfig(hidden=(4,), residual_blocks=residual_blocks))
     return BeliefModel(config, standardizer)
 
 

@@ -110,6 +110,25 @@ def test_ablation_table_pairs_gains_by_seed(tmp_path):
     assert "| -0.200 ± 0.000 | +0.100 ± 0.100 |" in table[3]
 
 
+def test_defaults_table_collects_score_files_and_pairs_gains_by_seed(tmp_path):
+    from benchmarks import defaults
+
+    assert ("history", "gap", 0) in defaults.runs((0,))
+    assert ("known", "gap", 0) not in defaults.runs((0,))  # a gap-flow is for the history task
+    for name, gap in (("history-old-s0", -0.3), ("history-old-s1", -0.1),
+                      ("history-new-s0", -0.1), ("history-new-s1", -0.05)):
+        (tmp_path / f"{name}.json").write_text(json.dumps(
+            {"against": {"difference": gap, "difference_se": 0.01, "n": 20000},
+             "coverage": {"0.68": 0.68}, "log_likelihood_std": 1.0, "train_time_s": 60}))
+    target = tmp_path / "defaults.json"
+    defaults.collect(tmp_path, target)
+    table = defaults.summarize(target).splitlines()
+    assert len(table) == 4
+    assert "| 2 | -0.200 ± 0.141 |  |" in table[2]
+    # gains paired by seed: +0.2 and +0.05
+    assert "| 2 | -0.075 ± 0.035 | +0.125 ± 0.106 |" in table[3]
+
+
 def test_gap_mixture_benchmark_runs_small(tmp_path):
     from click.testing import CliRunner
 

@@ -561,10 +561,10 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
 @click.option("--iterations", type=click.IntRange(min=1), help="optimizer steps [3000]")
 @click.option("--batch-size", type=click.IntRange(min=1), help="pairs per step [2048]")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Adam learning rate "
-              "[1e-3]")
+              "[3e-3; the paper's: 1e-3]")
 @click.option("--seed", type=click.IntRange(min=0), help="fixes everything [0]")
 @click.option("--schedule", type=click.Choice(["constant", "cosine"]), help="learning-rate "
-              "schedule [constant]")
+              "schedule [cosine; the paper's: constant]")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), help="[cpu]; under torchrun "
               "each process uses cuda:LOCAL_RANK")
 @click.option("--streaming", is_flag=True, default=None,

@@ -20,8 +20,8 @@ Example::
 
     [model]
     kind = "flow"
-    conditioner = { kind = "lstm", hidden = 4 }
-    flow = { transforms = 10, hidden = [4] }
+    conditioner = { kind = "lstm", hidden = 16 }
+    flow = { transforms = 10, hidden = [16] }
 
     [train]
     iterations = 10000
@@ -121,9 +121,10 @@ class TrainConfig:
     Args:
         iterations: optimizer steps.
         batch_size: pairs per step (drawn at random, with replacement across steps).
-        lr: Adam learning rate.
+        lr: Adam learning rate (default 3e-3; the paper's 1e-3).
         seed: fixes initialization, batches and dropout.
-        schedule: ``constant`` or ``cosine`` (decay to ``lr * min_lr_ratio``).
+        schedule: ``cosine`` (decay to ``lr * min_lr_ratio``; the default) or ``constant``
+            (the paper's).
         warmup: linear warm-up iterations.
         clip_grad: clip the gradient norm to this (0: off).
         eval_every: validation log-likelihood every this many iterations (and checkpoint).
@@ -141,9 +142,9 @@ class TrainConfig:
 
     iterations: int = 3000
     batch_size: int = 2048
-    lr: float = 1e-3
+    lr: float = 3e-3
     seed: int = 0
-    schedule: str = "constant"
+    schedule: str = "cosine"
     min_lr_ratio: float = 0.01
     warmup: int = 0
     clip_grad: float = 0.0

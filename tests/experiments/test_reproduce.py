@@ -23,6 +23,23 @@ def test_shipped_profiles_load_and_extend():
     assert all(r.seeds == (0,) for r in tiny.runs if r.name != "temporal-mdn")
 
 
+def test_the_paper_models_keep_the_paper_sizes_and_optimizer():
+    """flowbelief's defaults are larger and decay the rate; reproduce's paper models do not."""
+    for name in ("quick", "full"):
+        profile = load_profile(name)
+        for run in ("history-rnn", "history-gru", "history-lstm", "history-transformer-encdec",
+                    "temporal-flow"):
+            config = profile.run(run).run_config("d.h5", 0, profile.defaults)
+            assert config.model.flow.hidden == (4,) and config.model.flow.residual_blocks == 2
+            assert config.train.lr == 1e-3 and config.train.schedule == "constant"
+            if run != "temporal-flow":
+                assert (config.model.conditioner.hidden, config.model.conditioner.embedding) \
+                    == (4, 4)
+        best = profile.run("history-best").run_config("d.h5", 0, profile.defaults)
+        assert best.model.conditioner.hidden == 16 and best.model.flow.hidden == (16,)
+        assert best.train.lr == 3e-3 and best.train.schedule == "cosine"
+
+
 def test_bad_profiles(tmp_path):
     with pytest.raises(ConfigError, match="unknown profile"):
         load_profile("nonexistent")

@@ -10,21 +10,23 @@ from flowbelief.models.base import BeliefModel, InputError, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 
-SMALL_TRANSFORMER = dict(d_model=16, heads=2, encoder_layers=1, decoder_layers=1, ff=32)
+SMALL_TRANSFORMER = dict(d_model=16, heads=2, encoder_layers=1, decoder_layers=1, ff=32,
+                         embedding=4)
+SMALL = dict(hidden=4, embedding=4)  # the published recurrent sizes: small, fast models
 CONDITIONERS = {
     "identity": ConditionerConfig(kind="identity"),
-    "mlp": ConditionerConfig(kind="mlp", hidden=8, mlp_steps=3),
-    "rnn": ConditionerConfig(kind="rnn"),
-    "gru": ConditionerConfig(kind="gru", layers=2),
-    "lstm": ConditionerConfig(kind="lstm"),
+    "mlp": ConditionerConfig(kind="mlp", hidden=8, embedding=4, mlp_steps=3),
+    "rnn": ConditionerConfig(kind="rnn", **SMALL),
+    "gru": ConditionerConfig(kind="gru", layers=2, **SMALL),
+    "lstm": ConditionerConfig(kind="lstm", **SMALL),
     "transformer": ConditionerConfig(kind="transformer", **SMALL_TRANSFORMER),
     "transformer-last": ConditionerConfig(kind="transformer", readout="last",
                                           encoding="position", **SMALL_TRANSFORMER),
     "transformer-encdec": ConditionerConfig(kind="transformer-encdec", **SMALL_TRANSFORMER),
 }
 FAMILIES = {
-    "maf": FlowConfig(transforms=3),
-    "maf-residual": FlowConfig(transforms=3, residual_blocks=2),
+    "maf": FlowConfig(transforms=3, hidden=(4,)),
+    "maf-residual": FlowConfig(transforms=3, hidden=(4,), residual_blocks=2),
     "nsf": FlowConfig(family="nsf", transforms=2, hidden=(8,)),
     "unaf": FlowConfig(family="unaf", transforms=2, hidden=(8,), signal=4, signal_hidden=(8,)),
 }
@@ -269,5 +271,5 @@ def test_residual_made_is_nflows_made():
             sum(p.numel() for p in reference.parameters())
     # the published size: 10 blocks of it with an LSTM conditioner, about 2,200 parameters
     model = BeliefModel(ModelConfig(3, 2, 0, CONDITIONERS["lstm"],
-                                    FlowConfig(residual_blocks=2)))
+                                    FlowConfig(hidden=(4,), residual_blocks=2)))
     assert 2_100 <= sum(p.numel() for p in model.parameters()) <= 2_300

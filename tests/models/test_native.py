@@ -1,5 +1,6 @@
 """The compiled kernels compute the fused flow's density pass exactly, gradients included."""
 
+import copy
 import os
 import shutil
 import subprocess
@@ -61,12 +62,17 @@ def test_kernels_equal_the_tensor_path_float64(config, features, batch):
 
 
 @needs_kernels
+@pytest.mark.parametrize("hidden", [(4,), (16,)])  # the published MADE's width, the default
 @pytest.mark.parametrize("residual", [0, 2])
-def test_kernels_equal_the_tensor_path_float32_on_several_threads(residual):
-    """A batch large enough to be split across threads, in the training dtype."""
-    flow = random_flow(FlowConfig(residual_blocks=residual), 2, 4, seed=5).float()
+def test_kernels_equal_the_tensor_path_float32_on_several_threads(residual, hidden):
+    """A batch large enough to be split across threads, in the training dtype: the kernels'
+    float32 results are as close to the float64 ones as the tensor path's float32 results
+    (a parameter's gradient sums 8,197 terms, so float32 rounding grows with its size)."""
+    flow = random_flow(FlowConfig(hidden=hidden, residual_blocks=residual), 2, 4, seed=5)
     batch = 2 * 64 * 64 + 5  # two threads' worth of tiles, and a partial one
-    c, x = torch.randn(batch, 4), torch.randn(batch, 2)
+    c, x = torch.randn(batch, 4, dtype=torch.float64), torch.randn(batch, 2, dtype=torch.float64)
+    exact = _pass(copy.deepcopy(flow), c, x, None, None, False)
+    flow, c, x = flow.float(), c.float(), x.float()
     threads = torch.get_num_threads()
     torch.set_num_threads(2)
     try:
@@ -74,8 +80,12 @@ def test_kernels_equal_the_tensor_path_float32_on_several_threads(residual):
         again = _pass(flow, c, x, None, None, True)
     finally:
         torch.set_num_threads(threads)
-    for a, b in zip(ours, tensors, strict=True):
-        torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-4)
+    for a, b, e in zip(ours, tensors, exact, strict=True):
+        if hidden == (4,):  # the published size: the two float32 paths agree closely
+            torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-4)
+        ours_error = (a.double() - e).abs().max()
+        tensor_error = (b.double() - e).abs().max()
+        assert ours_error <= 2 * tensor_error + 1e-6 * e.abs().max() + 1e-7
     for a, b in zip(ours, again, strict=True):  # deterministic at a fixed thread count
         assert torch.equal(a, b)
 

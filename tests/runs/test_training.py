@@ -29,11 +29,14 @@ def data_file(tmp_path_factory):
 
 
 def small_config(path, iterations=40, seed=0, **train):
+    """A small, fast run: the paper's sizes (GRU(4), MADEs of 4) and optimizer (Adam 1e-3,
+    constant), three blocks."""
+    train = {"lr": 1e-3, "schedule": "constant", **train}
     return RunConfig(
         data=DataConfig(path=str(path)),
         task=TaskConfig(kind="history"),
-        model=ModelSpec(conditioner=ConditionerConfig(kind="gru"),
-                        flow=FlowConfig(transforms=3)),
+        model=ModelSpec(conditioner=ConditionerConfig(kind="gru", hidden=4, embedding=4),
+                        flow=FlowConfig(transforms=3, hidden=(4,))),
         train=TrainConfig(iterations=iterations, batch_size=128, seed=seed, eval_every=10,
                           val_size=500, **train),
     )

@@ -39,8 +39,9 @@ class RunSpec:
     evaluation: dict = field(default_factory=dict)
 
     def run_config(self, data_path: str, seed: int, defaults: dict) -> RunConfig:
-        """The run configuration of this run for one seed, on ``data_path``, over ``defaults``."""
-        values = merge(merge({"train": defaults.get("train", {})}, self.config),
+        """The run configuration of this run for one seed, on ``data_path``, over ``defaults``
+        (the profile's ``[defaults]`` tables: any section of a run configuration)."""
+        values = merge(merge(defaults, self.config),
                        {"data": {"path": data_path}, "train": {"seed": seed}})
         try:
             return RunConfig.from_dict(values)

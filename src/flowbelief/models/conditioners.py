@@ -65,14 +65,16 @@ CONDITIONER_OPTIONS = {  # the ConditionerConfig keys each kind reads (config.to
 class ConditionerConfig:
     """Architecture of a conditioning network (every size configurable).
 
-    Published sizes: recurrent nets ``hidden = 4``, ``layers = 1``, ``embedding = 4``;
-    encoder-decoder Transformer ``d_model = 64``, 4 + 4 layers, 8 heads, ``ff = 256``,
-    dropout 0.2 (positional-encoding dropout 0.1).
+    Defaults: a recurrent net of 16 units with a 16-value embedding, which measured 0.18
+    nats closer to the particle filter than the published 4 (docs/results.md, "What
+    bought what"). Published sizes: recurrent nets ``hidden = 4``, ``layers = 1``,
+    ``embedding = 4``; encoder-decoder Transformer ``d_model = 64``, 4 + 4 layers, 8 heads,
+    ``ff = 256``, dropout 0.2 (positional-encoding dropout 0.1), ``embedding = 4``.
     """
 
     kind: str = "lstm"
-    embedding: int = 4
-    hidden: int = 4
+    embedding: int = 16
+    hidden: int = 16
     layers: int = 1
     mlp_steps: int = 1
     d_model: int = 64

@@ -66,7 +66,8 @@ class FlowConfig:
     Args:
         family: ``maf`` (affine, the paper's), ``nsf`` or ``unaf``.
         transforms: number of blocks ``K``.
-        hidden: hidden layer sizes of each MADE (with ``residual_blocks``: one width).
+        hidden: hidden layer sizes of each MADE (with ``residual_blocks``: one width);
+            default 16 (published: 4).
         residual_blocks: 0 for zuko's MADE; ``R > 0`` for the published models' MADE
             (``ResidualMADE``, ``R`` residual blocks, each fed the context; published: 2).
             A one-feature target has no MADE (zuko's element-wise transform, an MLP of the
@@ -83,7 +84,7 @@ class FlowConfig:
 
     family: str = "maf"
     transforms: int = 10
-    hidden: tuple[int, ...] = (4,)
+    hidden: tuple[int, ...] = (16,)
     residual_blocks: int = 0
     base_hidden: int = 32
     permutation: bool = True
