@@ -37,10 +37,13 @@ from pathlib import Path
 import numpy as np
 
 SEEDS = (0, 1, 2)
-PAPER = ["--task", "history", "--conditioner", "lstm", "--inputs", "published",
-         "--set", "model.conditioner.hidden=4", "--set", "model.conditioner.embedding=4",
-         "--set", "model.flow.hidden=[4]", "--set", "model.flow.residual_blocks=2",
-         "--lr", "1e-3", "--schedule", "constant", "--iterations", "10000"]
+# the paper's sizes and optimizer as train flags (flowbelief's defaults are 16 / 16 / 16 and
+# Adam 3e-3 cosine); benchmarks.defaults and benchmarks.pedestrians use them too
+PAPER_SIZES = ["--set", "model.conditioner.hidden=4", "--set", "model.conditioner.embedding=4",
+               "--set", "model.flow.hidden=[4]"]
+PAPER_OPTIMIZER = ["--lr", "1e-3", "--schedule", "constant"]
+PAPER = ["--task", "history", "--conditioner", "lstm", "--inputs", "published", *PAPER_SIZES,
+         "--set", "model.flow.residual_blocks=2", *PAPER_OPTIMIZER, "--iterations", "10000"]
 LR = ["--lr", "3e-3", "--set", "train.schedule=cosine"]
 SIZE = ["--set", "model.conditioner.hidden=16", "--set", "model.conditioner.embedding=16",
         "--set", "model.flow.hidden=[16]", "--set", "model.flow.residual_blocks=0"]

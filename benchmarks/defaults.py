@@ -30,12 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.ablation import PAPER_OPTIMIZER, PAPER_SIZES
+
 TASKS = {"history": ["--task", "history"], "known": ["--task", "history", "--known-time"],
          "filter": ["--task", "filter"]}
 RECIPES = {  # name: (description, flags)
     "old": ("the paper's sizes and optimizer (LSTM(4), MADE 4, Adam 1e-3 constant)",
-            ["--set", "model.conditioner.hidden=4", "--set", "model.conditioner.embedding=4",
-             "--set", "model.flow.hidden=[4]", "--lr", "1e-3", "--schedule", "constant"]),
+            [*PAPER_SIZES, *PAPER_OPTIMIZER]),
     "new": ("the defaults (LSTM(16), MADE 16, Adam 3e-3 cosine)", []),
     "gap": ("the defaults as a gap-flow", ["--model", "gap-flow"]),
 }

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.ablation import PAPER_SIZES
+
 
 def tracks(count: int, seed: int, steps: tuple[int, int] = (20, 40), dt: float = 0.4,
            noise: float = 0.1) -> list[np.ndarray]:
@@ -74,8 +76,7 @@ def main() -> None:
         flowbelief("import", str(csv), "--out", str(h5), "--id-col", "track", "--time-col", "t",
                    "--obs-cols", "px,py")
     common = ["--data", str(h5), "--task", "history", "--set", "task.min_history=3", "-q"]
-    small = ["--set", "model.conditioner.hidden=4", "--set", "model.conditioner.embedding=4",
-             "--set", "model.flow.hidden=[4]"]  # the GRU flows: the paper's sizes
+    small = PAPER_SIZES  # the GRU flows: the paper's sizes
     runs = {
         "cv-kalman": ["--model", "cv-kalman"],
         "flow-derived": ["--conditioner", "gru", *small, "--inputs", "derived",

@@ -50,7 +50,8 @@ def cache_key(run_dir: str | Path, data: TaskData, device: torch.device | str,
 
 
 def _read(path: Path, key: str, count: int) -> np.ndarray | None:
-    """The cached scores at ``path`` if it holds ``count`` finite-or-not scores for ``key``."""
+    """The cached scores at ``path`` if it was written for ``key`` and holds ``count`` of them;
+    else None (missing, unreadable, foreign or of other pairs)."""
     try:
         with np.load(path, allow_pickle=False) as stored:
             if str(stored["key"]) != key or stored["log_prob"].shape != (count,):
