@@ -160,3 +160,48 @@ def test_the_kl_point_count_falls_back_when_unknown():
     data = copy.deepcopy(metrics())
     data["runs"]["temporal-ukf"]["seeds"]["0"].pop("kl_points")
     assert re.search(r"k = 1, 1,000 held-out points", render_report(data))
+
+
+def _ablation_metrics():
+    """Three steps against the particle filter, 3 / 3 / 2 seeds, with known gaps."""
+    result = metrics()
+    gaps = {"history-lstm": {"0": 0.30, "1": 0.26, "2": 0.28},
+            "step-one": {"0": 0.20, "1": 0.20, "2": 0.16},
+            "step-two": {"0": 0.05, "1": 0.03}}
+    for name, seeds in gaps.items():
+        run = result["runs"].get(name) or _run(name, "ablation", "flow")
+        run["against"] = "history-pf"
+        run["summary"]["gap_to_ceiling_seeds"] = seeds
+        run["summary"]["gap_to_ceiling_se_seeds"] = {s: 0.002 + 0.001 * int(s) for s in seeds}
+        run["seeds"] = {s: {"coverage": {"0.68": 0.68 + 0.01 * int(s)},
+                            "training": {"train_time_s": 60.0 * (1 + int(s))},
+                            "calibration": _calibration()} for s in seeds}
+        result["runs"][name] = run
+    result["ablation"] = {"title": "", "steps": [
+        {"run": "history-lstm", "change": "the paper's recipe"},
+        {"run": "step-one", "change": "+ one"}, {"run": "step-two", "change": "+ two"}]}
+    return result
+
+
+def test_the_ablation_table_pairs_each_step_with_the_one_before():
+    report = render_report(_ablation_metrics())
+    section = report.split("## What bought what")[1].split("##")[0]
+    rows = [line for line in section.splitlines() if line.startswith("| ") and "`" in line]
+    assert len(rows) == 3
+    assert "particle filter (Bayes-optimal ceiling)" in section
+    # step 0: gap 0.280 ± 0.020, no gain; SE 0.002-0.004; coverage and time ranges
+    assert rows[0] == ("| 0 | `history-lstm` | the paper's recipe | 3 | 0.280 ± 0.020 | "
+                       "0.002-0.004 | n/a | 0.680-0.700 | 1.0-3.0 min |")
+    # step 1: per-seed gains 0.10, 0.06, 0.12 -> 0.093 ± 0.031
+    assert "| 0.187 ± 0.023 | 0.002-0.004 | 0.093 ± 0.031 |" in rows[1]
+    # step 2 ran 2 seeds: gains 0.15 and 0.17 over those seeds only, and it says so
+    assert "| 2 | 0.040 ± 0.014 |" in rows[2] and "| 0.160 ± 0.014 (2 seeds) |" in rows[2]
+
+
+def test_no_ablation_table_without_two_scored_steps():
+    result = _ablation_metrics()
+    del result["runs"]["step-one"]["summary"]["gap_to_ceiling_seeds"]
+    del result["runs"]["step-two"]["summary"]["gap_to_ceiling_seeds"]
+    assert "What bought what" not in render_report(result)
+    result.pop("ablation")
+    assert "What bought what" not in render_report(result)

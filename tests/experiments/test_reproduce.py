@@ -14,8 +14,11 @@ from flowbelief.experiments import load_profile
 
 def test_shipped_profiles_load_and_extend():
     quick, full, tiny = (load_profile(n) for n in ("quick", "full", "tiny"))
-    assert {r.name for r in quick.runs} == {r.name for r in full.runs} == \
-        {r.name for r in tiny.runs}
+    # full adds only its ablation's intermediate steps to quick's runs
+    assert {r.name for r in quick.runs} == {r.name for r in tiny.runs} == \
+        {r.name for r in full.runs if not r.name.startswith("ablation-")}
+    assert {r.name for r in full.runs} - {r.name for r in quick.runs} == {
+        "ablation-inputs", "ablation-optimizer", "ablation-size", "ablation-iterations"}
     assert full.datasets["bimodal"]["trajectories"] == 100_000
     assert full.run("history-lstm").config["train"]["iterations"] == 10_000
     assert full.run("temporal-flow").config["train"]["iterations"] == 3_000
@@ -38,6 +41,88 @@ def test_the_paper_models_keep_the_paper_sizes_and_optimizer():
         best = profile.run("history-best").run_config("d.h5", 0, profile.defaults)
         assert best.model.conditioner.hidden == 16 and best.model.flow.hidden == (16,)
         assert best.train.lr == 3e-3 and best.train.schedule == "cosine"
+
+
+def test_the_full_profile_runs_the_papers_batch_and_the_presets_exactly():
+    """``--full`` is the paper's settings (batch 2,048; 10,000 / 3,000 iterations; 3 seeds)
+    and its best runs are the presets that ``train --preset`` trains, key for key."""
+    from flowbelief.config import RunConfig, merge
+    from flowbelief.presets import preset
+
+    profile = load_profile("full")
+    for run in ("temporal-flow", "temporal-mdn", "temporal-cvae", "history-rnn",
+                "history-gru", "history-lstm", "history-transformer-encdec",
+                "history-transformer", "history-mdn"):
+        spec = profile.run(run)
+        config = spec.run_config("d.h5", 0, profile.defaults)
+        assert config.train.batch_size == 2048, run
+        assert config.train.iterations == (3000 if run.startswith("temporal") else 10000)
+        assert spec.seeds == (0, 1, 2), run
+    for run in ("history-best", "known-time-best", "filter-best"):
+        spec = profile.run(run)
+        assert spec.seeds == (0, 1, 2)
+        for seed in spec.seeds:
+            ours = spec.run_config("d.h5", seed, profile.defaults).to_dict()
+            trained = RunConfig.from_dict(merge(preset(run), {"data": {"path": "d.h5"},
+                                                              "train": {"seed": seed}}))
+            assert ours == trained.to_dict(), run
+
+
+def _flat(values: dict, prefix: str = "") -> dict:
+    out = {}
+    for key, value in values.items():
+        if isinstance(value, dict):
+            out.update(_flat(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def test_the_full_ablation_changes_one_thing_a_step():
+    """Each step of ``--full``'s ablation differs from the one before in exactly the keys
+    its change names, for every seed, and all are measured against the particle filter."""
+    profile = load_profile("full")
+    changed = [
+        {"model.inputs.deltas", "model.inputs.reference", "model.inputs.time"},
+        {"train.lr", "train.schedule"},
+        {"model.conditioner.hidden", "model.conditioner.embedding", "model.flow.hidden",
+         "model.flow.residual_blocks"},
+        {"train.iterations", "train.eval_every", "train.val_size"},
+        {"model.kind"},
+    ]
+    steps = [profile.run(step.run) for step in profile.ablation]
+    assert [s.name for s in steps][0::5] == ["history-lstm", "history-best"]
+    assert len(steps) == len(changed) + 1
+    for before, after, keys in zip(steps[:-1], steps[1:], changed, strict=True):
+        assert after.seeds == before.seeds == (0, 1, 2)
+        assert profile.reference(after).name == profile.reference(before).name == "history-pf"
+        for seed in after.seeds:
+            a = _flat(before.run_config("d.h5", seed, profile.defaults).to_dict())
+            b = _flat(after.run_config("d.h5", seed, profile.defaults).to_dict())
+            differ = {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)}
+            assert differ == keys, (after.name, differ)
+
+
+def test_bad_ablations(tmp_path):
+    bad = tmp_path / "bad.toml"
+    cases = {
+        'steps = [{ run = "history-lstm" }]': "at least two",
+        'steps = [{ run = "history-lstm" }, { run = "nope" }]': "'nope' names no run",
+        'steps = [{ run = "history-lstm" }, { run = "history-lstm" }]': "listed twice",
+        'steps = [{ run = "history-lstm" }, { run = "known-time-best" }]':
+            "different reference runs",
+        'steps = [{ run = "history-lstm" }, { run = "temporal-flow" }]': "no reference run",
+        'steps = [{ run = "history-lstm" }, { run = "history-best", why = 1 }]':
+            "each step is",
+        'order = 1': "unknown keys",
+    }
+    for text, message in cases.items():
+        bad.write_text(f'[profile]\nextends = "quick"\n[ablation]\n{text}\n')
+        with pytest.raises(ConfigError, match=message):
+            load_profile(bad)
+    bad.write_text('[profile]\nextends = "quick"\n[overrides.history-lstm]\nagainst = "x"\n')
+    with pytest.raises(ConfigError, match="against = 'x' names no run"):
+        load_profile(bad)
 
 
 def test_bad_profiles(tmp_path):
@@ -127,6 +212,13 @@ def test_tiny_reproduce_end_to_end(tmp_path, monkeypatch):
             summary = run["summary"]
             assert summary["gap_to_ceiling_n"] == summary["n"], name
             assert summary["gap_to_ceiling_se"] > 0, name
+    # the ablation: each step's paired gap per seed, and its gain over the step before
+    assert [s["run"] for s in metrics["ablation"]["steps"]] == ["history-lstm", "history-best"]
+    first, second = (metrics["runs"][n]["summary"]["gap_to_ceiling_seeds"]["0"]
+                     for n in ("history-lstm", "history-best"))
+    assert "## What bought what" in report
+    assert f"| 1 | `history-best` | + everything of history-best | 1 | {second:.3f} |" in report
+    assert f"| {first - second:.3f} |" in report
     # the joint 12-step beliefs: their section and figure (tests/experiments/test_trajectory)
     assert "## Joint 12-step beliefs (bimodal dataset)" in report
     for key in ("datasets", "hpd_t13", "history_hpd", "loss_curves", "calibration",

@@ -205,6 +205,76 @@ def _variants(runs: dict) -> list[str]:
     return lines
 
 
+def _mean_std(values: list[float]) -> str:
+    """``mean ± std`` over seeds (sample std); the value alone for one seed."""
+    if not values:
+        return "n/a"
+    mean = sum(values) / len(values)
+    if len(values) == 1:
+        return f"{mean:.3f}"
+    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
+    return f"{mean:.3f} ± {std:.3f}"
+
+
+def _range(values: list[float], form: str) -> str:
+    """``low-high`` of ``values`` in ``form``; one value alone; ``n/a`` for none."""
+    if not values:
+        return "n/a"
+    low, high = form.format(min(values)), form.format(max(values))
+    return low if low == high else f"{low}-{high}"
+
+
+def _ablation_table(metrics: dict) -> list[str]:
+    """What bought what: the profile's ``[ablation]`` steps, each the step before plus one
+    change, with its paired gap to the shared reference and its gain over the step before,
+    paired by seed (each seed's gap minus the same seed's gap one step before)."""
+    ablation = metrics.get("ablation") or {}
+    runs = metrics["runs"]
+    steps = [s for s in ablation.get("steps", [])
+             if "gap_to_ceiling_seeds" in runs.get(s["run"], {}).get("summary", {})]
+    if len(steps) < 2:
+        return []
+    reference = runs[steps[0]["run"]].get("against", "")
+    label = runs[reference]["label"] if reference in runs else "the reference run"
+    lines = [f"## {ablation.get('title') or 'What bought what'}", "",
+             "Each step is the step before plus one change. Gap: the score of the reference, "
+             f"the {label}, minus the step's, paired on the same held-out pairs, in nats "
+             "(mean ± std over seeds; each seed's own standard error, clustered by "
+             "trajectory, is in the SE column). Gain: each seed's gap one step before minus "
+             "its gap now, over the seeds both steps ran (mean ± std; positive: the change "
+             "helped).", "",
+             "| step | run | change | seeds | gap to the reference (nats) | SE per seed | "
+             "gain over the step before (nats) | coverage at 0.68 | training per seed |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    before: dict[str, float] | None = None
+    for number, step in enumerate(steps):
+        run = runs[step["run"]]
+        summary = run["summary"]
+        gaps = summary["gap_to_ceiling_seeds"]
+        ses = summary.get("gap_to_ceiling_se_seeds", {})
+        if before is None:
+            gain = "n/a"
+        else:
+            common = [seed for seed in gaps if seed in before]
+            gain = _mean_std([before[seed] - gaps[seed] for seed in common])
+            if len(common) < max(len(gaps), len(before)):
+                gain += f" ({len(common)} seeds)"
+        se = _range([float(v) for v in ses.values()], "{:.3f}")
+        coverage = [run["seeds"][seed]["coverage"]["0.68"] for seed in run["seeds"]
+                    if "0.68" in run["seeds"][seed].get("coverage", {})]
+        times = [run["seeds"][seed]["training"]["train_time_s"] for seed in run["seeds"]
+                 if "train_time_s" in run["seeds"][seed].get("training", {})]
+        minutes = bool(times) and max(times) >= 60
+        train = (_range([t / 60 for t in times], "{:.1f}") + " min" if minutes else
+                 _range(times, "{:.0f}") + " s" if times else "n/a")
+        lines.append(f"| {number} | `{step['run']}` | {step['change']} | {len(gaps)} | "
+                     f"{_mean_std(list(gaps.values()))} | {se} | {gain} | "
+                     f"{_range(coverage, '{:.3f}')} | {train} |")
+        before = gaps
+    lines.append("")
+    return lines
+
+
 def _number(value: float | None, digits: int = 3) -> str:
     """A table cell's number; ``n/a`` where it is missing or not finite."""
     if value is None or not math.isfinite(value):
@@ -384,6 +454,7 @@ def render_report(metrics: dict) -> str:
                   "iterations than the paper; see the datasets and configurations below), "
                   "not the paper's. `flowbelief reproduce --full` uses the paper's.", ""]
     lines += _table_one(runs) + _table_two(runs) + _ceiling_statement(runs) + _variants(runs)
+    lines += _ablation_table(metrics)
     lines += _trajectory_table(runs)
     captions = {
         "datasets": "Fig. 2: the datasets (points coloured by time, nominal trajectories).",

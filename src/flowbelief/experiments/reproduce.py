@@ -168,22 +168,29 @@ def summarize(results: dict[int, dict]) -> dict:
     return summary
 
 
-def paired_gaps(specs: list[RunSpec], runs: dict, out: Path) -> None:
-    """Add to each run's summary its paired gap to its table's ceiling (the particle
-    filter): ``gap_to_ceiling`` (the ceiling minus the run, mean over seeds, nats) with
-    ``gap_to_ceiling_se`` (first seed, clustered by trajectory) and ``gap_to_ceiling_n``."""
-    ceilings = {(s.table, s.variant): s for s in specs if s.ceiling}
+def paired_gaps(profile: Profile, specs: list[RunSpec], runs: dict, out: Path) -> None:
+    """Add to each run's summary its paired gap to its reference run (``against``, else its
+    table's ceiling: the particle filter): ``gap_to_ceiling`` (the reference minus the run,
+    mean over seeds, nats) with ``gap_to_ceiling_se`` (first seed, clustered by trajectory),
+    ``gap_to_ceiling_n``, and each seed's ``gap_to_ceiling_seeds`` /
+    ``gap_to_ceiling_se_seeds`` (``{seed: nats}``)."""
+    chosen = {spec.name for spec in specs}
     for spec in specs:
-        ceiling = ceilings.get((spec.table, spec.variant))
-        if ceiling is None or spec.ceiling:
+        reference = profile.reference(spec)
+        if reference is None or reference.name not in chosen:
             continue
-        reference = run_dir(out, ceiling, ceiling.seeds[0]) / "pairs.npz"
-        gaps = [paired_gap(reference, run_dir(out, spec, seed) / "pairs.npz")
-                for seed in spec.seeds]
+        pairs = run_dir(out, reference, reference.seeds[0]) / "pairs.npz"
+        gaps = {seed: paired_gap(pairs, run_dir(out, spec, seed) / "pairs.npz")
+                for seed in spec.seeds}
+        first = gaps[spec.seeds[0]]
         summary = runs[spec.name]["summary"]
-        summary["gap_to_ceiling"] = float(np.mean([g["difference"] for g in gaps]))
-        summary["gap_to_ceiling_se"] = gaps[0]["difference_se"]
-        summary["gap_to_ceiling_n"] = gaps[0]["n"]
+        summary["gap_to_ceiling"] = float(np.mean([g["difference"] for g in gaps.values()]))
+        summary["gap_to_ceiling_se"] = first["difference_se"]
+        summary["gap_to_ceiling_n"] = first["n"]
+        summary["gap_to_ceiling_seeds"] = {str(s): g["difference"] for s, g in gaps.items()}
+        summary["gap_to_ceiling_se_seeds"] = {str(s): g["difference_se"]
+                                              for s, g in gaps.items()}
+        runs[spec.name]["against"] = reference.name
 
 
 def environment() -> dict:
@@ -297,7 +304,7 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
                            "summary": summarize(results),
                            "seeds": {str(k): v for k, v in results.items()}}
         reused[spec.name] = done
-    paired_gaps(specs, runs, out)
+    paired_gaps(profile, specs, runs, out)
     compute_time = time.perf_counter() - start
     from flowbelief.experiments.figures import draw_figures
     from flowbelief.experiments.report import write_report
@@ -308,6 +315,9 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
                "command": " ".join(["flowbelief", *sys.argv[1:]]) if sys.argv else "",
                "environment": environment(), "datasets": profile.datasets,
                "evaluation": profile.evaluation, "runs": runs, "reused": reused,
+               "ablation": {"title": profile.ablation_title,
+                            "steps": [{"run": s.run, "change": s.change}
+                                      for s in profile.ablation if s.run in runs]},
                "figures": figures,
                "elapsed_s": round(time.perf_counter() - start, 1),
                "compute_elapsed_s": round(compute_time, 1)}
