@@ -875,6 +875,10 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None,
         click.echo(f"shard {done['shard']}: {len(done['runs'])} runs in {out / 'runs'} "
                    f"({done['elapsed_s']:.0f} s); when every shard is done, run the same "
                    "command without --shard to collect them")
+        if done["busy"]:
+            click.echo(f"skipped {len(done['busy'])} runs that another process is writing "
+                       f"(a shard started twice?): {', '.join(done['busy'])}; this shard is "
+                       "complete only when that process has finished them")
         return
     from flowbelief.locks import exclusive
 

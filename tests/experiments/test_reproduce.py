@@ -275,3 +275,58 @@ def test_bad_shards_are_named(tmp_path):
                                            str(tmp_path / "o"), "--shard", shard])
         assert result.exit_code != 0 and message in result.output, (shard, result.output)
         assert not (tmp_path / "o" / "runs").exists()
+
+
+def test_a_shard_leaves_a_run_that_another_process_writes(tmp_path, capsys):
+    """Two writers never share a run: a shard skips (and names) a run whose lock another
+    process holds, and trains it once the lock is free; a collecting reproduce is refused."""
+    from flowbelief.experiments.reproduce import reproduce_shard, run_dir, run_items
+    from flowbelief.locks import exclusive
+
+    profile = load_profile("tiny")
+    items = run_items(list(profile.runs))
+    index = next(i for i, (s, _) in enumerate(items, 1) if s.name == "history-ukf")
+    shard = f"{index}/{len(items)}"  # this shard is history-ukf alone
+    out = tmp_path / "out"
+    spec = profile.run("history-ukf")
+    directory = run_dir(out, spec, 0)
+    with exclusive(directory):  # another writer (a lock is per open file, so this counts)
+        done = reproduce_shard("tiny", out, shard, progress=False)
+        assert done["runs"] == [] and done["busy"] == ["history-ukf/seed0"]
+        assert not (directory / "metrics.json").exists()
+        assert "in use by process" in capsys.readouterr().err
+        refused = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out",
+                                            str(out), "-q"])
+        assert refused.exit_code != 0 and "history-ukf seed 0" in refused.output \
+            and "in use by process" in refused.output, refused.output
+    done = reproduce_shard("tiny", out, shard, progress=False)
+    assert done["runs"] == ["history-ukf/seed0"] and done["busy"] == []
+    assert (directory / "metrics.json").exists() and (directory / "evaluation.json").exists()
+
+
+def test_a_dataset_being_simulated_is_waited_for(tmp_path, monkeypatch):
+    """A shard that finds another process simulating its dataset waits for that file
+    instead of writing it a second time."""
+    import importlib
+    import threading
+
+    from flowbelief.locks import exclusive
+
+    reproduce = importlib.import_module("flowbelief.experiments.reproduce")
+
+    monkeypatch.setattr(reproduce, "DATASET_WAIT_S", 0.05)
+    profile = load_profile("tiny")
+    path = tmp_path / "data" / "bimodal.h5"
+    lock = exclusive(path)
+    lock.__enter__()
+    result = {}
+    worker = threading.Thread(target=lambda: result.update(
+        reproduce.make_datasets(profile, tmp_path, only={"bimodal"})))
+    worker.start()
+    worker.join(0.5)
+    assert worker.is_alive() and not path.exists()  # waiting, not simulating
+    path.write_bytes(b"the other process's file")
+    lock.__exit__(None, None, None)
+    worker.join(30)
+    assert not worker.is_alive() and result == {"bimodal": path}
+    assert path.read_bytes() == b"the other process's file"  # kept, not simulated again

@@ -75,7 +75,8 @@ def visible_files(root):
 
 def assert_nothing_half_written(root):
     """Every file under an output's name is whole (a reader accepts it); a killed write
-    leaves at most a hidden temporary."""
+    leaves at most a hidden temporary, and a killed writer its hidden lock file (which locks
+    nothing once its process is gone: the kernel holds the lock, not the file)."""
     for path in visible_files(root):
         if path.suffix == ".h5":
             datasets.load(path)
@@ -88,6 +89,9 @@ def assert_nothing_half_written(root):
         elif path.suffix in (".png", ".gif"):
             assert path.read_bytes()[-12:] != bytes(12) and path.stat().st_size > 100
     for path in Path(root).rglob(".*"):
+        if path.name.endswith(".lock"):  # a killed writer's lock file: its pid, nothing else
+            assert path.read_text().strip().isdigit() or not path.read_text(), path
+            continue
         assert ".tmp" in path.name, path
 
 

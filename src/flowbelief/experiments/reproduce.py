@@ -30,6 +30,7 @@ from flowbelief.data import hdf5 as datasets
 from flowbelief.data.seal import fingerprint
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.files import read_json, write_json
+from flowbelief.locks import InUse, exclusive
 from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import evaluate_run, paired_gap, train_run
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
@@ -45,6 +46,34 @@ def _say(message: str) -> None:
     print(message, file=sys.stderr, flush=True)
 
 
+DATASET_WAIT_S = 5.0  # how often a process polls a dataset that another one is simulating
+
+
+def _simulate_once(spec: dict, path: Path, force: bool) -> None:
+    """Simulate one dataset into ``path`` unless it exists, holding its lock: a process
+    that finds another one simulating it (a shard beside it) waits for that one's file."""
+    while True:
+        try:
+            with exclusive(path, what=f"dataset {path}"):
+                if path.exists() and not force:
+                    _say(f"[data] {path} exists, kept")
+                    return
+                options = {k: v for k, v in spec.items()
+                           if k not in ("scenario", "trajectories", "seed")}
+                config = VehicleConfig.for_scenario(spec["scenario"], **options)
+                start = time.perf_counter()
+                dataset = simulate(config, int(spec["trajectories"]),
+                                   seed=int(spec.get("seed", 0)))
+                datasets.save(dataset, path)
+                _say(f"[data] {path}: {dataset.summary()} "
+                     f"({time.perf_counter() - start:.1f} s)")
+                return
+        except InUse:
+            _say(f"[data] {path} is being simulated by another process; waiting for it")
+            time.sleep(DATASET_WAIT_S)
+            force = False  # the other process writes it now
+
+
 def make_datasets(profile: Profile, out: Path, force: bool = False,
                   only: set[str] | None = None) -> dict[str, Path]:
     """Simulate each dataset of the profile once (skipped when its file exists; ``only``:
@@ -55,15 +84,7 @@ def make_datasets(profile: Profile, out: Path, force: bool = False,
             continue
         path = out / "data" / f"{name}.h5"
         paths[name] = path
-        if path.exists() and not force:
-            _say(f"[data] {path} exists, kept")
-            continue
-        options = {k: v for k, v in spec.items() if k not in ("scenario", "trajectories", "seed")}
-        config = VehicleConfig.for_scenario(spec["scenario"], **options)
-        start = time.perf_counter()
-        dataset = simulate(config, int(spec["trajectories"]), seed=int(spec.get("seed", 0)))
-        datasets.save(dataset, path)
-        _say(f"[data] {path}: {dataset.summary()} ({time.perf_counter() - start:.1f} s)")
+        _simulate_once(spec, path, force)
     return paths
 
 
@@ -109,6 +130,13 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
     ``done``, when given, is filled with what an earlier invocation had finished:
     ``{"trained": bool, "scored": bool}`` (for the report)."""
     directory = run_dir(out, spec, seed)
+    # one writer per run: shards beside each other, or a collecting reproduce beside a shard
+    with exclusive(directory, what=f"run {spec.name} seed {seed} ({directory})"):
+        return _train_and_score(profile, spec, seed, data_path, directory, progress, done)
+
+
+def _train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
+                     directory: Path, progress: bool, done: dict | None) -> dict:
     trained = (directory / "metrics.json").exists()
     if done is not None:
         done.update(trained=trained, scored=False)
@@ -244,8 +272,12 @@ def reproduce_shard(profile_name: str | Path, out: str | Path, shard: str,
     together); ``reproduce`` on the same ``out`` afterwards reuses them all and writes the
     figures and the report.
 
+    Two processes never write one run: a run that another process is writing is skipped
+    (listed in ``busy``), not waited for.
+
     Returns:
-        ``{"shard", "runs": [run directory names], "elapsed_s"}``.
+        ``{"shard", "runs": ["RUN/seedS" it trained or scored], "busy": ["RUN/seedS"
+        another process held], "elapsed_s"}``.
     """
     profile = load_profile(profile_name)
     out = Path(out)
@@ -255,12 +287,18 @@ def reproduce_shard(profile_name: str | Path, out: str | Path, shard: str,
     check_finished_runs(profile, list(profile.runs), out)
     start = time.perf_counter()
     paths = make_datasets(profile, out, only={spec.dataset for spec, _ in items})
-    done = []
+    done, busy = [], []
     for number, (spec, seed) in enumerate(items, 1):
         _say(f"== shard {i}/{n}, run {number}/{len(items)}: {spec.label} seed {seed}")
-        train_and_score(profile, spec, seed, paths[spec.dataset], out, progress)
-        done.append(run_dir(out, spec, seed).name)
-    return {"shard": f"{i}/{n}", "runs": done,
+        name = f"{spec.name}/seed{seed}"
+        try:
+            train_and_score(profile, spec, seed, paths[spec.dataset], out, progress)
+        except InUse as error:  # another process (a shard run twice?) is on it: leave it
+            _say(f"[skip] {error}; left to it")
+            busy.append(name)
+            continue
+        done.append(name)
+    return {"shard": f"{i}/{n}", "runs": done, "busy": busy,
             "elapsed_s": round(time.perf_counter() - start, 1)}
 
 
