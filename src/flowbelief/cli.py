@@ -839,6 +839,43 @@ def benchmark_eth_ucy(root: Path, out: Path, scenes: str | None, iterations: int
 
 
 # --- reproduce -------------------------------------------------------------------------------
+def _echo_status(profile: str, out: Path) -> None:
+    """Print ``reproduce --status``: one line per (run, seed) item, then a summary naming
+    the shards (of one item each) still to run."""
+    from flowbelief.experiments import shard_status
+
+    rows = shard_status(profile, out)
+    width = max(len(r["run"]) for r in rows)
+    for r in rows:
+        state = r["state"]
+        if state == "training":
+            state += f" (iteration {r['iteration']:,} of {r['iterations']:,})"
+        if r.get("train_time_s") is not None:
+            state += f", trained in {r['train_time_s'] / 60:.1f} min"
+        if "process" in r:
+            state += f", being written by process {r['process']}"
+        click.echo(f"{r['item']:>3}  {r['run']:<{width}}  seed {r['seed']}  {state}")
+    left = [r["item"] for r in rows if r["state"] != "scored"]
+    counts = {s: sum(r["state"] == s for r in rows)
+              for s in ("scored", "trained", "training", "not started")}
+    click.echo(f"{out}: " + ", ".join(f"{n} {s}" for s, n in counts.items()) +
+               f" of {len(rows)}" + (f"; to run: --shard I/{len(rows)} for I in "
+                                     f"{_ranges(left)}" if left else
+                                     "; every run is done: run reproduce without --shard "
+                                     "to collect them"))
+
+
+def _ranges(numbers: list[int]) -> str:
+    """Sorted ``[1, 2, 3, 7, 9, 10]`` as ``1-3, 7, 9-10``."""
+    runs: list[list[int]] = []
+    for n in numbers:
+        if runs and runs[-1][1] == n - 1:
+            runs[-1][1] = n
+        else:
+            runs.append([n, n])
+    return ", ".join(str(a) if a == b else f"{a}-{b}" for a, b in runs)
+
+
 @main.command()
 @click.option("--quick", "profile", flag_value="quick", default=True,
               help="reduced settings, about 6 minutes on 2 CPU cores (default)")
@@ -853,10 +890,14 @@ def benchmark_eth_ucy(root: Path, out: Path, scenes: str | None, iterations: int
               help="train and score only every N-th run (one run per seed), from the I-th, "
                    "into --out, without figures or report; after all N shards, the same "
                    "command without --shard collects them (reusing every finished run)")
+@click.option("--status", is_flag=True,
+              help="only show where each run (one per seed, numbered as --shard counts them) "
+                   "stands in --out: scored, trained, training (iteration) or not started; "
+                   "changes nothing")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bars")
 @_fail_cleanly
 @_hdf5_writer
-def reproduce(profile: str, out: Path | None, force: bool, shard: str | None,
+def reproduce(profile: str, out: Path | None, force: bool, shard: str | None, status: bool,
               quiet: bool) -> None:
     """Reproduce the paper's tables and figures from nothing: simulate, train every model,
     score all on held-out data, draw the figures, write DIR/report.md and DIR/metrics.json.
@@ -865,6 +906,11 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None,
     from flowbelief.experiments import reproduce as run_reproduce
 
     out = out or Path("results") / Path(profile).stem
+    if status:
+        if force or shard is not None:
+            raise FlowbeliefCLIError("--status only reads: it takes no --force or --shard")
+        _echo_status(profile, out)
+        return
     if shard is not None:
         if force:
             raise FlowbeliefCLIError("--shard and --force exclude each other (a shard never "

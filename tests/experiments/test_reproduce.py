@@ -330,3 +330,35 @@ def test_a_dataset_being_simulated_is_waited_for(tmp_path, monkeypatch):
     worker.join(30)
     assert not worker.is_alive() and result == {"bimodal": path}
     assert path.read_bytes() == b"the other process's file"  # kept, not simulated again
+
+
+def test_status_shows_each_item_and_the_shards_left(tmp_path):
+    """``reproduce --status`` reads where each (run, seed) stands, numbered as ``--shard``
+    counts them, and names the shards still to run; it trains nothing."""
+    from flowbelief.experiments.reproduce import reproduce_shard, run_items
+
+    profile = load_profile("tiny")
+    items = run_items(list(profile.runs))
+    n = len(items)
+    ukf = next(i for i, (s, _) in enumerate(items, 1) if s.name == "history-ukf")
+    out = tmp_path / "out"
+    reproduce_shard("tiny", out, f"{ukf}/{n}", progress=False)
+    lstm = next(i for i, (s, _) in enumerate(items, 1) if s.name == "history-lstm")
+    started = out / "runs" / "history-lstm" / "seed0"  # as a killed run leaves it
+    started.mkdir(parents=True)
+    (started / "config.toml").write_text("")
+    (started / "loss.csv").write_text("iteration,train_loss\n25,1.0\n50,0.9\n")
+    result = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                       "--status"])
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    assert re.match(rf"\s*{ukf}\s+history-ukf\s+seed 0\s+scored", lines[ukf - 1])
+    assert "training (iteration 50 of 2)" in lines[lstm - 1]
+    assert f"1 scored, 0 trained, 1 training, {n - 2} not started of {n}" in lines[-1]
+    expected = ", ".join(f"{a}-{b}" if a != b else str(a)
+                         for a, b in [(1, ukf - 1), (ukf + 1, n)] if a <= b)
+    assert lines[-1].endswith(f"--shard I/{n} for I in {expected}")
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["history-lstm", "history-ukf"]
+    bad = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                    "--status", "--shard", "1/2"])
+    assert bad.exit_code != 0 and "--status only reads" in bad.output

@@ -12,9 +12,10 @@ moment an earlier run was killed at.
 
 from __future__ import annotations
 
-__all__ = ["reproduce", "summarize"]
+__all__ = ["reproduce", "reproduce_shard", "shard_status", "summarize"]
 
 import dataclasses
+import os
 import platform
 import shutil
 import sys
@@ -232,8 +233,6 @@ def environment() -> dict:
             versions[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             versions[name] = "not installed"
-    import os
-
     return {"python": platform.python_version(), "platform": platform.platform(),
             "processor": platform.processor() or platform.machine(),
             "cpus": os.cpu_count(), "torch_threads": torch.get_num_threads(),
@@ -262,6 +261,60 @@ def parse_shard(text: str, runs: int) -> tuple[int, int]:
 def run_items(specs: list[RunSpec]) -> list[tuple[RunSpec, int]]:
     """Every (run, seed) pair of ``specs``, in profile order (what shards divide)."""
     return [(spec, seed) for spec in specs for seed in spec.seeds]
+
+
+def _holder(directory: Path) -> int | None:
+    """The process id in ``directory``'s lock file if that process is alive (a hint for
+    ``status``: it does not take the lock, so it never gets in a writer's way)."""
+    lock = directory.with_name(f".{directory.name}.lock")
+    try:
+        pid = int(lock.read_text().strip())
+        os.kill(pid, 0)
+    except (OSError, ValueError):
+        return None
+    return pid
+
+
+def _iterations_done(directory: Path) -> int:
+    """The last logged iteration of a run's ``loss.csv`` (0 when there is none)."""
+    try:
+        lines = (directory / "loss.csv").read_text().strip().splitlines()
+        return int(lines[-1].split(",")[0]) if len(lines) > 1 else 0
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def shard_status(profile_name: str | Path, out: str | Path) -> list[dict]:
+    """Where each (run, seed) item of the profile stands in ``out``, in shard order (item
+    ``k`` is shard ``k/N`` with ``N`` items): ``{"item", "run", "seed", "state"}`` with
+    state ``scored``, ``trained`` (not yet scored), ``training`` (started, with
+    ``iteration`` / ``iterations`` from its log) or ``not started``; ``train_time_s`` once
+    trained, ``process`` while a live process holds the run. Reads only; locks nothing."""
+    profile = load_profile(profile_name)
+    out = Path(out)
+    rows = []
+    for item, (spec, seed) in enumerate(run_items(list(profile.runs)), 1):
+        directory = run_dir(out, spec, seed)
+        row: dict = {"item": item, "run": spec.name, "seed": seed}
+        if (directory / "metrics.json").exists():
+            row["state"] = ("scored" if (directory / "evaluation.json").exists()
+                            else "trained")
+            try:
+                row["train_time_s"] = read_json(directory / "metrics.json").get(
+                    "train_time_s")
+            except (OSError, ValueError):
+                pass
+        elif (directory / "config.toml").exists():
+            config = spec.run_config("status.h5", seed, profile.defaults)
+            row.update(state="training", iteration=_iterations_done(directory),
+                       iterations=config.train.iterations)
+        else:
+            row["state"] = "not started"
+        pid = _holder(directory)
+        if pid is not None:
+            row["process"] = pid
+        rows.append(row)
+    return rows
 
 
 def reproduce_shard(profile_name: str | Path, out: str | Path, shard: str,
