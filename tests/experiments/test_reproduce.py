@@ -295,9 +295,11 @@ def test_a_shard_leaves_a_run_that_another_process_writes(tmp_path, capsys):
         assert done["runs"] == [] and done["busy"] == ["history-ukf/seed0"]
         assert not (directory / "metrics.json").exists()
         assert "in use by process" in capsys.readouterr().err
-        refused = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out",
-                                            str(out), "-q"])
-        assert refused.exit_code != 0 and "history-ukf seed 0" in refused.output \
+        first, seed = items[0]  # a collecting reproduce stops at the first held run
+        with exclusive(run_dir(out, first, seed)):
+            refused = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out",
+                                                str(out), "-q"])
+        assert refused.exit_code != 0 and f"{first.name} seed {seed}" in refused.output \
             and "in use by process" in refused.output, refused.output
     done = reproduce_shard("tiny", out, shard, progress=False)
     assert done["runs"] == ["history-ukf/seed0"] and done["busy"] == []
