@@ -205,3 +205,16 @@ def test_no_ablation_table_without_two_scored_steps():
     assert "What bought what" not in render_report(result)
     result.pop("ablation")
     assert "What bought what" not in render_report(result)
+
+
+def test_the_report_sums_the_compute_of_every_run():
+    result = metrics()
+    times = {"temporal-ukf": (0.0, 4.0), "history-lstm": (5400.0, 60.0),
+             "history-pf": (0.0, 1800.0)}
+    for name, (train, score) in times.items():
+        result["runs"][name]["seeds"]["0"].update(training={"train_time_s": train},
+                                                  evaluation_time_s=score)
+    line = intro(render_report(result))
+    assert ("Over all 3 runs (one per seed), whichever invocation or shard ran them: 1.5 h of "
+            "training and 31.1 min of scoring, the longest training 1.5 h") in line
+    assert "Over all" not in intro(render_report(metrics()))  # nothing recorded: no claim

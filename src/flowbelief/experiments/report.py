@@ -437,6 +437,28 @@ def _invocation(seeds: dict | None) -> str:
     return "; ".join(f"seed {seed}: {state}" for seed, state in states.items())
 
 
+def _duration(seconds: float) -> str:
+    if seconds >= 3600:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
+
+
+def _compute_statement(runs: dict) -> str:
+    """The compute behind the runs, whichever invocation (or shard) did it: training and
+    scoring summed over every run and seed, and the longest single training."""
+    train, score = [], []
+    for run in runs.values():
+        for seed in run.get("seeds", {}).values():
+            train.append(seed.get("training", {}).get("train_time_s") or 0.0)
+            score.append(seed.get("evaluation_time_s") or 0.0)
+    if not any(train) and not any(score):
+        return ""
+    return (f" Over all {len(train)} runs (one per seed), whichever invocation or shard ran "
+            f"them: {_duration(sum(train))} of training and {_duration(sum(score))} of "
+            f"scoring, the longest training {_duration(max(train))} (each run on the "
+            "threads it had; shards run side by side).")
+
+
 def render_report(metrics: dict) -> str:
     """The Markdown report of a ``reproduce`` directory's ``metrics``."""
     runs = metrics["runs"]
@@ -447,8 +469,9 @@ def render_report(metrics: dict) -> str:
              f"{metrics['description']}.", "",
              f"This invocation took {metrics['elapsed_s']:.0f} s on {env['cpus']} CPUs "
              f"({env['processor']}, {env['platform']}, torch threads {env['torch_threads']})"
-             f"{_reuse_statement(metrics.get('reused'))}. Every score is on held-out "
-             "trajectories (a test split by trajectory that no model saw in training).", ""]
+             f"{_reuse_statement(metrics.get('reused'))}.{_compute_statement(runs)} Every "
+             "score is on held-out trajectories (a test split by trajectory that no model saw "
+             "in training).", ""]
     if metrics["profile"] != "full":
         lines += [f"> These are **{metrics['profile']}** settings (fewer trajectories and "
                   "iterations than the paper; see the datasets and configurations below), "
