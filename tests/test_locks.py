@@ -9,14 +9,16 @@ import pytest
 from click.testing import CliRunner
 
 from flowbelief.cli import main
-from flowbelief.locks import InUse, exclusive
+from flowbelief.locks import InUse, exclusive, holder
 
 
 def test_a_held_lock_refuses_a_second_holder_and_is_released(tmp_path):
     target = tmp_path / "run"
+    assert holder(target) is None
     with exclusive(target):
         lock = tmp_path / ".run.lock"
         assert lock.read_text().strip() == str(os.getpid())
+        assert holder(target) == os.getpid()
         child = subprocess.run(
             [sys.executable, "-c", "import sys\nfrom flowbelief.locks import exclusive\n"
              f"with exclusive({str(target)!r}): pass"], capture_output=True, text=True)
@@ -32,6 +34,7 @@ def test_a_lock_of_a_killed_process_locks_nothing(tmp_path):
             f"exclusive({str(target)!r}).__enter__()\nos._exit(0)")  # dies holding it
     subprocess.run([sys.executable, "-c", code], check=True)
     assert (tmp_path / ".out.h5.lock").exists()  # stale file, no lock
+    assert holder(target) is None  # its process is gone
     with exclusive(target):
         pass
 

@@ -9,7 +9,7 @@ nothing); the file is removed on a normal release.
 
 from __future__ import annotations
 
-__all__ = ["InUse", "exclusive", "release_all"]
+__all__ = ["InUse", "exclusive", "holder", "release_all"]
 
 import errno
 import fcntl
@@ -26,6 +26,23 @@ def release_all() -> None:
         lock.__exit__(None, None, None)
 
 
+def _lock_file(path: Path) -> Path:
+    """The lock file of ``path`` (resolved): ``.NAME.lock`` beside it."""
+    return path.with_name(f".{path.name}.lock")
+
+
+def holder(path: str | os.PathLike) -> int | None:
+    """The id of a live process that ``path``'s lock file names, else None. A hint for
+    status displays: it reads the file and takes no lock, so it never gets in a writer's
+    way (a live process may have just released it)."""
+    try:
+        pid = int(_lock_file(Path(path).resolve()).read_text().strip())
+        os.kill(pid, 0)
+    except (OSError, ValueError):
+        return None
+    return pid
+
+
 class InUse(RuntimeError):
     """The output is being written by another process."""
 
@@ -40,7 +57,7 @@ class exclusive:  # noqa: N801 - used like a function: ``with exclusive(path):``
     def __init__(self, path: str | os.PathLike, what: str = "") -> None:
         path = Path(path).resolve()
         self.path = path
-        self.lock = path.with_name(f".{path.name}.lock")
+        self.lock = _lock_file(path)
         self.what = what or str(path)
         self.fd: int | None = None
 
@@ -61,9 +78,9 @@ class exclusive:  # noqa: N801 - used like a function: ``with exclusive(path):``
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except BlockingIOError:
-                holder = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "?"
+                pid = os.pread(fd, 32, 0).decode("ascii", "replace").strip() or "?"
                 os.close(fd)
-                raise InUse(f"{self.what} is in use by process {holder} (another flowbelief "
+                raise InUse(f"{self.what} is in use by process {pid} (another flowbelief "
                             "command is writing it); wait for it to end") from None
             # the file may have been removed (released) between our open and our lock
             try:

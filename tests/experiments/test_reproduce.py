@@ -1,6 +1,7 @@
 """The tiny profile of `reproduce` end to end: every table cell and figure is produced."""
 
 import json
+import os
 import re
 from pathlib import Path
 
@@ -350,12 +351,17 @@ def test_status_shows_each_item_and_the_shards_left(tmp_path):
     started.mkdir(parents=True)
     (started / "config.toml").write_text("")
     (started / "loss.csv").write_text("iteration,train_loss\n25,1.0\n50,0.9\n")
-    result = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
-                                       "--status"])
+    from flowbelief.locks import exclusive
+
+    with exclusive(started):  # a live writer of that run
+        result = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out",
+                                           str(out), "--status"])
     assert result.exit_code == 0, result.output
     lines = result.output.splitlines()
     assert re.match(rf"\s*{ukf}\s+history-ukf\s+seed 0\s+scored", lines[ukf - 1])
-    assert "training (iteration 50 of 2)" in lines[lstm - 1]
+    assert "process" not in lines[ukf - 1]
+    assert lines[lstm - 1].endswith(
+        f"training (iteration 50 of 2), being written by process {os.getpid()}")
     assert f"1 scored, 0 trained, 1 training, {n - 2} not started of {n}" in lines[-1]
     expected = ", ".join(f"{a}-{b}" if a != b else str(a)
                          for a, b in [(1, ukf - 1), (ukf + 1, n)] if a <= b)

@@ -6,6 +6,7 @@ __all__ = ["render_report", "write_report"]
 
 import json
 import math
+import statistics
 from pathlib import Path
 
 from flowbelief import registry
@@ -209,11 +210,7 @@ def _mean_std(values: list[float]) -> str:
     """``mean ± std`` over seeds (sample std); the value alone for one seed."""
     if not values:
         return "n/a"
-    mean = sum(values) / len(values)
-    if len(values) == 1:
-        return f"{mean:.3f}"
-    std = math.sqrt(sum((v - mean) ** 2 for v in values) / (len(values) - 1))
-    return f"{mean:.3f} ± {std:.3f}"
+    return _pm(statistics.mean(values), statistics.stdev(values) if len(values) > 1 else None)
 
 
 def _range(values: list[float], form: str) -> str:

@@ -31,7 +31,7 @@ from flowbelief.data import hdf5 as datasets
 from flowbelief.data.seal import fingerprint
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.files import read_json, write_json
-from flowbelief.locks import InUse, exclusive
+from flowbelief.locks import InUse, exclusive, holder
 from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import evaluate_run, paired_gap, train_run
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
@@ -263,18 +263,6 @@ def run_items(specs: list[RunSpec]) -> list[tuple[RunSpec, int]]:
     return [(spec, seed) for spec in specs for seed in spec.seeds]
 
 
-def _holder(directory: Path) -> int | None:
-    """The process id in ``directory``'s lock file if that process is alive (a hint for
-    ``status``: it does not take the lock, so it never gets in a writer's way)."""
-    lock = directory.with_name(f".{directory.name}.lock")
-    try:
-        pid = int(lock.read_text().strip())
-        os.kill(pid, 0)
-    except (OSError, ValueError):
-        return None
-    return pid
-
-
 def _iterations_done(directory: Path) -> int:
     """The last logged iteration of a run's ``loss.csv`` (0 when there is none)."""
     try:
@@ -310,7 +298,7 @@ def shard_status(profile_name: str | Path, out: str | Path) -> list[dict]:
                        iterations=config.train.iterations)
         else:
             row["state"] = "not started"
-        pid = _holder(directory)
+        pid = holder(directory)
         if pid is not None:
             row["process"] = pid
         rows.append(row)
