@@ -843,13 +843,30 @@ def _echo_status(profile: str, out: Path) -> None:
     """Print ``reproduce --status``: one line per (run, seed) item, then a summary naming
     the shards (of one item each) still to run."""
     from flowbelief.experiments import shard_status
+    from flowbelief.experiments.report import format_duration
 
     rows = shard_status(profile, out)
     width = max(len(r["run"]) for r in rows)
     for r in rows:
         state = r["state"]
         if state == "training":
-            state += f" (iteration {r['iteration']:,} of {r['iterations']:,})"
+            state += f" (iteration {r['iteration']:,} of {r['iterations']:,}"
+            if "it_per_s" in r:
+                state += f", {r['it_per_s']:.2f} it/s"
+            if "eta_s" in r:
+                state += f", about {format_duration(r['eta_s'])} left"
+            state += ")"
+        if "log_likelihood_std" in r:
+            state += f" {r['log_likelihood_std']:.3f}"
+            if "log_likelihood_std_se" in r:
+                state += f" ± {r['log_likelihood_std_se']:.3f}"
+        if "kl_t13_mean" in r:
+            state += f", KL at 13 s {r['kl_t13_mean']:.3f}"
+        if "gap" in r:
+            gap = r["gap"]
+            side = "below" if gap["nats"] >= 0 else "above"
+            state += (f", {abs(gap['nats']):.3f} ± {gap['se']:.3f} nats {side} "
+                      f"{gap['against']} (paired)")
         if r.get("train_time_s") is not None:
             state += f", trained in {r['train_time_s'] / 60:.1f} min"
         if "process" in r:
@@ -893,8 +910,8 @@ def _ranges(numbers: list[int]) -> str:
                    "command without --shard collects them (reusing every finished run)")
 @click.option("--status", is_flag=True,
               help="only show where each run (one per seed, numbered as --shard counts them) "
-                   "stands in --out: scored, trained, training (iteration) or not started; "
-                   "changes nothing")
+                   "stands in --out: scored (its score and paired gap), trained, training "
+                   "(iteration, speed, time left) or not started; changes nothing")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bars")
 @_fail_cleanly
 @_hdf5_writer

@@ -1,5 +1,6 @@
 """The tiny profile of `reproduce` end to end: every table cell and figure is produced."""
 
+import itertools
 import json
 import os
 import re
@@ -344,29 +345,48 @@ def test_status_shows_each_item_and_the_shards_left(tmp_path):
     items = run_items(list(profile.runs))
     n = len(items)
     ukf = next(i for i, (s, _) in enumerate(items, 1) if s.name == "history-ukf")
+    pf = next(i for i, (s, _) in enumerate(items, 1) if s.name == "history-pf")
     out = tmp_path / "out"
     reproduce_shard("tiny", out, f"{ukf}/{n}", progress=False)
+    reproduce_shard("tiny", out, f"{pf}/{n}", progress=False)
     lstm = next(i for i, (s, _) in enumerate(items, 1) if s.name == "history-lstm")
-    started = out / "runs" / "history-lstm" / "seed0"  # as a killed run leaves it
-    started.mkdir(parents=True)
-    (started / "config.toml").write_text("")
-    (started / "loss.csv").write_text("iteration,train_loss\n25,1.0\n50,0.9\n")
+    gru = next(i for i, (s, _) in enumerate(items, 1) if s.name == "history-gru")
+    for name, rate in (("history-lstm", "0.5"), ("history-gru", "")):  # as killed runs leave them
+        started = out / "runs" / name / "seed0"
+        started.mkdir(parents=True)
+        (started / "config.toml").write_text("")
+        (started / "loss.csv").write_text("iteration,train_loss,it_per_s\n"
+                                          f"25,1.0,0.25\n50,0.9,{rate}\n")
     from flowbelief.locks import exclusive
+    from flowbelief.runs.pipeline import paired_gap
 
-    with exclusive(started):  # a live writer of that run
+    with exclusive(out / "runs" / "history-lstm" / "seed0"):  # a live writer of that run
         result = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out",
                                            str(out), "--status"])
     assert result.exit_code == 0, result.output
     lines = result.output.splitlines()
-    assert re.match(rf"\s*{ukf}\s+history-ukf\s+seed 0\s+scored", lines[ukf - 1])
-    assert "process" not in lines[ukf - 1]
-    assert lines[lstm - 1].endswith(
-        f"training (iteration 50 of 2), being written by process {os.getpid()}")
-    assert f"1 scored, 0 trained, 1 training, {n - 2} not started of {n}" in lines[-1]
-    expected = ", ".join(f"{a}-{b}" if a != b else str(a)
-                         for a, b in [(1, ukf - 1), (ukf + 1, n)] if a <= b)
+    scored = json.loads((out / "runs" / "history-ukf" / "seed0" / "evaluation.json").read_text())
+    gap = paired_gap(out / "runs" / "history-pf" / "seed0" / "pairs.npz",
+                     out / "runs" / "history-ukf" / "seed0" / "pairs.npz")
+    side = "below" if gap["difference"] >= 0 else "above"
+    assert re.match(rf"\s*{ukf}\s+history-ukf\s+seed 0\s+scored "
+                    rf"{scored['log_likelihood_std']:.3f} ± "
+                    rf"{scored['log_likelihood_std_se']:.3f}, {abs(gap['difference']):.3f} ± "
+                    rf"{gap['difference_se']:.3f} nats {side} history-pf \(paired\)$",
+                    lines[ukf - 1]), lines[ukf - 1]
+    assert re.match(rf"\s*{pf}\s+history-pf\s+seed 0\s+scored -?\d+\.\d{{3}} ± "
+                    r"\d\.\d{3}$", lines[pf - 1]), lines[pf - 1]  # the reference: no gap
+    # iterations of 2 left at the last logged speed (0.5 it/s): the run is past them
+    assert lines[lstm - 1].endswith(f"training (iteration 50 of 2, 0.50 it/s, about 0 s "
+                                    f"left), being written by process {os.getpid()}")
+    assert lines[gru - 1].endswith("training (iteration 50 of 2)")  # no speed, no writer
+    assert f"2 scored, 0 trained, 2 training, {n - 4} not started of {n}" in lines[-1]
+    left = [i for i in range(1, n + 1) if i not in (ukf, pf)]
+    spans = [list(g) for _, g in itertools.groupby(left, key=lambda i: i - left.index(i))]
+    expected = ", ".join(str(g[0]) if len(g) == 1 else f"{g[0]}-{g[-1]}" for g in spans)
     assert lines[-1].endswith(f"--shard I/{n} for I in {expected}")
-    assert sorted(p.name for p in (out / "runs").iterdir()) == ["history-lstm", "history-ukf"]
+    assert sorted(p.name for p in (out / "runs").iterdir()) == [
+        "history-gru", "history-lstm", "history-pf", "history-ukf"]
     bad = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
                                     "--status", "--shard", "1/2"])
     assert bad.exit_code != 0 and "--status only reads" in bad.output

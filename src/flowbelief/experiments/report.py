@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-__all__ = ["render_report", "write_report"]
+__all__ = ["format_duration", "render_report", "write_report"]
 
 import json
 import math
@@ -434,7 +434,8 @@ def _invocation(seeds: dict | None) -> str:
     return "; ".join(f"seed {seed}: {state}" for seed, state in states.items())
 
 
-def _duration(seconds: float) -> str:
+def format_duration(seconds: float) -> str:
+    """``42 s``, ``7.5 min``, ``3.6 h``."""
     if seconds >= 3600:
         return f"{seconds / 3600:.1f} h"
     return f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
@@ -451,8 +452,8 @@ def _compute_statement(runs: dict) -> str:
     if not any(train) and not any(score):
         return ""
     return (f" Over all {len(train)} runs (one per seed), whichever invocation or shard ran "
-            f"them: {_duration(sum(train))} of training and {_duration(sum(score))} of "
-            f"scoring, the longest training {_duration(max(train))} (each run on the "
+            f"them: {format_duration(sum(train))} of training and {format_duration(sum(score))} of "
+            f"scoring, the longest training {format_duration(max(train))} (each run on the "
             "threads it had; shards run side by side).")
 
 

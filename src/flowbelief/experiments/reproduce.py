@@ -263,27 +263,61 @@ def run_items(specs: list[RunSpec]) -> list[tuple[RunSpec, int]]:
     return [(spec, seed) for spec in specs for seed in spec.seeds]
 
 
-def _iterations_done(directory: Path) -> int:
-    """The last logged iteration of a run's ``loss.csv`` (0 when there is none)."""
+def _last_logged(directory: Path) -> dict[str, float]:
+    """The last row of a run's ``loss.csv`` (``iteration``, and ``it_per_s``, the recent
+    training speed, where logged); ``{}`` when there is none."""
     try:
         lines = (directory / "loss.csv").read_text().strip().splitlines()
-        return int(lines[-1].split(",")[0]) if len(lines) > 1 else 0
+        if len(lines) < 2:
+            return {}
+        header, last = lines[0].split(","), lines[-1].split(",")
+        row = {key: float(value) for key, value in zip(header, last, strict=False)
+               if key in ("iteration", "it_per_s") and value}
+        return row if "iteration" in row else {}
     except (OSError, ValueError, IndexError):
-        return 0
+        return {}
+
+
+def _scores(profile: Profile, spec: RunSpec, seed: int, out: Path) -> dict:
+    """A scored item's headline for ``--status``: its held-out log-likelihood
+    (standardized, with SE), the temporal task's KL at 13 s, and its paired gap to its
+    reference (the reference minus this run, nats) once that one is scored too."""
+    directory = run_dir(out, spec, seed)
+    try:
+        evaluation = read_json(directory / "evaluation.json")
+    except (OSError, ValueError):
+        return {}
+    row = {key: evaluation[key] for key in ("log_likelihood_std", "log_likelihood_std_se",
+                                            "kl_t13_mean") if key in evaluation}
+    reference = profile.reference(spec)
+    if reference is not None:
+        theirs = run_dir(out, reference, reference.seeds[0]) / "pairs.npz"
+        mine = directory / "pairs.npz"
+        if theirs.exists() and mine.exists():
+            try:
+                gap = paired_gap(theirs, mine)
+            except (OSError, ValueError, KeyError, RunError):
+                return row  # a pairs file being rewritten: the next --status shows it
+            row["gap"] = {"against": reference.name, "nats": gap["difference"],
+                          "se": gap["difference_se"]}
+    return row
 
 
 def shard_status(profile_name: str | Path, out: str | Path) -> list[dict]:
     """Where each (run, seed) item of the profile stands in ``out``, in shard order (item
     ``k`` is shard ``k/N`` with ``N`` items): ``{"item", "run", "seed", "state"}`` with
     state ``scored``, ``trained`` (not yet scored), ``training`` (started, with
-    ``iteration`` / ``iterations`` from its log) or ``not started``; ``train_time_s`` once
-    trained, ``process`` while a live process holds the run. Reads only; locks nothing."""
+    ``iteration`` / ``iterations`` from its log, ``it_per_s`` its recent speed and, while a
+    live process trains it, ``eta_s``) or ``not started``; ``train_time_s`` once trained,
+    ``process`` while a live process holds the run; scored items add their scores (see
+    ``_scores``: ``log_likelihood_std``, ``gap`` ...). Reads only; locks nothing."""
     profile = load_profile(profile_name)
     out = Path(out)
     rows = []
     for item, (spec, seed) in enumerate(run_items(list(profile.runs)), 1):
         directory = run_dir(out, spec, seed)
         row: dict = {"item": item, "run": spec.name, "seed": seed}
+        pid = holder(directory)
         if (directory / "metrics.json").exists():
             row["state"] = ("scored" if (directory / "evaluation.json").exists()
                             else "trained")
@@ -292,13 +326,20 @@ def shard_status(profile_name: str | Path, out: str | Path) -> list[dict]:
                     "train_time_s")
             except (OSError, ValueError):
                 pass
+            if row["state"] == "scored":
+                row.update(_scores(profile, spec, seed, out))
         elif (directory / "config.toml").exists():
             config = spec.run_config("status.h5", seed, profile.defaults)
-            row.update(state="training", iteration=_iterations_done(directory),
+            last = _last_logged(directory)
+            row.update(state="training", iteration=int(last.get("iteration", 0)),
                        iterations=config.train.iterations)
+            if last.get("it_per_s"):
+                row["it_per_s"] = last["it_per_s"]
+                if pid is not None:
+                    left = max(row["iterations"] - row["iteration"], 0)
+                    row["eta_s"] = left / last["it_per_s"]
         else:
             row["state"] = "not started"
-        pid = holder(directory)
         if pid is not None:
             row["process"] = pid
         rows.append(row)
