@@ -266,6 +266,46 @@ def test_sharded_reproduce_collects(tmp_path):
     collected = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out)])
     assert collected.exit_code == 0, collected.output
     assert "[train]" not in collected.output and (out / "report.md").exists()
+    assert "[evaluate]" not in collected.output
+
+
+def test_runs_copied_from_another_machine_keep_their_scores(tmp_path):
+    """Shards written elsewhere and copied in (the copies newer than their scores) are
+    collected without training or scoring again; a run whose model is not the one its
+    scores name is scored again."""
+    import shutil
+    import time
+
+    from flowbelief.experiments.reproduce import run_dir
+    from flowbelief.files import read_json, write_json
+
+    here, there = tmp_path / "here", tmp_path / "there"
+    runner = CliRunner()
+    for out, shard in ((here, "1/2"), (there, "2/2")):
+        result = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                      "--shard", shard, "-q"])
+        assert result.exit_code == 0, result.output
+    # what a copy between machines does: every file new
+    for source in [*(there / "data").iterdir(), *(there / "runs").glob("*/seed*")]:
+        target = here / source.relative_to(there)
+        if not target.exists():
+            (shutil.copytree if source.is_dir() else shutil.copy)(source, target)
+    later = time.time() + 60
+    for model in (here / "runs").glob("*/seed*/model.pt"):
+        os.utime(model, (later, later))  # newer than the evaluation beside it
+    collected = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(here),
+                                     "-q"])
+    assert collected.exit_code == 0, collected.output
+    assert "[train]" not in collected.output and "[evaluate]" not in collected.output
+    spec = load_profile("tiny").run("history-lstm")
+    evaluation = run_dir(here, spec, 0) / "evaluation.json"
+    saved = read_json(evaluation)
+    write_json({**saved, "model_file_sha256": "0" * 64}, evaluation)  # another model's
+    again = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(here), "-q"])
+    assert again.exit_code == 0, again.output
+    assert again.output.count("[evaluate]") == 1 and \
+        "[evaluate] history-lstm seed 0" in again.output
+    assert read_json(evaluation)["model_file_sha256"] == saved["model_file_sha256"]
 
 
 def test_bad_shards_are_named(tmp_path):
