@@ -898,7 +898,8 @@ def _ranges(numbers: list[int]) -> str:
               help="reduced settings, about 6 minutes on 2 CPU cores (default)")
 @click.option("--full", "profile", flag_value="full",
               help="the paper's settings (100,000 trajectories, 3,000 / 10,000 iterations, "
-                   "batch 2,048, 3 seeds): about 22 hours of one CPU core; see --shard")
+                   "batch 2,048, 3 seeds; the presets at 40,000): about 22 hours of one CPU "
+                   "core; see --shard")
 @click.option("--profile", "profile", help="another profile: 'tiny' (seconds, for tests) or a "
               "TOML file")
 @click.option("--out", "-o", type=click.Path(file_okay=False, path_type=Path), default=None,
