@@ -3,8 +3,8 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from flowbelief import datasets
 from flowbelief.cli import main
+from flowbelief.data import hdf5 as datasets
 
 
 def test_help_lists_commands():

@@ -12,8 +12,8 @@ from click.testing import CliRunner
 from hypothesis import event, given
 from hypothesis import strategies as st
 
-from flowbelief import datasets
 from flowbelief.cli import main
+from flowbelief.data import hdf5 as datasets
 
 from .helpers import assert_clean_cli_failure, examples, time_limit
 
