@@ -196,3 +196,30 @@ def test_ctrl_c_during_train_says_how_to_resume(tmp_path):
     assert child.returncode == 130, err
     assert f"continue it with: flowbelief train --resume --out {run}" in err
     assert "Traceback" not in err and "Aborted" not in err
+
+
+@pytest.mark.parametrize("command", ["train", "evaluate", "reproduce"])
+def test_threads_sets_torchs_threads_and_rejects_nonsense(command, tmp_path, monkeypatch):
+    """``--threads N`` gives PyTorch N threads for the command (shards side by side take one
+    each); 0 or a word is refused with a message naming the option."""
+    import flowbelief.experiments as experiments
+
+    before = torch.get_num_threads()
+    seen = {}
+
+    def shard_status(profile, out):  # reproduce --status, recording the threads it ran with
+        seen["threads"] = torch.get_num_threads()
+        return [{"item": 1, "run": "r", "seed": 0, "state": "not started"}]
+
+    monkeypatch.setattr(experiments, "shard_status", shard_status)
+    try:
+        if command == "reproduce":
+            result = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out",
+                                               str(tmp_path), "--status", "--threads", "1"])
+            assert result.exit_code == 0, result.output
+            assert seen["threads"] == 1
+        for bad in ("0", "two"):
+            result = CliRunner().invoke(main, [command, "--threads", bad])
+            assert result.exit_code != 0 and "--threads" in result.output, result.output
+    finally:
+        torch.set_num_threads(before)

@@ -513,6 +513,19 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
     ctx.exit()
 
 
+def _set_threads(ctx: click.Context, param: click.Parameter, value: int | None) -> None:
+    if value is not None:
+        import torch
+
+        torch.set_num_threads(value)
+
+
+_threads_option = click.option(
+    "--threads", type=click.IntRange(min=1), callback=_set_threads, expose_value=False,
+    help="CPU threads for PyTorch [its default: one per core]; give processes that run side "
+         "by side (shards) one each, or their threads outnumber the cores and slow them all")
+
+
 @main.command()
 @click.option("--preset", metavar="NAME",
               help="a named recipe (task, model, training); --config, the flags below and "
@@ -585,6 +598,7 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
 @click.option("--tensorboard", is_flag=True, default=None,
               help="also log to RUN_DIR/tensorboard (needs the tensorboard package)")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
+@_threads_option
 @_fail_cleanly
 @_locking("out")
 def train(preset: str | None, config_file: Path | None, data: Path | None, task: str | None,
@@ -705,6 +719,7 @@ _device_option = click.option(
               help="score the run's own data file even though its fingerprint differs from "
                    "the one the run was trained on")
 @_device_option
+@_threads_option
 @_fail_cleanly
 @_locking("run_dir")
 def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: int,
@@ -914,6 +929,7 @@ def _ranges(numbers: list[int]) -> str:
                    "stands in --out: scored (its score and paired gap), trained, training "
                    "(iteration, speed, time left) or not started; changes nothing")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bars")
+@_threads_option
 @_fail_cleanly
 @_hdf5_writer
 def reproduce(profile: str, out: Path | None, force: bool, shard: str | None, status: bool,
