@@ -93,3 +93,33 @@ def test_model_predict_uses_the_batch_sequences():
     assert seen == [2, len(lengths)] + ([] if native.available() else [len(lengths)])
     assert torch.allclose(shared, plain, atol=1e-12)
     assert torch.allclose(torch_plain, plain, atol=1e-12)
+
+
+def test_the_encoder_decoder_transformer_is_torchs_without_the_nested_tensor_path():
+    """Its encoder is built as nn.Transformer builds its own (the same seed gives the same
+    weights, under the same names, so earlier checkpoints load), and padded batches at
+    inference take the dense path: the same embeddings, no prototype warning."""
+    import warnings
+
+    from torch import nn
+
+    config = ConditionerConfig(kind="transformer-encdec", **SMALL_TRANSFORMER)
+    torch.manual_seed(3)
+    net = build_conditioner(config, 3)
+    torch.manual_seed(3)
+    nn.Linear(3, config.d_model)  # the embedding is built first
+    reference = nn.Transformer(d_model=16, nhead=2, num_encoder_layers=1, num_decoder_layers=1,
+                               dim_feedforward=32, dropout=0.0, batch_first=True)
+    mine, theirs = net.transformer.state_dict(), reference.state_dict()
+    assert list(mine) == list(theirs)
+    assert all(torch.equal(mine[k], theirs[k]) for k in mine)
+    net.eval()
+    context, lengths, _ = nested_batch()
+    context = context.float()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with torch.no_grad():
+            padded = net(context, lengths)
+    one_by_one = torch.cat([net(context[i:i + 1, :lengths[i]], lengths[i:i + 1])
+                            for i in range(len(lengths))])
+    torch.testing.assert_close(padded, one_by_one, rtol=1e-5, atol=1e-5)

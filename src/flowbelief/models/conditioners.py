@@ -339,9 +339,17 @@ class EncoderDecoderTransformer(Conditioner):
         self.config = config
         self.embed = nn.Linear(features, config.d_model)
         self.encoding_dropout = nn.Dropout(config.encoding_dropout)
+        # nn.Transformer's own encoder, built the same way (so the same seed gives the same
+        # weights), but without the prototype nested-tensor path that it takes (and warns
+        # about) on padded batches at inference; the results are the same
+        layer = nn.TransformerEncoderLayer(config.d_model, config.heads, config.ff,
+                                           config.dropout, batch_first=True)
+        encoder = nn.TransformerEncoder(layer, config.encoder_layers,
+                                        nn.LayerNorm(config.d_model),
+                                        enable_nested_tensor=False)
         self.transformer = nn.Transformer(
-            d_model=config.d_model, nhead=config.heads,
-            num_encoder_layers=config.encoder_layers, num_decoder_layers=config.decoder_layers,
+            d_model=config.d_model, nhead=config.heads, custom_encoder=encoder,
+            num_decoder_layers=config.decoder_layers,
             dim_feedforward=config.ff, dropout=config.dropout, batch_first=True,
         )
         self.out = nn.Linear(config.d_model, config.embedding)
