@@ -46,3 +46,16 @@ def test_old_module_paths_warn_and_are_the_same_modules(monkeypatch):
     with pytest.warns(DeprecationWarning, match="import flowbelief.models.base"):
         old = importlib.import_module("flowbelief.model")
     assert old is base and base.__spec__.name == "flowbelief.models.base"
+
+
+def test_the_old_baselines_package_warns_and_re_exports(monkeypatch):
+    import importlib
+    import sys
+
+    from flowbelief.filters.ukf import UKFBaseline
+    from flowbelief.models.mdn import MixtureDensityNetwork
+
+    monkeypatch.delitem(sys.modules, "flowbelief.baselines", raising=False)
+    with pytest.warns(DeprecationWarning, match="flowbelief.baselines is deprecated"):
+        old = importlib.import_module("flowbelief.baselines")
+    assert old.UKFBaseline is UKFBaseline and old.MixtureDensityNetwork is MixtureDensityNetwork
