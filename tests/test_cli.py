@@ -116,9 +116,9 @@ def test_train_rejects_bad_options_before_work(tmp_path):
 
 
 def test_simulate_in_parts_and_merge(tmp_path, monkeypatch):
-    import flowbelief.dynamics as dynamics
+    import flowbelief.vehicle.simulator as simulator
 
-    monkeypatch.setattr(dynamics, "CHUNK", 30)  # 4 blocks from 100 trajectories
+    monkeypatch.setattr(simulator, "CHUNK", 30)  # 4 blocks from 100 trajectories
     runner = CliRunner()
     whole = tmp_path / "whole.h5"
     assert runner.invoke(main, ["simulate", "bimodal", "-n", "100", "--out", str(whole)]
