@@ -300,12 +300,12 @@ def test_runs_copied_from_another_machine_keep_their_scores(tmp_path):
     spec = load_profile("tiny").run("history-lstm")
     evaluation = run_dir(here, spec, 0) / "evaluation.json"
     saved = read_json(evaluation)
-    write_json({**saved, "model_file_sha256": "0" * 64}, evaluation)  # another model's
+    write_json({**saved, "model_fingerprint": "sha256:" + "0" * 64}, evaluation)  # another model's
     again = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(here), "-q"])
     assert again.exit_code == 0, again.output
     assert again.output.count("[evaluate]") == 1 and \
         "[evaluate] history-lstm seed 0" in again.output
-    assert read_json(evaluation)["model_file_sha256"] == saved["model_file_sha256"]
+    assert read_json(evaluation)["model_fingerprint"] == saved["model_fingerprint"]
 
 
 def test_bad_shards_are_named(tmp_path):

@@ -19,9 +19,9 @@ USERBLOCK = 512  # bytes before the HDF5 data; holds the seal
 SEAL = b"flowbelief sha256 "
 
 
-def file_digest(handle: BinaryIO) -> str:
-    """SHA-256 of an open file's bytes after the user block."""
-    handle.seek(USERBLOCK)
+def file_digest(handle: BinaryIO, start: int = USERBLOCK) -> str:
+    """SHA-256 of an open file's bytes from ``start`` (by default: after the user block)."""
+    handle.seek(start)
     digest = hashlib.sha256()
     for block in iter(lambda: handle.read(1 << 20), b""):
         digest.update(block)
@@ -49,8 +49,9 @@ def check_seal(path: Path) -> None:
 
 
 def fingerprint(path: Path) -> str:
-    """``sha256:<hex>`` naming a data file's contents: a sealed file's seal (read from its
-    user block: instant), else the SHA-256 of the whole file (one read).
+    """``sha256:<hex>`` naming a file's contents: a sealed data file's seal (read from its
+    user block: instant), else the SHA-256 of the whole file (one read; any file, a run's
+    ``model.pt`` too).
 
     Raises:
         DatasetError: no such file.
@@ -62,11 +63,7 @@ def fingerprint(path: Path) -> str:
         head = handle.read(len(SEAL) + 64)
         if head.startswith(SEAL):
             return "sha256:" + head[len(SEAL):].decode("ascii", "replace")
-        handle.seek(0)
-        digest = hashlib.sha256()
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return "sha256:" + digest.hexdigest()
+        return "sha256:" + file_digest(handle, start=0)
 
 
 def is_sealed(path: Path) -> bool:

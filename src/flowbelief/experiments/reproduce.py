@@ -15,7 +15,6 @@ from __future__ import annotations
 __all__ = ["reproduce", "reproduce_shard", "shard_status", "summarize"]
 
 import dataclasses
-import hashlib
 import os
 import platform
 import shutil
@@ -154,10 +153,11 @@ def _train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path
                "coverage_samples": int(settings.get("coverage_samples", 500)),
                "max_pairs": settings.get("max_test_pairs"), "subset_seed": 0}
     model = directory / "model.pt"
+    model_fingerprint = fingerprint(model)
     if evaluation.exists() and pairs.exists():
         saved = read_json(evaluation)
-        if "model_file_sha256" in saved:  # scores of this very model file
-            same_model = saved["model_file_sha256"] == _file_digest(model)
+        if "model_fingerprint" in saved:  # scores of this very model file
+            same_model = saved["model_fingerprint"] == model_fingerprint
         else:  # written before evaluations named their model: scored after it was saved
             same_model = evaluation.stat().st_mtime >= model.stat().st_mtime
         # only the scores reproduce would compute now: this data file, its test split,
@@ -170,24 +170,15 @@ def _train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path
             return saved
     _say(f"[evaluate] {spec.name} seed {seed}")
     start = time.perf_counter()
-    digest = _file_digest(model)
     result = evaluate_run(directory, write=False, pairs_file=pairs, **options)
     result["evaluation_time_s"] = round(time.perf_counter() - start, 2)
-    result["model_file_sha256"] = digest
+    # names the model scored: a run copied from another machine (new timestamps) keeps its
+    # scores, a retrained one does not
+    result["model_fingerprint"] = model_fingerprint
     training = read_json(directory / "metrics.json")
     result["training"] = training
     write_json(result, evaluation)
     return result
-
-
-def _file_digest(path: Path) -> str:
-    """SHA-256 of a file's bytes: names the model an evaluation scored, so a run copied
-    from another machine (new timestamps) keeps its scores and a retrained one does not."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def summarize(results: dict[int, dict]) -> dict:
