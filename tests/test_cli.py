@@ -205,6 +205,7 @@ def test_threads_sets_torchs_threads_and_rejects_nonsense(command, tmp_path, mon
     import flowbelief.experiments as experiments
 
     before = torch.get_num_threads()
+    wanted = before + 1  # not what it runs with already (the suite's workers take one each)
     seen = {}
 
     def shard_status(profile, out):  # reproduce --status, recording the threads it ran with
@@ -215,9 +216,10 @@ def test_threads_sets_torchs_threads_and_rejects_nonsense(command, tmp_path, mon
     try:
         if command == "reproduce":
             result = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out",
-                                               str(tmp_path), "--status", "--threads", "1"])
+                                               str(tmp_path), "--status", "--threads",
+                                               str(wanted)])
             assert result.exit_code == 0, result.output
-            assert seen["threads"] == 1
+            assert seen["threads"] == wanted
         for bad in ("0", "two"):
             result = CliRunner().invoke(main, [command, "--threads", bad])
             assert result.exit_code != 0 and "--threads" in result.output, result.output
