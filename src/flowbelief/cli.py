@@ -868,9 +868,12 @@ def _echo_status(profile: str, out: Path) -> None:
             state += f" (iteration {r['iteration']:,} of {r['iterations']:,}"
             if "it_per_s" in r:
                 state += f", {r['it_per_s']:.2f} it/s"
-            if "eta_s" in r:
-                state += f", about {format_duration(r['eta_s'])} left"
+            if "training_left_s" in r:
+                state += f", about {format_duration(r['training_left_s'])} left"
             state += ")"
+        elif state == "not started" and "training_left_s" in r:
+            state += (f" (about {format_duration(r['training_left_s'])} of training, as "
+                      "its trained seeds took)")
         if "log_likelihood_std" in r:
             state += f" {r['log_likelihood_std']:.3f}"
             if "log_likelihood_std_se" in r:
@@ -887,6 +890,14 @@ def _echo_status(profile: str, out: Path) -> None:
         if "process" in r:
             state += f", being written by process {r['process']}"
         click.echo(f"{r['item']:>3}  {r['run']:<{width}}  seed {r['seed']}  {state}")
+    to_train = [r for r in rows if r["state"] in ("training", "not started")]
+    if to_train:
+        known = [r["training_left_s"] for r in to_train if "training_left_s" in r]
+        unknown = len(to_train) - len(known)
+        click.echo(f"training left: about {format_duration(sum(known))} of one process at "
+                   f"the speeds measured so far, over {len(known)} items" +
+                   (f"; {unknown} more not estimated (no seed of their run has trained yet)"
+                    if unknown else "") + "; scoring not included")
     left = [r["item"] for r in rows if r["state"] != "scored"]
     counts = {s: sum(r["state"] == s for r in rows)
               for s in ("scored", "trained", "training", "not started")}

@@ -397,6 +397,11 @@ def test_status_shows_each_item_and_the_shards_left(tmp_path):
         (started / "config.toml").write_text("")
         (started / "loss.csv").write_text("iteration,train_loss,it_per_s\n"
                                           f"25,1.0,0.25\n50,0.9,{rate}\n")
+    mdn = [i for i, (s, _) in enumerate(items, 1) if s.name == "temporal-mdn"]
+    trained = out / "runs" / "temporal-mdn" / "seed0"  # as a finished seed leaves it
+    trained.mkdir(parents=True)
+    from flowbelief.files import write_json
+    write_json({"train_time_s": 150.0}, trained / "metrics.json")
     from flowbelief.locks import exclusive
     from flowbelief.runs.pipeline import paired_gap
 
@@ -420,13 +425,23 @@ def test_status_shows_each_item_and_the_shards_left(tmp_path):
     assert lines[lstm - 1].endswith(f"training (iteration 50 of 2, 0.50 it/s, about 0 s "
                                     f"left), being written by process {os.getpid()}")
     assert lines[gru - 1].endswith("training (iteration 50 of 2)")  # no speed, no writer
-    assert f"2 scored, 0 trained, 2 training, {n - 4} not started of {n}" in lines[-1]
+    assert lines[mdn[0] - 1].endswith("seed 0  trained, trained in 2.5 min")
+    # a seed not started takes as long as its run's trained seeds took
+    assert lines[mdn[1] - 1].endswith("seed 1  not started (about 2.5 min of training, as "
+                                      "its trained seeds took)")
+    assert all("about" not in lines[i - 1] for i in range(1, n + 1)
+               if i not in (lstm, mdn[1]))  # nothing else has a measure to go by
+    # lstm (0 s left) and mdn's seed 1; gru has no speed and the rest no trained seed
+    assert lines[-2] == (f"training left: about 2.5 min of one process at the speeds "
+                         f"measured so far, over 2 items; {n - 5} more not estimated (no "
+                         f"seed of their run has trained yet); scoring not included")
+    assert f"2 scored, 1 trained, 2 training, {n - 5} not started of {n}" in lines[-1]
     left = [i for i in range(1, n + 1) if i not in (ukf, pf)]
     spans = [list(g) for _, g in itertools.groupby(left, key=lambda i: i - left.index(i))]
     expected = ", ".join(str(g[0]) if len(g) == 1 else f"{g[0]}-{g[-1]}" for g in spans)
     assert lines[-1].endswith(f"--shard I/{n} for I in {expected}")
     assert sorted(p.name for p in (out / "runs").iterdir()) == [
-        "history-gru", "history-lstm", "history-pf", "history-ukf"]
+        "history-gru", "history-lstm", "history-pf", "history-ukf", "temporal-mdn"]
     bad = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
                                     "--status", "--shard", "1/2"])
     assert bad.exit_code != 0 and "--status only reads" in bad.output

@@ -18,6 +18,7 @@ import dataclasses
 import os
 import platform
 import shutil
+import statistics
 import sys
 import time
 from collections.abc import Callable
@@ -316,10 +317,12 @@ def shard_status(profile_name: str | Path, out: str | Path) -> list[dict]:
     """Where each (run, seed) item of the profile stands in ``out``, in shard order (item
     ``k`` is shard ``k/N`` with ``N`` items): ``{"item", "run", "seed", "state"}`` with
     state ``scored``, ``trained`` (not yet scored), ``training`` (started, with
-    ``iteration`` / ``iterations`` from its log, ``it_per_s`` its recent speed and, while a
-    live process trains it, ``eta_s``) or ``not started``; ``train_time_s`` once trained,
+    ``iteration`` / ``iterations`` from its log and ``it_per_s`` its recent speed) or
+    ``not started``; ``train_time_s`` once trained,
     ``process`` while a live process holds the run; scored items add their scores (see
-    ``_scores``: ``log_likelihood_std``, ``gap`` ...). Reads only; locks nothing."""
+    ``_scores``: ``log_likelihood_std``, ``gap`` ...). Items still to train add
+    ``training_left_s``, an estimate of the training time left (see ``_training_left``).
+    Reads only; locks nothing."""
     profile = load_profile(profile_name)
     out = Path(out)
     rows = []
@@ -344,15 +347,38 @@ def shard_status(profile_name: str | Path, out: str | Path) -> list[dict]:
                        iterations=config.train.iterations)
             if last.get("it_per_s"):
                 row["it_per_s"] = last["it_per_s"]
-                if pid is not None:
-                    left = max(row["iterations"] - row["iteration"], 0)
-                    row["eta_s"] = left / last["it_per_s"]
         else:
             row["state"] = "not started"
         if pid is not None:
             row["process"] = pid
         rows.append(row)
+    _training_left(rows)
     return rows
+
+
+def _training_left(rows: list[dict]) -> None:
+    """Add ``training_left_s`` to the ``shard_status`` rows still to train: a started run
+    at its last logged speed, else (and for runs not started) the mean training time of
+    the same run's trained seeds, scaled by the share of iterations left; rows with
+    neither get none. ``estimated_from`` says which (``"speed"`` or ``"seeds"``)."""
+    took: dict[str, list[float]] = {}
+    for row in rows:
+        if row["state"] in ("scored", "trained") and row.get("train_time_s"):
+            took.setdefault(row["run"], []).append(float(row["train_time_s"]))
+    for row in rows:
+        if row["state"] not in ("training", "not started"):
+            continue
+        share = 1.0
+        if row["state"] == "training":
+            done = min(row["iteration"], row["iterations"])
+            if row.get("it_per_s"):
+                row.update(training_left_s=(row["iterations"] - done) / row["it_per_s"],
+                           estimated_from="speed")
+                continue
+            share = 1.0 - done / row["iterations"]
+        if row["run"] in took:
+            row.update(training_left_s=share * statistics.mean(took[row["run"]]),
+                       estimated_from="seeds")
 
 
 def reproduce_shard(profile_name: str | Path, out: str | Path, shard: str,
