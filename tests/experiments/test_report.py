@@ -218,3 +218,24 @@ def test_the_report_sums_the_compute_of_every_run():
     assert ("Over all 3 runs (one per seed), whichever invocation or shard ran them: 1.5 h of "
             "training and 31.1 min of scoring, the longest training 1.5 h") in line
     assert "Over all" not in intro(render_report(metrics()))  # nothing recorded: no claim
+
+
+def test_coverage_names_the_contexts_it_was_counted_on():
+    """One count for a whole table goes in its caption, with the standard error it gives;
+    rows counted on different numbers of contexts name their own count in the cell."""
+    data = metrics()
+    for run in data["runs"].values():
+        run["summary"]["coverage_contexts"] = 2000
+    report = render_report(data)
+    assert "Coverage: of 2,000 held-out contexts per seed (its standard error at 0.68: 0.010 " \
+           "from 2,000), mean over seeds." in report
+    lstm = next(line for line in report.splitlines() if line.startswith("| flow + LSTM"))
+    assert "| 0.700 / 0.950 / 1.000 |" in lstm  # the count is in the caption, not the cell
+    data["runs"]["history-lstm"]["summary"]["coverage_contexts"] = 10000
+    report = render_report(data)
+    assert "each of the held-out contexts per seed in brackets (its standard error at 0.68: " \
+           "0.010 from 2,000, 0.005 from 10,000)" in report
+    rows = {line.split(" | ")[0]: line for line in report.splitlines() if line.startswith("| ")}
+    assert "0.700 / 0.950 / 1.000 (10,000) |" in rows["| flow + LSTM"]
+    assert "0.700 / 0.950 / 1.000 (2,000) |" in rows["| particle filter (Bayes-optimal ceiling)"]
+    assert "0.700 / 0.950 / 1.000 |" in rows["| UKF"]  # table I: one count, in its caption

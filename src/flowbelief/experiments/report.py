@@ -57,9 +57,30 @@ def _seed_list(seeds: list) -> str:
     return ("seed " if len(seeds) == 1 else "seeds ") + ", ".join(str(s) for s in seeds)
 
 
-def _coverage(summary: dict) -> str:
+def _coverage(summary: dict, contexts: bool = False) -> str:
+    """The coverage cell, mean over seeds; with ``contexts``, the held-out contexts per
+    seed it was counted on, in brackets."""
     cov = summary.get("coverage", {})
-    return " / ".join(f"{cov[k]:.3f}" for k in ("0.68", "0.95", "0.997") if k in cov)
+    cell = " / ".join(f"{cov[k]:.3f}" for k in ("0.68", "0.95", "0.997") if k in cov)
+    if contexts and cell and "coverage_contexts" in summary:
+        cell += f" ({int(summary['coverage_contexts']):,})"
+    return cell
+
+
+def _coverage_note(rows: list[tuple[str, dict]]) -> tuple[str, bool]:
+    """A sentence saying how many held-out contexts per seed each row's coverage counts
+    (with the standard error that gives at 0.68), and whether the rows differ, so that
+    each cell names its own count."""
+    counts = sorted({int(r["summary"]["coverage_contexts"]) for _, r in rows
+                     if "coverage_contexts" in r["summary"] and r["summary"].get("coverage")})
+    if not counts:
+        return "", False
+    se = ", ".join(f"{(0.68 * 0.32 / n) ** 0.5:.3f} from {n:,}" for n in counts)
+    if len(counts) == 1:
+        return (f" Coverage: of {counts[0]:,} held-out contexts per seed (its standard error "
+                f"at 0.68: {se}), mean over seeds.", False)
+    return (" Coverage: mean over seeds, each of the held-out contexts per seed in brackets "
+            f"(its standard error at 0.68: {se}).", True)
 
 
 def _spread(summary: dict, key: str, fallback: str) -> tuple[float | None, str]:
@@ -95,13 +116,14 @@ def _table_one(runs: dict) -> list[str]:
     if not rows:
         return []
     points = _kl_points(rows)
+    note, contexts = _coverage_note(rows)
     lines = ["## Table I: temporal task (unimodal dataset), t = 13 s", "",
              f"KL: the kNN estimate (k = 1, {points} held-out points against {points} model "
              "samples, in metres; lower is better), mean ± std over repeated draws, averaged over "
              "seeds, with the spread of that mean over seeds. Log-likelihood: exact, of the "
              "held-out true positions at t = 13 s (nats, physical units; higher is better). "
              "Coverage: fraction of held-out targets (all times) inside the model's 0.68 / "
-             "0.95 / 0.997 highest-density regions.", "",
+             "0.95 / 0.997 highest-density regions." + note, "",
              "| model | seeds | KL (ours) | KL seed spread | log-lik. at 13 s (nats) | "
              "coverage 0.68 / 0.95 / 0.997 | KL (published) |",
              "|---|---|---|---|---|---|---|"]
@@ -115,7 +137,8 @@ def _table_one(runs: dict) -> list[str]:
         lines.append(
             f"| {run['label']} | {len(s['seeds'])} | {kl}"
             f" | {_pm(s.get('kl_t13_mean_seed_std'), None)} | "
-            f"{_pm(s.get('log_likelihood_t13'), ll_spread)}{bound} | {_coverage(s)} | "
+            f"{_pm(s.get('log_likelihood_t13'), ll_spread)}{bound} | "
+            f"{_coverage(s, contexts)} | "
             f"{_pm(run['published'], None, 4)} |")
     if floor and floor[0] is not None:
         lines.append(f"| *noise floor: held-out data against more held-out data (the true "
@@ -165,13 +188,15 @@ def _table_two(runs: dict) -> list[str]:
     if not rows:
         return []
     ceiling = _ceiling(runs, "II")
+    note, contexts = _coverage_note(rows)
     lines = ["## Table II: history task (bimodal dataset, noisy observations)", "",
              "Mean log-likelihood of the held-out true position at the next kept point "
              "(whose time is unknown), in the paper's standardized units (comparable with the "
              "published column, which was computed on training data) and in physical units "
              "(nats, metres). ± is the seed spread for several seeds, else the standard error."
              " Gap: the particle filter's (Bayes-optimal) score minus the model's, paired on the "
-             "same held-out pairs (nats; ± its standard error, clustered by trajectory).", "",
+             "same held-out pairs (nats; ± its standard error, clustered by trajectory)."
+             + note, "",
              "| model | seeds | log-lik. (standardized) | log-lik. (nats) | gap to ceiling |"
              " coverage 0.68 / 0.95 / 0.997 | published (standardized, train data) |",
              "|---|---|---|---|---|---|---|"]
@@ -182,7 +207,8 @@ def _table_two(runs: dict) -> list[str]:
         gap = _gap(run, ceiling)
         lines.append(
             f"| {run['label']} | {len(s['seeds'])} | {_pm(s.get('log_likelihood_std'), spread)}"
-            f" | {_pm(s.get('log_likelihood'), spread_phys)} | {gap} | {_coverage(s)} | "
+            f" | {_pm(s.get('log_likelihood'), spread_phys)} | {gap} | "
+            f"{_coverage(s, contexts)} | "
             f"{_pm(run['published'], None, 4)} |")
     lines.append("")
     return lines
@@ -192,16 +218,20 @@ def _variants(runs: dict) -> list[str]:
     rows = [(n, r) for n, r in runs.items() if r["table"] == "variants"]
     if not rows:
         return []
-    lines = ["## Beyond the paper: target time known, and filtering", "",
-             "| variant | model | log-lik. (standardized) | gap to ceiling | coverage 0.68 / "
-             "0.95 / 0.997 |", "|---|---|---|---|---|"]
+    note, contexts = _coverage_note(rows)
+    lines = ["## Beyond the paper: target time known, and filtering", ""]
+    if note:
+        lines += [note.strip(), ""]
+    lines += ["| variant | model | log-lik. (standardized) | gap to ceiling | coverage 0.68 / "
+              "0.95 / 0.997 |", "|---|---|---|---|---|"]
     for _, run in rows:
         s = run["summary"]
         ceiling = _ceiling(runs, "variants", run["variant"])
         spread, _ = _spread(s, "log_likelihood_std", "log_likelihood_std_se")
         gap = _gap(run, ceiling)
         lines.append(f"| {run['variant']} | {run['label']} | "
-                     f"{_pm(s.get('log_likelihood_std'), spread)} | {gap} | {_coverage(s)} |")
+                     f"{_pm(s.get('log_likelihood_std'), spread)} | {gap} | "
+                     f"{_coverage(s, contexts)} |")
     lines.append("")
     return lines
 
