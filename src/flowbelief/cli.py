@@ -887,6 +887,9 @@ def _echo_status(profile: str, out: Path) -> None:
                       f"{gap['against']} (paired)")
         if r.get("train_time_s") is not None:
             state += f", trained in {r['train_time_s'] / 60:.1f} min"
+        if r.get("other_settings"):
+            state += ("; scored with evaluation settings other than the profile's: its "
+                      "shard (or collecting) scores it again")
         if "process" in r:
             state += f", being written by process {r['process']}"
         click.echo(f"{r['item']:>3}  {r['run']:<{width}}  seed {r['seed']}  {state}")
@@ -898,14 +901,16 @@ def _echo_status(profile: str, out: Path) -> None:
                    f"the speeds measured so far, over {len(known)} items" +
                    (f"; {unknown} more not estimated (no seed of their run has trained yet)"
                     if unknown else "") + "; scoring not included")
-    left = [r["item"] for r in rows if r["state"] != "scored"]
+    left = [r["item"] for r in rows if r["state"] != "scored" or r.get("other_settings")]
     counts = {s: sum(r["state"] == s for r in rows)
               for s in ("scored", "trained", "training", "not started")}
-    click.echo(f"{out}: " + ", ".join(f"{n} {s}" for s, n in counts.items()) +
-               f" of {len(rows)}" + (f"; to run: --shard I/{len(rows)} for I in "
-                                     f"{_ranges(left)}" if left else
-                                     "; every run is done: run reproduce without --shard "
-                                     "to collect them"))
+    rescore = sum(bool(r.get("other_settings")) for r in rows)
+    done = [f"{n} {s}" for s, n in counts.items()]
+    if rescore:
+        done[0] += f" ({rescore} with other evaluation settings)"
+    click.echo(f"{out}: " + ", ".join(done) + f" of {len(rows)}" +
+               (f"; to run: --shard I/{len(rows)} for I in {_ranges(left)}" if left else
+                "; every run is done: run reproduce without --shard to collect them"))
 
 
 def _ranges(numbers: list[int]) -> str:

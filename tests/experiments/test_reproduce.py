@@ -436,12 +436,26 @@ def test_status_shows_each_item_and_the_shards_left(tmp_path):
                          f"measured so far, over 2 items; {n - 5} more not estimated (no "
                          f"seed of their run has trained yet); scoring not included")
     assert f"2 scored, 1 trained, 2 training, {n - 5} not started of {n}" in lines[-1]
+    def spans(items: list[int]) -> str:  # [1, 2, 3, 5] as "1-3, 5"
+        groups = [list(g) for _, g in itertools.groupby(items, key=lambda i: i - items.index(i))]
+        return ", ".join(str(g[0]) if len(g) == 1 else f"{g[0]}-{g[-1]}" for g in groups)
+
     left = [i for i in range(1, n + 1) if i not in (ukf, pf)]
-    spans = [list(g) for _, g in itertools.groupby(left, key=lambda i: i - left.index(i))]
-    expected = ", ".join(str(g[0]) if len(g) == 1 else f"{g[0]}-{g[-1]}" for g in spans)
-    assert lines[-1].endswith(f"--shard I/{n} for I in {expected}")
+    assert lines[-1].endswith(f"--shard I/{n} for I in {spans(left)}")
     assert sorted(p.name for p in (out / "runs").iterdir()) == [
         "history-gru", "history-lstm", "history-pf", "history-ukf", "temporal-mdn"]
+    # scores made with other settings than the profile's (it changed since): to score again
+    from flowbelief.files import read_json
+    scored["settings"] = {**read_json(out / "runs" / "history-ukf" / "seed0" /
+                                      "evaluation.json")["settings"], "coverage_contexts": 7}
+    write_json(scored, out / "runs" / "history-ukf" / "seed0" / "evaluation.json")
+    again = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                      "--status"]).output.splitlines()
+    assert again[ukf - 1].endswith("(paired); scored with evaluation settings other than the "
+                                   "profile's: its shard (or collecting) scores it again")
+    assert not again[pf - 1].endswith("scores it again")
+    assert "2 scored (1 with other evaluation settings), 1 trained" in again[-1]
+    assert again[-1].endswith(f"--shard I/{n} for I in {spans(sorted(left + [ukf]))}")
     bad = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
                                     "--status", "--shard", "1/2"])
     assert bad.exit_code != 0 and "--status only reads" in bad.output

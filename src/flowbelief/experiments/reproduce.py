@@ -148,11 +148,7 @@ def _train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path
         train_run(run_config(profile, spec, seed, data_path), directory, resume=interrupted,
                   progress=progress)
     evaluation, pairs = directory / "evaluation.json", directory / "pairs.npz"
-    settings = {**profile.evaluation, **spec.evaluation}
-    options = {"seed": seed, "kl_draws": int(settings.get("kl_draws", 10)),
-               "coverage_contexts": int(settings.get("coverage_contexts", 1000)),
-               "coverage_samples": int(settings.get("coverage_samples", 500)),
-               "max_pairs": settings.get("max_test_pairs"), "subset_seed": 0}
+    options = evaluation_options(profile, spec, seed)
     model = directory / "model.pt"
     model_fingerprint = fingerprint(model)
     if evaluation.exists() and pairs.exists():
@@ -180,6 +176,16 @@ def _train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path
     result["training"] = training
     write_json(result, evaluation)
     return result
+
+
+def evaluation_options(profile: Profile, spec: RunSpec, seed: int) -> dict:
+    """The ``evaluate_run`` options the profile scores ``spec``'s seed with (its
+    ``[evaluation]`` and the run's own); an evaluation made with others is scored again."""
+    settings = {**profile.evaluation, **spec.evaluation}
+    return {"seed": seed, "kl_draws": int(settings.get("kl_draws", 10)),
+            "coverage_contexts": int(settings.get("coverage_contexts", 1000)),
+            "coverage_samples": int(settings.get("coverage_samples", 500)),
+            "max_pairs": settings.get("max_test_pairs"), "subset_seed": 0}
 
 
 def summarize(results: dict[int, dict]) -> dict:
@@ -299,6 +305,8 @@ def _scores(profile: Profile, spec: RunSpec, seed: int, out: Path) -> dict:
         return {}
     row = {key: evaluation[key] for key in ("log_likelihood_std", "log_likelihood_std_se",
                                             "kl_t13_mean") if key in evaluation}
+    if evaluation.get("settings") != evaluation_options(profile, spec, seed):
+        row["other_settings"] = True  # the profile's scoring changed: it is scored again
     reference = profile.reference(spec)
     if reference is not None:
         theirs = run_dir(out, reference, reference.seeds[0]) / "pairs.npz"
@@ -320,7 +328,9 @@ def shard_status(profile_name: str | Path, out: str | Path) -> list[dict]:
     ``iteration`` / ``iterations`` from its log and ``it_per_s`` its recent speed) or
     ``not started``; ``train_time_s`` once trained,
     ``process`` while a live process holds the run; scored items add their scores (see
-    ``_scores``: ``log_likelihood_std``, ``gap`` ...). Items still to train add
+    ``_scores``: ``log_likelihood_std``, ``gap`` ..., and ``other_settings`` where the
+    scores were made with evaluation settings other than the profile's now, so that its
+    shard or the collecting run scores it again). Items still to train add
     ``training_left_s``, an estimate of the training time left (see ``_training_left``).
     Reads only; locks nothing."""
     profile = load_profile(profile_name)
