@@ -930,7 +930,7 @@ def _ranges(numbers: list[int]) -> str:
 @click.option("--full", "profile", flag_value="full",
               help="the paper's settings (100,000 trajectories, 3,000 / 10,000 iterations, "
                    "batch 2,048, 3 seeds; the presets at 40,000): about 22 hours of one CPU "
-                   "core; see --shard")
+                   "core; see --jobs and --shard")
 @click.option("--profile", "profile", help="another profile: 'tiny' (seconds, for tests) or a "
               "TOML file")
 @click.option("--out", "-o", type=click.Path(file_okay=False, path_type=Path), default=None,
@@ -944,12 +944,16 @@ def _ranges(numbers: list[int]) -> str:
               help="only show where each run (one per seed, numbered as --shard counts them) "
                    "stands in --out: scored (its score and paired gap), trained, training "
                    "(iteration, speed, time left) or not started; changes nothing")
+@click.option("--jobs", "-j", type=click.IntRange(min=1), default=1, show_default=True,
+              help="train and score this many runs at once, each in its own process (a "
+                   "--shard of one run; logs in --out/logs), then collect them; each gets "
+                   "--threads threads [default: the cores divided among the jobs]")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bars")
 @_threads_option
 @_fail_cleanly
 @_hdf5_writer
 def reproduce(profile: str, out: Path | None, force: bool, shard: str | None, status: bool,
-              quiet: bool) -> None:
+              jobs: int, quiet: bool) -> None:
     """Reproduce the paper's tables and figures from nothing: simulate, train every model,
     score all on held-out data, draw the figures, write DIR/report.md and DIR/metrics.json.
 
@@ -958,10 +962,14 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None, st
 
     out = out or Path("results") / Path(profile).stem
     if status:
-        if force or shard is not None:
-            raise FlowbeliefCLIError("--status only reads: it takes no --force or --shard")
+        if force or shard is not None or jobs > 1:
+            raise FlowbeliefCLIError("--status only reads: it takes no --force, --shard or "
+                                     "--jobs")
         _echo_status(profile, out)
         return
+    if shard is not None and jobs > 1:
+        raise FlowbeliefCLIError("--shard and --jobs exclude each other (--jobs runs the "
+                                 "shards itself, one run each)")
     if shard is not None:
         if force:
             raise FlowbeliefCLIError("--shard and --force exclude each other (a shard never "
@@ -980,6 +988,20 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None, st
     from flowbelief.locks import exclusive
 
     with exclusive(out):  # shards share --out by design; a whole reproduce does not
+        if jobs > 1:
+            import torch
+            from click.core import ParameterSource
+
+            from flowbelief.experiments.jobs import run_jobs
+            from flowbelief.experiments.reproduce import clear_outputs
+
+            if force:
+                clear_outputs(out)
+            given = click.get_current_context().get_parameter_source("threads")
+            threads = torch.get_num_threads() if given == ParameterSource.COMMANDLINE \
+                else None
+            run_jobs(profile, out, jobs, threads=threads)
+            force = False  # cleared above; the collect reuses what the jobs made
         metrics = run_reproduce(profile, out, force=force, progress=not quiet)
     click.echo(f"wrote {out / 'report.md'} and {out / 'metrics.json'} "
                f"({metrics['elapsed_s']:.0f} s)")

@@ -229,6 +229,8 @@ def test_coverage_names_the_contexts_it_was_counted_on():
     report = render_report(data)
     assert "Coverage: of 2,000 held-out contexts per seed (its standard error at 0.68: 0.010 " \
            "from 2,000), mean over seeds." in report
+    assert "highest-density regions, of 2,000 held-out contexts per seed" in report  # table I
+    assert report.count("Coverage:") == 2  # tables I (one sentence) and II
     lstm = next(line for line in report.splitlines() if line.startswith("| flow + LSTM"))
     assert "| 0.700 / 0.950 / 1.000 |" in lstm  # the count is in the caption, not the cell
     data["runs"]["history-lstm"]["summary"]["coverage_contexts"] = 10000

@@ -68,7 +68,7 @@ def _coverage(summary: dict, contexts: bool = False) -> str:
 
 
 def _coverage_note(rows: list[tuple[str, dict]]) -> tuple[str, bool]:
-    """A sentence saying how many held-out contexts per seed each row's coverage counts
+    """A phrase saying how many held-out contexts per seed each row's coverage counts
     (with the standard error that gives at 0.68), and whether the rows differ, so that
     each cell names its own count."""
     counts = sorted({int(r["summary"]["coverage_contexts"]) for _, r in rows
@@ -77,10 +77,10 @@ def _coverage_note(rows: list[tuple[str, dict]]) -> tuple[str, bool]:
         return "", False
     se = ", ".join(f"{(0.68 * 0.32 / n) ** 0.5:.3f} from {n:,}" for n in counts)
     if len(counts) == 1:
-        return (f" Coverage: of {counts[0]:,} held-out contexts per seed (its standard error "
-                f"at 0.68: {se}), mean over seeds.", False)
-    return (" Coverage: mean over seeds, each of the held-out contexts per seed in brackets "
-            f"(its standard error at 0.68: {se}).", True)
+        return (f"of {counts[0]:,} held-out contexts per seed (its standard error at 0.68: "
+                f"{se}), mean over seeds", False)
+    return ("mean over seeds, each of the held-out contexts per seed in brackets (its "
+            f"standard error at 0.68: {se})", True)
 
 
 def _spread(summary: dict, key: str, fallback: str) -> tuple[float | None, str]:
@@ -123,7 +123,7 @@ def _table_one(runs: dict) -> list[str]:
              "seeds, with the spread of that mean over seeds. Log-likelihood: exact, of the "
              "held-out true positions at t = 13 s (nats, physical units; higher is better). "
              "Coverage: fraction of held-out targets (all times) inside the model's 0.68 / "
-             "0.95 / 0.997 highest-density regions." + note, "",
+             "0.95 / 0.997 highest-density regions" + (f", {note}." if note else "."), "",
              "| model | seeds | KL (ours) | KL seed spread | log-lik. at 13 s (nats) | "
              "coverage 0.68 / 0.95 / 0.997 | KL (published) |",
              "|---|---|---|---|---|---|---|"]
@@ -196,7 +196,7 @@ def _table_two(runs: dict) -> list[str]:
              "(nats, metres). ± is the seed spread for several seeds, else the standard error."
              " Gap: the particle filter's (Bayes-optimal) score minus the model's, paired on the "
              "same held-out pairs (nats; ± its standard error, clustered by trajectory)."
-             + note, "",
+             + (f" Coverage: {note}." if note else ""), "",
              "| model | seeds | log-lik. (standardized) | log-lik. (nats) | gap to ceiling |"
              " coverage 0.68 / 0.95 / 0.997 | published (standardized, train data) |",
              "|---|---|---|---|---|---|---|"]
@@ -221,7 +221,7 @@ def _variants(runs: dict) -> list[str]:
     note, contexts = _coverage_note(rows)
     lines = ["## Beyond the paper: target time known, and filtering", ""]
     if note:
-        lines += [note.strip(), ""]
+        lines += [f"Coverage: {note}.", ""]
     lines += ["| variant | model | log-lik. (standardized) | gap to ceiling | coverage 0.68 / "
               "0.95 / 0.997 |", "|---|---|---|---|---|"]
     for _, run in rows:

@@ -429,6 +429,17 @@ def reproduce_shard(profile_name: str | Path, out: str | Path, shard: str,
             "elapsed_s": round(time.perf_counter() - start, 1)}
 
 
+def clear_outputs(out: Path) -> None:
+    """Remove what ``reproduce`` wrote in ``out`` (the report and metrics first, then the
+    data, runs, figures and shard logs), for ``--force``."""
+    if not out.exists():
+        return
+    for name in ("metrics.json", "report.md"):  # the completion marker first
+        (out / name).unlink(missing_ok=True)
+    for sub in ("data", "runs", "figures", "logs"):
+        shutil.rmtree(out / sub, ignore_errors=True)
+
+
 def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
               progress: bool = True, only: Callable[[RunSpec], bool] | None = None) -> dict:
     """Run the whole experiment of ``profile_name`` into ``out``; return ``metrics.json``.
@@ -442,11 +453,8 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
     """
     profile = load_profile(profile_name)
     out = Path(out)
-    if force and out.exists():
-        for name in ("metrics.json", "report.md"):  # the completion marker first
-            (out / name).unlink(missing_ok=True)
-        for sub in ("data", "runs", "figures"):
-            shutil.rmtree(out / sub, ignore_errors=True)
+    if force:
+        clear_outputs(out)
     specs = [s for s in profile.runs if only is None or only(s)]
     check_finished_runs(profile, specs, out)
     out.mkdir(parents=True, exist_ok=True)

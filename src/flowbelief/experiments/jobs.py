@@ -1,0 +1,134 @@
+"""``reproduce --jobs K``: a profile's (run, seed) items in K processes at once.
+
+Each item runs as its own ``flowbelief reproduce --shard I/N`` process (``N`` the number of
+items, so that a shard is one item), at most K at a time, in the profile's order, each with
+its own CPU threads. What a shard prints goes to ``OUT/logs/shard-I-N.log``; when and how
+long each ran, to ``OUT/logs/jobs.json``. Items already scored with the profile's settings
+are not started again, nor items that another process is writing. Collecting them into the
+figures and the report is ``reproduce``'s, afterwards.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from flowbelief.experiments.profiles import RunSpec, load_profile
+from flowbelief.experiments.report import format_duration
+from flowbelief.experiments.reproduce import make_datasets, run_items, shard_status
+from flowbelief.files import write_json
+from flowbelief.runs.estimator import RunError
+
+STOP_WAIT_S = 30.0  # how long a stopped shard gets to exit before it is killed
+
+
+def usable_cores() -> int:
+    """The CPU cores this process may run on (its affinity where the OS tells it)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def shard_command(profile_name: str | Path, out: Path, item: int, items: int,
+                  threads: int) -> list[str]:
+    """The command line that trains and scores item ``item`` of ``items`` alone."""
+    return [sys.executable, "-m", "flowbelief", "reproduce", "--profile", str(profile_name),
+            "--out", str(out), "--shard", f"{item}/{items}", "--threads", str(threads), "-q"]
+
+
+def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
+             threads: int | None = None, only: Callable[[RunSpec], bool] | None = None,
+             say: Callable[[str], None] | None = None, poll_s: float = 1.0) -> list[dict]:
+    """Train and score every unfinished item of the profile in ``jobs`` processes at once.
+
+    Args:
+        profile_name: ``quick``, ``full``, ``tiny`` or a TOML path.
+        out: the output directory the shards share.
+        jobs: how many shard processes run at once (at least 1).
+        threads: CPU threads of each [default: the usable cores divided among the jobs,
+            at least one].
+        only: restrict to the runs it accepts.
+        say: where progress lines go [default: standard error].
+        poll_s: how often finished processes are looked for.
+
+    Returns:
+        One record per shard started: ``{"item", "run", "seed", "log", "started",
+        "wall_s", "returncode"}`` (``started`` in seconds since the epoch).
+
+    Raises:
+        RunError: a shard failed (after the others have finished; the message names each
+            failed item and its log). Its finished runs are kept.
+    """
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
+    say = say or (lambda message: print(message, file=sys.stderr, flush=True))
+    profile = load_profile(profile_name)
+    out = Path(out)
+    threads = threads or max(1, usable_cores() // jobs)
+    items = run_items(list(profile.runs))
+    wanted = {(spec.name, seed) for spec, seed in items if only is None or only(spec)}
+    rows = [r for r in shard_status(profile_name, out) if (r["run"], r["seed"]) in wanted]
+    for row in rows:
+        if "process" in row:
+            say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: being "
+                f"written by process {row['process']}, left to it")
+    todo = [r for r in rows if "process" not in r and
+            (r["state"] != "scored" or r.get("other_settings"))]
+    if not todo:
+        return []
+    # simulated once here, not by the first shards while the others wait for the file
+    make_datasets(profile, out, only={profile.run(r["run"]).dataset for r in todo})
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    say(f"[jobs] {len(todo)} of {len(rows)} items to run, {min(jobs, len(todo))} at a time, "
+        f"{threads} thread{'s' * (threads > 1)} each; logs in {logs}")
+    waiting, running, records = list(todo), {}, []
+    record_file = logs / "jobs.json"
+    environment = {**os.environ, "OMP_NUM_THREADS": str(threads),
+                   "MKL_NUM_THREADS": str(threads)}
+    try:
+        while waiting or running:
+            while waiting and len(running) < jobs:
+                row = waiting.pop(0)
+                log = logs / f"shard-{row['item']}-{len(items)}.log"
+                with open(log, "ab") as sink:
+                    process = subprocess.Popen(
+                        shard_command(profile_name, out, row["item"], len(items), threads),
+                        stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                        env=environment)
+                running[process] = (row, log, time.time())
+                say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: "
+                    f"started (process {process.pid})")
+            time.sleep(poll_s)
+            for process in [p for p in running if p.poll() is not None]:
+                row, log, started = running.pop(process)
+                wall = time.time() - started
+                records.append({"item": row["item"], "run": row["run"], "seed": row["seed"],
+                                "log": str(log), "started": round(started, 1),
+                                "wall_s": round(wall, 1), "returncode": process.returncode})
+                write_json({"items": len(items), "jobs": jobs, "threads": threads,
+                            "shards": records}, record_file)
+                outcome = (f"done in {format_duration(wall)}" if process.returncode == 0 else
+                           f"failed (exit status {process.returncode}); see {log}")
+                say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: "
+                    f"{outcome}; {len(running)} running, {len(waiting)} waiting")
+    finally:  # interrupted (Ctrl-C): stop the shards; each run resumes from its checkpoint
+        for process in running:
+            process.terminate()
+        for process in running:
+            try:
+                process.wait(STOP_WAIT_S)
+            except subprocess.TimeoutExpired:
+                process.kill()
+    failed = [r for r in records if r["returncode"] != 0]
+    if failed:
+        raise RunError(f"{len(failed)} of {len(records)} shards failed: " + "; ".join(
+            f"{r['item']}/{len(items)} {r['run']} seed {r['seed']} (see {r['log']})"
+            for r in failed) + "; the others' runs are kept, so running the same command "
+            "again retries only what is left")
+    return records

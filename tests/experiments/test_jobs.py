@@ -1,0 +1,103 @@
+"""``reproduce --jobs K``: each (run, seed) item in its own shard process, K at a time,
+then one collect; failures are named with their logs; nothing finished is run twice."""
+
+import json
+
+import pytest
+from click.testing import CliRunner
+
+from flowbelief.cli import main
+from flowbelief.experiments import load_profile
+from flowbelief.experiments.jobs import run_jobs
+from flowbelief.experiments.reproduce import run_dir, run_items
+from flowbelief.runs.estimator import RunError
+
+RUNS = {"history-ukf", "temporal-mdn"}  # three items: temporal-mdn has two seeds in tiny
+
+
+def _most_at_once(records: list[dict]) -> int:
+    edges = sorted([(r["started"], 1) for r in records] +
+                   [(r["started"] + r["wall_s"], -1) for r in records])
+    running = most = 0
+    for _, step in edges:
+        running += step
+        most = max(most, running)
+    return most
+
+
+def test_jobs_run_each_item_once_in_its_own_process(tmp_path):
+    out = tmp_path / "out"
+    said: list[str] = []
+    records = run_jobs("tiny", out, jobs=2, threads=1, only=lambda s: s.name in RUNS,
+                       say=said.append, poll_s=0.05)
+    profile = load_profile("tiny")
+    items = run_items(list(profile.runs))
+    expected = [(i, s.name, seed) for i, (s, seed) in enumerate(items, 1) if s.name in RUNS]
+    assert sorted((r["item"], r["run"], r["seed"]) for r in records) == expected
+    assert all(r["returncode"] == 0 for r in records)
+    assert _most_at_once(records) == 2  # two at a time: the first two start together
+    for item, name, seed in expected:
+        directory = run_dir(out, profile.run(name), seed)
+        assert (directory / "metrics.json").exists() and (directory / "evaluation.json").exists()
+        log = (out / "logs" / f"shard-{item}-{len(items)}.log").read_text()
+        assert f"== shard {item}/{len(items)}, run 1/1" in log and "[evaluate]" in log
+    others = [p.name for p in (out / "runs").iterdir()]
+    assert sorted(others) == sorted(RUNS)  # nothing outside `only`
+    saved = json.loads((out / "logs" / "jobs.json").read_text())
+    assert (saved["jobs"], saved["threads"], len(saved["shards"])) == (2, 1, 3)
+    assert said[0] == (f"[jobs] 3 of 3 items to run, 2 at a time, 1 thread each; logs in "
+                       f"{out / 'logs'}")
+    assert sum("started (process" in line for line in said) == 3
+    assert said[-1].endswith("0 running, 0 waiting")
+    # finished items are not run again
+    assert run_jobs("tiny", out, jobs=2, only=lambda s: s.name in RUNS, say=said.append) == []
+
+
+def test_a_failed_shard_is_named_and_the_others_finish(tmp_path):
+    out = tmp_path / "out"
+    profile = load_profile("tiny")
+    broken = run_dir(out, profile.run("temporal-mdn"), 1)
+    broken.mkdir(parents=True)
+    (broken / "config.toml").write_text("this is not [TOML")  # a started run, corrupted
+    items = run_items(list(profile.runs))
+    item = next(i for i, (s, seed) in enumerate(items, 1)
+                if (s.name, seed) == ("temporal-mdn", 1))
+    with pytest.raises(RunError) as error:
+        run_jobs("tiny", out, jobs=2, threads=1, only=lambda s: s.name == "temporal-mdn",
+                 say=lambda _: None, poll_s=0.05)
+    log = out / "logs" / f"shard-{item}-{len(items)}.log"
+    assert f"1 of 2 shards failed: {item}/{len(items)} temporal-mdn seed 1 (see {log})" \
+        in str(error.value)
+    assert "config.toml" in log.read_text()  # the shard's own clear error
+    assert (run_dir(out, profile.run("temporal-mdn"), 0) / "evaluation.json").exists()
+
+
+def test_the_cli_runs_the_jobs_then_collects(tmp_path, monkeypatch):
+    """``--jobs`` hands its count and ``--threads`` to the jobs, clears ``--out`` first with
+    ``--force``, then collects without redoing anything; it excludes --shard and --status."""
+    import flowbelief.experiments as experiments
+    import flowbelief.experiments.jobs as jobs
+
+    calls = []
+    monkeypatch.setattr(jobs, "run_jobs", lambda profile, out, count, threads: calls.append(
+        ("jobs", profile, out, count, threads, (out / "runs" / "old").exists())))
+    monkeypatch.setattr(experiments, "reproduce", lambda profile, out, force, progress: (
+        calls.append(("collect", profile, out, force)) or {"elapsed_s": 1.0}))
+    out = tmp_path / "out"
+    (out / "runs" / "old").mkdir(parents=True)
+    runner = CliRunner()
+    result = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                  "--jobs", "3", "--threads", "2"])
+    assert result.exit_code == 0, result.output
+    assert calls == [("jobs", "tiny", out, 3, 2, True), ("collect", "tiny", out, False)]
+    calls.clear()
+    result = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                  "-j", "2", "--force"])
+    assert result.exit_code == 0, result.output
+    assert calls == [("jobs", "tiny", out, 2, None, False), ("collect", "tiny", out, False)]
+    for extra, message in ((["--shard", "1/2"], "--shard and --jobs exclude each other"),
+                           (["--status"], "--status only reads"),
+                           (["--jobs", "0"], "0 is not in the range x>=1")):
+        args = ["reproduce", "--profile", "tiny", "--out", str(out), "--jobs", "2", *extra]
+        bad = runner.invoke(main, args)
+        assert bad.exit_code != 0 and message in bad.output, (extra, bad.output)
