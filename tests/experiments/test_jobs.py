@@ -2,6 +2,7 @@
 then one collect; failures are named with their logs; nothing finished is run twice."""
 
 import json
+import os
 
 import pytest
 from click.testing import CliRunner
@@ -101,3 +102,20 @@ def test_the_cli_runs_the_jobs_then_collects(tmp_path, monkeypatch):
         args = ["reproduce", "--profile", "tiny", "--out", str(out), "--jobs", "2", *extra]
         bad = runner.invoke(main, args)
         assert bad.exit_code != 0 and message in bad.output, (extra, bad.output)
+
+
+def test_a_run_another_process_writes_is_left_to_it(tmp_path):
+    from flowbelief.locks import exclusive
+
+    out = tmp_path / "out"
+    profile = load_profile("tiny")
+    items = run_items(list(profile.runs))
+    item = next(i for i, (s, _) in enumerate(items, 1) if s.name == "history-ukf")
+    directory = run_dir(out, profile.run("history-ukf"), 0)
+    said: list[str] = []
+    with exclusive(directory):  # a live writer (this process)
+        assert run_jobs("tiny", out, jobs=2, only=lambda s: s.name == "history-ukf",
+                        say=said.append) == []
+    assert said == [f"[jobs] {item}/{len(items)} history-ukf seed 0: being written by "
+                    f"process {os.getpid()}, left to it"]
+    assert not (out / "logs").exists() and not (directory / "metrics.json").exists()
