@@ -989,20 +989,26 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None, st
 
     with exclusive(out):  # shards share --out by design; a whole reproduce does not
         if jobs > 1:
+            import time
+
             import torch
             from click.core import ParameterSource
 
-            from flowbelief.experiments.jobs import run_jobs
+            from flowbelief.experiments.jobs import run_jobs, usable_cores
             from flowbelief.experiments.reproduce import clear_outputs
 
             if force:
                 clear_outputs(out)
             given = click.get_current_context().get_parameter_source("threads")
             threads = torch.get_num_threads() if given == ParameterSource.COMMANDLINE \
-                else None
-            run_jobs(profile, out, jobs, threads=threads)
+                else max(1, usable_cores() // jobs)
+            start = time.perf_counter()
+            shards = run_jobs(profile, out, jobs, threads=threads)
+            ran = {"jobs": jobs, "threads": threads, "shards": shards,
+                   "elapsed_s": round(time.perf_counter() - start, 1)}
             force = False  # cleared above; the collect reuses what the jobs made
-        metrics = run_reproduce(profile, out, force=force, progress=not quiet)
+        metrics = run_reproduce(profile, out, force=force, progress=not quiet,
+                                jobs=ran if jobs > 1 else None)
     click.echo(f"wrote {out / 'report.md'} and {out / 'metrics.json'} "
                f"({metrics['elapsed_s']:.0f} s)")
 

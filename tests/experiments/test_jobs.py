@@ -10,7 +10,7 @@ from click.testing import CliRunner
 from flowbelief.cli import main
 from flowbelief.experiments import load_profile
 from flowbelief.experiments.jobs import run_jobs
-from flowbelief.experiments.reproduce import run_dir, run_items
+from flowbelief.experiments.reproduce import reproduce, run_dir, run_items
 from flowbelief.runs.estimator import RunError
 
 RUNS = {"history-ukf", "temporal-mdn"}  # three items: temporal-mdn has two seeds in tiny
@@ -52,6 +52,16 @@ def test_jobs_run_each_item_once_in_its_own_process(tmp_path):
     assert said[-1].endswith("0 running, 0 waiting")
     # finished items are not run again
     assert run_jobs("tiny", out, jobs=2, only=lambda s: s.name in RUNS, say=said.append) == []
+    # the collect counts them as this invocation's, not as reused from an earlier one
+    metrics = reproduce("tiny", out, progress=False, only=lambda s: s.name in RUNS,
+                        jobs={"jobs": 2, "threads": 1, "elapsed_s": 100.0, "shards": records})
+    report = (out / "report.md").read_text()
+    assert "every run was trained and scored by this invocation" in report
+    assert ", 3 of its runs (one per seed) each in its own shard process, 2 at a time with 1 " \
+           "thread each (`--jobs 2`" in report
+    assert metrics["elapsed_s"] >= 100.0 and metrics["jobs"]["shards"] == records
+    assert all(not done["trained"] for seeds in metrics["reused"].values()
+               for done in seeds.values())
 
 
 def test_a_failed_shard_is_named_and_the_others_finish(tmp_path):
@@ -81,21 +91,24 @@ def test_the_cli_runs_the_jobs_then_collects(tmp_path, monkeypatch):
 
     calls = []
     monkeypatch.setattr(jobs, "run_jobs", lambda profile, out, count, threads: calls.append(
-        ("jobs", profile, out, count, threads, (out / "runs" / "old").exists())))
-    monkeypatch.setattr(experiments, "reproduce", lambda profile, out, force, progress: (
-        calls.append(("collect", profile, out, force)) or {"elapsed_s": 1.0}))
+        ("jobs", profile, out, count, threads, (out / "runs" / "old").exists())) or [])
+    monkeypatch.setattr(experiments, "reproduce", lambda profile, out, force, progress, jobs: (
+        calls.append(("collect", profile, out, force, jobs["jobs"], jobs["threads"],
+                      jobs["shards"])) or {"elapsed_s": 1.0}))
     out = tmp_path / "out"
     (out / "runs" / "old").mkdir(parents=True)
     runner = CliRunner()
     result = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
                                   "--jobs", "3", "--threads", "2"])
     assert result.exit_code == 0, result.output
-    assert calls == [("jobs", "tiny", out, 3, 2, True), ("collect", "tiny", out, False)]
+    assert calls == [("jobs", "tiny", out, 3, 2, True), ("collect", "tiny", out, False, 3, 2, [])]
     calls.clear()
     result = runner.invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
                                   "-j", "2", "--force"])
     assert result.exit_code == 0, result.output
-    assert calls == [("jobs", "tiny", out, 2, None, False), ("collect", "tiny", out, False)]
+    share = max(1, jobs.usable_cores() // 2)  # without --threads: the cores shared out
+    assert calls == [("jobs", "tiny", out, 2, share, False),
+                     ("collect", "tiny", out, False, 2, share, [])]
     for extra, message in ((["--shard", "1/2"], "--shard and --jobs exclude each other"),
                            (["--status"], "--status only reads"),
                            (["--jobs", "0"], "0 is not in the range x>=1")):

@@ -57,8 +57,9 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
         poll_s: how often finished processes are looked for.
 
     Returns:
-        One record per shard started: ``{"item", "run", "seed", "log", "started",
-        "wall_s", "returncode"}`` (``started`` in seconds since the epoch).
+        One record per shard started: ``{"item", "run", "seed", "before" (its
+        ``shard_status`` state when it was started), "log", "started", "wall_s",
+        "returncode"}`` (``started`` in seconds since the epoch).
 
     Raises:
         RunError: a shard failed (after the others have finished; the message names each
@@ -109,7 +110,8 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
                 row, log, started = running.pop(process)
                 wall = time.time() - started
                 records.append({"item": row["item"], "run": row["run"], "seed": row["seed"],
-                                "log": str(log), "started": round(started, 1),
+                                "before": row["state"], "log": str(log),
+                                "started": round(started, 1),
                                 "wall_s": round(wall, 1), "returncode": process.returncode})
                 write_json({"items": len(items), "jobs": jobs, "threads": threads,
                             "shards": records}, record_file)

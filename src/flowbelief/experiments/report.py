@@ -447,6 +447,18 @@ def _reuse_statement(reused: dict | None) -> str:
     return text
 
 
+def _jobs_statement(jobs: dict | None) -> str:
+    """How ``reproduce --jobs`` ran its runs (``metrics["jobs"]``); "" without it."""
+    if not jobs:
+        return ""
+    shards = jobs.get("shards", [])
+    threads = jobs.get("threads")
+    each = f" with {threads} thread{'s' * (threads != 1)} each" if threads else ""
+    return (f", {len(shards)} of its runs (one per seed) each in its own shard process, "
+            f"{jobs['jobs']} at a time{each} (`--jobs {jobs['jobs']}`; how long each took is "
+            "in logs/jobs.json), then collecting them")
+
+
 def _invocation(seeds: dict | None) -> str:
     """What this invocation did for a run (``seeds``: its entry of ``metrics["reused"]``):
     trained it, or reused an earlier invocation's."""
@@ -497,6 +509,7 @@ def render_report(metrics: dict) -> str:
              f"{metrics['description']}.", "",
              f"This invocation took {metrics['elapsed_s']:.0f} s on {env['cpus']} CPUs "
              f"({env['processor']}, {env['platform']}, torch threads {env['torch_threads']})"
+             f"{_jobs_statement(metrics.get('jobs'))}"
              f"{_reuse_statement(metrics.get('reused'))}.{_compute_statement(runs)} Every "
              "score is on held-out trajectories (a test split by trajectory that no model saw "
              "in training).", ""]

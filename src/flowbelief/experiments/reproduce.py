@@ -441,7 +441,8 @@ def clear_outputs(out: Path) -> None:
 
 
 def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
-              progress: bool = True, only: Callable[[RunSpec], bool] | None = None) -> dict:
+              progress: bool = True, only: Callable[[RunSpec], bool] | None = None,
+              jobs: dict | None = None) -> dict:
     """Run the whole experiment of ``profile_name`` into ``out``; return ``metrics.json``.
 
     Args:
@@ -450,6 +451,9 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
         force: redo everything (the output directory's data, runs and figures are removed).
         progress: show progress bars.
         only: restrict to the runs it accepts (for debugging).
+        jobs: where this invocation ran its runs in shard processes first (``reproduce
+            --jobs``): ``{"jobs", "threads", "elapsed_s", "shards": run_jobs's records}``;
+            the report counts those runs as this invocation's, and its time too.
     """
     profile = load_profile(profile_name)
     out = Path(out)
@@ -477,6 +481,10 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
                            "summary": summarize(results),
                            "seeds": {str(k): v for k, v in results.items()}}
         reused[spec.name] = done
+    for shard in (jobs or {}).get("shards", []):  # this invocation's, in shard processes
+        if shard["returncode"] == 0 and str(shard["seed"]) in reused.get(shard["run"], {}):
+            reused[shard["run"]][str(shard["seed"])] = {
+                "trained": shard["before"] in ("trained", "scored"), "scored": False}
     paired_gaps(profile, specs, runs, out)
     compute_time = time.perf_counter() - start
     from flowbelief.experiments.figures import draw_figures
@@ -492,8 +500,11 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
                             "steps": [{"run": s.run, "change": s.change}
                                       for s in profile.ablation if s.run in runs]},
                "figures": figures,
-               "elapsed_s": round(time.perf_counter() - start, 1),
+               "elapsed_s": round(time.perf_counter() - start +
+                                  (jobs or {}).get("elapsed_s", 0.0), 1),
                "compute_elapsed_s": round(compute_time, 1)}
+    if jobs:
+        metrics["jobs"] = jobs
     write_report(metrics, out / "report.md")
     write_json(metrics, out / "metrics.json")
     _say(f"[report] {out / 'report.md'} ({metrics['elapsed_s']:.0f} s)")
