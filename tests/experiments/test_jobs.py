@@ -45,7 +45,8 @@ def test_jobs_run_each_item_once_in_its_own_process(tmp_path):
     others = [p.name for p in (out / "runs").iterdir()]
     assert sorted(others) == sorted(RUNS)  # nothing outside `only`
     saved = json.loads((out / "logs" / "jobs.json").read_text())
-    assert (saved["jobs"], saved["threads"], len(saved["shards"])) == (2, 1, 3)
+    assert [(r["jobs"], r["threads"], r["before"]) for r in saved["shards"]] == \
+        [(2, 1, "not started")] * 3
     assert said[0] == (f"[jobs] 3 of 3 items to run, 2 at a time, 1 thread each; logs in "
                        f"{out / 'logs'}")
     assert sum("started (process" in line for line in said) == 3
@@ -81,6 +82,13 @@ def test_a_failed_shard_is_named_and_the_others_finish(tmp_path):
         in str(error.value)
     assert "config.toml" in log.read_text()  # the shard's own clear error
     assert (run_dir(out, profile.run("temporal-mdn"), 0) / "evaluation.json").exists()
+    # the same command again runs only what is left, and keeps the first one's records
+    (broken / "config.toml").unlink()
+    again = run_jobs("tiny", out, jobs=2, threads=1, only=lambda s: s.name == "temporal-mdn",
+                     say=lambda _: None, poll_s=0.05)
+    assert [(r["item"], r["before"], r["returncode"]) for r in again] == [(item, "not started", 0)]
+    saved = json.loads((out / "logs" / "jobs.json").read_text())["shards"]
+    assert sorted((r["seed"], r["returncode"]) for r in saved) == [(0, 0), (1, 0), (1, 1)]
 
 
 def test_the_cli_runs_the_jobs_then_collects(tmp_path, monkeypatch):

@@ -20,7 +20,7 @@ from pathlib import Path
 from flowbelief.experiments.profiles import RunSpec, load_profile
 from flowbelief.experiments.report import format_duration
 from flowbelief.experiments.reproduce import make_datasets, run_items, shard_status
-from flowbelief.files import write_json
+from flowbelief.files import read_json, write_json
 from flowbelief.runs.estimator import RunError
 
 STOP_WAIT_S = 30.0  # how long a stopped shard gets to exit before it is killed
@@ -59,7 +59,8 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
     Returns:
         One record per shard started: ``{"item", "run", "seed", "before" (its
         ``shard_status`` state when it was started), "log", "started", "wall_s",
-        "returncode"}`` (``started`` in seconds since the epoch).
+        "returncode", "jobs", "threads"}`` (``started`` in seconds since the epoch). The
+        records of earlier invocations' shards stay in ``OUT/logs/jobs.json`` beside these.
 
     Raises:
         RunError: a shard failed (after the others have finished; the message names each
@@ -90,6 +91,10 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
         f"{threads} thread{'s' * (threads > 1)} each; logs in {logs}")
     waiting, running, records = list(todo), {}, []
     record_file = logs / "jobs.json"
+    try:  # earlier invocations' shards (a long profile runs over several), kept
+        earlier = list(read_json(record_file).get("shards", []))
+    except ValueError:  # none yet (or not a file flowbelief wrote: replaced)
+        earlier = []
     environment = {**os.environ, "OMP_NUM_THREADS": str(threads),
                    "MKL_NUM_THREADS": str(threads)}
     try:
@@ -112,9 +117,9 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
                 records.append({"item": row["item"], "run": row["run"], "seed": row["seed"],
                                 "before": row["state"], "log": str(log),
                                 "started": round(started, 1),
-                                "wall_s": round(wall, 1), "returncode": process.returncode})
-                write_json({"items": len(items), "jobs": jobs, "threads": threads,
-                            "shards": records}, record_file)
+                                "wall_s": round(wall, 1), "returncode": process.returncode,
+                                "jobs": jobs, "threads": threads})
+                write_json({"items": len(items), "shards": earlier + records}, record_file)
                 outcome = (f"done in {format_duration(wall)}" if process.returncode == 0 else
                            f"failed (exit status {process.returncode}); see {log}")
                 say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: "
