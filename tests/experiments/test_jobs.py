@@ -18,7 +18,7 @@ RUNS = {"history-ukf", "temporal-mdn"}  # three items: temporal-mdn has two seed
 
 def _most_at_once(records: list[dict]) -> int:
     edges = sorted([(r["started"], 1) for r in records] +
-                   [(r["started"] + r["wall_s"], -1) for r in records])
+                   [(r["ended"], -1) for r in records])  # at a tie, the end first
     running = most = 0
     for _, step in edges:
         running += step

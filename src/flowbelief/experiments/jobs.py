@@ -58,8 +58,9 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
 
     Returns:
         One record per shard started: ``{"item", "run", "seed", "before" (its
-        ``shard_status`` state when it was started), "log", "started", "wall_s",
-        "returncode", "jobs", "threads"}`` (``started`` in seconds since the epoch). The
+        ``shard_status`` state when it was started), "log", "started", "ended", "wall_s",
+        "returncode", "jobs", "threads"}`` (``started`` and ``ended`` in seconds since the
+        epoch). The
         records of earlier invocations' shards stay in ``OUT/logs/jobs.json`` beside these.
 
     Raises:
@@ -113,10 +114,11 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
             time.sleep(poll_s)
             for process in [p for p in running if p.poll() is not None]:
                 row, log, started = running.pop(process)
-                wall = time.time() - started
+                ended = time.time()  # found ended: what starts next starts after it
+                wall = ended - started
                 records.append({"item": row["item"], "run": row["run"], "seed": row["seed"],
                                 "before": row["state"], "log": str(log),
-                                "started": round(started, 1),
+                                "started": round(started, 3), "ended": round(ended, 3),
                                 "wall_s": round(wall, 1), "returncode": process.returncode,
                                 "jobs": jobs, "threads": threads})
                 write_json({"items": len(items), "shards": earlier + records}, record_file)
