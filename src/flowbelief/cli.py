@@ -886,7 +886,9 @@ def _echo_status(profile: str, out: Path) -> None:
             state += (f", {abs(gap['nats']):.3f} ± {gap['se']:.3f} nats {side} "
                       f"{gap['against']} (paired)")
         if r.get("train_time_s") is not None:
-            state += f", trained in {r['train_time_s'] / 60:.1f} min"
+            took = f"{r['train_time_s'] / 60:.1f} min"
+            state = (f"trained in {took}, not scored yet" if state == "trained" else
+                     f"{state}, trained in {took}")
         if r.get("other_settings"):
             state += ("; scored with evaluation settings other than the profile's: its "
                       "shard (or collecting) scores it again")

@@ -425,7 +425,7 @@ def test_status_shows_each_item_and_the_shards_left(tmp_path):
     assert lines[lstm - 1].endswith(f"training (iteration 50 of 2, 0.50 it/s, about 0 s "
                                     f"left), being written by process {os.getpid()}")
     assert lines[gru - 1].endswith("training (iteration 50 of 2)")  # no speed, no writer
-    assert lines[mdn[0] - 1].endswith("seed 0  trained, trained in 2.5 min")
+    assert lines[mdn[0] - 1].endswith("seed 0  trained in 2.5 min, not scored yet")
     # a seed not started takes as long as its run's trained seeds took
     assert lines[mdn[1] - 1].endswith("seed 1  not started (about 2.5 min of training, as "
                                       "its trained seeds took)")
