@@ -140,3 +140,42 @@ def test_a_run_another_process_writes_is_left_to_it(tmp_path):
     assert said == [f"[jobs] {item}/{len(items)} history-ukf seed 0: being written by "
                     f"process {os.getpid()}, left to it"]
     assert not (out / "logs").exists() and not (directory / "metrics.json").exists()
+
+
+def test_a_terminated_jobs_run_stops_its_shards(tmp_path):
+    """SIGTERM to the parent stops the shard processes it started (as Ctrl-C does), so that
+    none is left writing a run."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = ("import sys, flowbelief.experiments.jobs as jobs\n"
+              "jobs.shard_command = lambda *args: [sys.executable, '-c', "
+              "'import time; time.sleep(120)']\n"
+              f"jobs.run_jobs('tiny', {str(tmp_path / 'out')!r}, 2, threads=1, "
+              "only=lambda s: s.name == 'history-ukf', say=lambda m: print(m, flush=True))\n")
+    parent = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    line = ""
+    while "started (process" not in line:
+        line = parent.stdout.readline()
+        assert line or parent.poll() is None, "the jobs run ended before starting a shard"
+    shard = int(line.rsplit("process ", 1)[1].rstrip(")\n"))
+
+    def alive() -> bool:
+        try:
+            os.kill(shard, 0)  # (reaped by the parent: gone)
+        except ProcessLookupError:
+            return False
+        return True
+
+    parent.send_signal(signal.SIGTERM)
+    try:
+        assert parent.wait(60) == 128 + signal.SIGTERM  # it exited, not merely died
+        deadline = time.time() + 10
+        while alive() and time.time() < deadline:
+            time.sleep(0.1)
+        assert not alive(), f"shard process {shard} outlived its terminated parent"
+    finally:
+        if alive():
+            os.kill(shard, signal.SIGKILL)

@@ -11,8 +11,10 @@ figures and the report is ``reproduce``'s, afterwards.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -24,6 +26,11 @@ from flowbelief.files import read_json, write_json
 from flowbelief.runs.estimator import RunError
 
 STOP_WAIT_S = 30.0  # how long a stopped shard gets to exit before it is killed
+
+
+def _stop(signum: int, frame: object) -> None:
+    """SIGTERM as an exit, so that the shards are stopped on the way out."""
+    raise SystemExit(128 + signum)
 
 
 def usable_cores() -> int:
@@ -98,6 +105,9 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
         earlier = []
     environment = {**os.environ, "OMP_NUM_THREADS": str(threads),
                    "MKL_NUM_THREADS": str(threads)}
+    on_term = None  # a terminated parent stops its shards too (only a main thread may ask)
+    if threading.current_thread() is threading.main_thread():
+        on_term = signal.signal(signal.SIGTERM, _stop)
     try:
         while waiting or running:
             while waiting and len(running) < jobs:
@@ -126,7 +136,7 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
                            f"failed (exit status {process.returncode}); see {log}")
                 say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: "
                     f"{outcome}; {len(running)} running, {len(waiting)} waiting")
-    finally:  # interrupted (Ctrl-C): stop the shards; each run resumes from its checkpoint
+    finally:  # interrupted (Ctrl-C, SIGTERM): stop the shards; each run resumes later
         for process in running:
             process.terminate()
         for process in running:
@@ -134,6 +144,8 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
                 process.wait(STOP_WAIT_S)
             except subprocess.TimeoutExpired:
                 process.kill()
+        if on_term is not None:
+            signal.signal(signal.SIGTERM, on_term)
     failed = [r for r in records if r["returncode"] != 0]
     if failed:
         raise RunError(f"{len(failed)} of {len(records)} shards failed: " + "; ".join(
