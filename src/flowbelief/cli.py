@@ -989,6 +989,7 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None, st
         return
     from flowbelief.locks import exclusive
 
+    ran = None  # with --jobs: how its shard processes ran, for the report
     with exclusive(out):  # shards share --out by design; a whole reproduce does not
         if jobs > 1:
             import time
@@ -996,21 +997,20 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None, st
             import torch
             from click.core import ParameterSource
 
-            from flowbelief.experiments.jobs import run_jobs, usable_cores
+            from flowbelief.experiments.jobs import run_jobs, threads_per_job
             from flowbelief.experiments.reproduce import clear_outputs
 
             if force:
                 clear_outputs(out)
             given = click.get_current_context().get_parameter_source("threads")
             threads = torch.get_num_threads() if given == ParameterSource.COMMANDLINE \
-                else max(1, usable_cores() // jobs)
+                else threads_per_job(jobs)
             start = time.perf_counter()
             shards = run_jobs(profile, out, jobs, threads=threads)
             ran = {"jobs": jobs, "threads": threads, "shards": shards,
                    "elapsed_s": round(time.perf_counter() - start, 1)}
             force = False  # cleared above; the collect reuses what the jobs made
-        metrics = run_reproduce(profile, out, force=force, progress=not quiet,
-                                jobs=ran if jobs > 1 else None)
+        metrics = run_reproduce(profile, out, force=force, progress=not quiet, jobs=ran)
     click.echo(f"wrote {out / 'report.md'} and {out / 'metrics.json'} "
                f"({metrics['elapsed_s']:.0f} s)")
 

@@ -115,6 +115,7 @@ def test_the_cli_runs_the_jobs_then_collects(tmp_path, monkeypatch):
                                   "-j", "2", "--force"])
     assert result.exit_code == 0, result.output
     share = max(1, jobs.usable_cores() // 2)  # without --threads: the cores shared out
+    assert share == jobs.threads_per_job(2)
     assert calls == [("jobs", "tiny", out, 2, share, False),
                      ("collect", "tiny", out, False, 2, share, [])]
     for extra, message in ((["--shard", "1/2"], "--shard and --jobs exclude each other"),

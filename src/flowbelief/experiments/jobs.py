@@ -41,6 +41,11 @@ def usable_cores() -> int:
         return os.cpu_count() or 1
 
 
+def threads_per_job(jobs: int) -> int:
+    """Each of ``jobs`` processes' share of the usable cores (at least one thread)."""
+    return max(1, usable_cores() // jobs)
+
+
 def shard_command(profile_name: str | Path, out: Path, item: int, items: int,
                   threads: int) -> list[str]:
     """The command line that trains and scores item ``item`` of ``items`` alone."""
@@ -79,7 +84,7 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
     say = say or (lambda message: print(message, file=sys.stderr, flush=True))
     profile = load_profile(profile_name)
     out = Path(out)
-    threads = threads or max(1, usable_cores() // jobs)
+    threads = threads or threads_per_job(jobs)
     items = run_items(list(profile.runs))
     wanted = {(spec.name, seed) for spec, seed in items if only is None or only(spec)}
     rows = [r for r in shard_status(profile_name, out) if (r["run"], r["seed"]) in wanted]
