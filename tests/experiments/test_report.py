@@ -21,7 +21,8 @@ def _run(label, table, kind, *, ceiling=False, summary=None, config=None):
             "best": False, "variant": "", "dataset": "d",
             "config": config or {"task": {"kind": "history"}, "model": {"kind": kind}},
             "summary": {**base, **(summary or {})},
-            "seeds": {"0": {"kl_points": 6, "calibration": _calibration()}}}
+            "seeds": {"0": {"kl_points": 6, "calibration": _calibration(),
+                            "training": {"train_time_s": 2.0}}}}
 
 
 def metrics(kl=0.5, floor=(0.1, 0.2), reused=None):
@@ -115,6 +116,25 @@ def test_runs_and_settings_are_not_python_reprs():
         "| run | model | seeds | training per seed | this invocation | "
         "configuration overrides |")
     assert report.splitlines()[header + 1] == "|---|---|---|---|---|---|"
+
+
+def test_the_runs_table_gives_training_times_in_one_unit_and_scoring_overrides():
+    data = metrics(reused=fresh())
+    data["runs"]["history-lstm"]["seeds"] = {
+        str(s): {"training": {"train_time_s": t}, "calibration": _calibration()}
+        for s, t in enumerate((13_000.0, 14_000.0, 3_000.0))}
+    data["runs"]["history-lstm"]["evaluation"] = {"coverage_contexts": 10000}
+    del data["runs"]["history-pf"]["seeds"]["0"]["training"]
+    data["runs"]["temporal-ukf"]["seeds"]["0"]["training"] = {"iterations": 0,
+                                                              "trained": False}
+    rows = {line.split(" | ")[0]: [c.strip() for c in line.strip("|").split("|")]
+            for line in render_report(data).splitlines() if line.startswith("| `")}
+    lstm = rows["| `history-lstm`"]
+    assert lstm[3] == "0.8-3.9 h"  # seconds to hours, one unit for the range
+    assert lstm[5].endswith("`evaluation.coverage_contexts = 10000`")
+    assert rows["| `history-pf`"][3] == "n/a"  # no training recorded: no claim
+    assert rows["| `temporal-ukf`"][3] == "not trained"  # a filter has nothing to learn
+    assert "evaluation." not in rows["| `history-pf`"][5]
 
 
 def test_a_run_without_overrides_and_a_pipe_in_a_value():
@@ -217,7 +237,10 @@ def test_the_report_sums_the_compute_of_every_run():
     line = intro(render_report(result))
     assert ("Over all 3 runs (one per seed), whichever invocation or shard ran them: 1.5 h of "
             "training and 31.1 min of scoring, the longest training 1.5 h") in line
-    assert "Over all" not in intro(render_report(metrics()))  # nothing recorded: no claim
+    bare = metrics()
+    for run in bare["runs"].values():
+        run["seeds"]["0"].pop("training")
+    assert "Over all" not in intro(render_report(bare))  # nothing recorded: no claim
 
 
 def test_coverage_names_the_contexts_it_was_counted_on():

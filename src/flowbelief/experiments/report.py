@@ -251,6 +251,23 @@ def _range(values: list[float], form: str) -> str:
     return low if low == high else f"{low}-{high}"
 
 
+def _training_times(run: dict) -> str:
+    """The range of a run's training times over its seeds, in one unit: ``2 s``,
+    ``5.6-7.9 min``, ``3.6-3.9 h``; ``not trained`` for a filter (nothing to learn),
+    ``n/a`` where no time was recorded."""
+    seeds = list(run.get("seeds", {}).values())
+    times = [seed["training"]["train_time_s"] for seed in seeds
+             if "train_time_s" in seed.get("training", {})]
+    if not times:
+        untrained = seeds and all(seed.get("training", {}).get("trained") is False
+                                  for seed in seeds)
+        return "not trained" if untrained else "n/a"
+    longest = max(times)
+    scale, unit, form = ((3600, "h", "{:.1f}") if longest >= 3600 else
+                         (60, "min", "{:.1f}") if longest >= 60 else (1, "s", "{:.0f}"))
+    return _range([t / scale for t in times], form) + f" {unit}"
+
+
 def _ablation_table(metrics: dict) -> list[str]:
     """What bought what: the profile's ``[ablation]`` steps, each the step before plus one
     change, with its paired gap to the shared reference and its gain over the step before,
@@ -289,14 +306,9 @@ def _ablation_table(metrics: dict) -> list[str]:
         se = _range([float(v) for v in ses.values()], "{:.3f}")
         coverage = [run["seeds"][seed]["coverage"]["0.68"] for seed in run["seeds"]
                     if "0.68" in run["seeds"][seed].get("coverage", {})]
-        times = [run["seeds"][seed]["training"]["train_time_s"] for seed in run["seeds"]
-                 if "train_time_s" in run["seeds"][seed].get("training", {})]
-        minutes = bool(times) and max(times) >= 60
-        train = (_range([t / 60 for t in times], "{:.1f}") + " min" if minutes else
-                 _range(times, "{:.0f}") + " s" if times else "n/a")
         lines.append(f"| {number} | `{step['run']}` | {step['change']} | {len(gaps)} | "
                      f"{_mean_std(list(gaps.values()))} | {se} | {gain} | "
-                     f"{_range(coverage, '{:.3f}')} | {train} |")
+                     f"{_range(coverage, '{:.3f}')} | {_training_times(run)} |")
         before = gaps
     lines.append("")
     return lines
@@ -541,15 +553,18 @@ def render_report(metrics: dict) -> str:
               "Datasets:", ""]
     for name, spec in metrics["datasets"].items():
         lines.append(f"- `{name}`: " + ", ".join(f"{k} = {v}" for k, v in spec.items()))
-    lines += ["", "Runs (configuration overrides of the defaults, as `config.toml` keys; each "
-              "run directory holds its full resolved `config.toml`):", "",
+    lines += ["", "Runs (configuration overrides of the defaults, as `config.toml` keys, and "
+              "a run's own scoring settings as `evaluation` keys; each run directory holds "
+              "its full resolved `config.toml`):", "",
               "| run | model | seeds | training per seed | this invocation | "
               "configuration overrides |", "|---|---|---|---|---|---|"]
     for name, run in runs.items():
-        time_s = run["summary"].get("train_time_s", 0.0)
         seeds = ", ".join(str(s) for s in run["summary"]["seeds"])
-        lines.append(f"| `{name}` | {run['label']} | {seeds} | {time_s:.0f} s | "
-                     f"{_invocation(reused.get(name))} | {_settings(run['config'])} |")
+        # a run's own scoring settings (more coverage contexts, say) are overrides too
+        overrides = {**run["config"], **({"evaluation": run["evaluation"]}
+                                         if run.get("evaluation") else {})}
+        lines.append(f"| `{name}` | {run['label']} | {seeds} | {_training_times(run)} | "
+                     f"{_invocation(reused.get(name))} | {_settings(overrides)} |")
     lines += ["", f"Evaluation settings: {_settings(metrics['evaluation'])}", "",
               "Package versions: "
               + ", ".join(f"{k} {v}" for k, v in env["packages"].items())

@@ -478,7 +478,7 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
                            "published": spec.published, "ceiling": spec.ceiling,
                            "best": spec.best, "variant": spec.variant,
                            "dataset": spec.dataset, "config": spec.config,
-                           "summary": summarize(results),
+                           "evaluation": spec.evaluation, "summary": summarize(results),
                            "seeds": {str(k): v for k, v in results.items()}}
         reused[spec.name] = done
     for shard in (jobs or {}).get("shards", []):  # this invocation's, in shard processes
