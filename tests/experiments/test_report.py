@@ -237,6 +237,10 @@ def test_the_report_sums_the_compute_of_every_run():
     line = intro(render_report(result))
     assert ("Over all 3 runs (one per seed), whichever invocation or shard ran them: 1.5 h of "
             "training and 31.1 min of scoring, the longest training 1.5 h") in line
+    assert "CPU time" not in line  # not recorded for these runs: no claim
+    result["runs"]["history-lstm"]["seeds"]["0"]["training"]["train_cpu_time_s"] = 5040.0
+    assert "1.5 h of training (1.4 h of CPU time: core-seconds, without waits for a core) " \
+        "and 31.1 min of scoring" in intro(render_report(result))
     bare = metrics()
     for run in bare["runs"].values():
         run["seeds"]["0"].pop("training")

@@ -30,7 +30,8 @@ from flowbelief.vehicle.simulator import VehicleConfig, simulate
 from .conftest import tiny_config
 
 MINI = Path(__file__).with_name("mini.toml")
-TIMING = {"elapsed_s", "compute_elapsed_s", "evaluation_time_s", "train_time_s", "command",
+TIMING = {"elapsed_s", "compute_elapsed_s", "evaluation_time_s", "train_time_s",
+          "train_cpu_time_s", "command",
           "environment", "data"}  # wall-clock times, the machine, and paths
 
 

@@ -85,6 +85,41 @@ def test_interrupted_run_resumes_to_the_same_model(tmp_path, data_file, monkeypa
         (tmp_path / "straight" / "loss.csv").read_text().count("\n")
 
 
+def test_training_records_cpu_time_apart_from_waiting(tmp_path, data_file, monkeypatch):
+    """``train_cpu_time_s`` is the process's CPU time: waiting (here a 50 ms sleep in every
+    step, as a stopped or core-starved process waits) counts in the wall-clock
+    ``train_time_s`` only."""
+    import time
+
+    import flowbelief.runs.pipeline as pipeline
+
+    original = pipeline.fit
+    monkeypatch.setattr(pipeline, "fit", lambda *args, **kwargs: original(
+        *args, callback=lambda iteration, loss: time.sleep(0.05), **kwargs))
+    summary = train_run(small_config(data_file, iterations=10), tmp_path / "r",
+                        progress=False)
+    assert 0 < summary["train_cpu_time_s"] < summary["train_time_s"] - 0.3
+
+
+def test_cpu_time_carries_across_a_resume_and_is_unknown_from_older_checkpoints(
+        tmp_path, data_file, monkeypatch):
+    from flowbelief.files import save_torch
+
+    config = small_config(data_file, iterations=50)
+    for name in ("new", "old"):
+        train_interrupted(config, tmp_path / name, 27, monkeypatch)
+    checkpoint = read_checkpoint(tmp_path / "new" / "checkpoint.pt")
+    spent = checkpoint["state"]["cpu_elapsed"]
+    assert spent > 0
+    del checkpoint["state"]["cpu_elapsed"]  # as a checkpoint written before it was recorded
+    checkpoint.pop("sha256", None)
+    save_torch(checkpoint, tmp_path / "old" / "checkpoint.pt")
+    resumed = train_run(config, tmp_path / "new", resume=True, progress=False)
+    assert resumed["train_cpu_time_s"] > spent
+    older = train_run(config, tmp_path / "old", resume=True, progress=False)
+    assert older["train_cpu_time_s"] is None and older["train_time_s"] > 0
+
+
 def test_finished_run_is_not_overwritten(tmp_path, data_file):
     config = small_config(data_file, iterations=10)
     train_run(config, tmp_path / "r", progress=False)

@@ -498,17 +498,23 @@ def format_duration(seconds: float) -> str:
 def _compute_statement(runs: dict) -> str:
     """The compute behind the runs, whichever invocation (or shard) did it: training and
     scoring summed over every run and seed, and the longest single training."""
-    train, score = [], []
+    train, score, cpu = [], [], []
     for run in runs.values():
         for seed in run.get("seeds", {}).values():
-            train.append(seed.get("training", {}).get("train_time_s") or 0.0)
+            training = seed.get("training", {})
+            train.append(training.get("train_time_s") or 0.0)
             score.append(seed.get("evaluation_time_s") or 0.0)
+            if training.get("train_time_s"):
+                cpu.append(training.get("train_cpu_time_s"))
     if not any(train) and not any(score):
         return ""
+    cpu_time = (f" ({format_duration(sum(cpu))} of CPU time: core-seconds, without waits "
+                "for a core)" if cpu and None not in cpu else "")
     return (f" Over all {len(train)} runs (one per seed), whichever invocation or shard ran "
-            f"them: {format_duration(sum(train))} of training and {format_duration(sum(score))} of "
-            f"scoring, the longest training {format_duration(max(train))} (each run on the "
-            "threads it had; shards run side by side).")
+            f"them: {format_duration(sum(train))} of training{cpu_time} and "
+            f"{format_duration(sum(score))} of scoring, the longest training "
+            f"{format_duration(max(train))} (each run on the threads it had; shards run side "
+            "by side).")
 
 
 def render_report(metrics: dict) -> str:

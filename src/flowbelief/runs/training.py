@@ -147,6 +147,7 @@ def fit(
                disable=not (progress and trainer.ctx.main) or None, file=sys.stderr,
                dynamic_ncols=True)
     start = time.perf_counter() - state["elapsed"]
+    cpu = _CpuClock(state)
     running, seen = 0.0, 0
     stopped_early = False
     while state["iteration"] < config.iterations:
@@ -169,6 +170,7 @@ def fit(
         if evaluate or it % config.log_every == 0:
             val_ll = trainer.validate(val, val_index) if evaluate else None
             state["elapsed"] = time.perf_counter() - start
+            cpu.update()
             trainer.log(running / max(seen, 1), seen, val_ll)
             running, seen = 0.0, 0
             if evaluate:
@@ -186,6 +188,7 @@ def fit(
                "final_train_loss": state["rows"][-1]["train_loss"] if state["rows"] else None,
                "skipped_batches": state["skips"], "stopped_early": stopped_early,
                "train_time_s": round(time.perf_counter() - start, 3),
+               "train_cpu_time_s": cpu.total(),
                "parameters": int(sum(p.numel() for p in model.parameters())),
                **(summary_extra or {})}
     if trainer.writes:  # rank 0, last: metrics.json marks the run finished
@@ -199,7 +202,9 @@ class _Trainer:
     step with the non-finite policy, validation, the best model and checkpoints.
 
     ``state`` (checkpointed): ``iteration``, ``best_val``, ``best_iteration``, ``rows`` (the
-    loss log), ``skips``, ``stale`` (evaluations without improvement), ``elapsed``.
+    loss log), ``skips``, ``stale`` (evaluations without improvement), ``elapsed`` (wall
+    clock) and ``cpu_elapsed`` (the process's CPU time; None when resumed from a checkpoint
+    that did not record it).
     """
 
     def __init__(self, model: Trainable, config: TrainConfig, run_dir: str | Path | None,
@@ -231,7 +236,7 @@ class _Trainer:
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda s: _lr_factor(config, s))
         self.state = {"iteration": 0, "best_val": -math.inf, "best_iteration": 0, "rows": [],
-                      "skips": 0, "stale": 0, "elapsed": 0.0}
+                      "skips": 0, "stale": 0, "elapsed": 0.0, "cpu_elapsed": 0.0}
         self.checkpoint_path = self.run_dir / "checkpoint.pt" if self.run_dir else None
 
     def resume(self) -> None:
@@ -255,7 +260,7 @@ class _Trainer:
         self.scheduler.load_state_dict(data["scheduler"])
         self.generator.set_state(data["generator"])
         torch.set_rng_state(data["torch_rng"])
-        self.state = data["state"]
+        self.state = {"cpu_elapsed": None, **data["state"]}  # older checkpoints lack it
 
     def step(self, train: BatchSource) -> tuple[float, str | None]:
         """One optimizer step on the next batch of ``train``.
@@ -389,6 +394,26 @@ class _Trainer:
                     "torch_rng": torch.get_rng_state(), "state": self.state},
                    self.checkpoint_path)
         _write_log(self.state["rows"], self.run_dir / "loss.csv")
+
+
+class _CpuClock:
+    """The process's CPU time spent training (all its threads: core-seconds), carried
+    across resumes in ``state["cpu_elapsed"]``. Unlike the wall clock it does not count time
+    spent waiting for a core that another process holds, or stopped (SIGSTOP)."""
+
+    def __init__(self, state: dict) -> None:
+        self.state = state
+        known = state.get("cpu_elapsed")
+        self.start = None if known is None else time.process_time() - known
+
+    def update(self) -> None:
+        if self.start is not None:
+            self.state["cpu_elapsed"] = time.process_time() - self.start
+
+    def total(self) -> float | None:
+        """Seconds of CPU time, or None where a resumed checkpoint did not record it."""
+        self.update()
+        return None if self.start is None else round(self.state["cpu_elapsed"], 3)
 
 
 def _validation_index(val: TaskData, config: TrainConfig) -> torch.Tensor:
