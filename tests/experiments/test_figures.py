@@ -99,3 +99,21 @@ def test_components_of_other_beliefs_is_zero():
     normal = MultivariateNormal(torch.zeros(1, 2), torch.eye(2).expand(1, 2, 2))
     assert figures._components(Belief(normal, single=True)) == 0
     assert figures._components(mixture(5)) == 5
+
+
+def test_the_loss_figure_says_which_curve_is_a_known_time_loss(tmp_path, monkeypatch):
+    """A gap-flow trains its known-time flow, whose loss (target time given) sits far below
+    the other history models' (time unknown): its curve is labelled as such."""
+    runs = {}
+    for name, kind in (("history-lstm", "flow"), ("history-best", "gap-flow")):
+        seed = tmp_path / "runs" / name / "seed0"
+        seed.mkdir(parents=True)
+        (seed / "loss.csv").write_text("iteration,train_loss\n1,4.0\n2,3.5\n")
+        runs[name] = {"table": "II", "label": name, "summary": {"seeds": [0]},
+                      "config": {"model": {"kind": kind}}}
+    drawn = {}
+    monkeypatch.setattr(figures, "plot_loss_curves",
+                        lambda ax, curves, **kwargs: drawn.update(curves))
+    assert figures._loss_figure(runs, tmp_path).exists()
+    assert set(drawn) == {"history-lstm",
+                          "history-best [its known-time flow's loss: target time given]"}

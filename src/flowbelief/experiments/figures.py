@@ -195,7 +195,12 @@ def _loss_figure(runs: dict, out: Path) -> Path | None:
         if log.exists():
             data = np.genfromtxt(log, delimiter=",", names=True, ndmin=1)
             if data.size:
-                curves[run["label"]] = (data["iteration"], data["train_loss"])
+                label = run["label"]
+                if run.get("config", {}).get("model", {}).get("kind") == "gap-flow":
+                    # it trains its known-time flow: the NLL at the true target time, lower
+                    # than the others' (time unknown) by what knowing the time is worth
+                    label += " [its known-time flow's loss: target time given]"
+                curves[label] = (data["iteration"], data["train_loss"])
     if not curves:
         return None
     fig, ax = plt.subplots(figsize=(7, 4.5))
