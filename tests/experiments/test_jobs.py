@@ -162,6 +162,10 @@ def test_a_terminated_jobs_run_stops_its_shards(tmp_path):
         line = parent.stdout.readline()
         assert line or parent.poll() is None, "the jobs run ended before starting a shard"
     shard = int(line.rsplit("process ", 1)[1].rstrip(")\n"))
+    record_file = tmp_path / "out" / "logs" / "jobs.json"
+    (running,) = json.loads(record_file.read_text())["shards"]  # listed from its start:
+    assert running["run"] == "history-ukf" and running["ended"] is None  # a killed parent
+    assert running["returncode"] is None and running["wall_s"] is None  # leaves a trace
 
     def alive() -> bool:
         try:
@@ -177,6 +181,8 @@ def test_a_terminated_jobs_run_stops_its_shards(tmp_path):
         while alive() and time.time() < deadline:
             time.sleep(0.1)
         assert not alive(), f"shard process {shard} outlived its terminated parent"
+        (stopped,) = json.loads(record_file.read_text())["shards"]
+        assert stopped["returncode"] == -signal.SIGTERM and stopped["wall_s"] >= 0
     finally:
         if alive():
             os.kill(shard, signal.SIGKILL)

@@ -53,6 +53,25 @@ def shard_command(profile_name: str | Path, out: Path, item: int, items: int,
             "--out", str(out), "--shard", f"{item}/{items}", "--threads", str(threads), "-q"]
 
 
+def _record(row: dict, log: Path, started: float, ended: float | None,
+            returncode: int | None, jobs: int, threads: int) -> dict:
+    """One shard's entry in ``logs/jobs.json`` (``ended`` None: not seen to end)."""
+    return {"item": row["item"], "run": row["run"], "seed": row["seed"],
+            "before": row["state"], "log": str(log), "started": round(started, 3),
+            "ended": None if ended is None else round(ended, 3),
+            "wall_s": None if ended is None else round(ended - started, 1),
+            "returncode": returncode, "jobs": jobs, "threads": threads}
+
+
+def _save_records(path: Path, items: int, done: list[dict], running: dict, jobs: int,
+                  threads: int) -> None:
+    """``logs/jobs.json``: the shards ended so far, then the ones running (ended null), so
+    that a parent killed outright still leaves a trace of what it had started."""
+    open_ = [_record(row, log, started, None, None, jobs, threads)
+             for row, log, started in running.values()]
+    write_json({"items": items, "shards": done + open_}, path)
+
+
 def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
              threads: int | None = None, only: Callable[[RunSpec], bool] | None = None,
              say: Callable[[str], None] | None = None, poll_s: float = 1.0) -> list[dict]:
@@ -74,6 +93,10 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
         "returncode", "jobs", "threads"}`` (``started`` and ``ended`` in seconds since the
         epoch). The
         records of earlier invocations' shards stay in ``OUT/logs/jobs.json`` beside these.
+        That file lists each shard from the moment it starts: one still running (or whose
+        parent was killed before it could see the end) has ``ended``, ``wall_s`` and
+        ``returncode`` null; one stopped by an interrupted parent is recorded with the
+        signal's negative return code.
 
     Raises:
         RunError: a shard failed (after the others have finished; the message names each
@@ -124,6 +147,8 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
                         stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                         env=environment)
                 running[process] = (row, log, time.time())
+                _save_records(record_file, len(items), earlier + records, running, jobs,
+                              threads)
                 say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: "
                     f"started (process {process.pid})")
             time.sleep(poll_s)
@@ -131,12 +156,10 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
                 row, log, started = running.pop(process)
                 ended = time.time()  # found ended: what starts next starts after it
                 wall = ended - started
-                records.append({"item": row["item"], "run": row["run"], "seed": row["seed"],
-                                "before": row["state"], "log": str(log),
-                                "started": round(started, 3), "ended": round(ended, 3),
-                                "wall_s": round(wall, 1), "returncode": process.returncode,
-                                "jobs": jobs, "threads": threads})
-                write_json({"items": len(items), "shards": earlier + records}, record_file)
+                records.append(_record(row, log, started, ended, process.returncode, jobs,
+                                       threads))
+                _save_records(record_file, len(items), earlier + records, running, jobs,
+                              threads)
                 outcome = (f"done in {format_duration(wall)}" if process.returncode == 0 else
                            f"failed (exit status {process.returncode}); see {log}")
                 say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: "
@@ -149,6 +172,12 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
                 process.wait(STOP_WAIT_S)
             except subprocess.TimeoutExpired:
                 process.kill()
+                process.wait()
+        if running:
+            stopped = time.time()
+            records += [_record(row, log, started, stopped, process.returncode, jobs, threads)
+                        for process, (row, log, started) in running.items()]
+            _save_records(record_file, len(items), earlier + records, {}, jobs, threads)
         if on_term is not None:
             signal.signal(signal.SIGTERM, on_term)
     failed = [r for r in records if r["returncode"] != 0]
