@@ -20,6 +20,7 @@ __all__ = [
 ]
 
 import os
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -162,12 +163,13 @@ def plot_paths(ax: Axes, paths: np.ndarray, log_density: np.ndarray
 
 def plot_loss_curves(ax: Axes, curves: dict[str, tuple[np.ndarray, np.ndarray]],
                      ylabel: str = "training loss (mean NLL, standardized)") -> Axes:
-    """One line per model: ``{label: (iterations, loss)}``."""
+    """One line per model: ``{label: (iterations, loss)}``; the legend to the right of the
+    axes (long labels wrapped), where it hides no curve."""
     for label, (it, loss) in curves.items():
-        ax.plot(it, loss, label=label)
+        ax.plot(it, loss, label=textwrap.fill(label, 42))
     ax.set_xlabel("iteration")
     ax.set_ylabel(ylabel)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0)
     return ax
 
 
