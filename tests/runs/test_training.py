@@ -10,7 +10,7 @@ from conftest import train_interrupted
 from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.tasks import TaskConfig
-from flowbelief.files import read_checkpoint
+from flowbelief.files import read_checkpoint, save_torch
 from flowbelief.models.base import InputError
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
@@ -103,8 +103,6 @@ def test_training_records_cpu_time_apart_from_waiting(tmp_path, data_file, monke
 
 def test_cpu_time_carries_across_a_resume_and_is_unknown_from_older_checkpoints(
         tmp_path, data_file, monkeypatch):
-    from flowbelief.files import save_torch
-
     config = small_config(data_file, iterations=50)
     for name in ("new", "old"):
         train_interrupted(config, tmp_path / name, 27, monkeypatch)
@@ -112,7 +110,6 @@ def test_cpu_time_carries_across_a_resume_and_is_unknown_from_older_checkpoints(
     spent = checkpoint["state"]["cpu_elapsed"]
     assert spent > 0
     del checkpoint["state"]["cpu_elapsed"]  # as a checkpoint written before it was recorded
-    checkpoint.pop("sha256", None)
     save_torch(checkpoint, tmp_path / "old" / "checkpoint.pt")
     resumed = train_run(config, tmp_path / "new", resume=True, progress=False)
     assert resumed["train_cpu_time_s"] > spent
