@@ -51,7 +51,17 @@ import numpy as np
 
 from flowbelief import _compat
 from flowbelief.data.published import load_published
-from flowbelief.data.seal import USERBLOCK, is_sealed, open_checked, seal
+from flowbelief.data.seal import (
+    MAX_POINTS,
+    MAX_STREAMED_POINTS,
+    USERBLOCK,
+    check_points,
+    check_stored,
+    checked_dataset,
+    is_sealed,
+    open_checked,
+    seal,
+)
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.errors import OutputError, write_errno, write_reason
 from flowbelief.files import atomic_path
@@ -59,6 +69,8 @@ from flowbelief.files import atomic_path
 FORMAT = "flowbelief-trajectories"
 FORMAT_VERSION = 1
 ARRAYS = ("times", "states", "observations", "offsets")
+SHAPES = {"times": (None,), "states": (None, None), "observations": (None, None),
+          "offsets": (None,)}  # of the arrays (None: any length)
 ATTRS = ("format", "format_version", "state_names", "observation_names", "metadata",
          "trajectory_names")
 
@@ -324,7 +336,8 @@ class TrajectoryFile:
     the checksum of every array, read ``VERIFY_ROWS`` rows at a time; and the attributes by
     their checksum. For a file of many gigabytes this costs a full pass over it (reading and
     SHA-256) every time it is opened; a file changed after it was opened is not checked
-    again.
+    again. The arrays are checked before anything is read, as ``load`` does, with at most
+    ``MAX_STREAMED_POINTS`` points.
 
     Attributes:
         path, state_names, observation_names, metadata, trajectory_names; ``len(file)``
@@ -360,12 +373,10 @@ class TrajectoryFile:
             expected = f.attrs.get("sha256_attrs")  # absent in files written before it
             if expected is not None and _attrs_digest(attrs) != expected:
                 raise DatasetError(f"{path}: attributes are corrupted (checksum mismatch)")
+            digests = _expected_digests(path, f)
+            arrays = _checked_arrays(path, f, MAX_STREAMED_POINTS, "block by block")
             for name in ARRAYS:
-                expected = f.attrs.get(f"sha256_{name}")
-                if expected is None:
-                    raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum "
-                                       "missing)")
-                if not sealed and _streamed_digest(f[name]) != expected:
+                if not sealed and _streamed_digest(arrays[name]) != digests[name]:
                     raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum "
                                        "mismatch)")
             self.state_names = tuple(json.loads(attrs["state_names"] or "[]"))
@@ -428,6 +439,37 @@ class TrajectoryFile:
         self.close()
 
 
+def _expected_digests(path: Path, f: h5py.File) -> dict[str, str]:
+    """The SHA-256 each array of ``f`` was written with (a cheap check before any read).
+
+    Raises:
+        DatasetError: an array's checksum attribute is missing.
+    """
+    digests = {}
+    for name in ARRAYS:
+        digests[name] = f.attrs.get(f"sha256_{name}")
+        if digests[name] is None:
+            raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum missing)")
+    return digests
+
+
+def _checked_arrays(path: Path, f: h5py.File, bound: int, how: str) -> dict[str, h5py.Dataset]:
+    """The arrays of a flowbelief file, checked before any is read (``checked_dataset``):
+    consistent rows, at most ``bound`` points and trajectories (read ``how``), and each
+    declaring no more than the file stores (``check_stored``)."""
+    arrays = {name: checked_dataset(f, path, name, SHAPES[name]) for name in ARRAYS}
+    points = arrays["times"].shape[0]
+    for name in ("states", "observations"):
+        if arrays[name].shape[0] != points:
+            raise DatasetError(f"{path}: dataset '{name}' has {arrays[name].shape[0]:,} rows, "
+                               f"'times' {points:,}")
+    check_points(path, "times", points, bound, how)
+    check_points(path, "offsets", arrays["offsets"].shape[0] - 1, bound, how)
+    for name, array in arrays.items():
+        check_stored(path, name, array)
+    return arrays
+
+
 def _streamed_digest(array: h5py.Dataset) -> str:
     """``_digest`` of an HDF5 array, read ``VERIFY_ROWS`` rows at a time."""
     digest = hashlib.sha256()
@@ -438,6 +480,11 @@ def _streamed_digest(array: h5py.Dataset) -> str:
 
 def load(path: str | os.PathLike) -> TrajectoryDataset:
     """Read a dataset written by ``save`` (or a file in the published layout).
+
+    Before any array is read: its checksum attribute must be present, and each array must be
+    a dataset of real numbers stored inside the file (``seal.checked_dataset``), the file at
+    most ``MAX_POINTS`` points, each array declaring no more than the file stores
+    (``seal.check_stored``).
 
     Raises:
         DatasetError: the file is missing, truncated, corrupt or of another layout; the
@@ -472,18 +519,18 @@ def _read_own(path: Path, f: h5py.File) -> TrajectoryDataset:
     expected = f.attrs.get("sha256_attrs")  # absent in files written before it was added
     if expected is not None and _attrs_digest(attrs) != expected:
         raise DatasetError(f"{path}: attributes are corrupted (checksum mismatch)")
-    arrays = {}
     for name in ARRAYS:
         if name not in f:
             raise DatasetError(f"{path}: dataset '{name}' is missing")
+    digests = _expected_digests(path, f)
+    arrays = {}
+    for name, dataset in _checked_arrays(path, f, MAX_POINTS, "into memory").items():
         try:
-            arrays[name] = f[name][()]
+            arrays[name] = dataset[()]
         except (OSError, RuntimeError) as error:
             raise DatasetError(f"{path}: dataset '{name}' cannot be read ({error})") from None
-        expected = f.attrs.get(f"sha256_{name}")
-        if expected is None or _digest(arrays[name]) != expected:
-            raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum "
-                               f"{'missing' if expected is None else 'mismatch'})")
+        if _digest(arrays[name]) != digests[name]:
+            raise DatasetError(f"{path}: dataset '{name}' is corrupted (checksum mismatch)")
     try:
         return TrajectoryDataset(
             **arrays,

@@ -11,7 +11,15 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from flowbelief.data.seal import USERBLOCK, open_checked, seal
+from flowbelief.data.seal import (
+    MAX_POINTS,
+    USERBLOCK,
+    check_points,
+    check_stored,
+    checked_dataset,
+    open_checked,
+    seal,
+)
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.files import atomic_path
 
@@ -33,16 +41,12 @@ def load_published(
                     f"{path}: published layout needs datasets 'position' and 'time'; "
                     f"found {sorted(f.keys())}"
                 )
+        position, time = _checked(path, f)
         try:
-            position = np.asarray(f["position"][()], dtype=np.float64)
-            time = np.asarray(f["time"][()], dtype=np.float64)
+            position = np.asarray(position[()], dtype=np.float64)
+            time = np.asarray(time[()], dtype=np.float64)
         except (OSError, RuntimeError) as error:
             raise DatasetError(f"{path}: cannot be read ({error})") from None
-    if position.ndim != 2 or position.shape[0] != 2 or time.shape != (position.shape[1],):
-        raise DatasetError(
-            f"{path}: expected 'position' (2, N) and 'time' (N,), got {position.shape} "
-            f"and {time.shape}"
-        )
     starts = np.concatenate([[0], np.nonzero(np.diff(time) <= 0)[0] + 1, [time.shape[0]]])
     states = position.T.copy()
     obs = states + (np.random.default_rng(seed).normal(0, obs_sigma, states.shape)
@@ -55,6 +59,20 @@ def load_published(
         )
     except DatasetError as error:
         raise DatasetError(f"{path}: {error}") from None
+
+
+def _checked(path: Path, f: h5py.File) -> tuple[h5py.Dataset, h5py.Dataset]:
+    """``position`` and ``time`` of ``f``, checked before they are read: real numbers inside
+    the file, of shapes (2, N) and (N,), ``N`` within ``MAX_POINTS``, stored in full."""
+    position = checked_dataset(f, path, "position", (2, None))
+    time = checked_dataset(f, path, "time", (None,))
+    if time.shape != (position.shape[1],):
+        raise DatasetError(f"{path}: expected 'position' (2, N) and 'time' (N,), got "
+                           f"{position.shape} and {time.shape}")
+    check_points(path, "time", time.shape[0], MAX_POINTS, "into memory")
+    check_stored(path, "position", position)
+    check_stored(path, "time", time)
+    return position, time
 
 
 def save_published(
