@@ -16,6 +16,11 @@ whose probability is ``p``; the threshold ``c_p`` is the ``1 - p`` quantile of
 highest density regions"); the published shortcut, pushing a latent-space Gaussian ellipse
 through the inverse flow, does not give the highest-density regions of the learned density
 and is not offered.
+
+Counts are bounded before anything is allocated (``flowbelief.validation``): one sampling
+call (``sample``, ``rsample``, the Monte-Carlo moments) draws at most ``MAX_DRAWS``
+(10,000,000) points over the whole batch, a density grid has at most ``MAX_GRID`` (4,096)
+points per side, and a belief holds at most ``MAX_CONTEXTS`` (10,000,000) contexts.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ __all__ = ["Belief", "BeliefSource", "DistributionSource", "ModelSource", "Momen
 import copy
 import math
 import numbers
+import operator
 from collections.abc import Callable
 from typing import NamedTuple, Protocol
 
@@ -41,7 +47,16 @@ from torch.distributions import (
     constraints,
 )
 
-from flowbelief.validation import InputError, as_count, as_device, as_numbers, as_probability
+from flowbelief.validation import (
+    MAX_CONTEXTS,
+    MAX_DRAWS,
+    MAX_GRID,
+    InputError,
+    as_count,
+    as_device,
+    as_numbers,
+    as_probability,
+)
 
 
 class BeliefSource(Protocol):
@@ -195,7 +210,7 @@ class Belief(Distribution):
             ``BeliefSource`` (a model's ``ModelSource``).
         single: a belief for one context (``batch_shape = []``; ``source`` holds one).
         samples: Monte-Carlo sample size for ``mean``, ``covariance_matrix``, ``entropy``
-            and the HPD thresholds.
+            and the HPD thresholds (at most ``MAX_DRAWS`` over the whole batch).
         seed: seed of those Monte-Carlo samples (results are deterministic).
         rows: which of the source's contexts the batch holds (shape = ``batch_shape``);
             by default all of them, in order (or the one, with ``single``).
@@ -215,7 +230,7 @@ class Belief(Distribution):
             rows = torch.tensor(0) if single else torch.arange(source.size)
         self.rows = rows.to(device="cpu", dtype=torch.long)
         self._flat = self.rows.reshape(-1)
-        self.mc_samples = as_count(samples, "samples", minimum=2)
+        self.mc_samples = as_count(samples, "samples", minimum=2, maximum=MAX_DRAWS)
         self.seed = _seed(seed)
         self._cache: dict = {}
         super().__init__(self.rows.shape, torch.Size([source.dim]), validate_args=False)
@@ -286,7 +301,12 @@ class Belief(Distribution):
         """The belief repeated to ``batch_shape`` (torch's ``expand`` rule: new leading
         dimensions, and dimensions of size 1 grown); the copies are independent."""
         try:
-            rows = self.rows.expand(torch.Size(batch_shape))
+            shape = torch.Size(batch_shape)
+            if math.prod(shape) > MAX_CONTEXTS:
+                raise InputError(f"expand: a belief holds at most {MAX_CONTEXTS:,} contexts "
+                                 f"(its batch), got batch shape {list(shape)} "
+                                 f"({math.prod(shape):,})")
+            rows = self.rows.expand(shape)
         except (RuntimeError, TypeError) as error:
             raise InputError(f"cannot expand a belief with batch shape "
                              f"{list(self.batch_shape)} to {list(batch_shape)} ({error})"
@@ -387,9 +407,19 @@ class Belief(Distribution):
         out = torch.cat([dist.log_prob(part) for part in points.split(chunk)])
         return out.reshape(shape)
 
+    def _check_draws(self, draws: int, name: str, hint: str) -> None:
+        """Refuse ``draws`` per context when, over the whole batch, they exceed
+        ``MAX_DRAWS`` (before anything is allocated)."""
+        total = draws * self.batch_size
+        if total > MAX_DRAWS:
+            raise InputError(f"{name}: one call draws at most {MAX_DRAWS:,} points over the "
+                             f"whole batch, got {draws:,} per context x {self.batch_size:,} "
+                             f"context(s) = {total:,} ({hint})")
+
     def _draw(self, sample_shape: object, reparameterized: bool) -> Tensor:
         shape = _sample_shape(sample_shape)
-        n = int(np.prod(shape, dtype=np.int64))
+        n = math.prod(shape)
+        self._check_draws(n, "sample_shape", "draw in parts")
         dist = self._materialize(self._flat)
         draws = dist.rsample((n,)) if reparameterized else dist.sample((n,))
         return draws.reshape(*shape, *self.batch_shape, self.dim)
@@ -399,6 +429,10 @@ class Belief(Distribution):
 
         Deterministic given ``seed`` (the global random state is then left alone), fresh on
         every call without.
+
+        Raises:
+            InputError: a bad ``sample_shape``, or more than ``MAX_DRAWS`` draws over the
+                whole batch (checked before anything is allocated).
         """
         with torch.no_grad(), _seeded(seed, self.device):
             return self._draw(sample_shape, reparameterized=False)
@@ -409,6 +443,7 @@ class Belief(Distribution):
 
         Raises:
             NotImplementedError: the belief's family has no reparameterized sampler.
+            InputError: as ``sample``.
         """
         if not self.has_rsample:
             raise NotImplementedError(f"a {getattr(self.source, 'kind', '?')} belief has no "
@@ -420,7 +455,10 @@ class Belief(Distribution):
     def _mc(self, samples: int | None = None) -> tuple[Tensor, Tensor]:
         """Monte-Carlo draws ``[S, K, D]`` and their log-densities ``[S, K]`` (K = the flat
         batch), cached for the default size."""
-        samples = self.mc_samples if samples is None else as_count(samples, "samples", 2)
+        samples = self.mc_samples if samples is None else as_count(samples, "samples", 2,
+                                                                   MAX_DRAWS)
+        self._check_draws(samples, "samples (the Monte-Carlo size)",
+                          "ask for fewer samples, or the moments of fewer contexts at once")
         key = ("mc", samples)
         if key not in self._cache:
             with torch.no_grad(), _seeded(self.seed, self.device):
@@ -515,7 +553,7 @@ class Belief(Distribution):
         """
         if self.dim != 2:
             raise ValueError(f"grid evaluation needs a 2-D target, this one has {self.dim}")
-        n = as_count(n, "the grid size n", minimum=2)
+        n = as_count(n, "the grid size n", minimum=2, maximum=MAX_GRID)
         one = self._derived(rows=self.rows.reshape(-1)[self._index(index)])
         xs, ys = np.linspace(*_limits(xlim, "xlim"), n), np.linspace(*_limits(ylim, "ylim"), n)
         gx, gy = np.meshgrid(xs, ys)
@@ -595,17 +633,24 @@ class _seeded:
 
 
 def _sample_shape(sample_shape: object) -> torch.Size:
-    """``sample_shape`` (an int, a tuple of ints or a ``torch.Size``) as a checked Size."""
+    """``sample_shape`` (an int, a tuple of ints or a ``torch.Size``) as a checked Size: no
+    side negative or above ``MAX_DRAWS`` (checked before torch sees it)."""
     if isinstance(sample_shape, numbers.Integral) and not isinstance(sample_shape, bool):
         sample_shape = (sample_shape,)
     try:
-        shape = torch.Size(sample_shape)
+        if isinstance(sample_shape, str | bytes) or any(isinstance(s, bool) for s in
+                                                        sample_shape):
+            raise TypeError
+        sizes = tuple(operator.index(s) for s in sample_shape)
     except TypeError:
         raise InputError(f"sample_shape must be an int or a tuple of ints, got "
                          f"{sample_shape!r}") from None
-    if any(s < 0 for s in shape):
-        raise InputError(f"sample_shape must not be negative, got {tuple(shape)}")
-    return shape
+    if any(s < 0 for s in sizes):
+        raise InputError(f"sample_shape must not be negative, got {sizes}")
+    if any(s > MAX_DRAWS for s in sizes):
+        raise InputError(f"sample_shape: one call draws at most {MAX_DRAWS:,} points, got "
+                         f"a side of {max(sizes):,}")
+    return torch.Size(sizes)
 
 
 def _limits(limits: object, name: str) -> tuple[float, float]:

@@ -10,10 +10,21 @@ from pathlib import Path
 import click
 
 from flowbelief import __version__, registry
+from flowbelief.limits import MAX_DRAWS, MAX_SEED
 
 
 class FlowbeliefCLIError(click.ClickException):
     """A user-facing error: printed as ``Error: ...`` with exit status 1, no traceback."""
+
+
+class _Integer(click.IntRange):
+    """An integer option in a stated range, written in digits ('1e23' or '10^23' is "not a
+    valid integer"; one beyond the range names the option and the range)."""
+
+    name = "integer"
+
+
+_SEED = _Integer(0, MAX_SEED)
 
 
 def _fail_cleanly(func):  # noqa: ANN001, ANN202 - decorator
@@ -150,7 +161,7 @@ def _vehicle_options(func):  # noqa: ANN001, ANN202 - decorator
 @click.argument("scenario", type=click.Choice(["unimodal", "bimodal"]))
 @click.option("--trajectories", "-n", type=click.IntRange(min=1), default=100_000,
               show_default=True, help="number of trajectories")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+@click.option("--seed", type=_SEED, default=0, show_default=True,
               help="random seed (the same seed gives the same bits)")
 @click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), required=True,
               help="output HDF5 file")
@@ -255,8 +266,7 @@ def merge(parts: tuple[Path, ...], out: Path, force: bool) -> None:
     from flowbelief.data import hdf5 as datasets
     from flowbelief.vehicle.simulator import merge_parts
 
-    if out.exists() and not force:
-        raise FlowbeliefCLIError(f"{out} exists; pass --force to overwrite it")
+    _check_outputs([out], force, [(f"part {i}", part) for i, part in enumerate(parts, 1)])
     merge_parts(list(parts), out)
     with datasets.TrajectoryFile(out) as written:
         click.echo(f"wrote {out}: {len(written)} trajectories, {written.num_points} points")
@@ -575,7 +585,7 @@ _threads_option = click.option(
 @click.option("--batch-size", type=click.IntRange(min=1), help="pairs per step [2048]")
 @click.option("--lr", type=click.FloatRange(min=0, min_open=True), help="Adam learning rate "
               "[3e-3; the paper's: 1e-3]")
-@click.option("--seed", type=click.IntRange(min=0), help="fixes everything [0]")
+@click.option("--seed", type=_SEED, help="fixes everything [0]")
 @click.option("--schedule", type=click.Choice(["constant", "cosine"]), help="learning-rate "
               "schedule [cosine; the paper's: constant]")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), help="[cpu]; under torchrun "
@@ -660,6 +670,7 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
     config = RunConfig.from_dict(values)
     from flowbelief.runs import distributed
 
+    finished = resume and (out / "metrics.json").exists()  # checked, then left as it is
     try:
         try:
             summary = dict(train_run(config, out, resume=resume, force=force,
@@ -687,7 +698,12 @@ def train(preset: str | None, config_file: Path | None, data: Path | None, task:
                                "points" + (", or no point at the horizon"
                                            if config.task.horizon_seconds else "")
                                + ") and give no pairs", err=True)
-            click.echo(f"wrote {out}: " + ", ".join(f"{k} {v}" for k, v in summary.items()))
+            if finished:
+                click.echo(f"{out}: already finished, with these settings on this data "
+                           "(nothing to resume; --force retrains it)")
+            else:
+                click.echo(f"wrote {out}: " + ", ".join(f"{k} {v}"
+                                                        for k, v in summary.items()))
     finally:
         distributed.shutdown()
 
@@ -704,7 +720,7 @@ _device_option = click.option(
               help="trajectories to score on [default: the run's own file, test split]")
 @click.option("--split", type=click.Choice(["test", "val", "train", "all"]), default="test",
               show_default=True, help="with the run's own data file: which part to score")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+@click.option("--seed", type=_SEED, default=0, show_default=True,
               help="seed of the Monte-Carlo parts (coverage samples, KL draws)")
 @click.option("--kl-draws", type=click.IntRange(min=1), default=10, show_default=True,
               help="temporal task: repeated KL estimates")
@@ -833,8 +849,8 @@ def benchmark() -> None:
               help="the scenes to run [every one ROOT has: eth, hotel, univ, zara1, zara2]")
 @click.option("--iterations", type=click.IntRange(min=1),
               help="the flow's training steps [the trajectory-best preset's: 4000]")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
-@click.option("--samples", type=click.IntRange(min=20), default=100, show_default=True,
+@click.option("--seed", type=_SEED, default=0, show_default=True)
+@click.option("--samples", type=_Integer(20, MAX_DRAWS), default=100, show_default=True,
               help="samples per case for the sampled metrics (a flow samples its 24 "
                    "dimensions one at a time: cost grows with this)")
 @click.option("--quiet", "-q", is_flag=True, help="no progress bar")
@@ -913,6 +929,12 @@ def _echo_status(profile: str, out: Path) -> None:
     click.echo(f"{out}: " + ", ".join(done) + f" of {len(rows)}" +
                (f"; to run: --shard I/{len(rows)} for I in {_ranges(left)}" if left else
                 "; every run is done: run reproduce without --shard to collect them"))
+    if (out / "metrics.json").exists():
+        from flowbelief.experiments import read_results
+
+        files = read_results(out)["files"]  # refuses a report or figure the manifest lacks
+        click.echo(f"collected: {out / 'report.md'} and {len(files) - 1} figures match "
+                   "the manifest in metrics.json")
 
 
 def _ranges(numbers: list[int]) -> str:
@@ -1026,22 +1048,28 @@ def reproduce(profile: str, out: Path | None, force: bool, shard: str | None, st
               help="the target time (models trained with --known-time; the temporal task's t)")
 @click.option("--plot", type=click.Path(dir_okay=False, path_type=Path),
               help="draw the HPD regions over the observations to this PNG")
-@click.option("--samples", type=click.IntRange(min=1), default=None,
+@click.option("--samples", type=_Integer(1, MAX_DRAWS), default=None,
               help="also draw N samples from the belief (with --out)")
 @click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path),
               help="CSV file for the samples")
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--seed", type=_SEED, default=0, show_default=True)
+@click.option("--force", is_flag=True, help="overwrite existing --out and --plot files (never "
+                                            "an input)")
 @_device_option
 @_fail_cleanly
 @_locking("out", "plot")
 def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | None,
-            samples: int | None, out: Path | None, seed: int, device: str | None) -> None:
+            samples: int | None, out: Path | None, seed: int, force: bool,
+            device: str | None) -> None:
     """Print the belief of RUN_DIR's model for one history: mean, covariance, modes and the
     areas of its highest-density regions."""
     from flowbelief.runs.estimator import load
 
     if (samples is None) != (out is None):
         raise FlowbeliefCLIError("--samples and --out go together")
+    if out is not None and plot is not None and out.resolve() == plot.resolve():
+        raise FlowbeliefCLIError(f"--out and --plot name the same file ({out})")
+    _check_outputs([out, plot], force, [("--history", history), *_run_files(run_dir)])
     estimator = load(run_dir, device=device)
     if estimator.task.kind == "temporal":
         if at is None:
@@ -1092,6 +1120,25 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
     if samples is not None:
         _write_samples(belief, samples, seed, names, out)
         click.echo(f"wrote {samples} samples to {out}")
+
+
+def _run_files(run_dir: Path) -> list[tuple[str, Path]]:
+    """The files of ``run_dir`` as ``(what, path)`` inputs for ``files.check_output``."""
+    if not run_dir.is_dir():
+        return []
+    return [(f"a file of the run {run_dir}", path) for path in sorted(run_dir.rglob("*"))
+            if path.is_file()]
+
+
+def _check_outputs(paths: list[Path | None], force: bool,
+                   inputs: list[tuple[str, Path | None]]) -> None:
+    """Refuse, before anything is computed, outputs that are inputs, that are not regular
+    files, or that exist without ``--force`` (``files.check_output``)."""
+    from flowbelief.files import check_output
+
+    for path in paths:
+        if path is not None:
+            check_output(path, force=force, inputs=inputs)
 
 
 def _predict_paths(estimator, belief, observations, plot: Path | None,  # noqa: ANN001
@@ -1256,14 +1303,17 @@ def plot_loss(run_dir: Path, out: Path | None) -> None:
                    "the programs take and give)")
 @click.option("--max-steps", type=click.IntRange(min=1), default=64, show_default=True,
               help="recurrent models: the fixed (padded) history width of the programs")
+@click.option("--force", is_flag=True, help="replace an existing export at --out (never a "
+                                            "file of RUN_DIR)")
 @_fail_cleanly
 @_locking("out")
-def export_command(run_dir: Path, out: Path, max_steps: int) -> None:
+def export_command(run_dir: Path, out: Path, max_steps: int, force: bool) -> None:
     """Export RUN_DIR's flow (log_prob and sample) as torch.export programs for use outside
-    flowbelief."""
-    from flowbelief.export import export_estimator
+    flowbelief; OUT.json, written last, holds each program's SHA-256."""
+    from flowbelief.export import export_estimator, output_paths
     from flowbelief.runs.estimator import load
 
+    _check_outputs(list(output_paths(out).values()), force, _run_files(run_dir))
     estimator = load(run_dir)
     click.echo(f"exporting {run_dir} (recurrent models take up to a minute)")
     paths = export_estimator(estimator, out, max_steps=max_steps,

@@ -48,6 +48,7 @@ import tomllib
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import ClassVar
 
 import tomli_w
 
@@ -58,9 +59,22 @@ from flowbelief.data.trajectories import BLOCK_TRAJECTORIES
 from flowbelief.files import atomic_path
 from flowbelief.models.conditioners import CONDITIONER_OPTIONS, ConditionerConfig
 from flowbelief.models.flows import FlowConfig
-from flowbelief.schema import ConfigError, from_dict
+from flowbelief.schema import ConfigError, check_ranges, from_dict
+from flowbelief.validation import MAX_SEED
 
 MAX_BATCH = 1_000_000  # pairs per step; beyond this a batch alone needs gigabytes
+MAX_ITERATIONS = 10_000_000  # optimizer steps of one run (and every count of steps)
+MAX_VAL_SIZE = 1_000_000_000  # validation pairs (as many points as a file in memory holds)
+MAX_CACHE_BLOCKS = 1000  # streaming: blocks held in memory (10-15 MB each)
+MAX_BLOCK_TRAJECTORIES = 1_000_000  # streaming: trajectories per block (1-1.5 GB)
+DATA_RANGES = {"split_seed": (0, MAX_SEED), "cache_blocks": (1, MAX_CACHE_BLOCKS),
+               "round_iterations": (1, MAX_ITERATIONS),
+               "block_trajectories": (1, MAX_BLOCK_TRAJECTORIES)}
+TRAIN_RANGES = {"iterations": (1, MAX_ITERATIONS), "batch_size": (1, MAX_BATCH),
+                "seed": (0, MAX_SEED), "eval_every": (1, MAX_ITERATIONS),
+                "log_every": (1, MAX_ITERATIONS), "val_size": (1, MAX_VAL_SIZE),
+                "warmup": (0, MAX_ITERATIONS), "patience": (0, MAX_ITERATIONS),
+                "max_skips": (0, MAX_ITERATIONS)}
 CHECKSUM_LINE = "# flowbelief run configuration; sha256 of the lines below: "
 
 
@@ -85,6 +99,10 @@ class DataConfig:
         val_path: a separate validation file (a benchmark's own split): with it (or
             ``test_path``) the whole of ``path`` is training data and ``split`` is unused.
         test_path: a separate test file (what ``evaluate`` scores by default).
+
+    Integers have stated ranges (``RANGES``): ``split_seed`` 0 to 2**63 - 1,
+    ``cache_blocks`` 1 to 1,000, ``round_iterations`` 1 to 10,000,000,
+    ``block_trajectories`` 1 to 1,000,000.
     """
 
     path: str = ""
@@ -97,14 +115,13 @@ class DataConfig:
     prefetch: bool = False
     val_path: str = ""
     test_path: str = ""
+    RANGES: ClassVar[dict] = DATA_RANGES
 
     def __post_init__(self) -> None:
         if (self.val_path or self.test_path) and self.streaming:
             raise ConfigError("data.val_path / data.test_path (separate split files) work in "
                               "memory only; drop data.streaming")
-        for name in ("cache_blocks", "round_iterations", "block_trajectories"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"data.{name} must be at least 1, got {getattr(self, name)}")
+        check_ranges(self, "data", self.RANGES)
         object.__setattr__(self, "split", tuple(float(s) for s in self.split))
         if len(self.split) != 3 or any(s < 0 for s in self.split) or \
                 not math.isclose(sum(self.split), 1.0):
@@ -138,6 +155,11 @@ class TrainConfig:
         on_nonfinite: ``stop`` (keep the last good checkpoint) or ``skip`` the batch.
         max_skips: with ``skip``, stop after this many skipped batches.
         device: ``cpu`` or ``cuda``.
+
+    Integers have stated ranges (``RANGES``): ``iterations``, ``eval_every`` and
+    ``log_every`` 1 to 10,000,000, ``warmup``, ``patience`` and ``max_skips`` 0 to
+    10,000,000, ``batch_size`` 1 to 1,000,000, ``val_size`` 1 to 10^9, ``seed`` 0 to
+    2**63 - 1.
     """
 
     iterations: int = 3000
@@ -156,17 +178,10 @@ class TrainConfig:
     on_nonfinite: str = "stop"
     max_skips: int = 100
     device: str = "cpu"
+    RANGES: ClassVar[dict] = TRAIN_RANGES
 
     def __post_init__(self) -> None:
-        for name in ("iterations", "batch_size", "eval_every", "log_every", "val_size"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"train.{name} must be at least 1, got {getattr(self, name)}")
-        if self.batch_size > MAX_BATCH:
-            raise ConfigError(f"train.batch_size must be at most {MAX_BATCH:,}, got "
-                              f"{self.batch_size:,}")
-        for name in ("seed", "warmup", "patience", "max_skips"):
-            if getattr(self, name) < 0:
-                raise ConfigError(f"train.{name} must be non-negative, got {getattr(self, name)}")
+        check_ranges(self, "train", self.RANGES)
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ConfigError(f"train.lr must be positive and finite, got {self.lr}")
         if not (self.clip_grad >= 0 and math.isfinite(self.clip_grad)):

@@ -16,29 +16,53 @@ their true ``lengths`` (padding never changes the result). Load with
 ``OUT.json`` beside them describes the programs for a caller without flowbelief: the
 context's column order (observations, then time) and units, the target's columns, the
 shapes and dynamic dimensions, ``max_steps``, and the standardization the programs apply
-inside (informative: they take and give physical units).
+inside (informative: they take and give physical units). It is also the export's manifest:
+written last, it holds each program's file name, size and SHA-256, so a prefix whose files
+come from two exports (an export killed half-way over an older one) is told apart from a
+whole one. ``load_programs`` checks them and refuses a mix, naming the file; a caller
+without flowbelief can compare the hashes itself. An export publishes as a whole or not at
+all: both programs are written to temporary files first, the old manifest is removed, the
+programs are renamed into place and the new manifest is written; until it is, the prefix
+holds no manifest and is refused.
 """
 
 from __future__ import annotations
 
-__all__ = ["LogProbProgram", "SampleProgram", "export_estimator", "program_description"]
+__all__ = ["FORMAT_VERSION", "PROGRAMS", "LogProbProgram", "SampleProgram", "export_estimator",
+           "load_programs", "output_paths", "program_description"]
 
+import hashlib
 import io
 import os
+import stat
 import warnings
 from collections.abc import Callable
+from contextlib import ExitStack
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import torch
 from torch import Tensor, nn
 
-from flowbelief.files import atomic_path, write_json
+from flowbelief.errors import OutputError
+from flowbelief.files import atomic_path, read_json, refuse_special, write_json
 from flowbelief.models.base import BeliefModel, ConditionalEstimator
+from flowbelief.models.conditioners import RecurrentConditioner
+from flowbelief.runs.estimator import RunError
 
 if TYPE_CHECKING:
     from flowbelief.runs.estimator import Estimator
-from flowbelief.models.conditioners import RecurrentConditioner
+
+FORMAT_VERSION = 2  # 2: the manifest holds each program's file, size and SHA-256
+PROGRAMS = ("log_prob", "sample")
+
+
+def output_paths(out: str | os.PathLike) -> dict[str, Path]:
+    """The files an export to the prefix ``out`` writes: ``OUT.log_prob.pt2``,
+    ``OUT.sample.pt2`` and the manifest ``OUT.json`` (key ``"description"``)."""
+    out = Path(out)
+    return {**{name: out.with_name(f"{out.name}.{name}.pt2") for name in PROGRAMS},
+            "description": out.with_name(f"{out.name}.json")}
 
 
 class LogProbProgram(nn.Module):
@@ -75,7 +99,7 @@ def program_description(estimator: Estimator, steps: int, recurrent: bool) -> di
     target = list(estimator.data.get("target") or estimator.task.target)
     context_shape = "[B, T, F]" if features > 1 else "[B, 1, 1]"
     return {
-        "format": "flowbelief-export", "format_version": 1,
+        "format": "flowbelief-export", "format_version": FORMAT_VERSION,
         "task": estimator.task.to_dict(),
         "model": {"kind": model.kind, "conditioner": estimator.config.model.conditioner.kind},
         "context": {
@@ -109,13 +133,17 @@ def program_description(estimator: Estimator, steps: int, recurrent: bool) -> di
 def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: int = 64,
                      progress: Callable[[str], None] | None = None) -> dict[str, Path]:
     """Export ``estimator``'s flow to ``OUT.log_prob.pt2`` and ``OUT.sample.pt2``, and
-    their description to ``OUT.json`` (``program_description``).
+    their description to ``OUT.json`` (``program_description``), the manifest, written last
+    with each program's size and SHA-256 (read back with ``load_programs``). Existing files
+    are replaced (the command line asks for ``--force``); returns ``output_paths(out)``.
 
     ``progress`` (if given) is called with a line before each program is traced (tracing
     takes seconds to about a minute for a recurrent model).
 
     Raises:
         ValueError: the estimator is not a flow, or was trained with a query (target time).
+        OutputError: an output cannot be written, or a device, FIFO, socket, directory or
+            symbolic link is at one of them (checked before the tracing).
     """
     model = estimator.model
     if type(model) is not BeliefModel:
@@ -137,8 +165,10 @@ def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: in
     shapes = {"context": {0: batch}, "lengths": {0: batch}}
     if features > 1 and not recurrent:
         shapes["context"][1] = torch.export.Dim("steps", min=1)
-    out = Path(out)
-    paths = {}
+    blobs = {}
+    paths = output_paths(out)
+    for path in paths.values():  # before the tracing, and before the old manifest goes
+        refuse_special(path)
     for name, program, extra in (("log_prob", LogProbProgram(model), "points"),
                                  ("sample", SampleProgram(model), "noise")):
         if progress is not None:
@@ -148,13 +178,82 @@ def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: in
             exported = torch.export.export(
                 program, (context, lengths, draws),
                 dynamic_shapes={**shapes, extra: {0: points, 1: batch}})
-        path = out.with_name(f"{out.name}.{name}.pt2")
         buffer = io.BytesIO()  # torch's writer aborts the process on a full disk
         torch.export.save(exported, buffer)
-        with atomic_path(path) as tmp:
-            tmp.write_bytes(buffer.getbuffer())
-        paths[name] = path
-    description = out.with_name(f"{out.name}.json")
-    write_json(program_description(estimator, steps, recurrent), description)
-    paths["description"] = description
+        blobs[name] = buffer.getvalue()
+    _publish(blobs, program_description(estimator, steps, recurrent), paths)
     return paths
+
+
+def _publish(blobs: dict[str, bytes], description: dict, paths: dict[str, Path]) -> None:
+    """Write the programs ``blobs`` and, last, their manifest (``description`` with each
+    program's file name, size and SHA-256): as a whole or not at all."""
+    with ExitStack() as stack:  # each program to a temporary file; renamed on leaving
+        for name, blob in blobs.items():
+            stack.enter_context(atomic_path(paths[name])).write_bytes(blob)
+        # from here until the new manifest is written the prefix holds none: never a mix
+        # that a reader could take for a whole export
+        paths["description"].unlink(missing_ok=True)
+    programs = {name: {**description["programs"][name], "file": paths[name].name,
+                       "bytes": len(blob), "sha256": hashlib.sha256(blob).hexdigest()}
+                for name, blob in blobs.items()}
+    try:
+        write_json({**description, "programs": programs}, paths["description"])
+    except OutputError:
+        for name in blobs:  # not published: no programs without their manifest
+            paths[name].unlink(missing_ok=True)
+        raise
+
+
+def load_programs(out: str | os.PathLike) -> dict:
+    """Load the programs exported to the prefix ``out`` after checking each against the
+    manifest ``OUT.json`` (its size first, then its SHA-256): ``{"log_prob": module,
+    "sample": module, "description": manifest}``, the modules from
+    ``torch.export.load(...).module()``.
+
+    Raises:
+        RunError: the manifest is missing, damaged or of another version, or a program is
+            missing, not a regular file, or not the one the manifest records (a file of
+            another export, or damaged); the message names the file.
+    """
+    paths = output_paths(out)
+    manifest = paths["description"]
+    if not manifest.exists():
+        raise RunError(f"{manifest}: no such file: {out} holds no whole export (none was "
+                       "made, or one was interrupted); export again")
+    try:
+        description = read_json(manifest)
+    except ValueError as error:
+        raise RunError(str(error)) from None
+    version = description.get("format_version")
+    if description.get("format") != "flowbelief-export" or version != FORMAT_VERSION:
+        raise RunError(f"{manifest}: an export of format version {version!r}; this version "
+                       f"of flowbelief reads version {FORMAT_VERSION}: export again")
+    loaded = {}
+    for name in PROGRAMS:
+        entry = (description.get("programs") or {}).get(name) or {}
+        blob = _checked_program(paths[name], entry, manifest)
+        loaded[name] = torch.export.load(io.BytesIO(blob)).module()
+    return {**loaded, "description": description}
+
+
+def _checked_program(path: Path, entry: dict, manifest: Path) -> bytes:
+    """The bytes of the program at ``path``, checked against its manifest ``entry``."""
+    if entry.get("file") != path.name:
+        raise RunError(f"{manifest}: names {entry.get('file')!r} for {path.name}: not a "
+                       "manifest of this prefix")
+    try:
+        info = os.stat(path)
+    except FileNotFoundError:
+        raise RunError(f"{path}: no such file (the export {manifest} records it)") from None
+    if not stat.S_ISREG(info.st_mode):
+        raise RunError(f"{path}: not a regular file")
+    mix = (f"not the program that {manifest} records (a file of another export, or a "
+           "damaged one); export again")
+    if info.st_size != entry.get("bytes"):
+        raise RunError(f"{path}: {info.st_size} bytes, {manifest} records "
+                       f"{entry.get('bytes')}: {mix}")
+    blob = path.read_bytes()
+    if hashlib.sha256(blob).hexdigest() != entry.get("sha256"):
+        raise RunError(f"{path}: its SHA-256 differs from the one {manifest} records: {mix}")
+    return blob

@@ -4,20 +4,27 @@
 it on success, so no reader ever sees a half-written file under an output's name. JSON
 files (``write_json``) and torch files (``save_torch``) carry a SHA-256 of their contents
 under the key ``sha256``, checked when they are read (``read_json``, ``read_checkpoint``),
-so a bit flip is reported instead of silently changing a weight or a score.
+so a bit flip is reported instead of silently changing a weight or a score. Only regular
+files are written: a device, FIFO, socket, directory or symbolic link at an output path is
+refused (``refuse_special``), never replaced; ``check_output`` also refuses, before a
+command computes anything, an output that is one of its inputs or that exists without
+``--force``.
 """
 
 from __future__ import annotations
 
-__all__ = ["CHECKSUM", "atomic_path", "content_digest", "read_checkpoint", "read_json",
-           "save_torch", "write_json"]
+__all__ = ["CHECKSUM", "atomic_path", "check_output", "content_digest", "read_checkpoint",
+           "read_json", "refuse_special", "save_torch", "special_kind", "write_json"]
 
+import errno
 import hashlib
 import io
 import json
 import os
+import stat
 import tempfile
 import warnings
+from collections.abc import Iterable
 from pathlib import Path
 
 import torch
@@ -27,10 +34,69 @@ from flowbelief.errors import OutputError, TrainingError, write_errno, write_rea
 CHECKSUM = "sha256"  # the key under which torch and JSON files carry their content digest
 
 
+def special_kind(path: str | os.PathLike) -> str | None:
+    """What is at ``path`` if it is not a regular file (``"a FIFO (named pipe)"``, ``"a
+    device"``, ``"a socket"``, ``"a directory"``, ``"a symbolic link"``; a link is not
+    followed); None for a regular file or nothing."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return None
+    for test, what in ((stat.S_ISLNK, "a symbolic link"), (stat.S_ISDIR, "a directory"),
+                       (stat.S_ISCHR, "a device"), (stat.S_ISBLK, "a device"),
+                       (stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return what
+    return None if stat.S_ISREG(mode) else "not a regular file"
+
+
+def refuse_special(path: str | os.PathLike, allow: tuple[str, ...] = ()) -> None:
+    """Refuse an output path where something other than a regular file is: a device, a FIFO,
+    a socket, a directory or a symbolic link (flowbelief never writes through a link: an
+    atomic rename would replace the link, and following it silently would write elsewhere).
+    ``allow``: kinds let through, as ``special_kind`` names them (``("a directory",)``).
+
+    Raises:
+        OutputError: naming the path and what is there.
+    """
+    what = special_kind(path)
+    if what is None or what in allow:
+        return
+    if what == "a symbolic link":
+        raise OutputError(f"{path}: is a symbolic link (to {os.readlink(path)}); flowbelief "
+                          "does not write through links: give the target's path, or remove "
+                          "the link", errno.EEXIST)
+    written = "regular files and directories" if "a directory" in allow else "regular files"
+    raise OutputError(f"{path}: is {what}; flowbelief writes its outputs only as {written}",
+                      errno.EEXIST)
+
+
+def check_output(path: str | os.PathLike, force: bool = False,
+                 inputs: Iterable[tuple[str, str | os.PathLike | None]] = ()) -> None:
+    """Check, before anything is computed, that a command may write ``path``: not one of its
+    ``inputs`` (``(what, path)`` pairs, compared with ``os.path.samefile``: even with
+    ``force``), not a device, FIFO, socket, directory or link, and not an existing file
+    unless ``force``.
+
+    Raises:
+        OutputError: naming the path and the problem.
+    """
+    for what, source in inputs:
+        if source is not None and os.path.exists(path) and os.path.exists(source) \
+                and os.path.samefile(path, source):
+            raise OutputError(f"{path}: is the same file as {what} ({source}); choose another "
+                              "output (--force never replaces an input)", errno.EEXIST)
+    refuse_special(path)
+    if not force and os.path.lexists(path):
+        raise OutputError(f"{path} exists; pass --force to overwrite it", errno.EEXIST)
+
+
 class atomic_path:  # noqa: N801 - used like a function: ``with atomic_path(p) as tmp``
     """Context manager giving a temporary path beside ``path``; renamed onto it on success.
 
-    On an exception the temporary file is removed and ``path`` is left untouched.
+    On an exception the temporary file is removed and ``path`` is left untouched. A path
+    where a device, FIFO, socket, directory or symbolic link is, is refused
+    (``refuse_special``), before the write and again before the rename.
     """
 
     def __init__(self, path: str | os.PathLike, suffix: str = "") -> None:
@@ -38,6 +104,7 @@ class atomic_path:  # noqa: N801 - used like a function: ``with atomic_path(p) a
         self.suffix = suffix or self.path.suffix
 
     def __enter__(self) -> Path:
+        refuse_special(self.path)
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             fd, tmp = tempfile.mkstemp(
@@ -58,9 +125,12 @@ class atomic_path:  # noqa: N801 - used like a function: ``with atomic_path(p) a
             try:
                 with open(self.tmp, "rb+") as handle:
                     os.fsync(handle.fileno())
+                refuse_special(self.path)  # something may have been put there meanwhile
                 os.replace(self.tmp, self.path)
             except OSError as error:
                 self.tmp.unlink(missing_ok=True)
+                if isinstance(error, OutputError):
+                    raise
                 raise OutputError(f"{self.path}: cannot be written ({write_reason(error)})",
                                   error.errno) from None
             return

@@ -4,7 +4,10 @@
 (``.NAME.lock``) for as long as the ``with`` block runs; a second process asking for the
 same path is refused at once with ``InUse``, naming the process that holds it. The kernel
 releases the lock when its process ends, however it ends (a stale lock file locks
-nothing); the file is removed on a normal release.
+nothing); the file is removed on a normal release. The process id written into the lock
+file is a hint for messages: where it cannot be written (a full disk) the lock is held all
+the same, so a command still computes and shows what it can before its own write fails.
+A path where a device, a FIFO or a socket is, is refused (nothing is written beside it).
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ import os
 from pathlib import Path
 
 _UNWRITABLE = (errno.EROFS, errno.EACCES, errno.EPERM)
+_FULL = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)  # a full disk, a quota, a file-size limit
 _HELD: list = []  # the locks this process holds (``release_all``)
 
 
@@ -43,6 +47,17 @@ def holder(path: str | os.PathLike) -> int | None:
     return pid
 
 
+def _write_pid(fd: int) -> None:
+    """Write this process's id into a held lock file: a hint for ``InUse`` messages and
+    ``holder``. On a full disk it stays empty: the lock (``flock``) holds all the same."""
+    os.ftruncate(fd, 0)
+    try:
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+    except OSError as error:
+        if error.errno not in _FULL:
+            raise
+
+
 class InUse(RuntimeError):
     """The output is being written by another process."""
 
@@ -52,27 +67,34 @@ class exclusive:  # noqa: N801 - used like a function: ``with exclusive(path):``
 
     Raises:
         InUse: another process holds it (its id is in the message).
+        OutputError: a device, a FIFO or a socket is at ``path``.
     """
 
     def __init__(self, path: str | os.PathLike, what: str = "") -> None:
-        path = Path(path).resolve()
+        self.given = Path(path)
+        path = self.given.resolve()
         self.path = path
         self.lock = _lock_file(path)
         self.what = what or str(path)
         self.fd: int | None = None
 
     def __enter__(self) -> exclusive:
+        from flowbelief.files import refuse_special
+
+        # a run directory or a file may be locked (a link's target is checked as resolved)
+        refuse_special(self.given, allow=("a directory", "a symbolic link"))
+        refuse_special(self.path, allow=("a directory",))
         try:
             self.lock.parent.mkdir(parents=True, exist_ok=True)
         except OSError as error:
-            if error.errno in _UNWRITABLE:
+            if error.errno in _UNWRITABLE + _FULL:
                 return self  # nothing can be written there: the command's own writes fail
             raise
         while True:
             try:
                 fd = os.open(self.lock, os.O_RDWR | os.O_CREAT, 0o666)
             except OSError as error:
-                if error.errno in _UNWRITABLE:
+                if error.errno in _UNWRITABLE + _FULL:
                     return self  # as above: no lock needed where no one of us can write
                 raise
             try:
@@ -90,9 +112,8 @@ class exclusive:  # noqa: N801 - used like a function: ``with exclusive(path):``
             if same:
                 break
             os.close(fd)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self.fd = fd
+        _write_pid(fd)
         _HELD.append(self)
         return self
 

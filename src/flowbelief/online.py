@@ -22,6 +22,7 @@ from __future__ import annotations
 
 __all__ = ["StreamingFilter"]
 
+import itertools
 import math
 import numbers
 from collections import deque
@@ -35,7 +36,15 @@ from torch import Tensor
 from flowbelief.belief import Belief, ModelSource
 from flowbelief.contract import Streaming
 from flowbelief.files import content_digest
-from flowbelief.validation import InputError, as_count, as_numbers, check_range
+from flowbelief.validation import (
+    FLOAT32_MAX,
+    MAX_DRAWS,
+    MAX_TRACKS,
+    InputError,
+    as_count,
+    as_numbers,
+    check_range,
+)
 
 if TYPE_CHECKING:
     from flowbelief.runs.estimator import Estimator
@@ -53,9 +62,10 @@ class StreamingFilter:
 
     Args:
         estimator: a loaded ``flowbelief.Estimator`` (history or filter task).
-        tracks: the number of tracks (named 0 .. n-1) or their names (integers or strings).
+        tracks: the number of tracks (named 0 .. n-1) or their names (integers or strings);
+            at most ``MAX_TRACKS`` (1,000,000: about 2 KB each), checked before any is made.
         samples: Monte-Carlo size of each belief's ``mean``/``covariance_matrix``/HPD
-            (computed lazily).
+            (computed lazily; at most ``MAX_DRAWS``, 10,000,000, over all its tracks).
         max_history: for models that re-embed their history and were trained on whole
             histories: keep only this many latest points (bounded cost per update).
         compile: serve the beliefs' ``log_prob`` and ``sample`` through ``torch.compile``
@@ -79,7 +89,7 @@ class StreamingFilter:
             raise InputError("streaming needs a history or filter model, not a temporal one")
         self.estimator = estimator
         self.model = estimator.model
-        self.samples = as_count(samples, "samples", minimum=2)
+        self.samples = as_count(samples, "samples", minimum=2, maximum=MAX_DRAWS)
         self.recurrent = (isinstance(self.model, Streaming) and self.model.recurrent
                           and task.window is None)
         if max_history is not None:
@@ -111,23 +121,20 @@ class StreamingFilter:
             self._hidden = self.model.conditioner.zero_state(0, like)
             self._last = like.new_zeros(0, self.features)
             self._embedding = like.new_zeros(0, self.model.conditioner.embedding_dim)
-        self.add_tracks(range(as_count(tracks, "tracks")) if isinstance(tracks, numbers.Integral)
-                        else tracks)
+        self.add_tracks(range(as_count(tracks, "tracks", maximum=MAX_TRACKS))
+                        if isinstance(tracks, numbers.Integral) else tracks)
 
     # --- tracks --------------------------------------------------------------------------
     def add_tracks(self, tracks: Sequence[Hashable]) -> None:
-        """Add new, empty tracks named ``tracks`` (integers or strings).
+        """Add new, empty tracks named ``tracks`` (integers or strings); a filter holds at
+        most ``MAX_TRACKS`` tracks.
 
         Raises:
-            InputError: a name that is not an integer or a string, or one already taken.
+            InputError: a name that is not an integer or a string, one already taken, or
+                more tracks than the bound (checked before any is read or made).
         """
-        if isinstance(tracks, str | bytes) or not hasattr(tracks, "__iter__"):
-            raise InputError(f"tracks must be a count or a list of names, got {tracks!r}")
-        names = list(tracks)
-        for name in names:
-            if isinstance(name, bool) or not isinstance(name, numbers.Integral | str):
-                raise InputError(f"a track's name must be an integer or a string, got {name!r}")
-        if len(set(names)) != len(names) or any(name in self._rows for name in names):
+        names = _track_names(tracks, MAX_TRACKS - len(self.tracks), len(self.tracks))
+        if any(name in self._rows for name in names):
             raise InputError("track names must be unique (a name is repeated or taken)")
         n = len(names)
         for name in names:
@@ -480,53 +487,200 @@ class StreamingFilter:
     def load_state_dict(self, state: dict) -> None:
         """Restore the tracks from ``state_dict()`` output (of a filter of the same model).
 
+        Every field is checked before the filter changes: the model's fingerprint, unique
+        track names (at most ``MAX_TRACKS``), non-negative counts, finite times consistent
+        with them (``seen <= clock``; NaN for a track with no observation), and this model's
+        shapes, dtypes and finite values for the recurrent state or the kept histories.
+
         Raises:
-            InputError: not a streaming filter's state, another version, another model or
-                another kind of filter (the filter is unchanged).
+            InputError: not a streaming filter's state, another version, another model,
+                another kind of filter, or a field missing or corrupt (named); the filter is
+                unchanged.
         """
         if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
             raise InputError("not a streaming filter's state (state_dict() output)")
         if state.get("version") != STATE_VERSION:
             raise InputError(f"a streaming state of version {state.get('version')}; this "
                              f"flowbelief reads version {STATE_VERSION}")
-        if state.get("model") != self.fingerprint():
-            raise InputError("this state is of a filter of another model (its weights or "
-                             "configuration differ)")
+        mine = self.fingerprint()
+        if state.get("model") != mine:
+            raise InputError(f"this state is of a filter of another model (model "
+                             f"{str(state.get('model'))[:12]}, this filter's {mine[:12]}: "
+                             "their weights or configuration differ)")
         if state.get("recurrent") != self.recurrent or state.get("kept") != self.kept:
             raise InputError("this state is of another kind of filter (recurrent or "
                              "windowed, another max_history)")
-        tracks = list(state["tracks"])
+        tracks = _track_names(_field(state, "tracks"), MAX_TRACKS, 0, "the state's tracks")
         n = len(tracks)
-        clock = torch.as_tensor(state["clock"], dtype=torch.float64).numpy().copy()
-        count = torch.as_tensor(state["count"], dtype=torch.long).numpy().copy()
-        seen = torch.as_tensor(state["seen"], dtype=torch.float64).numpy().copy()
-        if clock.shape != (n,) or count.shape != (n,) or seen.shape != (n,):
-            raise InputError("a corrupt streaming state (its sizes disagree)")
-        histories = []
+        count = _tensor(state, "count", (n,), floating=False).numpy().astype(np.int64)
+        clock = _tensor(state, "clock", (n,)).double().numpy().copy()
+        seen = _tensor(state, "seen", (n,)).double().numpy().copy()
+        _check_clocks(tracks, count, clock, seen)
         if self.recurrent:
-            like = self.model.conditioner.zero_state(n, self._last)
-            flat = [torch.as_tensor(h).to(device=self.device, dtype=self.dtype)
-                    for h in state["hidden"]]
-            if [h.shape for h in flat] != [h.shape for h in _flat(like)]:
-                raise InputError("a corrupt streaming state (its hidden state's shape)")
-            hidden = _unflat(like, flat)
-            last = torch.as_tensor(state["last"]).to(device=self.device, dtype=self.dtype)
-            embedding = torch.as_tensor(state["embedding"]).to(device=self.device,
-                                                                dtype=self.dtype)
-            if last.shape != (n, self.features) or embedding.shape != (n, self._embedding
-                                                                        .shape[1]):
-                raise InputError("a corrupt streaming state (its sizes disagree)")
-        for i in range(n):
-            times = deque(maxlen=self.kept)
-            observations = deque(maxlen=self.kept)
-            if not self.recurrent:
-                times.extend(float(v) for v in state["times"][i])
-                observations.extend(np.asarray(state["observations"][i], dtype=np.float64))
-            histories.append((times, observations))
+            hidden, last, embedding = self._recurrent_state(state, tracks, count, seen)
+            histories = [(deque(maxlen=self.kept), deque(maxlen=self.kept)) for _ in tracks]
+        else:
+            histories = self._window_state(state, tracks, count, seen)
+        # every field has passed its checks: change the filter now
         self.tracks, self._rows = tracks, {name: i for i, name in enumerate(tracks)}
         self._clock, self._count, self._seen, self._histories = clock, count, seen, histories
         if self.recurrent:
             self._hidden, self._last, self._embedding = hidden, last, embedding
+
+    def _recurrent_state(self, state: dict, tracks: list, count: np.ndarray,
+                         seen: np.ndarray) -> tuple[object, Tensor, Tensor]:
+        """The checked ``(hidden, last, embedding)`` of a recurrent filter's state: this
+        model's shapes, finite, the zero state for tracks with no observation, each last
+        point at its track's ``seen`` time and within the model's range."""
+        n = len(tracks)
+        like = self.model.conditioner.zero_state(n, self._last)
+        expected = _flat(like)
+        given = _field(state, "hidden")
+        if not isinstance(given, list | tuple) or len(given) != len(expected):
+            raise InputError(f"a corrupt streaming state: 'hidden' must be a list of "
+                             f"{len(expected)} tensor(s) (this model's recurrent state), got "
+                             f"{_describe(given)}")
+        flat = [self._on_device(_checked(value, f"hidden[{i}]", tuple(zero.shape)))
+                for i, (value, zero) in enumerate(zip(given, expected, strict=True))]
+        empty = torch.as_tensor(count == 0, device=self.device)
+        for i, (value, zero) in enumerate(zip(flat, expected, strict=True)):
+            differs = (value != zero).transpose(-2, 0).reshape(n, -1).any(1) & empty
+            if differs.any():
+                raise InputError(f"a corrupt streaming state: 'hidden[{i}]' of track "
+                                 f"{tracks[int(differs.nonzero()[0])]!r}, which has no "
+                                 "observation, is not the model's initial state")
+        last = self._on_device(_tensor(state, "last", (n, self.features)))
+        embedding = self._on_device(_tensor(state, "embedding",
+                                            (n, self._embedding.shape[1])))
+        observed = torch.as_tensor(count > 0, device=self.device)
+        times = torch.as_tensor(seen, device=self.device).to(self.dtype)
+        wrong = observed & (last[:, -1] != times)
+        if wrong.any():
+            i = int(wrong.nonzero()[0])
+            raise InputError(f"a corrupt streaming state: 'last' of track {tracks[i]!r} is a "
+                             f"point at t = {float(last[i, -1])}, not at its last "
+                             f"observation's time 'seen' ({seen[i]})")
+        check_range(last[observed], self.model.context_loc, self.model.context_scale,
+                    "the streaming state's 'last' point")
+        return _unflat(like, flat), last, embedding
+
+    def _window_state(self, state: dict, tracks: list, count: np.ndarray, seen: np.ndarray
+                      ) -> list[tuple[deque, deque]]:
+        """The checked kept histories of a windowed filter's state: as many points as the
+        count and the window give, finite, at increasing times ending at ``seen``."""
+        n, o = len(tracks), self.features - 1
+        all_times, all_obs = _field(state, "times"), _field(state, "observations")
+        for name, value in (("times", all_times), ("observations", all_obs)):
+            if not isinstance(value, list | tuple) or len(value) != n:
+                raise InputError(f"a corrupt streaming state: '{name}' must be a list of "
+                                 f"{n} tensors (one per track), got {_describe(value)}")
+        histories = []
+        for i, name in enumerate(tracks):
+            kept = int(count[i]) if self.kept is None else min(int(count[i]), self.kept)
+            times = _checked(all_times[i], f"times[{i}]", None).double().reshape(-1)
+            if times.numel() != kept:
+                raise InputError(f"a corrupt streaming state: 'times[{i}]' holds "
+                                 f"{times.numel()} times; track {name!r} has count "
+                                 f"{int(count[i])}" + ("" if self.kept is None else
+                                                       f" and the filter keeps {self.kept}")
+                                 + f", so it keeps {kept}")
+            if kept and not (bool((times.diff() > 0).all()) and float(times[-1]) == seen[i]):
+                raise InputError(f"a corrupt streaming state: 'times[{i}]' of track {name!r} "
+                                 "must increase strictly and end at its last observation's "
+                                 f"time 'seen' ({seen[i]})")
+            observations = _checked(all_obs[i], f"observations[{i}]", (kept, o)).double()
+            if kept and observations.abs().max().item() > FLOAT32_MAX:
+                raise InputError(f"a corrupt streaming state: 'observations[{i}]' has values "
+                                 "beyond float32's range")
+            histories.append((deque(times.tolist(), maxlen=self.kept),
+                              deque(observations.numpy().copy(), maxlen=self.kept)))
+        return histories
+
+    def _on_device(self, tensor: Tensor) -> Tensor:
+        return tensor.to(device=self.device, dtype=self.dtype)
+
+
+# --- checks of names and of a saved state ---------------------------------------------------
+def _track_names(tracks: object, room: int, held: int, what: str = "tracks") -> list:
+    """``tracks`` as a checked list of unique names, at most ``room`` of them (read no
+    further than that: a long range or an endless generator is refused, not listed)."""
+    if isinstance(tracks, str | bytes) or not hasattr(tracks, "__iter__"):
+        raise InputError(f"{what} must be a count or a list of names, got {_describe(tracks)}")
+    size = len(tracks) if hasattr(tracks, "__len__") else None
+    names = list(itertools.islice(tracks, room + 1)) if size is None or size <= room else None
+    if names is None or len(names) > room:
+        asked = f"{size:,}" if size is not None else f"more than the {room:,} that fit"
+        raise InputError(f"too many tracks: a filter holds at most {MAX_TRACKS:,} tracks "
+                         f"(it has {held:,}; {what} would add {asked})")
+    for name in names:
+        if isinstance(name, bool) or not isinstance(name, numbers.Integral | str):
+            raise InputError(f"{what}: a track's name must be an integer or a string, got "
+                             f"{name!r}")
+    if len(set(names)) != len(names):
+        raise InputError(f"{what}: track names must be unique (a name is repeated or taken)")
+    return names
+
+
+def _describe(value: object) -> str:
+    """A short account of an unexpected value (its type, and its length where it has one)."""
+    size = f" of length {len(value)}" if isinstance(value, list | tuple) else ""
+    return f"{type(value).__name__}{size}"
+
+
+def _field(state: dict, name: str) -> object:
+    if name not in state:
+        raise InputError(f"a corrupt streaming state: it has no '{name}' field")
+    return state[name]
+
+
+def _tensor(state: dict, name: str, shape: tuple[int, ...], floating: bool = True) -> Tensor:
+    """The state's field ``name``: a real tensor of ``shape`` (floating or integer)."""
+    return _checked(_field(state, name), name, shape, floating)
+
+
+def _checked(value: object, name: str, shape: tuple[int, ...] | None,
+             floating: bool = True) -> Tensor:
+    """``value`` as a tensor of ``shape`` (any, for None) of floating-point (finite) or
+    integer numbers; an InputError naming the field otherwise."""
+    kind = "floating-point" if floating else "integer"
+    if not isinstance(value, Tensor):
+        raise InputError(f"a corrupt streaming state: '{name}' must be a tensor of {kind} "
+                         f"numbers, got {_describe(value)}")
+    integer = not (value.is_floating_point() or value.is_complex() or value.dtype == torch.bool)
+    if value.is_floating_point() != floating or (not floating and not integer):
+        raise InputError(f"a corrupt streaming state: '{name}' must hold {kind} numbers, got "
+                         f"a {str(value.dtype).replace('torch.', '')} tensor")
+    if shape is not None and tuple(value.shape) != tuple(shape):
+        raise InputError(f"a corrupt streaming state: '{name}' has shape {list(value.shape)}, "
+                         f"this filter's is {list(shape)}")
+    value = value.detach().cpu()
+    if floating and name not in ("clock", "seen") and not bool(torch.isfinite(value).all()):
+        raise InputError(f"a corrupt streaming state: '{name}' holds NaN or infinite values")
+    return value
+
+
+def _check_clocks(tracks: list, count: np.ndarray, clock: np.ndarray, seen: np.ndarray
+                  ) -> None:
+    """The counts are non-negative; a track with observations has finite times ``seen <=
+    clock``, one without has neither (NaN)."""
+    observed = count > 0
+    for name, values in (("count", count), ("clock", clock), ("seen", seen)):
+        if name == "count":
+            bad = count < 0
+            why = "a negative count"
+        else:
+            bad = np.where(observed, ~np.isfinite(values), ~np.isnan(values))
+            why = "a time that is not finite" if bad[observed].any() else \
+                "a time, but no observation (its count is 0)"
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise InputError(f"a corrupt streaming state: '{name}' of track {tracks[i]!r} is "
+                             f"{values[i]} ({why})")
+    late = observed & (seen > clock)
+    if late.any():
+        i = int(np.argmax(late))
+        raise InputError(f"a corrupt streaming state: 'seen' of track {tracks[i]!r} "
+                         f"({seen[i]}) is after its 'clock' ({clock[i]})")
 
 
 # --- the conditioner's state: a tensor or a tuple of tensors, batch axis -2 --------------

@@ -2,15 +2,23 @@
 
 ``from_dict(cls, values, section)`` builds any (nested) frozen dataclass of flowbelief from
 a dict (TOML, JSON), refusing unknown keys and wrong types with a message naming the key.
+A dataclass states the ranges of its integer settings in a ``RANGES`` class attribute
+(``{name: (low, high)}``; checked here, by key, and by ``check_ranges`` in its
+``__post_init__``); every other integer setting must fit in a signed 64-bit integer (what
+torch, numpy and HDF5 take).
 """
 
 from __future__ import annotations
 
-__all__ = ["ConfigError", "from_dict"]
+__all__ = ["INT64_MAX", "INT64_MIN", "ConfigError", "check_ranges", "from_dict"]
 
 import dataclasses
 import types
 import typing
+from collections.abc import Iterator, Mapping
+
+INT64_MAX = 2**63 - 1
+INT64_MIN = -(2**63)
 
 
 class ConfigError(ValueError):
@@ -43,6 +51,59 @@ def _type_name(annotation: object) -> str:
     return getattr(annotation, "__name__", str(annotation))
 
 
+def _takes_int(annotation: object) -> bool:
+    """Whether ``annotation`` admits integers (``int``, ``int | None``, ``tuple[int, ...]``)."""
+    if annotation is int:
+        return True
+    return any(_takes_int(a) for a in typing.get_args(annotation))
+
+
+def _ints(value: object) -> Iterator[int]:
+    """The integers in a setting's value (itself, or the items of a list)."""
+    if isinstance(value, int) and not isinstance(value, bool):
+        yield value
+    elif isinstance(value, list | tuple):
+        for item in value:
+            yield from _ints(item)
+
+
+def _range_error(key: str, value: int, low: int | None, high: int | None) -> str | None:
+    """The message for ``value`` outside ``[low, high]`` (None: inside)."""
+    if low is not None and value < low:
+        return f"{key} must be " + ("non-negative" if low == 0 else f"at least {low:,}") + \
+            f", got {value:,}"
+    if high is not None and value > high:
+        return f"{key} must be at most {high:,}, got {value:,}"
+    return None
+
+
+def check_ranges(config: object, section: str,
+                 ranges: Mapping[str, tuple[int | None, int | None]]) -> None:
+    """Check each integer field ``name`` of ``config`` against ``ranges[name] = (low,
+    high)`` (None: unbounded on that side; a field that is None is not checked).
+
+    Raises:
+        ConfigError: naming ``section.name``, the bound and the value.
+    """
+    for name, (low, high) in ranges.items():
+        value = getattr(config, name)
+        message = None if value is None else _range_error(f"{section}.{name}", value, low, high)
+        if message:
+            raise ConfigError(message)
+
+
+def _check_int_setting(key: str, value: object, annotation: object,
+                       bounds: tuple[int | None, int | None] | None) -> None:
+    """Hold an integer setting to its stated range (``bounds``), or to 64 bits."""
+    if not _takes_int(annotation):
+        return
+    low, high = bounds if bounds is not None else (INT64_MIN, INT64_MAX)
+    for number in _ints(value):
+        message = _range_error(key, number, low, high)
+        if message:
+            raise ConfigError(message + ("" if bounds is not None else " (a 64-bit integer)"))
+
+
 def from_dict(cls: type, values: object, section: str = "") -> object:
     """Build dataclass ``cls`` from ``values``, checking keys and types recursively.
 
@@ -65,8 +126,11 @@ def from_dict(cls: type, values: object, section: str = "") -> object:
             kwargs[name] = from_dict(annotation, value, key)
             continue
         if not _type_ok(value, annotation):
+            hint = " (an integer is written in digits, e.g. 100000)" if _takes_int(
+                annotation) and isinstance(value, float | str) else ""
             raise ConfigError(f"{key} must be of type {_type_name(annotation)}, got "
-                              f"{value!r} ({type(value).__name__})")
+                              f"{value!r} ({type(value).__name__}){hint}")
+        _check_int_setting(key, value, annotation, getattr(cls, "RANGES", {}).get(name))
         if annotation is float or annotation == (float | None):
             value = float(value) if value is not None else None
         kwargs[name] = value

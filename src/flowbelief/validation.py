@@ -7,19 +7,33 @@ and the problem, never in an error from deep inside numpy or torch.
 Models compute in float32. Values beyond float32's range are refused, and so are contexts
 more than ``MAX_STANDARDIZED`` standard deviations (of the training data) away from it:
 no model has a meaningful answer there, and the networks' activations would overflow.
+
+Counts have stated bounds, checked before any memory is committed (a larger request would
+only end in the allocator's error, or in the kernel killing the process):
+``MAX_TRACKS`` tracks per streaming filter (about 2 KB each), ``MAX_DRAWS`` draws per
+sampling call over the whole batch (``sample``, ``rsample``, a belief's Monte-Carlo
+moments), ``MAX_GRID`` points per side of a density grid, ``MAX_CONTEXTS`` contexts per
+belief, and seeds from 0 to ``MAX_SEED`` (what torch and numpy take).
 """
 
 from __future__ import annotations
 
 __all__ = [
     "FLOAT32_MAX",
+    "MAX_CONTEXTS",
+    "MAX_DRAWS",
+    "MAX_GRID",
+    "MAX_SEED",
     "MAX_STANDARDIZED",
+    "MAX_STEPS",
+    "MAX_TRACKS",
     "InputError",
     "check_number",
     "as_count",
     "as_device",
     "as_numbers",
     "as_probability",
+    "check_history_length",
     "check_range",
 ]
 
@@ -29,6 +43,8 @@ import numbers
 import numpy as np
 import torch
 from torch import Tensor
+
+from flowbelief.limits import MAX_CONTEXTS, MAX_DRAWS, MAX_GRID, MAX_SEED, MAX_STEPS, MAX_TRACKS
 
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 MAX_STANDARDIZED = 1e6
@@ -76,14 +92,16 @@ def as_numbers(value: object, name: str, ndim: int | None = None,
     return array
 
 
-def as_count(value: object, name: str, minimum: int = 1) -> int:
-    """``value`` as an integer ``>= minimum`` (``bool`` is not a count).
+def as_count(value: object, name: str, minimum: int = 1, maximum: int | None = None) -> int:
+    """``value`` as an integer ``>= minimum`` and ``<= maximum`` (``bool`` is not a count).
 
     Raises:
-        InputError: not an integer, or below ``minimum``.
+        InputError: not an integer, below ``minimum`` or above ``maximum``.
     """
     if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < minimum:
         raise InputError(f"{name} must be an integer >= {minimum}, got {value!r}")
+    if maximum is not None and value > maximum:
+        raise InputError(f"{name} must be at most {maximum:,}, got {int(value):,}")
     return int(value)
 
 
@@ -113,6 +131,18 @@ def check_range(values: Tensor, loc: Tensor, scale: Tensor, name: str) -> None:
         raise InputError(f"{name} lies {float(distance):.3g} standard deviations from the "
                          f"training data (at most {MAX_STANDARDIZED:.0e} accepted): far "
                          "outside anything the model has seen")
+
+
+def check_history_length(points: int) -> None:
+    """Refuse a history of more than ``MAX_STEPS`` (100,000) points, the longest trajectory
+    (its cost grows with its length: 10^6 points took 20 GB).
+
+    Raises:
+        InputError: naming the length and the bound.
+    """
+    if points > MAX_STEPS:
+        raise InputError(f"the history has {points:,} points; at most {MAX_STEPS:,} are "
+                         "accepted (the steps of the longest trajectory): keep its latest ones")
 
 
 def check_number(name: str, value: object, low: float | None = None,

@@ -241,6 +241,20 @@ def test_tiny_reproduce_end_to_end(tmp_path, monkeypatch):
     items = sum(len(r.seeds) for r in profile.runs)
     assert f"all {items} trained runs" in line and "reused, not retrained" in line
     assert all(f"`{r.name}` (seed" in line for r in profile.runs)
+    # the report and figures are listed with their SHA-256 in metrics.json, written last;
+    # --status checks them and names a figure that a later invocation left half-replaced
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics["files"]) == {"report.md", *metrics["figures"].values()}
+    status = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                       "--status"])
+    assert status.exit_code == 0, status.output
+    assert "match the manifest in metrics.json" in status.output
+    figure = out / metrics["figures"]["calibration"]
+    figure.write_bytes(figure.read_bytes() + b"x")
+    status = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
+                                       "--status"])
+    assert status.exit_code == 1 and "Traceback" not in status.output
+    assert "calibration.png" in status.output and "manifest" in status.output
 
 
 def test_sharded_reproduce_collects(tmp_path):

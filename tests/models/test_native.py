@@ -1,6 +1,7 @@
 """The compiled kernels compute the fused flow's density pass exactly, gradients included."""
 
 import copy
+import math
 import os
 import shutil
 import subprocess
@@ -66,8 +67,10 @@ def test_kernels_equal_the_tensor_path_float64(config, features, batch):
 @pytest.mark.parametrize("residual", [0, 2])
 def test_kernels_equal_the_tensor_path_float32_on_several_threads(residual, hidden):
     """A batch large enough to be split across threads, in the training dtype: the kernels'
-    float32 results are as close to the float64 ones as the tensor path's float32 results
-    (a parameter's gradient sums 8,197 terms, so float32 rounding grows with its size)."""
+    float32 results are as close to the float64 ones as the tensor path's float32 results,
+    or within float32's rounding of a sum of that many terms (a parameter's gradient sums
+    8,197 terms: the kernels' tiles add them in a CPU-dependent order, -march=native, whose
+    rounding grows as sqrt(terms) * eps; on an AMD EPYC it reached 1.2e-6 of the largest)."""
     flow = random_flow(FlowConfig(hidden=hidden, residual_blocks=residual), 2, 4, seed=5)
     batch = 2 * 64 * 64 + 5  # two threads' worth of tiles, and a partial one
     c, x = torch.randn(batch, 4, dtype=torch.float64), torch.randn(batch, 2, dtype=torch.float64)
@@ -85,7 +88,8 @@ def test_kernels_equal_the_tensor_path_float32_on_several_threads(residual, hidd
             torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-4)
         ours_error = (a.double() - e).abs().max()
         tensor_error = (b.double() - e).abs().max()
-        assert ours_error <= 2 * tensor_error + 1e-6 * e.abs().max() + 1e-7
+        rounding = math.sqrt(batch) * torch.finfo(torch.float32).eps * e.abs().max()
+        assert ours_error <= 2 * tensor_error + rounding + 1e-7
     for a, b in zip(ours, again, strict=True):  # deterministic at a fixed thread count
         assert torch.equal(a, b)
 

@@ -25,6 +25,12 @@ pedestrian's id, ``1.0`` written ``1``), and ``FILE:PED#1``, ``FILE:PED#2``, ...
 pieces of a track split at gaps. ``read_scene(root, scene)`` reads a scene's three splits,
 ``available_scenes(root)`` lists the scenes a root has.
 
+Pedestrian ids are kept exactly (as decimal numbers: ``1`` and ``1.0`` are one pedestrian,
+``99999999999999999999999`` and ``99999999999999999999998`` two); values are plain ASCII
+numbers (``1_000`` and other scripts' digits are refused). A recording is a regular file
+of at most ``MAX_FILE_BYTES`` (256 MiB; the release's largest is under 1 MB), checked
+before it is read.
+
 Everything that cannot be used is refused with an ``EthUcyError`` (a ``DatasetError``, so a
 ``ValueError``) naming the file, the line and the problem: a row without exactly four
 values, a value that is not a finite number, a frame that is not a multiple of 10, a
@@ -61,13 +67,14 @@ __all__ = [
     "read_split",
 ]
 
+import decimal
 import math
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from flowbelief.data.tables import TrajectoryImportError
+from flowbelief.data.tables import TrajectoryImportError, check_regular, is_plain_number
 from flowbelief.data.trajectories import TrajectoryDataset, concatenate
 
 SCENES = ("eth", "hotel", "univ", "zara1", "zara2")
@@ -78,6 +85,8 @@ DT = FRAME_STEP / FRAME_RATE  # 0.4 s between two annotations (2.5 Hz)
 OBSERVATION_NAMES = ("px", "py")
 COLUMNS = ("frame", "pedestrian id", "x", "y")
 FORMAT = "eth-ucy"
+MAX_FILE_BYTES = 256 * 2**20  # one recording (the release's largest is under 1 MB)
+INTEGER_DIGITS = 40  # integral ids up to this many digits are written out (1E+40 beyond)
 
 
 class EthUcyError(TrajectoryImportError):
@@ -169,7 +178,7 @@ def read_split(scene_dir: str | Path, split: str) -> TrajectoryDataset:
             raise EthUcyError(f"{scene_dir}: no such scene folder")
         raise EthUcyError(f"{scene_dir}: the scene folder has no {split!r} split folder "
                           f"(a scene folder holds {', '.join(SPLITS)})")
-    paths = sorted(p for p in folder.glob("*.txt") if p.is_file())
+    paths = sorted(p for p in folder.glob("*.txt") if not p.is_dir())  # a FIFO is refused
     if not paths:
         raise EthUcyError(f"{folder}: no .txt files in the {split!r} split")
     recordings = [_read_recording(p) for p in paths]
@@ -225,27 +234,54 @@ def read_file(path: str | Path) -> TrajectoryDataset:
     return data
 
 
-def _label(value: float) -> str:
-    """A pedestrian id as text: ``1.0`` is ``1``, ``2.5`` is ``2.5``."""
-    value = float(value)
-    return str(int(value)) if value == math.floor(value) and abs(value) < 2**53 else repr(value)
+def _pedestrian(field: str) -> str:
+    """A pedestrian id (a plain finite number) as exact text, equal for equal numbers:
+    ``1``, ``1.0`` and ``1e0`` are ``1``, ``2.50`` is ``2.5``, ``99999999999999999999999``
+    stays itself (no rounding to float)."""
+    value = decimal.Decimal(field)
+    if value.is_zero():
+        return "0"
+    with decimal.localcontext() as context:  # exact: as many digits as the id has
+        context.prec = len(value.as_tuple().digits)
+        context.Emax, context.Emin = decimal.MAX_EMAX, decimal.MIN_EMIN
+        value = value.normalize()
+    if value.as_tuple().exponent >= 0 and value.adjusted() < INTEGER_DIGITS:
+        return str(int(value))
+    return str(value)
 
 
 def _number(value: float) -> str:
     """A frame as text: ``780.0`` is ``780``."""
-    return _label(value)
+    value = float(value)
+    return str(int(value)) if value == math.floor(value) and abs(value) < 2**53 else repr(value)
 
 
-def _parse(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """The rows of a file: ``(R, 4)`` values and ``(R,)`` their line numbers (blank lines
-    skipped)."""
+def _read_text(path: Path) -> str:
+    """A recording's text, after checking that it is a regular file of at most
+    ``MAX_FILE_BYTES``."""
     try:
-        text = path.read_bytes().decode("utf-8")
+        check_regular(path)
+    except TrajectoryImportError as error:
+        raise EthUcyError(str(error)) from None
+    size = path.stat().st_size
+    if size > MAX_FILE_BYTES:
+        raise EthUcyError(f"{path}: {size:,} bytes; a recording has at most "
+                          f"{MAX_FILE_BYTES:,} (the release's largest is under 1 MB)")
+    data = path.read_bytes()
+    try:
+        return data.decode("utf-8")
     except UnicodeDecodeError as error:
-        line = path.read_bytes()[:error.start].count(b"\n") + 1
+        line = data[:error.start].count(b"\n") + 1
         raise EthUcyError(f"{path}, line {line}: not text (byte {error.start} is not UTF-8); "
                           "expected rows of 'frame ped_id x y'") from None
+
+
+def _parse(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rows of a file: ``(R, 3)`` frames, x and y, ``(R,)`` the pedestrian ids as exact
+    text (``_pedestrian``) and ``(R,)`` their line numbers (blank lines skipped)."""
+    text = _read_text(path)
     values: list[list[float]] = []
+    ids: list[str] = []
     numbers: list[int] = []
     for number, line in enumerate(text.splitlines(), 1):
         fields = line.split()
@@ -255,38 +291,30 @@ def _parse(path: Path) -> tuple[np.ndarray, np.ndarray]:
             raise EthUcyError(
                 f"{path}, line {number}: {len(fields)} value{'s' * (len(fields) != 1)}, "
                 f"expected 4 (frame, pedestrian id, x, y): {line.strip()[:80]!r}")
-        try:
-            row = [float(f) for f in fields]
-        except ValueError:
-            column, field = next((c, f) for c, f in zip(COLUMNS, fields, strict=True)
-                                 if not _is_number(f))
-            raise EthUcyError(f"{path}, line {number}: the {column} {field[:40]!r} is not a "
-                              "number") from None
+        for column, field in zip(COLUMNS, fields, strict=True):
+            if not is_plain_number(field):
+                raise EthUcyError(f"{path}, line {number}: the {column} {field[:40]!r} is not "
+                                  "a number")
+        row = [float(f) for f in fields]
         if not all(math.isfinite(v) for v in row):
             column, field = next((c, f) for c, f, v in zip(COLUMNS, fields, row, strict=True)
                                  if not math.isfinite(v))
             raise EthUcyError(f"{path}, line {number}: the {column} is {field!r}, not a "
                               "finite number")
-        values.append(row)
+        values.append([row[0], row[2], row[3]])
+        ids.append(_pedestrian(fields[1]))
         numbers.append(number)
     if not values:
         raise EthUcyError(f"{path}: empty file (no rows; expected rows of "
                           "'frame ped_id x y')")
-    return np.asarray(values, dtype=np.float64), np.asarray(numbers, dtype=np.int64)
-
-
-def _is_number(text: str) -> bool:
-    try:
-        float(text)
-    except ValueError:
-        return False
-    return True
+    return (np.asarray(values, dtype=np.float64), np.asarray(ids, dtype=object),
+            np.asarray(numbers, dtype=np.int64))
 
 
 def _read_recording(path: Path) -> _Recording:
     """Read and check one file; split each pedestrian's track at its gaps."""
-    values, lines = _parse(path)
-    frames, ids, xy = values[:, 0], values[:, 1], values[:, 2:]
+    values, ids, lines = _parse(path)
+    frames, xy = values[:, 0], values[:, 1:]
     off = np.nonzero(np.mod(frames, FRAME_STEP) != 0)[0]
     if off.size:
         k = int(off[0])
@@ -312,7 +340,7 @@ def _read_recording(path: Path) -> _Recording:
     if twice.size:
         a, b = sorted((int(order[twice[0]]), int(order[twice[0] + 1])))
         raise EthUcyError(
-            f"{path}, line {lines[b]}: pedestrian {_label(ids[b])} appears twice in frame "
+            f"{path}, line {lines[b]}: pedestrian {ids[b]} appears twice in frame "
             f"{_number(frames[b])} (first at line {lines[a]}); a pedestrian has one position "
             "per frame")
     # a new trajectory where the pedestrian changes or its frames skip a step (a gap)
@@ -321,12 +349,12 @@ def _read_recording(path: Path) -> _Recording:
     piece = np.cumsum(starts) - 1  # each ordered row's trajectory
     owner = group[order][starts]  # each trajectory's pedestrian
     pieces = np.bincount(owner, minlength=len(names))
-    split = [_label(names[g]) for g in range(len(names)) if pieces[g] > 1]
+    split = [str(names[g]) for g in range(len(names)) if pieces[g] > 1]
     counter = np.zeros(len(names), dtype=np.int64)
     trajectory_names = []
     for g in owner:
         counter[g] += 1
-        label = f"{path.name}:{_label(names[g])}"
+        label = f"{path.name}:{names[g]}"
         trajectory_names.append(label if pieces[g] == 1 else f"{label}#{counter[g]}")
     lengths = np.bincount(piece, minlength=len(owner))
     dataset = TrajectoryDataset(

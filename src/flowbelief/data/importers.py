@@ -68,15 +68,18 @@ import numpy as np
 
 from flowbelief.data.tables import (
     FORMATS,
+    RowLimit,
     Table,
     TrajectoryImportError,
     column_labels,
     column_numbers,
     column_times,
     columns_of,
+    import_limit,
     read_table,
 )
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
+from flowbelief.limits import MAX_STEPS
 from flowbelief.schema import from_dict
 
 LISTED = 20  # skipped trajectory ids named in a warning (all are kept in the metadata)
@@ -166,11 +169,14 @@ def read_history(path: str | Path, observation_names: list[str] | tuple[str, ...
     """One history from a table: ``times (T,)`` and ``observations (T, O)``.
 
     The table needs a time column (the first of ``time_names`` it has) and every
-    observation column; other columns are ignored. Times must be numbers.
+    observation column; other columns are ignored. Times must be numbers. A history has at
+    most ``MAX_STEPS`` (100,000) rows, the longest trajectory: the rows are counted as they
+    are read, and a longer table is refused before it is read whole.
 
     Raises:
-        TrajectoryImportError: a missing file or column, an empty table, or a value that is
-            not a finite number (naming the line and column).
+        TrajectoryImportError: a missing or non-regular file, a missing column, an empty
+            table, more than ``MAX_STEPS`` rows, or a value that is not a finite number
+            (naming the line and column).
     """
     path = Path(path)
     names = columns_of(path, format)
@@ -181,7 +187,9 @@ def read_history(path: str | Path, observation_names: list[str] | tuple[str, ...
         raise TrajectoryImportError(
             f"{path}: expected {len(wanted)} columns ({', '.join(wanted)}), in any order; "
             f"missing {missing}; the file has columns {names}")
-    table = read_table(path, wanted, format)
+    limit = RowLimit(MAX_STEPS, f"a history has at most {MAX_STEPS:,} points (rows), the "
+                                "steps of the longest trajectory; keep its latest ones")
+    table = read_table(path, wanted, format, limit=limit)
     times, _ = column_numbers(table, wanted[0], None)
     observations = np.stack([column_numbers(table, c, None)[0] for c in observation_names],
                             axis=1)
@@ -227,7 +235,9 @@ def read_trajectories(path: str | Path | Sequence[str | Path], config: ImportCon
         seen[key] = p
     if len(paths) > 1:
         _check_same_columns(paths, config)
-    parts = [_read_part(p, config) for p in paths]
+    parts: list[_Part] = []
+    for p in paths:  # at most MAX_ROWS rows in all
+        parts.append(_read_part(p, config, sum(part.table.rows for part in parts)))
     for part in parts[1:]:
         if part.how != parts[0].how:
             raise TrajectoryImportError(
@@ -314,11 +324,13 @@ class _Part:
     how: str  # how the times were read
 
 
-def _read_part(path: Path, config: ImportConfig) -> _Part:
-    """Read and check one file: values, ids, and time order within each trajectory."""
+def _read_part(path: Path, config: ImportConfig, rows_before: int) -> _Part:
+    """Read and check one file (after ``rows_before`` rows of other files): values, ids,
+    and time order within each trajectory."""
     roles = dict(config.roles())
+    limit = import_limit(rows_before)
     table = read_table(path, [c for c, _ in config.roles()], config.format, config.delimiter,
-                       roles)
+                       roles, limit)
     labels = (column_labels(table, config.id_col) if config.id_col is not None
               else np.full(table.rows, "1", dtype=object))
     named = labels if config.id_col is not None else None  # for messages

@@ -12,23 +12,38 @@ the text again with Python's ``csv`` module (``Table.where``). Whatever Arrow ca
 (a row with too many or too few fields, a line of spaces, bad quoting or encoding), and
 every value Arrow's number parser refuses, goes to the Python reader and converter, which
 are the reference: both paths give the same table, and the same error for a bad one.
+
+Bounds: only regular files are read (a FIFO, a device or a socket is refused before it is
+opened), and a table is read as its rows stream in, stopping at the caller's bound
+(``MAX_ROWS`` for an import: rows beyond it are never held). A number is a plain ASCII
+decimal number (an optional sign, digits with an optional point, an optional exponent; or
+``nan``/``inf``, refused later as missing or infinite): ``1_000`` or digits of other
+scripts are not numbers. A time column holds numbers or ISO 8601 date-times, never both.
 """
 
 from __future__ import annotations
 
 __all__ = [
     "FORMATS",
+    "MAX_ROWS",
+    "RowLimit",
     "Table",
     "TrajectoryImportError",
+    "check_regular",
     "column_labels",
     "column_numbers",
     "column_times",
     "columns_of",
+    "import_limit",
+    "is_plain_number",
     "read_table",
 ]
 
 import csv
 import gzip
+import os
+import re
+import stat
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -39,6 +54,11 @@ import numpy as np
 from flowbelief.data.trajectories import DatasetError
 
 FORMATS = ("csv", "parquet")
+MAX_ROWS = 10**8  # data rows one import reads (all its files together); empty lines not counted
+# a plain ASCII decimal number (Arrow's parser accepts exactly these), or NaN and infinities
+NUMBER = re.compile(r"[+-]?(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|[+-]?(?:nan|inf|infinity)",
+                    re.ASCII | re.IGNORECASE)
+DATE_LIKE = re.compile(r"[+-]?\d{4,}-\d\d", re.ASCII)  # how an ISO 8601 date(-time) begins
 SUFFIXES = {".csv": "csv", ".tsv": "csv", ".txt": "csv", ".parquet": "parquet",
             ".pq": "parquet"}
 # what str.strip() removes (the characters for which str.isspace() is true), for Arrow's trim
@@ -100,8 +120,55 @@ def _format_of(path: Path, format: str | None) -> str:  # noqa: A002 - the optio
     return kind
 
 
+@dataclass(frozen=True)
+class RowLimit:
+    """The most data rows a read may hold, and why (for the message)."""
+
+    rows: int
+    reason: str
+
+    def check(self, path: Path, rows: int) -> None:
+        """Raise once ``rows`` exceeds the bound."""
+        if rows > self.rows:
+            raise TrajectoryImportError(f"{path}: more than {self.rows:,} data rows; "
+                                        f"{self.reason}")
+
+
+def import_limit(rows_before: int = 0) -> RowLimit:
+    """The bound of an import's file read after ``rows_before`` rows of its other files:
+    ``MAX_ROWS`` in all."""
+    before = f", {rows_before:,} of them in the files before this one" if rows_before else ""
+    return RowLimit(MAX_ROWS - rows_before,
+                    f"an import reads at most {MAX_ROWS:,} rows (all its files together"
+                    f"{before})")
+
+
+def check_regular(path: Path) -> None:
+    """Refuse a path that is missing, a directory or not a regular file (a FIFO, a device,
+    a socket: reading one could block or never end), before anything opens it.
+
+    Raises:
+        TrajectoryImportError: naming the path and what it is.
+    """
+    try:
+        mode = os.stat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        raise TrajectoryImportError(f"{path}: no such file") from None
+    except OSError as error:
+        raise TrajectoryImportError(f"{path}: cannot be read ({error.strerror})") from None
+    if stat.S_ISDIR(mode):
+        raise TrajectoryImportError(f"{path}: is a directory, not a table")
+    if not stat.S_ISREG(mode):
+        kind = ("a FIFO" if stat.S_ISFIFO(mode) else "a character device" if stat.S_ISCHR(mode)
+                else "a block device" if stat.S_ISBLK(mode) else "a socket"
+                if stat.S_ISSOCK(mode) else "a special file")
+        raise TrajectoryImportError(f"{path}: not a regular file ({kind}); only files are "
+                                    "read")
+
+
 def read_table(path: str | Path, columns: list[str], format: str | None = None,  # noqa: A002
-               delimiter: str | None = None, roles: dict[str, str] | None = None) -> Table:
+               delimiter: str | None = None, roles: dict[str, str] | None = None,
+               limit: RowLimit | None = None) -> Table:
     """Read the named columns of a CSV or Parquet file, unconverted.
 
     Args:
@@ -110,21 +177,21 @@ def read_table(path: str | Path, columns: list[str], format: str | None = None, 
         format: ``csv``, ``parquet`` or ``None`` (from the extension).
         delimiter: CSV field separator (``None``: tab for ``.tsv``, else comma).
         roles: ``{column: option}`` to name in errors about missing columns.
+        limit: the most data rows to read (``None``: an import's, ``MAX_ROWS``); checked as
+            the rows stream in (Parquet: from its metadata, before reading).
 
     Raises:
-        TrajectoryImportError: a missing, empty or unreadable file, or missing columns (the
-            message lists the file's columns).
+        TrajectoryImportError: a missing, empty, unreadable or non-regular file, more rows
+            than ``limit``, or missing columns (the message lists the file's columns).
     """
     path = Path(path)
-    if not path.exists():
-        raise TrajectoryImportError(f"{path}: no such file")
-    if path.is_dir():
-        raise TrajectoryImportError(f"{path}: is a directory, not a table")
+    check_regular(path)
+    limit = import_limit() if limit is None else limit
     kind = _format_of(path, format)
     if kind == "parquet":
-        table = _read_parquet(path, columns, roles or {})
+        table = _read_parquet(path, columns, roles or {}, limit)
     else:
-        table = _read_csv(path, columns, delimiter, roles or {})
+        table = _read_csv(path, columns, delimiter, roles or {}, limit)
     if table.rows == 0:
         raise TrajectoryImportError(f"{path}: no data rows below the header (the table is "
                                     "empty); expected one row per observation")
@@ -135,8 +202,7 @@ def columns_of(path: str | Path, format: str | None = None,  # noqa: A002
                delimiter: str | None = None) -> list[str]:
     """The column names of a CSV (its header) or Parquet file (its schema)."""
     path = Path(path)
-    if not path.is_file():
-        raise TrajectoryImportError(f"{path}: no such file")
+    check_regular(path)
     kind = _format_of(path, format)
     if kind == "parquet":
         try:
@@ -201,23 +267,25 @@ def _csv_header(path: Path, delimiter: str) -> tuple[list[str], int | None]:
                                 "the columns, then one row per observation")
 
 
-def _read_csv(path: Path, columns: list[str], delimiter: str | None, roles: dict[str, str]
-              ) -> Table:
+def _read_csv(path: Path, columns: list[str], delimiter: str | None, roles: dict[str, str],
+              limit: RowLimit) -> Table:
     delimiter = _delimiter(path, delimiter)
     names, skip = _csv_header(path, delimiter)
     _check_columns(path, names, columns, roles)
     table = None
     if columns and skip is not None:
-        table = _read_csv_arrow(path, names, skip, columns, delimiter)
+        table = _read_csv_arrow(path, names, skip, columns, delimiter, limit)
     if table is None:  # what Arrow cannot parse: Python's reader finds the problem (or not)
-        table = _read_csv_python(path, columns, delimiter)
+        table = _read_csv_python(path, columns, delimiter, limit)
     return table
 
 
 def _read_csv_arrow(path: Path, names: list[str], skip: int, columns: list[str],
-                    delimiter: str) -> Table | None:
+                    delimiter: str, limit: RowLimit) -> Table | None:
     """The requested columns as Arrow text, rows as Python's reader would give them (blank
-    rows dropped); None for anything Arrow cannot parse."""
+    rows dropped); None for anything Arrow cannot parse. The rows are read block by block,
+    and more than ``limit`` rows (empty lines not counted, rows of blank fields counted)
+    are refused as they come."""
     import pyarrow as pa
     import pyarrow.compute as pc
     from pyarrow import csv as arrow_csv
@@ -228,7 +296,7 @@ def _read_csv_arrow(path: Path, names: list[str], skip: int, columns: list[str],
     def read(include: list[str]) -> pa.Table:
         compression = "gzip" if path.suffix.lower() == ".gz" else None
         with pa.input_stream(str(path), compression=compression) as source:
-            return arrow_csv.read_csv(
+            reader = arrow_csv.open_csv(
                 source,
                 read_options=arrow_csv.ReadOptions(skip_rows=skip, column_names=keys),
                 parse_options=arrow_csv.ParseOptions(delimiter=delimiter,
@@ -236,6 +304,12 @@ def _read_csv_arrow(path: Path, names: list[str], skip: int, columns: list[str],
                 convert_options=arrow_csv.ConvertOptions(
                     include_columns=include, column_types=dict.fromkeys(include, pa.string()),
                     strings_can_be_null=False, quoted_strings_can_be_null=False))
+            batches, rows = [], 0
+            for batch in reader:
+                rows += batch.num_rows
+                limit.check(path, rows)
+                batches.append(batch)
+            return pa.Table.from_batches(batches, schema=reader.schema)
 
     def empty(table: pa.Table, key: str) -> pa.ChunkedArray:
         return pc.equal(pc.utf8_length(pc.utf8_trim(table.column(key), SPACE)), 0)
@@ -250,6 +324,8 @@ def _read_csv_arrow(path: Path, names: list[str], skip: int, columns: list[str],
                 blank = pc.and_(blank, empty(whole, key))
             if pc.any(blank).as_py():
                 table = table.filter(pc.invert(blank))
+    except TrajectoryImportError:
+        raise
     except (pa.ArrowException, OSError, EOFError, ValueError):
         return None
     return Table(path, "csv", names, {c: table.column(keys[names.index(c)]) for c in columns},
@@ -280,9 +356,11 @@ class _LineFinder:
         return self.lines[row] if row < len(self.lines) else None
 
 
-def _read_csv_python(path: Path, columns: list[str], delimiter: str) -> Table:
+def _read_csv_python(path: Path, columns: list[str], delimiter: str, limit: RowLimit
+                     ) -> Table:
     """The reference reader (Python's ``csv`` module): every row's line, and the line of
-    every problem (a row with the wrong number of fields, bad text)."""
+    every problem (a row with the wrong number of fields, bad text); more than ``limit``
+    rows (counted as Arrow counts them) are refused as they come."""
     try:
         with _open_text(path) as handle:
             reader = csv.reader(handle, delimiter=delimiter)
@@ -293,7 +371,11 @@ def _read_csv_python(path: Path, columns: list[str], delimiter: str) -> Table:
             index = [names.index(c) for c in columns]
             values: list[list[str]] = [[] for _ in columns]
             lines = []
+            rows = 0
             for row in reader:
+                if row:  # an empty line is no row; a row of blank fields is one
+                    rows += 1
+                    limit.check(path, rows)
                 if _blank(row):
                     continue
                 if len(row) != len(names):
@@ -311,7 +393,8 @@ def _read_csv_python(path: Path, columns: list[str], delimiter: str) -> Table:
                  np.asarray(lines, dtype=np.int64))
 
 
-def _read_parquet(path: Path, columns: list[str], roles: dict[str, str]) -> Table:
+def _read_parquet(path: Path, columns: list[str], roles: dict[str, str], limit: RowLimit
+                  ) -> Table:
     try:
         import pyarrow.parquet as pq
         from pyarrow import ArrowException
@@ -319,10 +402,12 @@ def _read_parquet(path: Path, columns: list[str], roles: dict[str, str]) -> Tabl
         raise TrajectoryImportError("reading Parquet needs pyarrow: pip install pyarrow"
                                     ) from None
     try:
-        names = list(pq.read_schema(path).names)
+        metadata = pq.read_metadata(path)
+        names = list(metadata.schema.to_arrow_schema().names)
     except (ArrowException, OSError) as error:
         raise TrajectoryImportError(f"{path}: not a readable Parquet file ({error})") from None
     _check_columns(path, names, columns, roles)
+    limit.check(path, metadata.num_rows)
     try:
         table = pq.read_table(path, columns=columns)
     except (ArrowException, OSError) as error:
@@ -355,8 +440,8 @@ def column_numbers(table: Table, column: str, labels: np.ndarray | None,
     """``(R,)`` float64 values of ``column`` and how they were read (for the report).
 
     Text is parsed by Arrow where it can be; where it cannot (a cell that is not a plain
-    number: a typo, an ISO 8601 date-time, ``1_000``), by numpy and Python as before, which
-    name the first bad cell.
+    ASCII number: a typo, an ISO 8601 date-time, ``1_000``, other scripts' digits), cell by
+    cell, naming the first bad one.
 
     Raises:
         TrajectoryImportError: a value is not a number, missing or infinite (naming the first
@@ -392,23 +477,9 @@ def _numbers(table: Table, column: str, labels: np.ndarray | None, is_time: bool
         if values is None:
             text = text.to_pylist()
     if values is None:
-        try:
-            values = np.asarray(text, dtype=np.float64)
-        except ValueError:
-            values = None
-            if is_time:
-                values, ticks = _datetimes(text)
-                how = "ISO 8601 date-times, as seconds since 1970-01-01"
-            if values is None:
-                for row, cell in enumerate(text):
-                    try:
-                        float(cell)
-                    except ValueError:
-                        if not cell.strip():
-                            raise TrajectoryImportError(f"{where(row)}: missing value (empty)"
-                                                        ) from None
-                        raise TrajectoryImportError(
-                            f"{where(row)}: {cell.strip()!r} is not a number") from None
+        values, ticks = _text_values([cell.strip() for cell in text], is_time, where)
+        if ticks is not None:
+            how = "ISO 8601 date-times, as seconds since 1970-01-01"
     bad = np.nonzero(~np.isfinite(values))[0]
     if bad.size:
         row = int(bad[0])
@@ -430,21 +501,78 @@ def _arrow_cast(text: object) -> np.ndarray | None:
     return np.array(values.to_numpy(zero_copy_only=False), dtype=np.float64)
 
 
-def _datetimes(text: list[str]) -> tuple[np.ndarray | None, tuple[np.ndarray, float] | None]:
-    """Seconds since 1970 of ISO 8601 date-times and their nanoseconds, or ``(None, None)``
-    if any cell is not one (a UTC offset is applied; numpy's warning that it keeps no time
-    zone is not passed on)."""
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            warnings.simplefilter("ignore", DeprecationWarning)
-            stamps = np.asarray([cell.strip() for cell in text], dtype="datetime64[ns]")
-    except ValueError:
-        return None, None
-    if np.isnat(stamps).any():
-        return None, None
+def _kind(cell: str, is_time: bool) -> str:
+    """``number`` (plain ASCII), ``date`` (what begins like an ISO 8601 date, in a time
+    column) or ``other``."""
+    if NUMBER.fullmatch(cell):
+        return "number"
+    return "date" if is_time and DATE_LIKE.match(cell) else "other"
+
+
+def _text_values(cells: list[str], is_time: bool, where: Callable[[int], str]
+                 ) -> tuple[np.ndarray, tuple[np.ndarray, float] | None]:
+    """Stripped text cells as float64: all plain numbers, or (``is_time``) all ISO 8601
+    date-times (seconds since 1970, with their nanosecond ticks).
+
+    Raises:
+        TrajectoryImportError: naming the first cell that is empty, neither kind, or of the
+            other kind than the column's first.
+    """
+    kinds = [_kind(cell, is_time) for cell in cells]
+    if "other" in kinds:
+        row = kinds.index("other")
+        if not cells[row]:
+            raise TrajectoryImportError(f"{where(row)}: missing value (empty)")
+        what = "a number or an ISO 8601 date-time" if is_time else "a number"
+        raise TrajectoryImportError(f"{where(row)}: {cells[row]!r} is not {what}")
+    first = kinds[0]
+    other = "date" if first == "number" else "number"
+    if other in kinds:
+        row = kinds.index(other)
+        names = {"number": "a number", "date": "a date-time"}
+        raise TrajectoryImportError(
+            f"{where(row)}: {cells[row]!r} is {names[other]}, but the column's first value "
+            f"{cells[0]!r} is {names[first]}; a time column holds numbers or ISO 8601 "
+            "date-times, not both")
+    if first == "number":
+        return np.asarray(cells, dtype=np.float64), None
+    return _datetimes(cells, where)
+
+
+def _datetimes(cells: list[str], where: Callable[[int], str]
+               ) -> tuple[np.ndarray, tuple[np.ndarray, float]]:
+    """Seconds since 1970 of ISO 8601 date-times and their nanoseconds (a UTC offset is
+    applied; numpy's warning that it keeps no time zone is not passed on).
+
+    Raises:
+        TrajectoryImportError: naming the first cell numpy cannot read as one.
+    """
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        warnings.simplefilter("ignore", DeprecationWarning)
+        try:
+            stamps = np.asarray(cells, dtype="datetime64[ns]")
+        except ValueError:
+            stamps = None
+        if stamps is None or np.isnat(stamps).any():
+            row = next((row for row, cell in enumerate(cells) if not _is_datetime(cell)),
+                       0)
+            raise TrajectoryImportError(f"{where(row)}: {cells[row]!r} is not an ISO 8601 "
+                                        "date-time")
     ticks = stamps.astype(np.int64)
     return ticks / 1e9, (ticks, 1e9)
+
+
+def _is_datetime(cell: str) -> bool:
+    try:
+        return not np.isnat(np.datetime64(cell, "ns"))
+    except ValueError:
+        return False
+
+
+def is_plain_number(text: str) -> bool:
+    """Whether ``text`` (stripped) is a plain ASCII decimal number, ``nan`` or ``inf``."""
+    return NUMBER.fullmatch(text.strip()) is not None
 
 
 def _arrow_numbers(raw: object, column: str, table: Table, is_time: bool

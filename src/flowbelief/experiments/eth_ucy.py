@@ -6,10 +6,23 @@ pedestrian a case; models trained on the scene's train files, selected on its va
 ``run_benchmark(root, out)`` does it for every scene the release has (or ``scenes``): it
 writes the splits to ``OUT/data/SCENE-SPLIT.h5``, trains ``flow`` (the ``trajectory-best``
 preset), fits ``cv`` (constant velocity) and ``cv-kalman`` into ``OUT/runs/SCENE/MODEL``,
-scores each on every test case, and writes ``OUT/metrics.json``
+scores each on every test case, and writes ``OUT/report.md`` and, last, ``OUT/metrics.json``
 (``{scene: {model: {"min_ade_20", "min_fde_20", "ade_1", "fde_1", "nll", ...}}}``, with
-an ``"average"`` entry over the scenes) and ``OUT/report.md``. Finished runs and scores are
-reused, so an interrupted benchmark continues where it stopped.
+an ``"average"`` entry over the scenes, and a ``"manifest"``: the SHA-256 of every file the
+result consists of).
+
+A rerun reuses what is still what it would make now, so an interrupted benchmark continues
+where it stopped, and redoes the rest, one line saying what and why:
+
+* imported data (``OUT/data/SCENE-import.json``: keyed by the SHA-256 of every release
+  file of the scene, the reader and its version, and the written files' SHA-256);
+* trained runs (keyed by their full settings and the fingerprints of their train and val
+  files; an interrupted run is resumed when they match);
+* evaluations (keyed by the evaluation settings, the model file's and the test file's
+  fingerprints).
+
+The previous ``metrics.json`` is checked against its manifest (a file changed since is
+named) and removed before anything is redone: the directory is finished when it exists.
 
 Constant velocity is deterministic, as the field's: its ``min_ade_20`` and ``min_fde_20``
 are its ADE and FDE (twenty identical draws); its NLL uses the Gaussian spread fitted on the
@@ -21,17 +34,21 @@ from __future__ import annotations
 __all__ = ["MODELS", "TASK", "run_benchmark"]
 
 import dataclasses
+import hashlib
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig
+from flowbelief import __version__
+from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig, load_config
 from flowbelief.data import eth_ucy, hdf5
+from flowbelief.data.seal import fingerprint
 from flowbelief.data.tasks import TaskConfig
 from flowbelief.files import atomic_path, read_json, write_json
 from flowbelief.presets import preset
+from flowbelief.runs import binding
 from flowbelief.schema import ConfigError
 
 TASK = TaskConfig(kind="trajectory", steps=12, window=8, min_history=8, target=("px", "py"))
@@ -94,8 +111,6 @@ def run_benchmark(root: str | Path, out: str | Path, scenes: Sequence[str] | Non
     Raises:
         ConfigError: a scene the release lacks, or too few samples.
     """
-    from flowbelief.runs.pipeline import evaluate_run, train_run
-
     root, out = Path(root), Path(out)
     known = eth_ucy.available_scenes(root)
     chosen = list(scenes) if scenes else known
@@ -106,25 +121,19 @@ def run_benchmark(root: str | Path, out: str | Path, scenes: Sequence[str] | Non
                           f"{', '.join(eth_ucy.SCENES)})")
     if samples < 20:
         raise ConfigError(f"samples must be at least 20 (best of 20), got {samples}")
+    changed = _previous_result(out, echo)
+    options = {"coverage_contexts": 10 ** 9, "coverage_samples": samples, "seed": seed}
     metrics: dict = {}
     for scene in chosen:
-        files = _scene_files(root, scene, out / "data", echo)
+        files = _scene_files(root, scene, out / "data", echo, changed)
         metrics[scene] = {}
         for model in MODELS:
             run = out / "runs" / scene / model
-            config = _config(model, files, iterations, seed)
+            config = binding.absolute(_config(model, files, iterations, seed))
             started = time.perf_counter()
-            if not (run / "metrics.json").exists():
-                echo(f"{scene}: training {model} ...")
-                train_run(config, run, resume=(run / "config.toml").exists(),
-                          progress=progress and model == "flow")
+            _train(config, run, scene, model, echo, progress and model == "flow")
             trained = time.perf_counter() - started
-            scored = run / "evaluation.json"
-            if scored.exists():
-                scores = read_json(scored)
-            else:
-                scores = evaluate_run(run, coverage_contexts=10 ** 9,
-                                      coverage_samples=samples, seed=seed)
+            scores = _scores(run, files["test"], options, f"{scene}: {model}", echo)
             metrics[scene][model] = _figures(scores, model)
             echo(f"{scene}: {model}: minADE/minFDE@20 {metrics[scene][model]['min_ade_20']:.3f}"
                  f" / {metrics[scene][model]['min_fde_20']:.3f} m, NLL "
@@ -132,25 +141,193 @@ def run_benchmark(root: str | Path, out: str | Path, scenes: Sequence[str] | Non
                  f"({trained:.0f} s)")
     metrics["average"] = {model: {key: float(np.mean([metrics[s][model][key] for s in chosen]))
                                   for key in KEYS} for model in MODELS}
-    write_json({"scenes": chosen, "protocol": _protocol(iterations, seed, samples),
-                **metrics}, out / "metrics.json")
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text(report(metrics, chosen, iterations, seed, samples))
-    echo(f"wrote {out / 'metrics.json'} and {out / 'report.md'}")
+    manifest = _manifest(out, chosen)  # metrics.json last: the result, its files' hashes
+    write_json({"scenes": chosen, "protocol": _protocol(iterations, seed, samples),
+                "manifest": manifest, **metrics}, out / "metrics.json")
+    echo(f"wrote {out / 'report.md'} and {out / 'metrics.json'}")
     return metrics
 
 
-def _scene_files(root: Path, scene: str, data_dir: Path, echo: Callable[[str], None]
-                 ) -> dict[str, Path]:
-    """The scene's splits as HDF5 files (written once, then reused)."""
+def _sha256(path: Path) -> str:
+    """``sha256:<hex>`` of a file's bytes."""
+    with open(path, "rb") as handle:
+        return "sha256:" + hashlib.file_digest(handle, "sha256").hexdigest()
+
+
+def _result_files(out: Path, scenes: Sequence[str]) -> list[Path]:
+    """The files a finished benchmark's result consists of (relative to ``out``)."""
+    names = [Path("report.md")]
+    for scene in scenes:
+        names += [Path("data") / f"{scene}-{split}.h5" for split in eth_ucy.SPLITS]
+        for model in MODELS:
+            names += [Path("runs") / scene / model / name for name in
+                      ("config.toml", "data.json", "model.pt", "metrics.json",
+                       "evaluation.json")]
+    return names
+
+
+def _manifest(out: Path, scenes: Sequence[str]) -> dict[str, str]:
+    """``{relative path: sha256}`` of the result's files."""
+    return {str(name): _sha256(out / name) for name in _result_files(out, scenes)}
+
+
+def _previous_result(out: Path, echo: Callable[[str], None]) -> set[str]:
+    """Check an earlier run's ``metrics.json`` against its manifest, naming each file
+    changed since, and remove it (the rerun decides what to reuse); the changed names."""
+    path = out / "metrics.json"
+    if not path.exists():
+        return set()
+    try:
+        manifest = read_json(path).get("manifest", {})
+    except ValueError as error:
+        echo(f"{error}: its result is not reused as it stands")
+        manifest = {}
+    changed = set()
+    for name, digest in manifest.items():
+        now = _sha256(out / name) if (out / name).is_file() else "missing"
+        if now != digest:
+            changed.add(name)
+            echo(f"{path}: {name} changed since it was written (its SHA-256 is {now}, "
+                 f"the manifest's {digest})")
+    path.unlink()  # the directory is unfinished until the rerun writes it again
+    return changed
+
+
+def _train(config: RunConfig, run: Path, scene: str, model: str,
+           echo: Callable[[str], None], progress: bool) -> None:
+    """Train ``run`` unless a finished run with ``config``'s settings on the same data is
+    there (another one is retrained, an interrupted one with them resumed)."""
+    from flowbelief.runs.pipeline import train_run
+
+    if not (run / "config.toml").exists():
+        echo(f"{scene}: training {model} ...")
+        train_run(config, run, progress=progress)
+        return
+    finished = (run / "metrics.json").exists()
+    stale = _stale_run(config, run, ignore_paths=finished)
+    if stale is None:
+        if not finished:
+            echo(f"{scene}: {model}: resuming its interrupted training ...")
+            train_run(config, run, resume=True, progress=progress)
+        return
+    echo(f"{scene}: {model}: retraining ({stale})")
+    train_run(config, run, force=True, progress=progress)
+
+
+def _stale_run(config: RunConfig, run: Path, ignore_paths: bool) -> str | None:
+    """Why the run in ``run`` is not the one ``config`` makes now (None: it is): a setting,
+    or its train or val file's fingerprint. With ``ignore_paths``, the data files' paths
+    are not compared (a moved benchmark directory keeps its finished runs)."""
+    from flowbelief.runs.pipeline import differences
+
+    saved = load_config(run / "config.toml")
+    if ignore_paths:
+        config = dataclasses.replace(config, data=dataclasses.replace(
+            config.data, path=saved.data.path, val_path=saved.data.val_path,
+            test_path=saved.data.test_path))
+    if saved != config:
+        return differences(saved, config)
+    described = read_json(run / "data.json") if (run / "data.json").exists() else {}
+    for key, path in (("fingerprint", config.data.path), ("val_fingerprint",
+                                                         config.data.val_path)):
+        if described.get(key) != fingerprint(Path(path)):
+            return f"{Path(path).name} is not the file it was trained on"
+    return None
+
+
+def _scores(run: Path, test: Path, options: dict, what: str, echo: Callable[[str], None]
+            ) -> dict:
+    """The run's evaluation on ``test``: ``evaluation.json`` where it scored this model
+    file on this test file with ``options``, else scored again (and saved with its key)."""
+    from flowbelief.runs.pipeline import evaluate_run
+
+    key = {"model_fingerprint": fingerprint(run / "model.pt"),
+           "test_fingerprint": fingerprint(test)}
+    path = run / "evaluation.json"
+    if path.exists():
+        saved = read_json(path)
+        stale = _stale_scores(saved, key, options)
+        if stale is None:
+            return saved
+        echo(f"{what}: re-scoring ({stale})")
+    scores = evaluate_run(run, write=False, **options)
+    scores.update(key)
+    write_json(scores, path)
+    return scores
+
+
+def _stale_scores(saved: dict, key: dict, options: dict) -> str | None:
+    """Why the evaluation ``saved`` is not the one the benchmark makes now (None: it is)."""
+    settings = saved.get("settings", {})
+    differs = [f"{k} is {v!r}, the evaluation's {settings.get(k)!r}"
+               for k, v in options.items() if settings.get(k) != v]
+    if differs:
+        return "; ".join(differs)
+    if saved.get("split") != "test":
+        return f"it scored the {saved.get('split')} split"
+    if any(name not in saved for name in key):
+        return "it does not name the model and test file it scored"
+    if saved["model_fingerprint"] != key["model_fingerprint"]:
+        return "the model changed since it was scored"
+    if saved["test_fingerprint"] != key["test_fingerprint"]:
+        return "the test data changed since it was scored"
+    return None
+
+
+def _import_key(root: Path, scene: str) -> dict:
+    """What the scene's imported files are made from: every release file's SHA-256 (the
+    files ``eth_ucy.read_split`` reads) and the reader."""
+    release = {}
+    for split in eth_ucy.SPLITS:
+        folder = root / scene / split
+        for path in sorted(folder.glob("*.txt")) if folder.is_dir() else []:
+            if path.is_file():
+                release[f"{split}/{path.name}"] = _sha256(path)
+    return {"release": release, "reader": {"format": eth_ucy.FORMAT, "dt": eth_ucy.DT,
+                                           "flowbelief": __version__}}
+
+
+def _stale_import(record: Path, key: dict, files: dict[str, Path], changed: set[str]
+                  ) -> str | None:
+    """Why the imported files are not what the release makes now (None: they are)."""
+    if not record.exists():
+        return "no import record beside them (imported by an older flowbelief?)"
+    saved = read_json(record)
+    then, now = saved.get("release", {}), key["release"]
+    differs = sorted(name for name in then.keys() | now.keys() if then.get(name) !=
+                     now.get(name))
+    if differs:
+        return "release files changed since: " + ", ".join(differs)
+    if saved.get("reader") != key["reader"]:
+        return f"imported by another reader ({saved.get('reader')}, now {key['reader']})"
+    for split, path in files.items():
+        name = f"data/{path.name}"
+        if name in changed or saved.get("files", {}).get(split) != _sha256(path):
+            return f"{name} changed since it was imported"
+    return None
+
+
+def _scene_files(root: Path, scene: str, data_dir: Path, echo: Callable[[str], None],
+                 changed: set[str] = frozenset()) -> dict[str, Path]:
+    """The scene's splits as HDF5 files: imported once, and again where the release (or
+    a written file) changed since (``_stale_import``)."""
     files = {split: data_dir / f"{scene}-{split}.h5" for split in eth_ucy.SPLITS}
+    record = data_dir / f"{scene}-import.json"
+    key = _import_key(root, scene)
     if all(f.exists() for f in files.values()):
-        return files
+        stale = _stale_import(record, key, files, changed)
+        if stale is None:
+            return files
+        echo(f"{scene}: data: re-importing ({stale})")
     splits = eth_ucy.read_scene(root, scene)  # every file checked before anything is written
     data_dir.mkdir(parents=True, exist_ok=True)
     for split, dataset in splits.items():
         hdf5.save(dataset, files[split])
         echo(f"{scene}: {split}: {len(dataset)} trajectories, {dataset.num_points} points")
+    write_json({**key, "files": {split: _sha256(path) for split, path in files.items()}},
+               record)  # last: the import is complete
     return files
 
 

@@ -12,7 +12,7 @@ moment an earlier run was killed at.
 
 from __future__ import annotations
 
-__all__ = ["reproduce", "reproduce_shard", "shard_status", "summarize"]
+__all__ = ["read_results", "reproduce", "reproduce_shard", "shard_status", "summarize"]
 
 import dataclasses
 import os
@@ -33,6 +33,7 @@ from flowbelief.data.seal import fingerprint
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.files import read_json, write_json
 from flowbelief.locks import InUse, exclusive, holder
+from flowbelief.manifest import ManifestError, check_manifest, manifest_entries
 from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import evaluate_run, paired_gap, train_run
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
@@ -429,6 +430,23 @@ def reproduce_shard(profile_name: str | Path, out: str | Path, shard: str,
             "elapsed_s": round(time.perf_counter() - start, 1)}
 
 
+def read_results(out: str | Path) -> dict:
+    """A finished ``reproduce`` directory's ``metrics.json``, its report and figures checked
+    against the manifest in it (``files``: their SHA-256 when it was written).
+
+    Raises:
+        ValueError: ``metrics.json`` is missing, corrupted, or a file it lists is missing or
+            differs (a later invocation killed half-way, or a file changed since).
+    """
+    out = Path(out)
+    metrics = read_json(out / "metrics.json")
+    if "files" not in metrics:
+        raise ManifestError(f"{out / 'metrics.json'}: lists no files (written by an older "
+                            "version): run reproduce again to collect it")
+    check_manifest(out, metrics["files"], what=f"the reproduce run in {out}")
+    return metrics
+
+
 def clear_outputs(out: Path) -> None:
     """Remove what ``reproduce`` wrote in ``out`` (the report and metrics first, then the
     data, runs, figures and shard logs), for ``--force``."""
@@ -506,6 +524,7 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
     if jobs:
         metrics["jobs"] = jobs
     write_report(metrics, out / "report.md")
-    write_json(metrics, out / "metrics.json")
+    metrics["files"] = manifest_entries(out, ["report.md", *figures.values()])
+    write_json(metrics, out / "metrics.json")  # the completion marker, with the manifest
     _say(f"[report] {out / 'report.md'} ({metrics['elapsed_s']:.0f} s)")
     return metrics

@@ -36,7 +36,7 @@ from flowbelief.models.base import (
     check_context,
 )
 from flowbelief.registry import register
-from flowbelief.validation import as_device, as_numbers, check_range
+from flowbelief.validation import as_device, as_numbers, check_history_length, check_range
 
 if TYPE_CHECKING:
     from flowbelief.online import StreamingFilter
@@ -147,6 +147,7 @@ class Estimator:
             raise InputError(f"times must have shape (T,), got {times.shape}")
         if times.shape[0] == 0:
             raise InputError("the history is empty: give at least one observation")
+        check_history_length(times.shape[0])
         if observations.ndim == 1 and self.observation_dim == 1:
             observations = observations[:, None]
         if observations.ndim != 2 or observations.shape != (times.shape[0],
@@ -296,9 +297,11 @@ def load(run_dir: str | Path, unfinished: bool = False,
 
     Raises:
         RunError: the directory, its configuration or its model is missing, unfinished,
-            corrupt or from an incompatible version, named in the message.
+            corrupt, from an incompatible version or another run's (its run key,
+            ``flowbelief.runs.binding``), named in the message.
     """
     from flowbelief.files import read_checkpoint, read_json
+    from flowbelief.runs.binding import check_key
     from flowbelief.runs.training import TrainingError
 
     run_dir = Path(run_dir)
@@ -324,22 +327,22 @@ def load(run_dir: str | Path, unfinished: bool = False,
     except (ValueError, TypeError) as error:
         raise RunError(f"{run_dir / 'standardizer.json'}: not a standardizer ({error})"
                        ) from None
-    try:
-        data = read_checkpoint(run_dir / "model.pt")
-        model = model_from_checkpoint(data)
-    except (TrainingError, ValueError, KeyError, TypeError, AttributeError,
-            RuntimeError) as error:
-        message = error.args[0] if error.args and isinstance(error.args[0], str) else \
-            f"{type(error).__name__}: {error}"
-        if not message.startswith(str(run_dir / "model.pt")):
-            message = f"{run_dir / 'model.pt'}: {message}"
-        raise RunError(message) from None
     described = {}
     if (run_dir / "data.json").exists():
         try:
             described = read_json(run_dir / "data.json")
         except ValueError as error:
             raise RunError(str(error)) from None
+    try:
+        data = read_checkpoint(run_dir / "model.pt")
+    except (TrainingError, ValueError) as error:
+        raise RunError(_named(run_dir / "model.pt", error)) from None
+    check_key(run_dir / "model.pt", data, described.get("run_key"))  # not another run's
+    try:
+        model = model_from_checkpoint(data)
+    except (TrainingError, ValueError, KeyError, TypeError, AttributeError,
+            RuntimeError) as error:
+        raise RunError(_named(run_dir / "model.pt", error)) from None
     estimator = Estimator(model, config, standardizer, run_dir, described)
     if device is not None:
         try:
@@ -347,3 +350,10 @@ def load(run_dir: str | Path, unfinished: bool = False,
         except InputError as error:
             raise RunError(f"{run_dir}: {error}") from None
     return estimator
+
+
+def _named(path: Path, error: BaseException) -> str:
+    """``error``'s message, beginning with ``path`` (a file that could not be used)."""
+    message = error.args[0] if error.args and isinstance(error.args[0], str) else \
+        f"{type(error).__name__}: {error}"
+    return message if message.startswith(str(path)) else f"{path}: {message}"

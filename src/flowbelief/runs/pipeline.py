@@ -6,8 +6,8 @@ Under ``torchrun`` every rank runs ``train_run``; rank 0 alone writes the run di
 
 from __future__ import annotations
 
-__all__ = ["TrainingData", "data_part", "evaluate_run", "prepare_data", "resolve", "train_run",
-           "training_data"]
+__all__ = ["TrainingData", "check_finished", "data_part", "differences", "evaluate_run",
+           "prepare_data", "resolve", "train_run", "training_data"]
 
 import dataclasses
 import shutil
@@ -21,6 +21,7 @@ from flowbelief.config import ConfigError, RunConfig, load_config, save_config
 from flowbelief.contract import Trainable
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.blocks import BlockTaskData, part_sizes, read_part
+from flowbelief.data.seal import fingerprint
 from flowbelief.data.source import BatchSource
 from flowbelief.data.tasks import NoPairsError, Standardizer, TaskData, build_task
 from flowbelief.data.trajectories import TrajectoryDataset
@@ -121,7 +122,8 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
             shutil.rmtree(run_dir)  # an earlier --force that did not finish
         finished = started = False
     if resume:
-        if finished:
+        if finished:  # nothing to continue: only the same settings on the same data pass
+            check_finished(config, run_dir)
             return read_json(run_dir / "metrics.json")
         if not (run_dir / "config.toml").exists():
             raise RunError(f"{run_dir}: nothing to resume (no config.toml); start without "
@@ -132,20 +134,22 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     elif started:
         raise RunError(f"{run_dir}: an interrupted run is there; pass --resume to continue it "
                        "or --force to start anew (resume=True, force=True from Python)")
+    described, saved = {}, None
     if resume:
-        described = read_json(run_dir / "data.json") if (run_dir / "data.json").exists() \
-            else {}
-        binding.check(run_dir, Path(config.data.path), described, accept_data_change)
+        described, saved = _described(run_dir), _saved_config(run_dir)
+        config, saved = _own_data(run_dir, config, saved, described, accept_data_change)
     data = training_data(config)
     data.description.update(binding.binding(data.config, run_dir))
+    # the run's key, kept from its start (a resumed run's file may be an accepted change)
+    key = described.get("run_key") if resume else binding.run_key(data.config,
+                                                                     data.description)
+    if key is not None:
+        data.description["run_key"] = key
     # the saved configuration names the default target: compare the resolved one
-    saved = load_config(run_dir / "config.toml") if resume else None
-    if saved is not None and saved.data.path and not Path(saved.data.path).is_absolute():
-        saved = binding.absolute(saved)  # a run from before absolute paths
     if resume and saved != data.config:
-        raise RunError(f"{run_dir}: the configuration differs from the run's config.toml; "
-                       "resume with the same options (or --config "
-                       f"{run_dir / 'config.toml'}), or --force to start anew")
+        raise RunError(f"{run_dir}: the configuration differs from the run's config.toml "
+                       f"({differences(saved, data.config)}); resume with the same options "
+                       f"(or --config {run_dir / 'config.toml'}), or --force to start anew")
     config, train_data, val_data = data.config, data.train, data.val
     standardizer, skipped = data.standardizer, data.skipped
     torch.manual_seed(config.train.seed)
@@ -167,7 +171,8 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
 
         summary = {**model.summary(), "short_trajectories": skipped}
         if ctx.main:
-            save_torch(model.checkpoint(), run_dir / "model.pt")
+            extra = {} if key is None else {"run_key": key}
+            save_torch({**model.checkpoint(), **extra}, run_dir / "model.pt")
             write_json(summary, run_dir / "metrics.json")
             if replaces is not None:
                 _replace_directory(run_dir, replaces)
@@ -176,12 +181,94 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
     distributed.barrier(ctx)  # the run directory exists for every rank
     resume = resume and (run_dir / "checkpoint.pt").exists()  # killed before a checkpoint
     summary = fit(model, train_data, val_data, config.train, run_dir, resume=resume,
-                  progress=progress, summary_extra={"short_trajectories": skipped})
+                  progress=progress, summary_extra={"short_trajectories": skipped},
+                  run_key=key)
     if replaces is not None:
         distributed.barrier(ctx)
         if ctx.main:
             _replace_directory(run_dir, replaces)
     return summary
+
+
+def differences(saved: RunConfig, config: RunConfig) -> str:
+    """The settings in which ``config`` differs from a run's ``saved`` one, as
+    ``key is new, the run's old``, separated by semicolons."""
+    def flat(values: dict, prefix: str = "") -> dict:
+        out = {}
+        for key, value in values.items():
+            if isinstance(value, dict):
+                out.update(flat(value, f"{prefix}{key}."))
+            else:
+                out[f"{prefix}{key}"] = value
+        return out
+
+    then, now = flat(saved.to_dict()), flat(config.to_dict())
+    keys = [k for k in sorted(then.keys() | now.keys()) if then.get(k) != now.get(k)]
+    return "; ".join(f"{k} is {now.get(k)!r}, the run's {then.get(k)!r}" for k in keys)
+
+
+def check_finished(config: RunConfig, run_dir: Path) -> None:
+    """Refuse ``train --resume`` of the finished run ``run_dir`` with settings other than
+    its own, or on another data file (a finished run has nothing to continue).
+
+    Raises:
+        RunError: a setting differs (each is named); or the data file's fingerprint
+            differs from the run's (``binding.DataMismatch``).
+    """
+    config, saved, described = binding.absolute(config), _saved_config(run_dir), \
+        _described(run_dir)
+    if config.data.path == saved.data.path:  # the run's own file, where a copy of it is
+        path = binding.locate(run_dir, saved, described)
+        config, saved = _at(config, path), _at(saved, path)
+    if not config.task.target:  # the data's default target: the run saved what it was
+        config = dataclasses.replace(config, task=dataclasses.replace(
+            config.task, target=saved.task.target))
+    if saved != config:
+        raise RunError(f"{run_dir}: a finished run with other settings is there "
+                       f"({differences(saved, config)}); --force retrains it with these, "
+                       "or resume with the run's own options")
+    then, now = described.get("fingerprint"), fingerprint(Path(config.data.path))
+    if then and now != then:
+        raise binding.DataMismatch(
+            f"{config.data.path}: not the data file the finished run {run_dir} was trained "
+            f"on (its fingerprint is {now}, the run's {then}); --force retrains it on this "
+            "file")
+
+
+def _saved_config(run_dir: Path) -> RunConfig:
+    """The run's ``config.toml``, its data path made absolute (runs from before absolute
+    paths stored it as typed)."""
+    saved = load_config(run_dir / "config.toml")
+    if saved.data.path and not Path(saved.data.path).is_absolute():
+        saved = binding.absolute(saved)
+    return saved
+
+
+def _described(run_dir: Path) -> dict:
+    """The run's ``data.json`` (empty for runs from before it)."""
+    return read_json(run_dir / "data.json") if (run_dir / "data.json").exists() else {}
+
+
+def _at(config: RunConfig, path: Path) -> RunConfig:
+    """``config`` with the data file ``path``."""
+    return dataclasses.replace(config, data=dataclasses.replace(config.data, path=str(path)))
+
+
+def _own_data(run_dir: Path, config: RunConfig, saved: RunConfig, described: dict,
+              accept: bool) -> tuple[RunConfig, RunConfig]:
+    """``config`` and the run's ``saved`` one for resuming on the run's data: where
+    ``config`` names the run's own file, the place that holds it (``binding.find``: a moved
+    or copied project's copy); another file is checked as given.
+
+    Raises:
+        RunError: no such file; or ``binding.DataMismatch``: not the run's file (unless
+            ``accept``).
+    """
+    if config.data.path == saved.data.path:
+        path, _ = binding.find(run_dir, saved, described, accept)
+        return _at(config, path), _at(saved, path)
+    binding.check(run_dir, Path(config.data.path), described, accept)
+    return config, saved
 
 
 def _replace_directory(new: Path, old: Path) -> None:
@@ -309,16 +396,15 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
     run_dir = Path(run_dir)
     estimator: Estimator = load(run_dir, device=device)
     config = estimator.config
-    try:
-        run_path = binding.locate(run_dir, config, estimator.data)
-    except RunError:
-        if data_path is None:
-            raise
-        run_path = None
-    own = data_path is None or (run_path is not None and
-                                Path(data_path).resolve() == run_path.resolve())
+    own = data_path is None or binding.is_own(run_dir, config, estimator.data, Path(data_path))
     if own:
-        data_fingerprint = binding.check(run_dir, run_path, estimator.data, accept_data_change)
+        if data_path is None:
+            run_path, data_fingerprint = binding.find(run_dir, config, estimator.data,
+                                                      accept_data_change)
+        else:
+            run_path = Path(data_path)
+            data_fingerprint = binding.check(run_dir, run_path, estimator.data,
+                                             accept_data_change)
         config = dataclasses.replace(config, data=dataclasses.replace(config.data,
                                                                       path=str(run_path)))
         if split == "all":
@@ -327,8 +413,6 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
             dataset = data_part(config, split)
         where = f"{run_path} [{split} split]"
     else:
-        from flowbelief.data.seal import fingerprint
-
         dataset = datasets.load(data_path)
         data_fingerprint = fingerprint(Path(data_path))
         where = str(data_path)

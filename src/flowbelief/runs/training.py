@@ -56,6 +56,7 @@ from flowbelief.errors import TrainingError
 from flowbelief.evaluation.scoring import target_log_prob
 from flowbelief.files import atomic_path, read_checkpoint, save_torch, write_json
 from flowbelief.runs import distributed
+from flowbelief.runs.binding import check_key
 from flowbelief.runs.optimizer import adam
 
 CHECKPOINT_FORMAT = "flowbelief-checkpoint"
@@ -112,6 +113,7 @@ def fit(
     model_extra: dict | None = None,
     callback: Callable[[int, float], None] | None = None,
     summary_extra: dict | None = None,
+    run_key: str | None = None,
 ) -> dict:
     """Train ``model`` on ``train``; validate on ``val``; checkpoint into ``run_dir``.
 
@@ -126,6 +128,9 @@ def fit(
         callback: called as ``callback(iteration, loss)`` after every step (an exception
             raised there interrupts training like Ctrl-C would).
         summary_extra: extra entries for the summary (e.g. what the data held).
+        run_key: the run's key (``flowbelief.runs.binding.run_key``): stored in
+            ``model.pt`` and ``checkpoint.pt``, and a checkpoint resumed from must carry it
+            (None: not stored, not checked).
 
     Returns:
         The training summary (also ``run_dir/metrics.json``).
@@ -137,7 +142,7 @@ def fit(
     """
     from tqdm import tqdm
 
-    trainer = _Trainer(model, config, run_dir, model_extra)
+    trainer = _Trainer(model, config, run_dir, model_extra, run_key)
     if resume:
         trainer.resume()
     val_index = None if val is None else _validation_index(val, config)
@@ -208,7 +213,7 @@ class _Trainer:
     """
 
     def __init__(self, model: Trainable, config: TrainConfig, run_dir: str | Path | None,
-                 model_extra: dict | None) -> None:
+                 model_extra: dict | None, run_key: str | None = None) -> None:
         if config.device == "cuda" and not torch.cuda.is_available():
             raise TrainingError("train.device is 'cuda' but no CUDA device is available")
         self.ctx = distributed.context(config.device)
@@ -216,6 +221,9 @@ class _Trainer:
             raise TrainingError(f"train.batch_size = {config.batch_size} is smaller than the "
                                 f"{self.ctx.world_size} processes; every rank needs a share")
         self.model, self.config, self.model_extra = model, config, model_extra or {}
+        self.run_key = run_key
+        if run_key is not None:
+            self.model_extra = {**self.model_extra, "run_key": run_key}
         self.run_dir = Path(run_dir) if run_dir is not None else None
         self.device = self.ctx.device(config.device)
         self.writes = self.run_dir is not None and self.ctx.main
@@ -241,7 +249,13 @@ class _Trainer:
 
     def resume(self) -> None:
         """Continue from ``run_dir/checkpoint.pt``: weights, optimizer, schedule, RNGs and
-        state, after checking that it is this run's."""
+        state, after checking that it is this run's (its format, training configuration and
+        run key).
+
+        Raises:
+            TrainingError: no checkpoint, or one of another format or configuration.
+            flowbelief.runs.binding.ForeignFile: another run's checkpoint (its run key).
+        """
         path = self.checkpoint_path
         if path is None or not path.exists():
             raise TrainingError(f"nothing to resume: {path} does not exist")
@@ -252,6 +266,7 @@ class _Trainer:
             raise TrainingError(f"{path}: checkpoint format version {data.get('version')}, "
                                 f"this flowbelief resumes version {CHECKPOINT_VERSION}; start "
                                 "the run anew (--force)")
+        check_key(path, data, self.run_key)
         if data.get("train_config") != asdict(self.config):
             raise TrainingError(f"{path}: the training configuration differs from the "
                                 "checkpoint's; use the run's own config.toml or start anew")
@@ -391,7 +406,8 @@ class _Trainer:
                     "optimizer": self.optimizer.state_dict(),
                     "scheduler": self.scheduler.state_dict(),
                     "generator": self.generator.get_state(),
-                    "torch_rng": torch.get_rng_state(), "state": self.state},
+                    "torch_rng": torch.get_rng_state(), "state": self.state,
+                    **({} if self.run_key is None else {"run_key": self.run_key})},
                    self.checkpoint_path)
         _write_log(self.state["rows"], self.run_dir / "loss.csv")
 

@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from flowbelief.data.trajectories import BLOCK_TRAJECTORIES, TrajectoryDataset, concatenate
+from flowbelief.limits import MAX_STEPS
 from flowbelief.schema import from_dict
 from flowbelief.vehicle.model import VehicleModel
 
@@ -56,7 +57,6 @@ VARIANTS = ("published", "paper-text")
 CHUNK = BLOCK_TRAJECTORIES  # trajectories per independent random stream (results do not
 # depend on batching)
 BLOCK_STATES = 2_000_000  # at most this many states per block (long trajectories: fewer per block)
-MAX_STEPS = 100_000  # per trajectory
 MAX_POINTS = 1_000_000_000  # expected kept points of one simulation (about 70 GB of arrays)
 MAX_FILE_POINTS = 100_000_000_000  # ... of one simulation written block by block to a file
 
