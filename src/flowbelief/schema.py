@@ -10,7 +10,7 @@ torch, numpy and HDF5 take).
 
 from __future__ import annotations
 
-__all__ = ["INT64_MAX", "INT64_MIN", "ConfigError", "check_ranges", "from_dict"]
+__all__ = ["INT64_MAX", "INT64_MIN", "ConfigError", "check_ranges", "dotted", "from_dict"]
 
 import dataclasses
 import types
@@ -23,6 +23,18 @@ INT64_MIN = -(2**63)
 
 class ConfigError(ValueError):
     """A configuration that cannot be used, naming the key and the problem."""
+
+
+def dotted(values: dict, prefix: str = "") -> dict[str, object]:
+    """Nested tables as dotted keys: ``{"model": {"kind": "pf"}}`` -> ``{"model.kind": "pf"}``
+    (an empty table stays a value)."""
+    flat: dict[str, object] = {}
+    for key, value in values.items():
+        if isinstance(value, dict) and value:
+            flat.update(dotted(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
 
 
 def _type_ok(value: object, annotation: object) -> bool:

@@ -12,6 +12,7 @@ from click.testing import CliRunner
 from flowbelief.cli import main
 from flowbelief.config import ConfigError
 from flowbelief.experiments import load_profile
+from flowbelief.schema import dotted
 
 
 def test_shipped_profiles_load_and_extend():
@@ -70,16 +71,6 @@ def test_the_full_profile_runs_the_papers_batch_and_the_presets_exactly():
             assert ours == trained.to_dict(), run
 
 
-def _flat(values: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in values.items():
-        if isinstance(value, dict):
-            out.update(_flat(value, f"{prefix}{key}."))
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def test_the_full_ablation_changes_one_thing_a_step():
     """Each step of ``--full``'s ablation differs from the one before in exactly the keys
     its change names, for every seed, and all are measured against the particle filter."""
@@ -99,8 +90,8 @@ def test_the_full_ablation_changes_one_thing_a_step():
         assert after.seeds == before.seeds == (0, 1, 2)
         assert profile.reference(after).name == profile.reference(before).name == "history-pf"
         for seed in after.seeds:
-            a = _flat(before.run_config("d.h5", seed, profile.defaults).to_dict())
-            b = _flat(after.run_config("d.h5", seed, profile.defaults).to_dict())
+            a = dotted(before.run_config("d.h5", seed, profile.defaults).to_dict())
+            b = dotted(after.run_config("d.h5", seed, profile.defaults).to_dict())
             differ = {k for k in a.keys() | b.keys() if a.get(k) != b.get(k)}
             assert differ == keys, (after.name, differ)
 

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from flowbelief import registry
 from flowbelief.files import atomic_path
+from flowbelief.schema import dotted
 
 
 def _pm(value: float | None, spread: float | None, digits: int = 3) -> str:
@@ -34,20 +35,9 @@ def _value(value: object) -> str:
     return str(value)
 
 
-def _flatten(values: dict, prefix: str = "") -> list[tuple[str, object]]:
-    """Nested tables as dotted keys: ``{"model": {"kind": "pf"}}`` -> ``model.kind``."""
-    items: list[tuple[str, object]] = []
-    for key, value in values.items():
-        if isinstance(value, dict) and value:
-            items += _flatten(value, f"{prefix}{key}.")
-        else:
-            items.append((f"{prefix}{key}", value))
-    return items
-
-
 def _settings(values: dict) -> str:
     """``values`` as a list of ``key = value`` code spans, for text or a table cell."""
-    items = _flatten(values)
+    items = list(dotted(values).items())
     if not items:
         return "none (the defaults)"
     return ", ".join(f"`{k} = {_value(v)}`".replace("|", "\\|") for k, v in items)

@@ -32,6 +32,7 @@ from flowbelief.runs import binding, distributed
 from flowbelief.runs.estimator import Estimator, RunError, build_model, load
 from flowbelief.runs.pair_scores import reference_log_prob
 from flowbelief.runs.training import fit
+from flowbelief.schema import dotted
 
 PARTS = ("train", "val", "test")
 SPLITS = (*PARTS, "all")
@@ -193,16 +194,7 @@ def train_run(config: RunConfig, run_dir: str | Path, resume: bool = False,
 def differences(saved: RunConfig, config: RunConfig) -> str:
     """The settings in which ``config`` differs from a run's ``saved`` one, as
     ``key is new, the run's old``, separated by semicolons."""
-    def flat(values: dict, prefix: str = "") -> dict:
-        out = {}
-        for key, value in values.items():
-            if isinstance(value, dict):
-                out.update(flat(value, f"{prefix}{key}."))
-            else:
-                out[f"{prefix}{key}"] = value
-        return out
-
-    then, now = flat(saved.to_dict()), flat(config.to_dict())
+    then, now = dotted(saved.to_dict()), dotted(config.to_dict())
     keys = [k for k in sorted(then.keys() | now.keys()) if then.get(k) != now.get(k)]
     return "; ".join(f"{k} is {now.get(k)!r}, the run's {then.get(k)!r}" for k in keys)
 
