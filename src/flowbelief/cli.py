@@ -932,7 +932,7 @@ def _echo_status(profile: str, out: Path) -> None:
     if (out / "metrics.json").exists():
         from flowbelief.experiments import read_results
 
-        files = read_results(out)["files"]  # refuses a report or figure the manifest lacks
+        files = read_results(out)["manifest"]  # refuses a report or figure not as listed
         click.echo(f"collected: {out / 'report.md'} and {len(files) - 1} figures match "
                    "the manifest in metrics.json")
 

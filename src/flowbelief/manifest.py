@@ -1,21 +1,22 @@
 """Manifests of multi-file outputs: the SHA-256 of every file an output consists of.
 
-A command whose output is several files (``reproduce``, ``benchmark``, ``export``) writes
-them first and its manifest last, so a directory without a manifest is unfinished, and a
-reader that checks the manifest (``check_manifest``) refuses a mix of files from two
-invocations (one killed half-way through) or a file changed since, naming it.
+A command whose output is several files (``reproduce``, ``benchmark eth-ucy``) writes them
+first and its ``metrics.json`` last, with their digests under ``"manifest"``; so a
+directory without it is unfinished, and a reader that checks the manifest
+(``check_manifest``, ``changed_files``) notices a mix of files from two invocations (one
+killed half-way through) or a file changed since, naming it. (``export``'s manifest is its
+``PREFIX.json``: see ``flowbelief.export``.)
 """
 
 from __future__ import annotations
 
-__all__ = ["ManifestError", "check_manifest", "file_sha256", "manifest_entries"]
+__all__ = ["ManifestError", "changed_files", "check_manifest", "file_sha256",
+           "manifest_entries"]
 
 import hashlib
 import os
 from collections.abc import Iterable
 from pathlib import Path
-
-CHUNK = 1 << 20
 
 
 class ManifestError(ValueError):
@@ -23,19 +24,32 @@ class ManifestError(ValueError):
 
 
 def file_sha256(path: str | os.PathLike) -> str:
-    """The SHA-256 (hex) of a file's bytes, read in 1 MiB chunks."""
-    digest = hashlib.sha256()
+    """``sha256:<hex>`` of a file's bytes."""
     with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(CHUNK), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
+        return "sha256:" + hashlib.file_digest(handle, "sha256").hexdigest()
 
 
-def manifest_entries(directory: str | os.PathLike, names: Iterable[str]) -> dict[str, str]:
-    """``{name: sha256}`` of the files ``names`` (paths relative to ``directory``), sorted,
-    for a manifest (a JSON file written through ``files.write_json``, or a key of one)."""
+def manifest_entries(directory: str | os.PathLike, names: Iterable[str | os.PathLike]
+                     ) -> dict[str, str]:
+    """``{name: "sha256:<hex>"}`` of the files ``names`` (relative to ``directory``), sorted."""
     directory = Path(directory)
-    return {name: file_sha256(directory / name) for name in sorted(set(names))}
+    return {name: file_sha256(directory / name) for name in sorted({str(n) for n in names})}
+
+
+def changed_files(directory: str | os.PathLike, entries: dict[str, str]) -> dict[str, str]:
+    """The files of a manifest that are not as listed: ``{name: what is there now}`` (its
+    digest, ``"missing"`` or ``"not a regular file"``), in the manifest's order."""
+    directory = Path(directory)
+    changed = {}
+    for name, expected in entries.items():
+        path = directory / name
+        if not path.exists():
+            changed[name] = "missing"
+        elif not path.is_file():
+            changed[name] = "not a regular file"
+        elif (now := file_sha256(path)) != expected:
+            changed[name] = now
+    return changed
 
 
 def check_manifest(directory: str | os.PathLike, entries: dict[str, str],
@@ -44,19 +58,17 @@ def check_manifest(directory: str | os.PathLike, entries: dict[str, str],
 
     Args:
         directory: the folder the manifest's names are relative to.
-        entries: ``{name: sha256}``, as ``manifest_entries`` made it.
-        what: how the message names the output (e.g. ``"the reproduce run"``).
+        entries: ``{name: "sha256:<hex>"}``, as ``manifest_entries`` made it.
+        what: how the message names the output (e.g. ``"the reproduce run in results"``).
 
     Raises:
         ManifestError: a listed file is missing, not a regular file, or differs; the message
-            names it and the output.
+            names the first such file and the output.
     """
-    directory = Path(directory)
-    for name, expected in entries.items():
-        path = directory / name
-        if not path.is_file():
-            raise ManifestError(f"{path}: missing from {what} (listed in its manifest)")
-        if file_sha256(path) != expected:
-            raise ManifestError(f"{path}: differs from the file {what} wrote (its SHA-256 "
-                                "does not match the manifest): a later or interrupted "
-                                "invocation mixed files, or it was changed since")
+    for name, now in changed_files(directory, entries).items():
+        path = Path(directory) / name
+        if now in ("missing", "not a regular file"):
+            raise ManifestError(f"{path}: {now}, but {what} lists it in its manifest")
+        raise ManifestError(f"{path}: differs from the file {what} wrote (its SHA-256 does "
+                            "not match the manifest's): a later or interrupted invocation "
+                            "mixed files, or it was changed since")

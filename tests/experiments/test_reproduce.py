@@ -235,7 +235,7 @@ def test_tiny_reproduce_end_to_end(tmp_path, monkeypatch):
     # the report and figures are listed with their SHA-256 in metrics.json, written last;
     # --status checks them and names a figure that a later invocation left half-replaced
     metrics = json.loads((out / "metrics.json").read_text())
-    assert set(metrics["files"]) == {"report.md", *metrics["figures"].values()}
+    assert set(metrics["manifest"]) == {"report.md", *metrics["figures"].values()}
     status = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
                                        "--status"])
     assert status.exit_code == 0, status.output

@@ -34,7 +34,6 @@ from __future__ import annotations
 __all__ = ["MODELS", "TASK", "run_benchmark"]
 
 import dataclasses
-import hashlib
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -47,6 +46,7 @@ from flowbelief.data import eth_ucy, hdf5
 from flowbelief.data.seal import fingerprint
 from flowbelief.data.tasks import TaskConfig
 from flowbelief.files import atomic_path, read_json, write_json
+from flowbelief.manifest import changed_files, file_sha256, manifest_entries
 from flowbelief.presets import preset
 from flowbelief.runs import binding
 from flowbelief.schema import ConfigError
@@ -143,17 +143,12 @@ def run_benchmark(root: str | Path, out: str | Path, scenes: Sequence[str] | Non
                                   for key in KEYS} for model in MODELS}
     with atomic_path(out / "report.md") as tmp:
         tmp.write_text(report(metrics, chosen, iterations, seed, samples))
-    manifest = _manifest(out, chosen)  # metrics.json last: the result, its files' hashes
+    # metrics.json last: the result, with its files' hashes
+    manifest = manifest_entries(out, _result_files(out, chosen))
     write_json({"scenes": chosen, "protocol": _protocol(iterations, seed, samples),
                 "manifest": manifest, **metrics}, out / "metrics.json")
     echo(f"wrote {out / 'report.md'} and {out / 'metrics.json'}")
     return metrics
-
-
-def _sha256(path: Path) -> str:
-    """``sha256:<hex>`` of a file's bytes."""
-    with open(path, "rb") as handle:
-        return "sha256:" + hashlib.file_digest(handle, "sha256").hexdigest()
 
 
 def _result_files(out: Path, scenes: Sequence[str]) -> list[Path]:
@@ -168,11 +163,6 @@ def _result_files(out: Path, scenes: Sequence[str]) -> list[Path]:
     return names
 
 
-def _manifest(out: Path, scenes: Sequence[str]) -> dict[str, str]:
-    """``{relative path: sha256}`` of the result's files."""
-    return {str(name): _sha256(out / name) for name in _result_files(out, scenes)}
-
-
 def _previous_result(out: Path, echo: Callable[[str], None]) -> set[str]:
     """Check an earlier run's ``metrics.json`` against its manifest, naming each file
     changed since, and remove it (the rerun decides what to reuse); the changed names."""
@@ -184,13 +174,10 @@ def _previous_result(out: Path, echo: Callable[[str], None]) -> set[str]:
     except ValueError as error:
         echo(f"{error}: its result is not reused as it stands")
         manifest = {}
-    changed = set()
-    for name, digest in manifest.items():
-        now = _sha256(out / name) if (out / name).is_file() else "missing"
-        if now != digest:
-            changed.add(name)
-            echo(f"{path}: {name} changed since it was written (its SHA-256 is {now}, "
-                 f"the manifest's {digest})")
+    changed = changed_files(out, manifest)
+    for name, now in changed.items():
+        echo(f"{path}: {name} changed since it was written (now {now}, the manifest's "
+             f"{manifest[name]})")
     path.unlink()  # the directory is unfinished until the rerun writes it again
     return changed
 
@@ -284,7 +271,7 @@ def _import_key(root: Path, scene: str) -> dict:
         folder = root / scene / split
         for path in sorted(folder.glob("*.txt")) if folder.is_dir() else []:
             if path.is_file():
-                release[f"{split}/{path.name}"] = _sha256(path)
+                release[f"{split}/{path.name}"] = file_sha256(path)
     return {"release": release, "reader": {"format": eth_ucy.FORMAT, "dt": eth_ucy.DT,
                                            "flowbelief": __version__}}
 
@@ -304,7 +291,7 @@ def _stale_import(record: Path, key: dict, files: dict[str, Path], changed: set[
         return f"imported by another reader ({saved.get('reader')}, now {key['reader']})"
     for split, path in files.items():
         name = f"data/{path.name}"
-        if name in changed or saved.get("files", {}).get(split) != _sha256(path):
+        if name in changed or saved.get("files", {}).get(split) != file_sha256(path):
             return f"{name} changed since it was imported"
     return None
 
@@ -326,7 +313,7 @@ def _scene_files(root: Path, scene: str, data_dir: Path, echo: Callable[[str], N
     for split, dataset in splits.items():
         hdf5.save(dataset, files[split])
         echo(f"{scene}: {split}: {len(dataset)} trajectories, {dataset.num_points} points")
-    write_json({**key, "files": {split: _sha256(path) for split, path in files.items()}},
+    write_json({**key, "files": {split: file_sha256(path) for split, path in files.items()}},
                record)  # last: the import is complete
     return files
 

@@ -432,7 +432,7 @@ def reproduce_shard(profile_name: str | Path, out: str | Path, shard: str,
 
 def read_results(out: str | Path) -> dict:
     """A finished ``reproduce`` directory's ``metrics.json``, its report and figures checked
-    against the manifest in it (``files``: their SHA-256 when it was written).
+    against the manifest in it (``manifest``: their SHA-256 when it was written).
 
     Raises:
         ValueError: ``metrics.json`` is missing, corrupted, or a file it lists is missing or
@@ -440,10 +440,10 @@ def read_results(out: str | Path) -> dict:
     """
     out = Path(out)
     metrics = read_json(out / "metrics.json")
-    if "files" not in metrics:
-        raise ManifestError(f"{out / 'metrics.json'}: lists no files (written by an older "
-                            "version): run reproduce again to collect it")
-    check_manifest(out, metrics["files"], what=f"the reproduce run in {out}")
+    if "manifest" not in metrics:
+        raise ManifestError(f"{out / 'metrics.json'}: has no manifest of its files (written "
+                            "by an older version): run reproduce again to collect it")
+    check_manifest(out, metrics["manifest"], what=f"the reproduce run in {out}")
     return metrics
 
 
@@ -524,7 +524,7 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
     if jobs:
         metrics["jobs"] = jobs
     write_report(metrics, out / "report.md")
-    metrics["files"] = manifest_entries(out, ["report.md", *figures.values()])
+    metrics["manifest"] = manifest_entries(out, ["report.md", *figures.values()])
     write_json(metrics, out / "metrics.json")  # the completion marker, with the manifest
     _say(f"[report] {out / 'report.md'} ({metrics['elapsed_s']:.0f} s)")
     return metrics
