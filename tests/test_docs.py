@@ -135,3 +135,17 @@ def test_the_readme_installs_the_torch_the_package_asks_for():
     dependencies = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["dependencies"]
     (torch,) = [d for d in dependencies if d.startswith("torch")]
     assert torch == f"torch>={pin[:pin.rindex('.')]}", (torch, pin)
+
+
+def test_the_stated_bounds_are_the_codes():
+    """Each row of the bounds table in guarantees.md names a constant and its value, and the
+    constant has that value."""
+    import importlib
+
+    rows = re.findall(r"^  \| (.+?) \| ([\d,]+)[^|]*\| `([\w.]+)` \|$",
+                      (DOCS / "guarantees.md").read_text(), re.M)
+    assert len(rows) >= 10, rows
+    for what, bound, constant in rows:
+        module, name = constant.rsplit(".", 1)
+        value = getattr(importlib.import_module(module), name)
+        assert value == int(bound.replace(",", "")), (what, bound, constant, value)

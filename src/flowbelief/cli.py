@@ -1282,15 +1282,18 @@ def _plot_belief(belief, observations, estimator, names, units, at, path: Path  
 @main.command(name="plot-loss")
 @click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
 @click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="the PNG to write [default: RUN_DIR/loss.png]")
+              help="the PNG to write [default: RUN_DIR/loss.png, redrawn each time]")
+@click.option("--force", is_flag=True, help="replace an existing --out file")
 @_fail_cleanly
 @_locking("out")
-def plot_loss(run_dir: Path, out: Path | None) -> None:
+def plot_loss(run_dir: Path, out: Path | None, force: bool) -> None:
     """Draw RUN_DIR's training loss and validation log-likelihood (from its loss.csv; also
     of an unfinished run, up to its last checkpoint)."""
     from flowbelief.evaluation.plots import loss_log_figure, save_figure
 
+    default = out is None
     out = out or run_dir / "loss.png"
+    _check_outputs([out], force or default, [("the run's loss.csv", run_dir / "loss.csv")])
     save_figure(loss_log_figure(run_dir / "loss.csv", title=str(run_dir)), out)
     click.echo(f"wrote {out}")
 

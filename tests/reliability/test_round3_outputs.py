@@ -355,6 +355,26 @@ def test_item12_merge_refuses_an_output_that_is_one_of_its_parts(tmp_path, parts
     assert mine[0].read_bytes() == before
 
 
+def test_item12_plot_loss_keeps_an_existing_file_and_its_input(tmp_path, tiny_runs):
+    """'... overwrite existing files without --force': plot-loss --out too (its default,
+    RUN_DIR/loss.png, is its own figure and is redrawn)."""
+    run = tmp_path / "run"
+    shutil.copytree(tiny_runs["history"], run)
+    mine = tmp_path / "mine.png"
+    mine.write_text("keep me\n")
+    assert_clean_cli_failure(invoke(["plot-loss", run, "--out", mine]), "exists", "--force")
+    assert mine.read_text() == "keep me\n"
+    losses = (run / "loss.csv").read_bytes()
+    result = invoke(["plot-loss", run, "--out", run / "loss.csv", "--force"])
+    assert_clean_cli_failure(result, "same file", "loss.csv")
+    assert (run / "loss.csv").read_bytes() == losses
+    for _ in range(2):
+        result = invoke(["plot-loss", run])
+        assert result.exit_code == 0, result.output
+    assert invoke(["plot-loss", run, "--out", mine, "--force"]).exit_code == 0
+    assert mine.read_bytes().startswith(b"\x89PNG")
+
+
 # --- item 15 ---------------------------------------------------------------------------------
 @pytest.fixture()
 def full_disk(tmp_path):
