@@ -21,9 +21,10 @@ from pathlib import Path
 import torch
 
 from benchmarks import data as data_benchmark
-from benchmarks import suite, tracks
+from benchmarks import loop, suite, tracks
 
-SECTIONS = ("train", "inference", "evaluation", "streaming", "data", "quality", "memory")
+SECTIONS = ("train", "loop", "inference", "evaluation", "streaming", "data", "quality",
+            "memory")
 
 
 def _row(label: str, result: dict, suffix: str = "") -> list[str]:
@@ -121,6 +122,11 @@ def main() -> None:
                             f"{iterations} iterations:\n\n"
                             + suite.profile_iteration(problem, model, iterations=iterations)
                             + "\n\n")
+    if "loop" not in skip:
+        print("[lstm] the train loop end to end ...", file=sys.stderr, flush=True)
+        results["loop"] = loop.run(2_000 if quick else 20_000, threads=1,
+                                   repeats=5 if quick else 100,
+                                   iterations=(5, 65) if quick else (loop.SHORT, loop.LONG))
     for kind in ("lstm", "transformer-encdec"):
         if kind not in problems:
             continue
@@ -167,6 +173,17 @@ def main() -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     report = [f"machine: {results['machine']}", "", _table(rows)]
+    if "loop" in results:
+        report += ["", "flowbelief train, per iteration (1 thread, batch 2,048, "
+                   f"{results['loop']['trajectories']:,} trajectories):"]
+        for architecture in loop.ARCHITECTURES:
+            row = results["loop"][architecture]
+            line = (f"  {architecture}: the loop {row['loop_ms']:.2f} ms, the step alone "
+                    f"{row['step_ms']:.2f} ms ({row['loop_over_step']:.2f}x)")
+            if "nflows_ms" in row:
+                line += (f", the nflows reference's step {row['nflows_ms']:.2f} ms "
+                         f"({row['nflows_over_loop']:.2f}x slower than the loop)")
+            report.append(line + f"; 40,000 iterations {row['40000_iterations_min']:.1f} min")
     if "data" in results:
         d = results["data"]
         report += ["", f"data: simulate {d['trajectories']:,} trajectories {d['simulate_s']:.2f} s,"

@@ -71,6 +71,11 @@ def test_quick_suite_runs(tmp_path):
     for key in ("flowbelief", "flowbelief-published", "published"):
         assert results["train_iteration"]["lstm"][key] > 0
     assert "self cpu" in (out / "profile.txt").read_text().lower()
+    for architecture in ("published", "default"):  # the train loop end to end, and the step
+        row = results["loop"][architecture]
+        assert row["loop_ms"] > 0 and row["step_ms"] > 0, row
+        assert row["loop_over_step"] == row["loop_ms"] / row["step_ms"]
+    assert results["loop"]["published"]["nflows_ms"] > 0
 
 
 def test_many_track_benchmark_runs_small():
