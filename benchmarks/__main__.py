@@ -115,6 +115,9 @@ def main() -> None:
             result = suite.train_iteration(problem, suite.contenders(problem, model), n)
             results["train_iteration"][kind] = result
             rows.append(_row(f"train iteration, {kind}", result))
+            if kind.startswith("transformer"):
+                results.setdefault("bfloat16_iteration", {})[kind] = \
+                    suite.bfloat16_iteration(problem, model, n)
         for kind, iterations in (("lstm", 5), ("transformer-encdec", 2)):
             if kind in problems:
                 problem, model = problems[kind]
@@ -173,6 +176,11 @@ def main() -> None:
 
     args.out.mkdir(parents=True, exist_ok=True)
     report = [f"machine: {results['machine']}", "", _table(rows)]
+    for kind, out in results.get("bfloat16_iteration", {}).items():
+        report += ["", f"train iteration, {kind} (published architecture): float32 "
+                   f"{out['float32']:.1f} ms, conditioner.precision = bfloat16 "
+                   f"{out['bfloat16']:.1f} ms ({out['published'] / out['bfloat16']:.2f}x the "
+                   f"reference's {out['published']:.1f} ms)"]
     if "loop" in results:
         report += ["", "flowbelief train, per iteration (1 thread, batch 2,048, "
                    f"{results['loop']['trajectories']:,} trajectories):"]

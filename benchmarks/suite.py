@@ -90,10 +90,11 @@ def make_problem(kind: str, trajectories: int, seed: int = 0) -> tuple[Problem, 
 
 
 def contender(kind: str, features: int, standardizer: object, seed: int = 0,
-              residual_blocks: int = 0) -> BeliefModel:
+              residual_blocks: int = 0, precision: str = "float32") -> BeliefModel:
     torch.manual_seed(seed)
-    config = ModelConfig(features=features, target_dim=2,
-                         conditioner=ConditionerConfig(kind=kind, hidden=4, embedding=4),
+    conditioner = ConditionerConfig(kind=kind, hidden=4, embedding=4, **(
+        {"precision": precision} if kind.startswith("transformer") else {}))
+    config = ModelConfig(features=features, target_dim=2, conditioner=conditioner,
                          flow=FlowConfig(hidden=(4,), residual_blocks=residual_blocks))
     return BeliefModel(config, standardizer)
 
@@ -137,6 +138,17 @@ def reference_step(model: ReferenceModel, windows: ReferenceWindows) -> Callable
 
 def train_iteration(problem: Problem, models: dict[str, BeliefModel], repeats: int) -> dict:
     fns = {name: contender_step(model, problem.train) for name, model in models.items()}
+    fns["published"] = reference_step(ReferenceModel(problem.kind), problem.windows)
+    return interleaved(fns, repeats)
+
+
+def bfloat16_iteration(problem: Problem, model: BeliefModel, repeats: int) -> dict:
+    """A Transformer's training iteration at the published architecture in float32 and
+    with ``conditioner.precision = "bfloat16"``, beside the reference's (ms)."""
+    fns = {precision: contender_step(contender(problem.kind, problem.features,
+                                               model.standardizer, 0, 2, precision),
+                                     problem.train)
+           for precision in ("float32", "bfloat16")}
     fns["published"] = reference_step(ReferenceModel(problem.kind), problem.windows)
     return interleaved(fns, repeats)
 

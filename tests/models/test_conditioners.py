@@ -123,3 +123,33 @@ def test_the_encoder_decoder_transformer_is_torchs_without_the_nested_tensor_pat
     one_by_one = torch.cat([net(context[i:i + 1, :lengths[i]], lengths[i:i + 1])
                             for i in range(len(lengths))])
     torch.testing.assert_close(padded, one_by_one, rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("kind", ["transformer", "transformer-encdec"])
+def test_bfloat16_transformers_embed_in_float32_close_to_float32(kind):
+    """precision = bfloat16 runs the Transformer's layers under autocast: the embedding and
+    its gradients come out in float32, within bfloat16's rounding of the float32 ones."""
+    torch.manual_seed(0)
+    exact = build_conditioner(ConditionerConfig(kind=kind, d_model=16, heads=2, ff=32,
+                                                dropout=0.0, encoding_dropout=0.0), 3)
+    fast = build_conditioner(ConditionerConfig(kind=kind, d_model=16, heads=2, ff=32,
+                                               dropout=0.0, encoding_dropout=0.0,
+                                               precision="bfloat16"), 3)
+    fast.load_state_dict(exact.state_dict())
+    context, lengths = torch.randn(64, 5, 3), torch.randint(1, 6, (64,))
+    ours, theirs = fast(context, lengths), exact(context, lengths)
+    assert ours.dtype == torch.float32
+    error = (ours - theirs).abs().max() / theirs.abs().max()
+    assert 0 < error < 0.05, error  # rounded as bfloat16 (8 bits of mantissa), not more
+    ours.sum().backward()
+    grads = [p.grad for p in fast.parameters() if p.grad is not None]
+    assert grads and all(g.dtype == torch.float32 and torch.isfinite(g).all() for g in grads)
+
+
+def test_precision_is_checked_and_kept_only_for_transformers():
+    from flowbelief.models.conditioners import CONDITIONER_OPTIONS
+
+    with pytest.raises(ValueError, match="precision must be one of"):
+        ConditionerConfig(kind="transformer", precision="float16")
+    assert "precision" in CONDITIONER_OPTIONS["transformer-encdec"]
+    assert "precision" not in CONDITIONER_OPTIONS["lstm"]

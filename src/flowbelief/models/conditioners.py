@@ -37,6 +37,8 @@ __all__ = [
 
 import dataclasses
 import math
+from collections.abc import Iterator
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 
 import torch
@@ -46,6 +48,7 @@ from flowbelief.models import native
 from flowbelief.schema import from_dict
 
 CONDITIONERS = ("identity", "mlp", "rnn", "gru", "lstm", "transformer", "transformer-encdec")
+PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # a Transformer's autocast dtype
 
 CONDITIONER_OPTIONS = {  # the ConditionerConfig keys each kind reads (config.toml lists these)
     "identity": ("kind",),
@@ -54,10 +57,10 @@ CONDITIONER_OPTIONS = {  # the ConditionerConfig keys each kind reads (config.to
     "gru": ("kind", "embedding", "hidden", "layers"),
     "lstm": ("kind", "embedding", "hidden", "layers"),
     "transformer": ("kind", "embedding", "d_model", "heads", "encoder_layers", "ff", "dropout",
-                    "encoding", "readout"),
+                    "encoding", "readout", "precision"),
     "transformer-encdec": ("kind", "embedding", "d_model", "heads", "encoder_layers",
                            "decoder_layers", "ff", "dropout", "encoding_dropout",
-                           "published_mask"),
+                           "published_mask", "precision"),
 }
 
 
@@ -70,6 +73,12 @@ class ConditionerConfig:
     bought what"). Published sizes: recurrent nets ``hidden = 4``, ``layers = 1``,
     ``embedding = 4``; encoder-decoder Transformer ``d_model = 64``, 4 + 4 layers, 8 heads,
     ``ff = 256``, dropout 0.2 (positional-encoding dropout 0.1), ``embedding = 4``.
+
+    ``precision`` (Transformers): ``float32``, or ``bfloat16`` to run the Transformer's
+    layers under bfloat16 autocast (its embedding comes out in float32; the flow and its
+    density stay float32). A CPU with native bfloat16 (AVX512-BF16, AMX) trains the
+    encoder-decoder Transformer about 1.4 times faster so (docs/speed.md); one without is
+    slower.
     """
 
     kind: str = "lstm"
@@ -87,6 +96,7 @@ class ConditionerConfig:
     encoding: str = "time"  # transformer: "time" (sinusoid of t) or "position"
     readout: str = "mean"  # transformer: "mean" or "last"
     published_mask: bool = True  # transformer-encdec: the published cross-attention mask
+    precision: str = "float32"  # transformers: "float32" or "bfloat16" (autocast)
 
     def __post_init__(self) -> None:
         if self.kind not in CONDITIONERS:
@@ -105,6 +115,9 @@ class ConditionerConfig:
             raise ValueError(f"encoding must be 'time' or 'position', got {self.encoding!r}")
         if self.readout not in ("mean", "last"):
             raise ValueError(f"readout must be 'mean' or 'last', got {self.readout!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {tuple(PRECISIONS)}, got "
+                             f"{self.precision!r}")
 
     def to_dict(self) -> dict:
         """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
@@ -144,6 +157,31 @@ def attention_mask(padding: Tensor) -> Tensor | None:
     if torch.compiler.is_compiling() or padding.any():  # exporting: keep the graph static
         return padding
     return None
+
+
+def autocast(precision: str, device: torch.device) -> AbstractContextManager:
+    """The autocast of a Transformer's ``precision`` on ``device`` (none for float32)."""
+    dtype = PRECISIONS[precision]
+    if dtype is None:
+        return nullcontext()
+    return torch.autocast(device.type, dtype=dtype)
+
+
+@contextmanager
+def one_arithmetic() -> Iterator[None]:
+    """PyTorch's attention fast path off within the block: it runs only where no gradient
+    is recorded, and rounds otherwise than the path that records them, so without this an
+    embedding would differ with the grad mode (a streaming filter, which records none,
+    would disagree with a batch belief, which does, by 1e-5 nats and more)."""
+    if torch.compiler.is_compiling():  # exporting: no fast path is traced anyway
+        yield
+        return
+    enabled = torch.backends.mha.get_fastpath_enabled()
+    torch.backends.mha.set_fastpath_enabled(False)
+    try:
+        yield
+    finally:
+        torch.backends.mha.set_fastpath_enabled(enabled)
 
 
 def last_step(context: Tensor, lengths: Tensor) -> Tensor:
@@ -227,6 +265,18 @@ class RecurrentConditioner(Conditioner):
                                               context.dtype, context.device)
                 and int(lengths.min()) >= 1 and int(lengths.max()) <= context.shape[1])
 
+    def steps_on_kernels(self, features: Tensor) -> bool:
+        """Whether ``step`` runs on the compiled kernels, as ``forward`` does for a history
+        of these features ``[K, F]``: the conditions of ``uses_kernels``, and no gradient
+        wanted (the step kernel has no backward pass)."""
+        net = self.net
+        wants_grad = torch.is_grad_enabled() and (features.requires_grad
+                                                  or net.weight_hh_l0.requires_grad)
+        return (net.num_layers == 1 and net.bias and not net.bidirectional and not wants_grad
+                and not torch.compiler.is_compiling() and features.shape[0] > 0
+                and native.supports_recurrent(features.shape[-1], net.hidden_size,
+                                              features.dtype, features.device))
+
     def forward_prefixes(self, context: Tensor, lengths: Tensor, sequence: Tensor) -> Tensor:
         """Run the net once per sequence, over its longest row, and read every row's output
         at its own last step: by causality the same as ``forward``, with far fewer steps
@@ -271,6 +321,12 @@ class RecurrentConditioner(Conditioner):
         if state is None:
             zeros = features.new_zeros(features.shape[0], net.hidden_size)
             state = (zeros, zeros) if isinstance(net, nn.LSTM) else zeros
+        if self.steps_on_kernels(features):
+            # the batch path's own arithmetic (forward runs the same kernels over a whole
+            # history): a streamed state equals the batch's, however long the history
+            state = native.recurrent_step(self.kind, features, state,
+                                          tuple(w.contiguous() for w in weights))
+            return self.out(state[0] if isinstance(state, tuple) else state), state
         if isinstance(net, nn.LSTM):
             state = torch.lstm_cell(features, state, *weights)
             hidden = state[0]
@@ -316,7 +372,9 @@ class TransformerConditioner(Conditioner):
         steps, padding = padding_mask(context, lengths)
         where = context[..., -1] * 10.0 if self.config.encoding == "time" else steps[None].float()
         x = self.embed(context) + sinusoid(where.expand(b, t), self.config.d_model)
-        x = self.encoder(x, src_key_padding_mask=attention_mask(padding))
+        with one_arithmetic(), autocast(self.config.precision, context.device):
+            x = self.encoder(x, src_key_padding_mask=attention_mask(padding))
+        x = x.to(context.dtype)
         if self.config.readout == "last":
             pooled = last_step(x, lengths)
         else:
@@ -367,9 +425,11 @@ class EncoderDecoderTransformer(Conditioner):
         if self.config.published_mask:
             memory_mask = steps[None] > 0  # True = masked: only the oldest point is seen
         padding = attention_mask(padding)
-        y = self.transformer(x, query, memory_mask=memory_mask,
-                             src_key_padding_mask=padding, memory_key_padding_mask=padding)
-        return self.out(y[:, 0])
+        with one_arithmetic(), autocast(self.config.precision, context.device):
+            y = self.transformer(x, query, memory_mask=memory_mask,
+                                 src_key_padding_mask=padding,
+                                 memory_key_padding_mask=padding)
+        return self.out(y[:, 0].to(context.dtype))
 
 
 def build_conditioner(config: ConditionerConfig, features: int) -> Conditioner:

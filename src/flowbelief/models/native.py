@@ -27,8 +27,8 @@ Without a compiler, or with ``FLOWBELIEF_NATIVE=0``, everything takes the tensor
 
 from __future__ import annotations
 
-__all__ = ["affine_flow_density", "available", "disabled", "recurrent_last", "supports",
-           "supports_recurrent"]
+__all__ = ["affine_flow_density", "available", "disabled", "recurrent_last", "recurrent_step",
+           "supports", "supports_recurrent"]
 
 import ctypes
 import hashlib
@@ -121,6 +121,10 @@ def _build() -> ctypes.CDLL | None:
             kernel = getattr(library, f"flowbelief_recurrent_{direction}_{name}")
             kernel.restype = None
             kernel.argtypes = [i32] * 4 + [pointer] * 9 + [i64, i32] + extra
+        step = getattr(library, f"flowbelief_recurrent_step_{name}")
+        step.restype = None
+        step.argtypes = [i32] * 3 + [pointer] * 4 + [i64] + [pointer] * 3 + [i32] \
+            + [pointer] * 2
     recurrent = [ctypes.c_int() for _ in range(2)]
     library.flowbelief_recurrent_limits(*[ctypes.byref(v) for v in recurrent])
     _state["recurrent_limits"] = tuple(v.value for v in recurrent)
@@ -335,3 +339,25 @@ def recurrent_last(kind: str, x: Tensor, lengths: Tensor, weights: tuple[Tensor,
     ``w_ih [G H, F]``, ``w_hh [G H, H]``, ``b_ih``, ``b_hh [G H]`` (contiguous);
     differentiable in them."""
     return _RecurrentLast.apply(kind, x, lengths, *weights)
+
+
+def recurrent_step(kind: str, x: Tensor, state: Tensor | tuple[Tensor, Tensor],
+                   weights: tuple[Tensor, ...]) -> Tensor | tuple[Tensor, Tensor]:
+    """One step of a one-layer ``kind`` net for ``K`` streamed rows, no gradients: inputs
+    ``x [K, F]`` and the state ``h [K, H]`` (LSTM: ``(h, c)``) to the new state, of the same
+    form. The very arithmetic of ``recurrent_last``'s steps, so a history streamed step by
+    step ends in the state ``recurrent_last`` reads, bit for bit. ``weights`` as there."""
+    cell = _CELLS[kind]
+    k, f = x.shape
+    hidden, memory = state if isinstance(state, tuple) else (state, None)
+    h = weights[1].shape[1]
+    x, hidden = x.contiguous(), hidden.contiguous()
+    memory = None if memory is None else memory.contiguous()
+    out = x.new_empty(k, h)
+    out_memory = None if memory is None else x.new_empty(k, h)
+    tiles = (k + _state["tile"] - 1) // _state["tile"]
+    _kernel("recurrent_step", x.dtype)(
+        cell, f, h, *map(_ptr, weights), k, _ptr(x), _ptr(hidden),
+        None if memory is None else _ptr(memory), _threads(tiles, _RECURRENT_TILES),
+        _ptr(out), None if out_memory is None else _ptr(out_memory))
+    return out if out_memory is None else (out, out_memory)

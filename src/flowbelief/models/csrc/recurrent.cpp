@@ -62,11 +62,72 @@ inline void affine(const T* w, const T* b, int rows_out, int cols, const T (*v)[
   }
 }
 
+// One step of every lane: h (and c) from x_t and the state before, in place; the gates
+// land in gi and gh, and the step's fields in f where it is not null. The whole-history
+// forward and the streaming step both run this, so a streamed state equals the batch's
+// bit for bit.
+template <typename T>
+inline void advance(const Shape& sh, const Weights<T>& w, const T (*xt)[S], T (*h)[S],
+                    T (*c)[S], T (*gi)[S], T (*gh)[S], T* f) {
+  const int H = sh.H, F = sh.F, G = gates(sh.cell);
+  affine(w.w_ih, w.b_ih, G * H, F, xt, gi);
+  affine(w.w_hh, w.b_hh, G * H, H, h, gh);
+  if (sh.cell == RNN) {
+    for (int j = 0; j < H; ++j)
+      for (int s = 0; s < S; ++s) h[j][s] = flowbelief::lane_tanh(gi[j][s] + gh[j][s]);
+    if (f) for (int j = 0; j < H; ++j) std::memcpy(f + j * S, h[j], sizeof(T) * S);
+  } else if (sh.cell == GRU) {
+    for (int j = 0; j < H; ++j) {
+      for (int s = 0; s < S; ++s) {
+        const T r = flowbelief::lane_sigmoid(gi[j][s] + gh[j][s]);
+        const T z = flowbelief::lane_sigmoid(gi[H + j][s] + gh[H + j][s]);
+        const T hn = gh[2 * H + j][s];
+        const T n = flowbelief::lane_tanh(gi[2 * H + j][s] + r * hn);
+        gi[j][s] = r;
+        gi[H + j][s] = z;
+        gi[2 * H + j][s] = n;
+        gh[2 * H + j][s] = hn;
+        h[j][s] = (T(1) - z) * n + z * h[j][s];
+      }
+    }
+    if (f)
+      for (int j = 0; j < H; ++j) {
+        std::memcpy(f + j * S, gi[j], sizeof(T) * S);
+        std::memcpy(f + (H + j) * S, gi[H + j], sizeof(T) * S);
+        std::memcpy(f + (2 * H + j) * S, gi[2 * H + j], sizeof(T) * S);
+        std::memcpy(f + (3 * H + j) * S, gh[2 * H + j], sizeof(T) * S);
+        std::memcpy(f + (4 * H + j) * S, h[j], sizeof(T) * S);
+      }
+  } else {
+    for (int j = 0; j < H; ++j) {
+      for (int s = 0; s < S; ++s) {
+        const T i = flowbelief::lane_sigmoid(gi[j][s] + gh[j][s]);
+        const T fg = flowbelief::lane_sigmoid(gi[H + j][s] + gh[H + j][s]);
+        const T g = flowbelief::lane_tanh(gi[2 * H + j][s] + gh[2 * H + j][s]);
+        const T o = flowbelief::lane_sigmoid(gi[3 * H + j][s] + gh[3 * H + j][s]);
+        c[j][s] = fg * c[j][s] + i * g;
+        h[j][s] = o * flowbelief::lane_tanh(c[j][s]);
+        gi[j][s] = i;
+        gi[H + j][s] = fg;
+        gi[2 * H + j][s] = g;
+        gi[3 * H + j][s] = o;
+      }
+    }
+    if (f)
+      for (int j = 0; j < H; ++j) {
+        for (int q = 0; q < 4; ++q)
+          std::memcpy(f + (q * H + j) * S, gi[q * H + j], sizeof(T) * S);
+        std::memcpy(f + (4 * H + j) * S, c[j], sizeof(T) * S);
+        std::memcpy(f + (5 * H + j) * S, h[j], sizeof(T) * S);
+      }
+  }
+}
+
 template <typename T>
 void forward(const Shape& sh, const Weights<T>& w, const T* x, const int64_t* rows,
              const int64_t* length, const int64_t* steps, const int64_t* offset,
              int64_t tile_first, int64_t tile_end, int64_t tile_step, T* out, T* saved) {
-  const int H = sh.H, F = sh.F, G = gates(sh.cell), NF = fields(sh.cell, H);
+  const int H = sh.H, NF = fields(sh.cell, H);
   alignas(64) T xt[FMAX][S], h[HMAX][S], c[HMAX][S], gi[4 * HMAX][S], gh[4 * HMAX][S];
   for (int64_t tile = tile_first; tile < tile_end; tile += tile_step) {
     const int64_t* lane_rows = rows + tile * S;
@@ -75,62 +136,39 @@ void forward(const Shape& sh, const Weights<T>& w, const T* x, const int64_t* ro
       for (int s = 0; s < S; ++s) h[j][s] = c[j][s] = T(0);
     for (int t = 0; t < steps[tile]; ++t) {
       load_x(sh, x, lane_rows, t, xt);
-      affine(w.w_ih, w.b_ih, G * H, F, xt, gi);
-      affine(w.w_hh, w.b_hh, G * H, H, h, gh);
-      T* f = saved ? saved + (offset[tile] + t) * NF * S : nullptr;
-      if (sh.cell == RNN) {
-        for (int j = 0; j < H; ++j)
-          for (int s = 0; s < S; ++s) h[j][s] = flowbelief::lane_tanh(gi[j][s] + gh[j][s]);
-        if (f) for (int j = 0; j < H; ++j) std::memcpy(f + j * S, h[j], sizeof(T) * S);
-      } else if (sh.cell == GRU) {
-        for (int j = 0; j < H; ++j) {
-          for (int s = 0; s < S; ++s) {
-            const T r = flowbelief::lane_sigmoid(gi[j][s] + gh[j][s]);
-            const T z = flowbelief::lane_sigmoid(gi[H + j][s] + gh[H + j][s]);
-            const T hn = gh[2 * H + j][s];
-            const T n = flowbelief::lane_tanh(gi[2 * H + j][s] + r * hn);
-            gi[j][s] = r;
-            gi[H + j][s] = z;
-            gi[2 * H + j][s] = n;
-            gh[2 * H + j][s] = hn;
-            h[j][s] = (T(1) - z) * n + z * h[j][s];
-          }
-        }
-        if (f)
-          for (int j = 0; j < H; ++j) {
-            std::memcpy(f + j * S, gi[j], sizeof(T) * S);
-            std::memcpy(f + (H + j) * S, gi[H + j], sizeof(T) * S);
-            std::memcpy(f + (2 * H + j) * S, gi[2 * H + j], sizeof(T) * S);
-            std::memcpy(f + (3 * H + j) * S, gh[2 * H + j], sizeof(T) * S);
-            std::memcpy(f + (4 * H + j) * S, h[j], sizeof(T) * S);
-          }
-      } else {
-        for (int j = 0; j < H; ++j) {
-          for (int s = 0; s < S; ++s) {
-            const T i = flowbelief::lane_sigmoid(gi[j][s] + gh[j][s]);
-            const T fg = flowbelief::lane_sigmoid(gi[H + j][s] + gh[H + j][s]);
-            const T g = flowbelief::lane_tanh(gi[2 * H + j][s] + gh[2 * H + j][s]);
-            const T o = flowbelief::lane_sigmoid(gi[3 * H + j][s] + gh[3 * H + j][s]);
-            c[j][s] = fg * c[j][s] + i * g;
-            h[j][s] = o * flowbelief::lane_tanh(c[j][s]);
-            gi[j][s] = i;
-            gi[H + j][s] = fg;
-            gi[2 * H + j][s] = g;
-            gi[3 * H + j][s] = o;
-          }
-        }
-        if (f)
-          for (int j = 0; j < H; ++j) {
-            for (int q = 0; q < 4; ++q)
-              std::memcpy(f + (q * H + j) * S, gi[q * H + j], sizeof(T) * S);
-            std::memcpy(f + (4 * H + j) * S, c[j], sizeof(T) * S);
-            std::memcpy(f + (5 * H + j) * S, h[j], sizeof(T) * S);
-          }
-      }
+      advance(sh, w, xt, h, c, gi, gh, saved ? saved + (offset[tile] + t) * NF * S : nullptr);
       for (int s = 0; s < S; ++s)
         if (lane_len[s] == t + 1)
           for (int j = 0; j < H; ++j) out[lane_rows[s] * H + j] = h[j][s];
     }
+  }
+}
+
+// One streaming step of K rows: x [K, F], the state h, c [K, H] (c: LSTM only) to the new
+// state h_out, c_out [K, H]; tiles of S rows, tile_first, + tile_step, ... below tile_end.
+template <typename T>
+void step(const Shape& sh, const Weights<T>& w, int64_t K, const T* x, const T* h_in,
+          const T* c_in, int64_t tile_first, int64_t tile_end, int64_t tile_step, T* h_out,
+          T* c_out) {
+  const int H = sh.H, F = sh.F;
+  alignas(64) T xt[FMAX][S], h[HMAX][S], c[HMAX][S], gi[4 * HMAX][S], gh[4 * HMAX][S];
+  for (int64_t tile = tile_first; tile < tile_end; tile += tile_step) {
+    const int64_t first = tile * S;
+    const int lanes = static_cast<int>(std::min<int64_t>(S, K - first));
+    for (int s = 0; s < S; ++s) {
+      const bool on = s < lanes;
+      for (int q = 0; q < F; ++q) xt[q][s] = on ? x[(first + s) * F + q] : T(0);
+      for (int j = 0; j < H; ++j) {
+        h[j][s] = on ? h_in[(first + s) * H + j] : T(0);
+        c[j][s] = on && c_in ? c_in[(first + s) * H + j] : T(0);
+      }
+    }
+    advance(sh, w, xt, h, c, gi, gh, static_cast<T*>(nullptr));
+    for (int s = 0; s < lanes; ++s)
+      for (int j = 0; j < H; ++j) {
+        h_out[(first + s) * H + j] = h[j][s];
+        if (c_out) c_out[(first + s) * H + j] = c[j][s];
+      }
   }
 }
 
@@ -243,6 +281,17 @@ int flowbelief_recurrent_fields(int cell, int H) { return fields(cell, H); }
     const Weights<T> w{w_ih, w_hh, b_ih, b_hh};                                              \
     flowbelief::parallel(threads, [&](int p) {                                               \
       forward<T>(sh, w, x, rows, length, steps, offset, p, tiles, threads, out, saved);      \
+    });                                                                                      \
+  }                                                                                          \
+  void flowbelief_recurrent_step_##NAME(                                                     \
+      int cell, int F, int H, const T* w_ih, const T* w_hh, const T* b_ih, const T* b_hh,   \
+      int64_t K, const T* x, const T* h_in, const T* c_in, int threads, T* h_out,            \
+      T* c_out) {                                                                            \
+    const Shape sh{cell, 1, F, H};                                                           \
+    const Weights<T> w{w_ih, w_hh, b_ih, b_hh};                                              \
+    const int64_t tiles = (K + S - 1) / S;                                                   \
+    flowbelief::parallel(threads, [&](int p) {                                               \
+      step<T>(sh, w, K, x, h_in, c_in, p, tiles, threads, h_out, c_out);                     \
     });                                                                                      \
   }                                                                                          \
   void flowbelief_recurrent_backward_##NAME(                                                 \
