@@ -368,7 +368,7 @@ class Belief(Distribution):
     def _layout(self, value: Tensor) -> tuple[torch.Size, torch.Size, Tensor]:
         """The result shape ``sample + batch``, the batch part, and its rows."""
         try:
-            shape = torch.broadcast_shapes(value.shape[:-1], self.batch_shape)
+            shape = _broadcast(value.shape[:-1], self.batch_shape)
         except RuntimeError:
             raise InputError(
                 f"a value of shape {list(value.shape)} does not broadcast against this "
@@ -399,7 +399,7 @@ class Belief(Distribution):
         chunk = as_count(chunk, "chunk")
         shape, tail, rows = self._layout(value)
         flat_rows = self._flat if rows is self.rows else rows.reshape(-1)
-        lead = int(np.prod(shape[:len(shape) - len(tail)], dtype=np.int64))
+        lead = math.prod(shape[:len(shape) - len(tail)])
         points = value.expand(*shape, self.dim).reshape(lead, flat_rows.numel(), self.dim)
         if points.shape[0] == 0:
             return torch.zeros(shape, dtype=self.dtype, device=self.device)
@@ -651,6 +651,21 @@ def _sample_shape(sample_shape: object) -> torch.Size:
         raise InputError(f"sample_shape: one call draws at most {MAX_DRAWS:,} points, got "
                          f"a side of {max(sizes):,}")
     return torch.Size(sizes)
+
+
+def _broadcast(a: torch.Size, b: torch.Size) -> torch.Size:
+    """``torch.broadcast_shapes(a, b)`` (``RuntimeError`` where they do not broadcast), at a
+    fraction of its cost per call (it ran in every ``log_prob``)."""
+    if a == b:
+        return a
+    width = max(len(a), len(b))
+    sides = []
+    for x, y in zip((1,) * (width - len(a)) + tuple(a), (1,) * (width - len(b)) + tuple(b),
+                    strict=True):
+        if x != y and 1 not in (x, y):
+            raise RuntimeError(f"shapes {list(a)} and {list(b)} do not broadcast")
+        sides.append(y if x == 1 else x)
+    return torch.Size(sides)
 
 
 def _limits(limits: object, name: str) -> tuple[float, float]:

@@ -1,4 +1,5 @@
-"""The compiled kernels compute the fused flow's density pass exactly, gradients included."""
+"""The compiled kernels compute the fused flow's density pass exactly, gradients included,
+and its inverse (sampling) exactly."""
 
 import copy
 import math
@@ -11,6 +12,7 @@ import pytest
 import torch
 from conftest import random_flow
 
+from flowbelief.belief import Belief
 from flowbelief.models import native
 from flowbelief.models.conditioners import ConditionerConfig, build_conditioner
 from flowbelief.models.flows import FlowConfig, build_flow
@@ -117,6 +119,120 @@ def test_log_prob_gradient_in_the_point_matches_finite_differences():
     packed = PackedFlow.pack(flow)
     x = torch.randn(1, 2, dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(lambda v: packed.distribution(c).log_prob(v), (x,))
+
+
+@pytest.fixture
+def inverse_calls(monkeypatch):
+    """The inputs ``z`` of every call of the compiled inverse (so a test knows it ran)."""
+    calls = []
+    kernel = native.affine_flow_inverse
+
+    def counted(z, *args):
+        calls.append(z)
+        return kernel(z, *args)
+
+    monkeypatch.setattr(native, "affine_flow_inverse", counted)
+    return calls
+
+
+def _tame_flow(config: FlowConfig, features: int, seed: int):
+    """A float64 flow with every parameter moved off its initialization, by less than
+    ``random_flow`` moves them: ``random_flow``'s flows can map data points to 1e9 and beyond,
+    where rounding alone separates any two implementations of the inverse; these stay
+    within about 40 (measured over 80 seeds and sizes)."""
+    torch.manual_seed(seed)
+    flow = build_flow(config, features, 4).double()
+    with torch.no_grad():
+        for p in flow.parameters():
+            p.add_(0.03 * torch.randn_like(p))
+    return flow
+
+
+def _inverse(flow, c, z, loc, scale, kernels: bool):
+    """The fused flow's inverse of ``z`` (and the forward map back) with or without the
+    kernels, as ``sample`` runs it (no gradients)."""
+    with torch.no_grad():
+        if kernels:
+            packed = PackedFlow.pack(flow, loc, scale)
+            assert packed.inverse_weights is not None
+        else:
+            with native.disabled():
+                packed = PackedFlow.pack(flow, loc, scale)
+                assert packed.inverse_weights is None
+        transform = packed.distribution(c).transform
+        x = transform.inv(z)
+        return x, transform(x)
+
+
+@needs_kernels
+@pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("residual", [0, 2])
+@pytest.mark.parametrize("features", [2, 3])
+@pytest.mark.parametrize("shape", [(100, 1), (7, 5), (30, 9), (1, 70)])  # [N, B]
+def test_inverse_kernel_equals_the_tensor_path(inverse_calls, shape, features, residual,
+                                               dtype):
+    """``[N, B, D]`` draws for ``B`` contexts (partial tiles, contexts across tiles): the
+    kernel's inverse equals the tensor path's to rounding, and the forward map inverts it."""
+    flow = _tame_flow(FlowConfig(residual_blocks=residual), features, seed=features).to(dtype)
+    c = torch.randn(shape[1], 4, dtype=dtype)
+    loc = torch.linspace(-1.0, 1.0, features, dtype=dtype)
+    scale = torch.linspace(0.5, 2.0, features, dtype=dtype)
+    with torch.no_grad():  # latent points of data points, in the flow's range
+        z = PackedFlow.pack(flow, loc, scale).distribution(c).transform(
+            torch.randn(*shape, features, dtype=dtype))
+    (ours, back), (tensors, _) = (_inverse(flow, c, z, loc, scale, k) for k in (True, False))
+    assert len(inverse_calls) == 1 and inverse_calls[0].shape == (z.numel() // features,
+                                                                  features)
+    assert ours.shape == tensors.shape == z.shape
+    if dtype == torch.float64:
+        torch.testing.assert_close(ours, tensors, rtol=1e-10, atol=1e-10)
+        torch.testing.assert_close(back, z, rtol=1e-9, atol=1e-9)
+    else:
+        size = float(tensors.abs().max())
+        torch.testing.assert_close(ours, tensors, rtol=1e-5, atol=1e-5 * size)
+        torch.testing.assert_close(back, z, rtol=1e-4, atol=1e-4 * float(z.abs().max()))
+
+
+@needs_kernels
+def test_inverse_kernel_would_catch_a_wrong_inverse(inverse_calls):
+    """The comparison above is not vacuous: a perturbed flow's kernel inverse differs."""
+    flow = _tame_flow(FlowConfig(residual_blocks=2), 2, seed=3)
+    c, z = torch.randn(3, 4, dtype=torch.float64), torch.randn(5, 3, 2, dtype=torch.float64)
+    ours, _ = _inverse(flow, c, z, None, None, True)
+    with torch.no_grad():
+        flow.transform.transforms[-1].hyper.output.bias.add_(1e-6)
+    perturbed, _ = _inverse(flow, c, z, None, None, True)
+    assert len(inverse_calls) == 2
+    assert (ours - perturbed).abs().max() > 1e-8
+
+
+@needs_kernels
+def test_inverse_kernel_runs_only_where_no_gradient_is_recorded(inverse_calls):
+    flow = _tame_flow(FlowConfig(), 2, seed=4)
+    c = torch.randn(2, 4, dtype=torch.float64, requires_grad=True)
+    dist = PackedFlow.pack(flow).distribution(c)
+    draws = dist.rsample((6,))  # autograd records: the tensor path, gradients flow
+    draws.sum().backward()
+    assert not inverse_calls and c.grad is not None
+    assert dist.sample((6,)).shape == (6, 2, 2)
+    assert len(inverse_calls) == 1
+
+
+@needs_kernels
+@pytest.mark.parametrize("residual", [0, 2])
+def test_seeded_samples_are_the_same_with_and_without_kernels(inverse_calls, residual):
+    flow = _tame_flow(FlowConfig(residual_blocks=residual), 2, seed=6)
+    c = torch.randn(3, 4, dtype=torch.float64)
+    loc, scale = torch.tensor([1.0, -2.0]).double(), torch.tensor([0.5, 3.0]).double()
+    with torch.no_grad():
+        ours = Belief(PackedFlow.pack(flow, loc, scale).distribution(c)).sample(100, seed=11)
+        assert len(inverse_calls) == 1
+        with native.disabled():
+            tensors = Belief(PackedFlow.pack(flow, loc, scale).distribution(c)).sample(
+                100, seed=11)
+        assert len(inverse_calls) == 1
+    assert ours.shape == (100, 3, 2)
+    torch.testing.assert_close(ours, tensors, rtol=1e-10, atol=1e-10)
 
 
 def test_unsupported_flows_take_the_tensor_path():

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 __all__ = ["InputConfig", "Shift", "input_values", "reference_columns"]
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -107,9 +108,19 @@ def step_deltas(context: Tensor, lengths: Tensor) -> Tensor:
 
 def reference_of(last: Tensor, columns: Sequence[int]) -> Tensor:
     """``[B, D]``: the reference for each target column from the last step ``[B, F]``."""
-    index = torch.tensor([max(c, 0) for c in columns], device=last.device)
-    keep = torch.tensor([c >= 0 for c in columns], device=last.device, dtype=last.dtype)
+    index, keep = _reference_index(tuple(columns), last.device, last.dtype)
     return last[:, index] * keep
+
+
+@functools.lru_cache(maxsize=64)
+def _reference_index(columns: tuple[int, ...], device: torch.device, dtype: torch.dtype
+                     ) -> tuple[Tensor, Tensor]:
+    """``reference_of``'s gather index ``[D]`` and mask ``[D]`` (0 for unobserved columns),
+    made once per columns, device and dtype (a streaming update takes them every step;
+    never written to)."""
+    index = torch.tensor([max(c, 0) for c in columns], device=device)
+    keep = torch.tensor([c >= 0 for c in columns], device=device, dtype=dtype)
+    return index, keep
 
 
 class Shift(Transform):

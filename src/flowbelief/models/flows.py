@@ -37,6 +37,7 @@ from dataclasses import dataclass
 from functools import partial
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 from torch.distributions import Independent, Normal, Transform
 from zuko.flows import (
@@ -183,9 +184,16 @@ class ConditionalDiagNormal(LazyDistribution):
             self.net = None
             self.params = nn.Parameter(torch.zeros(2 * features))
 
+    def _mlp(self, c: Tensor) -> Tensor:
+        """``self.net(c)``, ``[..., 2 D]``, by its layers' weights: the same products without
+        four module calls' overhead (a streaming update builds one base per update)."""
+        first, last = self.net[0], self.net[2]
+        return F.linear(torch.relu(F.linear(c, first.weight, first.bias)), last.weight,
+                        last.bias)
+
     def forward(self, c: Tensor | None = None) -> Independent:
         """The diagonal Gaussian for context ``c`` (the learned one without)."""
-        params = self.params if self.net is None or c is None else self.net(c)
+        params = self.params if self.net is None or c is None else self._mlp(c)
         loc, log_scale = params.split(self.features, dim=-1)
         bound = self.max_log_scale
         log_scale = bound * torch.tanh(log_scale / bound)

@@ -18,8 +18,9 @@ The result is exact up to floating-point rounding (tested against zuko on random
 in both directions, with gradients). No library offers this: zuko and nflows both
 evaluate their blocks one Python object at a time. On the CPU the density pass
 (``log_prob``, training) goes further: ``flowbelief.native``'s compiled kernel runs all
-blocks in one loop from the packed weights (``PackedFlow.kernel_weights``); the inverse
-(sampling) stays in tensor operations.
+blocks in one loop from the packed weights (``PackedFlow.kernel_weights``), and so does
+the inverse where no gradient is recorded (``sample``; ``PackedFlow.inverse_weights``);
+``rsample`` under autograd keeps the tensor path.
 
 ``PackedFlow.pack(flow, loc, scale)`` gathers the tensors from the live parameters (a few
 stacking operations per kind of parameter), with an optional standardization
@@ -240,6 +241,21 @@ class PackedFlow:
         return self._cached("kernel", build) or None
 
     @property
+    def inverse_weights(self) -> tuple[Tensor, ...] | None:
+        """The weights in ``native.affine_flow_inverse``'s layout (``kernel_weights`` with
+        each block's inverse mixing ``[K, D, D]`` and the exit bias ``loc [D]`` in front), or
+        None where the compiled kernels do not cover this flow. No gradients."""
+        def build() -> tuple[Tensor, ...]:
+            forward = self.kernel_weights
+            if forward is None:
+                return ()
+            with torch.no_grad():
+                exit_bias = self.mix.new_zeros(self.features) if self.loc is None else self.loc
+                return (torch.linalg.inv(self.mix).contiguous(), exit_bias.contiguous(),
+                        *forward[2:])
+        return self._cached("inverse_kernel", build) or None
+
+    @property
     def mix_inverse(self) -> tuple[Tensor, ...]:
         """The inverses of ``mix`` per block (computed once, on first use)."""
         return self._cached("mix_inverse", lambda: torch.linalg.inv(self.mix).unbind(0))
@@ -432,6 +448,9 @@ class FusedAffineTransform(Transform):
     def _inverse(self, z: Tensor) -> Tensor:
         packed = self.packed
         z = z.to(packed.ladj.dtype)
+        weights = self._inverse_kernel(z)
+        if weights is not None:
+            return self._native_inverse(z, weights)
         offsets, inverse_scales = self._first_pass()
         for k in reversed(range(len(packed.mix))):
             x = torch.addcmul(offsets[k], z, inverse_scales[k])
@@ -440,6 +459,30 @@ class FusedAffineTransform(Transform):
                 x = (z - shift) / log_scale.exp()
             z = F.linear(x, packed.mix_inverse[k], packed.loc if k == 0 else None)
         return z
+
+
+    def _inverse_kernel(self, z: Tensor) -> tuple[Tensor, ...] | None:
+        """``packed.inverse_weights`` where the compiled inverse applies to ``z [..., B, D]``
+        (else None: the tensor path): autograd not recording, not traced by torch.compile,
+        and ``z``'s second-last axis the ``B`` contexts (any rows, for one context)."""
+        if torch.is_grad_enabled() or torch.compiler.is_compiling() or z.ndim < 2 \
+                or not z.numel():
+            return None
+        contexts = self.hc.shape[0]
+        if contexts != 1 and z.shape[-2] != contexts:
+            return None
+        return self.packed.inverse_weights
+
+    def _native_inverse(self, z: Tensor, weights: tuple[Tensor, ...]) -> Tensor:
+        """``_inverse`` by the compiled kernel: ``z [..., B, D]`` flattened to rows, row
+        ``b`` for context ``b % B``."""
+        packed = self.packed
+        r, k, h = packed.residual, len(packed.mix), packed.hidden
+        rc = self.residual_context.contiguous() if r else self.hc.new_zeros(1, k, 0, h)
+        x = native.affine_flow_inverse(z.reshape(-1, z.shape[-1]).contiguous(),
+                                       self.hc.contiguous(), rc, weights, packed.passes,
+                                       _LOG_SLOPE)
+        return x.view(z.shape)
 
 
 class CompiledFlow:

@@ -5,6 +5,8 @@
   hidden units, 10 blocks), so with one tensor operation per layer its cost is almost all
   per-operation overhead, about 60 operations forward and backward per block. The kernel
   runs the whole ``K``-block pass in one loop, for either MADE.
+- ``affine_flow_inverse``: its inverse pass (``z -> x``, sampling; no gradients), the
+  same loop run backwards, each MADE's first pass once per context.
 - ``recurrent_last``: a one-layer RNN, GRU or LSTM over padded histories, read at each
   row's last step, ``csrc/recurrent.cpp`` (PyTorch's equations and weight layout). With 4
   hidden units PyTorch's per-step kernels are overhead too (and the GRU and RNN have no
@@ -27,8 +29,8 @@ Without a compiler, or with ``FLOWBELIEF_NATIVE=0``, everything takes the tensor
 
 from __future__ import annotations
 
-__all__ = ["affine_flow_density", "available", "disabled", "recurrent_last", "recurrent_step",
-           "supports", "supports_recurrent"]
+__all__ = ["affine_flow_density", "affine_flow_inverse", "available", "disabled",
+           "recurrent_last", "recurrent_step", "supports", "supports_recurrent"]
 
 import ctypes
 import hashlib
@@ -113,6 +115,10 @@ def _build() -> ctypes.CDLL | None:
         forward.restype = None
         forward.argtypes = [i64, i32, i32, i32, i32, ctypes.c_double] + [pointer] * 10 \
             + [i64, pointer, i64, i32, pointer, pointer, pointer]
+        inverse = getattr(library, f"flowbelief_inverse_{name}")
+        inverse.restype = None
+        inverse.argtypes = [i64, i64, i32, i32, i32, i32, i32, ctypes.c_double] \
+            + [pointer] * 11 + [i32, i32, pointer, pointer]
         backward = getattr(library, f"flowbelief_backward_{name}")
         backward.restype = None
         backward.argtypes = [i64, i32, i32, i32, i32, ctypes.c_double] + [pointer] * 11 \
@@ -263,7 +269,45 @@ def affine_flow_density(x: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor
     dtype. Returns ``z [N, D]`` and ``[N]``; differentiable in every tensor but ``x``'s
     rows broadcast.
     """
-    return _AffineFlowDensity.apply(x, hc, rc, log_slope, *weights)
+    if torch.is_grad_enabled() and any(t.requires_grad for t in (x, hc, rc, *weights)):
+        return _AffineFlowDensity.apply(x, hc, rc, log_slope, *weights)
+    # nothing to differentiate: the kernel without autograd's per-call bookkeeping
+    return _AffineFlowDensity.forward(_NO_GRADIENTS, x, hc, rc, log_slope, *weights)
+
+
+class _NoGradients:
+    """The context ``_AffineFlowDensity.forward`` sees outside autograd: no input needs a
+    gradient, so it saves nothing."""
+
+    needs_input_grad = (False,)
+
+
+_NO_GRADIENTS = _NoGradients()
+
+
+def affine_flow_inverse(z: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor, ...],
+                        passes: int, log_slope: float) -> Tensor:
+    """The fused affine flow's inverse ``z -> x`` by the compiled kernels (no gradients:
+    for sampling), with ``passes`` sequential passes per block (the first, at input 0,
+    once per context).
+
+    Shapes: ``z [N, D]``, row ``b`` for context ``b % C``; ``hc [C, K, H]``,
+    ``rc [C, K, R, H]`` as in ``affine_flow_density``; ``weights``: ``mix_inverse
+    [K, D, D]`` (each block's inverse mixing), ``exit_bias [D]`` (added after block 0's),
+    then ``x_weight`` ... ``out_bias`` as in ``affine_flow_density``; all contiguous, one
+    dtype. Returns ``x [N, D]``.
+    """
+    n, d = z.shape
+    contexts, k, h = hc.shape
+    r = rc.shape[-2]
+    tile = _state["tile"]
+    first = z.new_empty(contexts, k, 2 * d)  # each context's first pass, per block
+    x = z.new_empty(n, d)
+    _kernel("inverse", z.dtype)(
+        n, contexts, k, d, h, r, passes, log_slope, *map(_ptr, weights), _ptr(z), _ptr(hc),
+        _ptr(rc), _threads((n + tile - 1) // tile, _FLOW_TILES),
+        _threads((contexts + tile - 1) // tile, _FLOW_TILES), _ptr(first), _ptr(x))
+    return x
 
 
 _CELLS = {"rnn": 0, "gru": 1, "lstm": 2}  # the kernels' cell codes

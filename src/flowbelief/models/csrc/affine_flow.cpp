@@ -1,5 +1,6 @@
 // The fused affine flow's density pass (x -> z and the summed log-scales), forward and
-// backward, for flowbelief.native.
+// backward, and its inverse pass (z -> x, for sampling; see inverse below), for
+// flowbelief.native.
 //
 // The paper's flow is tiny (D = 2 features, MADEs with 4 hidden units, K = 10 blocks): with
 // one tensor operation per layer, its cost is almost all per-operation overhead. Here the
@@ -79,6 +80,42 @@ inline void last_input(const Shape& sh, const T (*h)[S], T (*act)[S]) {
     for (int s = 0; s < S; ++s) act[j][s] = sh.R == 0 ? std::max(h[j][s], T(0)) : h[j][s];
 }
 
+// one block's MADE on a tile, its context terms already in h[0] (hc) and p[r] (rc): adds
+// xw_k y to h[0] (y == nullptr: y = 0), runs the layers, and gives the outputs (shifts, raw
+// log-scales); h and p keep every layer's values
+template <typename T>
+inline void made(const Shape& sh, const Weights<T>& w, int k, const T (*y)[S],
+                 T (*h)[HMAX][S], T (*p)[HMAX][S], T (*act)[S], T (*out)[S]) {
+  const int D = sh.D, H = sh.H, R = sh.R;
+  const T* xw = w.xw + static_cast<int64_t>(k) * H * D;
+  if (y)
+    for (int j = 0; j < H; ++j)
+      for (int i = 0; i < D; ++i) {
+        const T wt = xw[j * D + i];
+        for (int s = 0; s < S; ++s) h[0][j][s] += wt * y[i][s];
+      }
+  for (int r = 0; r < R; ++r) {
+    const int64_t kr = static_cast<int64_t>(k) * R + r;
+    const T* inner = w.inner + kr * H * H;
+    const T* outer = w.outer + kr * H * H;
+    for (int i = 0; i < H; ++i)
+      for (int j = 0; j < H; ++j) {
+        const T wt = inner[i * H + j];
+        for (int s = 0; s < S; ++s) p[r][i][s] += wt * std::max(h[r][j][s], T(0));
+      }
+    for (int i = 0; i < H; ++i) {
+      const T bias = w.outer_b[kr * H + i];
+      for (int s = 0; s < S; ++s) h[r + 1][i][s] = h[r][i][s] + bias;
+      for (int j = 0; j < H; ++j) {
+        const T wt = outer[i * H + j];
+        for (int s = 0; s < S; ++s) h[r + 1][i][s] += wt * std::max(p[r][j][s], T(0));
+      }
+    }
+  }
+  last_input(sh, h[R], act);
+  made_out(sh, w, k, act, out);
+}
+
 template <typename T>
 void forward(const Shape& sh, const Weights<T>& w, const T* x, const T* hc, int64_t hc_stride,
              const T* rc, int64_t rc_stride, int64_t tile_begin, int64_t tile_end, T* z, T* ladj,
@@ -105,38 +142,14 @@ void forward(const Shape& sh, const Weights<T>& w, const T* x, const T* hc, int6
           for (int s = 0; s < S; ++s) y[i][s] += wt * cur[j][s];
         }
       }
-      const T* xw = w.xw + static_cast<int64_t>(k) * H * D;
-      for (int j = 0; j < H; ++j) {
+      for (int j = 0; j < H; ++j)
         for (int s = 0; s < S; ++s)
           h[0][j][s] = s < n ? hc[(b0 + s) * hc_stride + k * H + j] : T(0);
-        for (int i = 0; i < D; ++i) {
-          const T wt = xw[j * D + i];
-          for (int s = 0; s < S; ++s) h[0][j][s] += wt * y[i][s];
-        }
-      }
-      for (int r = 0; r < R; ++r) {
-        const int64_t kr = static_cast<int64_t>(k) * R + r;
-        const T* inner = w.inner + kr * H * H;
-        const T* outer = w.outer + kr * H * H;
-        for (int i = 0; i < H; ++i) {
+      for (int r = 0; r < R; ++r)
+        for (int i = 0; i < H; ++i)
           for (int s = 0; s < S; ++s)
-            p[r][i][s] = s < n ? rc[(b0 + s) * rc_stride + kr * H + i] : T(0);
-          for (int j = 0; j < H; ++j) {
-            const T wt = inner[i * H + j];
-            for (int s = 0; s < S; ++s) p[r][i][s] += wt * std::max(h[r][j][s], T(0));
-          }
-        }
-        for (int i = 0; i < H; ++i) {
-          const T bias = w.outer_b[kr * H + i];
-          for (int s = 0; s < S; ++s) h[r + 1][i][s] = h[r][i][s] + bias;
-          for (int j = 0; j < H; ++j) {
-            const T wt = outer[i * H + j];
-            for (int s = 0; s < S; ++s) h[r + 1][i][s] += wt * std::max(p[r][j][s], T(0));
-          }
-        }
-      }
-      last_input(sh, h[R], act);
-      made_out(sh, w, k, act, out);
+            p[r][i][s] = s < n ? rc[(b0 + s) * rc_stride + (k * R + r) * H + i] : T(0);
+      made(sh, w, k, y, h, p, act, out);
       if (keep) {
         T* f = keep;
         for (int i = 0; i < D; ++i, f += S) std::memcpy(f, cur[i], sizeof(T) * S);
@@ -284,6 +297,96 @@ void backward(const Shape& sh, const Weights<T>& w, const T* grad_z, const T* gr
   }
 }
 
+// The inverse pass (z -> x, for sampling; no gradient), block K-1 first. Row b of z uses
+// context b % C (C contexts: z holds [N, C, D] samples, flattened). Per block k:
+//   x = off_k + z inv_k (the first pass: the MADE at input 0, per context; see contexts)
+//   passes - 1 times:  x = (z - shift(x)) / exp(s(x))  (the MADE at the current x)
+//   z = mix_k^-1 x (+ loc if k == 0)
+// Here w.mix holds the inverse matrices and w.eb the exit bias (loc, or zeros); first
+// [C, K, 2D] holds each context's (off, inv) per block.
+
+// the first pass of every block for contexts [c_begin, c_end): off = -shift inv and
+// inv = exp(-s) at input 0, contexts as lanes
+template <typename T>
+void first_passes(const Shape& sh, const Weights<T>& w, int64_t contexts, const T* hc,
+                  const T* rc, int64_t tile_begin, int64_t tile_end, T* first) {
+  const int K = sh.K, D = sh.D, H = sh.H, R = sh.R;
+  const T L = T(sh.log_slope);
+  alignas(64) T out[2 * DMAX][S], h[(RMAX + 1)][HMAX][S], p[RMAX][HMAX][S], act[HMAX][S];
+  for (int64_t tile = tile_begin; tile < tile_end; ++tile) {
+    const int64_t c0 = tile * S;
+    const int n = static_cast<int>(std::min<int64_t>(S, contexts - c0));
+    for (int k = 0; k < K; ++k) {
+      for (int j = 0; j < H; ++j)
+        for (int s = 0; s < S; ++s) h[0][j][s] = s < n ? hc[((c0 + s) * K + k) * H + j] : T(0);
+      for (int r = 0; r < R; ++r)
+        for (int j = 0; j < H; ++j)
+          for (int s = 0; s < S; ++s)
+            p[r][j][s] = s < n ? rc[(((c0 + s) * K + k) * R + r) * H + j] : T(0);
+      made<T>(sh, w, k, nullptr, h, p, act, out);
+      for (int s = 0; s < n; ++s) {
+        T* row = first + ((c0 + s) * K + k) * 2 * D;
+        for (int i = 0; i < D; ++i) {
+          const T raw = out[D + i][s];
+          const T inv = flowbelief::lane_exp(-(raw / (T(1) + std::abs(raw) / L)));
+          row[i] = -out[i][s] * inv;
+          row[D + i] = inv;
+        }
+      }
+    }
+  }
+}
+
+template <typename T>
+void inverse(const Shape& sh, const Weights<T>& w, int passes, int64_t contexts, const T* z,
+             const T* hc, const T* rc, const T* first, int64_t tile_begin, int64_t tile_end,
+             T* x) {
+  const int K = sh.K, D = sh.D, H = sh.H, R = sh.R;
+  const T L = T(sh.log_slope);
+  alignas(64) T zt[DMAX][S], cur[DMAX][S], out[2 * DMAX][S];
+  alignas(64) T h[(RMAX + 1)][HMAX][S], p[RMAX][HMAX][S], act[HMAX][S];
+  int64_t context[S];
+  for (int64_t tile = tile_begin; tile < tile_end; ++tile) {
+    const int64_t b0 = tile * S;
+    const int n = static_cast<int>(std::min<int64_t>(S, sh.batch - b0));
+    for (int s = 0; s < S; ++s) context[s] = s < n ? (b0 + s) % contexts : 0;
+    for (int i = 0; i < D; ++i)
+      for (int s = 0; s < S; ++s) zt[i][s] = s < n ? z[(b0 + s) * D + i] : T(0);
+    for (int k = K - 1; k >= 0; --k) {
+      for (int i = 0; i < D; ++i)
+        for (int s = 0; s < S; ++s) {
+          const T* row = first + (context[s] * K + k) * 2 * D;
+          cur[i][s] = row[i] + zt[i][s] * row[D + i];
+        }
+      for (int pass = 1; pass < passes; ++pass) {
+        for (int j = 0; j < H; ++j)
+          for (int s = 0; s < S; ++s) h[0][j][s] = hc[(context[s] * K + k) * H + j];
+        for (int r = 0; r < R; ++r)
+          for (int j = 0; j < H; ++j)
+            for (int s = 0; s < S; ++s) p[r][j][s] = rc[((context[s] * K + k) * R + r) * H + j];
+        made<T>(sh, w, k, cur, h, p, act, out);
+        for (int i = 0; i < D; ++i)
+          for (int s = 0; s < S; ++s) {
+            const T raw = out[D + i][s];
+            const T ls = raw / (T(1) + std::abs(raw) / L);
+            cur[i][s] = (zt[i][s] - out[i][s]) / flowbelief::lane_exp(ls);
+          }
+      }
+      const T* mix = w.mix + static_cast<int64_t>(k) * D * D;
+      for (int i = 0; i < D; ++i) {
+        const T bias = k == 0 ? w.eb[i] : T(0);
+        for (int s = 0; s < S; ++s) zt[i][s] = bias;
+        for (int j = 0; j < D; ++j) {
+          const T wt = mix[i * D + j];
+          for (int s = 0; s < S; ++s) zt[i][s] += wt * cur[j][s];
+        }
+      }
+    }
+    for (int s = 0; s < n; ++s)
+      for (int i = 0; i < D; ++i) x[(b0 + s) * D + i] = zt[i][s];
+  }
+}
+
 }  // namespace
 
 extern "C" {
@@ -324,6 +427,25 @@ int flowbelief_fields(int D, int H, int R) { return fields(Shape{0, 0, D, H, R, 
       backward<T>(sh, w, grad_z, grad_ladj, saved, tiles * p / threads,                      \
                   tiles * (p + 1) / threads, grad_x, grad_hc, grad_rc,                       \
                   acc + p * weight_count(sh));                                               \
+    });                                                                                      \
+  }                                                                                          \
+  void flowbelief_inverse_##NAME(int64_t batch, int64_t contexts, int K, int D, int H, int R, \
+                                 int passes, double log_slope, const T* mix_inverse,         \
+                                 const T* loc, const T* xw, const T* inner, const T* outer,  \
+                                 const T* outer_b, const T* ow, const T* ob, const T* z,     \
+                                 const T* hc, const T* rc, int threads, int context_threads, \
+                                 T* first, T* x) {                                           \
+    const Shape sh{batch, K, D, H, R, log_slope};                                            \
+    const Weights<T> w{mix_inverse, loc, xw, inner, outer, outer_b, ow, ob};                 \
+    const int64_t context_tiles = (contexts + S - 1) / S;                                    \
+    flowbelief::parallel(context_threads, [&](int p) {                                       \
+      first_passes<T>(sh, w, contexts, hc, rc, context_tiles * p / context_threads,          \
+                      context_tiles * (p + 1) / context_threads, first);                     \
+    });                                                                                      \
+    const int64_t tiles = (batch + S - 1) / S;                                               \
+    flowbelief::parallel(threads, [&](int p) {                                               \
+      inverse<T>(sh, w, passes, contexts, z, hc, rc, first, tiles * p / threads,             \
+                 tiles * (p + 1) / threads, x);                                              \
     });                                                                                      \
   }
 
