@@ -224,6 +224,7 @@ class Belief(Distribution):
         if isinstance(source, Distribution):
             source = DistributionSource(source)
         self.source = source
+        self._every = rows is None  # the batch is every context of the source, in order
         if rows is None:
             if single and source.size != 1:
                 raise ValueError("a single belief needs a batch of one context")
@@ -338,7 +339,8 @@ class Belief(Distribution):
         if reuse and "dist" in self._cache:
             return self._cache["dist"]
         size = self.source.size
-        if rows.numel() == size and torch.equal(rows, torch.arange(size)):
+        if (rows is self._flat and self._every) or (
+                rows.numel() == size and torch.equal(rows, torch.arange(size))):
             dist = self.source.distribution(None)
         else:
             dist = self.source.distribution(rows)
@@ -404,6 +406,8 @@ class Belief(Distribution):
         if points.shape[0] == 0:
             return torch.zeros(shape, dtype=self.dtype, device=self.device)
         dist = self._materialize(flat_rows)
+        if points.shape[0] <= chunk:  # one chunk: no splitting and joining
+            return dist.log_prob(points).reshape(shape)
         out = torch.cat([dist.log_prob(part) for part in points.split(chunk)])
         return out.reshape(shape)
 

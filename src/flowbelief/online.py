@@ -26,7 +26,7 @@ import itertools
 import math
 import numbers
 from collections import deque
-from collections.abc import Hashable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -104,6 +104,7 @@ class StreamingFilter:
         if self.recurrent:
             self._distribution = (self.model.compiled_distribution(self.samples) if compile
                                   else self.model.frozen_distribution())
+            self._step = _frozen_step(self.model)
             self.dtype = self.model.context_loc.dtype
             self.kept = 1
         else:
@@ -416,14 +417,14 @@ class StreamingFilter:
         first = torch.as_tensor(self._count[picked] == 0, device=self.device)
         if len(picked) == len(self.tracks) and picked == list(range(len(self.tracks))):
             # every track, in order (one track, or all at once): no gathering
-            embedding, hidden = self.model.step_batch(point, self._hidden, self._last, first)
+            embedding, hidden = self._step(point, self._hidden, self._last, first)
             query = self._query(at)
             belief = self._belief(self.model.context_vector(embedding, query, point), single)
             self._hidden, self._last, self._embedding = hidden, point, embedding
             return belief
         index = torch.tensor(picked, device=self.device)
         hidden = _map(self._hidden, lambda h: h.index_select(-2, index))
-        embedding, hidden = self.model.step_batch(point, hidden, self._last[index], first)
+        embedding, hidden = self._step(point, hidden, self._last[index], first)
         belief = self._current(rows, single, at, updated=(observed, embedding, point))
         # every check has passed: change the state now
         _assign(self._hidden, index, hidden)
@@ -598,6 +599,13 @@ class StreamingFilter:
 
     def _on_device(self, tensor: Tensor) -> Tensor:
         return tensor.to(device=self.device, dtype=self.dtype)
+
+
+def _frozen_step(model: object) -> Callable[[Tensor, object, Tensor, Tensor],
+                                            tuple[Tensor, object]]:
+    """The model's ``step_batch``, prepared once where it offers that (``frozen_step``)."""
+    frozen = getattr(model, "frozen_step", None)
+    return model.step_batch if frozen is None else frozen()
 
 
 # --- checks of names and of a saved state ---------------------------------------------------

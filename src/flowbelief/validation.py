@@ -28,6 +28,7 @@ __all__ = [
     "MAX_STEPS",
     "MAX_TRACKS",
     "InputError",
+    "RangeCheck",
     "check_number",
     "as_count",
     "as_device",
@@ -126,11 +127,30 @@ def check_range(values: Tensor, loc: Tensor, scale: Tensor, name: str) -> None:
     """
     if values.numel() == 0 or values.is_meta:  # a meta tensor has shapes, no values
         return
-    distance = ((values.double() - loc.double()) / scale.double()).abs().max()
-    if distance > MAX_STANDARDIZED:
-        raise InputError(f"{name} lies {float(distance):.3g} standard deviations from the "
-                         f"training data (at most {MAX_STANDARDIZED:.0e} accepted): far "
-                         "outside anything the model has seen")
+    RangeCheck(loc, scale, name)(values)
+
+
+class RangeCheck:
+    """``check_range`` against one ``loc`` and ``scale`` ``[F]``, converted to float64 once
+    (for checks repeated per call, e.g. a streaming filter's observations): the same
+    numbers, the same refusals."""
+
+    def __init__(self, loc: Tensor, scale: Tensor, name: str) -> None:
+        self.loc, self.scale, self.name = loc.double(), scale.double(), name
+
+    def __call__(self, values: Tensor) -> None:
+        """Refuse ``values [..., F]`` as ``check_range`` does.
+
+        Raises:
+            InputError: as ``check_range``.
+        """
+        if values.numel() == 0 or values.is_meta:
+            return
+        distance = ((values.double() - self.loc) / self.scale).abs().max()
+        if distance > MAX_STANDARDIZED:
+            raise InputError(f"{self.name} lies {float(distance):.3g} standard deviations "
+                             f"from the training data (at most {MAX_STANDARDIZED:.0e} "
+                             "accepted): far outside anything the model has seen")
 
 
 def check_history_length(points: int) -> None:

@@ -38,7 +38,7 @@ from flowbelief.models.conditioners import (
 )
 from flowbelief.models.flows import FlowConfig, build_flow
 from flowbelief.models.fused import CompiledFlow, PackedFlow, fusable
-from flowbelief.validation import InputError, check_range
+from flowbelief.validation import InputError, RangeCheck, check_range
 
 MODEL_FORMAT_VERSION = 1
 
@@ -313,6 +313,32 @@ class ConditionalEstimator(nn.Module):
         deltas = point - torch.where(first[:, None], point, previous)
         scaled = self.step_features(point, deltas, first.new_ones(()), first)
         return self.conditioner.step(scaled, hidden)
+
+    def frozen_step(self) -> Callable[[Tensor, object, Tensor, Tensor], tuple[Tensor, object]]:
+        """``step_batch`` with the weights and standardization as they are now, prepared
+        once (see ``frozen_distribution``): for a streaming filter, which steps the same
+        net at every update, without gradients. The same numbers and the same refusals of
+        values far out; it does not see later changes to the weights."""
+        check = RangeCheck(self.context_loc, self.context_scale, "the observation")
+        loc, scale = self.context_loc.detach().clone(), self.context_scale.detach().clone()
+        deltas = self.inputs.deltas
+        delta_loc, delta_scale = self.delta_loc.detach().clone(), self.delta_scale.detach().clone()
+        step = self.conditioner.step
+        if self.recurrent:
+            with torch.no_grad():
+                step = self.conditioner.frozen_step(loc.new_zeros(1, len(loc) * (1 + deltas)))
+
+        def step_batch(point: Tensor, hidden: object, previous: Tensor, first: Tensor
+                       ) -> tuple[Tensor, object]:
+            check(point)
+            scaled = (point - loc) / scale  # step_features' arithmetic (every point valid)
+            if deltas:
+                steps = (point - torch.where(first[:, None], point, previous) - delta_loc) \
+                    / delta_scale
+                scaled = torch.cat([scaled, steps * ~first[:, None]], -1)
+            return step(scaled, hidden)
+
+        return step_batch
 
     def head_distribution(self, embedding: Tensor) -> Distribution:  # pragma: no cover
         """The head's belief over ``target - reference`` (physical units; the target itself

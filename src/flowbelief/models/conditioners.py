@@ -37,7 +37,7 @@ __all__ = [
 
 import dataclasses
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass
 
@@ -276,6 +276,25 @@ class RecurrentConditioner(Conditioner):
                 and not torch.compiler.is_compiling() and features.shape[0] > 0
                 and native.supports_recurrent(features.shape[-1], net.hidden_size,
                                               features.dtype, features.device))
+
+    def frozen_step(self, like: Tensor) -> Callable[[Tensor, object], tuple[Tensor, object]]:
+        """``step`` (for one-layer nets on the compiled kernels; else ``step`` itself) with
+        the weights as they are now, prepared once: for a streaming filter, stepping
+        features like ``like [K, F]`` without gradients. The same arithmetic as ``step``.
+        """
+        if not self.steps_on_kernels(like.detach()):
+            return self.step
+        weights = tuple(w.detach().clone() for w in self.cell_weights())
+        kernel = native.RecurrentStepKernel(self.kind, weights)
+        out_weight, out_bias = self.out.weight.detach().clone(), self.out.bias.detach().clone()
+
+        def step(features: Tensor, state: object) -> tuple[Tensor, object]:
+            state = kernel(features, self.zero_state(len(features), features)
+                           if state is None else state)
+            hidden = state[0] if isinstance(state, tuple) else state
+            return nn.functional.linear(hidden, out_weight, out_bias), state
+
+        return step
 
     def forward_prefixes(self, context: Tensor, lengths: Tensor, sequence: Tensor) -> Tensor:
         """Run the net once per sequence, over its longest row, and read every row's output

@@ -241,6 +241,24 @@ class PackedFlow:
         return self._cached("kernel", build) or None
 
     @property
+    def density_kernel(self) -> native.DensityKernel | None:
+        """``native.affine_flow_density`` prepared once for ``kernel_weights`` (for passes
+        that record no gradient in the weights), or None where the kernels do not cover
+        this flow."""
+        def build() -> native.DensityKernel | tuple:
+            weights = self.kernel_weights
+            if weights is None or any(w.requires_grad for w in weights):
+                return ()
+            return native.DensityKernel(weights, _LOG_SLOPE)
+        return self._cached("density_kernel", build) or None
+
+    @property
+    def no_residual(self) -> Tensor:
+        """``[1, K, 0, H]``: the kernels' empty residual context terms (zuko's MADE)."""
+        return self._cached("no_residual", lambda: self.mix.new_zeros(
+            1, len(self.mix), 0, self.hidden))
+
+    @property
     def inverse_weights(self) -> tuple[Tensor, ...] | None:
         """The weights in ``native.affine_flow_inverse``'s layout (``kernel_weights`` with
         each block's inverse mixing ``[K, D, D]`` and the exit bias ``loc [D]`` in front), or
@@ -404,7 +422,7 @@ class FusedAffineTransform(Transform):
         packed = self.packed
         contexts = self.hc.shape[0]
         r, k, h = packed.residual, len(packed.mix), packed.hidden
-        rc = self.residual_context.contiguous() if r else self.hc.new_zeros(1, k, 0, h)
+        rc = self.residual_context.contiguous() if r else packed.no_residual
         hc = self.hc
         batch = x.shape[:-1]
         if contexts != 1 and batch != (contexts,):
@@ -412,8 +430,13 @@ class FusedAffineTransform(Transform):
             hc = hc.expand(*batch, k, h).reshape(-1, k, h)
             if r:
                 rc = rc.expand(*batch, k, r, h).reshape(-1, k, r, h)
-        z, ladj = native.affine_flow_density(x.reshape(-1, x.shape[-1]).contiguous(),
-                                             hc.contiguous(), rc, weights, _LOG_SLOPE)
+        rows, hc = x.reshape(-1, x.shape[-1]).contiguous(), hc.contiguous()
+        kernel = packed.density_kernel
+        if kernel is not None and not (torch.is_grad_enabled() and (
+                rows.requires_grad or hc.requires_grad or rc.requires_grad)):
+            z, ladj = kernel(rows, hc, rc)  # nothing to differentiate: the prepared call
+        else:
+            z, ladj = native.affine_flow_density(rows, hc, rc, weights, _LOG_SLOPE)
         return z.view(x.shape), ladj.view(batch) + packed.ladj
 
     def _call(self, x: Tensor) -> Tensor:
@@ -477,8 +500,8 @@ class FusedAffineTransform(Transform):
         """``_inverse`` by the compiled kernel: ``z [..., B, D]`` flattened to rows, row
         ``b`` for context ``b % B``."""
         packed = self.packed
-        r, k, h = packed.residual, len(packed.mix), packed.hidden
-        rc = self.residual_context.contiguous() if r else self.hc.new_zeros(1, k, 0, h)
+        r = packed.residual
+        rc = self.residual_context.contiguous() if r else packed.no_residual
         x = native.affine_flow_inverse(z.reshape(-1, z.shape[-1]).contiguous(),
                                        self.hc.contiguous(), rc, weights, packed.passes,
                                        _LOG_SLOPE)

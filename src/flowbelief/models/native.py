@@ -29,8 +29,9 @@ Without a compiler, or with ``FLOWBELIEF_NATIVE=0``, everything takes the tensor
 
 from __future__ import annotations
 
-__all__ = ["affine_flow_density", "affine_flow_inverse", "available", "disabled",
-           "recurrent_last", "recurrent_step", "supports", "supports_recurrent"]
+__all__ = ["DensityKernel", "RecurrentStepKernel", "affine_flow_density",
+           "affine_flow_inverse", "available", "disabled", "recurrent_last", "recurrent_step",
+           "supports", "supports_recurrent"]
 
 import ctypes
 import hashlib
@@ -275,6 +276,39 @@ def affine_flow_density(x: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor
     return _AffineFlowDensity.forward(_NO_GRADIENTS, x, hc, rc, log_slope, *weights)
 
 
+class DensityKernel:
+    """``affine_flow_density`` without gradients, its weights prepared once (their
+    addresses and sizes read once): for serving many densities from one packed flow.
+
+    Args:
+        weights: as ``affine_flow_density`` takes them (contiguous, one dtype); held, not
+            copied.
+        log_slope: the soft bound of the log-scales.
+    """
+
+    def __init__(self, weights: tuple[Tensor, ...], log_slope: float) -> None:
+        self.weights = weights
+        self.log_slope = log_slope
+        self.blocks, self.hidden = weights[2].shape[0], weights[2].shape[1]
+        self.features, self.residual = weights[0].shape[-1], weights[3].shape[1]
+        self.kernel = _kernel("forward", weights[0].dtype)
+        self.pointers = tuple(map(_ptr, weights))
+
+    def __call__(self, x: Tensor, hc: Tensor, rc: Tensor) -> tuple[Tensor, Tensor]:
+        """``z [N, D]`` and the summed log-scales ``[N]`` for ``x [N, D]``, ``hc``, ``rc`` as
+        in ``affine_flow_density`` (contiguous; no gradients recorded)."""
+        n = x.shape[0]
+        k, d, h, r = self.blocks, self.features, self.hidden, self.residual
+        tiles = (n + _state["tile"] - 1) // _state["tile"]
+        z = x.new_empty(n, d)
+        ladj = x.new_empty(n)
+        self.kernel(n, k, d, h, r, self.log_slope, *self.pointers, _ptr(x), _ptr(hc),
+                    0 if hc.shape[0] == 1 else k * h, _ptr(rc),
+                    0 if rc.shape[0] == 1 else k * r * h, _threads(tiles, _FLOW_TILES),
+                    _ptr(z), _ptr(ladj), None)
+        return z, ladj
+
+
 class _NoGradients:
     """The context ``_AffineFlowDensity.forward`` sees outside autograd: no input needs a
     gradient, so it saves nothing."""
@@ -391,17 +425,39 @@ def recurrent_step(kind: str, x: Tensor, state: Tensor | tuple[Tensor, Tensor],
     ``x [K, F]`` and the state ``h [K, H]`` (LSTM: ``(h, c)``) to the new state, of the same
     form. The very arithmetic of ``recurrent_last``'s steps, so a history streamed step by
     step ends in the state ``recurrent_last`` reads, bit for bit. ``weights`` as there."""
-    cell = _CELLS[kind]
-    k, f = x.shape
-    hidden, memory = state if isinstance(state, tuple) else (state, None)
-    h = weights[1].shape[1]
-    x, hidden = x.contiguous(), hidden.contiguous()
-    memory = None if memory is None else memory.contiguous()
-    out = x.new_empty(k, h)
-    out_memory = None if memory is None else x.new_empty(k, h)
-    tiles = (k + _state["tile"] - 1) // _state["tile"]
-    _kernel("recurrent_step", x.dtype)(
-        cell, f, h, *map(_ptr, weights), k, _ptr(x), _ptr(hidden),
-        None if memory is None else _ptr(memory), _threads(tiles, _RECURRENT_TILES),
-        _ptr(out), None if out_memory is None else _ptr(out_memory))
-    return out if out_memory is None else (out, out_memory)
+    return RecurrentStepKernel(kind, weights)(x, state)
+
+
+class RecurrentStepKernel:
+    """``recurrent_step`` with its weights prepared once (contiguous, their addresses read
+    once): for a streaming filter, which steps the same net at every update.
+
+    Args:
+        kind: ``rnn``, ``gru`` or ``lstm``.
+        weights: ``(w_ih, w_hh, b_ih, b_hh)`` as ``recurrent_last`` takes them, one dtype;
+            held (not copied): the kernel reads their values at each call.
+    """
+
+    def __init__(self, kind: str, weights: tuple[Tensor, ...]) -> None:
+        self.cell = _CELLS[kind]
+        self.weights = tuple(w.contiguous() for w in weights)
+        self.hidden = self.weights[1].shape[1]
+        self.features = self.weights[0].shape[1]
+        self.kernel = _kernel("recurrent_step", self.weights[0].dtype)
+        self.pointers = tuple(map(_ptr, self.weights))
+
+    def __call__(self, x: Tensor, state: Tensor | tuple[Tensor, Tensor]
+                 ) -> Tensor | tuple[Tensor, Tensor]:
+        """The new state (``[K, H]``, LSTM: ``(h, c)``) after inputs ``x [K, F]``."""
+        k = x.shape[0]
+        hidden, memory = state if isinstance(state, tuple) else (state, None)
+        x, hidden = x.contiguous(), hidden.contiguous()
+        memory = None if memory is None else memory.contiguous()
+        out = x.new_empty(k, self.hidden)
+        out_memory = None if memory is None else x.new_empty(k, self.hidden)
+        tiles = (k + _state["tile"] - 1) // _state["tile"]
+        self.kernel(self.cell, self.features, self.hidden, *self.pointers, k, _ptr(x),
+                    _ptr(hidden), None if memory is None else _ptr(memory),
+                    _threads(tiles, _RECURRENT_TILES), _ptr(out),
+                    None if out_memory is None else _ptr(out_memory))
+        return out if out_memory is None else (out, out_memory)
