@@ -14,6 +14,7 @@ from torch.distributions import Distribution
 
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.evaluation import forecasting
+from flowbelief.evaluation.blocks import block_rows, blocked_log_prob, draw_blocks
 from flowbelief.evaluation.metrics import (
     LEVELS,
     calibration_curve,
@@ -24,6 +25,7 @@ from flowbelief.evaluation.metrics import (
 )
 
 KL_TIME = 13.0
+ENERGY_SPREAD = 100  # samples per context that estimate the energy score's spread term
 
 Predict = Callable[[Batch], Distribution]  # an estimator's ``predict`` (physical units)
 
@@ -65,37 +67,58 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
         "nonfinite")}
     k = min(best_of, samples)
     shape = data.config.event_shape
-    trajectory = len(shape) == 2
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         for part in index.split(batch_size):
             batch = data.batch(part).to(device)
             dist = predict(batch)
             draws = dist.sample((samples,))
-            draw_logp = dist.log_prob(draws).double().cpu().numpy()
+            draw_logp = blocked_log_prob(dist, draws).double().cpu().numpy()
+            target_logp = dist.log_prob(batch.target).double().cpu().numpy()
             target = batch.target.double().cpu().numpy()
             draws = draws.double().cpu().numpy()
-            draws, draw_logp, bad = _finite_draws(draws, draw_logp)
-            parts["nonfinite"].append(bad)
-            parts["rank"].append(hpd_ranks(dist.log_prob(batch.target).double().cpu().numpy(),
-                                           draw_logp))
-            parts["energy"].append(forecasting.energy_score(draws, target))
-            parts["sq_mean"].append(forecasting.squared_error(draws.mean(axis=0), target))
-            parts["sq_mode"].append(forecasting.squared_error(
-                forecasting.most_likely(draws, draw_logp), target))
-            if trajectory:  # [N, B, H, D] paths; sharpness: the final position's region
-                draws = draws.reshape(*draws.shape[:2], *shape)
-                target = target.reshape(len(target), *shape)
-                parts["hpd_volume"].append(_trajectory_scores(parts, draws, target, draw_logp,
-                                                              k))
-            else:
-                parts["hpd_volume"].append(forecasting.hpd_volume(draw_logp, 0.95))
-            ade, fde = forecasting.best_of_k(draws, target, k)
-            parts["min_ade"].append(ade)
-            parts["min_fde"].append(fde)
+            del dist
+            for block in _context_blocks(len(target), samples, shape):
+                _score_block(parts, draws[:, block], draw_logp[:, block], target_logp[block],
+                             target[block], shape, k)
     out = {key: np.concatenate(v) for key, v in parts.items()}
     out["index"] = index.numpy()
     return out
+
+
+def _context_blocks(count: int, samples: int, shape: tuple[int, ...]) -> list[slice]:
+    """Consecutive blocks of ``count`` contexts whose sample-based scores (about a dozen
+    ``[N, b, *E]`` float64 arrays, the energy score's ``[b, 100, 100]`` distances) fit in
+    ``blocks.block_budget`` (at least 16 contexts a block)."""
+    event = int(np.prod(shape))
+    per_context = 8 * (12 * samples * (event + 1) + ENERGY_SPREAD ** 2)
+    sizes = draw_blocks(count, block_rows(per_context))  # whole 16s: the same last bits
+    ends = np.cumsum(sizes)
+    return [slice(int(end - size), int(end)) for size, end in zip(sizes, ends, strict=True)]
+
+
+def _score_block(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
+                 draw_logp: np.ndarray, target_logp: np.ndarray, target: np.ndarray,
+                 shape: tuple[int, ...], k: int) -> None:
+    """Append the scores of a block of ``b`` contexts to ``parts``: their draws
+    ``[N, b, *E]`` (flat events), the draws' and the targets' log-densities ``[N, b]``,
+    ``(b,)``, the targets ``[b, *E]``."""
+    draws, draw_logp, bad = _finite_draws(draws, draw_logp)
+    parts["nonfinite"].append(bad)
+    parts["rank"].append(hpd_ranks(target_logp, draw_logp))
+    parts["energy"].append(forecasting.energy_score(draws, target, ENERGY_SPREAD))
+    parts["sq_mean"].append(forecasting.squared_error(draws.mean(axis=0), target))
+    parts["sq_mode"].append(forecasting.squared_error(
+        forecasting.most_likely(draws, draw_logp), target))
+    if len(shape) == 2:  # [N, b, H, D] paths; sharpness: the final position's region
+        draws = draws.reshape(*draws.shape[:2], *shape)
+        target = target.reshape(len(target), *shape)
+        parts["hpd_volume"].append(_trajectory_scores(parts, draws, target, draw_logp, k))
+    else:
+        parts["hpd_volume"].append(forecasting.hpd_volume(draw_logp, 0.95))
+    ade, fde = forecasting.best_of_k(draws, target, k)
+    parts["min_ade"].append(ade)
+    parts["min_fde"].append(fde)
 
 
 def _finite_draws(draws: np.ndarray, logp: np.ndarray

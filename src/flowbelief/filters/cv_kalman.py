@@ -63,13 +63,13 @@ from torch.distributions import (
     Categorical,
     Distribution,
     Independent,
-    MixtureSameFamily,
     MultivariateNormal,
     Normal,
 )
 
 from flowbelief.data.tasks import Batch, TaskConfig, TaskData, trajectory_step
 from flowbelief.data.trajectories import TrajectoryDataset
+from flowbelief.evaluation.blocks import BoundedMixture
 from flowbelief.filters.ukf import check_number
 
 BACKENDS = ("torch", "filterpy")
@@ -473,7 +473,7 @@ class CVKalmanBaseline:
         moved = cv_predict(spread, gaps[:, None], tensors["q"])
         logits = torch.log(torch.tensor(self.gap_weights, dtype=torch.float64)).expand(b, -1)
         components = Independent(Normal(moved[0], (moved[2] + noise).sqrt()), 1)
-        return MixtureSameFamily(Categorical(logits=logits), components)
+        return BoundedMixture(Categorical(logits=logits), components)
 
     def _trajectory(self, state: tuple[Tensor, ...], q: Tensor, noise: Tensor
                     ) -> Distribution:

@@ -12,6 +12,8 @@ import torch
 from scipy.special import softmax
 from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
 
+from flowbelief.evaluation.blocks import BoundedMixture
+
 
 def robust_cholesky(cov: np.ndarray, jitter: float = 0.0) -> np.ndarray:
     """Lower Cholesky factors ``[..., n, n]`` of symmetrized ``cov + jitter I``.
@@ -48,7 +50,8 @@ def gaussian(mean: np.ndarray, cov: np.ndarray, jitter: float = 0.0) -> Multivar
 
 def gaussian_mixture(logits: np.ndarray, means: np.ndarray, covs: np.ndarray,
                      jitter: float = 0.0) -> MixtureSameFamily:
-    """``MixtureSameFamily(Categorical, MultivariateNormal)`` over ``K`` components, float64.
+    """``MixtureSameFamily(Categorical, MultivariateNormal)`` over ``K`` components, float64
+    (a ``BoundedMixture``: sampled and scored in blocks of bounded memory).
 
     Args:
         logits: ``[B, K]`` unnormalized log-weights (``-inf`` for absent components).
@@ -61,7 +64,7 @@ def gaussian_mixture(logits: np.ndarray, means: np.ndarray, covs: np.ndarray,
     means = np.where(absent[..., None], 0.0, means)
     covs = np.where(absent[..., None, None], np.eye(means.shape[-1]), covs)
     mix = Categorical(logits=torch.as_tensor(logits))
-    return MixtureSameFamily(mix, gaussian(means, covs, jitter))
+    return BoundedMixture(mix, gaussian(means, covs, jitter))
 
 
 def moment_match(logw: np.ndarray, means: np.ndarray, covs: np.ndarray

@@ -25,9 +25,18 @@ from torch import Tensor, nn
 from torch.distributions import Distribution, Normal, constraints
 
 from flowbelief.data.tasks import Batch, Standardizer
+from flowbelief.evaluation.blocks import block_rows
 from flowbelief.models.base import ConditionalEstimator, ModelConfig
 
 CVAE_OPTIONS = {"latent": 2, "hidden": 64, "layers": 8, "importance": 64}
+ROW_ALIGN = 64  # values per block: a multiple (a reduction over the importance samples
+# vectorizes over 32 or more values; a block of another width sums in another order)
+
+
+def _aligned(rows: int) -> int:
+    """``rows`` rounded down to a multiple of ``ROW_ALIGN`` (at least that): blocks whose
+    values meet the same vectorized code (the same last bits) as in one pass."""
+    return max(ROW_ALIGN, rows // ROW_ALIGN * ROW_ALIGN)
 
 
 def _mlp(inputs: int, hidden: int, layers: int, outputs: int) -> nn.Sequential:
@@ -53,12 +62,27 @@ class CVAEBelief(Distribution):
         super().__init__(embedding.shape[:1], torch.Size([model.config.target_dim]),
                          validate_args=False)
 
+    bounded_log_prob = True  # log_prob draws noise: called once, it works in blocks itself
+
+    @property
+    def row_bytes(self) -> int:
+        """Working bytes per value of ``log_prob`` (see ``ConditionalVAE.row_bytes``)."""
+        return self.model.row_bytes(self.model.importance, self.embedding.element_size())
+
     def sample(self, sample_shape: tuple[int, ...] = ()) -> Tensor:
-        """Draws ``[*sample_shape, B, D]``: a latent from the prior, then the decoder."""
+        """Draws ``[*sample_shape, B, D]``: a latent from the prior, then the decoder (over
+        blocks of draws; the random draws as in one pass)."""
         shape = torch.Size(sample_shape) + self.batch_shape
         z = torch.randn(*shape, self.model.latent, dtype=self.embedding.dtype,
                         device=self.embedding.device)
-        loc, scale = self.model.decode(z, self.embedding.expand(*shape, -1))
+        embedding = self.embedding.expand(*shape, -1).reshape(-1, self.embedding.shape[-1])
+        rows = z.reshape(-1, self.model.latent)
+        per = _aligned(block_rows(self.model.row_bytes(1, self.embedding.element_size())))
+        parts = [self.model.decode(zz, ee) for zz, ee in zip(rows.split(per),
+                                                              embedding.split(per),
+                                                              strict=True)]
+        loc = torch.cat([p[0] for p in parts]).reshape(*shape, -1)
+        scale = torch.cat([p[1] for p in parts]).reshape(*shape, -1)
         return loc + scale * torch.randn_like(loc)
 
     def log_prob(self, value: Tensor) -> Tensor:
@@ -79,6 +103,7 @@ class ConditionalVAE(ConditionalEstimator):
             if not isinstance(value, int) or value < 1:
                 raise ValueError(f"CVAE option {key} must be a positive integer, got {value!r}")
         self.latent, self.importance = options["latent"], options["importance"]
+        self.hidden = options["hidden"]
         d = config.target_dim
         self.encoder = _mlp(d + self.head_dim, options["hidden"], options["layers"],
                             2 * self.latent)
@@ -103,22 +128,48 @@ class ConditionalVAE(ConditionalEstimator):
         """The belief over ``target - reference`` for the head part of a context vector."""
         return CVAEBelief(self, embedding)
 
+    def row_bytes(self, samples: int, itemsize: int = 4) -> int:
+        """Working bytes per value of ``iwae_bound`` with ``samples`` importance samples
+        (the widest layer's input and output, the decoder's input, the Gaussians')."""
+        widest = max(self.hidden, self.latent + self.head_dim)
+        return samples * itemsize * (3 * widest + 3 * self.latent + 6 * self.config.target_dim)
+
     def _log_weights(self, x: Tensor, embedding: Tensor, samples: int) -> Tensor:
         """``[S, ..., B]`` log p(x, z) - log q(z | x) for ``S`` encoder samples."""
         embedding = embedding.expand(*x.shape[:-1], -1)
+        noise = torch.randn(samples, *x.shape[:-1], self.latent, dtype=x.dtype,
+                            device=x.device)
+        return self._weights(x, embedding, noise)
+
+    def _weights(self, x: Tensor, embedding: Tensor, noise: Tensor) -> Tensor:
+        """``[S, ...]`` log weights of ``x [..., D]`` with its embedding ``[..., E]``, from
+        the encoder's standard-normal noise ``[S, ..., latent]``."""
         q_loc, q_scale = self.encode(self._standard(x), embedding)
-        z = q_loc + q_scale * torch.randn(samples, *q_loc.shape, dtype=x.dtype,
-                                          device=x.device)
-        loc, scale = self.decode(z, embedding.expand(samples, *embedding.shape))
+        z = q_loc + q_scale * noise
+        loc, scale = self.decode(z, embedding.expand(noise.shape[0], *embedding.shape))
         log_px = Normal(loc, scale).log_prob(x).sum(-1)
         log_pz = Normal(0.0, 1.0).log_prob(z).sum(-1)
         log_qz = Normal(q_loc, q_scale).log_prob(z).sum(-1)
         return log_px + log_pz - log_qz
 
     def iwae_bound(self, x: Tensor, embedding: Tensor, samples: int) -> Tensor:
-        """The importance-weighted lower bound on ``log p(x | c)`` (physical units)."""
-        weights = self._log_weights(x, embedding, samples)
-        return torch.logsumexp(weights, 0) - math.log(samples)
+        """``[..., B]`` the importance-weighted lower bound on ``log p(x | c)`` of
+        ``x [..., B, D]`` (physical units).
+
+        The noise ``[S, ..., B, latent]`` is drawn at once (the random stream of one pass);
+        the networks then work through blocks of values whose working set stays within
+        ``evaluation.blocks.block_budget``.
+        """
+        shape = x.shape[:-1]
+        noise = torch.randn(samples, *shape, self.latent, dtype=x.dtype, device=x.device)
+        values = x.reshape(-1, x.shape[-1])
+        embedding = embedding.expand(*shape, -1).reshape(values.shape[0], -1)
+        noise = noise.reshape(samples, values.shape[0], self.latent)
+        per = _aligned(block_rows(self.row_bytes(samples, x.element_size())))
+        out = [torch.logsumexp(self._weights(v, e, noise[:, start:start + len(v)]), 0)
+               for start, v, e in zip(range(0, len(values), per), values.split(per),
+                                      embedding.split(per), strict=True)]
+        return (torch.cat(out) - math.log(samples)).reshape(shape)
 
     def training_loss(self, batch: Batch) -> Tensor:
         """The negative ELBO (one encoder sample), averaged over the batch."""

@@ -28,6 +28,7 @@ from torch.distributions import Categorical, Distribution, constraints
 from flowbelief.data.inputs import last_point
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
+from flowbelief.evaluation.blocks import block_rows, draw_blocks, normal_chunk_sizes
 from flowbelief.models.base import BeliefModel, ModelConfig
 from flowbelief.validation import InputError
 
@@ -35,7 +36,8 @@ GRID_TOLERANCE = 1e-3  # a time step may differ from a multiple of the grid by t
 PRIOR_COUNTS = 10.0  # pseudo-observations pulling each gap's hazard to the pooled one
 TAIL_MASS = 1e-9  # without a known end of recording: stop where less is left
 MAX_GAPS = 4096
-ROWS_PER_CALL = 1 << 20  # flow evaluations per inner call of ``GapMixture.log_prob``
+ROW_BYTES = 4096  # working bytes of one flow evaluation (``evaluation.blocks`` budget)
+ROW_ALIGN = 64  # rows per sampled block: a multiple (each row meets the same kernels)
 
 
 @dataclass(frozen=True)
@@ -188,14 +190,17 @@ class GapMixture(Distribution):
         out = []
         # the components the weights allow only (the others would add -inf)
         rows = torch.isfinite(self.log_weights).reshape(-1).nonzero()[:, 0]
-        dist = self.component(self.vectors.reshape(b * g, c)[rows])
-        per = max(1, ROWS_PER_CALL // max(b * g, 1))
-        for part in lead.split(per):
+        # blocks of components (whole 64s) and of draws (whole 16s) within the budget
+        width = max(ROW_ALIGN, block_rows(ROW_BYTES) // ROW_ALIGN * ROW_ALIGN)
+        groups = [(r, self.component(self.vectors.reshape(b * g, c)[r]))
+                  for r in rows.split(width)]
+        per = max(1, block_rows(ROW_BYTES) // max(min(width, len(rows)), 1))
+        for part in lead.split(draw_blocks(lead.shape[0], per)):
             n = part.shape[0]
-            x = part[:, rows // g]  # [N, R, D]
             lp = torch.full((n, b * g), -torch.inf, dtype=self.log_weights.dtype,
                             device=value.device)
-            lp[:, rows] = dist.log_prob(x).to(lp.dtype)
+            for r, dist in groups:
+                lp[:, r] = dist.log_prob(part[:, r // g]).to(lp.dtype)  # [n, R]
             out.append(torch.logsumexp(lp.reshape(n, b, g) + self.log_weights, -1))
         return torch.cat(out).reshape(points.shape[:-1])
 
@@ -207,8 +212,16 @@ class GapMixture(Distribution):
         with torch.no_grad():
             gaps = Categorical(logits=self.log_weights).sample(shape)  # [*S, B]
             chosen = self.vectors[torch.arange(b, device=gaps.device).expand_as(gaps), gaps]
-            draws = self.component(chosen.reshape(-1, c)).sample()
+            draws = torch.cat([self.component(part).sample()
+                               for part in chosen.reshape(-1, c).split(self._sample_blocks(
+                                   gaps.numel(), gaps.device))])
         return draws.reshape(*shape, b, self.event_shape[0])
+
+    def _sample_blocks(self, rows: int, device: torch.device) -> list[int]:
+        """Blocks of ``rows`` component draws within the budget whose base draws, one
+        block after another, are those of one pass (``blocks.normal_chunk_sizes``)."""
+        per = max(ROW_ALIGN, block_rows(ROW_BYTES) // ROW_ALIGN * ROW_ALIGN)
+        return normal_chunk_sizes(rows, self.event_shape[0], per, device)
 
 
 class GapFlow(BeliefModel):

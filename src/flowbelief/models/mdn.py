@@ -14,9 +14,10 @@ __all__ = ["MixtureDensityNetwork"]
 
 import torch
 from torch import Tensor, nn
-from torch.distributions import Categorical, MixtureSameFamily, MultivariateNormal
+from torch.distributions import Categorical, MultivariateNormal
 
 from flowbelief.data.tasks import Standardizer
+from flowbelief.evaluation.blocks import BoundedMixture
 from flowbelief.models.base import ConditionalEstimator, ModelConfig
 
 MDN_OPTIONS = {"components": 5, "hidden": [8, 8]}
@@ -46,7 +47,7 @@ class MixtureDensityNetwork(ConditionalEstimator):
         layers.append(nn.Linear(width, outputs))
         self.head = nn.Sequential(*layers)
 
-    def head_distribution(self, embedding: Tensor) -> MixtureSameFamily:
+    def head_distribution(self, embedding: Tensor) -> BoundedMixture:
         """The belief over ``target - reference`` for the head part of a context vector."""
         b, d, k = embedding.shape[0], self.config.target_dim, self.components
         out = self.head(embedding)
@@ -60,5 +61,5 @@ class MixtureDensityNetwork(ConditionalEstimator):
         scale = self.head_scale
         loc = self.head_loc + scale * loc
         factor = scale[:, None] * factor
-        return MixtureSameFamily(Categorical(logits=logits),
-                                 MultivariateNormal(loc, scale_tril=factor))
+        return BoundedMixture(Categorical(logits=logits),
+                              MultivariateNormal(loc, scale_tril=factor))
