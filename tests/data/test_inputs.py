@@ -164,3 +164,20 @@ def test_model_config_round_trip_and_checks():
         ModelConfig(3, 2, reference=(0,))
     with pytest.raises(ValueError, match="beyond the context"):
         ModelConfig(3, 2, reference=(0, 5))
+
+
+def test_reference_of_caches_no_traced_tensor():
+    """reference_of keeps its index and mask once per columns, but not while torch.export
+    traces (a cached fake tensor made every later export fail)."""
+    from flowbelief.data.inputs import reference_of
+
+    class Reference(torch.nn.Module):
+        def forward(self, last):
+            return reference_of(last, (0, -1, 2))
+
+    last = torch.arange(12.0).view(3, 4)
+    for _ in range(2):  # the second trace met the first one's fake tensors
+        program = torch.export.export(Reference(), (torch.randn(3, 4),))
+    expected = torch.tensor([[0.0, 0.0, 2.0], [4.0, 0.0, 6.0], [8.0, 0.0, 10.0]])
+    assert torch.equal(program.module()(last), expected)
+    assert torch.equal(reference_of(last, (0, -1, 2)), expected)

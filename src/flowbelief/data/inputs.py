@@ -108,7 +108,9 @@ def step_deltas(context: Tensor, lengths: Tensor) -> Tensor:
 
 def reference_of(last: Tensor, columns: Sequence[int]) -> Tensor:
     """``[B, D]``: the reference for each target column from the last step ``[B, F]``."""
-    index, keep = _reference_index(tuple(columns), last.device, last.dtype)
+    # not cached while torch.export or torch.compile traces: its tensors would be fake ones
+    build = _reference_index.__wrapped__ if torch.compiler.is_compiling() else _reference_index
+    index, keep = build(tuple(columns), last.device, last.dtype)
     return last[:, index] * keep
 
 
