@@ -36,7 +36,7 @@ from flowbelief.runs.estimator import build_model
 from flowbelief.runs.pipeline import train_run, training_data
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
-SHORT, LONG = 20, 220
+SHORT, LONG = 20, 620
 ARCHITECTURES = {
     "published": {"conditioner": {"kind": "lstm", "hidden": 4, "embedding": 4},
                   "flow": {"hidden": [4], "residual_blocks": 2},

@@ -69,15 +69,21 @@ def training_loss(model: Trainable, batch: Batch) -> torch.Tensor:
     return model.training_loss(batch)
 
 
-def _nonfinite_gradient(model: nn.Module) -> str | None:
+def _nonfinite_gradient(model: nn.Module, flat: torch.Tensor | None = None) -> str | None:
     """The name of the first parameter whose gradient has a NaN or infinite entry.
 
-    One fused norm over all gradients first (NaN or infinite if any entry is): the
-    per-parameter search, about 6 us per tensor, runs only when that norm is not finite.
+    One check over all gradients first: ``flat``, the optimizer's one buffer that holds
+    every gradient (``FlatAdam.flat.grad``), or else a fused norm over them (NaN or
+    infinite if any entry is); the per-parameter search, about 6 us per tensor, runs only
+    when that check fails.
     """
-    grads = [p.grad for p in model.parameters() if p.grad is not None]
-    if not grads or torch.isfinite(torch.nn.utils.get_total_norm(grads)):
-        return None
+    if flat is not None:
+        if bool(torch.isfinite(flat).all()):
+            return None
+    else:
+        grads = [p.grad for p in model.parameters() if p.grad is not None]
+        if not grads or torch.isfinite(torch.nn.utils.get_total_norm(grads)):
+            return None
     for name, parameter in model.named_parameters():
         if parameter.grad is not None and not torch.isfinite(parameter.grad).all():
             return name
@@ -301,7 +307,7 @@ class _Trainer:
             return total.item(), f"the training loss became {total.item()}"
         loss.backward()
         distributed.all_reduce_gradients(model, ctx)
-        broken = _nonfinite_gradient(model)  # of the summed gradients
+        broken = _nonfinite_gradient(model, self.optimizer.flat.grad)  # the summed ones
         if ctx.distributed:
             # the ranks agree on the summed gradients; a flag they sum makes sure they stop
             # or skip together whatever a collective's rounding did
