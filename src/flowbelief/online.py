@@ -69,10 +69,11 @@ class StreamingFilter:
         max_history: for models that re-embed their history and were trained on whole
             histories: keep only this many latest points (bounded cost per update).
         compile: serve the beliefs' ``log_prob`` and ``sample`` through ``torch.compile``
-            (recurrent flow models of the paper's affine family): their flow part runs
-            about twice as fast, a whole update 15-30 % faster (measured, see the docs),
-            after compiling once when the filter is made (16 s to two minutes, measured;
-            it needs the C++ compiler torch.compile's CPU backend uses). Compiled beliefs
+            (recurrent flow models of the paper's affine family), after compiling once
+            when the filter is made (16 s to two minutes, measured; it needs the C++
+            compiler torch.compile's CPU backend uses). Where flowbelief's compiled
+            kernels are built, the plain filter is faster (0.58-0.62 against 0.98-1.04 ms
+            an update, docs/speed.md); this serves where they are not. Compiled beliefs
             carry no gradients.
 
     Raises:

@@ -512,10 +512,10 @@ class CompiledFlow:
     """``torch.compile``'d serving of a packed flow: ``distribution(context)`` gives beliefs
     whose ``log_prob`` and ``sample`` run as compiled programs (the same numbers as
     ``PackedFlow.distribution``, to float rounding). The compiled programs trace the tensor
-    path, not ``flowbelief.native``'s kernels: for one belief at a time (a streaming
-    filter's update) the compiled whole is faster (measured: a point's ``log_prob`` plus 100
-    samples, 0.56 against 0.68 ms with the default MADE, 1.04 against 1.12 ms with the
-    published one, one thread).
+    path, not ``flowbelief.native``'s kernels: since sampling runs on a kernel of its own,
+    the plain filter is faster for one belief at a time (an update with a ``log_prob`` and
+    100 samples, 0.58-0.62 against 0.98-1.04 ms compiled, one thread, 2026-12-24); this
+    serves where the kernels are not built.
 
     Compiling takes tens of seconds or more, once per process and model size: ``warm_up``
     compiles the shapes a streaming filter uses (one context; one point and many points),
