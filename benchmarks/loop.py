@@ -11,8 +11,9 @@ and, for the published architecture, the nflows reference's step, interleaved.
 
 Architectures: ``published`` (the paper's LSTM(4), embedding 4, MADE 4 with nflows' two
 residual blocks, the published inputs: what ``benchmarks.suite`` calls
-flowbelief-published) and ``default`` (flowbelief's defaults: LSTM(16), embedding 16,
-MADE 16, derived inputs; the presets' sizes). Batch 2,048.
+flowbelief-published), ``published-gru`` and ``published-rnn`` (the same with its GRU and
+RNN), and ``default`` (flowbelief's defaults: LSTM(16), embedding 16, MADE 16, derived
+inputs; the presets' sizes). Batch 2,048.
 """
 
 from __future__ import annotations
@@ -37,11 +38,16 @@ from flowbelief.runs.pipeline import train_run, training_data
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
 
 SHORT, LONG = 20, 620
-ARCHITECTURES = {
-    "published": {"conditioner": {"kind": "lstm", "hidden": 4, "embedding": 4},
-                  "flow": {"hidden": [4], "residual_blocks": 2},
-                  "inputs": InputConfig.published().to_dict()},
-    "default": {"conditioner": {"kind": "lstm"}},
+PUBLISHED = {"flow": {"hidden": [4], "residual_blocks": 2},
+             "inputs": InputConfig.published().to_dict()}
+ARCHITECTURES = {  # name: (the model's settings, the nflows reference's kind or None)
+    "published": ({"conditioner": {"kind": "lstm", "hidden": 4, "embedding": 4}, **PUBLISHED},
+                  "lstm"),
+    "published-gru": ({"conditioner": {"kind": "gru", "hidden": 4, "embedding": 4},
+                       **PUBLISHED}, "gru"),
+    "published-rnn": ({"conditioner": {"kind": "rnn", "hidden": 4, "embedding": 4},
+                       **PUBLISHED}, "rnn"),
+    "default": ({"conditioner": {"kind": "lstm"}}, None),
 }
 
 
@@ -49,7 +55,7 @@ def run_config(path: Path, architecture: str, iterations: int) -> RunConfig:
     """A history run of ``architecture`` on ``path`` with no validation while it trains."""
     return RunConfig.from_dict({
         "data": {"path": str(path)}, "task": {"kind": "history"},
-        "model": ARCHITECTURES[architecture],
+        "model": ARCHITECTURES[architecture][0],
         "train": {"iterations": iterations, "batch_size": BATCH, "seed": 0,
                   "eval_every": 10**6, "log_every": 10**6, "val_size": 100}})
 
@@ -76,8 +82,9 @@ def step_ms(path: Path, architecture: str, repeats: int) -> dict[str, float]:
     model = build_model(data.config.model, data.train, data.standardizer, data.vehicle,
                         dataset=data.trajectories)
     fns = {"step": contender_step(model, data.train)}
-    if architecture == "published":
-        fns["nflows"] = reference_step(ReferenceModel("lstm"),
+    reference = ARCHITECTURES[architecture][1]
+    if reference is not None:
+        fns["nflows"] = reference_step(ReferenceModel(reference),
                                        standardized_windows(model, data.train))
     times: dict[str, list[float]] = {name: [] for name in fns}
     for fn in fns.values():
