@@ -29,18 +29,25 @@ def test_kernels_are_built_where_a_compiler_exists():
 needs_kernels = pytest.mark.skipif(not native.available(), reason="no C++ compiler")
 
 
+def _packed(flow, loc, scale, kernels: bool, weights: str) -> PackedFlow:
+    """``flow`` packed with the compiled kernels or without them, checking that its
+    ``weights`` (``kernel_weights`` or ``inverse_weights``) are there exactly then."""
+    if kernels:
+        packed = PackedFlow.pack(flow, loc, scale)
+        assert getattr(packed, weights) is not None
+        return packed
+    with native.disabled():
+        packed = PackedFlow.pack(flow, loc, scale)
+        assert getattr(packed, weights) is None
+    return packed
+
+
 def _pass(flow, c, x, loc, scale, kernels: bool):
     """log_prob and the gradients of a weighted sum of it (context, point, parameters)."""
     flow.zero_grad()
     c = c.clone().requires_grad_()
     x = x.clone().requires_grad_()
-    if kernels:
-        packed = PackedFlow.pack(flow, loc, scale)
-        assert packed.kernel_weights is not None
-    else:
-        with native.disabled():
-            packed = PackedFlow.pack(flow, loc, scale)
-            assert packed.kernel_weights is None
+    packed = _packed(flow, loc, scale, kernels, "kernel_weights")
     log_prob = packed.distribution(c).log_prob(x)
     weights = torch.linspace(0.1, 1.0, log_prob.numel(), dtype=x.dtype).view_as(log_prob)
     (log_prob * weights).sum().backward()
@@ -152,13 +159,7 @@ def _inverse(flow, c, z, loc, scale, kernels: bool):
     """The fused flow's inverse of ``z`` (and the forward map back) with or without the
     kernels, as ``sample`` runs it (no gradients)."""
     with torch.no_grad():
-        if kernels:
-            packed = PackedFlow.pack(flow, loc, scale)
-            assert packed.inverse_weights is not None
-        else:
-            with native.disabled():
-                packed = PackedFlow.pack(flow, loc, scale)
-                assert packed.inverse_weights is None
+        packed = _packed(flow, loc, scale, kernels, "inverse_weights")
         transform = packed.distribution(c).transform
         x = transform.inv(z)
         return x, transform(x)
