@@ -58,6 +58,26 @@ inline int fields(const Shape& s) { return 2 * s.D + (2 * s.R + 1) * s.H; }
 
 // the MADE's outputs (shifts, then raw log-scales) of one block from its last layer's
 // input (relu(a) for zuko's MADE, h_R for the residual one)
+// the soft bound of a MADE's raw log-scale: raw / (1 + |raw| / L)
+template <typename T>
+inline T soft_log_scale(T raw, T L) {
+  return raw / (T(1) + std::abs(raw) / L);
+}
+
+// y = bias + mix x, lane by lane: a block's mixing (or, with its inverse, the inverse's);
+// bias may be null (none)
+template <typename T>
+inline void mix_lanes(int D, const T* mix, const T* bias, const T (*x)[S], T (*y)[S]) {
+  for (int i = 0; i < D; ++i) {
+    const T b = bias ? bias[i] : T(0);
+    for (int s = 0; s < S; ++s) y[i][s] = b;
+    for (int j = 0; j < D; ++j) {
+      const T wt = mix[i * D + j];
+      for (int s = 0; s < S; ++s) y[i][s] += wt * x[j][s];
+    }
+  }
+}
+
 template <typename T>
 inline void made_out(const Shape& sh, const Weights<T>& w, int k, const T (*act)[S],
                      T (*out)[S]) {
@@ -133,15 +153,7 @@ void forward(const Shape& sh, const Weights<T>& w, const T* x, const T* hc, int6
     for (int s = 0; s < S; ++s) total[s] = T(0);
     for (int k = 0; k < K; ++k) {
       T* keep = saved ? saved + (tile * K + k) * F * S : nullptr;
-      const T* mix = w.mix + static_cast<int64_t>(k) * D * D;
-      for (int i = 0; i < D; ++i) {
-        const T bias = k == 0 ? w.eb[i] : T(0);
-        for (int s = 0; s < S; ++s) y[i][s] = bias;
-        for (int j = 0; j < D; ++j) {
-          const T wt = mix[i * D + j];
-          for (int s = 0; s < S; ++s) y[i][s] += wt * cur[j][s];
-        }
-      }
+      mix_lanes<T>(D, w.mix + static_cast<int64_t>(k) * D * D, k == 0 ? w.eb : nullptr, cur, y);
       for (int j = 0; j < H; ++j)
         for (int s = 0; s < S; ++s)
           h[0][j][s] = s < n ? hc[(b0 + s) * hc_stride + k * H + j] : T(0);
@@ -162,7 +174,7 @@ void forward(const Shape& sh, const Weights<T>& w, const T* x, const T* hc, int6
       for (int i = 0; i < D; ++i) {
         for (int s = 0; s < S; ++s) {
           const T raw = out[D + i][s];
-          const T ls = raw / (T(1) + std::abs(raw) / L);
+          const T ls = soft_log_scale(raw, L);
           cur[i][s] = y[i][s] * flowbelief::lane_exp(ls) + out[i][s];
           total[s] += ls;
         }
@@ -328,7 +340,7 @@ void first_passes(const Shape& sh, const Weights<T>& w, int64_t contexts, const 
         T* row = first + ((c0 + s) * K + k) * 2 * D;
         for (int i = 0; i < D; ++i) {
           const T raw = out[D + i][s];
-          const T inv = flowbelief::lane_exp(-(raw / (T(1) + std::abs(raw) / L)));
+          const T inv = flowbelief::lane_exp(-soft_log_scale(raw, L));
           row[i] = -out[i][s] * inv;
           row[D + i] = inv;
         }
@@ -368,19 +380,12 @@ void inverse(const Shape& sh, const Weights<T>& w, int passes, int64_t contexts,
         for (int i = 0; i < D; ++i)
           for (int s = 0; s < S; ++s) {
             const T raw = out[D + i][s];
-            const T ls = raw / (T(1) + std::abs(raw) / L);
+            const T ls = soft_log_scale(raw, L);
             cur[i][s] = (zt[i][s] - out[i][s]) / flowbelief::lane_exp(ls);
           }
       }
-      const T* mix = w.mix + static_cast<int64_t>(k) * D * D;
-      for (int i = 0; i < D; ++i) {
-        const T bias = k == 0 ? w.eb[i] : T(0);
-        for (int s = 0; s < S; ++s) zt[i][s] = bias;
-        for (int j = 0; j < D; ++j) {
-          const T wt = mix[i * D + j];
-          for (int s = 0; s < S; ++s) zt[i][s] += wt * cur[j][s];
-        }
-      }
+      mix_lanes<T>(D, w.mix + static_cast<int64_t>(k) * D * D, k == 0 ? w.eb : nullptr, cur,
+                   zt);
     }
     for (int s = 0; s < n; ++s)
       for (int i = 0; i < D; ++i) x[(b0 + s) * D + i] = zt[i][s];
