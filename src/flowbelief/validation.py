@@ -125,8 +125,6 @@ def check_range(values: Tensor, loc: Tensor, scale: Tensor, name: str) -> None:
     Raises:
         InputError: naming ``name`` and how far out the worst value lies.
     """
-    if values.numel() == 0 or values.is_meta:  # a meta tensor has shapes, no values
-        return
     RangeCheck(loc, scale, name)(values)
 
 
@@ -144,7 +142,7 @@ class RangeCheck:
         Raises:
             InputError: as ``check_range``.
         """
-        if values.numel() == 0 or values.is_meta:
+        if values.numel() == 0 or values.is_meta:  # a meta tensor has shapes, no values
             return
         distance = ((values.double() - self.loc) / self.scale).abs().max()
         if distance > MAX_STANDARDIZED:

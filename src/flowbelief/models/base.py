@@ -14,6 +14,7 @@ __all__ = [
     "InputError",
     "ModelConfig",
     "check_context",
+    "standardized_steps",
 ]
 
 import dataclasses
@@ -139,6 +140,20 @@ def _check_query_shape(query: Tensor | None, b: int, query_dim: int) -> None:
         raise InputError("this model takes no query (it was trained without a target time)")
 
 
+def standardized_steps(points: Tensor, deltas: Tensor, first: Tensor, loc: Tensor,
+                       scale: Tensor, delta_standardization: tuple[Tensor, Tensor] | None
+                       ) -> Tensor:
+    """A recurrent network's input for raw ``points [..., F]``: ``(points - loc) / scale``
+    and, with ``delta_standardization`` (``(loc, scale)`` of the steps), the standardized
+    ``deltas [..., F]`` to the step before, zero where ``first``."""
+    scaled = (points - loc) / scale
+    if delta_standardization is not None:
+        delta_loc, delta_scale = delta_standardization
+        steps = (deltas - delta_loc) / delta_scale
+        scaled = torch.cat([scaled, steps * ~first[..., None]], -1)
+    return scaled
+
+
 class ConditionalEstimator(nn.Module):
     """Base of the learned estimators: standardization + conditioning network + a head.
 
@@ -194,11 +209,10 @@ class ConditionalEstimator(nn.Module):
         The points, and with ``inputs.deltas`` their ``deltas [..., F]`` to the step before
         (``first``: no step before); zero where not ``valid``.
         """
-        scaled = (points - self.context_loc) / self.context_scale
-        if self.inputs.deltas:
-            steps = (deltas - self.delta_loc) / self.delta_scale
-            scaled = torch.cat([scaled, steps * ~first[..., None]], -1)
-        return scaled * valid[..., None]
+        delta_standardization = (self.delta_loc, self.delta_scale) if self.inputs.deltas \
+            else None
+        return standardized_steps(points, deltas, first, self.context_loc,
+                                  self.context_scale, delta_standardization) * valid[..., None]
 
     def query_features(self, query: Tensor, last: Tensor) -> Tensor:
         """``[B, Q]``: the standardized query for the last context points ``last [B, F]``.
@@ -322,7 +336,8 @@ class ConditionalEstimator(nn.Module):
         check = RangeCheck(self.context_loc, self.context_scale, "the observation")
         loc, scale = self.context_loc.detach().clone(), self.context_scale.detach().clone()
         deltas = self.inputs.deltas
-        delta_loc, delta_scale = self.delta_loc.detach().clone(), self.delta_scale.detach().clone()
+        delta_standardization = (self.delta_loc.detach().clone(),
+                                 self.delta_scale.detach().clone()) if deltas else None
         step = self.conditioner.step
         if self.recurrent:
             with torch.no_grad():
@@ -331,12 +346,10 @@ class ConditionalEstimator(nn.Module):
         def step_batch(point: Tensor, hidden: object, previous: Tensor, first: Tensor
                        ) -> tuple[Tensor, object]:
             check(point)
-            scaled = (point - loc) / scale  # step_features' arithmetic (every point valid)
-            if deltas:
-                steps = (point - torch.where(first[:, None], point, previous) - delta_loc) \
-                    / delta_scale
-                scaled = torch.cat([scaled, steps * ~first[:, None]], -1)
-            return step(scaled, hidden)
+            steps = point - torch.where(first[:, None], point, previous)
+            # step_features without its mask: every streamed point is valid
+            return step(standardized_steps(point, steps, first, loc, scale,
+                                           delta_standardization), hidden)
 
         return step_batch
 

@@ -343,8 +343,7 @@ class RecurrentConditioner(Conditioner):
         if self.steps_on_kernels(features):
             # the batch path's own arithmetic (forward runs the same kernels over a whole
             # history): a streamed state equals the batch's, however long the history
-            state = native.recurrent_step(self.kind, features, state,
-                                          tuple(w.contiguous() for w in weights))
+            state = native.recurrent_step(self.kind, features, state, weights)
             return self.out(state[0] if isinstance(state, tuple) else state), state
         if isinstance(net, nn.LSTM):
             state = torch.lstm_cell(features, state, *weights)

@@ -212,25 +212,12 @@ class _AffineFlowDensity(torch.autograd.Function):
     @staticmethod
     def forward(ctx: FunctionCtx, x: Tensor, hc: Tensor, rc: Tensor, log_slope: float,
                 *weights: Tensor) -> tuple[Tensor, Tensor]:
-        n, d = x.shape
-        k, h = hc.shape[-2], hc.shape[-1]
-        r = rc.shape[-2]
-        tile = _state["tile"]
-        tiles = (n + tile - 1) // tile
-        fields = _library().flowbelief_fields(d, h, r)
-        keep = any(ctx.needs_input_grad)
-        z = x.new_empty(n, d)
-        ladj = x.new_empty(n)
-        saved = x.new_empty(tiles, k, fields, tile) if keep else None
-        kernel = _kernel("forward", x.dtype)
-        hc_stride = 0 if hc.shape[0] == 1 else k * h
-        rc_stride = 0 if rc.shape[0] == 1 else k * r * h
-        kernel(n, k, d, h, r, log_slope, *map(_ptr, weights), _ptr(x), _ptr(hc), hc_stride,
-               _ptr(rc), rc_stride, _threads(tiles, _FLOW_TILES), _ptr(z), _ptr(ladj),
-               _ptr(saved) if keep else None)
-        if keep:
-            ctx.save_for_backward(saved, *weights)
-            ctx.shape = (n, d, k, h, r, log_slope, hc.shape[0], rc.shape[0])
+        kernel = DensityKernel(weights, log_slope)
+        saved = kernel.workspace(x.shape[0])
+        z, ladj = kernel(x, hc, rc, saved)
+        ctx.save_for_backward(saved, *weights)
+        ctx.shape = (*x.shape, kernel.blocks, kernel.hidden, kernel.residual, log_slope,
+                     hc.shape[0], rc.shape[0])
         return z, ladj
 
     @staticmethod
@@ -273,7 +260,7 @@ def affine_flow_density(x: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor
     if torch.is_grad_enabled() and any(t.requires_grad for t in (x, hc, rc, *weights)):
         return _AffineFlowDensity.apply(x, hc, rc, log_slope, *weights)
     # nothing to differentiate: the kernel without autograd's per-call bookkeeping
-    return _AffineFlowDensity.forward(_NO_GRADIENTS, x, hc, rc, log_slope, *weights)
+    return DensityKernel(weights, log_slope)(x, hc, rc)
 
 
 class DensityKernel:
@@ -294,9 +281,17 @@ class DensityKernel:
         self.kernel = _kernel("forward", weights[0].dtype)
         self.pointers = tuple(map(_ptr, weights))
 
-    def __call__(self, x: Tensor, hc: Tensor, rc: Tensor) -> tuple[Tensor, Tensor]:
+    def workspace(self, n: int) -> Tensor:
+        """What the backward pass reads, for ``n`` rows: ``[tiles, K, fields, tile]``."""
+        tile = _state["tile"]
+        fields = _library().flowbelief_fields(self.features, self.hidden, self.residual)
+        return self.weights[0].new_empty((n + tile - 1) // tile, self.blocks, fields, tile)
+
+    def __call__(self, x: Tensor, hc: Tensor, rc: Tensor, saved: Tensor | None = None
+                 ) -> tuple[Tensor, Tensor]:
         """``z [N, D]`` and the summed log-scales ``[N]`` for ``x [N, D]``, ``hc``, ``rc`` as
-        in ``affine_flow_density`` (contiguous; no gradients recorded)."""
+        in ``affine_flow_density`` (contiguous; no gradients recorded), keeping in ``saved``
+        (``workspace(N)``, if given) what the backward pass needs."""
         n = x.shape[0]
         k, d, h, r = self.blocks, self.features, self.hidden, self.residual
         tiles = (n + _state["tile"] - 1) // _state["tile"]
@@ -305,18 +300,8 @@ class DensityKernel:
         self.kernel(n, k, d, h, r, self.log_slope, *self.pointers, _ptr(x), _ptr(hc),
                     0 if hc.shape[0] == 1 else k * h, _ptr(rc),
                     0 if rc.shape[0] == 1 else k * r * h, _threads(tiles, _FLOW_TILES),
-                    _ptr(z), _ptr(ladj), None)
+                    _ptr(z), _ptr(ladj), None if saved is None else _ptr(saved))
         return z, ladj
-
-
-class _NoGradients:
-    """The context ``_AffineFlowDensity.forward`` sees outside autograd: no input needs a
-    gradient, so it saves nothing."""
-
-    needs_input_grad = (False,)
-
-
-_NO_GRADIENTS = _NoGradients()
 
 
 def affine_flow_inverse(z: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor, ...],
