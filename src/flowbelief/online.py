@@ -672,17 +672,17 @@ def _check_clocks(tracks: list, count: np.ndarray, clock: np.ndarray, seen: np.n
                   ) -> None:
     """The counts are non-negative; a track with observations has finite times ``seen <=
     clock``, one without has neither (NaN)."""
+    if (count < 0).any():
+        i = int(np.argmax(count < 0))
+        raise InputError(f"a corrupt streaming state: 'count' of track {tracks[i]!r} is "
+                         f"{count[i]} (a negative count)")
     observed = count > 0
-    for name, values in (("count", count), ("clock", clock), ("seen", seen)):
-        if name == "count":
-            bad = count < 0
-            why = "a negative count"
-        else:
-            bad = np.where(observed, ~np.isfinite(values), ~np.isnan(values))
-            why = "a time that is not finite" if bad[observed].any() else \
-                "a time, but no observation (its count is 0)"
+    for name, values in (("clock", clock), ("seen", seen)):
+        bad = np.where(observed, ~np.isfinite(values), ~np.isnan(values))
         if bad.any():
-            i = int(np.argmax(bad))
+            i = int(np.argmax(bad))  # the first bad track, and what is wrong with it
+            why = "a time that is not finite" if observed[i] else \
+                "a time, but no observation (its count is 0)"
             raise InputError(f"a corrupt streaming state: '{name}' of track {tracks[i]!r} is "
                              f"{values[i]} ({why})")
     late = observed & (seen > clock)

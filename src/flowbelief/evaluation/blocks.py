@@ -13,12 +13,12 @@ before, and random draws are taken in the same order from the same stream
 
 from __future__ import annotations
 
-__all__ = ["BUDGET_ENV", "DEFAULT_BLOCK_MB", "BoundedMixture", "block_budget", "block_rows",
-           "blocked_log_prob", "draw_blocks", "normal_chunk_sizes", "row_bytes"]
+__all__ = ["BUDGET_ENV", "DEFAULT_BLOCK_MB", "BoundedMixture", "align_down", "block_budget",
+           "block_rows", "blocked_log_prob", "draw_blocks", "normal_chunk_sizes", "row_bytes"]
 
 import math
 import os
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 import torch
 from torch import Tensor
@@ -56,6 +56,11 @@ def block_rows(bytes_per_row: int, budget: int | None = None) -> int:
     return max(1, int(budget) // max(1, int(bytes_per_row)))
 
 
+def align_down(count: int, multiple: int) -> int:
+    """``count`` rounded down to a multiple of ``multiple``, at least ``multiple``."""
+    return max(multiple, count // multiple * multiple)
+
+
 def _innermost(dist: Distribution) -> Distribution:
     """The belief inside wrappers that only transform its values (a shift, a scaling)."""
     while isinstance(dist, TransformedDistribution | Independent):
@@ -71,12 +76,26 @@ def row_bytes(dist: Distribution) -> int:
     if stated is not None:
         return int(stated)
     if isinstance(dist, MixtureSameFamily):
-        comp = dist.component_distribution
-        k = comp.batch_shape[-1]
-        d = max(1, comp.event_shape.numel())
-        itemsize = dist.mixture_distribution.logits.element_size()
-        return 8 * k * (d + 1) * itemsize  # the [.., K, D] intermediates of a Gaussian's
+        return _mixture_row_bytes(dist)
     return GENERIC_ROW_BYTES
+
+
+def _mixture_row_bytes(dist: MixtureSameFamily) -> int:
+    """Working bytes per value of a mixture's ``log_prob``: its ``[K, D]`` intermediates
+    (a Gaussian's), a few times."""
+    comp = dist.component_distribution
+    k, d = comp.batch_shape[-1], max(1, comp.event_shape.numel())
+    return 8 * k * (d + 1) * dist.mixture_distribution.logits.element_size()
+
+
+def _log_prob_in_blocks(log_prob: Callable[[Tensor], Tensor], value: Tensor,
+                        bytes_per_draw: int, budget: int | None = None) -> Tensor:
+    """``log_prob(value)`` over consecutive blocks of ``value``'s draws (``draw_blocks``)
+    of ``bytes_per_draw`` each, within the budget."""
+    sizes = draw_blocks(value.shape[0], block_rows(bytes_per_draw, budget))
+    if len(sizes) == 1:
+        return log_prob(value)
+    return torch.cat([log_prob(part) for part in value.split(sizes)])
 
 
 @torch.inference_mode()
@@ -91,17 +110,14 @@ def blocked_log_prob(dist: Distribution, value: Tensor, budget: int | None = Non
     if getattr(_innermost(dist), "bounded_log_prob", False) or value.ndim == 0:
         return dist.log_prob(value)
     contexts = max(1, dist.batch_shape.numel())
-    sizes = draw_blocks(value.shape[0], block_rows(row_bytes(dist) * contexts, budget))
-    if len(sizes) == 1:
-        return dist.log_prob(value)
-    return torch.cat([dist.log_prob(part) for part in value.split(sizes)])
+    return _log_prob_in_blocks(dist.log_prob, value, row_bytes(dist) * contexts, budget)
 
 
 def draw_blocks(count: int, per: int) -> list[int]:
     """Sizes of consecutive blocks of ``count`` draws, about ``per`` each: a multiple of
     ``DRAW_ALIGN`` but the last, so that each value meets the same vectorized code (the
     same last bits) as in one call for all. Sums to ``count``."""
-    per = max(DRAW_ALIGN, per // DRAW_ALIGN * DRAW_ALIGN)
+    per = align_down(per, DRAW_ALIGN)
     if count <= per:
         return [count]
     return [per] * (count // per) + ([count % per] if count % per else [])
@@ -121,7 +137,7 @@ def normal_chunk_sizes(count: int, numel_per: int, per: int, device: torch.devic
     if torch.device(device).type != "cpu" or count * numel_per < _STREAM_ALIGN:
         return [count]
     step = _STREAM_ALIGN // math.gcd(numel_per, _STREAM_ALIGN)  # entries per aligned unit
-    per = max(step, per // step * step)
+    per = align_down(per, step)
     sizes = [per] * (count // per)
     if count % per:
         sizes.append(count % per)
@@ -150,20 +166,14 @@ class BoundedMixture(MixtureSameFamily):
     @property
     def row_bytes(self) -> int:
         """Working bytes per value of ``log_prob`` (``[K, D]`` per value, a few times)."""
-        comp = self.component_distribution
-        k, d = comp.batch_shape[-1], max(1, comp.event_shape.numel())
-        return 8 * k * (d + 1) * self.mixture_distribution.logits.element_size()
+        return _mixture_row_bytes(self)
 
     def log_prob(self, value: Tensor) -> Tensor:
         """``[N, *B]`` log-density of ``value [N, *B, *E]`` (or ``[*B, *E]``)."""
         if value.ndim <= len(self.batch_shape) + len(self.event_shape):
             return super().log_prob(value)
-        sizes = draw_blocks(value.shape[0],
-                            block_rows(self.row_bytes * max(1, self.batch_shape.numel())))
-        if len(sizes) == 1:
-            return super().log_prob(value)
-        return torch.cat([super(BoundedMixture, self).log_prob(part)
-                          for part in value.split(sizes)])
+        return _log_prob_in_blocks(super().log_prob, value,
+                                   self.row_bytes * max(1, self.batch_shape.numel()))
 
     def sample(self, sample_shape: torch.Size | tuple[int, ...] = ()) -> Tensor:
         """Draws ``[*sample_shape, *B, *E]``: the components first (as torch does), then

@@ -25,18 +25,13 @@ from torch import Tensor, nn
 from torch.distributions import Distribution, Normal, constraints
 
 from flowbelief.data.tasks import Batch, Standardizer
-from flowbelief.evaluation.blocks import block_rows
+from flowbelief.evaluation.blocks import align_down, block_rows
 from flowbelief.models.base import ConditionalEstimator, ModelConfig
 
 CVAE_OPTIONS = {"latent": 2, "hidden": 64, "layers": 8, "importance": 64}
 ROW_ALIGN = 64  # values per block: a multiple (a reduction over the importance samples
-# vectorizes over 32 or more values; a block of another width sums in another order)
-
-
-def _aligned(rows: int) -> int:
-    """``rows`` rounded down to a multiple of ``ROW_ALIGN`` (at least that): blocks whose
-    values meet the same vectorized code (the same last bits) as in one pass."""
-    return max(ROW_ALIGN, rows // ROW_ALIGN * ROW_ALIGN)
+# vectorizes over 32 or more values; a block of another width sums in another order, so
+# blocks of whole 64s meet the same vectorized code, the same last bits, as one pass)
 
 
 def _mlp(inputs: int, hidden: int, layers: int, outputs: int) -> nn.Sequential:
@@ -77,7 +72,8 @@ class CVAEBelief(Distribution):
                         device=self.embedding.device)
         embedding = self.embedding.expand(*shape, -1).reshape(-1, self.embedding.shape[-1])
         rows = z.reshape(-1, self.model.latent)
-        per = _aligned(block_rows(self.model.row_bytes(1, self.embedding.element_size())))
+        per = align_down(block_rows(self.model.row_bytes(1, self.embedding.element_size())),
+                         ROW_ALIGN)
         parts = [self.model.decode(zz, ee) for zz, ee in zip(rows.split(per),
                                                               embedding.split(per),
                                                               strict=True)]
@@ -165,7 +161,7 @@ class ConditionalVAE(ConditionalEstimator):
         values = x.reshape(-1, x.shape[-1])
         embedding = embedding.expand(*shape, -1).reshape(values.shape[0], -1)
         noise = noise.reshape(samples, values.shape[0], self.latent)
-        per = _aligned(block_rows(self.row_bytes(samples, x.element_size())))
+        per = align_down(block_rows(self.row_bytes(samples, x.element_size())), ROW_ALIGN)
         out = [torch.logsumexp(self._weights(v, e, noise[:, start:start + len(v)]), 0)
                for start, v, e in zip(range(0, len(values), per), values.split(per),
                                       embedding.split(per), strict=True)]

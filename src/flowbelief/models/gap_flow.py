@@ -28,7 +28,7 @@ from torch.distributions import Categorical, Distribution, constraints
 from flowbelief.data.inputs import last_point
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
-from flowbelief.evaluation.blocks import block_rows, draw_blocks, normal_chunk_sizes
+from flowbelief.evaluation.blocks import align_down, block_rows, draw_blocks, normal_chunk_sizes
 from flowbelief.models.base import BeliefModel, ModelConfig
 from flowbelief.validation import InputError
 
@@ -191,7 +191,7 @@ class GapMixture(Distribution):
         # the components the weights allow only (the others would add -inf)
         rows = torch.isfinite(self.log_weights).reshape(-1).nonzero()[:, 0]
         # blocks of components (whole 64s) and of draws (whole 16s) within the budget
-        width = max(ROW_ALIGN, block_rows(ROW_BYTES) // ROW_ALIGN * ROW_ALIGN)
+        width = align_down(block_rows(ROW_BYTES), ROW_ALIGN)
         groups = [(r, self.component(self.vectors.reshape(b * g, c)[r]))
                   for r in rows.split(width)]
         per = max(1, block_rows(ROW_BYTES) // max(min(width, len(rows)), 1))
@@ -220,7 +220,7 @@ class GapMixture(Distribution):
     def _sample_blocks(self, rows: int, device: torch.device) -> list[int]:
         """Blocks of ``rows`` component draws within the budget whose base draws, one
         block after another, are those of one pass (``blocks.normal_chunk_sizes``)."""
-        per = max(ROW_ALIGN, block_rows(ROW_BYTES) // ROW_ALIGN * ROW_ALIGN)
+        per = align_down(block_rows(ROW_BYTES), ROW_ALIGN)
         return normal_chunk_sizes(rows, self.event_shape[0], per, device)
 
 
