@@ -79,7 +79,7 @@ class exclusive:  # noqa: N801 - used like a function: ``with exclusive(path):``
         self.fd: int | None = None
 
     def __enter__(self) -> exclusive:
-        from flowbelief.files import refuse_special
+        from flowbelief.files import refuse_special  # files imports torch: not at --help
 
         # a run directory or a file may be locked (a link's target is checked as resolved)
         refuse_special(self.given, allow=("a directory", "a symbolic link"))
