@@ -34,28 +34,3 @@ def test_an_import_error_surfaces_as_itself(monkeypatch):
 def test_unknown_checkpoint_kind():
     with pytest.raises(registry.UnknownKind, match="'nope'"):
         registry.from_checkpoint({"kind": "nope"})
-
-
-def test_old_module_paths_warn_and_are_the_same_modules(monkeypatch):
-    import importlib
-    import sys
-
-    import flowbelief.models.base as base
-
-    monkeypatch.delitem(sys.modules, "flowbelief.model", raising=False)
-    with pytest.warns(DeprecationWarning, match="import flowbelief.models.base"):
-        old = importlib.import_module("flowbelief.model")
-    assert old is base and base.__spec__.name == "flowbelief.models.base"
-
-
-def test_the_old_baselines_package_warns_and_re_exports(monkeypatch):
-    import importlib
-    import sys
-
-    from flowbelief.filters.ukf import UKFBaseline
-    from flowbelief.models.mdn import MixtureDensityNetwork
-
-    monkeypatch.delitem(sys.modules, "flowbelief.baselines", raising=False)
-    with pytest.warns(DeprecationWarning, match="flowbelief.baselines is deprecated"):
-        old = importlib.import_module("flowbelief.baselines")
-    assert old.UKFBaseline is UKFBaseline and old.MixtureDensityNetwork is MixtureDensityNetwork

@@ -87,7 +87,7 @@ class DataConfig:
         split: train / validation / test fractions.
         split_seed: seeds the split.
         streaming: read the training data from the file block by block instead of loading
-            it (files larger than memory; see ``flowbelief.streaming``). The split is then
+            it (files larger than memory; see ``flowbelief.data.blocks``). The split is then
             made within each block of 10,000 trajectories, so it differs from the
             in-memory split of the same file.
         cache_blocks: streaming: blocks held in memory (each about 10-15 MB per 10,000

@@ -89,7 +89,7 @@ def test_model_predict_uses_the_batch_sequences():
         torch_plain = model.predict(Batch(context, lengths, None, target)).log_prob(target)
     assert seen == [2, len(lengths)]  # once over every row
     plain = model.predict(Batch(context, lengths, None, target)).log_prob(target)
-    # with the compiled kernels (flowbelief.native) every row runs there, not in the net
+    # with the compiled kernels (flowbelief.models.native) every row runs there, not in the net
     assert seen == [2, len(lengths)] + ([] if native.available() else [len(lengths)])
     assert torch.allclose(shared, plain, atol=1e-12)
     assert torch.allclose(torch_plain, plain, atol=1e-12)

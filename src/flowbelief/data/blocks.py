@@ -37,7 +37,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from flowbelief import _compat
 from flowbelief.data.hdf5 import TrajectoryFile
 from flowbelief.data.inputs import InputConfig
 from flowbelief.data.tasks import (
@@ -454,9 +453,3 @@ class BlockTaskData:
         self._pending.clear()
         self._file.close()
         self._cache.clear()
-
-
-__getattr__ = _compat.moved_names(__name__, {
-    "BLOCK": "flowbelief.data.trajectories:BLOCK_TRAJECTORIES",
-    "StreamingTaskData": "flowbelief.data.blocks:BlockTaskData",  # the name before 0.2
-})

@@ -49,7 +49,6 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from flowbelief import _compat
 from flowbelief.data.published import load_published
 from flowbelief.data.seal import (
     MAX_POINTS,
@@ -543,13 +542,3 @@ def _read_own(path: Path, f: h5py.File) -> TrajectoryDataset:
         raise DatasetError(f"{path}: {error}") from None
     except json.JSONDecodeError as error:
         raise DatasetError(f"{path}: an attribute is not valid JSON ({error})") from None
-
-
-__getattr__ = _compat.moved_names(__name__, {
-    "SEAL": "flowbelief.data.seal",
-    "Trajectory": "flowbelief.data.trajectories",
-    "atomic_path": "flowbelief.files",
-    "concatenate": "flowbelief.data.trajectories",
-    "load_published": "flowbelief.data.published",
-    "save_published": "flowbelief.data.published",
-})

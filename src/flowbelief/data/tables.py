@@ -1,7 +1,7 @@
 """Tables from CSV or Parquet files: the named columns of a file, checked, and converted to
 numbers with the file, line (CSV) or row (Parquet) and column named in every error.
 
-Used by ``flowbelief.importers`` (trajectories) and ``flowbelief predict`` (one history).
+Used by ``flowbelief.data.importers`` (trajectories) and ``flowbelief predict`` (one history).
 CSV may be gzipped (``.gz``) and tab- or otherwise delimited; Parquet is read with pyarrow.
 Times may be numbers, Parquet timestamps, durations and dates, or ISO 8601 date-times in a
 CSV (all become seconds).

@@ -195,7 +195,7 @@ class TrajectoryDataset:
     def default_target(self) -> tuple[str, ...]:
         """What a task predicts unless told otherwise.
 
-        The maker's choice (``metadata["default_target"]``, set by ``flowbelief.importers``)
+        The maker's choice (``metadata["default_target"]``, set by ``flowbelief.data.importers``)
         if recorded; else the position ``("x", "y")`` if the states have it (the vehicle
         data); else every state column; else, for data without states, the observations
         themselves (forecasting).

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 __all__ = ["ClassicalFilter", "ClassicalModel", "ModelBasedBaseline"]
 
-import warnings
 from typing import Protocol
 
 from torch import nn
@@ -92,11 +91,3 @@ class ModelBasedBaseline:
             raise ValueError(f"not a {cls.name} configuration: {data.get('baseline')!r}")
         return cls(VehicleConfig.from_dict(data["vehicle"]), TaskConfig.from_dict(data["task"]),
                    **data.get("options", {}))
-
-
-def __getattr__(name: str) -> type:
-    if name == "ClassicalEstimator":
-        warnings.warn("ClassicalEstimator is deprecated and will be removed in flowbelief 0.3; "
-                      "use ClassicalModel", DeprecationWarning, stacklevel=2)
-        return ClassicalModel
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

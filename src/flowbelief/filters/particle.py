@@ -78,7 +78,6 @@ from filterpy.kalman import MerweScaledSigmaPoints
 from scipy.special import logsumexp, softmax
 from torch.distributions import Distribution
 
-from flowbelief import _compat
 from flowbelief.data.tasks import Batch, TaskConfig
 from flowbelief.filters.classical import ModelBasedBaseline
 from flowbelief.filters.gaussian import gaussian_mixture, kalman_update
@@ -581,9 +580,3 @@ def convergence(vehicle: VehicleConfig, task: TaskConfig, batch: Batch,
         rows.append(row)
         previous = logp
     return rows
-
-
-__getattr__ = _compat.moved_names(__name__, {
-    "LinearGaussianModel": "flowbelief.filters.linear",
-    "VehicleModel": "flowbelief.vehicle.model",
-})

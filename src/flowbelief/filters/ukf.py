@@ -46,7 +46,6 @@ import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from torch.distributions import Distribution
 
-from flowbelief import _compat
 from flowbelief.data.tasks import Batch, TaskConfig
 from flowbelief.filters.classical import ModelBasedBaseline
 from flowbelief.filters.gaussian import (
@@ -358,15 +357,3 @@ def _run_schedule(engine: _Engine, schedule: Schedule) -> tuple[np.ndarray, np.n
     inverse = np.empty_like(order)
     inverse[order] = np.arange(len(order))
     return means[inverse], covs[inverse]
-
-
-__getattr__ = _compat.moved_names(__name__, {
-    "ModelBasedBaseline": "flowbelief.filters.classical",
-    "Schedule": "flowbelief.filters.schedule",
-    "check_number": "flowbelief.validation",
-    "gap_log_probs": "flowbelief.filters.schedule",
-    "gaussian": "flowbelief.filters.gaussian",
-    "gaussian_mixture": "flowbelief.filters.gaussian",
-    "model_times": "flowbelief.vehicle.model:time_grid",
-    "robust_cholesky": "flowbelief.filters.gaussian",
-})

@@ -481,7 +481,7 @@ class BeliefModel(ConditionalEstimator):
     """Conditional normalizing flow ``p(target | context)`` with standardization inside.
 
     The flow's parameters live in zuko modules (``self.flow``). The paper's affine flow is
-    evaluated by ``flowbelief.fused`` (the same function in far fewer tensor operations)
+    evaluated by ``flowbelief.models.fused`` (the same function in far fewer tensor operations)
     while ``fused`` is true, its default where the flow has that form; set it to False
     to evaluate the zuko blocks one by one.
     """

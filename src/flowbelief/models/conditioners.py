@@ -2,7 +2,7 @@
 
 One interface for all: ``forward(context [B, T, F], lengths [B]) -> embedding [B, E]``.
 Padding (positions ``t >= lengths[b]``) never influences the result. Inputs arrive already
-standardized (the model standardizes inside, see ``flowbelief.model``).
+standardized (the model standardizes inside, see ``flowbelief.models.base``).
 
 - ``identity``: the features of the last valid step (``E = F``; the temporal task's ``t``).
 - ``mlp``: an MLP over the last ``steps`` valid points (right-aligned, flattened, with a
@@ -10,7 +10,7 @@ standardized (the model standardizes inside, see ``flowbelief.model``).
 - ``rnn``, ``gru``, ``lstm``: a recurrent net over the whole history, fully batched: it runs
   over the padded batch and reads the output at each sequence's own last step, which for a
   causal net equals packing (and is faster on CPU); then a linear layer to ``E``. On the
-  CPU, one-layer nets run on ``flowbelief.native``'s compiled kernels instead (PyTorch's
+  CPU, one-layer nets run on ``flowbelief.models.native``'s compiled kernels instead (PyTorch's
   equations and weights; each row only to its own length).
 - ``transformer``: an encoder over the variable-length history with a key-padding mask and a
   sinusoidal encoding of the observation *times* (or positions), read out by mean pooling
@@ -242,7 +242,7 @@ class RecurrentConditioner(Conditioner):
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
         """``[B, E]`` embeddings of standardized contexts ``[B, T, F]`` (``lengths [B]``)."""
         if self.uses_kernels(context, lengths):
-            # the compiled kernels: each row only to its own length (flowbelief.native)
+            # the compiled kernels: each row only to its own length (flowbelief.models.native)
             weights = tuple(w.contiguous() for w in self.cell_weights())
             return self.out(native.recurrent_last(self.kind, context.contiguous(), lengths,
                                                   weights))

@@ -17,7 +17,7 @@ MADE concatenates the context to its input and re-masks its weights. Here instea
 The result is exact up to floating-point rounding (tested against zuko on random models
 in both directions, with gradients). No library offers this: zuko and nflows both
 evaluate their blocks one Python object at a time. On the CPU the density pass
-(``log_prob``, training) goes further: ``flowbelief.native``'s compiled kernel runs all
+(``log_prob``, training) goes further: ``flowbelief.models.native``'s compiled kernel runs all
 blocks in one loop from the packed weights (``PackedFlow.kernel_weights``), and so does
 the inverse where no gradient is recorded (``sample``; ``PackedFlow.inverse_weights``);
 ``rsample`` under autograd keeps the tensor path.
@@ -512,7 +512,7 @@ class CompiledFlow:
     """``torch.compile``'d serving of a packed flow: ``distribution(context)`` gives beliefs
     whose ``log_prob`` and ``sample`` run as compiled programs (the same numbers as
     ``PackedFlow.distribution``, to float rounding). The compiled programs trace the tensor
-    path, not ``flowbelief.native``'s kernels: since sampling runs on a kernel of its own,
+    path, not ``flowbelief.models.native``'s kernels: since sampling runs on a kernel of its own,
     the plain filter is faster for one belief at a time (an update with a ``log_prob`` and
     100 samples, 0.58-0.62 against 0.98-1.04 ms compiled, one thread, 2026-12-24); this
     serves where the kernels are not built.

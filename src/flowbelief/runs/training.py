@@ -17,7 +17,7 @@ A run killed at any moment resumes from its last checkpoint with ``resume=True``
 exactly as an uninterrupted run with the same seed would (batches come from a dedicated
 ``torch.Generator`` whose state is checkpointed, as is torch's global RNG for dropout).
 
-Under ``torchrun`` (see ``flowbelief.distributed``) every rank draws the same global batch
+Under ``torchrun`` (see ``flowbelief.runs.distributed``) every rank draws the same global batch
 index, computes its slice, and the gradients are summed across ranks, so ``N`` processes
 train the model one process would (up to floating-point summation order; models with
 dropout draw their masks per rank and differ). Only rank 0 writes the run directory and
@@ -47,7 +47,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from flowbelief import _compat
 from flowbelief.config import TrainConfig
 from flowbelief.contract import Trainable
 from flowbelief.data.source import BatchSource
@@ -442,12 +441,3 @@ def _validation_index(val: TaskData, config: TrainConfig) -> torch.Tensor:
     """A fixed, sorted random subset of at most ``val_size`` validation pairs."""
     picker = torch.Generator().manual_seed(config.seed + 1)
     return torch.randperm(len(val), generator=picker)[: config.val_size].sort().values
-
-
-__getattr__ = _compat.moved_names(__name__, {
-    "FlatAdam": "flowbelief.runs.optimizer",
-    "read_checkpoint": "flowbelief.files",
-    "read_json": "flowbelief.files",
-    "save_torch": "flowbelief.files",
-    "write_json": "flowbelief.files",
-})

@@ -1,6 +1,6 @@
 // The fused affine flow's density pass (x -> z and the summed log-scales), forward and
 // backward, and its inverse pass (z -> x, for sampling; see inverse below), for
-// flowbelief.native.
+// flowbelief.models.native.
 //
 // The paper's flow is tiny (D = 2 features, MADEs with 4 hidden units, K = 10 blocks): with
 // one tensor operation per layer, its cost is almost all per-operation overhead. Here the

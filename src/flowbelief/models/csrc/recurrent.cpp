@@ -1,5 +1,5 @@
 // One-layer RNN (tanh), GRU and LSTM over padded histories, forward and backward through
-// time, for flowbelief.native: the last hidden state of each row, at its own length.
+// time, for flowbelief.models.native: the last hidden state of each row, at its own length.
 //
 // The published nets have 4 hidden units and 3 input features, so PyTorch's per-step
 // kernels spend their time on overhead. Here each tile of S rows runs in lockstep, every
