@@ -5,7 +5,8 @@ import pytest
 import torch
 
 from flowbelief.models.flows import FlowConfig, build_flow
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 def pytest_configure(config):

@@ -139,7 +139,8 @@ def test_gap_mixture_benchmark_runs_small(tmp_path):
 
     import flowbelief as fb
     from flowbelief.cli import main
-    from flowbelief.vehicle.simulator import VehicleConfig, simulate
+    from flowbelief.vehicle.model import VehicleConfig
+    from flowbelief.vehicle.simulator import simulate
 
     data = tmp_path / "b.h5"
     fb.save_dataset(simulate(VehicleConfig.bimodal(), 120, seed=4), data)

@@ -12,7 +12,7 @@ from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.cvae import ConditionalVAE
 from flowbelief.models.mdn import MixtureDensityNetwork
 from flowbelief.validation import InputError
-from flowbelief.vehicle.simulator import VehicleConfig
+from flowbelief.vehicle.model import VehicleConfig
 
 
 def test_learned_models_are_trainable_and_stream():

@@ -15,7 +15,8 @@ from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.runs.estimator import load
 from flowbelief.runs.pipeline import train_run
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 @pytest.fixture(scope="module")

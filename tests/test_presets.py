@@ -7,7 +7,8 @@ from flowbelief.config import RunConfig, load_config
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.inputs import InputConfig
 from flowbelief.presets import preset, presets
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 NAMES = ("history-best", "known-time-best", "filter-best", "temporal-best", "trajectory-best")
 

@@ -13,7 +13,8 @@ from flowbelief.models.conditioners import CONDITIONERS, ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.runs.estimator import load
 from flowbelief.runs.pipeline import train_run
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 STEPS = 500
 CHECKED = (0, 1, 2, 37, 38, 120, 250, 376, STEPS - 1)  # some fall on missing observations

@@ -23,9 +23,8 @@ __version__ = "0.1.0"
 
 import importlib
 
-from flowbelief import _compat
-
-# the API, imported on first use: ``flowbelief --help`` and other light work need no torch
+# the API, imported on first use (module __getattr__ below), not here: ``import flowbelief``
+# and ``flowbelief --help`` must not import torch, which most of these modules do
 _API = {
     "Belief": ("flowbelief.belief", "Belief"),
     "Estimator": ("flowbelief.runs.estimator", "Estimator"),
@@ -33,7 +32,7 @@ _API = {
     "RunConfig": ("flowbelief.config", "RunConfig"),
     "TaskConfig": ("flowbelief.data.tasks", "TaskConfig"),
     "TrajectoryDataset": ("flowbelief.data.trajectories", "TrajectoryDataset"),
-    "VehicleConfig": ("flowbelief.vehicle.simulator", "VehicleConfig"),
+    "VehicleConfig": ("flowbelief.vehicle.model", "VehicleConfig"),
     "build_task": ("flowbelief.data.tasks", "build_task"),
     "evaluate": ("flowbelief.runs.pipeline", "evaluate_run"),
     "load": ("flowbelief.runs.estimator", "load"),
@@ -59,5 +58,3 @@ def __dir__() -> list[str]:
     """The module's names, the lazily imported API included."""
     return sorted({*globals(), *_API})
 
-
-_compat.install()  # the module paths of 0.1 (flowbelief.model, ...), deprecated

@@ -15,7 +15,8 @@ from flowbelief.data.trajectories import concatenate
 
 @pytest.fixture(scope="module")
 def data_file(tmp_path_factory, request):
-    from flowbelief.vehicle.simulator import VehicleConfig, simulate
+    from flowbelief.vehicle.model import VehicleConfig
+    from flowbelief.vehicle.simulator import simulate
 
     path = tmp_path_factory.mktemp("stream") / "bimodal.h5"
     datasets.save(simulate(VehicleConfig.bimodal(), 250, seed=2), path)

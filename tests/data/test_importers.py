@@ -491,7 +491,8 @@ def test_iso_clock_times_become_relative_by_themselves(tmp_path):
 # --- the command line, end to end ----------------------------------------------------------
 def vehicle_csv(path, trajectories=200, seed=0, states=True):
     """Bimodal vehicle trajectories (irregularly kept points, noisy observations) as a CSV."""
-    from flowbelief.vehicle.simulator import VehicleConfig, simulate
+    from flowbelief.vehicle.model import VehicleConfig
+    from flowbelief.vehicle.simulator import simulate
 
     data = simulate(VehicleConfig.bimodal(keep_prob=0.3), trajectories, seed=seed)
     lines = ["track,t,px,py" + (",x,y" if states else "")]

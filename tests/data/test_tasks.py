@@ -130,7 +130,8 @@ def test_horizons_and_observation_targets_match_the_slow_reference(config):
 
 
 def test_seconds_horizon_on_a_regular_grid_needs_no_tolerance():
-    from flowbelief.vehicle.simulator import VehicleConfig, simulate
+    from flowbelief.vehicle.model import VehicleConfig
+    from flowbelief.vehicle.simulator import simulate
 
     dataset = simulate(VehicleConfig(keep_prob=1.0), 5, seed=0)
     data = build_task(dataset, TaskConfig(kind="history", horizon_seconds=1.0))

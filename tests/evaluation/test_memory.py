@@ -22,7 +22,8 @@ from flowbelief import registry
 from flowbelief.cli import main
 from flowbelief.data import hdf5 as datasets
 from flowbelief.evaluation.blocks import BUDGET_ENV, BoundedMixture, blocked_log_prob
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 BUDGET_MB = 16
 # the stated peaks (MiB above the imports, with the budget above): the blocked scoring stays

@@ -11,7 +11,8 @@ from flowbelief.data import hdf5 as datasets
 from flowbelief.evaluation.metrics import clustered_mean_and_se, mean_and_se
 from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import paired_gap
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 def test_clustered_se_closed_forms():

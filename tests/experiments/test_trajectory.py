@@ -15,7 +15,8 @@ from flowbelief.experiments.report import render_report
 from flowbelief.experiments.reproduce import run_dir
 from flowbelief.files import read_json
 from flowbelief.runs.estimator import RunError
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 NAMES = ("trajectory-flow", "trajectory-cv", "trajectory-cv-kalman")
 KINDS = {"trajectory-flow": "flow", "trajectory-cv": "cv", "trajectory-cv-kalman": "cv-kalman"}

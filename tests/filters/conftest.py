@@ -4,7 +4,8 @@ import pytest
 import torch
 
 from flowbelief.data.tasks import build_task
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 @pytest.fixture(scope="module")

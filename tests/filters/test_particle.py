@@ -11,7 +11,8 @@ from flowbelief.filters.linear import LinearGaussianModel
 from flowbelief.filters.particle import ParticleFilterBaseline, convergence, run_particle_filter
 from flowbelief.filters.schedule import Schedule, gap_log_probs
 from flowbelief.filters.ukf import UKFBaseline
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 from .conftest import batch_of
 

@@ -9,8 +9,8 @@ from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints
 from flowbelief.data.tasks import TaskConfig, build_task
 from flowbelief.filters.schedule import Schedule, gap_log_probs
 from flowbelief.filters.ukf import BatchedUKF, UKFBaseline
-from flowbelief.vehicle.model import VehicleModel
-from flowbelief.vehicle.simulator import VehicleConfig, nominal_trajectory, simulate_states
+from flowbelief.vehicle.model import VehicleConfig, VehicleModel
+from flowbelief.vehicle.simulator import nominal_trajectory, simulate_states
 
 from .conftest import batch_of
 

@@ -17,7 +17,8 @@ from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.models.gap_flow import GapFlow, GapLaw
 from flowbelief.validation import InputError
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 def _regular(times_per_track):

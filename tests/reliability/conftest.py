@@ -6,7 +6,8 @@ from flowbelief.config import RunConfig
 from flowbelief.data import hdf5 as datasets
 from flowbelief.runs.estimator import load
 from flowbelief.runs.pipeline import train_run
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 def tiny_config(data, task, conditioner, iterations=10, **train):

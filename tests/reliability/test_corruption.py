@@ -25,7 +25,8 @@ from flowbelief.data.trajectories import DatasetError
 from flowbelief.files import read_checkpoint, read_json, save_torch
 from flowbelief.runs.estimator import RunError, load
 from flowbelief.runs.training import TrainingError
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 from .helpers import assert_clean_cli_failure, examples, time_limit
 

@@ -25,7 +25,8 @@ from flowbelief.experiments import reproduce
 from flowbelief.files import read_checkpoint, read_json
 from flowbelief.runs.estimator import RunError, load
 from flowbelief.runs.pipeline import train_run
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 from .conftest import tiny_config
 

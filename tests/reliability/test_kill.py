@@ -12,7 +12,8 @@ import torch
 
 from flowbelief.data import hdf5 as datasets
 from flowbelief.files import read_checkpoint
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 ARGS = ["--task", "history", "--conditioner", "gru", "--iterations", "400", "--batch-size",
         "64", "--seed", "3", "--set", "train.eval_every=20", "--set", "model.flow.transforms=2",

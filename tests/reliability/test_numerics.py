@@ -19,7 +19,8 @@ from flowbelief.runs.estimator import load
 from flowbelief.runs.pipeline import train_run
 from flowbelief.runs.training import TrainingError
 from flowbelief.validation import MAX_STANDARDIZED, InputError
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 from .conftest import tiny_config
 from .helpers import examples

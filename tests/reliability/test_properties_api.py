@@ -17,7 +17,8 @@ from flowbelief.data import hdf5 as datasets
 from flowbelief.data.tasks import TaskConfig, build_task
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.validation import InputError
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 from .helpers import RELIABLE, any_arrays, examples, histories, junk, numbers, time_limit
 

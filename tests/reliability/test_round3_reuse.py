@@ -21,7 +21,8 @@ from flowbelief.data.seal import fingerprint
 from flowbelief.runs.binding import DataMismatch
 from flowbelief.runs.estimator import RunError, load
 from flowbelief.runs.pipeline import evaluate_run, train_run
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 from tests.data.eth_ucy_files import make_release, release_tracks, write_recording
 from tests.reliability.conftest import tiny_config
 from tests.reliability.helpers import assert_clean_cli_failure

@@ -15,7 +15,8 @@ from flowbelief.data.seal import fingerprint
 from flowbelief.runs.binding import DataMismatch
 from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import evaluate_run, evaluation_path, train_run
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 def config(path, iterations=6):

@@ -18,7 +18,8 @@ from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.runs import distributed
 from flowbelief.runs.pipeline import train_run
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 SRC = Path(__file__).resolve().parents[2] / "src"
 

@@ -12,7 +12,8 @@ from flowbelief.runs import pair_scores
 from flowbelief.runs.estimator import load
 from flowbelief.runs.pair_scores import CACHE_DIR, reference_log_prob
 from flowbelief.runs.pipeline import data_part, evaluate_run
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 @pytest.fixture(scope="module")

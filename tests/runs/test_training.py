@@ -18,7 +18,8 @@ from flowbelief.runs.estimator import RunError, load
 from flowbelief.runs.optimizer import FlatAdam
 from flowbelief.runs.pipeline import evaluate_run, train_run
 from flowbelief.runs.training import TrainingError
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 @pytest.fixture(scope="module")

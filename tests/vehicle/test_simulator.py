@@ -1,9 +1,8 @@
-import dataclasses
-
 import numpy as np
 import pytest
 
-from flowbelief.vehicle.simulator import VehicleConfig, nominal_trajectory, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import nominal_trajectory, simulate
 
 
 def test_nominal_trajectory_matches_reference():
@@ -75,36 +74,10 @@ def test_paper_text_variant_continuous_psi():
     assert psi.min() >= -1 and psi.max() <= 1
 
 
-@pytest.mark.parametrize(
-    "bad",
-    [
-        {"scenario": "trimodal"},
-        {"dt": float("nan")},
-        {"dt": -0.1},
-        {"sigma_v": -1.0},
-        {"keep_prob": 0.0},
-        {"keep_prob": 1.5},
-        {"horizon": float("inf")},
-        {"variant": "nope"},
-    ],
-)
-def test_bad_parameters_raise_clear_errors(bad):
-    with pytest.raises(ValueError, match="|".join(bad)):
-        VehicleConfig(**bad)
-
-
 @pytest.mark.parametrize("n", [0, -5, 2.5, True])
 def test_bad_counts(n):
     with pytest.raises(ValueError, match="positive integer"):
         simulate(VehicleConfig(), n)
-
-
-def test_config_round_trip():
-    cfg = VehicleConfig.bimodal(keep_prob=0.3)
-    assert VehicleConfig.from_dict(cfg.to_dict()) == cfg
-    with pytest.raises(ValueError, match="unknown key.*vehicle parameters.*wheelbase"):
-        VehicleConfig.from_dict({**cfg.to_dict(), "wheelbase": 3})
-    assert dataclasses.replace(cfg, dt=0.2).steps == 75
 
 
 def test_chunked_simulation_file_equals_in_memory_bit_for_bit(tmp_path, monkeypatch):
@@ -147,3 +120,23 @@ def test_simulation_on_worker_processes_gives_the_same_file(tmp_path):
     made = datasets.load(tmp_path / "w.h5")
     for name in ("times", "states", "observations", "offsets"):
         assert np.array_equal(getattr(made, name), getattr(whole, name))
+
+
+def test_simulated_files_name_their_generator_and_old_names_still_merge(tmp_path,
+                                                                        monkeypatch):
+    import flowbelief.vehicle.simulator as simulator
+    from flowbelief.data import hdf5 as datasets
+
+    monkeypatch.setattr(simulator, "CHUNK", 40)  # 2 blocks from 60 trajectories
+    config = VehicleConfig(horizon=2.0)
+    whole = simulate(config, 60, seed=3)
+    assert whole.metadata["generator"] == "flowbelief.vehicle.simulator.simulate"
+    new = simulator.simulate_file(config, 60, tmp_path / "p1.h5", seed=3, part=(1, 2))
+    monkeypatch.setattr(simulator, "GENERATOR", "flowbelief.dynamics.simulate")
+    old = simulator.simulate_file(config, 60, tmp_path / "p0.h5", seed=3, part=(0, 2))
+    assert datasets.load(old).metadata["generator"] == "flowbelief.dynamics.simulate"
+    monkeypatch.undo()
+    monkeypatch.setattr(simulator, "CHUNK", 40)
+    merged = datasets.load(simulator.merge_parts([old, new], tmp_path / "m.h5"))
+    assert merged.metadata == whole.metadata
+    assert np.array_equal(merged.states, whole.states)

@@ -1,4 +1,5 @@
 """The vehicle: the kinematic bicycle model of the paper and its simulator.
 
-``simulator`` (configuration, seeded vectorized simulation, block-by-block files).
+``model`` (the parameters ``VehicleConfig``, the transition and its time grid),
+``simulator`` (seeded vectorized simulation, block-by-block files).
 """

@@ -1,5 +1,6 @@
-"""The bicycle model as a state-space model: one transition, its Jacobian and its time grid,
-shared by the simulator, the UKF and the particle filter.
+"""The bicycle model as a state-space model: its parameters (``VehicleConfig``), one
+transition, its Jacobian and its time grid, shared by the simulator, the UKF and the particle
+filter.
 
 State ``(x, y, theta, v, phi)`` (m, m, rad, m/s, rad); the branch ``psi`` of the bimodal
 scenario enters as a separate argument. One noise-free step (``dt`` seconds, step ``k`` at
@@ -17,8 +18,7 @@ process noise is additive, ``N(0, sigma_v^2)`` on ``v`` and ``N(0, sigma_phi^2)`
 
 Example:
     >>> import numpy as np
-    >>> from flowbelief.vehicle.model import VehicleModel
-    >>> from flowbelief.vehicle.simulator import VehicleConfig
+    >>> from flowbelief.vehicle.model import VehicleConfig, VehicleModel
     >>> model = VehicleModel(VehicleConfig())
     >>> model.transition(model.initial, 0, 1.0).round(3).tolist()  # 0.1 s at 6 m/s
     [0.6, 0.0, 0.0, 6.0, 0.005]
@@ -26,15 +26,100 @@ Example:
 
 from __future__ import annotations
 
-__all__ = ["VehicleModel", "time_grid"]
+__all__ = ["SCENARIOS", "VARIANTS", "VehicleConfig", "VehicleModel", "time_grid"]
 
+import dataclasses
 import math
-from typing import TYPE_CHECKING
+from dataclasses import dataclass
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from flowbelief.vehicle.simulator import VehicleConfig
+from flowbelief.limits import MAX_STEPS
+from flowbelief.schema import from_dict
+
+SCENARIOS = ("unimodal", "bimodal")
+VARIANTS = ("published", "paper-text")
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Every parameter of the vehicle model and its observations; stored with each dataset
+    the simulator generates.
+
+    Defaults are the published unimodal scenario; ``VehicleConfig.bimodal()`` gives the other.
+    """
+
+    scenario: str = "unimodal"
+    variant: str = "published"
+    dt: float = 0.1
+    horizon: float = 15.0
+    wheel_base: float = 2.8
+    x0: float = 0.0
+    y0: float = 0.0
+    theta0: float = 0.0
+    v0: float = 6.0
+    phi0: float = 0.0
+    sigma_v: float = 0.01
+    sigma_phi: float = 0.0025
+    c1: float = 0.05
+    c2: float = 0.5
+    switch_time: float = 5.5
+    keep_prob: float = 0.1
+    obs_sigma: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {self.scenario!r}; expected one of {SCENARIOS}")
+        if self.variant not in VARIANTS:
+            raise ValueError(f"unknown variant {self.variant!r}; expected one of {VARIANTS}")
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if isinstance(value, float | int) and not isinstance(value, bool):
+                if not math.isfinite(value):
+                    raise ValueError(f"{field.name} must be finite, got {value}")
+        for name in ("dt", "horizon", "wheel_base"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        for name in ("sigma_v", "sigma_phi", "obs_sigma"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
+        if not 0.0 < self.keep_prob <= 1.0:
+            raise ValueError(f"keep_prob must lie in (0, 1], got {self.keep_prob}")
+        if not self.horizon / self.dt <= MAX_STEPS:
+            raise ValueError(f"horizon / dt = {self.horizon / self.dt:.3g} steps per trajectory; "
+                             f"at most {MAX_STEPS:,} (a larger dt or a shorter horizon)")
+
+    @classmethod
+    def bimodal(cls, **overrides: float | str) -> VehicleConfig:
+        """The published "traffic circle" scenario (sigma_phi = 0.001, switch at 5.5 s)."""
+        params: dict = {"scenario": "bimodal", "sigma_phi": 0.001}
+        params.update(overrides)
+        return cls(**params)
+
+    @classmethod
+    def for_scenario(cls, scenario: str, **overrides: float | str) -> VehicleConfig:
+        """The published configuration of ``scenario`` with ``overrides`` applied."""
+        if scenario == "bimodal":
+            return cls.bimodal(**overrides)
+        return cls(scenario=scenario, **overrides)
+
+    @property
+    def steps(self) -> int:
+        """Number of transitions; the trajectory has ``steps + 1`` states."""
+        return int(round(self.horizon / self.dt))
+
+    def noise_free(self) -> VehicleConfig:
+        """The same configuration with process and observation noise switched off."""
+        return dataclasses.replace(self, sigma_v=0.0, sigma_phi=0.0, obs_sigma=0.0)
+
+    def to_dict(self) -> dict:
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> VehicleConfig:
+        """The inverse of ``to_dict`` (checked)."""
+        return from_dict(cls, values, "vehicle parameters")
 
 
 def time_grid(vehicle: VehicleConfig) -> np.ndarray:

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 __all__ = [
     "STATE_NAMES",
-    "VehicleConfig",
     "block_size",
     "merge_parts",
     "nominal_trajectory",
@@ -39,106 +38,22 @@ __all__ = [
 ]
 
 import dataclasses
-import math
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from flowbelief.data.trajectories import BLOCK_TRAJECTORIES, TrajectoryDataset, concatenate
-from flowbelief.limits import MAX_STEPS
-from flowbelief.schema import from_dict
-from flowbelief.vehicle.model import VehicleModel
+from flowbelief.vehicle.model import VehicleConfig, VehicleModel
 
 STATE_NAMES = ("x", "y", "theta", "v", "phi", "psi")
-SCENARIOS = ("unimodal", "bimodal")
-VARIANTS = ("published", "paper-text")
 CHUNK = BLOCK_TRAJECTORIES  # trajectories per independent random stream (results do not
 # depend on batching)
 BLOCK_STATES = 2_000_000  # at most this many states per block (long trajectories: fewer per block)
 MAX_POINTS = 1_000_000_000  # expected kept points of one simulation (about 70 GB of arrays)
 MAX_FILE_POINTS = 100_000_000_000  # ... of one simulation written block by block to a file
-
-
-@dataclass(frozen=True)
-class VehicleConfig:
-    """Every parameter of the simulator; stored with each dataset it generates.
-
-    Defaults are the published unimodal scenario; ``VehicleConfig.bimodal()`` gives the other.
-    """
-
-    scenario: str = "unimodal"
-    variant: str = "published"
-    dt: float = 0.1
-    horizon: float = 15.0
-    wheel_base: float = 2.8
-    x0: float = 0.0
-    y0: float = 0.0
-    theta0: float = 0.0
-    v0: float = 6.0
-    phi0: float = 0.0
-    sigma_v: float = 0.01
-    sigma_phi: float = 0.0025
-    c1: float = 0.05
-    c2: float = 0.5
-    switch_time: float = 5.5
-    keep_prob: float = 0.1
-    obs_sigma: float = 1.0
-
-    def __post_init__(self) -> None:
-        if self.scenario not in SCENARIOS:
-            raise ValueError(f"unknown scenario {self.scenario!r}; expected one of {SCENARIOS}")
-        if self.variant not in VARIANTS:
-            raise ValueError(f"unknown variant {self.variant!r}; expected one of {VARIANTS}")
-        for field in dataclasses.fields(self):
-            value = getattr(self, field.name)
-            if isinstance(value, float | int) and not isinstance(value, bool):
-                if not math.isfinite(value):
-                    raise ValueError(f"{field.name} must be finite, got {value}")
-        for name in ("dt", "horizon", "wheel_base"):
-            if getattr(self, name) <= 0:
-                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
-        for name in ("sigma_v", "sigma_phi", "obs_sigma"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"{name} must be non-negative, got {getattr(self, name)}")
-        if not 0.0 < self.keep_prob <= 1.0:
-            raise ValueError(f"keep_prob must lie in (0, 1], got {self.keep_prob}")
-        if not self.horizon / self.dt <= MAX_STEPS:
-            raise ValueError(f"horizon / dt = {self.horizon / self.dt:.3g} steps per trajectory; "
-                             f"at most {MAX_STEPS:,} (a larger dt or a shorter horizon)")
-
-    @classmethod
-    def bimodal(cls, **overrides: float | str) -> VehicleConfig:
-        """The published "traffic circle" scenario (sigma_phi = 0.001, switch at 5.5 s)."""
-        params: dict = {"scenario": "bimodal", "sigma_phi": 0.001}
-        params.update(overrides)
-        return cls(**params)
-
-    @classmethod
-    def for_scenario(cls, scenario: str, **overrides: float | str) -> VehicleConfig:
-        """The published configuration of ``scenario`` with ``overrides`` applied."""
-        if scenario == "bimodal":
-            return cls.bimodal(**overrides)
-        return cls(scenario=scenario, **overrides)
-
-    @property
-    def steps(self) -> int:
-        """Number of transitions; the trajectory has ``steps + 1`` states."""
-        return int(round(self.horizon / self.dt))
-
-    def noise_free(self) -> VehicleConfig:
-        """The same configuration with process and observation noise switched off."""
-        return dataclasses.replace(self, sigma_v=0.0, sigma_phi=0.0, obs_sigma=0.0)
-
-    def to_dict(self) -> dict:
-        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
-        return dataclasses.asdict(self)
-
-    @classmethod
-    def from_dict(cls, values: dict) -> VehicleConfig:
-        """The inverse of ``to_dict`` (checked)."""
-        return from_dict(cls, values, "vehicle parameters")
+GENERATOR = "flowbelief.vehicle.simulator.simulate"  # metadata["generator"] of simulated files
+OLD_GENERATOR = "flowbelief.dynamics.simulate"  # ... of files of earlier versions (still read)
 
 
 def simulate_states(
@@ -219,7 +134,7 @@ def part_blocks(n: int, part: int, parts: int, config: VehicleConfig | None = No
 
 def simulation_metadata(config: VehicleConfig, n: int, seed: int) -> dict:
     """The metadata a simulated dataset carries (the whole dataset, not one block)."""
-    return {"generator": "flowbelief.dynamics.simulate", "seed": int(seed), "n": int(n),
+    return {"generator": GENERATOR, "seed": int(seed), "n": int(n),
             "vehicle": config.to_dict()}
 
 
@@ -396,11 +311,10 @@ def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
             raise ValueError(f"{path}: not a part file of flowbelief simulate --part")
         infos.append((meta["part"], meta, Path(path)))
     infos.sort(key=lambda item: item[0][0])
-    first = {k: v for k, v in infos[0][1].items() if k not in ("part", "blocks")}
+    first = _simulation_of(infos[0][1])
     parts = infos[0][0][1]
     for (_, count), meta, path in infos:
-        if count != parts or {k: v for k, v in meta.items()
-                              if k not in ("part", "blocks")} != first:
+        if count != parts or _simulation_of(meta) != first:
             raise ValueError(f"{path}: a part of another simulation than {infos[0][2]}")
     found = [index for (index, _), _, _ in infos]
     if found != list(range(parts)):
@@ -417,6 +331,15 @@ def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
                 for start in range(0, len(f), step):
                     writer.append(f.read(start, start + step))
     return Path(out)
+
+
+def _simulation_of(part_metadata: dict) -> dict:
+    """A part file's metadata less its part and blocks: the whole simulation's (the
+    generator's name of earlier versions read as the current one)."""
+    meta = {k: v for k, v in part_metadata.items() if k not in ("part", "blocks")}
+    if meta.get("generator") == OLD_GENERATOR:
+        meta["generator"] = GENERATOR
+    return meta
 
 
 def _extremes(config: VehicleConfig) -> str:
