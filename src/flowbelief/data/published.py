@@ -21,6 +21,7 @@ from flowbelief.data.seal import (
     seal,
 )
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
+from flowbelief.data.writing import close_written, discard, failed_write
 from flowbelief.files import atomic_path
 
 
@@ -91,11 +92,9 @@ def save_published(
         raise ValueError(f"positions must be 'true' or 'observed', got {positions!r}")
     data = dataset.positions() if positions == "true" else dataset.observations[:, :2]
     path = Path(path)
-    from flowbelief.data.hdf5 import close_written, discard, failed_write
-
     with atomic_path(path) as tmp:
         f = h5py.File(tmp, "w", userblock_size=USERBLOCK)
-        kept = []  # open until the file closes (see flowbelief.data.hdf5.on_failed_write)
+        kept = []  # open until the file closes (see flowbelief.data.writing.on_failed_write)
         try:
             kept.append(f.create_dataset("position", data=data.T, chunks=True,
                                          compression="gzip"))
