@@ -38,7 +38,9 @@ __all__ = [
 ]
 
 import dataclasses
+from collections import deque
 from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -244,6 +246,7 @@ def simulate_file(
     Returns:
         ``path``.
     """
+    # here: data.hdf5 imports torch (via files), and --help's vehicle options import this module
     from flowbelief.data.hdf5 import TrajectoryWriter
 
     _check_counts(n, seed)
@@ -279,9 +282,6 @@ def _one_block(config: VehicleConfig, n: int, seed: int, block: int) -> Trajecto
 def _in_processes(config: VehicleConfig, n: int, seed: int, blocks: range,
                   workers: int) -> Iterator[TrajectoryDataset]:
     """``simulate_blocks`` on a process pool, in block order, ``2 * workers`` in flight."""
-    from collections import deque
-    from concurrent.futures import ProcessPoolExecutor
-
     with ProcessPoolExecutor(max_workers=workers) as pool:
         pending: deque = deque()
         for b in blocks:
@@ -301,6 +301,7 @@ def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
     Raises:
         ValueError: parts of different simulations, missing or duplicate parts.
     """
+    # here: data.hdf5 imports torch (via files), and --help's vehicle options import this module
     from flowbelief.data.hdf5 import TrajectoryFile, TrajectoryWriter
 
     infos = []
