@@ -217,24 +217,71 @@ def _weighted_mean(logw: np.ndarray, mu: np.ndarray) -> np.ndarray:
 def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: int, lag: int,
                rng: np.random.Generator, output: str, linearize: str, threshold: float,
                keep_prob: float | None) -> ParticleResult:
-    b, d = len(sched), model.dim
-    branches = model.branches
-    g = len(branches)
-    branch = branches[None, :, None]
-    h, r_cov, t_mat = model.obs_matrix, model.obs_cov, model.target_matrix
-    r_inv = np.linalg.inv(r_cov)
-    r_logdet = np.linalg.slogdet(2 * math.pi * r_cov)[1]
-    noisy = np.nonzero(np.any(model.noise_factor != 0, axis=1))[0]
-    factor = model.noise_factor[noisy]
-    q_cov = model.noise_factor @ model.noise_factor.T
+    """The filter on one chunk of histories: bootstrap particles up to the window
+    (``_bootstrap``), the linearized window (``_linearized_window``), then the weights and
+    the mixture, in the chunk's row order."""
+    b = len(sched)
     last, target, end = sched.last, sched.target, sched.end
     unknown = target < 0
-    obs_at, obs = sched.obs_at, sched.obs
     ref = np.where(last >= 0, last, target)  # the last observation (or the target)
     start = np.maximum(ref - lag, 0)
     stop = end if output == "particles" else ref
 
-    # --- phase 1: bootstrap particles from step 0 to `start` --------------------------------
+    order, state, logw, logz, min_ess = _bootstrap(model, start, sched.obs_at, sched.obs, p,
+                                                   rng, threshold)
+    # the window's rows by decreasing length
+    inverse1 = np.empty_like(order)
+    inverse1[order] = np.arange(b)
+    order2 = np.argsort(-(stop - start), kind="stable")
+    perm = inverse1[order2]
+    mu, logw, logz, min_ess = state[perm], logw[perm], logz[perm], min_ess[perm]
+    del state
+    last2, target2, ref2, unknown2 = last[order2], target[order2], ref[order2], unknown[order2]
+    width = int((sched.steps - last2[unknown2]).max()) if unknown2.any() else 1
+    window = _linearized_window(model, mu, logw, logz, start[order2], (stop - start)[order2],
+                                last2, target2, unknown2, sched.obs_at[order2],
+                                sched.obs[order2], linearize, output, width)
+
+    log_branch, log_evidence, ess, min_ess = _branch_weights(model, logw, logz, min_ess)
+    gap_logp = None
+    if unknown2.any():
+        gap_logp = np.full((b, width), -np.inf)
+        gap_logp[unknown2] = _gap_table(last2[unknown2], sched.steps, keep_prob, width)
+    if output == "particles":
+        logits, means, covs = _particle_mixture(log_branch, logw, window, gap_logp, unknown2)
+    else:
+        means, covs = _carry_moments(model, *window, ref2, target2, unknown2, last2,
+                                     sched.steps, width)
+        logits = _branch_logits(log_branch, width, gap_logp, unknown2)
+    inverse2 = np.empty_like(order2)
+    inverse2[order2] = np.arange(b)
+    logits = logits.reshape(b, -1)[inverse2]
+    means = means.reshape(b, -1, 2)[inverse2]
+    covs = covs.reshape(b, -1, 2, 2)[inverse2]
+    return ParticleResult(logits, means, covs, ess[inverse2], min_ess[inverse2],
+                          log_evidence[inverse2], np.exp(log_branch)[inverse2])
+
+
+def _bootstrap(model: VehicleModel | LinearGaussianModel, start: np.ndarray,
+               obs_at: np.ndarray, obs: np.ndarray, p: int, rng: np.random.Generator,
+               threshold: float) -> tuple[np.ndarray, ...]:
+    """Bootstrap particles of every history from step 0 to its ``start`` ``[b]``:
+    reweighted at each observation, resampled (systematic) when a branch's ESS falls below
+    ``threshold * p``, moved with sampled noise.
+
+    Returns:
+        ``order`` ``[b]`` (the histories by decreasing ``start``) and, in that order, the
+        particles ``[b, G, p, d]``, their log-weights ``[b, G, p]``, each branch's
+        log-evidence so far ``[b, G]`` and its smallest ESS fraction ``[b, G]``.
+    """
+    b, d = len(start), model.dim
+    g = len(model.branches)
+    branch = model.branches[None, :, None]
+    h, r_cov = model.obs_matrix, model.obs_cov
+    r_inv = np.linalg.inv(r_cov)
+    r_logdet = np.linalg.slogdet(2 * math.pi * r_cov)[1]
+    noisy = np.nonzero(np.any(model.noise_factor != 0, axis=1))[0]
+    factor = model.noise_factor[noisy]
     order = np.argsort(-start, kind="stable")
     s1, oa1, ob1 = start[order], obs_at[order], obs[order]
     state = np.broadcast_to(model.initial, (b, g, p, d)).copy()
@@ -265,22 +312,31 @@ def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: in
             noise = rng.standard_normal((count, g, p, factor.shape[1])) @ factor.T
             moved[..., noisy] += noise
             state[:count] = moved
+    return order, state, logw, logz, min_ess
 
-    # --- phase 2: linearized (EKF) window from `start` to `stop`, per particle ---------------
-    inverse1 = np.empty_like(order)
-    inverse1[order] = np.arange(b)
-    order2 = np.argsort(-(stop - start), kind="stable")
-    perm = inverse1[order2]
-    mu, logw, logz, min_ess = state[perm], logw[perm], logz[perm], min_ess[perm]
-    del state
-    st2, dur = start[order2], (stop - start)[order2]
-    last2, target2, ref2, unknown2 = last[order2], target[order2], ref[order2], unknown[order2]
-    oa2, ob2 = obs_at[order2], obs[order2]
+
+def _linearized_window(model: VehicleModel | LinearGaussianModel, mu: np.ndarray,
+                       logw: np.ndarray, logz: np.ndarray, start: np.ndarray, dur: np.ndarray,
+                       last: np.ndarray, target: np.ndarray, unknown: np.ndarray,
+                       obs_at: np.ndarray, obs: np.ndarray, linearize: str, output: str,
+                       width: int) -> tuple[np.ndarray, np.ndarray]:
+    """The linearized (EKF) window of ``dur`` ``[b]`` steps from ``start``, per particle
+    (rows by decreasing ``dur``): each particle ``mu`` ``[b, G, P, d]`` becomes a Gaussian,
+    updated by the window's observations (``logw``, ``logz`` reweighted in place).
+
+    Returns:
+        ``output="particles"``: every particle's target means ``[b, width, G, P, 2]`` and
+        covariances ``[b, width, G, C, 2, 2]`` (``C = P`` per-particle Jacobians, else 1);
+        ``"moments"``: each branch's moment-matched state at the window's end, means
+        ``[b, G, d]`` and covariances ``[b, G, d, d]``.
+    """
+    b, g, p, d = mu.shape
+    branch = model.branches[None, :, None]
+    h, r_cov, t_mat = model.obs_matrix, model.obs_cov, model.target_matrix
+    q_cov = model.noise_factor @ model.noise_factor.T
     c = p if linearize == "particle" else 1
     cov = np.zeros((b, g, c, d, d))
     rep = mu if linearize == "particle" else _weighted_mean(logw, mu)
-
-    width = int((sched.steps - last2[unknown2]).max()) if unknown2.any() else 1
     if output == "particles":
         rec_means = np.zeros((b, width, g, p, 2))
         rec_covs = np.zeros((b, width, g, c, 2, 2))
@@ -291,11 +347,11 @@ def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: in
     for r in range(int(dur.max()) + 1):
         while active and dur[active - 1] < r:
             active -= 1
-        k = st2[:active] + r
+        k = start[:active] + r
         if r > 0:
-            sel = np.nonzero(oa2[np.arange(active), k] >= 0)[0]
+            sel = np.nonzero(obs_at[np.arange(active), k] >= 0)[0]
             if sel.size:
-                y = ob2[sel, oa2[sel, k[sel]]]
+                y = obs[sel, obs_at[sel, k[sel]]]
                 cs = cov[sel]
                 resid = y[:, None, None, :] - mu[sel] @ h.T
                 mu[sel], cov[sel], loglik = kalman_update(mu[sel], cs, resid, cs @ h.T,
@@ -304,23 +360,17 @@ def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: in
                 if linearize == "group":
                     rep[sel] = _weighted_mean(logw[sel], mu[sel])
         if output == "particles":
-            hit = np.nonzero(~unknown2[:active] & (k == target2[:active]))[0]
-            gap = np.nonzero(unknown2[:active] & (k > last2[:active]))[0]
+            hit = np.nonzero(~unknown[:active] & (k == target[:active]))[0]
+            gap = np.nonzero(unknown[:active] & (k > last[:active]))[0]
             for rows, col in ((hit, np.zeros(hit.size, dtype=np.int64)),
-                              (gap, k[gap] - last2[gap] - 1)):
+                              (gap, k[gap] - last[gap] - 1)):
                 if rows.size:
                     rec_means[rows, col] = mu[rows] @ t_mat.T
                     rec_covs[rows, col] = t_mat @ cov[rows] @ t_mat.T
         else:
             hit = np.nonzero(dur[:active] == r)[0]
             if hit.size:
-                w = softmax(logw[hit], axis=-1)
-                mean = np.einsum("ngp,ngpd->ngd", w, mu[hit])
-                diff = mu[hit] - mean[:, :, None]
-                spread = np.einsum("ngp,ngpi,ngpj->ngij", w, diff, diff)
-                kernel = (np.einsum("ngp,ngpij->ngij", w, cov[hit]) if c > 1
-                          else cov[hit][:, :, 0])
-                full_mean[hit], full_cov[hit] = mean, spread + kernel
+                full_mean[hit], full_cov[hit] = _branch_moments(logw[hit], mu[hit], cov[hit])
         count = int(np.count_nonzero(dur[:active] > r))
         if count:
             kk = k[:count, None, None]
@@ -329,8 +379,31 @@ def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: in
             mu[:count] = model.transition(mu[:count], kk, branch)
             if linearize == "group":
                 rep[:count] = model.transition(rep[:count], kk, branch)
+    if output == "particles":
+        return rec_means, rec_covs
+    return full_mean, full_cov
 
-    # --- weights, diagnostics ------------------------------------------------------------------
+
+def _branch_moments(logw: np.ndarray, mu: np.ndarray, cov: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Each branch's weighted mixture of particle Gaussians, moment-matched: means
+    ``[n, G, d]`` and covariances ``[n, G, d, d]`` from ``mu [n, G, P, d]`` and ``cov``
+    ``[n, G, C, d, d]`` (``C`` is ``P`` or 1, shared)."""
+    w = softmax(logw, axis=-1)
+    mean = np.einsum("ngp,ngpd->ngd", w, mu)
+    diff = mu - mean[:, :, None]
+    spread = np.einsum("ngp,ngpi,ngpj->ngij", w, diff, diff)
+    kernel = np.einsum("ngp,ngpij->ngij", w, cov) if cov.shape[2] > 1 else cov[:, :, 0]
+    return mean, spread + kernel
+
+
+def _branch_weights(model: VehicleModel | LinearGaussianModel, logw: np.ndarray,
+                    logz: np.ndarray, min_ess: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The branches' posterior log-probabilities ``[b, G]``, the log-evidence ``[b]``, the
+    ESS of the final weights ``[b]`` (out of ``G * P``) and the smallest ESS fraction of
+    the plausible branches ``[b]``, from the weights ``logw [b, G, P]``, the branches'
+    log-evidence ``logz [b, G]`` and their smallest ESS fractions ``min_ess [b, G]``."""
+    b = len(logw)
     log_branch = model.branch_log_prior + logz
     log_evidence = logsumexp(log_branch, axis=-1)
     log_branch = log_branch - log_evidence[:, None]
@@ -338,37 +411,41 @@ def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: in
     ess = 1.0 / np.exp(2 * overall).sum(axis=1)
     # a branch the data rule out may degenerate harmlessly: count the plausible ones only
     min_ess = np.where(np.exp(log_branch) >= MIN_BRANCH_PROB, min_ess, 1.0).min(axis=1)
-    gap_logp = None
-    if unknown2.any():
-        gap_logp = np.full((b, width), -np.inf)
-        gap_logp[unknown2] = _gap_table(last2[unknown2], sched.steps, keep_prob, width)
+    return log_branch, log_evidence, ess, min_ess
 
-    # --- the mixture ---------------------------------------------------------------------------
-    if output == "particles":
-        logits = log_branch[:, None, :, None] + logw[:, None]  # [b, width, g, p]
-        if gap_logp is not None:
-            add = np.where(unknown2[:, None], gap_logp, np.where(np.arange(width) == 0, 0.0,
-                                                                 -np.inf))
-            logits = logits + add[:, :, None, None]
-        else:
-            logits = np.broadcast_to(logits, (b, width, g, p))
-        means = rec_means
-        covs = np.broadcast_to(rec_covs, (b, width, g, p, 2, 2))
+
+def _gap_columns(gap_logp: np.ndarray, unknown: np.ndarray) -> np.ndarray:
+    """The log-weight of each target column ``[b, width]``: the gap's probability for rows
+    with an unknown gap, else 0 for the first column (the known target) and -inf after."""
+    width = gap_logp.shape[1]
+    return np.where(unknown[:, None], gap_logp, np.where(np.arange(width) == 0, 0.0, -np.inf))
+
+
+def _particle_mixture(log_branch: np.ndarray, logw: np.ndarray,
+                      window: tuple[np.ndarray, np.ndarray], gap_logp: np.ndarray | None,
+                      unknown: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``output="particles"``: one component per column, branch and particle: logits
+    ``[b, width, G, P]``, means ``[b, width, G, P, 2]`` and covariances (the window's
+    records, ``_linearized_window``)."""
+    means, covs = window
+    b, width, g, p = means.shape[:4]
+    logits = log_branch[:, None, :, None] + logw[:, None]  # [b, width, g, p]
+    if gap_logp is not None:
+        logits = logits + _gap_columns(gap_logp, unknown)[:, :, None, None]
     else:
-        means, covs = _carry_moments(model, full_mean, full_cov, ref2, target2, unknown2,
-                                     last2, sched.steps, width)
-        logits = np.broadcast_to(log_branch[:, None, :], (b, width, g)).copy()
-        if gap_logp is not None:
-            add = np.where(unknown2[:, None], gap_logp, np.where(np.arange(width) == 0, 0.0,
-                                                                 -np.inf))
-            logits = logits + add[:, :, None]
-    inverse2 = np.empty_like(order2)
-    inverse2[order2] = np.arange(b)
-    logits = logits.reshape(b, -1)[inverse2]
-    means = means.reshape(b, -1, 2)[inverse2]
-    covs = covs.reshape(b, -1, 2, 2)[inverse2]
-    return ParticleResult(logits, means, covs, ess[inverse2], min_ess[inverse2],
-                          log_evidence[inverse2], np.exp(log_branch)[inverse2])
+        logits = np.broadcast_to(logits, (b, width, g, p))
+    return logits, means, np.broadcast_to(covs, (b, width, g, p, 2, 2))
+
+
+def _branch_logits(log_branch: np.ndarray, width: int, gap_logp: np.ndarray | None,
+                   unknown: np.ndarray) -> np.ndarray:
+    """``output="moments"``: the logits ``[b, width, G]`` of one component per column and
+    branch."""
+    b, g = log_branch.shape
+    logits = np.broadcast_to(log_branch[:, None, :], (b, width, g)).copy()
+    if gap_logp is not None:
+        logits = logits + _gap_columns(gap_logp, unknown)[:, :, None]
+    return logits
 
 
 def _gap_table(last: np.ndarray, steps: int, keep_prob: float, width: int) -> np.ndarray:
