@@ -109,14 +109,7 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
     out = Path(out)
     threads = threads or threads_per_job(jobs)
     items = run_items(list(profile.runs))
-    wanted = {(spec.name, seed) for spec, seed in items if only is None or only(spec)}
-    rows = [r for r in shard_status(profile_name, out) if (r["run"], r["seed"]) in wanted]
-    for row in rows:
-        if "process" in row:
-            say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: being "
-                f"written by process {row['process']}, left to it")
-    todo = [r for r in rows if "process" not in r and
-            (r["state"] != "scored" or r.get("other_settings"))]
+    rows, todo = _unfinished(profile_name, out, items, only, say)
     if not todo:
         return []
     # simulated once here, not by the first shards while the others wait for the file
@@ -125,61 +118,22 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
     logs.mkdir(parents=True, exist_ok=True)
     say(f"[jobs] {len(todo)} of {len(rows)} items to run, {min(jobs, len(todo))} at a time, "
         f"{threads} thread{'s' * (threads > 1)} each; logs in {logs}")
-    waiting, running, records = list(todo), {}, []
-    record_file = logs / "jobs.json"
-    try:  # earlier invocations' shards (a long profile runs over several), kept
-        earlier = list(read_json(record_file).get("shards", []))
-    except ValueError:  # none yet (or not a file flowbelief wrote: replaced)
-        earlier = []
-    environment = {**os.environ, "OMP_NUM_THREADS": str(threads),
-                   "MKL_NUM_THREADS": str(threads)}
+    shards = _Shards(profile_name, out, len(items), jobs, threads, say)
+    waiting = list(todo)
     on_term = None  # a terminated parent stops its shards too (only a main thread may ask)
     if threading.current_thread() is threading.main_thread():
         on_term = signal.signal(signal.SIGTERM, _stop)
     try:
-        while waiting or running:
-            while waiting and len(running) < jobs:
-                row = waiting.pop(0)
-                log = logs / f"shard-{row['item']}-{len(items)}.log"
-                with open(log, "ab") as sink:
-                    process = subprocess.Popen(
-                        shard_command(profile_name, out, row["item"], len(items), threads),
-                        stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                        env=environment)
-                running[process] = (row, log, time.time())
-                _save_records(record_file, len(items), earlier + records, running, jobs,
-                              threads)
-                say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: "
-                    f"started (process {process.pid})")
+        while waiting or shards.running:
+            while waiting and len(shards.running) < jobs:
+                shards.start(waiting.pop(0))
             time.sleep(poll_s)
-            for process in [p for p in running if p.poll() is not None]:
-                row, log, started = running.pop(process)
-                ended = time.time()  # found ended: what starts next starts after it
-                wall = ended - started
-                records.append(_record(row, log, started, ended, process.returncode, jobs,
-                                       threads))
-                _save_records(record_file, len(items), earlier + records, running, jobs,
-                              threads)
-                outcome = (f"done in {format_duration(wall)}" if process.returncode == 0 else
-                           f"failed (exit status {process.returncode}); see {log}")
-                say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: "
-                    f"{outcome}; {len(running)} running, {len(waiting)} waiting")
+            shards.reap(len(waiting))
     finally:  # interrupted (Ctrl-C, SIGTERM): stop the shards; each run resumes later
-        for process in running:
-            process.terminate()
-        for process in running:
-            try:
-                process.wait(STOP_WAIT_S)
-            except subprocess.TimeoutExpired:
-                process.kill()
-                process.wait()
-        if running:
-            stopped = time.time()
-            records += [_record(row, log, started, stopped, process.returncode, jobs, threads)
-                        for process, (row, log, started) in running.items()]
-            _save_records(record_file, len(items), earlier + records, {}, jobs, threads)
+        shards.stop()
         if on_term is not None:
             signal.signal(signal.SIGTERM, on_term)
+    records = shards.records
     failed = [r for r in records if r["returncode"] != 0]
     if failed:
         raise RunError(f"{len(failed)} of {len(records)} shards failed: " + "; ".join(
@@ -187,3 +141,91 @@ def run_jobs(profile_name: str | Path, out: str | Path, jobs: int,
             for r in failed) + "; the others' runs are kept, so running the same command "
             "again retries only what is left")
     return records
+
+
+def _unfinished(profile_name: str | Path, out: Path, items: list,
+                only: Callable[[RunSpec], bool] | None, say: Callable[[str], None]
+                ) -> tuple[list[dict], list[dict]]:
+    """The ``shard_status`` rows of the wanted items, and those of them to run: not scored
+    with the profile's settings and not being written by another process (each of which
+    is named)."""
+    wanted = {(spec.name, seed) for spec, seed in items if only is None or only(spec)}
+    rows = [r for r in shard_status(profile_name, out) if (r["run"], r["seed"]) in wanted]
+    for row in rows:
+        if "process" in row:
+            say(f"[jobs] {row['item']}/{len(items)} {row['run']} seed {row['seed']}: being "
+                f"written by process {row['process']}, left to it")
+    todo = [r for r in rows if "process" not in r and
+            (r["state"] != "scored" or r.get("other_settings"))]
+    return rows, todo
+
+
+class _Shards:
+    """The shard processes of one ``run_jobs``: started, watched and stopped, each listed
+    in ``OUT/logs/jobs.json`` from when it starts (after earlier invocations' shards)."""
+
+    def __init__(self, profile_name: str | Path, out: Path, items: int, jobs: int,
+                 threads: int, say: Callable[[str], None]) -> None:
+        self.profile_name, self.out, self.items = profile_name, out, items
+        self.jobs, self.threads, self.say = jobs, threads, say
+        self.logs = out / "logs"
+        self.record_file = self.logs / "jobs.json"
+        try:  # earlier invocations' shards (a long profile runs over several), kept
+            self.earlier = list(read_json(self.record_file).get("shards", []))
+        except ValueError:  # none yet (or not a file flowbelief wrote: replaced)
+            self.earlier = []
+        self.environment = {**os.environ, "OMP_NUM_THREADS": str(threads),
+                            "MKL_NUM_THREADS": str(threads)}
+        self.running: dict[subprocess.Popen, tuple[dict, Path, float]] = {}
+        self.records: list[dict] = []  # the shards ended
+
+    def _save(self) -> None:
+        _save_records(self.record_file, self.items, self.earlier + self.records,
+                      self.running, self.jobs, self.threads)
+
+    def start(self, row: dict) -> None:
+        """Start the shard of ``row``, its output into its log."""
+        log = self.logs / f"shard-{row['item']}-{self.items}.log"
+        with open(log, "ab") as sink:
+            process = subprocess.Popen(
+                shard_command(self.profile_name, self.out, row["item"], self.items,
+                              self.threads),
+                stdout=sink, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                env=self.environment)
+        self.running[process] = (row, log, time.time())
+        self._save()
+        self.say(f"[jobs] {row['item']}/{self.items} {row['run']} seed {row['seed']}: "
+                 f"started (process {process.pid})")
+
+    def reap(self, waiting: int) -> None:
+        """Record the shards that have ended (``waiting``: how many are yet to start)."""
+        for process in [p for p in self.running if p.poll() is not None]:
+            row, log, started = self.running.pop(process)
+            ended = time.time()  # found ended: what starts next starts after it
+            wall = ended - started
+            self.records.append(_record(row, log, started, ended, process.returncode,
+                                        self.jobs, self.threads))
+            self._save()
+            outcome = (f"done in {format_duration(wall)}" if process.returncode == 0 else
+                       f"failed (exit status {process.returncode}); see {log}")
+            self.say(f"[jobs] {row['item']}/{self.items} {row['run']} seed {row['seed']}: "
+                     f"{outcome}; {len(self.running)} running, {waiting} waiting")
+
+    def stop(self) -> None:
+        """Stop the shards still running (terminated, killed after ``STOP_WAIT_S``) and
+        record them with their return codes."""
+        for process in self.running:
+            process.terminate()
+        for process in self.running:
+            try:
+                process.wait(STOP_WAIT_S)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+        if self.running:
+            stopped = time.time()
+            self.records += [_record(row, log, started, stopped, process.returncode,
+                                     self.jobs, self.threads)
+                             for process, (row, log, started) in self.running.items()]
+            self.running = {}
+            self._save()
