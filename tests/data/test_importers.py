@@ -229,6 +229,7 @@ def test_short_trajectories_are_skipped_and_reported(tmp_path):
                                                      "than 3 points") as caught:
         data = read_trajectories(path, config(1, 0, min_length=3))
     assert "'traj-3', 'traj-4'" in str(caught[0].message)
+    assert caught[0].filename == __file__  # it points at the caller of read_trajectories
     assert list(data.trajectory_names) == ["traj-0", "traj-1", "traj-2"]
     assert data.metadata["skipped_short"] == {"count": 2, "min_length": 3,
                                               "ids": ["traj-3", "traj-4"]}

@@ -225,6 +225,43 @@ def read_trajectories(path: str | Path | Sequence[str | Path], config: ImportCon
             50%).
     """
     paths = [Path(path)] if isinstance(path, str | os.PathLike) else [Path(p) for p in path]
+    parts = _read_parts(paths, config)
+    source = str(paths[0]) if len(paths) == 1 else \
+        ", ".join(map(str, paths[:3])) + (f" and {len(paths) - 3} more" if len(paths) > 3
+                                          else "")
+    names, namespaced = _trajectory_names(parts, config)
+    lengths = np.concatenate([p.lengths for p in parts])
+    part_of = np.concatenate([np.full(len(p.lengths), k) for k, p in enumerate(parts)])
+    rows = np.concatenate([p.rows for p in parts])  # each point's row in its file
+    times = np.concatenate([p.times for p in parts])
+    relative_times = np.concatenate([p.relative for p in parts])
+    observations = np.concatenate([p.observations for p in parts])
+    states = np.concatenate([p.states for p in parts])
+
+    kept, point_kept, skipped = _long_enough(source, names, lengths, config.min_length)
+    offsets = np.concatenate([[0], np.cumsum(lengths[kept])])
+    times, relative_times = times[point_kept], relative_times[point_kept]
+    observations, states = observations[point_kept], states[point_kept]
+    first_rows = rows[point_kept][offsets[:-1]]
+    clock = float(np.abs(times).max())  # the file's times carry rounding errors of this size
+    times, relative = _representable(times, relative_times, offsets, config, parts[0].how,
+                                     names[kept], [parts[k].table for k in part_of[kept]],
+                                     first_rows)
+    metadata = _metadata(parts, config, source, relative, len(names), skipped,
+                         _sampling(times, offsets, clock), namespaced)
+    try:
+        return TrajectoryDataset(
+            times=times, states=states, observations=observations,
+            offsets=offsets, state_names=config.state_cols,
+            observation_names=config.obs_cols, metadata=metadata,
+            trajectory_names=[str(n) for n in names[kept]])
+    except DatasetError as error:  # pragma: no cover - the checks above come first
+        raise TrajectoryImportError(f"{source}: {error}") from None
+
+
+def _read_parts(paths: list[Path], config: ImportConfig) -> list[_Part]:
+    """Each file's trajectories (``_read_part``), the files checked alike: none given
+    twice, the same columns, the same kind of times; at most ``MAX_ROWS`` rows in all."""
     if not paths:
         raise TrajectoryImportError("no file to import")
     seen: dict[Path, Path] = {}
@@ -243,23 +280,23 @@ def read_trajectories(path: str | Path | Sequence[str | Path], config: ImportCon
             raise TrajectoryImportError(
                 f"{part.table.path}: column {config.time_col!r} holds {part.how}, but in "
                 f"{parts[0].table.path} {parts[0].how}; every file's times must be alike")
-    source = str(paths[0]) if len(paths) == 1 else \
-        ", ".join(map(str, paths[:3])) + (f" and {len(paths) - 3} more" if len(paths) > 3
-                                          else "")
-    names, namespaced = _trajectory_names(parts, config)
-    lengths = np.concatenate([p.lengths for p in parts])
-    part_of = np.concatenate([np.full(len(p.lengths), k) for k, p in enumerate(parts)])
-    rows = np.concatenate([p.rows for p in parts])  # each point's row in its file
-    times = np.concatenate([p.times for p in parts])
-    relative_times = np.concatenate([p.relative for p in parts])
-    observations = np.concatenate([p.observations for p in parts])
-    states = np.concatenate([p.states for p in parts])
+    return parts
 
-    short = lengths < config.min_length
+
+def _long_enough(source: str, names: np.ndarray, lengths: np.ndarray, min_length: int
+                 ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """The trajectories of at least ``min_length`` points: their indices ``(K,)``, whether
+    each point ``(N,)`` is one of theirs, and the ids of the others, which a
+    ``TrajectoryImportWarning`` names (to ``read_trajectories``' caller).
+
+    Raises:
+        TrajectoryImportError: no trajectory is long enough.
+    """
+    short = lengths < min_length
     point_kept = np.repeat(~short, lengths)
     if not point_kept.any():
         raise TrajectoryImportError(
-            f"{source}: no trajectory has at least {config.min_length} points (min_length); "
+            f"{source}: no trajectory has at least {min_length} points (min_length); "
             f"the longest has {int(lengths.max())}")
     kept = np.nonzero(~short)[0]
     skipped = [str(n) for n in names[short]]
@@ -267,17 +304,15 @@ def read_trajectories(path: str | Path | Sequence[str | Path], config: ImportCon
         listed = ", ".join(repr(n) for n in skipped[:LISTED])
         more = f" and {len(skipped) - LISTED} more" if len(skipped) > LISTED else ""
         warnings.warn(f"{source}: skipped {len(skipped)} of {len(names)} trajectories with "
-                      f"fewer than {config.min_length} points (min_length): {listed}{more}",
-                      TrajectoryImportWarning, stacklevel=2)
-    offsets = np.concatenate([[0], np.cumsum(lengths[kept])])
-    times, relative_times = times[point_kept], relative_times[point_kept]
-    observations, states = observations[point_kept], states[point_kept]
-    first_rows = rows[point_kept][offsets[:-1]]
-    clock = float(np.abs(times).max())  # the file's times carry rounding errors of this size
-    times, relative = _representable(times, relative_times, offsets, config, parts[0].how,
-                                     names[kept], [parts[k].table for k in part_of[kept]],
-                                     first_rows)
-    sampling = _sampling(times, offsets, clock)
+                      f"fewer than {min_length} points (min_length): {listed}{more}",
+                      TrajectoryImportWarning, stacklevel=3)
+    return kept, point_kept, skipped
+
+
+def _metadata(parts: list[_Part], config: ImportConfig, source: str, relative: str,
+              read: int, skipped: list[str], sampling: dict, namespaced: bool) -> dict:
+    """An imported dataset's metadata: its source and options, what was read and skipped
+    (``read`` trajectories in all), whether its times were made relative, its sampling."""
     metadata = {
         "layout": "imported",
         "source": source,
@@ -287,7 +322,7 @@ def read_trajectories(path: str | Path | Sequence[str | Path], config: ImportCon
         "time_values": parts[0].how,
         "relative_time": relative,
         "rows": int(sum(p.table.rows for p in parts)),
-        "trajectories_read": int(len(names)),
+        "trajectories_read": int(read),
         "skipped_short": {"count": len(skipped), "min_length": config.min_length,
                           "ids": skipped},
         "sampling": sampling,
@@ -299,14 +334,7 @@ def read_trajectories(path: str | Path | Sequence[str | Path], config: ImportCon
         metadata["ids"] = ("FILE:ID (ids repeat across files)" if namespaced else
                            "FILE (no id column)" if config.id_col is None else
                            "as in the files")
-    try:
-        return TrajectoryDataset(
-            times=times, states=states, observations=observations,
-            offsets=offsets, state_names=config.state_cols,
-            observation_names=config.obs_cols, metadata=metadata,
-            trajectory_names=[str(n) for n in names[kept]])
-    except DatasetError as error:  # pragma: no cover - the checks above come first
-        raise TrajectoryImportError(f"{source}: {error}") from None
+    return metadata
 
 
 @dataclass
