@@ -71,13 +71,13 @@ def test_unknown_columns_and_formats_are_refused(tmp_path):
 
 
 def test_arrow_reads_a_csv_and_finds_its_lines_only_when_asked(tmp_path, monkeypatch):
-    from flowbelief.data import tables
+    from flowbelief.data.formats import csv as csv_format
 
     path = tmp_path / "t.csv"
     path.write_text('\n\nid,x,note\na,1,"one\nline more"\n,,\n\nb, 2 ,\n c ,3e0,"x"\n')
     scans = []
-    real = tables._open_text
-    monkeypatch.setattr(tables, "_open_text", lambda p: scans.append(p) or real(p))
+    real = csv_format._open_text
+    monkeypatch.setattr(csv_format, "_open_text", lambda p: scans.append(p) or real(p))
     table = read_table(path, ["id", "x"])
     assert table.lines is None and table.rows == 3 and len(scans) == 1  # the header only
     labels = column_labels(table, "id")
