@@ -55,11 +55,13 @@ def test_an_unknown_format_is_refused_by_name(tmp_path):
         flowbelief.ImportConfig(obs_cols=("x",), format="xlsx")
 
 
-def test_register_refuses_a_claimed_or_bad_suffix(registry):
+def test_register_refuses_a_claimed_or_bad_suffix_or_name(registry):
     for suffixes, part in [((".tsv",), "'.tsv' is already format 'csv'"),
                            ((".gz",), "must be a lower-case"), (("JSON",), "must be a lower")]:
         with pytest.raises(ValueError, match=part):
             formats.register(TableFormat("other", suffixes, header=_header, read=_read))
+    with pytest.raises(ValueError, match="name must be non-empty text"):
+        formats.register(TableFormat("", (".x",), header=_header, read=_read))
     assert formats.names() == ("csv", "parquet")
     again = TableFormat("csv", (".csv",), header=_header, read=_read)  # replaced, by name
     assert formats.register(again) is again and formats.get("csv") is again

@@ -68,9 +68,11 @@ def register(fmt: TableFormat) -> TableFormat:
     """Add (or replace, by name) a format; returns it.
 
     Raises:
-        ValueError: a suffix that another format already claims, or one that is not a
-            lower-case ``.ext``.
+        ValueError: an empty name, a suffix that another format already claims, or one
+            that is not a lower-case ``.ext``.
     """
+    if not isinstance(fmt.name, str) or not fmt.name:
+        raise ValueError(f"a format's name must be non-empty text, got {fmt.name!r}")
     for suffix in fmt.suffixes:
         if not suffix.startswith(".") or suffix != suffix.lower() or suffix == ".gz":
             raise ValueError(f"format {fmt.name!r}: suffix {suffix!r} must be a lower-case "

@@ -40,8 +40,8 @@ class Table:
         path: the file.
         format: the name of the format that read it (``csv``, ``parquet``, ...).
         names: every column of the file, in order.
-        columns: the requested columns: ``(R,)`` pyarrow arrays (text for CSV), or lists of
-            text for a CSV that Python's ``csv`` module read.
+        columns: the requested columns, each ``(R,)``: text (a list of ``str``, or pyarrow
+            strings without nulls: a CSV's) or typed pyarrow values (a Parquet file's).
         rows: ``R``, the number of data rows.
         lines: ``(R,)`` the file line of each row (the header is line 1 of a CSV) where the
             reader counted them (Python's ``csv`` module); None for Parquet, whose rows are
