@@ -40,7 +40,6 @@ MOVED: dict[str, str] = {
     "flowbelief.plots": "flowbelief.evaluation.plots",
     "flowbelief.streaming": "flowbelief.data.blocks",
     "flowbelief.tables": "flowbelief.data.tables",
-    "flowbelief.tasks": "flowbelief.data.tasks",
     "flowbelief.training": "flowbelief.runs.training",
 }
 

@@ -5,27 +5,10 @@ Conventions (used throughout flowbelief): batch first; a context is a padded seq
 ``query [B, Q]`` (e.g. the requested target time), and a target ``[B, D]``. Everything is
 in physical units; standardization happens inside the models (see ``Standardizer``).
 
-Tasks:
-
-- ``temporal``: context = the time ``t`` (``F = 1``, ``T = 1``); target = the true position.
-  Time stamps below ``min_time`` (default 0.25 s) are left out: the deterministic start
-  makes ``t = 0`` and ``t = 0.1`` exact point masses and ``t = 0.2`` a line (``y = 0``
-  exactly), so their likelihood is unbounded and training on them is unstable.
-- ``history`` (paper Table II): for kept points ``0..m-1`` of a trajectory and each
-  ``j >= min_history``, context = ``(obs..., t)`` of kept points ``0..j-1`` (or the last
-  ``window`` of them), target = the true position of kept point ``j``; its time is unknown
-  unless ``known_time`` is set, in which case ``query = t_j``. With a ``horizon`` of ``h``
-  steps the target is point ``i + h`` for a context ending at point ``i``; with
-  ``horizon_seconds = s`` it is the point whose time is closest to ``t_i + s`` (within
-  ``horizon_tolerance``; contexts with no such point give no pair).
-- ``filter``: context = kept points ``0..j`` (``j + 1 >= min_history``), target = the true
-  position at the last observation.
-- ``trajectory``: context as for ``history``; target = the next ``steps`` points (``H``)
-  jointly, one event of ``H * D`` values, step-major (``x_1, y_1, x_2, y_2, ...``;
-  ``TaskConfig.event_shape = (H, D)``). On regularly sampled data the steps are the next
-  ``H`` kept points; with ``step_seconds = s`` they are the points closest in time to
-  ``t_last + k s``, ``k = 1..H`` (within ``horizon_tolerance``; a context lacking one gives
-  no pair).
+What a pair is depends on the task's kind (``flowbelief.tasks``: ``temporal``, ``history``,
+with or without a known target time, ``filter``, ``trajectory``, or one registered with
+``flowbelief.tasks.register``): ``build_task`` asks the kind for its pairs, as rows of the
+dataset, and gathers them into tensors.
 
 The target is a list of column names (``target``): state columns, or for the history and
 temporal tasks observation columns too (the history task then forecasts the next
@@ -45,11 +28,9 @@ __all__ = [
     "build_task",
     "fit_inputs",
     "standardizer_from_moments",
-    "trajectory_step",
 ]
 
 import dataclasses
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -58,172 +39,12 @@ import torch
 
 from flowbelief.data.inputs import InputConfig, input_values, reference_columns
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
-from flowbelief.schema import from_dict
-
-KINDS = ("temporal", "history", "filter", "trajectory")
+from flowbelief.tasks import TaskConfig
 
 
 class NoPairsError(DatasetError):
     """The task yields no (context, target) pair on the dataset (its trajectories are too
     short, or have no point at the horizon)."""
-
-
-@dataclass(frozen=True)
-class TaskConfig:
-    """What to predict from what.
-
-    Args:
-        kind: ``temporal``, ``history`` or ``filter``.
-        window: keep only the last ``window`` context points (``None``: the whole history;
-            5 reproduces the published transformer's view).
-        known_time: history task only: give the target's time as ``query``.
-        min_history: the smallest context length (published: 5).
-        target: columns to predict (state columns; observation columns to forecast them);
-            empty: the dataset's ``default_target()`` (``("x", "y")`` for the vehicle data).
-        min_time: temporal task only: leave out time stamps below this (seconds).
-        horizon: history task: predict the point this many kept points after the last
-            context point (1: the next one, as published).
-        horizon_seconds: history task: instead, predict the point this long after the last
-            context point (in the data's time unit, seconds for the vehicle data).
-        horizon_tolerance: with ``horizon_seconds``: the largest accepted difference between
-            a point's time and ``t_last + horizon_seconds`` (``None``: 0.1 % of the
-            horizon, i.e. regular sampling; set it for irregularly sampled data); with
-            ``step_seconds``, the same for each of the trajectory's target times.
-        steps: trajectory task: how many future points ``H`` the joint target holds.
-        step_seconds: trajectory task: the target times' spacing (irregularly sampled data);
-            ``None``: the next ``steps`` kept points.
-    """
-
-    kind: str = "history"
-    window: int | None = None
-    known_time: bool = False
-    min_history: int = 5
-    target: tuple[str, ...] = ()
-    min_time: float = 0.25
-    horizon: int = 1
-    horizon_seconds: float | None = None
-    horizon_tolerance: float | None = None
-    steps: int = 12
-    step_seconds: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.kind not in KINDS:
-            raise ValueError(f"unknown task {self.kind!r}; expected one of {KINDS}")
-        if self.window is not None and (not isinstance(self.window, int) or self.window < 1):
-            raise ValueError(f"window must be a positive integer or None, got {self.window!r}")
-        if not isinstance(self.min_history, int) or self.min_history < 1:
-            raise ValueError(f"min_history must be a positive integer, got {self.min_history!r}")
-        if self.known_time and self.kind != "history":
-            raise ValueError("known_time applies to the history task only")
-        object.__setattr__(self, "target", tuple(self.target))
-        if len(set(self.target)) != len(self.target):
-            raise ValueError(f"target names a column twice: {list(self.target)}")
-        if isinstance(self.horizon, bool) or not isinstance(self.horizon, int) or \
-                self.horizon < 1:
-            raise ValueError(f"horizon must be a positive number of steps, got {self.horizon!r}")
-        if self.horizon_seconds is not None:
-            if not (math.isfinite(self.horizon_seconds) and self.horizon_seconds > 0):
-                raise ValueError(f"horizon_seconds must be positive and finite, got "
-                                 f"{self.horizon_seconds!r}")
-            if self.horizon != 1:
-                raise ValueError("give the horizon in steps (horizon) or in seconds "
-                                 "(horizon_seconds), not both")
-        if isinstance(self.steps, bool) or not isinstance(self.steps, int) or self.steps < 1:
-            raise ValueError(f"steps must be a positive number of points, got {self.steps!r}")
-        if self.step_seconds is not None:
-            if self.kind != "trajectory":
-                raise ValueError("step_seconds applies to the trajectory task only")
-            if not (math.isfinite(self.step_seconds) and self.step_seconds > 0):
-                raise ValueError(f"step_seconds must be positive and finite, got "
-                                 f"{self.step_seconds!r}")
-        spacing = self.horizon_seconds if self.horizon_seconds is not None else \
-            self.step_seconds
-        if self.horizon_tolerance is not None:
-            if spacing is None:
-                raise ValueError("horizon_tolerance applies with horizon_seconds (history) or "
-                                 "step_seconds (trajectory) only")
-            if not (math.isfinite(self.horizon_tolerance) and
-                    0 <= self.horizon_tolerance < spacing):
-                raise ValueError(f"horizon_tolerance must lie in [0, {spacing}), got "
-                                 f"{self.horizon_tolerance!r}")
-        if self.kind != "history" and (self.horizon != 1 or self.horizon_seconds is not None):
-            raise ValueError(f"a horizon applies to the history task only (the {self.kind} "
-                             "task's target time is fixed"
-                             + ("; give the trajectory's length as steps" if
-                                self.kind == "trajectory" else "") + ")")
-
-    @property
-    def sequence(self) -> bool:
-        """Whether the context is an observation sequence (history, filter)."""
-        return self.kind != "temporal"
-
-    @property
-    def min_points(self) -> int:
-        """The fewest points a trajectory needs to give a pair."""
-        if self.kind == "temporal":
-            return 1
-        if self.kind == "filter":
-            return self.min_history
-        if self.kind == "trajectory":
-            return self.min_history + self.steps
-        return self.min_history + (self.horizon if self.horizon_seconds is None else 1)
-
-    @property
-    def target_columns(self) -> tuple[str, ...]:
-        """The column of each of the target's ``D`` values (the trajectory task repeats
-        ``target`` for each of its steps)."""
-        return self.target * self.steps if self.kind == "trajectory" else self.target
-
-    @property
-    def target_dim(self) -> int:
-        """The length of the target vector (``steps * len(target)`` for trajectories)."""
-        return len(self.target_columns)
-
-    @property
-    def event_shape(self) -> tuple[int, ...]:
-        """``(H, D)`` for the trajectory task, ``(D,)`` otherwise (of the resolved task)."""
-        return (self.steps, len(self.target)) if self.kind == "trajectory" else \
-            (len(self.target),)
-
-    @property
-    def tolerance(self) -> float:
-        """The accepted time difference of a ``horizon_seconds`` (or ``step_seconds``) target
-        (0 otherwise)."""
-        spacing = self.horizon_seconds if self.horizon_seconds is not None else \
-            self.step_seconds
-        if spacing is None:
-            return 0.0
-        if self.horizon_tolerance is None:
-            return 1e-3 * spacing
-        return self.horizon_tolerance
-
-    def resolved(self, dataset: TrajectoryDataset) -> TaskConfig:
-        """This task with its target named for ``dataset`` (the default filled in, checked).
-
-        Raises:
-            DatasetError: the target names a column the dataset lacks, or (filter task) an
-                observation column, which is part of the context.
-        """
-        target = self.target or dataset.default_target()
-        dataset.columns(*target)  # raises naming the missing columns
-        observed = [n for n in target if n in dataset.observation_names]
-        if observed and self.kind == "filter":
-            raise DatasetError(
-                f"the filter task predicts the state at the last observation; {observed} are "
-                "observation columns, already in its context (forecast them with the history "
-                "task, or import true states with --state-cols)")
-        return dataclasses.replace(self, target=tuple(target))
-
-    def to_dict(self) -> dict:
-        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
-        values = dataclasses.asdict(self)
-        values["target"] = list(self.target)
-        return values
-
-    @classmethod
-    def from_dict(cls, values: dict) -> TaskConfig:
-        """The inverse of ``to_dict`` (checked)."""
-        return from_dict(cls, values, "task options")
 
 
 @dataclass
@@ -525,128 +346,26 @@ def standardizer_from_moments(
                         query_loc, query_scale)
 
 
-def _horizon_pairs(dataset: TrajectoryDataset, config: TaskConfig
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Trajectory, context end (exclusive) and target index, all within trajectories.
-
-    Every point ``i`` with ``i + 1 >= min_history`` ends a context; its target is ``i +
-    horizon`` (steps) or the point closest in time to ``t_i + horizon_seconds`` within the
-    tolerance (vectorized: trajectories are laid end to end on one increasing clock).
-    """
-    lengths, offsets = dataset.lengths, dataset.offsets
-    first_end = config.min_history
-    if config.kind == "trajectory":
-        return _trajectory_pairs(dataset, config)
-    if config.kind == "history" and config.horizon_seconds is not None:
-        traj_of_row, local, best = _closest_points(dataset, config.horizon_seconds,
-                                                   config.tolerance)
-        rows = np.nonzero((best >= 0) & (local + 1 >= first_end))[0]
-        traj = traj_of_row[rows]
-        return traj, local[rows] + 1, best[rows] - offsets[traj]
-    lead = config.horizon if config.kind == "history" else 0
-    counts = np.maximum(lengths - (first_end - 1 + lead), 0)
-    traj = np.repeat(np.arange(len(dataset)), counts)
-    rank = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-    end = first_end + rank  # context = points [begin, end) of the trajectory
-    return traj, end, end - 1 + lead
-
-
-def _trajectory_pairs(dataset: TrajectoryDataset, config: TaskConfig
-                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Trajectory, context end (exclusive) and ``(P, H)`` target indices of the trajectory
-    task: the next ``H`` points, or the points closest to ``t_last + k step_seconds``."""
-    lengths, offsets, steps = dataset.lengths, dataset.offsets, config.steps
-    if config.step_seconds is None:
-        counts = np.maximum(lengths - (config.min_history - 1 + steps), 0)
-        traj = np.repeat(np.arange(len(dataset)), counts)
-        rank = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
-        end = config.min_history + rank
-        return traj, end, end[:, None] + np.arange(steps)[None]
-    found = []
-    for k in range(1, steps + 1):
-        traj_of_row, local, best = _closest_points(dataset, k * config.step_seconds,
-                                                   config.tolerance)
-        found.append(best)
-    best = np.stack(found, axis=1)  # [rows, H] global rows, -1 where missing
-    ok = np.all(best >= 0, axis=1) & (local + 1 >= config.min_history)
-    ok &= np.all(np.diff(best, axis=1) > 0, axis=1) if steps > 1 else True
-    rows = np.nonzero(ok)[0]
-    traj = traj_of_row[rows]
-    return traj, local[rows] + 1, best[rows] - offsets[traj][:, None]
-
-
-def trajectory_step(config: TaskConfig, dataset: TrajectoryDataset) -> float | None:
-    """The spacing of a trajectory task's target times: ``step_seconds``, or for regular
-    sampling the training data's median time step (None when it has no step)."""
-    if config.step_seconds is not None:
-        return config.step_seconds
-    steps = dataset.time_steps()
-    return float(np.median(steps)) if steps.size else None
-
-
-def _closest_points(dataset: TrajectoryDataset, ahead: float, tol: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For every point: its trajectory, its index within it, and the (global) row of the
-    point of its trajectory closest in time to ``t + ahead`` within ``tol`` (-1 if none)."""
-    lengths, offsets = dataset.lengths, dataset.offsets
-    traj_of_row = dataset.trajectory_ids
-    local = np.arange(dataset.num_points) - offsets[traj_of_row]
-    start = dataset.times[offsets[:-1][lengths > 0]]
-    first = np.zeros(len(dataset))
-    first[lengths > 0] = start
-    relative = dataset.times - first[traj_of_row]
-    width = (relative.max() if relative.size else 0.0) + ahead + tol + 1.0
-    clock = relative + traj_of_row * width
-    goal = clock + ahead
-    after = np.searchsorted(clock, goal, side="left")  # first point at or after the goal
-    best = np.full(dataset.num_points, -1)
-    best_gap = np.full(dataset.num_points, np.inf)
-    for candidate in (after - 1, after):
-        ok = (candidate >= 0) & (candidate < dataset.num_points)
-        gap = np.full(dataset.num_points, np.inf)
-        gap[ok] = np.abs(clock[candidate[ok]] - goal[ok])
-        better = ok & (gap <= tol * (1 + 1e-9) + 1e-12 * width) & (gap < best_gap)
-        best[better], best_gap[better] = candidate[better], gap[better]
-    return traj_of_row, local, best
-
-
 def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
     """All (context, target) pairs of ``config`` on ``dataset``, built with vectorized indexing.
 
     The task is first ``resolved`` for the dataset (an empty target becomes the dataset's
-    default); ``TaskData.config`` is the resolved task.
+    default); ``TaskData.config`` is the resolved task. Its kind gives the pairs
+    (``TaskConfig.pairs``), the context features (``context``) and the query (``query``).
 
     Raises:
         DatasetError: the dataset lacks the target columns or has values beyond float32's
             range; ``NoPairsError`` (a ``DatasetError``) when it yields no pair.
     """
     config = config.resolved(dataset)
-    offsets = dataset.offsets
-    if config.kind == "temporal":
-        rows = np.nonzero(dataset.times >= config.min_time)[0]
-        features = dataset.times[:, None]
-        starts, ctx_len, target_rows = rows, np.ones_like(rows), rows
-        traj = dataset.trajectory_ids[rows]
-        names: tuple[str, ...] = ("t",)
-    else:
-        traj, end, j = _horizon_pairs(dataset, config)
-        target_rows = (offsets[traj][:, None] if j.ndim == 2 else offsets[traj]) + j
-        begin = end - config.window if config.window is not None else np.zeros_like(end)
-        begin = np.maximum(begin, 0)
-        starts = offsets[traj] + begin
-        ctx_len = end - begin
-        features = np.concatenate([dataset.observations, dataset.times[:, None]], axis=1)
-        names = tuple(dataset.observation_names) + ("t",)
+    pairs = config.pairs(dataset)
+    features, names = config.context(dataset)
+    target_rows = pairs.targets
     if len(target_rows) == 0:
         raise NoPairsError(
             f"the {config.kind} task yields no (context, target) pair on this dataset "
             f"({dataset.summary()}); trajectories need at least {config.min_points} points"
-            + (f" and a point {config.horizon_seconds} after a context's last one"
-               if config.horizon_seconds is not None else "")
-            + (f" and points k * {config.step_seconds} after a context's last one (k = 1"
-               f"..{config.steps}, each within {config.tolerance:g})"
-               if config.step_seconds is not None else "")
-        )
+            + config.no_pairs_hint())
     target_values = dataset.columns(*config.target)
     last_rows = target_rows[:, -1] if target_rows.ndim == 2 else target_rows  # final step
     limit = float(np.finfo(np.float32).max)
@@ -654,23 +373,21 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
         if values.size and np.abs(values).max() > limit:
             raise DatasetError(f"{name} have values beyond float32's range (|x| > "
                                f"{limit:.3g}), which the models compute in")
-    query = None
-    if config.known_time:
-        query = torch.as_tensor(dataset.times[target_rows, None], dtype=torch.float32)
-    skipped = int(np.count_nonzero(np.bincount(traj, minlength=len(dataset)) == 0))
+    query = config.query(dataset, target_rows)
+    skipped = int(np.count_nonzero(np.bincount(pairs.trajectory, minlength=len(dataset)) == 0))
     return TaskData(
         config=config,
         features=torch.as_tensor(features, dtype=torch.float32).contiguous(),
-        starts=torch.as_tensor(starts, dtype=torch.long),
-        lengths=torch.as_tensor(ctx_len, dtype=torch.long),
+        starts=torch.as_tensor(pairs.starts, dtype=torch.long),
+        lengths=torch.as_tensor(pairs.lengths, dtype=torch.long),
         targets=torch.as_tensor(target_values[target_rows].reshape(len(target_rows), -1),
                                 dtype=torch.float32).contiguous(),
-        query=query,
+        query=None if query is None else torch.as_tensor(query, dtype=torch.float32),
         trajectory=dataset.trajectory_ids[target_rows],
         target_time=dataset.times[last_rows],
         target_index=np.asarray(last_rows),
         feature_names=names,
-        observation_dim=0 if config.kind == "temporal" else dataset.observations.shape[1],
+        observation_dim=dataset.observations.shape[1] if config.sequence else 0,
         skipped=skipped,
         dataset=dataset,
     )
