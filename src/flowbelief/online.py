@@ -86,7 +86,7 @@ class StreamingFilter:
                  samples: int = 1000, max_history: int | None = None,
                  compile: bool = False) -> None:
         task = estimator.task
-        if task.kind == "temporal":
+        if not task.sequence:
             raise InputError("streaming needs a history or filter model, not a temporal one")
         self.estimator = estimator
         self.model = estimator.model
@@ -341,7 +341,7 @@ class StreamingFilter:
             raise InputError(f"predict(t) needs a model trained with a target time "
                              f"(--known-time); this {self.estimator.task.kind} model "
                              "predicts " + ("the current state" if
-                                            self.estimator.task.kind == "filter" else
+                                            self.estimator.task.target_at_last_observation else
                                             "the next observation's state at an unknown "
                                             "time") + ": use belief() for it")
         rows, single = self._select(track)

@@ -23,8 +23,8 @@ from flowbelief.evaluation.metrics import (
     knn_kl_repeated,
     mean_and_se,
 )
+from flowbelief.tasks.temporal import KL_TIME  # noqa: F401 - as flowbelief.evaluation.KL_TIME
 
-KL_TIME = 13.0
 ENERGY_SPREAD = 100  # samples per context that estimate the energy score's spread term
 
 Predict = Callable[[Batch], Distribution]  # an estimator's ``predict`` (physical units)
@@ -179,7 +179,7 @@ def coverage_ranks(predict: Predict, data: TaskData, contexts: int = 2000, sampl
 def time_ahead(data: TaskData) -> np.ndarray | None:
     """``(P,)`` seconds from each pair's last observation to its target (history tasks;
     None for the others, which have no horizon)."""
-    if data.config.kind != "history":
+    if not data.config.scored_by_time_ahead:
         return None
     last = data.features[data.starts + data.lengths - 1, -1].double().numpy()
     return np.round(np.asarray(data.target_time, np.float64) - last, 3)
@@ -312,15 +312,16 @@ def score(
     by_horizon = _by_horizon(data, logp, sampled)
     if by_horizon is not None:
         result["by_horizon"] = by_horizon
-    if data.config.kind == "temporal":
-        at = np.isclose(data.target_time, KL_TIME, atol=1e-6)
+    if data.config.kl_time is not None:
+        at = np.isclose(data.target_time, data.config.kl_time, atol=1e-6)
         if at.sum() >= 4:
             t13 = torch.as_tensor(np.nonzero(at)[0])
             m13, se13 = mean_and_se(logp[at])
             result.update(log_likelihood_t13=m13, log_likelihood_t13_se=se13,
                           log_likelihood_t13_std=m13 + offset, n_t13=int(at.sum()))
             truth = data.targets[t13].double().numpy()
-            batch = Batch(torch.full((1, 1, 1), KL_TIME), torch.tensor([1]), None,
+            context = torch.as_tensor(data.config.kl_context()[None], dtype=torch.float32)
+            batch = Batch(context, torch.tensor([context.shape[1]]), None,
                           torch.zeros(1, data.target_dim)).to(device)
 
             def sampler(n: int, draw_seed: int) -> np.ndarray:

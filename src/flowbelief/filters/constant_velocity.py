@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch.distributions import Distribution, Independent, Normal
 
-from flowbelief.data.tasks import Batch, TaskConfig, TaskData, trajectory_step
+from flowbelief.data.tasks import Batch, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.filters.cv_kalman import target_dims
 
@@ -47,8 +47,8 @@ class ConstantVelocityBaseline:
                  scale: tuple[float, ...] | list[float] = ()) -> None:
         if not isinstance(task, TaskConfig):
             raise ValueError(f"task must be a TaskConfig, got {type(task).__name__}")
-        if task.kind == "temporal" or (task.kind == "history" and not task.known_time and
-                                       task.horizon_seconds is None):
+        if not (task.target_at_last_observation or task.known_time or
+                task.seconds_ahead is not None or task.joint_steps is not None):
             raise ValueError("constant velocity needs a known time ahead: the trajectory "
                              "task, the filter task, or a history task with known_time or "
                              "horizon_seconds (cv-kalman covers an unknown target time)")
@@ -56,8 +56,8 @@ class ConstantVelocityBaseline:
         self.observation_names = tuple(observation_names)
         self.dims, self.noisy = target_dims(task, self.observation_names)
         self.offsets = tuple(float(o) for o in offsets)
-        if task.kind == "trajectory" and len(self.offsets) != task.steps:
-            raise ValueError(f"the trajectory task needs {task.steps} offsets, got "
+        if task.joint_steps is not None and len(self.offsets) != task.joint_steps:
+            raise ValueError(f"the trajectory task needs {task.joint_steps} offsets, got "
                              f"{len(self.offsets)}")
         self.scale = tuple(float(s) for s in scale)
         if self.scale and (len(self.scale) != task.target_dim or
@@ -70,11 +70,11 @@ class ConstantVelocityBaseline:
         spread from the training pairs' residuals."""
         offsets: tuple[float, ...] = ()
         task = data.config
-        if task.kind == "trajectory":
-            step = trajectory_step(task, dataset)
+        if task.joint_steps is not None:
+            step = task.step_spacing(dataset)
             if step is None:
                 raise ValueError("the training trajectories have no time steps")
-            offsets = tuple(step * k for k in range(1, task.steps + 1))
+            offsets = tuple(step * k for k in range(1, task.joint_steps + 1))
         unscaled = cls(task, data.feature_names[:data.observation_dim], offsets)
         batch = data.batch(torch.arange(len(data)))
         residual = batch.target.double() - unscaled.point(batch)
@@ -97,18 +97,18 @@ class ConstantVelocityBaseline:
         velocity = torch.where((lengths >= 2)[:, None] & (dt > 0)[:, None],
                                (last[:, :-1] - before[:, :-1]) / dt.clamp_min(1e-12)[:, None],
                                torch.zeros_like(last[:, :-1]))
-        if self.task.kind == "trajectory":
+        if self.task.joint_steps is not None:
             tau = torch.tensor(self.offsets, dtype=torch.float64)[None, :, None]  # [1, H, 1]
             path = last[:, None, :-1] + tau * velocity[:, None]  # [B, H, O]
             return path[..., self.dims].reshape(len(rows), -1)
-        if self.task.kind == "filter":
+        if self.task.target_at_last_observation:
             tau = torch.zeros(len(rows), dtype=torch.float64)
         elif self.task.known_time:
             if batch.query is None:
                 raise ValueError("known_time: the batch needs the target time as its query")
             tau = torch.as_tensor(batch.query).double()[:, 0] - last[:, -1]
         else:
-            tau = torch.full((len(rows),), float(self.task.horizon_seconds),
+            tau = torch.full((len(rows),), float(self.task.seconds_ahead),
                              dtype=torch.float64)
         return (last[:, :-1] + tau[:, None] * velocity)[:, self.dims]
 

@@ -67,7 +67,7 @@ from torch.distributions import (
     Normal,
 )
 
-from flowbelief.data.tasks import Batch, TaskConfig, TaskData, trajectory_step
+from flowbelief.data.tasks import Batch, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.blocks import BoundedMixture
 from flowbelief.filters.ukf import check_number
@@ -355,16 +355,14 @@ class CVKalmanBaseline:
         self.window_prior = ({k: [float(x) for x in window_prior[k]] for k in FIELDS[2:]}
                              if window_prior else None)
         self.step = None if step is None else float(step)
-        if task.kind == "trajectory":
+        if task.joint_steps is not None:
             if self.step is None:
                 raise ValueError("the trajectory task needs the targets' time step (step; "
                                  "from_task takes it from the task or the data)")
             check_number("step", self.step, low=0.0, low_open=True)
         self.gaps = tuple(float(g) for g in gaps)
         self.gap_weights = tuple(float(w) for w in gap_weights)
-        unknown_time = task.kind == "history" and not task.known_time and \
-            task.horizon_seconds is None
-        if unknown_time:
+        if task.time_unknown:
             if not self.gaps or len(self.gaps) != len(self.gap_weights):
                 raise ValueError("an unknown target time needs gaps and gap_weights of one "
                                  "length (fit() takes them from the training data)")
@@ -407,8 +405,8 @@ class CVKalmanBaseline:
         values, weights = _gap_distribution(data.target_time - last, gaps)
         prior = _spread(dataset) if data.config.window is not None else None
         step = None
-        if data.config.kind == "trajectory":
-            step = trajectory_step(data.config, dataset)
+        if data.config.joint_steps is not None:
+            step = data.config.step_spacing(dataset)
             step = 1.0 if step is None else step  # no time step in the data at all
         return cls(data.config, params, data.feature_names[:-1], gaps=values,
                    gap_weights=weights, window_prior=prior, backend=backend,
@@ -451,19 +449,19 @@ class CVKalmanBaseline:
             state, _ = cv_filter(times, context[..., self.dims], lengths, params.tensors())
         tensors = params.tensors()
         noise = tensors["r"] * torch.tensor(self.noisy, dtype=torch.float64)
-        if self.task.kind == "filter":
+        if self.task.target_at_last_observation:
             mean, var = state[0], state[2] + noise
             return Independent(Normal(mean, var.sqrt()), 1)
-        if self.task.kind == "trajectory":
+        if self.task.joint_steps is not None:
             return self._trajectory(state, tensors["q"], noise)
-        if self.task.known_time or self.task.horizon_seconds is not None:
+        if self.task.known_time or self.task.seconds_ahead is not None:
             if self.task.known_time:
                 if batch.query is None or tuple(batch.query.shape) != (b, 1):
                     raise ValueError(f"known_time: the batch needs query [{b}, 1] holding the "
                                      "target time")
                 dt = torch.as_tensor(batch.query).double()[:, 0] - last
             else:
-                dt = torch.full((b,), self.task.horizon_seconds, dtype=torch.float64)
+                dt = torch.full((b,), self.task.seconds_ahead, dtype=torch.float64)
             if bool((dt < 0).any()):
                 raise ValueError("the target time must not come before the last observation")
             moved = cv_predict(state, dt[:, None], tensors["q"])
@@ -481,7 +479,7 @@ class CVKalmanBaseline:
         ``[B, H * D]``): ``Cov(p_i, p_j) = P11_i + (tau_j - tau_i) P12_i`` for ``i <= j``,
         the predicted covariances at ``tau_i``; coordinates independent; the measurement
         noise added on the diagonal when the target is the observations themselves."""
-        steps = self.task.steps
+        steps = self.task.joint_steps
         tau = self.step * torch.arange(1, steps + 1, dtype=torch.float64)  # [H]
         spread = tuple(x[:, None] for x in state)  # [B, 1, D] against tau [H, 1]
         p, _, p11, p12, _ = cv_predict(spread, tau[:, None], q)  # each [B, H, D]
@@ -535,7 +533,7 @@ def target_dims(task: TaskConfig, observation_names: tuple[str, ...]
         ValueError: the temporal task, an unnamed target, or a target column that pairs
             with no observation column.
     """
-    if task.kind == "temporal":
+    if not task.sequence:
         raise ValueError("the constant-velocity Kalman filter needs observation histories "
                          "(the history or filter task), not the temporal task")
     if not task.target:

@@ -119,7 +119,7 @@ class Schedule:
             raise ValueError(f"expected context [B, T, F] and lengths [B], got "
                              f"{context.shape} and {lengths.shape}")
         b, width, features = context.shape
-        if task.kind == "temporal":
+        if not task.sequence:  # the context is the target's time
             if features != 1 or width < 1:
                 raise ValueError(f"the temporal task needs a context [B, 1, 1] holding the "
                                  f"time, got {context.shape}")
@@ -136,7 +136,7 @@ class Schedule:
                                           "context time"), -1)
         obs = np.where(valid[..., None], context[..., :2], 0.0)
         last = steps[np.arange(b), lengths - 1]
-        if task.kind == "filter":
+        if task.target_at_last_observation:
             target = last
         elif task.known_time:
             if batch.query is None:

@@ -227,7 +227,7 @@ class UKFBaseline(ModelBasedBaseline):
         """
         schedule = Schedule.from_batch(batch, self.vehicle, self.task)
         means, covs = self.run(schedule)
-        if self.task.kind == "history" and not self.task.known_time:
+        if np.any(schedule.target < 0):  # the target's time is unknown: mix over gaps
             logits = gap_log_probs(schedule.last, schedule.steps, self.vehicle.keep_prob)
             if self.moment_matched:
                 mean, cov = moment_match(logits, means, covs)

@@ -353,7 +353,7 @@ def build_gap_flow(spec: object, data: TaskData, standardizer: Standardizer,
     from flowbelief.vehicle.simulator import VehicleConfig
 
     task = data.config
-    if task.kind != "history" or task.known_time or task.horizon_seconds is not None:
+    if not task.time_unknown:
         raise ConfigError("model.kind = 'gap-flow' is for the history task with the target "
                           "time unknown (task.kind = 'history', known_time = false, a horizon "
                           "in points); with the time known, use model.kind = 'flow'")

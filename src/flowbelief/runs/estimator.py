@@ -170,7 +170,7 @@ class Estimator:
         if at is None:
             raise InputError("this model predicts at a given time: pass at=T")
         at = float(as_numbers(at, "at", ndim=0))
-        if at <= last_time and self.task.kind == "history":
+        if at <= last_time:
             raise InputError(f"at={at} must be later than the last observation ({last_time})")
         return at
 
@@ -189,7 +189,7 @@ class Estimator:
         Raises:
             InputError: a history or argument the model cannot take, named in the message.
         """
-        if self.task.kind == "temporal":
+        if not self.task.sequence:
             if observations is not None:
                 raise InputError("the temporal task's belief takes a time only")
             if at is not None:
@@ -217,7 +217,7 @@ class Estimator:
         Raises:
             InputError: no histories, or one the model cannot take (its index is named).
         """
-        if self.task.kind == "temporal":
+        if not self.task.sequence:
             raise InputError("for the temporal task, call belief(t) per time")
         if isinstance(histories, str | bytes) or not hasattr(histories, "__len__"):
             raise InputError(f"histories must be a list of (times, observations) pairs, got "

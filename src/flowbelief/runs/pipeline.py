@@ -26,7 +26,7 @@ from flowbelief.data.source import BatchSource
 from flowbelief.data.tasks import NoPairsError, Standardizer, TaskData, build_task
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.metrics import clustered_mean_and_se
-from flowbelief.evaluation.scoring import KL_TIME, score, target_log_prob
+from flowbelief.evaluation.scoring import score, target_log_prob
 from flowbelief.files import atomic_path, read_json, write_json
 from flowbelief.runs import binding, distributed
 from flowbelief.runs.estimator import Estimator, RunError, build_model, load
@@ -415,8 +415,8 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
         rng = np.random.default_rng(seed if subset_seed is None else subset_seed)
         keep = np.zeros(len(data), bool)
         keep[rng.choice(len(data), max_pairs, replace=False)] = True
-        if config.task.kind == "temporal":
-            keep |= np.isclose(data.target_time, KL_TIME, atol=1e-6)
+        if config.task.kl_time is not None:
+            keep |= np.isclose(data.target_time, config.task.kl_time, atol=1e-6)
         data = data.subset(np.nonzero(keep)[0])
     log_probs = target_log_prob(estimator.predict, data, device=estimator.device)
     if pairs_file is not None:
