@@ -15,8 +15,6 @@ from __future__ import annotations
 
 __all__ = ["kind", "names", "register"]
 
-import dataclasses
-
 from flowbelief.tasks.base import KINDS, TaskConfig, kind
 from flowbelief.tasks.filter import FilterTask
 from flowbelief.tasks.history import HistoryTask
@@ -43,9 +41,9 @@ def register(cls: type[TaskConfig]) -> type[TaskConfig]:
         TypeError: ``cls`` is not a frozen dataclass subclass of ``TaskConfig`` whose
             ``kind`` field defaults to its name.
     """
-    if not (isinstance(cls, type) and issubclass(cls, TaskConfig) and cls is not TaskConfig
-            and dataclasses.is_dataclass(cls) and cls.__dataclass_params__.frozen
-            and "kind" in cls.__dict__):
+    own = isinstance(cls, type) and issubclass(cls, TaskConfig) and cls is not TaskConfig \
+        and "__dataclass_fields__" in cls.__dict__  # decorated itself, not only inheriting
+    if not (own and cls.__dataclass_params__.frozen and "kind" in cls.__dict__):
         raise TypeError(f"a task kind is a frozen dataclass subclass of TaskConfig that "
                         f"declares its kind (kind: str = 'name'), got {cls!r}")
     if not isinstance(cls.kind, str) or not cls.kind:
