@@ -170,8 +170,8 @@ class TaskConfig(metaclass=TaskKind):
     # --- the options ------------------------------------------------------------------------
     @classmethod
     def options(cls) -> tuple[str, ...]:
-        """The options this kind uses (the flat form's others hold their defaults and are
-        left out of the configuration files it writes)."""
+        """The options this kind uses (the flat form's others hold their defaults: a
+        configuration file need not hold them)."""
         return tuple(f.name for f in dataclasses.fields(cls) if f.init and f.name != "kind")
 
     @classmethod
