@@ -297,9 +297,9 @@ def test_read_history_picks_its_columns(tmp_path):
 # --- Arrow's parser, the Python reference, several files, clock times ---------------------
 def python_reader(monkeypatch):
     """Make every CSV go through Python's csv module (the reference), as before Arrow."""
-    from flowbelief.data import tables
+    from flowbelief.data.formats import csv as csv_format
 
-    monkeypatch.setattr(tables, "_read_csv_arrow", lambda *args: None)
+    monkeypatch.setattr(csv_format, "_read_csv_arrow", lambda *args: None)
 
 
 SAMPLE = (  # quoting, spaces, blank and empty-field rows, CRLF, exponents, ids with zeros

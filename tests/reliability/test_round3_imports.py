@@ -22,6 +22,7 @@ from click.testing import CliRunner
 from flowbelief.cli import main
 from flowbelief.data import eth_ucy, tables
 from flowbelief.data import hdf5 as datasets
+from flowbelief.data.formats import csv as csv_format
 from flowbelief.data.importers import ImportConfig, read_history, read_trajectories
 from flowbelief.data.tables import TrajectoryImportError
 from flowbelief.validation import MAX_STEPS, InputError
@@ -158,7 +159,7 @@ def test_item04_import_rows_are_bounded(tmp_path, monkeypatch):
     assert_clean_cli_failure(result, str(path), "1,000 rows")
     assert not out.exists()
     with monkeypatch.context() as patch:  # Python's reader, the reference, counts alike
-        patch.setattr(tables, "_read_csv_arrow", lambda *args: None)
+        patch.setattr(csv_format, "_read_csv_arrow", lambda *args: None)
         with pytest.raises(TrajectoryImportError, match="1,000 rows"):
             read_trajectories(path, ImportConfig(obs_cols=("x",)))
     import pyarrow as pa
