@@ -81,18 +81,21 @@ def run(data: Path, pf: Path, out: Path) -> None:
 def collect(out: Path, extra: list[str], target: Path) -> None:
     """One JSON file of every step's per-seed scores: ``{step: [{seed, gap, gap_se,
     log_likelihood_std, coverage, train_time_s}]}``."""
+    from flowbelief.evaluation.scores import Scores  # imports torch: not for --summarize
+
     table: dict[str, list[dict]] = {}
     for step in [*STEPS, *LATER]:
         for seed in SEEDS:
             path = out / f"{step}-s{seed}.json"
             if not path.exists():
                 continue
-            r = json.loads(path.read_text())
+            r = Scores.from_dict(json.loads(path.read_text()))
             metrics = json.loads((out / f"{step}-s{seed}" / "metrics.json").read_text())
             table.setdefault(step, []).append({
-                "seed": seed, "gap": r["against"]["difference"],
-                "gap_se": r["against"]["difference_se"], "pairs": r["n"],
-                "log_likelihood_std": r["log_likelihood_std"], "coverage": r["coverage"],
+                "seed": seed, "gap": r.against.difference.mean,
+                "gap_se": r.against.difference.se, "pairs": r.n,
+                "log_likelihood_std": r.log_likelihood_std.mean,
+                "coverage": r.coverage.to_dict(),
                 "train_time_s": metrics.get("train_time_s")})
     for item in extra:  # benchmarks.gap_mixture's output
         step, _, path = item.partition("=")

@@ -24,6 +24,7 @@ JSON file.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import subprocess
 from pathlib import Path
@@ -51,6 +52,7 @@ def runs(seeds: tuple[int, ...]) -> list[tuple[str, str, int]]:
 def run(data: Path, pfs: dict[str, Path], out: Path, seeds: tuple[int, ...],
         iterations: int = 3000, pairs: int = 20_000) -> None:
     """Train and score every run that has no scores yet."""
+    from flowbelief.evaluation.scores import as_scores
     from flowbelief.runs.pipeline import evaluate_run
 
     out.mkdir(parents=True, exist_ok=True)
@@ -63,27 +65,30 @@ def run(data: Path, pfs: dict[str, Path], out: Path, seeds: tuple[int, ...],
             subprocess.run(["flowbelief", "train", "--data", str(data), *TASKS[task],
                             *RECIPES[recipe][1], "--iterations", str(iterations), "--seed",
                             str(seed), "--force", "-q", "--out", str(name)], check=True)
-        result = evaluate_run(name, max_pairs=pairs, subset_seed=0, coverage_contexts=500,
-                              against=pfs[task], write=False)
-        result["train_time_s"] = json.loads((name / "metrics.json").read_text())["train_time_s"]
+        result = as_scores(evaluate_run(name, max_pairs=pairs, subset_seed=0,
+                                        coverage_contexts=500, against=pfs[task], write=False))
+        result = dataclasses.replace(result, train_time_s=json.loads(
+            (name / "metrics.json").read_text())["train_time_s"])
         tmp = scores.with_suffix(".tmp")
-        tmp.write_text(json.dumps(result, indent=1, default=float))
+        tmp.write_text(json.dumps(result.to_dict(), indent=1, default=float))
         tmp.replace(scores)
 
 
 def collect(out: Path, target: Path) -> None:
     """``{task: {recipe: [{seed, gap, gap_se, n, coverage, log_likelihood_std,
     train_time_s}]}}`` from the score files in ``out``."""
+    from flowbelief.evaluation.scores import Scores  # imports torch: not for --summarize
+
     table: dict = {}
     for path in sorted(out.glob("*-s[0-9]*.json")):
         task, recipe, seed = path.stem.rsplit("-", 2)
-        result = json.loads(path.read_text())
+        result = Scores.from_dict(json.loads(path.read_text()))
         table.setdefault(task, {}).setdefault(recipe, []).append({
-            "seed": int(seed[1:]), "gap": result["against"]["difference"],
-            "gap_se": result["against"]["difference_se"], "n": result["against"]["n"],
-            "coverage": result.get("coverage"),
-            "log_likelihood_std": result.get("log_likelihood_std"),
-            "train_time_s": result.get("train_time_s")})
+            "seed": int(seed[1:]), "gap": result.against.difference.mean,
+            "gap_se": result.against.difference.se, "n": result.against.n,
+            "coverage": result.coverage.to_dict(),
+            "log_likelihood_std": result.log_likelihood_std.mean,
+            "train_time_s": result.train_time_s})
     target.write_text(json.dumps(table, indent=1) + "\n")
 
 

@@ -23,6 +23,7 @@ import torch
 import flowbelief as fb
 from flowbelief.data.tasks import build_task
 from flowbelief.evaluation.metrics import clustered_mean_and_se
+from flowbelief.evaluation.scores import Scores
 from flowbelief.evaluation.scoring import score, target_log_prob
 from flowbelief.files import write_json
 from flowbelief.models.gap_flow import GapFlow, GapLaw
@@ -66,12 +67,13 @@ def main() -> None:
         seconds = time.time() - t0
         gap, gap_se = clustered_mean_and_se(lp - pf_lp, pairs.trajectory)
         with torch.inference_mode():
-            scores = score(mixed.predict, pairs, est.standardizer, log_probs=lp,
-                           coverage_contexts=args.coverage_contexts)
+            scores = Scores.from_dict(score(mixed.predict, pairs, est.standardizer,
+                                            log_probs=lp,
+                                            coverage_contexts=args.coverage_contexts))
         result["runs"][str(run)] = {
             "seed": est.config.train.seed, "log_likelihood": float(lp.mean()),
-            "log_likelihood_std": scores["log_likelihood_std"],
-            "gap_to_pf": gap, "gap_to_pf_se": gap_se, "coverage": scores["coverage"],
+            "log_likelihood_std": scores.log_likelihood_std.mean,
+            "gap_to_pf": gap, "gap_to_pf_se": gap_se, "coverage": scores.coverage.to_dict(),
             "scoring_seconds": seconds}
         print(json.dumps({str(run): result["runs"][str(run)]}), flush=True)
     write_json(result, args.out)

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.ablation import PAPER_SIZES
+from flowbelief.evaluation.scores import Scores
 
 
 def tracks(count: int, seed: int, steps: tuple[int, int] = (20, 40), dt: float = 0.4,
@@ -96,13 +97,13 @@ def main() -> None:
     results = {}
     for name in runs:
         against = [] if name == "cv-kalman" else ["--against", str(out / "cv-kalman")]
-        results[name] = json.loads(flowbelief("evaluate", str(out / name), "--json",
-                                              *against))
-    summary = {name: {"log_likelihood": r["log_likelihood"], "se": r["log_likelihood_se"],
-                      "coverage": r["coverage"], "n": r["n"],
-                      **({"vs_cv_kalman": r["against"]["difference"],
-                          "vs_cv_kalman_se": r["against"]["difference_se"]}
-                         if "against" in r else {})}
+        results[name] = Scores.from_dict(json.loads(flowbelief("evaluate", str(out / name),
+                                                               "--json", *against)))
+    summary = {name: {"log_likelihood": r.log_likelihood.mean, "se": r.log_likelihood.se,
+                      "coverage": r.coverage.to_dict(), "n": r.n,
+                      **({"vs_cv_kalman": r.against.difference.mean,
+                          "vs_cv_kalman_se": r.against.difference.se}
+                         if r.against is not None else {})}
                for name, r in results.items()}
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary, indent=1))

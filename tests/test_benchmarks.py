@@ -120,11 +120,16 @@ def test_defaults_table_collects_score_files_and_pairs_gains_by_seed(tmp_path):
 
     assert ("history", "gap", 0) in defaults.runs((0,))
     assert ("known", "gap", 0) not in defaults.runs((0,))  # a gap-flow is for the history task
+    # evaluate_run's scores (a recorded history run's) with train_time_s, as run() writes them
+    recorded = json.loads((ROOT / "tests" / "evaluation" / "scores_recorded.json").read_text())
     for name, gap in (("history-old-s0", -0.3), ("history-old-s1", -0.1),
                       ("history-new-s0", -0.1), ("history-new-s1", -0.05)):
-        (tmp_path / f"{name}.json").write_text(json.dumps(
-            {"against": {"difference": gap, "difference_se": 0.01, "n": 20000},
-             "coverage": {"0.68": 0.68}, "log_likelihood_std": 1.0, "train_time_s": 60}))
+        scores = {**recorded["history-lstm-against"],
+                  "coverage": {"0.68": 0.68, "0.95": 0.95, "0.997": 1.0},
+                  "log_likelihood_std": 1.0, "train_time_s": 60}
+        scores["against"] = {**scores["against"], "difference": gap, "difference_se": 0.01,
+                             "n": 20000}
+        (tmp_path / f"{name}.json").write_text(json.dumps(scores))
     target = tmp_path / "defaults.json"
     defaults.collect(tmp_path, target)
     table = defaults.summarize(target).splitlines()

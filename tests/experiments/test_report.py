@@ -13,6 +13,23 @@ def _calibration():
     return {"levels": [0.5, 1.0], "observed": [0.5, 1.0]}
 
 
+# a seed's evaluation: the temporal task's block (6 KL points), as reproduce stores it
+TEMPORAL = {"log_likelihood_t13": -6.0, "log_likelihood_t13_se": 0.5,
+            "log_likelihood_t13_std": -1.0, "n_t13": 12, "kl_t13_mean": 0.5, "kl_t13_std": 0.3,
+            "kl_noise_floor_mean": 0.1, "kl_noise_floor_std": 0.2, "kl_points": 6,
+            "kl_draws": 2}
+
+
+def _seed(**changes):
+    """One seed's evaluation (a complete score dict), with ``changes``."""
+    base = {"n": 100, "log_likelihood": -3.0, "log_likelihood_se": 0.1,
+            "log_likelihood_std": 1.0, "log_likelihood_std_se": 0.1,
+            "log_likelihood_is_bound": False,
+            "coverage": {"0.68": 0.7, "0.95": 0.95, "0.997": 1.0}, "coverage_contexts": 50,
+            "calibration": _calibration(), **TEMPORAL, "training": {"train_time_s": 2.0}}
+    return {**base, **changes}
+
+
 def _run(label, table, kind, *, ceiling=False, summary=None, config=None):
     base = {"seeds": [0], "log_likelihood": -3.0, "log_likelihood_std": 1.0,
             "log_likelihood_std_se": 0.1, "log_likelihood_se": 0.1, "n": 100,
@@ -21,8 +38,7 @@ def _run(label, table, kind, *, ceiling=False, summary=None, config=None):
             "best": False, "variant": "", "dataset": "d",
             "config": config or {"task": {"kind": "history"}, "model": {"kind": kind}},
             "summary": {**base, **(summary or {})},
-            "seeds": {"0": {"kl_points": 6, "calibration": _calibration(),
-                            "training": {"train_time_s": 2.0}}}}
+            "seeds": {"0": _seed()}}
 
 
 def metrics(kl=0.5, floor=(0.1, 0.2), reused=None):
@@ -121,7 +137,7 @@ def test_runs_and_settings_are_not_python_reprs():
 def test_the_runs_table_gives_training_times_in_one_unit_and_scoring_overrides():
     data = metrics(reused=fresh())
     data["runs"]["history-lstm"]["seeds"] = {
-        str(s): {"training": {"train_time_s": t}, "calibration": _calibration()}
+        str(s): _seed(training={"train_time_s": t})
         for s, t in enumerate((13_000.0, 14_000.0, 3_000.0))}
     data["runs"]["history-lstm"]["evaluation"] = {"coverage_contexts": 10000}
     del data["runs"]["history-pf"]["seeds"]["0"]["training"]
@@ -178,7 +194,8 @@ def test_the_note_without_a_noise_floor():
 
 def test_the_kl_point_count_falls_back_when_unknown():
     data = copy.deepcopy(metrics())
-    data["runs"]["temporal-ukf"]["seeds"]["0"].pop("kl_points")
+    for key in TEMPORAL:  # scored without the temporal task's block
+        data["runs"]["temporal-ukf"]["seeds"]["0"].pop(key)
     assert re.search(r"k = 1, 1,000 held-out points", render_report(data))
 
 
@@ -193,9 +210,10 @@ def _ablation_metrics():
         run["against"] = "history-pf"
         run["summary"]["gap_to_ceiling_seeds"] = seeds
         run["summary"]["gap_to_ceiling_se_seeds"] = {s: 0.002 + 0.001 * int(s) for s in seeds}
-        run["seeds"] = {s: {"coverage": {"0.68": 0.68 + 0.01 * int(s)},
-                            "training": {"train_time_s": 60.0 * (1 + int(s))},
-                            "calibration": _calibration()} for s in seeds}
+        run["seeds"] = {s: _seed(coverage={"0.68": 0.68 + 0.01 * int(s), "0.95": 0.95,
+                                           "0.997": 1.0},
+                                 training={"train_time_s": 60.0 * (1 + int(s))})
+                        for s in seeds}
         result["runs"][name] = run
     result["ablation"] = {"title": "", "steps": [
         {"run": "history-lstm", "change": "the paper's recipe"},

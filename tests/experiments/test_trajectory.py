@@ -165,7 +165,7 @@ def test_tiny_reproduce_writes_the_section_and_the_figure(tmp_path, monkeypatch,
 
 
 def _metrics() -> dict:
-    from .test_report import metrics
+    from .test_report import _seed, metrics
 
     data = metrics()
 
@@ -180,7 +180,7 @@ def _metrics() -> dict:
                 "best": False, "variant": "", "dataset": "bimodal",
                 "config": {"task": {"kind": "trajectory"}, "model": {"kind": kind}},
                 "summary": {**base, **summary},
-                "seeds": {"0": {"calibration": {"levels": [0.5], "observed": [0.5]}}}}
+                "seeds": {"0": _seed(calibration={"levels": [0.5], "observed": [0.5]})}}
 
     data["runs"].update({
         "trajectory-flow": run("the flow", "flow"),

@@ -45,6 +45,7 @@ from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig, loa
 from flowbelief.data import eth_ucy, hdf5
 from flowbelief.data.seal import fingerprint
 from flowbelief.data.tasks import TaskConfig
+from flowbelief.evaluation.scores import Scores, ScoresError, as_scores
 from flowbelief.files import atomic_path, read_json, write_json
 from flowbelief.manifest import changed_files, file_sha256, manifest_entries
 from flowbelief.presets import preset
@@ -71,18 +72,23 @@ def _config(model: str, files: dict[str, Path], iterations: int | None, seed: in
                      train=TrainConfig(seed=seed))
 
 
-def _figures(scores: dict, model: str) -> dict:
-    """The protocol's figures of one run's evaluation."""
+def _figures(scores: Scores, model: str) -> dict:
+    """The protocol's figures of one run's evaluation (of the trajectory task)."""
+    forecast, path = scores.forecast, scores.trajectory
+    if forecast is None or path is None:
+        raise ScoresError("scores: not of the trajectory task (no forecasting metrics or no "
+                          "displacements)")
     out = {
-        "min_ade_20": scores["min_ade_20"], "min_fde_20": scores["min_fde_20"],
-        "ade_1": scores["ade_1"], "fde_1": scores["fde_1"],
-        "nll": -scores["log_likelihood"], "nll_per_step": -scores["log_likelihood_per_step"],
-        "kde_nll": scores["kde_nll"], "energy_score": scores["energy_score"],
-        "coverage_0.95": scores["coverage"]["0.95"],
-        "final_coverage_0.95": scores["final_coverage"]["0.95"], "n": scores["n"],
-        "min_ade_20_se": scores["min_ade_20_se"], "min_fde_20_se": scores["min_fde_20_se"],
-        "nll_se": scores["log_likelihood_se"],
-        "nonfinite_samples": scores.get("nonfinite_samples", 0.0),
+        "min_ade_20": forecast.min_ade_20.mean, "min_fde_20": forecast.min_fde_20.mean,
+        "ade_1": path.ade_1.mean, "fde_1": path.fde_1.mean,
+        "nll": -scores.log_likelihood.mean, "nll_per_step": -path.log_likelihood_per_step,
+        "kde_nll": path.kde_nll.mean, "energy_score": forecast.energy_score.mean,
+        "coverage_0.95": scores.coverage.p95,
+        "final_coverage_0.95": path.final_coverage.p95, "n": scores.n,
+        "min_ade_20_se": forecast.min_ade_20.se, "min_fde_20_se": forecast.min_fde_20.se,
+        "nll_se": scores.log_likelihood.se,
+        "nonfinite_samples": 0.0 if forecast.nonfinite_samples is None
+        else forecast.nonfinite_samples,
     }
     if model == "cv":  # deterministic: best of 20 identical forecasts is the forecast
         out["min_ade_20_sampled"], out["min_fde_20_sampled"] = out["min_ade_20"], \
@@ -225,7 +231,7 @@ def _stale_run(config: RunConfig, run: Path, ignore_paths: bool) -> str | None:
 
 
 def _scores(run: Path, test: Path, options: dict, what: str, echo: Callable[[str], None]
-            ) -> dict:
+            ) -> Scores:
     """The run's evaluation on ``test``: ``evaluation.json`` where it scored this model
     file on this test file with ``options``, else scored again (and saved with its key)."""
     from flowbelief.runs.pipeline import evaluate_run
@@ -234,31 +240,45 @@ def _scores(run: Path, test: Path, options: dict, what: str, echo: Callable[[str
            "test_fingerprint": fingerprint(test)}
     path = run / "evaluation.json"
     if path.exists():
-        saved = read_json(path)
-        stale = _stale_scores(saved, key, options)
+        saved = _saved_scores(path)
+        stale = "it is not a score dict this version reads" if saved is None else \
+            _stale_scores(saved, key, options)
         if stale is None:
             return saved
         echo(f"{what}: re-scoring ({stale})")
-    scores = evaluate_run(run, write=False, **options)
-    scores.update(key)
-    write_json(scores, path)
+    scores = dataclasses.replace(as_scores(evaluate_run(run, write=False, **options)), **key)
+    write_json(scores.to_dict(), path)
     return scores
 
 
-def _stale_scores(saved: dict, key: dict, options: dict) -> str | None:
+def _saved_scores(path: Path) -> Scores | None:
+    """The scores in ``path``; None where they are not a score dict this version reads.
+
+    Raises:
+        ValueError: the file is corrupted (its checksum).
+    """
+    try:
+        return Scores.from_dict(read_json(path))
+    except ScoresError:
+        return None
+
+
+def _stale_scores(saved: Scores, key: dict, options: dict) -> str | None:
     """Why the evaluation ``saved`` is not the one the benchmark makes now (None: it is)."""
-    settings = saved.get("settings", {})
+    run = saved.run
+    settings = run.settings.to_dict() if run is not None and run.settings is not None else {}
     differs = [f"{k} is {v!r}, the evaluation's {settings.get(k)!r}"
                for k, v in options.items() if settings.get(k) != v]
     if differs:
         return "; ".join(differs)
-    if saved.get("split") != "test":
-        return f"it scored the {saved.get('split')} split"
-    if any(name not in saved for name in key):
+    split = None if run is None else run.split
+    if split != "test":
+        return f"it scored the {split} split"
+    if saved.model_fingerprint is None or saved.test_fingerprint is None:
         return "it does not name the model and test file it scored"
-    if saved["model_fingerprint"] != key["model_fingerprint"]:
+    if saved.model_fingerprint != key["model_fingerprint"]:
         return "the model changed since it was scored"
-    if saved["test_fingerprint"] != key["test_fingerprint"]:
+    if saved.test_fingerprint != key["test_fingerprint"]:
         return "the test data changed since it was scored"
     return None
 

@@ -26,6 +26,7 @@ from flowbelief.evaluation.plots import (
     save_animation,
     save_figure,
 )
+from flowbelief.evaluation.scores import as_scores
 from flowbelief.experiments.profiles import Profile
 from flowbelief.runs.estimator import load
 from flowbelief.runs.pipeline import prepare_data
@@ -216,9 +217,9 @@ def _calibration_figure(runs: dict, out: Path) -> Path:
         curves = {}
         for run in runs.values():
             if run["table"] == table:
-                first = run["seeds"][str(run["summary"]["seeds"][0])]
-                cal = first["calibration"]
-                curves[run["label"]] = (np.array(cal["levels"]), np.array(cal["observed"]))
+                first = as_scores(run["seeds"][str(run["summary"]["seeds"][0])])
+                cal = first.calibration
+                curves[run["label"]] = (np.array(cal.levels), np.array(cal.observed))
         plot_calibration(ax, curves)
         # the legend below the panel's x label, not over its curves (one line per model,
         # long labels wrapped); save_figure's tight bounding box keeps it in the image

@@ -10,6 +10,7 @@ import statistics
 from pathlib import Path
 
 from flowbelief import registry
+from flowbelief.evaluation.scores import Scores, as_scores
 from flowbelief.files import atomic_path
 from flowbelief.schema import dotted
 
@@ -81,6 +82,11 @@ def _spread(summary: dict, key: str, fallback: str) -> tuple[float | None, str]:
     return summary.get(fallback), "SE"
 
 
+def _seed_scores(run: dict) -> list[Scores]:
+    """The evaluations of a run's seeds (``run["seeds"]``, in seed order as stored)."""
+    return [as_scores(seed) for seed in run.get("seeds", {}).values()]
+
+
 def _ceiling(runs: dict, table: str, variant: str = "") -> float | None:
     for run in runs.values():
         if run["table"] == table and run["ceiling"] and run.get("variant", "") == variant:
@@ -141,8 +147,8 @@ def _table_one(runs: dict) -> list[str]:
 
 def _kl_points(rows: list[tuple[str, dict]]) -> str:
     """How many points each side of the KL estimates had (from the runs' evaluations)."""
-    counts = sorted({int(seed["kl_points"]) for _, run in rows
-                     for seed in run.get("seeds", {}).values() if "kl_points" in seed})
+    counts = sorted({int(seed.temporal.kl_points) for _, run in rows
+                     for seed in _seed_scores(run) if seed.temporal is not None})
     if not counts:
         return "1,000"
     if len(counts) == 1:
@@ -245,12 +251,10 @@ def _training_times(run: dict) -> str:
     """The range of a run's training times over its seeds, in one unit: ``2 s``,
     ``5.6-7.9 min``, ``3.6-3.9 h``; ``not trained`` for a filter (nothing to learn),
     ``n/a`` where no time was recorded."""
-    seeds = list(run.get("seeds", {}).values())
-    times = [seed["training"]["train_time_s"] for seed in seeds
-             if "train_time_s" in seed.get("training", {})]
+    records = [seed.training or {} for seed in _seed_scores(run)]
+    times = [record["train_time_s"] for record in records if "train_time_s" in record]
     if not times:
-        untrained = seeds and all(seed.get("training", {}).get("trained") is False
-                                  for seed in seeds)
+        untrained = records and all(record.get("trained") is False for record in records)
         return "not trained" if untrained else "n/a"
     longest = max(times)
     scale, unit, form = ((3600, "h", "{:.1f}") if longest >= 3600 else
@@ -294,8 +298,7 @@ def _ablation_table(metrics: dict) -> list[str]:
             if len(common) < max(len(gaps), len(before)):
                 gain += f" ({len(common)} seeds)"
         se = _range([float(v) for v in ses.values()], "{:.3f}")
-        coverage = [run["seeds"][seed]["coverage"]["0.68"] for seed in run["seeds"]
-                    if "0.68" in run["seeds"][seed].get("coverage", {})]
+        coverage = [seed.coverage.p68 for seed in _seed_scores(run)]
         lines.append(f"| {number} | `{step['run']}` | {step['change']} | {len(gaps)} | "
                      f"{_mean_std(list(gaps.values()))} | {se} | {gain} | "
                      f"{_range(coverage, '{:.3f}')} | {_training_times(run)} |")
@@ -490,10 +493,10 @@ def _compute_statement(runs: dict) -> str:
     scoring summed over every run and seed, and the longest single training."""
     train, score, cpu = [], [], []
     for run in runs.values():
-        for seed in run.get("seeds", {}).values():
-            training = seed.get("training", {})
+        for seed in _seed_scores(run):
+            training = seed.training or {}
             train.append(training.get("train_time_s") or 0.0)
-            score.append(seed.get("evaluation_time_s") or 0.0)
+            score.append(seed.evaluation_time_s or 0.0)
             if training.get("train_time_s"):
                 cpu.append(training.get("train_cpu_time_s"))
     if not any(train) and not any(score):

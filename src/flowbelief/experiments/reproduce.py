@@ -30,6 +30,7 @@ import numpy as np
 from flowbelief.config import ConfigError, RunConfig, load_config, merge
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.seal import fingerprint
+from flowbelief.evaluation.scores import Scores, ScoresError, as_scores, summary_keys
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.files import read_json, write_json
 from flowbelief.locks import InUse, exclusive, holder
@@ -37,12 +38,6 @@ from flowbelief.manifest import ManifestError, check_manifest, manifest_entries
 from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import evaluate_run, paired_gap, train_run
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
-
-SUMMARY_KEYS = ("log_likelihood", "log_likelihood_std", "kl_t13_mean", "log_likelihood_t13",
-                "log_likelihood_t13_std", "kl_noise_floor_mean",
-                # the trajectory task's (joint H-step beliefs)
-                "log_likelihood_per_step", "min_ade_20", "min_fde_20", "ade_1", "fde_1",
-                "kde_nll", "energy_score", "nonfinite_samples")
 
 
 def _say(message: str) -> None:
@@ -127,7 +122,7 @@ def check_finished_runs(profile: Profile, specs: list[RunSpec], out: Path) -> No
 
 
 def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path, out: Path,
-                    progress: bool, done: dict | None = None) -> dict:
+                    progress: bool, done: dict | None = None) -> Scores:
     """Train one (run, seed) unless finished, then score it unless already scored.
 
     ``done``, when given, is filled with what an earlier invocation had finished:
@@ -139,7 +134,7 @@ def train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
 
 
 def _train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path,
-                     directory: Path, progress: bool, done: dict | None) -> dict:
+                     directory: Path, progress: bool, done: dict | None) -> Scores:
     trained = (directory / "metrics.json").exists()
     if done is not None:
         done.update(trained=trained, scored=False)
@@ -152,31 +147,51 @@ def _train_and_score(profile: Profile, spec: RunSpec, seed: int, data_path: Path
     options = evaluation_options(profile, spec, seed)
     model = directory / "model.pt"
     model_fingerprint = fingerprint(model)
-    if evaluation.exists() and pairs.exists():
-        saved = read_json(evaluation)
-        if "model_fingerprint" in saved:  # scores of this very model file
-            same_model = saved["model_fingerprint"] == model_fingerprint
+    saved = _reusable(evaluation) if pairs.exists() else None
+    if saved is not None:
+        if saved.model_fingerprint is not None:  # scores of this very model file
+            same_model = saved.model_fingerprint == model_fingerprint
         else:  # written before evaluations named their model: scored after it was saved
             same_model = evaluation.stat().st_mtime >= model.stat().st_mtime
         # only the scores reproduce would compute now: this data file, its test split,
         # these settings (not, say, a manual 'evaluate --data other.h5')
-        if same_model and saved.get("settings") == options and \
-                saved.get("split") == "test" and \
-                saved.get("data_fingerprint") == fingerprint(data_path):
+        run = saved.run
+        if same_model and run is not None and _settings(saved) == options and \
+                run.split == "test" and run.data_fingerprint == fingerprint(data_path):
             if done is not None:
                 done["scored"] = True
             return saved
     _say(f"[evaluate] {spec.name} seed {seed}")
     start = time.perf_counter()
-    result = evaluate_run(directory, write=False, pairs_file=pairs, **options)
-    result["evaluation_time_s"] = round(time.perf_counter() - start, 2)
-    # names the model scored: a run copied from another machine (new timestamps) keeps its
-    # scores, a retrained one does not
-    result["model_fingerprint"] = model_fingerprint
-    training = read_json(directory / "metrics.json")
-    result["training"] = training
-    write_json(result, evaluation)
+    result = as_scores(evaluate_run(directory, write=False, pairs_file=pairs, **options))
+    # model_fingerprint names the model scored: a run copied from another machine (new
+    # timestamps) keeps its scores, a retrained one does not
+    result = dataclasses.replace(
+        result, evaluation_time_s=round(time.perf_counter() - start, 2),
+        model_fingerprint=model_fingerprint, training=read_json(directory / "metrics.json"))
+    write_json(result.to_dict(), evaluation)
     return result
+
+
+def _reusable(path: Path) -> Scores | None:
+    """The scores in ``path`` where it holds a score dict (None where it is missing, or not
+    one this version reads: scored again).
+
+    Raises:
+        ValueError: the file is corrupted (its checksum).
+    """
+    if not path.exists():
+        return None
+    try:
+        return Scores.from_dict(read_json(path))
+    except ScoresError:
+        return None
+
+
+def _settings(scores: Scores) -> dict | None:
+    """The evaluation settings ``scores`` were made with (None where they do not say)."""
+    run = scores.run
+    return None if run is None or run.settings is None else run.settings.to_dict()
 
 
 def evaluation_options(profile: Profile, spec: RunSpec, seed: int) -> dict:
@@ -189,27 +204,28 @@ def evaluation_options(profile: Profile, spec: RunSpec, seed: int) -> dict:
             "max_pairs": settings.get("max_test_pairs"), "subset_seed": 0}
 
 
-def summarize(results: dict[int, dict]) -> dict:
-    """Mean and spread (sample std) over seeds of the headline metrics."""
+def summarize(results: dict[int, Scores]) -> dict:
+    """Mean and spread (sample std) over seeds of the headline metrics, the first seed's
+    standard errors and counts, the coverage per level averaged over seeds (which metrics
+    are which: the ``seeds`` metadata of the ``Scores`` fields, ``scores.summary_keys``)."""
     summary: dict = {"seeds": sorted(results)}
-    for key in SUMMARY_KEYS:
-        values = [r[key] for r in results.values() if key in r]
+    flat = {seed: scores.to_dict() for seed, scores in results.items()}
+    keys = summary_keys()
+    for key in keys["mean"]:
+        values = [r[key] for r in flat.values() if key in r]
         if values:
             summary[key] = float(np.mean(values))
             summary[f"{key}_seed_std"] = float(np.std(values, ddof=1)) if len(values) > 1 \
                 else None
-    first = results[min(results)]
-    for key in ("log_likelihood_se", "log_likelihood_std_se", "kl_t13_std",
-                "kl_noise_floor_std", "log_likelihood_t13_se", "log_likelihood_is_bound", "n",
-                "steps", "coverage_contexts", "min_ade_20_se", "min_fde_20_se", "ade_1_se",
-                "fde_1_se", "kde_nll_se"):
+    first = flat[min(flat)]
+    for key in keys["first"]:
         if key in first:
             summary[key] = first[key]
-    for key in ("coverage", "final_coverage"):  # final_coverage: the trajectory task's
+    for key in keys["levels"]:  # final_coverage: the trajectory task's
         if key in first:
-            summary[key] = {level: float(np.mean([r[key][level] for r in results.values()]))
+            summary[key] = {level: float(np.mean([r[key][level] for r in flat.values()]))
                             for level in first[key]}
-    summary["train_time_s"] = float(np.mean([r.get("training", {}).get("train_time_s", 0.0)
+    summary["train_time_s"] = float(np.mean([(r.training or {}).get("train_time_s", 0.0)
                                              for r in results.values()]))
     return summary
 
@@ -301,12 +317,16 @@ def _scores(profile: Profile, spec: RunSpec, seed: int, out: Path) -> dict:
     reference (the reference minus this run, nats) once that one is scored too."""
     directory = run_dir(out, spec, seed)
     try:
-        evaluation = read_json(directory / "evaluation.json")
+        evaluation = _reusable(directory / "evaluation.json")
     except (OSError, ValueError):
         return {}
-    row = {key: evaluation[key] for key in ("log_likelihood_std", "log_likelihood_std_se",
-                                            "kl_t13_mean") if key in evaluation}
-    if evaluation.get("settings") != evaluation_options(profile, spec, seed):
+    if evaluation is None:
+        return {}
+    row = {"log_likelihood_std": evaluation.log_likelihood_std.mean,
+           "log_likelihood_std_se": evaluation.log_likelihood_std.se}
+    if evaluation.temporal is not None:
+        row["kl_t13_mean"] = evaluation.temporal.kl_t13.mean
+    if _settings(evaluation) != evaluation_options(profile, spec, seed):
         row["other_settings"] = True  # the profile's scoring changed: it is scored again
     reference = profile.reference(spec)
     if reference is not None:
@@ -497,7 +517,7 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
                            "best": spec.best, "variant": spec.variant,
                            "dataset": spec.dataset, "config": spec.config,
                            "evaluation": spec.evaluation, "summary": summarize(results),
-                           "seeds": {str(k): v for k, v in results.items()}}
+                           "seeds": {str(k): v.to_dict() for k, v in results.items()}}
         reused[spec.name] = done
     for shard in (jobs or {}).get("shards", []):  # this invocation's, in shard processes
         if shard["returncode"] == 0 and str(shard["seed"]) in reused.get(shard["run"], {}):
