@@ -464,3 +464,59 @@ def test_status_shows_each_item_and_the_shards_left(tmp_path):
     bad = CliRunner().invoke(main, ["reproduce", "--profile", "tiny", "--out", str(out),
                                     "--status", "--shard", "1/2"])
     assert bad.exit_code != 0 and "--status only reads" in bad.output
+
+
+def _summarize_before(results):
+    """reproduce.summarize before its keys were the Scores fields' metadata (verbatim)."""
+    import numpy as np
+
+    SUMMARY_KEYS = ("log_likelihood", "log_likelihood_std", "kl_t13_mean", "log_likelihood_t13",  # noqa: N806
+                    "log_likelihood_t13_std", "kl_noise_floor_mean",
+                    # the trajectory task's (joint H-step beliefs)
+                    "log_likelihood_per_step", "min_ade_20", "min_fde_20", "ade_1", "fde_1",
+                    "kde_nll", "energy_score", "nonfinite_samples")
+    summary: dict = {"seeds": sorted(results)}
+    for key in SUMMARY_KEYS:
+        values = [r[key] for r in results.values() if key in r]
+        if values:
+            summary[key] = float(np.mean(values))
+            summary[f"{key}_seed_std"] = float(np.std(values, ddof=1)) if len(values) > 1 \
+                else None
+    first = results[min(results)]
+    for key in ("log_likelihood_se", "log_likelihood_std_se", "kl_t13_std",
+                "kl_noise_floor_std", "log_likelihood_t13_se", "log_likelihood_is_bound", "n",
+                "steps", "coverage_contexts", "min_ade_20_se", "min_fde_20_se", "ade_1_se",
+                "fde_1_se", "kde_nll_se"):
+        if key in first:
+            summary[key] = first[key]
+    for key in ("coverage", "final_coverage"):  # final_coverage: the trajectory task's
+        if key in first:
+            summary[key] = {level: float(np.mean([r[key][level] for r in results.values()]))
+                            for level in first[key]}
+    summary["train_time_s"] = float(np.mean([r.get("training", {}).get("train_time_s", 0.0)
+                                             for r in results.values()]))
+    return summary
+
+
+@pytest.mark.parametrize("name", ["temporal-flow", "temporal-cvae", "history-lstm-against",
+                                  "trajectory-flow", "filter-ukf", "reproduce-history-best"])
+def test_the_seed_summary_is_the_one_before(name):
+    """``summarize`` over the Scores fields' ``seeds`` metadata gives the summary its two
+    key lists gave, for one seed and for three (each metric moved by the seed)."""
+    from flowbelief.evaluation.scores import Scores
+    from flowbelief.experiments.reproduce import summarize
+
+    recorded = json.loads((Path(__file__).parents[1] / "evaluation" /
+                           "scores_recorded.json").read_text())[name]
+    seeds = {}
+    for seed in range(3):
+        scores = {k: v + 0.125 * seed if isinstance(v, float) else v
+                  for k, v in recorded.items()}
+        scores["coverage"] = {k: v - 0.0625 * seed for k, v in recorded["coverage"].items()}
+        scores["training"] = {"train_time_s": 10.0 + seed}
+        seeds[seed] = scores
+    for chosen in ({0: seeds[0]}, seeds):
+        before = _summarize_before(chosen)
+        now = summarize({seed: Scores.from_dict(s) for seed, s in chosen.items()})
+        assert now == before
+        assert set(now) == set(before)
