@@ -57,7 +57,7 @@ def _collect(block: Block, context: Mapping[str, Any],
         order = slot.meta.get("order")
         if slot.meta.get("table"):
             if value:  # an empty table is not shown
-                tables.append((order, _table(slot, value)))
+                tables.append((order or 0, _table(slot, value)))
         elif order is not None:
             if slot.meta.get("shown") == "nonzero" and not value:
                 continue

@@ -271,6 +271,7 @@ class Block:
     """Base of the score blocks (frozen dataclasses; see the module's docstring)."""
 
     INLINE: ClassVar[bool] = False  # its keys lie in the enclosing dict
+    ABSENT: ClassVar[str] = ""  # a row's cell for a run of absent columns in its table
 
     @classmethod
     def own_keys(cls) -> tuple[str, ...]:
