@@ -23,7 +23,10 @@ always exactly one step (0.4 s) apart, as the protocol's cases (windows of 20 co
 steps) assume. Trajectories are named ``FILE:PED`` (``FILE`` the file's name, ``PED`` the
 pedestrian's id, ``1.0`` written ``1``), and ``FILE:PED#1``, ``FILE:PED#2``, ... for the
 pieces of a track split at gaps. ``read_scene(root, scene)`` reads a scene's three splits,
-``available_scenes(root)`` lists the scenes a root has.
+``available_scenes(root)`` lists the scenes a root has. ``read_release(path, out)`` reads
+what ``flowbelief import --format eth-ucy`` writes: every split of the chosen scenes
+(``release_folders``: of a root, or one scene folder), keyed by its file
+``out/SCENE-SPLIT.h5``.
 
 Pedestrian ids are kept exactly (as decimal numbers: ``1`` and ``1.0`` are one pedestrian,
 ``99999999999999999999999`` and ``99999999999999999999998`` two); values are plain ASCII
@@ -63,12 +66,15 @@ __all__ = [
     "EthUcyError",
     "available_scenes",
     "read_file",
+    "read_release",
     "read_scene",
     "read_split",
+    "release_folders",
 ]
 
 import decimal
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -153,6 +159,97 @@ def read_scene_folder(scene_dir: str | Path) -> dict[str, TrajectoryDataset]:
             f"{scene_dir}: the scene folder has no {' or '.join(map(repr, missing))} split "
             f"folder (a scene folder holds {', '.join(SPLITS)})")
     return {split: read_split(scene_dir, split) for split in SPLITS}
+
+
+def release_folders(path: str | Path, scenes: str | Sequence[str] | None = None
+                    ) -> dict[str, Path]:
+    """The scene folders to import: ``path`` is the release's root (every scene folder it
+    has, or those of ``scenes``) or one scene folder (a folder with a split folder).
+
+    ``scenes``: names, or their comma-separated text (``"eth,hotel"``, as ``import
+    --scenes`` takes it).
+
+    Raises:
+        EthUcyError: ``path`` is not a folder, is neither a root nor a scene folder, or
+            does not have a scene named (every problem named).
+    """
+    path = _release_path(path)
+    text = scenes if isinstance(scenes, str) or scenes is None else ",".join(scenes)
+    wanted = _scene_names(scenes)
+    if any((path / split).is_dir() for split in SPLITS):  # one scene folder
+        if wanted and wanted != (path.name,):
+            raise EthUcyError(f"{path} is the scene folder of {path.name!r}; --scenes "
+                              f"{text} names other scenes (give the release's root for "
+                              "those)")
+        return {path.name: path}
+    unknown = [s for s in wanted if s not in SCENES]
+    if unknown:
+        raise EthUcyError(f"--scenes: unknown scene {', '.join(map(repr, unknown))}; the "
+                          f"scenes are {', '.join(SCENES)}")
+    available = available_scenes(path)
+    missing = [s for s in wanted if s not in available]
+    if missing:
+        raise EthUcyError(
+            f"{path}: no scene folder {', '.join(map(repr, missing))} (scene folders there: "
+            f"{', '.join(available) if available else 'none'})")
+    if not available:
+        raise EthUcyError(
+            f"{path}: neither the ETH/UCY release's root (no scene folder "
+            f"{', '.join(SCENES)} in it) nor a scene folder (no {', '.join(SPLITS)} folder "
+            "in it)")
+    return {s: path / s for s in wanted or available}
+
+
+def read_release(path: str | Path, out: str | Path,
+                 scenes: str | Sequence[str] | None = None, *, force: bool = False
+                 ) -> dict[Path, TrajectoryDataset]:
+    """Every split of the chosen scenes (``release_folders``), read and checked, keyed by
+    the file each goes to: ``out/SCENE-SPLIT.h5`` (e.g. ``out/eth-train.h5``), in scene
+    then ``SPLITS`` order. Nothing is written (``flowbelief.data.hdf5.save`` writes them).
+
+    Raises:
+        FileExistsError: one of the files exists and ``force`` is false.
+        EthUcyError: ``out`` is a file, or a folder or a file of the release cannot be
+            used (see ``release_folders`` and ``read_scene_folder``).
+    """
+    path, out = _release_path(path), Path(out)
+    if out.exists() and not out.is_dir():
+        raise EthUcyError(f"--out {out} is a file; with --format eth-ucy it names a folder "
+                          "(for SCENE-SPLIT.h5 files)")
+    folders = release_folders(path, scenes)
+    targets = {(scene, split): out / f"{scene}-{split}.h5" for scene in folders
+               for split in SPLITS}
+    existing = [t for t in targets.values() if t.exists()]
+    if existing and not force:
+        more = f" (and {len(existing) - 1} more of the outputs)" if len(existing) > 1 else ""
+        raise FileExistsError(f"{existing[0]} exists{more}; pass --force to overwrite")
+    read = {scene: read_scene_folder(folder) for scene, folder in folders.items()}
+    return {target: read[scene][split] for (scene, split), target in targets.items()}
+
+
+def _release_path(path: str | Path) -> Path:
+    """``path`` as a ``Path``, refused unless it is a folder."""
+    path = Path(path)
+    if not path.is_dir():
+        if not path.exists():
+            raise EthUcyError(f"{path}: no such folder")
+        raise EthUcyError(f"{path}: not a folder; --format eth-ucy takes the release's root "
+                          "or one scene folder")
+    return path
+
+
+def _scene_names(scenes: str | Sequence[str] | None) -> tuple[str, ...]:
+    """The scene names of ``scenes`` (text: comma-separated), each once and none empty."""
+    if scenes is None:
+        return ()
+    text = scenes if isinstance(scenes, str) else ",".join(scenes)
+    wanted = tuple(s.strip() for s in text.split(","))
+    if not all(wanted):
+        raise EthUcyError(f"--scenes takes comma-separated scene names, got {text!r}")
+    twice = sorted({s for s in wanted if wanted.count(s) > 1})
+    if twice:
+        raise EthUcyError(f"--scenes names {', '.join(twice)} more than once")
+    return wanted
 
 
 def read_split(scene_dir: str | Path, split: str) -> TrajectoryDataset:

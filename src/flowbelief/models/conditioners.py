@@ -45,9 +45,9 @@ import torch
 from torch import Tensor, nn
 
 from flowbelief.models import native
+from flowbelief.models.names import CONDITIONERS
 from flowbelief.schema import from_dict
 
-CONDITIONERS = ("identity", "mlp", "rnn", "gru", "lstm", "transformer", "transformer-encdec")
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # a Transformer's autocast dtype
 
 CONDITIONER_OPTIONS = {  # the ConditionerConfig keys each kind reads (config.toml lists these)

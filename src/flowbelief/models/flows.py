@@ -55,9 +55,8 @@ from zuko.transforms import (
     SoftclipTransform,
 )
 
+from flowbelief.models.names import FAMILIES
 from flowbelief.schema import from_dict
-
-FAMILIES = ("maf", "nsf", "unaf")
 
 
 @dataclass(frozen=True)
