@@ -225,3 +225,48 @@ def test_threads_sets_torchs_threads_and_rejects_nonsense(command, tmp_path, mon
             assert result.exit_code != 0 and "--threads" in result.output, result.output
     finally:
         torch.set_num_threads(before)
+
+
+def test_every_commands_help_needs_no_torch():
+    """Each command's --help (and ``python -m flowbelief.cli``) answers without torch."""
+    import subprocess
+    import sys
+
+    commands = [[name] for name in main.commands] + [["benchmark", "eth-ucy"]]
+    code = ("import sys\nfrom click.testing import CliRunner\nfrom flowbelief.cli import main\n"
+            f"for args in {commands!r}:\n"
+            "    result = CliRunner().invoke(main, [*args, '--help'])\n"
+            "    assert result.exit_code == 0 and 'Usage:' in result.output, args\n"
+            "assert 'torch' not in sys.modules, 'torch was imported'\n")
+    subprocess.run([sys.executable, "-c", code], check=True)
+    shown = subprocess.run([sys.executable, "-m", "flowbelief.cli", "--help"], check=True,
+                           capture_output=True, text=True).stdout
+    assert "Usage:" in shown and "simulate" in shown
+
+
+def test_the_choices_are_the_librarys():
+    from flowbelief import registry
+    from flowbelief.data import eth_ucy, tables
+    from flowbelief.models import conditioners, flows
+    from flowbelief.models.names import CONDITIONERS, FAMILIES
+
+    def choices(command, name):
+        (param,) = [p for p in main.commands[command].params if p.name == name]
+        return list(param.type.choices)
+
+    assert choices("train", "model_kind") == list(registry.names())
+    assert choices("train", "conditioner") == list(CONDITIONERS) == \
+        list(conditioners.CONDITIONERS)
+    assert choices("train", "family") == list(FAMILIES) == list(flows.FAMILIES)
+    assert choices("import", "table_format") == [*tables.FORMATS, eth_ucy.FORMAT]
+
+
+def test_each_module_of_the_command_line_is_small():
+    from pathlib import Path
+
+    import flowbelief.cli
+
+    modules = sorted(Path(flowbelief.cli.__file__).parent.glob("*.py"))
+    assert len(modules) >= 6
+    for module in modules:
+        assert len(module.read_text().splitlines()) < 400, module.name

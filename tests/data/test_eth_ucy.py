@@ -14,8 +14,10 @@ from flowbelief.data.eth_ucy import (
     EthUcyError,
     available_scenes,
     read_file,
+    read_release,
     read_scene,
     read_split,
+    release_folders,
 )
 from flowbelief.data.trajectories import DatasetError
 
@@ -276,3 +278,69 @@ def test_import_command_errors_are_one_clean_line(tmp_path):
     assert runner.invoke(main, base + ["--scenes", "eth"]).exit_code == 0
     assert sorted(p.name for p in out.iterdir()) == ["eth-test.h5", "eth-train.h5",
                                                      "eth-val.h5"]
+
+
+# --- the release as import reads it ----------------------------------------------------------
+def test_read_release_keys_each_split_by_its_file_and_writes_nothing(tmp_path):
+    root = make_release(tmp_path / "release", pedestrians=4)
+    out = tmp_path / "out"
+    read = read_release(root, out)
+    assert list(read) == [out / f"{s}-{p}.h5" for s in ("eth", "hotel")
+                          for p in ("train", "val", "test")]
+    assert read[out / "hotel-val.h5"].trajectory_names == \
+        read_split(root / "hotel", "val").trajectory_names
+    assert not out.exists()
+    # the scenes as text (import --scenes) or as names; one scene folder
+    assert list(read_release(root, out, "hotel")) == list(read_release(root, out, ["hotel"]))
+    assert list(read_release(root, out, " hotel ,eth")) == [
+        out / f"{s}-{p}.h5" for s in ("hotel", "eth") for p in ("train", "val", "test")]
+    assert list(release_folders(root / "eth")) == ["eth"]
+    assert release_folders(root / "eth", "eth") == {"eth": root / "eth"}
+
+
+def test_read_release_refuses_existing_files_unless_forced(tmp_path):
+    root = make_release(tmp_path / "release", pedestrians=3)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "eth-val.h5").write_text("")
+    (out / "hotel-test.h5").write_text("")
+    with pytest.raises(FileExistsError, match=re.escape(
+            f"{out / 'eth-val.h5'} exists (and 1 more of the outputs); pass --force")):
+        read_release(root, out)
+    assert len(read_release(root, out, force=True)) == 6
+    with pytest.raises(FileExistsError, match=re.escape(f"{out / 'hotel-test.h5'} exists; ")):
+        read_release(root, out, ["hotel"])
+
+
+@pytest.mark.parametrize(("scenes", "message"), [
+    ("eth,,hotel", "--scenes takes comma-separated scene names, got 'eth,,hotel'"),
+    ("eth,hotel,eth", "--scenes names eth more than once"),
+    ("eth,zara3", "--scenes: unknown scene 'zara3'; the scenes are eth, hotel, univ, zara1, "
+                  "zara2"),
+    ("zara1", "no scene folder 'zara1' (scene folders there: eth, hotel)"),
+])
+def test_bad_scenes_are_named(tmp_path, scenes, message):
+    root = make_release(tmp_path / "release", pedestrians=2)
+    with pytest.raises(EthUcyError, match=re.escape(message)):
+        read_release(root, tmp_path / "out", scenes)
+
+
+def test_bad_release_paths_are_named(tmp_path):
+    root = make_release(tmp_path / "release", pedestrians=2)
+    (tmp_path / "file.txt").write_text("")
+    (tmp_path / "empty").mkdir()
+    for path, out, message in [
+            (tmp_path / "nowhere", tmp_path / "out", f"{tmp_path / 'nowhere'}: no such folder"),
+            (tmp_path / "file.txt", tmp_path / "out", "file.txt: not a folder; --format "
+                                                      "eth-ucy takes the release's root"),
+            (root, tmp_path / "file.txt", "file.txt is a file; with --format eth-ucy it names "
+                                          "a folder"),
+            (tmp_path / "empty", tmp_path / "out", "empty: neither the ETH/UCY release's root "
+                                                   "(no scene folder eth, hotel, univ, zara1, "
+                                                   "zara2 in it) nor a scene folder")]:
+        with pytest.raises(EthUcyError, match=re.escape(message)):
+            read_release(path, out)
+    with pytest.raises(EthUcyError, match=re.escape(
+            f"{root / 'eth'} is the scene folder of 'eth'; --scenes hotel names other scenes")):
+        read_release(root / "eth", tmp_path / "out", "hotel")
+
