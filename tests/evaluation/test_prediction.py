@@ -9,6 +9,7 @@ from torch.distributions import MultivariateNormal
 
 from flowbelief.belief import Belief
 from flowbelief.evaluation import prediction
+from flowbelief.tasks import TaskConfig
 
 
 def gaussian(mean: list[float], scale: float = 1.0) -> Belief:
@@ -21,11 +22,10 @@ def gaussian(mean: list[float], scale: float = 1.0) -> Belief:
 def run(kind: str = "history", target: tuple[str, ...] = ("x", "y"), steps: int = 1,
         layout: str = "simulated", **task: object) -> SimpleNamespace:
     """A stand-in for a loaded run: what the prediction's description reads of one."""
-    options = {"known_time": False, "horizon": 1, "horizon_seconds": None, **task}
-    shape = (steps, len(target)) if kind == "trajectory" else (len(target),)
-    return SimpleNamespace(
-        task=SimpleNamespace(kind=kind, target=target, event_shape=shape, **options),
-        data={"layout": layout}, observation_names=("obs_x", "obs_y"))
+    if kind == "trajectory":
+        task["steps"] = steps
+    return SimpleNamespace(task=TaskConfig(kind=kind, target=target, **task),
+                           data={"layout": layout}, observation_names=("obs_x", "obs_y"))
 
 
 def test_names_and_units_of_the_target():
@@ -46,7 +46,7 @@ def test_names_and_units_of_the_target():
                                       "unknown)"),
 ])
 def test_what_is_predicted_in_words(kind, task, at, what):
-    assert prediction.what_is_predicted(run(kind, **task).task, at) == what
+    assert run(kind, **task).task.predicted(at) == what
 
 
 def test_belief_lines_of_a_2d_gaussian():

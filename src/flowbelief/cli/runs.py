@@ -117,7 +117,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         raise FlowbeliefCLIError(f"--out and --plot name the same file ({out})")
     check_outputs([out, plot], force, [("--history", history), *run_files(run_dir)])
     estimator = load(run_dir, device=device)
-    if estimator.task.kind == "temporal":
+    if not estimator.task.sequence:
         if at is None:
             raise FlowbeliefCLIError("a temporal model needs --at T (the time to predict)")
         belief = estimator.belief(at, seed=seed)
@@ -130,12 +130,12 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         names = dict.fromkeys(["time", estimator.time_name, "t"])
         times, observations = read_history(history, estimator.observation_names, list(names))
         belief = estimator.belief(times, observations, at=at, seed=seed)
-    if estimator.task.kind == "trajectory":
+    if estimator.task.joint_steps is not None:
         _predict_paths(estimator, belief, observations, plot, samples, out, seed)
         return
     names = prediction.target_names(estimator, belief.dim)
     units = prediction.units(estimator, names)
-    what = prediction.what_is_predicted(estimator.task, at)
+    what = estimator.task.predicted(at)
     for line in prediction.belief_lines(belief, names, units, what):
         click.echo(line)
     if plot is not None:

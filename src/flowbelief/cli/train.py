@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING
 
 import click
 
-from flowbelief import registry
+from flowbelief import registry, tasks
 from flowbelief.cli.common import SEED, FlowbeliefCLIError, fail_cleanly, locking, threads_option
 from flowbelief.models.names import CONDITIONERS, FAMILIES
 from flowbelief.presets import presets
@@ -39,8 +39,7 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
               help="a TOML run configuration (over --preset); the flags below override it")
 @click.option("--data", type=click.Path(dir_okay=False, path_type=Path),
               help="HDF5 trajectories (split by trajectory into train/validation/test)")
-# from the task registry: the lead wires it
-@click.option("--task", type=click.Choice(["temporal", "history", "filter", "trajectory"]),
+@click.option("--task", type=click.Choice(list(tasks.names())),
               help="what to predict [default: history]; trajectory: the next --steps points "
                    "jointly")
 @click.option("--model", "model_kind",
@@ -178,7 +177,7 @@ def _report(summary: dict, config: RunConfig, out: Path, finished: bool) -> None
             click.echo(f"warning: {count} {part} trajectories are too short for the "
                        f"{config.task.kind} task (fewer than {config.task.min_points} "
                        "points" + (", or no point at the horizon"
-                                   if config.task.horizon_seconds else "")
+                                   if config.task.seconds_ahead else "")
                        + ") and give no pairs", err=True)
     if finished:
         click.echo(f"{out}: already finished, with these settings on this data "

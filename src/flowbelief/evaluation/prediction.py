@@ -6,7 +6,8 @@ For a belief over one target (``D`` values): ``belief_lines`` (mean, covariance,
 over the observations). For the trajectory task's joint belief over ``H`` points of ``D``
 values: ``path_lines`` (the mean path with its spread per step) and ``plot_sampled_paths``
 (sampled paths coloured by their joint log-density). ``write_samples`` writes draws as a
-CSV file. ``target_names``, ``units`` and ``what_is_predicted`` describe the target.
+CSV file. ``target_names`` and ``units`` describe the target; ``TaskConfig.predicted``
+says what it is.
 
 The run is anything with a run's ``task`` (``TaskConfig``), ``data`` (its data file's
 description) and ``observation_names`` (``flowbelief.runs.estimator.Estimator``).
@@ -23,7 +24,6 @@ __all__ = [
     "plot_sampled_paths",
     "target_names",
     "units",
-    "what_is_predicted",
     "write_samples",
 ]
 
@@ -59,27 +59,9 @@ def target_names(estimator: LoadedRun, dim: int) -> list[str]:
 
 
 def units(estimator: LoadedRun, names: list[str]) -> list[str]:
-    """Units of the simulator's columns; imported data's are the user's (unknown here)."""
-    if estimator.data.get("layout") == "imported":
-        return ["" for _ in names]
-    known = {"x": "m", "y": "m", "theta": "rad", "v": "m/s", "phi": "rad", "psi": "",
-             "obs_x": "m", "obs_y": "m"}
-    return [known.get(n, "") for n in names]
-
-
-def what_is_predicted(task: TaskConfig, at: float | None) -> str:
-    """The target in words: which state, at what time (``at``: the time asked for)."""
-    if task.kind == "temporal":
-        return f"the position at t = {at:g} s"
-    if task.kind == "filter":
-        return "the state at the last observation"
-    if task.known_time:
-        return f"at t = {at:g} s (given with --at)"
-    if task.horizon_seconds is not None:
-        return f"{task.horizon_seconds:g} s after the last observation"
-    if task.horizon == 1:
-        return "the next kept point after the last observation (its time unknown)"
-    return f"{task.horizon} kept points after the last observation (its time unknown)"
+    """Units of the named columns (``TaskConfig.column_units``: the simulator's; imported
+    data's are the user's, unknown here)."""
+    return list(estimator.task.column_units(names, estimator.data.get("layout")))
 
 
 def belief_lines(belief: Belief, names: list[str], units: list[str], what: str
@@ -200,6 +182,6 @@ def plot_belief(belief: Belief, observations: np.ndarray | None, estimator: Load
     ax.set_xlabel(names[0] + (f" ({units[0]})" if units[0] else ""))
     ax.set_ylabel(names[1] + (f" ({units[1]})" if units[1] else ""))
     ax.set_title(f"belief over ({names[0]}, {names[1]}): "
-                 f"{what_is_predicted(estimator.task, at)}", fontsize=9)
+                 f"{estimator.task.predicted(at)}", fontsize=9)
     ax.legend(fontsize=8, loc="best", framealpha=0.85)
     save_figure(fig, path)

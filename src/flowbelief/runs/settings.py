@@ -36,6 +36,7 @@ import tomllib
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
+from flowbelief import tasks
 from flowbelief.config import RunConfig, merge, read_values
 from flowbelief.data.inputs import InputConfig
 from flowbelief.presets import preset as preset_values
@@ -78,8 +79,8 @@ def run_values(preset: str | None = None, config: str | Path | None = None, *,
     values = merge(values, flags)
     kind = values.get("task", {}).get("kind", "history")
     conditioner_table = values.setdefault("model", {}).setdefault("conditioner", {})
-    # task default: see tasks
-    conditioner_table.setdefault("kind", "identity" if kind == "temporal" else "lstm")
+    if kind in tasks.names():  # an unknown kind is refused by RunConfig, naming it
+        conditioner_table.setdefault("kind", tasks.kind(kind).default_conditioner)
     return values
 
 

@@ -252,9 +252,17 @@ class TaskConfig(metaclass=TaskKind):
     def describe(self, layout: str | None = None) -> TargetDescription:
         """Names, units and angles of the target's columns (``layout``: the dataset's
         ``metadata["layout"]``; ``"imported"`` data's units are unknown)."""
-        units = tuple("" if layout == "imported" else SIMULATED_UNITS.get(n, "")
-                      for n in self.target)
+        units = self.column_units(self.target, layout)
         return TargetDescription(self.target, units, tuple(u == "rad" for u in units))
+
+    @staticmethod
+    def column_units(names: tuple[str, ...] | list[str], layout: str | None = None
+                     ) -> tuple[str, ...]:
+        """The unit of each named column: the simulator's (``SIMULATED_UNITS``); ``""``
+        where unknown, and for every column of imported data (``layout == "imported"``),
+        whose units are the user's."""
+        return tuple("" if layout == "imported" else SIMULATED_UNITS.get(n, "")
+                     for n in names)
 
     def predicted(self, at: float | None = None) -> str:
         """One line saying what the belief is over (``at``: the requested time)."""
