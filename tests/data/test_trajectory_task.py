@@ -1,6 +1,7 @@
 """The trajectory task: the next H points jointly, regular and irregular sampling; joint
 beliefs of the flow and the Kalman filter; the protocol's metrics."""
 
+import dataclasses
 import math
 import re
 
@@ -176,6 +177,14 @@ def test_flow_learns_a_joint_belief_through_the_pipeline(tmp_path, cv_trajectori
     rows = (tmp_path / "s.csv").read_text().splitlines()
     assert rows[0] == "p0@1,p1@1,p0@2,p1@2,p0@3,p1@3,p0@4,p1@4,p0@5,p1@5" and len(rows) == 5
     assert (tmp_path / "p.png").stat().st_size > 1000
+    # one pair per context, however many steps its target holds: paired scores cluster by it
+    assert build_task(test, config.task).trajectory.shape == (len(held_out),)
+    train_run(dataclasses.replace(config, model=ModelSpec(kind="cv")), tmp_path / "cv",
+              progress=False)
+    result = CliRunner().invoke(main, ["evaluate", str(tmp_path / "flow"), "--against",
+                                       str(tmp_path / "cv"), "--coverage-contexts", "50"])
+    assert result.exit_code == 0, result.output
+    assert "against" in result.output
 
 
 @pytest.mark.parametrize("conditioner, family", [
