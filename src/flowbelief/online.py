@@ -33,7 +33,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from flowbelief.belief import Belief, ModelSource
+from flowbelief.belief import Belief
+from flowbelief.belief_sources import ModelSource
 from flowbelief.contract import Streaming
 from flowbelief.files import content_digest
 from flowbelief.validation import (

@@ -29,7 +29,8 @@ from torch.distributions import AffineTransform, Distribution, TransformedDistri
 from zuko.distributions import NormalizingFlow
 from zuko.transforms import ComposedTransform
 
-from flowbelief.belief import Belief, ModelSource
+from flowbelief.belief import Belief
+from flowbelief.belief_sources import ModelSource
 from flowbelief.data.inputs import InputConfig, Shift, last_point, reference_of, step_deltas
 from flowbelief.data.tasks import Batch, Standardizer
 from flowbelief.models.conditioners import (

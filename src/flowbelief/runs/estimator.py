@@ -25,7 +25,8 @@ import numpy as np
 import torch
 
 from flowbelief import registry
-from flowbelief.belief import Belief, DistributionSource
+from flowbelief.belief import Belief
+from flowbelief.belief_sources import DistributionSource
 from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
 from flowbelief.contract import Predictor
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
