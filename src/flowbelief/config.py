@@ -1,6 +1,8 @@
 """Run configuration as data: TOML files with ``[data]``, ``[task]``, ``[model]``, ``[train]``.
 
-Every section maps onto a frozen dataclass; unknown keys, wrong types and impossible values
+Every section maps onto a frozen dataclass (``[task]``: ``flowbelief.data.tasks.TaskConfig``;
+``[model]``: ``flowbelief.models.base.ModelSpec``, whose ``[model.options]`` its kind's
+options dataclass checks); unknown keys, wrong types and impossible values
 raise ``ConfigError`` naming the key before any work starts. The resolved configuration is
 saved as ``config.toml`` in every run directory, with a first comment line holding the
 SHA-256 of the rest: a configuration changed since (edited by hand, or corrupted) is used
@@ -53,12 +55,11 @@ from typing import ClassVar
 import tomli_w
 
 from flowbelief import registry
-from flowbelief.data.inputs import InputConfig
 from flowbelief.data.tasks import TaskConfig
 from flowbelief.data.trajectories import BLOCK_TRAJECTORIES
 from flowbelief.files import atomic_path
-from flowbelief.models.conditioners import CONDITIONER_OPTIONS, ConditionerConfig
-from flowbelief.models.flows import FlowConfig
+from flowbelief.models.base import ModelSpec
+from flowbelief.models.conditioners import CONDITIONER_OPTIONS
 from flowbelief.schema import ConfigError, check_ranges, from_dict
 from flowbelief.validation import MAX_SEED
 
@@ -196,29 +197,6 @@ class TrainConfig:
             raise ConfigError(f"train.min_lr_ratio must lie in (0, 1], got {self.min_lr_ratio}")
         if self.device not in ("cpu", "cuda"):
             raise ConfigError(f"train.device must be 'cpu' or 'cuda', got {self.device!r}")
-
-
-@dataclass(frozen=True)
-class ModelSpec:
-    """Which estimator, and its architecture.
-
-    Args:
-        kind: ``flow`` or another kind of ``flowbelief.registry``.
-        conditioner: the conditioning network.
-        flow: the flow (``kind = "flow"`` or ``"gap-flow"``).
-        options: estimator-specific options (baselines).
-        inputs: what a learned model derives from the raw context (``flowbelief.data.inputs``;
-            ``InputConfig.published()`` for the paper's models).
-    """
-
-    kind: str = "flow"
-    conditioner: ConditionerConfig = field(default_factory=ConditionerConfig)
-    flow: FlowConfig = field(default_factory=FlowConfig)
-    options: dict = field(default_factory=dict)
-    inputs: InputConfig = field(default_factory=InputConfig)
-
-    def __post_init__(self) -> None:
-        registry.kind(self.kind)  # a ConfigError naming the known kinds
 
 
 @dataclass(frozen=True)

@@ -26,15 +26,16 @@ import itertools
 import math
 import numbers
 from collections import deque
-from collections.abc import Callable, Hashable, Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Hashable, Sequence
+from typing import Protocol
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from flowbelief.belief import Belief, ModelSource
-from flowbelief.contract import Streaming
+from flowbelief.contract import Predictor, Streaming
+from flowbelief.data.tasks import Standardizer, TaskConfig
 from flowbelief.files import content_digest
 from flowbelief.validation import (
     FLOAT32_MAX,
@@ -46,11 +47,34 @@ from flowbelief.validation import (
     check_range,
 )
 
-if TYPE_CHECKING:
-    from flowbelief.runs.estimator import Estimator
-
 STATE_FORMAT = "flowbelief-stream"
 STATE_VERSION = 1
+
+
+class Run(Protocol):
+    """What a streaming filter reads of a loaded run (``flowbelief.runs.estimator.Estimator``):
+    its estimator (``flowbelief.contract``), task, standardization and device, and its
+    checked beliefs for raw histories (which a model without a recurrent state re-embeds).
+    """
+
+    model: Predictor
+    task: TaskConfig
+    standardizer: Standardizer
+
+    @property
+    def device(self) -> torch.device:
+        """Where its beliefs live."""
+        ...
+
+    def belief(self, times: object, observations: object = None, at: float | None = None,
+               samples: int = 4096, seed: int = 0) -> Belief:
+        """The belief for one history ``(times (T,), observations (T, O))``."""
+        ...
+
+    def beliefs(self, histories: list[tuple[object, object]], at: list[float] | None = None,
+                samples: int = 4096, seed: int = 0) -> Belief:
+        """One batched belief for many histories."""
+        ...
 
 
 class StreamingFilter:
@@ -82,7 +106,7 @@ class StreamingFilter:
         RuntimeError: ``compile`` where torch.compile does not work (no C++ compiler).
     """
 
-    def __init__(self, estimator: Estimator, tracks: int | Sequence[Hashable] = 1,
+    def __init__(self, estimator: Run, tracks: int | Sequence[Hashable] = 1,
                  samples: int = 1000, max_history: int | None = None,
                  compile: bool = False) -> None:
         task = estimator.task
@@ -105,8 +129,8 @@ class StreamingFilter:
         if self.recurrent:
             self._distribution = (self.model.compiled_distribution(self.samples) if compile
                                   else self.model.frozen_distribution())
-            self._step = _frozen_step(self.model)
-            self.dtype = self.model.context_loc.dtype
+            self._step = self.model.frozen_step()
+            self.dtype = self.model.input_spec.context_range[0].dtype
             self.kept = 1
         else:
             self.dtype = torch.float64
@@ -120,9 +144,9 @@ class StreamingFilter:
         self._histories: list[tuple[deque, deque]] = []  # non-recurrent: what each track sees
         if self.recurrent:
             like = torch.empty(0, dtype=self.dtype, device=self.device)
-            self._hidden = self.model.conditioner.zero_state(0, like)
+            self._hidden = self.model.zero_state(0, like)
             self._last = like.new_zeros(0, self.features)
-            self._embedding = like.new_zeros(0, self.model.conditioner.embedding_dim)
+            self._embedding = like.new_zeros(0, self.model.embedding_dim)
         self.add_tracks(range(as_count(tracks, "tracks", maximum=MAX_TRACKS))
                         if isinstance(tracks, numbers.Integral) else tracks)
 
@@ -147,7 +171,7 @@ class StreamingFilter:
         self._count = np.concatenate([self._count, np.zeros(n, dtype=np.int64)])
         self._seen = np.concatenate([self._seen, np.full(n, math.nan)])
         if self.recurrent:
-            zeros = self.model.conditioner.zero_state(n, self._last)
+            zeros = self.model.zero_state(n, self._last)
             self._hidden = _map2(self._hidden, zeros, lambda a, b: torch.cat([a, b], -2))
             self._last = torch.cat([self._last, self._last.new_zeros(n, self.features)])
             self._embedding = torch.cat([self._embedding,
@@ -190,7 +214,7 @@ class StreamingFilter:
         if self.recurrent:
             self._last[index.to(self.device)] = 0.0
             self._embedding[index.to(self.device)] = 0.0
-            zeros = self.model.conditioner.zero_state(len(rows), self._last)
+            zeros = self.model.zero_state(len(rows), self._last)
             _assign(self._hidden, index.to(self.device), zeros)
 
     def __len__(self) -> int:
@@ -438,8 +462,7 @@ class StreamingFilter:
         if at is None:
             return None
         query = torch.as_tensor(at, dtype=self.dtype, device=self.device)[:, None]
-        check_range(query, self.model.query_loc, self.model.query_scale,
-                    "at (the target time)")
+        check_range(query, *self.model.input_spec.query_range, "at (the target time)")
         return query
 
     def _update_windows(self, rows: list[int], single: bool, times: np.ndarray,
@@ -535,7 +558,7 @@ class StreamingFilter:
         model's shapes, finite, the zero state for tracks with no observation, each last
         point at its track's ``seen`` time and within the model's range."""
         n = len(tracks)
-        like = self.model.conditioner.zero_state(n, self._last)
+        like = self.model.zero_state(n, self._last)
         expected = _flat(like)
         given = _field(state, "hidden")
         if not isinstance(given, list | tuple) or len(given) != len(expected):
@@ -562,7 +585,7 @@ class StreamingFilter:
             raise InputError(f"a corrupt streaming state: 'last' of track {tracks[i]!r} is a "
                              f"point at t = {float(last[i, -1])}, not at its last "
                              f"observation's time 'seen' ({seen[i]})")
-        check_range(last[observed], self.model.context_loc, self.model.context_scale,
+        check_range(last[observed], *self.model.input_spec.context_range,
                     "the streaming state's 'last' point")
         return _unflat(like, flat), last, embedding
 
@@ -600,13 +623,6 @@ class StreamingFilter:
 
     def _on_device(self, tensor: Tensor) -> Tensor:
         return tensor.to(device=self.device, dtype=self.dtype)
-
-
-def _frozen_step(model: object) -> Callable[[Tensor, object, Tensor, Tensor],
-                                            tuple[Tensor, object]]:
-    """The model's ``step_batch``, prepared once where it offers that (``frozen_step``)."""
-    frozen = getattr(model, "frozen_step", None)
-    return model.step_batch if frozen is None else frozen()
 
 
 # --- checks of names and of a saved state ---------------------------------------------------

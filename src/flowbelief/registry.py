@@ -1,18 +1,24 @@
-"""The estimator kinds: the one list that the configuration, the command line and the run
+"""The estimator kinds: the one table that the configuration, the command line and the run
 loader read.
 
-Each kind names its estimator class and how it is made:
+Each kind names, as ``"module:attribute"`` beside its model, how it is built and loaded,
+whether it is learned, and the frozen dataclass of its options (``[model.options]``):
 
-- ``learned``: a conditioning network and a head sized from the task data, trained by
-  ``flowbelief.runs.training.fit`` (``flow``, ``gap-flow``, ``mdn``, ``cvae``);
-- ``model-based``: a classical filter with the true vehicle model from the dataset's
-  metadata, nothing to train (``ukf``, ``pf``);
-- ``fitted``: a classical filter whose few parameters are fitted on the training
-  trajectories when it is built (``cv-kalman``, and ``cv``, constant velocity).
+- ``build(spec, data, standardizer, vehicle=None, dataset=None)``: a fresh estimator of the
+  ``ModelSpec`` ``spec`` for the task data ``data`` (``flowbelief.data.tasks.TaskData``)
+  with its ``Standardizer``; model-based filters take the dataset's true vehicle model
+  (``vehicle``, its ``VehicleConfig.to_dict()``), fitted ones the training trajectories
+  (``dataset``);
+- ``load(checkpoint, standardizer=None)``: the estimator saved as ``checkpoint`` (its
+  ``checkpoint()``), with the run's standardizer (which a classical filter checks its
+  inputs against; a learned model holds its own);
+- ``learned``: trained by gradient (``flow``, ``gap-flow``, ``mdn``, ``cvae``), or a
+  classical filter (``ukf``, ``pf``: the true vehicle model; ``cv-kalman``, ``cv``: fitted
+  on the training trajectories when built).
 
-The estimator modules are imported only when a kind is built or loaded, so listing the kinds
-is cheap (the command line's options), and an estimator module that fails to import raises
-its own error. Other kinds can be added with ``register``.
+The modules are imported when a kind is built, loaded or its options read, so listing the
+kinds is cheap (the command line's ``--help``), and a module that fails to import raises
+its own error. ``register`` adds a kind.
 
 Example:
     >>> from flowbelief import registry
@@ -24,31 +30,42 @@ Example:
 
 from __future__ import annotations
 
-__all__ = ["FITTED", "LEARNED", "MODEL_BASED", "Kind", "UnknownKind", "build",
-           "from_checkpoint", "kind", "names", "register"]
+__all__ = ["Kind", "Spec", "UnknownKind", "build", "from_checkpoint", "kind", "names", "register"]
 
 import importlib
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
-from flowbelief.schema import ConfigError
+from flowbelief.schema import ConfigError, from_dict
 
 if TYPE_CHECKING:
-    from flowbelief.config import ModelSpec
     from flowbelief.contract import Predictor
     from flowbelief.data.tasks import Standardizer, TaskData
     from flowbelief.data.trajectories import TrajectoryDataset
 
-
-LEARNED, MODEL_BASED, FITTED = "learned", "model-based", "fitted"
-
 Builder = Callable[..., "Predictor"]
-Loader = Callable[[dict], "Predictor"]
+Loader = Callable[..., "Predictor"]
+
+
+class Spec(Protocol):
+    """What the registry reads of a ``flowbelief.models.base.ModelSpec``."""
+
+    kind: str
+    options: dict
 
 
 class UnknownKind(ValueError):
     """A checkpoint of a kind that is not registered."""
+
+
+def _resolve(target: object) -> object:
+    """``target`` itself, or the attribute a ``"module:attribute"`` string names (its
+    module imported now: an import error surfaces as itself)."""
+    if not isinstance(target, str):
+        return target
+    module, _, attribute = target.partition(":")
+    return getattr(importlib.import_module(module), attribute)
 
 
 @dataclass(frozen=True)
@@ -57,116 +74,85 @@ class Kind:
 
     Args:
         name: the ``model.kind`` value.
-        target: ``"module:Class"``, the estimator class (imported on first use).
-        how: ``LEARNED``, ``MODEL_BASED`` or ``FITTED`` (see the module's docstring).
-        builder, loader: for kinds added by ``register`` with their own functions.
+        builder: its build function, or ``"module:function"`` (see the module's docstring).
+        loader: its load function, or ``"module:function"``.
+        learned: whether it is trained by gradient.
+        options: the frozen dataclass of its ``[model.options]``, or ``"module:Class"``
+            (None: the options go to the builder unchecked).
     """
 
     name: str
-    target: str = ""
-    how: str = LEARNED
-    builder: Builder | None = None
-    loader: Loader | None = None
+    builder: str | Builder
+    loader: str | Loader
+    learned: bool = True
+    options: str | type | None = None
 
-    @property
-    def learned(self) -> bool:
-        """Whether the estimator is trained by gradient (has a conditioning network)."""
-        return self.how == LEARNED
+    def read_options(self, values: dict) -> object:
+        """``values`` (a ``[model.options]`` table) as the kind's options dataclass, its
+        defaults filled in (``values`` itself for a kind without one).
 
-    def estimator_class(self) -> type:
-        """The estimator class (its module imported now; import errors surface as such)."""
-        module, _, attribute = self.target.partition(":")
-        return getattr(importlib.import_module(module), attribute)
+        Raises:
+            ConfigError: an unknown key, a wrong type or an impossible value, named
+                (``model.options.KEY``).
+        """
+        if self.options is None:
+            return values
+        return from_dict(_resolve(self.options), values, "model.options")
 
-    def build(self, spec: ModelSpec, data: TaskData, standardizer: Standardizer,
+    def build(self, spec: Spec, data: TaskData, standardizer: Standardizer,
               vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
               ) -> Predictor:
-        """A fresh estimator sized for ``data`` (``dataset``: the training trajectories, for
-        fitted kinds; ``vehicle``: the dataset's vehicle model, for model-based ones)."""
-        if self.builder is not None:
-            return self.builder(spec, data, standardizer, vehicle, dataset=dataset)
-        cls = self.estimator_class()
-        if self.how == LEARNED:
-            from flowbelief.data.inputs import InputConfig, reference_columns
-            from flowbelief.models.base import ModelConfig
+        """A fresh estimator (see the module's docstring)."""
+        return _resolve(self.builder)(spec, data, standardizer, vehicle, dataset=dataset)
 
-            sequence = data.config.sequence
-            config = ModelConfig(
-                data.feature_dim, data.target_dim, data.query_dim, spec.conditioner,
-                spec.flow, dict(spec.options),
-                inputs=spec.inputs if sequence else InputConfig.published(),
-                reference=reference_columns(data.config.target_columns,
-                                            data.feature_names[:data.observation_dim])
-                if sequence else ())
-            return cls(config, standardizer)
-        from flowbelief.filters.classical import ClassicalModel
-
-        if self.how == MODEL_BASED:
-            from flowbelief.vehicle.simulator import VehicleConfig
-
-            if vehicle is None:
-                raise ConfigError(f"model.kind = {self.name!r} needs the true vehicle model, "
-                                  "but the dataset does not record one (not simulated by "
-                                  "flowbelief); cv-kalman is the classical baseline for any "
-                                  "data")
-            try:
-                return ClassicalModel(self.name, cls(VehicleConfig.from_dict(vehicle),
-                                                     data.config, **spec.options))
-            except TypeError as error:
-                raise ConfigError(f"model.options for {self.name}: {error}") from None
-        if dataset is None:
-            raise ConfigError(f"model.kind = {self.name!r} is fitted on the training "
-                              "trajectories in memory; build it with the dataset (streamed "
-                              "training data, data.streaming = true, cannot fit it)")
-        try:
-            return ClassicalModel(self.name, cls.fit(dataset, data, **spec.options))
-        except TypeError as error:
-            raise ConfigError(f"model.options for {self.name}: {error}") from None
-        except ValueError as error:
-            raise ConfigError(f"model.kind = {self.name!r}: {error}") from None
-
-    def load(self, checkpoint: dict) -> Predictor:
-        """The estimator saved as ``checkpoint`` (from its ``checkpoint()``)."""
-        if self.loader is not None:
-            return self.loader(checkpoint)
-        cls = self.estimator_class()
-        if self.how == LEARNED:
-            return cls.from_checkpoint(checkpoint)
-        from flowbelief.filters.classical import ClassicalModel
-
-        return ClassicalModel(self.name, cls.from_config(checkpoint["config"]))
+    def load(self, checkpoint: dict, standardizer: Standardizer | None = None) -> Predictor:
+        """The estimator saved as ``checkpoint``."""
+        return _resolve(self.loader)(checkpoint, standardizer)
 
 
-_KINDS: dict[str, Kind] = {}
+# name, build and load ("module:function", beside the model), learned, options ("module:Class")
+_KINDS: dict[str, Kind] = {entry.name: entry for entry in (
+    Kind("flow",
+         "flowbelief.models.base:build_flow",
+         "flowbelief.models.base:load_flow",
+         True, "flowbelief.models.base:FlowOptions"),
+    Kind("gap-flow",
+         "flowbelief.models.gap_flow:build_gap_flow",
+         "flowbelief.models.gap_flow:load_gap_flow",
+         True, "flowbelief.models.gap_flow:GapFlowOptions"),
+    Kind("mdn",
+         "flowbelief.models.mdn:build_mdn",
+         "flowbelief.models.mdn:load_mdn",
+         True, "flowbelief.models.mdn:MDNOptions"),
+    Kind("cvae",
+         "flowbelief.models.cvae:build_cvae",
+         "flowbelief.models.cvae:load_cvae",
+         True, "flowbelief.models.cvae:CVAEOptions"),
+    Kind("ukf",
+         "flowbelief.filters.ukf:build_ukf",
+         "flowbelief.filters.ukf:load_ukf",
+         False, "flowbelief.filters.ukf:UKFOptions"),
+    Kind("pf",
+         "flowbelief.filters.particle:build_pf",
+         "flowbelief.filters.particle:load_pf",
+         False, "flowbelief.filters.particle:PFOptions"),
+    Kind("cv-kalman",
+         "flowbelief.filters.cv_kalman:build_cv_kalman",
+         "flowbelief.filters.cv_kalman:load_cv_kalman",
+         False, "flowbelief.filters.cv_kalman:CVKalmanOptions"),
+    Kind("cv",
+         "flowbelief.filters.constant_velocity:build_cv",
+         "flowbelief.filters.constant_velocity:load_cv",
+         False, "flowbelief.filters.constant_velocity:CVOptions"),
+)}
 
 
-def _add(entry: Kind) -> None:
-    _KINDS[entry.name] = entry
-
-
-def _gap_flow(*args: object, **kwargs: object) -> Predictor:
-    """``gap-flow``'s builder: it fits its gap law (``flowbelief.models.gap_flow``)."""
-    from flowbelief.models.gap_flow import build_gap_flow
-
-    return build_gap_flow(*args, **kwargs)
-
-
-_add(Kind("flow", "flowbelief.models.base:BeliefModel", LEARNED))
-_add(Kind("gap-flow", "flowbelief.models.gap_flow:GapFlow", LEARNED, builder=_gap_flow))
-_add(Kind("mdn", "flowbelief.models.mdn:MixtureDensityNetwork", LEARNED))
-_add(Kind("cvae", "flowbelief.models.cvae:ConditionalVAE", LEARNED))
-_add(Kind("ukf", "flowbelief.filters.ukf:UKFBaseline", MODEL_BASED))
-_add(Kind("pf", "flowbelief.filters.particle:ParticleFilterBaseline", MODEL_BASED))
-_add(Kind("cv-kalman", "flowbelief.filters.cv_kalman:CVKalmanBaseline", FITTED))
-_add(Kind("cv", "flowbelief.filters.constant_velocity:ConstantVelocityBaseline", FITTED))
-
-
-def register(name: str, build: Builder, load_checkpoint: Loader, learned: bool = True
-             ) -> None:
-    """Add (or replace) a kind with its own functions: ``build(spec, task_data,
-    standardizer, vehicle, dataset=None)`` and ``load_checkpoint(data)``."""
-    _add(Kind(name, how=LEARNED if learned else FITTED, builder=build,
-              loader=load_checkpoint))
+def register(name: str, build: Builder, load: Loader, learned: bool = True,
+             options: type | None = None) -> None:
+    """Add (or replace) the kind ``name``: ``build(spec, data, standardizer, vehicle,
+    dataset=None)``, ``load(checkpoint, standardizer)``, whether it is ``learned``, and
+    the frozen dataclass of its ``[model.options]`` (None: unchecked)."""
+    _KINDS[name] = Kind(name, build, load, learned, options)
 
 
 def names() -> tuple[str, ...]:
@@ -185,14 +171,13 @@ def kind(name: str) -> Kind:
     return _KINDS[name]
 
 
-def build(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
-          vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
-          ) -> Predictor:
-    """A fresh estimator of ``spec.kind`` (see ``Kind.build``)."""
+def build(spec: Spec, data: TaskData, standardizer: Standardizer, vehicle: dict | None = None,
+          dataset: TrajectoryDataset | None = None) -> Predictor:
+    """A fresh estimator of ``spec.kind`` (see the module's docstring)."""
     return kind(spec.kind).build(spec, data, standardizer, vehicle, dataset)
 
 
-def from_checkpoint(checkpoint: dict) -> Predictor:
+def from_checkpoint(checkpoint: dict, standardizer: Standardizer | None = None) -> Predictor:
     """Rebuild an estimator from its checkpoint data, dispatching on its ``kind``.
 
     Raises:
@@ -201,4 +186,4 @@ def from_checkpoint(checkpoint: dict) -> Predictor:
     name = checkpoint.get("kind", "flow") if isinstance(checkpoint, dict) else None
     if name not in _KINDS:
         raise UnknownKind(f"unknown estimator kind {name!r} in checkpoint")
-    return _KINDS[name].load(checkpoint)
+    return _KINDS[name].load(checkpoint, standardizer)

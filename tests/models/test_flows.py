@@ -133,13 +133,13 @@ def test_batch_equals_one_at_a_time_and_padding_is_ignored(conditioner):
     model = make_model(conditioner)
     ctx, lengths = histories(batch=5, steps=7)
     target = torch.randn(5, 2, dtype=torch.float64)
-    batched = model.log_prob(ctx, lengths, None, target)
+    batched = model(ctx, lengths).log_prob(target)
     garbage = ctx.clone()
     for b in range(5):
         garbage[b, lengths[b]:] = 1e3 * torch.randn_like(garbage[b, lengths[b]:])
-    assert torch.allclose(model.log_prob(garbage, lengths, None, target), batched, atol=1e-9)
+    assert torch.allclose(model(garbage, lengths).log_prob(target), batched, atol=1e-9)
     for b in range(5):
-        one = model.log_prob(ctx[b:b + 1, : lengths[b]], lengths[b:b + 1], None, target[b:b + 1])
+        one = model(ctx[b:b + 1, : lengths[b]], lengths[b:b + 1]).log_prob(target[b:b + 1])
         assert torch.allclose(one, batched[b:b + 1], atol=1e-9)
 
 
@@ -148,10 +148,10 @@ def test_causal_later_observations_do_not_change_earlier_belief(conditioner):
     model = make_model(conditioner)
     ctx, _ = histories(batch=1, steps=8)
     target = torch.randn(1, 2, dtype=torch.float64)
-    short = model.log_prob(ctx[:, :4], torch.tensor([4]), None, target)
+    short = model(ctx[:, :4], torch.tensor([4])).log_prob(target)
     longer_ctx = ctx.clone()
     longer_ctx[:, 4:] += 5.0
-    same = model.log_prob(longer_ctx, torch.tensor([4]), None, target)
+    same = model(longer_ctx, torch.tensor([4])).log_prob(target)
     assert torch.allclose(short, same, atol=1e-10)
 
 
@@ -163,7 +163,7 @@ def test_every_parameter_gets_a_gradient(conditioner, family):
     # whole batch (the residual MADE's inner layer did at 8)
     ctx, lengths = histories(batch=32)
     query = torch.rand(32, 1, dtype=torch.float64)
-    loss = -model.log_prob(ctx, lengths, query, torch.randn(32, 2, dtype=torch.float64)).mean()
+    loss = -model(ctx, lengths, query).log_prob(torch.randn(32, 2, dtype=torch.float64)).mean()
     loss.backward()
     missing = [n for n, p in model.named_parameters() if p.grad is None or not p.grad.any()]
     # The published decoder's first self-attention sees one constant zero token, so its
@@ -182,8 +182,8 @@ def test_save_and_reload_identical(conditioner, family):
     back = BeliefModel.from_checkpoint(torch.load(buffer, weights_only=True)).double().eval()
     ctx, lengths = histories()
     target = torch.randn(4, 2, dtype=torch.float64)
-    assert torch.equal(model.log_prob(ctx, lengths, None, target),
-                       back.log_prob(ctx, lengths, None, target))
+    assert torch.equal(model(ctx, lengths).log_prob(target),
+                       back(ctx, lengths).log_prob(target))
 
 
 def test_physical_units_and_standardized_conversion():
@@ -198,7 +198,7 @@ def test_physical_units_and_standardized_conversion():
     ctx, lengths = histories()
     u = torch.randn(4, 2, dtype=torch.float64)
     x = u * model.target_scale + model.target_loc
-    physical = model.log_prob(ctx, lengths, None, x)
+    physical = model(ctx, lengths).log_prob(x)
     standardized = model.flow(model.embed(ctx, lengths)).log_prob(u)
     assert torch.allclose(physical + model.standardized_offset(), standardized, atol=1e-6)
 

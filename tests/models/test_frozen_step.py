@@ -41,7 +41,7 @@ def test_frozen_step_equals_step_batch_bit_for_bit(kind, dtype):
     with torch.no_grad():
         assert all(torch.equal(a, b) for a, b in zip(
             _stream(model.frozen_step(), model, points),
-            _stream(model.step_batch, model, points), strict=True))
+            _stream(model._step_batch, model, points), strict=True))
 
 
 def test_frozen_step_refuses_what_step_batch_refuses():
@@ -49,7 +49,7 @@ def test_frozen_step_refuses_what_step_batch_refuses():
     point = torch.tensor([[1e12, 0.0, 1.0]])
     hidden, first = model.conditioner.zero_state(1, point), torch.tensor([True])
     messages = []
-    for step in (model.frozen_step(), model.step_batch):
+    for step in (model.frozen_step(), model._step_batch):
         with torch.no_grad(), pytest.raises(InputError) as error:
             step(point, hidden, point, first)
         messages.append(str(error.value))
@@ -73,7 +73,7 @@ def test_frozen_step_keeps_the_weights_it_was_made_with(kind):
         fresh = _stream(model.frozen_step(), model, points)
         assert not torch.equal(fresh[0], before[0])
         assert all(torch.equal(a, b) for a, b in zip(
-            fresh, _stream(model.step_batch, model, points), strict=True))
+            fresh, _stream(model._step_batch, model, points), strict=True))
 
 
 @needs_kernels

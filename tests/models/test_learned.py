@@ -11,6 +11,7 @@ from flowbelief.models.base import ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.cvae import ConditionalVAE
 from flowbelief.models.mdn import MixtureDensityNetwork
+from flowbelief.schema import ConfigError
 
 
 def _standardizer():
@@ -42,7 +43,7 @@ def test_mdn_density_integrates_to_one():
 
 
 def test_mdn_options_are_checked():
-    with pytest.raises(ValueError, match="unknown mdn options"):
+    with pytest.raises(ConfigError, match=r"unknown key\(s\) in model.options: \[.componets.\]"):
         MixtureDensityNetwork(ModelConfig(3, 2, options={"componets": 3}))
 
 

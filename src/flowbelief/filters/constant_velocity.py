@@ -17,15 +17,24 @@ single ``tau``: use ``cv-kalman``, which mixes over the time gaps.
 
 from __future__ import annotations
 
-__all__ = ["ConstantVelocityBaseline"]
+__all__ = ["CVOptions", "ConstantVelocityBaseline", "build_cv", "load_cv"]
+
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch.distributions import Distribution, Independent, Normal
 
-from flowbelief.data.tasks import Batch, TaskConfig, TaskData, trajectory_step
+from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData, trajectory_step
 from flowbelief.data.trajectories import TrajectoryDataset
+from flowbelief.filters.classical import ClassicalModel, build_fitted, load_classical
 from flowbelief.filters.cv_kalman import target_dims
+from flowbelief.registry import Spec
+
+
+@dataclass(frozen=True)
+class CVOptions:
+    """Constant velocity's ``[model.options]``: none (its spread is fitted)."""
 
 
 class ConstantVelocityBaseline:
@@ -139,3 +148,17 @@ class ConstantVelocityBaseline:
         """What training reports: the fitted spread."""
         return {"fitted": "spread by maximum likelihood", "scale": list(self.scale),
                 "offsets_s": list(self.offsets)}
+
+
+def build_cv(spec: Spec, data: TaskData, standardizer: Standardizer,
+             vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
+             ) -> ClassicalModel:
+    """Constant velocity with its spread fitted on the training trajectories ``dataset``
+    (the registry's builder; ``spec.options`` read as ``CVOptions``: none)."""
+    return build_fitted("cv", ConstantVelocityBaseline.fit, CVOptions, spec.options, data,
+                        standardizer, dataset)
+
+
+def load_cv(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalModel:
+    """Constant velocity saved as ``checkpoint`` (the registry's loader)."""
+    return load_classical("cv", ConstantVelocityBaseline.from_config, checkpoint, standardizer)

@@ -43,10 +43,13 @@ from __future__ import annotations
 
 __all__ = [
     "CVKalmanBaseline",
+    "CVKalmanOptions",
     "CVParameters",
+    "build_cv_kalman",
     "cv_filter",
     "cv_predict",
     "fit_parameters",
+    "load_cv_kalman",
     "target_dims",
 ]
 
@@ -67,10 +70,12 @@ from torch.distributions import (
     Normal,
 )
 
-from flowbelief.data.tasks import Batch, TaskConfig, TaskData, trajectory_step
+from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData, trajectory_step
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.blocks import BoundedMixture
+from flowbelief.filters.classical import ClassicalModel, build_fitted, load_classical
 from flowbelief.filters.ukf import check_number
+from flowbelief.registry import Spec
 
 BACKENDS = ("torch", "filterpy")
 FIELDS = ("q", "r", "position_mean", "position_var", "velocity_mean", "velocity_var")
@@ -312,6 +317,28 @@ def fit_parameters(dataset: TrajectoryDataset, columns: list[int] | None = None,
 
 
 # --- the baseline ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class CVKalmanOptions:
+    """The options of ``CVKalmanBaseline.fit`` (``[model.options]``), see there.
+
+    Raises:
+        ValueError: ``gaps`` not a positive integer, or an unknown ``backend``.
+    """
+
+    gaps: int = 32
+    max_trajectories: int | None = 2000
+    max_length: int | None = 1000
+    seed: int = 0
+    max_iter: int = 200
+    backend: str = "torch"
+
+    def __post_init__(self) -> None:
+        if isinstance(self.gaps, bool) or not isinstance(self.gaps, int) or self.gaps < 1:
+            raise ValueError(f"gaps must be a positive integer, got {self.gaps!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+
+
 class CVKalmanBaseline:
     """Constant-velocity Kalman filter per observation dimension, noise fitted by ML.
 
@@ -389,8 +416,7 @@ class CVKalmanBaseline:
             max_trajectories, max_length, seed, max_iter: see ``fit_parameters``.
             backend: see the class.
         """
-        if isinstance(gaps, bool) or not isinstance(gaps, int) or gaps < 1:
-            raise ValueError(f"gaps must be a positive integer, got {gaps!r}")
+        CVKalmanOptions(gaps, max_trajectories, max_length, seed, max_iter, backend)
         target_dims(data.config, data.feature_names[:-1])  # refuse before fitting
         params, report = fit_parameters(dataset, None, max_trajectories, max_length, seed,
                                         max_iter)
@@ -616,3 +642,18 @@ def _filterpy_filter(times: np.ndarray, observations: np.ndarray, lengths: np.nd
                 kf.update(observations[row, k, dim])
             out[:, row, dim] = [kf.x[0, 0], kf.x[1, 0], kf.P[0, 0], kf.P[0, 1], kf.P[1, 1]]
     return tuple(torch.as_tensor(part) for part in out)
+
+
+def build_cv_kalman(spec: Spec, data: TaskData, standardizer: Standardizer,
+                    vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
+                    ) -> ClassicalModel:
+    """The constant-velocity Kalman filter fitted on the training trajectories ``dataset``
+    (the registry's builder; ``spec.options`` read as ``CVKalmanOptions``)."""
+    return build_fitted("cv-kalman", CVKalmanBaseline.fit, CVKalmanOptions, spec.options,
+                        data, standardizer, dataset)
+
+
+def load_cv_kalman(checkpoint: dict, standardizer: Standardizer | None = None
+                   ) -> ClassicalModel:
+    """The constant-velocity Kalman filter saved as ``checkpoint`` (the registry's loader)."""
+    return load_classical("cv-kalman", CVKalmanBaseline.from_config, checkpoint, standardizer)

@@ -62,9 +62,12 @@ References:
 from __future__ import annotations
 
 __all__ = [
+    "PFOptions",
     "ParticleFilterBaseline",
     "ParticleResult",
+    "build_pf",
     "convergence",
+    "load_pf",
     "run_particle_filter",
 ]
 
@@ -79,12 +82,19 @@ from scipy.special import logsumexp, softmax
 from torch.distributions import Distribution
 
 from flowbelief import _compat
-from flowbelief.data.tasks import Batch, TaskConfig
-from flowbelief.filters.classical import ModelBasedBaseline
+from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
+from flowbelief.data.trajectories import TrajectoryDataset
+from flowbelief.filters.classical import (
+    ClassicalModel,
+    ModelBasedBaseline,
+    build_model_based,
+    load_classical,
+)
 from flowbelief.filters.gaussian import gaussian_mixture, kalman_update
 from flowbelief.filters.linear import LinearGaussianModel
 from flowbelief.filters.schedule import Schedule, gap_log_probs
 from flowbelief.filters.ukf import BatchedUKF
+from flowbelief.registry import Spec
 from flowbelief.validation import check_number
 from flowbelief.vehicle.model import VehicleModel
 from flowbelief.vehicle.simulator import VehicleConfig
@@ -427,6 +437,38 @@ def _carry_moments(model: VehicleModel | LinearGaussianModel, mean: np.ndarray,
 
 
 # --- the baseline ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PFOptions:
+    """The particle filter's options (``[model.options]``, and ``ParticleFilterBaseline``'s
+    keywords), checked here; see ``ParticleFilterBaseline`` for each.
+
+    Raises:
+        ValueError: a value out of its range, named.
+    """
+
+    particles: int = 256
+    lag: int = 120
+    seed: int = 0
+    resample_threshold: float = 0.5
+    output: str = "moments"
+    linearize: str = "group"
+    jitter: float = 1e-9
+    chunk_rows: int = 512
+
+    def __post_init__(self) -> None:
+        _check_int("particles", self.particles, 2)
+        _check_int("lag", self.lag, 0)
+        _check_int("seed", self.seed, 0)
+        _check_int("chunk_rows", self.chunk_rows, 1)
+        check_number("resample_threshold", self.resample_threshold, low=0.0, high=1.0)
+        check_number("jitter", self.jitter, low=0.0)
+        if self.output not in OUTPUTS:
+            raise ValueError(f"output must be one of {OUTPUTS}, got {self.output!r}")
+        if self.linearize not in LINEARIZATIONS:
+            raise ValueError(f"linearize must be one of {LINEARIZATIONS}, got "
+                             f"{self.linearize!r}")
+
+
 class ParticleFilterBaseline(ModelBasedBaseline):
     """Bootstrap particle filter with the true model and a Rao-Blackwellized density.
 
@@ -476,16 +518,8 @@ class ParticleFilterBaseline(ModelBasedBaseline):
         if tuple(task.target) not in ((), ("x", "y")):  # () is the default, the position
             raise ValueError(f"the particle filter predicts the position ('x', 'y'), got "
                              f"target {task.target}")
-        _check_int("particles", particles, 2)
-        _check_int("lag", lag, 0)
-        _check_int("seed", seed, 0)
-        _check_int("chunk_rows", chunk_rows, 1)
-        check_number("resample_threshold", resample_threshold, low=0.0, high=1.0)
-        check_number("jitter", jitter, low=0.0)
-        if output not in OUTPUTS:
-            raise ValueError(f"output must be one of {OUTPUTS}, got {output!r}")
-        if linearize not in LINEARIZATIONS:
-            raise ValueError(f"linearize must be one of {LINEARIZATIONS}, got {linearize!r}")
+        PFOptions(particles, lag, seed, resample_threshold, output, linearize, jitter,
+                  chunk_rows)
         if vehicle.variant != "published":
             raise ValueError("the particle filter implements the published variant (discrete "
                              f"psi, tan steering); got variant {vehicle.variant!r}")
@@ -581,6 +615,20 @@ def convergence(vehicle: VehicleConfig, task: TaskConfig, batch: Batch,
         rows.append(row)
         previous = logp
     return rows
+
+
+def build_pf(spec: Spec, data: TaskData, standardizer: Standardizer,
+             vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
+             ) -> ClassicalModel:
+    """The particle filter with the dataset's true ``vehicle`` model for the task ``data``
+    (the registry's builder; ``spec.options`` read as ``PFOptions``)."""
+    return build_model_based("pf", ParticleFilterBaseline, PFOptions, spec.options, data,
+                             standardizer, vehicle)
+
+
+def load_pf(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalModel:
+    """The particle filter saved as ``checkpoint`` (the registry's loader)."""
+    return load_classical("pf", ParticleFilterBaseline.from_config, checkpoint, standardizer)
 
 
 __getattr__ = _compat.moved_names(__name__, {

@@ -38,17 +38,27 @@ from __future__ import annotations
 __all__ = [
     "BatchedUKF",
     "UKFBaseline",
+    "UKFOptions",
+    "build_ukf",
+    "load_ukf",
 ]
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 from torch.distributions import Distribution
 
 from flowbelief import _compat
-from flowbelief.data.tasks import Batch, TaskConfig
-from flowbelief.filters.classical import ModelBasedBaseline
+from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
+from flowbelief.data.trajectories import TrajectoryDataset
+from flowbelief.filters.classical import (
+    ClassicalModel,
+    ModelBasedBaseline,
+    build_model_based,
+    load_classical,
+)
 from flowbelief.filters.gaussian import (
     gaussian,
     gaussian_mixture,
@@ -57,6 +67,7 @@ from flowbelief.filters.gaussian import (
     robust_cholesky,
 )
 from flowbelief.filters.schedule import Schedule, gap_log_probs
+from flowbelief.registry import Spec
 from flowbelief.validation import check_number
 from flowbelief.vehicle.model import VehicleModel
 from flowbelief.vehicle.simulator import VehicleConfig
@@ -126,6 +137,36 @@ class BatchedUKF:
 BACKENDS = ("numpy", "filterpy")
 
 
+@dataclass(frozen=True)
+class UKFOptions:
+    """The UKF's options (``[model.options]``, and ``UKFBaseline``'s keywords), checked
+    here; see ``UKFBaseline`` for each.
+
+    Raises:
+        ValueError: a value out of its range, named.
+    """
+
+    alpha: float = 0.1
+    beta: float = 2.0
+    kappa: float = 0.0
+    jitter: float = 1e-10
+    psi_variance: float | None = None
+    moment_matched: bool = False
+    backend: str = "numpy"
+
+    def __post_init__(self) -> None:
+        check_number("alpha", self.alpha, low=0.0, high=1.0, low_open=True)
+        check_number("beta", self.beta, low=0.0)
+        check_number("kappa", self.kappa, low=-6.0, low_open=True)
+        check_number("jitter", self.jitter, low=0.0, low_open=True)
+        if self.psi_variance is not None:
+            check_number("psi_variance", self.psi_variance, low=0.0)
+        if not isinstance(self.moment_matched, bool):
+            raise ValueError(f"moment_matched must be a bool, got {self.moment_matched!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
+
+
 class UKFBaseline(ModelBasedBaseline):
     """Model-aware unscented Kalman filter over ``(x, y, theta, v, phi, psi)``.
 
@@ -167,20 +208,12 @@ class UKFBaseline(ModelBasedBaseline):
         if tuple(task.target) not in ((), ("x", "y")):  # () is the default, the position
             raise ValueError(f"the UKF predicts the position ('x', 'y'), got target "
                              f"{task.target}")
-        check_number("alpha", alpha, low=0.0, high=1.0, low_open=True)
-        check_number("beta", beta, low=0.0)
-        check_number("kappa", kappa, low=-6.0, low_open=True)
-        check_number("jitter", jitter, low=0.0, low_open=True)
+        UKFOptions(alpha, beta, kappa, jitter, psi_variance, moment_matched, backend)
         if psi_variance is None:
             if vehicle.scenario == "unimodal":
                 psi_variance = 0.0
             else:
                 psi_variance = 1.0 / 3.0 if vehicle.variant == "paper-text" else 1.0
-        check_number("psi_variance", psi_variance, low=0.0)
-        if not isinstance(moment_matched, bool):
-            raise ValueError(f"moment_matched must be a bool, got {moment_matched!r}")
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
         self.vehicle = vehicle
         self.task = task
         self.alpha, self.beta, self.kappa = float(alpha), float(beta), float(kappa)
@@ -358,6 +391,20 @@ def _run_schedule(engine: _Engine, schedule: Schedule) -> tuple[np.ndarray, np.n
     inverse = np.empty_like(order)
     inverse[order] = np.arange(len(order))
     return means[inverse], covs[inverse]
+
+
+def build_ukf(spec: Spec, data: TaskData, standardizer: Standardizer,
+              vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
+              ) -> ClassicalModel:
+    """The UKF with the dataset's true ``vehicle`` model for the task ``data`` (the
+    registry's builder; ``spec.options`` read as ``UKFOptions``)."""
+    return build_model_based("ukf", UKFBaseline, UKFOptions, spec.options, data,
+                             standardizer, vehicle)
+
+
+def load_ukf(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalModel:
+    """The UKF saved as ``checkpoint`` (the registry's loader)."""
+    return load_classical("ukf", UKFBaseline.from_config, checkpoint, standardizer)
 
 
 __getattr__ = _compat.moved_names(__name__, {

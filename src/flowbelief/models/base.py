@@ -1,9 +1,13 @@
-"""The belief model: standardizer + conditioning network + conditional flow.
+"""The learned estimators' base: standardizer + conditioning network + a head, and the
+conditional flow.
 
 ``BeliefModel(context, lengths, query)`` returns a ``NormalizingFlow`` distribution over the
 target in *physical* units: standardization is an affine bijection inside the model, so the
 standardized log-likelihood the paper reports is a conversion
 (``standardized = physical + sum(log target_scale)``), not a different model.
+
+``ModelSpec`` is a run file's ``[model]`` table (which estimator, its architecture, its
+options); ``ModelConfig`` is a spec sized for its task data (what a checkpoint holds).
 """
 
 from __future__ import annotations
@@ -11,9 +15,12 @@ from __future__ import annotations
 __all__ = [
     "BeliefModel",
     "ConditionalEstimator",
+    "FlowOptions",
     "InputError",
     "ModelConfig",
-    "check_context",
+    "ModelSpec",
+    "build_flow",
+    "load_flow",
     "standardized_steps",
 ]
 
@@ -29,15 +36,26 @@ from torch.distributions import AffineTransform, Distribution, TransformedDistri
 from zuko.distributions import NormalizingFlow
 from zuko.transforms import ComposedTransform
 
+from flowbelief import registry
 from flowbelief.belief import Belief, ModelSource
-from flowbelief.data.inputs import InputConfig, Shift, last_point, reference_of, step_deltas
-from flowbelief.data.tasks import Batch, Standardizer
+from flowbelief.contract import InputSpec, StepBatch
+from flowbelief.data.inputs import (
+    InputConfig,
+    Shift,
+    last_point,
+    reference_columns,
+    reference_of,
+    step_deltas,
+)
+from flowbelief.data.tasks import Batch, Standardizer, TaskData
+from flowbelief.data.trajectories import TrajectoryDataset
+from flowbelief.models import flows
 from flowbelief.models.conditioners import (
     ConditionerConfig,
     RecurrentConditioner,
     build_conditioner,
 )
-from flowbelief.models.flows import FlowConfig, build_flow
+from flowbelief.models.flows import FlowConfig
 from flowbelief.models.fused import CompiledFlow, PackedFlow, fusable
 from flowbelief.validation import InputError, RangeCheck, check_range
 
@@ -45,8 +63,36 @@ MODEL_FORMAT_VERSION = 1
 
 
 @dataclass(frozen=True)
+class ModelSpec:
+    """Which estimator, and its architecture: a run file's ``[model]`` table.
+
+    Args:
+        kind: ``flow`` or another kind of ``flowbelief.registry``.
+        conditioner: the conditioning network (learned kinds).
+        flow: the flow (``kind = "flow"`` or ``"gap-flow"``).
+        options: the kind's own options (``[model.options]``), checked against its options
+            dataclass (``registry.Kind.read_options``): a wrong key or type is a
+            ``ConfigError`` naming it (``model.options.components``).
+        inputs: what a learned model derives from the raw context (``flowbelief.data.inputs``;
+            ``InputConfig.published()`` for the paper's models).
+    """
+
+    kind: str = "flow"
+    conditioner: ConditionerConfig = field(default_factory=ConditionerConfig)
+    flow: FlowConfig = field(default_factory=FlowConfig)
+    options: dict = field(default_factory=dict)
+    inputs: InputConfig = field(default_factory=InputConfig)
+
+    def __post_init__(self) -> None:
+        # a ConfigError naming the known kinds, or the option that is wrong
+        registry.kind(self.kind).read_options(self.options)
+
+
+@dataclass(frozen=True)
 class ModelConfig:
-    """Everything needed to rebuild a model: sizes of its data and its architecture."""
+    """Everything needed to rebuild a learned model: the sizes of its data (features ``F``,
+    target ``D``, query ``Q``, the target's reference columns) and its architecture (a
+    ``ModelSpec``'s, see ``sized``)."""
 
     features: int
     target_dim: int
@@ -65,6 +111,19 @@ class ModelConfig:
         if any(c >= self.features for c in self.reference):
             raise ValueError(f"reference columns {self.reference} beyond the context's "
                              f"{self.features} features")
+
+    @classmethod
+    def sized(cls, spec: ModelSpec, data: TaskData) -> ModelConfig:
+        """``spec``'s architecture sized for the task ``data``: its feature, target and query
+        sizes; for an observation sequence, ``spec.inputs`` and the target's reference
+        columns (the published inputs for the temporal task's time)."""
+        sequence = data.config.sequence
+        return cls(data.feature_dim, data.target_dim, data.query_dim, spec.conditioner,
+                   spec.flow, dict(spec.options),
+                   inputs=spec.inputs if sequence else InputConfig.published(),
+                   reference=reference_columns(data.config.target_columns,
+                                               data.feature_names[:data.observation_dim])
+                   if sequence else ())
 
     def to_dict(self) -> dict:
         """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
@@ -91,55 +150,6 @@ class ModelConfig:
         )
 
 
-def check_context(
-    context: Tensor, lengths: Tensor, features: int, query: Tensor | None = None,
-    query_dim: int = 0, time_column: int | None = -1,
-) -> None:
-    """Validate a padded context batch; raise ``InputError`` naming the problem.
-
-    Checks the shapes (``context [B, T, F]``, ``lengths [B]``, ``query [B, Q]``), that
-    ``1 <= lengths <= T``, that valid entries are finite, and that times (the last feature)
-    strictly increase within each history.
-    """
-    if context.ndim != 3:
-        raise InputError(f"context must have shape [B, T, F], got {tuple(context.shape)}")
-    b, t, f = context.shape
-    if f != features:
-        raise InputError(f"context has {f} features per step, the model expects {features}")
-    if lengths.shape != (b,):
-        raise InputError(f"lengths must have shape [{b}], got {tuple(lengths.shape)}")
-    if context.is_meta or lengths.is_meta:  # shapes only: a meta tensor holds no values
-        _check_query_shape(query, b, query_dim)
-        return
-    if b and (lengths.min() < 1):
-        raise InputError("every history needs at least one point (got an empty history)")
-    if b and lengths.max() > t:
-        raise InputError(f"a length ({int(lengths.max())}) exceeds the context's {t} steps")
-    valid = torch.arange(t, device=lengths.device)[None] < lengths[:, None]
-    if not torch.isfinite(context[valid]).all():
-        raise InputError("context contains NaN or infinite values")
-    if time_column is not None and t > 1:
-        times = context[..., time_column]
-        step_ok = (times[:, 1:] > times[:, :-1]) | ~valid[:, 1:]
-        if not step_ok.all():
-            row = int((~step_ok).any(1).nonzero()[0])
-            raise InputError(f"times must strictly increase within a history (history {row} "
-                             "has repeated or decreasing times)")
-    _check_query_shape(query, b, query_dim)
-    if query_dim and not torch.isfinite(query).all():
-        raise InputError("query contains NaN or infinite values")
-
-
-def _check_query_shape(query: Tensor | None, b: int, query_dim: int) -> None:
-    if query_dim:
-        if query is None or query.shape != (b, query_dim):
-            shape = None if query is None else tuple(query.shape)
-            raise InputError(f"this model needs a query of shape [{b}, {query_dim}] "
-                             f"(e.g. the target time), got {shape}")
-    elif query is not None:
-        raise InputError("this model takes no query (it was trained without a target time)")
-
-
 def standardized_steps(points: Tensor, deltas: Tensor, first: Tensor, loc: Tensor,
                        scale: Tensor, delta_standardization: tuple[Tensor, Tensor] | None
                        ) -> Tensor:
@@ -158,8 +168,9 @@ class ConditionalEstimator(nn.Module):
     """Base of the learned estimators: standardization + conditioning network + a head.
 
     Subclasses set ``kind`` and implement ``head_distribution(embedding)``; everything else
-    (embedding raw contexts, the estimator contract of ``flowbelief.contract``: predictions,
-    the training loss, the streaming step; beliefs, checkpoints) is shared.
+    is shared: the estimator contract of ``flowbelief.contract`` (``predict``, ``belief``,
+    ``checkpoint``, the training loss, the streaming step), embedding raw contexts into
+    context vectors (``embed``) and their beliefs (``distribution``).
 
     Args:
         config: sizes and architecture.
@@ -168,6 +179,7 @@ class ConditionalEstimator(nn.Module):
 
     kind = "base"
     exact_log_prob = True
+    learned = True
     compilable = False  # whether ``compiled_distribution`` serves this model
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
@@ -188,13 +200,19 @@ class ConditionalEstimator(nn.Module):
         self.head_dim = self.conditioner.embedding_dim + config.query_dim
         self.context_dim = self.head_dim + (config.target_dim if self.uses_reference else 0)
 
-    def options(self, defaults: dict) -> dict:
-        """``config.options`` over ``defaults``; unknown option names raise ``ValueError``."""
-        unknown = set(self.config.options) - set(defaults)
-        if unknown:
-            raise ValueError(f"unknown {self.kind} options {sorted(unknown)}; known: "
-                             f"{sorted(defaults)}")
-        return {**defaults, **self.config.options}
+    # --- what the contract declares --------------------------------------------------------
+    @property
+    def input_spec(self) -> InputSpec:
+        """The shapes it takes and its training data's range (the standardization)."""
+        c = self.config
+        return InputSpec(c.features, c.query_dim, c.target_dim,
+                         (self.context_loc, self.context_scale),
+                         (self.query_loc, self.query_scale))
+
+    @property
+    def device(self) -> torch.device:
+        """Where its parameters and buffers are."""
+        return self.context_loc.device
 
     @property
     def standardizer(self) -> Standardizer:
@@ -202,224 +220,33 @@ class ConditionalEstimator(nn.Module):
         return Standardizer(**{f.name: getattr(self, f.name).double().cpu().numpy()
                                for f in dataclasses.fields(Standardizer)})
 
-    def step_features(self, points: Tensor, deltas: Tensor, valid: Tensor,
-                      first: Tensor) -> Tensor:
-        """The network's standardized input for raw ``points [..., F]``.
-
-        The points, and with ``inputs.deltas`` their ``deltas [..., F]`` to the step before
-        (``first``: no step before); zero where not ``valid``.
-        """
-        delta_standardization = (self.delta_loc, self.delta_scale) if self.inputs.deltas \
-            else None
-        return standardized_steps(points, deltas, first, self.context_loc,
-                                  self.context_scale, delta_standardization) * valid[..., None]
-
-    def query_features(self, query: Tensor, last: Tensor) -> Tensor:
-        """``[B, Q]``: the standardized query for the last context points ``last [B, F]``.
-
-        With ``inputs.time = "relative"`` it is the time ahead of the last observation.
-        """
-        if self.inputs.time == "relative":
-            return (query - last[:, -1:] - self.ahead_loc) / self.ahead_scale
-        return (query - self.query_loc) / self.query_scale
-
-    def embed(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
-              sequence: Tensor | None = None) -> Tensor:
-        """``[B, context_dim]``: the context vector ``distribution`` takes, for raw (physical)
-        inputs (``sequence``: which rows nest as prefixes, see ``tasks.Batch``).
-
-        It holds the conditioner's embedding ``[B, E]``, the standardized query ``[B, Q]``
-        and, where the target is modelled relative to a reference, that reference
-        ``[B, D]`` (physical units).
-        """
-        return self.context_vector(self.embed_history(context, lengths, sequence), query,
-                                   last_point(context, lengths))
-
-    def embed_history(self, context: Tensor, lengths: Tensor,
-                      sequence: Tensor | None = None) -> Tensor:
-        """``[B, E]``: the conditioner's embedding of raw (physical) contexts ``[B, T, F]``."""
-        steps = torch.arange(context.shape[1], device=context.device)
-        valid = steps[None] < lengths[:, None]
-        deltas = step_deltas(context, lengths) if self.inputs.deltas else context
-        scaled = self.step_features(context, deltas, valid,
-                                    (steps == 0)[None].expand_as(valid))
-        if sequence is None:
-            return self.conditioner(scaled, lengths)
-        return self.conditioner.forward_prefixes(scaled, lengths, sequence)
-
-    def context_vector(self, embedding: Tensor, query: Tensor | None, last: Tensor
-                        ) -> Tensor:
-        """``[B, context_dim]`` from the embedding ``[B, E]``, the query ``[B, Q]`` and the
-        histories' last points ``[B, F]``."""
-        parts = [embedding]
-        if query is not None:
-            parts.append(self.query_features(query, last))
-        if self.uses_reference:
-            parts.append(reference_of(last, self.config.reference))
-        return torch.cat(parts, -1) if len(parts) > 1 else embedding
-
-    def split(self, vector: Tensor) -> tuple[Tensor, Tensor | None]:
-        """A context vector's head part ``[B, E + Q]`` and reference ``[B, D]`` (or None)."""
-        if not self.uses_reference:
-            return vector, None
-        return vector[..., :self.head_dim], vector[..., self.head_dim:]
-
     @property
     def recurrent(self) -> bool:
-        """Whether ``step`` applies: the conditioner carries a recurrent state."""
+        """Whether the streaming step applies: the conditioner carries a recurrent state."""
         return isinstance(self.conditioner, RecurrentConditioner)
 
-    def step(self, point: Tensor, state: tuple[object, Tensor] | None = None,
-             at: Tensor | None = None) -> tuple[Tensor, tuple[object, Tensor]]:
-        """One more point of a streamed history (recurrent conditioners only).
+    @property
+    def embedding_dim(self) -> int:
+        """``E``, the length of the conditioner's embedding."""
+        return self.conditioner.embedding_dim
 
-        Args:
-            point: ``[1, F]`` the point's features (physical units, its time last).
-            state: from the previous ``step`` (None at the start of a history).
-            at: ``[1, Q]`` the target time, for models trained with one.
+    def zero_state(self, count: int, like: Tensor) -> object:
+        """The conditioner's state for ``count`` empty histories (``like``'s device, dtype)."""
+        return self.conditioner.zero_state(count, like)
 
-        Returns:
-            The context vector ``[1, context_dim]`` (for ``distribution``) and the new
-            state (``state`` itself is left as it was).
-
-        Raises:
-            InputError: a time not after the previous point's, values far outside the
-                training data, or a missing, unexpected or too early ``at``.
-        """
-        hidden, previous = (None, None) if state is None else state
-        t = float(point[0, -1])
-        if previous is not None and t <= float(previous[0, -1]):
-            raise InputError(f"times must strictly increase: got t = {t} after "
-                             f"t = {float(previous[0, -1])}")
-        if self.config.query_dim:
-            if at is None:
-                raise InputError("this model predicts at a given later time: pass at=T > t")
-            if float(at.reshape(-1)[0]) <= t:
-                raise InputError(f"at={float(at.reshape(-1)[0])} must be later than the "
-                                 f"observation's t = {t}")
-        elif at is not None:
-            raise InputError("this model was trained without a target time: drop at=")
-        first = torch.tensor([previous is None], device=point.device)
-        if hidden is None:
-            hidden = self.conditioner.zero_state(1, point)
-        if at is not None:
-            check_range(at, self.query_loc, self.query_scale, "at (the target time)")
-        embedding, hidden = self.step_batch(point, hidden, point if previous is None
-                                            else previous, first)
-        return self.context_vector(embedding, at, point), (hidden, point)
-
-    def step_batch(self, point: Tensor, hidden: object, previous: Tensor, first: Tensor
-                   ) -> tuple[Tensor, object]:
-        """One more point for each of ``K`` streamed histories, unchecked (the streaming
-        filter checks times first; values far out are refused here). ``context_vector``
-        of the result and the points gives what ``distribution`` takes.
-
-        Args:
-            point: ``[K, F]`` the new points (physical units, time last).
-            hidden: the conditioner's state for the K histories (``zero_state`` at the start).
-            previous: ``[K, F]`` each history's previous point (anything where ``first``).
-            first: ``[K]`` booleans: the point is its history's first.
-
-        Returns:
-            The embeddings ``[K, E]`` and the new state (the inputs are left as they were).
-        """
-        check_range(point, self.context_loc, self.context_scale, "the observation")
-        deltas = point - torch.where(first[:, None], point, previous)
-        scaled = self.step_features(point, deltas, first.new_ones(()), first)
-        return self.conditioner.step(scaled, hidden)
-
-    def frozen_step(self) -> Callable[[Tensor, object, Tensor, Tensor], tuple[Tensor, object]]:
-        """``step_batch`` with the weights and standardization as they are now, prepared
-        once (see ``frozen_distribution``): for a streaming filter, which steps the same
-        net at every update, without gradients. The same numbers and the same refusals of
-        values far out; it does not see later changes to the weights."""
-        check = RangeCheck(self.context_loc, self.context_scale, "the observation")
-        loc, scale = self.context_loc.detach().clone(), self.context_scale.detach().clone()
-        deltas = self.inputs.deltas
-        delta_standardization = (self.delta_loc.detach().clone(),
-                                 self.delta_scale.detach().clone()) if deltas else None
-        step = self.conditioner.step
-        if self.recurrent:
-            with torch.no_grad():
-                step = self.conditioner.frozen_step(loc.new_zeros(1, len(loc) * (1 + deltas)))
-
-        def step_batch(point: Tensor, hidden: object, previous: Tensor, first: Tensor
-                       ) -> tuple[Tensor, object]:
-            check(point)
-            steps = point - torch.where(first[:, None], point, previous)
-            # step_features without its mask: every streamed point is valid
-            return step(standardized_steps(point, steps, first, loc, scale,
-                                           delta_standardization), hidden)
-
-        return step_batch
-
-    def head_distribution(self, embedding: Tensor) -> Distribution:  # pragma: no cover
-        """The head's belief over ``target - reference`` (physical units; the target itself
-        without a reference) for the head part ``[B, E + Q]`` of a context vector."""
-        raise NotImplementedError
-
-    def distribution(self, vector: Tensor) -> Distribution:
-        """The belief (physical units) for a context vector from ``embed``; batch ``[B]``."""
-        embedding, reference = self.split(vector)
-        return self.shifted(self.head_distribution(embedding), reference)
-
-    def shifted(self, dist: Distribution, reference: Tensor | None) -> Distribution:
-        """``dist`` moved by ``reference [B, D]`` (an exact shift; None: unchanged)."""
-        if reference is None:
-            return dist
-        if isinstance(dist, NormalizingFlow):
-            return NormalizingFlow(ComposedTransform(Shift(-reference), dist.transform),
-                                   dist.base)
-        return TransformedDistribution(dist, Shift(reference))
-
-    def frozen_distribution(self) -> Callable[[Tensor], Distribution]:
-        """``distribution`` with the weights as they are now, prepared once: for serving many
-        beliefs (e.g. a streaming filter); it does not see later changes to the weights."""
-        return self.serving(self.frozen_head())
-
-    def frozen_head(self) -> Callable[[Tensor], Distribution]:
-        """``head_distribution`` prepared once (see ``frozen_distribution``)."""
-        return self.head_distribution
-
-    def serving(self, head: Callable[[Tensor], Distribution]) -> Callable[[Tensor], Distribution]:
-        """``context vector -> belief`` from a ``head`` that takes the head part."""
-        def distribution(vector: Tensor) -> Distribution:
-            embedding, reference = self.split(vector)
-            return self.shifted(head(embedding), reference)
-
-        return distribution
-
-    def compiled_distribution(self, samples: int = 100
-                              ) -> Callable[[Tensor], Distribution]:
-        """``frozen_distribution`` served through ``torch.compile`` (where ``compilable``).
-
-        Raises:
-            InputError: the model is not one that compiles.
-        """
-        raise InputError(f"a {self.kind!r} model is not served compiled")
-
-    def forward(self, context: Tensor, lengths: Tensor, query: Tensor | None = None
-                ) -> Distribution:
-        """``p(target | context)`` in physical units, batch shape ``[B]``."""
-        return self.distribution(self.embed(context, lengths, query))
+    def forward(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
+                sequence: Tensor | None = None) -> Distribution:
+        """``p(target | context)`` in physical units, batch shape ``[B]`` (``sequence``: which
+        rows nest as prefixes, see ``tasks.Batch``)."""
+        return self.distribution(self.embed(context, lengths, query, sequence))
 
     def predict(self, batch: Batch) -> Distribution:
         """The estimator contract: a ``Batch`` to its beliefs (batch ``[B]``, physical units)."""
-        return self.distribution(self.embed(batch.context, batch.lengths, batch.query,
-                                            batch.sequence))
+        return self(batch.context, batch.lengths, batch.query, batch.sequence)
 
     def training_loss(self, batch: Batch) -> Tensor:
         """The scalar loss ``fit`` minimizes: the mean negative log-likelihood (nats)."""
         return -self.predict(batch).log_prob(batch.target).mean()
-
-    def log_prob(self, context: Tensor, lengths: Tensor, query: Tensor | None,
-                 target: Tensor) -> Tensor:
-        """``[B]`` log-density (nats, physical units) of ``target [B, D]``."""
-        return self(context, lengths, query).log_prob(target)
-
-    def standardized_offset(self) -> float:
-        """Add to a physical log-density to get the standardized one: ``sum(log scale)``."""
-        return float(self.target_scale.log().sum())
 
     def belief(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
                single: bool = False, samples: int = 4096, seed: int = 0) -> Belief:
@@ -429,22 +256,11 @@ class ConditionalEstimator(nn.Module):
         it requires them) through ``log_prob`` and ``rsample``.
 
         Raises:
-            InputError: wrong shapes, NaN or infinite values, empty histories, times that do
-                not increase, values far outside the training data, or a missing or
-                unexpected query.
+            InputError: what ``input_spec.check`` refuses (wrong shapes, NaN or infinite
+                values, empty histories, times that do not increase, values far outside
+                the training data, or a missing or unexpected query).
         """
-        time_column = -1 if self.config.features > 1 else None
-        with torch.no_grad():
-            check_context(context, lengths, self.config.features, query,
-                          self.config.query_dim, time_column)
-            if not context.is_meta:  # a meta tensor has shapes, no values
-                valid = torch.arange(context.shape[1], device=lengths.device)[None] < \
-                    lengths[:, None]
-                check_range(context[valid], self.context_loc, self.context_scale,
-                            "the context")
-            if query is not None:
-                check_range(query, self.query_loc, self.query_scale,
-                            "the query (target time)")
+        self.input_spec.check(context, lengths, query)
         was_training = self.training
         self.eval()
         try:
@@ -453,7 +269,6 @@ class ConditionalEstimator(nn.Module):
             self.train(was_training)
         return Belief(ModelSource(self, vector), single=single, samples=samples, seed=seed)
 
-    # --- persistence --------------------------------------------------------------------
     def checkpoint(self) -> dict:
         """Plain data (config, tensors) that ``from_checkpoint`` rebuilds the model from."""
         return {"format": "flowbelief-model", "kind": self.kind, "version": MODEL_FORMAT_VERSION,
@@ -476,6 +291,160 @@ class ConditionalEstimator(nn.Module):
         model.load_state_dict(data["state_dict"])
         return model
 
+    # --- context vectors and their beliefs ---------------------------------------------------
+    def embed(self, context: Tensor, lengths: Tensor, query: Tensor | None = None,
+              sequence: Tensor | None = None) -> Tensor:
+        """``[B, context_dim]``: the context vector ``distribution`` takes, for raw (physical)
+        inputs (``sequence``: which rows nest as prefixes, see ``tasks.Batch``).
+
+        It holds the conditioner's embedding ``[B, E]``, the standardized query ``[B, Q]``
+        and, where the target is modelled relative to a reference, that reference
+        ``[B, D]`` (physical units).
+        """
+        return self.context_vector(self._embed_history(context, lengths, sequence), query,
+                                   last_point(context, lengths))
+
+    def context_vector(self, embedding: Tensor, query: Tensor | None, last: Tensor
+                       ) -> Tensor:
+        """``[B, context_dim]`` from the embedding ``[B, E]``, the query ``[B, Q]`` and the
+        histories' last points ``[B, F]``."""
+        parts = [embedding]
+        if query is not None:
+            parts.append(self._query_features(query, last))
+        if self.uses_reference:
+            parts.append(reference_of(last, self.config.reference))
+        return torch.cat(parts, -1) if len(parts) > 1 else embedding
+
+    def split(self, vector: Tensor) -> tuple[Tensor, Tensor | None]:
+        """A context vector's head part ``[B, E + Q]`` and reference ``[B, D]`` (or None)."""
+        if not self.uses_reference:
+            return vector, None
+        return vector[..., :self.head_dim], vector[..., self.head_dim:]
+
+    def head_distribution(self, embedding: Tensor) -> Distribution:  # pragma: no cover
+        """The head's belief over ``target - reference`` (physical units; the target itself
+        without a reference) for the head part ``[B, E + Q]`` of a context vector."""
+        raise NotImplementedError
+
+    def distribution(self, vector: Tensor) -> Distribution:
+        """The belief (physical units) for a context vector from ``embed``; batch ``[B]``."""
+        embedding, reference = self.split(vector)
+        return self._shifted(self.head_distribution(embedding), reference)
+
+    def frozen_distribution(self) -> Callable[[Tensor], Distribution]:
+        """``distribution`` with the weights as they are now, prepared once: for serving many
+        beliefs (e.g. a streaming filter); it does not see later changes to the weights."""
+        return self._serving(self._frozen_head())
+
+    def compiled_distribution(self, samples: int = 100
+                              ) -> Callable[[Tensor], Distribution]:
+        """``frozen_distribution`` served through ``torch.compile`` (where ``compilable``).
+
+        Raises:
+            InputError: the model is not one that compiles.
+        """
+        raise InputError(f"a {self.kind!r} model is not served compiled")
+
+    def standardized_offset(self) -> float:
+        """Add to a physical log-density to get the standardized one: ``sum(log scale)``."""
+        return float(self.target_scale.log().sum())
+
+    # --- the streaming step --------------------------------------------------------------
+    def frozen_step(self) -> StepBatch:
+        """One more point for each of ``K`` streamed histories (physical units, time last)
+        with the weights and standardization as they are now, prepared once: for a
+        streaming filter, which steps the same net at every update, without gradients.
+        Values far out are refused; it does not see later changes to the weights.
+
+        The step takes ``(points [K, F], state, previous [K, F], first [K])`` (``state``
+        from ``zero_state`` at the start; ``previous``: each history's previous point,
+        anything where ``first``) and gives the embeddings ``[K, E]`` (``context_vector``
+        of them and the points is what ``distribution`` takes) and the new state.
+        """
+        check = RangeCheck(self.context_loc, self.context_scale, "the observation")
+        loc, scale = self.context_loc.detach().clone(), self.context_scale.detach().clone()
+        deltas = self.inputs.deltas
+        delta_standardization = (self.delta_loc.detach().clone(),
+                                 self.delta_scale.detach().clone()) if deltas else None
+        step = self.conditioner.step
+        if self.recurrent:
+            with torch.no_grad():
+                step = self.conditioner.frozen_step(loc.new_zeros(1, len(loc) * (1 + deltas)))
+
+        def step_batch(point: Tensor, hidden: object, previous: Tensor, first: Tensor
+                       ) -> tuple[Tensor, object]:
+            check(point)
+            steps = point - torch.where(first[:, None], point, previous)
+            # _step_features without its mask: every streamed point is valid
+            return step(standardized_steps(point, steps, first, loc, scale,
+                                           delta_standardization), hidden)
+
+        return step_batch
+
+    def _step_batch(self, point: Tensor, hidden: object, previous: Tensor, first: Tensor
+                    ) -> tuple[Tensor, object]:
+        """``frozen_step``'s step with the weights as they are at each call (and gradients)."""
+        check_range(point, self.context_loc, self.context_scale, "the observation")
+        deltas = point - torch.where(first[:, None], point, previous)
+        scaled = self._step_features(point, deltas, first.new_ones(()), first)
+        return self.conditioner.step(scaled, hidden)
+
+    # --- the parts ---------------------------------------------------------------------------
+    def _step_features(self, points: Tensor, deltas: Tensor, valid: Tensor,
+                       first: Tensor) -> Tensor:
+        """The network's standardized input for raw ``points [..., F]``.
+
+        The points, and with ``inputs.deltas`` their ``deltas [..., F]`` to the step before
+        (``first``: no step before); zero where not ``valid``.
+        """
+        delta_standardization = (self.delta_loc, self.delta_scale) if self.inputs.deltas \
+            else None
+        return standardized_steps(points, deltas, first, self.context_loc,
+                                  self.context_scale, delta_standardization) * valid[..., None]
+
+    def _query_features(self, query: Tensor, last: Tensor) -> Tensor:
+        """``[B, Q]``: the standardized query for the last context points ``last [B, F]``.
+
+        With ``inputs.time = "relative"`` it is the time ahead of the last observation.
+        """
+        if self.inputs.time == "relative":
+            return (query - last[:, -1:] - self.ahead_loc) / self.ahead_scale
+        return (query - self.query_loc) / self.query_scale
+
+    def _embed_history(self, context: Tensor, lengths: Tensor,
+                       sequence: Tensor | None = None) -> Tensor:
+        """``[B, E]``: the conditioner's embedding of raw (physical) contexts ``[B, T, F]``."""
+        steps = torch.arange(context.shape[1], device=context.device)
+        valid = steps[None] < lengths[:, None]
+        deltas = step_deltas(context, lengths) if self.inputs.deltas else context
+        scaled = self._step_features(context, deltas, valid,
+                                     (steps == 0)[None].expand_as(valid))
+        if sequence is None:
+            return self.conditioner(scaled, lengths)
+        return self.conditioner.forward_prefixes(scaled, lengths, sequence)
+
+    def _shifted(self, dist: Distribution, reference: Tensor | None) -> Distribution:
+        """``dist`` moved by ``reference [B, D]`` (an exact shift; None: unchanged)."""
+        if reference is None:
+            return dist
+        if isinstance(dist, NormalizingFlow):
+            return NormalizingFlow(ComposedTransform(Shift(-reference), dist.transform),
+                                   dist.base)
+        return TransformedDistribution(dist, Shift(reference))
+
+    def _frozen_head(self) -> Callable[[Tensor], Distribution]:
+        """``head_distribution`` prepared once (see ``frozen_distribution``)."""
+        return self.head_distribution
+
+    def _serving(self, head: Callable[[Tensor], Distribution]
+                 ) -> Callable[[Tensor], Distribution]:
+        """``context vector -> belief`` from a ``head`` that takes the head part."""
+        def distribution(vector: Tensor) -> Distribution:
+            embedding, reference = self.split(vector)
+            return self._shifted(head(embedding), reference)
+
+        return distribution
+
 
 class BeliefModel(ConditionalEstimator):
     """Conditional normalizing flow ``p(target | context)`` with standardization inside.
@@ -490,7 +459,7 @@ class BeliefModel(ConditionalEstimator):
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__(config, standardizer)
-        self.flow = build_flow(config.flow, config.target_dim, self.head_dim)
+        self.flow = flows.build_flow(config.flow, config.target_dim, self.head_dim)
         self.fused = fusable(self.flow)
 
     @property
@@ -511,7 +480,7 @@ class BeliefModel(ConditionalEstimator):
         if not self.compilable:
             raise InputError("only the affine ('maf') flow is served compiled")
         with torch.no_grad():
-            programs = CompiledFlow(self.packed())
+            programs = CompiledFlow(self._packed())
         try:
             programs.warm_up(torch.zeros(1, self.head_dim), samples=samples)
         except Exception as error:  # torch.compile's failures come in many types
@@ -519,18 +488,18 @@ class BeliefModel(ConditionalEstimator):
                 f"compile=True: torch.compile failed ({type(error).__name__}: {error}). It "
                 "needs a working C++ compiler for its CPU backend; use compile=False to "
                 "serve uncompiled") from error
-        return self.serving(programs.distribution)
+        return self._serving(programs.distribution)
 
-    def packed(self) -> PackedFlow:
+    def _packed(self) -> PackedFlow:
         """The flow's parameters packed for ``distribution`` (pack once to serve many)."""
         return PackedFlow.pack(self.flow, self.head_loc, self.head_scale)
 
-    def frozen_head(self) -> Callable[[Tensor], NormalizingFlow]:
+    def _frozen_head(self) -> Callable[[Tensor], NormalizingFlow]:
         """The flow with its parameters packed once (see the base class)."""
         if not self.fused:
             return self.head_distribution
         with torch.no_grad():
-            packed = self.packed()
+            packed = self._packed()
         return partial(self.head_distribution, packed=packed)
 
     def head_distribution(self, embedding: Tensor, packed: PackedFlow | None = None
@@ -539,14 +508,34 @@ class BeliefModel(ConditionalEstimator):
 
         Args:
             embedding: ``[B, E + Q]``.
-            packed: parameters from ``packed()`` (by default packed anew, which keeps
+            packed: parameters from ``_packed()`` (by default packed anew, which keeps
                 gradients flowing); only used while ``fused``.
         """
         if self.fused:
-            packed = self.packed() if packed is None else packed
+            packed = self._packed() if packed is None else packed
             return packed.distribution(embedding)
         standardized = self.flow(embedding)
         to_standard = AffineTransform(-self.head_loc / self.head_scale,
                                       1.0 / self.head_scale, event_dim=1)
         return NormalizingFlow(ComposedTransform(to_standard, standardized.transform),
                                standardized.base)
+
+
+@dataclass(frozen=True)
+class FlowOptions:
+    """The flow's ``[model.options]``: none (its architecture is ``[model.flow]`` and
+    ``[model.conditioner]``)."""
+
+
+def build_flow(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
+               vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
+               ) -> BeliefModel:
+    """A fresh flow of ``spec`` sized for the task ``data`` (the registry's builder;
+    ``vehicle`` and ``dataset`` are not used)."""
+    return BeliefModel(ModelConfig.sized(spec, data), standardizer)
+
+
+def load_flow(checkpoint: dict, standardizer: Standardizer | None = None) -> BeliefModel:
+    """The flow saved as ``checkpoint`` (the registry's loader; it holds its own
+    standardization)."""
+    return BeliefModel.from_checkpoint(checkpoint)

@@ -10,28 +10,53 @@ bound (Burda et al., 2016) with ``importance`` samples, a lower bound that tight
 grow, and the estimator says so (``exact_log_prob = False``). Samples are exact draws from
 the model and serve the KL metric.
 
-Options (``model.options``): ``latent`` (2), ``hidden`` (64), ``layers`` (8),
-``importance`` (64).
+Options (``[model.options]``, ``CVAEOptions``): ``latent`` (2), ``hidden`` (64), ``layers``
+(8), ``importance`` (64).
 """
 
 from __future__ import annotations
 
-__all__ = ["ConditionalVAE", "CVAEBelief"]
+__all__ = ["CVAEBelief", "CVAEOptions", "ConditionalVAE", "build_cvae", "load_cvae"]
 
 import math
+from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import Tensor, nn
 from torch.distributions import Distribution, Normal, constraints
 
-from flowbelief.data.tasks import Batch, Standardizer
+from flowbelief.data.tasks import Batch, Standardizer, TaskData
+from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.blocks import align_down, block_rows
-from flowbelief.models.base import ConditionalEstimator, ModelConfig
+from flowbelief.models.base import ConditionalEstimator, ModelConfig, ModelSpec
+from flowbelief.schema import check_ranges, from_dict
 
-CVAE_OPTIONS = {"latent": 2, "hidden": 64, "layers": 8, "importance": 64}
 ROW_ALIGN = 64  # values per block: a multiple (a reduction over the importance samples
 # vectorizes over 32 or more values; a block of another width sums in another order, so
 # blocks of whole 64s meet the same vectorized code, the same last bits, as one pass)
+
+
+@dataclass(frozen=True)
+class CVAEOptions:
+    """The CVAE's ``[model.options]``, each a positive integer.
+
+    Args:
+        latent: the latent's dimension.
+        hidden: the width of the encoder's and the decoder's tanh layers.
+        layers: the number of those layers (each network).
+        importance: importance samples of ``log_prob``'s bound.
+    """
+
+    latent: int = 2
+    hidden: int = 64
+    layers: int = 8
+    importance: int = 64
+    RANGES: ClassVar[dict] = {"latent": (1, None), "hidden": (1, None), "layers": (1, None),
+                              "importance": (1, None)}
+
+    def __post_init__(self) -> None:
+        check_ranges(self, "model.options", self.RANGES)
 
 
 def _mlp(inputs: int, hidden: int, layers: int, outputs: int) -> nn.Sequential:
@@ -94,17 +119,14 @@ class ConditionalVAE(ConditionalEstimator):
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__(config, standardizer)
-        options = self.options(CVAE_OPTIONS)
-        for key, value in options.items():
-            if not isinstance(value, int) or value < 1:
-                raise ValueError(f"CVAE option {key} must be a positive integer, got {value!r}")
-        self.latent, self.importance = options["latent"], options["importance"]
-        self.hidden = options["hidden"]
+        options = from_dict(CVAEOptions, config.options, "model.options")
+        self.latent, self.importance = options.latent, options.importance
+        self.hidden = options.hidden
         d = config.target_dim
-        self.encoder = _mlp(d + self.head_dim, options["hidden"], options["layers"],
+        self.encoder = _mlp(d + self.head_dim, options.hidden, options.layers,
                             2 * self.latent)
-        self.decoder = _mlp(self.latent + self.head_dim, options["hidden"],
-                            options["layers"], 2 * d)
+        self.decoder = _mlp(self.latent + self.head_dim, options.hidden, options.layers,
+                            2 * d)
 
     def _standard(self, x: Tensor) -> Tensor:
         return (x - self.head_loc) / self.head_scale
@@ -173,3 +195,15 @@ class ConditionalVAE(ConditionalEstimator):
                                                      batch.query, batch.sequence))
         target = batch.target if reference is None else batch.target - reference
         return -self._log_weights(target, embedding, 1).mean()
+
+
+def build_cvae(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
+               vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
+               ) -> ConditionalVAE:
+    """A fresh CVAE of ``spec`` sized for the task ``data`` (the registry's builder)."""
+    return ConditionalVAE(ModelConfig.sized(spec, data), standardizer)
+
+
+def load_cvae(checkpoint: dict, standardizer: Standardizer | None = None) -> ConditionalVAE:
+    """The CVAE saved as ``checkpoint`` (the registry's loader)."""
+    return ConditionalVAE.from_checkpoint(checkpoint)

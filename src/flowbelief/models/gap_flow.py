@@ -13,7 +13,8 @@ that learns the marginal directly (see the docs' results page).
 
 from __future__ import annotations
 
-__all__ = ["GapFlow", "GapLaw", "GapMixture", "build_gap_flow"]
+__all__ = ["GapFlow", "GapFlowOptions", "GapLaw", "GapMixture", "build_gap_flow",
+           "load_gap_flow"]
 
 import dataclasses
 import math
@@ -25,12 +26,14 @@ import torch
 from torch import Tensor
 from torch.distributions import Categorical, Distribution, constraints
 
-from flowbelief.data.inputs import last_point
+from flowbelief.data.inputs import last_point, reference_columns
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.evaluation.blocks import align_down, block_rows, draw_blocks, normal_chunk_sizes
-from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.base import BeliefModel, ModelConfig, ModelSpec
+from flowbelief.schema import ConfigError, from_dict
 from flowbelief.validation import InputError
+from flowbelief.vehicle.simulator import VehicleConfig
 
 GRID_TOLERANCE = 1e-3  # a time step may differ from a multiple of the grid by this fraction
 PRIOR_COUNTS = 10.0  # pseudo-observations pulling each gap's hazard to the pooled one
@@ -290,13 +293,13 @@ class GapFlow(BeliefModel):
         e = embedding.shape[-1]
         return torch.cat([vector[:, :e], last[:, -1:], vector[:, e:]], -1)
 
-    def known_time_vector(self, embedding: Tensor, target_time: Tensor, last: Tensor
-                          ) -> Tensor:
+    def _known_time_vector(self, embedding: Tensor, target_time: Tensor, last: Tensor
+                           ) -> Tensor:
         """The component's context vector ``[B, E + 1 (+ D)]`` at ``target_time [B, 1]``
         (the known-time flow's own ``context_vector``)."""
         return super().context_vector(embedding, target_time.to(embedding.dtype), last)
 
-    def components(self, vector: Tensor) -> tuple[Tensor, Tensor]:
+    def _components(self, vector: Tensor) -> tuple[Tensor, Tensor]:
         """For context vectors ``[B, C]``: the components' vectors ``[B, G, C]`` and the
         gaps' log-weights ``[B, G]``."""
         e = self.conditioner.embedding_dim
@@ -305,31 +308,31 @@ class GapFlow(BeliefModel):
         b, g = logw.shape
         times = (t_last.double()[:, None] + ahead[None]).to(vector.dtype)  # [B, G]
         last = t_last[:, None].expand(b, g).reshape(-1, 1)
-        query = self.query_features(times.reshape(-1, 1), last)
+        query = self._query_features(times.reshape(-1, 1), last)
         parts = [embedding[:, None].expand(b, g, e), query.reshape(b, g, 1)]
         if self.uses_reference:
             ref = vector[:, e + 1:]
             parts.append(ref[:, None].expand(b, g, ref.shape[-1]))
         return torch.cat(parts, -1), logw
 
-    def mixture(self, vector: Tensor, component: Callable[[Tensor], Distribution]
-                ) -> GapMixture:
+    def _mixture(self, vector: Tensor, component: Callable[[Tensor], Distribution]
+                 ) -> GapMixture:
         """The ``GapMixture`` for context vectors ``[B, C]`` with a component family."""
-        vectors, logw = self.components(vector)
+        vectors, logw = self._components(vector)
         return GapMixture(component, vectors, logw, self.config.target_dim)
 
-    def known_time_distribution(self, vector: Tensor) -> Distribution:
+    def _known_time_distribution(self, vector: Tensor) -> Distribution:
         """The flow at a known time for component vectors ``[K, E + 1 (+ D)]``."""
         return super().distribution(vector)
 
     def distribution(self, vector: Tensor) -> GapMixture:
         """The belief (physical units) for context vectors from ``embed``; batch ``[B]``."""
-        return self.mixture(vector, self.known_time_distribution)
+        return self._mixture(vector, self._known_time_distribution)
 
     def frozen_distribution(self) -> Callable[[Tensor], Distribution]:
         """``distribution`` with the flow's parameters packed once (see the base class)."""
-        component = self.serving(self.frozen_head())
-        return lambda vector: self.mixture(vector, component)
+        component = self._serving(self._frozen_head())
+        return lambda vector: self._mixture(vector, component)
 
     def training_loss(self, batch: Batch) -> Tensor:
         """The mean negative log-likelihood at each pair's true target time (nats)."""
@@ -337,21 +340,23 @@ class GapFlow(BeliefModel):
             raise InputError("a gap-flow trains on each pair's target time (Batch."
                              "target_time); this batch has none")
         last = last_point(batch.context, batch.lengths)
-        embedding = self.embed_history(batch.context, batch.lengths, batch.sequence)
-        vector = self.known_time_vector(embedding, batch.target_time[:, None], last)
-        return -self.known_time_distribution(vector).log_prob(batch.target).mean()
+        embedding = self._embed_history(batch.context, batch.lengths, batch.sequence)
+        vector = self._known_time_vector(embedding, batch.target_time[:, None], last)
+        return -self._known_time_distribution(vector).log_prob(batch.target).mean()
 
 
-def build_gap_flow(spec: object, data: TaskData, standardizer: Standardizer,
+@dataclass(frozen=True)
+class GapFlowOptions:
+    """The gap-flow's ``[model.options]``: none (its gap law is fitted on the training
+    trajectories, and kept in the checkpoint's options)."""
+
+
+def build_gap_flow(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
                    vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
                    ) -> GapFlow:
     """A fresh ``GapFlow`` for the history task ``data`` (the registry's builder): the gap
     law fitted on ``dataset`` (censored at the vehicle's horizon for simulated data), the
     known-time query's standardization fitted on the pairs' target times."""
-    from flowbelief.data.inputs import reference_columns
-    from flowbelief.schema import ConfigError
-    from flowbelief.vehicle.simulator import VehicleConfig
-
     task = data.config
     if task.kind != "history" or task.known_time or task.horizon_seconds is not None:
         raise ConfigError("model.kind = 'gap-flow' is for the history task with the target "
@@ -363,9 +368,7 @@ def build_gap_flow(spec: object, data: TaskData, standardizer: Standardizer,
     if dataset is None:
         raise ConfigError("model.kind = 'gap-flow' fits its gap law on the training "
                           "trajectories in memory (data.streaming = true cannot fit it)")
-    if spec.options:
-        raise ConfigError(f"model.kind = 'gap-flow' takes no model.options, got "
-                          f"{sorted(spec.options)}")
+    from_dict(GapFlowOptions, spec.options, "model.options")  # none: refuses any
     end = VehicleConfig.from_dict(vehicle).horizon if vehicle is not None else None
     try:
         law = GapLaw.fit(dataset, end=end)
@@ -381,3 +384,8 @@ def build_gap_flow(spec: object, data: TaskData, standardizer: Standardizer,
         reference=reference_columns(task.target_columns,
                                     data.feature_names[:data.observation_dim]))
     return GapFlow(config, inner)
+
+
+def load_gap_flow(checkpoint: dict, standardizer: Standardizer | None = None) -> GapFlow:
+    """The gap-flow saved as ``checkpoint`` (the registry's loader)."""
+    return GapFlow.from_checkpoint(checkpoint)

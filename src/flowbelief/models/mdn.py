@@ -5,22 +5,46 @@ Published: 5 components, two hidden layers of 8 tanh units (temporal task: the t
 input). Here it takes any conditioning network, so it also serves the history task.
 Components have full covariances (Cholesky factors with a positive diagonal).
 
-Options (``model.options``): ``components`` (5), ``hidden`` ([8, 8]).
+Options (``[model.options]``, ``MDNOptions``): ``components`` (5), ``hidden`` ([8, 8]).
 """
 
 from __future__ import annotations
 
-__all__ = ["MixtureDensityNetwork"]
+__all__ = ["MDNOptions", "MixtureDensityNetwork", "build_mdn", "load_mdn"]
+
+from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import Tensor, nn
 from torch.distributions import Categorical, MultivariateNormal
 
-from flowbelief.data.tasks import Standardizer
+from flowbelief.data.tasks import Standardizer, TaskData
+from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.blocks import BoundedMixture
-from flowbelief.models.base import ConditionalEstimator, ModelConfig
+from flowbelief.models.base import ConditionalEstimator, ModelConfig, ModelSpec
+from flowbelief.schema import ConfigError, check_ranges, from_dict
 
-MDN_OPTIONS = {"components": 5, "hidden": [8, 8]}
+
+@dataclass(frozen=True)
+class MDNOptions:
+    """The MDN's ``[model.options]``.
+
+    Args:
+        components: the mixture's components ``K`` (at least 1).
+        hidden: the widths of the head's tanh layers (at least one layer, each at least 1).
+    """
+
+    components: int = 5
+    hidden: tuple[int, ...] = (8, 8)
+    RANGES: ClassVar[dict] = {"components": (1, None), "hidden": (1, None)}
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        check_ranges(self, "model.options", {"components": self.RANGES["components"]})
+        if not self.hidden or min(self.hidden) < 1:
+            raise ConfigError(f"model.options.hidden must list one or more positive layer "
+                              f"widths, got {list(self.hidden)}")
 
 
 class MixtureDensityNetwork(ConditionalEstimator):
@@ -30,12 +54,9 @@ class MixtureDensityNetwork(ConditionalEstimator):
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__(config, standardizer)
-        options = self.options(MDN_OPTIONS)
-        self.components = int(options["components"])
-        hidden = [int(h) for h in options["hidden"]]
-        if self.components < 1 or not hidden or min(hidden) < 1:
-            raise ValueError(f"MDN needs components >= 1 and positive hidden sizes, got "
-                             f"{options}")
+        options = from_dict(MDNOptions, config.options, "model.options")
+        self.components = options.components
+        hidden = list(options.hidden)
         d = config.target_dim
         self.tril = torch.tril_indices(d, d)
         outputs = self.components * (1 + d + self.tril.shape[1])
@@ -63,3 +84,16 @@ class MixtureDensityNetwork(ConditionalEstimator):
         factor = scale[:, None] * factor
         return BoundedMixture(Categorical(logits=logits),
                               MultivariateNormal(loc, scale_tril=factor))
+
+
+def build_mdn(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
+              vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
+              ) -> MixtureDensityNetwork:
+    """A fresh MDN of ``spec`` sized for the task ``data`` (the registry's builder)."""
+    return MixtureDensityNetwork(ModelConfig.sized(spec, data), standardizer)
+
+
+def load_mdn(checkpoint: dict, standardizer: Standardizer | None = None
+             ) -> MixtureDensityNetwork:
+    """The MDN saved as ``checkpoint`` (the registry's loader)."""
+    return MixtureDensityNetwork.from_checkpoint(checkpoint)

@@ -2,9 +2,10 @@
 
 Every estimator (the flow, and the baselines) offers the contract of ``flowbelief.contract``
 (``predict(batch) -> torch distribution``, batch ``[B]``, event ``[D]``, physical units;
-``checkpoint() -> dict``) and is built and rebuilt through its ``kind`` in
-``flowbelief.registry``. An ``Estimator`` wraps a trained one with its run configuration and
-turns raw histories into ``Belief`` objects.
+``belief(context, lengths, query) -> Belief``; ``checkpoint() -> dict``; ``input_spec``,
+what it takes) and is built and rebuilt through its ``kind`` in ``flowbelief.registry``. An
+``Estimator`` wraps a trained one with its run configuration and turns raw histories into
+``Belief`` objects; it uses nothing of the estimator but the contract.
 """
 
 from __future__ import annotations
@@ -19,27 +20,21 @@ __all__ = [
 ]
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
-import numpy as np
 import torch
 
 from flowbelief import registry
 from flowbelief.belief import Belief, DistributionSource
-from flowbelief.config import ConfigError, ModelSpec, RunConfig, load_config
+from flowbelief.config import ConfigError, RunConfig, load_config
 from flowbelief.contract import Predictor
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
-from flowbelief.models.base import (
-    ConditionalEstimator,
-    InputError,
-    check_context,
-)
+from flowbelief.errors import TrainingError
+from flowbelief.files import read_checkpoint, read_json
+from flowbelief.models.base import ModelSpec
+from flowbelief.online import StreamingFilter
 from flowbelief.registry import register
-from flowbelief.validation import as_device, as_numbers, check_history_length, check_range
-
-if TYPE_CHECKING:
-    from flowbelief.online import StreamingFilter
+from flowbelief.validation import InputError, as_device, as_numbers
 
 
 class RunError(ValueError):
@@ -54,10 +49,11 @@ def build_model(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
     return registry.build(spec, data, standardizer, vehicle, dataset=dataset)
 
 
-def model_from_checkpoint(data: dict) -> Predictor:
-    """Rebuild an estimator from its checkpoint data (dispatching on ``kind``)."""
+def model_from_checkpoint(data: dict, standardizer: Standardizer | None = None) -> Predictor:
+    """Rebuild an estimator from its checkpoint data (dispatching on ``kind``), with its
+    run's ``standardizer`` (which a classical filter checks its inputs against)."""
     try:
-        return registry.from_checkpoint(data)
+        return registry.from_checkpoint(data, standardizer)
     except registry.UnknownKind as error:
         raise RunError(str(error)) from None
 
@@ -85,12 +81,6 @@ class Estimator:
         self._device = torch.device("cpu")
 
     @property
-    def learned(self) -> bool:
-        """Whether the model is a learned one (a ``ConditionalEstimator``, on ``device``);
-        classical filters compute on the CPU (numpy) and hand their beliefs to ``device``."""
-        return isinstance(self.model, ConditionalEstimator)
-
-    @property
     def device(self) -> torch.device:
         """Where the estimator's beliefs live (and a learned model computes)."""
         return self._device
@@ -103,7 +93,7 @@ class Estimator:
             InputError: a device that does not exist here.
         """
         device = as_device(device)
-        if self.learned:
+        if self.model.learned:  # a classical filter computes on the CPU
             self.model.to(device)
         self._device = device
         return self
@@ -133,46 +123,23 @@ class Estimator:
         """The model's beliefs for a ``Batch`` (no gradients), on ``device`` (the batch
         is moved there, or to the CPU for a classical filter)."""
         with torch.inference_mode():
-            if self.learned:
-                return self.model.predict(batch.to(self.device))
-            dist = self.model.predict(batch.to("cpu"))
-            if self.device.type == "cpu":
+            dist = self.model.predict(batch.to(self.model.device))
+            if self.model.device.type == self.device.type:
                 return dist
             return DistributionSource(dist).to(self.device, None).distribution(None)
 
     def _history(self, times: object, observations: object) -> tuple[torch.Tensor, int]:
-        times = as_numbers(times, "times")
-        observations = as_numbers(observations, "observations")
-        if times.ndim != 1:
-            raise InputError(f"times must have shape (T,), got {times.shape}")
-        if times.shape[0] == 0:
-            raise InputError("the history is empty: give at least one observation")
-        check_history_length(times.shape[0])
-        if observations.ndim == 1 and self.observation_dim == 1:
-            observations = observations[:, None]
-        if observations.ndim != 2 or observations.shape != (times.shape[0],
-                                                            self.observation_dim):
-            raise InputError(f"observations must have shape ({times.shape[0]}, "
-                             f"{self.observation_dim}), got {observations.shape}")
-        if np.any(np.diff(times) <= 0):
-            raise InputError("times must strictly increase (found repeated or unsorted times)")
-        context = np.concatenate([observations, times[:, None]], axis=1)
+        """A raw history checked by the model's ``input_spec``, cut to the task's window:
+        the context ``[T, F]`` and its length."""
+        context = self.model.input_spec.history(times, observations)
         if self.task.window is not None:
             context = context[-self.task.window:]
         return torch.as_tensor(context, dtype=torch.float32), context.shape[0]
 
     def _query(self, at: object, last_time: float) -> float | None:
-        """The checked target time ``at`` for a history ending at ``last_time``."""
-        if not self.task.known_time:
-            if at is not None:
-                raise InputError("this model was trained without a target time: drop at=")
-            return None
-        if at is None:
-            raise InputError("this model predicts at a given time: pass at=T")
-        at = float(as_numbers(at, "at", ndim=0))
-        if at <= last_time and self.task.kind == "history":
-            raise InputError(f"at={at} must be later than the last observation ({last_time})")
-        return at
+        """The target time ``at`` for a history ending at ``last_time``, checked by the
+        model's ``input_spec``."""
+        return self.model.input_spec.target_time(at, last_time)
 
     def belief(self, times: object, observations: object = None, at: float | None = None,
                samples: int = 4096, seed: int = 0) -> Belief:
@@ -256,28 +223,16 @@ class Estimator:
         """A streaming filter over ``tracks`` (a count, or names): ``update(t, z)``,
         ``predict(t)``, ``belief()``, ``reset()``, ``state_dict()`` (see
         ``flowbelief.online.StreamingFilter``)."""
-        from flowbelief.online import StreamingFilter
-
         return StreamingFilter(self, tracks=tracks, samples=samples, max_history=max_history,
                                compile=compile)
 
     def _belief(self, batch: Batch, single: bool, samples: int, seed: int) -> Belief:
-        if self.learned:
-            batch = batch.to(self.device)
-            return self.model.belief(batch.context, batch.lengths, batch.query, single=single,
-                                     samples=samples, seed=seed)
-        features = batch.context.shape[-1]
-        check_context(batch.context, batch.lengths, features, batch.query,
-                      0 if batch.query is None else batch.query.shape[1],
-                      -1 if features > 1 else None)
-        valid = torch.arange(batch.context.shape[1])[None] < batch.lengths[:, None]
-        scale = self.standardizer
-        check_range(batch.context[valid], torch.as_tensor(scale.context_loc),
-                    torch.as_tensor(scale.context_scale), "the context")
-        with torch.inference_mode():
-            dist = self.model.predict(batch)
-        belief = Belief(dist, single=single, samples=samples, seed=seed)
-        return belief if self.device.type == "cpu" else belief.to(self.device)
+        """The model's checked belief for ``batch``, on ``device`` (computed on the model's
+        own device, and moved)."""
+        batch = batch.to(self.model.device)
+        belief = self.model.belief(batch.context, batch.lengths, batch.query, single=single,
+                                   samples=samples, seed=seed)
+        return belief if belief.device.type == self.device.type else belief.to(self.device)
 
 
 def load(run_dir: str | Path, unfinished: bool = False,
@@ -300,9 +255,8 @@ def load(run_dir: str | Path, unfinished: bool = False,
             corrupt, from an incompatible version or another run's (its run key,
             ``flowbelief.runs.binding``), named in the message.
     """
-    from flowbelief.files import read_checkpoint, read_json
+    # runs.binding raises this module's RunError: imported here, or the two would loop
     from flowbelief.runs.binding import check_key
-    from flowbelief.runs.training import TrainingError
 
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
@@ -339,7 +293,7 @@ def load(run_dir: str | Path, unfinished: bool = False,
         raise RunError(_named(run_dir / "model.pt", error)) from None
     check_key(run_dir / "model.pt", data, described.get("run_key"))  # not another run's
     try:
-        model = model_from_checkpoint(data)
+        model = model_from_checkpoint(data, standardizer)
     except (TrainingError, ValueError, KeyError, TypeError, AttributeError,
             RuntimeError) as error:
         raise RunError(_named(run_dir / "model.pt", error)) from None
