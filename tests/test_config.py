@@ -67,3 +67,33 @@ def test_saved_config_lists_only_the_keys_its_model_uses(tmp_path):
         else:
             assert "d_model" not in written.get("flow", {}) and "bins" not in written["flow"]
         assert load_config(path) == config  # reads back equal
+
+
+def test_model_options_keep_their_table_and_are_checked_by_their_kind(tmp_path):
+    """``[model.options]`` is written as given (defaults left out) and read back equal; a
+    wrong key or type is a ConfigError naming it, before any work."""
+    import tomllib
+
+    config = RunConfig.from_dict({"model": {"kind": "pf", "options": {"particles": 64}}})
+    path = save_config(config, tmp_path / "pf.toml")
+    assert tomllib.loads(path.read_text())["model"]["options"] == {"particles": 64}
+    assert load_config(path) == config
+    for options, message in [({"particle": 64}, r"unknown key\(s\) in model.options"),
+                             ({"particles": 6.4}, "model.options.particles must be of type int")]:
+        with pytest.raises(ConfigError, match=message):
+            RunConfig.from_dict({"model": {"kind": "pf", "options": options}})
+
+
+def test_the_model_section_is_the_models_spec():
+    """``[model]`` is ``flowbelief.models.base.ModelSpec`` (config composes the layers'
+    sections); config and the registry do not import each other both ways."""
+    import ast
+    import inspect
+
+    from flowbelief import config, registry
+    from flowbelief.models.base import ModelSpec
+
+    assert config.ModelSpec is ModelSpec and RunConfig().model == ModelSpec()
+    imported = {node.module for node in ast.walk(ast.parse(inspect.getsource(registry)))
+                if isinstance(node, ast.ImportFrom)}
+    assert not {m for m in imported if m and m.startswith("flowbelief.config")}

@@ -352,3 +352,16 @@ def test_streaming_on_a_device_follows_the_model(tmp_path, data):
     assert single.device.type == "meta" and single.sample(2).shape == (2, 2)
     with pytest.raises(Exception, match="no CUDA|unknown device"):
         load(estimator.run_dir, device="cuda:7" if not torch.cuda.is_available() else "gpu")
+
+
+def test_the_streaming_filter_does_not_import_the_run_loader():
+    """``runs.estimator`` builds streaming filters (``Estimator.stream``); ``online`` reads a
+    loaded run through its ``Run`` protocol and the contract, so the two do not loop."""
+    import ast
+    import inspect
+
+    from flowbelief import online
+
+    tree = ast.parse(inspect.getsource(online))
+    imported = {node.module for node in ast.walk(tree) if isinstance(node, ast.ImportFrom)}
+    assert not {m for m in imported if m and m.startswith("flowbelief.runs")}
