@@ -21,11 +21,12 @@ and nothing else of the estimators they are given.
   place of a training summary.
 - ``Streaming``: a ``Predictor`` that carries a recurrent state, so that a streaming
   filter's update costs O(1): ``frozen_step`` embeds one more point of many tracks.
+- ``Run``: a loaded run (an estimator with its task), as the streaming filter reads it.
 """
 
 from __future__ import annotations
 
-__all__ = ["InputSpec", "Predictor", "Streaming", "Trainable", "Untrained"]
+__all__ = ["InputSpec", "Predictor", "Run", "Streaming", "Trainable", "Untrained"]
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -40,7 +41,7 @@ from flowbelief.validation import InputError, as_numbers, check_history_length, 
 
 if TYPE_CHECKING:
     from flowbelief.belief import Belief
-    from flowbelief.data.tasks import Batch
+    from flowbelief.data.tasks import Batch, Standardizer, TaskConfig
 
 
 @dataclass(frozen=True, eq=False)
@@ -312,4 +313,29 @@ class Streaming(Predictor, Protocol):
 
     def compiled_distribution(self, samples: int) -> Callable[[Tensor], Any]:
         """As ``frozen_distribution``, served through ``torch.compile`` (compiled now)."""
+        ...
+
+
+class Run(Protocol):
+    """A loaded run (``flowbelief.runs.estimator.Estimator``) as the streaming filter reads
+    it: its estimator, task, standardization and device, and its checked beliefs for raw
+    histories (which a model without a recurrent state re-embeds)."""
+
+    model: Predictor
+    task: TaskConfig
+    standardizer: Standardizer
+
+    @property
+    def device(self) -> torch.device:
+        """Where its beliefs live."""
+        ...
+
+    def belief(self, times: object, observations: object = None, at: float | None = None,
+               samples: int = 4096, seed: int = 0) -> Belief:
+        """The belief for one history ``(times (T,), observations (T, O))``."""
+        ...
+
+    def beliefs(self, histories: list[tuple[object, object]], at: list[float] | None = None,
+                samples: int = 4096, seed: int = 0) -> Belief:
+        """One batched belief for many histories."""
         ...

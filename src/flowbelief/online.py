@@ -27,15 +27,13 @@ import math
 import numbers
 from collections import deque
 from collections.abc import Hashable, Sequence
-from typing import Protocol
 
 import numpy as np
 import torch
 from torch import Tensor
 
 from flowbelief.belief import Belief, ModelSource
-from flowbelief.contract import Predictor, Streaming
-from flowbelief.data.tasks import Standardizer, TaskConfig
+from flowbelief.contract import Run, Streaming
 from flowbelief.files import content_digest
 from flowbelief.validation import (
     FLOAT32_MAX,
@@ -49,32 +47,6 @@ from flowbelief.validation import (
 
 STATE_FORMAT = "flowbelief-stream"
 STATE_VERSION = 1
-
-
-class Run(Protocol):
-    """What a streaming filter reads of a loaded run (``flowbelief.runs.estimator.Estimator``):
-    its estimator (``flowbelief.contract``), task, standardization and device, and its
-    checked beliefs for raw histories (which a model without a recurrent state re-embeds).
-    """
-
-    model: Predictor
-    task: TaskConfig
-    standardizer: Standardizer
-
-    @property
-    def device(self) -> torch.device:
-        """Where its beliefs live."""
-        ...
-
-    def belief(self, times: object, observations: object = None, at: float | None = None,
-               samples: int = 4096, seed: int = 0) -> Belief:
-        """The belief for one history ``(times (T,), observations (T, O))``."""
-        ...
-
-    def beliefs(self, histories: list[tuple[object, object]], at: list[float] | None = None,
-                samples: int = 4096, seed: int = 0) -> Belief:
-        """One batched belief for many histories."""
-        ...
 
 
 class StreamingFilter:
@@ -314,10 +286,6 @@ class StreamingFilter:
         return Belief(ModelSource(self.model, vector, head=self._distribution), single=single,
                       samples=self.samples)
 
-    def _last_times(self, rows: list[int]) -> np.ndarray:
-        """The last observation's time per row (NaN where none)."""
-        return self._seen[rows]
-
     def _current(self, rows: list[int], single: bool, at: np.ndarray | None,
                  histories: list[tuple[list, list]] | None = None,
                  updated: tuple[list[int], Tensor, Tensor] | None = None) -> Belief:
@@ -349,7 +317,7 @@ class StreamingFilter:
         """
         rows, single = self._select(track)
         self._require_history(rows)
-        return self._current(rows, single, self._targets(at, rows, self._last_times(rows)))
+        return self._current(rows, single, self._targets(at, rows, self._seen[rows]))
 
     def predict(self, t: object, track: object = None) -> Belief:
         """The belief over the state at time ``t`` (one number, or one per track) without a
@@ -370,7 +338,7 @@ class StreamingFilter:
                                             "time") + ": use belief() for it")
         rows, single = self._select(track)
         self._require_history(rows)
-        return self._current(rows, single, self._targets(t, rows, self._last_times(rows)))
+        return self._current(rows, single, self._targets(t, rows, self._seen[rows]))
 
     def _require_history(self, rows: list[int]) -> None:
         empty = [self.tracks[r] for r in rows if int(self._count[r]) == 0]
@@ -417,7 +385,7 @@ class StreamingFilter:
         if never.any():
             raise InputError(f"track {self.tracks[rows[int(np.argmax(never))]]!r} has no "
                              "observation yet: its first update needs one")
-        last = np.where(missing, self._last_times(rows), times)
+        last = np.where(missing, self._seen[rows], times)
         at = self._targets(at, rows, last)
         observed = [i for i in range(len(rows)) if not missing[i]]
         if self.recurrent:
