@@ -26,8 +26,7 @@ import itertools
 import math
 import numbers
 from collections import deque
-from collections.abc import Callable, Hashable, Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Hashable, Sequence
 
 import numpy as np
 import torch
@@ -35,7 +34,7 @@ from torch import Tensor
 
 from flowbelief.belief import Belief
 from flowbelief.belief_sources import ModelSource
-from flowbelief.contract import Streaming
+from flowbelief.contract import Run, Streaming
 from flowbelief.files import content_digest
 from flowbelief.validation import (
     FLOAT32_MAX,
@@ -46,9 +45,6 @@ from flowbelief.validation import (
     as_numbers,
     check_range,
 )
-
-if TYPE_CHECKING:
-    from flowbelief.runs.estimator import Estimator
 
 STATE_FORMAT = "flowbelief-stream"
 STATE_VERSION = 1
@@ -83,7 +79,7 @@ class StreamingFilter:
         RuntimeError: ``compile`` where torch.compile does not work (no C++ compiler).
     """
 
-    def __init__(self, estimator: Estimator, tracks: int | Sequence[Hashable] = 1,
+    def __init__(self, estimator: Run, tracks: int | Sequence[Hashable] = 1,
                  samples: int = 1000, max_history: int | None = None,
                  compile: bool = False) -> None:
         task = estimator.task
@@ -106,8 +102,8 @@ class StreamingFilter:
         if self.recurrent:
             self._distribution = (self.model.compiled_distribution(self.samples) if compile
                                   else self.model.frozen_distribution())
-            self._step = _frozen_step(self.model)
-            self.dtype = self.model.context_loc.dtype
+            self._step = self.model.frozen_step()
+            self.dtype = self.model.input_spec.context_range[0].dtype
             self.kept = 1
         else:
             self.dtype = torch.float64
@@ -121,9 +117,9 @@ class StreamingFilter:
         self._histories: list[tuple[deque, deque]] = []  # non-recurrent: what each track sees
         if self.recurrent:
             like = torch.empty(0, dtype=self.dtype, device=self.device)
-            self._hidden = self.model.conditioner.zero_state(0, like)
+            self._hidden = self.model.zero_state(0, like)
             self._last = like.new_zeros(0, self.features)
-            self._embedding = like.new_zeros(0, self.model.conditioner.embedding_dim)
+            self._embedding = like.new_zeros(0, self.model.embedding_dim)
         self.add_tracks(range(as_count(tracks, "tracks", maximum=MAX_TRACKS))
                         if isinstance(tracks, numbers.Integral) else tracks)
 
@@ -148,7 +144,7 @@ class StreamingFilter:
         self._count = np.concatenate([self._count, np.zeros(n, dtype=np.int64)])
         self._seen = np.concatenate([self._seen, np.full(n, math.nan)])
         if self.recurrent:
-            zeros = self.model.conditioner.zero_state(n, self._last)
+            zeros = self.model.zero_state(n, self._last)
             self._hidden = _map2(self._hidden, zeros, lambda a, b: torch.cat([a, b], -2))
             self._last = torch.cat([self._last, self._last.new_zeros(n, self.features)])
             self._embedding = torch.cat([self._embedding,
@@ -191,7 +187,7 @@ class StreamingFilter:
         if self.recurrent:
             self._last[index.to(self.device)] = 0.0
             self._embedding[index.to(self.device)] = 0.0
-            zeros = self.model.conditioner.zero_state(len(rows), self._last)
+            zeros = self.model.zero_state(len(rows), self._last)
             _assign(self._hidden, index.to(self.device), zeros)
 
     def __len__(self) -> int:
@@ -291,10 +287,6 @@ class StreamingFilter:
         return Belief(ModelSource(self.model, vector, head=self._distribution), single=single,
                       samples=self.samples)
 
-    def _last_times(self, rows: list[int]) -> np.ndarray:
-        """The last observation's time per row (NaN where none)."""
-        return self._seen[rows]
-
     def _current(self, rows: list[int], single: bool, at: np.ndarray | None,
                  histories: list[tuple[list, list]] | None = None,
                  updated: tuple[list[int], Tensor, Tensor] | None = None) -> Belief:
@@ -326,7 +318,7 @@ class StreamingFilter:
         """
         rows, single = self._select(track)
         self._require_history(rows)
-        return self._current(rows, single, self._targets(at, rows, self._last_times(rows)))
+        return self._current(rows, single, self._targets(at, rows, self._seen[rows]))
 
     def predict(self, t: object, track: object = None) -> Belief:
         """The belief over the state at time ``t`` (one number, or one per track) without a
@@ -347,7 +339,7 @@ class StreamingFilter:
                                             "time") + ": use belief() for it")
         rows, single = self._select(track)
         self._require_history(rows)
-        return self._current(rows, single, self._targets(t, rows, self._last_times(rows)))
+        return self._current(rows, single, self._targets(t, rows, self._seen[rows]))
 
     def _require_history(self, rows: list[int]) -> None:
         empty = [self.tracks[r] for r in rows if int(self._count[r]) == 0]
@@ -394,7 +386,7 @@ class StreamingFilter:
         if never.any():
             raise InputError(f"track {self.tracks[rows[int(np.argmax(never))]]!r} has no "
                              "observation yet: its first update needs one")
-        last = np.where(missing, self._last_times(rows), times)
+        last = np.where(missing, self._seen[rows], times)
         at = self._targets(at, rows, last)
         observed = [i for i in range(len(rows)) if not missing[i]]
         if self.recurrent:
@@ -439,8 +431,7 @@ class StreamingFilter:
         if at is None:
             return None
         query = torch.as_tensor(at, dtype=self.dtype, device=self.device)[:, None]
-        check_range(query, self.model.query_loc, self.model.query_scale,
-                    "at (the target time)")
+        check_range(query, *self.model.input_spec.query_range, "at (the target time)")
         return query
 
     def _update_windows(self, rows: list[int], single: bool, times: np.ndarray,
@@ -536,7 +527,7 @@ class StreamingFilter:
         model's shapes, finite, the zero state for tracks with no observation, each last
         point at its track's ``seen`` time and within the model's range."""
         n = len(tracks)
-        like = self.model.conditioner.zero_state(n, self._last)
+        like = self.model.zero_state(n, self._last)
         expected = _flat(like)
         given = _field(state, "hidden")
         if not isinstance(given, list | tuple) or len(given) != len(expected):
@@ -563,7 +554,7 @@ class StreamingFilter:
             raise InputError(f"a corrupt streaming state: 'last' of track {tracks[i]!r} is a "
                              f"point at t = {float(last[i, -1])}, not at its last "
                              f"observation's time 'seen' ({seen[i]})")
-        check_range(last[observed], self.model.context_loc, self.model.context_scale,
+        check_range(last[observed], *self.model.input_spec.context_range,
                     "the streaming state's 'last' point")
         return _unflat(like, flat), last, embedding
 
@@ -601,13 +592,6 @@ class StreamingFilter:
 
     def _on_device(self, tensor: Tensor) -> Tensor:
         return tensor.to(device=self.device, dtype=self.dtype)
-
-
-def _frozen_step(model: object) -> Callable[[Tensor, object, Tensor, Tensor],
-                                            tuple[Tensor, object]]:
-    """The model's ``step_batch``, prepared once where it offers that (``frozen_step``)."""
-    frozen = getattr(model, "frozen_step", None)
-    return model.step_batch if frozen is None else frozen()
 
 
 # --- checks of names and of a saved state ---------------------------------------------------
