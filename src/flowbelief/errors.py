@@ -1,12 +1,15 @@
 """Exceptions shared across layers (the others live beside what raises them:
-``validation.InputError``, ``data.trajectories.DatasetError``, ``schema.ConfigError``,
-``runs.estimator.RunError``)."""
+``validation.InputError``, ``data.trajectories.DatasetError``, ``schema.ConfigError``)."""
 
-__all__ = ["OutputError", "TrainingError", "write_errno", "write_reason"]
+__all__ = ["OutputError", "RunError", "TrainingError", "write_errno", "write_reason"]
 
 import errno
 import os
 import re
+
+
+class RunError(ValueError):
+    """A run directory that cannot be used (missing, unfinished, corrupt, incompatible)."""
 
 
 class TrainingError(RuntimeError):

@@ -44,11 +44,10 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor, nn
 
-from flowbelief.errors import OutputError
+from flowbelief.errors import OutputError, RunError
 from flowbelief.files import atomic_path, read_json, refuse_special, write_json
 from flowbelief.models.base import BeliefModel, ConditionalEstimator
 from flowbelief.models.conditioners import RecurrentConditioner
-from flowbelief.runs.estimator import RunError
 
 if TYPE_CHECKING:
     from flowbelief.runs.estimator import Estimator

@@ -8,8 +8,8 @@ from click.testing import CliRunner
 
 from flowbelief.cli import main
 from flowbelief.data import hdf5 as datasets
+from flowbelief.errors import RunError
 from flowbelief.evaluation.metrics import clustered_mean_and_se, mean_and_se
-from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import paired_gap
 from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import simulate

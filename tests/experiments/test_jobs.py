@@ -8,10 +8,10 @@ import pytest
 from click.testing import CliRunner
 
 from flowbelief.cli import main
+from flowbelief.errors import RunError
 from flowbelief.experiments import load_profile
 from flowbelief.experiments.jobs import run_jobs
 from flowbelief.experiments.reproduce import reproduce, run_dir, run_items
-from flowbelief.runs.estimator import RunError
 
 RUNS = {"history-ukf", "temporal-mdn"}  # three items: temporal-mdn has two seeds in tiny
 

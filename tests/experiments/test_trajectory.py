@@ -10,11 +10,11 @@ import matplotlib.pyplot as plt
 import pytest
 
 from flowbelief.data.tasks import build_task
+from flowbelief.errors import RunError
 from flowbelief.experiments import load_profile, reproduce
 from flowbelief.experiments.report import render_report
 from flowbelief.experiments.reproduce import run_dir
 from flowbelief.files import read_json
-from flowbelief.runs.estimator import RunError
 from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import simulate
 

@@ -6,9 +6,10 @@ import pytest
 import torch
 
 from flowbelief.data.tasks import TaskConfig, build_task
+from flowbelief.filters.convergence import convergence
 from flowbelief.filters.gaussian import gaussian_mixture
 from flowbelief.filters.linear import LinearGaussianModel
-from flowbelief.filters.particle import ParticleFilterBaseline, convergence, run_particle_filter
+from flowbelief.filters.particle import ParticleFilterBaseline, run_particle_filter
 from flowbelief.filters.schedule import Schedule, gap_log_probs
 from flowbelief.filters.ukf import UKFBaseline
 from flowbelief.vehicle.model import VehicleConfig

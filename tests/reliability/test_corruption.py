@@ -22,8 +22,9 @@ from flowbelief.config import CHECKSUM_LINE, EditedConfigWarning, load_config
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.published import save_published
 from flowbelief.data.trajectories import DatasetError
+from flowbelief.errors import RunError
 from flowbelief.files import read_checkpoint, read_json, save_torch
-from flowbelief.runs.estimator import RunError, load
+from flowbelief.runs.estimator import load
 from flowbelief.runs.training import TrainingError
 from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import simulate

@@ -21,9 +21,10 @@ import torch
 
 from flowbelief.config import load_config
 from flowbelief.data import hdf5 as datasets
+from flowbelief.errors import RunError
 from flowbelief.experiments import reproduce
 from flowbelief.files import read_checkpoint, read_json
-from flowbelief.runs.estimator import RunError, load
+from flowbelief.runs.estimator import load
 from flowbelief.runs.pipeline import train_run
 from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import simulate

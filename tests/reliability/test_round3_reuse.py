@@ -18,8 +18,9 @@ from click.testing import CliRunner
 from flowbelief.cli import main
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.seal import fingerprint
+from flowbelief.errors import RunError
 from flowbelief.runs.binding import DataMismatch
-from flowbelief.runs.estimator import RunError, load
+from flowbelief.runs.estimator import load
 from flowbelief.runs.pipeline import evaluate_run, train_run
 from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import simulate

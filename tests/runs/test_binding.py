@@ -12,8 +12,8 @@ from flowbelief.cli import main
 from flowbelief.config import RunConfig, load_config
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.seal import fingerprint
+from flowbelief.errors import RunError
 from flowbelief.runs.binding import DataMismatch
-from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import evaluate_run, evaluation_path, train_run
 from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import simulate

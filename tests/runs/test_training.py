@@ -10,11 +10,12 @@ from conftest import train_interrupted
 from flowbelief.config import DataConfig, ModelSpec, RunConfig, TrainConfig
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.tasks import TaskConfig
+from flowbelief.errors import RunError
 from flowbelief.files import read_checkpoint, save_torch
 from flowbelief.models.base import InputError
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
-from flowbelief.runs.estimator import RunError, load
+from flowbelief.runs.estimator import load
 from flowbelief.runs.optimizer import FlatAdam
 from flowbelief.runs.pipeline import evaluate_run, train_run
 from flowbelief.runs.training import TrainingError

@@ -19,11 +19,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from flowbelief.errors import RunError
 from flowbelief.experiments.profiles import RunSpec, load_profile
 from flowbelief.experiments.report import format_duration
 from flowbelief.experiments.reproduce import make_datasets, run_items, shard_status
 from flowbelief.files import read_json, write_json
-from flowbelief.runs.estimator import RunError
 
 STOP_WAIT_S = 30.0  # how long a stopped shard gets to exit before it is killed
 

@@ -30,12 +30,12 @@ import numpy as np
 from flowbelief.config import ConfigError, RunConfig, load_config, merge
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.seal import fingerprint
+from flowbelief.errors import RunError
 from flowbelief.evaluation.scores import Scores, ScoresError, as_scores, summary_keys
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
 from flowbelief.files import read_json, write_json
 from flowbelief.locks import InUse, exclusive, holder
 from flowbelief.manifest import ManifestError, check_manifest, manifest_entries
-from flowbelief.runs.estimator import RunError
 from flowbelief.runs.pipeline import evaluate_run, paired_gap, train_run
 from flowbelief.vehicle.simulator import VehicleConfig, simulate
 

@@ -66,7 +66,6 @@ __all__ = [
     "ParticleFilterBaseline",
     "ParticleResult",
     "build_pf",
-    "convergence",
     "load_pf",
     "run_particle_filter",
 ]
@@ -76,7 +75,6 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 from filterpy.kalman import MerweScaledSigmaPoints
 from scipy.special import logsumexp, softmax
 from torch.distributions import Distribution
@@ -654,43 +652,6 @@ class ParticleFilterBaseline(ModelBasedBaseline):
 def _check_int(name: str, value: object, low: int) -> None:
     if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < low:
         raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
-
-
-def convergence(vehicle: VehicleConfig, task: TaskConfig, batch: Batch,
-                particles: tuple[int, ...] = (256, 512, 1024), **options: object) -> list[dict]:
-    """Mean log-likelihood of ``batch.target`` as the particle count grows.
-
-    Runs ``ParticleFilterBaseline(vehicle, task, particles=P, **options)`` for each ``P``
-    (a different count draws a different random stream even with the same seed). The
-    change between consecutive counts, paired over the same targets, measures the
-    Monte-Carlo error that is left; compare outputs (``output="particles"`` against
-    ``"moments"``) and ``lag`` values through ``options`` the same way. Measured on 2,000
-    held-out bimodal trajectories with the defaults, doubling 256 -> 512 particles changed
-    the mean log-likelihood by 1e-4 nats or less on every task.
-
-    Returns:
-        One dict per count: ``particles``, ``mean_log_prob`` (nats, physical units), ``se``
-        (its standard error over the batch), ``change`` (from the previous count, paired
-        over the same targets, with ``change_se``), ``mean_ess``, ``min_ess`` (fraction),
-        ``seconds``.
-    """
-    rows, previous = [], None
-    target = torch.as_tensor(batch.target, dtype=torch.float64)
-    for count in particles:
-        pf = ParticleFilterBaseline(vehicle, task, particles=count, **options)
-        logp = pf.predict(batch).log_prob(target).numpy()
-        row = {"particles": int(count), "mean_log_prob": float(logp.mean()),
-               "se": float(logp.std(ddof=1) / math.sqrt(len(logp))) if len(logp) > 1 else 0.0,
-               "mean_ess": float(pf.last_ess.mean()), "min_ess": float(pf.last_min_ess.min()),
-               "seconds": float(pf.last_seconds)}
-        if previous is not None:
-            diff = logp - previous
-            row["change"] = float(diff.mean())
-            row["change_se"] = (float(diff.std(ddof=1) / math.sqrt(len(diff)))
-                                if len(diff) > 1 else 0.0)
-        rows.append(row)
-        previous = logp
-    return rows
 
 
 def build_pf(spec: Spec, data: TaskData, standardizer: Standardizer,

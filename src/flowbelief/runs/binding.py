@@ -20,8 +20,8 @@ from pathlib import Path
 
 from flowbelief.config import RunConfig
 from flowbelief.data.seal import fingerprint
+from flowbelief.errors import RunError
 from flowbelief.files import content_digest
-from flowbelief.runs.estimator import RunError
 
 
 class DataMismatch(RunError):

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 __all__ = [
     "Estimator",
-    "RunError",
     "build_model",
     "load",
     "model_from_checkpoint",
@@ -30,16 +29,13 @@ from flowbelief.config import ConfigError, RunConfig, load_config
 from flowbelief.contract import Predictor
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
-from flowbelief.errors import TrainingError
+from flowbelief.errors import RunError, TrainingError
 from flowbelief.files import read_checkpoint, read_json
 from flowbelief.models.base import ModelSpec
 from flowbelief.online import StreamingFilter
 from flowbelief.registry import register
+from flowbelief.runs.binding import check_key
 from flowbelief.validation import InputError, as_device, as_numbers
-
-
-class RunError(ValueError):
-    """A run directory that cannot be used (missing, unfinished, corrupt, incompatible)."""
 
 
 def build_model(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
@@ -256,9 +252,6 @@ def load(run_dir: str | Path, unfinished: bool = False,
             corrupt, from an incompatible version or another run's (its run key,
             ``flowbelief.runs.binding``), named in the message.
     """
-    # runs.binding raises this module's RunError: imported here, or the two would loop
-    from flowbelief.runs.binding import check_key
-
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise RunError(f"{run_dir}: no such run directory")

@@ -25,11 +25,12 @@ from flowbelief.data.seal import fingerprint
 from flowbelief.data.source import BatchSource
 from flowbelief.data.tasks import NoPairsError, Standardizer, TaskData, build_task
 from flowbelief.data.trajectories import TrajectoryDataset
+from flowbelief.errors import RunError
 from flowbelief.evaluation.metrics import clustered_mean_and_se
 from flowbelief.evaluation.scoring import score, target_log_prob
 from flowbelief.files import atomic_path, read_json, write_json
 from flowbelief.runs import binding, distributed
-from flowbelief.runs.estimator import Estimator, RunError, build_model, load
+from flowbelief.runs.estimator import Estimator, build_model, load
 from flowbelief.runs.pair_scores import reference_log_prob
 from flowbelief.runs.training import fit
 from flowbelief.schema import dotted
