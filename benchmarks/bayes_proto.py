@@ -1,7 +1,7 @@
 """Screening of levers for the Bayes-limit work, outside the library's pipeline.
 
 Transforms a task's pairs (reference-relative targets, extra context features, a relative
-query) and trains a stock BeliefModel on them; scores every model and the particle filter
+query) and trains a stock FlowModel on them; scores every model and the particle filter
 on the same held-out pairs (paired differences, standard errors clustered by trajectory).
 
     python -m benchmarks.bayes_proto --task history --iterations 3000 --levers ref,deltas
@@ -28,7 +28,7 @@ from flowbelief.config import ModelSpec, TrainConfig
 from flowbelief.data.tasks import Standardizer, TaskConfig, TaskData, build_task
 from flowbelief.evaluation.metrics import clustered_mean_and_se
 from flowbelief.evaluation.scoring import target_log_prob
-from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.base import FlowModel, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.runs.estimator import build_model
@@ -228,7 +228,7 @@ def main() -> None:
                                       embedding=args.embedding),
         flow=FlowConfig(family=args.family, transforms=args.transforms, hidden=hidden))
     torch.manual_seed(args.seed)
-    model = BeliefModel(mc, std)
+    model = FlowModel(mc, std)
     tc = TrainConfig(iterations=args.iterations, batch_size=args.batch_size, lr=args.lr,
                      seed=args.seed, schedule="cosine", eval_every=max(args.iterations // 10, 1),
                      val_size=5000)

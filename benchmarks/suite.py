@@ -22,7 +22,7 @@ from torch import Tensor
 
 from benchmarks.reference import ReferenceModel, ReferenceWindows
 from flowbelief.data.tasks import TaskConfig, TaskData, build_task
-from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.base import FlowModel, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.online import StreamingFilter
@@ -61,7 +61,7 @@ class Problem:
     features: int
 
 
-def standardized_windows(model: BeliefModel, data: TaskData) -> ReferenceWindows:
+def standardized_windows(model: FlowModel, data: TaskData) -> ReferenceWindows:
     """All pairs of ``data`` as padded windows, standardized as ``model`` standardizes them."""
     batch = data.batch()
     context = (batch.context - model.context_loc) / model.context_scale
@@ -71,7 +71,7 @@ def standardized_windows(model: BeliefModel, data: TaskData) -> ReferenceWindows
     return ReferenceWindows(context.contiguous(), batch.lengths, target)
 
 
-def make_problem(kind: str, trajectories: int, seed: int = 0) -> tuple[Problem, BeliefModel]:
+def make_problem(kind: str, trajectories: int, seed: int = 0) -> tuple[Problem, FlowModel]:
     """The temporal task for ``identity``, the history task otherwise (window 5 for both
     Transformers: the published one's view, and it keeps the encoder's cost comparable); a
     flowbelief model with its standardizer fitted."""
@@ -90,22 +90,22 @@ def make_problem(kind: str, trajectories: int, seed: int = 0) -> tuple[Problem, 
 
 
 def contender(kind: str, features: int, standardizer: object, seed: int = 0,
-              residual_blocks: int = 0, precision: str = "float32") -> BeliefModel:
+              residual_blocks: int = 0, precision: str = "float32") -> FlowModel:
     torch.manual_seed(seed)
     conditioner = ConditionerConfig(kind=kind, hidden=4, embedding=4, **(
         {"precision": precision} if kind.startswith("transformer") else {}))
     config = ModelConfig(features=features, target_dim=2, conditioner=conditioner,
                          flow=FlowConfig(hidden=(4,), residual_blocks=residual_blocks))
-    return BeliefModel(config, standardizer)
+    return FlowModel(config, standardizer)
 
 
-def contenders(problem: Problem, model: BeliefModel, seed: int = 0) -> dict[str, BeliefModel]:
+def contenders(problem: Problem, model: FlowModel, seed: int = 0) -> dict[str, FlowModel]:
     """Every flowbelief contender for ``problem`` (``model``'s standardizer)."""
     return {name: contender(problem.kind, problem.features, model.standardizer, seed, blocks)
             for name, blocks in CONTENDERS.items()}
 
 
-def contender_step(model: BeliefModel, data: TaskData, seed: int = 0) -> Callable[[], float]:
+def contender_step(model: FlowModel, data: TaskData, seed: int = 0) -> Callable[[], float]:
     """One flowbelief training iteration: draw, forward, backward, Adam (as ``fit`` does)."""
     optimizer = adam(model, 1e-3)
     generator = torch.Generator().manual_seed(seed)
@@ -136,13 +136,13 @@ def reference_step(model: ReferenceModel, windows: ReferenceWindows) -> Callable
     return step
 
 
-def train_iteration(problem: Problem, models: dict[str, BeliefModel], repeats: int) -> dict:
+def train_iteration(problem: Problem, models: dict[str, FlowModel], repeats: int) -> dict:
     fns = {name: contender_step(model, problem.train) for name, model in models.items()}
     fns["published"] = reference_step(ReferenceModel(problem.kind), problem.windows)
     return interleaved(fns, repeats)
 
 
-def bfloat16_iteration(problem: Problem, model: BeliefModel, repeats: int) -> dict:
+def bfloat16_iteration(problem: Problem, model: FlowModel, repeats: int) -> dict:
     """A Transformer's training iteration at the published architecture in float32 and
     with ``conditioner.precision = "bfloat16"``, beside the reference's (ms)."""
     fns = {precision: contender_step(contender(problem.kind, problem.features,
@@ -160,7 +160,7 @@ def one_context(problem: Problem, index: int = 0):
     return batch, problem.test_windows.context[index:index + 1, : int(lengths[0])], lengths
 
 
-def grid_and_samples(problem: Problem, models: dict[str, BeliefModel], repeats: int) -> dict:
+def grid_and_samples(problem: Problem, models: dict[str, FlowModel], repeats: int) -> dict:
     """``log_prob`` on a 200 x 200 grid and 1,000 samples, one context embedded once."""
     batch, ref_context, ref_lengths = one_context(problem)
     axis = torch.linspace(-3, 3, 200)
@@ -198,7 +198,7 @@ def grid_and_samples(problem: Problem, models: dict[str, BeliefModel], repeats: 
 
 
 @torch.inference_mode()
-def held_out_log_prob(model: BeliefModel, data: TaskData, n: int, chunk: int) -> Tensor:
+def held_out_log_prob(model: FlowModel, data: TaskData, n: int, chunk: int) -> Tensor:
     """``[n]`` flowbelief log-densities (physical units) of the first ``n`` pairs."""
     out = []
     for part in torch.arange(n).split(chunk):
@@ -220,7 +220,7 @@ def reference_log_prob(model: ReferenceModel, windows: ReferenceWindows, n: int,
     return torch.cat(out)
 
 
-def evaluation(problem: Problem, models: dict[str, BeliefModel], windows: int,
+def evaluation(problem: Problem, models: dict[str, FlowModel], windows: int,
                chunk: int = 10_000) -> dict:
     """Held-out log-likelihood of ``windows`` pairs, in chunks."""
     n = min(windows, len(problem.test))
@@ -235,7 +235,7 @@ def evaluation(problem: Problem, models: dict[str, BeliefModel], windows: int,
     return result
 
 
-def streaming(problem: Problem, models: dict[str, BeliefModel], updates: int,
+def streaming(problem: Problem, models: dict[str, FlowModel], updates: int,
               compiled: bool = True) -> dict:
     """One update + ``log_prob`` at one point + 100 samples, one thread.
 
@@ -309,7 +309,7 @@ def _check_compiled(fast: StreamingFilter, eager: StreamingFilter, raw: Tensor,
 class _StreamingView:
     """The minimal estimator a ``StreamingFilter`` needs, around a bare model."""
 
-    def __init__(self, model: BeliefModel, data: TaskData) -> None:
+    def __init__(self, model: FlowModel, data: TaskData) -> None:
         self.model = model
         self.task = data.config
         self.standardizer = model.standardizer
@@ -341,14 +341,14 @@ def quality(kind: str, trajectories: int, iterations: int, seeds: int) -> dict:
                    else 0.0, "runs": v} for name, v in scores.items()}
 
 
-def _held_out(model: BeliefModel, problem: Problem) -> float:
+def _held_out(model: FlowModel, problem: Problem) -> float:
     """Mean held-out log-likelihood in standardized units."""
     model.eval()
     lp = held_out_log_prob(model, problem.test, len(problem.test), 20_000)
     return float(lp.mean()) + model.standardized_offset()
 
 
-def profile_iteration(problem: Problem, model: BeliefModel, rows: int = 15,
+def profile_iteration(problem: Problem, model: FlowModel, rows: int = 15,
                       iterations: int = 5) -> str:
     """Where flowbelief training iterations spend their time (torch.profiler table)."""
     step = contender_step(model, problem.train)

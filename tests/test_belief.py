@@ -16,7 +16,7 @@ from torch.distributions import (
 )
 
 from flowbelief.belief import Belief
-from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.base import FlowModel, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.cvae import ConditionalVAE
 from flowbelief.models.flows import FlowConfig
@@ -26,7 +26,7 @@ from flowbelief.validation import InputError
 FEATURES = 3
 
 
-def flow_model(kind=BeliefModel, dtype=torch.float64, seed=1):
+def flow_model(kind=FlowModel, dtype=torch.float64, seed=1):
     torch.manual_seed(seed)
     config = ModelConfig(FEATURES, 2, 0, ConditionerConfig(kind="gru", hidden=8, embedding=6),
                          FlowConfig(transforms=2, hidden=(8,)))

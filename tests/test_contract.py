@@ -6,11 +6,11 @@ import pytest
 import torch
 
 from flowbelief.belief import Belief
-from flowbelief.contract import InputSpec, Predictor, Streaming, Trainable, Untrained
+from flowbelief.contract import Estimator, InputSpec, Streaming, Trainable, Untrained
 from flowbelief.data.tasks import Standardizer, TaskConfig
-from flowbelief.filters.classical import ClassicalModel
-from flowbelief.filters.ukf import UKFBaseline
-from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.filters.classical import ClassicalEstimator
+from flowbelief.filters.ukf import UnscentedFilter
+from flowbelief.models.base import FlowModel, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.cvae import ConditionalVAE
 from flowbelief.models.mdn import MixtureDensityNetwork
@@ -25,24 +25,24 @@ def _standardizer(features=3, query=0):
 
 def _ukf(kind="filter", known_time=False):
     task = TaskConfig(kind=kind, known_time=known_time)
-    return ClassicalModel("ukf", UKFBaseline(VehicleConfig(), task),
+    return ClassicalEstimator("ukf", UnscentedFilter(VehicleConfig(), task),
                           _standardizer(query=int(known_time)))
 
 
 def test_learned_models_are_trainable_and_stream():
     config = ModelConfig(3, 2, conditioner=ConditionerConfig(kind="gru", hidden=4, embedding=4))
-    for cls in (BeliefModel, MixtureDensityNetwork, ConditionalVAE):
+    for cls in (FlowModel, MixtureDensityNetwork, ConditionalVAE):
         model = cls(config)
-        assert isinstance(model, Predictor) and isinstance(model, Trainable)
+        assert isinstance(model, Estimator) and isinstance(model, Trainable)
         assert isinstance(model, Streaming) and model.recurrent and model.learned
         assert not isinstance(model, Untrained)
         assert model.embedding_dim == 4 and model.device == torch.device("cpu")
-    assert BeliefModel(config).compilable and not MixtureDensityNetwork(config).compilable
+    assert FlowModel(config).compilable and not MixtureDensityNetwork(config).compilable
 
 
 def test_classical_filters_are_untrained_predictors():
     model = _ukf()
-    assert isinstance(model, Predictor) and isinstance(model, Untrained)
+    assert isinstance(model, Estimator) and isinstance(model, Untrained)
     assert not isinstance(model, Trainable) and not isinstance(model, Streaming)
     assert not model.learned and model.device == torch.device("cpu")
     assert model.summary() == {"iterations": 0, "trained": False, "parameters": 0}
@@ -57,7 +57,7 @@ def _context(b=2, t=4):
 def test_every_estimator_offers_the_same_belief():
     config = ModelConfig(3, 2, conditioner=ConditionerConfig(kind="gru", hidden=4, embedding=4))
     context, lengths = _context()
-    for model in (BeliefModel(config), MixtureDensityNetwork(config), _ukf()):
+    for model in (FlowModel(config), MixtureDensityNetwork(config), _ukf()):
         belief = model.belief(context, lengths, samples=16)
         assert isinstance(belief, Belief) and belief.batch_shape == (2,)
         assert belief.event_shape == (2,) and model.input_spec.target_dim == 2
@@ -68,7 +68,7 @@ def test_every_estimator_offers_the_same_belief():
 def test_one_checker_refuses_the_same_inputs_for_learned_and_classical(known_time):
     config = ModelConfig(3, 2, int(known_time),
                          conditioner=ConditionerConfig(kind="gru", hidden=4, embedding=4))
-    learned, classical = BeliefModel(config), _ukf("history", known_time)
+    learned, classical = FlowModel(config), _ukf("history", known_time)
     context, lengths = _context()
     query = torch.full((2, 1), 9.0) if known_time else None
     repeated = context.clone()

@@ -356,7 +356,7 @@ def test_streaming_on_a_device_follows_the_model(tmp_path, data):
 
 
 def test_the_streaming_filter_does_not_import_the_run_loader():
-    """``runs.estimator`` builds streaming filters (``Estimator.stream``); ``online`` reads a
+    """``runs.estimator`` builds streaming filters (``TrainedEstimator.stream``); ``online`` reads a
     loaded run through its ``Run`` protocol and the contract, so the two do not loop."""
     import ast
     import inspect

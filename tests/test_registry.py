@@ -14,7 +14,7 @@ from flowbelief import registry
 from flowbelief.belief import Belief
 from flowbelief.cli import main
 from flowbelief.config import ConfigError, DataConfig, ModelSpec, RunConfig
-from flowbelief.contract import InputSpec, Predictor, Untrained
+from flowbelief.contract import Estimator, InputSpec, Untrained
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.inputs import last_point
 from flowbelief.data.tasks import Batch, TaskConfig
@@ -157,7 +157,7 @@ def test_a_kind_added_through_register_trains_evaluates_and_loads(tmp_path, monk
     assert result["model"] == "toy" and result["n"] > 0
     estimator = flowbelief.load(tmp_path / "run")
     model = estimator.model
-    assert isinstance(model, Predictor) and isinstance(model, Untrained)
+    assert isinstance(model, Estimator) and isinstance(model, Untrained)
     assert model.options == ToyOptions(2.0)
     belief = estimator.belief([0.0, 0.1, 0.2], [[1.0, 2.0], [1.5, 2.5], [2.0, 3.0]])
     torch.testing.assert_close(belief.mean, torch.tensor([2.0, 3.0], dtype=torch.float64),

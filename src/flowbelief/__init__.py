@@ -2,7 +2,7 @@
 
 __all__ = [
     "Belief",
-    "Estimator",
+    "TrainedEstimator",
     "ImportConfig",
     "RunConfig",
     "TaskConfig",
@@ -27,7 +27,7 @@ import importlib
 # and ``flowbelief --help`` must not import torch, which most of these modules do
 _API = {
     "Belief": ("flowbelief.belief", "Belief"),
-    "Estimator": ("flowbelief.runs.estimator", "Estimator"),
+    "TrainedEstimator": ("flowbelief.runs.estimator", "TrainedEstimator"),
     "ImportConfig": ("flowbelief.data.importers", "ImportConfig"),
     "RunConfig": ("flowbelief.config", "RunConfig"),
     "TaskConfig": ("flowbelief.data.tasks", "TaskConfig"),

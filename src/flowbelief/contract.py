@@ -8,25 +8,25 @@ and nothing else of the estimators they are given.
 - ``InputSpec``: the shapes an estimator takes (as sbi's ``condition_shape`` and
   ``input_shape``) and the range of its training data; its ``check`` is the one input
   check every path runs (a batch of contexts, one raw history, one target time).
-- ``Predictor``: every estimator. ``predict(batch)`` is a torch distribution with batch
+- ``Estimator``: every estimator. ``predict(batch)`` is a torch distribution with batch
   shape ``[B]`` and event shape ``[D]`` over the target in physical units; ``belief`` is
   the checked ``Belief`` for raw contexts; ``checkpoint()`` is plain data (and tensors)
   that its kind's loader rebuilds it from (``flowbelief.registry``); ``exact_log_prob`` is
   False where ``log_prob`` is a bound; ``learned`` says whether it is trained by gradient
   (and computes on ``device``, where ``to`` moves it; a classical filter computes on the
   CPU).
-- ``Trainable``: a ``Predictor`` with parameters that ``fit`` trains on
+- ``Trainable``: an ``Estimator`` with parameters that ``fit`` trains on
   ``training_loss(batch)`` (a scalar, minimized).
-- ``Untrained``: a ``Predictor`` with nothing to train; ``summary()`` is what it reports in
+- ``Untrained``: an ``Estimator`` with nothing to train; ``summary()`` is what it reports in
   place of a training summary.
-- ``Streaming``: a ``Predictor`` that carries a recurrent state, so that a streaming
+- ``Streaming``: an ``Estimator`` that carries a recurrent state, so that a streaming
   filter's update costs O(1): ``frozen_step`` embeds one more point of many tracks.
 - ``Run``: a loaded run (an estimator with its task), as the streaming filter reads it.
 """
 
 from __future__ import annotations
 
-__all__ = ["InputSpec", "Predictor", "Run", "Streaming", "Trainable", "Untrained"]
+__all__ = ["InputSpec", "Estimator", "Run", "Streaming", "Trainable", "Untrained"]
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -179,7 +179,7 @@ class InputSpec:
 
 
 @runtime_checkable
-class Predictor(Protocol):
+class Estimator(Protocol):
     """What every estimator offers (learned or classical).
 
     Attributes:
@@ -229,8 +229,8 @@ class Predictor(Protocol):
 
 
 @runtime_checkable
-class Trainable(Predictor, Protocol):
-    """A ``Predictor`` with parameters, trained by ``flowbelief.runs.training.fit``."""
+class Trainable(Estimator, Protocol):
+    """An ``Estimator`` with parameters, trained by ``flowbelief.runs.training.fit``."""
 
     def training_loss(self, batch: Batch) -> Tensor:
         """The scalar loss of one batch (the mean negative log-likelihood for flows)."""
@@ -262,8 +262,8 @@ class Trainable(Predictor, Protocol):
 
 
 @runtime_checkable
-class Untrained(Predictor, Protocol):
-    """A ``Predictor`` with nothing to train (classical filters)."""
+class Untrained(Estimator, Protocol):
+    """An ``Estimator`` with nothing to train (classical filters)."""
 
     def summary(self) -> dict:
         """What the run reports in place of a training summary."""
@@ -274,8 +274,8 @@ StepBatch = Callable[[Tensor, Any, Tensor, Tensor], tuple[Tensor, Any]]
 
 
 @runtime_checkable
-class Streaming(Predictor, Protocol):
-    """A ``Predictor`` whose conditioner carries its state from one point to the next.
+class Streaming(Estimator, Protocol):
+    """An ``Estimator`` whose conditioner carries its state from one point to the next.
 
     Attributes:
         recurrent: whether the streaming step applies (a recurrent conditioner).
@@ -317,11 +317,11 @@ class Streaming(Predictor, Protocol):
 
 
 class Run(Protocol):
-    """A loaded run (``flowbelief.runs.estimator.Estimator``) as the streaming filter reads
+    """A loaded run (``flowbelief.runs.estimator.TrainedEstimator``) as the streaming filter reads
     it: its estimator, task, standardization and device, and its checked beliefs for raw
     histories (which a model without a recurrent state re-embeds)."""
 
-    model: Predictor
+    model: Estimator
     task: TaskConfig
     standardizer: Standardizer
 

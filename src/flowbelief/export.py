@@ -46,11 +46,11 @@ from torch import Tensor, nn
 
 from flowbelief.errors import OutputError, RunError
 from flowbelief.files import atomic_path, read_json, refuse_special, write_json
-from flowbelief.models.base import BeliefModel, ConditionalEstimator
+from flowbelief.models.base import FlowModel, LearnedEstimator
 from flowbelief.models.conditioners import RecurrentConditioner
 
 if TYPE_CHECKING:
-    from flowbelief.runs.estimator import Estimator
+    from flowbelief.runs.estimator import TrainedEstimator
 
 FORMAT_VERSION = 2  # 2: the manifest holds each program's file, size and SHA-256
 PROGRAMS = ("log_prob", "sample")
@@ -67,7 +67,7 @@ def output_paths(out: str | os.PathLike) -> dict[str, Path]:
 class LogProbProgram(nn.Module):
     """``(context, lengths, points) -> log p(points | context)``."""
 
-    def __init__(self, model: ConditionalEstimator) -> None:
+    def __init__(self, model: LearnedEstimator) -> None:
         super().__init__()
         self.model = model
 
@@ -79,7 +79,7 @@ class LogProbProgram(nn.Module):
 class SampleProgram(nn.Module):
     """``(context, lengths, noise) -> samples``, pushing base noise through the flow."""
 
-    def __init__(self, model: ConditionalEstimator) -> None:
+    def __init__(self, model: LearnedEstimator) -> None:
         super().__init__()
         self.model = model
 
@@ -89,7 +89,7 @@ class SampleProgram(nn.Module):
         return dist.transform.inv(dist.base.mean + dist.base.stddev * noise)
 
 
-def program_description(estimator: Estimator, steps: int, recurrent: bool) -> dict:
+def program_description(estimator: TrainedEstimator, steps: int, recurrent: bool) -> dict:
     """What the exported programs take and give, as plain data (``OUT.json``)."""
     model = estimator.model
     features = model.config.features
@@ -129,7 +129,7 @@ def program_description(estimator: Estimator, steps: int, recurrent: bool) -> di
     }
 
 
-def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: int = 64,
+def export_estimator(estimator: TrainedEstimator, out: str | os.PathLike, max_steps: int = 64,
                      progress: Callable[[str], None] | None = None) -> dict[str, Path]:
     """Export ``estimator``'s flow to ``OUT.log_prob.pt2`` and ``OUT.sample.pt2``, and
     their description to ``OUT.json`` (``program_description``), the manifest, written last
@@ -145,7 +145,7 @@ def export_estimator(estimator: Estimator, out: str | os.PathLike, max_steps: in
             symbolic link is at one of them (checked before the tracing).
     """
     model = estimator.model
-    if type(model) is not BeliefModel:
+    if type(model) is not FlowModel:
         raise ValueError(f"only flow models (model.kind = 'flow') can be exported (this run "
                          f"is a {model.kind!r})")
     if model.config.query_dim:

@@ -58,7 +58,7 @@ class StreamingFilter:
     training the model further. The filter computes on the estimator's device.
 
     Args:
-        estimator: a loaded ``flowbelief.Estimator`` (history or filter task).
+        estimator: a loaded ``flowbelief.TrainedEstimator`` (history or filter task).
         tracks: the number of tracks (named 0 .. n-1) or their names (integers or strings);
             at most ``MAX_TRACKS`` (1,000,000: about 2 KB each), checked before any is made.
         samples: Monte-Carlo size of each belief's ``mean``/``covariance_matrix``/HPD

@@ -40,12 +40,12 @@ from typing import TYPE_CHECKING, Protocol
 from flowbelief.schema import ConfigError, from_dict
 
 if TYPE_CHECKING:
-    from flowbelief.contract import Predictor
+    from flowbelief.contract import Estimator
     from flowbelief.data.tasks import Standardizer, TaskData
     from flowbelief.data.trajectories import TrajectoryDataset
 
-Builder = Callable[..., "Predictor"]
-Loader = Callable[..., "Predictor"]
+Builder = Callable[..., "Estimator"]
+Loader = Callable[..., "Estimator"]
 
 
 class Spec(Protocol):
@@ -101,11 +101,11 @@ class Kind:
 
     def build(self, spec: Spec, data: TaskData, standardizer: Standardizer,
               vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
-              ) -> Predictor:
+              ) -> Estimator:
         """A fresh estimator (see the module's docstring)."""
         return _resolve(self.builder)(spec, data, standardizer, vehicle, dataset=dataset)
 
-    def load(self, checkpoint: dict, standardizer: Standardizer | None = None) -> Predictor:
+    def load(self, checkpoint: dict, standardizer: Standardizer | None = None) -> Estimator:
         """The estimator saved as ``checkpoint``."""
         return _resolve(self.loader)(checkpoint, standardizer)
 
@@ -172,12 +172,12 @@ def kind(name: str) -> Kind:
 
 
 def build(spec: Spec, data: TaskData, standardizer: Standardizer, vehicle: dict | None = None,
-          dataset: TrajectoryDataset | None = None) -> Predictor:
+          dataset: TrajectoryDataset | None = None) -> Estimator:
     """A fresh estimator of ``spec.kind`` (see the module's docstring)."""
     return kind(spec.kind).build(spec, data, standardizer, vehicle, dataset)
 
 
-def from_checkpoint(checkpoint: dict, standardizer: Standardizer | None = None) -> Predictor:
+def from_checkpoint(checkpoint: dict, standardizer: Standardizer | None = None) -> Estimator:
     """Rebuild an estimator from its checkpoint data, dispatching on its ``kind``.
 
     Raises:

@@ -1,6 +1,6 @@
 """Checks for what users pass in: numbers, counts, probabilities, magnitudes.
 
-Every public entry point (``Estimator.belief``, ``Belief``, ``StreamingFilter``) validates
+Every public entry point (``TrainedEstimator.belief``, ``Belief``, ``StreamingFilter``) validates
 its arguments here first, so bad input ends in an ``InputError`` that names the argument
 and the problem, never in an error from deep inside numpy or torch.
 

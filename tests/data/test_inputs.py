@@ -8,7 +8,7 @@ from flowbelief.config import ModelSpec
 from flowbelief.data.blocks import BlockTaskData
 from flowbelief.data.inputs import InputConfig, Shift, input_values, reference_columns, step_deltas
 from flowbelief.data.tasks import TaskConfig, build_task
-from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.base import FlowModel, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.models.mdn import MixtureDensityNetwork
@@ -85,7 +85,7 @@ def test_reference_shift_is_exact(bimodal_small, kind):
     data = build_task(bimodal_small, TaskConfig(kind="filter"))
     std = data.fit_standardizer(bimodal_small, inputs=InputConfig())
     model = perturbed(build_model(spec(kind=kind), data, std))
-    assert isinstance(model, BeliefModel if kind == "flow" else MixtureDensityNetwork)
+    assert isinstance(model, FlowModel if kind == "flow" else MixtureDensityNetwork)
     assert model.config.reference == (0, 1) and model.uses_reference
     batch = data.batch(torch.arange(40))
     context, target = batch.context.double(), batch.target.double()

@@ -16,8 +16,8 @@ from flowbelief.data import hdf5 as datasets
 from flowbelief.data.tasks import NoPairsError, TaskConfig, build_task
 from flowbelief.data.trajectories import TrajectoryDataset, concatenate
 from flowbelief.evaluation.scoring import score
-from flowbelief.filters.constant_velocity import ConstantVelocityBaseline
-from flowbelief.filters.cv_kalman import CVKalmanBaseline
+from flowbelief.filters.constant_velocity import ConstantVelocityFilter
+from flowbelief.filters.cv_kalman import CVKalmanFilter
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.runs.estimator import load
 from flowbelief.runs.pipeline import train_run
@@ -94,14 +94,14 @@ def test_kalman_joint_belief_is_its_one_step_beliefs_and_calibrated(cv_trajector
     """The joint Gaussian's first step is the history task's belief 0.1 s ahead (closed
     form), and on data of its own model its joint HPD regions hold their mass."""
     train, test, data, held_out = cv_trajectories
-    kalman = CVKalmanBaseline.from_task(train, data, TRUE)
+    kalman = CVKalmanFilter.from_task(train, data, TRUE)
     one_step = TaskConfig(kind="history", min_history=3, target=("z0", "z1"),
                           horizon_seconds=0.1, horizon_tolerance=0.01)
     single = build_task(train, one_step)
     batch = data.batch(torch.arange(20))
     assert torch.equal(batch.context, single.batch(torch.arange(20)).context)
     joint = kalman.predict(batch)
-    step = CVKalmanBaseline.from_task(train, single, TRUE).predict(single.batch(
+    step = CVKalmanFilter.from_task(train, single, TRUE).predict(single.batch(
         torch.arange(20)))
     torch.testing.assert_close(joint.mean[:, :2], step.mean)
     torch.testing.assert_close(torch.diagonal(joint.covariance_matrix[:, :2, :2], 0, 1, 2),
@@ -126,7 +126,7 @@ def test_kalman_joint_belief_is_its_one_step_beliefs_and_calibrated(cv_trajector
 
 def test_constant_velocity_extrapolates_the_last_velocity(cv_trajectories):
     train, _, data, _ = cv_trajectories
-    cv = ConstantVelocityBaseline.fit(train, data)
+    cv = ConstantVelocityFilter.fit(train, data)
     np.testing.assert_allclose(cv.offsets, 0.1 * np.arange(1, 6))
     batch = data.batch(torch.arange(3))
     last = batch.context[torch.arange(3), batch.lengths - 1].double()
@@ -137,11 +137,11 @@ def test_constant_velocity_extrapolates_the_last_velocity(cv_trajectories):
     # the fitted spread is the residuals' root mean square, growing with the step
     scale = np.array(cv.scale).reshape(5, 2)
     assert np.all(np.diff(scale, axis=0) > 0)
-    rebuilt = ConstantVelocityBaseline.from_config(cv.config())
+    rebuilt = ConstantVelocityFilter.from_config(cv.config())
     torch.testing.assert_close(rebuilt.predict(batch).log_prob(batch.target.double()),
                                cv.predict(batch).log_prob(batch.target.double()))
     with pytest.raises(ValueError, match="known time ahead"):
-        ConstantVelocityBaseline(TaskConfig(kind="history", target=("z0", "z1")), ("z0", "z1"))
+        ConstantVelocityFilter(TaskConfig(kind="history", target=("z0", "z1")), ("z0", "z1"))
 
 
 def test_flow_learns_a_joint_belief_through_the_pipeline(tmp_path, cv_trajectories):

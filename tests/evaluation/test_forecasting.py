@@ -11,7 +11,7 @@ from scipy.stats import chi2, norm
 from flowbelief.data.tasks import TaskConfig, build_task
 from flowbelief.evaluation import forecasting
 from flowbelief.evaluation.scoring import horizon_groups, sampled_scores, score, time_ahead
-from flowbelief.filters.cv_kalman import CVKalmanBaseline
+from flowbelief.filters.cv_kalman import CVKalmanFilter
 from tests.filters.test_cv_kalman import TRUE, cv_dataset
 
 
@@ -133,7 +133,7 @@ def test_score_on_exact_gaussian_beliefs():
     train, test = cv_dataset(trajectories=150, seed=3), cv_dataset(trajectories=60, seed=4)
     task = TaskConfig(kind="filter", min_history=1)
     data = build_task(train, task)
-    kalman = CVKalmanBaseline.from_task(train, data, TRUE)
+    kalman = CVKalmanFilter.from_task(train, data, TRUE)
     held_out = build_task(test, task)
     sampled = sampled_scores(kalman.predict, held_out, contexts=1500, samples=400)
     batch = held_out.batch(torch.as_tensor(sampled["index"]))
@@ -162,7 +162,7 @@ def test_horizon_breakdown_on_the_history_task():
     ids, labels = horizon_groups(many, max_groups=5)
     assert len(labels) <= 5 and labels[0].startswith("0.1-") and labels[-1].endswith("-4")
     assert np.all(np.diff(ids) >= 0)
-    kalman = CVKalmanBaseline.from_task(train, data, TRUE)
+    kalman = CVKalmanFilter.from_task(train, data, TRUE)
     result = score(kalman.predict, data, data.fit_standardizer(train),
                    coverage_contexts=300, coverage_samples=100)
     (row,) = result["by_horizon"]

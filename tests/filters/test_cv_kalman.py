@@ -13,7 +13,7 @@ from flowbelief.data.tasks import TaskConfig, build_task
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.scoring import score
 from flowbelief.filters.cv_kalman import (
-    CVKalmanBaseline,
+    CVKalmanFilter,
     CVParameters,
     _gap_distribution,
     cv_filter,
@@ -139,7 +139,7 @@ def test_calibrated_on_its_own_model(fitted_filter, task):
     their nominal mass (the mixture over gaps when the target time is unknown)."""
     train, test, params = fitted_filter
     data = build_task(train, task)
-    kalman = CVKalmanBaseline.from_task(train, data, params, gaps=8)
+    kalman = CVKalmanFilter.from_task(train, data, params, gaps=8)
     held_out = build_task(test, task)
     result = score(kalman.predict, held_out, data.fit_standardizer(train),
                    coverage_contexts=1500, coverage_samples=200)
@@ -154,8 +154,8 @@ def test_backends_agree(fitted_filter):
                  TaskConfig(kind="history", min_history=2, window=6),
                  TaskConfig(kind="history", min_history=2, known_time=True)):
         data = build_task(train, task)
-        kalman = CVKalmanBaseline.from_task(train, data, params)
-        slow = CVKalmanBaseline.from_config({**kalman.config(), "backend": "filterpy"})
+        kalman = CVKalmanFilter.from_task(train, data, params)
+        slow = CVKalmanFilter.from_config({**kalman.config(), "backend": "filterpy"})
         batch = data.batch(torch.arange(0, len(data), max(len(data) // 40, 1)))
         points = batch.target.double()
         np.testing.assert_allclose(kalman.predict(batch).log_prob(points).numpy(),
@@ -166,8 +166,8 @@ def test_forecasting_adds_the_measurement_noise(fitted_filter):
     train, _, params = fitted_filter
     state = TaskConfig(kind="history", min_history=2, known_time=True, target=("p0", "p1"))
     forecast = TaskConfig(kind="history", min_history=2, known_time=True, target=("z0", "z1"))
-    a = CVKalmanBaseline.from_task(train, build_task(train, state), params)
-    b = CVKalmanBaseline.from_task(train, build_task(train, forecast), params)
+    a = CVKalmanFilter.from_task(train, build_task(train, state), params)
+    b = CVKalmanFilter.from_task(train, build_task(train, forecast), params)
     batch = build_task(train, state).batch(torch.arange(20))
     gap = b.predict(batch).variance - a.predict(batch).variance
     np.testing.assert_allclose(gap.numpy(), np.broadcast_to(a.params.r, (20, 2)), rtol=1e-9)
@@ -187,8 +187,8 @@ def test_gap_distribution():
 def test_config_round_trip_and_contract(fitted_filter):
     train, _, params = fitted_filter
     data = build_task(train, TaskConfig(kind="history", min_history=2))
-    kalman = CVKalmanBaseline.from_task(train, data, params, fit_report={"fit_iterations": 3})
-    again = CVKalmanBaseline.from_config(kalman.config())
+    kalman = CVKalmanFilter.from_task(train, data, params, fit_report={"fit_iterations": 3})
+    again = CVKalmanFilter.from_config(kalman.config())
     batch = data.batch(torch.arange(30))
     belief = kalman.predict(batch)
     assert belief.batch_shape == (30,) and belief.event_shape == (2,)
@@ -203,13 +203,13 @@ def test_config_round_trip_and_contract(fitted_filter):
 def test_refusals(fitted_filter):
     train, _, params = fitted_filter
     with pytest.raises(ValueError, match="temporal"):
-        CVKalmanBaseline(TaskConfig(kind="temporal", target=("p0",)), TRUE, ("z0", "z1"))
+        CVKalmanFilter(TaskConfig(kind="temporal", target=("p0",)), TRUE, ("z0", "z1"))
     with pytest.raises(ValueError, match="does not pair|not observed"):
-        CVKalmanBaseline(TaskConfig(kind="filter", target=("p0",)), TRUE, ("z0", "z1"))
+        CVKalmanFilter(TaskConfig(kind="filter", target=("p0",)), TRUE, ("z0", "z1"))
     with pytest.raises(ValueError, match="gap_weights"):
-        CVKalmanBaseline(TaskConfig(kind="history", target=("p0", "p1")), TRUE, ("z0", "z1"),
+        CVKalmanFilter(TaskConfig(kind="history", target=("p0", "p1")), TRUE, ("z0", "z1"),
                          gaps=[0.1, 0.2], gap_weights=[0.5, 0.6])
-    kalman = CVKalmanBaseline.from_task(train, build_task(train, TaskConfig(kind="filter")),
+    kalman = CVKalmanFilter.from_task(train, build_task(train, TaskConfig(kind="filter")),
                                         params)
     with pytest.raises(ValueError, match="expected context"):
         kalman.predict(_bad_batch())
@@ -264,8 +264,8 @@ def test_windowed_histories_do_not_depend_on_where_the_origin_is(fitted_filter):
                                                                     shift))
     near = build_task(train, task)
     far = build_task(moved, task)
-    a = CVKalmanBaseline.from_task(train, near, params)
-    b = CVKalmanBaseline.from_task(moved, far, moved_params)
+    a = CVKalmanFilter.from_task(train, near, params)
+    b = CVKalmanFilter.from_task(moved, far, moved_params)
     index = torch.arange(0, len(near), 7)
     batch_near, batch_far = near.batch(index), far.batch(index)
     batch_far.context = batch_far.context.double()

@@ -9,9 +9,9 @@ from flowbelief.data.tasks import TaskConfig, build_task
 from flowbelief.filters.convergence import convergence
 from flowbelief.filters.gaussian import gaussian_mixture
 from flowbelief.filters.linear import LinearGaussianModel
-from flowbelief.filters.particle import ParticleFilterBaseline, run_particle_filter
-from flowbelief.filters.schedule import Schedule, gap_log_probs
-from flowbelief.filters.ukf import UKFBaseline
+from flowbelief.filters.particle import ParticleFilter, run_particle_filter
+from flowbelief.filters.time_grid import TimeGrid, gap_log_probs
+from flowbelief.filters.ukf import UnscentedFilter
 from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import simulate
 
@@ -51,7 +51,7 @@ def _linear_data(model, n, seed, known):
         lengths.append(j)
         target.append(kept[j] if known else -1)
         truth.append(states[kept[j]][:2])
-    schedule = Schedule(STEPS, np.array(obs_step), np.array(obs), np.array(lengths),
+    schedule = TimeGrid(STEPS, np.array(obs_step), np.array(obs), np.array(lengths),
                         np.array(target))
     return schedule, np.array(truth)
 
@@ -130,7 +130,7 @@ def test_evidence_is_the_kalman_likelihood():
 def test_contract(bimodal_tiny, task, output):
     vehicle = VehicleConfig.bimodal()
     batch = batch_of(bimodal_tiny, task, n=40 if output == "particles" else None)
-    pf = ParticleFilterBaseline(vehicle, task, particles=32, lag=20, output=output)
+    pf = ParticleFilter(vehicle, task, particles=32, lag=20, output=output)
     belief = pf.predict(batch)
     b = len(batch)
     assert belief.batch_shape == (b,) and belief.event_shape == (2,)
@@ -149,7 +149,7 @@ def test_contract(bimodal_tiny, task, output):
 def test_temporal_task(unimodal_small):
     vehicle, task = VehicleConfig(), TaskConfig(kind="temporal")
     batch = build_task(unimodal_small, task).batch(torch.arange(50))
-    belief = ParticleFilterBaseline(vehicle, task, particles=16).predict(batch)
+    belief = ParticleFilter(vehicle, task, particles=16).predict(batch)
     assert belief.batch_shape == (50,)
     assert torch.isfinite(belief.log_prob(batch.target.double())).all()
 
@@ -157,9 +157,9 @@ def test_temporal_task(unimodal_small):
 def test_gap_weights_in_the_mixture(bimodal_tiny):
     vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="history")
     batch = batch_of(bimodal_tiny, task, n=10)
-    pf = ParticleFilterBaseline(vehicle, task, particles=16, lag=150)
+    pf = ParticleFilter(vehicle, task, particles=16, lag=150)
     probs = pf.predict(batch).mixture_distribution.probs.numpy()
-    gaps = gap_log_probs(Schedule.from_batch(batch, vehicle, task).last, vehicle.steps,
+    gaps = gap_log_probs(TimeGrid.from_batch(batch, vehicle, task).last, vehicle.steps,
                          vehicle.keep_prob)
     per_gap = probs.reshape(len(batch), -1, 2).sum(-1)  # components: gap-major, then branch
     np.testing.assert_allclose(per_gap, np.exp(gaps), atol=1e-12)
@@ -167,8 +167,8 @@ def test_gap_weights_in_the_mixture(bimodal_tiny):
 
 def test_predict_is_deterministic_and_config_round_trips(bimodal_tiny):
     vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="filter")
-    pf = ParticleFilterBaseline(vehicle, task, particles=24, lag=10, seed=3)
-    again = ParticleFilterBaseline.from_config(json.loads(json.dumps(pf.config())))
+    pf = ParticleFilter(vehicle, task, particles=24, lag=10, seed=3)
+    again = ParticleFilter.from_config(json.loads(json.dumps(pf.config())))
     assert again.config() == pf.config()
     batch = batch_of(bimodal_tiny, task, n=30)
     target = batch.target.double()
@@ -189,14 +189,14 @@ def test_beats_the_ukf_on_the_history_task():
     vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="history")
     batch = build_task(simulate(vehicle, 40, seed=9), task).batch()
     target = batch.target.double()
-    pf = ParticleFilterBaseline(vehicle, task, particles=32).predict(batch).log_prob(target)
-    ukf = UKFBaseline(vehicle, task).predict(batch).log_prob(target)
+    pf = ParticleFilter(vehicle, task, particles=32).predict(batch).log_prob(target)
+    ukf = UnscentedFilter(vehicle, task).predict(batch).log_prob(target)
     assert pf.mean() > ukf.mean() + 0.1
 
 
 def test_the_particle_filter_rejects_the_paper_text_variant():
     with pytest.raises(ValueError, match="published"):
-        ParticleFilterBaseline(VehicleConfig.bimodal(variant="paper-text"),
+        ParticleFilter(VehicleConfig.bimodal(variant="paper-text"),
                                TaskConfig(kind="filter"))
 
 
@@ -207,13 +207,13 @@ def test_the_particle_filter_rejects_the_paper_text_variant():
                                      {"particles": True}])
 def test_bad_options_raise(options):
     with pytest.raises(ValueError):
-        ParticleFilterBaseline(VehicleConfig.bimodal(), TaskConfig(), **options)
+        ParticleFilter(VehicleConfig.bimodal(), TaskConfig(), **options)
 
 
 def test_bad_task_raises():
     with pytest.raises(ValueError, match="position"):
-        ParticleFilterBaseline(VehicleConfig.bimodal(), TaskConfig(target=("v",)))
+        ParticleFilter(VehicleConfig.bimodal(), TaskConfig(target=("v",)))
     with pytest.raises(ValueError, match="steps"):
-        run_particle_filter(_linear_model(), Schedule(10, np.zeros((1, 1)), np.zeros((1, 1, 2)),
+        run_particle_filter(_linear_model(), TimeGrid(10, np.zeros((1, 1)), np.zeros((1, 1, 2)),
                                                       np.ones(1), np.array([3])),
                             particles=4, lag=1, rng=np.random.default_rng(0))

@@ -7,8 +7,8 @@ import torch
 from filterpy.kalman import KalmanFilter, MerweScaledSigmaPoints
 
 from flowbelief.data.tasks import TaskConfig, build_task
-from flowbelief.filters.schedule import Schedule, gap_log_probs
-from flowbelief.filters.ukf import BatchedUKF, UKFBaseline
+from flowbelief.filters.time_grid import TimeGrid, gap_log_probs
+from flowbelief.filters.ukf import BatchedUKF, UnscentedFilter
 from flowbelief.vehicle.model import VehicleConfig, VehicleModel
 from flowbelief.vehicle.simulator import nominal_trajectory, simulate_states
 
@@ -60,9 +60,9 @@ def test_numpy_backend_equals_filterpy_ukf(bimodal_tiny, kind, known):
     vehicle = VehicleConfig.bimodal()
     task = TaskConfig(kind=kind, known_time=known)
     batch = batch_of(bimodal_tiny, task, n=3)
-    schedule = Schedule.from_batch(batch, vehicle, task)
-    fast = UKFBaseline(vehicle, task).run(schedule)
-    slow = UKFBaseline(vehicle, task, backend="filterpy").run(schedule)
+    schedule = TimeGrid.from_batch(batch, vehicle, task)
+    fast = UnscentedFilter(vehicle, task).run(schedule)
+    slow = UnscentedFilter(vehicle, task, backend="filterpy").run(schedule)
     for a, b in zip(fast, slow, strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-9)
 
@@ -74,7 +74,7 @@ def test_numpy_backend_equals_filterpy_ukf(bimodal_tiny, kind, known):
 def test_contract(bimodal_tiny, task):
     vehicle = VehicleConfig.bimodal()
     batch = batch_of(bimodal_tiny, task)
-    belief = UKFBaseline(vehicle, task).predict(batch)
+    belief = UnscentedFilter(vehicle, task).predict(batch)
     b = len(batch)
     assert belief.batch_shape == (b,) and belief.event_shape == (2,)
     logp = belief.log_prob(batch.target.double())
@@ -88,13 +88,13 @@ def test_temporal_task_unimodal(unimodal_small):
     vehicle, task = VehicleConfig(), TaskConfig(kind="temporal")
     data = build_task(unimodal_small, task)
     batch = data.batch(torch.arange(200))
-    belief = UKFBaseline(vehicle, task).predict(batch)
+    belief = UnscentedFilter(vehicle, task).predict(batch)
     assert belief.batch_shape == (200,)
     assert torch.isfinite(belief.log_prob(batch.target.double())).all()
     # the predicted mean at t = 13 s is the mean of simulated positions (not the nominal one)
     times, states = simulate_states(vehicle, 2000, np.random.default_rng(0))
     k = int(round(13.0 / vehicle.dt))
-    at13 = UKFBaseline(vehicle, task).predict(
+    at13 = UnscentedFilter(vehicle, task).predict(
         type(batch)(torch.full((1, 1, 1), float(times[k])), torch.ones(1, dtype=torch.long),
                     None, torch.zeros(1, 2)))
     np.testing.assert_allclose(at13.mean[0].numpy(), states[:, k, :2].mean(axis=0), atol=1.0)
@@ -118,10 +118,10 @@ def test_gap_probabilities_truncate_at_the_end():
 def test_mixture_weights_are_the_gap_probabilities(bimodal_tiny):
     vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="history")
     batch = batch_of(bimodal_tiny, task)
-    belief = UKFBaseline(vehicle, task).predict(batch)
+    belief = UnscentedFilter(vehicle, task).predict(batch)
     probs = belief.mixture_distribution.probs
     torch.testing.assert_close(probs.sum(-1), torch.ones(len(batch), dtype=torch.float64))
-    last = Schedule.from_batch(batch, vehicle, task).last
+    last = TimeGrid.from_batch(batch, vehicle, task).last
     expected = np.exp(gap_log_probs(last, vehicle.steps, vehicle.keep_prob))
     np.testing.assert_allclose(probs.numpy(), expected, atol=1e-12)
 
@@ -129,17 +129,17 @@ def test_mixture_weights_are_the_gap_probabilities(bimodal_tiny):
 def test_moment_matched_gaussian_has_the_mixture_moments(bimodal_tiny):
     vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="history")
     batch = batch_of(bimodal_tiny, task, n=20)
-    mixture = UKFBaseline(vehicle, task).predict(batch)
-    single = UKFBaseline(vehicle, task, moment_matched=True).predict(batch)
+    mixture = UnscentedFilter(vehicle, task).predict(batch)
+    single = UnscentedFilter(vehicle, task, moment_matched=True).predict(batch)
     torch.testing.assert_close(single.mean, mixture.mean)
     torch.testing.assert_close(single.variance, mixture.variance)
 
 
 def test_config_round_trip(bimodal_tiny):
     vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="filter", window=5)
-    ukf = UKFBaseline(vehicle, task, alpha=0.2, moment_matched=True)
+    ukf = UnscentedFilter(vehicle, task, alpha=0.2, moment_matched=True)
     data = json.loads(json.dumps(ukf.config()))
-    again = UKFBaseline.from_config(data)
+    again = UnscentedFilter.from_config(data)
     assert again.config() == ukf.config()
     batch = batch_of(bimodal_tiny, task, n=10)
     target = batch.target.double()
@@ -153,21 +153,21 @@ def test_config_round_trip(bimodal_tiny):
                                      {"backend": "torch"}, {"alpha": "0.1"}])
 def test_bad_options_raise(options):
     with pytest.raises(ValueError):
-        UKFBaseline(VehicleConfig.bimodal(), TaskConfig(), **options)
+        UnscentedFilter(VehicleConfig.bimodal(), TaskConfig(), **options)
 
 
 def test_bad_inputs_raise(bimodal_tiny):
     vehicle = VehicleConfig.bimodal()
     with pytest.raises(ValueError, match="position"):
-        UKFBaseline(vehicle, TaskConfig(target=("x", "v")))
+        UnscentedFilter(vehicle, TaskConfig(target=("x", "v")))
     with pytest.raises(ValueError, match="TaskConfig"):
-        UKFBaseline(vehicle, "history")
+        UnscentedFilter(vehicle, "history")
     task = TaskConfig(kind="filter")
     batch = batch_of(bimodal_tiny, task, n=4)
     batch.context[0, 0, 2] += 0.03  # off the time grid
     with pytest.raises(ValueError, match="multiple of dt"):
-        UKFBaseline(vehicle, task).predict(batch)
+        UnscentedFilter(vehicle, task).predict(batch)
     batch = batch_of(bimodal_tiny, TaskConfig(kind="history", known_time=True), n=4)
     batch.query = None
     with pytest.raises(ValueError, match="query"):
-        UKFBaseline(vehicle, TaskConfig(kind="history", known_time=True)).predict(batch)
+        UnscentedFilter(vehicle, TaskConfig(kind="history", known_time=True)).predict(batch)

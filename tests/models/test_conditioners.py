@@ -74,10 +74,10 @@ def test_little_sharing_falls_back_to_forward():
 
 def test_model_predict_uses_the_batch_sequences():
     from flowbelief.data.tasks import Batch
-    from flowbelief.models.base import BeliefModel, ModelConfig
+    from flowbelief.models.base import FlowModel, ModelConfig
 
     torch.manual_seed(0)
-    model = BeliefModel(ModelConfig(3, 2, 0, CONFIGS["lstm"])).double().eval()
+    model = FlowModel(ModelConfig(3, 2, 0, CONFIGS["lstm"])).double().eval()
     context, lengths, sequence = nested_batch(sequences=2, per_sequence=10)
     target = torch.randn(len(lengths), 2, dtype=torch.float64)
     seen = []

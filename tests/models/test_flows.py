@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from flowbelief.models.base import BeliefModel, InputError, ModelConfig
+from flowbelief.models.base import FlowModel, InputError, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 
@@ -35,7 +35,7 @@ FAMILIES = {
 def make_model(conditioner="lstm", family="maf", target_dim=2, query_dim=0, features=3,
                perturb=0.3):
     torch.manual_seed(1)
-    model = BeliefModel(ModelConfig(features, target_dim, query_dim, CONDITIONERS[conditioner],
+    model = FlowModel(ModelConfig(features, target_dim, query_dim, CONDITIONERS[conditioner],
                                     FAMILIES[family])).double().eval()
     # perturb every parameter so that no block sits at its identity initialization
     with torch.no_grad():
@@ -179,7 +179,7 @@ def test_save_and_reload_identical(conditioner, family):
     buffer = io.BytesIO()
     torch.save(model.checkpoint(), buffer)
     buffer.seek(0)
-    back = BeliefModel.from_checkpoint(torch.load(buffer, weights_only=True)).double().eval()
+    back = FlowModel.from_checkpoint(torch.load(buffer, weights_only=True)).double().eval()
     ctx, lengths = histories()
     target = torch.randn(4, 2, dtype=torch.float64)
     assert torch.equal(model(ctx, lengths).log_prob(target),
@@ -194,7 +194,7 @@ def test_physical_units_and_standardized_conversion():
     s = Standardizer(np.array([10.0, -5.0]), np.array([18.6, 15.7]), np.zeros(3), np.ones(3),
                      np.zeros(0), np.ones(0))
     torch.manual_seed(0)
-    model = BeliefModel(ModelConfig(3, 2, 0, CONDITIONERS["lstm"], FAMILIES["maf"]), s).double()
+    model = FlowModel(ModelConfig(3, 2, 0, CONDITIONERS["lstm"], FAMILIES["maf"]), s).double()
     ctx, lengths = histories()
     u = torch.randn(4, 2, dtype=torch.float64)
     x = u * model.target_scale + model.target_loc
@@ -270,6 +270,6 @@ def test_residual_made_is_nflows_made():
         assert sum(p.numel() for p in ours.parameters()) == \
             sum(p.numel() for p in reference.parameters())
     # the published size: 10 blocks of it with an LSTM conditioner, about 2,200 parameters
-    model = BeliefModel(ModelConfig(3, 2, 0, CONDITIONERS["lstm"],
+    model = FlowModel(ModelConfig(3, 2, 0, CONDITIONERS["lstm"],
                                     FlowConfig(hidden=(4,), residual_blocks=2)))
     assert 2_100 <= sum(p.numel() for p in model.parameters()) <= 2_300

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from flowbelief.models import native
-from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.base import FlowModel, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.fused import PackedFlow
 from flowbelief.validation import InputError
@@ -16,13 +16,13 @@ from flowbelief.validation import InputError
 needs_kernels = pytest.mark.skipif(not native.available(), reason="no C++ compiler")
 
 
-def _model(kind: str, dtype: torch.dtype) -> BeliefModel:
+def _model(kind: str, dtype: torch.dtype) -> FlowModel:
     torch.manual_seed(0)
     config = ModelConfig(3, 2, 0, ConditionerConfig(kind=kind, hidden=4, embedding=8))
-    return BeliefModel(config).to(dtype).eval()
+    return FlowModel(config).to(dtype).eval()
 
 
-def _stream(step, model: BeliefModel, points: torch.Tensor) -> list[torch.Tensor]:
+def _stream(step, model: FlowModel, points: torch.Tensor) -> list[torch.Tensor]:
     hidden = model.conditioner.zero_state(points.shape[1], points[0])
     previous, out = points[0], []
     for i, point in enumerate(points):

@@ -4,7 +4,7 @@ import pytest
 import torch
 from conftest import random_flow
 
-from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.base import FlowModel, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig, build_flow
 from flowbelief.models.fused import PackedFlow, fusable
@@ -88,7 +88,7 @@ def test_one_feature_flows_are_not_fused():
 @pytest.mark.parametrize("kind", ["identity", "lstm"])
 def test_belief_model_fused_and_unfused_agree(kind):
     features = 1 if kind == "identity" else 3
-    model = BeliefModel(ModelConfig(features=features, target_dim=2,
+    model = FlowModel(ModelConfig(features=features, target_dim=2,
                                     conditioner=ConditionerConfig(kind=kind))).double()
     with torch.no_grad():
         for p in model.parameters():

@@ -12,7 +12,7 @@ from flowbelief.cli import main
 from flowbelief.data.inputs import InputConfig
 from flowbelief.data.tasks import Standardizer
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
-from flowbelief.models.base import BeliefModel, ModelConfig
+from flowbelief.models.base import FlowModel, ModelConfig
 from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.models.gap_flow import GapFlow, GapLaw
@@ -75,7 +75,7 @@ def _known_time_flow(seed=0):
                          inputs=InputConfig(), reference=(0, 1))
     std = Standardizer(np.zeros(2), np.ones(2), np.zeros(3), np.ones(3), np.zeros(1),
                        np.ones(1), ahead_loc=np.array([0.5]), ahead_scale=np.array([0.4]))
-    model = BeliefModel(config, std).double()
+    model = FlowModel(config, std).double()
     with torch.no_grad():
         for p in model.parameters():
             p.add_(0.3 * torch.randn_like(p))
@@ -153,7 +153,7 @@ def test_training_loss_is_the_known_time_likelihood():
 def test_from_known_time_refuses_a_model_without_a_query():
     config = ModelConfig(3, 2, 0, ConditionerConfig(kind="gru", hidden=4, embedding=4))
     with pytest.raises(ValueError, match="target time known"):
-        GapFlow.from_known_time(BeliefModel(config), LAW)
+        GapFlow.from_known_time(FlowModel(config), LAW)
 
 
 @pytest.fixture(scope="module")

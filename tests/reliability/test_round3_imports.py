@@ -91,7 +91,7 @@ def test_item02_history_read_stops_at_the_bound(tmp_path):
 
 
 def test_item02_api_refuses_history_over_the_bound(estimators):
-    """"(and in the Python API: Estimator.belief / stream updates with a too-long
+    """"(and in the Python API: TrainedEstimator.belief / stream updates with a too-long
     history)": one point over the bound is an ``InputError`` naming it, in ``belief`` and
     ``beliefs``, before the model runs."""
     estimator = estimators["history"]

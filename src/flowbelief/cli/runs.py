@@ -28,7 +28,7 @@ if TYPE_CHECKING:  # the annotations' types only: these import torch, --help mus
     import numpy as np
 
     from flowbelief.belief import Belief
-    from flowbelief.runs.estimator import Estimator
+    from flowbelief.runs.estimator import TrainedEstimator
 
 
 @click.command()
@@ -149,7 +149,7 @@ def predict(run_dir: Path, history: Path | None, at: float | None, plot: Path | 
         click.echo(f"wrote {samples} samples to {out}")
 
 
-def _predict_paths(estimator: Estimator, belief: Belief, observations: np.ndarray | None,
+def _predict_paths(estimator: TrainedEstimator, belief: Belief, observations: np.ndarray | None,
                    plot: Path | None, samples: int | None, out: Path | None, seed: int
                    ) -> None:
     """``predict`` for a trajectory model: the mean path with its spread per step, a figure

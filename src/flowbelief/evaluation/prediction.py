@@ -10,7 +10,7 @@ CSV file. ``target_names`` and ``units`` describe the target; ``TaskConfig.predi
 says what it is.
 
 The run is anything with a run's ``task`` (``TaskConfig``), ``data`` (its data file's
-description) and ``observation_names`` (``flowbelief.runs.estimator.Estimator``).
+description) and ``observation_names`` (``flowbelief.runs.estimator.TrainedEstimator``).
 """
 
 from __future__ import annotations

@@ -11,7 +11,7 @@ table) on these; ``evaluate`` scores them like any learned model.
 
 from __future__ import annotations
 
-__all__ = ["ClassicalFilter", "ClassicalModel", "ModelBasedBaseline", "build_fitted",
+__all__ = ["ClassicalFilter", "ClassicalEstimator", "ModelBasedFilter", "build_fitted",
            "build_model_based", "load_classical"]
 
 import dataclasses
@@ -46,7 +46,7 @@ class ClassicalFilter(Protocol):
         ...
 
 
-class ClassicalModel(nn.Module):
+class ClassicalEstimator(nn.Module):
     """A classical filter as an ``Untrained`` estimator (``flowbelief.contract``): a module
     with no parameters, saved as its kind and the filter's ``config()``; it computes on the
     CPU.
@@ -111,7 +111,7 @@ class ClassicalModel(nn.Module):
         return {"iterations": 0, "trained": False, "parameters": 0, **self.filter.summary()}
 
 
-class ModelBasedBaseline:
+class ModelBasedFilter:
     """Config round trip shared by the model-based baselines: ``options()`` lists the
     keyword options; ``config()`` and ``from_config`` serialize and rebuild."""
 
@@ -134,7 +134,7 @@ class ModelBasedBaseline:
                 "task": self.task.to_dict(), "options": self.options()}
 
     @classmethod
-    def from_config(cls, data: dict) -> ModelBasedBaseline:
+    def from_config(cls, data: dict) -> ModelBasedFilter:
         """Rebuild a baseline from ``config()`` output."""
         if data.get("baseline", cls.name) != cls.name:
             raise ValueError(f"not a {cls.name} configuration: {data.get('baseline')!r}")
@@ -144,7 +144,7 @@ class ModelBasedBaseline:
 
 def build_model_based(kind: str, make: Callable[..., ClassicalFilter], options: type,
                       spec_options: dict, data: TaskData, standardizer: Standardizer,
-                      vehicle: dict | None) -> ClassicalModel:
+                      vehicle: dict | None) -> ClassicalEstimator:
     """A model-based filter ``make(vehicle, task, **options)`` of kind ``kind`` with the
     dataset's true vehicle model, its ``[model.options]`` read as the dataclass
     ``options``.
@@ -158,13 +158,13 @@ def build_model_based(kind: str, make: Callable[..., ClassicalFilter], options: 
                           "dataset does not record one (not simulated by flowbelief); "
                           "cv-kalman is the classical baseline for any data")
     values = dataclasses.asdict(from_dict(options, spec_options, "model.options"))
-    return ClassicalModel(kind, make(VehicleConfig.from_dict(vehicle), data.config, **values),
+    return ClassicalEstimator(kind, make(VehicleConfig.from_dict(vehicle), data.config, **values),
                           standardizer)
 
 
 def build_fitted(kind: str, fit: Callable[..., ClassicalFilter], options: type,
                  spec_options: dict, data: TaskData, standardizer: Standardizer,
-                 dataset: TrajectoryDataset | None) -> ClassicalModel:
+                 dataset: TrajectoryDataset | None) -> ClassicalEstimator:
     """A filter of kind ``kind`` fitted on the training trajectories ``dataset`` (whose task
     data is ``data``): ``fit(dataset, data, **options)``, its ``[model.options]`` read as
     the dataclass ``options``.
@@ -179,14 +179,14 @@ def build_fitted(kind: str, fit: Callable[..., ClassicalFilter], options: type,
                           "data.streaming = true, cannot fit it)")
     values = dataclasses.asdict(from_dict(options, spec_options, "model.options"))
     try:
-        return ClassicalModel(kind, fit(dataset, data, **values), standardizer)
+        return ClassicalEstimator(kind, fit(dataset, data, **values), standardizer)
     except ValueError as error:
         raise ConfigError(f"model.kind = {kind!r}: {error}") from None
 
 
 def load_classical(kind: str, from_config: Callable[[dict], ClassicalFilter],
-                   checkpoint: dict, standardizer: Standardizer | None) -> ClassicalModel:
-    """The filter of kind ``kind`` saved as ``checkpoint`` (``ClassicalModel.checkpoint``),
+                   checkpoint: dict, standardizer: Standardizer | None) -> ClassicalEstimator:
+    """The filter of kind ``kind`` saved as ``checkpoint`` (``ClassicalEstimator.checkpoint``),
     checking its inputs against the run's ``standardizer``.
 
     Raises:
@@ -195,5 +195,5 @@ def load_classical(kind: str, from_config: Callable[[dict], ClassicalFilter],
     if standardizer is None:
         raise ValueError(f"a {kind!r} filter loads with its run's standardizer "
                          "(standardizer.json): it checks its inputs against it")
-    return ClassicalModel(kind, from_config(checkpoint["config"]), standardizer)
+    return ClassicalEstimator(kind, from_config(checkpoint["config"]), standardizer)
 

@@ -17,7 +17,7 @@ single ``tau``: use ``cv-kalman``, which mixes over the time gaps.
 
 from __future__ import annotations
 
-__all__ = ["CVOptions", "ConstantVelocityBaseline", "build_cv", "load_cv"]
+__all__ = ["CVOptions", "ConstantVelocityFilter", "build_cv", "load_cv"]
 
 from dataclasses import dataclass
 
@@ -27,7 +27,7 @@ from torch.distributions import Distribution, Independent, Normal
 
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
-from flowbelief.filters.classical import ClassicalModel, build_fitted, load_classical
+from flowbelief.filters.classical import ClassicalEstimator, build_fitted, load_classical
 from flowbelief.filters.cv_kalman import target_dims
 from flowbelief.registry import Spec
 
@@ -37,7 +37,7 @@ class CVOptions:
     """Constant velocity's ``[model.options]``: none (its spread is fitted)."""
 
 
-class ConstantVelocityBaseline:
+class ConstantVelocityFilter:
     """The constant-velocity forecast with a fitted Gaussian spread.
 
     Args:
@@ -74,7 +74,7 @@ class ConstantVelocityBaseline:
             raise ValueError(f"scale must hold {task.target_dim} positive numbers")
 
     @classmethod
-    def fit(cls, dataset: TrajectoryDataset, data: TaskData) -> ConstantVelocityBaseline:
+    def fit(cls, dataset: TrajectoryDataset, data: TaskData) -> ConstantVelocityFilter:
         """The step offsets from the task (or the training data's median step) and the
         spread from the training pairs' residuals."""
         offsets: tuple[float, ...] = ()
@@ -137,7 +137,7 @@ class ConstantVelocityBaseline:
                 "offsets": list(self.offsets), "scale": list(self.scale)}
 
     @classmethod
-    def from_config(cls, data: dict) -> ConstantVelocityBaseline:
+    def from_config(cls, data: dict) -> ConstantVelocityFilter:
         """Rebuild a baseline from ``config()`` output."""
         if data.get("baseline") != cls.name:
             raise ValueError(f"not a {cls.name} configuration: {data.get('baseline')!r}")
@@ -152,13 +152,13 @@ class ConstantVelocityBaseline:
 
 def build_cv(spec: Spec, data: TaskData, standardizer: Standardizer,
              vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
-             ) -> ClassicalModel:
+             ) -> ClassicalEstimator:
     """Constant velocity with its spread fitted on the training trajectories ``dataset``
     (the registry's builder; ``spec.options`` read as ``CVOptions``: none)."""
-    return build_fitted("cv", ConstantVelocityBaseline.fit, CVOptions, spec.options, data,
+    return build_fitted("cv", ConstantVelocityFilter.fit, CVOptions, spec.options, data,
                         standardizer, dataset)
 
 
-def load_cv(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalModel:
+def load_cv(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalEstimator:
     """Constant velocity saved as ``checkpoint`` (the registry's loader)."""
-    return load_classical("cv", ConstantVelocityBaseline.from_config, checkpoint, standardizer)
+    return load_classical("cv", ConstantVelocityFilter.from_config, checkpoint, standardizer)

@@ -11,7 +11,7 @@ import math
 import torch
 
 from flowbelief.data.tasks import Batch, TaskConfig
-from flowbelief.filters.particle import ParticleFilterBaseline
+from flowbelief.filters.particle import ParticleFilter
 from flowbelief.vehicle.model import VehicleConfig
 
 
@@ -19,7 +19,7 @@ def convergence(vehicle: VehicleConfig, task: TaskConfig, batch: Batch,
                 particles: tuple[int, ...] = (256, 512, 1024), **options: object) -> list[dict]:
     """Mean log-likelihood of ``batch.target`` as the particle count grows.
 
-    Runs ``ParticleFilterBaseline(vehicle, task, particles=P, **options)`` for each ``P``
+    Runs ``ParticleFilter(vehicle, task, particles=P, **options)`` for each ``P``
     (a different count draws a different random stream even with the same seed). The
     change between consecutive counts, paired over the same targets, measures the
     Monte-Carlo error that is left; compare outputs (``output="particles"`` against
@@ -36,7 +36,7 @@ def convergence(vehicle: VehicleConfig, task: TaskConfig, batch: Batch,
     rows, previous = [], None
     target = torch.as_tensor(batch.target, dtype=torch.float64)
     for count in particles:
-        pf = ParticleFilterBaseline(vehicle, task, particles=count, **options)
+        pf = ParticleFilter(vehicle, task, particles=count, **options)
         logp = pf.predict(batch).log_prob(target).numpy()
         row = {"particles": int(count), "mean_log_prob": float(logp.mean()),
                "se": float(logp.std(ddof=1) / math.sqrt(len(logp))) if len(logp) > 1 else 0.0,

@@ -42,7 +42,7 @@ References:
 from __future__ import annotations
 
 __all__ = [
-    "CVKalmanBaseline",
+    "CVKalmanFilter",
     "CVKalmanOptions",
     "CVParameters",
     "build_cv_kalman",
@@ -73,7 +73,7 @@ from torch.distributions import (
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.blocks import BoundedMixture
-from flowbelief.filters.classical import ClassicalModel, build_fitted, load_classical
+from flowbelief.filters.classical import ClassicalEstimator, build_fitted, load_classical
 from flowbelief.filters.ukf import check_number
 from flowbelief.registry import Spec
 
@@ -319,7 +319,7 @@ def fit_parameters(dataset: TrajectoryDataset, columns: list[int] | None = None,
 # --- the baseline ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class CVKalmanOptions:
-    """The options of ``CVKalmanBaseline.fit`` (``[model.options]``), see there.
+    """The options of ``CVKalmanFilter.fit`` (``[model.options]``), see there.
 
     Raises:
         ValueError: ``gaps`` not a positive integer, or an unknown ``backend``.
@@ -339,10 +339,10 @@ class CVKalmanOptions:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
 
 
-class CVKalmanBaseline:
+class CVKalmanFilter:
     """Constant-velocity Kalman filter per observation dimension, noise fitted by ML.
 
-    Build it with ``CVKalmanBaseline.fit(dataset, task_data)``, or from saved parameters.
+    Build it with ``CVKalmanFilter.fit(dataset, task_data)``, or from saved parameters.
 
     Args:
         task: the task (``history`` or ``filter``), resolved (its target named).
@@ -403,7 +403,7 @@ class CVKalmanBaseline:
     @classmethod
     def fit(cls, dataset: TrajectoryDataset, data: TaskData, *, gaps: int = 32,
             max_trajectories: int | None = 2000, max_length: int | None = 1000,
-            seed: int = 0, max_iter: int = 200, backend: str = "torch") -> CVKalmanBaseline:
+            seed: int = 0, max_iter: int = 200, backend: str = "torch") -> CVKalmanFilter:
         """Fit the noise levels and priors on the training ``dataset`` by maximum likelihood,
         and the target-time gaps on its task ``data``.
 
@@ -424,7 +424,7 @@ class CVKalmanBaseline:
     @classmethod
     def from_task(cls, dataset: TrajectoryDataset, data: TaskData, params: CVParameters, *,
                   gaps: int = 32, backend: str = "torch", fit_report: dict | None = None
-                  ) -> CVKalmanBaseline:
+                  ) -> CVKalmanFilter:
         """The filter with given ``params`` for the task ``data`` built on ``dataset``
         (whose target-time gaps it takes; the parameters do not depend on the task)."""
         last = dataset.times[(data.starts + data.lengths - 1).numpy()]  # float64 times
@@ -533,7 +533,7 @@ class CVKalmanBaseline:
                 "fit_report": self.fit_report, "step": self.step}
 
     @classmethod
-    def from_config(cls, data: dict) -> CVKalmanBaseline:
+    def from_config(cls, data: dict) -> CVKalmanFilter:
         """Rebuild a baseline from ``config()`` output."""
         if data.get("baseline") != cls.name:
             raise ValueError(f"not a {cls.name} configuration: {data.get('baseline')!r}")
@@ -644,14 +644,14 @@ def _filterpy_filter(times: np.ndarray, observations: np.ndarray, lengths: np.nd
 
 def build_cv_kalman(spec: Spec, data: TaskData, standardizer: Standardizer,
                     vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
-                    ) -> ClassicalModel:
+                    ) -> ClassicalEstimator:
     """The constant-velocity Kalman filter fitted on the training trajectories ``dataset``
     (the registry's builder; ``spec.options`` read as ``CVKalmanOptions``)."""
-    return build_fitted("cv-kalman", CVKalmanBaseline.fit, CVKalmanOptions, spec.options,
+    return build_fitted("cv-kalman", CVKalmanFilter.fit, CVKalmanOptions, spec.options,
                         data, standardizer, dataset)
 
 
 def load_cv_kalman(checkpoint: dict, standardizer: Standardizer | None = None
-                   ) -> ClassicalModel:
+                   ) -> ClassicalEstimator:
     """The constant-velocity Kalman filter saved as ``checkpoint`` (the registry's loader)."""
-    return load_classical("cv-kalman", CVKalmanBaseline.from_config, checkpoint, standardizer)
+    return load_classical("cv-kalman", CVKalmanFilter.from_config, checkpoint, standardizer)

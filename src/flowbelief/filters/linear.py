@@ -4,10 +4,10 @@ that the particle filter is checked against.
 Example:
     >>> import numpy as np
     >>> from flowbelief.filters.linear import LinearGaussianModel
-    >>> from flowbelief.filters.schedule import Schedule
+    >>> from flowbelief.filters.time_grid import TimeGrid
     >>> model = LinearGaussianModel(np.eye(2), 0.1 * np.eye(2), np.eye(2), np.eye(2),
     ...                             np.zeros(2), steps=3)
-    >>> schedule = Schedule(3, [[0, 1]], [[[0.0, 0.0], [1.0, 1.0]]], [2], [3])
+    >>> schedule = TimeGrid(3, [[0, 1]], [[[0.0, 0.0], [1.0, 1.0]]], [2], [3])
     >>> means, covs = model.posterior(schedule)  # the position at step 3
     >>> means.shape, covs.shape
     ((1, 1, 2), (1, 1, 2, 2))
@@ -23,7 +23,7 @@ import numpy as np
 from filterpy.kalman import KalmanFilter
 
 if TYPE_CHECKING:
-    from flowbelief.filters.schedule import Schedule
+    from flowbelief.filters.time_grid import TimeGrid
 
 
 class LinearGaussianModel:
@@ -82,7 +82,7 @@ class LinearGaussianModel:
         kf.Q, kf.R = self.noise_factor @ self.noise_factor.T, self.obs_cov
         return kf
 
-    def posterior(self, schedule: Schedule) -> tuple[np.ndarray, np.ndarray]:
+    def posterior(self, schedule: TimeGrid) -> tuple[np.ndarray, np.ndarray]:
         """The exact predictive Gaussians of the target: means ``[B, W, 2]`` and covariances
         ``[B, W, 2, 2]``, at the target step (``W = 1``) or, for targets at an unknown gap,
         at each gap ``1..W`` after the last observation."""
@@ -103,7 +103,7 @@ class LinearGaussianModel:
                 kf.predict()
         return means, covs
 
-    def log_evidence(self, schedule: Schedule) -> np.ndarray:
+    def log_evidence(self, schedule: TimeGrid) -> np.ndarray:
         """``[B]`` the exact log-likelihood of each history's observations (nats)."""
         out = np.zeros(len(schedule))
         obs_at = schedule.obs_at

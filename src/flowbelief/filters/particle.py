@@ -63,7 +63,7 @@ from __future__ import annotations
 
 __all__ = [
     "PFOptions",
-    "ParticleFilterBaseline",
+    "ParticleFilter",
     "ParticleResult",
     "build_pf",
     "load_pf",
@@ -82,14 +82,14 @@ from torch.distributions import Distribution
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.filters.classical import (
-    ClassicalModel,
-    ModelBasedBaseline,
+    ClassicalEstimator,
+    ModelBasedFilter,
     build_model_based,
     load_classical,
 )
 from flowbelief.filters.gaussian import gaussian_mixture, kalman_update
 from flowbelief.filters.linear import LinearGaussianModel
-from flowbelief.filters.schedule import Schedule, gap_log_probs
+from flowbelief.filters.time_grid import TimeGrid, gap_log_probs
 from flowbelief.filters.ukf import BatchedUKF
 from flowbelief.registry import Spec
 from flowbelief.validation import check_number
@@ -126,7 +126,7 @@ class ParticleResult:
     branch_probs: np.ndarray
 
 
-def run_particle_filter(model: VehicleModel | LinearGaussianModel, schedule: Schedule, *,
+def run_particle_filter(model: VehicleModel | LinearGaussianModel, schedule: TimeGrid, *,
                         particles: int, lag: int, rng: np.random.Generator,
                         output: str = "moments", linearize: str = "group",
                         resample_threshold: float = 0.5, keep_prob: float | None = None,
@@ -222,7 +222,7 @@ def _weighted_mean(logw: np.ndarray, mu: np.ndarray) -> np.ndarray:
     return np.einsum("...p,...pd->...d", softmax(logw, axis=-1), mu)[..., None, :]
 
 
-def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: Schedule, p: int, lag: int,
+def _run_chunk(model: VehicleModel | LinearGaussianModel, sched: TimeGrid, p: int, lag: int,
                rng: np.random.Generator, output: str, linearize: str, threshold: float,
                keep_prob: float | None) -> ParticleResult:
     """The filter on one chunk of histories: bootstrap particles up to the window
@@ -513,8 +513,8 @@ def _carry_moments(model: VehicleModel | LinearGaussianModel, mean: np.ndarray,
 # --- the baseline ---------------------------------------------------------------------------
 @dataclass(frozen=True)
 class PFOptions:
-    """The particle filter's options (``[model.options]``, and ``ParticleFilterBaseline``'s
-    keywords), checked here; see ``ParticleFilterBaseline`` for each.
+    """The particle filter's options (``[model.options]``, and ``ParticleFilter``'s
+    keywords), checked here; see ``ParticleFilter`` for each.
 
     Raises:
         ValueError: a value out of its range, named.
@@ -543,7 +543,7 @@ class PFOptions:
                              f"{self.linearize!r}")
 
 
-class ParticleFilterBaseline(ModelBasedBaseline):
+class ParticleFilter(ModelBasedFilter):
     """Bootstrap particle filter with the true model and a Rao-Blackwellized density.
 
     Args:
@@ -573,7 +573,7 @@ class ParticleFilterBaseline(ModelBasedBaseline):
         >>> from flowbelief.data.tasks import TaskConfig, build_task
         >>> vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="history")
         >>> batch = build_task(simulate(vehicle, 3, seed=1), task).batch()
-        >>> pf = ParticleFilterBaseline(vehicle, task, particles=64)
+        >>> pf = ParticleFilter(vehicle, task, particles=64)
         >>> belief = pf.predict(batch)
         >>> belief.batch_shape == (len(batch),), pf.last_ess.shape == (len(batch),)
         (True, True)
@@ -615,7 +615,7 @@ class ParticleFilterBaseline(ModelBasedBaseline):
 
     def run(self, batch: Batch) -> ParticleResult:
         """The mixture components and diagnostics for ``batch`` (see ``ParticleResult``)."""
-        schedule = Schedule.from_batch(batch, self.vehicle, self.task)
+        schedule = TimeGrid.from_batch(batch, self.vehicle, self.task)
         begin = time.perf_counter()
         result = run_particle_filter(
             self.model, schedule, particles=self.particles, lag=self.lag,
@@ -656,14 +656,14 @@ def _check_int(name: str, value: object, low: int) -> None:
 
 def build_pf(spec: Spec, data: TaskData, standardizer: Standardizer,
              vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
-             ) -> ClassicalModel:
+             ) -> ClassicalEstimator:
     """The particle filter with the dataset's true ``vehicle`` model for the task ``data``
     (the registry's builder; ``spec.options`` read as ``PFOptions``)."""
-    return build_model_based("pf", ParticleFilterBaseline, PFOptions, spec.options, data,
+    return build_model_based("pf", ParticleFilter, PFOptions, spec.options, data,
                              standardizer, vehicle)
 
 
-def load_pf(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalModel:
+def load_pf(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalEstimator:
     """The particle filter saved as ``checkpoint`` (the registry's loader)."""
-    return load_classical("pf", ParticleFilterBaseline.from_config, checkpoint, standardizer)
+    return load_classical("pf", ParticleFilter.from_config, checkpoint, standardizer)
 

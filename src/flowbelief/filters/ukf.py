@@ -37,7 +37,7 @@ from __future__ import annotations
 
 __all__ = [
     "BatchedUKF",
-    "UKFBaseline",
+    "UnscentedFilter",
     "UKFOptions",
     "build_ukf",
     "load_ukf",
@@ -53,8 +53,8 @@ from torch.distributions import Distribution
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.filters.classical import (
-    ClassicalModel,
-    ModelBasedBaseline,
+    ClassicalEstimator,
+    ModelBasedFilter,
     build_model_based,
     load_classical,
 )
@@ -65,7 +65,7 @@ from flowbelief.filters.gaussian import (
     moment_match,
     robust_cholesky,
 )
-from flowbelief.filters.schedule import Schedule, gap_log_probs
+from flowbelief.filters.time_grid import TimeGrid, gap_log_probs
 from flowbelief.registry import Spec
 from flowbelief.validation import check_number
 from flowbelief.vehicle.model import VehicleModel
@@ -138,8 +138,8 @@ BACKENDS = ("numpy", "filterpy")
 
 @dataclass(frozen=True)
 class UKFOptions:
-    """The UKF's options (``[model.options]``, and ``UKFBaseline``'s keywords), checked
-    here; see ``UKFBaseline`` for each.
+    """The UKF's options (``[model.options]``, and ``UnscentedFilter``'s keywords), checked
+    here; see ``UnscentedFilter`` for each.
 
     Raises:
         ValueError: a value out of its range, named.
@@ -166,7 +166,7 @@ class UKFOptions:
             raise ValueError(f"backend must be one of {BACKENDS}, got {self.backend!r}")
 
 
-class UKFBaseline(ModelBasedBaseline):
+class UnscentedFilter(ModelBasedFilter):
     """Model-aware unscented Kalman filter over ``(x, y, theta, v, phi, psi)``.
 
     Args:
@@ -189,7 +189,7 @@ class UKFBaseline(ModelBasedBaseline):
         >>> from flowbelief.data.tasks import TaskConfig, build_task
         >>> vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="filter")
         >>> batch = build_task(simulate(vehicle, 5, seed=1), task).batch()
-        >>> belief = UKFBaseline(vehicle, task).predict(batch)
+        >>> belief = UnscentedFilter(vehicle, task).predict(batch)
         >>> belief.log_prob(batch.target.double()).shape == (len(batch),)
         True
     """
@@ -257,7 +257,7 @@ class UKFBaseline(ModelBasedBaseline):
             float64): ``MultivariateNormal``, or for the history task with an unknown
             target time ``MixtureSameFamily`` over the gaps (unless ``moment_matched``).
         """
-        schedule = Schedule.from_batch(batch, self.vehicle, self.task)
+        schedule = TimeGrid.from_batch(batch, self.vehicle, self.task)
         means, covs = self.run(schedule)
         if np.any(schedule.target < 0):  # the target's time is unknown: mix over gaps
             logits = gap_log_probs(schedule.last, schedule.steps, self.vehicle.keep_prob)
@@ -267,7 +267,7 @@ class UKFBaseline(ModelBasedBaseline):
             return gaussian_mixture(logits, means, covs)
         return gaussian(means[:, 0], covs[:, 0])
 
-    def run(self, schedule: Schedule) -> tuple[np.ndarray, np.ndarray]:
+    def run(self, schedule: TimeGrid) -> tuple[np.ndarray, np.ndarray]:
         """Filter every history of ``schedule``.
 
         Returns:
@@ -303,7 +303,7 @@ class _Engine:
 
 
 class _NumpyEngine(_Engine):
-    def __init__(self, owner: UKFBaseline, size: int) -> None:
+    def __init__(self, owner: UnscentedFilter, size: int) -> None:
         self.owner = owner
         self.ukf = BatchedUKF(owner.points, owner.fx, owner.hx)
         self.x = np.repeat(owner.initial_mean[None], size, axis=0)
@@ -322,7 +322,7 @@ class _NumpyEngine(_Engine):
 
 
 class _FilterpyEngine(_Engine):
-    def __init__(self, owner: UKFBaseline, size: int) -> None:
+    def __init__(self, owner: UnscentedFilter, size: int) -> None:
         def fx(state: np.ndarray, dt: float, k: int) -> np.ndarray:
             return owner.fx(state, k)
 
@@ -360,7 +360,7 @@ class _FilterpyEngine(_Engine):
         return means, covs
 
 
-def _run_schedule(engine: _Engine, schedule: Schedule) -> tuple[np.ndarray, np.ndarray]:
+def _run_schedule(engine: _Engine, schedule: TimeGrid) -> tuple[np.ndarray, np.ndarray]:
     """Drive ``engine`` (rows in the schedule's order) step by step; collect predictions."""
     order = np.argsort(-schedule.end, kind="stable")  # active rows form a prefix
     sched = schedule.take(order)
@@ -394,14 +394,14 @@ def _run_schedule(engine: _Engine, schedule: Schedule) -> tuple[np.ndarray, np.n
 
 def build_ukf(spec: Spec, data: TaskData, standardizer: Standardizer,
               vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
-              ) -> ClassicalModel:
+              ) -> ClassicalEstimator:
     """The UKF with the dataset's true ``vehicle`` model for the task ``data`` (the
     registry's builder; ``spec.options`` read as ``UKFOptions``)."""
-    return build_model_based("ukf", UKFBaseline, UKFOptions, spec.options, data,
+    return build_model_based("ukf", UnscentedFilter, UKFOptions, spec.options, data,
                              standardizer, vehicle)
 
 
-def load_ukf(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalModel:
+def load_ukf(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalEstimator:
     """The UKF saved as ``checkpoint`` (the registry's loader)."""
-    return load_classical("ukf", UKFBaseline.from_config, checkpoint, standardizer)
+    return load_classical("ukf", UnscentedFilter.from_config, checkpoint, standardizer)
 

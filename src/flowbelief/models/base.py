@@ -1,7 +1,7 @@
 """The learned estimators' base: standardizer + conditioning network + a head, and the
 conditional flow.
 
-``BeliefModel(context, lengths, query)`` returns a ``NormalizingFlow`` distribution over the
+``FlowModel(context, lengths, query)`` returns a ``NormalizingFlow`` distribution over the
 target in *physical* units: standardization is an affine bijection inside the model, so the
 standardized log-likelihood the paper reports is a conversion
 (``standardized = physical + sum(log target_scale)``), not a different model.
@@ -13,8 +13,8 @@ options); ``ModelConfig`` is a spec sized for its task data (what a checkpoint h
 from __future__ import annotations
 
 __all__ = [
-    "BeliefModel",
-    "ConditionalEstimator",
+    "FlowModel",
+    "LearnedEstimator",
     "FlowOptions",
     "InputError",
     "ModelConfig",
@@ -165,7 +165,7 @@ def standardized_steps(points: Tensor, deltas: Tensor, first: Tensor, loc: Tenso
     return scaled
 
 
-class ConditionalEstimator(nn.Module):
+class LearnedEstimator(nn.Module):
     """Base of the learned estimators: standardization + conditioning network + a head.
 
     Subclasses set ``kind`` and implement ``head_distribution(embedding)``; everything else
@@ -276,7 +276,7 @@ class ConditionalEstimator(nn.Module):
                 "config": self.config.to_dict(), "state_dict": self.state_dict()}
 
     @classmethod
-    def from_checkpoint(cls, data: dict) -> ConditionalEstimator:
+    def from_checkpoint(cls, data: dict) -> LearnedEstimator:
         """Rebuild a model from ``checkpoint()`` output (no code is executed)."""
         if not isinstance(data, dict) or data.get("format") != "flowbelief-model":
             raise ValueError("not a flowbelief model checkpoint")
@@ -447,7 +447,7 @@ class ConditionalEstimator(nn.Module):
         return distribution
 
 
-class BeliefModel(ConditionalEstimator):
+class FlowModel(LearnedEstimator):
     """Conditional normalizing flow ``p(target | context)`` with standardization inside.
 
     The flow's parameters live in zuko modules (``self.flow``). The paper's affine flow is
@@ -530,13 +530,13 @@ class FlowOptions:
 
 def build_flow(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
                vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
-               ) -> BeliefModel:
+               ) -> FlowModel:
     """A fresh flow of ``spec`` sized for the task ``data`` (the registry's builder;
     ``vehicle`` and ``dataset`` are not used)."""
-    return BeliefModel(ModelConfig.sized(spec, data), standardizer)
+    return FlowModel(ModelConfig.sized(spec, data), standardizer)
 
 
-def load_flow(checkpoint: dict, standardizer: Standardizer | None = None) -> BeliefModel:
+def load_flow(checkpoint: dict, standardizer: Standardizer | None = None) -> FlowModel:
     """The flow saved as ``checkpoint`` (the registry's loader; it holds its own
     standardization)."""
-    return BeliefModel.from_checkpoint(checkpoint)
+    return FlowModel.from_checkpoint(checkpoint)

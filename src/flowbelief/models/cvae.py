@@ -29,7 +29,7 @@ from torch.distributions import Distribution, Normal, constraints
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.blocks import align_down, block_rows
-from flowbelief.models.base import ConditionalEstimator, ModelConfig, ModelSpec
+from flowbelief.models.base import LearnedEstimator, ModelConfig, ModelSpec
 from flowbelief.schema import check_ranges, from_dict
 
 ROW_ALIGN = 64  # values per block: a multiple (a reduction over the importance samples
@@ -111,7 +111,7 @@ class CVAEBelief(Distribution):
         return self.model.iwae_bound(value, self.embedding, self.model.importance)
 
 
-class ConditionalVAE(ConditionalEstimator):
+class ConditionalVAE(LearnedEstimator):
     """Conditional VAE over the standardized target; beliefs in physical units."""
 
     kind = "cvae"

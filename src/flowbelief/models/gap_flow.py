@@ -30,7 +30,7 @@ from flowbelief.data.inputs import last_point, reference_columns
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.evaluation.blocks import align_down, block_rows, draw_blocks, normal_chunk_sizes
-from flowbelief.models.base import BeliefModel, ModelConfig, ModelSpec
+from flowbelief.models.base import FlowModel, ModelConfig, ModelSpec
 from flowbelief.schema import ConfigError, from_dict
 from flowbelief.validation import InputError
 from flowbelief.vehicle.simulator import VehicleConfig
@@ -227,7 +227,7 @@ class GapMixture(Distribution):
         return normal_chunk_sizes(rows, self.event_shape[0], per, device)
 
 
-class GapFlow(BeliefModel):
+class GapFlow(FlowModel):
     """A flow at the known target time, mixed over a fitted gap law (the history task).
 
     Its context vector is ``[embedding E, t_last, reference D]``; ``distribution`` builds
@@ -259,14 +259,14 @@ class GapFlow(BeliefModel):
         self.context_dim = self.head_dim + (config.target_dim if self.uses_reference else 0)
 
     @classmethod
-    def from_known_time(cls, model: BeliefModel, law: GapLaw) -> GapFlow:
+    def from_known_time(cls, model: FlowModel, law: GapLaw) -> GapFlow:
         """The gap-flow of a flow trained with the target time known (``task.known_time``,
         the same pairs), mixed over ``law``: no training (the weights are copied).
 
         Raises:
             ValueError: ``model`` is not a flow with a one-dimensional query.
         """
-        if type(model) is not BeliefModel or model.config.query_dim != 1:
+        if type(model) is not FlowModel or model.config.query_dim != 1:
             raise ValueError("from_known_time needs a flow (model.kind = 'flow') trained "
                              "with the target time known (a query of one value)")
         config = dataclasses.replace(model.config, query_dim=0,

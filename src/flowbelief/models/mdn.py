@@ -22,7 +22,7 @@ from torch.distributions import Categorical, MultivariateNormal
 from flowbelief.data.tasks import Standardizer, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.evaluation.blocks import BoundedMixture
-from flowbelief.models.base import ConditionalEstimator, ModelConfig, ModelSpec
+from flowbelief.models.base import LearnedEstimator, ModelConfig, ModelSpec
 from flowbelief.schema import ConfigError, check_ranges, from_dict
 
 
@@ -47,7 +47,7 @@ class MDNOptions:
                               f"widths, got {list(self.hidden)}")
 
 
-class MixtureDensityNetwork(ConditionalEstimator):
+class MixtureDensityNetwork(LearnedEstimator):
     """``p(x | c) = sum_k pi_k(c) N(x; mu_k(c), Sigma_k(c))`` in physical units."""
 
     kind = "mdn"

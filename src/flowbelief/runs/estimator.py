@@ -4,14 +4,14 @@ Every estimator (the flow, and the baselines) offers the contract of ``flowbelie
 (``predict(batch) -> torch distribution``, batch ``[B]``, event ``[D]``, physical units;
 ``belief(context, lengths, query) -> Belief``; ``checkpoint() -> dict``; ``input_spec``,
 what it takes) and is built and rebuilt through its ``kind`` in ``flowbelief.registry``. An
-``Estimator`` wraps a trained one with its run configuration and turns raw histories into
+``TrainedEstimator`` wraps a trained one with its run configuration and turns raw histories into
 ``Belief`` objects; it uses nothing of the estimator but the contract.
 """
 
 from __future__ import annotations
 
 __all__ = [
-    "Estimator",
+    "TrainedEstimator",
     "build_model",
     "load",
     "model_from_checkpoint",
@@ -26,7 +26,7 @@ from flowbelief import registry
 from flowbelief.belief import Belief
 from flowbelief.belief_sources import DistributionSource
 from flowbelief.config import ConfigError, RunConfig, load_config
-from flowbelief.contract import Predictor
+from flowbelief.contract import Estimator
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.errors import RunError, TrainingError
@@ -40,13 +40,13 @@ from flowbelief.validation import InputError, as_device, as_numbers
 
 def build_model(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
                 vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
-                ) -> Predictor:
+                ) -> Estimator:
     """A fresh estimator of ``spec.kind`` sized for ``data`` (the task built on the training
     trajectories ``dataset``, which fitted classical filters need)."""
     return registry.build(spec, data, standardizer, vehicle, dataset=dataset)
 
 
-def model_from_checkpoint(data: dict, standardizer: Standardizer | None = None) -> Predictor:
+def model_from_checkpoint(data: dict, standardizer: Standardizer | None = None) -> Estimator:
     """Rebuild an estimator from its checkpoint data (dispatching on ``kind``), with its
     run's ``standardizer`` (which a classical filter checks its inputs against)."""
     try:
@@ -55,11 +55,11 @@ def model_from_checkpoint(data: dict, standardizer: Standardizer | None = None) 
         raise RunError(str(error)) from None
 
 
-class Estimator:
+class TrainedEstimator:
     """A trained estimator with its configuration: raw histories in, beliefs out.
 
     Attributes:
-        model: the estimator (``flowbelief.contract.Predictor``).
+        model: the estimator (``flowbelief.contract.Estimator``).
         config: the run configuration.
         task: the task it was trained for.
         standardizer: the training data's standardization (for standardized scores).
@@ -67,7 +67,7 @@ class Estimator:
         data: what it was trained on (``RUN_DIR/data.json``: column names, sizes), if known.
     """
 
-    def __init__(self, model: Predictor, config: RunConfig, standardizer: Standardizer,
+    def __init__(self, model: Estimator, config: RunConfig, standardizer: Standardizer,
                  run_dir: Path | None = None, data: dict | None = None) -> None:
         self.model = model.eval()
         self.config = config
@@ -82,7 +82,7 @@ class Estimator:
         """Where the estimator's beliefs live (and a learned model computes)."""
         return self._device
 
-    def to(self, device: str | torch.device) -> Estimator:
+    def to(self, device: str | torch.device) -> TrainedEstimator:
         """Move the estimator to ``device`` (``"cpu"``, ``"cuda"``, ``"cuda:1"``, ``"mps"``,
         ``"meta"``); returns itself.
 
@@ -233,7 +233,7 @@ class Estimator:
 
 
 def load(run_dir: str | Path, unfinished: bool = False,
-         device: str | torch.device | None = None) -> Estimator:
+         device: str | torch.device | None = None) -> TrainedEstimator:
     """Load a trained run: ``flowbelief.load("runs/lstm")``.
 
     Uses weights-only deserialization: no code is executed from the files. Every file is
@@ -245,7 +245,7 @@ def load(run_dir: str | Path, unfinished: bool = False,
             far); by default such a run is refused, so that it is never taken for a
             finished one.
         device: where to serve it (``"cuda"``, ``"cuda:1"``, ``"mps"``; default the CPU):
-            see ``Estimator.to``.
+            see ``TrainedEstimator.to``.
 
     Raises:
         RunError: the directory, its configuration or its model is missing, unfinished,
@@ -291,7 +291,7 @@ def load(run_dir: str | Path, unfinished: bool = False,
     except (TrainingError, ValueError, KeyError, TypeError, AttributeError,
             RuntimeError) as error:
         raise RunError(_named(run_dir / "model.pt", error)) from None
-    estimator = Estimator(model, config, standardizer, run_dir, described)
+    estimator = TrainedEstimator(model, config, standardizer, run_dir, described)
     if device is not None:
         try:
             estimator.to(device)

@@ -26,7 +26,7 @@ from flowbelief.data.tasks import TaskData
 from flowbelief.errors import OutputError
 from flowbelief.evaluation.scoring import target_log_prob
 from flowbelief.files import atomic_path, content_digest
-from flowbelief.runs.estimator import Estimator
+from flowbelief.runs.estimator import TrainedEstimator
 
 CACHE_DIR = "pair-scores"
 RUN_FILES = ("config.toml", "model.pt", "standardizer.json")  # what a run's scores depend on
@@ -61,7 +61,7 @@ def _read(path: Path, key: str, count: int) -> np.ndarray | None:
         return None
 
 
-def reference_log_prob(estimator: Estimator, run_dir: str | Path, data: TaskData,
+def reference_log_prob(estimator: TrainedEstimator, run_dir: str | Path, data: TaskData,
                        device: torch.device | str | None = None,
                        batch_size: int = 8192) -> np.ndarray:
     """``(P,)`` log-likelihoods of the pairs ``data`` under the run in ``run_dir`` (loaded as

@@ -30,7 +30,7 @@ from flowbelief.evaluation.metrics import clustered_mean_and_se
 from flowbelief.evaluation.scoring import score, target_log_prob
 from flowbelief.files import atomic_path, read_json, write_json
 from flowbelief.runs import binding, distributed
-from flowbelief.runs.estimator import Estimator, build_model, load
+from flowbelief.runs.estimator import TrainedEstimator, build_model, load
 from flowbelief.runs.pair_scores import reference_log_prob
 from flowbelief.runs.training import fit
 from flowbelief.schema import dotted
@@ -387,7 +387,7 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
     run_dir = Path(run_dir)
-    estimator: Estimator = load(run_dir, device=device)
+    estimator: TrainedEstimator = load(run_dir, device=device)
     config = estimator.config
     own = data_path is None or binding.is_own(run_dir, config, estimator.data, Path(data_path))
     if own:
@@ -482,7 +482,7 @@ def paired_gap(pairs: str | Path, reference: str | Path) -> dict:
     return {"difference": mean, "difference_se": se, "n": int(common.size)}
 
 
-def paired_difference(estimator: Estimator, other: Estimator, data: TaskData,
+def paired_difference(estimator: TrainedEstimator, other: TrainedEstimator, data: TaskData,
                       name: str | Path, log_probs: np.ndarray | None = None) -> dict:
     """``estimator``'s log-likelihood minus ``other``'s on the same pairs ``data`` (nats).
 

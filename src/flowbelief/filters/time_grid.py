@@ -1,12 +1,12 @@
 """From a ``Batch`` to the steps of the vehicle model's time grid, for the model-based filters.
 
-A ``Schedule`` says which observation each history has at which step and where its target
+A ``TimeGrid`` says which observation each history has at which step and where its target
 lies; ``gap_log_probs`` weighs the unknown gap to the next kept point of the history task.
 """
 
 from __future__ import annotations
 
-__all__ = ["TIME_TOLERANCE", "Schedule", "gap_log_probs"]
+__all__ = ["TIME_TOLERANCE", "TimeGrid", "gap_log_probs"]
 
 import math
 from dataclasses import dataclass
@@ -22,7 +22,7 @@ TIME_TOLERANCE = 1e-3  # in steps: context times must lie this close to a multip
 
 
 @dataclass
-class Schedule:
+class TimeGrid:
     """Which observation each history has at which step, and where its target lies.
 
     Attributes:
@@ -101,13 +101,13 @@ class Schedule:
         table[rows, self.obs_step[rows, cols]] = cols
         return table
 
-    def take(self, rows: np.ndarray) -> Schedule:
+    def take(self, rows: np.ndarray) -> TimeGrid:
         """The schedule of the histories ``rows``."""
-        return Schedule(self.steps, self.obs_step[rows], self.obs[rows], self.lengths[rows],
+        return TimeGrid(self.steps, self.obs_step[rows], self.obs[rows], self.lengths[rows],
                         self.target[rows])
 
     @classmethod
-    def from_batch(cls, batch: Batch, vehicle: VehicleConfig, task: TaskConfig) -> Schedule:
+    def from_batch(cls, batch: Batch, vehicle: VehicleConfig, task: TaskConfig) -> TimeGrid:
         """Read a task ``Batch`` (physical units) into steps of the vehicle's time grid.
 
         Raises:
