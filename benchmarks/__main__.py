@@ -58,7 +58,8 @@ def peak_memory(trajectories: int, iterations: int) -> dict:
     code = f"""
 import resource, time, torch
 torch.set_num_threads(2)
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 from flowbelief.data.tasks import TaskConfig, build_task
 from benchmarks.suite import contender, contender_step
 ds = simulate(VehicleConfig.bimodal(), {trajectories}, seed=0)

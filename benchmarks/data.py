@@ -15,7 +15,8 @@ import numpy as np
 
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.tasks import TaskConfig, build_task
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 def run(trajectories: int) -> dict:

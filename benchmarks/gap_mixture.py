@@ -28,7 +28,7 @@ from flowbelief.evaluation.scoring import score, target_log_prob
 from flowbelief.files import write_json
 from flowbelief.models.gap_flow import GapFlow, GapLaw
 from flowbelief.runs.pipeline import data_part
-from flowbelief.vehicle.simulator import VehicleConfig
+from flowbelief.vehicle.model import VehicleConfig
 
 
 def main() -> None:

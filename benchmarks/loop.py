@@ -35,7 +35,8 @@ from flowbelief.data import hdf5 as datasets
 from flowbelief.data.inputs import InputConfig
 from flowbelief.runs.estimator import build_model
 from flowbelief.runs.pipeline import train_run, training_data
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 SHORT, LONG = 20, 620
 PUBLISHED = {"flow": {"hidden": [4], "residual_blocks": 2},

@@ -35,7 +35,8 @@ def _peak_mb() -> float:
 
 
 def simulate_step(path: Path, n: int) -> dict:
-    from flowbelief.vehicle.simulator import VehicleConfig, simulate_file
+    from flowbelief.vehicle.model import VehicleConfig
+    from flowbelief.vehicle.simulator import simulate_file
 
     start = time.perf_counter()
     simulate_file(VehicleConfig.bimodal(), n, path, seed=0)

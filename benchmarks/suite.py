@@ -27,7 +27,8 @@ from flowbelief.models.conditioners import ConditionerConfig
 from flowbelief.models.flows import FlowConfig
 from flowbelief.online import StreamingFilter
 from flowbelief.runs.optimizer import adam
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 BATCH = 2048
 CONTENDERS = {"flowbelief-published": 2, "flowbelief": 0}  # flow.residual_blocks

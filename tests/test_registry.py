@@ -19,7 +19,8 @@ from flowbelief.data import hdf5 as datasets
 from flowbelief.data.inputs import last_point
 from flowbelief.data.tasks import Batch, TaskConfig
 from flowbelief.validation import InputError
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 def test_kinds_and_how_they_are_made():

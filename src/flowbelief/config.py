@@ -214,8 +214,13 @@ class RunConfig:
 
     @classmethod
     def from_dict(cls, values: dict) -> RunConfig:
-        """The inverse of ``to_dict`` (checked)."""
-        return from_dict(cls, values, "")
+        """The inverse of ``to_dict`` (checked; the ``[task]`` table is read by its kind's
+        class, so that a registered kind's own options are read too)."""
+        if not (isinstance(values, dict) and isinstance(values.get("task"), dict)):
+            return from_dict(cls, values, "")
+        task = TaskConfig.from_dict(values["task"], "task")
+        rest = from_dict(cls, {k: v for k, v in values.items() if k != "task"}, "")
+        return dataclasses.replace(rest, task=task)
 
 
 def _plain(value: object) -> object:
@@ -309,14 +314,8 @@ def relevant(config: RunConfig) -> dict:
     if not model.get("options"):
         model.pop("options", None)
     task, task_defaults = values["task"], TaskConfig(kind=config.task.kind).to_dict()
-    unused = {"temporal": {"window", "known_time", "min_history", "horizon",
-                           "horizon_seconds", "horizon_tolerance", "steps", "step_seconds"},
-              "history": {"min_time", "steps", "step_seconds"},
-              "filter": {"min_time", "known_time", "horizon", "horizon_seconds",
-                         "horizon_tolerance", "steps", "step_seconds"},
-              "trajectory": {"min_time", "known_time", "horizon", "horizon_seconds"},
-              }.get(config.task.kind, set())
-    for key in unused & set(task):
+    unused = set(task) - {"kind", *type(config.task).options()}
+    for key in unused:
         if task[key] == task_defaults.get(key):
             del task[key]
     return values

@@ -26,7 +26,8 @@ from flowbelief.evaluation.scores import (
     summary_keys,
 )
 from flowbelief.runs.pipeline import evaluate_run, train_run
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 # `flowbelief evaluate --json` of tiny runs (the tiny reproduce profile's, scored with
 # --coverage-contexts 40 --kl-draws 2; history-lstm also --against history-pf), and one

@@ -19,7 +19,8 @@ from flowbelief.tasks import KINDS, TaskConfig, UnknownTask, kind, names, regist
 from flowbelief.tasks.base import check_count
 from flowbelief.tasks.filter import FilterTask
 from flowbelief.tasks.pairs import Pairs, context_ends, in_window
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 @dataclass(frozen=True)
@@ -143,3 +144,19 @@ def test_a_registered_kind_trains_scores_and_loads(toys, tmp_path):
     trajectory = flowbelief.load_dataset(path)[0]
     belief = estimator.belief(trajectory.times[:6], trajectory.observations[:6])
     assert torch.isfinite(belief.log_prob(torch.as_tensor(trajectory.states[3, :2]))).all()
+
+
+def test_a_registered_kinds_own_option_travels_through_the_run_files(toys, tmp_path):
+    """``LagTask(lag=3)``: its option is written to the run's config.toml and read back by
+    the kind's class (not dropped, not refused as an unknown key)."""
+    path = datasets.save(simulate(VehicleConfig.bimodal(), 60, seed=2), tmp_path / "d.h5")
+    config = RunConfig(
+        data=DataConfig(path=str(path)), task=TaskConfig(kind="lag", lag=3),
+        model=ModelSpec(conditioner=ConditionerConfig(kind="gru", hidden=4, embedding=4),
+                        flow=FlowConfig(transforms=2, hidden=(4,))),
+        train=TrainConfig(iterations=10, batch_size=64, eval_every=10, val_size=200))
+    flowbelief.train(config, tmp_path / "run", progress=False)
+    assert "lag = 3" in (tmp_path / "run" / "config.toml").read_text()
+    task = flowbelief.load(tmp_path / "run").task
+    assert type(task) is LagTask and task.lag == 3
+    assert RunConfig.from_dict(config.to_dict()) == config

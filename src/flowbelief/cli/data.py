@@ -22,7 +22,7 @@ from flowbelief.cli.common import (
     parameter,
 )
 from flowbelief.data import eth_ucy, tables
-from flowbelief.vehicle.simulator import VehicleConfig
+from flowbelief.vehicle.model import VehicleConfig
 
 Command = Callable[..., object]
 

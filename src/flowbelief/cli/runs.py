@@ -64,7 +64,8 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
     # here, not at the top: the library imports torch; --help must not
     import json
 
-    from flowbelief.evaluation.render import evaluation_lines
+    from flowbelief.evaluation.render_scores import render
+    from flowbelief.evaluation.scores import Scores
     from flowbelief.files import write_json
     from flowbelief.runs.pipeline import evaluate_run
 
@@ -77,7 +78,8 @@ def evaluate(run_dir: Path, data: Path | None, split: str, seed: int, kl_draws: 
         click.echo(json.dumps(result, sort_keys=True))
         write_json(result, target)
         return
-    for line in evaluation_lines(result, learned=registry.kind(result["model"]).learned):
+    scores = Scores.from_dict(result)  # the typed scores, rendered from their fields
+    for line in render(scores, learned=registry.kind(scores.run.model).learned):
         click.echo(line)
     write_json(result, target)
 

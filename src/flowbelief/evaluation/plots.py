@@ -87,7 +87,8 @@ def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 120) -> Path:
 def nominal_paths(dataset: TrajectoryDataset) -> list[np.ndarray]:
     """The noise-free ``(steps + 1, 2)`` paths of the simulator that made ``dataset`` (both
     branches if bimodal; none for data flowbelief did not simulate)."""
-    from flowbelief.vehicle.simulator import VehicleConfig, nominal_trajectory
+    from flowbelief.vehicle.model import VehicleConfig
+    from flowbelief.vehicle.simulator import nominal_trajectory
 
     vehicle = dataset.metadata.get("vehicle")
     if vehicle is None:

@@ -37,7 +37,8 @@ from flowbelief.files import read_json, write_json
 from flowbelief.locks import InUse, exclusive, holder
 from flowbelief.manifest import ManifestError, check_manifest, manifest_entries
 from flowbelief.runs.pipeline import evaluate_run, paired_gap, train_run
-from flowbelief.vehicle.simulator import VehicleConfig, simulate
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import simulate
 
 
 def _say(message: str) -> None:

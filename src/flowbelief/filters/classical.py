@@ -27,7 +27,7 @@ from flowbelief.contract import InputSpec
 from flowbelief.data.tasks import Batch, Standardizer, TaskConfig, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.schema import ConfigError, from_dict
-from flowbelief.vehicle.simulator import VehicleConfig
+from flowbelief.vehicle.model import VehicleConfig
 
 
 class ClassicalFilter(Protocol):

@@ -93,8 +93,7 @@ from flowbelief.filters.time_grid import TimeGrid, gap_log_probs
 from flowbelief.filters.ukf import BatchedUKF
 from flowbelief.registry import Spec
 from flowbelief.validation import check_number
-from flowbelief.vehicle.model import VehicleModel
-from flowbelief.vehicle.simulator import VehicleConfig
+from flowbelief.vehicle.model import VehicleConfig, VehicleModel
 
 OUTPUTS = ("moments", "particles")
 LINEARIZATIONS = ("group", "particle")
@@ -569,7 +568,8 @@ class ParticleFilter(ModelBasedFilter):
     ``[B]`` (nats), ``last_branch_probs`` ``[B, G]``, ``last_seconds``.
 
     Example:
-        >>> from flowbelief.vehicle.simulator import VehicleConfig, simulate
+        >>> from flowbelief.vehicle.model import VehicleConfig
+        >>> from flowbelief.vehicle.simulator import simulate
         >>> from flowbelief.data.tasks import TaskConfig, build_task
         >>> vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="history")
         >>> batch = build_task(simulate(vehicle, 3, seed=1), task).batch()

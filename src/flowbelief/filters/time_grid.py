@@ -16,7 +16,7 @@ import torch
 from scipy.special import logsumexp
 
 from flowbelief.data.tasks import Batch, TaskConfig
-from flowbelief.vehicle.simulator import VehicleConfig
+from flowbelief.vehicle.model import VehicleConfig
 
 TIME_TOLERANCE = 1e-3  # in steps: context times must lie this close to a multiple of dt
 

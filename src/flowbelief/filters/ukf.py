@@ -68,8 +68,7 @@ from flowbelief.filters.gaussian import (
 from flowbelief.filters.time_grid import TimeGrid, gap_log_probs
 from flowbelief.registry import Spec
 from flowbelief.validation import check_number
-from flowbelief.vehicle.model import VehicleModel
-from flowbelief.vehicle.simulator import VehicleConfig
+from flowbelief.vehicle.model import VehicleConfig, VehicleModel
 
 
 # --- filterpy's UKF, vectorized over a batch ----------------------------------------------
@@ -185,7 +184,8 @@ class UnscentedFilter(ModelBasedFilter):
             ``UnscentedKalmanFilter``, one per history; slow, for checking).
 
     Example:
-        >>> from flowbelief.vehicle.simulator import VehicleConfig, simulate
+        >>> from flowbelief.vehicle.model import VehicleConfig
+        >>> from flowbelief.vehicle.simulator import simulate
         >>> from flowbelief.data.tasks import TaskConfig, build_task
         >>> vehicle, task = VehicleConfig.bimodal(), TaskConfig(kind="filter")
         >>> batch = build_task(simulate(vehicle, 5, seed=1), task).batch()

@@ -33,7 +33,7 @@ from flowbelief.evaluation.blocks import align_down, block_rows, draw_blocks, no
 from flowbelief.models.base import FlowModel, ModelConfig, ModelSpec
 from flowbelief.schema import ConfigError, from_dict
 from flowbelief.validation import InputError
-from flowbelief.vehicle.simulator import VehicleConfig
+from flowbelief.vehicle.model import VehicleConfig
 
 GRID_TOLERANCE = 1e-3  # a time step may differ from a multiple of the grid by this fraction
 PRIOR_COUNTS = 10.0  # pseudo-observations pulling each gap's hazard to the pooled one
