@@ -34,6 +34,7 @@ from typing import NamedTuple
 
 import numpy as np
 import torch
+from scipy.ndimage import maximum_filter
 from torch import Tensor
 from torch.distributions import (
     Distribution,
@@ -461,8 +462,6 @@ class Belief(Distribution):
         Returns:
             ``[(x, y, log_density), ...]`` for maxima inside the 0.997 HPD region.
         """
-        from scipy.ndimage import maximum_filter
-
         if xlim is None or ylim is None:
             bx, by = self.bounds(index)
             xlim = bx if xlim is None else xlim

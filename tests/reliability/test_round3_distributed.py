@@ -143,3 +143,32 @@ def test_item06_the_watchdog_ends_a_collective_that_never_returns():
     assert took < 20, took
     assert result.stderr.startswith("Error: rank 3 waited"), result.stderr
     assert "all_reduce" in result.stderr and "Traceback" not in result.stderr, result.stderr
+
+
+RACED = """
+import sys, threading, time
+from flowbelief.runs import distributed
+reporting = threading.Event()
+def roll_call():
+    reporting.set()
+    time.sleep(1.0)
+    return "rank 0 stopped answering"
+watchdog = distributed.Watchdog(rank=1, timeout_s=0.2, grace_s=0.2, roll_call=roll_call)
+try:
+    with watchdog.watch("all_reduce"):
+        reporting.wait(10)  # the watchdog is reporting the stall now
+        raise RuntimeError("Connection closed by peer")
+except RuntimeError as error:
+    sys.exit(f"Error: {watchdog.stalled('all_reduce', error, 0.5)}")
+"""
+
+
+def test_item06_a_collective_failing_while_the_watchdog_reports_gives_one_line():
+    """The collective's own failure and the watchdog's report of the same stall came out
+    both (seen once under load: two Error lines from one rank); the first one wins."""
+    env = {**os.environ, "PYTHONPATH": f"{SRC}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    result = subprocess.run([sys.executable, "-c", RACED], env=env, capture_output=True,
+                            text=True, timeout=30)
+    assert result.returncode == 1, result.stderr
+    assert result.stderr.startswith("Error: rank 1 waited"), result.stderr
+    assert result.stderr.count("\n") == 1 and "Traceback" not in result.stderr, result.stderr

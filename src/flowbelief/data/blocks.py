@@ -31,6 +31,7 @@ import math
 import warnings
 from collections import OrderedDict
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import nullcontext
 from pathlib import Path
 
@@ -431,8 +432,6 @@ class BlockTaskData:
         """Start reading the blocks of the next window that are not in memory (a
         background thread: the read overlaps the training steps of this round); drop
         reads that neither window needs."""
-        from concurrent.futures import ThreadPoolExecutor
-
         now = set(current.tolist())
         wanted = set(blocks.tolist()) - now  # the current window's blocks load anyway
         for b in [b for b in self._pending if b not in wanted | now]:

@@ -219,6 +219,8 @@ def _arrow_cast(text: object) -> np.ndarray | None:
     Python reads as the same number), or None if it refuses any cell."""
     # pyarrow loads on the first read, not with the package (keeps --help fast)
     import pyarrow as pa
+
+    # pyarrow on first read: --help imports this module (the formats) without it
     import pyarrow.compute as pc
 
     try:
@@ -308,6 +310,8 @@ def _arrow_numbers(raw: object, column: str, table: Table, is_time: bool
     as Arrow text, like a CSV's."""
     # pyarrow loads on the first read, not with the package (keeps --help fast)
     import pyarrow as pa
+
+    # pyarrow on first read: --help imports this module (the formats) without it
     import pyarrow.compute as pc
 
     kind = raw.type

@@ -38,6 +38,8 @@ from matplotlib.figure import Figure  # noqa: E402
 from flowbelief.belief import Belief  # noqa: E402
 from flowbelief.data.hdf5 import atomic_path  # noqa: E402
 from flowbelief.data.trajectories import TrajectoryDataset
+from flowbelief.vehicle.model import VehicleConfig
+from flowbelief.vehicle.simulator import nominal_trajectory
 
 LEVEL_STYLES = {0.68: "-", 0.95: "--", 0.997: ":"}
 
@@ -87,9 +89,6 @@ def save_figure(fig: Figure, path: str | os.PathLike, dpi: int = 120) -> Path:
 def nominal_paths(dataset: TrajectoryDataset) -> list[np.ndarray]:
     """The noise-free ``(steps + 1, 2)`` paths of the simulator that made ``dataset`` (both
     branches if bimodal; none for data flowbelief did not simulate)."""
-    from flowbelief.vehicle.model import VehicleConfig
-    from flowbelief.vehicle.simulator import nominal_trajectory
-
     vehicle = dataset.metadata.get("vehicle")
     if vehicle is None:
         return []
@@ -218,6 +217,7 @@ def plot_calibration(ax: Axes, curves: dict[str, tuple[np.ndarray, np.ndarray]])
 def save_animation(fig: Figure, update: object, frames: int, path: str | os.PathLike,
                    fps: int = 3) -> Path:
     """Render ``update(frame)`` for each frame into an animated GIF, atomically."""
+    # the animation writer, only for the GIF
     from matplotlib.animation import FuncAnimation, PillowWriter
 
     path = Path(path)

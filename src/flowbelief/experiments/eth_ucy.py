@@ -50,6 +50,7 @@ from flowbelief.files import atomic_path, read_json, write_json
 from flowbelief.manifest import changed_files, file_sha256, manifest_entries
 from flowbelief.presets import preset
 from flowbelief.runs import binding
+from flowbelief.runs.pipeline import differences, evaluate_run, train_run
 from flowbelief.schema import ConfigError
 
 TASK = TaskConfig(kind="trajectory", steps=12, window=8, min_history=8, target=("px", "py"))
@@ -192,8 +193,6 @@ def _train(config: RunConfig, run: Path, scene: str, model: str,
            echo: Callable[[str], None], progress: bool) -> None:
     """Train ``run`` unless a finished run with ``config``'s settings on the same data is
     there (another one is retrained, an interrupted one with them resumed)."""
-    from flowbelief.runs.pipeline import train_run
-
     if not (run / "config.toml").exists():
         echo(f"{scene}: training {model} ...")
         train_run(config, run, progress=progress)
@@ -213,8 +212,6 @@ def _stale_run(config: RunConfig, run: Path, ignore_paths: bool) -> str | None:
     """Why the run in ``run`` is not the one ``config`` makes now (None: it is): a setting,
     or its train or val file's fingerprint. With ``ignore_paths``, the data files' paths
     are not compared (a moved benchmark directory keeps its finished runs)."""
-    from flowbelief.runs.pipeline import differences
-
     saved = load_config(run / "config.toml")
     if ignore_paths:
         config = dataclasses.replace(config, data=dataclasses.replace(
@@ -234,8 +231,6 @@ def _scores(run: Path, test: Path, options: dict, what: str, echo: Callable[[str
             ) -> Scores:
     """The run's evaluation on ``test``: ``evaluation.json`` where it scored this model
     file on this test file with ``options``, else scored again (and saved with its key)."""
-    from flowbelief.runs.pipeline import evaluate_run
-
     key = {"model_fingerprint": fingerprint(run / "model.pt"),
            "test_fingerprint": fingerprint(test)}
     path = run / "evaluation.json"

@@ -26,6 +26,7 @@ from importlib import metadata
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from flowbelief.config import ConfigError, RunConfig, load_config, merge
 from flowbelief.data import hdf5 as datasets
@@ -33,6 +34,7 @@ from flowbelief.data.seal import fingerprint
 from flowbelief.errors import RunError
 from flowbelief.evaluation.scores import Scores, ScoresError, as_scores, summary_keys
 from flowbelief.experiments.profiles import Profile, RunSpec, load_profile
+from flowbelief.experiments.report import write_report
 from flowbelief.files import read_json, write_json
 from flowbelief.locks import InUse, exclusive, holder
 from flowbelief.manifest import ManifestError, check_manifest, manifest_entries
@@ -258,8 +260,6 @@ def paired_gaps(profile: Profile, specs: list[RunSpec], runs: dict, out: Path) -
 
 def environment() -> dict:
     """Package versions and the machine, for the report."""
-    import torch
-
     versions = {}
     for name in ("flowbelief", "torch", "zuko", "filterpy", "numpy", "scipy", "h5py",
                  "matplotlib"):
@@ -526,8 +526,8 @@ def reproduce(profile_name: str | Path, out: str | Path, force: bool = False,
                 "trained": shard["before"] in ("trained", "scored"), "scored": False}
     paired_gaps(profile, specs, runs, out)
     compute_time = time.perf_counter() - start
+    # matplotlib, only when the figures are drawn
     from flowbelief.experiments.figures import draw_figures
-    from flowbelief.experiments.report import write_report
 
     _say("[figures] drawing")
     figures = draw_figures(profile, out, runs, paths)

@@ -619,6 +619,7 @@ def _gap_distribution(gaps: np.ndarray, most: int) -> tuple[list[float], list[fl
 def _filterpy_filter(times: np.ndarray, observations: np.ndarray, lengths: np.ndarray,
                      params: CVParameters) -> tuple[Tensor, ...]:
     """``cv_filter``'s final state by filterpy's ``KalmanFilter``, one per history and dim."""
+    # filterpy, only for the checking backend (backend="filterpy")
     from filterpy.common import Q_continuous_white_noise
     from filterpy.kalman import KalmanFilter
 

@@ -193,6 +193,8 @@ class Watchdog:
         self.grace_s = _grace(timeout_s) if grace_s is None else grace_s
         self.roll_call = roll_call
         self._pending: tuple[str, float] | None = None
+        # one report of a stall: the watchdog's, or the failed call's, whichever comes first
+        self._reporting = threading.Lock()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -210,7 +212,10 @@ class Watchdog:
             self._pending = None
 
     def stalled(self, op: str, error: BaseException, waited_s: float) -> TrainingError:
-        """The error for a collective ``op`` that failed after ``waited_s`` seconds."""
+        """The error for a collective ``op`` that failed after ``waited_s`` seconds (where the
+        watchdog is already reporting the stall, it waits for it to end the process)."""
+        if not self._reporting.acquire(blocking=False):
+            threading.Event().wait()  # the watchdog's os._exit ends this thread too
         who = self.roll_call() if self.roll_call is not None else "the silent ranks are unknown"
         detail = _first_line(error)
         return TrainingError(
@@ -233,6 +238,8 @@ class Watchdog:
                 self._end(op, waited)
 
     def _end(self, op: str, waited: float) -> None:
+        if not self._reporting.acquire(blocking=False):
+            return  # the call failed meanwhile, and its error is the one report
         who = self.roll_call() if self.roll_call is not None else "the silent ranks are unknown"
         sys.stderr.write(f"Error: rank {self.rank} waited {waited:.1f} s in {op}, past the "
                          f"distributed timeout ({self.timeout_s:g} s, {TIMEOUT_VARIABLE}); "

@@ -10,6 +10,7 @@ __all__ = ["TrainingData", "check_finished", "data_part", "differences", "evalua
            "prepare_data", "resolve", "train_run", "training_data"]
 
 import dataclasses
+import hashlib
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -449,8 +450,6 @@ def evaluation_path(run_dir: str | Path, data_path: str | Path | None, split: st
     """Where ``evaluate`` writes a run's scores: ``evaluation.json`` for its own test split,
     ``evaluation-<split>.json`` for its other splits, ``evaluation-<file>-<hash>.json`` for
     another file (``<hash>``: of its absolute path)."""
-    import hashlib
-
     run_dir = Path(run_dir)
     if data_path is None:
         return run_dir / ("evaluation.json" if split == "test" else f"evaluation-{split}.json")

@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from tqdm import tqdm
 
 from flowbelief.config import TrainConfig
 from flowbelief.contract import Trainable
@@ -145,8 +146,6 @@ def fit(
             after ``max_skips`` skipped batches) or a bad checkpoint. Nothing non-finite is
             ever applied to the weights, so the checkpoints on disk stay good.
     """
-    from tqdm import tqdm
-
     trainer = _Trainer(model, config, run_dir, model_extra, run_key)
     if resume:
         trainer.resume()
@@ -235,6 +234,7 @@ class _Trainer:
         self.board = None
         if config.tensorboard and self.writes:
             try:
+                # optional: tensorboard is loaded only when asked for
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError:
                 raise TrainingError("train.tensorboard needs the tensorboard package "

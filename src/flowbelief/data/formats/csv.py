@@ -88,6 +88,8 @@ def _read_csv_arrow(path: Path, names: list[str], skip: int, columns: list[str],
     # pyarrow loads on the first read, not with the package (keeps --help fast)
     import pyarrow as pa
     import pyarrow.compute as pc
+
+    # pyarrow on first read: --help lists the formats without loading it
     from pyarrow import csv as arrow_csv
 
     keys = [f"c{i}" for i in range(len(names))]  # the header may repeat or lack names

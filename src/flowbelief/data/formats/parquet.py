@@ -24,6 +24,8 @@ def _header(path: Path, delimiter: str | None) -> list[str]:
     try:
         # pyarrow loads on the first read, not with the package (keeps --help fast)
         import pyarrow.parquet as pq
+
+        # pyarrow on first read: --help lists the formats without loading it
         from pyarrow import ArrowException
 
         return list(pq.read_schema(path).names)
@@ -38,6 +40,8 @@ def _read_parquet(path: Path, columns: list[str], delimiter: str | None,
     try:
         # pyarrow loads on the first read, not with the package (keeps --help fast)
         import pyarrow.parquet as pq
+
+        # pyarrow on first read: --help lists the formats without loading it
         from pyarrow import ArrowException
     except ImportError:  # pragma: no cover - pyarrow is a dependency
         raise TrajectoryImportError("reading Parquet needs pyarrow: pip install pyarrow"
