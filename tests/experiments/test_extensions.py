@@ -37,7 +37,9 @@ table = "variants"
 variant = "two points back"
 label = "flow, toy task"
 dataset = "bimodal"
-config = { task = { kind = "two-back" }, model = { conditioner = { kind = "gru" } }, train = { iterations = 4 } }
+config.task = { kind = "two-back" }
+config.model = { conditioner = { kind = "gru" } }
+config.train = { iterations = 4 }
 
 [[runs]]
 name = "filter-toy"
@@ -45,7 +47,8 @@ table = "variants"
 variant = "filter"
 label = "toy estimator"
 dataset = "bimodal"
-config = { task = { kind = "filter" }, model = { kind = "toy", options = { scale = 2.0 } } }
+config.task = { kind = "filter" }
+config.model = { kind = "toy", options = { scale = 2.0 } }
 """
 
 
