@@ -383,7 +383,7 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
         targets=torch.as_tensor(target_values[target_rows].reshape(len(target_rows), -1),
                                 dtype=torch.float32).contiguous(),
         query=None if query is None else torch.as_tensor(query, dtype=torch.float32),
-        trajectory=dataset.trajectory_ids[last_rows],  # (P,): a joint target is one pair
+        trajectory=pairs.trajectory,  # (P,): a joint target is one pair
         target_time=dataset.times[last_rows],
         target_index=np.asarray(last_rows),
         feature_names=names,
