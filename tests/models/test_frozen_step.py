@@ -94,7 +94,8 @@ def test_density_kernel_equals_the_kernel_call(residual):
         r = packed.residual
         rc = transform.residual_context.contiguous() if r else packed.no_residual
         z, ladj = native.affine_flow_density(x, transform.hc.contiguous(), rc,
-                                             packed.kernel_weights, -math.log(1e-3))
+                                             packed.kernel_weights, -math.log(1e-3),
+                                             packed.input_bound)
     assert packed.density_kernel(x, transform.hc.contiguous(), rc)[0].equal(z)
     assert torch.equal(packed.density_kernel(x, transform.hc.contiguous(), rc)[1], ladj)
     trained = PackedFlow.pack(flow)  # weights with gradients: the differentiable call

@@ -12,7 +12,10 @@ from flowbelief.models.fused import PackedFlow, fusable
 CONFIGS = [FlowConfig(), FlowConfig(hidden=(8, 6)), FlowConfig(permutation=False),
            FlowConfig(lu_linear=False), FlowConfig(transforms=3),
            FlowConfig(residual_blocks=2), FlowConfig(residual_blocks=1, hidden=(6,),
-                                                     permutation=False)]
+                                                     permutation=False),
+           # a tight MADE input bound (the squash far from linear) and none (older models)
+           FlowConfig(made_input_bound=0.7), FlowConfig(residual_blocks=2, made_input_bound=0.7),
+           FlowConfig(made_input_bound=0.0)]
 
 
 @pytest.mark.parametrize("config", CONFIGS)

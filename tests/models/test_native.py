@@ -56,7 +56,10 @@ def _pass(flow, c, x, loc, scale, kernels: bool):
 
 @needs_kernels
 @pytest.mark.parametrize("config", [FlowConfig(), FlowConfig(residual_blocks=2),
-                                    FlowConfig(residual_blocks=1, hidden=(6,), transforms=3)])
+                                    FlowConfig(residual_blocks=1, hidden=(6,), transforms=3),
+                                    FlowConfig(made_input_bound=0.7),
+                                    FlowConfig(residual_blocks=2, made_input_bound=0.7),
+                                    FlowConfig(made_input_bound=0.0)])
 @pytest.mark.parametrize("features", [2, 3])
 @pytest.mark.parametrize("batch", [1, 37, 200])
 def test_kernels_equal_the_tensor_path_float64(config, features, batch):
@@ -167,14 +170,16 @@ def _inverse(flow, c, z, loc, scale, kernels: bool):
 
 @needs_kernels
 @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+@pytest.mark.parametrize("bound", [5.0, 0.7, 0.0])
 @pytest.mark.parametrize("residual", [0, 2])
 @pytest.mark.parametrize("features", [2, 3])
 @pytest.mark.parametrize("shape", [(100, 1), (7, 5), (30, 9), (1, 70)])  # [N, B]
 def test_inverse_kernel_equals_the_tensor_path(inverse_calls, shape, features, residual,
-                                               dtype):
+                                               dtype, bound):
     """``[N, B, D]`` draws for ``B`` contexts (partial tiles, contexts across tiles): the
     kernel's inverse equals the tensor path's to rounding, and the forward map inverts it."""
-    flow = _tame_flow(FlowConfig(residual_blocks=residual), features, seed=features).to(dtype)
+    flow = _tame_flow(FlowConfig(residual_blocks=residual, made_input_bound=bound), features,
+                      seed=features).to(dtype)
     c = torch.randn(shape[1], 4, dtype=dtype)
     loc = torch.linspace(-1.0, 1.0, features, dtype=dtype)
     scale = torch.linspace(0.5, 2.0, features, dtype=dtype)

@@ -144,11 +144,17 @@ class ModelConfig:
             features=int(values["features"]), target_dim=int(values["target_dim"]),
             query_dim=int(values.get("query_dim", 0)),
             conditioner=ConditionerConfig.from_dict(values.get("conditioner", {})),
-            flow=FlowConfig.from_dict(values.get("flow", {})),
+            flow=FlowConfig.from_dict(_saved_flow(values.get("flow", {}))),
             options=dict(values.get("options", {})),
             inputs=InputConfig.from_dict(values.get("inputs", InputConfig.published().to_dict())),
             reference=tuple(values.get("reference", ())),
         )
+
+
+def _saved_flow(values: dict) -> dict:
+    """A saved model's flow options: one saved before MADE inputs were bounded has none
+    (``made_input_bound = 0``), whatever the default for new models."""
+    return {"made_input_bound": 0.0, **values}
 
 
 def standardized_steps(points: Tensor, deltas: Tensor, first: Tensor, loc: Tensor,

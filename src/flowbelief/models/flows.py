@@ -24,15 +24,18 @@ from __future__ import annotations
 
 __all__ = [
     "FAMILIES",
+    "BoundedMaskedAutoregressiveTransform",
     "ConditionalDiagNormal",
     "FlowConfig",
     "LULinear",
     "RandomPermutation",
     "ResidualMADE",
     "build_flow",
+    "squash",
 ]
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from functools import partial
 
@@ -80,6 +83,12 @@ class FlowConfig:
         signal_hidden: hidden sizes of the monotonic network's integrand (``unaf``).
         seed: seed of the random permutations.
         max_log_scale: bound on the base's log-std (keeps extreme inputs finite).
+        made_input_bound: ``B``: each MADE sees its inputs squashed, ``B tanh(x / B)``
+            (standardized units), so that its shifts and scales stay bounded functions of
+            the features; 0 feeds them as they are (flowbelief before 0.12: a MADE then
+            extrapolates linearly far from the data, and the inverse compounds it over the
+            blocks into enormous or non-finite draws). The transform of each feature
+            stays affine in that feature, so densities are exact either way.
     """
 
     family: str = "maf"
@@ -94,6 +103,7 @@ class FlowConfig:
     signal_hidden: tuple[int, ...] = (32, 32)
     seed: int = 0
     max_log_scale: float = 10.0
+    made_input_bound: float = 5.0
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
@@ -117,6 +127,11 @@ class FlowConfig:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if not self.max_log_scale > 0:
             raise ValueError(f"max_log_scale must be positive, got {self.max_log_scale}")
+        if isinstance(self.made_input_bound, bool) or not isinstance(
+                self.made_input_bound, int | float) or not 0 <= self.made_input_bound < math.inf:
+            raise ValueError("made_input_bound must be a finite number >= 0 (0: unbounded), "
+                             f"got {self.made_input_bound!r}")
+        object.__setattr__(self, "made_input_bound", float(self.made_input_bound))
 
     def to_dict(self) -> dict:
         """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
@@ -264,9 +279,35 @@ class ResidualMADE(nn.Module):
         return nn.functional.linear(h, self.output.weight * self.mask_out, self.output.bias)
 
 
-class ResidualMaskedAutoregressiveTransform(MaskedAutoregressiveTransform):
+def squash(x: Tensor, bound: float) -> Tensor:
+    """``bound * tanh(x / bound)`` (``bound`` 0: ``x`` itself): a MADE's view of its inputs."""
+    return bound * torch.tanh(x / bound) if bound else x
+
+
+class BoundedMaskedAutoregressiveTransform(MaskedAutoregressiveTransform):
+    """zuko's masked autoregressive transform whose hyper-network (the MADE) sees its
+    inputs squashed, ``input_bound * tanh(x / input_bound)``: each feature's transform
+    stays the univariate one (affine, spline ...) in that feature, with parameters that
+    are bounded functions of the others (``input_bound`` 0: zuko's, unbounded).
+
+    Far from the data a MADE with unbounded inputs extrapolates linearly, its shifts and
+    log-scales run to their limits, and the inverse (sampling) compounds that over the
+    blocks: draws of 10^30 and more, or not finite. With bounded inputs each block's
+    inverse grows at most linearly in its input.
+    """
+
+    def __init__(self, *args: object, input_bound: float = 0.0, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)
+        self.input_bound = float(input_bound)
+
+    def meta(self, c: Tensor | None, x: Tensor) -> Transform:
+        """The univariate transforms at ``x`` (their parameters from the squashed ``x``)."""
+        return super().meta(c, squash(x, self.input_bound))
+
+
+class ResidualMaskedAutoregressiveTransform(BoundedMaskedAutoregressiveTransform):
     """zuko's masked autoregressive transform with the published MADE (``ResidualMADE``)
-    as its hyper-network."""
+    as its hyper-network (inputs bounded as ``BoundedMaskedAutoregressiveTransform``)."""
 
     def __init__(self, features: int, context: int, hidden: int, blocks: int,
                  order: Tensor | None = None, **kwargs: object) -> None:
@@ -282,9 +323,14 @@ def _autoregressive(config: FlowConfig, features: int, context: int, order: Tens
     common = dict(features=features, context=context)
     if features > 1:  # zuko makes a one-feature transform element-wise (no order)
         common["order"] = order
-    if config.residual_blocks and features > 1:  # one feature: zuko's MLP of the context
+    if features > 1:  # one feature: zuko's element-wise transform, an MLP of the context
+        common["input_bound"] = config.made_input_bound
+    if config.residual_blocks and features > 1:
         made = partial(ResidualMaskedAutoregressiveTransform, hidden=config.hidden[0],
                        blocks=config.residual_blocks)
+    elif features > 1:
+        made = partial(BoundedMaskedAutoregressiveTransform,
+                       hidden_features=list(config.hidden))
     else:
         made = partial(MaskedAutoregressiveTransform, hidden_features=list(config.hidden))
     if config.family == "maf":

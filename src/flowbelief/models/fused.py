@@ -45,7 +45,14 @@ from zuko.flows import Flow, MaskedAutoregressiveTransform
 from zuko.transforms import MonotonicAffineTransform
 
 from flowbelief.models import native
-from flowbelief.models.flows import ConditionalDiagNormal, LULinear, RandomPermutation, ResidualMADE
+from flowbelief.models.flows import (
+    BoundedMaskedAutoregressiveTransform,
+    ConditionalDiagNormal,
+    LULinear,
+    RandomPermutation,
+    ResidualMADE,
+    squash,
+)
 
 # MonotonicAffineTransform's soft bound on log-scales: a / (1 + |a / log(slope)|), slope 1e-3
 _LOG_SLOPE = -math.log(1e-3)
@@ -97,6 +104,8 @@ class PackedFlow:
         base: the base distribution's network.
         residual: ``R``, residual blocks per MADE (0: zuko's MADE).
         entry_hidden: ``[K, H]`` or None: residual MADEs' input-layer biases.
+        input_bound: the MADEs' input bound (``flows.BoundedMaskedAutoregressiveTransform``;
+            0: none).
     """
 
     mix: Tensor
@@ -112,6 +121,7 @@ class PackedFlow:
     base: ConditionalDiagNormal
     residual: int = 0
     entry_hidden: Tensor | None = None
+    input_bound: float = 0.0
     _cache: dict = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -129,8 +139,11 @@ class PackedFlow:
         if blocks is None or not isinstance(flow.base, ConditionalDiagNormal):
             raise ValueError("only the affine MADE flow (family 'maf') can be fused")
         made = [block[-1] for block in blocks]
+        bound = _input_bound(made)
         if isinstance(made[0].hyper, ResidualMADE):
-            return cls._pack_residual(blocks, flow.base, loc, scale)
+            packed = cls._pack_residual(blocks, flow.base, loc, scale)
+            packed.input_bound = bound
+            return packed
         features = made[0].hyper[-1].out_features // made[0].total
         firsts = [m.hyper[0] for m in made]
         weights = _stack(f.weight for f in firsts) * _stack(f.mask for f in firsts)
@@ -148,7 +161,8 @@ class PackedFlow:
                    x_weight=weights[..., :features],
                    c_weight=weights[..., features:].reshape(-1, weights.shape[-1] - features),
                    c_bias=_stack(f.bias for f in firsts).reshape(-1), stacked=stacked,
-                   passes=made[0].passes, hidden=weights.shape[1], base=flow.base)
+                   passes=made[0].passes, hidden=weights.shape[1], base=flow.base,
+                   input_bound=bound)
 
     @classmethod
     def _pack_residual(cls, blocks: list[list[nn.Module]], base: ConditionalDiagNormal,
@@ -249,7 +263,7 @@ class PackedFlow:
             weights = self.kernel_weights
             if weights is None or any(w.requires_grad for w in weights):
                 return ()
-            return native.DensityKernel(weights, _LOG_SLOPE)
+            return native.DensityKernel(weights, _LOG_SLOPE, self.input_bound)
         return self._cached("density_kernel", build) or None
 
     @property
@@ -281,6 +295,15 @@ class PackedFlow:
     def distribution(self, context: Tensor) -> NormalizingFlow:
         """The flow given ``context [B, E]``: batch shape ``[B]``, event shape ``[D]``."""
         return NormalizingFlow(FusedAffineTransform(self, context), self.base(context))
+
+
+def _input_bound(made: list[nn.Module]) -> float:
+    """The MADEs' common input bound (0: unbounded, zuko's own transform)."""
+    bounds = {m.input_bound if isinstance(m, BoundedMaskedAutoregressiveTransform) else 0.0
+              for m in made}
+    if len(bounds) != 1:
+        raise ValueError(f"the MADEs' input bounds differ ({sorted(bounds)}): not fusable")
+    return bounds.pop()
 
 
 def _stack(tensors: Iterable[Tensor]) -> Tensor:
@@ -381,7 +404,7 @@ class FusedAffineTransform(Transform):
         """Shift and log-scale ``[..., B, D]`` of block ``k``'s MADE at input ``x`` (``first``:
         its first layer's feature part, if already computed)."""
         if first is None:
-            first = F.linear(x, self.packed.x_weight_blocks[k])
+            first = F.linear(squash(x, self.packed.input_bound), self.packed.x_weight_blocks[k])
         hc_blocks, residual_blocks = self._block_contexts()
         h = first + hc_blocks[k]
         layers = self.packed.layers[k]
@@ -411,7 +434,8 @@ class FusedAffineTransform(Transform):
             # one product gives the mixed features and the MADE's first layer on them
             both = F.linear(x, weight, bias)
             x, first = both[..., :d], both[..., d:]
-            shift, log_scale = self._made(k, x, first)
+            # bounded MADE inputs: the first layer sees the squashed features instead
+            shift, log_scale = self._made(k, x, None if packed.input_bound else first)
             x = torch.addcmul(shift, x, log_scale.exp())
             total = log_scale if total is None else total + log_scale
         return x, total.sum(-1) + packed.ladj
@@ -436,7 +460,8 @@ class FusedAffineTransform(Transform):
                 rows.requires_grad or hc.requires_grad or rc.requires_grad)):
             z, ladj = kernel(rows, hc, rc)  # nothing to differentiate: the prepared call
         else:
-            z, ladj = native.affine_flow_density(rows, hc, rc, weights, _LOG_SLOPE)
+            z, ladj = native.affine_flow_density(rows, hc, rc, weights, _LOG_SLOPE,
+                                                 packed.input_bound)
         return z.view(x.shape), ladj.view(batch) + packed.ladj
 
     def _call(self, x: Tensor) -> Tensor:
@@ -504,7 +529,7 @@ class FusedAffineTransform(Transform):
         rc = self.residual_context.contiguous() if r else packed.no_residual
         x = native.affine_flow_inverse(z.reshape(-1, z.shape[-1]).contiguous(),
                                        self.hc.contiguous(), rc, weights, packed.passes,
-                                       _LOG_SLOPE)
+                                       _LOG_SLOPE, packed.input_bound)
         return x.view(z.shape)
 
 

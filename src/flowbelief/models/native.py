@@ -114,15 +114,17 @@ def _build() -> ctypes.CDLL | None:
     for name in ("f32", "f64"):
         forward = getattr(library, f"flowbelief_forward_{name}")
         forward.restype = None
-        forward.argtypes = [i64, i32, i32, i32, i32, ctypes.c_double] + [pointer] * 10 \
+        forward.argtypes = [i64, i32, i32, i32, i32, ctypes.c_double, ctypes.c_double] \
+            + [pointer] * 10 \
             + [i64, pointer, i64, i32, pointer, pointer, pointer]
         inverse = getattr(library, f"flowbelief_inverse_{name}")
         inverse.restype = None
-        inverse.argtypes = [i64, i64, i32, i32, i32, i32, i32, ctypes.c_double] \
+        inverse.argtypes = [i64, i64, i32, i32, i32, i32, i32, ctypes.c_double, ctypes.c_double] \
             + [pointer] * 11 + [i32, i32, pointer, pointer]
         backward = getattr(library, f"flowbelief_backward_{name}")
         backward.restype = None
-        backward.argtypes = [i64, i32, i32, i32, i32, ctypes.c_double] + [pointer] * 11 \
+        backward.argtypes = [i64, i32, i32, i32, i32, ctypes.c_double, ctypes.c_double] \
+            + [pointer] * 11 \
             + [i32] + [pointer] * 4
         for direction, extra in (("forward", [pointer, pointer]), ("backward", [pointer] * 3)):
             kernel = getattr(library, f"flowbelief_recurrent_{direction}_{name}")
@@ -211,20 +213,20 @@ class _AffineFlowDensity(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx: FunctionCtx, x: Tensor, hc: Tensor, rc: Tensor, log_slope: float,
-                *weights: Tensor) -> tuple[Tensor, Tensor]:
-        kernel = DensityKernel(weights, log_slope)
+                bound: float, *weights: Tensor) -> tuple[Tensor, Tensor]:
+        kernel = DensityKernel(weights, log_slope, bound)
         saved = kernel.workspace(x.shape[0])
         z, ladj = kernel(x, hc, rc, saved)
         ctx.save_for_backward(saved, *weights)
         ctx.shape = (*x.shape, kernel.blocks, kernel.hidden, kernel.residual, log_slope,
-                     hc.shape[0], rc.shape[0])
+                     bound, hc.shape[0], rc.shape[0])
         return z, ladj
 
     @staticmethod
     def backward(ctx: FunctionCtx, grad_z: Tensor | None, grad_ladj: Tensor | None
                  ) -> tuple[Tensor | None, ...]:
         saved, *weights = ctx.saved_tensors
-        n, d, k, h, r, log_slope, hc_rows, rc_rows = ctx.shape
+        n, d, k, h, r, log_slope, bound, hc_rows, rc_rows = ctx.shape
         grad_z = saved.new_zeros(n, d) if grad_z is None else grad_z.contiguous()
         grad_ladj = saved.new_zeros(n) if grad_ladj is None else grad_ladj.contiguous()
         threads = _threads(saved.shape[0], _FLOW_TILES)
@@ -235,18 +237,18 @@ class _AffineFlowDensity(torch.autograd.Function):
         grad_rc = saved.new_empty(n, k, r, h) if need_rc and r else None
         outs = [None if t is None else _ptr(t) for t in (grad_x, grad_hc, grad_rc)]
         _kernel("backward", saved.dtype)(
-            n, k, d, h, r, log_slope, *map(_ptr, weights), _ptr(grad_z), _ptr(grad_ladj),
+            n, k, d, h, r, log_slope, bound, *map(_ptr, weights), _ptr(grad_z), _ptr(grad_ladj),
             _ptr(saved), threads, *outs, _ptr(acc))
-        grads = _weight_grads(acc, weights, ctx.needs_input_grad[4:])
+        grads = _weight_grads(acc, weights, ctx.needs_input_grad[5:])
         if grad_hc is not None and hc_rows == 1 and n > 1:
             grad_hc = grad_hc.sum(0, keepdim=True)
         if grad_rc is not None and rc_rows == 1 and n > 1:
             grad_rc = grad_rc.sum(0, keepdim=True)
-        return (grad_x, grad_hc, grad_rc, None, *grads)
+        return (grad_x, grad_hc, grad_rc, None, None, *grads)
 
 
 def affine_flow_density(x: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor, ...],
-                        log_slope: float) -> tuple[Tensor, Tensor]:
+                        log_slope: float, bound: float = 0.0) -> tuple[Tensor, Tensor]:
     """The fused affine flow's ``x -> z`` and summed log-scales, by the compiled kernels.
 
     Shapes: ``x [N, D]``; ``hc [N or 1, K, H]`` (each MADE's context term, biases in);
@@ -254,13 +256,13 @@ def affine_flow_density(x: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor
     ``weights``: ``mix [K, D, D]``, ``entry_bias [D]``, ``x_weight [K, H, D]``,
     ``inner, outer [K, R, H, H]``, ``outer_bias [K, R, H]``, ``out_weight [K, 2D, H]``,
     ``out_bias [K, 2D]`` (outputs ordered shifts, then raw log-scales), all contiguous, one
-    dtype. Returns ``z [N, D]`` and ``[N]``; differentiable in every tensor but ``x``'s
-    rows broadcast.
+    dtype; ``bound``: the MADEs' input bound (``flows.squash``; 0: none). Returns
+    ``z [N, D]`` and ``[N]``; differentiable in every tensor but ``x``'s rows broadcast.
     """
     if torch.is_grad_enabled() and any(t.requires_grad for t in (x, hc, rc, *weights)):
-        return _AffineFlowDensity.apply(x, hc, rc, log_slope, *weights)
+        return _AffineFlowDensity.apply(x, hc, rc, log_slope, bound, *weights)
     # nothing to differentiate: the kernel without autograd's per-call bookkeeping
-    return DensityKernel(weights, log_slope)(x, hc, rc)
+    return DensityKernel(weights, log_slope, bound)(x, hc, rc)
 
 
 class DensityKernel:
@@ -271,11 +273,14 @@ class DensityKernel:
         weights: as ``affine_flow_density`` takes them (contiguous, one dtype); held, not
             copied.
         log_slope: the soft bound of the log-scales.
+        bound: the MADEs' input bound (0: none).
     """
 
-    def __init__(self, weights: tuple[Tensor, ...], log_slope: float) -> None:
+    def __init__(self, weights: tuple[Tensor, ...], log_slope: float, bound: float = 0.0
+                 ) -> None:
         self.weights = weights
         self.log_slope = log_slope
+        self.bound = bound
         self.blocks, self.hidden = weights[2].shape[0], weights[2].shape[1]
         self.features, self.residual = weights[0].shape[-1], weights[3].shape[1]
         self.kernel = _kernel("forward", weights[0].dtype)
@@ -297,7 +302,7 @@ class DensityKernel:
         tiles = (n + _state["tile"] - 1) // _state["tile"]
         z = x.new_empty(n, d)
         ladj = x.new_empty(n)
-        self.kernel(n, k, d, h, r, self.log_slope, *self.pointers, _ptr(x), _ptr(hc),
+        self.kernel(n, k, d, h, r, self.log_slope, self.bound, *self.pointers, _ptr(x), _ptr(hc),
                     0 if hc.shape[0] == 1 else k * h, _ptr(rc),
                     0 if rc.shape[0] == 1 else k * r * h, _threads(tiles, _FLOW_TILES),
                     _ptr(z), _ptr(ladj), None if saved is None else _ptr(saved))
@@ -305,7 +310,7 @@ class DensityKernel:
 
 
 def affine_flow_inverse(z: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor, ...],
-                        passes: int, log_slope: float) -> Tensor:
+                        passes: int, log_slope: float, bound: float = 0.0) -> Tensor:
     """The fused affine flow's inverse ``z -> x`` by the compiled kernels (no gradients:
     for sampling), with ``passes`` sequential passes per block (the first, at input 0,
     once per context).
@@ -314,7 +319,7 @@ def affine_flow_inverse(z: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor
     ``rc [C, K, R, H]`` as in ``affine_flow_density``; ``weights``: ``mix_inverse
     [K, D, D]`` (each block's inverse mixing), ``exit_bias [D]`` (added after block 0's),
     then ``x_weight`` ... ``out_bias`` as in ``affine_flow_density``; all contiguous, one
-    dtype. Returns ``x [N, D]``.
+    dtype; ``bound`` as there. Returns ``x [N, D]``.
     """
     n, d = z.shape
     contexts, k, h = hc.shape
@@ -323,7 +328,8 @@ def affine_flow_inverse(z: Tensor, hc: Tensor, rc: Tensor, weights: tuple[Tensor
     first = z.new_empty(contexts, k, 2 * d)  # each context's first pass, per block
     x = z.new_empty(n, d)
     _kernel("inverse", z.dtype)(
-        n, contexts, k, d, h, r, passes, log_slope, *map(_ptr, weights), _ptr(z), _ptr(hc),
+        n, contexts, k, d, h, r, passes, log_slope, bound, *map(_ptr, weights), _ptr(z),
+        _ptr(hc),
         _ptr(rc), _threads((n + tile - 1) // tile, _FLOW_TILES),
         _threads((contexts + tile - 1) // tile, _FLOW_TILES), _ptr(first), _ptr(x))
     return x

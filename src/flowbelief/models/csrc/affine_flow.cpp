@@ -15,7 +15,8 @@
 //                             p_r = inner_kr relu(h_r) + rc_kr;  h_{r+1} = h_r + outer_kr relu(p_r) + outer_b_kr
 //                             out = ow_k h_R + ob_k
 //   shift = out[:D], s = soft(out[D:]) = raw / (1 + |raw| / L);  x' = y exp(s) + shift
-// and the pass returns z (the last x') and the sum of all s.
+// and the pass returns z (the last x') and the sum of all s. With an input bound B > 0 the
+// MADE's first layer takes q(y) = B tanh(y / B) in place of y (flows.squash; B = 0: y).
 //
 // Layouts (row-major): x, z [B, D]; hc [B, K, H] (per-sample stride hc_stride, 0 to
 // broadcast one context); rc [B, K, R, H] (stride rc_stride); mix [K, D, D]; eb [D];
@@ -40,6 +41,7 @@ struct Shape {
   int64_t batch;
   int K, D, H, R;
   double log_slope;
+  double bound;  // the MADE's input bound (0: none)
 };
 
 template <typename T>
@@ -62,6 +64,12 @@ inline int fields(const Shape& s) { return 2 * s.D + (2 * s.R + 1) * s.H; }
 template <typename T>
 inline T soft_log_scale(T raw, T L) {
   return raw / (T(1) + std::abs(raw) / L);
+}
+
+// q(y) = B tanh(y / B), the MADE's view of its input (B = 0: y itself)
+template <typename T>
+inline T squash(T y, T B) {
+  return B > T(0) ? B * flowbelief::lane_tanh(y / B) : y;
 }
 
 // y = bias + mix x, lane by lane: a block's mixing (or, with its inverse, the inverse's);
@@ -108,12 +116,17 @@ inline void made(const Shape& sh, const Weights<T>& w, int k, const T (*y)[S],
                  T (*h)[HMAX][S], T (*p)[HMAX][S], T (*act)[S], T (*out)[S]) {
   const int D = sh.D, H = sh.H, R = sh.R;
   const T* xw = w.xw + static_cast<int64_t>(k) * H * D;
-  if (y)
+  if (y) {
+    const T B = T(sh.bound);
+    alignas(64) T q[DMAX][S];
+    for (int i = 0; i < D; ++i)
+      for (int s = 0; s < S; ++s) q[i][s] = squash(y[i][s], B);
     for (int j = 0; j < H; ++j)
       for (int i = 0; i < D; ++i) {
         const T wt = xw[j * D + i];
-        for (int s = 0; s < S; ++s) h[0][j][s] += wt * y[i][s];
+        for (int s = 0; s < S; ++s) h[0][j][s] += wt * q[i][s];
       }
+  }
   for (int r = 0; r < R; ++r) {
     const int64_t kr = static_cast<int64_t>(k) * R + r;
     const T* inner = w.inner + kr * H * H;
@@ -201,7 +214,7 @@ void backward(const Shape& sh, const Weights<T>& w, const T* grad_z, const T* gr
   const int64_t o_ob = o_ow + K * 2 * D * H;
   alignas(64) T gx[DMAX][S], gy[DMAX][S], gout[2 * DMAX][S], gl[S], out[2 * DMAX][S];
   alignas(64) T h[(RMAX + 1)][HMAX][S], p[RMAX][HMAX][S], gh[HMAX][S], gp[HMAX][S];
-  alignas(64) T act[HMAX][S], t[HMAX][S];
+  alignas(64) T act[HMAX][S], t[HMAX][S], q[DMAX][S], gq[DMAX][S];
   for (int64_t tile = tile_begin; tile < tile_end; ++tile) {
     const int64_t b0 = tile * S;
     const int n = static_cast<int>(std::min<int64_t>(S, sh.batch - b0));
@@ -284,13 +297,25 @@ void backward(const Shape& sh, const Weights<T>& w, const T* grad_z, const T* gr
         for (int s = 0; s < n; ++s)
           for (int j = 0; j < H; ++j) grad_hc[((b0 + s) * K + k) * H + j] = gh[j][s];
       const T* xw = w.xw + static_cast<int64_t>(k) * H * D;
+      // the first layer saw q(y): its gradient reaches y times q'(y) = 1 - (q / B)^2
+      const T B = T(sh.bound);
+      for (int i = 0; i < D; ++i)
+        for (int s = 0; s < S; ++s) {
+          q[i][s] = squash(yv[i * S + s], B);
+          gq[i][s] = T(0);
+        }
       for (int j = 0; j < H; ++j) {
         for (int i = 0; i < D; ++i) {
-          acc[o_xw + (static_cast<int64_t>(k) * H + j) * D + i] += lane_dot(gh[j], yv + i * S);
+          acc[o_xw + (static_cast<int64_t>(k) * H + j) * D + i] += lane_dot(gh[j], q[i]);
           const T wt = xw[j * D + i];
-          for (int s = 0; s < S; ++s) gy[i][s] += wt * gh[j][s];
+          for (int s = 0; s < S; ++s) gq[i][s] += wt * gh[j][s];
         }
       }
+      for (int i = 0; i < D; ++i)
+        for (int s = 0; s < S; ++s) {
+          const T slope = B > T(0) ? T(1) - (q[i][s] / B) * (q[i][s] / B) : T(1);
+          gy[i][s] += gq[i][s] * slope;
+        }
       if (k == 0)
         for (int i = 0; i < D; ++i) acc[o_eb + i] += lane_sum(gy[i]);
       const T* mix = w.mix + static_cast<int64_t>(k) * D * D;
@@ -403,15 +428,16 @@ int flowbelief_limits(int* d, int* h, int* r) {
   *r = RMAX;
   return 0;
 }
-int flowbelief_fields(int D, int H, int R) { return fields(Shape{0, 0, D, H, R, 0.0}); }
+int flowbelief_fields(int D, int H, int R) { return fields(Shape{0, 0, D, H, R, 0.0, 0.0}); }
 
 #define FLOWBELIEF_KERNELS(T, NAME)                                                          \
   void flowbelief_forward_##NAME(int64_t batch, int K, int D, int H, int R, double log_slope, \
-                                 const T* mix, const T* eb, const T* xw, const T* inner,     \
+                                 double bound, const T* mix, const T* eb, const T* xw,       \
+                                 const T* inner,                                             \
                                  const T* outer, const T* outer_b, const T* ow, const T* ob, \
                                  const T* x, const T* hc, int64_t hc_stride, const T* rc,    \
                                  int64_t rc_stride, int threads, T* z, T* ladj, T* saved) {  \
-    const Shape sh{batch, K, D, H, R, log_slope};                                            \
+    const Shape sh{batch, K, D, H, R, log_slope, bound};                                     \
     const Weights<T> w{mix, eb, xw, inner, outer, outer_b, ow, ob};                          \
     const int64_t tiles = (batch + S - 1) / S;                                               \
     flowbelief::parallel(threads, [&](int p) {                                               \
@@ -420,12 +446,13 @@ int flowbelief_fields(int D, int H, int R) { return fields(Shape{0, 0, D, H, R, 
     });                                                                                      \
   }                                                                                          \
   void flowbelief_backward_##NAME(int64_t batch, int K, int D, int H, int R,                 \
-                                  double log_slope, const T* mix, const T* eb, const T* xw,  \
+                                  double log_slope, double bound, const T* mix, const T* eb, \
+                                  const T* xw,                                               \
                                   const T* inner, const T* outer, const T* outer_b,          \
                                   const T* ow, const T* ob, const T* grad_z,                 \
                                   const T* grad_ladj, const T* saved, int threads,           \
                                   T* grad_x, T* grad_hc, T* grad_rc, T* acc) {               \
-    const Shape sh{batch, K, D, H, R, log_slope};                                            \
+    const Shape sh{batch, K, D, H, R, log_slope, bound};                                     \
     const Weights<T> w{mix, eb, xw, inner, outer, outer_b, ow, ob};                          \
     const int64_t tiles = (batch + S - 1) / S;                                               \
     flowbelief::parallel(threads, [&](int p) {                                               \
@@ -435,12 +462,13 @@ int flowbelief_fields(int D, int H, int R) { return fields(Shape{0, 0, D, H, R, 
     });                                                                                      \
   }                                                                                          \
   void flowbelief_inverse_##NAME(int64_t batch, int64_t contexts, int K, int D, int H, int R, \
-                                 int passes, double log_slope, const T* mix_inverse,         \
+                                 int passes, double log_slope, double bound,                 \
+                                 const T* mix_inverse,                                       \
                                  const T* loc, const T* xw, const T* inner, const T* outer,  \
                                  const T* outer_b, const T* ow, const T* ob, const T* z,     \
                                  const T* hc, const T* rc, int threads, int context_threads, \
                                  T* first, T* x) {                                           \
-    const Shape sh{batch, K, D, H, R, log_slope};                                            \
+    const Shape sh{batch, K, D, H, R, log_slope, bound};                                     \
     const Weights<T> w{mix_inverse, loc, xw, inner, outer, outer_b, ow, ob};                 \
     const int64_t context_tiles = (contexts + S - 1) / S;                                    \
     flowbelief::parallel(context_threads, [&](int p) {                                       \
