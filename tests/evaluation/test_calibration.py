@@ -154,3 +154,65 @@ def test_bad_input_is_named():
         sbc(np.array([[0.5]]), 5)
     with pytest.raises(ValueError, match="fractions"):
         tarp(np.array([1.5]))
+
+
+def _recorded() -> dict:
+    import json
+    from pathlib import Path
+
+    return json.loads((Path(__file__).parent / "scores_recorded.json").read_text())
+
+
+def test_scores_carry_the_blocks_and_old_evaluations_still_load():
+    from flowbelief.evaluation.calibration import calibration_entries
+    from flowbelief.evaluation.render_scores import render
+    from flowbelief.evaluation.scores import Sbc, Scores, ScoresError, Tarp
+
+    old = _recorded()["trajectory-flow"]
+    assert "sbc" not in old and Scores.from_dict(old).sbc is None  # an older evaluation
+    draws, truth = gaussian_case(1.3)
+    entries = calibration_entries(sbc_ranks(draws, truth), tarp_fractions(draws, truth),
+                                  DRAWS)
+    data = {**old, **entries}
+    scores = Scores.from_dict(data)
+    assert isinstance(scores.sbc, Sbc) and isinstance(scores.tarp, Tarp)
+    assert scores.to_dict() == data and Scores.from_dict(scores.to_dict()) == scores
+    assert scores.sbc.verdict == "overdispersed" and len(scores.sbc.dimensions) == DIMS
+    assert scores.sbc.dimensions[0].histogram == tuple(entries["sbc"]["dimensions"][0][
+        "histogram"])
+    lines = render(scores, learned=True)
+    assert sum(line.startswith("SBC") for line in lines) == 1 + DIMS
+    assert any(line.startswith("TARP") and line.endswith("overdispersed") for line in lines)
+    broken = {**data, "sbc": {**entries["sbc"], "worst_p": "low"}}
+    with pytest.raises(ScoresError, match="'sbc.worst_p' must be a number"):
+        Scores.from_dict(broken)
+
+
+def test_many_dimensions_show_the_worst_few():
+    from flowbelief.evaluation.calibration import calibration_entries
+    from flowbelief.evaluation.render_scores import SBC_WORST, sbc_rows
+    from flowbelief.evaluation.scores import Sbc
+
+    rng = np.random.default_rng(3)
+    mu = rng.normal(size=(300, 24))
+    truth = mu + rng.normal(size=mu.shape)
+    draws = mu[None] + rng.normal(size=(50, 300, 24))
+    draws[..., 5] *= 0.5  # one dimension too narrow
+    ranks = sbc_ranks(draws, truth)
+    sbc = Sbc.from_dict(calibration_entries(ranks, tarp_fractions(draws, truth), 50)["sbc"])
+    rows = sbc_rows(sbc)
+    assert len(rows) == 1 + SBC_WORST and "24 dims (all: --json)" in rows[0][0]
+    assert rows[1][0].startswith("SBC dim 5:") and rows[1][1].endswith("underdispersed")
+    assert sbc.verdict == "underdispersed" and sbc.worst_dim == 5
+
+
+def test_few_pairs_give_no_blocks():
+    from flowbelief.evaluation.calibration import calibration_entries
+
+    draws, truth = gaussian_case()
+    ranks, f = sbc_ranks(draws[:, :12], truth[:12]), tarp_fractions(draws[:, :12], truth[:12])
+    ranks[:3] = -1  # beliefs with no finite draw: left out, 9 pairs remain
+    assert calibration_entries(ranks, f, DRAWS) == {}
+    assert set(calibration_entries(sbc_ranks(draws[:, :10], truth[:10]),
+                                   tarp_fractions(draws[:, :10], truth[:10]), DRAWS)) == {
+        "sbc", "tarp"}

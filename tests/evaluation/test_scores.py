@@ -235,7 +235,12 @@ def test_live_evaluations_round_trip_in_their_key_order(live, name):
     scores = Scores.from_dict(result)
     assert scores.to_dict() == result
     assert key_order(scores.to_dict()) == key_order(result)
-    assert rendered(scores) == reference_lines(result)
+    # the table is the old one plus the SBC and TARP rows (test_calibration checks those)
+    assert scores.sbc is not None and scores.tarp is not None
+    assert rendered(dataclasses.replace(scores, sbc=None, tarp=None)) == reference_lines(result)
+    lines = rendered(scores).splitlines()
+    assert any(line.startswith("SBC, worst of ") for line in lines)
+    assert any(line.startswith("TARP: max |ECP - alpha| ") for line in lines)
     kinds = {"temporal-ukf": "temporal", "temporal-cvae": "temporal",
              "history-cv-kalman": "by_horizon", "trajectory-cv": "trajectory"}
     block = kinds[name]
@@ -291,27 +296,28 @@ def test_a_new_metric_is_one_field():
                                              order=125, seeds="mean")
 
     @dataclasses.dataclass(frozen=True, kw_only=True)
-    class WithTarp(Scores):
+    class WithEcp(Scores):
         forecast: Angular | None = metric(optional=True)
-        tarp: Estimate | None = metric("TARP coverage error", "", False, optional=True,
+        ecp_error: Estimate | None = metric("expected coverage error", "", False, optional=True,
                                        order=175, seeds=("mean", None))
 
-    data = {**RECORDED["trajectory-flow"], "heading_error": 0.25, "tarp": 0.0125,
-            "tarp_se": 0.003}
-    scores = WithTarp.from_dict(data)
-    assert scores.tarp == Estimate(0.0125, 0.003) and scores.forecast.heading_error == 0.25
+    data = {**RECORDED["trajectory-flow"], "heading_error": 0.25, "ecp_error": 0.0125,
+            "ecp_error_se": 0.003}
+    scores = WithEcp.from_dict(data)
+    assert scores.ecp_error == Estimate(0.0125, 0.003) and scores.forecast.heading_error == 0.25
     assert scores.to_dict() == data
     lines = render(scores, learned=True)
     old = render(Scores.from_dict(RECORDED["trajectory-flow"]), learned=True)
     heading = next(i for i, line in enumerate(lines) if line.startswith("heading error (rad) "))
-    tarp = next(i for i, line in enumerate(lines) if line.startswith("TARP coverage error "))
-    assert lines[heading].endswith("  0.2500") and lines[tarp].endswith("  0.0125 +- 0.0030")
+    ecp = next(i for i, line in enumerate(lines)
+               if line.startswith("expected coverage error "))
+    assert lines[heading].endswith("  0.2500") and lines[ecp].endswith("  0.0125 +- 0.0030")
     assert lines[heading - 1].startswith("sharpness")  # its place: order 125
-    assert lines[tarp - 1].startswith("final position's HPD coverage at 0.997")
-    assert [line for i, line in enumerate(lines) if i not in (heading, tarp)] == old
-    keys = summary_keys(WithTarp)
-    assert "heading_error" in keys["mean"] and "tarp" in keys["mean"]
-    assert "tarp_se" not in keys["first"] + keys["mean"]
+    assert lines[ecp - 1].startswith("final position's HPD coverage at 0.997")
+    assert [line for i, line in enumerate(lines) if i not in (heading, ecp)] == old
+    keys = summary_keys(WithEcp)
+    assert "heading_error" in keys["mean"] and "ecp_error" in keys["mean"]
+    assert "ecp_error_se" not in keys["first"] + keys["mean"]
     with pytest.raises(ScoresError, match="unknown key 'heading_error'"):
         Scores.from_dict(data)
 

@@ -36,8 +36,8 @@ half [0.25, 0.75] (0.5, SE ``sqrt(1 / 4B)``): the larger decides, ``biased`` (di
 
 from __future__ import annotations
 
-__all__ = ["LEVEL", "SIMULATIONS", "ecdf_band", "sbc", "sbc_ranks", "tarp", "tarp_fractions",
-           "verdict_of"]
+__all__ = ["LEVEL", "MIN_PAIRS", "SIMULATIONS", "calibration_entries", "ecdf_band", "sbc",
+           "sbc_dict", "sbc_ranks", "tarp", "tarp_dict", "tarp_fractions", "verdict_of"]
 
 import functools
 from dataclasses import dataclass
@@ -302,3 +302,52 @@ def tarp(fractions: np.ndarray, level: float = LEVEL) -> TarpSummary:
         verdict = "overdispersed" if difference.mean() > 0 else "underdispersed"
     return TarpSummary(len(f), level, alpha, ecp, lower, upper, float(ks.statistic),
                        float(ks.pvalue), outside, verdict)
+
+
+MIN_PAIRS = 10  # fewer pairs with finite draws: no SBC or TARP block
+
+
+def _floats(values: np.ndarray) -> list[float]:
+    return [float(v) for v in values]
+
+
+def sbc_dict(summary: SbcSummary) -> dict:
+    """``summary`` as the ``sbc`` entry of an evaluation (JSON types; see ``scores.Sbc``)."""
+    dimensions = [{
+        "dim": d, "histogram": [int(c) for c in m.histogram], "chi2_p": m.chi2_p,
+        "ks_p": m.ks_p, "p": m.p, "max_ecdf_deviation": m.max_ecdf_deviation,
+        "ecdf_difference": _floats(m.ecdf_difference), "outside_band": m.outside_band,
+        "mean_rank": m.mean_rank, "central_fraction": m.central_fraction,
+        "verdict": m.verdict, "direction": m.direction}
+        for d, m in enumerate(summary.marginals)]
+    return {"samples": summary.samples, "pairs": summary.pairs, "bins": summary.bins,
+            "level": summary.level, "expected": _floats(summary.expected),
+            "histogram_low": _floats(summary.histogram_low),
+            "histogram_high": _floats(summary.histogram_high), "grid": _floats(summary.z),
+            "band_lower": _floats(summary.band_lower),
+            "band_upper": _floats(summary.band_upper), "worst_p": summary.worst_p,
+            "worst_dim": summary.worst_dim, "verdict": summary.verdict,
+            "direction": summary.direction, "dimensions": dimensions}
+
+
+def tarp_dict(summary: TarpSummary) -> dict:
+    """``summary`` as the ``tarp`` entry of an evaluation (JSON types; see
+    ``scores.Tarp``)."""
+    return {"pairs": summary.pairs, "level": summary.level, "alpha": _floats(summary.alpha),
+            "ecp": _floats(summary.ecp), "band_lower": _floats(summary.band_lower),
+            "band_upper": _floats(summary.band_upper), "max_deviation": summary.max_deviation,
+            "ks_p": summary.ks_p, "outside_band": summary.outside_band,
+            "verdict": summary.verdict}
+
+
+def calibration_entries(ranks: np.ndarray, fractions: np.ndarray, samples: int,
+                        seed: int = 0) -> dict:
+    """The ``sbc`` and ``tarp`` entries of an evaluation from the sampled pairs' ranks
+    ``[C, D]`` (``-1`` rows: a belief with no finite draw, left out) and TARP fractions
+    ``(C,)`` (NaN there); empty with fewer than ``MIN_PAIRS`` pairs left."""
+    ranks, fractions = np.asarray(ranks), np.asarray(fractions, np.float64)
+    keep = (ranks >= 0).all(axis=1) & np.isfinite(fractions)
+    if keep.sum() < MIN_PAIRS:
+        return {}
+    return {"sbc": sbc_dict(sbc(ranks[keep], samples, seed)),
+            "tarp": tarp_dict(tarp(fractions[keep]))}

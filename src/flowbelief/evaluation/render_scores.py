@@ -11,12 +11,24 @@ field with an ``order`` is shown without a change here.
 
 from __future__ import annotations
 
-__all__ = ["render"]
+__all__ = ["render", "sbc_rows", "tarp_rows"]
 
 from collections.abc import Mapping
 from typing import Any
 
-from flowbelief.evaluation.scores import PAIRS, Block, Coverage, Scores, Slot, slots
+from flowbelief.evaluation.scores import (
+    PAIRS,
+    Block,
+    Coverage,
+    Sbc,
+    Scores,
+    Slot,
+    Tarp,
+    slots,
+)
+
+SBC_SHOWN = 4  # SBC rows of at most this many dimensions; beyond, the worst SBC_WORST
+SBC_WORST = 3
 
 
 def render(scores: Scores, learned: bool) -> list[str]:
@@ -70,6 +82,10 @@ def _collect(block: Block, context: Mapping[str, Any],
 
 def _rows(slot: Slot, value: object, context: Mapping[str, Any]) -> list[tuple[str, str]]:
     """The ``(label, text)`` rows of one field."""
+    if isinstance(value, Sbc):
+        return sbc_rows(value)
+    if isinstance(value, Tarp):
+        return tarp_rows(value)
     meta = slot.meta
     row = meta.get("row") or meta["label"] + (f" ({meta['unit']})" if meta["unit"] else "")
     if slot.kind is Coverage:
@@ -84,6 +100,34 @@ def _rows(slot: Slot, value: object, context: Mapping[str, Any]) -> list[tuple[s
         default = "{value:.4f}" if slot.kind is float else "{value}"
         local = {**context, "value": value}
     return [(row.format_map(local), (meta.get("text") or default).format_map(local))]
+
+
+def _verdict(verdict: str, direction: str | None) -> str:
+    """``biased (belief too high)``, ``calibrated``, ..."""
+    return f"{verdict} (belief too {direction})" if direction else verdict
+
+
+def sbc_rows(sbc: Sbc) -> list[tuple[str, str]]:
+    """The ``(label, text)`` rows of the SBC: the worst p-value of its dimensions and the
+    verdict, then chi-square / KS p-values and the verdict of each dimension (of the
+    ``SBC_WORST`` worst beyond ``SBC_SHOWN`` dimensions; all are in the JSON)."""
+    dims = sbc.dimensions
+    many = len(dims) > SBC_SHOWN
+    shown = sorted(dims, key=lambda d: d.p)[:SBC_WORST] if many else dims
+    rows = [(f"SBC, worst of {len(dims)} dims" + (" (all: --json)" if many else ""),
+             f"p = {sbc.worst_p:.3g} (dim {sbc.worst_dim}): "
+             f"{_verdict(sbc.verdict, sbc.direction)}; {sbc.pairs} pairs x {sbc.samples} "
+             "draws")]
+    rows += [(f"SBC dim {d.dim}: chi-square p / KS p",
+              f"{d.chi2_p:.3g} / {d.ks_p:.3g}: {_verdict(d.verdict, d.direction)}")
+             for d in shown]
+    return rows
+
+
+def tarp_rows(tarp: Tarp) -> list[tuple[str, str]]:
+    """The ``(label, text)`` row of TARP: its largest deviation, KS p-value, verdict."""
+    return [("TARP: max |ECP - alpha|",
+             f"{tarp.max_deviation:.3f} (KS p = {tarp.ks_p:.3g}): {tarp.verdict}")]
 
 
 def _table(slot: Slot, rows: tuple[Block, ...]) -> list[str]:

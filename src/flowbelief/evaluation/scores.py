@@ -31,12 +31,15 @@ __all__ = [
     "HorizonRow",
     "Paired",
     "RunInfo",
+    "Sbc",
+    "SbcDimension",
     "Scores",
     "ScoresError",
     "Settings",
     "Slot",
     "Spread",
     "StepRow",
+    "Tarp",
     "Temporal",
     "Trajectory",
     "as_scores",
@@ -369,6 +372,67 @@ class Calibration(Block):
 
 
 @dataclass(frozen=True, kw_only=True)
+class SbcDimension(Block):
+    """The SBC of one flat target dimension (see ``calibration``): its rank histogram, the
+    chi-square and KS p-values and their combination ``p``, ``ECDF(u) - u`` on the grid and
+    its largest absolute value, whether it leaves the band, the verdict (``direction``:
+    ``low`` / ``high`` where biased)."""
+
+    dim: int = metric("dimension")
+    histogram: tuple[int, ...] = metric("rank histogram")
+    chi2_p: float = metric("chi-square p-value")
+    ks_p: float = metric("KS p-value")
+    p: float = metric("combined p-value")
+    max_ecdf_deviation: float = metric("largest |ECDF(u) - u|")
+    ecdf_difference: tuple[float, ...] = metric("ECDF(u) - u on the grid")
+    outside_band: bool = metric("leaves the 0.95 band")
+    mean_rank: float = metric("mean normalized rank")
+    central_fraction: float = metric("normalized ranks in [0.25, 0.75]")
+    verdict: str = metric("verdict")
+    direction: str | None = metric("bias direction", nullable=True)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Sbc(Block):
+    """Simulation-based calibration of the sampled pairs' marginals (``calibration.sbc``):
+    the histograms' expected counts and pointwise 0.95 band, the ECDF grid and its
+    simultaneous 0.95 band, the worst dimension and the verdict, a row per dimension."""
+
+    samples: int = metric("draws per pair")
+    pairs: int = metric("pairs")
+    bins: int = metric("histogram bins")
+    level: float = metric("test level")
+    expected: tuple[float, ...] = metric("expected counts")
+    histogram_low: tuple[float, ...] = metric("0.95 band of a count, low")
+    histogram_high: tuple[float, ...] = metric("0.95 band of a count, high")
+    grid: tuple[float, ...] = metric("ECDF grid")
+    band_lower: tuple[float, ...] = metric("ECDF(u) - u band, low")
+    band_upper: tuple[float, ...] = metric("ECDF(u) - u band, high")
+    worst_p: float = metric("worst p-value")
+    worst_dim: int = metric("worst dimension")
+    verdict: str = metric("verdict")
+    direction: str | None = metric("bias direction", nullable=True)
+    dimensions: tuple[SbcDimension, ...] = metric("by dimension")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Tarp(Block):
+    """TARP expected coverage of the sampled pairs (``calibration.tarp``): the curve and its
+    0.95 band, the largest ``|ECP - alpha|``, its KS p-value and the verdict."""
+
+    pairs: int = metric("pairs")
+    level: float = metric("test level")
+    alpha: tuple[float, ...] = metric("credibility levels")
+    ecp: tuple[float, ...] = metric("expected coverage")
+    band_lower: tuple[float, ...] = metric("ECP - alpha band, low")
+    band_upper: tuple[float, ...] = metric("ECP - alpha band, high")
+    max_deviation: float = metric("largest |ECP - alpha|")
+    ks_p: float = metric("KS p-value")
+    outside_band: bool = metric("leaves the 0.95 band")
+    verdict: str = metric("verdict")
+
+
+@dataclass(frozen=True, kw_only=True)
 class StepRow(Block):
     """One step ahead of a trajectory forecast (``by_step``)."""
 
@@ -545,6 +609,8 @@ class Scores(Block):
         log_likelihood_is_bound: the estimator's log-density is a lower bound (CVAE).
         coverage, coverage_contexts, calibration: HPD coverage on that many pairs, and the
             calibration curve.
+        sbc, tarp: simulation-based calibration and TARP expected coverage of those pairs
+            (``calibration``; absent in older evaluations).
         forecast, trajectory, by_horizon, temporal: the forecasting metrics, the trajectory
             task's, the history task's rows by time ahead, the temporal task's at 13 s.
         run, against, evaluation_file: what was scored, the paired comparison, the file.
@@ -566,6 +632,8 @@ class Scores(Block):
                                 "(nominal)", text="{value:.3f}", seeds="mean")
     coverage_contexts: int = metric("pairs sampled for the coverage", seeds="first")
     calibration: Calibration = metric("calibration")
+    sbc: Sbc | None = metric("SBC", optional=True, order=230)
+    tarp: Tarp | None = metric("TARP", optional=True, order=240)
     forecast: Forecast | None = metric(optional=True)
     trajectory: Trajectory | None = metric(optional=True)
     by_horizon: tuple[HorizonRow, ...] | None = metric(

@@ -15,6 +15,7 @@ from torch.distributions import Distribution
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.evaluation import forecasting
 from flowbelief.evaluation.blocks import block_rows, blocked_log_prob, draw_blocks
+from flowbelief.evaluation.calibration import calibration_entries, sbc_ranks, tarp_fractions
 from flowbelief.evaluation.metrics import (
     LEVELS,
     calibration_curve,
@@ -54,7 +55,9 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
         (squared errors of the sample mean and of the most likely sample), ``min_ade`` and
         ``min_fde`` (best of ``best_of`` samples), ``hpd_volume`` (the 0.95 region's),
         ``nonfinite`` (the fraction of draws that were not finite, replaced by finite draws
-        of the same belief before scoring);
+        of the same belief before scoring), ``tarp_f`` (TARP fractions, see
+        ``calibration.tarp_fractions``; NaN for a belief with no finite draw) and ``(C, D)``
+        ``sbc_rank`` (each flat target dimension's rank among the draws, ``-1`` there);
         for the trajectory task also ``ade_mean``, ``fde_mean``, ``ade_mode``, ``fde_mode``
         (K = 1), ``final_rank`` (the final position's HPD rank under a KDE) and ``(C, H)``
         ``step_error`` (the mean's displacement), ``step_min_20`` and ``step_kde`` (the
@@ -64,8 +67,9 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
     index = torch.randperm(len(data), generator=picker)[:contexts]
     parts: dict[str, list[np.ndarray]] = {k: [] for k in (
         "rank", "energy", "sq_mean", "sq_mode", "min_ade", "min_fde", "hpd_volume",
-        "nonfinite")}
+        "nonfinite", "sbc_rank", "tarp_f")}
     k = min(best_of, samples)
+    calibration_rng = np.random.default_rng(seed)  # SBC's ties, TARP's reference points
     shape = data.config.event_shape
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
@@ -80,7 +84,7 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
             del dist
             for block in _context_blocks(len(target), samples, shape):
                 _score_block(parts, draws[:, block], draw_logp[:, block], target_logp[block],
-                             target[block], shape, k)
+                             target[block], shape, k, calibration_rng)
     out = {key: np.concatenate(v) for key, v in parts.items()}
     out["index"] = index.numpy()
     return out
@@ -99,12 +103,15 @@ def _context_blocks(count: int, samples: int, shape: tuple[int, ...]) -> list[sl
 
 def _score_block(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
                  draw_logp: np.ndarray, target_logp: np.ndarray, target: np.ndarray,
-                 shape: tuple[int, ...], k: int) -> None:
+                 shape: tuple[int, ...], k: int, rng: np.random.Generator) -> None:
     """Append the scores of a block of ``b`` contexts to ``parts``: their draws
     ``[N, b, *E]`` (flat events), the draws' and the targets' log-densities ``[N, b]``,
-    ``(b,)``, the targets ``[b, *E]``."""
+    ``(b,)``, the targets ``[b, *E]``; ``rng`` for SBC and TARP."""
     draws, draw_logp, bad = _finite_draws(draws, draw_logp)
     parts["nonfinite"].append(bad)
+    ranks, fractions = _calibration_parts(draws, target, rng)
+    parts["sbc_rank"].append(ranks)
+    parts["tarp_f"].append(fractions)
     parts["rank"].append(hpd_ranks(target_logp, draw_logp))
     parts["energy"].append(forecasting.energy_score(draws, target, ENERGY_SPREAD))
     parts["sq_mean"].append(forecasting.squared_error(draws.mean(axis=0), target))
@@ -137,6 +144,22 @@ def _finite_draws(draws: np.ndarray, logp: np.ndarray
         fill = good[np.arange(len(holes)) % len(good)]
         draws[holes, b], logp[holes, b] = draws[fill, b], logp[fill, b]
     return draws, logp, fraction
+
+
+def _calibration_parts(draws: np.ndarray, target: np.ndarray, rng: np.random.Generator
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """SBC ranks ``[b, D]`` and TARP fractions ``(b,)`` of draws ``[N, b, D]`` (flat events)
+    and targets ``[b, D]``; ``-1`` and NaN for a pair whose draws or target are not all
+    finite."""
+    draws = draws.reshape(*draws.shape[:2], -1)
+    target = target.reshape(len(target), -1)
+    ranks = np.full(target.shape, -1, np.int64)
+    fractions = np.full(len(target), np.nan)
+    ok = np.isfinite(draws).all(axis=(0, 2)) & np.isfinite(target).all(axis=1)
+    if ok.any():
+        ranks[ok] = sbc_ranks(draws[:, ok], target[ok], rng)
+        fractions[ok] = tarp_fractions(draws[:, ok], target[ok], rng)
+    return ranks, fractions
 
 
 def _trajectory_scores(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
@@ -280,7 +303,9 @@ def score(
     Returns:
         ``n``, ``log_likelihood`` (nats, physical), ``log_likelihood_se``,
         ``log_likelihood_std`` (standardized units), ``log_likelihood_std_se``, ``coverage``
-        (``{"0.68", "0.95", "0.997"}``), ``calibration`` (levels, observed); from the same
+        (``{"0.68", "0.95", "0.997"}``), ``calibration`` (levels, observed); ``sbc`` and
+        ``tarp`` (``calibration.calibration_entries``; absent with fewer than 10 finite
+        sampled pairs); from the same
         sampled pairs as the coverage: ``energy_score``, ``rmse_mean``, ``rmse_mode``,
         ``min_ade_20``, ``min_fde_20`` (equal for one-step targets), ``sharpness_hpd95``
         (each with ``_se`` except the RMSEs); for the history task ``by_horizon`` (a row
@@ -303,6 +328,7 @@ def score(
         "coverage": coverage(ranks, LEVELS),
         "coverage_contexts": int(len(ranks)),
         "calibration": {"levels": levels.tolist(), "observed": observed.tolist()},
+        **calibration_entries(sampled["sbc_rank"], sampled["tarp_f"], coverage_samples, seed),
         **_forecast_summary(sampled, data.config.event_shape),
     }
     if len(data.config.event_shape) == 2:
