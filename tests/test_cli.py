@@ -270,3 +270,45 @@ def test_each_module_of_the_command_line_is_small():
     assert len(modules) >= 6
     for module in modules:
         assert len(module.read_text().splitlines()) < 400, module.name
+
+
+def test_plot_calibration_draws_the_saved_evaluation(tmp_path):
+    """plot-calibration draws SBC and TARP from evaluation.json (no re-scoring); without
+    one, or with an older one lacking them, it says to run evaluate first."""
+    import json
+
+    from flowbelief.files import read_json, write_json
+
+    runner = CliRunner()
+    data = tmp_path / "b.h5"
+    assert runner.invoke(main, ["simulate", "bimodal", "-n", "80", "--out", str(data)]
+                         ).exit_code == 0
+    run = tmp_path / "run"
+    result = runner.invoke(main, ["train", "--data", str(data), "--model", "cv-kalman",
+                                  "--out", str(run), "-q"])
+    assert result.exit_code == 0, result.output
+    missing = runner.invoke(main, ["plot-calibration", str(run)])
+    assert missing.exit_code == 1 and "evaluate" in missing.output
+    assert "no such file" in missing.output and "Traceback" not in missing.output
+    result = runner.invoke(main, ["evaluate", str(run), "--json", "--coverage-contexts", "60"])
+    assert result.exit_code == 0, result.output
+    scores = json.loads(result.output)
+    assert set(scores["sbc"]["dimensions"][0]) >= {"histogram", "p", "verdict"}
+    assert len(scores["tarp"]["ecp"]) == len(scores["tarp"]["alpha"])
+    result = runner.invoke(main, ["plot-calibration", str(run)])
+    assert result.exit_code == 0, result.output
+    assert (run / "calibration.png").stat().st_size > 1000  # the default, redrawn each time
+    assert runner.invoke(main, ["plot-calibration", str(run)]).exit_code == 0
+    mine = tmp_path / "mine.png"
+    assert runner.invoke(main, ["plot-calibration", str(run), "-o", str(mine)]).exit_code == 0
+    again = runner.invoke(main, ["plot-calibration", str(run), "-o", str(mine)])
+    assert again.exit_code != 0 and "--force" in again.output
+    assert runner.invoke(main, ["plot-calibration", str(run), "-o", str(mine), "--force"]
+                         ).exit_code == 0
+    assert not list(tmp_path.glob(".mine.png.*"))  # no temporary file left
+    older = {k: v for k, v in read_json(run / "evaluation.json").items()
+             if k not in ("sbc", "tarp")}
+    write_json(older, run / "evaluation.json")
+    old = runner.invoke(main, ["plot-calibration", str(run), "-o", str(mine), "--force"])
+    assert old.exit_code == 1 and "no SBC / TARP scores" in old.output
+    assert "flowbelief evaluate" in old.output and "Traceback" not in old.output

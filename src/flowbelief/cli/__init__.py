@@ -2,9 +2,9 @@
 
 ``main`` is the command group; each command lives in the module of its group: ``data``
 (``simulate``, ``merge``, ``import``), ``train``, ``runs`` (``evaluate``, ``predict``,
-``plot-loss``, ``export``) and ``experiments`` (``reproduce``, ``benchmark``); ``common``
-holds what they share. The modules import the library (and so torch) inside the commands,
-so that ``--help`` and a bad option answer at once.
+``plot-loss``, ``plot-calibration``, ``export``) and ``experiments`` (``reproduce``,
+``benchmark``); ``common`` holds what they share. The modules import the library (and so
+torch) inside the commands, so that ``--help`` and a bad option answer at once.
 """
 
 from __future__ import annotations
@@ -37,5 +37,5 @@ def main() -> None:
 
 for _command in (data.simulate, data.merge, data.import_command, train.train, runs.evaluate,
                  experiments.benchmark, experiments.reproduce, runs.predict, runs.plot_loss,
-                 runs.export_command):
+                 runs.plot_calibration, runs.export_command):
     main.add_command(_command)

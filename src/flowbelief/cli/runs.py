@@ -1,9 +1,9 @@
-"""The commands on a run directory: ``evaluate``, ``predict``, ``plot-loss`` and
-``export``."""
+"""The commands on a run directory: ``evaluate``, ``predict``, ``plot-loss``,
+``plot-calibration`` and ``export``."""
 
 from __future__ import annotations
 
-__all__ = ["evaluate", "export_command", "plot_loss", "predict"]
+__all__ = ["evaluate", "export_command", "plot_calibration", "plot_loss", "predict"]
 
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -191,6 +191,39 @@ def plot_loss(run_dir: Path, out: Path | None, force: bool) -> None:
     out = out or run_dir / "loss.png"
     check_outputs([out], force or default, [("the run's loss.csv", run_dir / "loss.csv")])
     save_figure(loss_log_figure(run_dir / "loss.csv", title=str(run_dir)), out)
+    click.echo(f"wrote {out}")
+
+
+@click.command(name="plot-calibration")
+@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="the PNG to write [default: RUN_DIR/calibration.png, redrawn each time]")
+@click.option("--force", is_flag=True, help="replace an existing --out file")
+@fail_cleanly
+@locking("out")
+def plot_calibration(run_dir: Path, out: Path | None, force: bool) -> None:
+    """Draw RUN_DIR's simulation-based calibration (a rank histogram per dimension, their
+    ECDF differences) and TARP expected coverage, from its evaluation.json (written by
+    ``flowbelief evaluate RUN_DIR``)."""
+    from flowbelief.evaluation.plots import calibration_figure, save_figure  # matplotlib
+    from flowbelief.evaluation.scores import Scores
+    from flowbelief.files import read_json
+
+    default = out is None
+    out = out or run_dir / "calibration.png"
+    saved = run_dir / "evaluation.json"
+    check_outputs([out], force or default, [("the run's evaluation.json", saved)])
+    again = f"run `flowbelief evaluate {run_dir}` first"
+    if not saved.is_file():
+        raise FlowbeliefCLIError(f"{saved}: no such file; {again}")
+    try:
+        scores = Scores.from_dict(read_json(saved))
+    except ValueError as error:  # unreadable, corrupted, or not a score dict (ScoresError)
+        raise FlowbeliefCLIError(f"{error}; {again}") from None
+    if scores.sbc is None or scores.tarp is None:
+        raise FlowbeliefCLIError(f"{saved} has no SBC / TARP scores (an older evaluation, or "
+                                 f"fewer than 10 sampled pairs); {again}")
+    save_figure(calibration_figure(scores.sbc, scores.tarp, title=str(run_dir)), out)
     click.echo(f"wrote {out}")
 
 

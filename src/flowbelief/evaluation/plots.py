@@ -7,14 +7,18 @@ backend unless one was chosen already.
 from __future__ import annotations
 
 __all__ = [
+    "calibration_figure",
     "dataset_figure",
     "loss_log_figure",
     "nominal_paths",
     "plot_calibration",
     "plot_dataset",
+    "plot_ecdf_differences",
     "plot_hpd",
     "plot_loss_curves",
     "plot_paths",
+    "plot_rank_histogram",
+    "plot_tarp",
     "save_animation",
     "save_figure",
 ]
@@ -38,6 +42,7 @@ from matplotlib.figure import Figure  # noqa: E402
 from flowbelief.belief import Belief  # noqa: E402
 from flowbelief.data.hdf5 import atomic_path  # noqa: E402
 from flowbelief.data.trajectories import TrajectoryDataset
+from flowbelief.evaluation.scores import Sbc, SbcDimension, Tarp
 from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import nominal_trajectory
 
@@ -212,6 +217,81 @@ def plot_calibration(ax: Axes, curves: dict[str, tuple[np.ndarray, np.ndarray]])
     ax.set_ylim(0, 1)
     ax.legend(fontsize=7)
     return ax
+
+
+def plot_rank_histogram(ax: Axes, sbc: Sbc, dim: SbcDimension) -> Axes:
+    """One dimension's SBC rank histogram (``sbc.bins`` bars over ranks scaled to [0, 1])
+    with the uniform expectation and its pointwise 0.95 band."""
+    edges = np.linspace(0.0, 1.0, sbc.bins + 1)
+    ax.bar(edges[:-1], dim.histogram, width=np.diff(edges), align="edge", color="C0",
+           alpha=0.7, edgecolor="white", lw=0.5)
+    low = np.append(sbc.histogram_low, sbc.histogram_low[-1])
+    high = np.append(sbc.histogram_high, sbc.histogram_high[-1])
+    ax.fill_between(edges, low, high, step="post", color="grey", alpha=0.3, lw=0, zorder=0)
+    ax.step(edges, np.append(sbc.expected, sbc.expected[-1]), where="post", color="black",
+            lw=0.8)
+    verdict = dim.verdict + (f" ({dim.direction})" if dim.direction else "")
+    ax.set_title(f"dim {dim.dim}: p = {dim.p:.2g}, {verdict}", fontsize=8)
+    ax.set_xlabel("normalized rank", fontsize=7)
+    ax.tick_params(labelsize=7)
+    return ax
+
+
+def plot_ecdf_differences(ax: Axes, sbc: Sbc, dims: list[SbcDimension]) -> Axes:
+    """``ECDF(u) - u`` of the SBC's normalized ranks, one line per dimension of ``dims``,
+    inside the simultaneous 0.95 band."""
+    ax.fill_between(sbc.grid, sbc.band_lower, sbc.band_upper, color="grey", alpha=0.3, lw=0,
+                    label="0.95 band (simultaneous)")
+    ax.axhline(0.0, color="black", lw=0.8)
+    for dim in dims:
+        ax.plot(sbc.grid, dim.ecdf_difference, lw=1.0, label=f"dim {dim.dim}")
+    ax.set_xlabel("u (normalized rank)")
+    ax.set_ylabel("ECDF(u) - u")
+    ax.set_title("SBC: ECDF difference", fontsize=9)
+    ax.legend(fontsize=6, ncol=2)
+    return ax
+
+
+def plot_tarp(ax: Axes, tarp: Tarp) -> Axes:
+    """TARP's expected coverage against the credibility level, with the diagonal and the
+    simultaneous 0.95 band around it."""
+    alpha = np.asarray(tarp.alpha)
+    ax.fill_between(alpha, alpha + tarp.band_lower, alpha + tarp.band_upper, color="grey",
+                    alpha=0.3, lw=0, label="0.95 band (simultaneous)")
+    ax.plot([0, 1], [0, 1], color="black", lw=0.8, ls="--", label="calibrated")
+    ax.plot(alpha, tarp.ecp, color="C3", lw=1.2, label="expected coverage")
+    ax.set_xlabel("credibility level alpha")
+    ax.set_ylabel("expected coverage")
+    ax.set_title(f"TARP: max |ECP - alpha| = {tarp.max_deviation:.3f}, {tarp.verdict}",
+                 fontsize=9)
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1)
+    ax.legend(fontsize=7)
+    return ax
+
+
+def calibration_figure(sbc: Sbc, tarp: Tarp, title: str = "", max_panels: int = 8) -> Figure:
+    """A run's SBC and TARP drawn from its saved scores: a rank histogram per dimension (of
+    at most ``max_panels``: the worst by p-value beyond that), their ECDF differences, and
+    the TARP curve."""
+    dims = list(sbc.dimensions)
+    if len(dims) > max_panels:
+        dims = sorted(sorted(dims, key=lambda d: d.p)[:max_panels], key=lambda d: d.dim)
+    columns = min(4, len(dims))
+    rows = -(-len(dims) // columns)
+    fig = plt.figure(figsize=(3 * max(columns, 2), 2.3 * rows + 3.4))
+    grid = fig.add_gridspec(rows + 1, 2 * columns, height_ratios=[1] * rows + [1.5])
+    for i, dim in enumerate(dims):
+        row, col = divmod(i, columns)
+        plot_rank_histogram(fig.add_subplot(grid[row, 2 * col:2 * col + 2]), sbc, dim)
+    plot_ecdf_differences(fig.add_subplot(grid[rows, :columns]), sbc, dims)
+    plot_tarp(fig.add_subplot(grid[rows, columns:]), tarp)
+    shown = "" if len(dims) == len(sbc.dimensions) else (
+        f", the {len(dims)} worst of {len(sbc.dimensions)} dimensions")
+    fig.suptitle(f"{title}\nSBC ({sbc.pairs} pairs x {sbc.samples} draws{shown}): "
+                 f"{sbc.verdict}; TARP: {tarp.verdict}".strip(), fontsize=10)
+    fig.tight_layout()
+    return fig
 
 
 def save_animation(fig: Figure, update: object, frames: int, path: str | os.PathLike,
