@@ -286,3 +286,23 @@ def test_coverage_names_the_contexts_it_was_counted_on():
     assert "0.700 / 0.950 / 1.000 (10,000) |" in rows["| flow + LSTM"]
     assert "0.700 / 0.950 / 1.000 (2,000) |" in rows["| particle filter (Bayes-optimal ceiling)"]
     assert "0.700 / 0.950 / 1.000 |" in rows["| UKF"]  # table I: one count, in its caption
+
+
+def test_the_calibration_table_shows_sbc_and_tarp_of_the_runs_that_have_them():
+    import numpy as np
+
+    from flowbelief.evaluation.calibration import calibration_entries, sbc_ranks, tarp_fractions
+
+    assert "Calibration: SBC and TARP" not in render_report(metrics())  # older evaluations
+    rng = np.random.default_rng(0)
+    mu = rng.normal(size=(300, 2))
+    truth = mu + rng.normal(size=mu.shape)
+    draws = mu[None] + 0.6 * rng.normal(size=(100, 300, 2))
+    entries = calibration_entries(sbc_ranks(draws, truth), tarp_fractions(draws, truth), 100)
+    data = metrics()
+    data["runs"]["history-lstm"]["seeds"]["0"].update(entries)
+    report = render_report(data)
+    assert "## Calibration: SBC and TARP" in report
+    row = next(line for line in report.splitlines()
+               if line.startswith("| flow + LSTM | 1 | ") and "underdispersed" in line)
+    assert f"{entries['tarp']['max_deviation']:.3f}" in row and "(dim " in row

@@ -400,6 +400,33 @@ def _trajectory_table(runs: dict) -> list[str]:
     return lines
 
 
+def _calibration_table(runs: dict) -> list[str]:
+    """SBC and TARP of each run with them (``evaluate``'s ``sbc`` and ``tarp``), the seed
+    with the worst SBC p-value: its p-value and verdict, TARP's largest deviation and
+    verdict."""
+    lines = []
+    for run in runs.values():
+        scored = [s for s in _seed_scores(run) if s.sbc is not None and s.tarp is not None]
+        if not scored:
+            continue
+        worst = min(scored, key=lambda s: s.sbc.worst_p)
+        direction = f" ({worst.sbc.direction})" if worst.sbc.direction else ""
+        lines.append(f"| {run['label']} | {len(scored)} | {worst.sbc.worst_p:.3g} (dim "
+                     f"{worst.sbc.worst_dim} of {len(worst.sbc.dimensions)}) | "
+                     f"{worst.sbc.verdict}{direction} | {worst.tarp.max_deviation:.3f} | "
+                     f"{worst.tarp.verdict} |")
+    if not lines:
+        return []
+    return ["## Calibration: SBC and TARP", "",
+            "From each model's sampled held-out pairs: the worst SBC p-value over the target's "
+            "dimensions (rank of the truth among the draws; chi-square and KS, level 0.01 "
+            "Bonferroni over the dimensions) and TARP's largest |expected coverage - alpha|, "
+            "of the seed with the worst SBC p-value (see docs/guarantees.md; "
+            "`flowbelief plot-calibration RUN` draws them).", "",
+            "| model | seeds | SBC worst p | SBC verdict | TARP max deviation | TARP verdict |",
+            "|---|---|---|---|---|---|", *lines, ""]
+
+
 def _ceiling_statement(runs: dict) -> list[str]:
     ceiling = _ceiling(runs, "II")
     if ceiling is None:
@@ -531,6 +558,7 @@ def render_report(metrics: dict) -> str:
     lines += _table_one(runs) + _table_two(runs) + _ceiling_statement(runs) + _variants(runs)
     lines += _ablation_table(metrics)
     lines += _trajectory_table(runs)
+    lines += _calibration_table(runs)
     captions = {
         "datasets": "Fig. 2: the datasets (points coloured by time, nominal trajectories).",
         "hpd_t13": "Fig. 3: true highest-density regions at t = 13 s with the held-out data.",
