@@ -170,21 +170,17 @@ def test_horizon_breakdown_on_the_history_task():
     assert row["log_likelihood"] == pytest.approx(result["log_likelihood"])
 
 
-def test_nonfinite_draws_are_replaced_and_counted():
-    """A flow's inverse can overflow on rare base draws: those draws are replaced by finite
-    draws of the same belief before scoring, and their fraction is reported."""
-    from flowbelief.evaluation.scoring import _finite_draws
+def test_nonfinite_draws_are_refused_not_replaced():
+    """A belief with a draw (or a draw's log-density) that is not finite has undefined
+    sample-based scores: scoring refuses it, saying how many, rather than replacing or
+    dropping draws (which would score a truncated belief)."""
+    from flowbelief.evaluation.scoring import NonFiniteDraws, _check_finite
 
     draws = np.arange(24.0).reshape(4, 3, 2)
     logp = np.zeros((4, 3))
+    _check_finite(draws, logp)  # all finite: nothing to say
     draws[1, 0, 0] = np.nan
     draws[2, 0, 1] = np.inf
     logp[3, 1] = -np.inf
-    filled, filled_logp, fraction = _finite_draws(draws, logp)
-    assert np.isfinite(filled).all() and np.isfinite(filled_logp).all()
-    np.testing.assert_allclose(fraction, [0.5, 0.25, 0.0])
-    for b in range(3):  # every draw of a belief is one of its own finite draws
-        own = {tuple(draws[n, b]) for n in range(4) if np.isfinite(draws[n, b]).all()
-               and np.isfinite(logp[n, b])}
-        assert {tuple(filled[n, b]) for n in range(4)} <= own
-    np.testing.assert_array_equal(filled[:, 2], draws[:, 2])  # untouched
+    with pytest.raises(NonFiniteDraws, match=r"3 of 12 draws .*\(2 of 3 pairs\)"):
+        _check_finite(draws, logp)

@@ -4,7 +4,8 @@ one), and the temporal task's kNN KL at t = 13 s with its noise floor."""
 
 from __future__ import annotations
 
-__all__ = ["coverage_ranks", "horizon_groups", "sampled_scores", "score", "time_ahead"]
+__all__ = ["NonFiniteDraws", "coverage_ranks", "horizon_groups", "sampled_scores", "score",
+           "time_ahead"]
 
 from collections.abc import Callable
 
@@ -49,15 +50,16 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
                    best_of: int = 20) -> dict[str, np.ndarray]:
     """Scores of up to ``contexts`` random pairs from ``samples`` draws of each belief.
 
+    Raises:
+        NonFiniteDraws: a belief gave a draw (or a draw's log-density) that is not finite.
+
     Returns:
         ``(C,)`` arrays: ``index`` (the pairs), ``rank`` (HPD ranks, see
         ``metrics.hpd_ranks``), ``energy`` (energy score), ``sq_mean`` and ``sq_mode``
         (squared errors of the sample mean and of the most likely sample), ``min_ade`` and
         ``min_fde`` (best of ``best_of`` samples), ``hpd_volume`` (the 0.95 region's),
-        ``nonfinite`` (the fraction of draws that were not finite, replaced by finite draws
-        of the same belief before scoring), ``tarp_f`` (TARP fractions, see
-        ``calibration.tarp_fractions``; NaN for a belief with no finite draw) and ``(C, D)``
-        ``sbc_rank`` (each flat target dimension's rank among the draws, ``-1`` there);
+        ``tarp_f`` (TARP fractions, see ``calibration.tarp_fractions``) and ``(C, D)``
+        ``sbc_rank`` (each flat target dimension's rank among the draws);
         for the trajectory task also ``ade_mean``, ``fde_mean``, ``ade_mode``, ``fde_mode``
         (K = 1), ``final_rank`` (the final position's HPD rank under a KDE) and ``(C, H)``
         ``step_error`` (the mean's displacement), ``step_min_20`` and ``step_kde`` (the
@@ -67,7 +69,7 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
     index = torch.randperm(len(data), generator=picker)[:contexts]
     parts: dict[str, list[np.ndarray]] = {k: [] for k in (
         "rank", "energy", "sq_mean", "sq_mode", "min_ade", "min_fde", "hpd_volume",
-        "nonfinite", "sbc_rank", "tarp_f")}
+        "sbc_rank", "tarp_f")}
     k = min(best_of, samples)
     calibration_rng = np.random.default_rng(seed)  # SBC's ties, TARP's reference points
     shape = data.config.event_shape
@@ -107,8 +109,7 @@ def _score_block(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
     """Append the scores of a block of ``b`` contexts to ``parts``: their draws
     ``[N, b, *E]`` (flat events), the draws' and the targets' log-densities ``[N, b]``,
     ``(b,)``, the targets ``[b, *E]``; ``rng`` for SBC and TARP."""
-    draws, draw_logp, bad = _finite_draws(draws, draw_logp)
-    parts["nonfinite"].append(bad)
+    _check_finite(draws, draw_logp)
     ranks, fractions = _calibration_parts(draws, target, rng)
     parts["sbc_rank"].append(ranks)
     parts["tarp_f"].append(fractions)
@@ -128,22 +129,26 @@ def _score_block(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
     parts["min_fde"].append(fde)
 
 
-def _finite_draws(draws: np.ndarray, logp: np.ndarray
-                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The draws with each non-finite one (a flow's inverse can overflow on rare base
-    draws) replaced by a finite draw of the same belief, taken in turn; and ``(B,)`` the
-    fraction replaced. A belief with no finite draw keeps its draws (its scores are NaN)."""
+class NonFiniteDraws(ValueError):
+    """A belief gave draws that are not finite: its sample-based scores are undefined."""
+
+
+def _check_finite(draws: np.ndarray, logp: np.ndarray) -> None:
+    """Refuse draws ``[N, b, *E]`` (or their log-densities ``[N, b]``) that are not all
+    finite, saying how many: a score from the finite ones alone would score a truncated
+    belief, and replacing them would hide the defect.
+
+    Raises:
+        NonFiniteDraws: naming the count.
+    """
     bad = ~np.isfinite(draws.reshape(*draws.shape[:2], -1)).all(axis=-1) | ~np.isfinite(logp)
-    fraction = bad.mean(axis=0)
-    if not bad.any():
-        return draws, logp, fraction
-    draws, logp = draws.copy(), logp.copy()
-    for b in np.nonzero(bad.any(axis=0) & ~bad.all(axis=0))[0]:
-        good = np.nonzero(~bad[:, b])[0]
-        holes = np.nonzero(bad[:, b])[0]
-        fill = good[np.arange(len(holes)) % len(good)]
-        draws[holes, b], logp[holes, b] = draws[fill, b], logp[fill, b]
-    return draws, logp, fraction
+    if bad.any():
+        raise NonFiniteDraws(
+            f"{int(bad.sum())} of {bad.size} draws of the beliefs ({int(bad.any(axis=0).sum())}"
+            f" of {bad.shape[1]} pairs) are not finite, or their log-densities are not: "
+            "their sample-based scores are undefined. Flows saved before MADE inputs were "
+            "bounded (flow.made_input_bound = 0) can overflow so far from their data; "
+            "retrain with the default bound")
 
 
 def _calibration_parts(draws: np.ndarray, target: np.ndarray, rng: np.random.Generator
@@ -235,7 +240,6 @@ def _forecast_summary(sampled: dict[str, np.ndarray], shape: tuple[int, ...]) ->
         out[name] = float(np.sqrt(np.mean(sampled[key])))
     dim = shape[-1] if len(shape) == 2 else shape[0]  # a trajectory's: its final position's
     out["sharpness_units"] = f"target units^{dim}" if dim != 1 else "target units"
-    out["nonfinite_samples"] = float(np.mean(sampled["nonfinite"]))
     if "ade_mean" in sampled:
         for key, name in (("ade_mean", "ade_1"), ("fde_mean", "fde_1"),
                           ("ade_mode", "ade_1_mode"), ("fde_mode", "fde_1_mode")):

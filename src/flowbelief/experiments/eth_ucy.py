@@ -88,8 +88,6 @@ def _figures(scores: Scores, model: str) -> dict:
         "final_coverage_0.95": path.final_coverage.p95, "n": scores.n,
         "min_ade_20_se": forecast.min_ade_20.se, "min_fde_20_se": forecast.min_fde_20.se,
         "nll_se": scores.log_likelihood.se,
-        "nonfinite_samples": 0.0 if forecast.nonfinite_samples is None
-        else forecast.nonfinite_samples,
     }
     if model == "cv":  # deterministic: best of 20 identical forecasts is the forecast
         out["min_ade_20_sampled"], out["min_fde_20_sampled"] = out["min_ade_20"], \
@@ -369,8 +367,7 @@ def report(metrics: dict, scenes: Sequence[str], iterations: int | None, seed: i
               "constant-velocity Kalman filter with noise levels fitted by maximum likelihood, "
               "its 12 steps one joint Gaussian. The NLL is the exact joint log-density "
               "divided by 12; the KDE NLL is from samples, per step (for comparison with "
-              "models that only sample). A flow's sampled paths that are not finite (its "
-              "autoregressive inverse can overflow on rare base draws) are replaced by finite "
-              "draws of the same belief; their fraction is `nonfinite_samples` in "
-              "`metrics.json`, with every other figure and its standard error.", ""]
+              "models that only sample). Every sampled path is finite: scoring refuses a "
+              "belief with a draw that is not (none here); `metrics.json` has every figure "
+              "with its standard error.", ""]
     return "\n".join(lines)

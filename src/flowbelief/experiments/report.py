@@ -349,7 +349,6 @@ def _trajectory_table(runs: dict) -> list[str]:
              "|---|---|---|---|---|---|---|---|"]
     deterministic = []
     undefined = []
-    replaced = []
     for _, run in rows:
         s = run["summary"]
         kind = run["config"].get("model", {}).get("kind", "flow")
@@ -364,8 +363,6 @@ def _trajectory_table(runs: dict) -> list[str]:
         if any(not math.isfinite(s[k]) for k in ("min_ade_20", "min_fde_20", "ade_1",
                                                  "fde_1", "kde_nll") if k in s):
             undefined.append(run["label"])
-        if s.get("nonfinite_samples"):
-            replaced.append(f"{run['label']}: {s['nonfinite_samples']:.2%}")
         cov = s.get("coverage", {}).get("0.95")
         final = s.get("final_coverage", {}).get("0.95")
         lines.append(
@@ -387,11 +384,6 @@ def _trajectory_table(runs: dict) -> list[str]:
                   "log-likelihood, KDE NLL and coverage use). It and the Kalman filter place "
                   "step k at k times the training data's median time step, since the targets' "
                   "times are not given."]
-    if replaced:
-        lines += ["", "Sampled paths that were not finite (the affine flow's autoregressive "
-                  "inverse can overflow on rare base draws) were replaced by finite draws of "
-                  f"the same belief before the sample-based metrics: {'; '.join(replaced)} of "
-                  "the draws."]
     if undefined:
         lines += ["", f"*n/a* ({', '.join(undefined)}): a sample-based metric is not finite "
                   "for this run (some sampled paths were not finite numbers), so it is not "
