@@ -28,8 +28,10 @@ DOCS = ROOT / "docs"
 # kernels, FLOWBELIEF_NATIVE=0}. Threads changed nothing; the kernels change the training's
 # last bits, which a few hundred iterations carry into the third or fourth digit.
 README_TOLERANCE = 0.01  # spread 2.4e-3 (the mode's y, 0.4512 / 0.4488); log-lik. 6e-6
-TUTORIAL_TOLERANCE = 0.005  # spread 7.1e-4 (a mean's standard error, 6.0922 / 6.0965)
-OWN_DATA_TOLERANCE = 0.03  # spread 9.4e-3 (predict's covariance, 0.8574 / 0.848)
+TUTORIAL_TOLERANCE = 0.005  # spread 7.1e-4 (a mean's standard error, 6.0922 / 6.0965,
+#   measured before MADE inputs were bounded)
+OWN_DATA_TOLERANCE = 0.03  # spread 9.4e-3 (predict's covariance, 0.8574 / 0.848), 2.2e-2 with
+#   bounded MADE inputs (the 0.997 HPD area, 43.72 / 44.7 without the compiled kernels)
 TRAJECTORIES_TOLERANCE = 0.005  # spread 0 (bit-identical in all four): the tutorial's
 
 NUMBER = r"[-+]?(?:\d{1,3}(?:,\d{3})+|\d+)(?:\.\d+)?(?:[eE][-+]?\d+)?"
