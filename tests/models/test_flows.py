@@ -27,6 +27,8 @@ CONDITIONERS = {
 FAMILIES = {
     "maf": FlowConfig(transforms=3, hidden=(4,)),
     "maf-residual": FlowConfig(transforms=3, hidden=(4,), residual_blocks=2),
+    "maf-student": FlowConfig(transforms=3, hidden=(4,), base_df=5.0),  # t base, heavy tails
+    "maf-unbounded": FlowConfig(transforms=3, hidden=(4,), made_input_bound=0.0),  # older
     "nsf": FlowConfig(family="nsf", transforms=2, hidden=(8,)),
     "unaf": FlowConfig(family="unaf", transforms=2, hidden=(8,), signal=4, signal_hidden=(8,)),
 }
@@ -111,7 +113,9 @@ def test_samples_agree_with_log_prob(family):
     ctx, lengths = histories(batch=1)
     belief = model.belief(ctx, lengths, single=True, samples=2000)
     (x0, x1), (y0, y1) = belief.bounds(margin=1.0)
-    xs, ys, logp = belief.grid((x0, x1), (y0, y1), n=150 if family == "unaf" else 300)
+    # the t base's random model is peakier: a finer grid integrates it as well
+    cells = {"unaf": 150, "maf-student": 1000}.get(family, 300)
+    xs, ys, logp = belief.grid((x0, x1), (y0, y1), n=cells)
     density = np.exp(logp) * (xs[1] - xs[0]) * (ys[1] - ys[0])
     samples = belief.sample(20_000, seed=3).numpy()
     mx, my = np.median(samples, axis=0)

@@ -471,8 +471,8 @@ class FlowModel(LearnedEstimator):
 
     @property
     def compilable(self) -> bool:
-        """The fused affine flow compiles (``compiled_distribution``)."""
-        return self.fused
+        """The fused affine flow over a normal base compiles (``compiled_distribution``)."""
+        return self.fused and not self.config.flow.base_df
 
     def compiled_distribution(self, samples: int = 100
                               ) -> Callable[[Tensor], Distribution]:

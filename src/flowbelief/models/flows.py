@@ -42,7 +42,7 @@ from functools import partial
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-from torch.distributions import Independent, Normal, Transform
+from torch.distributions import Independent, Normal, StudentT, Transform
 from zuko.flows import (
     Flow,
     LazyDistribution,
@@ -53,6 +53,7 @@ from zuko.flows import (
 from zuko.flows.neural import UMNN
 from zuko.transforms import (
     LULinearTransform,
+    MonotonicAffineTransform,
     MonotonicRQSTransform,
     PermutationTransform,
     SoftclipTransform,
@@ -89,6 +90,15 @@ class FlowConfig:
             extrapolates linearly far from the data, and the inverse compounds it over the
             blocks into enormous or non-finite draws). The transform of each feature
             stays affine in that feature, so densities are exact either way.
+        max_block_log_scale: the soft bound of each affine block's log-scale (zuko's
+            ``a / (1 + |a| / L)``; its default 6.91 lets one block scale by up to 1e3, and
+            the inverse compound that over the blocks; ``maf`` only).
+        base_df: the base's tails: 0 for a normal; ``nu > 0`` for a Student's t with ``nu``
+            degrees of freedom per dimension (the same location and scale network). An
+            affine flow keeps its base's tail class (Jaini et al. 2020): over a normal base
+            a target far from what the flow learned gets a log-density that falls off
+            quadratically in the latent distance, over a t base logarithmically, so a few
+            windows unlike the training data cannot dominate a mean log-likelihood.
     """
 
     family: str = "maf"
@@ -104,6 +114,8 @@ class FlowConfig:
     seed: int = 0
     max_log_scale: float = 10.0
     made_input_bound: float = 5.0
+    max_block_log_scale: float = -math.log(1e-3)
+    base_df: float = 0.0
 
     def __post_init__(self) -> None:
         if self.family not in FAMILIES:
@@ -132,6 +144,17 @@ class FlowConfig:
             raise ValueError("made_input_bound must be a finite number >= 0 (0: unbounded), "
                              f"got {self.made_input_bound!r}")
         object.__setattr__(self, "made_input_bound", float(self.made_input_bound))
+        block = self.max_block_log_scale
+        if isinstance(block, bool) or not isinstance(block, int | float) \
+                or not 0 < block < math.inf:
+            raise ValueError("max_block_log_scale must be a finite number > 0, got "
+                             f"{self.max_block_log_scale!r}")
+        object.__setattr__(self, "max_block_log_scale", float(self.max_block_log_scale))
+        if isinstance(self.base_df, bool) or not isinstance(self.base_df, int | float) \
+                or not 0 <= self.base_df < math.inf:
+            raise ValueError("base_df must be a finite number >= 0 (0: a normal base), got "
+                             f"{self.base_df!r}")
+        object.__setattr__(self, "base_df", float(self.base_df))
 
     def to_dict(self) -> dict:
         """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
@@ -182,15 +205,18 @@ class LULinear(LazyTransform):
 
 
 class ConditionalDiagNormal(LazyDistribution):
-    """A diagonal normal whose mean and log-std are an MLP of the context.
+    """A diagonal normal whose mean and log-std are an MLP of the context (with ``df > 0``:
+    independent Student's t with ``df`` degrees of freedom, the same location and scale).
 
-    The log-std is soft-clipped to ``[-max_log_scale, max_log_scale]``.
+    The log-scale is soft-clipped to ``[-max_log_scale, max_log_scale]``.
     """
 
-    def __init__(self, features: int, context: int, hidden: int, max_log_scale: float) -> None:
+    def __init__(self, features: int, context: int, hidden: int, max_log_scale: float,
+                 df: float = 0.0) -> None:
         super().__init__()
         self.features = features
         self.max_log_scale = max_log_scale
+        self.df = float(df)
         if context > 0:
             self.net = nn.Sequential(nn.Linear(context, hidden), nn.ReLU(),
                                      nn.Linear(hidden, 2 * features))
@@ -212,8 +238,12 @@ class ConditionalDiagNormal(LazyDistribution):
         bound = self.max_log_scale
         log_scale = bound * torch.tanh(log_scale / bound)
         # parameters are valid by construction: skip torch's argument checks (per call)
-        return Independent(Normal(loc, log_scale.exp(), validate_args=False), 1,
-                           validate_args=False)
+        if self.df:
+            inner = StudentT(torch.full_like(loc, self.df), loc, log_scale.exp(),
+                             validate_args=False)
+        else:
+            inner = Normal(loc, log_scale.exp(), validate_args=False)
+        return Independent(inner, 1, validate_args=False)
 
 
 class ResidualMADE(nn.Module):
@@ -296,9 +326,17 @@ class BoundedMaskedAutoregressiveTransform(MaskedAutoregressiveTransform):
     inverse grows at most linearly in its input.
     """
 
-    def __init__(self, *args: object, input_bound: float = 0.0, **kwargs: object) -> None:
+    def __init__(self, *args: object, input_bound: float = 0.0,
+                 log_scale_bound: float | None = None, **kwargs: object) -> None:
+        affine = kwargs.get("univariate", MonotonicAffineTransform) is MonotonicAffineTransform
+        if affine and log_scale_bound is not None:  # zuko's slope is exp(-bound)
+            kwargs["univariate"] = partial(MonotonicAffineTransform,
+                                           slope=math.exp(-log_scale_bound))
         super().__init__(*args, **kwargs)
         self.input_bound = float(input_bound)
+        self.affine = affine
+        self.log_scale_bound = -math.log(1e-3) if log_scale_bound is None else \
+            float(log_scale_bound)
 
     def meta(self, c: Tensor | None, x: Tensor) -> Transform:
         """The univariate transforms at ``x`` (their parameters from the squashed ``x``)."""
@@ -325,6 +363,8 @@ def _autoregressive(config: FlowConfig, features: int, context: int, order: Tens
         common["order"] = order
     if features > 1:  # one feature: zuko's element-wise transform, an MLP of the context
         common["input_bound"] = config.made_input_bound
+        if config.family == "maf":
+            common["log_scale_bound"] = config.max_block_log_scale
     if config.residual_blocks and features > 1:
         made = partial(ResidualMaskedAutoregressiveTransform, hidden=config.hidden[0],
                        blocks=config.residual_blocks)
@@ -367,5 +407,6 @@ def build_flow(config: FlowConfig, features: int, context: int) -> Flow:
         order = torch.arange(features) if k % 2 == 0 or config.permutation else \
             torch.arange(features).flip(0)
         blocks.append(_autoregressive(config, features, context, order))
-    base = ConditionalDiagNormal(features, context, config.base_hidden, config.max_log_scale)
+    base = ConditionalDiagNormal(features, context, config.base_hidden, config.max_log_scale,
+                                 config.base_df)
     return Flow(blocks, base)

@@ -54,7 +54,8 @@ from flowbelief.models.flows import (
     squash,
 )
 
-# MonotonicAffineTransform's soft bound on log-scales: a / (1 + |a / log(slope)|), slope 1e-3
+# MonotonicAffineTransform's soft bound on log-scales: a / (1 + |a / log(slope)|), by default
+# slope 1e-3 (BoundedMaskedAutoregressiveTransform.log_scale_bound)
 _LOG_SLOPE = -math.log(1e-3)
 
 
@@ -65,7 +66,8 @@ def _blocks(flow: Flow) -> list[list[nn.Module]] | None:
         if isinstance(module, (RandomPermutation, LULinear)):
             current.append(module)
         elif (isinstance(module, MaskedAutoregressiveTransform)
-              and module.univariate is MonotonicAffineTransform and module.total == 2
+              and (module.affine if isinstance(module, BoundedMaskedAutoregressiveTransform)
+                   else module.univariate is MonotonicAffineTransform) and module.total == 2
               and (isinstance(module.hyper, ResidualMADE)
                    or all(isinstance(layer, (nn.Linear, nn.ReLU)) for layer in module.hyper))):
             blocks.append([*current, module])
@@ -106,6 +108,7 @@ class PackedFlow:
         entry_hidden: ``[K, H]`` or None: residual MADEs' input-layer biases.
         input_bound: the MADEs' input bound (``flows.BoundedMaskedAutoregressiveTransform``;
             0: none).
+        log_slope: the soft bound ``L`` of every block's log-scale, ``a / (1 + |a| / L)``.
     """
 
     mix: Tensor
@@ -122,6 +125,7 @@ class PackedFlow:
     residual: int = 0
     entry_hidden: Tensor | None = None
     input_bound: float = 0.0
+    log_slope: float = _LOG_SLOPE
     _cache: dict = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -139,10 +143,10 @@ class PackedFlow:
         if blocks is None or not isinstance(flow.base, ConditionalDiagNormal):
             raise ValueError("only the affine MADE flow (family 'maf') can be fused")
         made = [block[-1] for block in blocks]
-        bound = _input_bound(made)
+        bound, log_slope = _input_bound(made), _log_slope(made)
         if isinstance(made[0].hyper, ResidualMADE):
             packed = cls._pack_residual(blocks, flow.base, loc, scale)
-            packed.input_bound = bound
+            packed.input_bound, packed.log_slope = bound, log_slope
             return packed
         features = made[0].hyper[-1].out_features // made[0].total
         firsts = [m.hyper[0] for m in made]
@@ -162,7 +166,7 @@ class PackedFlow:
                    c_weight=weights[..., features:].reshape(-1, weights.shape[-1] - features),
                    c_bias=_stack(f.bias for f in firsts).reshape(-1), stacked=stacked,
                    passes=made[0].passes, hidden=weights.shape[1], base=flow.base,
-                   input_bound=bound)
+                   input_bound=bound, log_slope=log_slope)
 
     @classmethod
     def _pack_residual(cls, blocks: list[list[nn.Module]], base: ConditionalDiagNormal,
@@ -263,7 +267,7 @@ class PackedFlow:
             weights = self.kernel_weights
             if weights is None or any(w.requires_grad for w in weights):
                 return ()
-            return native.DensityKernel(weights, _LOG_SLOPE, self.input_bound)
+            return native.DensityKernel(weights, self.log_slope, self.input_bound)
         return self._cached("density_kernel", build) or None
 
     @property
@@ -303,6 +307,15 @@ def _input_bound(made: list[nn.Module]) -> float:
               for m in made}
     if len(bounds) != 1:
         raise ValueError(f"the MADEs' input bounds differ ({sorted(bounds)}): not fusable")
+    return bounds.pop()
+
+
+def _log_slope(made: list[nn.Module]) -> float:
+    """The MADEs' common log-scale bound (zuko's default where not ours)."""
+    bounds = {m.log_scale_bound if isinstance(m, BoundedMaskedAutoregressiveTransform)
+              else _LOG_SLOPE for m in made}
+    if len(bounds) != 1:
+        raise ValueError(f"the blocks' log-scale bounds differ ({sorted(bounds)}): not fusable")
     return bounds.pop()
 
 
@@ -361,8 +374,8 @@ def _lu_matrices(lus: list[LULinear]) -> tuple[Tensor, Tensor]:
     return low @ up, diag.log().sum()
 
 
-def _soft_log_scale(raw: Tensor) -> Tensor:
-    return raw / (1 + raw.abs() / _LOG_SLOPE)
+def _soft_log_scale(raw: Tensor, bound: float) -> Tensor:
+    return raw / (1 + raw.abs() / bound)
 
 
 class FusedAffineTransform(Transform):
@@ -418,7 +431,7 @@ class FusedAffineTransform(Transform):
             for weight, bias in layers:
                 h = F.linear(torch.relu(h), weight, bias)
         shift, raw = h.chunk(2, dim=-1)
-        return shift, _soft_log_scale(raw)
+        return shift, _soft_log_scale(raw, self.packed.log_slope)
 
     def call_and_ladj(self, x: Tensor) -> tuple[Tensor, Tensor]:
         """``z = f(x)`` and ``log |det df/dx|`` in one pass."""
@@ -460,7 +473,7 @@ class FusedAffineTransform(Transform):
                 rows.requires_grad or hc.requires_grad or rc.requires_grad)):
             z, ladj = kernel(rows, hc, rc)  # nothing to differentiate: the prepared call
         else:
-            z, ladj = native.affine_flow_density(rows, hc, rc, weights, _LOG_SLOPE,
+            z, ladj = native.affine_flow_density(rows, hc, rc, weights, packed.log_slope,
                                                  packed.input_bound)
         return z.view(x.shape), ladj.view(batch) + packed.ladj
 
@@ -489,7 +502,7 @@ class FusedAffineTransform(Transform):
                 for weight, bias in stacked:
                     h = torch.einsum("bki,koi->bko", torch.relu(h), weight) + bias
             shift, raw = h.chunk(2, dim=-1)
-            inverse = torch.exp(-_soft_log_scale(raw))
+            inverse = torch.exp(-_soft_log_scale(raw, self.packed.log_slope))
             self._first = (-shift * inverse).unbind(-2), inverse.unbind(-2)
         return self._first
 
@@ -529,7 +542,7 @@ class FusedAffineTransform(Transform):
         rc = self.residual_context.contiguous() if r else packed.no_residual
         x = native.affine_flow_inverse(z.reshape(-1, z.shape[-1]).contiguous(),
                                        self.hc.contiguous(), rc, weights, packed.passes,
-                                       _LOG_SLOPE, packed.input_bound)
+                                       packed.log_slope, packed.input_bound)
         return x.view(z.shape)
 
 
