@@ -16,7 +16,8 @@ CONFIGS = [FlowConfig(), FlowConfig(hidden=(8, 6)), FlowConfig(permutation=False
            # a tight MADE input bound (the squash far from linear) and none (older models)
            FlowConfig(made_input_bound=0.7), FlowConfig(residual_blocks=2, made_input_bound=0.7),
            FlowConfig(made_input_bound=0.0), FlowConfig(base_df=5.0),
-           FlowConfig(max_block_log_scale=1.0), FlowConfig(residual_blocks=2, max_block_log_scale=1.0)]
+           FlowConfig(max_block_log_scale=1.0),
+           FlowConfig(residual_blocks=2, max_block_log_scale=1.0)]
 
 
 @pytest.mark.parametrize("config", CONFIGS)
