@@ -151,6 +151,9 @@ def export_estimator(estimator: TrainedEstimator, out: str | os.PathLike, max_st
     if model.config.query_dim:
         raise ValueError("models trained with a target time (known_time) are not exportable "
                          "yet")
+    if model.config.flow.base_df:
+        raise ValueError("flows over a Student's t base (flow.base_df > 0) are not exportable "
+                         "yet: the sample program takes standard-normal noise")
     model = model.eval()
     features, dim = model.config.features, model.config.target_dim
     recurrent = isinstance(model.conditioner, RecurrentConditioner)

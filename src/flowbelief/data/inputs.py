@@ -44,15 +44,25 @@ class InputConfig:
             or ``none`` (absolute, as published).
         time: ``relative`` (time standardized; a known target time as the time ahead of the
             last observation) or ``published`` (as published).
+        absolute: the points themselves as features (with ``deltas``); false keeps the
+            deltas only, so that the network sees motion, not where it happens (invariant to
+            shifts of the coordinates and of the clock: what transfers between scenes
+            whose coordinate frames differ, as ETH/UCY's do).
     """
 
     deltas: bool = True
     reference: str = "last"
     time: str = "relative"
+    absolute: bool = True
 
     def __post_init__(self) -> None:
         if not isinstance(self.deltas, bool):
             raise ValueError(f"inputs.deltas must be true or false, got {self.deltas!r}")
+        if not isinstance(self.absolute, bool):
+            raise ValueError(f"inputs.absolute must be true or false, got {self.absolute!r}")
+        if not self.absolute and not self.deltas:
+            raise ValueError("inputs.absolute = false keeps only the deltas: it needs "
+                             "inputs.deltas = true")
         if self.reference not in REFERENCES:
             raise ValueError(f"inputs.reference must be one of {REFERENCES}, got "
                              f"{self.reference!r}")
@@ -66,12 +76,13 @@ class InputConfig:
 
     def to_dict(self) -> dict:
         """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
-        return {"deltas": self.deltas, "reference": self.reference, "time": self.time}
+        return {"deltas": self.deltas, "reference": self.reference, "time": self.time,
+                "absolute": self.absolute}
 
     @classmethod
     def from_dict(cls, values: dict) -> InputConfig:
         """The inverse of ``to_dict`` (unknown keys raise ``ValueError``)."""
-        unknown = set(values) - {"deltas", "reference", "time"}
+        unknown = set(values) - {"deltas", "reference", "time", "absolute"}
         if unknown:
             raise ValueError(f"unknown inputs options: {sorted(unknown)}")
         return cls(**values)

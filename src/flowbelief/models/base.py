@@ -158,17 +158,17 @@ def _saved_flow(values: dict) -> dict:
 
 
 def standardized_steps(points: Tensor, deltas: Tensor, first: Tensor, loc: Tensor,
-                       scale: Tensor, delta_standardization: tuple[Tensor, Tensor] | None
-                       ) -> Tensor:
+                       scale: Tensor, delta_standardization: tuple[Tensor, Tensor] | None,
+                       absolute: bool = True) -> Tensor:
     """A recurrent network's input for raw ``points [..., F]``: ``(points - loc) / scale``
     and, with ``delta_standardization`` (``(loc, scale)`` of the steps), the standardized
-    ``deltas [..., F]`` to the step before, zero where ``first``."""
-    scaled = (points - loc) / scale
-    if delta_standardization is not None:
-        delta_loc, delta_scale = delta_standardization
-        steps = (deltas - delta_loc) / delta_scale
-        scaled = torch.cat([scaled, steps * ~first[..., None]], -1)
-    return scaled
+    ``deltas [..., F]`` to the step before, zero where ``first`` (without ``absolute``:
+    those deltas alone)."""
+    if delta_standardization is None:
+        return (points - loc) / scale
+    delta_loc, delta_scale = delta_standardization
+    steps = (deltas - delta_loc) / delta_scale * ~first[..., None]
+    return torch.cat([(points - loc) / scale, steps], -1) if absolute else steps
 
 
 class LearnedEstimator(nn.Module):
@@ -202,7 +202,7 @@ class LearnedEstimator(nn.Module):
         self.inputs = config.inputs
         self.uses_reference = config.inputs.reference == "last" and \
             any(c >= 0 for c in config.reference)
-        width = config.features * (2 if config.inputs.deltas else 1)
+        width = config.features * (1 + config.inputs.deltas - (not config.inputs.absolute))
         self.conditioner = build_conditioner(config.conditioner, width)
         self.head_dim = self.conditioner.embedding_dim + config.query_dim
         self.context_dim = self.head_dim + (config.target_dim if self.uses_reference else 0)
@@ -376,7 +376,8 @@ class LearnedEstimator(nn.Module):
         step = self.conditioner.step
         if self.recurrent:
             with torch.no_grad():
-                step = self.conditioner.frozen_step(loc.new_zeros(1, len(loc) * (1 + deltas)))
+                width = len(loc) * (1 + deltas - (not self.inputs.absolute))
+                step = self.conditioner.frozen_step(loc.new_zeros(1, width))
 
         def step_batch(point: Tensor, hidden: object, previous: Tensor, first: Tensor
                        ) -> tuple[Tensor, object]:
@@ -384,7 +385,7 @@ class LearnedEstimator(nn.Module):
             steps = point - torch.where(first[:, None], point, previous)
             # _step_features without its mask: every streamed point is valid
             return step(standardized_steps(point, steps, first, loc, scale,
-                                           delta_standardization), hidden)
+                                           delta_standardization, self.inputs.absolute), hidden)
 
         return step_batch
 
@@ -406,8 +407,8 @@ class LearnedEstimator(nn.Module):
         """
         delta_standardization = (self.delta_loc, self.delta_scale) if self.inputs.deltas \
             else None
-        return standardized_steps(points, deltas, first, self.context_loc,
-                                  self.context_scale, delta_standardization) * valid[..., None]
+        return standardized_steps(points, deltas, first, self.context_loc, self.context_scale,
+                                  delta_standardization, self.inputs.absolute) * valid[..., None]
 
     def _query_features(self, query: Tensor, last: Tensor) -> Tensor:
         """``[B, Q]``: the standardized query for the last context points ``last [B, F]``.
