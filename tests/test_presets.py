@@ -20,7 +20,8 @@ def test_every_preset_is_a_valid_configuration():
         assert config.task.kind == {"temporal-best": "temporal", "filter-best": "filter",
                                     "trajectory-best": "trajectory"}.get(name, "history")
         assert config.task.known_time == (name == "known-time-best")
-        assert config.model.inputs == InputConfig()
+        # the pedestrian preset sees the steps alone (scenes differ in coordinate frames)
+        assert config.model.inputs == InputConfig(absolute=name != "trajectory-best")
         assert presets()[name]["description"]
 
 

@@ -93,11 +93,13 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
 
 
 def _context_blocks(count: int, samples: int, shape: tuple[int, ...]) -> list[slice]:
-    """Consecutive blocks of ``count`` contexts whose sample-based scores (about a dozen
-    ``[N, b, *E]`` float64 arrays, the energy score's ``[b, 100, 100]`` distances) fit in
-    ``blocks.block_budget`` (at least 16 contexts a block)."""
+    """Consecutive blocks of ``count`` contexts whose sample-based scores (about 18
+    ``[N, b, *E]`` float64 arrays: a dozen for the forecasting scores, the rest for SBC's
+    comparisons and TARP's standardized points and distances; the energy score's
+    ``[b, 100, 100]`` distances) fit in ``blocks.block_budget`` (at least 16 contexts a
+    block)."""
     event = int(np.prod(shape))
-    per_context = 8 * (12 * samples * (event + 1) + ENERGY_SPREAD ** 2)
+    per_context = 8 * (18 * samples * (event + 1) + ENERGY_SPREAD ** 2)
     sizes = draw_blocks(count, block_rows(per_context))  # whole 16s: the same last bits
     ends = np.cumsum(sizes)
     return [slice(int(end - size), int(end)) for size, end in zip(sizes, ends, strict=True)]
