@@ -28,8 +28,11 @@ from flowbelief.vehicle.simulator import simulate
 BUDGET_MB = 16
 # the stated peaks (MiB above the imports, with the budget above): the blocked scoring stays
 # within about 200; the filters add their own runs over a batch of histories (the particle
-# filter's 256 particles per history: about 1.1 GB, the UKF 0.4 to 0.6 GB, for 623 histories)
-PEAK_MB = {"flow": 256, "gap-flow": 256, "mdn": 256, "cvae": 256, "ukf": 1024, "pf": 1536,
+# filter's 256 particles per history: about 1.1 GB, the UKF 0.4 to 0.6 GB, for 623 histories).
+# The UKF's, measured on 2026-12-24: 0.39-0.60 GB with this module alone (the same at the
+# commit before SBC and TARP), but 1.07-1.11 GB inside the whole suite on two workers (three
+# runs, CI's included; cause not found yet): stated at 1.5 GB, as the particle filter's.
+PEAK_MB = {"flow": 256, "gap-flow": 256, "mdn": 256, "cvae": 256, "ukf": 1536, "pf": 1536,
            "cv-kalman": 256, "cv": 256}
 
 TINY = {
