@@ -413,7 +413,7 @@ def _calibration_table(runs: dict) -> list[str]:
             "From each model's sampled held-out pairs: the worst SBC p-value over the target's "
             "dimensions (rank of the truth among the draws; chi-square and KS, level 0.01 "
             "Bonferroni over the dimensions) and TARP's largest |expected coverage - alpha|, "
-            "of the seed with the worst SBC p-value (see docs/guarantees.md; "
+            "of the seed with the worst SBC p-value (see docs/tasks.md#metrics; "
             "`flowbelief plot-calibration RUN` draws them).", "",
             "| model | seeds | SBC worst p | SBC verdict | TARP max deviation | TARP verdict |",
             "|---|---|---|---|---|---|", *lines, ""]
