@@ -210,9 +210,8 @@ def test_few_pairs_give_no_blocks():
     from flowbelief.evaluation.calibration import calibration_entries
 
     draws, truth = gaussian_case()
-    ranks, f = sbc_ranks(draws[:, :12], truth[:12]), tarp_fractions(draws[:, :12], truth[:12])
-    ranks[:3] = -1  # beliefs with no finite draw: left out, 9 pairs remain
-    assert calibration_entries(ranks, f, DRAWS) == {}
+    ranks, f = sbc_ranks(draws[:, :9], truth[:9]), tarp_fractions(draws[:, :9], truth[:9])
+    assert calibration_entries(ranks, f, DRAWS) == {}  # 9 pairs: fewer than MIN_PAIRS
     assert set(calibration_entries(sbc_ranks(draws[:, :10], truth[:10]),
                                    tarp_fractions(draws[:, :10], truth[:10]), DRAWS)) == {
         "sbc", "tarp"}

@@ -277,3 +277,12 @@ def test_residual_made_is_nflows_made():
     model = FlowModel(ModelConfig(3, 2, 0, CONDITIONERS["lstm"],
                                     FlowConfig(hidden=(4,), residual_blocks=2)))
     assert 2_100 <= sum(p.numel() for p in model.parameters()) <= 2_300
+
+
+@pytest.mark.parametrize("key,value", [("made_input_bound", -1.0), ("made_input_bound", True),
+                                       ("max_block_log_scale", 0.0),
+                                       ("max_block_log_scale", float("inf")),
+                                       ("base_df", float("nan")), ("base_df", "5")])
+def test_bad_bounds_are_named(key, value):
+    with pytest.raises(ValueError, match=key):
+        FlowConfig(**{key: value})

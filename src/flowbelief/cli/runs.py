@@ -25,6 +25,8 @@ from flowbelief.cli.common import (
 from flowbelief.limits import MAX_DRAWS
 
 if TYPE_CHECKING:  # the annotations' types only: these import torch, --help must not
+    from collections.abc import Callable
+
     import numpy as np
 
     from flowbelief.belief import Belief
@@ -175,13 +177,27 @@ def _predict_paths(estimator: TrainedEstimator, belief: Belief, observations: np
         click.echo(f"wrote {samples} sampled paths to {out} (a row per path)")
 
 
-@click.command(name="plot-loss")
-@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="the PNG to write [default: RUN_DIR/loss.png, redrawn each time]")
-@click.option("--force", is_flag=True, help="replace an existing --out file")
-@fail_cleanly
-@locking("out")
+def _figure_command(name: str, default: str) -> Callable[[Callable], click.Command]:
+    """A command drawing one figure of a run: ``RUN_DIR``, ``--out`` (by default
+    ``RUN_DIR/<default>``, redrawn each time), ``--force``, clean failures, ``--out`` locked."""
+    def decorate(function: Callable) -> click.Command:
+        for wrap in (locking("out"), fail_cleanly,
+                     click.option("--force", is_flag=True,
+                                  help="replace an existing --out file"),
+                     click.option("--out", "-o", default=None,
+                                  type=click.Path(dir_okay=False, path_type=Path),
+                                  help=f"the PNG to write [default: RUN_DIR/{default}, redrawn "
+                                       "each time]"),
+                     click.argument("run_dir", type=click.Path(file_okay=False,
+                                                               path_type=Path)),
+                     click.command(name=name)):
+            function = wrap(function)
+        return function
+
+    return decorate
+
+
+@_figure_command("plot-loss", "loss.png")
 def plot_loss(run_dir: Path, out: Path | None, force: bool) -> None:
     """Draw RUN_DIR's training loss and validation log-likelihood (from its loss.csv; also
     of an unfinished run, up to its last checkpoint)."""
@@ -194,13 +210,7 @@ def plot_loss(run_dir: Path, out: Path | None, force: bool) -> None:
     click.echo(f"wrote {out}")
 
 
-@click.command(name="plot-calibration")
-@click.argument("run_dir", type=click.Path(file_okay=False, path_type=Path))
-@click.option("--out", "-o", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="the PNG to write [default: RUN_DIR/calibration.png, redrawn each time]")
-@click.option("--force", is_flag=True, help="replace an existing --out file")
-@fail_cleanly
-@locking("out")
+@_figure_command("plot-calibration", "calibration.png")
 def plot_calibration(run_dir: Path, out: Path | None, force: bool) -> None:
     """Draw RUN_DIR's simulation-based calibration (a rank histogram per dimension, their
     ECDF differences) and TARP expected coverage, from its evaluation.json (written by

@@ -74,6 +74,11 @@ class InputConfig:
         """The published models' inputs: raw features, absolute target, raw time."""
         return cls(deltas=False, reference="none", time="published")
 
+    def width(self, columns: int) -> int:
+        """The network's input features per point for ``columns`` raw columns: the points,
+        their deltas, or both."""
+        return columns * (int(self.absolute) + int(self.deltas))
+
     def to_dict(self) -> dict:
         """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
         return {"deltas": self.deltas, "reference": self.reference, "time": self.time,

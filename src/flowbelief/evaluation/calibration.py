@@ -304,7 +304,7 @@ def tarp(fractions: np.ndarray, level: float = LEVEL) -> TarpSummary:
                        float(ks.pvalue), outside, verdict)
 
 
-MIN_PAIRS = 10  # fewer pairs with finite draws: no SBC or TARP block
+MIN_PAIRS = 10  # fewer sampled pairs: no SBC or TARP block
 
 
 def _floats(values: np.ndarray) -> list[float]:
@@ -343,11 +343,9 @@ def tarp_dict(summary: TarpSummary) -> dict:
 def calibration_entries(ranks: np.ndarray, fractions: np.ndarray, samples: int,
                         seed: int = 0) -> dict:
     """The ``sbc`` and ``tarp`` entries of an evaluation from the sampled pairs' ranks
-    ``[C, D]`` (``-1`` rows: a belief with no finite draw, left out) and TARP fractions
-    ``(C,)`` (NaN there); empty with fewer than ``MIN_PAIRS`` pairs left."""
+    ``[C, D]`` and TARP fractions ``(C,)`` (scoring refuses beliefs with draws that are not
+    finite, so every pair has both); empty with fewer than ``MIN_PAIRS`` pairs."""
     ranks, fractions = np.asarray(ranks), np.asarray(fractions, np.float64)
-    keep = (ranks >= 0).all(axis=1) & np.isfinite(fractions)
-    if keep.sum() < MIN_PAIRS:
+    if len(ranks) < MIN_PAIRS:
         return {}
-    return {"sbc": sbc_dict(sbc(ranks[keep], samples, seed)),
-            "tarp": tarp_dict(tarp(fractions[keep]))}
+    return {"sbc": sbc_dict(sbc(ranks, samples, seed)), "tarp": tarp_dict(tarp(fractions))}

@@ -155,18 +155,11 @@ def _check_finite(draws: np.ndarray, logp: np.ndarray) -> None:
 
 def _calibration_parts(draws: np.ndarray, target: np.ndarray, rng: np.random.Generator
                        ) -> tuple[np.ndarray, np.ndarray]:
-    """SBC ranks ``[b, D]`` and TARP fractions ``(b,)`` of draws ``[N, b, D]`` (flat events)
-    and targets ``[b, D]``; ``-1`` and NaN for a pair whose draws or target are not all
-    finite."""
+    """SBC ranks ``[b, D]`` and TARP fractions ``(b,)`` of finite draws ``[N, b, *E]``
+    (``_check_finite``) and targets ``[b, *E]``, events flattened."""
     draws = draws.reshape(*draws.shape[:2], -1)
     target = target.reshape(len(target), -1)
-    ranks = np.full(target.shape, -1, np.int64)
-    fractions = np.full(len(target), np.nan)
-    ok = np.isfinite(draws).all(axis=(0, 2)) & np.isfinite(target).all(axis=1)
-    if ok.any():
-        ranks[ok] = sbc_ranks(draws[:, ok], target[ok], rng)
-        fractions[ok] = tarp_fractions(draws[:, ok], target[ok], rng)
-    return ranks, fractions
+    return sbc_ranks(draws, target, rng), tarp_fractions(draws, target, rng)
 
 
 def _trajectory_scores(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
@@ -310,8 +303,8 @@ def score(
         ``n``, ``log_likelihood`` (nats, physical), ``log_likelihood_se``,
         ``log_likelihood_std`` (standardized units), ``log_likelihood_std_se``, ``coverage``
         (``{"0.68", "0.95", "0.997"}``), ``calibration`` (levels, observed); ``sbc`` and
-        ``tarp`` (``calibration.calibration_entries``; absent with fewer than 10 finite
-        sampled pairs); from the same
+        ``tarp`` (``calibration.calibration_entries``; absent with fewer than 10 sampled
+        pairs); from the same
         sampled pairs as the coverage: ``energy_score``, ``rmse_mean``, ``rmse_mode``,
         ``min_ade_20``, ``min_fde_20`` (equal for one-step targets), ``sharpness_hpd95``
         (each with ``_se`` except the RMSEs); for the history task ``by_horizon`` (a row

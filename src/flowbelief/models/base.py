@@ -202,8 +202,8 @@ class LearnedEstimator(nn.Module):
         self.inputs = config.inputs
         self.uses_reference = config.inputs.reference == "last" and \
             any(c >= 0 for c in config.reference)
-        width = config.features * (1 + config.inputs.deltas - (not config.inputs.absolute))
-        self.conditioner = build_conditioner(config.conditioner, width)
+        self.conditioner = build_conditioner(config.conditioner,
+                                             config.inputs.width(config.features))
         self.head_dim = self.conditioner.embedding_dim + config.query_dim
         self.context_dim = self.head_dim + (config.target_dim if self.uses_reference else 0)
 
@@ -376,8 +376,7 @@ class LearnedEstimator(nn.Module):
         step = self.conditioner.step
         if self.recurrent:
             with torch.no_grad():
-                width = len(loc) * (1 + deltas - (not self.inputs.absolute))
-                step = self.conditioner.frozen_step(loc.new_zeros(1, width))
+                step = self.conditioner.frozen_step(loc.new_zeros(1, self.inputs.width(len(loc))))
 
         def step_batch(point: Tensor, hidden: object, previous: Tensor, first: Tensor
                        ) -> tuple[Tensor, object]:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 __all__ = [
     "FAMILIES",
+    "ZUKO_LOG_SCALE_BOUND",
     "BoundedMaskedAutoregressiveTransform",
     "ConditionalDiagNormal",
     "FlowConfig",
@@ -61,6 +62,23 @@ from zuko.transforms import (
 
 from flowbelief.models.names import FAMILIES
 from flowbelief.schema import from_dict
+
+# zuko's MonotonicAffineTransform bounds each log-scale softly, a / (1 + |a / log(slope)|),
+# with slope 1e-3 by default: this bound
+ZUKO_LOG_SCALE_BOUND = -math.log(1e-3)
+
+
+def _finite_number(name: str, value: object, positive: bool) -> float:
+    """``value`` as a float: finite, and positive (``positive``) or at least 0.
+
+    Raises:
+        ValueError: naming ``name`` and what it must be.
+    """
+    if isinstance(value, bool) or not isinstance(value, int | float) or not (
+            (0 < value if positive else 0 <= value) and value < math.inf):
+        raise ValueError(f"{name} must be a finite number {'>' if positive else '>='} 0, got "
+                         f"{value!r}")
+    return float(value)
 
 
 @dataclass(frozen=True)
@@ -114,7 +132,7 @@ class FlowConfig:
     seed: int = 0
     max_log_scale: float = 10.0
     made_input_bound: float = 5.0
-    max_block_log_scale: float = -math.log(1e-3)
+    max_block_log_scale: float = ZUKO_LOG_SCALE_BOUND
     base_df: float = 0.0
 
     def __post_init__(self) -> None:
@@ -139,22 +157,9 @@ class FlowConfig:
                 raise ValueError(f"{name} must be a positive integer, got {value!r}")
         if not self.max_log_scale > 0:
             raise ValueError(f"max_log_scale must be positive, got {self.max_log_scale}")
-        if isinstance(self.made_input_bound, bool) or not isinstance(
-                self.made_input_bound, int | float) or not 0 <= self.made_input_bound < math.inf:
-            raise ValueError("made_input_bound must be a finite number >= 0 (0: unbounded), "
-                             f"got {self.made_input_bound!r}")
-        object.__setattr__(self, "made_input_bound", float(self.made_input_bound))
-        block = self.max_block_log_scale
-        if isinstance(block, bool) or not isinstance(block, int | float) \
-                or not 0 < block < math.inf:
-            raise ValueError("max_block_log_scale must be a finite number > 0, got "
-                             f"{self.max_block_log_scale!r}")
-        object.__setattr__(self, "max_block_log_scale", float(self.max_block_log_scale))
-        if isinstance(self.base_df, bool) or not isinstance(self.base_df, int | float) \
-                or not 0 <= self.base_df < math.inf:
-            raise ValueError("base_df must be a finite number >= 0 (0: a normal base), got "
-                             f"{self.base_df!r}")
-        object.__setattr__(self, "base_df", float(self.base_df))
+        for name, positive in (("made_input_bound", False), ("max_block_log_scale", True),
+                               ("base_df", False)):
+            object.__setattr__(self, name, _finite_number(name, getattr(self, name), positive))
 
     def to_dict(self) -> dict:
         """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
@@ -335,7 +340,7 @@ class BoundedMaskedAutoregressiveTransform(MaskedAutoregressiveTransform):
         super().__init__(*args, **kwargs)
         self.input_bound = float(input_bound)
         self.affine = affine
-        self.log_scale_bound = -math.log(1e-3) if log_scale_bound is None else \
+        self.log_scale_bound = ZUKO_LOG_SCALE_BOUND if log_scale_bound is None else \
             float(log_scale_bound)
 
     def meta(self, c: Tensor | None, x: Tensor) -> Transform:

@@ -32,7 +32,6 @@ from __future__ import annotations
 
 __all__ = ["CompiledBelief", "CompiledFlow", "FusedAffineTransform", "PackedFlow", "fusable"]
 
-import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
@@ -46,6 +45,7 @@ from zuko.transforms import MonotonicAffineTransform
 
 from flowbelief.models import native
 from flowbelief.models.flows import (
+    ZUKO_LOG_SCALE_BOUND,
     BoundedMaskedAutoregressiveTransform,
     ConditionalDiagNormal,
     LULinear,
@@ -53,10 +53,6 @@ from flowbelief.models.flows import (
     ResidualMADE,
     squash,
 )
-
-# MonotonicAffineTransform's soft bound on log-scales: a / (1 + |a / log(slope)|), by default
-# slope 1e-3 (BoundedMaskedAutoregressiveTransform.log_scale_bound)
-_LOG_SLOPE = -math.log(1e-3)
 
 
 def _blocks(flow: Flow) -> list[list[nn.Module]] | None:
@@ -125,7 +121,7 @@ class PackedFlow:
     residual: int = 0
     entry_hidden: Tensor | None = None
     input_bound: float = 0.0
-    log_slope: float = _LOG_SLOPE
+    log_slope: float = ZUKO_LOG_SCALE_BOUND
     _cache: dict = field(default_factory=dict, repr=False)
 
     @classmethod
@@ -143,7 +139,8 @@ class PackedFlow:
         if blocks is None or not isinstance(flow.base, ConditionalDiagNormal):
             raise ValueError("only the affine MADE flow (family 'maf') can be fused")
         made = [block[-1] for block in blocks]
-        bound, log_slope = _input_bound(made), _log_slope(made)
+        bound = _shared(made, "MADE input bounds", "input_bound", 0.0)
+        log_slope = _shared(made, "log-scale bounds", "log_scale_bound", ZUKO_LOG_SCALE_BOUND)
         if isinstance(made[0].hyper, ResidualMADE):
             packed = cls._pack_residual(blocks, flow.base, loc, scale)
             packed.input_bound, packed.log_slope = bound, log_slope
@@ -301,22 +298,18 @@ class PackedFlow:
         return NormalizingFlow(FusedAffineTransform(self, context), self.base(context))
 
 
-def _input_bound(made: list[nn.Module]) -> float:
-    """The MADEs' common input bound (0: unbounded, zuko's own transform)."""
-    bounds = {m.input_bound if isinstance(m, BoundedMaskedAutoregressiveTransform) else 0.0
+def _shared(made: list[nn.Module], what: str, name: str, zuko: float) -> float:
+    """The blocks' common value of ``BoundedMaskedAutoregressiveTransform.<name>`` (``zuko``
+    for zuko's own transform, which has none).
+
+    Raises:
+        ValueError: the blocks differ (the packed form holds one value for all).
+    """
+    values = {getattr(m, name) if isinstance(m, BoundedMaskedAutoregressiveTransform) else zuko
               for m in made}
-    if len(bounds) != 1:
-        raise ValueError(f"the MADEs' input bounds differ ({sorted(bounds)}): not fusable")
-    return bounds.pop()
-
-
-def _log_slope(made: list[nn.Module]) -> float:
-    """The MADEs' common log-scale bound (zuko's default where not ours)."""
-    bounds = {m.log_scale_bound if isinstance(m, BoundedMaskedAutoregressiveTransform)
-              else _LOG_SLOPE for m in made}
-    if len(bounds) != 1:
-        raise ValueError(f"the blocks' log-scale bounds differ ({sorted(bounds)}): not fusable")
-    return bounds.pop()
+    if len(values) != 1:
+        raise ValueError(f"the blocks' {what} differ ({sorted(values)}): not fusable")
+    return values.pop()
 
 
 def _stack(tensors: Iterable[Tensor]) -> Tensor:
@@ -444,11 +437,11 @@ class FusedAffineTransform(Transform):
         total = None
         d = packed.features
         for k, (weight, bias) in enumerate(packed.entries):
-            # one product gives the mixed features and the MADE's first layer on them
+            # one product gives the mixed features and (inputs unbounded) the MADE's first
+            # layer on them; with bounded inputs _made applies that layer to the squash
             both = F.linear(x, weight, bias)
-            x, first = both[..., :d], both[..., d:]
-            # bounded MADE inputs: the first layer sees the squashed features instead
-            shift, log_scale = self._made(k, x, None if packed.input_bound else first)
+            x, first = both[..., :d], (None if packed.input_bound else both[..., d:])
+            shift, log_scale = self._made(k, x, first)
             x = torch.addcmul(shift, x, log_scale.exp())
             total = log_scale if total is None else total + log_scale
         return x, total.sum(-1) + packed.ladj
