@@ -53,7 +53,16 @@ def _vehicle_options(func: Command) -> Command:
 
 
 @click.command()
-@click.argument("scenario", type=click.Choice(["unimodal", "bimodal"]))
+@click.argument("scenario", type=click.Choice(["unimodal", "bimodal"]), required=False)
+@click.option("--system", default=None, metavar="NAME|FILE.py:CLASS",
+              help="simulate this system instead of the vehicle: a shipped one (pendulum, "
+                   "bearing-only, linear-gaussian), an installed plugin, or a class in a "
+                   "Python file (see docs/systems.md)")
+@click.option("--set", "settings", multiple=True, metavar="system.KEY=VALUE",
+              help="with --system: one of its parameters (repeatable)")
+@click.option("--every", type=click.IntRange(min=1), default=None,
+              help="with --system: observe every K-th step (a regular sensor) instead of "
+                   "dropping steps at random (--keep-prob)")
 @click.option("--trajectories", "-n", type=click.IntRange(min=1), default=100_000,
               show_default=True, help="number of trajectories")
 @click.option("--seed", type=SEED, default=0, show_default=True,
@@ -86,15 +95,27 @@ def _vehicle_options(func: Command) -> Command:
 @fail_cleanly
 @hdf5_writer
 @locking("out", "plot")
-def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: float,
+def simulate(scenario: str | None, system: str | None, settings: tuple[str, ...],
+             every: int | None, trajectories: int, seed: int, out: Path, keep_prob: float,
              no_noise: bool, variant: str, layout: str, published_positions: str,
              part: str | None, workers: int, plot: Path | None, force: bool,
              **vehicle: float | None) -> None:
-    """Simulate SCENARIO (unimodal or bimodal) vehicle trajectories and write them to HDF5.
+    """Simulate SCENARIO (unimodal or bimodal) vehicle trajectories, or any --system, and
+    write them to HDF5.
 
     The flowbelief layout is written block by block (10,000 trajectories in memory at a
-    time), so any number of trajectories fits; the bits do not depend on --part.
+    time), so any number of trajectories fits; the bits do not depend on --part or
+    --workers. A system's file holds its full true states beside the observations, and
+    records the system and its parameters, which the pf, ukf and ekf filters read.
     """
+    if system is not None:
+        _simulate_system(system, scenario, settings, every, trajectories, seed, out,
+                         keep_prob, workers, force, vehicle)
+        return
+    if scenario is None:
+        raise FlowbeliefCLIError("name a SCENARIO (unimodal or bimodal) or a --system")
+    if settings or every is not None:
+        raise FlowbeliefCLIError("--set and --every are for --system")
     # here, not at the top: hdf5 and the simulator's writers import torch; --help must not
     from tqdm import tqdm
 
@@ -145,6 +166,54 @@ def simulate(scenario: str, trajectories: int, seed: int, out: Path, keep_prob: 
 
         save_figure(dataset_figure(dataset, title=f"{scenario} dataset"), plot)
         click.echo(f"wrote {plot}")
+
+
+def _simulate_system(source: str, scenario: str | None, settings: tuple[str, ...],
+                     every: int | None, trajectories: int, seed: int, out: Path,
+                     keep_prob: float, workers: int, force: bool,
+                     vehicle: dict[str, float | None]) -> None:
+    """``simulate --system``: the system's trajectories straight to ``out``."""
+    # here, not at the top: the systems and hdf5 import torch; --help must not
+    from tqdm import tqdm
+
+    from flowbelief.data import hdf5 as datasets
+    from flowbelief.runs.settings import parse_setting
+    from flowbelief.systems import make_system, record
+    from flowbelief.systems.simulate import Schedule, block_size, simulate_file
+
+    ctx = click.get_current_context()
+    refused = [parameter(ctx, n).opts[-1] for n in _VEHICLE_ONLY
+               if ctx.get_parameter_source(n) not in (None, ParameterSource.DEFAULT)]
+    refused += [f"--{n.replace('_', '-')}" for n, v in vehicle.items()
+                if v is not None and n not in ("dt", "horizon")]
+    if scenario is not None:
+        refused.insert(0, f"SCENARIO {scenario}")
+    if refused:
+        raise FlowbeliefCLIError(f"{', '.join(refused)}: for the vehicle, not with --system")
+    if out.exists() and not force:
+        raise FlowbeliefCLIError(f"{out} exists; pass --force to overwrite it")
+    parameters = {}
+    for item in settings:
+        key, value = parse_setting(item)
+        if not key.startswith("system."):
+            raise FlowbeliefCLIError(f"--set {item}: simulate sets system.KEY=VALUE only")
+        parameters[key.removeprefix("system.")] = value
+    made = make_system(source, parameters)
+    times = {k: v for k, v in vehicle.items() if k in ("dt", "horizon") and v is not None}
+    schedule = Schedule(keep_prob=keep_prob, every=every or 0, **times)
+    with tqdm(total=trajectories, unit="traj", desc=f"simulate {made.name}", disable=None,
+              file=sys.stderr) as bar:
+        simulate_file(record(source, made), schedule, trajectories, out, seed=seed,
+                      workers=workers, progress=bar.update)
+    with datasets.TrajectoryFile(out) as written:
+        points, count = written.num_points, len(written)
+    click.echo(f"wrote {out}: {count} trajectories of {made.name}, {points} points "
+               f"(states {', '.join(made.state_names)}; observations "
+               f"{', '.join(made.observation_names)}; blocks of {block_size(schedule):,})")
+
+
+# the simulate options of the vehicle alone, refused with --system
+_VEHICLE_ONLY = ("no_noise", "variant", "layout", "published_positions", "part", "plot")
 
 
 @click.command()

@@ -1,0 +1,124 @@
+"""The state-space model protocol: what a system written by a user provides.
+
+A system is a dataclass whose fields are its parameters (numbers, strings, booleans),
+settable from the command line (``--set system.KEY=VALUE``) and recorded in every file and
+run it makes. It is written in torch, batched over ``n`` states, in float64::
+
+    from dataclasses import dataclass
+    import math, torch
+    from flowbelief.systems import System, normal_log_prob
+
+    @dataclass
+    class Pendulum(System):
+        gravity: float = 9.81      # m/s^2
+        length: float = 1.0        # m
+        process_std: float = 0.2   # rad/s per sqrt(s), on the angular rate
+        sensor_std: float = 0.1    # m, on the bob's height
+
+        state_names = ("theta", "omega")
+        observation_names = ("height",)
+        angles = ("theta",)
+
+        def initial(self, n, generator):
+            theta = (torch.rand(n, generator=generator, dtype=torch.float64) * 2 - 1) * math.pi
+            return torch.stack([theta, torch.zeros(n, dtype=torch.float64)], -1)
+        ...
+
+**Required** (shapes: states ``[n, Dx]``, observations ``[n, Dz]``):
+
+- ``state_names``, ``observation_names``: tuples of str; ``angles``: the names, among both,
+  of the circular dimensions (radians; wrapped to ``[-pi, pi)`` after every transition and
+  observation); ``units``: optional ``{name: unit}``.
+- ``initial(n, generator) -> [n, Dx]``: draws of ``x_0`` at ``t_0 = 0``.
+- ``transition(x, t, dt, generator) -> [n, Dx]``: a draw of the state ``dt`` seconds after
+  time ``t``.
+- ``observe(x, t, generator) -> [n, Dz]``: a draw of the observation of ``x`` at ``t``.
+- ``observation_log_prob(z, x, t) -> [n]``: its log-density (``-inf`` is legitimate; NaN
+  and ``+inf`` are errors).
+
+**Optional**:
+
+- ``transition_log_prob(x_next, x, t, dt) -> [n]``: the transition's density; the
+  particle filter needs it to score its belief at a true state.
+- The Gaussian description, for the Kalman family (``ukf``, ``ekf``):
+  ``transition_mean(x, t, dt) -> [n, Dx]``, ``process_noise(x, t, dt) -> [Dx, Dx]`` or
+  ``[n, Dx, Dx]``, ``observation_mean(x, t) -> [n, Dz]``, ``observation_noise(x, t) ->
+  [Dz, Dz]`` or ``[n, Dz, Dz]``.
+
+Conventions: ``t`` is a float or a ``[n]`` tensor (histories in one batch sit at different
+times); rows are independent (the EKF's Jacobians are ``torch.func.jacrev`` of the row
+sum); ``z_k`` is drawn from ``x_k``. Known inputs (``input_names``: odometry, IMU readings)
+and discrete latents are not part of this version of the protocol: a system declaring
+``input_names`` is refused with a message saying so.
+"""
+
+from __future__ import annotations
+
+__all__ = ["GAUSSIAN_METHODS", "System", "has_gaussian", "has_transition_density",
+           "normal_log_prob", "wrap_angle"]
+
+import math
+from typing import ClassVar
+
+import torch
+from torch import Tensor
+
+# the four methods of the Gaussian description (all or none)
+GAUSSIAN_METHODS = ("transition_mean", "process_noise", "observation_mean",
+                    "observation_noise")
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+class System:
+    """The base a system may derive from (not required: the protocol is what counts).
+
+    It declares the protocol's attributes with empty defaults and documents each method;
+    subclasses are dataclasses whose fields are the parameters.
+    """
+
+    state_names: ClassVar[tuple[str, ...]] = ()
+    observation_names: ClassVar[tuple[str, ...]] = ()
+    angles: ClassVar[tuple[str, ...]] = ()
+    units: ClassVar[dict[str, str]] = {}
+
+    def initial(self, n: int, generator: torch.Generator) -> Tensor:
+        """``[n, Dx]`` draws of the initial state ``x_0`` (at ``t_0 = 0``)."""
+        raise NotImplementedError(f"{type(self).__name__} does not define initial()")
+
+    def transition(self, x: Tensor, t: float | Tensor, dt: float,
+                   generator: torch.Generator) -> Tensor:
+        """``[n, Dx]`` a draw of the state ``dt`` seconds after ``x`` ``[n, Dx]`` at ``t``."""
+        raise NotImplementedError(f"{type(self).__name__} does not define transition()")
+
+    def observe(self, x: Tensor, t: float | Tensor, generator: torch.Generator) -> Tensor:
+        """``[n, Dz]`` a draw of the observation of ``x`` ``[n, Dx]`` at ``t``."""
+        raise NotImplementedError(f"{type(self).__name__} does not define observe()")
+
+    def observation_log_prob(self, z: Tensor, x: Tensor, t: float | Tensor) -> Tensor:
+        """``[n]`` ``log p(z | x)`` for ``z`` ``[n, Dz]`` and ``x`` ``[n, Dx]``."""
+        raise NotImplementedError(
+            f"{type(self).__name__} does not define observation_log_prob()")
+
+
+def has_gaussian(system: object) -> bool:
+    """Whether ``system`` gives the Gaussian description (all four of its methods)."""
+    return all(callable(getattr(system, name, None)) for name in GAUSSIAN_METHODS)
+
+
+def has_transition_density(system: object) -> bool:
+    """Whether ``system`` gives ``transition_log_prob``."""
+    return callable(getattr(system, "transition_log_prob", None))
+
+
+def wrap_angle(values: Tensor) -> Tensor:
+    """``values`` wrapped to ``[-pi, pi)``."""
+    return torch.remainder(values + math.pi, 2 * math.pi) - math.pi
+
+
+def normal_log_prob(value: Tensor, mean: Tensor, std: float | Tensor) -> Tensor:
+    """``[n]`` the log-density of independent normals ``N(mean, std^2)`` per column, summed
+    over the last dimension (``value``, ``mean``: ``[n, D]``; ``std``: a float or ``[D]``)."""
+    std = torch.as_tensor(std, dtype=value.dtype)
+    z = (value - mean) / std
+    return (-0.5 * z * z - torch.log(std) - 0.5 * LOG_2PI).sum(-1)

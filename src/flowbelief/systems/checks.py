@@ -1,0 +1,224 @@
+"""A user's system behind checks: every method's output is checked for its shape and its
+values, and a wrong one is refused naming the method (``SystemModelError``), never a
+traceback from deep inside a filter.
+
+``CheckedSystem(system)`` also does what the protocol promises the system need not: the
+outputs in float64, angles wrapped to ``[-pi, pi)`` after every draw, noise matrices
+broadcast to ``[n, D, D]``.
+"""
+
+from __future__ import annotations
+
+__all__ = ["CheckedSystem", "SystemModelError"]
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import torch
+from torch import Tensor
+
+from flowbelief.systems.base import (
+    GAUSSIAN_METHODS,
+    has_gaussian,
+    has_transition_density,
+    wrap_angle,
+)
+
+
+class SystemModelError(ValueError):
+    """A system that breaks the protocol: a missing attribute or method, wrong shapes, NaN
+    or infinite values (the message names the system and the method)."""
+
+
+def _names(system: object, attribute: str, required: bool = True) -> tuple[str, ...]:
+    """The tuple of column names ``system.attribute``, checked."""
+    label = type(system).__name__
+    names = getattr(system, attribute, ())
+    if isinstance(names, str) or not isinstance(names, tuple | list) or \
+            not all(isinstance(n, str) and n for n in names):
+        raise SystemModelError(f"{label}.{attribute} must be a tuple of names (str), got "
+                               f"{names!r}")
+    if required and not names:
+        raise SystemModelError(f"{label}.{attribute} is empty: name every column")
+    if len(set(names)) != len(names):
+        raise SystemModelError(f"{label}.{attribute} names a column twice: {list(names)}")
+    return tuple(names)
+
+
+class CheckedSystem:
+    """``system`` with every output checked (see the module docstring).
+
+    Attributes:
+        system: the user's system; name: its class's name.
+        state_names, observation_names, angles: its columns.
+        state_angles: ``[Dx]`` bool; observation_angles: ``[Dz]`` bool.
+        gaussian: whether it gives the Gaussian description (``ukf``, ``ekf``).
+        transition_density: whether it gives ``transition_log_prob`` (``pf`` scoring).
+
+    Raises:
+        SystemModelError: a system that breaks the protocol's declarations.
+    """
+
+    def __init__(self, system: object) -> None:
+        self.system = system
+        self.name = type(system).__name__
+        if not dataclasses.is_dataclass(system) or isinstance(system, type):
+            raise SystemModelError(f"{self.name} must be a dataclass instance (its fields are "
+                                   "its parameters)")
+        if getattr(system, "input_names", ()):
+            raise SystemModelError(
+                f"{self.name} declares input_names: known inputs are not supported by this "
+                "version of flowbelief's systems (a system without inputs is)")
+        for method in ("initial", "transition", "observe", "observation_log_prob"):
+            if not callable(getattr(system, method, None)):
+                raise SystemModelError(f"{self.name} lacks the method {method}()")
+        self.state_names = _names(system, "state_names")
+        self.observation_names = _names(system, "observation_names")
+        clash = sorted(set(self.state_names) & set(self.observation_names))
+        if clash:
+            raise SystemModelError(f"{self.name}: {clash} named both a state and an "
+                                   "observation; name the observation differently")
+        self.angles = _names(system, "angles", required=False)
+        unknown = sorted(set(self.angles) - set(self.state_names) - set(self.observation_names))
+        if unknown:
+            raise SystemModelError(f"{self.name}.angles names {unknown}, neither states nor "
+                                   "observations")
+        self.state_angles = torch.tensor([n in self.angles for n in self.state_names])
+        self.observation_angles = torch.tensor([n in self.angles
+                                                for n in self.observation_names])
+        given = [m for m in GAUSSIAN_METHODS if callable(getattr(system, m, None))]
+        if given and len(given) != len(GAUSSIAN_METHODS):
+            missing = sorted(set(GAUSSIAN_METHODS) - set(given))
+            raise SystemModelError(f"{self.name} gives part of the Gaussian description: "
+                                   f"{missing} missing (all four, or none)")
+        self.gaussian = has_gaussian(system)
+        self.transition_density = has_transition_density(system)
+
+    @property
+    def state_dim(self) -> int:
+        """``Dx``."""
+        return len(self.state_names)
+
+    @property
+    def observation_dim(self) -> int:
+        """``Dz``."""
+        return len(self.observation_names)
+
+    def parameters(self) -> dict:
+        """The system's parameters (its dataclass fields) as plain data."""
+        return dataclasses.asdict(self.system)
+
+    # --- the checks -----------------------------------------------------------------------
+    def _call(self, method: str, *args: object) -> Tensor:
+        try:
+            value = getattr(self.system, method)(*args)
+        except SystemModelError:
+            raise
+        except Exception as error:  # a user's code: any failure is named, with its cause
+            raise SystemModelError(f"{self.name}.{method}() failed: "
+                                   f"{type(error).__name__}: {error}") from error
+        if not isinstance(value, Tensor):
+            raise SystemModelError(f"{self.name}.{method}() must return a torch tensor, got "
+                                   f"{type(value).__name__}")
+        return value.to(torch.float64)
+
+    def _rows(self, method: str, value: Tensor, shape: tuple[int, ...],
+              finite: bool = True) -> Tensor:
+        if tuple(value.shape) != shape:
+            raise SystemModelError(f"{self.name}.{method}() returned shape "
+                                   f"{tuple(value.shape)}; expected {shape}")
+        if finite and not torch.isfinite(value).all():
+            bad = int((~torch.isfinite(value)).sum())
+            raise SystemModelError(f"{self.name}.{method}() returned {bad} NaN or infinite "
+                                   "values")
+        return value
+
+    def _log_density(self, method: str, value: Tensor, n: int) -> Tensor:
+        self._rows(method, value, (n,), finite=False)
+        if torch.isnan(value).any() or (value == math.inf).any():
+            raise SystemModelError(f"{self.name}.{method}() returned NaN or +inf "
+                                   "log-densities (-inf is allowed)")
+        return value
+
+    def _noise(self, method: str, value: Tensor, n: int, d: int) -> Tensor:
+        if value.dim() == 2:
+            value = self._rows(method, value, (d, d)).expand(n, d, d)
+        else:
+            value = self._rows(method, value, (n, d, d))
+        if not torch.allclose(value, value.transpose(-1, -2), rtol=1e-9, atol=1e-12):
+            raise SystemModelError(f"{self.name}.{method}() is not symmetric")
+        return value
+
+    def _wrapped(self, value: Tensor, angles: Tensor) -> Tensor:
+        if bool(angles.any()):
+            value = torch.where(angles, wrap_angle(value), value)
+        return value
+
+    # --- the protocol -----------------------------------------------------------------------
+    def initial(self, n: int, generator: torch.Generator) -> Tensor:
+        """``[n, Dx]`` checked draws of ``x_0``, angles wrapped."""
+        value = self._rows("initial", self._call("initial", n, generator),
+                           (n, self.state_dim))
+        return self._wrapped(value, self.state_angles)
+
+    def transition(self, x: Tensor, t: float | Tensor, dt: float,
+                   generator: torch.Generator) -> Tensor:
+        """``[n, Dx]`` a checked draw of the next state, angles wrapped."""
+        value = self._rows("transition", self._call("transition", x, t, dt, generator),
+                           tuple(x.shape))
+        return self._wrapped(value, self.state_angles)
+
+    def observe(self, x: Tensor, t: float | Tensor, generator: torch.Generator) -> Tensor:
+        """``[n, Dz]`` a checked draw of the observation, angles wrapped."""
+        value = self._rows("observe", self._call("observe", x, t, generator),
+                           (x.shape[0], self.observation_dim))
+        return self._wrapped(value, self.observation_angles)
+
+    def observation_log_prob(self, z: Tensor, x: Tensor, t: float | Tensor) -> Tensor:
+        """``[n]`` checked ``log p(z | x)``."""
+        return self._log_density("observation_log_prob",
+                                 self._call("observation_log_prob", z, x, t), x.shape[0])
+
+    def transition_log_prob(self, x_next: Tensor, x: Tensor, t: float | Tensor,
+                            dt: float) -> Tensor:
+        """``[n]`` checked ``log p(x_next | x)``.
+
+        Raises:
+            SystemModelError: the system gives no ``transition_log_prob``.
+        """
+        if not self.transition_density:
+            raise SystemModelError(f"{self.name} gives no transition_log_prob()")
+        return self._log_density("transition_log_prob",
+                                 self._call("transition_log_prob", x_next, x, t, dt),
+                                 x.shape[0])
+
+    def _gaussian(self, method: str) -> Callable[..., Tensor]:
+        if not self.gaussian:
+            raise SystemModelError(
+                f"{self.name} gives no Gaussian description ({', '.join(GAUSSIAN_METHODS)})")
+        return getattr(self.system, method)
+
+    def transition_mean(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
+        """``[n, Dx]`` the checked transition mean."""
+        self._gaussian("transition_mean")
+        return self._rows("transition_mean", self._call("transition_mean", x, t, dt),
+                          tuple(x.shape))
+
+    def process_noise(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
+        """``[n, Dx, Dx]`` the checked process noise covariance."""
+        self._gaussian("process_noise")
+        return self._noise("process_noise", self._call("process_noise", x, t, dt),
+                           x.shape[0], self.state_dim)
+
+    def observation_mean(self, x: Tensor, t: float | Tensor) -> Tensor:
+        """``[n, Dz]`` the checked observation mean."""
+        self._gaussian("observation_mean")
+        return self._rows("observation_mean", self._call("observation_mean", x, t),
+                          (x.shape[0], self.observation_dim))
+
+    def observation_noise(self, x: Tensor, t: float | Tensor) -> Tensor:
+        """``[n, Dz, Dz]`` the checked observation noise covariance."""
+        self._gaussian("observation_noise")
+        return self._noise("observation_noise", self._call("observation_noise", x, t),
+                           x.shape[0], self.observation_dim)

@@ -1,0 +1,89 @@
+"""A linear-Gaussian system, where the Kalman filter is exact: the yardstick every estimator
+must match.
+
+State ``(position, velocity)``, a constant-velocity model driven by white acceleration of
+spectral density ``accel_std^2`` (the exact discretization over ``dt``)::
+
+    x' = F x + w,  F = [[1, dt], [0, 1]],  w ~ N(0, q [[dt^3/3, dt^2/2], [dt^2/2, dt]])
+
+observed as ``position + N(0, sensor_std^2)``; ``x_0 ~ N(0, diag(initial_position_std^2,
+initial_velocity_std^2))``.
+"""
+
+from __future__ import annotations
+
+__all__ = ["LinearGaussian"]
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+from torch.distributions import MultivariateNormal
+
+from flowbelief.systems.base import System, normal_log_prob
+
+
+@dataclass
+class LinearGaussian(System):
+    """The constant-velocity linear-Gaussian system (SI units)."""
+
+    accel_std: float = 0.5
+    sensor_std: float = 0.5
+    initial_position_std: float = 1.0
+    initial_velocity_std: float = 1.0
+
+    state_names = ("position", "velocity")
+    observation_names = ("measured",)
+    units = {"position": "m", "velocity": "m/s", "measured": "m"}
+
+    def initial_moments(self) -> tuple[Tensor, Tensor]:
+        """The initial state's mean ``[2]`` and covariance ``[2, 2]`` (it is Gaussian)."""
+        return (torch.zeros(2, dtype=torch.float64),
+                torch.diag(torch.tensor([self.initial_position_std ** 2,
+                                         self.initial_velocity_std ** 2], dtype=torch.float64)))
+
+    def initial(self, n: int, generator: torch.Generator) -> Tensor:
+        """Draws of the Gaussian initial state."""
+        mean, cov = self.initial_moments()
+        noise = torch.randn(n, 2, generator=generator, dtype=torch.float64)
+        return mean + noise * cov.diagonal().sqrt()
+
+    def transition_mean(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
+        """``F x``."""
+        return torch.stack([x[..., 0] + dt * x[..., 1], x[..., 1]], dim=-1)
+
+    def process_noise(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
+        """The white-acceleration covariance over ``dt``."""
+        q = self.accel_std ** 2
+        return q * torch.tensor([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]],
+                                dtype=torch.float64)
+
+    def transition(self, x: Tensor, t: float | Tensor, dt: float,
+                   generator: torch.Generator) -> Tensor:
+        """A draw of the next state."""
+        factor = torch.linalg.cholesky(self.process_noise(x, t, dt))
+        noise = torch.randn(x.shape, generator=generator, dtype=torch.float64)
+        return self.transition_mean(x, t, dt) + noise @ factor.T
+
+    def transition_log_prob(self, x_next: Tensor, x: Tensor, t: float | Tensor,
+                            dt: float) -> Tensor:
+        """The Gaussian step's density."""
+        return MultivariateNormal(self.transition_mean(x, t, dt),
+                                  self.process_noise(x, t, dt)).log_prob(x_next)
+
+    def observation_mean(self, x: Tensor, t: float | Tensor) -> Tensor:
+        """The position."""
+        return x[..., :1]
+
+    def observation_noise(self, x: Tensor, t: float | Tensor) -> Tensor:
+        """``sensor_std^2``."""
+        return torch.full((1, 1), self.sensor_std ** 2, dtype=torch.float64)
+
+    def observe(self, x: Tensor, t: float | Tensor, generator: torch.Generator) -> Tensor:
+        """A draw of the measured position."""
+        noise = torch.randn(x.shape[0], 1, generator=generator, dtype=torch.float64)
+        return x[..., :1] + self.sensor_std * noise
+
+    def observation_log_prob(self, z: Tensor, x: Tensor, t: float | Tensor) -> Tensor:
+        """``log N(z; position, sensor_std^2)``."""
+        return normal_log_prob(z, x[..., :1], self.sensor_std)
