@@ -24,8 +24,8 @@ from flowbelief.vehicle.simulator import simulate
 
 
 def test_kinds_and_how_they_are_made():
-    assert registry.names() == ("flow", "gap-flow", "mdn", "cvae", "ukf", "pf", "cv-kalman",
-                                "cv")
+    assert registry.names() == ("flow", "gap-flow", "mdn", "cvae", "ukf", "pf", "ekf",
+                                "cv-kalman", "cv")
     learned = [name for name in registry.names() if registry.kind(name).learned]
     assert learned == ["flow", "gap-flow", "mdn", "cvae"]
     for name in registry.names():  # every builder, loader and options class imports
@@ -39,7 +39,8 @@ def test_config_and_cli_take_their_choices_from_the_registry():
     with pytest.raises(ConfigError, match="model.kind must be one of .*cv-kalman"):
         ModelSpec(kind="nope")
     text = CliRunner().invoke(main, ["train", "--help"]).output
-    assert "flow|gap-flow|mdn|cvae|ukf|pf|cv-kalman|cv" in text.replace("\n", "").replace(" ", "")
+    flat = text.replace("\n", "").replace(" ", "")
+    assert "flow|gap-flow|mdn|cvae|ukf|pf|ekf|cv-kalman|cv" in flat
 
 
 @pytest.mark.parametrize("kind, options, message", [
@@ -66,7 +67,7 @@ def test_options_are_typed_per_kind(kind, options, message):
 
 def test_options_keep_their_defaults_and_their_table():
     assert registry.kind("mdn").read_options({"hidden": [16]}).hidden == (16,)
-    assert registry.kind("pf").read_options({}).particles == 256
+    assert registry.kind("pf").read_options({}).particles is None  # 256 vehicle, 4096 system
     config = RunConfig.from_dict({"model": {"kind": "cvae", "options": {"layers": 2}}})
     assert config.to_dict()["model"]["options"] == {"layers": 2}  # as written
 

@@ -13,7 +13,8 @@ whether it is learned, and the frozen dataclass of its options (``[model.options
   ``checkpoint()``), with the run's standardizer (which a classical filter checks its
   inputs against; a learned model holds its own);
 - ``learned``: trained by gradient (``flow``, ``gap-flow``, ``mdn``, ``cvae``), or a
-  classical filter (``ukf``, ``pf``: the true vehicle model; ``cv-kalman``, ``cv``: fitted
+  classical filter (``ukf``, ``pf``: the true vehicle or system model; ``ekf``: a
+  system's; ``cv-kalman``, ``cv``: fitted
   on the training trajectories when built).
 
 The modules are imported when a kind is built, loaded or its options read, so listing the
@@ -23,7 +24,7 @@ its own error. ``register`` adds a kind.
 Example:
     >>> from flowbelief import registry
     >>> registry.names()
-    ('flow', 'gap-flow', 'mdn', 'cvae', 'ukf', 'pf', 'cv-kalman', 'cv')
+    ('flow', 'gap-flow', 'mdn', 'cvae', 'ukf', 'pf', 'ekf', 'cv-kalman', 'cv')
     >>> registry.kind("pf").learned
     False
 """
@@ -136,6 +137,10 @@ _KINDS: dict[str, Kind] = {entry.name: entry for entry in (
          "flowbelief.filters.particle:build_pf",
          "flowbelief.filters.particle:load_pf",
          False, "flowbelief.filters.particle:PFOptions"),
+    Kind("ekf",
+         "flowbelief.filters.ekf:build_ekf",
+         "flowbelief.filters.ekf:load_ekf",
+         False, "flowbelief.filters.ekf:EKFOptions"),
     Kind("cv-kalman",
          "flowbelief.filters.cv_kalman:build_cv_kalman",
          "flowbelief.filters.cv_kalman:load_cv_kalman",

@@ -46,7 +46,8 @@ def _list_presets(ctx: click.Context, param: click.Parameter, value: bool) -> No
               type=click.Choice(list(registry.names())),
               help="the estimator [default: flow]; gap-flow (history task, time unknown) "
                    "mixes a known-time flow over the gap law fitted on the data; ukf and pf "
-                   "need simulated data (the true model), cv-kalman fits a constant-velocity "
+                   "need simulated data (the true vehicle or system), ekf a simulated "
+                   "system's, cv-kalman fits a constant-velocity "
                    "Kalman filter to any data, cv extrapolates the last velocity (with a "
                    "fitted spread)")
 @click.option("--conditioner", type=click.Choice(list(CONDITIONERS)),

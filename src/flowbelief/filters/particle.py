@@ -89,6 +89,8 @@ from flowbelief.filters.classical import (
 )
 from flowbelief.filters.gaussian import gaussian_mixture, kalman_update
 from flowbelief.filters.linear import LinearGaussianModel
+from flowbelief.filters.system_model import is_system_record, system_options
+from flowbelief.filters.system_pf import SystemParticleFilter
 from flowbelief.filters.time_grid import TimeGrid, gap_log_probs
 from flowbelief.filters.ukf import BatchedUKF
 from flowbelief.registry import Spec
@@ -98,6 +100,7 @@ from flowbelief.vehicle.model import VehicleConfig, VehicleModel
 OUTPUTS = ("moments", "particles")
 LINEARIZATIONS = ("group", "particle")
 MIN_BRANCH_PROB = 0.01  # branches below this posterior probability are left out of min_ess
+SYSTEM_PF_OPTIONS = ("particles", "seed", "resample_threshold", "chunk_rows")  # a system's
 MAX_COMPONENTS = 20_000_000  # output="particles": bound on B x K (memory of the mixture)
 
 
@@ -519,7 +522,7 @@ class PFOptions:
         ValueError: a value out of its range, named.
     """
 
-    particles: int = 256
+    particles: int | None = None
     lag: int = 120
     seed: int = 0
     resample_threshold: float = 0.5
@@ -529,7 +532,8 @@ class PFOptions:
     chunk_rows: int = 512
 
     def __post_init__(self) -> None:
-        _check_int("particles", self.particles, 2)
+        if self.particles is not None:
+            _check_int("particles", self.particles, 2)
         _check_int("lag", self.lag, 0)
         _check_int("seed", self.seed, 0)
         _check_int("chunk_rows", self.chunk_rows, 1)
@@ -581,8 +585,9 @@ class ParticleFilter(ModelBasedFilter):
 
     name = "particle"
 
-    def __init__(self, vehicle: VehicleConfig, task: TaskConfig, *, particles: int = 256,
-                 lag: int = 120, seed: int = 0, resample_threshold: float = 0.5,
+    def __init__(self, vehicle: VehicleConfig, task: TaskConfig, *,
+                 particles: int | None = 256, lag: int = 120, seed: int = 0,
+                 resample_threshold: float = 0.5,
                  output: str = "moments", linearize: str = "group", jitter: float = 1e-9,
                  chunk_rows: int = 512) -> None:
         if not isinstance(vehicle, VehicleConfig):
@@ -592,6 +597,7 @@ class ParticleFilter(ModelBasedFilter):
         if tuple(task.target) not in ((), ("x", "y")):  # () is the default, the position
             raise ValueError(f"the particle filter predicts the position ('x', 'y'), got "
                              f"target {task.target}")
+        particles = 256 if particles is None else particles  # PFOptions' None: the default
         PFOptions(particles, lag, seed, resample_threshold, output, linearize, jitter,
                   chunk_rows)
         if vehicle.variant != "published":
@@ -657,13 +663,23 @@ def _check_int(name: str, value: object, low: int) -> None:
 def build_pf(spec: Spec, data: TaskData, standardizer: Standardizer,
              vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
              ) -> ClassicalEstimator:
-    """The particle filter with the dataset's true ``vehicle`` model for the task ``data``
-    (the registry's builder; ``spec.options`` read as ``PFOptions``)."""
-    return build_model_based("pf", ParticleFilter, PFOptions, spec.options, data,
-                             standardizer, vehicle)
+    """The particle filter with the dataset's true model for the task ``data`` (the
+    registry's builder; ``spec.options`` read as ``PFOptions``): the vehicle's
+    Rao-Blackwellized filter (``particles`` per branch, default 256), or a system's
+    bootstrap filter (``system_pf``; ``particles`` default 4096)."""
+    if not is_system_record(vehicle):
+        return build_model_based("pf", ParticleFilter, PFOptions, spec.options, data,
+                                 standardizer, vehicle)
+    values = system_options("pf", PFOptions, spec.options, SYSTEM_PF_OPTIONS)
+    if values.get("particles") is None:
+        values.pop("particles", None)
+    return ClassicalEstimator("pf", SystemParticleFilter(vehicle, data.config, **values),
+                              standardizer)
 
 
 def load_pf(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalEstimator:
     """The particle filter saved as ``checkpoint`` (the registry's loader)."""
-    return load_classical("pf", ParticleFilter.from_config, checkpoint, standardizer)
+    made = (SystemParticleFilter.from_config if "model" in checkpoint["config"]
+            else ParticleFilter.from_config)
+    return load_classical("pf", made, checkpoint, standardizer)
 

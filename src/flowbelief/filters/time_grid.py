@@ -10,6 +10,7 @@ __all__ = ["TIME_TOLERANCE", "TimeGrid", "gap_log_probs"]
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -17,6 +18,9 @@ from scipy.special import logsumexp
 
 from flowbelief.data.tasks import Batch, TaskConfig
 from flowbelief.vehicle.model import VehicleConfig
+
+if TYPE_CHECKING:
+    from flowbelief.systems.simulate import Schedule
 
 TIME_TOLERANCE = 1e-3  # in steps: context times must lie this close to a multiple of dt
 
@@ -107,8 +111,11 @@ class TimeGrid:
                         self.target[rows])
 
     @classmethod
-    def from_batch(cls, batch: Batch, vehicle: VehicleConfig, task: TaskConfig) -> TimeGrid:
-        """Read a task ``Batch`` (physical units) into steps of the vehicle's time grid.
+    def from_batch(cls, batch: Batch, vehicle: VehicleConfig | Schedule, task: TaskConfig,
+                   observation_dim: int = 2) -> TimeGrid:
+        """Read a task ``Batch`` (physical units) into steps of the vehicle's time grid (or
+        a system's ``Schedule``: anything with ``dt``, ``steps`` and ``horizon``), its
+        contexts holding ``observation_dim`` observations and the time.
 
         Raises:
             ValueError: the batch does not fit the task (shapes, times off the grid, ...).
@@ -124,17 +131,17 @@ class TimeGrid:
                 raise ValueError(f"the temporal task needs a context [B, 1, 1] holding the "
                                  f"time, got {context.shape}")
             target = _to_steps(context[:, 0, 0], vehicle, "context time")
-            return cls(vehicle.steps, np.full((b, 1), -1), np.zeros((b, 1, 2)),
+            return cls(vehicle.steps, np.full((b, 1), -1), np.zeros((b, 1, observation_dim)),
                        np.zeros(b, dtype=np.int64), target)
-        if features != 3:
-            raise ValueError(f"the {task.kind} task needs context features (obs_x, obs_y, t), "
-                             f"got {features} features")
+        if features != observation_dim + 1:
+            raise ValueError(f"the {task.kind} task needs context features (the "
+                             f"{observation_dim} observations, t), got {features} features")
         if np.any(lengths < 1) or np.any(lengths > width):
             raise ValueError(f"lengths must lie in [1, {width}], got {lengths.tolist()}")
         valid = np.arange(width) < lengths[:, None]
-        steps = np.where(valid, _to_steps(np.where(valid, context[..., 2], 0.0), vehicle,
-                                          "context time"), -1)
-        obs = np.where(valid[..., None], context[..., :2], 0.0)
+        times = np.where(valid, context[..., observation_dim], 0.0)
+        steps = np.where(valid, _to_steps(times, vehicle, "context time"), -1)
+        obs = np.where(valid[..., None], context[..., :observation_dim], 0.0)
         last = steps[np.arange(b), lengths - 1]
         if task.target_at_last_observation:
             target = last

@@ -65,6 +65,8 @@ from flowbelief.filters.gaussian import (
     moment_match,
     robust_cholesky,
 )
+from flowbelief.filters.system_kalman import SystemKalmanFilter
+from flowbelief.filters.system_model import is_system_record, system_options
 from flowbelief.filters.time_grid import TimeGrid, gap_log_probs
 from flowbelief.registry import Spec
 from flowbelief.validation import check_number
@@ -133,6 +135,7 @@ class BatchedUKF:
 
 # --- the baseline ---------------------------------------------------------------------------
 BACKENDS = ("numpy", "filterpy")
+SYSTEM_OPTIONS = ("alpha", "beta", "kappa", "jitter")  # the options of a system's UKF
 
 
 @dataclass(frozen=True)
@@ -395,13 +398,19 @@ def _run_schedule(engine: _Engine, schedule: TimeGrid) -> tuple[np.ndarray, np.n
 def build_ukf(spec: Spec, data: TaskData, standardizer: Standardizer,
               vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
               ) -> ClassicalEstimator:
-    """The UKF with the dataset's true ``vehicle`` model for the task ``data`` (the
-    registry's builder; ``spec.options`` read as ``UKFOptions``)."""
-    return build_model_based("ukf", UnscentedFilter, UKFOptions, spec.options, data,
-                             standardizer, vehicle)
+    """The UKF with the dataset's true model for the task ``data`` (the registry's builder;
+    ``spec.options`` read as ``UKFOptions``): the vehicle's, or a system's
+    (``system_kalman``)."""
+    if not is_system_record(vehicle):
+        return build_model_based("ukf", UnscentedFilter, UKFOptions, spec.options, data,
+                                 standardizer, vehicle)
+    values = system_options("ukf", UKFOptions, spec.options, SYSTEM_OPTIONS)
+    return ClassicalEstimator("ukf", SystemKalmanFilter(vehicle, data.config, "ukf", **values),
+                              standardizer)
 
 
 def load_ukf(checkpoint: dict, standardizer: Standardizer | None = None) -> ClassicalEstimator:
     """The UKF saved as ``checkpoint`` (the registry's loader)."""
-    return load_classical("ukf", UnscentedFilter.from_config, checkpoint, standardizer)
-
+    made = (SystemKalmanFilter.from_config if "model" in checkpoint["config"]
+            else UnscentedFilter.from_config)
+    return load_classical("ukf", made, checkpoint, standardizer)

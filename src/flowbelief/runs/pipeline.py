@@ -30,6 +30,7 @@ from flowbelief.errors import RunError
 from flowbelief.evaluation.metrics import clustered_mean_and_se
 from flowbelief.evaluation.scoring import score, target_log_prob
 from flowbelief.files import atomic_path, read_json, write_json
+from flowbelief.filters.system_model import true_model
 from flowbelief.runs import binding, distributed
 from flowbelief.runs.estimator import TrainedEstimator, build_model, load
 from flowbelief.runs.pair_scores import reference_log_prob
@@ -285,7 +286,8 @@ class TrainingData:
         val: the validation pairs (None: no validation part).
         standardizer: fitted on the training data.
         description: ``RUN_DIR/data.json`` (column names and sizes).
-        vehicle: the dataset's vehicle model (simulated data), else None.
+        vehicle: the dataset's true model (``filters.system_model.true_model``: the
+            vehicle's parameters, or a system's record and schedule), else None.
         trajectories: the training trajectories in memory (None when streamed: models
             fitted on them, ``cv-kalman``, refuse).
         skipped: trajectories without a pair, per part.
@@ -311,7 +313,7 @@ def training_data(config: RunConfig) -> TrainingData:
         return TrainingData(config, train, val,
                             train.fit_standardizer(inputs=config.model.inputs),
                             data_description(config, (template,), skipped, sizes),
-                            template.metadata.get("vehicle"), None, skipped)
+                            true_model(template.metadata), None, skipped)
     parts = prepare_data(config)
     trajectories, val_set, _ = parts
     config = resolve(config, trajectories)
@@ -320,7 +322,7 @@ def training_data(config: RunConfig) -> TrainingData:
     skipped = {"train": train.skipped, "val": val.skipped if val else 0}
     return TrainingData(config, train, val, train.fit_standardizer(inputs=config.model.inputs),
                         data_description(config, parts, skipped),
-                        trajectories.metadata.get("vehicle"), trajectories, skipped)
+                        true_model(trajectories.metadata), trajectories, skipped)
 
 
 def _streamed(config: RunConfig) -> tuple[BlockTaskData, TaskData | None, TrajectoryDataset,

@@ -1,10 +1,10 @@
 """A linear-Gaussian system, where the Kalman filter is exact: the yardstick every estimator
 must match.
 
-State ``(position, velocity)``, a constant-velocity model driven by white acceleration of
-spectral density ``accel_std^2`` (the exact discretization over ``dt``)::
+State ``(position, velocity)``, a constant-velocity model with independent white noise on
+both (variances proportional to ``dt``)::
 
-    x' = F x + w,  F = [[1, dt], [0, 1]],  w ~ N(0, q [[dt^3/3, dt^2/2], [dt^2/2, dt]])
+    x' = F x + w,  F = [[1, dt], [0, 1]],  w ~ N(0, diag(position_std^2, velocity_std^2) dt)
 
 observed as ``position + N(0, sensor_std^2)``; ``x_0 ~ N(0, diag(initial_position_std^2,
 initial_velocity_std^2))``.
@@ -27,7 +27,8 @@ from flowbelief.systems.base import System, normal_log_prob
 class LinearGaussian(System):
     """The constant-velocity linear-Gaussian system (SI units)."""
 
-    accel_std: float = 0.5
+    position_std: float = 0.2
+    velocity_std: float = 0.5
     sensor_std: float = 0.5
     initial_position_std: float = 1.0
     initial_velocity_std: float = 1.0
@@ -53,10 +54,9 @@ class LinearGaussian(System):
         return torch.stack([x[..., 0] + dt * x[..., 1], x[..., 1]], dim=-1)
 
     def process_noise(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
-        """The white-acceleration covariance over ``dt``."""
-        q = self.accel_std ** 2
-        return q * torch.tensor([[dt ** 3 / 3, dt ** 2 / 2], [dt ** 2 / 2, dt]],
-                                dtype=torch.float64)
+        """``diag(position_std^2, velocity_std^2) dt``."""
+        return torch.diag(torch.tensor([self.position_std ** 2, self.velocity_std ** 2],
+                                       dtype=torch.float64)) * dt
 
     def transition(self, x: Tensor, t: float | Tensor, dt: float,
                    generator: torch.Generator) -> Tensor:

@@ -33,8 +33,8 @@ class Pendulum(System):
     gravity: float = 9.81
     length: float = 1.0
     initial_rate_std: float = 1.0
-    angle_std: float = 0.02
-    rate_std: float = 0.2
+    angle_std: float = 0.1
+    rate_std: float = 0.3
     sensor_std: float = 0.05
 
     state_names = ("theta", "omega")
