@@ -1,4 +1,5 @@
-"""flowbelief: beliefs over a vehicle's state with conditional normalizing flows."""
+"""flowbelief: beliefs over a vehicle's or any system's state with conditional normalizing
+flows."""
 
 __all__ = [
     "Belief",
@@ -16,6 +17,7 @@ __all__ = [
     "read_trajectories",
     "save_dataset",
     "simulate",
+    "simulate_system",
     "train",
 ]
 
@@ -40,6 +42,7 @@ _API = {
     "read_trajectories": ("flowbelief.data.importers", "read_trajectories"),
     "save_dataset": ("flowbelief.data.hdf5", "save"),
     "simulate": ("flowbelief.vehicle.simulator", "simulate"),
+    "simulate_system": ("flowbelief.systems.simulate", "simulate_system"),
     "train": ("flowbelief.runs.pipeline", "train_run"),
 }
 

@@ -15,7 +15,7 @@ whatever the number of worker processes or parts.
 from __future__ import annotations
 
 __all__ = ["GENERATOR", "Schedule", "block_size", "simulate", "simulate_blocks",
-           "simulate_file", "simulation_metadata"]
+           "simulate_file", "simulate_system", "simulation_metadata"]
 
 import math
 from collections import deque
@@ -31,7 +31,7 @@ from flowbelief.data.trajectories import TrajectoryDataset, concatenate
 from flowbelief.limits import MAX_STEPS
 from flowbelief.schema import from_dict
 from flowbelief.systems.checks import CheckedSystem
-from flowbelief.systems.loading import from_record
+from flowbelief.systems.loading import from_record, make_system, record
 
 GENERATOR = "flowbelief.systems.simulate"  # metadata["generator"] of the files made here
 BLOCK_STATES = 2_000_000  # at most this many states in memory per block
@@ -197,3 +197,18 @@ def simulate_file(entry: dict, schedule: Schedule, n: int, path: str | Path, see
             if progress is not None:
                 progress(len(block))
     return Path(path)
+
+
+def simulate_system(source: str, n: int, out: str | Path, *, seed: int = 0,
+                    parameters: dict | None = None, workers: int = 1,
+                    **schedule: float) -> Path:
+    """``flowbelief simulate --system SOURCE``: ``n`` trajectories of the system ``source``
+    (a name or ``PATH.py:CLASS``) with ``parameters`` over its defaults, observed on the
+    ``Schedule`` that ``schedule`` (``dt``, ``horizon``, ``keep_prob``, ``every``) gives,
+    written to the HDF5 file ``out``.
+
+    Example:
+        >>> simulate_system("pendulum", 100, "pendulum.h5", every=5)  # doctest: +SKIP
+    """
+    entry = record(source, make_system(source, parameters))
+    return simulate_file(entry, Schedule(**schedule), n, out, seed=seed, workers=workers)
