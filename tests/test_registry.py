@@ -165,3 +165,18 @@ def test_a_kind_added_through_register_trains_evaluates_and_loads(tmp_path, monk
                                atol=0.2, rtol=0)
     with pytest.raises(InputError, match="strictly increase"):
         estimator.belief([0.0, 0.0], [[1.0, 2.0], [1.5, 2.5]])
+
+
+def test_only_kinds_with_beliefs_on_the_circle_build_for_angles():
+    from flowbelief.data.tasks import build_task
+    from tests.data.angles import pendulum
+
+    assert [n for n in registry.names() if registry.kind(n).circular] == ["flow", "gap-flow"]
+    data = build_task(pendulum(count=20), TaskConfig(kind="filter", min_history=2,
+                                                     target=("theta", "omega")))
+    standardizer = data.fit_standardizer()
+    for name in ("mdn", "cv-kalman"):
+        with pytest.raises(ConfigError, match=f"'{name}' has no beliefs on the circle"):
+            registry.build(ModelSpec(kind=name), data, standardizer, dataset=data.dataset)
+    flow = registry.build(ModelSpec(kind="flow"), data, standardizer)
+    assert flow.config.circular == (0,)

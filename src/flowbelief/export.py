@@ -140,7 +140,8 @@ def export_estimator(estimator: TrainedEstimator, out: str | os.PathLike, max_st
     takes seconds to about a minute for a recurrent model).
 
     Raises:
-        ValueError: the estimator is not a flow, or was trained with a query (target time).
+        ValueError: the estimator is not a flow, or was trained with a query (target time),
+            over a Student's t base, or with circular target dimensions.
         OutputError: an output cannot be written, or a device, FIFO, socket, directory or
             symbolic link is at one of them (checked before the tracing).
     """
@@ -154,6 +155,11 @@ def export_estimator(estimator: TrainedEstimator, out: str | os.PathLike, max_st
     if model.config.flow.base_df:
         raise ValueError("flows over a Student's t base (flow.base_df > 0) are not exportable "
                          "yet: the sample program takes standard-normal noise")
+    if model.config.circular:
+        raise ValueError(f"flows with circular target dimensions (angles: "
+                         f"{list(model.config.circular)}) are not exportable yet: the sample "
+                         "program takes standard-normal noise, and their base is uniform on "
+                         "the angles")
     model = model.eval()
     features, dim = model.config.features, model.config.target_dim
     recurrent = isinstance(model.conditioner, RecurrentConditioner)

@@ -14,7 +14,10 @@ whether it is learned, and the frozen dataclass of its options (``[model.options
   inputs against; a learned model holds its own);
 - ``learned``: trained by gradient (``flow``, ``gap-flow``, ``mdn``, ``cvae``), or a
   classical filter (``ukf``, ``pf``: the true vehicle model; ``cv-kalman``, ``cv``: fitted
-  on the training trajectories when built).
+  on the training trajectories when built);
+- ``circular``: whether its beliefs live on the circle for a target with angles
+  (``TaskData.circular``; ``flow`` and ``gap-flow``): building another kind for such a
+  target is refused (its densities would be over the line, not the circle).
 
 The modules are imported when a kind is built, loaded or its options read, so listing the
 kinds is cheap (the command line's ``--help``), and a module that fails to import raises
@@ -79,6 +82,7 @@ class Kind:
         learned: whether it is trained by gradient.
         options: the frozen dataclass of its ``[model.options]``, or ``"module:Class"``
             (None: the options go to the builder unchecked).
+        circular: whether it models circular target dimensions (angles) as such.
     """
 
     name: str
@@ -86,6 +90,7 @@ class Kind:
     loader: str | Loader
     learned: bool = True
     options: str | type | None = None
+    circular: bool = False
 
     def read_options(self, values: dict) -> object:
         """``values`` (a ``[model.options]`` table) as the kind's options dataclass, its
@@ -102,7 +107,18 @@ class Kind:
     def build(self, spec: Spec, data: TaskData, standardizer: Standardizer,
               vehicle: dict | None = None, dataset: TrajectoryDataset | None = None
               ) -> Estimator:
-        """A fresh estimator (see the module's docstring)."""
+        """A fresh estimator (see the module's docstring).
+
+        Raises:
+            ConfigError: the target has circular dimensions and this kind does not model
+                them (``circular``).
+        """
+        angles = tuple(data.circular)
+        if angles and not self.circular:
+            raise ConfigError(
+                f"model.kind = {self.name!r} has no beliefs on the circle, and the target's "
+                f"dimensions {list(angles)} are angles (the data's metadata['angles']); use "
+                "model.kind = 'flow' or 'gap-flow'")
         return _resolve(self.builder)(spec, data, standardizer, vehicle, dataset=dataset)
 
     def load(self, checkpoint: dict, standardizer: Standardizer | None = None) -> Estimator:
@@ -115,11 +131,11 @@ _KINDS: dict[str, Kind] = {entry.name: entry for entry in (
     Kind("flow",
          "flowbelief.models.base:build_flow",
          "flowbelief.models.base:load_flow",
-         True, "flowbelief.models.base:FlowOptions"),
+         True, "flowbelief.models.base:FlowOptions", circular=True),
     Kind("gap-flow",
          "flowbelief.models.gap_flow:build_gap_flow",
          "flowbelief.models.gap_flow:load_gap_flow",
-         True, "flowbelief.models.gap_flow:GapFlowOptions"),
+         True, "flowbelief.models.gap_flow:GapFlowOptions", circular=True),
     Kind("mdn",
          "flowbelief.models.mdn:build_mdn",
          "flowbelief.models.mdn:load_mdn",
@@ -148,11 +164,12 @@ _KINDS: dict[str, Kind] = {entry.name: entry for entry in (
 
 
 def register(name: str, build: Builder, load: Loader, learned: bool = True,
-             options: type | None = None) -> None:
+             options: type | None = None, circular: bool = False) -> None:
     """Add (or replace) the kind ``name``: ``build(spec, data, standardizer, vehicle,
-    dataset=None)``, ``load(checkpoint, standardizer)``, whether it is ``learned``, and
-    the frozen dataclass of its ``[model.options]`` (None: unchecked)."""
-    _KINDS[name] = Kind(name, build, load, learned, options)
+    dataset=None)``, ``load(checkpoint, standardizer)``, whether it is ``learned``, the
+    frozen dataclass of its ``[model.options]`` (None: unchecked), and whether it models
+    circular target dimensions (``Kind.circular``)."""
+    _KINDS[name] = Kind(name, build, load, learned, options, circular)
 
 
 def names() -> tuple[str, ...]:

@@ -8,9 +8,11 @@ from conftest import train_interrupted
 from flowbelief.config import DataConfig, RunConfig, TrainConfig
 from flowbelief.data import hdf5 as datasets
 from flowbelief.data.blocks import BlockTaskData, block_split, read_part
+from flowbelief.data.inputs import InputConfig
 from flowbelief.data.published import save_published
 from flowbelief.data.tasks import TaskConfig, build_task
 from flowbelief.data.trajectories import concatenate
+from tests.data.angles import pendulum
 
 
 @pytest.fixture(scope="module")
@@ -226,3 +228,17 @@ def test_cv_kalman_needs_the_data_in_memory(tmp_path, data_file):
     with pytest.raises(ConfigError, match="data.streaming"):
         train_run(config, tmp_path / "run", progress=False)
     assert not (tmp_path / "run" / "config.toml").exists()
+
+
+def test_streamed_angles_are_the_in_memory_ones(tmp_path):
+    path = datasets.save(pendulum(count=90), tmp_path / "pendulum.h5")
+    task = TaskConfig(kind="filter", min_history=2, target=("theta", "omega"))
+    memory = build_task(datasets.load(path), task)
+    stream = BlockTaskData(path, task, cache_blocks=2, block_trajectories=40)
+    assert stream.circular == memory.circular == (0,)
+    equal_batches(stream.batch(torch.arange(len(stream))), memory.batch())
+    s = stream.fit_standardizer(inputs=InputConfig())
+    assert s.circular == (0,) and (s.target_loc[0], s.target_scale[0]) == (0.0, 1.0)
+    assert (s.head_loc[0], s.head_scale[0]) == (0.0, 1.0)
+    reference = memory.fit_standardizer(inputs=InputConfig())
+    assert np.allclose(s.head_scale, reference.head_scale)

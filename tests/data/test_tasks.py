@@ -2,8 +2,10 @@ import numpy as np
 import pytest
 import torch
 
-from flowbelief.data.tasks import TaskConfig, build_task
+from flowbelief.data.inputs import InputConfig, reference_columns
+from flowbelief.data.tasks import Standardizer, TaskConfig, build_task
 from flowbelief.data.trajectories import DatasetError
+from tests.data.angles import pendulum
 
 CONFIGS = [
     TaskConfig(kind="temporal"),
@@ -237,3 +239,73 @@ def slow_pairs(dataset, config):
             query = np.array([traj.times[j]]) if config.known_time else None
             out.append((ctx, target[j], query))
     return out
+
+
+# --- circular targets (angles named in the dataset's metadata) ------------------------------
+FILTER = TaskConfig(kind="filter", min_history=2, target=("theta", "omega"))
+
+
+def test_a_target_named_as_an_angle_is_circular_and_wrapped():
+    raw = pendulum(seed=1)
+    assert np.abs(raw.columns("theta")).max() > 2 * np.pi  # it turns over
+    data = build_task(raw, FILTER)
+    assert data.circular == (0,)
+    theta = data.targets[:, 0].double()
+    assert theta.min() >= -np.pi and theta.max() < np.pi
+    # the same points of the circle as the raw angles; the other dimension untouched
+    plain = build_task(pendulum(seed=1, angles=False), FILTER)
+    assert plain.circular == ()
+    assert torch.allclose(torch.cos(theta), torch.cos(plain.targets[:, 0].double()),
+                          atol=1e-5)
+    assert torch.allclose(torch.sin(theta), torch.sin(plain.targets[:, 0].double()),
+                          atol=1e-5)
+    assert torch.equal(data.targets[:, 1], plain.targets[:, 1])
+    assert data.subset(np.arange(5)).circular == (0,)
+
+
+def test_a_joint_target_is_circular_at_every_step():
+    data = build_task(pendulum(), TaskConfig(kind="trajectory", steps=3, min_history=2,
+                                             target=("omega", "theta")))
+    assert data.circular == (1, 3, 5)
+    assert data.targets[:, 1::2].abs().max() <= np.pi
+
+
+def test_angles_in_the_metadata_must_be_columns():
+    raw = pendulum(count=5)
+    for angles, message in (("theta", "list of column names"), (["phi"], "not columns")):
+        raw.metadata["angles"] = angles
+        with pytest.raises(DatasetError, match=message):
+            build_task(raw, FILTER)
+
+
+def test_the_standardizer_never_standardizes_an_angle():
+    raw = pendulum()
+    data = build_task(raw, FILTER)
+    # theta is observed as obs_theta: without angles it would be its reference
+    assert reference_columns(FILTER.target, raw.observation_names) == (0, -1)
+    assert reference_columns(FILTER.target, raw.observation_names, data.circular) == (-1, -1)
+    s = data.fit_standardizer(inputs=InputConfig())  # reference = "last", deltas
+    assert s.circular == (0,)
+    for loc, scale in ((s.target_loc, s.target_scale), (s.head_loc, s.head_scale)):
+        assert loc[0] == 0.0 and scale[0] == 1.0
+        assert scale[1] != 1.0  # the angular speed is standardized
+    plain = build_task(pendulum(angles=False), FILTER).fit_standardizer(inputs=InputConfig())
+    assert plain.circular == () and plain.target_scale[0] != 1.0
+
+
+def test_a_saved_standardizer_keeps_its_angles_and_old_files_load():
+    s = build_task(pendulum(), FILTER).fit_standardizer(inputs=InputConfig())
+    back = Standardizer.from_dict(s.to_dict())
+    assert back.circular == (0,)
+    assert all(np.array_equal(getattr(back, k), getattr(s, k)) for k in Standardizer.arrays())
+    old = build_task(pendulum(angles=False), FILTER).fit_standardizer().to_dict()
+    assert "circular" not in old  # without angles: the file as before
+    assert Standardizer.from_dict(old).circular == ()
+    # whatever is given, an angle's maps are the identity
+    forced = Standardizer(np.array([5.0, 1.0]), np.array([3.0, 2.0]), np.zeros(3),
+                          np.ones(3), np.zeros(0), np.ones(0), circular=[0])
+    assert forced.target_loc.tolist() == [0.0, 1.0]
+    assert forced.head_scale.tolist() == [1.0, 2.0]
+    with pytest.raises(ValueError, match="circular dimensions"):
+        Standardizer(np.zeros(2), np.ones(2), np.zeros(3), np.ones(3), np.zeros(0),
+                     np.ones(0), circular=(2,))

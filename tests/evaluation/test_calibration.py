@@ -5,12 +5,14 @@ bad input is named; the typed blocks round-trip and old evaluations still load."
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from flowbelief.evaluation.calibration import (
     LEVEL,
     ecdf_band,
     sbc,
     sbc_ranks,
+    sbc_statistics,
     tarp,
     tarp_fractions,
 )
@@ -215,3 +217,40 @@ def test_few_pairs_give_no_blocks():
     assert set(calibration_entries(sbc_ranks(draws[:, :10], truth[:10]),
                                    tarp_fractions(draws[:, :10], truth[:10]), DRAWS)) == {
         "sbc", "tarp"}
+
+
+def circular_case(kappa: float = 4.0, seed: int = 2):
+    """Truths ``[B, 2]``: a normal value and a von Mises angle (kappa 4) about a centre near
+    +-pi; draws ``[N, B, 2]`` of the same value and of an angle of concentration ``kappa``,
+    with the draws' and the truths' joint log-densities under the drawn belief."""
+    rng = np.random.default_rng(seed)
+    centre = np.angle(-np.exp(1j * rng.normal(0.0, 0.3, PAIRS)))
+    value = rng.normal(0.0, 1.0, PAIRS)
+
+    def point(angle_kappa, size):
+        real = value + rng.normal(0.0, 1.0, size)
+        return np.stack([real, np.angle(np.exp(1j * (centre + rng.vonmises(0.0, angle_kappa,
+                                                                          size))))], -1)
+
+    def log_density(x):
+        return stats.norm.logpdf(x[..., 0], value) + stats.vonmises.logpdf(x[..., 1], kappa,
+                                                                           loc=centre)
+
+    truth, draws = point(4.0, (PAIRS,)), point(kappa, (DRAWS, PAIRS))
+    return draws, truth, log_density(draws), log_density(truth)
+
+
+def test_an_angle_is_ranked_by_the_log_density_and_tarp_goes_round():
+    draws, truth, draw_logp, truth_logp = circular_case()
+    ranked = sbc_statistics(draws, truth, draw_logp, truth_logp, (1,))
+    assert np.array_equal(ranked[0][..., 0], draws[..., 0])  # the real value as it was
+    assert np.array_equal(ranked[1][:, 1], truth_logp)
+    assert sbc_statistics(draws, truth, draw_logp, truth_logp)[0] is draws
+    assert sbc(sbc_ranks(*ranked), DRAWS).verdict == "calibrated"
+    assert tarp(tarp_fractions(draws, truth, 3, circular=(1,))).verdict == "calibrated"
+    # a belief too sure of its angle (kappa 12 for 4) fails both
+    draws, truth, draw_logp, truth_logp = circular_case(kappa=12.0)
+    ranked = sbc_statistics(draws, truth, draw_logp, truth_logp, (1,))
+    assert sbc(sbc_ranks(*ranked), DRAWS).marginals[1].verdict != "calibrated"
+    assert sbc(sbc_ranks(*ranked), DRAWS).marginals[0].verdict == "calibrated"
+    assert tarp(tarp_fractions(draws, truth, 3, circular=(1,))).verdict == "underdispersed"

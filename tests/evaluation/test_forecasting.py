@@ -184,3 +184,37 @@ def test_nonfinite_draws_are_refused_not_replaced():
     logp[3, 1] = -np.inf
     with pytest.raises(NonFiniteDraws, match=r"3 of 12 draws .*\(2 of 3 pairs\)"):
         _check_finite(draws, logp)
+
+
+# --- angles: wrapped errors, circular means --------------------------------------------------
+def test_errors_on_an_angle_go_the_short_way_round():
+    point, truth = np.array([[np.pi - 0.1, 1.0]]), np.array([[-np.pi + 0.1, 1.5]])
+    assert forecasting.squared_error(point, truth, circular=(0,))[0] == pytest.approx(
+        0.2 ** 2 + 0.5 ** 2)
+    assert forecasting.squared_error(point, truth)[0] == pytest.approx(
+        (2 * np.pi - 0.2) ** 2 + 0.25)  # on the line, as before
+    ade, fde = forecasting.displacements(point[None], truth, circular=(0,))
+    assert ade[0, 0] == pytest.approx(math.hypot(0.2, 0.5)) and fde[0, 0] == ade[0, 0]
+    paths = np.array([[[[3.0], [-3.1]]]])  # [N, B, H, D]: one path of two steps
+    ade, fde = forecasting.displacements(paths, np.array([[[-3.1], [3.0]]]), circular=(0,))
+    assert fde[0, 0] == pytest.approx(2 * np.pi - 6.1)
+
+
+def test_the_mean_of_draws_around_pi_is_pi_on_the_circle():
+    rng = np.random.default_rng(0)
+    draws = np.angle(-np.exp(1j * rng.normal(0.0, 0.3, (4000, 3, 1))))  # around +-pi
+    mean = forecasting.sample_mean(draws, circular=(0,))
+    assert np.all(np.abs(np.abs(mean) - np.pi) < 0.02)
+    assert np.all(np.abs(draws.mean(axis=0)) < 0.5)  # the line's mean: near 0, far off
+    truth = np.full((3, 1), np.pi - 0.01)
+    assert forecasting.squared_error(mean, truth, (0,)).max() < 0.03 ** 2
+    # the energy score on the circle: the same belief, rotated by pi, scores the same
+    turned = np.angle(np.exp(1j * (draws + np.pi)))
+    np.testing.assert_allclose(
+        forecasting.energy_score(draws, truth, circular=(0,)),
+        forecasting.energy_score(turned, np.angle(np.exp(1j * (truth + np.pi))),
+                                 circular=(0,)), atol=1e-9)
+    assert np.all(forecasting.energy_score(draws, truth, circular=(0,))
+                  < forecasting.energy_score(draws, truth))
+    kde = forecasting.kde_log_prob(draws, truth, circular=(0,))
+    assert np.all(kde > forecasting.kde_log_prob(draws, truth) + 1.0)

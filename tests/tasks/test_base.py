@@ -170,7 +170,12 @@ def test_target_description():
     task = TaskConfig(target=("x", "theta", "v", "speed"))
     assert task.describe() == TargetDescription(("x", "theta", "v", "speed"),
                                                 ("m", "rad", "m/s", ""),
-                                                (False, True, False, False))
+                                                (False, False, False, False))
+    # an angle is what the dataset's metadata names, not a unit
+    assert task.describe(angles=("theta",)).angles == (False, True, False, False)
+    assert task.circular_dims(("theta", "psi")) == (1,)
+    assert TaskConfig(kind="trajectory", target=("x", "theta"), steps=3).circular_dims(
+        ("theta",)) == (1, 3, 5)
     assert task.describe("imported").units == ("", "", "", "")
     with pytest.raises(ValueError, match="one each"):
         TargetDescription(("x",), (), ())

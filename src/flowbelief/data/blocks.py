@@ -164,7 +164,8 @@ class BlockTaskData:
     Opening verifies the file (``TrajectoryFile``: its seal, one pass over the file) and
     reads it once, block by block, to count the pairs of every block and to collect the
     moments ``fit_standardizer`` needs. ``trajectories`` and ``skipped`` count the part's
-    trajectories and those that give no pair (as ``TaskData.skipped``).
+    trajectories and those that give no pair (as ``TaskData.skipped``); ``circular`` holds
+    the target's circular dimensions (as ``TaskData.circular``, from the file's metadata).
 
     Raises:
         DatasetError: the file cannot be used, the target names a column it lacks, a block
@@ -189,7 +190,9 @@ class BlockTaskData:
         self.round_iterations = int(round_iterations)
         self._file = TrajectoryFile(self.path)
         try:
-            self.config = config.resolved(self._file.template())
+            template = self._file.template()
+            self.config = config.resolved(template)
+            self.circular = self.config.circular_dims(template.angles)
         except BaseException:
             self._file.close()
             raise
@@ -314,7 +317,7 @@ class BlockTaskData:
             self.config, self.feature_dim, self.query_dim, self._file.observation_names,
             observations=(obs.mean, obs.std()), targets=(targets.mean, targets.std()),
             target_time=(float(times.mean[0]), float(times.std()[0])),
-            times=clock_moments if imported else None)
+            times=clock_moments if imported else None, circular=self.circular)
         if inputs is None or not self.config.sequence:
             return base
         return fit_inputs(base, inputs, {k: (m.mean, m.std()) for k, m in self._derived.items()},

@@ -93,18 +93,19 @@ class InputConfig:
         return cls(**values)
 
 
-def reference_columns(target: Sequence[str], observation_names: Sequence[str]
-                      ) -> tuple[int, ...]:
+def reference_columns(target: Sequence[str], observation_names: Sequence[str],
+                      circular: Sequence[int] = ()) -> tuple[int, ...]:
     """For each target column, the index of the observation that observes it, or -1.
 
     A target that is an observation column is its own; a state column ``x`` is observed by
-    ``obs_x`` where the data has one.
+    ``obs_x`` where the data has one. A circular target dimension (index in ``circular``)
+    has none: the model predicts the angle itself, never relative to an observed one.
     """
     names = list(observation_names)
     index = []
-    for column in target:
+    for i, column in enumerate(target):
         match = column if column in names else f"obs_{column}"
-        index.append(names.index(match) if match in names else -1)
+        index.append(names.index(match) if match in names and i not in circular else -1)
     return tuple(index)
 
 

@@ -37,6 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from flowbelief.angles import checked_dims, wrap_array, wrap_dims
 from flowbelief.data.inputs import InputConfig, input_values, reference_columns
 from flowbelief.data.trajectories import DatasetError, TrajectoryDataset
 from flowbelief.tasks import TaskConfig
@@ -98,6 +99,11 @@ class Standardizer:
     for the target relative to its reference (what the model's head sees), ``ahead_loc``/
     ``ahead_scale`` ``(Q,)`` for the time ahead of the last observation. Left out, they are
     the identity, ``target_*`` and ``query_*`` (the published models' view).
+
+    ``circular``: the target's circular dimensions (angles, ``flowbelief.angles``). They are
+    never standardized: whatever is given, their ``target_*`` and ``head_*`` maps are the
+    identity (location 0, scale 1), so a belief over them stays on ``[-pi, pi)``. Saved
+    only where there are some (files without it load with none).
     """
 
     target_loc: np.ndarray
@@ -112,8 +118,12 @@ class Standardizer:
     head_scale: np.ndarray | None = None
     ahead_loc: np.ndarray | None = None
     ahead_scale: np.ndarray | None = None
+    circular: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
+        self.circular = checked_dims(self.circular, np.shape(self.target_loc)[0])
+        self.target_loc, self.target_scale = _identity_on(self.target_loc, self.target_scale,
+                                                          self.circular)
         f = np.shape(self.context_loc)[0]
         defaults = {"delta_loc": np.zeros(f), "delta_scale": np.ones(f),
                     "head_loc": self.target_loc, "head_scale": self.target_scale,
@@ -121,19 +131,43 @@ class Standardizer:
         for name, value in defaults.items():
             if getattr(self, name) is None:
                 setattr(self, name, np.array(value, dtype=np.float64))
+        self.head_loc, self.head_scale = _identity_on(self.head_loc, self.head_scale,
+                                                      self.circular)
+
+    @classmethod
+    def arrays(cls) -> tuple[str, ...]:
+        """The names of its arrays (every field but ``circular``)."""
+        return tuple(f.name for f in dataclasses.fields(cls) if f.name != "circular")
 
     def to_dict(self) -> dict:
         """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
-        return {k: np.asarray(v).tolist() for k, v in dataclasses.asdict(self).items()}
+        values = {k: np.asarray(getattr(self, k)).tolist() for k in self.arrays()}
+        if self.circular:  # without: the file as before circular targets
+            values["circular"] = list(self.circular)
+        return values
 
     @classmethod
     def from_dict(cls, values: dict) -> Standardizer:
         """The inverse of ``to_dict`` (checked)."""
-        return cls(**{k: np.asarray(v, dtype=np.float64) for k, v in values.items()})
+        values = dict(values)
+        circular = tuple(int(c) for c in values.pop("circular", ()))
+        return cls(**{k: np.asarray(v, dtype=np.float64) for k, v in values.items()},
+                   circular=circular)
 
     def log_scale(self) -> float:
         """``sum(log target_scale)``: physical log-density = standardized - this."""
         return float(np.log(self.target_scale).sum())
+
+
+def _identity_on(loc: np.ndarray, scale: np.ndarray, dims: tuple[int, ...]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """``loc`` and ``scale`` with location 0 and scale 1 on ``dims`` (new arrays when
+    changed; ``loc`` and ``scale`` themselves without ``dims``)."""
+    if not dims:
+        return loc, scale
+    loc, scale = np.array(loc, np.float64), np.array(scale, np.float64)
+    loc[list(dims)], scale[list(dims)] = 0.0, 1.0
+    return loc, scale
 
 
 @dataclass
@@ -152,6 +186,9 @@ class TaskData:
         skipped: how many trajectories of the dataset gave no pair (too short for the
             task, or no point at the horizon).
         dataset: the trajectories the pairs were built from (for ``fit_standardizer``).
+        circular: the target's circular dimensions (indices into its ``D`` values: the
+            columns the dataset's ``metadata["angles"]`` names), whose targets are wrapped
+            to ``[-pi, pi)``.
     """
 
     config: TaskConfig
@@ -167,6 +204,7 @@ class TaskData:
     observation_dim: int
     skipped: int = 0
     dataset: TrajectoryDataset | None = dataclasses.field(default=None, repr=False)
+    circular: tuple[int, ...] = ()
 
     def __len__(self) -> int:
         return int(self.targets.shape[0])
@@ -213,7 +251,8 @@ class TaskData:
             query=None if self.query is None else self.query[index],
             trajectory=self.trajectory[picked], target_time=self.target_time[picked],
             target_index=self.target_index[picked], feature_names=self.feature_names,
-            observation_dim=self.observation_dim, skipped=self.skipped, dataset=self.dataset)
+            observation_dim=self.observation_dim, skipped=self.skipped, dataset=self.dataset,
+            circular=self.circular)
 
     def draw(self, batch_size: int, iteration: int, generator: torch.Generator,
              seed: int = 0) -> torch.Tensor:
@@ -250,7 +289,8 @@ class TaskData:
             self.config, self.feature_dim, self.query_dim, dataset.observation_names,
             observations=(dataset.observations.mean(axis=0), dataset.observations.std(axis=0)),
             targets=moments,
-            target_time=(self.target_time.mean(), self.target_time.std()), times=times)
+            target_time=(self.target_time.mean(), self.target_time.std()), times=times,
+            circular=self.circular)
         if inputs is None or not self.config.sequence:
             return base
         first = np.zeros(len(self.features), bool)
@@ -267,7 +307,7 @@ class TaskData:
         return input_values(
             self.features.numpy(), first, (self.starts + self.lengths - 1).numpy(),
             self.targets.numpy(), None if self.query is None else self.query.numpy(),
-            reference_columns(self.config.target_columns, observation_names))
+            reference_columns(self.config.target_columns, observation_names, self.circular))
 
 
 def fit_inputs(base: Standardizer, inputs: InputConfig,
@@ -286,26 +326,28 @@ def fit_inputs(base: Standardizer, inputs: InputConfig,
         scale = np.asarray(scale, np.float64)
         return np.where(scale > 0, scale, 1.0)
 
-    out = dataclasses.replace(base, context_loc=np.array(base.context_loc, np.float64),
-                              context_scale=np.array(base.context_scale, np.float64))
+    maps = {"context_loc": np.array(base.context_loc, np.float64),
+            "context_scale": np.array(base.context_scale, np.float64)}
     if inputs.deltas:
-        out.delta_loc = np.asarray(moments["deltas"][0], np.float64)
-        out.delta_scale = positive(moments["deltas"][1])
+        maps["delta_loc"] = np.asarray(moments["deltas"][0], np.float64)
+        maps["delta_scale"] = positive(moments["deltas"][1])
     if inputs.reference == "last":
-        out.head_loc = np.asarray(moments["residual"][0], np.float64)
-        out.head_scale = positive(moments["residual"][1])
+        maps["head_loc"] = np.asarray(moments["residual"][0], np.float64)
+        maps["head_scale"] = positive(moments["residual"][1])
     if inputs.time == "relative":
-        out.context_loc[-1], out.context_scale[-1] = times[0], positive(times[1])
+        maps["context_loc"][-1], maps["context_scale"][-1] = times[0], positive(times[1])
         if "ahead" in moments:
-            out.ahead_loc = np.asarray(moments["ahead"][0], np.float64)
-            out.ahead_scale = positive(moments["ahead"][1])
-    return out
+            maps["ahead_loc"] = np.asarray(moments["ahead"][0], np.float64)
+            maps["ahead_scale"] = positive(moments["ahead"][1])
+    # a new Standardizer: the identity on circular dimensions holds for the head's map too
+    return dataclasses.replace(base, **maps)
 
 
 def standardizer_from_moments(
     config: TaskConfig, feature_dim: int, query_dim: int, observation_names: Sequence[str],
     observations: tuple[np.ndarray, np.ndarray], targets: tuple[np.ndarray, np.ndarray],
     target_time: tuple[float, float], times: tuple[float, float] | None = None,
+    circular: Sequence[int] = (),
 ) -> Standardizer:
     """The published standardization from the training data's means and (population) stds.
 
@@ -317,6 +359,7 @@ def standardizer_from_moments(
         times: mean and std of the times of every training point, to standardize the time
             feature and the ``known_time`` query of sequence tasks (imported data); None
             leaves them as they are (simulated data, as published).
+        circular: the target's circular dimensions (left unstandardized).
     """
     f, q = feature_dim, query_dim
     context_loc, context_scale = np.zeros(f), np.ones(f)
@@ -331,7 +374,8 @@ def standardizer_from_moments(
         target_loc, target_scale = [], []
         # a target that is an observation column, or a state column observed directly,
         # shares the observation's scaling
-        for i, k in enumerate(reference_columns(config.target_columns, observation_names)):
+        for i, k in enumerate(reference_columns(config.target_columns, observation_names,
+                                                circular)):
             target_loc.append(loc[k] if k >= 0 else targets[0][i])
             target_scale.append(scale[k] if k >= 0 else targets[1][i])
         target_loc, target_scale = np.array(target_loc), np.array(target_scale)
@@ -343,7 +387,7 @@ def standardizer_from_moments(
     context_scale = np.where(context_scale > 0, context_scale, 1.0)
     query_scale = np.where(query_scale > 0, query_scale, 1.0)
     return Standardizer(target_loc, target_scale, context_loc, context_scale,
-                        query_loc, query_scale)
+                        query_loc, query_scale, circular=tuple(circular))
 
 
 def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
@@ -353,11 +397,16 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
     default); ``TaskData.config`` is the resolved task. Its kind gives the pairs
     (``TaskConfig.pairs``), the context features (``context``) and the query (``query``).
 
+    The target's columns that the dataset's ``metadata["angles"]`` names are circular
+    (``TaskData.circular``): their values are wrapped to ``[-pi, pi)``.
+
     Raises:
         DatasetError: the dataset lacks the target columns or has values beyond float32's
-            range; ``NoPairsError`` (a ``DatasetError``) when it yields no pair.
+            range, or ``metadata["angles"]`` is not a list of its columns; ``NoPairsError``
+            (a ``DatasetError``) when it yields no pair.
     """
     config = config.resolved(dataset)
+    angles = dataset.angles
     pairs = config.pairs(dataset)
     features, names = config.context(dataset)
     target_rows = pairs.targets
@@ -366,7 +415,7 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
             f"the {config.kind} task yields no (context, target) pair on this dataset "
             f"({dataset.summary()}); trajectories need at least {config.min_points} points"
             + config.no_pairs_hint())
-    target_values = dataset.columns(*config.target)
+    target_values = _wrapped(dataset.columns(*config.target), config.target, angles)
     last_rows = target_rows[:, -1] if target_rows.ndim == 2 else target_rows  # final step
     limit = float(np.finfo(np.float32).max)
     for name, values in (("the context features", features), ("the targets", target_values)):
@@ -375,13 +424,15 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
                                f"{limit:.3g}), which the models compute in")
     query = config.query(dataset, target_rows)
     skipped = int(np.count_nonzero(np.bincount(pairs.trajectory, minlength=len(dataset)) == 0))
+    circular = config.circular_dims(angles)
+    targets = torch.as_tensor(target_values[target_rows].reshape(len(target_rows), -1),
+                              dtype=torch.float32)
     return TaskData(
         config=config,
         features=torch.as_tensor(features, dtype=torch.float32).contiguous(),
         starts=torch.as_tensor(pairs.starts, dtype=torch.long),
         lengths=torch.as_tensor(pairs.lengths, dtype=torch.long),
-        targets=torch.as_tensor(target_values[target_rows].reshape(len(target_rows), -1),
-                                dtype=torch.float32).contiguous(),
+        targets=wrap_dims(targets, circular).contiguous(),  # float32 may round up to pi
         query=None if query is None else torch.as_tensor(query, dtype=torch.float32),
         trajectory=pairs.trajectory,  # (P,): a joint target is one pair
         target_time=dataset.times[last_rows],
@@ -390,4 +441,17 @@ def build_task(dataset: TrajectoryDataset, config: TaskConfig) -> TaskData:
         observation_dim=dataset.observations.shape[1] if config.sequence else 0,
         skipped=skipped,
         dataset=dataset,
+        circular=circular,
     )
+
+
+def _wrapped(values: np.ndarray, columns: Sequence[str], angles: Sequence[str]) -> np.ndarray:
+    """``values (N, C)`` of ``columns`` with the angles' columns wrapped to ``[-pi, pi)``
+    (``values`` itself when none is an angle; a dataset's values are finite:
+    ``TrajectoryDataset.validate`` refuses others)."""
+    dims = [i for i, c in enumerate(columns) if c in angles]
+    if not dims:
+        return values
+    values = np.array(values, np.float64)
+    values[:, dims] = wrap_array(values[:, dims])
+    return values

@@ -213,6 +213,27 @@ class TrajectoryDataset:
             raise DatasetError("the dataset's observations have no names: name a target")
         return tuple(self.observation_names)
 
+    @property
+    def angles(self) -> tuple[str, ...]:
+        """The columns that are angles in radians, on the circle (``metadata["angles"]``;
+        none without it): a target on them is circular (``flowbelief.angles``).
+
+        Raises:
+            DatasetError: ``metadata["angles"]`` is not a list of this dataset's column
+                names.
+        """
+        angles = self.metadata.get("angles", ())
+        if isinstance(angles, str) or not isinstance(angles, list | tuple) or \
+                not all(isinstance(a, str) for a in angles):
+            raise DatasetError(f'metadata["angles"] must be a list of column names, got '
+                               f"{angles!r}")
+        unknown = sorted(set(angles) - set(self.state_names) - set(self.observation_names))
+        if unknown:
+            raise DatasetError(f'metadata["angles"] names {unknown}, not columns of this '
+                               f"dataset (states {list(self.state_names)}, observations "
+                               f"{list(self.observation_names)})")
+        return tuple(angles)
+
     def subset(self, trajectories: np.ndarray | Sequence[int]) -> TrajectoryDataset:
         """The dataset restricted to the given trajectory indices (in the given order)."""
         idx = np.asarray(trajectories, dtype=np.int64)

@@ -24,6 +24,18 @@ seeded (the paper's fraction of draws, randomized so that it is exactly U(0, 1))
 expected coverage ``ECP(alpha)`` is the fraction of pairs with ``f < alpha``, that is the
 ECDF of ``f``: its deviation from the diagonal is tested by KS and drawn with the same band.
 
+Angles (circular dimensions, ``flowbelief.angles``). A coordinate's rank on a circle depends
+on where the circle is cut, so SBC ranks a circular dimension's statistic that does not:
+the belief's joint log-density (the truth's log-density among the draws', ``sbc_statistics``;
+any fixed function of the point keeps the exchangeability, so the ranks stay exactly
+uniform; the verdicts then read on the log-density: ``biased`` ``low``, the truth falls in
+the belief's dense part too often, a belief too wide; ``high``, in its sparse part, a belief
+too narrow or off). TARP measures an angle's distance by its wrapped difference, scaled by
+the points' circular spread (the root mean square of their wrapped deviations from their
+circular mean), and draws the reference's angle uniformly on the shortest arc that holds
+the ``N + 1`` points (the circle less its widest gap): both symmetric functions of the
+points, so the uniformity survives, as the bounding box does on the line.
+
 Verdicts, only where the test rejects (else ``calibrated``): SBC compares the z-scores of
 the mean of ``u`` (0.5, SE ``sqrt(1 / 12B)``) and of the fraction of ``u`` in the central
 half [0.25, 0.75] (0.5, SE ``sqrt(1 / 4B)``): the larger decides, ``biased`` (direction
@@ -37,13 +49,17 @@ half [0.25, 0.75] (0.5, SE ``sqrt(1 / 4B)``): the larger decides, ``biased`` (di
 from __future__ import annotations
 
 __all__ = ["LEVEL", "MIN_PAIRS", "SIMULATIONS", "calibration_entries", "ecdf_band", "sbc",
-           "sbc_dict", "sbc_ranks", "tarp", "tarp_dict", "tarp_fractions", "verdict_of"]
+           "sbc_dict", "sbc_ranks", "sbc_statistics", "tarp", "tarp_dict", "tarp_fractions",
+           "verdict_of"]
 
 import functools
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from scipy import stats
+
+from flowbelief.angles import PI, circular_mean, wrapped_difference
 
 LEVEL = 0.01  # the tests' level (a run's; per marginal, level / D)
 BAND = 0.95  # the simultaneous ECDF band's coverage
@@ -89,8 +105,24 @@ def sbc_ranks(draws: np.ndarray, target: np.ndarray, seed: int | np.random.Gener
     return (below + rng.integers(0, ties + 1)).astype(np.int64)
 
 
-def tarp_fractions(draws: np.ndarray, target: np.ndarray, seed: int | np.random.Generator = 0
-                   ) -> np.ndarray:
+def sbc_statistics(draws: np.ndarray, target: np.ndarray, draw_logp: np.ndarray,
+                   target_logp: np.ndarray, circular: Sequence[int] = ()
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """What SBC ranks per dimension: ``draws [N, B, D]`` and ``target [B, D]`` with each
+    circular dimension's coordinate replaced by the belief's joint log-density there
+    (``draw_logp [N, B]``, ``target_logp (B,)``; see the module's docstring); the arrays
+    themselves without ``circular``."""
+    if not len(circular):
+        return draws, target
+    draws, target = np.array(draws, np.float64), np.array(target, np.float64)
+    dims = list(circular)
+    draws[..., dims] = np.asarray(draw_logp, np.float64)[..., None]
+    target[..., dims] = np.asarray(target_logp, np.float64)[..., None]
+    return draws, target
+
+
+def tarp_fractions(draws: np.ndarray, target: np.ndarray, seed: int | np.random.Generator = 0,
+                   circular: Sequence[int] = ()) -> np.ndarray:
     """``(B,)`` TARP fractions ``f`` in (0, 1): ``(draws closer to the reference than the
     truth + V) / (N + 1)`` (see the module's docstring), exactly U(0, 1) for a calibrated
     belief.
@@ -99,21 +131,49 @@ def tarp_fractions(draws: np.ndarray, target: np.ndarray, seed: int | np.random.
         draws: ``[N, B, D]``.
         target: ``[B, D]``.
         seed: a seed or a generator, for the reference points and ``V``.
+        circular: the angles among the ``D`` dimensions (distances on the circle).
 
     Raises:
         ValueError: the shapes disagree, or a value is NaN or infinite.
     """
     draws, target = _check(draws, target)
     rng = np.random.default_rng(seed)
+    dims = list(circular)
     points = np.concatenate([draws, target[None]])  # [N + 1, B, D]
     scale = points.std(axis=0)
     scale = np.where(scale > 0, scale, 1.0)
+    scale[..., dims] = 1.0  # an angle's difference is scaled once wrapped (below)
     points = points / scale
     low, high = points.min(axis=0), points.max(axis=0)
+    if dims:
+        low[..., dims], high[..., dims] = _shortest_arc(points[..., dims])
     reference = low + (high - low) * rng.random(low.shape)  # [B, D]
-    distance = np.linalg.norm(points - reference[None], axis=-1)  # [N + 1, B]
+    difference = wrapped_difference(points, reference[None], circular)
+    if dims:
+        difference[..., dims] /= _circular_spread(points[..., dims])
+    distance = np.linalg.norm(difference, axis=-1)  # [N + 1, B]
     closer = (distance[:-1] < distance[-1][None]).sum(axis=0)
     return (closer + rng.random(len(closer))) / (len(draws) + 1)
+
+
+def _shortest_arc(angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For angles ``[M, ...]`` (each column's ``M`` points of the circle): where the
+    shortest arc holding them all starts, and where it ends (start plus its length, the
+    circle less the widest gap between neighbours), ``[...]`` each."""
+    ordered = np.sort(angles, axis=0)
+    gaps = np.concatenate([np.diff(ordered, axis=0), ordered[:1] + 2 * PI - ordered[-1:]])
+    widest = np.argmax(gaps, axis=0)
+    start = np.take_along_axis(ordered, ((widest + 1) % len(ordered))[None], axis=0)[0]
+    return start, start + 2 * PI - np.take_along_axis(gaps, widest[None], axis=0)[0]
+
+
+def _circular_spread(angles: np.ndarray) -> np.ndarray:
+    """``[...]`` the root mean square of angles ``[M, ...]``' wrapped deviations from their
+    circular mean (1 where they all coincide)."""
+    mean = circular_mean(angles, range(angles.shape[-1]))
+    deviation = wrapped_difference(angles, mean[None], range(angles.shape[-1]))
+    spread = np.sqrt((deviation ** 2).mean(axis=0))
+    return np.where(spread > 0, spread, 1.0)
 
 
 @functools.cache

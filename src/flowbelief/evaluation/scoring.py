@@ -1,6 +1,13 @@
 """Score an estimator on held-out data: log-likelihood, HPD coverage, forecasting metrics
 from samples (energy score, RMSE, minADE / minFDE, sharpness; by horizon where the task has
-one), and the temporal task's kNN KL at t = 13 s with its noise floor."""
+one), and the temporal task's kNN KL at t = 13 s with its noise floor.
+
+A target with angles (``TaskData.circular``) is scored on the circle: wrapped errors and
+displacements, circular means, the energy score on the unit circle
+(``forecasting``), SBC on the log-density and TARP with wrapped distances for the angles
+(``calibration``); log-likelihoods and HPD coverage need nothing (densities are on the
+circle already). Without angles every score is what it was before.
+"""
 
 from __future__ import annotations
 
@@ -13,10 +20,16 @@ import numpy as np
 import torch
 from torch.distributions import Distribution
 
+from flowbelief.angles import wrapped_difference
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.evaluation import forecasting
 from flowbelief.evaluation.blocks import block_rows, blocked_log_prob, draw_blocks
-from flowbelief.evaluation.calibration import calibration_entries, sbc_ranks, tarp_fractions
+from flowbelief.evaluation.calibration import (
+    calibration_entries,
+    sbc_ranks,
+    sbc_statistics,
+    tarp_fractions,
+)
 from flowbelief.evaluation.metrics import (
     LEVELS,
     calibration_curve,
@@ -73,6 +86,7 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
     k = min(best_of, samples)
     calibration_rng = np.random.default_rng(seed)  # SBC's ties, TARP's reference points
     shape = data.config.event_shape
+    angles = Angles(data.circular, shape)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         for part in index.split(batch_size):
@@ -86,7 +100,7 @@ def sampled_scores(predict: Predict, data: TaskData, contexts: int = 2000, sampl
             del dist
             for block in _context_blocks(len(target), samples, shape):
                 _score_block(parts, draws[:, block], draw_logp[:, block], target_logp[block],
-                             target[block], shape, k, calibration_rng)
+                             target[block], shape, k, calibration_rng, angles)
     out = {key: np.concatenate(v) for key, v in parts.items()}
     out["index"] = index.numpy()
     return out
@@ -105,28 +119,44 @@ def _context_blocks(count: int, samples: int, shape: tuple[int, ...]) -> list[sl
     return [slice(int(end - size), int(end)) for size, end in zip(sizes, ends, strict=True)]
 
 
+class Angles:
+    """Which target values are angles: ``flat``, indices into the flat event (as
+    ``TaskData.circular``), and ``step``, into the ``D`` values of one step of a joint
+    target ``(H, D)`` (``flat`` itself for a one-point target)."""
+
+    def __init__(self, flat: tuple[int, ...], shape: tuple[int, ...]) -> None:
+        self.flat = tuple(flat)
+        self.step = tuple(sorted({i % shape[-1] for i in flat})) if len(shape) == 2 \
+            else self.flat
+
+
 def _score_block(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
                  draw_logp: np.ndarray, target_logp: np.ndarray, target: np.ndarray,
-                 shape: tuple[int, ...], k: int, rng: np.random.Generator) -> None:
+                 shape: tuple[int, ...], k: int, rng: np.random.Generator,
+                 angles: Angles) -> None:
     """Append the scores of a block of ``b`` contexts to ``parts``: their draws
     ``[N, b, *E]`` (flat events), the draws' and the targets' log-densities ``[N, b]``,
-    ``(b,)``, the targets ``[b, *E]``; ``rng`` for SBC and TARP."""
+    ``(b,)``, the targets ``[b, *E]``; ``rng`` for SBC and TARP; ``angles``: which values
+    are angles."""
     _check_finite(draws, draw_logp)
-    ranks, fractions = _calibration_parts(draws, target, rng)
+    flat = angles.flat
+    ranks, fractions = _calibration_parts(draws, target, rng, flat, draw_logp, target_logp)
     parts["sbc_rank"].append(ranks)
     parts["tarp_f"].append(fractions)
     parts["rank"].append(hpd_ranks(target_logp, draw_logp))
-    parts["energy"].append(forecasting.energy_score(draws, target, ENERGY_SPREAD))
-    parts["sq_mean"].append(forecasting.squared_error(draws.mean(axis=0), target))
+    parts["energy"].append(forecasting.energy_score(draws, target, ENERGY_SPREAD, flat))
+    parts["sq_mean"].append(forecasting.squared_error(forecasting.sample_mean(draws, flat),
+                                                      target, flat))
     parts["sq_mode"].append(forecasting.squared_error(
-        forecasting.most_likely(draws, draw_logp), target))
+        forecasting.most_likely(draws, draw_logp), target, flat))
     if len(shape) == 2:  # [N, b, H, D] paths; sharpness: the final position's region
         draws = draws.reshape(*draws.shape[:2], *shape)
         target = target.reshape(len(target), *shape)
-        parts["hpd_volume"].append(_trajectory_scores(parts, draws, target, draw_logp, k))
+        parts["hpd_volume"].append(_trajectory_scores(parts, draws, target, draw_logp, k,
+                                                      angles.step))
     else:
         parts["hpd_volume"].append(forecasting.hpd_volume(draw_logp, 0.95))
-    ade, fde = forecasting.best_of_k(draws, target, k)
+    ade, fde = forecasting.best_of_k(draws, target, k, angles.step)
     parts["min_ade"].append(ade)
     parts["min_fde"].append(fde)
 
@@ -153,43 +183,59 @@ def _check_finite(draws: np.ndarray, logp: np.ndarray) -> None:
             "retrain with the default bound")
 
 
-def _calibration_parts(draws: np.ndarray, target: np.ndarray, rng: np.random.Generator
+def _calibration_parts(draws: np.ndarray, target: np.ndarray, rng: np.random.Generator,
+                       circular: tuple[int, ...] = (), draw_logp: np.ndarray | None = None,
+                       target_logp: np.ndarray | None = None
                        ) -> tuple[np.ndarray, np.ndarray]:
     """SBC ranks ``[b, D]`` and TARP fractions ``(b,)`` of finite draws ``[N, b, *E]``
-    (``_check_finite``) and targets ``[b, *E]``, events flattened."""
+    (``_check_finite``) and targets ``[b, *E]``, events flattened (``circular``: the flat
+    event's angles, ranked by the log-densities ``draw_logp [N, b]``, ``target_logp
+    (b,)``; see ``calibration``)."""
     draws = draws.reshape(*draws.shape[:2], -1)
     target = target.reshape(len(target), -1)
-    return sbc_ranks(draws, target, rng), tarp_fractions(draws, target, rng)
+    ranked = sbc_statistics(draws, target, draw_logp, target_logp, circular)
+    return sbc_ranks(*ranked, rng), tarp_fractions(draws, target, rng, circular)
 
 
 def _trajectory_scores(parts: dict[str, list[np.ndarray]], draws: np.ndarray,
-                       target: np.ndarray, draw_logp: np.ndarray, k: int) -> np.ndarray:
+                       target: np.ndarray, draw_logp: np.ndarray, k: int,
+                       circular: tuple[int, ...] = ()) -> np.ndarray:
     """The trajectory-forecasting protocol's scores of ``draws [N, B, H, D]``: ADE / FDE of
     the mean and of the most likely path (K = 1), each step's displacement and best-of-``k``
     displacement, the per-step KDE log-density, and the final position's HPD rank under a
     KDE of half the samples (ranked against the other half). Returns the 0.95 HPD area of
-    the final position under that KDE ``(B,)``."""
-    mean = draws.mean(axis=0)
-    ade, fde = forecasting.displacements(mean[None], target)
+    the final position under that KDE ``(B,)``. ``circular``: the angles among the ``D``."""
+    mean = forecasting.sample_mean(draws, circular)
+    ade, fde = forecasting.displacements(mean[None], target, circular)
     parts.setdefault("ade_mean", []).append(ade[0])
     parts.setdefault("fde_mean", []).append(fde[0])
     mode = forecasting.most_likely(draws, draw_logp)
-    ade, fde = forecasting.displacements(mode[None], target)
+    ade, fde = forecasting.displacements(mode[None], target, circular)
     parts.setdefault("ade_mode", []).append(ade[0])
     parts.setdefault("fde_mode", []).append(fde[0])
-    parts.setdefault("step_error", []).append(np.linalg.norm(mean - target, axis=-1))
+    parts.setdefault("step_error", []).append(
+        _step_displacements(mean[None], target, circular)[0])
     parts.setdefault("step_min_20", []).append(
-        np.linalg.norm(draws[:k] - target[None], axis=-1).min(axis=0))
+        _step_displacements(draws[:k], target, circular).min(axis=0))
     steps = target.shape[1]
-    per_step = np.stack([forecasting.kde_log_prob(draws[:, :, h], target[:, h])
+    per_step = np.stack([forecasting.kde_log_prob(draws[:, :, h], target[:, h],
+                                                  circular=circular)
                          for h in range(steps)], axis=1)  # [B, H]
     parts.setdefault("step_kde", []).append(per_step)
     half = len(draws) // 2
     fit, ref = draws[:half, :, -1], draws[half:, :, -1]
-    truth = forecasting.kde_log_prob(fit, target[:, -1])
-    at_ref = np.stack([forecasting.kde_log_prob(fit, ref[m]) for m in range(len(ref))])
+    truth = forecasting.kde_log_prob(fit, target[:, -1], circular=circular)
+    at_ref = np.stack([forecasting.kde_log_prob(fit, ref[m], circular=circular)
+                       for m in range(len(ref))])
     parts.setdefault("final_rank", []).append(hpd_ranks(truth, at_ref))
     return forecasting.hpd_volume(at_ref, 0.95)
+
+
+def _step_displacements(paths: np.ndarray, target: np.ndarray,
+                        circular: tuple[int, ...] = ()) -> np.ndarray:
+    """``[N, B, H]`` each step's displacement of ``paths [N, B, H, D]`` from ``target
+    [B, H, D]`` (angles ``circular`` by wrapped differences)."""
+    return np.linalg.norm(wrapped_difference(paths, target[None], circular), axis=-1)
 
 
 def coverage_ranks(predict: Predict, data: TaskData, contexts: int = 2000, samples: int = 500,

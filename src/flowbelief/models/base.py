@@ -37,6 +37,7 @@ from zuko.distributions import NormalizingFlow
 from zuko.transforms import ComposedTransform
 
 from flowbelief import registry
+from flowbelief.angles import checked_dims
 from flowbelief.belief import Belief
 from flowbelief.belief_sources import ModelSource
 from flowbelief.contract import InputSpec, StepBatch
@@ -50,7 +51,7 @@ from flowbelief.data.inputs import (
 )
 from flowbelief.data.tasks import Batch, Standardizer, TaskData
 from flowbelief.data.trajectories import TrajectoryDataset
-from flowbelief.models import flows
+from flowbelief.models import circular
 from flowbelief.models.conditioners import (
     ConditionerConfig,
     RecurrentConditioner,
@@ -92,8 +93,13 @@ class ModelSpec:
 @dataclass(frozen=True)
 class ModelConfig:
     """Everything needed to rebuild a learned model: the sizes of its data (features ``F``,
-    target ``D``, query ``Q``, the target's reference columns) and its architecture (a
-    ``ModelSpec``'s, see ``sized``)."""
+    target ``D``, query ``Q``, the target's reference columns, its circular dimensions) and
+    its architecture (a ``ModelSpec``'s, see ``sized``).
+
+    ``circular``: the target dimensions that are angles (``TaskData.circular``); a flow is
+    then one over ``R^k x (S^1)^m`` (``flowbelief.models.circular``). They have no reference
+    column.
+    """
 
     features: int
     target_dim: int
@@ -103,9 +109,14 @@ class ModelConfig:
     options: dict = field(default_factory=dict)
     inputs: InputConfig = field(default_factory=InputConfig.published)
     reference: tuple[int, ...] = ()
+    circular: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "reference", tuple(int(c) for c in self.reference))
+        object.__setattr__(self, "circular", checked_dims(self.circular, self.target_dim))
+        if any(self.reference[c] >= 0 for c in self.circular if self.reference):
+            raise ValueError(f"circular dimensions {list(self.circular)} cannot have a "
+                             f"reference column (reference {list(self.reference)})")
         if self.reference and len(self.reference) != self.target_dim:
             raise ValueError(f"reference names {len(self.reference)} columns for a "
                              f"{self.target_dim}-dimensional target")
@@ -116,22 +127,27 @@ class ModelConfig:
     @classmethod
     def sized(cls, spec: ModelSpec, data: TaskData) -> ModelConfig:
         """``spec``'s architecture sized for the task ``data``: its feature, target and query
-        sizes; for an observation sequence, ``spec.inputs`` and the target's reference
-        columns (the published inputs for the temporal task's time)."""
+        sizes and circular dimensions; for an observation sequence, ``spec.inputs`` and the
+        target's reference columns (the published inputs for the temporal task's time)."""
         sequence = data.config.sequence
         return cls(data.feature_dim, data.target_dim, data.query_dim, spec.conditioner,
                    spec.flow, dict(spec.options),
                    inputs=spec.inputs if sequence else InputConfig.published(),
                    reference=reference_columns(data.config.target_columns,
-                                               data.feature_names[:data.observation_dim])
-                   if sequence else ())
+                                               data.feature_names[:data.observation_dim],
+                                               data.circular)
+                   if sequence else (), circular=data.circular)
 
     def to_dict(self) -> dict:
-        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
-        return {"features": self.features, "target_dim": self.target_dim,
-                "query_dim": self.query_dim, "conditioner": self.conditioner.to_dict(),
-                "flow": self.flow.to_dict(), "options": dict(self.options),
-                "inputs": self.inputs.to_dict(), "reference": list(self.reference)}
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back (``circular``
+        only where there are some: checkpoints without them as before)."""
+        values = {"features": self.features, "target_dim": self.target_dim,
+                  "query_dim": self.query_dim, "conditioner": self.conditioner.to_dict(),
+                  "flow": self.flow.to_dict(), "options": dict(self.options),
+                  "inputs": self.inputs.to_dict(), "reference": list(self.reference)}
+        if self.circular:
+            values["circular"] = list(self.circular)
+        return values
 
     @classmethod
     def from_dict(cls, values: dict) -> ModelConfig:
@@ -148,6 +164,7 @@ class ModelConfig:
             options=dict(values.get("options", {})),
             inputs=InputConfig.from_dict(values.get("inputs", InputConfig.published().to_dict())),
             reference=tuple(values.get("reference", ())),
+            circular=tuple(values.get("circular", ())),
         )
 
 
@@ -196,8 +213,14 @@ class LearnedEstimator(nn.Module):
             standardizer = Standardizer(
                 np.zeros(config.target_dim), np.ones(config.target_dim),
                 np.zeros(config.features), np.ones(config.features),
-                np.zeros(config.query_dim), np.ones(config.query_dim))
-        for name, value in dataclasses.asdict(standardizer).items():
+                np.zeros(config.query_dim), np.ones(config.query_dim),
+                circular=config.circular)
+        if standardizer.circular != config.circular:
+            raise ValueError(f"the standardizer's circular dimensions "
+                             f"{list(standardizer.circular)} are not the model's "
+                             f"{list(config.circular)}")
+        for name in Standardizer.arrays():
+            value = getattr(standardizer, name)
             self.register_buffer(name, torch.as_tensor(np.asarray(value), dtype=torch.float32))
         self.inputs = config.inputs
         self.uses_reference = config.inputs.reference == "last" and \
@@ -224,8 +247,9 @@ class LearnedEstimator(nn.Module):
     @property
     def standardizer(self) -> Standardizer:
         """The standardization inside the model (float64)."""
-        return Standardizer(**{f.name: getattr(self, f.name).double().cpu().numpy()
-                               for f in dataclasses.fields(Standardizer)})
+        return Standardizer(**{name: getattr(self, name).double().cpu().numpy()
+                               for name in Standardizer.arrays()},
+                            circular=self.config.circular)
 
     @property
     def recurrent(self) -> bool:
@@ -459,14 +483,17 @@ class FlowModel(LearnedEstimator):
     The flow's parameters live in zuko modules (``self.flow``). The paper's affine flow is
     evaluated by ``flowbelief.models.fused`` (the same function in far fewer tensor operations)
     while ``fused`` is true, its default where the flow has that form; set it to False
-    to evaluate the zuko blocks one by one.
+    to evaluate the zuko blocks one by one. A flow with circular dimensions
+    (``config.circular``, ``flowbelief.models.circular``) has not that form: it is never
+    fused, compiled or run by the native kernels (``fused`` is False).
     """
 
     kind = "flow"
 
     def __init__(self, config: ModelConfig, standardizer: Standardizer | None = None) -> None:
         super().__init__(config, standardizer)
-        self.flow = flows.build_flow(config.flow, config.target_dim, self.head_dim)
+        self.flow = circular.build_flow(config.flow, config.target_dim, self.head_dim,
+                                        config.circular)
         self.fused = fusable(self.flow)
 
     @property

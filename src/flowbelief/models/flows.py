@@ -268,22 +268,28 @@ class ResidualMADE(nn.Module):
     Args:
         order: ``[D]`` the autoregressive order (``order[i] > order[j]``: ``i`` sees ``j``).
         context: ``E``; hidden: ``H``; blocks: ``R``; params: ``P`` per feature.
+        columns: ``[W]`` the feature each input column shows (default: one column per
+            feature, ``arange(D)``); a feature shown in several columns (an angle's cosine
+            and sine, ``flowbelief.models.circular``) gives each its degree. The input is
+            then ``[..., W + E]``.
     """
 
-    def __init__(self, order: Tensor, context: int, hidden: int, blocks: int, params: int
-                 ) -> None:
+    def __init__(self, order: Tensor, context: int, hidden: int, blocks: int, params: int,
+                 columns: Tensor | None = None) -> None:
         super().__init__()
         features = len(order)
         self.features = features
-        degree_in = order.long() + 1                                        # [D], 1..D
+        columns = torch.arange(features) if columns is None else columns.long()
+        self.width = len(columns)
+        degree_in = (order.long() + 1)[columns]                             # [W], 1..D
         degree_hidden = torch.arange(hidden) % max(1, features - 1) + min(1, features - 1)
-        degree_out = degree_in.repeat_interleave(params)                   # [D P]
+        degree_out = (order.long() + 1).repeat_interleave(params)          # [D P]
         self.register_buffer("mask_in", degree_hidden[:, None] >= degree_in)
         self.register_buffer("mask_hidden", degree_hidden[:, None] >= degree_hidden)
         self.register_buffer("mask_out", degree_out[:, None] > degree_hidden)
         if context < 1:
             raise ValueError("the residual MADE needs a context (E >= 1)")
-        self.input = nn.Linear(features, hidden)
+        self.input = nn.Linear(self.width, hidden)
         self.context = nn.Linear(context, hidden)
         self.blocks = nn.ModuleList()
         for _ in range(blocks):
@@ -302,7 +308,7 @@ class ResidualMADE(nn.Module):
 
     def forward(self, inputs: Tensor) -> Tensor:
         """Autoregressive parameters of ``inputs = [x, context]``."""
-        x, c = inputs[..., : self.features], inputs[..., self.features:]
+        x, c = inputs[..., : self.width], inputs[..., self.width:]
         h = nn.functional.linear(x, self.input.weight * self.mask_in, self.input.bias)
         h = h + torch.relu(self.context(c))
         for block in self.blocks:

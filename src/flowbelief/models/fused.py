@@ -76,7 +76,8 @@ def _blocks(flow: Flow) -> list[list[nn.Module]] | None:
 
 
 def fusable(flow: Flow) -> bool:
-    """Whether ``flow`` is of the paper's form (affine MADE blocks over a diagonal normal)."""
+    """Whether ``flow`` is of the paper's form (affine MADE blocks over a diagonal normal;
+    a flow with circular dimensions, ``flowbelief.models.circular``, never is)."""
     return isinstance(flow.base, ConditionalDiagNormal) and _blocks(flow) is not None
 
 

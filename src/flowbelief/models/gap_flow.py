@@ -253,7 +253,8 @@ class GapFlow(FlowModel):
         if standardizer is None:
             standardizer = Standardizer(
                 np.zeros(config.target_dim), np.ones(config.target_dim),
-                np.zeros(config.features), np.ones(config.features), np.zeros(1), np.ones(1))
+                np.zeros(config.features), np.ones(config.features), np.zeros(1), np.ones(1),
+                circular=config.circular)
         super().__init__(inner, standardizer)
         self.config = config  # the public one: no query
         self.context_dim = self.head_dim + (config.target_dim if self.uses_reference else 0)
@@ -382,7 +383,8 @@ def build_gap_flow(spec: ModelSpec, data: TaskData, standardizer: Standardizer,
         data.feature_dim, data.target_dim, 0, spec.conditioner, spec.flow,
         {"gap_law": law.to_dict()}, inputs=spec.inputs,
         reference=reference_columns(task.target_columns,
-                                    data.feature_names[:data.observation_dim]))
+                                    data.feature_names[:data.observation_dim], data.circular),
+        circular=data.circular)
     return GapFlow(config, inner)
 
 

@@ -381,7 +381,8 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
             from the one the run was trained on (refused by default).
 
     Raises:
-        RunError: ``against`` is not a finished run, or its task gives other pairs, or
+        RunError: the data's angles (``metadata["angles"]``) are not the run's target
+            angles, or ``against`` is not a finished run, or its task gives other pairs, or
             ``device`` does not exist here, or the run's data file is missing or changed
             (``binding.DataMismatch``).
     """
@@ -413,6 +414,7 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
     if len(dataset) == 0:
         raise ValueError(f"the {split} split of {config.data.path} is empty")
     data = build_task(dataset, config.task)
+    _check_angles(data, estimator.standardizer, where)
     if max_pairs is not None and len(data) > max_pairs:
         rng = np.random.default_rng(seed if subset_seed is None else subset_seed)
         keep = np.zeros(len(data), bool)
@@ -443,6 +445,15 @@ def evaluate_run(run_dir: str | Path, data_path: str | Path | None = None,
     if write:
         write_json(result, target)
     return result
+
+
+def _check_angles(data: TaskData, standardizer: Standardizer, where: str) -> None:
+    """Refuse data whose target's angles (``TaskData.circular``, from the data's
+    ``metadata["angles"]``) are not the run's (its standardizer's), with a ``RunError``."""
+    if data.circular != standardizer.circular:
+        raise RunError(f"{where}: its target's angles (circular dimensions "
+                       f"{list(data.circular)}, from its metadata['angles']) are not the "
+                       f"run's ({list(standardizer.circular)})")
 
 
 def evaluation_path(run_dir: str | Path, data_path: str | Path | None, split: str = "test"

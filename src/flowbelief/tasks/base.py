@@ -25,12 +25,13 @@ __all__ = ["KINDS", "SIMULATED_UNITS", "TargetDescription", "TaskConfig", "TaskK
 
 import dataclasses
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import ClassVar
 
 import numpy as np
 
+from flowbelief.angles import circular_dims
 from flowbelief.data.trajectories import TrajectoryDataset
 from flowbelief.schema import from_dict
 from flowbelief.tasks.pairs import Pairs
@@ -249,11 +250,20 @@ class TaskConfig(metaclass=TaskKind):
         ahead): the belief mixes over when the target point comes."""
         return False
 
-    def describe(self, layout: str | None = None) -> TargetDescription:
+    def describe(self, layout: str | None = None, angles: Sequence[str] = ()
+                 ) -> TargetDescription:
         """Names, units and angles of the target's columns (``layout``: the dataset's
-        ``metadata["layout"]``; ``"imported"`` data's units are unknown)."""
+        ``metadata["layout"]``; ``"imported"`` data's units are unknown). A column is an
+        angle exactly when ``angles`` (the dataset's ``TrajectoryDataset.angles``) names
+        it: the unit alone does not make it circular (the vehicle data's heading has none
+        such)."""
         units = self.column_units(self.target, layout)
-        return TargetDescription(self.target, units, tuple(u == "rad" for u in units))
+        return TargetDescription(self.target, units, tuple(n in angles for n in self.target))
+
+    def circular_dims(self, angles: Sequence[str]) -> tuple[int, ...]:
+        """The target's circular dimensions: the indices of ``target_columns`` (every step's,
+        for a joint target) that ``angles`` names (``TrajectoryDataset.angles``)."""
+        return circular_dims(self.target_columns, angles)
 
     @staticmethod
     def column_units(names: tuple[str, ...] | list[str], layout: str | None = None
