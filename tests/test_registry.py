@@ -172,7 +172,8 @@ def test_only_kinds_with_beliefs_on_the_circle_build_for_angles():
     from flowbelief.data.tasks import build_task
     from tests.data.angles import pendulum
 
-    assert [n for n in registry.names() if registry.kind(n).circular] == ["flow", "gap-flow"]
+    assert [n for n in registry.names() if registry.kind(n).circular] == [
+        "flow", "gap-flow", "ukf", "pf", "ekf"]
     data = build_task(pendulum(count=20), TaskConfig(kind="filter", min_history=2,
                                                      target=("theta", "omega")))
     standardizer = data.fit_standardizer()
