@@ -94,9 +94,9 @@ def test_particle_density_integrates_to_one_and_agrees_with_its_samples() -> Non
     grid = torch.stack(torch.meshgrid(theta, omega, indexing="ij"), -1).reshape(-1, 1, 2)
     density = belief.log_prob(grid.expand(-1, 2, 2)).exp()  # [N, 2]
     mass = density.sum(0) * (theta[1] - theta[0]) * (omega[1] - omega[0])
-    # the observation's normalizer is a Monte-Carlo estimate: measured 1.03 and 1.07 at 512
-    # particles
-    np.testing.assert_allclose(mass.numpy(), 1.0, atol=0.03)
+    # the observation's normalizer is a Monte-Carlo estimate (16 moves per particle):
+    # measured 0.995-1.006 over four seeds; 0.93-1.03 with one move per particle
+    np.testing.assert_allclose(mass.numpy(), 1.0, atol=0.015)
     draws = belief.sample((4000,))
     assert draws.shape == (4000, 2, 2) and (draws[..., 0].abs() <= math.pi).all()
     # symmetric statistics (the two modes' balance is itself a Monte-Carlo estimate)

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 __all__ = ["ParticleBelief", "SystemParticleFilter"]
 
+import itertools
 import math
 
 import torch
@@ -37,6 +38,7 @@ from flowbelief.filters.system_kalman import check_task
 from flowbelief.filters.system_model import SystemFilter
 from flowbelief.filters.time_grid import TimeGrid
 from flowbelief.schema import ConfigError
+from flowbelief.systems.base import wrap_angle
 from flowbelief.systems.checks import CheckedSystem
 
 SCORE_BLOCK = 4_000_000  # transition densities evaluated at once by ParticleBelief.log_prob
@@ -64,7 +66,8 @@ class ParticleBelief(Distribution):
         previous: ``[B, P, Dx]`` particles at ``s - 1``; previous_logw: ``[B, P]``.
         particles: ``[B, P, Dx]`` at ``s``; logw: ``[B, P]`` their posterior weights.
         z: ``[B, Dz]`` the observation at ``s`` where ``observed``; observed: ``[B]`` bool.
-        times: ``[B]`` the target times ``t_s``; order: the target's state indices.
+        times: ``[B]`` the target times ``t_s``; log_evidence: ``[B]`` the estimate of
+            ``log p(z_s | z_before)`` where observed; order: the target's state indices.
     """
 
     arg_constraints: dict = {}
@@ -73,20 +76,51 @@ class ParticleBelief(Distribution):
 
     def __init__(self, system: CheckedSystem, dt: float, previous: Tensor,
                  previous_logw: Tensor, particles: Tensor, logw: Tensor, z: Tensor,
-                 observed: Tensor, times: Tensor, order: list[int]) -> None:
-        self.system, self.dt = system, dt
+                 observed: Tensor, times: Tensor, log_evidence: Tensor, order: list[int],
+                 gaussian: bool = False) -> None:
+        self.system, self.dt, self.gaussian = system, dt, gaussian
         self.previous, self.previous_logw = previous, _normalized(previous_logw)
         self.particles, self.logw = particles, _normalized(logw)
         self.z, self.observed, self.times = z, observed, times
         self.order = torch.as_tensor(order)
         self.inverse = torch.argsort(self.order)
         b, p, _ = previous.shape
-        flat = particles.reshape(b * p, -1)
-        seen = system.observation_log_prob(z.repeat_interleave(p, 0), flat,
-                                           times.repeat_interleave(p)).reshape(b, p)
-        evidence = torch.logsumexp(self.previous_logw + seen, dim=-1)
-        self.log_evidence = torch.where(observed, evidence, torch.zeros_like(evidence))
+        self.log_evidence = torch.where(observed, log_evidence, torch.zeros_like(log_evidence))
+        if gaussian:  # the transition is its Gaussian description, one noise for all
+            flat_prev = previous.reshape(b * p, -1)
+            before = (times - dt).repeat_interleave(p)
+            means = system.transition_mean(flat_prev, before, dt).reshape(b, p, -1)
+            root = torch.linalg.cholesky(system.process_noise(flat_prev[:1], before[:1], dt)[0])
+            self.whiten = torch.linalg.solve_triangular(
+                root, torch.eye(root.shape[-1], dtype=root.dtype), upper=False)
+            self.white_means = means @ self.whiten.T  # [B, P, Dx]
+            self.mean_norms = (self.white_means ** 2).sum(-1)
+            self.log_norm = (-torch.log(torch.diagonal(root)).sum()
+                             - 0.5 * root.shape[-1] * math.log(2 * math.pi))
+            angles = system.state_angles
+            m = int(angles.sum())
+            self.shifts = torch.zeros(3 ** m, root.shape[-1], dtype=torch.float64)
+            if m:
+                self.shifts[:, angles] = 2 * math.pi * torch.tensor(
+                    list(itertools.product((-1, 0, 1), repeat=m)), dtype=torch.float64)
         super().__init__(torch.Size([b]), torch.Size([len(order)]), validate_args=False)
+
+    def _moved(self, chunk: Tensor) -> Tensor:
+        """``[n, B, P]`` ``log p(chunk | x_{s-1}^i)`` for ``chunk`` ``[n, B, Dx]``."""
+        n, b, dx = chunk.shape
+        p = self.previous.shape[1]
+        if self.gaussian:  # |W (v - m_i)|^2 by one product per row, angles by 2 pi shifts
+            terms = []
+            for shift in self.shifts:
+                white = (chunk + shift) @ self.whiten.T  # [n, B, Dx]
+                cross = torch.einsum("nbd,bpd->nbp", white, self.white_means)
+                quad = (white ** 2).sum(-1, keepdim=True) - 2 * cross + self.mean_norms
+                terms.append(self.log_norm - 0.5 * quad)
+            return torch.logsumexp(torch.stack(terms), dim=0)
+        x_next = chunk[:, :, None].expand(n, b, p, dx).reshape(-1, dx)
+        x_prev = self.previous[None].expand(n, b, p, dx).reshape(-1, dx)
+        t = (self.times - self.dt)[None, :, None].expand(n, b, p).reshape(-1)
+        return self.system.transition_log_prob(x_next, x_prev, t, self.dt).reshape(n, b, p)
 
     @property
     def mean(self) -> Tensor:
@@ -108,16 +142,11 @@ class ParticleBelief(Distribution):
         b, p, dx = self.previous.shape
         flat = value.reshape(-1, b, dx)  # [N, B, Dx]
         out = torch.empty(flat.shape[:2], dtype=torch.float64)
-        step = max(1, SCORE_BLOCK // (b * p))
-        before = self.times - self.dt
+        step = max(1, SCORE_BLOCK // (b * p * (dx if self.gaussian else 1)))
         for start in range(0, flat.shape[0], step):
             chunk = flat[start:start + step]  # [n, B, Dx]
             n = chunk.shape[0]
-            x_next = chunk[:, :, None].expand(n, b, p, dx).reshape(-1, dx)
-            x_prev = self.previous[None].expand(n, b, p, dx).reshape(-1, dx)
-            t = before[None, :, None].expand(n, b, p).reshape(-1)
-            moved = self.system.transition_log_prob(x_next, x_prev, t, self.dt).reshape(n, b, p)
-            density = torch.logsumexp(self.previous_logw + moved, dim=-1)  # [n, B]
+            density = torch.logsumexp(self.previous_logw + self._moved(chunk), dim=-1)
             seen = self.system.observation_log_prob(
                 self.z[None].expand(n, b, -1).reshape(n * b, -1), chunk.reshape(n * b, dx),
                 self.times[None].expand(n, b).reshape(-1)).reshape(n, b)
@@ -132,7 +161,9 @@ class SystemParticleFilter(SystemFilter):
     Args:
         model: ``{"system": record, "schedule": ...}``; task: its target the full state.
         particles: ``P`` per history; seed: of its random draws; resample_threshold: the
-            ESS fraction that triggers resampling; chunk_rows: histories run at once.
+            ESS fraction that triggers resampling; chunk_rows: histories run at once;
+            evidence_draws: moves per particle that estimate the density's normalizer at an
+            observed target (its Monte-Carlo error falls as ``1 / sqrt(P m)``).
 
     Raises:
         ConfigError: a system without ``transition_log_prob``, a target other than the full
@@ -142,7 +173,8 @@ class SystemParticleFilter(SystemFilter):
     name = "pf"
 
     def __init__(self, model: dict, task: TaskConfig, particles: int = 4096, seed: int = 0,
-                 resample_threshold: float = 0.5, chunk_rows: int = 512) -> None:
+                 resample_threshold: float = 0.5, chunk_rows: int = 512,
+                 evidence_draws: int = 16) -> None:
         super().__init__(model, task)
         check_task(task, "particle filter")
         if not self.system.transition_density:
@@ -155,12 +187,36 @@ class SystemParticleFilter(SystemFilter):
                               f"{list(task.target_columns)} is a part of it")
         self.particles, self.seed = particles, seed
         self.resample_threshold, self.chunk_rows = resample_threshold, chunk_rows
-        self.last_ess: Tensor | None = None
+        self.evidence_draws = evidence_draws
+        self.gaussian_transition = self.system.gaussian and self._transition_is_gaussian()
+
+    def _transition_is_gaussian(self) -> bool:
+        """Whether ``transition_log_prob`` is the Gaussian description's density (angles'
+        residuals wrapped) with one process noise for every state, checked on 64 draws:
+        then the belief's density at ``N`` points costs one ``[N, Dx] x [Dx, P]`` product
+        per history (angles: one per ``2 pi`` shift in ``{-1, 0, 1}`` of each, the wrapped
+        normal, equal to the nearest wrap's within 1e-100 for a step's angle noise under
+        0.3 rad)."""
+        system, dt = self.system, self.schedule.dt
+        generator = torch.Generator().manual_seed(12345)
+        x = system.initial(64, generator)
+        t = torch.rand(64, generator=generator, dtype=torch.float64) * self.schedule.horizon
+        x_next = system.transition(x, t, dt, generator)
+        residual = x_next - system.transition_mean(x, t, dt)
+        angles = system.state_angles
+        residual = torch.where(angles, wrap_angle(residual), residual)
+        gaussian = torch.distributions.MultivariateNormal(
+            torch.zeros_like(residual), system.process_noise(x, t, dt)).log_prob(residual)
+        given = system.transition_log_prob(x_next, x, t, dt)
+        noise = system.process_noise(x, t, dt)
+        shared = bool(torch.allclose(noise, noise[:1].expand_as(noise), rtol=0, atol=0))
+        return shared and bool(torch.allclose(given, gaussian, rtol=1e-9, atol=1e-9))
 
     def options(self) -> dict:
         """The keyword options (saved by ``config()``)."""
         return {"particles": self.particles, "seed": self.seed,
-                "resample_threshold": self.resample_threshold, "chunk_rows": self.chunk_rows}
+                "resample_threshold": self.resample_threshold, "chunk_rows": self.chunk_rows,
+                "evidence_draws": self.evidence_draws}
 
     def summary(self) -> dict:
         """The particle count (what every PF figure is reported with)."""
@@ -173,55 +229,106 @@ class SystemParticleFilter(SystemFilter):
             raise ConfigError("the particle filter scores a target at t = 0 only with the "
                               "initial state's density, which systems do not give: use "
                               "min_history or a schedule whose targets come later")
+        leaders = self._leaders(batch, grid)
         with torch.no_grad():
-            return self.run(grid)
+            parts = [self.run(grid, leaders, rows)
+                     for rows in torch.arange(len(grid)).split(self.chunk_rows)]
+        return ParticleBelief(self.system, self.schedule.dt,
+                              *(torch.cat([part[i] for part in parts]) for i in range(8)),
+                              self.targets, gaussian=self.gaussian_transition)
 
-    def run(self, grid: TimeGrid) -> ParticleBelief:
-        """Filter every history of ``grid`` up to its target step."""
+    def _leaders(self, batch: Batch, grid: TimeGrid) -> Tensor:
+        """``[B]`` the row whose filter each row reads its belief from: on the filter task,
+        the longest row of its sequence (nested histories of one trajectory; their filters
+        are the same up to each one's end), else itself."""
+        rows = torch.arange(len(grid))
+        if batch.sequence is None or not self.task.target_at_last_observation:
+            return rows
+        sequence = torch.as_tensor(batch.sequence)
+        lengths = torch.as_tensor(grid.lengths)
+        leaders = rows.clone()
+        for value in torch.unique(sequence):
+            members = rows[sequence == value]
+            leaders[members] = members[torch.argmax(lengths[members])]
+        return leaders
+
+    def run(self, grid: TimeGrid, leaders: Tensor, rows: Tensor) -> tuple[Tensor, ...]:
+        """Filter the leaders of ``rows`` up to their last target step and read each row's
+        belief at its own target step: ``(previous, previous_logw, particles, logw, z,
+        observed, times)`` for ``ParticleBelief``."""
         system, dt, p = self.system, self.schedule.dt, self.particles
-        b, dx = len(grid), system.state_dim
+        dx = system.state_dim
+        own = torch.unique(leaders[rows])  # the filters to run
+        position = torch.full((len(grid),), -1, dtype=torch.long)
+        position[own] = torch.arange(len(own))
+        slot = position[leaders[rows]]  # each row's filter, among own
+        ends = torch.as_tensor(grid.end)[rows]
+        reach = torch.zeros(len(own), dtype=torch.long).scatter_reduce(0, slot, ends, "amax")
+        obs_at, obs = torch.as_tensor(grid.obs_at)[own], torch.as_tensor(grid.obs)[own]
         generator = torch.Generator().manual_seed(self.seed)
-        x = system.initial(b * p, generator).reshape(b, p, dx)
-        logw = torch.zeros(b, p, dtype=torch.float64)
-        obs_at, obs = torch.as_tensor(grid.obs_at), torch.as_tensor(grid.obs)
-        end = torch.as_tensor(grid.end)
-        saved = {k: torch.zeros(b, p, dx, dtype=torch.float64) if "logw" not in k
-                 else torch.zeros(b, p, dtype=torch.float64)
-                 for k in ("previous", "previous_logw", "particles", "logw")}
-        z_out = torch.zeros(b, system.observation_dim, dtype=torch.float64)
-        first = torch.nonzero(obs_at[:, 0] >= 0)[:, 0]  # observed at t = 0
-        if len(first):
-            z = obs[first, obs_at[first, 0]]
-            logw[first] = _normalized(system.observation_log_prob(
-                z.repeat_interleave(p, 0), x[first].reshape(-1, dx),
-                torch.zeros(len(first) * p, dtype=torch.float64)).reshape(-1, p))
-            self._resample(x, logw, first, generator)
-        for k in range(1, int(end.max()) + 1):
-            active = torch.nonzero(end >= k)[:, 0]
+        x = system.initial(len(own) * p, generator).reshape(len(own), p, dx)
+        logw = torch.zeros(len(own), p, dtype=torch.float64)
+        n = len(rows)
+        saved = [torch.zeros(n, p, dx, dtype=torch.float64),
+                 torch.zeros(n, p, dtype=torch.float64),
+                 torch.zeros(n, p, dx, dtype=torch.float64),
+                 torch.zeros(n, p, dtype=torch.float64)]
+        z_out = torch.zeros(n, system.observation_dim, dtype=torch.float64)
+        observed = torch.zeros(n, dtype=torch.bool)
+        evidence = torch.zeros(n, dtype=torch.float64)
+        self._weigh(x, logw, torch.arange(len(own)), obs_at, obs, 0, generator)
+        for k in range(1, int(reach.max()) + 1):
+            active = torch.nonzero(reach >= k)[:, 0]
             previous, previous_logw = x[active], logw[active]
-            moved = system.transition(previous.reshape(-1, dx), (k - 1) * dt, dt,
-                                      generator).reshape(len(active), p, dx)
-            weights = previous_logw.clone()
-            seen = obs_at[active, k] >= 0
-            if bool(seen.any()):
-                rows = torch.nonzero(seen)[:, 0]
-                z = obs[active[rows], obs_at[active[rows], k]]
-                t = torch.full((len(rows) * p,), k * dt, dtype=torch.float64)
-                weights[rows] += system.observation_log_prob(
-                    z.repeat_interleave(p, 0), moved[rows].reshape(-1, dx), t).reshape(-1, p)
-                z_out[active[rows]] = z
-            finishing = end[active] == k
-            if bool(finishing.any()):
-                done = active[finishing]
-                for name, value in (("previous", previous), ("previous_logw", previous_logw),
-                                    ("particles", moved), ("logw", weights)):
-                    saved[name][done] = value[finishing]
-            x[active], logw[active] = moved, _normalized(weights)
+            x[active] = system.transition(previous.reshape(-1, dx), (k - 1) * dt, dt,
+                                          generator).reshape(len(active), p, dx)
+            self._weigh(x, logw, active, obs_at, obs, k)
+            finishing = torch.nonzero(ends == k)[:, 0]
+            if len(finishing):
+                where = slot[finishing]  # their filters' rows in own ...
+                local = torch.searchsorted(active, where)  # ... and in active
+                for store, value in zip(saved, (previous[local], previous_logw[local],
+                                                x[where], logw[where]), strict=True):
+                    store[finishing] = value
+                seen = obs_at[where, k] >= 0
+                observed[finishing] = seen
+                z_out[finishing[seen]] = obs[where[seen], obs_at[where[seen], k]]
+                if bool(seen.any()):
+                    evidence[finishing[seen]] = self._evidence(
+                        previous[local[seen]], previous_logw[local[seen]],
+                        z_out[finishing[seen]], k, generator)
+            logw[active] = _normalized(logw[active])
             self._resample(x, logw, active, generator)
-        observed = obs_at[torch.arange(b), end] >= 0
-        return ParticleBelief(system, dt, saved["previous"], saved["previous_logw"],
-                              saved["particles"], saved["logw"], z_out, observed,
-                              end.to(torch.float64) * dt, self.targets)
+        return (*saved, z_out, observed, ends.to(torch.float64) * dt, evidence)
+
+    def _evidence(self, previous: Tensor, previous_logw: Tensor, z: Tensor, k: int,
+                  generator: torch.Generator) -> Tensor:
+        """``[R]`` ``log p(z_k | z_before)``, from ``evidence_draws`` moves of each particle
+        at ``k - 1`` (``[R, P, Dx]``, weights ``[R, P]``): the density's normalizer."""
+        r, p, dx = previous.shape
+        m, dt = self.evidence_draws, self.schedule.dt
+        start = previous.repeat_interleave(m, dim=1).reshape(-1, dx)
+        moved = self.system.transition(start, (k - 1) * dt, dt, generator)
+        seen = self.system.observation_log_prob(
+            z.repeat_interleave(p * m, 0), moved,
+            torch.full((r * p * m,), k * dt, dtype=torch.float64)).reshape(r, p * m)
+        weights = _normalized(previous_logw).repeat_interleave(m, dim=1) - math.log(m)
+        return torch.logsumexp(weights + seen, dim=-1)
+
+    def _weigh(self, x: Tensor, logw: Tensor, active: Tensor, obs_at: Tensor, obs: Tensor,
+               k: int, generator: torch.Generator | None = None) -> None:
+        """Multiply, in place, the weights of the active filters observed at step ``k`` by
+        the observation's likelihood (and, with a ``generator``, normalize and resample)."""
+        p, dx = self.particles, self.system.state_dim
+        rows = active[obs_at[active, k] >= 0]
+        if len(rows):
+            z = obs[rows, obs_at[rows, k]]
+            t = torch.full((len(rows) * p,), k * self.schedule.dt, dtype=torch.float64)
+            logw[rows] += self.system.observation_log_prob(
+                z.repeat_interleave(p, 0), x[rows].reshape(-1, dx), t).reshape(-1, p)
+        if generator is not None:
+            logw[active] = _normalized(logw[active])
+            self._resample(x, logw, active, generator)
 
     def _resample(self, x: Tensor, logw: Tensor, active: Tensor,
                   generator: torch.Generator) -> None:

@@ -1,11 +1,12 @@
 """A pendulum whose sensor sees only the height of its bob.
 
 State ``(theta, omega)``: the angle from the downward vertical (rad, circular) and the
-angular rate (rad/s). One step of ``dt`` seconds is symplectic Euler plus independent
-Gaussian noise::
+angular rate (rad/s). One step of ``dt`` seconds is symplectic Euler with viscous damping
+``c`` plus independent Gaussian noise (the damping keeps the noise from pumping the
+pendulum over the top, where observations a few tenths of a second apart alias)::
 
     theta' = theta + dt omega                                   + N(0, angle_std^2 dt)
-    omega' = omega - dt (g / L) sin(theta + dt omega)           + N(0, rate_std^2 dt)
+    omega' = omega - dt ((g / L) sin(theta') + c omega)         + N(0, rate_std^2 dt)
 
 The observation is the bob's height below the pivot, ``-L cos(theta) + N(0, sensor_std^2)``.
 Gravity and the sensor are symmetric under ``(theta, omega) -> (-theta, -omega)``, and so is
@@ -32,6 +33,7 @@ class Pendulum(System):
 
     gravity: float = 9.81
     length: float = 1.0
+    damping: float = 0.2
     initial_rate_std: float = 1.0
     angle_std: float = 0.1
     rate_std: float = 0.3
@@ -51,7 +53,8 @@ class Pendulum(System):
     def transition_mean(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
         """The noise-free step (symplectic Euler)."""
         theta = x[..., 0] + dt * x[..., 1]
-        omega = x[..., 1] - dt * self.gravity / self.length * torch.sin(theta)
+        omega = x[..., 1] - dt * (self.gravity / self.length * torch.sin(theta)
+                                  + self.damping * x[..., 1])
         return torch.stack([theta, omega], dim=-1)
 
     def process_noise(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
