@@ -9,6 +9,7 @@ nav:
   - Home: index.md
   - Tutorial: tutorial.md
   - Your own trajectories: own-data.md
+  - Your own system: systems.md
   - Command line: cli.md
   - Tasks and metrics: tasks.md
   - Trajectories: trajectories.md

@@ -13,6 +13,9 @@ SMALL = {  # the scripts' own options, cut down for the suite
     "own_csv.py": ([], "flow - cv-kalman"),
     "online_streaming.py": ([], "updates per track: [10]"),
     "export_and_serve.py": (["--max-steps", "12", "--transforms", "3"], "served"),
+    "pendulum.py": (["--trajectories", "60", "--particles", "256"], "flow - particle filter"),
+    "bearing_only.py": (["--trajectories", "60", "--particles", "256"],
+                        "flow - particle filter"),
 }
 
 

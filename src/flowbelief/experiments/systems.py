@@ -8,8 +8,9 @@ particle filter (the Bayes-optimal yardstick at enough particles).
 
 from __future__ import annotations
 
-__all__ = ["ESTIMATORS", "compare", "comparison_table"]
+__all__ = ["ESTIMATORS", "compare", "comparison_table", "main"]
 
+import argparse
 import time
 from pathlib import Path
 
@@ -44,7 +45,7 @@ def compare(source: str, out: str | Path, *, parameters: dict | None = None,
 
     Args:
         task: the task table (default: the filter task over the full state).
-        schedule: the ``Schedule``'s options (default: every 5th step observed).
+        schedule: the ``Schedule``'s options (default: every 2nd step observed).
         preset: a run table (``model``, ``train``) for the flow.
 
     Returns:
@@ -55,7 +56,7 @@ def compare(source: str, out: str | Path, *, parameters: dict | None = None,
     out.mkdir(parents=True, exist_ok=True)
     system = make_system(source, parameters)
     data = simulate_system(source, trajectories, out / "data.h5", seed=seed,
-                           parameters=parameters, **(schedule or {"every": 5}))
+                           parameters=parameters, **(schedule or {"every": 2}))
     task = task or {"kind": "filter", "target": list(system.state_names)}
     order = ["pf", *[k for k in estimators if k != "pf"]]
     results: dict = {}
@@ -87,3 +88,22 @@ def comparison_table(results: dict) -> list[str]:
         lines.append(f"{kind:<10} {r['log_likelihood']:.3f}{se:<10} {gap:<18} "
                      f"{cov:<25} {r['seconds']:.0f} s")
     return lines
+
+
+def main(source: str, description: str | None = None) -> dict:
+    """An example script's command line: ``--out DIR`` ``--iterations N`` ``--trajectories
+    M`` ``--particles P``; runs ``compare`` on ``source`` and prints its table."""
+    parser = argparse.ArgumentParser(description=(description or source).splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path("example-system"))
+    parser.add_argument("--iterations", type=int, default=1500)
+    parser.add_argument("--trajectories", type=int, default=1000)
+    parser.add_argument("--particles", type=int, default=4096)
+    args = parser.parse_args()
+    results = compare(source, args.out, trajectories=args.trajectories,
+                      iterations=args.iterations, particles=args.particles)
+    for line in comparison_table(results):
+        print(line)
+    flow = results["flow"]
+    print(f"flow - particle filter (paired, {flow['pairs']} pairs): {flow['minus_pf']:+.3f} "
+          f"+- {flow['minus_pf_se']:.3f} nats")
+    return results

@@ -36,6 +36,10 @@ run it makes. It is written in torch, batched over ``n`` states, in float64::
 - ``observation_log_prob(z, x, t) -> [n]``: its log-density (``-inf`` is legitimate; NaN
   and ``+inf`` are errors).
 
+``GaussianSystem`` derives the draws and the densities from the Gaussian description, so a
+system with additive Gaussian noise writes only ``initial``, ``transition_mean``,
+``process_noise``, ``observation_mean`` and ``observation_noise``.
+
 **Optional**:
 
 - ``transition_log_prob(x_next, x, t, dt) -> [n]``: the transition's density; the
@@ -54,14 +58,15 @@ and discrete latents are not part of this version of the protocol: a system decl
 
 from __future__ import annotations
 
-__all__ = ["GAUSSIAN_METHODS", "System", "has_gaussian", "has_transition_density",
-           "normal_log_prob", "wrap_angle"]
+__all__ = ["GAUSSIAN_METHODS", "GaussianSystem", "System", "has_gaussian",
+           "has_transition_density", "normal_log_prob", "wrap_angle"]
 
 import math
 from typing import ClassVar
 
 import torch
 from torch import Tensor
+from torch.distributions import MultivariateNormal
 
 # the four methods of the Gaussian description (all or none)
 GAUSSIAN_METHODS = ("transition_mean", "process_noise", "observation_mean",
@@ -122,3 +127,64 @@ def normal_log_prob(value: Tensor, mean: Tensor, std: float | Tensor) -> Tensor:
     std = torch.as_tensor(std, dtype=value.dtype)
     z = (value - mean) / std
     return (-0.5 * z * z - torch.log(std) - 0.5 * LOG_2PI).sum(-1)
+
+
+def _noise_factor(cov: Tensor, n: int, draw: bool = False) -> Tensor:
+    """``[n, D, D]`` lower Cholesky factors of a ``[D, D]`` or ``[n, D, D]`` covariance;
+    for a draw, a singular one (no noise on some or all components) is factored through
+    its eigenvalues instead (any ``L`` with ``L L^T = cov`` draws the same noise)."""
+    cov = cov.to(torch.float64)
+    root, info = torch.linalg.cholesky_ex(cov)
+    if draw and bool((info > 0).any()):
+        values, vectors = torch.linalg.eigh(cov)
+        root = vectors * values.clamp_min(0.0).sqrt()[..., None, :]
+    elif bool((info > 0).any()):
+        raise ValueError("the noise covariance is not positive definite: a density needs "
+                         "noise on every component")
+    return root.expand(n, *root.shape[-2:]) if root.dim() == 2 else root
+
+
+def _wrapped(residual: Tensor, names: tuple[str, ...], angles: tuple[str, ...]) -> Tensor:
+    """``residual`` with its angle columns (named in ``angles``) wrapped."""
+    mask = torch.tensor([n in angles for n in names])
+    return torch.where(mask, wrap_angle(residual), residual) if bool(mask.any()) else residual
+
+
+class GaussianSystem(System):
+    """A system with additive Gaussian noise, written as filterpy's ``f``, ``Q``, ``h``,
+    ``R``: define ``initial``, ``transition_mean``, ``process_noise``, ``observation_mean``
+    and ``observation_noise``; the draws (``transition``, ``observe``) and the densities
+    (``transition_log_prob``, ``observation_log_prob``, angles' residuals wrapped) follow.
+
+    The densities of angles are the nearest wrap's normal: exact to within the mass beyond
+    ``pi`` of the noise (negligible for a standard deviation under about 1 rad).
+    """
+
+    def transition(self, x: Tensor, t: float | Tensor, dt: float,
+                   generator: torch.Generator) -> Tensor:
+        """``f(x) + L w``, ``L L^T = Q``, ``w ~ N(0, I)``."""
+        root = _noise_factor(self.process_noise(x, t, dt), x.shape[0], draw=True)
+        noise = torch.randn(x.shape, generator=generator, dtype=torch.float64)
+        return self.transition_mean(x, t, dt) + (root @ noise[..., None])[..., 0]
+
+    def transition_log_prob(self, x_next: Tensor, x: Tensor, t: float | Tensor,
+                            dt: float) -> Tensor:
+        """``log N(x_next - f(x); 0, Q)``, angles' residuals wrapped."""
+        residual = _wrapped(x_next - self.transition_mean(x, t, dt), self.state_names,
+                            self.angles)
+        root = _noise_factor(self.process_noise(x, t, dt), x.shape[0])
+        return MultivariateNormal(torch.zeros_like(residual), scale_tril=root).log_prob(residual)
+
+    def observe(self, x: Tensor, t: float | Tensor, generator: torch.Generator) -> Tensor:
+        """``h(x) + L v``, ``L L^T = R``, ``v ~ N(0, I)``."""
+        mean = self.observation_mean(x, t)
+        root = _noise_factor(self.observation_noise(x, t), x.shape[0], draw=True)
+        noise = torch.randn(mean.shape, generator=generator, dtype=torch.float64)
+        return mean + (root @ noise[..., None])[..., 0]
+
+    def observation_log_prob(self, z: Tensor, x: Tensor, t: float | Tensor) -> Tensor:
+        """``log N(z - h(x); 0, R)``, angles' residuals (bearings) wrapped."""
+        residual = _wrapped(z - self.observation_mean(x, t), self.observation_names,
+                            self.angles)
+        root = _noise_factor(self.observation_noise(x, t), x.shape[0])
+        return MultivariateNormal(torch.zeros_like(residual), scale_tril=root).log_prob(residual)

@@ -25,11 +25,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from flowbelief.systems.base import System, normal_log_prob, wrap_angle
+from flowbelief.systems.base import GaussianSystem
 
 
 @dataclass
-class BearingOnly(System):
+class BearingOnly(GaussianSystem):
     """The bearing-only tracking system (SI units)."""
 
     initial_range: float = 20.0
@@ -80,17 +80,6 @@ class BearingOnly(System):
         """Independent noise per component, variance proportional to ``dt``."""
         return torch.diag(self._step_std(dt) ** 2)
 
-    def transition(self, x: Tensor, t: float | Tensor, dt: float,
-                   generator: torch.Generator) -> Tensor:
-        """A draw of the next state."""
-        noise = torch.randn(x.shape, generator=generator, dtype=torch.float64)
-        return self.transition_mean(x, t, dt) + noise * self._step_std(dt)
-
-    def transition_log_prob(self, x_next: Tensor, x: Tensor, t: float | Tensor,
-                            dt: float) -> Tensor:
-        """The Gaussian step's density."""
-        return normal_log_prob(x_next, self.transition_mean(x, t, dt), self._step_std(dt))
-
     def observation_mean(self, x: Tensor, t: float | Tensor) -> Tensor:
         """``[n, 1]`` the noise-free bearing from the observer."""
         offset = x[..., :2] - self.observer(t)
@@ -99,13 +88,3 @@ class BearingOnly(System):
     def observation_noise(self, x: Tensor, t: float | Tensor) -> Tensor:
         """``bearing_std^2``."""
         return torch.full((1, 1), self.bearing_std ** 2, dtype=torch.float64)
-
-    def observe(self, x: Tensor, t: float | Tensor, generator: torch.Generator) -> Tensor:
-        """A draw of the bearing."""
-        noise = torch.randn(x.shape[0], 1, generator=generator, dtype=torch.float64)
-        return self.observation_mean(x, t) + self.bearing_std * noise
-
-    def observation_log_prob(self, z: Tensor, x: Tensor, t: float | Tensor) -> Tensor:
-        """The bearing's density, its residual wrapped."""
-        residual = wrap_angle(z - self.observation_mean(x, t))
-        return normal_log_prob(residual, torch.zeros_like(residual), self.bearing_std)

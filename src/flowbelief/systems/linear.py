@@ -18,13 +18,12 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor
-from torch.distributions import MultivariateNormal
 
-from flowbelief.systems.base import System, normal_log_prob
+from flowbelief.systems.base import GaussianSystem
 
 
 @dataclass
-class LinearGaussian(System):
+class LinearGaussian(GaussianSystem):
     """The constant-velocity linear-Gaussian system (SI units)."""
 
     position_std: float = 0.2
@@ -58,19 +57,6 @@ class LinearGaussian(System):
         return torch.diag(torch.tensor([self.position_std ** 2, self.velocity_std ** 2],
                                        dtype=torch.float64)) * dt
 
-    def transition(self, x: Tensor, t: float | Tensor, dt: float,
-                   generator: torch.Generator) -> Tensor:
-        """A draw of the next state."""
-        factor = torch.linalg.cholesky(self.process_noise(x, t, dt))
-        noise = torch.randn(x.shape, generator=generator, dtype=torch.float64)
-        return self.transition_mean(x, t, dt) + noise @ factor.T
-
-    def transition_log_prob(self, x_next: Tensor, x: Tensor, t: float | Tensor,
-                            dt: float) -> Tensor:
-        """The Gaussian step's density."""
-        return MultivariateNormal(self.transition_mean(x, t, dt),
-                                  self.process_noise(x, t, dt)).log_prob(x_next)
-
     def observation_mean(self, x: Tensor, t: float | Tensor) -> Tensor:
         """The position."""
         return x[..., :1]
@@ -78,12 +64,3 @@ class LinearGaussian(System):
     def observation_noise(self, x: Tensor, t: float | Tensor) -> Tensor:
         """``sensor_std^2``."""
         return torch.full((1, 1), self.sensor_std ** 2, dtype=torch.float64)
-
-    def observe(self, x: Tensor, t: float | Tensor, generator: torch.Generator) -> Tensor:
-        """A draw of the measured position."""
-        noise = torch.randn(x.shape[0], 1, generator=generator, dtype=torch.float64)
-        return x[..., :1] + self.sensor_std * noise
-
-    def observation_log_prob(self, z: Tensor, x: Tensor, t: float | Tensor) -> Tensor:
-        """``log N(z; position, sensor_std^2)``."""
-        return normal_log_prob(z, x[..., :1], self.sensor_std)

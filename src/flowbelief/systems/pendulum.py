@@ -1,4 +1,4 @@
-"""A pendulum whose sensor sees only the height of its bob.
+"""A damped pendulum whose sensor sees only the height of its bob.
 
 State ``(theta, omega)``: the angle from the downward vertical (rad, circular) and the
 angular rate (rad/s). One step of ``dt`` seconds is symplectic Euler with viscous damping
@@ -24,11 +24,11 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from flowbelief.systems.base import System, normal_log_prob, wrap_angle
+from flowbelief.systems.base import GaussianSystem
 
 
 @dataclass
-class Pendulum(System):
+class Pendulum(GaussianSystem):
     """The pendulum (parameters: SI units)."""
 
     gravity: float = 9.81
@@ -51,7 +51,7 @@ class Pendulum(System):
         return torch.stack([theta, omega], dim=-1)
 
     def transition_mean(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
-        """The noise-free step (symplectic Euler)."""
+        """The noise-free step (symplectic Euler, damped)."""
         theta = x[..., 0] + dt * x[..., 1]
         omega = x[..., 1] - dt * (self.gravity / self.length * torch.sin(theta)
                                   + self.damping * x[..., 1])
@@ -62,23 +62,6 @@ class Pendulum(System):
         return torch.diag(torch.tensor([self.angle_std ** 2, self.rate_std ** 2],
                                        dtype=torch.float64)) * dt
 
-    def _step_std(self, dt: float) -> Tensor:
-        return torch.tensor([self.angle_std, self.rate_std], dtype=torch.float64) * dt ** 0.5
-
-    def transition(self, x: Tensor, t: float | Tensor, dt: float,
-                   generator: torch.Generator) -> Tensor:
-        """A draw of the next state."""
-        noise = torch.randn(x.shape, generator=generator, dtype=torch.float64)
-        return self.transition_mean(x, t, dt) + noise * self._step_std(dt)
-
-    def transition_log_prob(self, x_next: Tensor, x: Tensor, t: float | Tensor,
-                            dt: float) -> Tensor:
-        """The Gaussian step's density, the angle's residual wrapped (exact up to the
-        other wraps' mass, below 1e-100 for ``angle_std^2 dt < 0.1``)."""
-        residual = x_next - self.transition_mean(x, t, dt)
-        residual = torch.cat([wrap_angle(residual[..., :1]), residual[..., 1:]], dim=-1)
-        return normal_log_prob(residual, torch.zeros_like(residual), self._step_std(dt))
-
     def observation_mean(self, x: Tensor, t: float | Tensor) -> Tensor:
         """The bob's height, ``-L cos(theta)``."""
         return -self.length * torch.cos(x[..., :1])
@@ -86,12 +69,3 @@ class Pendulum(System):
     def observation_noise(self, x: Tensor, t: float | Tensor) -> Tensor:
         """``sensor_std^2``."""
         return torch.full((1, 1), self.sensor_std ** 2, dtype=torch.float64)
-
-    def observe(self, x: Tensor, t: float | Tensor, generator: torch.Generator) -> Tensor:
-        """A draw of the height."""
-        noise = torch.randn(x.shape[0], 1, generator=generator, dtype=torch.float64)
-        return self.observation_mean(x, t) + self.sensor_std * noise
-
-    def observation_log_prob(self, z: Tensor, x: Tensor, t: float | Tensor) -> Tensor:
-        """``log N(z; -L cos(theta), sensor_std^2)``."""
-        return normal_log_prob(z, self.observation_mean(x, t), self.sensor_std)

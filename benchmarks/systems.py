@@ -1,0 +1,79 @@
+"""Every estimator on each shipped system: the flow over the full state, the particle
+filter (the yardstick), the UKF and the EKF, scored on the same held-out pairs.
+
+    python -m benchmarks.systems [--systems pendulum,bearing-only,linear-gaussian]
+        [--trajectories 1000] [--iterations 1500] [--particles 4096] [--seeds 0]
+        [--out benchmarks/results/systems]
+
+Writes ``OUT/SYSTEM.json`` per system as it finishes (a finished system is skipped on a
+rerun: resumable) and ``OUT/systems.md``. The particle filter's Monte-Carlo error is
+measured by rerunning it with other seeds (``--pf-seeds``) on the same pairs. Run nothing
+else meanwhile.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import time
+import tomllib
+from pathlib import Path
+
+import torch
+
+from flowbelief.config import RunConfig
+from flowbelief.experiments.systems import compare, comparison_table
+from flowbelief.files import write_json
+from flowbelief.runs.pipeline import evaluate_run, train_run
+
+
+def _pf_seeds(out: Path, seeds: list[int], particles: int) -> list[float]:
+    """The PF's mean log-likelihood with other seeds, on the same pairs (its MC error)."""
+    values = []
+    for seed in seeds:
+        table = tomllib.loads((out / "pf" / "config.toml").read_text())
+        table["model"] = {"kind": "pf", "options": {"particles": particles, "seed": seed}}
+        train_run(RunConfig.from_dict(table), out / f"pf-seed{seed}", progress=False,
+                  force=True)
+        values.append(evaluate_run(out / f"pf-seed{seed}", coverage_contexts=10)[
+            "log_likelihood"])
+    return values
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--systems", default="pendulum,bearing-only,linear-gaussian")
+    parser.add_argument("--trajectories", type=int, default=1000)
+    parser.add_argument("--iterations", type=int, default=1500)
+    parser.add_argument("--particles", type=int, default=4096)
+    parser.add_argument("--pf-seeds", default="1,2")
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/results/systems"))
+    parser.add_argument("--work", type=Path, default=Path("/tmp/flowbelief-systems"))
+    args = parser.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    for name in args.systems.split(","):
+        target = args.out / f"{name}.json"
+        if target.exists():
+            print(f"{name}: done before ({target})")
+            continue
+        start = time.perf_counter()
+        results = compare(name, args.work / name, trajectories=args.trajectories,
+                          iterations=args.iterations, particles=args.particles)
+        seeds = [int(s) for s in args.pf_seeds.split(",") if s]
+        others = _pf_seeds(args.work / name, seeds, args.particles)
+        record = {"system": name, "trajectories": args.trajectories,
+                  "iterations": args.iterations, "particles": args.particles,
+                  "results": results, "pf_other_seeds": others,
+                  "seconds": round(time.perf_counter() - start, 1),
+                  "machine": {"cpus": os.cpu_count(), "torch": torch.__version__,
+                              "python": platform.python_version()},
+                  "command": "python -m benchmarks.systems " + " ".join(
+                      f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items())}
+        write_json(target, record)
+        print("\n".join([name, *comparison_table(results),
+                         f"pf with seeds {seeds}: {others}"]))
+
+
+if __name__ == "__main__":
+    main()
