@@ -24,7 +24,7 @@ import torch
 
 from flowbelief.config import RunConfig
 from flowbelief.experiments.systems import compare, comparison_table
-from flowbelief.files import write_json
+from flowbelief.files import read_json, write_json
 from flowbelief.runs.pipeline import evaluate_run, train_run
 
 
@@ -34,10 +34,11 @@ def _pf_seeds(out: Path, seeds: list[int], particles: int) -> list[float]:
     for seed in seeds:
         table = tomllib.loads((out / "pf" / "config.toml").read_text())
         table["model"] = {"kind": "pf", "options": {"particles": particles, "seed": seed}}
-        train_run(RunConfig.from_dict(table), out / f"pf-seed{seed}", progress=False,
-                  force=True)
-        values.append(evaluate_run(out / f"pf-seed{seed}", coverage_contexts=10)[
-            "log_likelihood"])
+        run = out / f"pf-seed{seed}"
+        if not (run / "evaluation.json").exists():
+            train_run(RunConfig.from_dict(table), run, progress=False, force=True)
+            evaluate_run(run, coverage_contexts=10)
+        values.append(read_json(run / "evaluation.json")["log_likelihood"])
     return values
 
 
@@ -59,7 +60,7 @@ def main() -> None:
             continue
         start = time.perf_counter()
         results = compare(name, args.work / name, trajectories=args.trajectories,
-                          iterations=args.iterations, particles=args.particles)
+                          iterations=args.iterations, particles=args.particles, reuse=True)
         seeds = [int(s) for s in args.pf_seeds.split(",") if s]
         others = _pf_seeds(args.work / name, seeds, args.particles)
         record = {"system": name, "trajectories": args.trajectories,
@@ -70,7 +71,7 @@ def main() -> None:
                               "python": platform.python_version()},
                   "command": "python -m benchmarks.systems " + " ".join(
                       f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items())}
-        write_json(target, record)
+        write_json(record, target)
         print("\n".join([name, *comparison_table(results),
                          f"pf with seeds {seeds}: {others}"]))
 

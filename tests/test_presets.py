@@ -10,7 +10,8 @@ from flowbelief.presets import preset, presets
 from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import simulate
 
-NAMES = ("history-best", "known-time-best", "filter-best", "temporal-best", "trajectory-best")
+NAMES = ("history-best", "known-time-best", "filter-best", "temporal-best", "trajectory-best",
+         "full-state-best")
 
 
 def test_every_preset_is_a_valid_configuration():
@@ -18,7 +19,8 @@ def test_every_preset_is_a_valid_configuration():
     for name in NAMES:
         config = RunConfig.from_dict(preset(name))
         assert config.task.kind == {"temporal-best": "temporal", "filter-best": "filter",
-                                    "trajectory-best": "trajectory"}.get(name, "history")
+                                    "trajectory-best": "trajectory",
+                                    "full-state-best": "filter"}.get(name, "history")
         assert config.task.known_time == (name == "known-time-best")
         # the pedestrian preset sees the steps alone (scenes differ in coordinate frames)
         assert config.model.inputs == InputConfig(absolute=name != "trajectory-best")

@@ -140,3 +140,20 @@ def test_config_round_trip() -> None:
                  SystemParticleFilter(model, data.config, particles=64, seed=3)):
         again = type(made).from_config(made.config())
         assert again.config() == made.config()
+
+
+def test_the_gaussian_shortcut_equals_the_system_density() -> None:
+    """A transition that is its Gaussian description is scored by one product per history;
+    the same particles scored through transition_log_prob give the same densities."""
+    model, data = _data("pendulum", 20, TaskConfig(kind="filter", min_history=3),
+                        Schedule(dt=0.2, horizon=3.0, every=3))
+    batch = data.batch(torch.arange(6))
+    pf = SystemParticleFilter(model, data.config, particles=256)
+    assert pf.gaussian_transition
+    fast = pf.predict(batch)
+    pf.gaussian_transition = False
+    slow = pf.predict(batch)
+    points = torch.cat([batch.target.double()[None], fast.sample((20,))])
+    points[1, :, 0] = math.pi - 1e-3  # near the wrap
+    torch.testing.assert_close(fast.log_prob(points), slow.log_prob(points), rtol=1e-9,
+                               atol=1e-9)

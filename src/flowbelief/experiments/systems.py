@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from flowbelief.config import RunConfig
+from flowbelief.files import read_json
 from flowbelief.runs.pipeline import evaluate_run, train_run
 from flowbelief.systems import make_system
 from flowbelief.systems.simulate import simulate_system
@@ -38,7 +39,8 @@ def compare(source: str, out: str | Path, *, parameters: dict | None = None,
             trajectories: int = 2000, iterations: int = 1500, seed: int = 0,
             task: dict | None = None, schedule: dict | None = None, particles: int = 4096,
             estimators: tuple[str, ...] = ESTIMATORS, preset: dict | None = None,
-            coverage_contexts: int = 2000, progress: bool = False) -> dict:
+            coverage_contexts: int = 2000, progress: bool = False,
+            reuse: bool = False) -> dict:
     """Simulate ``source`` (a system's name or ``PATH.py:CLASS``) and score ``estimators``
     on its held-out test pairs, each against the particle filter (paired, clustered by
     trajectory).
@@ -47,6 +49,8 @@ def compare(source: str, out: str | Path, *, parameters: dict | None = None,
         task: the task table (default: the filter task over the full state).
         schedule: the ``Schedule``'s options (default: every 2nd step observed).
         preset: a run table (``model``, ``train``) for the flow.
+        reuse: keep the runs in ``out`` already scored (``evaluation.json``): a rerun of
+            an interrupted comparison resumes.
 
     Returns:
         ``{kind: {"log_likelihood", "se", "coverage", "minus_pf", "minus_pf_se",
@@ -55,17 +59,23 @@ def compare(source: str, out: str | Path, *, parameters: dict | None = None,
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     system = make_system(source, parameters)
-    data = simulate_system(source, trajectories, out / "data.h5", seed=seed,
-                           parameters=parameters, **(schedule or {"every": 2}))
+    data = out / "data.h5"
+    if not (reuse and data.exists()):
+        simulate_system(source, trajectories, data, seed=seed, parameters=parameters,
+                        **(schedule or {"every": 2}))
     task = task or {"kind": "filter", "target": list(system.state_names)}
     order = ["pf", *[k for k in estimators if k != "pf"]]
     results: dict = {}
     for kind in order:
         start = time.perf_counter()
-        config = _config(data, kind, task, iterations, seed, preset, particles)
-        train_run(config, out / kind, progress=progress, force=True)
-        scores = evaluate_run(out / kind, against=None if kind == "pf" else out / "pf",
-                              coverage_contexts=coverage_contexts)
+        done = out / kind / "evaluation.json"
+        if reuse and done.exists():
+            scores = read_json(done)
+        else:
+            config = _config(data, kind, task, iterations, seed, preset, particles)
+            train_run(config, out / kind, progress=progress, force=True)
+            scores = evaluate_run(out / kind, against=None if kind == "pf" else out / "pf",
+                                  coverage_contexts=coverage_contexts)
         against = scores.get("against") or {}
         results[kind] = {"log_likelihood": scores["log_likelihood"],
                          "se": scores.get("log_likelihood_se"),

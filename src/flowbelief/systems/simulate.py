@@ -18,15 +18,14 @@ __all__ = ["GENERATOR", "Schedule", "block_size", "simulate", "simulate_blocks",
            "simulate_file", "simulate_system", "simulation_metadata"]
 
 import math
-from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from flowbelief.data.simulated import in_processes, write_blocks
 from flowbelief.data.trajectories import TrajectoryDataset, concatenate
 from flowbelief.limits import MAX_STEPS
 from flowbelief.schema import from_dict
@@ -158,20 +157,6 @@ def _one_block(entry: dict, schedule: Schedule, n: int, seed: int,
     return next(simulate_blocks(entry, schedule, n, seed, range(block, block + 1)))
 
 
-def _in_processes(entry: dict, schedule: Schedule, n: int, seed: int, blocks: range,
-                  workers: int) -> Iterator[TrajectoryDataset]:
-    """``simulate_blocks`` on a process pool, in block order (the system re-imported from
-    its record in each worker)."""
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        pending: deque = deque()
-        for b in blocks:
-            pending.append(pool.submit(_one_block, entry, schedule, n, seed, b))
-            if len(pending) >= 2 * workers:
-                yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
-
-
 def simulate_file(entry: dict, schedule: Schedule, n: int, path: str | Path, seed: int = 0,
                   workers: int = 1, progress: Callable[[int], None] | None = None) -> Path:
     """Simulate straight into an HDF5 file, block by block (atomic, sealed and checksummed
@@ -180,8 +165,6 @@ def simulate_file(entry: dict, schedule: Schedule, n: int, path: str | Path, see
     Raises:
         ValueError: bad counts; ``SystemModelError``: a system that breaks the protocol.
     """
-    from flowbelief.data.hdf5 import TrajectoryWriter  # here: hdf5 imports torch via files
-
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"the number of trajectories must be a positive integer, got {n!r}")
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
@@ -190,13 +173,9 @@ def simulate_file(entry: dict, schedule: Schedule, n: int, path: str | Path, see
     system = from_record(entry)  # checked here, before a file is opened
     metadata = simulation_metadata(entry, system, schedule, n, seed)
     made = (simulate_blocks(entry, schedule, n, seed, blocks) if workers == 1
-            else _in_processes(entry, schedule, n, seed, blocks, workers))
-    with TrajectoryWriter(path, metadata) as writer:
-        for block in made:
-            writer.append(block)
-            if progress is not None:
-                progress(len(block))
-    return Path(path)
+            else in_processes(_one_block, ((entry, schedule, n, seed, b) for b in blocks),
+                              workers))
+    return write_blocks(path, metadata, made, progress)
 
 
 def simulate_system(source: str, n: int, out: str | Path, *, seed: int = 0,

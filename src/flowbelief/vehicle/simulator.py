@@ -38,13 +38,12 @@ __all__ = [
 ]
 
 import dataclasses
-from collections import deque
 from collections.abc import Callable, Iterator
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
+from flowbelief.data.simulated import in_processes, write_blocks
 from flowbelief.data.trajectories import BLOCK_TRAJECTORIES, TrajectoryDataset, concatenate
 from flowbelief.vehicle.model import VehicleConfig, VehicleModel
 
@@ -246,9 +245,6 @@ def simulate_file(
     Returns:
         ``path``.
     """
-    # here: data.hdf5 imports torch (via files), and --help's vehicle options import this module
-    from flowbelief.data.hdf5 import TrajectoryWriter
-
     _check_counts(n, seed)
     _check_points(config, n, MAX_FILE_POINTS, "in one simulation written to a file")
     if not isinstance(workers, int) or workers < 1:
@@ -266,30 +262,12 @@ def simulate_file(
     if workers == 1:
         made = simulate_blocks(config, n, seed, blocks)
     else:
-        made = _in_processes(config, n, seed, blocks, workers)
-    with TrajectoryWriter(path, metadata) as writer:
-        for block in made:
-            writer.append(block)
-            if progress is not None:
-                progress(len(block))
-    return Path(path)
+        made = in_processes(_one_block, ((config, n, seed, b) for b in blocks), workers)
+    return write_blocks(path, metadata, made, progress)
 
 
 def _one_block(config: VehicleConfig, n: int, seed: int, block: int) -> TrajectoryDataset:
     return next(simulate_blocks(config, n, seed, range(block, block + 1)))
-
-
-def _in_processes(config: VehicleConfig, n: int, seed: int, blocks: range,
-                  workers: int) -> Iterator[TrajectoryDataset]:
-    """``simulate_blocks`` on a process pool, in block order, ``2 * workers`` in flight."""
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        pending: deque = deque()
-        for b in blocks:
-            pending.append(pool.submit(_one_block, config, n, seed, b))
-            if len(pending) >= 2 * workers:
-                yield pending.popleft().result()
-        while pending:
-            yield pending.popleft().result()
 
 
 def merge_parts(paths: list[str | Path], out: str | Path) -> Path:
