@@ -42,8 +42,39 @@ def _pf_seeds(out: Path, seeds: list[int], particles: int) -> list[float]:
     return values
 
 
+ORDER = ("linear-gaussian", "pendulum", "bearing-only")
+
+
+def _ll(result: dict) -> str:
+    value, se = result["log_likelihood"], result["se"]
+    if abs(value) >= 1e4:
+        return f"{value:.2g}"
+    return f"{value:.3f} ± {se:.3f}" if se is not None and abs(value) < 100 else f"{value:.0f}"
+
+
+def summarize(path: Path) -> str:
+    """The docs' table from the records in the folder ``path``."""
+    lines = ["| system | flow | pf (seeds 0 / 1 / 2) | ukf | ekf | flow - pf | "
+             "coverage 0.68 / 0.95: flow, pf |", "|---|---|---|---|---|---|---|"]
+    for name in ORDER:
+        record = read_json(Path(path) / f"{name}.json")
+        r = record["results"]
+        pf = [r["pf"]["log_likelihood"], *record["pf_other_seeds"]]
+        pfs = " / ".join(f"{v:.3f}" if abs(v) < 100 else f"{v:,.0f}" for v in pf)
+        flow = r["flow"]
+        gap = (f"{flow['minus_pf']:+.3f} ± {flow['minus_pf_se']:.3f}"
+               if abs(r["pf"]["log_likelihood"]) < 100 else "(the pf fails)")
+        cover = ", ".join(" / ".join(f"{r[k]['coverage'][c]:.3f}" for c in ("0.68", "0.95"))
+                          for k in ("flow", "pf"))
+        lines.append(f"| {name} | {_ll(flow)} | {pfs} | {_ll(r['ukf'])} | {_ll(r['ekf'])} | "
+                     f"{gap} | {cover} |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--summarize", type=Path, default=None,
+                        help="print the docs' table from the records in this folder")
     parser.add_argument("--systems", default="pendulum,bearing-only,linear-gaussian")
     parser.add_argument("--trajectories", type=int, default=1000)
     parser.add_argument("--iterations", type=int, default=1500)
@@ -52,6 +83,9 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/systems"))
     parser.add_argument("--work", type=Path, default=Path("/tmp/flowbelief-systems"))
     args = parser.parse_args()
+    if args.summarize is not None:
+        print(summarize(args.summarize))
+        return
     args.out.mkdir(parents=True, exist_ok=True)
     for name in args.systems.split(","):
         target = args.out / f"{name}.json"
@@ -70,7 +104,8 @@ def main() -> None:
                   "machine": {"cpus": os.cpu_count(), "torch": torch.__version__,
                               "python": platform.python_version()},
                   "command": "python -m benchmarks.systems " + " ".join(
-                      f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items())}
+                      f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
+                      if k != "summarize")}
         write_json(record, target)
         print("\n".join([name, *comparison_table(results),
                          f"pf with seeds {seeds}: {others}"]))

@@ -14,10 +14,12 @@ __all__ = ["checked_dims", "circular_dims", "circular_mean", "wrap", "wrap_array
 
 import math
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
-from torch import Tensor
+
+if TYPE_CHECKING:  # the tensor functions import torch when called: tasks import this
+    from torch import Tensor  # module, and the command line's --help must not load torch
 
 PI = math.pi
 TAU = 2 * math.pi
@@ -26,6 +28,8 @@ TAU = 2 * math.pi
 def wrap(x: Tensor) -> Tensor:
     """``x`` wrapped to ``[-pi, pi)``, elementwise; values already there are kept as they
     are (bit for bit), and rounding never leaves ``pi`` itself."""
+    import torch
+
     inside = (x >= -PI) & (x < PI)
     wrapped = torch.remainder(x + PI, TAU) - PI
     wrapped = torch.where(wrapped >= PI, wrapped - TAU, wrapped)
@@ -35,6 +39,8 @@ def wrap(x: Tensor) -> Tensor:
 def wrap_dims(x: Tensor, dims: Tensor | Sequence[int]) -> Tensor:
     """``x [..., D]`` with its features ``dims`` wrapped (``wrap``), the others as they are
     (out of place; gradients pass, the wrap's derivative is 1)."""
+    import torch
+
     index = torch.as_tensor(dims, dtype=torch.long, device=x.device)
     if index.numel() == 0:
         return x

@@ -22,6 +22,7 @@ from flowbelief import registry
 from flowbelief.cli import main
 from flowbelief.data import hdf5 as datasets
 from flowbelief.evaluation.blocks import BUDGET_ENV, BoundedMixture, blocked_log_prob
+from flowbelief.systems.simulate import simulate_system
 from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import simulate
 
@@ -33,7 +34,7 @@ BUDGET_MB = 16
 # commit before SBC and TARP), but 1.07-1.11 GB inside the whole suite on two workers (three
 # runs, CI's included; cause not found yet): stated at 1.5 GB, as the particle filter's.
 PEAK_MB = {"flow": 256, "gap-flow": 256, "mdn": 256, "cvae": 256, "ukf": 1536, "pf": 1536,
-           "cv-kalman": 256, "cv": 256}
+           "ekf": 256, "cv-kalman": 256, "cv": 256}
 
 TINY = {
     "flow": ["--iterations", "2"],
@@ -43,6 +44,7 @@ TINY = {
              "--set", "model.options.layers=2"],
     "ukf": [],
     "pf": ["--set", "model.options.particles=256"],
+    "ekf": ["--task", "filter"],  # a system's filter: on the pendulum's data
     "cv-kalman": [],
     "cv": ["--known-time"],
 }
@@ -52,7 +54,7 @@ import json, sys
 import flowbelief.runs.pipeline as pipeline
 import flowbelief.models.cvae, flowbelief.models.mdn, flowbelief.models.gap_flow
 import flowbelief.filters.particle, flowbelief.filters.ukf, flowbelief.filters.cv_kalman
-import flowbelief.filters.constant_velocity
+import flowbelief.filters.constant_velocity, flowbelief.filters.ekf
 
 def hwm():
     for line in open("/proc/self/status"):
@@ -70,9 +72,12 @@ def runs(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("memory")
     data = root / "b.h5"
     datasets.save(simulate(VehicleConfig.bimodal(), 600, seed=5), data)
+    pendulum = root / "p.h5"
+    simulate_system("pendulum", 200, pendulum, every=2)
     runner = CliRunner()
     for kind, args in TINY.items():
-        result = runner.invoke(main, ["train", "--data", str(data), "--model", kind,
+        source = pendulum if kind == "ekf" else data
+        result = runner.invoke(main, ["train", "--data", str(source), "--model", kind,
                                       "--conditioner", "gru", "--batch-size", "64",
                                       *args, "--out", str(root / kind), "-q"])
         assert result.exit_code == 0, result.output
