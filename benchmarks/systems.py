@@ -31,8 +31,8 @@ from flowbelief.runs.pipeline import evaluate_run, train_run
 def _pf_seeds(out: Path, seeds: list[int], particles: int) -> list[float]:
     """The PF's mean log-likelihood with other seeds, on the same pairs (its MC error)."""
     values = []
+    table = tomllib.loads((out / "pf" / "config.toml").read_text())
     for seed in seeds:
-        table = tomllib.loads((out / "pf" / "config.toml").read_text())
         table["model"] = {"kind": "pf", "options": {"particles": particles, "seed": seed}}
         run = out / f"pf-seed{seed}"
         if not (run / "evaluation.json").exists():

@@ -190,8 +190,7 @@ def _simulate_system(source: str, scenario: str | None, settings: tuple[str, ...
         refused.insert(0, f"SCENARIO {scenario}")
     if refused:
         raise FlowbeliefCLIError(f"{', '.join(refused)}: for the vehicle, not with --system")
-    if out.exists() and not force:
-        raise FlowbeliefCLIError(f"{out} exists; pass --force to overwrite it")
+    check_outputs([out], force, [])
     parameters = {}
     for item in settings:
         key, value = parse_setting(item)

@@ -82,6 +82,7 @@ class ParticleBelief(Distribution):
         self.previous, self.previous_logw = previous, _normalized(previous_logw)
         self.particles, self.logw = particles, _normalized(logw)
         self.z, self.observed, self.times = z, observed, times
+        self.any_observed = bool(observed.any())
         self.order = torch.as_tensor(order)
         self.inverse = torch.argsort(self.order)
         b, p, _ = previous.shape
@@ -147,11 +148,13 @@ class ParticleBelief(Distribution):
             chunk = flat[start:start + step]  # [n, B, Dx]
             n = chunk.shape[0]
             density = torch.logsumexp(self.previous_logw + self._moved(chunk), dim=-1)
-            seen = self.system.observation_log_prob(
-                self.z[None].expand(n, b, -1).reshape(n * b, -1), chunk.reshape(n * b, dx),
-                self.times[None].expand(n, b).reshape(-1)).reshape(n, b)
-            out[start:start + n] = density + torch.where(self.observed, seen - self.log_evidence,
-                                                         torch.zeros_like(seen))
+            if self.any_observed:  # the filter task's factor p(z_s | x) / p(z_s | z_before)
+                seen = self.system.observation_log_prob(
+                    self.z[None].expand(n, b, -1).reshape(n * b, -1), chunk.reshape(n * b, dx),
+                    self.times[None].expand(n, b).reshape(-1)).reshape(n, b)
+                density = density + torch.where(self.observed, seen - self.log_evidence,
+                                                torch.zeros_like(seen))
+            out[start:start + n] = density
         return out.reshape(shape)
 
 
@@ -205,10 +208,10 @@ class SystemParticleFilter(SystemFilter):
         residual = x_next - system.transition_mean(x, t, dt)
         angles = system.state_angles
         residual = torch.where(angles, wrap_angle(residual), residual)
-        gaussian = torch.distributions.MultivariateNormal(
-            torch.zeros_like(residual), system.process_noise(x, t, dt)).log_prob(residual)
-        given = system.transition_log_prob(x_next, x, t, dt)
         noise = system.process_noise(x, t, dt)
+        gaussian = torch.distributions.MultivariateNormal(
+            torch.zeros_like(residual), noise).log_prob(residual)
+        given = system.transition_log_prob(x_next, x, t, dt)
         shared = bool(torch.allclose(noise, noise[:1].expand_as(noise), rtol=0, atol=0))
         return shared and bool(torch.allclose(given, gaussian, rtol=1e-9, atol=1e-9))
 
@@ -255,7 +258,7 @@ class SystemParticleFilter(SystemFilter):
     def run(self, grid: TimeGrid, leaders: Tensor, rows: Tensor) -> tuple[Tensor, ...]:
         """Filter the leaders of ``rows`` up to their last target step and read each row's
         belief at its own target step: ``(previous, previous_logw, particles, logw, z,
-        observed, times)`` for ``ParticleBelief``."""
+        observed, times, log_evidence)`` for ``ParticleBelief``."""
         system, dt, p = self.system, self.schedule.dt, self.particles
         dx = system.state_dim
         own = torch.unique(leaders[rows])  # the filters to run
@@ -276,7 +279,9 @@ class SystemParticleFilter(SystemFilter):
         z_out = torch.zeros(n, system.observation_dim, dtype=torch.float64)
         observed = torch.zeros(n, dtype=torch.bool)
         evidence = torch.zeros(n, dtype=torch.float64)
-        self._weigh(x, logw, torch.arange(len(own)), obs_at, obs, 0, generator)
+        first = torch.arange(len(own))
+        self._weigh(x, logw, first, obs_at, obs, 0)
+        self._renew(x, logw, first, generator)
         for k in range(1, int(reach.max()) + 1):
             active = torch.nonzero(reach >= k)[:, 0]
             previous, previous_logw = x[active], logw[active]
@@ -297,8 +302,7 @@ class SystemParticleFilter(SystemFilter):
                     evidence[finishing[seen]] = self._evidence(
                         previous[local[seen]], previous_logw[local[seen]],
                         z_out[finishing[seen]], k, generator)
-            logw[active] = _normalized(logw[active])
-            self._resample(x, logw, active, generator)
+            self._renew(x, logw, active, generator)
         return (*saved, z_out, observed, ends.to(torch.float64) * dt, evidence)
 
     def _evidence(self, previous: Tensor, previous_logw: Tensor, z: Tensor, k: int,
@@ -316,9 +320,9 @@ class SystemParticleFilter(SystemFilter):
         return torch.logsumexp(weights + seen, dim=-1)
 
     def _weigh(self, x: Tensor, logw: Tensor, active: Tensor, obs_at: Tensor, obs: Tensor,
-               k: int, generator: torch.Generator | None = None) -> None:
+               k: int) -> None:
         """Multiply, in place, the weights of the active filters observed at step ``k`` by
-        the observation's likelihood (and, with a ``generator``, normalize and resample)."""
+        the observation's likelihood."""
         p, dx = self.particles, self.system.state_dim
         rows = active[obs_at[active, k] >= 0]
         if len(rows):
@@ -326,13 +330,12 @@ class SystemParticleFilter(SystemFilter):
             t = torch.full((len(rows) * p,), k * self.schedule.dt, dtype=torch.float64)
             logw[rows] += self.system.observation_log_prob(
                 z.repeat_interleave(p, 0), x[rows].reshape(-1, dx), t).reshape(-1, p)
-        if generator is not None:
-            logw[active] = _normalized(logw[active])
-            self._resample(x, logw, active, generator)
 
-    def _resample(self, x: Tensor, logw: Tensor, active: Tensor,
-                  generator: torch.Generator) -> None:
-        """Resample, in place, the active rows whose ESS fell below the threshold."""
+    def _renew(self, x: Tensor, logw: Tensor, active: Tensor,
+               generator: torch.Generator) -> None:
+        """Normalize the active rows' weights and resample, in place, those whose ESS fell
+        below the threshold."""
+        logw[active] = _normalized(logw[active])
         w = torch.exp(logw[active])
         ess = 1.0 / (w * w).sum(-1)
         low = active[ess < self.resample_threshold * self.particles]

@@ -68,6 +68,8 @@ import torch
 from torch import Tensor
 from torch.distributions import MultivariateNormal
 
+from flowbelief.angles import wrap
+
 # the four methods of the Gaussian description (all or none)
 GAUSSIAN_METHODS = ("transition_mean", "process_noise", "observation_mean",
                     "observation_noise")
@@ -117,8 +119,9 @@ def has_transition_density(system: object) -> bool:
 
 
 def wrap_angle(values: Tensor) -> Tensor:
-    """``values`` wrapped to ``[-pi, pi)``."""
-    return torch.remainder(values + math.pi, 2 * math.pi) - math.pi
+    """``values`` wrapped to ``[-pi, pi)`` (``flowbelief.angles.wrap``: values already there
+    kept bit for bit, never ``pi`` itself)."""
+    return wrap(values)
 
 
 def normal_log_prob(value: Tensor, mean: Tensor, std: float | Tensor) -> Tensor:

@@ -13,7 +13,6 @@ __all__ = ["CheckedSystem", "SystemModelError"]
 
 import dataclasses
 import math
-from collections.abc import Callable
 
 import torch
 from torch import Tensor
@@ -193,32 +192,31 @@ class CheckedSystem:
                                  self._call("transition_log_prob", x_next, x, t, dt),
                                  x.shape[0])
 
-    def _gaussian(self, method: str) -> Callable[..., Tensor]:
+    def _require_gaussian(self) -> None:
         if not self.gaussian:
             raise SystemModelError(
                 f"{self.name} gives no Gaussian description ({', '.join(GAUSSIAN_METHODS)})")
-        return getattr(self.system, method)
 
     def transition_mean(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
         """``[n, Dx]`` the checked transition mean."""
-        self._gaussian("transition_mean")
+        self._require_gaussian()
         return self._rows("transition_mean", self._call("transition_mean", x, t, dt),
                           tuple(x.shape))
 
     def process_noise(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
         """``[n, Dx, Dx]`` the checked process noise covariance."""
-        self._gaussian("process_noise")
+        self._require_gaussian()
         return self._noise("process_noise", self._call("process_noise", x, t, dt),
                            x.shape[0], self.state_dim)
 
     def observation_mean(self, x: Tensor, t: float | Tensor) -> Tensor:
         """``[n, Dz]`` the checked observation mean."""
-        self._gaussian("observation_mean")
+        self._require_gaussian()
         return self._rows("observation_mean", self._call("observation_mean", x, t),
                           (x.shape[0], self.observation_dim))
 
     def observation_noise(self, x: Tensor, t: float | Tensor) -> Tensor:
         """``[n, Dz, Dz]`` the checked observation noise covariance."""
-        self._gaussian("observation_noise")
+        self._require_gaussian()
         return self._noise("observation_noise", self._call("observation_noise", x, t),
                            x.shape[0], self.observation_dim)
