@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from flowbelief.systems import CheckedSystem, SystemModelError
-from flowbelief.systems.linear import LinearGaussian
+from flowbelief.systems.linear import ControlledLinear, LinearGaussian
 from flowbelief.systems.pendulum import Pendulum
 
 
@@ -79,8 +79,16 @@ def test_declarations_are_checked() -> None:
     class Inputs(LinearGaussian):
         input_names = ("odometry",)
 
-    with pytest.raises(SystemModelError, match="input_names: known inputs are not supported"):
+    with pytest.raises(SystemModelError, match="declares input_names but lacks the method "
+                                               "inputs"):
         CheckedSystem(Inputs())
+
+    @dataclass
+    class Clash(ControlledLinear):
+        input_names = ("measured",)
+
+    with pytest.raises(SystemModelError, match="named both an observation and an input"):
+        CheckedSystem(Clash())
 
     class NotData(LinearGaussian):
         pass
@@ -103,3 +111,27 @@ def test_asymmetric_noise_is_refused() -> None:
                                                                         [0.0, 1.0]]))
     with pytest.raises(SystemModelError, match="process_noise\\(\\) is not symmetric"):
         CheckedSystem(broken).process_noise(torch.zeros(2, 2), 0.0, 0.1)
+
+
+def test_inputs_are_checked_where_they_are_passed() -> None:
+    x = torch.zeros(3, 2, dtype=torch.float64)
+    controlled = CheckedSystem(ControlledLinear())
+    assert controlled.input_names == ("acceleration",) and controlled.recorded_dim == 2
+    u = torch.ones(3, 1, dtype=torch.float64)
+    assert controlled.transition(x, 0.0, 0.1, _gen(), u).shape == (3, 2)
+    with pytest.raises(SystemModelError, match=r"transition\(\) needs its inputs "
+                                               r"\(acceleration\)"):
+        controlled.transition(x, 0.0, 0.1, _gen())
+    with pytest.raises(SystemModelError, match=r"inputs must be finite, of shape \(3, 1\); "
+                                               r"got \(3, 2\)"):
+        controlled.transition_mean(x, 0.0, 0.1, torch.ones(3, 2))
+    with pytest.raises(SystemModelError, match="inputs must be finite"):
+        controlled.process_noise(x, 0.0, 0.1, torch.full((3, 1), torch.nan))
+    with pytest.raises(SystemModelError, match="was given inputs, but LinearGaussian "
+                                               "declares no input_names"):
+        CheckedSystem(LinearGaussian()).transition(x, 0.0, 0.1, _gen(), u)
+    broken = dataclass(type("Broken", (ControlledLinear,), {
+        "inputs": lambda self, t, u, z, g: torch.zeros(z.shape[0], 2)}))()
+    with pytest.raises(SystemModelError, match=r"inputs\(\) returned shape \(3, 2\); "
+                                               r"expected \(3, 1\)"):
+        CheckedSystem(broken).inputs(0.0, torch.zeros(3, 0, 1), torch.zeros(3, 1, 1), _gen())

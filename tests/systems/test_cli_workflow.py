@@ -63,3 +63,31 @@ def test_bad_targets_and_systems_get_one_clear_error(tmp_path: Path) -> None:
     result = CliRunner().invoke(main, ["train", "--data", str(vehicle), "--task", "filter",
                                        "--model", "ekf", "--out", str(tmp_path / "e")])
     assert result.exit_code != 0 and "needs data simulated from a system" in result.output
+
+
+def test_a_system_with_inputs_through_the_cli(tmp_path: Path) -> None:
+    """The inputs are recorded beside the observations; the flow reads them in its context,
+    the filters in their predicts; the exact Kalman filter (ekf) is the yardstick."""
+    data = tmp_path / "c.h5"
+    result = CliRunner().invoke(main, ["simulate", "--system", "linear-controlled", "-n", "10",
+                                       "-o", str(data)])
+    assert result.exit_code != 0 and "observe every step (--every 1)" in result.output
+    out = _ok("simulate", "--system", "linear-controlled", "-n", "80", "--every", "1",
+              "--horizon", "2", "-o", str(data))
+    assert "inputs acceleration" in out
+    common = ["--data", str(data), "--task", "filter"]
+    _ok("train", *common, "--model", "ekf", "--out", str(tmp_path / "ekf"))
+    _ok("train", *common, "--model", "pf", "--set", "model.options.particles=1024",
+        "--out", str(tmp_path / "pf"))
+    _ok("train", *common, "--iterations", "200", "--batch-size", "128",
+        "--out", str(tmp_path / "flow"))
+    for kind in ("pf", "flow"):
+        scored = json.loads(_ok("evaluate", str(tmp_path / kind), "--against",
+                                str(tmp_path / "ekf"), "--json", "--coverage-contexts", "50"))
+        gap = scored["log_likelihood"] - scored["against"]["log_likelihood"]
+        assert scored["against"]["n"] > 100 and math.isfinite(gap), kind
+        assert gap < 0.1, (kind, gap)  # nothing beats the exact filter beyond its noise
+    result = CliRunner().invoke(main, ["train", *common[:2], "--task", "history",
+                                       "--known-time", "--model", "ekf",
+                                       "--out", str(tmp_path / "h")])
+    assert result.exit_code != 0 and "future inputs" in result.output, result.output

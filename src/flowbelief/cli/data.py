@@ -206,9 +206,11 @@ def _simulate_system(source: str, scenario: str | None, settings: tuple[str, ...
                       workers=workers, progress=bar.update)
     with datasets.TrajectoryFile(out) as written:
         points, count = written.num_points, len(written)
+    inputs = f"; inputs {', '.join(made.input_names)}" if made.input_names else ""
     click.echo(f"wrote {out}: {count} trajectories of {made.name}, {points} points "
                f"(states {', '.join(made.state_names)}; observations "
-               f"{', '.join(made.observation_names)}; blocks of {block_size(schedule):,})")
+               f"{', '.join(made.observation_names)}{inputs}; blocks of "
+               f"{block_size(schedule):,})")
 
 
 # the simulate options of the vehicle alone, refused with --system

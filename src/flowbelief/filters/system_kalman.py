@@ -15,7 +15,9 @@ every predict and update, and the belief is a ``WrappedNormal``.
 Tasks: ``filter`` (the state at the last observation), ``history`` with ``known_time``
 (the prediction at the target time), ``temporal`` (the prediction at the context's time,
 no observation). A history task with an unknown target time is refused (the vehicle's
-filters mix over the gap; these do not yet).
+filters mix over the gap; these do not yet). A system with known inputs: the filter task
+only (each predict takes the input recorded with the step it reaches,
+``SystemFilter.split``).
 
 References:
     Wan, van der Merwe. The unscented Kalman filter for nonlinear estimation (2000).
@@ -135,17 +137,22 @@ class SystemKalmanFilter(SystemFilter):
             raise ConfigError(f"{self.system.name}.{function}() has a non-finite Jacobian")
         return jac.permute(1, 0, 2)
 
-    def _predict(self, mean: Tensor, cov: Tensor, t: float, dt: float) -> tuple[Tensor, Tensor]:
+    def _predict(self, mean: Tensor, cov: Tensor, t: float, dt: float,
+                 u: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """One predict over ``dt`` from ``t`` (``u`` ``[B, Du]``: the step's inputs)."""
         angles = self.system.state_angles
-        noise = self.system.process_noise(mean, t, dt)
+        given = () if u is None else (u,)
+        noise = self.system.process_noise(mean, t, dt, *given)
         if self.method == "ekf":
-            jac = self._jacobian("transition_mean", mean, t, dt)
-            new = self.system.transition_mean(mean, t, dt)
+            jac = self._jacobian("transition_mean", mean, t, dt, *given)
+            new = self.system.transition_mean(mean, t, dt, *given)
             cov = jac @ cov @ jac.transpose(-1, -2) + noise
         else:
             sigmas = self._sigma_points(mean, cov)
             b, k, d = sigmas.shape
-            moved = self.system.transition_mean(sigmas.reshape(b * k, d), t, dt).reshape(b, k, d)
+            spread = () if u is None else (u.repeat_interleave(k, 0),)
+            moved = self.system.transition_mean(sigmas.reshape(b * k, d), t, dt,
+                                                *spread).reshape(b, k, d)
             new = _circular_mean(moved, self.wm, angles)
             dev = _deviations(moved, new[:, None], angles)
             cov = torch.einsum("k,bki,bkj->bij", self.wc, dev, dev) + noise
@@ -190,12 +197,13 @@ class SystemKalmanFilter(SystemFilter):
         cov = cov0.expand(b, -1, -1).clone()
         out_mean, out_cov = mean.clone(), cov.clone()
         obs_at = torch.as_tensor(grid.obs_at)
-        obs = torch.as_tensor(grid.obs)
+        obs, inputs = self.split(grid)
         end = torch.as_tensor(grid.end)
         dt = self.schedule.dt
         for k in range(int(end.max()) + 1):
             if k > 0:
-                mean, cov = self._predict(mean, cov, (k - 1) * dt, dt)
+                mean, cov = self._predict(mean, cov, (k - 1) * dt, dt,
+                                          None if inputs is None else inputs[:, k])
             seen = obs_at[:, k] >= 0
             if bool(seen.any()):
                 rows = torch.nonzero(seen)[:, 0]
@@ -209,7 +217,7 @@ class SystemKalmanFilter(SystemFilter):
     def predict(self, batch: Batch) -> Distribution:
         """The belief over the target columns for each history of ``batch`` (a
         ``WrappedNormal`` with batch shape ``[B]``, float64)."""
-        grid = TimeGrid.from_batch(batch, self.schedule, self.task, self.system.observation_dim)
+        grid = TimeGrid.from_batch(batch, self.schedule, self.task, self.system.recorded_dim)
         with torch.no_grad():
             mean, cov = self.run(grid)
         index = torch.as_tensor(self.targets)

@@ -22,6 +22,7 @@ from torch import Tensor
 from torch.distributions import Distribution, MultivariateNormal, constraints
 
 from flowbelief.data.tasks import TaskConfig
+from flowbelief.filters.time_grid import TimeGrid
 from flowbelief.schema import ConfigError, from_dict
 from flowbelief.systems.base import wrap_angle
 from flowbelief.systems.checks import CheckedSystem
@@ -118,6 +119,36 @@ class SystemFilter:
         self.schedule = Schedule.from_dict(self.model["schedule"])
         self.task = task
         self.targets = target_indices(self.system, task)
+        if self.system.input_names and not task.target_at_last_observation:
+            raise ConfigError(
+                f"{self.system.name} has inputs ({', '.join(self.system.input_names)}): its "
+                "filters answer the filter task (task.kind = 'filter'), whose history holds "
+                "every input up to the target; a prediction ahead would need the future "
+                "inputs")
+
+    def split(self, grid: TimeGrid) -> tuple[Tensor, Tensor | None]:
+        """The observations ``[B, L, Dz]`` of ``grid`` (whose points record ``Dz + Du``
+        columns) and, for a system with inputs, ``[B, steps + 1, Du]`` the input that led
+        to each step (row ``k``: ``u_{k-1}``, over ``[t_{k-1}, t_k)``), else None.
+
+        Raises:
+            ConfigError: a history of a system with inputs that skips a step before its
+                target (its input is unknown).
+        """
+        dz = self.system.observation_dim
+        obs = torch.as_tensor(grid.obs)
+        if not self.system.input_names:
+            return obs, None
+        obs_at = torch.as_tensor(grid.obs_at)
+        end = torch.as_tensor(grid.end)
+        needed = torch.arange(obs_at.shape[1])[None] <= end[:, None]
+        if bool((needed & (obs_at < 0)).any()):
+            raise ConfigError(f"a history of {self.system.name} skips a step before its "
+                              "target: the input over that step is unknown (systems with "
+                              "inputs are recorded at every step)")
+        rows = torch.arange(len(grid))[:, None]
+        inputs = obs[rows, obs_at.clamp_min(0), dz:]
+        return obs[..., :dz], torch.where(needed[..., None], inputs, torch.zeros_like(inputs))
 
     def options(self) -> dict:  # pragma: no cover - every filter defines it
         """The keyword options the filter was made with."""

@@ -17,7 +17,8 @@ sampling-importance-resampling). Both converge to the exact belief as ``P`` grow
 Monte-Carlo error at a given ``P`` is measured by repeating the filter with other seeds
 (``docs/systems.md``).
 
-Tasks: those of ``system_kalman`` (filter, temporal, known-time history); targets: states
+Tasks: those of ``system_kalman`` (filter, temporal, known-time history; the filter task
+for a system with inputs, each move taking the input recorded with its step); targets: states
 of the system (any subset is refused unless it is the full state, in any order: a
 marginal of the mixture has no closed form).
 """
@@ -44,6 +45,11 @@ from flowbelief.systems.checks import CheckedSystem
 SCORE_BLOCK = 4_000_000  # transition densities evaluated at once by ParticleBelief.log_prob
 
 
+def _given(u: Tensor | None) -> tuple[Tensor, ...]:
+    """``(u,)`` for a system with inputs, ``()`` without (``u`` None or ``[n, 0]``)."""
+    return () if u is None or u.shape[-1] == 0 else (u,)
+
+
 def _normalized(logw: Tensor) -> Tensor:
     return logw - torch.logsumexp(logw, dim=-1, keepdim=True)
 
@@ -67,7 +73,9 @@ class ParticleBelief(Distribution):
         particles: ``[B, P, Dx]`` at ``s``; logw: ``[B, P]`` their posterior weights.
         z: ``[B, Dz]`` the observation at ``s`` where ``observed``; observed: ``[B]`` bool.
         times: ``[B]`` the target times ``t_s``; log_evidence: ``[B]`` the estimate of
-            ``log p(z_s | z_before)`` where observed; order: the target's state indices.
+            ``log p(z_s | z_before)`` where observed; inputs: ``[B, Du]`` the input over
+            the last transition (``Du = 0``: a system without inputs); order: the target's
+            state indices.
     """
 
     arg_constraints: dict = {}
@@ -76,9 +84,10 @@ class ParticleBelief(Distribution):
 
     def __init__(self, system: CheckedSystem, dt: float, previous: Tensor,
                  previous_logw: Tensor, particles: Tensor, logw: Tensor, z: Tensor,
-                 observed: Tensor, times: Tensor, log_evidence: Tensor, order: list[int],
-                 gaussian: bool = False) -> None:
+                 observed: Tensor, times: Tensor, log_evidence: Tensor, inputs: Tensor,
+                 order: list[int], gaussian: bool = False) -> None:
         self.system, self.dt, self.gaussian = system, dt, gaussian
+        self.inputs = inputs
         self.previous, self.previous_logw = previous, _normalized(previous_logw)
         self.particles, self.logw = particles, _normalized(logw)
         self.z, self.observed, self.times = z, observed, times
@@ -90,8 +99,10 @@ class ParticleBelief(Distribution):
         if gaussian:  # the transition is its Gaussian description, one noise for all
             flat_prev = previous.reshape(b * p, -1)
             before = (times - dt).repeat_interleave(p)
-            means = system.transition_mean(flat_prev, before, dt).reshape(b, p, -1)
-            root = torch.linalg.cholesky(system.process_noise(flat_prev[:1], before[:1], dt)[0])
+            spread = _given(inputs.repeat_interleave(p, 0))
+            means = system.transition_mean(flat_prev, before, dt, *spread).reshape(b, p, -1)
+            root = torch.linalg.cholesky(system.process_noise(
+                flat_prev[:1], before[:1], dt, *(u[:1] for u in spread))[0])
             self.whiten = torch.linalg.solve_triangular(
                 root, torch.eye(root.shape[-1], dtype=root.dtype), upper=False)
             self.white_means = means @ self.whiten.T  # [B, P, Dx]
@@ -121,7 +132,9 @@ class ParticleBelief(Distribution):
         x_next = chunk[:, :, None].expand(n, b, p, dx).reshape(-1, dx)
         x_prev = self.previous[None].expand(n, b, p, dx).reshape(-1, dx)
         t = (self.times - self.dt)[None, :, None].expand(n, b, p).reshape(-1)
-        return self.system.transition_log_prob(x_next, x_prev, t, self.dt).reshape(n, b, p)
+        u = self.inputs[None, :, None].expand(n, b, p, -1).reshape(n * b * p, -1)
+        return self.system.transition_log_prob(x_next, x_prev, t, self.dt,
+                                               *_given(u)).reshape(n, b, p)
 
     @property
     def mean(self) -> Tensor:
@@ -204,14 +217,19 @@ class SystemParticleFilter(SystemFilter):
         generator = torch.Generator().manual_seed(12345)
         x = system.initial(64, generator)
         t = torch.rand(64, generator=generator, dtype=torch.float64) * self.schedule.horizon
-        x_next = system.transition(x, t, dt, generator)
-        residual = x_next - system.transition_mean(x, t, dt)
+        u = ()  # a system with inputs: its first inputs, from a first observation
+        if system.input_names:
+            z = system.observe(x, 0.0, generator)[:, None]
+            u = (system.inputs(0.0, torch.zeros(64, 0, system.input_dim, dtype=torch.float64),
+                               z, generator),)
+        x_next = system.transition(x, t, dt, generator, *u)
+        residual = x_next - system.transition_mean(x, t, dt, *u)
         angles = system.state_angles
         residual = torch.where(angles, wrap_angle(residual), residual)
-        noise = system.process_noise(x, t, dt)
+        noise = system.process_noise(x, t, dt, *u)
         gaussian = torch.distributions.MultivariateNormal(
             torch.zeros_like(residual), noise).log_prob(residual)
-        given = system.transition_log_prob(x_next, x, t, dt)
+        given = system.transition_log_prob(x_next, x, t, dt, *u)
         shared = bool(torch.allclose(noise, noise[:1].expand_as(noise), rtol=0, atol=0))
         return shared and bool(torch.allclose(given, gaussian, rtol=1e-9, atol=1e-9))
 
@@ -227,7 +245,7 @@ class SystemParticleFilter(SystemFilter):
 
     def predict(self, batch: Batch) -> Distribution:
         """The belief over the full state at each history's target step."""
-        grid = TimeGrid.from_batch(batch, self.schedule, self.task, self.system.observation_dim)
+        grid = TimeGrid.from_batch(batch, self.schedule, self.task, self.system.recorded_dim)
         if int(grid.end.min()) < 1:
             raise ConfigError("the particle filter scores a target at t = 0 only with the "
                               "initial state's density, which systems do not give: use "
@@ -237,7 +255,7 @@ class SystemParticleFilter(SystemFilter):
             parts = [self.run(grid, leaders, rows)
                      for rows in torch.arange(len(grid)).split(self.chunk_rows)]
         return ParticleBelief(self.system, self.schedule.dt,
-                              *(torch.cat([part[i] for part in parts]) for i in range(8)),
+                              *(torch.cat([part[i] for part in parts]) for i in range(9)),
                               self.targets, gaussian=self.gaussian_transition)
 
     def _leaders(self, batch: Batch, grid: TimeGrid) -> Tensor:
@@ -258,7 +276,7 @@ class SystemParticleFilter(SystemFilter):
     def run(self, grid: TimeGrid, leaders: Tensor, rows: Tensor) -> tuple[Tensor, ...]:
         """Filter the leaders of ``rows`` up to their last target step and read each row's
         belief at its own target step: ``(previous, previous_logw, particles, logw, z,
-        observed, times, log_evidence)`` for ``ParticleBelief``."""
+        observed, times, log_evidence, inputs)`` for ``ParticleBelief``."""
         system, dt, p = self.system, self.schedule.dt, self.particles
         dx = system.state_dim
         own = torch.unique(leaders[rows])  # the filters to run
@@ -267,7 +285,11 @@ class SystemParticleFilter(SystemFilter):
         slot = position[leaders[rows]]  # each row's filter, among own
         ends = torch.as_tensor(grid.end)[rows]
         reach = torch.zeros(len(own), dtype=torch.long).scatter_reduce(0, slot, ends, "amax")
-        obs_at, obs = torch.as_tensor(grid.obs_at)[own], torch.as_tensor(grid.obs)[own]
+        recorded, step_inputs = self.split(grid)
+        obs_at, obs = torch.as_tensor(grid.obs_at)[own], recorded[own]
+        du = system.input_dim
+        step_inputs = (torch.zeros(len(own), obs_at.shape[1], 0, dtype=torch.float64)
+                       if step_inputs is None else step_inputs[own])
         generator = torch.Generator().manual_seed(self.seed)
         x = system.initial(len(own) * p, generator).reshape(len(own), p, dx)
         logw = torch.zeros(len(own), p, dtype=torch.float64)
@@ -279,14 +301,17 @@ class SystemParticleFilter(SystemFilter):
         z_out = torch.zeros(n, system.observation_dim, dtype=torch.float64)
         observed = torch.zeros(n, dtype=torch.bool)
         evidence = torch.zeros(n, dtype=torch.float64)
+        u_out = torch.zeros(n, du, dtype=torch.float64)
         first = torch.arange(len(own))
         self._weigh(x, logw, first, obs_at, obs, 0)
         self._renew(x, logw, first, generator)
         for k in range(1, int(reach.max()) + 1):
             active = torch.nonzero(reach >= k)[:, 0]
             previous, previous_logw = x[active], logw[active]
+            u = step_inputs[active, k]  # [A, Du]: the input over the step to k
             x[active] = system.transition(previous.reshape(-1, dx), (k - 1) * dt, dt,
-                                          generator).reshape(len(active), p, dx)
+                                          generator, *_given(u.repeat_interleave(p, 0))
+                                          ).reshape(len(active), p, dx)
             self._weigh(x, logw, active, obs_at, obs, k)
             finishing = torch.nonzero(ends == k)[:, 0]
             if len(finishing):
@@ -295,24 +320,27 @@ class SystemParticleFilter(SystemFilter):
                 for store, value in zip(saved, (previous[local], previous_logw[local],
                                                 x[where], logw[where]), strict=True):
                     store[finishing] = value
+                u_out[finishing] = u[local]
                 seen = obs_at[where, k] >= 0
                 observed[finishing] = seen
                 z_out[finishing[seen]] = obs[where[seen], obs_at[where[seen], k]]
                 if bool(seen.any()):
                     evidence[finishing[seen]] = self._evidence(
                         previous[local[seen]], previous_logw[local[seen]],
-                        z_out[finishing[seen]], k, generator)
+                        z_out[finishing[seen]], u[local[seen]], k, generator)
             self._renew(x, logw, active, generator)
-        return (*saved, z_out, observed, ends.to(torch.float64) * dt, evidence)
+        return (*saved, z_out, observed, ends.to(torch.float64) * dt, evidence, u_out)
 
-    def _evidence(self, previous: Tensor, previous_logw: Tensor, z: Tensor, k: int,
-                  generator: torch.Generator) -> Tensor:
+    def _evidence(self, previous: Tensor, previous_logw: Tensor, z: Tensor, u: Tensor,
+                  k: int, generator: torch.Generator) -> Tensor:
         """``[R]`` ``log p(z_k | z_before)``, from ``evidence_draws`` moves of each particle
-        at ``k - 1`` (``[R, P, Dx]``, weights ``[R, P]``): the density's normalizer."""
+        at ``k - 1`` (``[R, P, Dx]``, weights ``[R, P]``, inputs ``[R, Du]``): the
+        density's normalizer."""
         r, p, dx = previous.shape
         m, dt = self.evidence_draws, self.schedule.dt
         start = previous.repeat_interleave(m, dim=1).reshape(-1, dx)
-        moved = self.system.transition(start, (k - 1) * dt, dt, generator)
+        moved = self.system.transition(start, (k - 1) * dt, dt, generator,
+                                       *_given(u.repeat_interleave(p * m, 0)))
         seen = self.system.observation_log_prob(
             z.repeat_interleave(p * m, 0), moved,
             torch.full((r * p * m,), k * dt, dtype=torch.float64)).reshape(r, p * m)

@@ -30,8 +30,8 @@ run it makes. It is written in torch, batched over ``n`` states, in float64::
   of the circular dimensions (radians; wrapped to ``[-pi, pi)`` after every transition and
   observation); ``units``: optional ``{name: unit}``.
 - ``initial(n, generator) -> [n, Dx]``: draws of ``x_0`` at ``t_0 = 0``.
-- ``transition(x, t, dt, generator) -> [n, Dx]``: a draw of the state ``dt`` seconds after
-  time ``t``.
+- ``transition(x, t, dt, generator[, u]) -> [n, Dx]``: a draw of the state ``dt`` seconds
+  after time ``t``.
 - ``observe(x, t, generator) -> [n, Dz]``: a draw of the observation of ``x`` at ``t``.
 - ``observation_log_prob(z, x, t) -> [n]``: its log-density (``-inf`` is legitimate; NaN
   and ``+inf`` are errors).
@@ -42,18 +42,28 @@ system with additive Gaussian noise writes only ``initial``, ``transition_mean``
 
 **Optional**:
 
-- ``transition_log_prob(x_next, x, t, dt) -> [n]``: the transition's density; the
+- ``transition_log_prob(x_next, x, t, dt[, u]) -> [n]``: the transition's density; the
   particle filter needs it to score its belief at a true state.
 - The Gaussian description, for the Kalman family (``ukf``, ``ekf``):
-  ``transition_mean(x, t, dt) -> [n, Dx]``, ``process_noise(x, t, dt) -> [Dx, Dx]`` or
+  ``transition_mean(x, t, dt[, u]) -> [n, Dx]``, ``process_noise(x, t, dt[, u]) -> [Dx, Dx]`` or
   ``[n, Dx, Dx]``, ``observation_mean(x, t) -> [n, Dz]``, ``observation_noise(x, t) ->
   [Dz, Dz]`` or ``[n, Dz, Dz]``.
 
+**Known inputs** (odometry, IMU readings, commands), optional: a system that declares
+``input_names`` (a tuple of str) gets the input applied over each step as one more
+argument, ``u`` ``[n, Du]``, of ``transition``, ``transition_log_prob`` and the Gaussian
+description's ``transition_mean`` and ``process_noise`` (a system without inputs is called
+without it), and says how its inputs are made:
+
+- ``inputs(t, past_inputs, past_observations, generator) -> [n, Du]``: the input ``u_k``
+  applied over ``[t_k, t_k + dt)``, from the inputs before it ``[n, k, Du]`` and the
+  observations up to ``z_k`` ``[n, k + 1, Dz]``, never from the true state (a policy that
+  saw ``x`` would leak information every filter ignores).
+
 Conventions: ``t`` is a float or a ``[n]`` tensor (histories in one batch sit at different
 times); rows are independent (the EKF's Jacobians are ``torch.func.jacrev`` of the row
-sum); ``z_k`` is drawn from ``x_k``. Known inputs (``input_names``: odometry, IMU readings)
-and discrete latents are not part of this version of the protocol: a system declaring
-``input_names`` is refused with a message saying so.
+sum); ``x_0 ~ initial`` at ``t_0``; ``z_k`` is drawn from ``x_k``; ``u_k`` is held over
+``[t_k, t_k+1)``. Discrete latents are not part of this version of the protocol.
 """
 
 from __future__ import annotations
@@ -88,14 +98,16 @@ class System:
     observation_names: ClassVar[tuple[str, ...]] = ()
     angles: ClassVar[tuple[str, ...]] = ()
     units: ClassVar[dict[str, str]] = {}
+    input_names: ClassVar[tuple[str, ...]] = ()
 
     def initial(self, n: int, generator: torch.Generator) -> Tensor:
         """``[n, Dx]`` draws of the initial state ``x_0`` (at ``t_0 = 0``)."""
         raise NotImplementedError(f"{type(self).__name__} does not define initial()")
 
     def transition(self, x: Tensor, t: float | Tensor, dt: float,
-                   generator: torch.Generator) -> Tensor:
-        """``[n, Dx]`` a draw of the state ``dt`` seconds after ``x`` ``[n, Dx]`` at ``t``."""
+                   generator: torch.Generator, *u: Tensor) -> Tensor:
+        """``[n, Dx]`` a draw of the state ``dt`` seconds after ``x`` ``[n, Dx]`` at ``t``
+        (``u``: the input ``[n, Du]`` over the step, for a system with ``input_names``)."""
         raise NotImplementedError(f"{type(self).__name__} does not define transition()")
 
     def observe(self, x: Tensor, t: float | Tensor, generator: torch.Generator) -> Tensor:
@@ -164,18 +176,18 @@ class GaussianSystem(System):
     """
 
     def transition(self, x: Tensor, t: float | Tensor, dt: float,
-                   generator: torch.Generator) -> Tensor:
-        """``f(x) + L w``, ``L L^T = Q``, ``w ~ N(0, I)``."""
-        root = _noise_factor(self.process_noise(x, t, dt), x.shape[0], draw=True)
+                   generator: torch.Generator, *u: Tensor) -> Tensor:
+        """``f(x[, u]) + L w``, ``L L^T = Q``, ``w ~ N(0, I)``."""
+        root = _noise_factor(self.process_noise(x, t, dt, *u), x.shape[0], draw=True)
         noise = torch.randn(x.shape, generator=generator, dtype=torch.float64)
-        return self.transition_mean(x, t, dt) + (root @ noise[..., None])[..., 0]
+        return self.transition_mean(x, t, dt, *u) + (root @ noise[..., None])[..., 0]
 
     def transition_log_prob(self, x_next: Tensor, x: Tensor, t: float | Tensor,
-                            dt: float) -> Tensor:
-        """``log N(x_next - f(x); 0, Q)``, angles' residuals wrapped."""
-        residual = _wrapped(x_next - self.transition_mean(x, t, dt), self.state_names,
+                            dt: float, *u: Tensor) -> Tensor:
+        """``log N(x_next - f(x[, u]); 0, Q)``, angles' residuals wrapped."""
+        residual = _wrapped(x_next - self.transition_mean(x, t, dt, *u), self.state_names,
                             self.angles)
-        root = _noise_factor(self.process_noise(x, t, dt), x.shape[0])
+        root = _noise_factor(self.process_noise(x, t, dt, *u), x.shape[0])
         return MultivariateNormal(torch.zeros_like(residual), scale_tril=root).log_prob(residual)
 
     def observe(self, x: Tensor, t: float | Tensor, generator: torch.Generator) -> Tensor:

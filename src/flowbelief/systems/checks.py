@@ -51,7 +51,9 @@ class CheckedSystem:
     Attributes:
         system: the user's system; name: its class's name.
         state_names, observation_names, angles: its columns.
-        state_angles: ``[Dx]`` bool; observation_angles: ``[Dz]`` bool.
+        input_names: its known inputs (empty: none; ``base``'s "Known inputs").
+        state_angles: ``[Dx]`` bool; observation_angles: ``[Dz]`` bool; input_angles:
+            ``[Du]`` bool.
         gaussian: whether it gives the Gaussian description (``ukf``, ``ekf``).
         transition_density: whether it gives ``transition_log_prob`` (``pf`` scoring).
 
@@ -65,27 +67,34 @@ class CheckedSystem:
         if not dataclasses.is_dataclass(system) or isinstance(system, type):
             raise SystemModelError(f"{self.name} must be a dataclass instance (its fields are "
                                    "its parameters)")
-        if getattr(system, "input_names", ()):
-            raise SystemModelError(
-                f"{self.name} declares input_names: known inputs are not supported by this "
-                "version of flowbelief's systems (a system without inputs is)")
         for method in ("initial", "transition", "observe", "observation_log_prob"):
             if not callable(getattr(system, method, None)):
                 raise SystemModelError(f"{self.name} lacks the method {method}()")
         self.state_names = _names(system, "state_names")
         self.observation_names = _names(system, "observation_names")
-        clash = sorted(set(self.state_names) & set(self.observation_names))
-        if clash:
-            raise SystemModelError(f"{self.name}: {clash} named both a state and an "
-                                   "observation; name the observation differently")
+        self.input_names = _names(system, "input_names", required=False)
+        for first, second, what in ((self.state_names, self.observation_names,
+                                     "a state and an observation"),
+                                    (self.state_names, self.input_names, "a state and an input"),
+                                    (self.observation_names, self.input_names,
+                                     "an observation and an input")):
+            clash = sorted(set(first) & set(second))
+            if clash:
+                raise SystemModelError(f"{self.name}: {clash} named both {what}; name them "
+                                       "differently")
+        if self.input_names and not callable(getattr(system, "inputs", None)):
+            raise SystemModelError(f"{self.name} declares input_names but lacks the method "
+                                   "inputs() that makes them")
         self.angles = _names(system, "angles", required=False)
-        unknown = sorted(set(self.angles) - set(self.state_names) - set(self.observation_names))
+        unknown = sorted(set(self.angles) - set(self.state_names) - set(self.observation_names)
+                         - set(self.input_names))
         if unknown:
-            raise SystemModelError(f"{self.name}.angles names {unknown}, neither states nor "
-                                   "observations")
+            raise SystemModelError(f"{self.name}.angles names {unknown}, neither states, "
+                                   "observations nor inputs")
         self.state_angles = torch.tensor([n in self.angles for n in self.state_names])
         self.observation_angles = torch.tensor([n in self.angles
                                                 for n in self.observation_names])
+        self.input_angles = torch.tensor([n in self.angles for n in self.input_names])
         given = [m for m in GAUSSIAN_METHODS if callable(getattr(system, m, None))]
         if given and len(given) != len(GAUSSIAN_METHODS):
             missing = sorted(set(GAUSSIAN_METHODS) - set(given))
@@ -103,6 +112,17 @@ class CheckedSystem:
     def observation_dim(self) -> int:
         """``Dz``."""
         return len(self.observation_names)
+
+    @property
+    def input_dim(self) -> int:
+        """``Du`` (0: a system without inputs)."""
+        return len(self.input_names)
+
+    @property
+    def recorded_dim(self) -> int:
+        """``Dz + Du``: the columns a dataset records per step (observations, then the
+        input that led to the step)."""
+        return self.observation_dim + self.input_dim
 
     def parameters(self) -> dict:
         """The system's parameters (its dataclass fields) as plain data."""
@@ -161,10 +181,39 @@ class CheckedSystem:
                            (n, self.state_dim))
         return self._wrapped(value, self.state_angles)
 
+    def _input(self, method: str, u: Tensor | None, n: int) -> tuple[Tensor, ...]:
+        """The extra argument ``(u,)`` of a system with inputs (``()`` without), checked
+        against the ``n`` states it goes with."""
+        if not self.input_names:
+            if u is not None:
+                raise SystemModelError(f"{self.name}.{method}() was given inputs, but "
+                                       f"{self.name} declares no input_names")
+            return ()
+        if u is None:
+            raise SystemModelError(f"{self.name}.{method}() needs its inputs "
+                                   f"({', '.join(self.input_names)}); none were given")
+        u = torch.as_tensor(u, dtype=torch.float64)
+        if tuple(u.shape) != (n, self.input_dim) or not torch.isfinite(u).all():
+            raise SystemModelError(f"{self.name}.{method}(): inputs must be finite, of shape "
+                                   f"{(n, self.input_dim)}; got {tuple(u.shape)}")
+        return (u,)
+
+    def inputs(self, t: float | Tensor, past_inputs: Tensor, past_observations: Tensor,
+               generator: torch.Generator) -> Tensor:
+        """``[n, Du]`` the checked input over ``[t_k, t_k + dt)`` from the inputs before it
+        ``[n, k, Du]`` and the observations up to ``z_k`` ``[n, k + 1, Dz]``, angles
+        wrapped."""
+        n = past_observations.shape[0]
+        value = self._rows("inputs", self._call("inputs", t, past_inputs, past_observations,
+                                                generator), (n, self.input_dim))
+        return self._wrapped(value, self.input_angles)
+
     def transition(self, x: Tensor, t: float | Tensor, dt: float,
-                   generator: torch.Generator) -> Tensor:
-        """``[n, Dx]`` a checked draw of the next state, angles wrapped."""
-        value = self._rows("transition", self._call("transition", x, t, dt, generator),
+                   generator: torch.Generator, u: Tensor | None = None) -> Tensor:
+        """``[n, Dx]`` a checked draw of the next state (``u``: the input over the step, for
+        a system with inputs), angles wrapped."""
+        extra = self._input("transition", u, x.shape[0])
+        value = self._rows("transition", self._call("transition", x, t, dt, generator, *extra),
                            tuple(x.shape))
         return self._wrapped(value, self.state_angles)
 
@@ -180,16 +229,17 @@ class CheckedSystem:
                                  self._call("observation_log_prob", z, x, t), x.shape[0])
 
     def transition_log_prob(self, x_next: Tensor, x: Tensor, t: float | Tensor,
-                            dt: float) -> Tensor:
-        """``[n]`` checked ``log p(x_next | x)``.
+                            dt: float, u: Tensor | None = None) -> Tensor:
+        """``[n]`` checked ``log p(x_next | x[, u])``.
 
         Raises:
             SystemModelError: the system gives no ``transition_log_prob``.
         """
         if not self.transition_density:
             raise SystemModelError(f"{self.name} gives no transition_log_prob()")
+        extra = self._input("transition_log_prob", u, x.shape[0])
         return self._log_density("transition_log_prob",
-                                 self._call("transition_log_prob", x_next, x, t, dt),
+                                 self._call("transition_log_prob", x_next, x, t, dt, *extra),
                                  x.shape[0])
 
     def _require_gaussian(self) -> None:
@@ -197,16 +247,20 @@ class CheckedSystem:
             raise SystemModelError(
                 f"{self.name} gives no Gaussian description ({', '.join(GAUSSIAN_METHODS)})")
 
-    def transition_mean(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
+    def transition_mean(self, x: Tensor, t: float | Tensor, dt: float,
+                        u: Tensor | None = None) -> Tensor:
         """``[n, Dx]`` the checked transition mean."""
         self._require_gaussian()
-        return self._rows("transition_mean", self._call("transition_mean", x, t, dt),
+        extra = self._input("transition_mean", u, x.shape[0])
+        return self._rows("transition_mean", self._call("transition_mean", x, t, dt, *extra),
                           tuple(x.shape))
 
-    def process_noise(self, x: Tensor, t: float | Tensor, dt: float) -> Tensor:
+    def process_noise(self, x: Tensor, t: float | Tensor, dt: float,
+                      u: Tensor | None = None) -> Tensor:
         """``[n, Dx, Dx]`` the checked process noise covariance."""
         self._require_gaussian()
-        return self._noise("process_noise", self._call("process_noise", x, t, dt),
+        extra = self._input("process_noise", u, x.shape[0])
+        return self._noise("process_noise", self._call("process_noise", x, t, dt, *extra),
                            x.shape[0], self.state_dim)
 
     def observation_mean(self, x: Tensor, t: float | Tensor) -> Tensor:

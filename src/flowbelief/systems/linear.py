@@ -8,11 +8,16 @@ both (variances proportional to ``dt``)::
 
 observed as ``position + N(0, sensor_std^2)``; ``x_0 ~ N(0, diag(initial_position_std^2,
 initial_velocity_std^2))``.
+
+``ControlledLinear`` is the same system driven by a known input, a commanded acceleration
+``a`` (``x' = F x + B a + w``, ``B = [dt^2 / 2, dt]``) that a noisy feedback on the last
+measurement makes (``a_k = -gain z_k + N(0, command_std^2)``): the system with inputs where
+the Kalman filter is exact.
 """
 
 from __future__ import annotations
 
-__all__ = ["LinearGaussian"]
+__all__ = ["ControlledLinear", "LinearGaussian"]
 
 from dataclasses import dataclass
 
@@ -64,3 +69,33 @@ class LinearGaussian(GaussianSystem):
     def observation_noise(self, x: Tensor, t: float | Tensor) -> Tensor:
         """``sensor_std^2``."""
         return torch.full((1, 1), self.sensor_std ** 2, dtype=torch.float64)
+
+
+@dataclass
+class ControlledLinear(LinearGaussian):
+    """``LinearGaussian`` driven by a known commanded acceleration (SI units)."""
+
+    gain: float = 0.5
+    command_std: float = 0.5
+
+    input_names = ("acceleration",)
+    units = {**LinearGaussian.units, "acceleration": "m/s^2"}
+
+    def inputs(self, t: float | Tensor, past_inputs: Tensor, past_observations: Tensor,
+               generator: torch.Generator) -> Tensor:
+        """``[n, 1]`` the command over the next step: a noisy feedback on the last
+        measurement ``past_observations[:, -1]``."""
+        noise = torch.randn(past_observations.shape[0], 1, generator=generator,
+                            dtype=torch.float64)
+        return -self.gain * past_observations[:, -1] + self.command_std * noise
+
+    def transition_mean(self, x: Tensor, t: float | Tensor, dt: float,
+                        u: Tensor) -> Tensor:
+        """``F x + B u``."""
+        moved = super().transition_mean(x, t, dt)
+        return moved + u * torch.tensor([0.5 * dt * dt, dt], dtype=torch.float64)
+
+    def process_noise(self, x: Tensor, t: float | Tensor, dt: float,
+                      u: Tensor) -> Tensor:
+        """As the uncontrolled system's: the command is known exactly."""
+        return super().process_noise(x, t, dt)

@@ -2,7 +2,8 @@
 
 A system is named by one of:
 
-- a shipped system's name (``pendulum``, ``bearing-only``, ``linear-gaussian``);
+- a shipped system's name (``pendulum``, ``bearing-only``, ``linear-gaussian``,
+  ``linear-controlled``);
 - an installed plugin's name, under the entry-point group ``flowbelief.systems`` (a
   package declares ``[project.entry-points."flowbelief.systems"] my-robot =
   "my_package.module:MyRobot"``);
@@ -35,6 +36,7 @@ SHIPPED = {
     "pendulum": "flowbelief.systems.pendulum:Pendulum",
     "bearing-only": "flowbelief.systems.bearing:BearingOnly",
     "linear-gaussian": "flowbelief.systems.linear:LinearGaussian",
+    "linear-controlled": "flowbelief.systems.linear:ControlledLinear",
 }
 
 

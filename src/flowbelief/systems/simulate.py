@@ -7,6 +7,13 @@ drop-out), or every ``every``-th step from the first (a regular sensor). An obse
 is a point of the dataset with the full true state beside its observation ``z_k`` drawn
 from ``x_k``.
 
+A system with known inputs (``input_names``) is observed at every step, and each point
+records, after its observations, the input that led to it: row ``k`` holds ``z_k`` and
+``u_{k-1}`` (the input over ``[t_{k-1}, t_k)``; zeros at ``k = 0``), so a history up to
+``x_k`` holds exactly the inputs that moved the state to ``x_k`` and never ``u_k``, which is
+in its future. ``metadata["inputs"]`` names those columns. ``u_k`` is the system's
+``inputs(t_k, u_{0..k-1}, z_{0..k}, generator)``.
+
 Blocks of ``block_size`` trajectories are independent: block ``b`` draws from a generator
 seeded by child ``b`` of ``np.random.SeedSequence(seed)``, so a file is the same bits
 whatever the number of worker processes or parts.
@@ -14,7 +21,8 @@ whatever the number of worker processes or parts.
 
 from __future__ import annotations
 
-__all__ = ["GENERATOR", "Schedule", "block_size", "simulate", "simulate_blocks",
+__all__ = ["GENERATOR", "Schedule", "block_size", "check_schedule", "simulate",
+           "simulate_blocks",
            "simulate_file", "simulate_system", "simulation_metadata"]
 
 import math
@@ -89,14 +97,33 @@ def block_size(schedule: Schedule) -> int:
     return max(1, min(10_000, BLOCK_STATES // (schedule.steps + 1)))
 
 
+def check_schedule(system: CheckedSystem, schedule: Schedule) -> None:
+    """Refuse a schedule the system cannot be recorded on: a system with inputs needs every
+    step observed (its inputs are recorded with the observations).
+
+    Raises:
+        ValueError: a system with inputs on a schedule that drops steps.
+    """
+    every_step = schedule.every == 1 or (schedule.every == 0 and schedule.keep_prob == 1.0)
+    if system.input_names and not every_step:
+        raise ValueError(
+            f"{system.name} has inputs ({', '.join(system.input_names)}), recorded with each "
+            "step's observation: observe every step (--every 1); steps without an "
+            "observation are not supported for systems with inputs yet")
+
+
 def simulation_metadata(entry: dict, system: CheckedSystem, schedule: Schedule, n: int,
                         seed: int) -> dict:
     """What a simulated dataset records: the system (``loading.record``), the schedule,
-    the seed, the circular columns and the default target (the full state)."""
+    the seed, the circular columns, the input columns (systems with inputs) and the
+    default target (the full state)."""
     units = dict(getattr(system.system, "units", {}) or {})
-    return {"generator": GENERATOR, "seed": int(seed), "n": int(n), "system": entry,
-            "schedule": schedule.to_dict(), "angles": list(system.angles),
-            "units": units, "default_target": list(system.state_names)}
+    metadata = {"generator": GENERATOR, "seed": int(seed), "n": int(n), "system": entry,
+                "schedule": schedule.to_dict(), "angles": list(system.angles),
+                "units": units, "default_target": list(system.state_names)}
+    if system.input_names:
+        metadata["inputs"] = list(system.input_names)
+    return metadata
 
 
 def _generator(seed: int, block: int) -> torch.Generator:
@@ -104,9 +131,34 @@ def _generator(seed: int, block: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(child.generate_state(1, np.uint64)[0] >> 1))
 
 
+def _block_with_inputs(system: CheckedSystem, schedule: Schedule, count: int,
+                       generator: torch.Generator) -> tuple[np.ndarray, ...]:
+    """One block of a system with inputs, every step kept: ``(times, states, recorded,
+    offsets)``, ``recorded`` ``[z_k, u_{k-1}]`` per step (the module docstring)."""
+    times = schedule.times()
+    steps = schedule.steps + 1
+    states = torch.empty(count, steps, system.state_dim, dtype=torch.float64)
+    seen = torch.empty(count, steps, system.observation_dim, dtype=torch.float64)
+    applied = torch.zeros(count, steps, system.input_dim, dtype=torch.float64)
+    x = system.initial(count, generator)
+    for k in range(steps):
+        states[:, k] = x
+        seen[:, k] = system.observe(x, float(times[k]), generator)
+        if k < schedule.steps:
+            u = system.inputs(float(times[k]), applied[:, 1:k + 1], seen[:, :k + 1], generator)
+            applied[:, k + 1] = u
+            x = system.transition(x, float(times[k]), schedule.dt, generator, u)
+    recorded = torch.cat([seen, applied], dim=-1).reshape(count * steps, -1)
+    offsets = np.arange(count + 1, dtype=np.int64) * steps
+    return (np.tile(times, count), states.reshape(count * steps, -1).numpy(),
+            recorded.numpy(), offsets)
+
+
 def _block(system: CheckedSystem, schedule: Schedule, count: int,
            generator: torch.Generator) -> tuple[np.ndarray, ...]:
     """One block: ``(times, states, observations, offsets)`` of its kept points."""
+    if system.input_names:
+        return _block_with_inputs(system, schedule, count, generator)
     times = schedule.times()
     states = torch.empty(count, schedule.steps + 1, system.state_dim, dtype=torch.float64)
     x = system.initial(count, generator)
@@ -133,6 +185,7 @@ def simulate_blocks(entry: dict, schedule: Schedule, n: int, seed: int = 0,
     """The blocks of ``n`` trajectories of the recorded system ``entry``
     (``loading.record``), in order (``blocks``: which ones; default all)."""
     system = from_record(entry)
+    check_schedule(system, schedule)
     metadata = simulation_metadata(entry, system, schedule, n, seed)
     chunk = block_size(schedule)
     blocks = range(-(-n // chunk)) if blocks is None else blocks
@@ -142,8 +195,8 @@ def simulate_blocks(entry: dict, schedule: Schedule, n: int, seed: int = 0,
                                                       _generator(seed, b))
         yield TrajectoryDataset(times=times, states=states, observations=observations,
                                 offsets=offsets, state_names=system.state_names,
-                                observation_names=system.observation_names,
-                                metadata=metadata)
+                                observation_names=system.observation_names
+                                + system.input_names, metadata=metadata)
 
 
 def simulate(entry: dict, schedule: Schedule, n: int, seed: int = 0) -> TrajectoryDataset:
@@ -171,6 +224,7 @@ def simulate_file(entry: dict, schedule: Schedule, n: int, path: str | Path, see
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     blocks = range(-(-n // block_size(schedule)))
     system = from_record(entry)  # checked here, before a file is opened
+    check_schedule(system, schedule)
     metadata = simulation_metadata(entry, system, schedule, n, seed)
     made = (simulate_blocks(entry, schedule, n, seed, blocks) if workers == 1
             else in_processes(_one_block, ((entry, schedule, n, seed, b) for b in blocks),
