@@ -56,7 +56,8 @@ def _vehicle_options(func: Command) -> Command:
 @click.argument("scenario", type=click.Choice(["unimodal", "bimodal"]), required=False)
 @click.option("--system", default=None, metavar="NAME|FILE.py:CLASS",
               help="simulate this system instead of the vehicle: a shipped one (pendulum, "
-                   "bearing-only, linear-gaussian), an installed plugin, or a class in a "
+                   "bearing-only, linear-gaussian, linear-controlled), an installed plugin, "
+                   "or a class in a "
                    "Python file (see docs/systems.md)")
 @click.option("--set", "settings", multiple=True, metavar="system.KEY=VALUE",
               help="with --system: one of its parameters (repeatable)")
