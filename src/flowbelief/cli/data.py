@@ -53,7 +53,12 @@ def _vehicle_options(func: Command) -> Command:
 
 
 @click.command()
-@click.argument("scenario", type=click.Choice(["unimodal", "bimodal"]), required=False)
+@click.argument("scenario", type=click.Choice(["unimodal", "bimodal", "localization"]),
+                required=False)
+@click.option("--map", "map_source", default=None, metavar="NAME|FILE.yaml|FILE.npy",
+              help="with localization: the map (built-in corridor or hall, a ROS map_server "
+                   "YAML, or a .npy grid with --set system.map_resolution=R); default "
+                   "corridor")
 @click.option("--system", default=None, metavar="NAME|FILE.py:CLASS",
               help="simulate this system instead of the vehicle: a shipped one (pendulum, "
                    "bearing-only, linear-gaussian, linear-controlled), an installed plugin, "
@@ -96,19 +101,29 @@ def _vehicle_options(func: Command) -> Command:
 @fail_cleanly
 @hdf5_writer
 @locking("out", "plot")
-def simulate(scenario: str | None, system: str | None, settings: tuple[str, ...],
+def simulate(scenario: str | None, map_source: str | None, system: str | None,
+             settings: tuple[str, ...],
              every: int | None, trajectories: int, seed: int, out: Path, keep_prob: float,
              no_noise: bool, variant: str, layout: str, published_positions: str,
              part: str | None, workers: int, plot: Path | None, force: bool,
              **vehicle: float | None) -> None:
     """Simulate SCENARIO (unimodal or bimodal) vehicle trajectories, or any --system, and
-    write them to HDF5.
+    write them to HDF5. SCENARIO localization is the system of that name (a robot with
+    odometry and a laser in the --map), observed every step.
 
     The flowbelief layout is written block by block (10,000 trajectories in memory at a
     time), so any number of trajectories fits; the bits do not depend on --part or
     --workers. A system's file holds its full true states beside the observations, and
     records the system and its parameters, which the pf, ukf and ekf filters read.
     """
+    if map_source is not None and scenario != "localization":
+        raise FlowbeliefCLIError("--map is for SCENARIO localization")
+    if scenario == "localization":
+        if system is not None:
+            raise FlowbeliefCLIError("SCENARIO localization is a system: leave out --system")
+        system, scenario, every = "localization", None, every or 1
+        if map_source is not None:
+            settings = (*settings, f"system.map={map_source}")
     if system is not None:
         _simulate_system(system, scenario, settings, every, trajectories, seed, out,
                          keep_prob, workers, force, vehicle)

@@ -3,7 +3,7 @@
 A system is named by one of:
 
 - a shipped system's name (``pendulum``, ``bearing-only``, ``linear-gaussian``,
-  ``linear-controlled``);
+  ``linear-controlled``, ``localization``);
 - an installed plugin's name, under the entry-point group ``flowbelief.systems`` (a
   package declares ``[project.entry-points."flowbelief.systems"] my-robot =
   "my_package.module:MyRobot"``);
@@ -37,6 +37,7 @@ SHIPPED = {
     "bearing-only": "flowbelief.systems.bearing:BearingOnly",
     "linear-gaussian": "flowbelief.systems.linear:LinearGaussian",
     "linear-controlled": "flowbelief.systems.linear:ControlledLinear",
+    "localization": "flowbelief.systems.localization:Localization",
 }
 
 
