@@ -10,6 +10,7 @@ nav:
   - Tutorial: tutorial.md
   - Your own trajectories: own-data.md
   - Your own system: systems.md
+  - Localization: localization.md
   - Command line: cli.md
   - Tasks and metrics: tasks.md
   - Trajectories: trajectories.md

@@ -11,10 +11,10 @@ import torch
 
 from flowbelief.maps import OccupancyMap
 from flowbelief.maps.ros import save_ros_map
+from flowbelief.systems import make_system, record
 from flowbelief.systems.checks import CheckedSystem
 from flowbelief.systems.localization import Localization
 from flowbelief.systems.simulate import Schedule, simulate
-from flowbelief.systems import make_system, record
 
 
 def _gen(seed: int = 0) -> torch.Generator:
@@ -89,3 +89,35 @@ def test_the_robot_stays_in_free_space_on_the_built_in_maps() -> None:
 def test_bad_settings_are_refused(parameters: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):
         Localization(**parameters).grid  # noqa: B018 - the map loads on first use
+
+
+def test_a_ros_map_through_the_cli(tmp_path: Path) -> None:
+    """A user's map (ROS map_server YAML + PGM): simulate, train the flow and Monte Carlo
+    localization (the particle filter for free), score one against the other."""
+    import json
+
+    from click.testing import CliRunner
+
+    from flowbelief.cli import main
+
+    def ok(*args: str) -> str:
+        result = CliRunner().invoke(main, list(args))
+        assert result.exit_code == 0, result.output
+        return result.output
+
+    data = tmp_path / "loc.h5"
+    out = ok("simulate", "localization", "--map", _box(tmp_path), "-n", "30", "--horizon", "1",
+             "--set", "system.beams=12", "-o", str(data))
+    assert "observations range_00 ... range_11 (12); inputs odom_v, odom_w" in out
+    common = ["--data", str(data), "--task", "filter"]
+    ok("train", *common, "--model", "pf", "--set", "model.options.particles=256",
+       "--out", str(tmp_path / "mcl"))
+    ok("train", *common, "--iterations", "30", "--batch-size", "64",
+       "--out", str(tmp_path / "flow"))
+    scored = json.loads(ok("evaluate", str(tmp_path / "flow"), "--against",
+                           str(tmp_path / "mcl"), "--json", "--coverage-contexts", "20"))
+    assert scored["against"]["n"] == scored["n"] > 0
+    assert math.isfinite(scored["log_likelihood"])
+    result = CliRunner().invoke(main, ["simulate", "--map", "hall", "--system", "pendulum",
+                                       "-o", str(tmp_path / "x.h5")])
+    assert result.exit_code != 0 and "--map is for SCENARIO localization" in result.output

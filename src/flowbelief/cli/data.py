@@ -222,11 +222,18 @@ def _simulate_system(source: str, scenario: str | None, settings: tuple[str, ...
                       workers=workers, progress=bar.update)
     with datasets.TrajectoryFile(out) as written:
         points, count = written.num_points, len(written)
-    inputs = f"; inputs {', '.join(made.input_names)}" if made.input_names else ""
+    inputs = f"; inputs {_listed(made.input_names)}" if made.input_names else ""
     click.echo(f"wrote {out}: {count} trajectories of {made.name}, {points} points "
-               f"(states {', '.join(made.state_names)}; observations "
-               f"{', '.join(made.observation_names)}{inputs}; blocks of "
+               f"(states {_listed(made.state_names)}; observations "
+               f"{_listed(made.observation_names)}{inputs}; blocks of "
                f"{block_size(schedule):,})")
+
+
+def _listed(names: tuple[str, ...], most: int = 8) -> str:
+    """``names`` joined, or the first and the last of many with their count."""
+    if len(names) <= most:
+        return ", ".join(names)
+    return f"{names[0]} ... {names[-1]} ({len(names)})"
 
 
 # the simulate options of the vehicle alone, refused with --system

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.ndimage import distance_transform_edt
 from torch import Tensor
 
 
@@ -112,15 +113,33 @@ class OccupancyMap:
         inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
         return row.clamp(0, h - 1), col.clamp(0, w - 1), inside
 
+    def room(self, margin: float) -> np.ndarray:
+        """``[H, W]`` bool: free cells whose every point lies at least ``margin`` metres
+        from every blocked cell (and the grid's edge): centres at least ``margin +
+        sqrt(2)`` cells' widths apart."""
+        if margin <= 0:
+            return self.free
+        padded = np.pad(self.free, 1, constant_values=False)
+        cells = distance_transform_edt(padded)[1:-1, 1:-1]
+        return self.free & (cells - math.sqrt(2.0) >= margin / self.resolution)
+
     def is_free(self, xy: Tensor) -> Tensor:
         """``[n]`` bool: the points ``xy`` ``[n, 2]`` lie in free cells of the grid."""
         row, col, inside = self.cells(xy)
         free = torch.as_tensor(self.free)
         return inside & free[row, col]
 
-    def sample_free(self, n: int, generator: torch.Generator) -> Tensor:
-        """``[n, 2]`` float64 points uniform over the free cells' area."""
-        rows, cols = np.nonzero(self.free)
+    def sample_free(self, n: int, generator: torch.Generator, margin: float = 0.0) -> Tensor:
+        """``[n, 2]`` float64 points uniform over the area of the free cells whose every
+        point lies at least ``margin`` metres from any blocked cell (a robot's radius).
+
+        Raises:
+            MapError: no cell has that much room.
+        """
+        rows, cols = np.nonzero(self.room(margin))
+        if not len(rows):
+            raise MapError(f"{self.name or 'the map'} has no free cell {margin} m from every "
+                           "wall")
         pick = torch.randint(len(rows), (n,), generator=generator)
         within = torch.rand(n, 2, generator=generator, dtype=torch.float64)
         x = self.origin[0] + (torch.as_tensor(cols)[pick] + within[:, 0]) * self.resolution

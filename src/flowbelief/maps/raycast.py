@@ -3,11 +3,12 @@ Carlo localization share (so the particle filter is the exact model).
 
 ``RangeTable`` casts, once per map, a ray from the centre of every free cell in each of
 ``angle_bins`` directions to the first blocked cell (occupied, unknown or off the grid),
-exactly, by walking the grid cell by cell (Amanatides and Woo's traversal, vectorized over
-rays) and leaping through open space by the distance transform, capped at ``max_range``. The range of a beam from any pose is then the table's
-trilinear interpolation: bilinear between the four nearest cell centres, linear between
-the two nearest directions (a beam from inside a blocked cell reads 0). The table costs
-``H W angle_bins`` float32 values (a 200 x 100 grid at 360 directions: 29 MB).
+exactly: each ray walks the grid cell by cell (Amanatides and Woo's traversal, vectorized
+over rays) and leaps through open space by the distance transform, capped at
+``max_range``. The range of a beam from any pose is then the table's trilinear
+interpolation: bilinear between the four nearest cell centres, linear between the two
+nearest directions (a beam from inside a blocked cell reads 0). The table costs ``H W
+angle_bins`` float32 values (a 200 x 100 grid at 360 directions: 29 MB).
 
 References:
     Amanatides, Woo. A fast voxel traversal algorithm for ray tracing (1987).

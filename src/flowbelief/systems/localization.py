@@ -17,7 +17,8 @@ each range drawn from the beam model (Probabilistic Robotics, ch. 6) around the 
 ``r`` (``maps.raycast``: the simulator and the particle filter share it): a hit (a normal
 around ``r`` truncated to ``[0, max_range]``), a short reading (an exponential truncated to
 ``[0, r]``), a max-range reading (a point mass at ``max_range``) or a random one (uniform).
-The start pose is uniform over the map's free space.
+The start pose is uniform over the map's free space (the points ``radius`` from every wall:
+the robot's configuration space).
 
 The map is a built-in name (``corridor``, ``hall``), a ROS map_server YAML, or a ``.npy``
 grid (with ``map_resolution`` and the origin). The Kalman family needs a Gaussian
@@ -79,6 +80,7 @@ class Localization(System):
     weight_random: float = 0.05
     speed: float = 0.5  # m/s
     turn_rate: float = 1.0  # rad/s
+    radius: float = 0.2  # m: the robot's; start poses keep it from walls, and so does the policy
     clearance: float = 0.7  # m: the policy turns where the beams ahead are shorter
     wander: float = 0.3  # rad/s: the policy's random change of turn rate per step
     noise_floor: float = 0.01  # m
@@ -124,18 +126,21 @@ class Localization(System):
 
     # --- the protocol ---------------------------------------------------------------------
     def initial(self, n: int, generator: torch.Generator) -> Tensor:
-        """Poses uniform over the free space, headings uniform."""
-        xy = self.grid.sample_free(n, generator)
+        """Poses uniform over the free space (its points ``radius`` from every wall),
+        headings uniform."""
+        xy = self.grid.sample_free(n, generator, margin=self.radius)
         heading = (torch.rand(n, generator=generator, dtype=torch.float64) * 2 - 1) * math.pi
         return torch.cat([xy, heading[:, None]], dim=-1)
 
     def inputs(self, t: float | Tensor, past_inputs: Tensor, past_observations: Tensor,
                generator: torch.Generator) -> Tensor:
         """``[n, 2]`` the next step's speed and turn rate from the last scan (and the last
-        turn rate): on where the beams ahead are long, else turn in place."""
+        turn rate): on where the beams ahead are long and no wall beside it is nearer than
+        its radius, else turn in place."""
         scan = past_observations[:, -1]  # [n, K]
         ahead = self.offsets.abs() <= math.pi / 6
         front = torch.quantile(scan[:, ahead], 0.25, dim=-1)
+        beside = torch.quantile(scan[:, self.offsets.abs() <= math.pi / 2], 0.1, dim=-1)
         left = scan[:, self.offsets > 0].mean(-1)
         right = scan[:, self.offsets < 0].mean(-1)
         previous = past_inputs[:, -1, 1] if past_inputs.shape[1] else torch.zeros(len(scan),
@@ -147,7 +152,7 @@ class Localization(System):
         cruise_v = self.speed * (1 + 0.2 * noise[:, 0]).clamp(0.5, 1.5)
         cruise_w = (0.7 * previous * ~turning + self.wander * noise[:, 1]).clamp(
             -0.9 * self.turn_rate, 0.9 * self.turn_rate)
-        blocked = front < self.clearance
+        blocked = (front < self.clearance) | (beside < self.radius + 0.05)
         v = torch.where(blocked, torch.zeros_like(cruise_v), cruise_v)
         w = torch.where(blocked, side * self.turn_rate, cruise_w)
         return torch.stack([v, w], dim=-1)
