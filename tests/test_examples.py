@@ -16,6 +16,7 @@ SMALL = {  # the scripts' own options, cut down for the suite
     "pendulum.py": (["--trajectories", "60", "--particles", "256"], "flow - particle filter"),
     "bearing_only.py": (["--trajectories", "60", "--particles", "256"],
                         "flow - particle filter"),
+    "own_map.py": (["--trajectories", "20", "--particles", "128"], "paired difference"),
 }
 
 

@@ -27,12 +27,13 @@ def data(tmp_path_factory):
     return path
 
 
-def _estimator(directory, data, conditioner, **task):
+def _estimator(directory, data, conditioner, encoder="none", **task):
     config = RunConfig(
         data=DataConfig(path=str(data)), task=TaskConfig(**task),
         model=ModelSpec(conditioner=ConditionerConfig(kind=conditioner, d_model=16, heads=2,
                                                       encoder_layers=1, decoder_layers=1,
-                                                      ff=16),
+                                                      ff=16, step_encoder=encoder,
+                                                      ring_size=3 if encoder == "ring" else 0),
                         flow=FlowConfig(transforms=2)),
         train=TrainConfig(iterations=20, batch_size=64, eval_every=20))
     train_run(config, directory, progress=False)
@@ -52,13 +53,17 @@ def _track(data, steps=STEPS, seed=0):
     return times, observations, missing
 
 
-@pytest.mark.parametrize("conditioner", CONDITIONERS)
-def test_streamed_belief_is_the_batch_belief(tmp_path, data, conditioner):
-    estimator = _estimator(tmp_path / conditioner, data, conditioner, kind="history")
+@pytest.mark.parametrize(("conditioner", "encoder"),
+                         [(kind, "none") for kind in CONDITIONERS] + [("gru", "mlp"),
+                                                                      ("lstm", "mlp"),
+                                                                      ("rnn", "ring")])
+def test_streamed_belief_is_the_batch_belief(tmp_path, data, conditioner, encoder):
+    estimator = _estimator(tmp_path / conditioner, data, conditioner, encoder, kind="history")
     times, observations, missing = _track(data)
     stream = estimator.stream(samples=256)
-    # recurrent nets step on the kernels that run whole histories (where they are built)
-    exact = not stream.recurrent or native.available()
+    # recurrent nets step on the kernels that run whole histories (where they are built);
+    # a step encoder's matrix product of one step rounds otherwise than a whole history's
+    exact = (not stream.recurrent or native.available()) and encoder == "none"
     rng = np.random.default_rng(1)
     for k in range(STEPS):
         streamed = stream.update(times[k], None if missing[k] else observations[k])

@@ -14,6 +14,7 @@ CONFIGS = {
     "lstm": ConditionerConfig(kind="lstm"),
     "transformer": ConditionerConfig(kind="transformer", **SMALL_TRANSFORMER),
     "mlp": ConditionerConfig(kind="mlp", hidden=8, mlp_steps=3),
+    "gru-step-mlp": ConditionerConfig(kind="gru", hidden=5, step_encoder="mlp", step_width=6),
 }
 
 
@@ -153,3 +154,51 @@ def test_precision_is_checked_and_kept_only_for_transformers():
         ConditionerConfig(kind="transformer", precision="float16")
     assert "precision" in CONDITIONER_OPTIONS["transformer-encdec"]
     assert "precision" not in CONDITIONER_OPTIONS["lstm"]
+
+
+def test_the_ring_encoder_reads_a_turned_scan_as_turned():
+    """Circular convolutions: a scan turned by two beams (the stride) gives the same
+    convolution outputs, turned by one position."""
+    from flowbelief.models.conditioners import RingEncoder
+
+    torch.manual_seed(0)
+    encoder = RingEncoder(features=40, ring=36, width=16)
+    scan = torch.randn(5, 40)
+    turned = torch.cat([scan[:, :36].roll(2, dims=-1), scan[:, 36:]], dim=-1)
+    a = encoder.convolutions(scan[:, None, :36])
+    b = encoder.convolutions(turned[:, None, :36])
+    torch.testing.assert_close(b, a.roll(1, dims=-1))
+    assert encoder(scan).shape == (5, 16)
+    assert encoder(scan[None].expand(3, 5, 40)).shape == (3, 5, 16)
+
+
+@pytest.mark.parametrize("encoder", ["mlp", "ring"])
+def test_a_step_encoder_feeds_the_recurrent_net_on_every_path(encoder):
+    """With a step encoder the forward pass (kernels or not), the prefix path and the
+    streaming step agree."""
+    config = ConditionerConfig(kind="gru", hidden=8, embedding=4, step_encoder=encoder,
+                               step_width=12, ring_size=4 if encoder == "ring" else 0)
+    net = build_conditioner(config, 7).eval()
+    context, lengths = torch.randn(3, 6, 7), torch.tensor([6, 4, 1])
+    with torch.no_grad():
+        whole = net(context, lengths)
+        state, stepped = None, []
+        for k in range(6):
+            out, state = net.step(context[:, k], state)
+            stepped.append(out)
+    stepped = torch.stack(stepped, 1)[torch.arange(3), lengths - 1]
+    torch.testing.assert_close(stepped, whole, rtol=1e-5, atol=1e-6)
+    with_grad = net(context.requires_grad_(), lengths)  # the nn.GRU path
+    torch.testing.assert_close(with_grad.detach(), whole, rtol=1e-5, atol=1e-6)
+
+
+def test_step_encoders_are_checked():
+    with pytest.raises(ValueError, match="for the recurrent conditioners"):
+        ConditionerConfig(kind="transformer", step_encoder="mlp")
+    with pytest.raises(ValueError, match="needs ring_size > 0"):
+        ConditionerConfig(kind="gru", step_encoder="ring")
+    with pytest.raises(ValueError, match="step_encoder must be one of"):
+        ConditionerConfig(kind="gru", step_encoder="cnn")
+    assert "step_encoder" not in ConditionerConfig(kind="gru").to_dict()  # old configs
+    again = ConditionerConfig.from_dict(ConditionerConfig(kind="gru", step_encoder="mlp").to_dict())
+    assert again.step_encoder == "mlp"

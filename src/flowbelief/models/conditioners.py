@@ -11,7 +11,8 @@ standardized (the model standardizes inside, see ``flowbelief.models.base``).
   over the padded batch and reads the output at each sequence's own last step, which for a
   causal net equals packing (and is faster on CPU); then a linear layer to ``E``. On the
   CPU, one-layer nets run on ``flowbelief.models.native``'s compiled kernels instead (PyTorch's
-  equations and weights; each row only to its own length).
+  equations and weights; each row only to its own length). Optionally each step's features
+  pass through a small network first (``step_encoder``).
 - ``transformer``: an encoder over the variable-length history with a key-padding mask and a
   sinusoidal encoding of the observation *times* (or positions), read out by mean pooling
   or the last valid token.
@@ -31,10 +32,12 @@ __all__ = [
     "IdentityConditioner",
     "MLPConditioner",
     "RecurrentConditioner",
+    "RingEncoder",
     "TransformerConditioner",
     "build_conditioner",
 ]
 
+import copy
 import dataclasses
 import math
 from collections.abc import Callable, Iterator
@@ -49,13 +52,17 @@ from flowbelief.models.names import CONDITIONERS
 from flowbelief.schema import from_dict
 
 PRECISIONS = {"float32": None, "bfloat16": torch.bfloat16}  # a Transformer's autocast dtype
+STEP_ENCODERS = ("none", "mlp", "ring")  # what a recurrent net's steps may pass through first
 
 CONDITIONER_OPTIONS = {  # the ConditionerConfig keys each kind reads (config.toml lists these)
     "identity": ("kind",),
     "mlp": ("kind", "embedding", "hidden", "layers", "mlp_steps"),
-    "rnn": ("kind", "embedding", "hidden", "layers"),
-    "gru": ("kind", "embedding", "hidden", "layers"),
-    "lstm": ("kind", "embedding", "hidden", "layers"),
+    "rnn": ("kind", "embedding", "hidden", "layers", "step_encoder", "step_width",
+            "ring_size"),
+    "gru": ("kind", "embedding", "hidden", "layers", "step_encoder", "step_width",
+            "ring_size"),
+    "lstm": ("kind", "embedding", "hidden", "layers", "step_encoder", "step_width",
+            "ring_size"),
     "transformer": ("kind", "embedding", "d_model", "heads", "encoder_layers", "ff", "dropout",
                     "encoding", "readout", "precision"),
     "transformer-encdec": ("kind", "embedding", "d_model", "heads", "encoder_layers",
@@ -79,6 +86,12 @@ class ConditionerConfig:
     density stay float32). A CPU with native bfloat16 (AVX512-BF16, AMX) trains the
     encoder-decoder Transformer about 1.4 times faster so (docs/speed.md); one without is
     slower.
+
+    ``step_encoder`` (recurrent nets): ``none``; ``mlp``, a two-layer network of
+    ``step_width`` units that every step's features pass through before the net (wide
+    steps, such as a laser scan's ranges); ``ring``, circular convolutions over the step's
+    first ``ring_size`` features (a scan's beams, evenly around the robot) beside a linear
+    map of the others (``RingEncoder``). docs/localization.md measures them.
     """
 
     kind: str = "lstm"
@@ -97,12 +110,15 @@ class ConditionerConfig:
     readout: str = "mean"  # transformer: "mean" or "last"
     published_mask: bool = True  # transformer-encdec: the published cross-attention mask
     precision: str = "float32"  # transformers: "float32" or "bfloat16" (autocast)
+    step_encoder: str = "none"  # recurrent nets: "none", "mlp" or "ring" (each step's features)
+    step_width: int = 32  # the step encoder's width (its output: the net's input per step)
+    ring_size: int = 0  # ring: the first ring_size features of a step form a ring (beams)
 
     def __post_init__(self) -> None:
         if self.kind not in CONDITIONERS:
             raise ValueError(f"unknown conditioner {self.kind!r}; expected one of {CONDITIONERS}")
         for name in ("embedding", "hidden", "layers", "mlp_steps", "d_model", "heads",
-                     "encoder_layers", "decoder_layers", "ff"):
+                     "encoder_layers", "decoder_layers", "ff", "step_width"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise ValueError(f"conditioner {name} must be a positive integer, got {value!r}")
@@ -118,10 +134,29 @@ class ConditionerConfig:
         if self.precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {tuple(PRECISIONS)}, got "
                              f"{self.precision!r}")
+        if self.step_encoder not in STEP_ENCODERS:
+            raise ValueError(f"step_encoder must be one of {STEP_ENCODERS}, got "
+                             f"{self.step_encoder!r}")
+        if self.step_encoder != "none" and self.kind not in ("rnn", "gru", "lstm"):
+            raise ValueError(f"step_encoder = {self.step_encoder!r} is for the recurrent "
+                             f"conditioners (rnn, gru, lstm), not {self.kind!r}")
+        ring = self.ring_size
+        if isinstance(ring, bool) or not isinstance(ring, int) or ring < 0:
+            raise ValueError(f"ring_size must be a non-negative integer, got {ring!r}")
+        if (self.step_encoder == "ring") != (ring > 0):
+            raise ValueError("step_encoder = 'ring' needs ring_size > 0 (the number of beams), "
+                             "and ring_size is for the ring encoder alone")
 
     def to_dict(self) -> dict:
-        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back."""
-        return dataclasses.asdict(self)
+        """Plain data (TOML- and JSON-ready) that ``from_dict`` reads back (the step
+        encoder's keys only where there is one, so configurations without it read as
+        before)."""
+        values = dataclasses.asdict(self)
+        if self.step_encoder == "none":
+            del values["step_encoder"], values["step_width"]
+        if not self.ring_size:
+            del values["ring_size"]
+        return values
 
     @classmethod
     def from_dict(cls, values: dict) -> ConditionerConfig:
@@ -228,19 +263,84 @@ class MLPConditioner(Conditioner):
         return self.net(flat)
 
 
+class RingEncoder(nn.Module):
+    """A step's first ``ring`` features as a ring (beams evenly around the robot, in
+    order): two circular 1-D convolutions (kernel 5, 8 channels, the second with stride 2),
+    flattened to ``width // 2`` units, beside a linear map of the other features to the
+    rest; ELU after each. ``[..., F] -> [..., width]``.
+
+    A convolution shares its weights around the ring, so a scan's shape is read the same
+    whichever beam it falls on; flattening (not pooling) keeps where it falls, which is
+    the heading.
+    """
+
+    CHANNELS = 8
+
+    def __init__(self, features: int, ring: int, width: int) -> None:
+        super().__init__()
+        if ring > features:
+            raise ValueError(f"ring_size {ring} exceeds the {features} features of a step")
+        self.ring = ring
+        c = self.CHANNELS
+        self.convolutions = nn.Sequential(
+            nn.Conv1d(1, c, 5, padding=2, padding_mode="circular"), nn.ELU(),
+            nn.Conv1d(c, c, 5, stride=2, padding=2, padding_mode="circular"), nn.ELU())
+        reduced = c * ((ring + 1) // 2)
+        self.ring_out = nn.Linear(reduced, width // 2)
+        self.rest_out = nn.Linear(features - ring, width - width // 2) \
+            if features > ring else None
+        self.width = width
+
+    def forward(self, features: Tensor) -> Tensor:
+        """``[..., width]`` the encoding of ``features`` ``[..., F]``."""
+        shape = features.shape[:-1]
+        ring = features[..., :self.ring].reshape(-1, 1, self.ring)
+        encoded = self.convolutions(ring).reshape(*shape, -1)
+        parts = [self.ring_out(encoded)]
+        if self.rest_out is not None:
+            parts.append(self.rest_out(features[..., self.ring:]))
+        else:
+            parts.append(features.new_zeros(*shape, self.width - self.width // 2))
+        return nn.functional.elu(torch.cat(parts, dim=-1))
+
+
+def step_encoder(config: ConditionerConfig, features: int) -> nn.Module | None:
+    """The network each step's features go through before the recurrent net (None: none):
+    ``mlp``, two layers of ``step_width`` units with ELU, for wide steps (a laser scan's
+    ranges, say) that the net's input layer alone would read linearly; ``ring``, the
+    ``RingEncoder``."""
+    if config.step_encoder == "none":
+        return None
+    width = config.step_width
+    if config.step_encoder == "ring":
+        return RingEncoder(features, config.ring_size, width)
+    return nn.Sequential(nn.Linear(features, width), nn.ELU(), nn.Linear(width, width),
+                         nn.ELU())
+
+
 class RecurrentConditioner(Conditioner):
-    """RNN (tanh), GRU or LSTM over the history, batch first; linear read-out to ``E``."""
+    """RNN (tanh), GRU or LSTM over the history, batch first; linear read-out to ``E``.
+    With a ``step_encoder`` every step's features pass through it first (the same
+    network at every step, so streaming stays one step per update)."""
 
     def __init__(self, features: int, config: ConditionerConfig) -> None:
         super().__init__()
         cell = {"rnn": nn.RNN, "gru": nn.GRU, "lstm": nn.LSTM}[config.kind]
         self.kind = config.kind
-        self.net = cell(features, config.hidden, num_layers=config.layers, batch_first=True)
+        self.encoder = step_encoder(config, features)
+        width = features if self.encoder is None else config.step_width
+        self.net = cell(width, config.hidden, num_layers=config.layers, batch_first=True)
         self.out = nn.Linear(config.hidden, config.embedding)
         self.embedding_dim = config.embedding
 
+    def encoded(self, features: Tensor) -> Tensor:
+        """``[..., W]`` the step encoder's output for ``features`` ``[..., F]`` (themselves
+        without an encoder)."""
+        return features if self.encoder is None else self.encoder(features)
+
     def forward(self, context: Tensor, lengths: Tensor) -> Tensor:
         """``[B, E]`` embeddings of standardized contexts ``[B, T, F]`` (``lengths [B]``)."""
+        context = self.encoded(context)
         if self.uses_kernels(context, lengths):
             # the compiled kernels: each row only to its own length (flowbelief.models.native)
             weights = tuple(w.contiguous() for w in self.cell_weights())
@@ -282,13 +382,17 @@ class RecurrentConditioner(Conditioner):
         the weights as they are now, prepared once: for a streaming filter, stepping
         features like ``like [K, F]`` without gradients. The same arithmetic as ``step``.
         """
-        if not self.steps_on_kernels(like.detach()):
+        encoder = None if self.encoder is None else \
+            copy.deepcopy(self.encoder).requires_grad_(False)
+        like = like.detach() if encoder is None else encoder(like.detach())
+        if not self.steps_on_kernels(like):
             return self.step
         weights = tuple(w.detach().clone() for w in self.cell_weights())
         kernel = native.RecurrentStepKernel(self.kind, weights)
         out_weight, out_bias = self.out.weight.detach().clone(), self.out.bias.detach().clone()
 
         def step(features: Tensor, state: object) -> tuple[Tensor, object]:
+            features = features if encoder is None else encoder(features)
             state = kernel(features, self.zero_state(len(features), features)
                            if state is None else state)
             hidden = state[0] if isinstance(state, tuple) else state
@@ -312,7 +416,7 @@ class RecurrentConditioner(Conditioner):
         picked = lengths == longest[inverse]
         representative = torch.empty(len(ids), dtype=torch.long, device=context.device)
         representative[inverse[picked]] = rows[picked]
-        outputs, _ = self.net(context[representative, : int(longest.max())])
+        outputs, _ = self.net(self.encoded(context[representative, : int(longest.max())]))
         return self.out(outputs[inverse, lengths - 1])
 
     def zero_state(self, batch: int, like: Tensor) -> Tensor | tuple[Tensor, Tensor]:
@@ -333,6 +437,7 @@ class RecurrentConditioner(Conditioner):
         function directly, which is several times cheaper than a length-1 sequence.
         """
         net = self.net
+        features = self.encoded(features)
         if net.num_layers > 1:
             output, state = net(features[:, None], state)
             return self.out(output[:, 0]), state
