@@ -121,3 +121,24 @@ def test_a_ros_map_through_the_cli(tmp_path: Path) -> None:
     result = CliRunner().invoke(main, ["simulate", "--map", "hall", "--system", "pendulum",
                                        "-o", str(tmp_path / "x.h5")])
     assert result.exit_code != 0 and "--map is for SCENARIO localization" in result.output
+
+
+def test_the_data_records_the_map_and_warns_when_it_changed(tmp_path: Path) -> None:
+    import warnings
+
+    from flowbelief.maps.loading import clear_cache
+    from flowbelief.systems import from_record
+
+    path = _box(tmp_path)
+    entry = record("localization", make_system("localization", {"map": path}))
+    assert entry["parameters"]["map"] == str(Path(path).resolve())
+    assert len(entry["fingerprints"]["map"]) == 64
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        from_record(entry)  # unchanged: no warning
+    occupied = np.zeros((40, 60), bool)
+    occupied[:3] = occupied[-3:] = occupied[:, :3] = occupied[:, -3:] = True
+    save_ros_map(OccupancyMap(occupied, ~occupied, 0.1, (0.0, 0.0), "box"), path)
+    clear_cache()
+    with pytest.warns(UserWarning, match="map changed since the data was made"):
+        from_record(entry)

@@ -11,13 +11,15 @@ A system is named by one of:
   processes, so it needs no package and does not have to pickle).
 
 Every file and run records the system as ``{"source", "class", "parameters"}`` (plus the
-file's SHA-256 for a file), so ``from_record`` makes the same system again.
+file's SHA-256 for a file, and the system's own ``fingerprints()`` of what else it reads,
+such as a map), so ``from_record`` makes the same system again, and warns where a file it
+reads has changed since.
 """
 
 from __future__ import annotations
 
-__all__ = ["ENTRY_POINT_GROUP", "SHIPPED", "from_record", "make_system", "names", "record",
-           "resolve_class"]
+__all__ = ["ENTRY_POINT_GROUP", "SHIPPED", "fingerprints", "from_record", "make_system",
+           "names", "record", "resolve_class"]
 
 import dataclasses
 import hashlib
@@ -139,7 +141,24 @@ def record(source: str, system: CheckedSystem) -> dict:
         entry["sha256"] = _file_hash(path)
     else:
         entry["source"] = source
+    given = fingerprints(system)
+    if given:
+        entry["fingerprints"] = given
     return entry
+
+
+def fingerprints(system: CheckedSystem) -> dict[str, str]:
+    """The content hashes of what the system reads besides its parameters (its optional
+    ``fingerprints() -> {name: sha256}``: a map file, say), checked to be strings."""
+    method = getattr(system.system, "fingerprints", None)
+    if not callable(method):
+        return {}
+    given = method()
+    if not isinstance(given, dict) or not all(isinstance(k, str) and isinstance(v, str)
+                                              for k, v in given.items()):
+        raise SystemModelError(f"{system.name}.fingerprints() must return a dict of str to "
+                               f"str, got {given!r}")
+    return dict(given)
 
 
 def from_record(entry: dict) -> CheckedSystem:
@@ -160,4 +179,12 @@ def from_record(entry: dict) -> CheckedSystem:
         if path.is_file() and _file_hash(path) != entry["sha256"]:
             warnings.warn(f"{path} changed since the data was made; using it as it is now",
                           stacklevel=2)
-    return make_system(source, entry.get("parameters", {}))
+    system = make_system(source, entry.get("parameters", {}))
+    recorded = entry.get("fingerprints", {})
+    if recorded:
+        now = fingerprints(system)
+        changed = sorted(k for k, v in recorded.items() if now.get(k) != v)
+        if changed:
+            warnings.warn(f"{system.name}: {', '.join(changed)} changed since the data was "
+                          "made; using what it is now", stacklevel=2)
+    return system

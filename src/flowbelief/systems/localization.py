@@ -30,9 +30,9 @@ from __future__ import annotations
 
 __all__ = ["Localization"]
 
-import functools
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import Tensor
@@ -103,6 +103,12 @@ class Localization(System):
         for name in ("max_range", "hit_std", "short_rate", "speed", "turn_rate"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if Path(self.map).suffix.lower() in (".yaml", ".yml", ".npy"):  # a file: recorded
+            self.map = str(Path(self.map).resolve())  # by where it is, wherever the run is
+
+    def fingerprints(self) -> dict[str, str]:
+        """The map's content hash, recorded with the data (``loading.record``)."""
+        return {"map": self.grid.fingerprint()}
 
     @property
     def observation_names(self) -> tuple[str, ...]:  # type: ignore[override]
@@ -111,8 +117,10 @@ class Localization(System):
 
     @property
     def grid(self) -> OccupancyMap:
-        """The map."""
-        return _grid(self.map, self.map_resolution, self.map_origin_x, self.map_origin_y)
+        """The map (``maps.loading.load_map``, cached per process while its file is
+        unchanged)."""
+        return load_map(self.map, resolution=self.map_resolution or None,
+                        origin=(self.map_origin_x, self.map_origin_y))
 
     @property
     def table(self) -> RangeTable:
@@ -230,8 +238,3 @@ class Localization(System):
         value = torch.where(at_max, torch.full_like(z, self.weight_max), density)
         value = torch.where((z < 0) | (z > zmax), torch.zeros_like(z), value)
         return torch.log(value).sum(-1)
-
-
-@functools.lru_cache(maxsize=8)
-def _grid(source: str, resolution: float, origin_x: float, origin_y: float) -> OccupancyMap:
-    return load_map(source, resolution=resolution or None, origin=(origin_x, origin_y))
