@@ -142,3 +142,21 @@ def test_the_data_records_the_map_and_warns_when_it_changed(tmp_path: Path) -> N
     clear_cache()
     with pytest.warns(UserWarning, match="map changed since the data was made"):
         from_record(entry)
+
+
+def test_poses_outside_the_map_and_scans_of_the_wrong_width_are_refused(tmp_path: Path) -> None:
+    from flowbelief.systems import SystemModelError
+
+    checked = CheckedSystem(Localization(map=_box(tmp_path), beams=8))
+    wall = torch.tensor([[0.05, 2.0, 0.0], [3.0, 2.0, 0.0]], dtype=torch.float64)
+    with pytest.raises(SystemModelError, match=r"observe\(\) failed: ValueError: 1 poses lie "
+                                               r"outside the free space"):
+        checked.observe(wall, 0.0, _gen())
+    away = torch.tensor([[50.0, 2.0, 0.0]], dtype=torch.float64)
+    with pytest.raises(SystemModelError, match="outside the free space"):
+        checked.observe(away, 0.0, _gen())
+    # a scan of 7 ranges for an 8-beam system: the shape check names the method
+    pose = torch.tensor([[3.0, 2.0, 0.0]], dtype=torch.float64)
+    with pytest.raises(SystemModelError, match=r"observation_log_prob\(\) failed: ValueError: a "
+                                               r"scan holds 8 ranges \(beams\), got 7"):
+        checked.observation_log_prob(torch.ones(1, 7, dtype=torch.float64), pose, 0.0)

@@ -204,7 +204,18 @@ class Localization(System):
         return self.table.ranges(x, self.offsets).clamp(0.0, self.max_range)
 
     def observe(self, x: Tensor, t: float | Tensor, generator: torch.Generator) -> Tensor:
-        """A scan from the beam model."""
+        """A scan from the beam model.
+
+        Raises:
+            ValueError: a pose outside the map's free space (a robot inside a wall, or off
+                the map: a policy or parameters that let it drive there).
+        """
+        outside = ~self.grid.is_free(x[:, :2])
+        if bool(outside.any()):
+            where = [round(float(v), 3) for v in x[outside][0, :2]]
+            raise ValueError(f"{int(outside.sum())} poses lie outside the free space of "
+                             f"{self.grid.name or self.map} (the first at x, y = {where}); "
+                             "a larger radius or clearance keeps the robot off the walls")
         r = self.true_ranges(x)
         zmax, std = self.max_range, self.hit_std
         weights = torch.tensor([self.weight_hit, self.weight_short, self.weight_max,
@@ -224,7 +235,13 @@ class Localization(System):
 
     def observation_log_prob(self, z: Tensor, x: Tensor, t: float | Tensor) -> Tensor:
         """``[n]`` the beam model's log-likelihood of the scans ``z`` ``[n, K]``, beams
-        independent; a max-range reading has the point mass ``weight_max``."""
+        independent; a max-range reading has the point mass ``weight_max``.
+
+        Raises:
+            ValueError: scans of another width than ``beams``.
+        """
+        if z.shape[-1] != self.beams:
+            raise ValueError(f"a scan holds {self.beams} ranges (beams), got {z.shape[-1]}")
         r = self.true_ranges(x)
         zmax, std, lam = self.max_range, self.hit_std, self.short_rate
         normal = torch.distributions.Normal(r, std)
