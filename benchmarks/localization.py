@@ -2,11 +2,13 @@
 ablation of the localization issue), scored on the same held-out pairs.
 
     python -m benchmarks.localization [--map corridor] [--trajectories 2000] [--horizon 8]
-        [--iterations 3000] [--variants lstm16,lstm16-mlp32,lstm32]
+        [--iterations 3000] [--variants lstm16,lstm16-mlp32,lstm32,localization-best]
         [--out benchmarks/results/localization]
 
-Each variant is a flow over the full pose (x, y, heading) on the filter task, trained on
-the same simulated data and scored on its test split, paired against the first variant.
+Each variant (a conditioner of ``VARIANTS`` at ``--iterations``, or a preset by its name,
+trained as the preset says) is a flow over the full pose (x, y, heading) on the filter
+task, trained on the same simulated data and scored on its test split, paired against the
+first variant.
 Writes ``OUT/MAP-VARIANT.json`` as each finishes (a finished one is skipped on a rerun:
 resumable) and prints the table. Run nothing else meanwhile: the training times are part of
 the record.
@@ -24,6 +26,7 @@ import torch
 
 from flowbelief.config import RunConfig
 from flowbelief.files import read_json, write_json
+from flowbelief.presets import preset
 from flowbelief.runs.pipeline import evaluate_run, train_run
 from flowbelief.systems.simulate import simulate_system
 
@@ -37,14 +40,22 @@ VARIANTS = {  # the conditioner of each variant
 }
 
 
-def _run(data: Path, run: Path, conditioner: dict, iterations: int, against: Path | None
-         ) -> dict:
+def _table(data: Path, name: str, iterations: int) -> dict:
+    """The run table of a variant: a conditioner of ``VARIANTS`` at the ablation's training,
+    or a preset (``localization-best``) as it is."""
+    if name in VARIANTS:
+        return {"data": {"path": str(data)},
+                "task": {"kind": "filter", "target": ["x", "y", "heading"]},
+                "model": {"kind": "flow", "conditioner": VARIANTS[name]},
+                "train": {"iterations": iterations, "batch_size": 256, "seed": 0}}
+    table = preset(name)
+    return {**table, "data": {"path": str(data)},
+            "task": {**table["task"], "target": ["x", "y", "heading"]}}
+
+
+def _run(table: dict, run: Path, against: Path | None) -> dict:
     """Train (unless scored before) and score one variant."""
     if not (run / "evaluation.json").exists():
-        table = {"data": {"path": str(data)},
-                 "task": {"kind": "filter", "target": ["x", "y", "heading"]},
-                 "model": {"kind": "flow", "conditioner": conditioner},
-                 "train": {"iterations": iterations, "batch_size": 256, "seed": 0}}
         train_run(RunConfig.from_dict(table), run, progress=False, force=True)
         evaluate_run(run, against=against, coverage_contexts=2000)
     return read_json(run / "evaluation.json")
@@ -75,10 +86,11 @@ def main() -> None:
             print(f"{name}: done before ({target})")
             continue
         start = time.perf_counter()
-        scores = _run(data, work / name, VARIANTS[name], args.iterations,
-                      None if name == names[0] else first)
+        table = _table(data, name, args.iterations)
+        scores = _run(table, work / name, None if name == names[0] else first)
         summary = read_json(work / name / "metrics.json")
-        record = {"map": args.map, "variant": name, "conditioner": VARIANTS[name],
+        record = {"map": args.map, "variant": name, "model": table["model"],
+                  "train": table["train"],
                   "trajectories": args.trajectories, "horizon": args.horizon,
                   "iterations": args.iterations, "log_likelihood": scores["log_likelihood"],
                   "se": scores.get("log_likelihood_se"), "coverage": scores.get("coverage"),

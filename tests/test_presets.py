@@ -11,7 +11,7 @@ from flowbelief.vehicle.model import VehicleConfig
 from flowbelief.vehicle.simulator import simulate
 
 NAMES = ("history-best", "known-time-best", "filter-best", "temporal-best", "trajectory-best",
-         "full-state-best")
+         "full-state-best", "localization-best")
 
 
 def test_every_preset_is_a_valid_configuration():
@@ -20,7 +20,8 @@ def test_every_preset_is_a_valid_configuration():
         config = RunConfig.from_dict(preset(name))
         assert config.task.kind == {"temporal-best": "temporal", "filter-best": "filter",
                                     "trajectory-best": "trajectory",
-                                    "full-state-best": "filter"}.get(name, "history")
+                                    "full-state-best": "filter",
+                                    "localization-best": "filter"}.get(name, "history")
         assert config.task.known_time == (name == "known-time-best")
         # the pedestrian preset sees the steps alone (scenes differ in coordinate frames)
         assert config.model.inputs == InputConfig(absolute=name != "trajectory-best")
