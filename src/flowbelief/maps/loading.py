@@ -41,6 +41,12 @@ def _builtin(name: str) -> OccupancyMap:
 
 
 @lru_cache(maxsize=CACHE_SIZE)
+def _spec(path: Path, stamp: Stamp) -> RosMapSpec:
+    """The checked YAML at ``path`` (read again when its stamp changes)."""
+    return read_ros_yaml(path)
+
+
+@lru_cache(maxsize=CACHE_SIZE)
 def _ros(spec: RosMapSpec, yaml_stamp: Stamp, image_stamp: Stamp) -> OccupancyMap:
     return map_from_spec(spec)
 
@@ -53,7 +59,7 @@ def _npy(path: Path, stamp: Stamp, resolution: float,
 
 def clear_cache() -> None:
     """Forget every cached map."""
-    for cached in (_builtin, _ros, _npy):
+    for cached in (_builtin, _spec, _ros, _npy):
         cached.cache_clear()
 
 
@@ -104,7 +110,8 @@ def load_map(source: str | os.PathLike, *, resolution: float | None = None,
     suffix = path.suffix.lower()
     if suffix in (".yaml", ".yml"):
         _only_npy(path, resolution, origin)
-        spec = read_ros_yaml(path.resolve())
+        resolved = path.resolve()
+        spec = _spec(resolved, _stamp(resolved))
         return _ros(spec, _stamp(spec.yaml), _stamp(spec.image))
     if suffix == ".npy":
         resolution, origin = _npy_options(path, resolution, origin)
