@@ -130,6 +130,9 @@ def test_inputs_are_checked_where_they_are_passed() -> None:
     with pytest.raises(SystemModelError, match="was given inputs, but LinearGaussian "
                                                "declares no input_names"):
         CheckedSystem(LinearGaussian()).transition(x, 0.0, 0.1, _gen(), u)
+    # no columns of inputs is no input (what the filters pass for a system without them)
+    assert CheckedSystem(LinearGaussian()).transition(x, 0.0, 0.1, _gen(),
+                                                      torch.zeros(3, 0)).shape == (3, 2)
     broken = dataclass(type("Broken", (ControlledLinear,), {
         "inputs": lambda self, t, u, z, g: torch.zeros(z.shape[0], 2)}))()
     with pytest.raises(SystemModelError, match=r"inputs\(\) returned shape \(3, 2\); "

@@ -141,18 +141,17 @@ class SystemKalmanFilter(SystemFilter):
                  u: Tensor | None = None) -> tuple[Tensor, Tensor]:
         """One predict over ``dt`` from ``t`` (``u`` ``[B, Du]``: the step's inputs)."""
         angles = self.system.state_angles
-        given = () if u is None else (u,)
-        noise = self.system.process_noise(mean, t, dt, *given)
-        if self.method == "ekf":
-            jac = self._jacobian("transition_mean", mean, t, dt, *given)
-            new = self.system.transition_mean(mean, t, dt, *given)
+        noise = self.system.process_noise(mean, t, dt, u)
+        if self.method == "ekf":  # the raw system is called without u where it has none
+            jac = self._jacobian("transition_mean", mean, t, dt, *(() if u is None else (u,)))
+            new = self.system.transition_mean(mean, t, dt, u)
             cov = jac @ cov @ jac.transpose(-1, -2) + noise
         else:
             sigmas = self._sigma_points(mean, cov)
             b, k, d = sigmas.shape
-            spread = () if u is None else (u.repeat_interleave(k, 0),)
+            spread = None if u is None else u.repeat_interleave(k, 0)
             moved = self.system.transition_mean(sigmas.reshape(b * k, d), t, dt,
-                                                *spread).reshape(b, k, d)
+                                                spread).reshape(b, k, d)
             new = _circular_mean(moved, self.wm, angles)
             dev = _deviations(moved, new[:, None], angles)
             cov = torch.einsum("k,bki,bkj->bij", self.wc, dev, dev) + noise

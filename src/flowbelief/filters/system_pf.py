@@ -45,11 +45,6 @@ from flowbelief.systems.checks import CheckedSystem
 SCORE_BLOCK = 4_000_000  # transition densities evaluated at once by ParticleBelief.log_prob
 
 
-def _given(u: Tensor | None) -> tuple[Tensor, ...]:
-    """``(u,)`` for a system with inputs, ``()`` without (``u`` None or ``[n, 0]``)."""
-    return () if u is None or u.shape[-1] == 0 else (u,)
-
-
 def _normalized(logw: Tensor) -> Tensor:
     return logw - torch.logsumexp(logw, dim=-1, keepdim=True)
 
@@ -99,10 +94,10 @@ class ParticleBelief(Distribution):
         if gaussian:  # the transition is its Gaussian description, one noise for all
             flat_prev = previous.reshape(b * p, -1)
             before = (times - dt).repeat_interleave(p)
-            spread = _given(inputs.repeat_interleave(p, 0))
-            means = system.transition_mean(flat_prev, before, dt, *spread).reshape(b, p, -1)
-            root = torch.linalg.cholesky(system.process_noise(
-                flat_prev[:1], before[:1], dt, *(u[:1] for u in spread))[0])
+            spread = inputs.repeat_interleave(p, 0)
+            means = system.transition_mean(flat_prev, before, dt, spread).reshape(b, p, -1)
+            root = torch.linalg.cholesky(system.process_noise(flat_prev[:1], before[:1], dt,
+                                                              spread[:1])[0])
             self.whiten = torch.linalg.solve_triangular(
                 root, torch.eye(root.shape[-1], dtype=root.dtype), upper=False)
             self.white_means = means @ self.whiten.T  # [B, P, Dx]
@@ -133,8 +128,7 @@ class ParticleBelief(Distribution):
         x_prev = self.previous[None].expand(n, b, p, dx).reshape(-1, dx)
         t = (self.times - self.dt)[None, :, None].expand(n, b, p).reshape(-1)
         u = self.inputs[None, :, None].expand(n, b, p, -1).reshape(n * b * p, -1)
-        return self.system.transition_log_prob(x_next, x_prev, t, self.dt,
-                                               *_given(u)).reshape(n, b, p)
+        return self.system.transition_log_prob(x_next, x_prev, t, self.dt, u).reshape(n, b, p)
 
     @property
     def mean(self) -> Tensor:
@@ -217,19 +211,19 @@ class SystemParticleFilter(SystemFilter):
         generator = torch.Generator().manual_seed(12345)
         x = system.initial(64, generator)
         t = torch.rand(64, generator=generator, dtype=torch.float64) * self.schedule.horizon
-        u = ()  # a system with inputs: its first inputs, from a first observation
+        u = None  # a system with inputs: its first inputs, from a first observation
         if system.input_names:
             z = system.observe(x, 0.0, generator)[:, None]
-            u = (system.inputs(0.0, torch.zeros(64, 0, system.input_dim, dtype=torch.float64),
-                               z, generator),)
-        x_next = system.transition(x, t, dt, generator, *u)
-        residual = x_next - system.transition_mean(x, t, dt, *u)
+            u = system.inputs(0.0, torch.zeros(64, 0, system.input_dim, dtype=torch.float64),
+                              z, generator)
+        x_next = system.transition(x, t, dt, generator, u)
+        residual = x_next - system.transition_mean(x, t, dt, u)
         angles = system.state_angles
         residual = torch.where(angles, wrap_angle(residual), residual)
-        noise = system.process_noise(x, t, dt, *u)
+        noise = system.process_noise(x, t, dt, u)
         gaussian = torch.distributions.MultivariateNormal(
             torch.zeros_like(residual), noise).log_prob(residual)
-        given = system.transition_log_prob(x_next, x, t, dt, *u)
+        given = system.transition_log_prob(x_next, x, t, dt, u)
         shared = bool(torch.allclose(noise, noise[:1].expand_as(noise), rtol=0, atol=0))
         return shared and bool(torch.allclose(given, gaussian, rtol=1e-9, atol=1e-9))
 
@@ -251,8 +245,9 @@ class SystemParticleFilter(SystemFilter):
                               "initial state's density, which systems do not give: use "
                               "min_history or a schedule whose targets come later")
         leaders = self._leaders(batch, grid)
+        recorded = self.split(grid)
         with torch.no_grad():
-            parts = [self.run(grid, leaders, rows)
+            parts = [self.run(grid, recorded, leaders, rows)
                      for rows in torch.arange(len(grid)).split(self.chunk_rows)]
         return ParticleBelief(self.system, self.schedule.dt,
                               *(torch.cat([part[i] for part in parts]) for i in range(9)),
@@ -273,10 +268,12 @@ class SystemParticleFilter(SystemFilter):
             leaders[members] = members[torch.argmax(lengths[members])]
         return leaders
 
-    def run(self, grid: TimeGrid, leaders: Tensor, rows: Tensor) -> tuple[Tensor, ...]:
+    def run(self, grid: TimeGrid, recorded: tuple[Tensor, Tensor | None], leaders: Tensor,
+            rows: Tensor) -> tuple[Tensor, ...]:
         """Filter the leaders of ``rows`` up to their last target step and read each row's
         belief at its own target step: ``(previous, previous_logw, particles, logw, z,
-        observed, times, log_evidence, inputs)`` for ``ParticleBelief``."""
+        observed, times, log_evidence, inputs)`` for ``ParticleBelief`` (``recorded``: the
+        grid's observations and inputs, ``SystemFilter.split``)."""
         system, dt, p = self.system, self.schedule.dt, self.particles
         dx = system.state_dim
         own = torch.unique(leaders[rows])  # the filters to run
@@ -285,8 +282,8 @@ class SystemParticleFilter(SystemFilter):
         slot = position[leaders[rows]]  # each row's filter, among own
         ends = torch.as_tensor(grid.end)[rows]
         reach = torch.zeros(len(own), dtype=torch.long).scatter_reduce(0, slot, ends, "amax")
-        recorded, step_inputs = self.split(grid)
-        obs_at, obs = torch.as_tensor(grid.obs_at)[own], recorded[own]
+        observations, step_inputs = recorded
+        obs_at, obs = torch.as_tensor(grid.obs_at)[own], observations[own]
         du = system.input_dim
         step_inputs = (torch.zeros(len(own), obs_at.shape[1], 0, dtype=torch.float64)
                        if step_inputs is None else step_inputs[own])
@@ -310,7 +307,7 @@ class SystemParticleFilter(SystemFilter):
             previous, previous_logw = x[active], logw[active]
             u = step_inputs[active, k]  # [A, Du]: the input over the step to k
             x[active] = system.transition(previous.reshape(-1, dx), (k - 1) * dt, dt,
-                                          generator, *_given(u.repeat_interleave(p, 0))
+                                          generator, u.repeat_interleave(p, 0)
                                           ).reshape(len(active), p, dx)
             self._weigh(x, logw, active, obs_at, obs, k)
             finishing = torch.nonzero(ends == k)[:, 0]
@@ -340,7 +337,7 @@ class SystemParticleFilter(SystemFilter):
         m, dt = self.evidence_draws, self.schedule.dt
         start = previous.repeat_interleave(m, dim=1).reshape(-1, dx)
         moved = self.system.transition(start, (k - 1) * dt, dt, generator,
-                                       *_given(u.repeat_interleave(p * m, 0)))
+                                       u.repeat_interleave(p * m, 0))
         seen = self.system.observation_log_prob(
             z.repeat_interleave(p * m, 0), moved,
             torch.full((r * p * m,), k * dt, dtype=torch.float64)).reshape(r, p * m)

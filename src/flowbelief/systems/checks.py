@@ -182,10 +182,10 @@ class CheckedSystem:
         return self._wrapped(value, self.state_angles)
 
     def _input(self, method: str, u: Tensor | None, n: int) -> tuple[Tensor, ...]:
-        """The extra argument ``(u,)`` of a system with inputs (``()`` without), checked
-        against the ``n`` states it goes with."""
+        """The extra argument ``(u,)`` of a system with inputs (``()`` without: ``u`` None
+        or of no columns), checked against the ``n`` states it goes with."""
         if not self.input_names:
-            if u is not None:
+            if u is not None and u.shape[-1] != 0:
                 raise SystemModelError(f"{self.name}.{method}() was given inputs, but "
                                        f"{self.name} declares no input_names")
             return ()
