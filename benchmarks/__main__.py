@@ -12,16 +12,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import torch
 
 from benchmarks import data as data_benchmark
 from benchmarks import loop, suite, tracks
+from benchmarks.records import machine
 
 SECTIONS = ("train", "loop", "inference", "evaluation", "streaming", "data", "quality",
             "memory")
@@ -44,13 +43,6 @@ def _table(rows: list[list[str]]) -> str:
     lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths, strict=True))
              for r in [header, *rows]]
     return "\n".join(lines)
-
-
-def machine() -> dict:
-    return {"processor": platform.processor() or platform.machine(),
-            "cpus": torch.get_num_threads(), "torch": torch.__version__,
-            "python": platform.python_version(),
-            "date": time.strftime("%Y-%m-%d %H:%M:%S")}
 
 
 def peak_memory(trajectories: int, iterations: int) -> dict:

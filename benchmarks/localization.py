@@ -17,13 +17,10 @@ the record.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
 from pathlib import Path
 
-import torch
-
+from benchmarks.records import command, machine
 from flowbelief.config import RunConfig
 from flowbelief.files import read_json, write_json
 from flowbelief.presets import preset
@@ -98,10 +95,8 @@ def main() -> None:
                   "train_time_s": summary.get("train_time_s"),
                   "best_iteration": summary.get("best_iteration"),
                   "seconds": round(time.perf_counter() - start, 1),
-                  "machine": {"cpus": os.cpu_count(), "torch": torch.__version__,
-                              "python": platform.python_version()},
-                  "command": "python -m benchmarks.localization " + " ".join(
-                      f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items())}
+                  "machine": machine(),
+                  "command": command("benchmarks.localization", args)}
         write_json(record, target)
         against = record["against_first"] or {}
         gap = (f"{against['difference']:+.3f} +- {against['difference_se']:.3f} vs {names[0]}"

@@ -14,14 +14,11 @@ else meanwhile.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import time
 import tomllib
 from pathlib import Path
 
-import torch
-
+from benchmarks.records import command, machine
 from flowbelief.config import RunConfig
 from flowbelief.experiments.systems import compare, comparison_table
 from flowbelief.files import read_json, write_json
@@ -101,11 +98,8 @@ def main() -> None:
                   "iterations": args.iterations, "particles": args.particles,
                   "results": results, "pf_other_seeds": others,
                   "seconds": round(time.perf_counter() - start, 1),
-                  "machine": {"cpus": os.cpu_count(), "torch": torch.__version__,
-                              "python": platform.python_version()},
-                  "command": "python -m benchmarks.systems " + " ".join(
-                      f"--{k.replace('_', '-')} {v}" for k, v in vars(args).items()
-                      if k != "summarize")}
+                  "machine": machine(),
+                  "command": command("benchmarks.systems", args, ("summarize",))}
         write_json(record, target)
         print("\n".join([name, *comparison_table(results),
                          f"pf with seeds {seeds}: {others}"]))
